@@ -123,15 +123,16 @@ def test_missing_config_file(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "config file not found" in capsys.readouterr().err
 
 
-def _files_config(tmp_path: Path, target: str, extra: str = "") -> str:
+def _files_config(tmp_path: Path, target: str, extra: str = "", demos: int = 2) -> str:
     from collage.data import write_robomimic
     from test_data_robomimic import make_episode
 
-    if not (tmp_path / "prior.hdf5").exists():
-        write_robomimic(tmp_path / "prior.hdf5", [make_episode(i) for i in range(2)])
+    for name in ("prior.hdf5", "target.hdf5"):
+        if not (tmp_path / name).exists():
+            write_robomimic(tmp_path / name, [make_episode(i) for i in range(2)])
     return (
         f'[run]\nmethods = ["bc"]\n[data]\nsource = "files"\nprior = ["prior.hdf5"]\n'
-        f'targets = ["{target}"]\n[eval]\nenv = "none"\n{extra}'
+        f'targets = ["{target}"]\ntarget_demos = {demos}\n[eval]\nenv = "none"\n{extra}'
     )
 
 
@@ -142,11 +143,27 @@ def test_cli_user_files_are_opened_and_checked_before_work(
     err = _cli_errors(tmp_path, _files_config(tmp_path, "text.hdf5"), capsys)
     assert "[data].targets" in err and "not a readable HDF5 file" in err
     # the policy reads obs "state" by default; these files only have joint_pos
-    err = _cli_errors(tmp_path, _files_config(tmp_path, "prior.hdf5"), capsys)
+    err = _cli_errors(tmp_path, _files_config(tmp_path, "target.hdf5"), capsys)
     assert "[policy.model].obs_keys" in err and "'state'" in err and "joint_pos" in err
     ok = '[policy.model]\nobs_keys = ["joint_pos"]\ncameras = ["wrist"]\n'
-    err = _cli_errors(tmp_path, _files_config(tmp_path, "prior.hdf5", ok), capsys)
+    err = _cli_errors(tmp_path, _files_config(tmp_path, "target.hdf5", ok), capsys)
     assert "[policy.model].cameras" in err and "'wrist'" in err
+    # more target demos than the file has: found now, not after the data stage
+    err = _cli_errors(tmp_path, _files_config(tmp_path, "target.hdf5", demos=3), capsys)
+    assert "[data].target_demos" in err and "has 2 episodes" in err
+
+
+def test_target_inside_the_prior_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _files_config(tmp_path, "target.hdf5")
+    err = _cli_errors(tmp_path, _files_config(tmp_path, "prior.hdf5"), capsys)
+    assert "[data].targets" in err and "inside the prior" in err
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "target.hdf5").rename(tmp_path / "folder" / "t.hdf5")
+    text = _files_config(tmp_path, "folder/t.hdf5").replace('"prior.hdf5"', '"folder"')
+    err = _cli_errors(tmp_path, text, capsys)
+    assert "inside the prior" in err
 
 
 def test_cli_unused_feature_section_and_run_dir_are_checked(
@@ -156,9 +173,9 @@ def test_cli_unused_feature_section_and_run_dir_are_checked(
     err = _cli_errors(tmp_path, bc_only + "[features.shape]\nencoder = 'pointnet3'\n", capsys)
     assert "[features.shape]" in err and "pointnet3" in err
     err = _cli_errors(tmp_path, bc_only + "[features.visual]\nimage_size = 'big'\n", capsys)
-    assert "option image_size must be int" in err
+    assert "[features.visual].image_size: expected an integer" in err
     err = _cli_errors(tmp_path, MINIMAL + "[weighting]\ntemperature = 0.0\n", capsys)
-    assert err.count("bad.toml") == 1 and "[weighting]: reference.temperature" in err
+    assert err.count("bad.toml") == 1 and "[weighting].temperature: must be > 0" in err
     cfg = tmp_path / "good.toml"
     cfg.write_text(MINIMAL)
     (tmp_path / "afile").write_text("x")

@@ -23,7 +23,8 @@ import pytest
 from collage.config import parse_config
 from collage.experiment.report import write_report
 from collage.experiment.results import RunResults
-from collage.experiment.runner import Progress, Runner
+from collage.experiment.executors import Event
+from collage.experiment.runner import Runner
 
 if importlib.util.find_spec("metaworld") is None:
     pytest.skip("Meta-World is an optional extra ('.[sim]')", allow_module_level=True)
@@ -46,6 +47,7 @@ methods = {methods}
 seeds = [0]
 workers = 0
 cache = "{cache}"
+executor = "inline"
 
 [data]
 source = "metaworld"
@@ -79,7 +81,6 @@ k = 4
 
 [weighting]
 epochs = 2
-workers = 1
 
 [policy]
 profile = "cpu"
@@ -94,7 +95,6 @@ lowdim_hidden = 32
 steps = {steps}
 batch_size = 8
 checkpoint_every = 5
-num_threads = 1
 
 [eval]
 episodes = {episodes}
@@ -113,8 +113,8 @@ def _config(
     )
 
 
-def _run(text: str, run_dir: Path) -> tuple[RunResults, list[Progress]]:
-    events: list[Progress] = []
+def _run(text: str, run_dir: Path) -> tuple[RunResults, list[Event]]:
+    events: list[Event] = []
     cfg = parse_config(text, "tiny.toml")
     runner = Runner(cfg, run_dir, progress=events.append)
     runner.validate()
@@ -122,29 +122,30 @@ def _run(text: str, run_dir: Path) -> tuple[RunResults, list[Progress]]:
 
 
 @pytest.fixture(scope="module")
-def first(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, RunResults, list[Progress]]:
+def first(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, RunResults, list[Event]]:
     root = tmp_path_factory.mktemp("pipeline")
     results, events = _run(_config(root / "cache"), root / "run")
     return root, results, events
 
 
 def test_every_method_trained_evaluated_and_reported(
-    first: tuple[Path, RunResults, list[Progress]],
+    first: tuple[Path, RunResults, list[Event]],
 ) -> None:
     root, results, events = first
-    assert {e.stage for e in events if e.status == "done"} >= {
-        "data",
+    assert {e.node.kind for e in events if e.status == "done"} >= {
+        "generate",
         "fit",
         "embed",
         "segment",
         "retrieve",
+        "reference",
         "weigh",
         "train",
         "evaluate",
         "preview",
     }
-    # Progress names stage, task, method and seed.
-    trains = [e for e in events if e.stage == "train" and e.status == "start"]
+    # Event names stage, task, method and seed.
+    trains = [e.node.label for e in events if e.node.kind == "train" and e.status == "start"]
     assert {(e.task, e.method, e.seed) for e in trains} == {
         ("door-lock", m, 0) for m in ("bc", "visual", "na-fusion", "collage")
     }
@@ -166,20 +167,20 @@ def test_every_method_trained_evaluated_and_reported(
     assert html.read_text().count("data:image/png;base64,") == 3
 
 
-def test_rerun_reuses_every_stage(first: tuple[Path, RunResults, list[Progress]]) -> None:
+def test_rerun_reuses_every_stage(first: tuple[Path, RunResults, list[Event]]) -> None:
     root, results, _ = first
     again, events = _run(_config(root / "cache"), root / "run2")
-    assert events and all(e.status == "cached" for e in events if e.stage != "data")
+    assert events and all(e.status == "cached" for e in events)
     assert again.evaluations == results.evaluations
     assert again.weights == results.weights
 
 
 def test_changed_parameter_reruns_only_dependents(
-    first: tuple[Path, RunResults, list[Progress]],
+    first: tuple[Path, RunResults, list[Event]],
 ) -> None:
     root, _, _ = first
     _, events = _run(_config(root / "cache", episodes=1), root / "run3")
-    computed = {e.stage for e in events if e.status == "done"}
+    computed = {e.node.kind for e in events if e.status == "done"}
     assert computed == {"evaluate"}
 
 
@@ -188,7 +189,7 @@ def _checkpoint_written(cache: Path) -> bool:
 
 
 def test_kill_mid_stage_then_resume_gives_the_same_results(
-    first: tuple[Path, RunResults, list[Progress]], tmp_path: Path
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
 ) -> None:
     root, results, _ = first
     # Reuse the upstream stages; training and evaluation start afresh and get killed.
@@ -234,10 +235,10 @@ def _state(stage_dir: Path) -> dict[str, bytes]:
 
 
 def test_own_files_as_prior_and_target_without_a_simulator(
-    first: tuple[Path, RunResults, list[Progress]], tmp_path: Path
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
 ) -> None:
     root, _, _ = first
-    data = root / "cache" / "data"
+    data = root / "cache" / "generate"
     prior = next(p.parent for p in data.glob("*/door-open.hdf5"))
     target = next(data.glob("*/door-lock.hdf5"))
     text = _config(tmp_path / "cache", methods=("bc",))
@@ -248,7 +249,8 @@ def test_own_files_as_prior_and_target_without_a_simulator(
     )
     results, events = _run(text.replace("[eval]\n", '[eval]\nenv = "none"\n'), tmp_path / "r")
     assert results.tasks == ["door-lock"] and results.evaluations == []
-    assert [e.method for e in events if e.stage == "train" and e.status == "done"] == ["bc"]
+    trained = [e.node.label.method for e in events if e.node.kind == "train" and e.status == "done"]
+    assert trained == ["bc"]
     assert list((tmp_path / "cache" / "train").glob("*/policy/policy.pt"))
     md, _ = write_report(tmp_path / "r")
     assert "No evaluations in this run." in md.read_text()

@@ -53,11 +53,11 @@ def test_registry_defaults_and_errors() -> None:
     assert defaults == {"visual": "efficientnet-lite0", "motion": "flow-ae",
                         "shape": "pointnet2", "language": "minilm", "state": "br-vae"}
     assert {e.name for e in infos} >= {"dinov2", "openai-ada-002", "fr-vae"}
-    with pytest.raises(UserError, match="--modality"):
+    with pytest.raises(UserError, match="unknown encoder family"):
         get_encoder("smell")
     with pytest.raises(UserError, match="not a visual encoder"):
         get_encoder("visual", "minilm")
-    with pytest.raises(UserError, match="unknown option"):
+    with pytest.raises(UserError, match="unknown key 'image_sise'"):
         get_encoder("visual", image_sise=64)
     with pytest.raises(UserError, match="image_size"):
         get_encoder("visual", image_size=8)
@@ -297,11 +297,11 @@ def test_behavior_retrieval_vae(tmp_path) -> None:
 
 def test_ill_typed_options_are_named_user_errors() -> None:
     for modality, options, message in [
-        ("visual", {"image_size": "big"}, "option image_size must be int, got 'big'"),
-        ("visual", {"channels_last": 1}, "option channels_last must be bool"),
-        ("language", {"model": 3}, "option model must be str"),
-        ("shape", {"sa1": 3}, "option sa1 must be a list"),
-        ("state", {"state_keys": "qpos"}, "option state_keys must be a list"),
+        ("visual", {"image_size": "big"}, "image_size: expected an integer, got 'big'"),
+        ("visual", {"channels_last": 1}, "channels_last: expected true or false"),
+        ("language", {"model": 3}, "model: expected a string"),
+        ("shape", {"sa1": 3}, "sa1: expected a list"),
+        ("state", {"state_keys": "qpos"}, "state_keys: expected a list"),
     ]:
         with pytest.raises(UserError, match=message):
             get_encoder(modality, **options)

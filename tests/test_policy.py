@@ -94,7 +94,7 @@ def _tiny_run(out: str, steps: int, **train: int) -> RunConfig:
     )
     return RunConfig(
         out=out,
-        data=DataConfig(mode="bc", target="synthetic"),
+        data=DataConfig(mode="target", target="synthetic"),
         model=model,
         optim=OptimConfig(lr=2e-3, warmup_steps=20, l2=1e-5),
         train=TrainConfig(steps=steps, batch_size=32, seed=3, **train),
@@ -143,7 +143,7 @@ def test_policy_with_a_camera_trains_and_rolls_out(tmp_path) -> None:
     )
     run = RunConfig(
         out=str(tmp_path / "cam"),
-        data=DataConfig(mode="bc", target="synthetic"),
+        data=DataConfig(mode="target", target="synthetic"),
         model=model,
         optim=OptimConfig(lr=1e-3, warmup_steps=0),
         train=TrainConfig(steps=4, batch_size=4, log_every=1, checkpoint_every=100),
@@ -188,7 +188,7 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
     )
     run = RunConfig(
         out=str(tmp_path / "lift"),
-        data=DataConfig(mode="bc", target=str(path)),
+        data=DataConfig(mode="target", target=str(path)),
         model=model,
         optim=OptimConfig(lr=1e-3, warmup_steps=0),
         train=TrainConfig(steps=3, batch_size=8, log_every=1, checkpoint_every=100),

@@ -41,7 +41,7 @@ def test_collage_groups_are_retrieved_union_target() -> None:
     model = model_profile("cpu", text_dim=16)
     run = RunConfig(
         out="x", model=model,
-        data=DataConfig(mode="collage", target="t", retrieved=("a.hdf5", "b.hdf5"),
+        data=DataConfig(mode="weighted", target="t", retrieved=("a.hdf5", "b.hdf5"),
                         weight_values=(0.25, 0.75)),
     )
     data = assemble(run, target, [r1, r2], None, progress=False)
@@ -50,13 +50,13 @@ def test_collage_groups_are_retrieved_union_target() -> None:
     np.testing.assert_array_equal(data.groups[0], np.r_[0:10, 10:22])
     np.testing.assert_array_equal(data.groups[1], np.r_[0:10, 22:29])
     na = RunConfig(out="x", model=model, data=DataConfig(
-        mode="na_fusion", target="t", retrieved=("a", "b")))
+        mode="union", target="t", retrieved=("a", "b")))
     (union,) = assemble(na, target, [r1, r2], None, progress=False).groups
     np.testing.assert_array_equal(union, np.arange(29))
-    mt = RunConfig(out="x", model=model, data=DataConfig(mode="multitask", target="t",
+    mt = RunConfig(out="x", model=model, data=DataConfig(mode="prior", target="t",
                                                          prior="p"))
     (both,) = assemble(mt, target, [], r1, progress=False).groups
     np.testing.assert_array_equal(both, np.arange(22))
-    bc = RunConfig(out="x", model=model, data=DataConfig(mode="bc", target="t"))
+    bc = RunConfig(out="x", model=model, data=DataConfig(mode="target", target="t"))
     np.testing.assert_array_equal(assemble(bc, target, [], None, progress=False).groups[0],
                                   np.arange(10))

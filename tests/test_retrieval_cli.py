@@ -164,8 +164,10 @@ def test_retrieve_option_mistakes_fail_before_any_work(
     out = ["--out", str(tmp_path / "m.parquet")]
     cases = [
         (["--modality", "language", *out], "needs --budget"),
-        (["--modality", "language", "--budget", "10", "--threshold", "5", *out],
-         "threshold: must be in [-1, 1]"),
+        (["--modality", "language", "--budget", "10", "--language-threshold", "5", *out],
+         "language_threshold: must be <= 1.0, got 5.0"),
+        (["--modality", "visual", "--state-fraction", "0", *out],
+         "state_fraction: must be > 0.0, got 0.0"),
         (["--modality", "language", "--budget-from", str(blocker), *out],
          "not a parquet matches table"),
         (["--modality", "visual", "--out", str(blocker / "m.parquet")], "afile is a file"),

@@ -193,7 +193,7 @@ def test_cli_embed_real_robomimic(tmp_path) -> None:
     assert meta["n_rows"] > 400 and meta["dim"] == 1280 and meta["cameras"] == ["agentview"]
     vec = np.load(folder / "vectors.npy")
     assert np.isfinite(vec).all() and vec.std() > 0
-    code = main(["embed", str(data), "--modality", "state", "--set", "hidden=16",
+    code = main(["embed", str(data), "--modality", "br", "--set", "hidden=16",
                  "--set", "latent_dim=8", "--epochs", "1", "--cache", str(tmp_path),
                  "--model", str(tmp_path / "br.pt"), "--quiet"])
     assert code == 0 and (tmp_path / "br.pt").is_file()
@@ -205,7 +205,7 @@ def test_cli_user_errors(tmp_path, capsys) -> None:
 
     assert main(["embed", str(tmp_path), "--modality", "visual", "--encoder", "clip",
                  "--cache", str(tmp_path)]) == 2
-    assert "--encoder clip" in capsys.readouterr().err
+    assert "--encoder: 'clip' is not a visual encoder" in capsys.readouterr().err
     assert main(["embed", str(tmp_path), "--modality", "visual", "--set", "oops",
                  "--cache", str(tmp_path)]) == 2
     assert main(["encoders"]) == 0
@@ -239,11 +239,11 @@ def test_cli_embed_bad_option_type_and_model_file(tmp_path, capsys) -> None:
     blocker = tmp_path / "afile"
     blocker.write_text("x")
     cases = [
-        (["--modality", "visual", "--set", "image_size=abc"], "option image_size must be int"),
-        (["--modality", "language", "--set", "model=3"], "option model must be str"),
-        (["--modality", "state", "--model", str(bad_model)], "not a readable model file"),
-        (["--modality", "state", "--model", str(blocker / "m.pt")], "afile is a file"),
-        (["--modality", "state", "--cache", str(blocker / "c")], "afile is a file"),
+        (["--modality", "visual", "--set", "image_size=abc"], "--set image_size: expected an integer"),
+        (["--modality", "language", "--set", "model=3"], "--set model: expected a string"),
+        (["--modality", "br", "--model", str(bad_model)], "not a readable model file"),
+        (["--modality", "br", "--model", str(blocker / "m.pt")], "afile is a file"),
+        (["--modality", "br", "--cache", str(blocker / "c")], "afile is a file"),
     ]
     for extra, message in cases:
         argv = ["embed", str(data), "--cache", str(tmp_path / "cache"), "--quiet", *extra]

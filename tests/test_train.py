@@ -27,7 +27,7 @@ class Interrupt(Exception):
 def _run(out: str) -> RunConfig:
     return RunConfig(
         out=out,
-        data=DataConfig(mode="collage", target="t", retrieved=("a", "b"),
+        data=DataConfig(mode="weighted", target="t", retrieved=("a", "b"),
                         weight_values=(0.7, 0.3)),
         # Dropout on, so the saved torch RNG state matters.
         model=model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=2,
@@ -105,7 +105,7 @@ def _toml_doc() -> dict:
     return {
         "out": "runs/x",
         "profile": "cpu",
-        "data": {"mode": "collage", "target": "t.hdf5", "retrieved": ["a.hdf5"],
+        "data": {"mode": "weighted", "target": "t.hdf5", "retrieved": ["a.hdf5"],
                  "weights": "w.json"},
         "model": {"frame_stack": 3},
         "train": {"steps": 10},
@@ -125,16 +125,16 @@ def test_run_config_from_toml_tables() -> None:
 @pytest.mark.parametrize(
     ("patch", "message"),
     [
-        ({"model": {"embed_dims": 3}}, r"unknown key\(s\) \['embed_dims'\]"),
-        ({"train": {"steps": "many"}}, "train.steps: expected an integer"),
-        ({"train": {"steps": 0}}, "train.steps: must be positive"),
+        ({"model": {"embed_dims": 3}}, r"\[model\]: unknown key 'embed_dims'"),
+        ({"train": {"steps": "many"}}, r"\[train\].steps: expected an integer"),
+        ({"train": {"steps": 0}}, r"\[train\].steps: must be > 0"),
         ({"model": {"embed_dim": 100, "num_heads": 3}}, "not divisible"),
-        ({"data": {"mode": "bc"}}, "data.target: missing"),
-        ({"data": {"mode": "fusion", "target": "t"}}, "data.mode: must be one of"),
+        ({"data": {"mode": "target"}}, r"\[data\].target: missing"),
+        ({"data": {"mode": "fusion", "target": "t"}}, r"\[data\].mode: must be one of"),
         ({"data": {"target": "t", "retrieved": ["a"]}}, "needs exactly one of weights"),
         ({"profile": "gpu"}, "profile must be one of"),
-        ({"optimizer": {}}, r"unknown key\(s\) \['optimizer'\]"),
-        ({"model": {"cameras": "front"}}, "model.cameras: expected a list"),
+        ({"optimizer": {}}, "unknown key 'optimizer'"),
+        ({"model": {"cameras": "front"}}, r"\[model\].cameras: expected a list"),
     ],
 )
 def test_bad_config_values_are_user_errors(patch: dict, message: str) -> None:
@@ -149,7 +149,7 @@ def test_weights_file_must_name_every_modality(tmp_path) -> None:
     run = RunConfig(
         out=str(tmp_path / "o"),
         model=model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1),
-        data=DataConfig(mode="collage", target="t", retrieved=("a", "b"), weights=str(w)),
+        data=DataConfig(mode="weighted", target="t", retrieved=("a", "b"), weights=str(w)),
         train=TrainConfig(steps=1),
     )
     ds = reach_dataset(1, t=4)
@@ -178,7 +178,7 @@ def test_cli_weigh_then_train_then_load(tmp_path, monkeypatch) -> None:
         'profile = "cpu"\nout = "run"\n'
         "[model]\nembed_dim = 32\nnum_layers = 1\n"
         "[reference]\nepochs = 4\nworkers = 1\n"
-        '[data]\nmode = "collage"\ntarget = "target.hdf5"\n'
+        '[data]\nmode = "weighted"\ntarget = "target.hdf5"\n'
         'retrieved = ["like.hdf5", "noise.hdf5"]\nweights = "weights.json"\n'
         "[train]\nsteps = 6\nbatch_size = 4\nlog_every = 3\n"
     )
@@ -229,7 +229,7 @@ def test_cli_output_in_a_bad_place_is_one_line(tmp_path, monkeypatch, capsys) ->
     write_robomimic(tmp_path / "target.hdf5", list(reach_dataset(2, seed=100, t=10)))
     (tmp_path / "afile").write_text("mine")
     cfg = tmp_path / "run.toml"
-    cfg.write_text('profile = "cpu"\n[data]\nmode = "bc"\ntarget = "target.hdf5"\n'
+    cfg.write_text('profile = "cpu"\n[data]\nmode = "target"\ntarget = "target.hdf5"\n'
                    "[train]\nsteps = 1\n")
     monkeypatch.chdir(tmp_path)
     cases = [

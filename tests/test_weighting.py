@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from collage.errors import UserError
+from collage.settings import validate
 from collage.policy.config import OptimConfig, ReferenceConfig, model_profile
 from collage.weighting import estimate_weights, softmax_weights, write_weights
 from policy_synth import TEXT_DIM, hash_text_encoder, reach_dataset
@@ -26,8 +27,8 @@ def test_score_epochs_scale_with_the_epoch_count() -> None:
     assert ReferenceConfig().scaled_score_epochs() == (60, 70, 80, 90, 100)
     assert ReferenceConfig(epochs=10).scaled_score_epochs() == (6, 7, 8, 9, 10)
     assert ReferenceConfig(epochs=200).scaled_score_epochs() == (120, 140, 160, 180, 200)
-    with pytest.raises(UserError, match=r"reference\.reduction"):
-        ReferenceConfig(reduction="median")
+    with pytest.raises(UserError, match=r"reference\.reduction: must be 'mean' or 'sum'"):
+        validate(ReferenceConfig, {"reduction": "median"}, "reference")
 
 
 def test_weighting_favours_the_set_that_explains_the_target(tmp_path) -> None:

@@ -1,70 +1,116 @@
-"""Typed experiment configuration read from TOML and validated before any work starts.
+"""The experiment configuration: TOML, typed and validated before any work starts.
 
-A config file has the sections `[run]`, `[data]`, `[features.<modality>]`, `[segment]`,
-`[retrieval]`, `[weighting]`, `[policy]` and `[eval]` (README.md, "Configuration").
-Every key is checked here: an unknown key, a value of the wrong type or out of range,
-an unknown method, or a dataset path that does not exist is a `UserError` naming the
-file, the section and the key. `[weighting]` and `[policy]` are typed by the policy
-module's own dataclasses; encoder names and options in `[features.*]` are checked by
-the runner against the encoder registry, still before any work starts.
+Sections: `[run]`, `[data]`, `[features.<modality>]`, `[segment]`, `[retrieval]`,
+`[weighting]`, `[policy]`, `[eval]` and `[resources.<stage>]` (README.md, "Configuration
+reference"). Every table is a `@settings` dataclass checked by `collage.settings`: an
+unknown key, a value of the wrong type or out of range, an unknown method or modality,
+an encoder option its encoder does not have, or a dataset path that does not exist is a
+`UserError` naming the file, the section and the key. What needs the data itself
+(cameras, depth, instructions) is checked by the runner, still before any work.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import tomllib
-import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, Field
 
 from collage.errors import UserError
+from collage.experiment.executors import EXECUTORS
+from collage.experiment.methods import METHODS
+from collage.modalities import FUSED, MODALITIES
 from collage.policy.config import (
     PROFILES,
+    Device,
     ModelConfig,
+    NonNegative,
     OptimConfig,
     ReferenceConfig,
     TrainConfig,
-    from_mapping,
 )
-from collage.typecheck import check_value
+from collage.retrieval.kinds import RetrievalOptions
+from collage.settings import apply_overrides, plain, settings, validate
 
-MODALITIES: tuple[str, ...] = ("visual", "motion", "shape", "language")
-STATE_MODALITIES: tuple[str, ...] = ("br", "fr")
 DATA_SOURCES: tuple[str, ...] = ("metaworld", "files")
 EVAL_ENVS: tuple[str, ...] = ("metaworld", "none")
 
 
+def _known(registry: Mapping[str, Any] | Sequence[str], what: str) -> AfterValidator:
+    def check(value: str) -> str:
+        if value not in registry:
+            raise ValueError(f"unknown {what} {value!r} (known: {', '.join(registry)})")
+        return value
+
+    return AfterValidator(check)
+
+
+def _distinct(values: Sequence[Any], what: str) -> None:
+    dup = [v for i, v in enumerate(values) if v in values[:i]]
+    if dup:
+        raise ValueError(f"{what} {dup[0]!r} is listed twice")
+
+
+MethodName = Annotated[str, _known(METHODS, "method")]
+ModalityName = Annotated[str, _known(MODALITIES, "modality")]
+
+
+@settings
 @dataclass(frozen=True)
 class RunConfig:
-    """What to run: methods × target tasks × seeds, where outputs go, how many processes."""
+    """What to run and where: methods × target tasks × seeds, the executor and its room."""
 
-    name: str = "run"
-    methods: tuple[str, ...] = ("bc", "visual", "na-fusion", "collage")
-    seeds: tuple[int, ...] = (0,)
-    workers: int = 2  # simulator processes (generation, rollouts); 0 = in this process
-    device: str = "cpu"
+    name: Annotated[str, Field(pattern=r"^[^/\\]+$")] = "run"
+    methods: Annotated[tuple[MethodName, ...], Field(min_length=1)] = (
+        "bc", "visual", "na-fusion", "collage")
+    seeds: Annotated[tuple[int, ...], Field(min_length=1)] = (0,)
+    # The modalities NA-Fusion and COLLAGE fuse (default: the paper's four); data without
+    # depth and masks (Bridge, DROID, the official LIBERO files) fuses fewer.
+    fuse: Annotated[tuple[ModalityName, ...], Field(min_length=1)] = FUSED
+    workers: NonNegative = 2  # simulator processes of generation and rollouts; 0: in process
+    device: Device = "cpu"  # policy training and rollouts
     # Content-addressed stage outputs; "" means <run dir>/cache. Share it between runs
-    # to reuse generated data, embeddings and trained policies.
+    # (and, for Ray, between machines) to reuse data, embeddings and policies.
     cache: str = ""
+    executor: Annotated[str, _known(EXECUTORS, "executor")] = "local"
+    ray_address: str = ""  # "": the running cluster; "local": start one for this run
+    cpus: NonNegative = 0  # local executor: cores to pack stages onto (0: all)
+    memory_gb: Annotated[float, Field(ge=0.0)] = 0.0  # local executor: 0 = not limited
+    retries: NonNegative = 2  # attempts after a stage's worker dies
+
+    def __post_init__(self) -> None:
+        _distinct(self.methods, "methods: method")
+        _distinct(self.seeds, "seeds: seed")
+        _distinct(self.fuse, "fuse: modality")
 
 
+@settings
 @dataclass(frozen=True)
 class MetaWorldDataConfig:
     """Demonstrations generated with Meta-World's scripted experts."""
 
-    prior_tasks: tuple[str, ...] = ()
-    target_tasks: tuple[str, ...] = ()
-    prior_demos: int = 10
-    target_demos: int = 5
-    image_size: int = 64
+    prior_tasks: Annotated[tuple[str, ...], Field(min_length=1)] = ()
+    target_tasks: Annotated[tuple[str, ...], Field(min_length=1)] = ()
+    prior_demos: Annotated[int, Field(ge=1)] = 10
+    target_demos: Annotated[int, Field(ge=1)] = 5
+    image_size: Annotated[int, Field(ge=8, le=512)] = 64
     camera: str = ""  # "" = the generator's default camera
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        _distinct(self.prior_tasks, "prior_tasks: task")
+        _distinct(self.target_tasks, "target_tasks: task")
+        overlap = [t for t in self.target_tasks if t in self.prior_tasks]
+        if overlap:
+            raise ValueError(f"target_tasks: {overlap[0]!r} is also a prior task")
 
+
+@settings
 @dataclass(frozen=True)
 class FilesDataConfig:
     """Datasets on disk, read with `collage.data.open_dataset`.
@@ -73,10 +119,10 @@ class FilesDataConfig:
     first `target_demos` episodes of each are D_target.
     """
 
-    prior: tuple[str, ...] = ()
-    targets: tuple[str, ...] = ()
-    target_demos: int = 5
-    image_orientation: str = "as-stored"
+    prior: Annotated[tuple[str, ...], Field(min_length=1)] = ()
+    targets: Annotated[tuple[str, ...], Field(min_length=1)] = ()
+    target_demos: Annotated[int, Field(ge=1)] = 5
+    image_orientation: Literal["as-stored", "rotate-180", "flip-vertical"] = "as-stored"
     cameras: tuple[str, ...] = ()
 
 
@@ -89,50 +135,60 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class EncoderConfig:
-    """One modality's encoder: a registry name (None = the offline default) and options."""
+    """One modality's encoder: a registry name (the modality's default when None), the
+    cameras to average, and the encoder's own options (checked against its Config)."""
 
-    encoder: str | None = None
+    encoder: str
     cameras: tuple[str, ...] = ()
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
+@settings
+@dataclass(frozen=True)
+class _EncoderKeys:
+    encoder: str | None = None
+    cameras: tuple[str, ...] = ()
+
+
+@settings
 @dataclass(frozen=True)
 class SegmentConfig:
-    epsilon: float = 5e-3
-    min_length: int = 20
+    epsilon: Annotated[float, Field(gt=0.0)] = 5e-3
+    min_length: Annotated[int, Field(ge=1)] = 20
 
 
-@dataclass(frozen=True)
-class RetrievalConfig:
-    k: int = 100  # total sub-trajectories per modality, split over target segments
-    per_segment: bool = False  # k per target segment instead of split over them
-    pattern: str = "strap"
-    metric: str = "euclidean"
-    language_threshold: float | None = None  # None = the retrieval module's default
-    state_fraction: float = 0.01  # BR / FR: fraction of prior states kept
-
-
+@settings
 @dataclass(frozen=True)
 class PolicySection:
-    """`[policy]`: the policy module's own tables, typed by `collage.policy.config`.
+    """`[policy]`: profile ("cpu" or "paper", the model size) and the policy module's own
+    tables; `[policy.model]`, `[policy.optim]`, `[policy.train]` override ModelConfig,
+    OptimConfig and TrainConfig fields. The seed comes from `[run].seeds`, the device
+    from `[run].device`, torch threads from `[resources.train].threads`."""
 
-    profile: "cpu" or "paper" (model size); `[policy.model]`, `[policy.optim]` and
-    `[policy.train]` override fields of ModelConfig, OptimConfig and TrainConfig. The
-    training seed comes from `[run].seeds` and the device from `[run].device`.
-    """
-
-    profile: str
+    profile: Literal["cpu", "paper"]
     model: ModelConfig
     optim: OptimConfig
     train: TrainConfig
 
 
+@settings
 @dataclass(frozen=True)
 class EvalConfig:
-    env: str = "metaworld"
-    episodes: int = 50
-    max_steps: int = 500
+    env: Literal["metaworld", "none"] = "metaworld"
+    episodes: Annotated[int, Field(ge=1)] = 50
+    max_steps: Annotated[int, Field(ge=1)] = 500
     seed: int = 0
+
+
+@settings
+@dataclass(frozen=True)
+class StageResources:
+    """`[resources.<stage>]`: what one stage of that kind occupies (see
+    collage.experiment.graph.Resources). threads are part of the stage's key."""
+
+    threads: Annotated[int, Field(ge=1)] | None = None
+    memory_gb: Annotated[float, Field(ge=0.0)] | None = None
+    gpus: Annotated[float, Field(ge=0.0)] | None = None
 
 
 @dataclass(frozen=True)
@@ -145,10 +201,12 @@ class ExperimentConfig:
     data: DataConfig
     features: Mapping[str, EncoderConfig]
     segment: SegmentConfig
-    retrieval: RetrievalConfig
+    retrieval: RetrievalOptions
     weighting: ReferenceConfig
     policy: PolicySection
     eval: EvalConfig
+    resources: Mapping[str, StageResources]
+    overrides: tuple[str, ...] = ()
 
     @property
     def target_tasks(self) -> tuple[str, ...]:
@@ -156,13 +214,13 @@ class ExperimentConfig:
         if self.data.metaworld is not None:
             return self.data.metaworld.target_tasks
         assert self.data.files is not None
-        return tuple(_target_name(p) for p in self.data.files.targets)
+        return tuple(target_name(p) for p in self.data.files.targets)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able values (for hashing and for the report)."""
-        out = _plain(dataclasses.asdict(self))
-        out.pop("text")
-        out.pop("path")
+        """Plain JSON-able values (for comparing runs and for the report)."""
+        out = plain(self)
+        for k in ("text", "path", "overrides"):
+            out.pop(k)
         return out
 
     def digest(self) -> str:
@@ -170,105 +228,59 @@ class ExperimentConfig:
         return hashlib.blake2b(blob, digest_size=8).hexdigest()
 
 
-def _target_name(path: str) -> str:
+def target_name(path: str) -> str:
     name = Path(path).name
     for suffix in (".hdf5", ".h5"):
         name = name.removesuffix(suffix)
     return name.removesuffix("_demo")
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    return value
+# Stage kinds with a [resources.<kind>] table. Generation and rollouts take their threads
+# from [run].workers (their own simulator processes).
+RESOURCE_KINDS = ("generate", "fit", "embed", "segment", "retrieve", "reference", "train",
+                  "evaluate", "preview")
+_FIXED_THREADS = ("generate", "evaluate")
 
-
-# --- building typed dataclasses from TOML tables -------------------------------------
-
-
-def build_dataclass(cls: type, table: Mapping[str, Any], where: str) -> Any:
-    """`cls(**table)` with every key known and every value of its annotated type."""
-    if not isinstance(table, Mapping):
-        raise UserError(f"{where}: expected a table, got {table!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(table) - set(names))
-    if unknown:
-        raise UserError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(names)})")
-    kwargs = {
-        k: check_value(v, hints[k], f"{where}.{k}", build_dataclass) for k, v in table.items()
-    }
-    try:
-        return cls(**kwargs)
-    except TypeError as err:  # a required field is missing
-        missing = [
-            f.name
-            for f in dataclasses.fields(cls)
-            if f.name not in kwargs
-            and f.default is dataclasses.MISSING
-            and f.default_factory is dataclasses.MISSING
-        ]
-        raise UserError(f"{where}: missing key {missing[0] if missing else err}") from None
-
-
-def _check(cond: bool, where: str, message: str) -> None:
-    if not cond:
-        raise UserError(f"{where}: {message}")
-
-
-def _positive(value: float, where: str) -> None:
-    _check(value > 0, where, f"must be > 0, got {value}")
-
-
-# --- the experiment config -------------------------------------------------------------
-
-_SECTIONS = ("run", "data", "features", "segment", "retrieval", "weighting", "policy", "eval")
+_SECTIONS = ("run", "data", "features", "segment", "retrieval", "weighting", "policy", "eval",
+             "resources")
 
 
 def parse_config(
-    text: str, path: str = "<config>", *, check_paths: bool = True
+    text: str,
+    path: str = "<config>",
+    *,
+    check_paths: bool = True,
+    overrides: Sequence[str] = (),
 ) -> ExperimentConfig:
-    """Parse and validate a TOML experiment config (no work, no imports of heavy modules).
+    """Parse and validate a TOML experiment config (no work, no heavy imports).
 
-    Method names are checked against `collage.experiment.methods`. With `check_paths`,
-    every dataset path in `[data]` must exist.
+    `overrides` are `--set TABLE.KEY=VALUE` items applied before validation. With
+    `check_paths`, every dataset path in `[data]` must exist.
     """
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"{path}: not valid TOML ({err})") from None
+    apply_overrides(raw, overrides)
     unknown = sorted(set(raw) - set(_SECTIONS))
     if unknown:
         raise UserError(f"{path}: unknown section [{unknown[0]}] (known: {', '.join(_SECTIONS)})")
-    run = build_dataclass(RunConfig, raw.get("run", {}), f"{path}: [run]")
-    _validate_run(run, path)
+    run = validate(RunConfig, raw.get("run", {}), f"{path}: [run]")
     data = _parse_data(raw.get("data"), path, check_paths)
     features = _parse_features(raw.get("features", {}), path)
-    segment = build_dataclass(SegmentConfig, raw.get("segment", {}), f"{path}: [segment]")
-    _positive(segment.epsilon, f"{path}: [segment].epsilon")
-    _check(segment.min_length >= 1, f"{path}: [segment].min_length", "must be >= 1")
-    retrieval = build_dataclass(RetrievalConfig, raw.get("retrieval", {}), f"{path}: [retrieval]")
-    _validate_retrieval(retrieval, path)
-    weighting = _from_policy(ReferenceConfig, raw.get("weighting", {}), f"{path}: [weighting]")
+    segment = validate(SegmentConfig, raw.get("segment", {}), f"{path}: [segment]")
+    retrieval = validate(RetrievalOptions, raw.get("retrieval", {}), f"{path}: [retrieval]")
+    weighting = _parse_weighting(raw.get("weighting", {}), path)
     policy = _parse_policy(raw.get("policy", {}), path)
     default_env = "metaworld" if data.source == "metaworld" else "none"
-    eval_table = {"env": default_env, **raw.get("eval", {})}
-    evaluation = build_dataclass(EvalConfig, eval_table, f"{path}: [eval]")
-    _check(
-        evaluation.env in EVAL_ENVS,
-        f"{path}: [eval].env",
-        f"unknown environment {evaluation.env!r} (known: {', '.join(EVAL_ENVS)})",
-    )
-    _check(
-        not (evaluation.env == "metaworld" and data.source != "metaworld"),
-        f"{path}: [eval].env",
-        "'metaworld' rollouts need [data].source = 'metaworld' (the target tasks must be "
-        "Meta-World tasks); use env = 'none' to train without evaluating",
-    )
-    _check(evaluation.episodes >= 1, f"{path}: [eval].episodes", "must be >= 1")
-    _check(evaluation.max_steps >= 1, f"{path}: [eval].max_steps", "must be >= 1")
+    evaluation = validate(EvalConfig, {"env": default_env, **_table(raw, "eval", path)},
+                          f"{path}: [eval]")
+    if evaluation.env == "metaworld" and data.source != "metaworld":
+        raise UserError(
+            f"{path}: [eval].env: 'metaworld' rollouts need [data].source = 'metaworld' (the "
+            "target tasks must be Meta-World tasks); use env = 'none' to train without "
+            "evaluating"
+        )
     return ExperimentConfig(
         path=path,
         text=text,
@@ -280,10 +292,14 @@ def parse_config(
         weighting=weighting,
         policy=policy,
         eval=evaluation,
+        resources=_parse_resources(raw.get("resources", {}), path),
+        overrides=tuple(overrides),
     )
 
 
-def load_config(path: str | Path, *, check_paths: bool = True) -> ExperimentConfig:
+def load_config(
+    path: str | Path, *, check_paths: bool = True, overrides: Sequence[str] = ()
+) -> ExperimentConfig:
     """Read and validate the TOML file at `path`."""
     p = Path(path)
     if not p.is_file():
@@ -292,164 +308,129 @@ def load_config(path: str | Path, *, check_paths: bool = True) -> ExperimentConf
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise UserError(f"{p}: cannot read ({err})") from None
-    return parse_config(text, str(p), check_paths=check_paths)
+    return parse_config(text, str(p), check_paths=check_paths, overrides=overrides)
 
 
-def _from_policy(cls: type, table: Any, where: str) -> Any:
-    """A config type of the policy module, with its errors prefixed by our file/section."""
-    _check(isinstance(table, dict), where, "expected a table")
-    try:
-        return from_mapping(cls, table, where)
-    except UserError as err:
-        msg = str(err)
-        source = where.split(": [")[0] + ": "
-        if not msg.startswith(where) and msg.startswith(source):
-            msg = msg[len(source):]  # "file: reference.x: ..." -> "file: [weighting]: reference.x"
-        raise UserError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+def _table(raw: Mapping[str, Any], name: str, path: str) -> dict[str, Any]:
+    table = raw.get(name, {})
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: [{name}]: expected a table, got {table!r}")
+    return table
 
 
-_POLICY_KEYS = ("profile", "model", "optim", "train")
+def _refuse(table: Mapping[str, Any], keys: Mapping[str, str], where: str) -> None:
+    """Keys of a shared config type that an experiment sets elsewhere."""
+    for key, instead in keys.items():
+        if key in table:
+            raise UserError(f"{where}.{key}: set by {instead} in an experiment config")
+
+
+def _parse_weighting(table: Any, path: str) -> ReferenceConfig:
+    where = f"{path}: [weighting]"
+    if not isinstance(table, dict):
+        raise UserError(f"{where}: expected a table, got {table!r}")
+    # Each reference policy is a stage of its own; the executor runs them in parallel.
+    _refuse(table, {"workers": "the executor ([run].executor, [run].cpus)",
+                    "threads_per_worker": "[resources.reference].threads"}, where)
+    return validate(ReferenceConfig, table, where)
 
 
 def _parse_policy(table: Any, path: str) -> PolicySection:
     where = f"{path}: [policy]"
-    _check(isinstance(table, dict), where, "expected a table")
-    unknown = sorted(set(table) - set(_POLICY_KEYS))
-    _check(not unknown, where, f"unknown key {unknown[:1]} (known: {', '.join(_POLICY_KEYS)})")
+    if not isinstance(table, dict):
+        raise UserError(f"{where}: expected a table, got {table!r}")
     profile = table.get("profile", "cpu")
-    _check(
-        profile in PROFILES,
-        f"{where}.profile",
-        f"must be one of {', '.join(PROFILES)}, got {profile!r}",
-    )
-    model_table = table.get("model", {})
-    _check(isinstance(model_table, dict), f"{where}.model", "expected a table")
-    model = _from_policy(ModelConfig, {**PROFILES[profile], **model_table}, f"{where}.model")
-    optim = _from_policy(OptimConfig, table.get("optim", {}), f"{where}.optim")
-    train_table = table.get("train", {})
-    _check(isinstance(train_table, dict), f"{where}.train", "expected a table")
-    for fixed in ("seed", "device"):
-        _check(
-            fixed not in train_table,
-            f"{where}.train.{fixed}",
-            f"set by [run].{fixed}s" if fixed == "seed" else "set by [run].device",
-        )
-    train = _from_policy(TrainConfig, train_table, f"{where}.train")
-    return PolicySection(profile=profile, model=model, optim=optim, train=train)
-
-
-def _validate_run(run: RunConfig, path: str) -> None:
-    from collage.experiment.methods import METHODS
-
-    where = f"{path}: [run]"
-    _check(bool(run.methods), f"{where}.methods", "at least one method is needed")
-    for name in run.methods:
-        _check(
-            name in METHODS,
-            f"{where}.methods",
-            f"unknown method {name!r} (known: {', '.join(METHODS)})",
-        )
-    _check(len(set(run.methods)) == len(run.methods), f"{where}.methods", "duplicate method")
-    _check(bool(run.seeds), f"{where}.seeds", "at least one seed is needed")
-    _check(len(set(run.seeds)) == len(run.seeds), f"{where}.seeds", "duplicate seed")
-    _check(run.workers >= 0, f"{where}.workers", f"must be >= 0, got {run.workers}")
-    _check(
-        run.device == "cpu" or run.device.startswith("cuda"),
-        f"{where}.device",
-        f"must be 'cpu' or 'cuda[:N]', got {run.device!r}",
-    )
-    _check(bool(run.name) and "/" not in run.name, f"{where}.name", "must be a plain name")
+    model = table.get("model", {})
+    train = table.get("train", {})
+    for name, sub in (("model", model), ("train", train)):
+        if not isinstance(sub, dict):
+            raise UserError(f"{where}.{name}: expected a table, got {sub!r}")
+    _refuse(train, {"seed": "[run].seeds", "device": "[run].device",
+                    "num_threads": "[resources.train].threads"}, f"{where}.train")
+    doc = {**table, "profile": profile, "model": {**PROFILES.get(profile, {}), **model},
+           "optim": table.get("optim", {}), "train": train}
+    return validate(PolicySection, doc, where)
 
 
 def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
     where = f"{path}: [data]"
-    _check(isinstance(table, dict), where, "missing section (set source = 'metaworld' or 'files')")
+    if not isinstance(table, dict):
+        raise UserError(f"{where}: missing section (set source = 'metaworld' or 'files')")
     rest = dict(table)
     source = rest.pop("source", None)
-    _check(
-        source in DATA_SOURCES,
-        f"{where}.source",
-        f"must be one of {', '.join(DATA_SOURCES)}, got {source!r}",
-    )
+    if source not in DATA_SOURCES:
+        raise UserError(f"{where}.source: must be one of {', '.join(DATA_SOURCES)}, got "
+                        f"{source!r}")
     if source == "metaworld":
-        mw = build_dataclass(MetaWorldDataConfig, rest, where)
-        _check(bool(mw.prior_tasks), f"{where}.prior_tasks", "at least one prior task is needed")
-        _check(bool(mw.target_tasks), f"{where}.target_tasks", "at least one target is needed")
-        overlap = sorted(set(mw.prior_tasks) & set(mw.target_tasks))
-        _check(not overlap, f"{where}.target_tasks", f"{overlap[:1]} is also a prior task")
-        for key in ("prior_tasks", "target_tasks"):
-            names = getattr(mw, key)
-            _check(len(set(names)) == len(names), f"{where}.{key}", "duplicate task")
-        _check(mw.prior_demos >= 1, f"{where}.prior_demos", "must be >= 1")
-        _check(mw.target_demos >= 1, f"{where}.target_demos", "must be >= 1")
-        _check(8 <= mw.image_size <= 512, f"{where}.image_size", "must be in 8..512")
-        return DataConfig(source=source, metaworld=mw)
-    files = build_dataclass(FilesDataConfig, rest, where)
-    _check(bool(files.prior), f"{where}.prior", "at least one prior dataset path is needed")
-    _check(bool(files.targets), f"{where}.targets", "at least one target dataset is needed")
-    _check(files.target_demos >= 1, f"{where}.target_demos", "must be >= 1")
+        return DataConfig(source=source, metaworld=validate(MetaWorldDataConfig, rest, where))
+    files = validate(FilesDataConfig, rest, where)
     if check_paths:
         base = Path(path).parent if path != "<config>" else Path.cwd()
         for key in ("prior", "targets"):
             for p in getattr(files, key):
                 full = Path(p).expanduser()
                 full = full if full.is_absolute() else base / full
-                _check(
-                    full.exists(),
-                    f"{where}.{key}",
-                    f"dataset {p!r} does not exist (set the path to your copy of the files)",
-                )
-    names = [_target_name(p) for p in files.targets]
-    _check(len(set(names)) == len(names), f"{where}.targets", "two targets share a file name")
+                if not full.exists():
+                    raise UserError(f"{where}.{key}: dataset {p!r} does not exist (set the "
+                                    "path to your copy of the files)")
+    names = [target_name(p) for p in files.targets]
+    if len(set(names)) != len(names):
+        raise UserError(f"{where}.targets: two targets share a file name")
     return DataConfig(source=source, files=files)
 
 
-_ENCODER_KEYS = ("encoder", "cameras")
-
-
 def _parse_features(table: Any, path: str) -> dict[str, EncoderConfig]:
+    """Every modality's encoder, its options checked against the encoder's Config."""
+    from collage.features.registry import encoder_class
+
     where = f"{path}: [features]"
-    _check(isinstance(table, dict), where, "expected a table of [features.<modality>]")
-    known = (*MODALITIES, *STATE_MODALITIES)
-    out: dict[str, EncoderConfig] = {}
-    for name in known:
-        sub = table.get(name, {})
-        _check(isinstance(sub, dict), f"{where}.{name}", "expected a table")
-        fixed = {k: v for k, v in sub.items() if k in _ENCODER_KEYS}
-        options = {k: v for k, v in sub.items() if k not in _ENCODER_KEYS}
-        enc = build_dataclass(EncoderConfig, fixed, f"{path}: [features.{name}]")
-        out[name] = dataclasses.replace(enc, options=options)
-    unknown = sorted(set(table) - set(known))
+    if not isinstance(table, dict):
+        raise UserError(f"{where}: expected a table of [features.<modality>]")
+    unknown = sorted(set(table) - set(MODALITIES))
     if unknown:
-        raise UserError(f"{where}: unknown modality {unknown[0]!r} (known: {', '.join(known)})")
+        raise UserError(f"{where}: unknown modality {unknown[0]!r} (known: "
+                        f"{', '.join(MODALITIES)})")
+    out: dict[str, EncoderConfig] = {}
+    for name, modality in MODALITIES.items():
+        at = f"{path}: [features.{name}]"
+        sub = table.get(name, {})
+        if not isinstance(sub, dict):
+            raise UserError(f"{at}: expected a table, got {sub!r}")
+        fixed = {k: v for k, v in sub.items() if k in ("encoder", "cameras")}
+        options = {k: v for k, v in sub.items() if k not in fixed}
+        keys = validate(_EncoderKeys, fixed, at)
+        encoder = keys.encoder or modality.encoder
+        try:
+            cls = encoder_class(modality.feature, encoder)
+        except UserError as err:
+            raise UserError(f"{at}.encoder: {err}") from None
+        cls.config_from_options(where=at, **options)  # every option checked now
+        out[name] = EncoderConfig(encoder, keys.cameras, options)
     return out
 
 
-def _validate_retrieval(r: RetrievalConfig, path: str) -> None:
-    where = f"{path}: [retrieval]"
-    _check(r.k >= 1, f"{where}.k", f"must be >= 1, got {r.k}")
-    _check(
-        r.pattern in ("strap", "symmetric"),
-        f"{where}.pattern",
-        f"must be 'strap' or 'symmetric', got {r.pattern!r}",
-    )
-    _check(
-        r.metric in ("euclidean", "sqeuclidean"),
-        f"{where}.metric",
-        f"must be 'euclidean' or 'sqeuclidean', got {r.metric!r}",
-    )
-    if r.language_threshold is not None:
-        _check(
-            -1.0 <= r.language_threshold <= 1.0,
-            f"{where}.language_threshold",
-            "must be a cosine similarity in [-1, 1]",
-        )
-    _check(0.0 < r.state_fraction <= 1.0, f"{where}.state_fraction", "must be in (0, 1]")
+def _parse_resources(table: Any, path: str) -> dict[str, StageResources]:
+    where = f"{path}: [resources]"
+    if not isinstance(table, dict):
+        raise UserError(f"{where}: expected a table of [resources.<stage>]")
+    unknown = sorted(set(table) - set(RESOURCE_KINDS))
+    if unknown:
+        raise UserError(f"{where}: unknown stage {unknown[0]!r} (known: "
+                        f"{', '.join(RESOURCE_KINDS)})")
+    out = {}
+    for kind in RESOURCE_KINDS:
+        sub = table.get(kind, {})
+        if kind in _FIXED_THREADS and isinstance(sub, dict):
+            _refuse(sub, {"threads": "[run].workers (its simulator processes)"},
+                    f"{path}: [resources.{kind}]")
+        out[kind] = validate(StageResources, sub, f"{path}: [resources.{kind}]")
+    return out
 
 
 def resolve_path(config: ExperimentConfig, p: str) -> Path:
-    """A dataset path from the config, relative to the config file's folder."""
+    """A path from the config, relative to the config file's folder."""
     full = Path(p).expanduser()
     if full.is_absolute() or config.path == "<config>":
         return full
     return Path(config.path).parent / full
+

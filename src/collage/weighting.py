@@ -142,6 +142,59 @@ class WeightsResult:
         }
 
 
+def prepare_reference(
+    modality: str,
+    retrieved: Dataset,
+    target: Dataset,
+    model: ModelConfig,
+    reference: ReferenceConfig,
+    text_encoder: TextEncoder,
+    optim: OptimConfig | None = None,
+    *,
+    progress: bool = False,
+) -> ReferenceJob:
+    """One reference training's inputs: the set's and the target's windows and texts."""
+    target_store = build_store([target], model.obs_keys, model.cameras, model.image_size,
+                               progress=progress)
+    store = build_store([retrieved], model.obs_keys, model.cameras, model.image_size,
+                        progress=progress)
+    for what, a, b in (("actions", store.actions, target_store.actions),
+                       ("low-dim observations", store.low_dim, target_store.low_dim)):
+        if a.shape[1] != b.shape[1]:
+            raise UserError(
+                f"{retrieved.path or modality}: {a.shape[1]}-d {what}, the target has "
+                f"{b.shape[1]}"
+            )
+    texts = sorted({*target_store.instructions, *store.instructions})
+    emb = encode_instructions(texts, text_encoder, model.text_dim)
+    row = {t: i for i, t in enumerate(texts)}
+
+    def text_of(st: FrameStore) -> np.ndarray:
+        return emb[[row[t] for t in st.instructions]]
+
+    return ReferenceJob(modality, store, text_of(store), target_store, text_of(target_store),
+                        model, optim or OptimConfig(), reference)
+
+
+def combine(
+    references: Sequence[ReferenceResult],
+    model: ModelConfig,
+    reference: ReferenceConfig,
+    optim: OptimConfig | None = None,
+) -> WeightsResult:
+    """w = softmax(S / T) over the reference policies' scores, in their order."""
+    weights = softmax_weights([r.score for r in references], reference.temperature)
+    return WeightsResult(
+        modalities=[r.modality for r in references],
+        weights=[float(w) for w in weights],
+        references=list(references),
+        temperature=reference.temperature,
+        reduction=reference.reduction,
+        config={"model": to_dict(model), "optim": to_dict(optim or OptimConfig()),
+                "reference": to_dict(reference)},
+    )
+
+
 def estimate_weights(
     retrieved: Mapping[str, Dataset],
     target: Dataset,
@@ -157,35 +210,9 @@ def estimate_weights(
 
     if not retrieved:
         raise UserError("retrieved: at least one retrieved set is needed")
-    optim = optim or OptimConfig()
     names = list(retrieved)
-    target_store = build_store([target], model.obs_keys, model.cameras, model.image_size,
-                               progress=progress)
-    stores = {
-        n: build_store([retrieved[n]], model.obs_keys, model.cameras, model.image_size,
-                       progress=progress)
-        for n in names
-    }
-    for n, st in stores.items():
-        for what, a, b in (("actions", st.actions, target_store.actions),
-                           ("low-dim observations", st.low_dim, target_store.low_dim)):
-            if a.shape[1] != b.shape[1]:
-                raise UserError(
-                    f"{retrieved[n].path or n}: {a.shape[1]}-d {what}, the target has "
-                    f"{b.shape[1]}"
-                )
-    texts = sorted({t for st in [target_store, *stores.values()] for t in st.instructions})
-    emb = encode_instructions(texts, text_encoder, model.text_dim)
-    row = {t: i for i, t in enumerate(texts)}
-
-    def text_of(st: FrameStore) -> np.ndarray:
-        return emb[[row[t] for t in st.instructions]]
-
-    jobs = [
-        ReferenceJob(n, stores[n], text_of(stores[n]), target_store, text_of(target_store),
-                     model, optim, reference)
-        for n in names
-    ]
+    jobs = [prepare_reference(n, retrieved[n], target, model, reference, text_encoder, optim,
+                              progress=progress) for n in names]
     workers = reference.workers or min(len(jobs), os.cpu_count() or 1)
     results: dict[str, ReferenceResult] = {}
     bar = tqdm(total=len(jobs), desc="reference policies", unit="policy", disable=not progress)
@@ -210,17 +237,7 @@ def estimate_weights(
                 results[res.modality] = res
                 bar.update(1)
     bar.close()
-    refs = [results[n] for n in names]
-    weights = softmax_weights([r.score for r in refs], reference.temperature)
-    return WeightsResult(
-        modalities=names,
-        weights=[float(w) for w in weights],
-        references=refs,
-        temperature=reference.temperature,
-        reduction=reference.reduction,
-        config={"model": to_dict(model), "optim": to_dict(optim),
-                "reference": to_dict(reference)},
-    )
+    return combine([results[n] for n in names], model, reference, optim)
 
 
 def write_weights(result: WeightsResult, path: str | Path, *, overwrite: bool = False) -> None:

@@ -4,28 +4,33 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 import click
 
-MODALITIES = ("visual", "motion", "shape", "language", "state")
+from collage.modalities import MODALITIES
+from collage.settings import SET_HELP
 
 
-def parse_key_values(items: tuple[str, ...]) -> dict[str, Any]:
+def build_encoder(modality: str, encoder_name: str | None, sets: tuple[str, ...]) -> Any:
+    """A modality's encoder (default: the registry's) with `--set` options, which are keys
+    of the config's [features.<modality>] table, checked by the encoder's Config."""
     from collage.errors import UserError
+    from collage.features.registry import encoder_class
+    from collage.settings import apply_overrides
 
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise UserError(f"--set {item}: expected KEY=VALUE")
-        try:
-            out[key] = json.loads(value)  # numbers, booleans, lists, null
-        except json.JSONDecodeError:
-            out[key] = value  # a plain string (paths, names)
-    return out
+    m = MODALITIES[modality]
+    name = encoder_name or m.encoder
+    try:
+        cls = encoder_class(m.feature, name)
+    except UserError as err:
+        raise UserError(f"--encoder: {err}") from None
+    options = apply_overrides({}, sets)
+    try:
+        return cls(cls.config_from_options(where="--set", **options))
+    except UserError as err:
+        raise UserError(str(err).replace("--set.", "--set ", 1)) from None
 
 
 def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, cameras: Any,
@@ -60,8 +65,8 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
 
 @click.command("embed")
 @click.argument("path", type=click.Path())
-@click.option("--modality", required=True, type=click.Choice(MODALITIES),
-              help="Feature modality (state: the Behavior Retrieval baseline).")
+@click.option("--modality", required=True, type=click.Choice(list(MODALITIES)),
+              help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()))
 @click.option("--encoder", "encoder_name", default=None,
               help="Encoder name (default: the modality's offline default; see `collage "
                    "encoders`).")
@@ -70,7 +75,8 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
 @click.option("--camera", "cameras", multiple=True,
               help="Camera to use (repeatable; default: all; several are averaged).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-              help="Encoder option, e.g. --set image_size=224 --set model=DIR (repeatable).")
+              help=SET_HELP.format(root="the encoder's options ([features.<modality>])",
+                                   example="image_size=224"))
 @click.option("--prior", default=None, type=click.Path(),
               help="Trainable encoders: the dataset to fit on (default: PATH itself).")
 @click.option("--model", default=None, type=click.Path(dir_okay=False),
@@ -85,12 +91,12 @@ def embed_command(path: str, modality: str, encoder_name: str | None, cache: str
     """Embed every frame (language: every episode) of the dataset at PATH."""
     from collage.atomic import check_dir_location, check_output
     from collage.data import open_dataset
-    from collage.features import embed_dataset, get_encoder, store_dir
+    from collage.features import embed_dataset, store_dir
 
     check_dir_location(cache)
     if model and not Path(model).is_file():
         check_output(model)  # the fitted model is saved there: fail before fitting
-    encoder = get_encoder(modality, encoder_name, **parse_key_values(sets))
+    encoder = build_encoder(modality, encoder_name, sets)
     cams = list(cameras) or None
     dataset = open_dataset(path)
     if encoder.trainable and not encoder.ready:

@@ -9,39 +9,68 @@ from typing import Any
 import click
 
 from collage.errors import UserError
+from collage.experiment.executors import EXECUTORS
+from collage.settings import SET_HELP
 
 
 def _printer(t0: float) -> Any:
-    def show(p: Any) -> None:
-        where = " ".join(
-            x
-            for x in (
-                f"task={p.task}" if p.task else "",
-                f"method={p.method}" if p.method else "",
-                f"seed={p.seed}" if p.seed is not None else "",
-                p.detail,
-            )
-            if x
-        )
-        if p.status == "start":
-            state = "..."
-        elif p.status == "cached":
+    """Progress lines: elapsed time, done/total, the stage and its label, and what else is
+    running."""
+
+    def show(e: Any) -> None:
+        if e.status == "start":
+            state = "started"
+        elif e.status == "cached":
             state = "cached"
+        elif e.status == "done":
+            state = f"done in {e.seconds:.1f} s"
         else:
-            state = f"done in {p.seconds:.1f} s"
-        click.echo(f"[{time.perf_counter() - t0:7.1f} s] {p.stage:<9} {where}  {state}", err=True)
+            state = f"{e.status} after {e.seconds:.1f} s: {e.message}"
+        done = e.done + (e.status in ("done", "cached"))
+        line = (f"[{time.perf_counter() - t0:7.1f} s] [{done:>3}/{e.total}] "
+                f"{e.node.kind:<9} {e.node.label.text()}  {state}")
+        others = [n for n in e.running if n.key != e.node.key]
+        if e.status != "cached" and others:
+            line += "  · running: " + "; ".join(f"{n.kind} {n.label.text()}" for n in others)
+        click.echo(line, err=True)
 
     return show
 
 
-def _check_run_dir(run_dir: Path, text: str, overwrite: bool) -> None:
-    """A run folder belongs to one config: reusing it resumes, another config is refused."""
-    old = run_dir / "config.toml"
-    if old.is_file() and old.read_text() != text and not overwrite:
+def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
+    """A run folder belongs to one configuration: reusing it resumes, another is refused."""
+    import json
+
+    old = run_dir / "config.json"
+    if old.is_file() and not overwrite and json.loads(old.read_text()) != json.loads(
+            json.dumps(cfg.to_dict())):
         raise UserError(
-            f"{run_dir}: holds a run of a different config (see its config.toml); choose "
-            "another --run-dir, or pass --overwrite to replace its results"
+            f"{run_dir}: holds a run of a different configuration (see its config.toml); "
+            "choose another --run-dir, or pass --overwrite to replace its results"
         )
+
+
+def _write_config(run_dir: Path, cfg: Any) -> None:
+    import json
+
+    from collage.atomic import atomic_file
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_file(run_dir / "config.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True) + "\n")
+
+
+def print_dry_run(runner: Any) -> None:
+    rows = runner.dry_run()
+    todo = sum(not r.cached for r in rows)
+    click.echo(f"{len(rows)} stages: {len(rows) - todo} cached, {todo} to run "
+               f"(executor {runner.cfg.run.executor}, cache {runner.store.root})")
+    click.echo(f"{'stage':<9} {'key':<12} {'status':<7} {'threads':>7} {'mem GB':>6} "
+               f"{'gpus':>4}  label")
+    for r in rows:
+        res = r.resources
+        click.echo(f"{r.kind:<9} {r.key[:12]:<12} {'cached' if r.cached else 'to run':<7} "
+                   f"{res.threads:>7} {res.memory_gb:>6g} {res.gpus:>4g}  {r.label}")
 
 
 def run_experiment(
@@ -51,6 +80,8 @@ def run_experiment(
     text: str | None = None,
     overwrite: bool = False,
     report: bool = True,
+    overrides: tuple[str, ...] = (),
+    dry_run: bool = False,
 ) -> Path:
     """Validate, run every stage, write the report; return the run folder."""
     from collage.config import load_config, parse_config
@@ -58,16 +89,21 @@ def run_experiment(
     from collage.experiment.runner import Runner
 
     if text is not None:
-        cfg = parse_config(text, config_path or "<demo config>")
+        cfg = parse_config(text, config_path or "<demo config>", overrides=overrides)
     else:
         assert config_path is not None
-        cfg = load_config(config_path)
+        cfg = load_config(config_path, overrides=overrides)
     out = Path(run_dir) if run_dir else Path("runs") / cfg.run.name
-    _check_run_dir(out, cfg.text, overwrite)
+    _check_run_dir(out, cfg, overwrite)
     t0 = time.perf_counter()
     runner = Runner(cfg, out, progress=_printer(t0))
     runner.validate()  # everything checkable is checked before the first stage runs
-    results = runner.run()
+    plan = runner.plan()
+    if dry_run:
+        print_dry_run(runner)
+        return out
+    _write_config(out, cfg)
+    results = runner.run(plan)
     click.echo("")
     click.echo(f"Success rate (%) — {cfg.run.name}, {len(cfg.run.seeds)} seed(s):")
     click.echo(format_table_text(results))
@@ -78,14 +114,29 @@ def run_experiment(
     return out
 
 
+_SET = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE",
+                    help=SET_HELP.format(root="the config", example="retrieval.k=50"))
+
+
 @click.command("run")
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--run-dir", type=click.Path(file_okay=False), help="Default: runs/<run.name>.")
+@click.option("--executor", type=click.Choice(EXECUTORS), default=None,
+              help="Where stages run (overrides [run].executor): inline (this process), "
+              "local (a process pool; default), ray (a Ray cluster).")
+@_SET
+@click.option("--dry-run", is_flag=True,
+              help="Print the stage graph (key, cached or to run, resources); run nothing.")
 @click.option("--overwrite", is_flag=True, help="Reuse a run folder made for another config.")
 @click.option("--no-report", is_flag=True, help="Skip writing the report.")
-def run_command(config: str, run_dir: str | None, overwrite: bool, no_report: bool) -> None:
+def run_command(config: str, run_dir: str | None, executor: str | None,
+                overrides: tuple[str, ...], dry_run: bool, overwrite: bool,
+                no_report: bool) -> None:
     """Run (or resume) the experiment in CONFIG.toml: every stage, method and seed."""
-    run_experiment(config, run_dir, overwrite=overwrite, report=not no_report)
+    if executor:
+        overrides = (*overrides, f"run.executor={executor!r}")
+    run_experiment(config, run_dir, overwrite=overwrite, report=not no_report,
+                   overrides=overrides, dry_run=dry_run)
 
 
 @click.command("report")
@@ -100,7 +151,12 @@ def report_command(run_dir: str) -> None:
 
 @click.command("demo")
 @click.option("--run-dir", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
-def demo_command(run_dir: str) -> None:
+@click.option("--executor", type=click.Choice(EXECUTORS), default=None,
+              help="Where stages run (default: local, a process pool).")
+@_SET
+@click.option("--dry-run", is_flag=True, help="Print the stage graph; run nothing.")
+def demo_command(run_dir: str, executor: str | None, overrides: tuple[str, ...],
+                 dry_run: bool) -> None:
     """The embedded demo: Meta-World, a small ML45 prior, COLLAGE vs baselines (CPU).
 
     The demo's run folder is its own: a demo config of another version replaces the
@@ -108,7 +164,10 @@ def demo_command(run_dir: str) -> None:
     """
     from collage.experiment.demo import DEMO_CONFIG
 
-    run_experiment(None, run_dir, text=DEMO_CONFIG, overwrite=True)
+    if executor:
+        overrides = (*overrides, f"run.executor={executor!r}")
+    run_experiment(None, run_dir, text=DEMO_CONFIG, overwrite=True, overrides=overrides,
+                   dry_run=dry_run)
 
 
 commands: list[click.Command] = [run_command, report_command, demo_command]

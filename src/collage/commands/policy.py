@@ -9,6 +9,8 @@ from typing import Any
 import click
 
 from collage.errors import UserError
+from collage.policy.mixing import MIXINGS
+from collage.settings import SET_HELP, apply_overrides
 
 log = logging.getLogger(__name__)
 
@@ -23,29 +25,6 @@ def _read_toml(path: str) -> dict[str, Any]:
         return tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"{path}: not valid TOML ({err})") from err
-
-
-def _parse_value(text: str) -> Any:
-    """A `--set` value as TOML (numbers, booleans, lists, quoted strings), else a string."""
-    import tomllib
-
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
-def _apply_set(doc: dict[str, Any], assignment: str) -> None:
-    key, sep, value = assignment.partition("=")
-    if not sep or not key.strip():
-        raise UserError(f"--set {assignment}: expected TABLE.KEY=VALUE")
-    *tables, leaf = key.strip().split(".")
-    node = doc
-    for t in tables:
-        node = node.setdefault(t, {})
-        if not isinstance(node, dict):
-            raise UserError(f"--set {assignment}: {t} is not a table")
-    node[leaf] = _parse_value(value.strip())
 
 
 def _resolve(base: Path, value: str) -> str:
@@ -82,7 +61,7 @@ def _check_new_output(path: Path, what: str) -> None:
 @click.option("--workers", type=int, default=None, help="Parallel reference trainings.")
 @click.option("--seed", type=int, default=None, help="Seed of every reference policy.")
 @click.option("--set", "sets", multiple=True, metavar="TABLE.KEY=VALUE",
-              help="Override any config value, e.g. --set model.cameras='[\"corner\"]'.")
+              help=SET_HELP.format(root="the --config file", example="model.embed_dim=64"))
 @click.option("--text-encoder", default="language", show_default=True,
               help="collage.features encoder for instructions.")
 def weigh(
@@ -120,8 +99,7 @@ def weigh(
     flags = {"epochs": epochs, "temperature": temperature, "reduction": reduction,
              "workers": workers, "seed": seed}
     ref.update({k: v for k, v in flags.items() if v is not None})
-    for s in sets:
-        _apply_set(doc, s)
+    apply_overrides(doc, sets)
     model, optim, reference = reference_setup_from_mapping(doc, where)
     if names and len(names) != len(paths):
         raise UserError(f"--name: got {len(names)} names for {len(paths)} retrieved sets")
@@ -141,8 +119,9 @@ def weigh(
               help="TOML with [data], [model], [optim], [train] (and out, profile).")
 @click.option("--out", type=click.Path(), default=None, help="Output folder of the run.")
 @click.option("--profile", type=click.Choice(["paper", "cpu"]), default=None)
-@click.option("--mode", type=click.Choice(["collage", "na_fusion", "bc", "multitask"]),
-              default=None)
+@click.option("--mode", type=click.Choice(list(MIXINGS)), default=None,
+              help="How batches are drawn: " + "; ".join(
+                  f"{m.name}: {m.description}" for m in MIXINGS.values()) + ".")
 @click.option("--weights", type=click.Path(), default=None,
               help="Weights JSON from `collage weigh` (mode collage).")
 @click.option("--steps", type=int, default=None)
@@ -151,7 +130,7 @@ def weigh(
 @click.option("--device", default=None, help="cpu or cuda[:N].")
 @click.option("--threads", type=int, default=None, help="torch threads.")
 @click.option("--set", "sets", multiple=True, metavar="TABLE.KEY=VALUE",
-              help="Override any config value, e.g. --set optim.lr=3e-4.")
+              help=SET_HELP.format(root="the --config file", example="optim.lr=3e-4"))
 @click.option("--resume/--no-resume", default=True, show_default=True,
               help="Continue from the latest checkpoint in --out.")
 def train(
@@ -199,15 +178,14 @@ def train(
     flags = {"steps": steps, "batch_size": batch_size, "seed": seed, "device": device,
              "num_threads": threads}
     t.update({k: v for k, v in flags.items() if v is not None})
-    for s in sets:
-        _apply_set(doc, s)
+    apply_overrides(doc, sets)
     run = run_config_from_mapping(doc, config_path)
     if run.data.weights and not Path(run.data.weights).is_file():
         raise UserError(f"data.weights: {run.data.weights}: no such file")
     target = open_dataset(run.data.target)
-    retrieved = [open_dataset(p) for p in run.data.retrieved] if run.data.mode in (
-        "collage", "na_fusion") else []
-    prior = open_dataset(run.data.prior) if run.data.mode == "multitask" else None
+    mixing = MIXINGS[run.data.mode]
+    retrieved = [open_dataset(p) for p in run.data.retrieved] if mixing.uses_sets else []
+    prior = open_dataset(run.data.prior) if mixing.uses_prior else None
     path = train_final(run, target, retrieved, prior, resume=resume)
     click.echo(f"wrote {path}")
 

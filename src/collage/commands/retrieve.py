@@ -10,8 +10,16 @@ import click
 
 log = logging.getLogger(__name__)
 
-MODALITIES = ("visual", "motion", "shape", "language", "state")
-METHODS = ("auto", "subtraj", "language", "per-state")
+# Choices come from the registries (collage.modalities, collage.retrieval.kinds), and
+# defaults from the option dataclasses, so the command and the experiment agree.
+from collage.modalities import MODALITIES  # noqa: E402
+from collage.policy.config import ModelConfig  # noqa: E402
+from collage.retrieval.kinds import RETRIEVAL_KINDS, RetrievalOptions  # noqa: E402
+from collage.retrieval.segment import SegmentParams  # noqa: E402
+from collage.settings import SET_HELP  # noqa: E402
+
+_DEFAULTS = RetrievalOptions()
+_SEGMENT = SegmentParams()
 
 # Shared by `retrieve` and `bench sdtw`: pruning is exact, it only changes the time.
 PRUNE_DIMS_OPTION = click.option(
@@ -24,24 +32,18 @@ PRUNE_DIMS_OPTION = click.option(
 )
 
 
-def _segment_params(eps: float, min_len: int) -> Any:
-    from collage.retrieval.segment import SegmentParams
-
-    return SegmentParams(eps=eps, min_len=min_len)
-
-
 @click.command("segment")
 @click.argument("target", type=click.Path())
 @click.option(
     "--eps",
-    default=5e-3,
+    default=_SEGMENT.eps,
     show_default=True,
     type=float,
     help="Pause threshold on the L1 end-effector velocity (real robot: 2e-3).",
 )
 @click.option(
     "--min-len",
-    default=20,
+    default=_SEGMENT.min_len,
     show_default=True,
     type=click.IntRange(min=1),
     help="Segments shorter than this merge into the next.",
@@ -53,7 +55,7 @@ def segment_command(target: str, eps: float, min_len: int, as_json: bool) -> Non
     from collage.retrieval.segment import segment_episodes
 
     ds = open_dataset(target)
-    params = _segment_params(eps, min_len)
+    params = SegmentParams(eps=eps, min_len=min_len)
     segs = segment_episodes([ep.ee_pos for ep in ds], params)
     keys = [ds[i].key for i in range(len(ds))]
     by_key: dict[str, list[list[int]]] = {k: [] for k in keys}
@@ -68,17 +70,20 @@ def segment_command(target: str, eps: float, min_len: int, as_json: bool) -> Non
 
 
 def _encoder(
-    modality: str, encoder_name: str | None, sets: dict[str, Any], model: str | None, cache: str
+    modality: str, encoder_name: str | None, sets: tuple[str, ...], model: str | None,
+    cache: str,
 ) -> Any:
+    from collage.commands.embed import build_encoder
     from collage.errors import UserError
-    from collage.features import get_encoder, load_encoder
+    from collage.features import load_encoder
 
+    family = MODALITIES[modality].feature
     if model:
         encoder = load_encoder(model)
-        if encoder.modality != modality:
-            raise UserError(f"--model {model}: a {encoder.modality} encoder, not {modality}")
+        if encoder.modality != family:
+            raise UserError(f"--model {model}: a {encoder.modality} encoder, not {family}")
     else:
-        encoder = get_encoder(modality, encoder_name, **sets)
+        encoder = build_encoder(modality, encoder_name, sets)
     if getattr(encoder, "trainable", False) and not getattr(encoder, "ready", True):
         raise UserError(
             f"--encoder {encoder.name}: must be trained on the prior first; run `collage embed "
@@ -98,7 +103,7 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
         return budget
     if budget_from is None:
         raise UserError(
-            "--modality language: needs --budget N or --budget-from MATCHES "
+            "--retrieval language: needs --budget N or --budget-from MATCHES "
             "(the visual modality's matches table)"
         )
     return sum(m.length for m in read_matches(budget_from))
@@ -107,12 +112,13 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @click.command("retrieve")
 @click.option("--prior", required=True, type=click.Path(), help="Prior dataset.")
 @click.option("--target", required=True, type=click.Path(), help="Target demonstrations.")
-@click.option("--modality", required=True, type=click.Choice(MODALITIES))
+@click.option("--modality", required=True, type=click.Choice(list(MODALITIES)),
+              help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()))
 @click.option(
     "--encoder",
     "encoder_name",
     default=None,
-    help="Encoder name (default: the modality's offline default).",
+    help="Encoder name (default: the modality's offline default; see `collage encoders`).",
 )
 @click.option(
     "--model",
@@ -120,12 +126,22 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     type=click.Path(dir_okay=False),
     help="A trained encoder saved by `collage embed --model` (BR/FR, flow-ae).",
 )
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Encoder option.")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help=SET_HELP.format(root="the encoder's options ([features.<modality>])",
+                                   example="image_size=64"))
 @click.option("--camera", "cameras", multiple=True, help="Camera(s) to embed (default: all).")
+@click.option(
+    "--retrieval",
+    "kind",
+    default=None,
+    type=click.Choice(list(RETRIEVAL_KINDS)),
+    help="Retrieval kind (default: the modality's): "
+    + "; ".join(f"{k.name}: {k.description}" for k in RETRIEVAL_KINDS.values()) + ".",
+)
 @click.option(
     "--k",
     "k",
-    default=100,
+    default=_DEFAULTS.k,
     show_default=True,
     type=click.IntRange(min=1),
     help="Matches per modality, split over the target's segments (K // n).",
@@ -147,36 +163,30 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     help="Also write the retrieved set here (robomimic HDF5, padded windows).",
 )
 @click.option(
-    "--method",
-    default="auto",
-    show_default=True,
-    type=click.Choice(METHODS),
-    help="auto: language → language, state or fr-vae → per-state, else subtraj.",
-)
-@click.option(
     "--pattern",
-    default="strap",
+    default=_DEFAULTS.pattern,
     show_default=True,
     type=click.Choice(["strap", "symmetric"]),
     help="S-DTW step pattern.",
 )
 @click.option(
     "--metric",
-    default="euclidean",
+    default=_DEFAULTS.metric,
     show_default=True,
     type=click.Choice(["euclidean", "sqeuclidean"]),
     help="S-DTW frame cost.",
 )
 @click.option(
     "--eps",
-    default=5e-3,
+    default=_SEGMENT.eps,
     show_default=True,
     type=float,
     help="Segmentation pause threshold (real robot: 2e-3).",
 )
-@click.option("--min-len", default=20, show_default=True, type=click.IntRange(min=1))
+@click.option("--min-len", default=_SEGMENT.min_len, show_default=True,
+              type=click.IntRange(min=1))
 @click.option(
-    "--threshold",
+    "--language-threshold",
     default=None,
     type=float,
     help="Language: cosine threshold (default 0.90 ada-002, 0.70 MiniLM).",
@@ -191,14 +201,16 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     help="Language: take the budget from this matches table (its total frames).",
 )
 @click.option(
-    "--fraction",
-    default=0.01,
+    "--state-fraction",
+    default=_DEFAULTS.state_fraction,
     show_default=True,
     type=float,
     help="Per-state: fraction of prior states kept (FR: 1%).",
 )
-@click.option("--frame-stack", default=5, show_default=True, type=click.IntRange(min=0))
-@click.option("--action-chunk", default=5, show_default=True, type=click.IntRange(min=0))
+@click.option("--frame-stack", default=ModelConfig.frame_stack, show_default=True,
+              type=click.IntRange(min=0))
+@click.option("--action-chunk", default=ModelConfig.action_chunk, show_default=True,
+              type=click.IntRange(min=0))
 @click.option(
     "--device",
     default="cpu",
@@ -217,20 +229,20 @@ def retrieve_command(
     model: str | None,
     sets: tuple[str, ...],
     cameras: tuple[str, ...],
+    kind: str | None,
     k: int,
     per_segment: bool,
     cache: str,
     out: str,
     retrieved: str | None,
-    method: str,
     pattern: str,
     metric: str,
     eps: float,
     min_len: int,
-    threshold: float | None,
+    language_threshold: float | None,
     budget: int | None,
     budget_from: str | None,
-    fraction: float,
+    state_fraction: float,
     frame_stack: int,
     action_chunk: int,
     device: str,
@@ -241,18 +253,14 @@ def retrieve_command(
 ) -> None:
     """Retrieve prior data for the TARGET demos with one feature modality."""
     from collage.atomic import check_dir_location, check_output
-    from collage.commands.embed import parse_key_values
     from collage.data import open_dataset
     from collage.errors import UserError
     from collage.features import embed_dataset
-    from collage.retrieval.engine import EngineOptions
-    from collage.retrieval.language import LanguageParams, default_threshold, retrieve_language
+    from collage.retrieval.kinds import RetrievalInputs, retrieve
     from collage.retrieval.matches import write_matches
     from collage.retrieval.materialize import write_retrieved_set
-    from collage.retrieval.per_state import retrieve_states
-    from collage.retrieval.sdtw import SDTWParams
     from collage.retrieval.segment import segment_episodes
-    from collage.retrieval.subtraj import retrieve_subtrajectories
+    from collage.settings import validate
 
     for path in (out, retrieved):
         if path:
@@ -260,74 +268,56 @@ def retrieve_command(
     check_dir_location(cache)
     progress = not quiet
     cams = list(cameras) or None
+    kind = kind or MODALITIES[modality].retrieval
+    spec = RETRIEVAL_KINDS[kind]
+    # Every option checked by the one config checker, before the (possibly long) embedding.
+    options = validate(RetrievalOptions, {
+        "k": k, "per_segment": per_segment, "pattern": pattern, "metric": metric,
+        "language_threshold": language_threshold, "state_fraction": state_fraction,
+        "prune_dims": prune_dims}, "retrieve: option")
+    n_frames = _budget(budget, budget_from) if spec.needs_budget else 0
     prior_ds = open_dataset(prior)
     target_ds = open_dataset(target)
-    encoder = _encoder(modality, encoder_name, parse_key_values(sets), model, cache)
-    if method == "auto":
-        if modality == "language":
-            method = "language"
-        elif modality == "state" or encoder.name == "fr-vae":
-            method = "per-state"
-        else:
-            method = "subtraj"
-    # Check the method's own options before the (possibly long) embedding.
-    if method == "language":
-        if not encoder.per_episode:
-            raise UserError(f"--method language: {encoder.name} embeds frames, not instructions")
-        lp = LanguageParams(
-            threshold=default_threshold(encoder.id) if threshold is None else threshold
-        )
-        n_frames = _budget(budget, budget_from)
-    elif method == "per-state" and not 0.0 < fraction <= 1.0:
-        raise UserError(f"--fraction: must be in (0, 1], got {fraction}")
+    encoder = _encoder(modality, encoder_name, sets, model, cache)
+    if bool(encoder.per_episode) != spec.per_episode:
+        raise UserError(f"--retrieval {kind}: {encoder.name} embeds "
+                        f"{'instructions' if encoder.per_episode else 'frames'}; choose a "
+                        f"{'frame' if encoder.per_episode else 'language'} retrieval or "
+                        "another encoder")
     prior_emb, target_emb = (
         embed_dataset(ds, encoder, cache, batch_size=batch_size, cameras=cams, progress=progress)
         for ds in (prior_ds, target_ds)
     )
-    name = str(prior)
-    if method == "language":
-        matches = retrieve_language(
-            target_emb,
-            prior_emb,
-            list(prior_ds.lengths()),
-            n_frames,
-            params=lp,
-            modality=modality,
-            prior_dataset=name,
-        )
-    elif method == "per-state":
-        matches = retrieve_states(
-            target_emb,
-            prior_emb,
-            fraction=fraction,
-            modality=modality,
-            prior_dataset=name,
-            progress=progress,
-        )
-    else:
+    segments = []
+    if spec.needs_segments:
         episodes = list(target_ds)
         if tuple(ep.key for ep in episodes) != tuple(target_emb.episode_keys):
             raise UserError(
                 f"{cache}: target embeddings do not list the target's episodes in order"
             )
-        segs = segment_episodes([ep.ee_pos for ep in episodes], _segment_params(eps, min_len))
-        backend = "numba" if device == "cpu" else "torch"
-        matches = retrieve_subtrajectories(
-            target_emb,
-            segs,
-            prior_emb,
+        from collage.retrieval.segment import SegmentParams
+
+        segments = segment_episodes([ep.ee_pos for ep in episodes],
+                                    SegmentParams(eps=eps, min_len=min_len))
+    matches = retrieve(
+        kind,
+        RetrievalInputs(
+            target=target_emb,
+            prior=prior_emb,
+            prior_lengths=[int(n) for n in prior_ds.lengths()],
+            segments=segments,
+            budget=n_frames,
             modality=modality,
-            k=k,
-            per_segment=per_segment,
-            prior_dataset=name,
-            params=SDTWParams(pattern, metric),  # type: ignore[arg-type]
-            options=EngineOptions(
-                backend=backend, device=device, progress=progress, prune_dims=prune_dims
-            ),
-        )
+            prior_dataset=str(prior),
+            backend="numba" if device == "cpu" else "torch",
+            device=device,
+            progress=progress,
+        ),
+        options,
+    )
     write_matches(out, matches, overwrite=overwrite)
     click.echo(
-        f"{out}: {len(matches)} matches ({method}, {modality}, "
+        f"{out}: {len(matches)} matches ({kind}, {modality}, "
         f"{sum(m.length for m in matches)} frames)"
     )
     if retrieved:

@@ -67,8 +67,6 @@ profile = "cpu"
 [policy.train]
 steps = 1000
 batch_size = 32
-# One torch thread: a small model on two cores trains faster without thread hand-offs.
-num_threads = 1
 
 [eval]
 episodes = 20

@@ -1,8 +1,11 @@
 """The methods of the paper's Table 1 (and Table 3's `visual-k400`), each a named entry.
 
-A method is a recipe for a training set: which retrieved sets it uses and how a batch
-is drawn from them and the target demonstrations. The runner turns recipes into stages;
-nothing here knows how retrieval or training is done.
+A method is a recipe for a training set: which retrieved sets it uses (sets of modalities
+from `collage.modalities`) and how a batch is drawn from them and the target
+demonstrations (a mixing from `collage.policy.mixing`). NA-Fusion and COLLAGE fuse the
+config's `[run].fuse` modalities (default: the paper's four). The runner turns recipes
+into stages; nothing here knows how retrieval or training is done. A config names
+methods by these names and nothing translates them.
 """
 
 from __future__ import annotations
@@ -11,32 +14,28 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 
-from collage.config import MODALITIES
-
-# How a method draws its training samples.
-#   target   - D_target only (BC)
-#   prior    - D_target ∪ D_prior, whole episodes, uniform (multi-task)
-#   union    - D_target ∪ every retrieved set of the method, uniform (single modality,
-#              BR, FR, NA-Fusion)
-#   weighted - modality f with probability w_f, then uniform over D_retrieved^f ∪ D_target
-#              (COLLAGE; w from the reference policies)
-MIXINGS = ("target", "prior", "union", "weighted")
+from collage.errors import UserError
+from collage.modalities import FUSED, MODALITIES
+from collage.policy.mixing import MIXINGS
 
 
 @dataclass(frozen=True)
-class RetrievalSpec:
-    """One retrieved set: which feature modality and which kind of retrieval.
-
-    kind: `sdtw` (sub-trajectory S-DTW top-K), `language` (trajectory level, instruction
-    similarity, budget = frames of the `budget_from` set), `state` (per-state nearest
-    neighbours in a VAE space, BR/FR). `k_scale` multiplies the configured K.
-    """
+class RetrievedSet:
+    """One retrieved set: a modality's retrieval with K scaled by `k_scale`."""
 
     name: str
     modality: str
-    kind: str
     k_scale: int = 1
-    budget_from: str | None = None
+
+    @property
+    def budget_from(self) -> RetrievedSet | None:
+        """The set whose frame count is this one's budget (trajectory-level language)."""
+        src = MODALITIES[self.modality].budget_from
+        return None if src is None else RetrievedSet(src, src, self.k_scale)
+
+
+# A method's `sets` may be this marker: the modalities the config fuses.
+FUSE = "<fused>"
 
 
 @dataclass(frozen=True)
@@ -45,82 +44,75 @@ class Method:
     label: str
     description: str
     mixing: str
-    sets: tuple[str, ...] = ()
+    sets: tuple[RetrievedSet, ...] | str = ()
 
     def __post_init__(self) -> None:
         if self.mixing not in MIXINGS:
             raise ValueError(f"method {self.name}: unknown mixing {self.mixing!r}")
-        if self.mixing in ("union", "weighted") and not self.sets:
+        if MIXINGS[self.mixing].uses_sets and not self.sets:
             raise ValueError(f"method {self.name}: {self.mixing} needs retrieved sets")
 
     @property
     def needs_weights(self) -> bool:
-        return self.mixing == "weighted"
+        return MIXINGS[self.mixing].weighted
+
+    def retrieved_sets(self, fuse: Sequence[str] = FUSED) -> tuple[RetrievedSet, ...]:
+        if self.sets == FUSE:
+            return tuple(RetrievedSet(m, m) for m in fuse)
+        assert not isinstance(self.sets, str)
+        return self.sets
+
+    def modalities(self, fuse: Sequence[str] = FUSED) -> tuple[str, ...]:
+        """Every modality the method's data comes from (budget sources included)."""
+        out: list[str] = []
+        for s in self.retrieved_sets(fuse):
+            src = s.budget_from
+            out += [*([src.modality] if src else []), s.modality]
+        return tuple(dict.fromkeys(out))
 
 
-def _retrievals() -> dict[str, RetrievalSpec]:
-    specs = [
-        RetrievalSpec("visual", "visual", "sdtw"),
-        RetrievalSpec("motion", "motion", "sdtw"),
-        RetrievalSpec("shape", "shape", "sdtw"),
-        RetrievalSpec("language", "language", "language", budget_from="visual"),
-        RetrievalSpec("br", "br", "state"),
-        RetrievalSpec("fr", "fr", "state"),
-        # Table 3: one modality with COLLAGE's total budget (4 × K).
-        RetrievalSpec("visual-k400", "visual", "sdtw", k_scale=len(MODALITIES)),
-    ]
-    return {s.name: s for s in specs}
+def _one(modality: str) -> tuple[RetrievedSet, ...]:
+    return (RetrievedSet(modality, modality),)
 
 
-def _methods() -> dict[str, Method]:
-    m = [
-        Method("bc", "BC", "target demonstrations only", "target"),
-        Method("mt", "MT", "multi-task: target ∪ the whole prior", "prior"),
-        Method("br", "BR", "Behavior Retrieval: per-state, state-action VAE", "union", ("br",)),
-        Method("fr", "FR", "FlowRetrieval: per-state, optical-flow VAE", "union", ("fr",)),
-        Method("visual", "Visual", "STRAP: S-DTW sub-trajectories, visual", "union", ("visual",)),
-        Method("motion", "Motion", "S-DTW sub-trajectories, optical flow", "union", ("motion",)),
-        Method("shape", "Shape", "S-DTW sub-trajectories, point clouds", "union", ("shape",)),
-        Method("language", "Language", "trajectory level, instruction", "union", ("language",)),
-        Method(
-            "na-fusion",
-            "NA-Fusion",
-            "uniform over every modality's retrieved set and the target",
-            "union",
-            MODALITIES,
-        ),
-        Method("collage", "COLLAGE", "adaptive modality weights", "weighted", MODALITIES),
-        Method(
-            "visual-k400",
-            "Visual (4K)",
-            "visual only, with COLLAGE's total retrieval budget (4 × K)",
-            "union",
-            ("visual-k400",),
-        ),
-    ]
-    return {x.name: x for x in m}
+_ENTRIES = (
+    Method("bc", "BC", "target demonstrations only", "target"),
+    Method("mt", "MT", "multi-task: target ∪ the whole prior", "prior"),
+    Method("br", "BR", "Behavior Retrieval: per-state, state-action VAE", "union", _one("br")),
+    Method("fr", "FR", "FlowRetrieval: per-state, optical-flow VAE", "union", _one("fr")),
+    Method("visual", "Visual", "STRAP: S-DTW sub-trajectories, visual", "union",
+           _one("visual")),
+    Method("motion", "Motion", "S-DTW sub-trajectories, optical flow", "union", _one("motion")),
+    Method("shape", "Shape", "S-DTW sub-trajectories, point clouds", "union", _one("shape")),
+    Method("language", "Language", "trajectory level, instruction", "union", _one("language")),
+    Method("na-fusion", "NA-Fusion",
+           "uniform over every fused modality's retrieved set and the target", "union", FUSE),
+    Method("collage", "COLLAGE", "adaptive modality weights over the fused modalities",
+           "weighted", FUSE),
+    # Table 3: one modality with COLLAGE's total budget (4 × K).
+    Method("visual-k400", "Visual (4K)",
+           "visual only, with COLLAGE's total retrieval budget (4 × K)", "union",
+           (RetrievedSet("visual-k400", "visual", k_scale=len(FUSED)),)),
+)
 
-
-# Read-only views: the registries are constants, not shared mutable state.
-RETRIEVALS: Mapping[str, RetrievalSpec] = MappingProxyType(_retrievals())
-METHODS: Mapping[str, Method] = MappingProxyType(_methods())
+# A read-only view: the registry is a constant, not shared mutable state.
+METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in _ENTRIES})
 
 
 def get_method(name: str) -> Method:
     try:
         return METHODS[name]
     except KeyError:
-        raise KeyError(f"unknown method {name!r} (known: {', '.join(METHODS)})") from None
+        raise UserError(f"unknown method {name!r} (known: {', '.join(METHODS)})") from None
 
 
-def retrievals_for(methods: Sequence[Method]) -> list[RetrievalSpec]:
+def retrieved_sets_for(methods: Sequence[Method], fuse: Sequence[str]) -> list[RetrievedSet]:
     """The retrieved sets the methods need, with the sets their budgets come from, in order."""
-    names: list[str] = []
+    out: dict[str, RetrievedSet] = {}
     for method in methods:
-        for s in method.sets:
-            dep = RETRIEVALS[s].budget_from
-            if dep is not None and dep not in names:
-                names.append(dep)
-            if s not in names:
-                names.append(s)
-    return [RETRIEVALS[n] for n in names]
+        for s in method.retrieved_sets(fuse):
+            src = s.budget_from
+            if src is not None:
+                out.setdefault(src.name, src)
+            out.setdefault(s.name, s)
+    return list(out.values())

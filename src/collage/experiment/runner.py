@@ -1,20 +1,11 @@
-"""`collage run`: every stage of an experiment, for each target task, method and seed.
+"""`collage run`: an experiment config becomes a stage graph; an executor runs it.
 
-Stages, in order (each a content-addressed folder in the stage store, see
-collage.experiment.cache; a rerun reuses every finished one):
-
-  data      generate Meta-World demos (or fingerprint the user's files)
-  fit       train the encoders that learn from the prior (flow AE, point-cloud AE, BR/FR VAE)
-  embed     per dataset and modality, through the embedding store
-  segment   target demos into sub-trajectories
-  retrieve  per target task and retrieved set (S-DTW, language, per-state)
-  weigh     COLLAGE's modality weights per target task (reference policies)
-  train     per target task, method and seed
-  evaluate  rollouts per trained policy
-  preview   frames for the report
-
-The runner wires stages and holds no algorithm (collage.experiment.stages calls the
-modules that own them). Progress goes to a callback as `Progress` events.
+The runner holds no algorithm and runs nothing itself: `plan()` builds the graph (one
+node per data set, encoder fit, embedding, segmentation, retrieved set, reference policy,
+weighting, trained policy, evaluation and preview; collage.experiment.stages), the
+executor (`[run].executor`: inline, local or ray; collage.experiment.executors) runs
+whatever is ready, and `collect()` reads the finished stages into `RunResults` for the
+report. Everything checkable is checked by `validate()` before the first stage runs.
 """
 
 from __future__ import annotations
@@ -25,18 +16,19 @@ import logging
 import platform
 import shutil
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from collage.atomic import atomic_file, check_dir_location
-from collage.config import MODALITIES, ExperimentConfig, resolve_path
-from collage.data.episode import Dataset
+from collage.config import ExperimentConfig, StageResources, resolve_path
+from collage.data.episode import Dataset, Episode
 from collage.errors import UserError
 from collage.experiment import stages
-from collage.experiment.cache import StageOutput, StageStore
-from collage.experiment.methods import METHODS, RETRIEVALS, Method, RetrievalSpec, retrievals_for
+from collage.experiment.executors import Event, make_backend, run_graph
+from collage.experiment.graph import Graph, Label, Node, Resources
+from collage.experiment.methods import FUSE, METHODS, Method, RetrievedSet, retrieved_sets_for
 from collage.experiment.results import (
     PREVIEW_DIR,
     Composition,
@@ -45,22 +37,17 @@ from collage.experiment.results import (
     StageTime,
     TaskWeights,
 )
+from collage.experiment.stages.common import concat_datasets, first_episodes
+from collage.experiment.stages.data import GenerateMetaWorld, UserFiles
+from collage.experiment.stages.evaluate import Evaluate
+from collage.experiment.stages.features import Embed, FitEncoder
+from collage.experiment.stages.policy import Reference, Train, Weigh
+from collage.experiment.stages.preview import MakePreview
+from collage.experiment.stages.retrieval import Retrieve, Segment
+from collage.experiment.store import StageOutput, StageStore
+from collage.modalities import MODALITIES
 
 log = logging.getLogger(__name__)
-
-# Bump a stage's version when its code changes what it writes: old outputs then no
-# longer match and are recomputed.
-VERSIONS = {
-    "data": 1,
-    "fit": 1,
-    "embed": 1,
-    "segment": 1,
-    "retrieve": 1,
-    "weigh": 1,
-    "train": 1,
-    "evaluate": 1,
-    "preview": 1,
-}
 
 PACKAGES = (
     "collage",
@@ -74,22 +61,9 @@ PACKAGES = (
     "metaworld",
     "mujoco",
     "matplotlib",
+    "pydantic",
+    "ray",
 )
-
-MIXING_TO_MODE = {"target": "bc", "prior": "multitask", "union": "na_fusion", "weighted": "collage"}
-
-
-@dataclass(frozen=True)
-class Progress:
-    """One stage event: status is "start", "done" (computed) or "cached" (reused)."""
-
-    stage: str
-    status: str
-    task: str = ""
-    method: str = ""
-    seed: int | None = None
-    detail: str = ""
-    seconds: float = 0.0
 
 
 def package_versions() -> dict[str, str]:
@@ -107,9 +81,24 @@ def _now() -> str:
 
 
 @dataclass
-class _Data:
-    prior: StageOutput
-    targets: dict[str, StageOutput]
+class Plan:
+    """The stage graph of a run, and the nodes the results are read from."""
+
+    graph: Graph
+    retrieve: dict[tuple[str, str], Node] = field(default_factory=dict)  # (task, set)
+    weigh: dict[str, Node] = field(default_factory=dict)
+    train: dict[tuple[str, str, int], Node] = field(default_factory=dict)  # task, method, seed
+    evaluate: dict[tuple[str, str, int], Node] = field(default_factory=dict)
+    preview: dict[str, Node] = field(default_factory=dict)
+
+
+# What each need of collage.modalities means, for error messages.
+_NEED_TEXT = {
+    "rgb": "a camera with RGB frames",
+    "depth": "a camera with depth, segmentation masks and intrinsics",
+    "instruction": "a language instruction",
+    "state": "actions and low-dimensional observations",
+}
 
 
 class Runner:
@@ -120,33 +109,29 @@ class Runner:
         config: ExperimentConfig,
         run_dir: str | Path,
         *,
-        progress: Callable[[Progress], None] | None = None,
+        progress: Callable[[Event], None] | None = None,
     ) -> None:
         self.cfg = config
         self.run_dir = Path(run_dir)
         # [run].cache, like every path in a config, is relative to the config file
-        cache = resolve_path(config, config.run.cache) if config.run.cache else (
-            self.run_dir / "cache")
-        self.store = StageStore(cache)
+        cache = (resolve_path(config, config.run.cache) if config.run.cache
+                 else self.run_dir / "cache")
+        self.store = StageStore(cache.resolve())
         self.methods: list[Method] = [METHODS[m] for m in config.run.methods]
-        self.specs: list[RetrievalSpec] = retrievals_for(self.methods)
-        self._progress = progress or (lambda p: None)
-        self._datasets: dict[str, Dataset] = {}
+        self.sets: list[RetrievedSet] = retrieved_sets_for(self.methods, config.run.fuse)
+        self._progress = progress or (lambda e: None)
         self._opened: dict[str, Dataset] = {}  # user files opened by validate()
-        self.results = RunResults(
-            name=config.run.name,
-            config_text=config.text,
-            config=config.to_dict(),
-            versions=package_versions(),
-            tasks=list(config.target_tasks),
-            methods=list(config.run.methods),
-            seeds=list(config.run.seeds),
-        )
 
-    # -- validation (before any work) -----------------------------------------------
+    # -- validation (before any work) -------------------------------------------------
+
+    def modalities(self) -> list[str]:
+        """Every modality some method's data comes from, in registry order."""
+        used = {m for method in self.methods for m in method.modalities(self.cfg.run.fuse)}
+        return [m for m in MODALITIES if m in used]
 
     def validate(self) -> None:
-        """Check what the config alone cannot: task names, encoders, their options."""
+        """Check what the config alone cannot: task names, the data against what every
+        method needs, output locations."""
         where = self.cfg.path
         if self.cfg.data.metaworld is not None:
             from collage.envs.metaworld.tasks import canonical_task
@@ -158,13 +143,6 @@ class Runner:
                         canonical_task(name)
                     except UserError as err:
                         raise UserError(f"{where}: [data].{key}: {err}") from None
-        # Every [features.*] section is checked, used by these methods or not: a typo is
-        # reported now rather than when a method that needs it is added.
-        for modality in dict.fromkeys([*self._modalities_needed(), *self.cfg.features]):
-            try:
-                _check_encoder_options(self._encoder_spec(modality))
-            except UserError as err:
-                raise UserError(f"{where}: [features.{modality}]: {err}") from None
         check_dir_location(self.run_dir)
         check_dir_location(self.store.root)
         if self.cfg.data.files is not None:
@@ -172,29 +150,63 @@ class Runner:
 
     def _validate_files(self) -> None:
         """Open the user's datasets (corrupt or unreadable files fail here, before the run
-        folder is made) and check that they have what the policy reads."""
+        folder is made) and check that they have what the methods and the policy read."""
         from collage.data import open_dataset
 
         files = self.cfg.data.files
         assert files is not None
         where = self.cfg.path
-        trains_on_prior = any(m != "bc" for m in self.cfg.run.methods)
         for key, paths in (("prior", files.prior), ("targets", files.targets)):
             for p in paths:
-                path = resolve_path(self.cfg, p)
+                path = resolve_path(self.cfg, p).resolve()
                 try:
                     self._opened[str(path)] = open_dataset(path, **self._reader_options())
                 except UserError as err:
                     raise UserError(f"{where}: [data].{key}: {err}") from None
-        checked = [resolve_path(self.cfg, p) for p in files.targets]
-        if trains_on_prior:
-            checked += [resolve_path(self.cfg, p) for p in files.prior]
-        for path in dict.fromkeys(str(p) for p in checked):
-            ds = self._opened[path]
-            if len(ds):
+        priors = [resolve_path(self.cfg, p).resolve() for p in files.prior]
+        for p in files.targets:
+            target = resolve_path(self.cfg, p).resolve()
+            inside = [q for q in priors if target == q or q in target.parents]
+            if inside:
+                raise UserError(
+                    f"{where}: [data].targets: {p} is inside the prior ({inside[0]}); its "
+                    "demonstrations would be retrieved for themselves. Keep targets out of "
+                    "the prior's folders, or list the prior's files without it"
+                )
+            n = len(self._opened[str(target)])
+            if n < files.target_demos:
+                raise UserError(f"{where}: [data].target_demos: {p} has {n} episodes, the "
+                                f"config asks for {files.target_demos}")
+        uses_prior = any(m.mixing != "target" for m in self.methods)
+        for path, ds in self._opened.items():
+            if not len(ds):
+                raise UserError(f"{where}: [data]: {path} has no episodes")
+            if Path(path) not in priors or uses_prior:
                 self._check_policy_inputs(ds[0], path)
+            self._check_needs(ds[0], path)
 
-    def _check_policy_inputs(self, ep: Any, path: str) -> None:
+    def _check_needs(self, ep: Episode, path: str) -> None:
+        """Each modality a method uses against what the data carries; one line that names
+        the fix when it does not."""
+        for name in self.modalities():
+            modality = MODALITIES[name]
+            cameras = self.cfg.features[name].cameras or tuple(sorted(ep.cameras))
+            for need in modality.needs:
+                if _has(ep, need, cameras):
+                    continue
+                users = [m for m in self.methods if name in m.modalities(self.cfg.run.fuse)]
+                names = ", ".join(m.name for m in users)
+                fix = f"drop {names} from [run].methods"
+                if any(m.sets == FUSE for m in users):
+                    fix = (f"set [run].fuse to the modalities the data has (now "
+                           f"{list(self.cfg.run.fuse)}), or {fix}")
+                raise UserError(
+                    f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
+                    f"which needs {_NEED_TEXT[need]}; {path} has none (cameras: "
+                    f"{_camera_streams(ep)}); {fix}"
+                )
+
+    def _check_policy_inputs(self, ep: Episode, path: str) -> None:
         from collage.policy.windows import episode_lowdim
 
         model = self.cfg.policy.model
@@ -210,64 +222,6 @@ class Runner:
                     f"camera {cam!r} (has: {', '.join(sorted(ep.cameras)) or 'none'})"
                 )
 
-    def _modalities_needed(self) -> list[str]:
-        mods = [s.modality for s in self.specs]
-        return list(dict.fromkeys(mods))
-
-    def _encoder_spec(self, modality: str) -> stages.EncoderSpec:
-        enc = self.cfg.features[modality]
-        cameras = enc.cameras
-        if not cameras and self.cfg.data.metaworld is not None and self.cfg.data.metaworld.camera:
-            cameras = (self.cfg.data.metaworld.camera,)
-        return stages.EncoderSpec(modality, enc.encoder, dict(enc.options), tuple(cameras))
-
-    # -- stage plumbing -----------------------------------------------------------
-
-    def _stage(
-        self,
-        stage: str,
-        params: dict[str, Any],
-        inputs: dict[str, StageOutput],
-        build: Callable[[Path], Any],
-        *,
-        task: str = "",
-        method: str = "",
-        seed: int | None = None,
-        detail: str = "",
-    ) -> StageOutput:
-        label = {"task": task, "method": method, "seed": seed, "detail": detail}
-
-        def wrapped(work: Path) -> None:
-            self._progress(Progress(stage, "start", task, method, seed, detail))
-            build(work)
-
-        out = self.store.run(stage, VERSIONS[stage], params, inputs, wrapped, label=label)
-        status = "cached" if out.cached else "done"
-        self._progress(Progress(stage, status, task, method, seed, detail, out.seconds))
-        self.results.stage_times.append(
-            StageTime(
-                stage,
-                out.seconds,
-                out.cached,
-                out.key,
-                task,
-                method,
-                seed,
-                detail,
-                out.cpu_seconds,
-            )
-        )
-        return out
-
-    def _dataset(self, out: StageOutput, file: str | None = None) -> Dataset:
-        from collage.data import open_dataset
-
-        path = out.path / file if file else out.path
-        key = str(path)
-        if key not in self._datasets:
-            self._datasets[key] = open_dataset(path, **self._reader_options())
-        return self._datasets[key]
-
     def _reader_options(self) -> dict[str, Any]:
         files = self.cfg.data.files
         if files is None:
@@ -277,432 +231,296 @@ class Runner:
             opts["cameras"] = tuple(files.cameras)
         return opts
 
-    def _image_size(self) -> int:
-        mw = self.cfg.data.metaworld
-        return mw.image_size if mw is not None else 0
+    # -- the graph ------------------------------------------------------------------------
 
-    # -- data -------------------------------------------------------------------------
-
-    def _data(self) -> _Data:
-        if self.cfg.data.metaworld is not None:
-            return self._data_metaworld()
-        return self._data_files()
-
-    def _data_metaworld(self) -> _Data:
-        mw = self.cfg.data.metaworld
-        assert mw is not None
-        workers = self.cfg.run.workers
-
-        def gen(tasks: tuple[str, ...], demos: int) -> Callable[[Path], None]:
-            return lambda work: stages.generate_metaworld(
-                work,
-                tasks,
-                demos=demos,
-                image_size=mw.image_size,
-                camera=mw.camera,
-                seed=mw.seed,
-                workers=workers,
-            )
-
-        common = {"image_size": mw.image_size, "camera": mw.camera, "seed": mw.seed}
-        prior = self._stage(
-            "data",
-            {
-                "source": "metaworld",
-                "tasks": list(mw.prior_tasks),
-                "demos": mw.prior_demos,
-                **common,
-            },
-            {},
-            gen(mw.prior_tasks, mw.prior_demos),
-            task="prior",
-            detail=f"{len(mw.prior_tasks)} tasks × {mw.prior_demos} demos",
+    def _resources(self, kind: str, threads: int | None = None) -> Resources:
+        """Declared resources of a stage kind: [resources.<kind>] over the defaults (one
+        thread; one GPU for policy stages when [run].device is CUDA)."""
+        own = self.cfg.resources.get(kind, StageResources())
+        gpu_kinds = ("reference", "train", "evaluate")
+        default_gpus = 1.0 if self.cfg.run.device.startswith("cuda") and kind in gpu_kinds \
+            else 0.0
+        return Resources(
+            threads=threads or own.threads or 1,
+            memory_gb=own.memory_gb or 0.0,
+            gpus=default_gpus if own.gpus is None else own.gpus,
         )
-        targets = {}
-        for task in mw.target_tasks:
-            targets[task] = self._stage(
-                "data",
-                {"source": "metaworld", "tasks": [task], "demos": mw.target_demos, **common},
-                {},
-                gen((task,), mw.target_demos),
-                task=task,
-                detail=f"{mw.target_demos} target demos",
+
+    def plan(self) -> Plan:
+        """The stage graph of the whole run (no work; user files are fingerprinted)."""
+        cfg = self.cfg
+        plan = Plan(Graph())
+        g = plan.graph
+        prior, targets = self._data_nodes(g)
+        fitted = {m: self._fit(g, m, prior) for m in self.modalities()}
+        prior_emb = {m: self._embed(g, m, prior, fitted[m], "prior") for m in self.modalities()}
+        model = cfg.policy.model
+        for task, target in targets.items():
+            segments = g.add(
+                Segment(cfg.segment.epsilon, cfg.segment.min_length),
+                {"target": target},
+                resources=self._resources("segment"),
+                label=Label(task=task),
             )
-        return _Data(prior, targets)
+            target_emb = {m: self._embed(g, m, target, fitted[m], task) for m in prior_emb}
+            for s in self.sets:
+                inputs = {"prior": prior, "prior_emb": prior_emb[s.modality],
+                          "target_emb": target_emb[s.modality], "segments": segments}
+                if s.budget_from is not None:
+                    inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
+                options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
+                plan.retrieve[(task, s.name)] = g.add(
+                    Retrieve(s.name, s.modality, MODALITIES[s.modality].retrieval, options,
+                             model.frame_stack, model.action_chunk),
+                    inputs,
+                    resources=self._resources("retrieve"),
+                    label=Label(task=task, detail=s.name),
+                )
+            shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
+            if shown:
+                plan.preview[task] = g.add(
+                    MakePreview(task, tuple(shown)),
+                    {"target": target, "prior": prior, "segments": segments,
+                     **{f"set:{n}": plan.retrieve[(task, n)] for n in shown}},
+                    resources=self._resources("preview"),
+                    label=Label(task=task),
+                )
+            if any(m.needs_weights for m in self.methods):
+                plan.weigh[task] = self._weigh(g, plan, task, target)
+            for method in self.methods:
+                for seed in cfg.run.seeds:
+                    self._train_and_eval(g, plan, task, method, seed, target, prior)
+        return plan
 
-    def _data_files(self) -> _Data:
-        """User files are not copied: a pseudo-output keyed by the dataset fingerprint."""
-        files = self.cfg.data.files
+    def _data_nodes(self, g: Graph) -> tuple[Node, dict[str, Node]]:
+        cfg = self.cfg
+        mw = cfg.data.metaworld
+        if mw is not None:
+            workers = cfg.run.workers
+            res = self._resources("generate", max(1, workers))
+
+            def gen(tasks: tuple[str, ...], demos: int, name: str) -> Node:
+                return g.add(
+                    GenerateMetaWorld(tasks, demos, mw.image_size, mw.camera, mw.seed, workers,
+                                      name),
+                    resources=res,
+                    label=Label(task=name, detail=f"{len(tasks)} task(s) × {demos} demos"),
+                )
+
+            prior = gen(mw.prior_tasks, mw.prior_demos, "prior")
+            return prior, {t: gen((t,), mw.target_demos, t) for t in mw.target_tasks}
+        files = cfg.data.files
         assert files is not None
-        from collage.data import open_dataset
+        reader = self._reader_options()
 
-        def opened(p: str) -> Dataset:  # validate() may have opened it already
-            path = resolve_path(self.cfg, p)
-            return self._opened.get(str(path)) or open_dataset(path, **self._reader_options())
+        def opened(p: str) -> tuple[str, Dataset]:  # validate() opened them already
+            from collage.data import open_dataset
+
+            path = str(resolve_path(cfg, p).resolve())
+            return path, self._opened.get(path) or open_dataset(path, **reader)
 
         parts = [opened(p) for p in files.prior]
-        prior_ds = stages.concat_datasets(parts, "prior")
-        prior = self._source_output("prior", prior_ds)
+        fingerprint = concat_datasets([d for _, d in parts], "prior").fingerprint
+        prior = g.add(
+            UserFiles(tuple(p for p, _ in parts), reader, 0, fingerprint),
+            label=Label(task="prior", detail="user files"),
+        )
         targets = {}
-        for p, task in zip(files.targets, self.cfg.target_tasks, strict=True):
-            full = opened(p)
-            ds = stages.first_episodes(full, files.target_demos)
-            targets[task] = self._source_output(task, ds)
-        return _Data(prior, targets)
+        for p, task in zip(files.targets, cfg.target_tasks, strict=True):
+            path, ds = opened(p)
+            chosen = first_episodes(ds, files.target_demos)
+            targets[task] = g.add(
+                UserFiles((path,), reader, files.target_demos, chosen.fingerprint),
+                label=Label(task=task, detail="user files"),
+            )
+        return prior, targets
 
-    def _source_output(self, name: str, ds: Dataset) -> StageOutput:
-        t0 = time.perf_counter()
-        fp = ds.fingerprint
-        seconds = time.perf_counter() - t0
-        out = StageOutput("data", fp, Path(ds.path), seconds, cached=True, label={"task": name})
-        self._datasets[f"source:{fp}"] = ds
-        self.results.stage_times.append(
-            StageTime("data", seconds, False, fp, name, "", None, "fingerprint of user files")
-        )
-        self._progress(Progress("data", "done", name, detail="user files", seconds=seconds))
-        return out
+    def _encoding(self, modality: str) -> dict[str, Any]:
+        enc = self.cfg.features[modality]
+        cameras = enc.cameras
+        mw = self.cfg.data.metaworld
+        if not cameras and mw is not None and mw.camera:
+            cameras = (mw.camera,)
+        return {"modality": modality, "family": MODALITIES[modality].feature,
+                "encoder": enc.encoder, "options": dict(enc.options), "cameras": tuple(cameras)}
 
-    def _open_data(self, out: StageOutput) -> Dataset:
-        if f"source:{out.key}" in self._datasets:
-            return self._datasets[f"source:{out.key}"]
-        files = sorted(out.path.glob("*.hdf5"))
-        if len(files) == 1:
-            return self._dataset(out, files[0].name)
-        return self._dataset(out)
+    def _fit(self, g: Graph, modality: str, prior: Node) -> Node | None:
+        from collage.features.registry import encoder_class
 
-    def _target(self, data: _Data, task: str) -> Dataset:
-        ds = self._open_data(data.targets[task])
-        if self.cfg.data.metaworld is not None:
-            return stages.first_episodes(ds, self.cfg.data.metaworld.target_demos)
-        return ds
-
-    # -- features -----------------------------------------------------------------------
-
-    def _fit(self, modality: str, data: _Data) -> StageOutput | None:
-        spec = self._encoder_spec(modality)
-        if not spec.trainable:
+        spec = self._encoding(modality)
+        if not encoder_class(spec["family"], spec["encoder"]).trainable:
             return None
-        prior = self._open_data(data.prior)
-        return self._stage(
-            "fit",
-            {
-                "modality": modality,
-                "encoder": spec.name,
-                "options": dict(spec.options),
-                "cameras": list(spec.cameras),
-            },
-            {"prior": data.prior},
-            lambda work: stages.fit_encoder(work, spec, prior),
-            task="prior",
-            detail=modality,
+        return g.add(FitEncoder(**spec), {"prior": prior}, resources=self._resources("fit"),
+                     label=Label(task="prior", detail=modality))
+
+    def _embed(self, g: Graph, modality: str, data: Node, fitted: Node | None,
+               name: str) -> Node:
+        inputs = {"data": data, **({"encoder": fitted} if fitted is not None else {})}
+        return g.add(Embed(**self._encoding(modality)), inputs,
+                     resources=self._resources("embed"), label=Label(task=name, detail=modality))
+
+    def _weigh(self, g: Graph, plan: Plan, task: str, target: Node) -> Node:
+        cfg = self.cfg
+        fused = list(cfg.run.fuse)
+        res = self._resources("reference")
+        reference = dataclasses.replace(cfg.weighting, workers=1, threads_per_worker=res.threads)
+        model, optim = cfg.policy.model, cfg.policy.optim
+        refs = {
+            m: g.add(Reference(m, model, optim, reference),
+                     {"target": target, "set": plan.retrieve[(task, m)]},
+                     resources=res, label=Label(task=task, detail=m))
+            for m in fused
+        }
+        return g.add(Weigh(tuple(fused), model, optim, reference),
+                     {f"ref:{m}": n for m, n in refs.items()},
+                     label=Label(task=task, detail=", ".join(fused)))
+
+    def _train_and_eval(self, g: Graph, plan: Plan, task: str, method: Method, seed: int,
+                        target: Node, prior: Node) -> None:
+        cfg = self.cfg
+        pol = cfg.policy
+        res = self._resources("train")
+        train_cfg = dataclasses.replace(pol.train, seed=seed, device=cfg.run.device,
+                                        num_threads=res.threads)
+        sets = method.retrieved_sets(cfg.run.fuse)
+        inputs: dict[str, Node] = {"target": target}
+        inputs |= {f"set:{s.name}": plan.retrieve[(task, s.name)] for s in sets}
+        if method.needs_weights:
+            inputs["weights"] = plan.weigh[task]
+        if method.mixing == "prior":
+            inputs["prior"] = prior
+        label = Label(task=task, method=method.name, seed=seed)
+        trained = g.add(
+            Train(method.mixing, tuple(s.name for s in sets), pol.profile, pol.model, pol.optim,
+                  train_cfg),
+            inputs, resources=res, label=label,
+        )
+        plan.train[(task, method.name, seed)] = trained
+        ev = cfg.eval
+        if ev.env == "none":
+            return
+        mw = cfg.data.metaworld
+        plan.evaluate[(task, method.name, seed)] = g.add(
+            Evaluate(ev.env, task, ev.episodes, ev.seed, ev.max_steps, cfg.run.workers,
+                     cfg.run.device, mw.image_size if mw is not None else 0),
+            {"policy": trained},
+            resources=self._resources("evaluate", max(1, cfg.run.workers)),
+            label=label,
         )
 
-    def _embed(
-        self,
-        modality: str,
-        data_out: StageOutput,
-        ds: Dataset,
-        fitted: StageOutput | None,
-        name: str,
-    ) -> StageOutput:
-        spec = self._encoder_spec(modality)
-        inputs = {"data": data_out}
-        if fitted is not None:
-            inputs["encoder"] = fitted
-        return self._stage(
-            "embed",
-            {
-                "modality": modality,
-                "encoder": spec.name,
-                "options": dict(spec.options),
-                "cameras": list(spec.cameras),
-                "episodes": len(ds),
-            },
-            inputs,
-            lambda work: stages.embed(work, spec, ds, fitted.path if fitted else None),
-            task=name,
-            detail=modality,
-        )
+    # -- running ---------------------------------------------------------------------------
 
-    # -- the experiment -------------------------------------------------------------------
-
-    def run(self) -> RunResults:
+    def run(self, plan: Plan | None = None) -> RunResults:
         """Run (or resume) every stage; write results.json; return the results."""
         cfg = self.cfg
+        plan = plan or self.plan()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with atomic_file(self.run_dir / "config.toml", overwrite=True) as tmp:
             tmp.write_text(cfg.text)
-        self.results.started = _now()
-        data = self._data()
-        prior = self._open_data(data.prior)
-        modalities = self._modalities_needed()
-        fitted = {m: self._fit(m, data) for m in modalities}
-        prior_emb = {m: self._embed(m, data.prior, prior, fitted[m], "prior") for m in modalities}
-        for task in cfg.target_tasks:
-            self._run_task(task, data, prior, prior_emb, fitted)
-        self.results.finished = _now()
-        self.results.save(self.run_dir)
-        return self.results
+        started = _now()
+        outputs: dict[str, StageOutput] = {}
+        evaluations = set(n.key for n in plan.evaluate.values())
 
-    def _run_task(
-        self,
-        task: str,
-        data: _Data,
-        prior: Dataset,
-        prior_emb: dict[str, StageOutput],
-        fitted: dict[str, StageOutput | None],
-    ) -> None:
+        def on_event(e: Event) -> None:
+            self._progress(e)
+            if e.output is not None:
+                outputs[e.node.key] = e.output
+                if e.node.key in evaluations:  # a partial report is possible at any time
+                    self.collect(plan, outputs, started).save(self.run_dir)
+
+        backend = make_backend(cfg.run.executor, cpus=cfg.run.cpus,
+                               memory_gb=cfg.run.memory_gb, ray_address=cfg.run.ray_address,
+                               retries=cfg.run.retries)
+        outputs = run_graph(plan.graph, self.store, backend, on_event=on_event,
+                            retries=cfg.run.retries)
+        results = self.collect(plan, outputs, started, finished=_now())
+        results.save(self.run_dir)
+        return results
+
+    def collect(self, plan: Plan, outputs: Mapping[str, StageOutput], started: str = "",
+                finished: str = "") -> RunResults:
+        """RunResults from the finished stages, in graph order (the same whatever order
+        the executor finished them in)."""
         cfg = self.cfg
-        target = self._target(data, task)
-        t_data = data.targets[task]
-        segments = self._stage(
-            "segment",
-            {
-                "epsilon": cfg.segment.epsilon,
-                "min_length": cfg.segment.min_length,
-                "episodes": len(target),
-            },
-            {"target": t_data},
-            lambda work: stages.segment(
-                work, target, epsilon=cfg.segment.epsilon, min_length=cfg.segment.min_length
-            ),
-            task=task,
+        res = RunResults(
+            name=cfg.run.name, config_text=cfg.text, config=cfg.to_dict(),
+            versions=package_versions(), tasks=list(cfg.target_tasks),
+            methods=list(cfg.run.methods), seeds=list(cfg.run.seeds),
+            started=started, finished=finished,
         )
-        target_emb = {m: self._embed(m, t_data, target, fitted[m], task) for m in prior_emb}
-        retrieved: dict[str, StageOutput] = {}
-        for spec in self.specs:
-            retrieved[spec.name] = self._retrieve(
-                task, spec, prior, prior_emb, target_emb, segments, retrieved, data
-            )
-            summary = stages.read_json(retrieved[spec.name].file(stages.SUMMARY))
-            self.results.compositions.append(
-                Composition(task, spec.name, summary["by_task"], int(summary["frames"]))
-            )
-        if retrieved:
-            sets = {n: o.path for n, o in retrieved.items() if RETRIEVALS[n].kind != "state"}
-            prev = self._stage(
-                "preview",
-                {"frames": stages.PREVIEW_FRAMES},
-                {
-                    "target": t_data,
-                    "prior": data.prior,
-                    "segments": segments,
-                    **{f"set:{n}": retrieved[n] for n in sets},
-                },
-                lambda work: stages.preview(
-                    work, task, target, prior, stages.load_segments(segments.path), sets
-                ),
-                task=task,
-            )
-            if prev.file(stages.PREVIEW).is_file():
+        read = stages.read_json
+        for (task, name), node in plan.retrieve.items():
+            if node.key in outputs:
+                s = read(outputs[node.key].file(stages.SUMMARY))
+                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"])))
+        for task, node in plan.weigh.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.WEIGHTS))
+                res.weights.append(TaskWeights(task, cfg.weighting.seed, doc["weights"],
+                                               doc.get("scores", {})))
+        for (task, method, seed), node in plan.evaluate.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.EVAL))
+                res.evaluations.append(EvalRecord(task, method, seed,
+                                                  float(doc["success_rate"]), cfg.eval.episodes))
+        for task, node in plan.preview.items():
+            out = outputs.get(node.key)
+            if out is not None and out.file(stages.PREVIEW).is_file():
                 dst = self.run_dir / PREVIEW_DIR / f"{task}.npz"
                 dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(prev.file(stages.PREVIEW), dst)
-                self.results.previews[task] = f"{PREVIEW_DIR}/{task}.npz"
-        weights = None
-        if any(m.needs_weights for m in self.methods):
-            weights = self._weigh(task, target, t_data, retrieved)
-        for method in self.methods:
-            for seed in cfg.run.seeds:
-                self._train_and_eval(task, method, seed, target, t_data, data, retrieved, weights)
+                shutil.copyfile(out.file(stages.PREVIEW), dst)
+                res.previews[task] = f"{PREVIEW_DIR}/{task}.npz"
+        for node in plan.graph:
+            out = outputs.get(node.key)
+            if out is not None:
+                lab = node.label
+                res.stage_times.append(StageTime(
+                    node.kind, out.seconds, out.cached, node.key, lab.task, lab.method,
+                    lab.seed, lab.detail, out.cpu_seconds))
+        return res
 
-    def _retrieve(
-        self,
-        task: str,
-        spec: RetrievalSpec,
-        prior: Dataset,
-        prior_emb: dict[str, StageOutput],
-        target_emb: dict[str, StageOutput],
-        segments: StageOutput,
-        done: dict[str, StageOutput],
-        data: _Data,
-    ) -> StageOutput:
-        cfg = self.cfg
-        m = cfg.policy.model
-        params = stages.RetrievalParams(
-            kind=spec.kind,
-            modality=spec.modality,
-            k=cfg.retrieval.k * spec.k_scale,
-            per_segment=cfg.retrieval.per_segment,
-            pattern=cfg.retrieval.pattern,
-            metric=cfg.retrieval.metric,
-            language_threshold=cfg.retrieval.language_threshold,
-            state_fraction=cfg.retrieval.state_fraction,
-            frame_stack=m.frame_stack,
-            action_chunk=m.action_chunk,
-        )
-        inputs = {
-            "prior": data.prior,
-            "prior_emb": prior_emb[spec.modality],
-            "target_emb": target_emb[spec.modality],
-            "segments": segments,
-        }
-        if spec.budget_from is not None:
-            inputs["budget"] = done[spec.budget_from]
+    # -- dry run ---------------------------------------------------------------------------
 
-        def build(work: Path) -> None:
-            budget = 0
-            if spec.budget_from is not None:
-                budget = int(
-                    stages.read_json(done[spec.budget_from].file(stages.SUMMARY))["frames"]
-                )
-            stages.retrieve(
-                work,
-                dataclasses.replace(params, modality=spec.name),
-                target_emb=stages.load_embedded(target_emb[spec.modality].path),
-                prior_emb=stages.load_embedded(prior_emb[spec.modality].path),
-                prior=prior,
-                segments=stages.load_segments(segments.path),
-                budget=budget,
-            )
-
-        return self._stage(
-            "retrieve",
-            dataclasses.asdict(params) | {"name": spec.name},
-            inputs,
-            build,
-            task=task,
-            detail=spec.name,
-        )
-
-    def _weigh(
-        self, task: str, target: Dataset, t_data: StageOutput, retrieved: dict[str, StageOutput]
-    ) -> StageOutput:
-        cfg = self.cfg
-        sets = [s for s in MODALITIES if s in retrieved]
-        paths = {s: retrieved[s].file(stages.RETRIEVED) for s in sets}
-        out = self._stage(
-            "weigh",
-            {
-                "model": dataclasses.asdict(cfg.policy.model),
-                "optim": dataclasses.asdict(cfg.policy.optim),
-                "reference": dataclasses.asdict(cfg.weighting),
-            },
-            {"target": t_data, **{f"set:{s}": retrieved[s] for s in sets}},
-            lambda work: stages.weigh(
-                work,
-                paths,
-                target,
-                model=cfg.policy.model,
-                optim=cfg.policy.optim,
-                reference=cfg.weighting,
-            ),
-            task=task,
-            detail=", ".join(sets),
-        )
-        doc = stages.read_json(out.file(stages.WEIGHTS))
-        self.results.weights.append(
-            TaskWeights(task, cfg.weighting.seed, doc["weights"], doc.get("scores", {}))
-        )
-        return out
-
-    def _train_and_eval(
-        self,
-        task: str,
-        method: Method,
-        seed: int,
-        target: Dataset,
-        t_data: StageOutput,
-        data: _Data,
-        retrieved: dict[str, StageOutput],
-        weights_out: StageOutput | None,
-    ) -> None:
-        cfg = self.cfg
-        pol = cfg.policy
-        train_cfg = dataclasses.replace(pol.train, seed=seed, device=cfg.run.device)
-        sets = {s: retrieved[s].file(stages.RETRIEVED) for s in method.sets}
-        inputs: dict[str, StageOutput] = {"target": t_data}
-        inputs |= {f"set:{s}": retrieved[s] for s in method.sets}
-        weights: list[float] = []
-        if method.needs_weights:
-            assert weights_out is not None
-            inputs["weights"] = weights_out
-            doc = stages.read_json(weights_out.file(stages.WEIGHTS))
-            weights = [float(doc["weights"][s]) for s in method.sets]
-        prior_ds = None
-        if method.mixing == "prior":
-            inputs["prior"] = data.prior
-            prior_ds = self._open_data(data.prior)
-        mode = MIXING_TO_MODE[method.mixing]
-        trained = self._stage(
-            "train",
-            {
-                "mode": mode,
-                "sets": list(method.sets),
-                "profile": pol.profile,
-                "model": dataclasses.asdict(pol.model),
-                "optim": dataclasses.asdict(pol.optim),
-                "train": _train_params(train_cfg),
-                "weights": weights,
-            },
-            inputs,
-            lambda work: stages.train(
-                work,
-                mode=mode,
-                target=target,
-                retrieved=sets,
-                prior=prior_ds,
-                weights=weights,
-                profile=pol.profile,
-                model=pol.model,
-                optim=pol.optim,
-                train_cfg=train_cfg,
-            ),
-            task=task,
-            method=method.name,
-            seed=seed,
-        )
-        if cfg.eval.env == "none":
-            return
-        ev = cfg.eval
-        evaluated = self._stage(
-            "evaluate",
-            {
-                "env": ev.env,
-                "task": task,
-                "episodes": ev.episodes,
-                "seed": ev.seed,
-                "max_steps": ev.max_steps,
-            },
-            {"policy": trained},
-            lambda work: stages.evaluate(
-                work,
-                trained.path,
-                task,
-                episodes=ev.episodes,
-                seed=ev.seed,
-                max_steps=ev.max_steps,
-                workers=cfg.run.workers,
-                device=cfg.run.device,
-                image_size=self._image_size(),
-            ),
-            task=task,
-            method=method.name,
-            seed=seed,
-        )
-        doc = stages.read_json(evaluated.file(stages.EVAL))
-        self.results.evaluations.append(
-            EvalRecord(task, method.name, seed, float(doc["success_rate"]), ev.episodes)
-        )
-        self.results.save(self.run_dir)  # a partial report is possible at any time
+    def dry_run(self, plan: Plan | None = None) -> list[DryRunRow]:
+        """Every stage of the graph: its key, whether the cache has it, its resources."""
+        plan = plan or self.plan()
+        return [
+            DryRunRow(n.kind, n.label.text(), n.key,
+                      self.store.lookup(n.kind, n.key) is not None, n.resources,
+                      [dep.key for _, dep in n.inputs])
+            for n in plan.graph
+        ]
 
 
-def _train_params(train_cfg: Any) -> dict[str, Any]:
-    """Training parameters that change the trained weights (not where or how often to log)."""
-    d = dataclasses.asdict(train_cfg)
-    for k in ("device", "num_threads", "checkpoint_every", "keep_checkpoints", "log_every"):
-        d.pop(k, None)
-    return d
+@dataclass(frozen=True)
+class DryRunRow:
+    kind: str
+    label: str
+    key: str
+    cached: bool
+    resources: Resources
+    inputs: Sequence[str]
 
 
-def _check_encoder_options(spec: stages.EncoderSpec) -> None:
-    """Build the encoder's config from the options (no weights loaded)."""
-    cls = spec.encoder_class()
-    fields = {f.name for f in dataclasses.fields(cls.Config)}
-    unknown = sorted(set(spec.options) - fields)
-    if unknown:
-        raise UserError(
-            f"unknown option {unknown[0]!r} for encoder {cls.name} "
-            f"(known: {', '.join(sorted(fields))})"
-        )
-    cls.config_from_options(**spec.options)
+def _has(ep: Episode, need: str, cameras: Sequence[str]) -> bool:
+    cams = [ep.cameras[c] for c in cameras if c in ep.cameras]
+    if need == "rgb":
+        return any(c.rgb is not None for c in cams)
+    if need == "depth":
+        return any(c.depth is not None and c.segmentation is not None
+                   and c.intrinsics is not None for c in cams)
+    if need == "instruction":
+        return bool(ep.instruction.strip())
+    if need == "state":
+        return len(ep.actions) > 0
+    raise ValueError(f"unknown need {need!r}")
+
+
+def _camera_streams(ep: Episode) -> str:
+    if not ep.cameras:
+        return "none"
+    parts = []
+    for name, cam in sorted(ep.cameras.items()):
+        streams = [s for s in ("rgb", "depth", "segmentation") if getattr(cam, s) is not None]
+        parts.append(f"{name}: {'+'.join(streams) or 'nothing'}")
+    return "; ".join(parts)

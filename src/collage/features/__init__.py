@@ -4,7 +4,7 @@ crash-safe embedding store. See docs/features.md."""
 from collage.features.base import Encoder
 from collage.features.registry import (
     DEFAULTS,
-    MODALITIES,
+    FAMILIES,
     EncoderInfo,
     get_encoder,
     list_encoders,
@@ -16,7 +16,7 @@ from collage.features.types import FrameEmbeddings
 
 __all__ = [
     "DEFAULTS",
-    "MODALITIES",
+    "FAMILIES",
     "Encoder",
     "EncoderInfo",
     "FrameEmbeddings",

@@ -70,22 +70,6 @@ def _names(episode: Episode, cameras: Sequence[str] | None, streams: Sequence[st
     return list(cameras)
 
 
-def _option_type(default: Any) -> type | None:
-    """The scalar type an option's default implies (None: not checked here)."""
-    for t in (bool, int, float, str):
-        if type(default) is t:
-            return t
-    return None
-
-
-def _is_a(value: Any, want: type) -> bool:
-    if want is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if want is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, want)
-
-
 class Encoder(ABC):
     """Maps every frame (or, with `per_episode`, every episode) to a float32 vector.
 
@@ -108,36 +92,11 @@ class Encoder(ABC):
         return cls(cls.config_from_options(**options))
 
     @classmethod
-    def config_from_options(cls, **options: Any) -> Any:
+    def config_from_options(cls, *, where: str = "", **options: Any) -> Any:
         """The checked `Config` for keyword options (no weights loaded)."""
-        fields = {f.name for f in dataclasses.fields(cls.Config)}
-        unknown = sorted(set(options) - fields)
-        if unknown:
-            raise UserError(
-                f"encoder {cls.name}: unknown option(s) {', '.join(unknown)} "
-                f"(known: {', '.join(sorted(fields))})"
-            )
-        fields_by_name = {f.name: f for f in dataclasses.fields(cls.Config)}
-        for key, value in options.items():
-            field = fields_by_name[key]
-            want = _option_type(field.default)
-            if field.default is None and str(field.type).replace(" ", "") == "str|None":
-                want = None if value is None else str  # an optional path or name
-            if str(field.type).startswith("tuple") and not isinstance(
-                value, list | tuple | None
-            ):
-                raise UserError(
-                    f"encoder {cls.name}: option {key} must be a list, got {value!r}"
-                )
-            if want is not None and not _is_a(value, want):
-                raise UserError(
-                    f"encoder {cls.name}: option {key} must be {want.__name__}, got {value!r}"
-                )
-        try:
-            config = cls.Config(**options)
-        except (TypeError, ValueError) as err:
-            raise UserError(f"encoder {cls.name}: {err}") from err
-        return config
+        from collage.settings import validate
+
+        return validate(cls.Config, options, where or f"encoder {cls.name}")
 
     # -- identity -----------------------------------------------------------------
 

@@ -26,12 +26,14 @@ from collage.errors import UserError
 from collage.features.flow import FlowOptions, flow_inputs
 from collage.features.motion import conv_down, conv_up
 from collage.features.trainable import TrainableEncoder
+from collage.settings import settings
 
 
 def _kl(mu: Any, logvar: Any) -> Any:
     return -0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(dim=1).mean()
 
 
+@settings
 @dataclass(frozen=True)
 class BRConfig:
     """state_keys: low-dim observation names (None: all, sorted); ee_pos is always in.
@@ -159,6 +161,7 @@ class BehaviorRetrievalVAE(TrainableEncoder):
         return (self.module.dec(z) - target).pow(2).mean() + self.config.beta * _kl(mu, logvar)
 
 
+@settings
 @dataclass(frozen=True)
 class FRConfig(FlowOptions):
     """Flow options plus the VAE's shape (width, latent_dim, beta) and training."""

@@ -19,11 +19,13 @@ from collage.data.episode import Episode
 from collage.errors import UserError
 from collage.features.base import select_cameras
 from collage.features.visual import resize_frames
+from collage.settings import settings
 
 METHODS = ("dis", "farneback", "raft")
 DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 
 
+@settings
 @dataclass(frozen=True)
 class FlowOptions:
     """How flow is computed. offset: j (the paper: 5). size: square side flow is computed

@@ -19,8 +19,10 @@ import numpy as np
 from collage.data.episode import Episode
 from collage.features.flow import FlowOptions, flow_inputs
 from collage.features.trainable import TrainableEncoder
+from collage.settings import settings
 
 
+@settings
 @dataclass(frozen=True)
 class FlowAEConfig(FlowOptions):
     """Flow options plus the autoencoder's shape and training (seed, epochs, lr, frames)."""

@@ -1,7 +1,10 @@
-"""The encoder registry: (modality, name) → encoder class, and each modality's default.
+"""The encoder registry: (family, name) → encoder class.
 
-Defaults are the offline encoders that work on a machine with no model hub; the paper's
-encoders (dinov2, openai-ada-002, a PointNet++ checkpoint) are selected by name.
+A family is what an encoder embeds (visual, motion, shape, language, state; the class's
+`modality` attribute). Which encoder a retrieval modality uses by default is declared
+in `collage.modalities`; the defaults are the offline encoders that work on a machine
+with no model hub, and the paper's (dinov2, openai-ada-002, a PointNet++ checkpoint) are
+selected by name.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from collage.features.motion import FlowAEEncoder
 from collage.features.shape import PointNet2Encoder
 from collage.features.trainable import TrainableEncoder, read_checkpoint
 from collage.features.visual import Dinov2Encoder, EfficientNetLite0Encoder
+from collage.modalities import FAMILY_DEFAULTS
 
 _CLASSES: tuple[type[Encoder], ...] = (
     EfficientNetLite0Encoder,
@@ -31,14 +35,8 @@ _CLASSES: tuple[type[Encoder], ...] = (
     BehaviorRetrievalVAE,
 )
 ENCODERS = MappingProxyType({(c.modality, c.name): c for c in _CLASSES})
-DEFAULTS = MappingProxyType({
-    "visual": "efficientnet-lite0",
-    "motion": "flow-ae",
-    "shape": "pointnet2",
-    "language": "minilm",
-    "state": "br-vae",
-})
-MODALITIES = tuple(DEFAULTS)
+DEFAULTS = FAMILY_DEFAULTS
+FAMILIES = tuple(DEFAULTS)
 
 
 @dataclass(frozen=True)
@@ -60,19 +58,19 @@ def list_encoders() -> list[EncoderInfo]:
             modality, name, DEFAULTS[modality] == name, bool(cls.trainable),
             bool(cls.per_episode), doc[0] if doc else "",
         ))
-    order = {m: i for i, m in enumerate(MODALITIES)}
+    order = {m: i for i, m in enumerate(FAMILIES)}
     return sorted(out, key=lambda e: (order[e.modality], not e.default, e.name))
 
 
 def encoder_class(modality: str, name: str | None = None) -> type[Encoder]:
+    """The class of encoder `name` of family `modality` (None: the family's default)."""
     if modality not in DEFAULTS:
-        raise UserError(f"--modality {modality}: unknown (choose from {', '.join(MODALITIES)})")
+        raise UserError(f"unknown encoder family {modality!r} (known: {', '.join(FAMILIES)})")
     name = name or DEFAULTS[modality]
     cls = ENCODERS.get((modality, name))
     if cls is None:
         known = sorted(n for m, n in ENCODERS if m == modality)
-        raise UserError(f"--encoder {name}: not a {modality} encoder (choose from "
-                        f"{', '.join(known)})")
+        raise UserError(f"{name!r} is not a {modality} encoder (known: {', '.join(known)})")
     return cls
 
 

@@ -27,6 +27,7 @@ from collage.data.episode import Camera, Episode
 from collage.errors import UserError
 from collage.features.base import hash_file, select_cameras
 from collage.features.trainable import TrainableEncoder
+from collage.settings import settings
 
 
 def point_cloud(
@@ -71,6 +72,7 @@ def camera_clouds(
     ])
 
 
+@settings
 @dataclass(frozen=True)
 class PointNetConfig:
     """num_points: points per cloud. checkpoint: PointNet++ (SSG classifier) state dict.

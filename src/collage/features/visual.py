@@ -20,6 +20,7 @@ from collage.data.episode import Episode
 from collage.errors import UserError
 from collage.features.base import select_cameras
 from collage.features.trainable import TorchEncoder
+from collage.settings import settings
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,7 @@ def rgb_inputs(
     return out
 
 
+@settings
 @dataclass(frozen=True)
 class EfficientNetConfig:
     """image_size: square input side (the network's "same" padding is built for it)."""
@@ -129,6 +131,7 @@ class EfficientNetLite0Encoder(TorchEncoder):
         return self.module.extract_features(x).mean(dim=(2, 3))
 
 
+@settings
 @dataclass(frozen=True)
 class Dinov2Config:
     """model: a hub id (needs the weights in the local Hugging Face cache) or a folder

@@ -1,24 +1,28 @@
 """Typed configurations for the policy, its training and the reference policies.
 
-Every config is a frozen dataclass built from a TOML table by `from_mapping`, which
-rejects unknown keys and values of the wrong type with a `UserError` naming the key, so
-a typo fails before any work starts.
+Every config is a frozen `@settings` dataclass built from a TOML table by
+`collage.settings.validate`, which rejects unknown keys, values of the wrong type and
+out-of-range values with a `UserError` naming the key, so a typo fails before any work
+starts. Bounds are declared on the fields; checks across fields live in `__post_init__`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Annotated, Any, Literal
+
+from pydantic import Field
 
 from collage.errors import UserError
-from collage.typecheck import check_value
+from collage.policy.mixing import MIXINGS
+from collage.settings import plain, settings, validate
 
-T = TypeVar("T")
+Positive = Annotated[int, Field(gt=0)]
+NonNegative = Annotated[int, Field(ge=0)]
 
 
+@settings
 @dataclass(frozen=True)
 class ModelConfig:
     """The transformer-GMM policy.
@@ -32,99 +36,64 @@ class ModelConfig:
 
     obs_keys: tuple[str, ...] = ("state",)
     cameras: tuple[str, ...] = ()
-    image_size: int = 0  # square resize of camera frames; 0 keeps the data's resolution
-    frame_stack: int = 5  # h observations of context (s_{t-h+1..t})
-    action_chunk: int = 5  # h actions predicted (a_{t..t+h-1})
-    embed_dim: int = 256
-    num_heads: int = 4
-    num_layers: int = 8
-    dropout: float = 0.1
-    gmm_modes: int = 5
-    min_std: float = 1e-4  # robomimic's GMM min_std
-    lowdim_hidden: int = 256
-    resnet_width: int = 64  # channels of ResNet-18's first stage (64 = the standard net)
-    spatial_keypoints: int = 32
-    image_feature_dim: int = 64
-    text_dim: int = 384  # width of the instruction embedding (MiniLM)
+    # square resize of camera frames; 0 keeps the data's resolution
+    image_size: NonNegative = 0
+    frame_stack: Positive = 5  # h observations of context (s_{t-h+1..t})
+    action_chunk: Positive = 5  # h actions predicted (a_{t..t+h-1})
+    embed_dim: Positive = 256
+    num_heads: Positive = 4
+    num_layers: Positive = 8
+    dropout: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.1
+    gmm_modes: Positive = 5
+    min_std: Annotated[float, Field(gt=0.0)] = 1e-4  # robomimic's GMM min_std
+    lowdim_hidden: Positive = 256
+    # channels of ResNet-18's first stage (64 = the standard net); GroupNorm needs /16
+    resnet_width: Annotated[int, Field(gt=0, multiple_of=16)] = 64
+    spatial_keypoints: Positive = 32
+    image_feature_dim: Positive = 64
+    text_dim: Positive = 384  # width of the instruction embedding (MiniLM)
 
     def __post_init__(self) -> None:
-        positive = (
-            "frame_stack", "action_chunk", "embed_dim", "num_heads", "num_layers",
-            "gmm_modes", "lowdim_hidden", "resnet_width", "spatial_keypoints",
-            "image_feature_dim", "text_dim",
-        )
-        for name in positive:
-            if getattr(self, name) <= 0:
-                raise UserError(f"model.{name}: must be positive, got {getattr(self, name)}")
         if self.embed_dim % self.num_heads:
-            raise UserError(
-                f"model.embed_dim: {self.embed_dim} is not divisible by num_heads "
-                f"{self.num_heads}"
-            )
-        if not 0.0 <= self.dropout < 1.0:
-            raise UserError(f"model.dropout: must be in [0, 1), got {self.dropout}")
-        if self.min_std <= 0:
-            raise UserError(f"model.min_std: must be positive, got {self.min_std}")
-        if self.image_size < 0:
-            raise UserError(f"model.image_size: must be >= 0, got {self.image_size}")
-        if self.resnet_width % 16:
-            raise UserError(
-                f"model.resnet_width: must be a multiple of 16 (GroupNorm groups), "
-                f"got {self.resnet_width}"
+            raise ValueError(
+                f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}"
             )
         if not self.obs_keys and not self.cameras:
-            raise UserError("model: needs at least one of obs_keys or cameras")
+            raise ValueError("needs at least one of obs_keys or cameras")
 
 
+@settings
 @dataclass(frozen=True)
 class OptimConfig:
     """Adam on NLL + l2 * ||θ||² (the paper's loss), warmup then cosine decay."""
 
-    lr: float = 1e-4  # robomimic's transformer learning rate
-    l2: float = 1e-4  # λ of the loss; applied to weight matrices, not biases or norms
-    warmup_steps: int = 500
-    min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0  # 0 disables
-
-    def __post_init__(self) -> None:
-        if self.lr <= 0:
-            raise UserError(f"optim.lr: must be positive, got {self.lr}")
-        if self.l2 < 0:
-            raise UserError(f"optim.l2: must be >= 0, got {self.l2}")
-        if self.warmup_steps < 0:
-            raise UserError(f"optim.warmup_steps: must be >= 0, got {self.warmup_steps}")
-        if not 0 <= self.min_lr_ratio <= 1:
-            raise UserError(f"optim.min_lr_ratio: must be in [0, 1], got {self.min_lr_ratio}")
-        if self.grad_clip < 0:
-            raise UserError(f"optim.grad_clip: must be >= 0, got {self.grad_clip}")
+    lr: Annotated[float, Field(gt=0.0)] = 1e-4  # robomimic's transformer learning rate
+    # λ of the loss; applied to weight matrices, not biases or norms
+    l2: Annotated[float, Field(ge=0.0)] = 1e-4
+    warmup_steps: NonNegative = 500
+    min_lr_ratio: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
+    grad_clip: Annotated[float, Field(ge=0.0)] = 1.0  # 0 disables
 
 
+Device = Annotated[str, Field(pattern=r"^(cpu|cuda(:[0-9]+)?)$")]
+
+
+@settings
 @dataclass(frozen=True)
 class TrainConfig:
     """The final-policy training loop."""
 
-    steps: int = 60_000
-    batch_size: int = 32
+    steps: Positive = 60_000
+    batch_size: Positive = 32
     seed: int = 1234
-    checkpoint_every: int = 5_000
-    keep_checkpoints: int = 2
-    log_every: int = 100
-    device: str = "cpu"
-    num_threads: int = 0  # torch threads; 0 leaves torch's default
-
-    def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "log_every"):
-            if getattr(self, name) <= 0:
-                raise UserError(f"train.{name}: must be positive, got {getattr(self, name)}")
-        if self.num_threads < 0:
-            raise UserError(f"train.num_threads: must be >= 0, got {self.num_threads}")
-        if self.device != "cpu" and not self.device.startswith("cuda"):
-            raise UserError(f"train.device: must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+    checkpoint_every: Positive = 5_000
+    keep_checkpoints: Positive = 2
+    log_every: Positive = 100
+    device: Device = "cpu"  # cpu or cuda[:N]
+    num_threads: NonNegative = 0  # torch threads; 0 leaves torch's default
 
 
-SCORE_REDUCTIONS = ("mean", "sum")
-
-
+@settings
 @dataclass(frozen=True)
 class ReferenceConfig:
     """Reference policies and the weights they give (paper §3.2 and appendix).
@@ -136,34 +105,17 @@ class ReferenceConfig:
     the paper's reported weights need); "sum" is the paper's formula as written.
     """
 
-    epochs: int = 100
-    score_epochs: tuple[int, ...] = (60, 70, 80, 90, 100)
-    temperature: float = 2.0  # paper: 2 in simulation, 10 on real data
-    reduction: str = "mean"
-    batch_size: int = 32
+    epochs: Positive = 100
+    # on the 100-epoch scale, each in 1..100
+    score_epochs: Annotated[
+        tuple[Annotated[int, Field(ge=1, le=100)], ...], Field(min_length=1)
+    ] = (60, 70, 80, 90, 100)
+    temperature: Annotated[float, Field(gt=0.0)] = 2.0  # paper: 2 in simulation, 10 real
+    reduction: Literal["mean", "sum"] = "mean"
+    batch_size: Positive = 32
     seed: int = 0
-    workers: int = 0  # parallel processes; 0 = one per modality, capped by CPU count
-    threads_per_worker: int = 1
-
-    def __post_init__(self) -> None:
-        if self.epochs <= 0:
-            raise UserError(f"reference.epochs: must be positive, got {self.epochs}")
-        if not self.score_epochs or any(e <= 0 or e > 100 for e in self.score_epochs):
-            raise UserError(
-                "reference.score_epochs: must be non-empty, each in 1..100 (on the 100-epoch "
-                f"scale), got {list(self.score_epochs)}"
-            )
-        if self.temperature <= 0:
-            raise UserError(f"reference.temperature: must be positive, got {self.temperature}")
-        if self.reduction not in SCORE_REDUCTIONS:
-            raise UserError(
-                f"reference.reduction: must be one of {SCORE_REDUCTIONS}, got {self.reduction!r}"
-            )
-        for name in ("batch_size", "threads_per_worker"):
-            if getattr(self, name) <= 0:
-                raise UserError(f"reference.{name}: must be positive, got {getattr(self, name)}")
-        if self.workers < 0:
-            raise UserError(f"reference.workers: must be >= 0, got {self.workers}")
+    workers: NonNegative = 0  # parallel processes; 0 = one per modality, capped by CPUs
+    threads_per_worker: Positive = 1
 
     def scaled_score_epochs(self) -> tuple[int, ...]:
         """`score_epochs` mapped from the paper's 100-epoch scale onto `epochs` (deduplicated)."""
@@ -171,52 +123,50 @@ class ReferenceConfig:
         return tuple(sorted(scaled))
 
 
-MODES = ("collage", "na_fusion", "bc", "multitask")
-
-
+@settings
 @dataclass(frozen=True)
 class DataConfig:
-    """What the final policy trains on.
+    """What the final policy trains on; `mode` is a mixing of `collage.policy.mixing`.
 
-    mode "collage": modality f drawn with probability w_f (from `weights`, a JSON file
-    written by `collage weigh`, or `weight_values`), then a window uniformly from
-    D_retrieved^f ∪ D_target. "na_fusion": uniform over the union of all retrieved sets and
-    the target. "bc": the target alone. "multitask": the target and `prior` together.
+    "weighted" (COLLAGE): retrieved set f drawn with probability w_f (from `weights`, a
+    JSON file written by `collage weigh`, or `weight_values`), then a window uniformly from
+    D_retrieved^f ∪ D_target. "union": uniform over all retrieved sets and the target.
+    "target": the target alone. "prior": the target and `prior` together.
     """
 
-    mode: str = "collage"
+    mode: str = "weighted"
     target: str = ""
     retrieved: tuple[str, ...] = ()
     modalities: tuple[str, ...] = ()  # names for `retrieved`; default: each path's stem
     prior: str = ""
     weights: str = ""
-    weight_values: tuple[float, ...] = ()
+    weight_values: tuple[Annotated[float, Field(ge=0.0)], ...] = ()
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise UserError(f"data.mode: must be one of {MODES}, got {self.mode!r}")
+        mixing = MIXINGS.get(self.mode)
+        if mixing is None:
+            raise ValueError(f"mode: must be one of {', '.join(MIXINGS)}, got {self.mode!r}")
         if not self.target:
-            raise UserError("data.target: missing (the target demonstrations)")
-        if self.mode in ("collage", "na_fusion") and not self.retrieved:
-            raise UserError(f"data.retrieved: mode {self.mode!r} needs at least one retrieved set")
-        if self.mode == "multitask" and not self.prior:
-            raise UserError("data.prior: mode 'multitask' needs the prior dataset")
+            raise ValueError("target: missing (the target demonstrations)")
+        if mixing.uses_sets and not self.retrieved:
+            raise ValueError(f"retrieved: mode {self.mode!r} needs at least one retrieved set")
+        if mixing.uses_prior and not self.prior:
+            raise ValueError(f"prior: mode {self.mode!r} needs the prior dataset")
         if self.modalities and len(self.modalities) != len(self.retrieved):
-            raise UserError("data.modalities: must name each entry of data.retrieved")
-        if self.mode == "collage":
+            raise ValueError("modalities: must name each entry of retrieved")
+        if mixing.weighted:
             if bool(self.weights) == bool(self.weight_values):
-                raise UserError(
-                    "data.weights: mode 'collage' needs exactly one of weights (a file from "
+                raise ValueError(
+                    f"weights: mode {self.mode!r} needs exactly one of weights (a file from "
                     "`collage weigh`) or weight_values"
                 )
             if self.weight_values and len(self.weight_values) != len(self.retrieved):
-                raise UserError("data.weight_values: needs one weight per retrieved set")
-            if any(w < 0 for w in self.weight_values) or (
-                self.weight_values and sum(self.weight_values) <= 0
-            ):
-                raise UserError("data.weight_values: must be >= 0 with a positive sum")
+                raise ValueError("weight_values: needs one weight per retrieved set")
+            if self.weight_values and sum(self.weight_values) <= 0:
+                raise ValueError("weight_values: must have a positive sum")
 
 
+@settings
 @dataclass(frozen=True)
 class RunConfig:
     """A `collage train` run: the TOML file's tables [data], [model], [optim], [train]."""
@@ -246,69 +196,47 @@ def model_profile(name: str, **overrides: Any) -> ModelConfig:
     """The ModelConfig of a named profile ("paper" or "cpu"), with field overrides."""
     if name not in PROFILES:
         raise UserError(f"profile: must be one of {tuple(PROFILES)}, got {name!r}")
-    return from_mapping(ModelConfig, {**PROFILES[name], **overrides}, "model")
-
-
-def from_mapping(cls: type[T], values: Mapping[str, Any], where: str) -> T:
-    """Build dataclass `cls` from a mapping, rejecting unknown keys and wrong types."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise UserError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
-    kwargs = {k: check_value(v, hints[k], f"{where}.{k}", from_mapping) for k, v in values.items()}
-    try:
-        return cls(**kwargs)
-    except UserError as err:
-        # Value checks name the key ("train.steps: ..."); add the file they came from.
-        source = where.split(": ")[0] if ": " in where else ""
-        if source and not str(err).startswith(source):
-            raise UserError(f"{source}: {err}") from None
-        raise
+    return validate(ModelConfig, {**PROFILES[name], **overrides}, "model")
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A plain (JSON/TOML-friendly) dict of a config dataclass, tuples as lists."""
+    return plain(cfg)
 
-    def conv(v: Any) -> Any:
-        if isinstance(v, tuple | list):
-            return [conv(x) for x in v]
-        if isinstance(v, dict):
-            return {k: conv(x) for k, x in v.items()}
-        return v
 
-    return conv(dataclasses.asdict(cfg))
+def _tables(values: Mapping[str, Any], known: set[str], where: str) -> str:
+    """Check a `collage train`/`weigh` document's top level; return its profile."""
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise UserError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
+    for table in ("data", "model", "optim", "train", "reference"):
+        if table in values and not isinstance(values[table], Mapping):
+            raise UserError(f"{where}: [{table}] must be a table")
+    profile = values.get("profile", "paper")
+    if not isinstance(profile, str) or profile not in PROFILES:
+        raise UserError(f"{where}: profile must be one of {', '.join(PROFILES)}, got {profile!r}")
+    return profile
 
 
 def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
     """A RunConfig from a parsed TOML document; the model starts from its `profile`."""
     known = {"out", "profile", "data", "model", "optim", "train", "reference"}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise UserError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-    for table in ("data", "model", "optim", "train", "reference"):
-        if table in values and not isinstance(values[table], Mapping):
-            raise UserError(f"{where}: [{table}] must be a table")
-    profile = values.get("profile", "paper")
-    if not isinstance(profile, str):
-        raise UserError(f"{where}: profile must be a string")
+    profile = _tables(values, known, where)
     out = values.get("out", "")
     if not isinstance(out, str):
         raise UserError(f"{where}: out must be a string")
     if "data" not in values:
         raise UserError(f"{where}: missing the [data] table")
-    model_values = {**PROFILES.get(profile, {}), **values.get("model", {})}
-    if profile not in PROFILES:
-        raise UserError(f"{where}: profile must be one of {tuple(PROFILES)}, got {profile!r}")
     # [reference] belongs to `collage weigh`; checked here so one file serves both.
-    from_mapping(ReferenceConfig, values.get("reference", {}), f"{where}: reference")
+    validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]")
     return RunConfig(
         out=out,
         profile=profile,
-        data=from_mapping(DataConfig, values["data"], f"{where}: data"),
-        model=from_mapping(ModelConfig, model_values, f"{where}: model"),
-        optim=from_mapping(OptimConfig, values.get("optim", {}), f"{where}: optim"),
-        train=from_mapping(TrainConfig, values.get("train", {}), f"{where}: train"),
+        data=validate(DataConfig, values["data"], f"{where}: [data]"),
+        model=validate(ModelConfig, {**PROFILES[profile], **values.get("model", {})},
+                       f"{where}: [model]"),
+        optim=validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
+        train=validate(TrainConfig, values.get("train", {}), f"{where}: [train]"),
     )
 
 
@@ -321,18 +249,10 @@ def reference_setup_from_mapping(
     train` file ([data], [train], out) are accepted and ignored, so one file can serve both.
     """
     known = {"profile", "model", "optim", "reference", "data", "train", "out"}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise UserError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-    profile = values.get("profile", "paper")
-    if not isinstance(profile, str) or profile not in PROFILES:
-        raise UserError(f"{where}: profile must be one of {tuple(PROFILES)}, got {profile!r}")
-    for table in ("model", "optim", "reference"):
-        if table in values and not isinstance(values[table], Mapping):
-            raise UserError(f"{where}: [{table}] must be a table")
+    profile = _tables(values, known, where)
     return (
-        from_mapping(ModelConfig, {**PROFILES[profile], **values.get("model", {})},
-                     f"{where}: model"),
-        from_mapping(OptimConfig, values.get("optim", {}), f"{where}: optim"),
-        from_mapping(ReferenceConfig, values.get("reference", {}), f"{where}: reference"),
+        validate(ModelConfig, {**PROFILES[profile], **values.get("model", {})},
+                 f"{where}: [model]"),
+        validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
+        validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]"),
     )

@@ -27,6 +27,7 @@ from collage.atomic import atomic_file, check_dir_location, make_dir
 from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy.config import ModelConfig, OptimConfig, RunConfig, to_dict
+from collage.policy.mixing import MIXINGS
 from collage.policy.model import TransformerGMMPolicy, l2_penalty
 from collage.policy.sampler import MixtureSampler
 from collage.policy.windows import (
@@ -86,10 +87,10 @@ class PolicySpec:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicySpec:
-        from collage.policy.config import from_mapping
+        from collage.settings import validate
 
         return cls(
-            model=from_mapping(ModelConfig, d["model"], "checkpoint model"),
+            model=validate(ModelConfig, d["model"], "checkpoint model"),
             lowdim_dim=int(d["lowdim_dim"]),
             action_dim=int(d["action_dim"]),
             norm=Normalizer.from_dict(d["norm"]),
@@ -276,32 +277,29 @@ def assemble(
 ) -> TrainingData:
     """Load the run's datasets into one store and build the sampler groups of its mode."""
     d, m = run.data, run.model
-    mode = d.mode
-    if mode == "multitask":
+    mixing = MIXINGS[d.mode]
+    if mixing.uses_prior:
         if prior is None:
-            raise UserError("data.prior: mode 'multitask' needs the prior dataset")
+            raise UserError(f"data.prior: mode {d.mode!r} needs the prior dataset")
         datasets = [target, prior]
-    elif mode == "bc":
-        datasets = [target]
-    else:
+    elif mixing.uses_sets:
         datasets = [target, *retrieved]
+    else:
+        datasets = [target]
     names: list[str] = []
     weights: list[float] = []
-    if mode == "collage":  # read the weights first: a bad file fails before pixels load
+    if mixing.weighted:  # read the weights first: a bad file fails before pixels load
         names = modality_names(d.retrieved, d.modalities)
         weights = list(d.weight_values) if d.weight_values else load_weights_file(d.weights, names)
         if len(retrieved) != len(names):
             raise ValueError("one dataset per data.retrieved entry is required")
     store = build_store(datasets, m.obs_keys, m.cameras, m.image_size, progress=progress)
-    if mode == "bc":
-        return TrainingData(store, [store.frames_of_sources([0])], [1.0], ["target"])
-    if mode == "multitask":
-        return TrainingData(store, [store.frames_of_sources([0, 1])], [1.0], ["target+prior"])
-    if mode == "na_fusion":
-        all_sources = list(range(len(datasets)))
-        return TrainingData(store, [store.frames_of_sources(all_sources)], [1.0], ["union"])
-    groups = [store.frames_of_sources([0, i + 1]) for i in range(len(names))]
-    return TrainingData(store, groups, weights, names)
+    if mixing.weighted:
+        groups = [store.frames_of_sources([0, i + 1]) for i in range(len(names))]
+        return TrainingData(store, groups, weights, names)
+    everything = store.frames_of_sources(list(range(len(datasets))))
+    label = "union" if mixing.uses_sets else "target+prior" if mixing.uses_prior else "target"
+    return TrainingData(store, [everything], [1.0], [label])
 
 
 def config_digest(run: RunConfig) -> str:

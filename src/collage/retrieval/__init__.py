@@ -2,40 +2,42 @@
 per-state retrieval, matches tables and retrieved sets (docs/retrieval.md).
 
 The engine knows arrays and episode offsets (`FrameEmbeddings`), not file formats.
+Names are imported on first use, so light modules (the retrieval kinds registry, matches,
+segmentation) load without the numba kernels.
 """
 
-from collage.retrieval.engine import EngineOptions, Hit, search
-from collage.retrieval.language import LanguageParams, retrieve_language, spread_budget
-from collage.retrieval.matches import Match, merge_shards, read_matches, split_k, write_matches
-from collage.retrieval.per_state import retrieve_states
-from collage.retrieval.sdtw import Alignment, SDTWParams, sdtw_pair
-from collage.retrieval.segment import (
-    SegmentParams,
-    TargetSegment,
-    segment_bounds,
-    segment_episodes,
-)
-from collage.retrieval.subtraj import retrieve_subtrajectories
+from __future__ import annotations
 
-__all__ = [
-    "Alignment",
-    "EngineOptions",
-    "Hit",
-    "LanguageParams",
-    "Match",
-    "SDTWParams",
-    "SegmentParams",
-    "TargetSegment",
-    "merge_shards",
-    "read_matches",
-    "retrieve_language",
-    "retrieve_states",
-    "retrieve_subtrajectories",
-    "sdtw_pair",
-    "search",
-    "segment_bounds",
-    "segment_episodes",
-    "split_k",
-    "spread_budget",
-    "write_matches",
-]
+import importlib
+from typing import Any
+
+_WHERE = {
+    "EngineOptions": "engine",
+    "Hit": "engine",
+    "search": "engine",
+    "LanguageParams": "language",
+    "retrieve_language": "language",
+    "spread_budget": "language",
+    "Match": "matches",
+    "merge_shards": "matches",
+    "read_matches": "matches",
+    "split_k": "matches",
+    "write_matches": "matches",
+    "retrieve_states": "per_state",
+    "Alignment": "sdtw",
+    "SDTWParams": "sdtw",
+    "sdtw_pair": "sdtw",
+    "SegmentParams": "segment",
+    "TargetSegment": "segment",
+    "segment_bounds": "segment",
+    "segment_episodes": "segment",
+    "retrieve_subtrajectories": "subtraj",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)

@@ -12,11 +12,13 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
 
+from collage.cputime import add_helper_cpu
 from collage.envs.metaworld import gl
 from collage.errors import UserError
 
@@ -91,15 +93,19 @@ def _init_worker(render: bool) -> None:
     _WORKER_CACHE = WorkerCache(backend)
 
 
-def _call(fn: Callable[[Any, WorkerCache], Any], job: Any) -> Any:
+def _call(fn: Callable[[Any, WorkerCache], Any], job: Any) -> tuple[Any, float]:
+    """Run one job in a worker; return its result and the CPU seconds it took there (a
+    fork-server worker is not our child, so the parent's rusage never counts it)."""
     assert _WORKER_CACHE is not None, "worker not initialised"
+    t0 = time.process_time()
     # A torch policy arrives inside the job (unpickling imports torch). Each worker runs a
     # small model per step: torch's default thread pool in every worker makes the
     # processes fight over the cores (10-16x slower steps seen), so one thread each.
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != 1:
         torch.set_num_threads(1)
-    return fn(job, _WORKER_CACHE)
+    result = fn(job, _WORKER_CACHE)
+    return result, time.process_time() - t0
 
 
 def _context() -> Any:
@@ -168,7 +174,9 @@ class JobRunner:
             return
         done, _ = wait(self._pending, return_when=FIRST_COMPLETED)
         for fut in done:
-            yield self._pending.pop(fut), fut.result()
+            result, cpu = fut.result()
+            add_helper_cpu(cpu)
+            yield self._pending.pop(fut), result
 
 
 def run_all(

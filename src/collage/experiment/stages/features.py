@@ -1,0 +1,76 @@
+"""Feature stages: fit the encoders that learn from the prior, embed datasets."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from collage.experiment.graph import Stage, stage
+from collage.experiment.stages.common import (
+    EMBED_INFO,
+    ENCODER_FILE,
+    open_data,
+    read_json,
+    write_json,
+)
+
+
+@dataclass(frozen=True)
+class _Encoding(Stage):
+    """A modality's encoder: its family and registry name, options, cameras averaged."""
+
+    modality: str
+    family: str
+    encoder: str
+    options: Mapping[str, Any]
+    cameras: tuple[str, ...]
+
+    @property
+    def camera_list(self) -> list[str] | None:
+        return list(self.cameras) if self.cameras else None
+
+    def make(self) -> Any:
+        from collage.features import get_encoder
+
+        return get_encoder(self.family, self.encoder, **dict(self.options))
+
+
+@stage("fit", cost=5.0)
+class FitEncoder(_Encoding):
+    """Train a trainable encoder (flow AE, point-cloud AE, BR/FR VAE) on the prior."""
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        enc = self.make()
+        enc.fit(open_data(inputs["prior"]), cameras=self.camera_list)
+        enc.save(work / ENCODER_FILE, overwrite=True)
+
+
+@stage("embed", cost=3.0)
+class Embed(_Encoding):
+    """Every frame's vector (language: every episode's) into the store in this folder;
+    a trainable encoder's weights come from its fit stage (input "encoder")."""
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.features import embed_dataset, load_encoder
+        from collage.features.store import store_dir
+
+        fitted = inputs.get("encoder")
+        enc = load_encoder(fitted / ENCODER_FILE) if fitted is not None else self.make()
+        dataset = open_data(inputs["data"])
+        emb = embed_dataset(dataset, enc, work, cameras=self.camera_list)
+        folder = store_dir(work, dataset, enc, self.camera_list).name
+        write_json(work / EMBED_INFO, {"folder": folder, "encoder_id": emb.encoder_id,
+                                       "dim": emb.dim, "rows": len(emb.vectors)})
+
+
+def load_embedded(stage_dir: Path) -> Any:
+    """The `FrameEmbeddings` an embed stage wrote."""
+    from collage.features.store import load_embeddings
+
+    info = read_json(stage_dir / EMBED_INFO)
+    emb = load_embeddings(stage_dir / info["folder"])
+    if emb is None:
+        raise RuntimeError(f"{stage_dir}: embeddings missing (delete the folder to recompute)")
+    return emb

@@ -1,0 +1,123 @@
+"""Policy stages: reference policies and COLLAGE's weights, final-policy training."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+
+from collage.experiment.graph import Stage, stage
+from collage.experiment.stages.common import (
+    POLICY_DIR,
+    REFERENCE,
+    RETRIEVED,
+    WEIGHTS,
+    open_data,
+    read_json,
+    write_json,
+)
+from collage.policy.config import ModelConfig, OptimConfig, ReferenceConfig, TrainConfig
+
+
+@stage("reference", cost=5.0)
+class Reference(Stage):
+    """One retrieved set's reference policy: trained on the set alone, it scores the
+    target demonstrations' log-likelihood at the scoring epochs (paper §3.2).
+
+    Inputs: target, set."""
+
+    modality: str
+    model: ModelConfig
+    optim: OptimConfig
+    reference: ReferenceConfig
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.data import open_dataset
+        from collage.policy.text import resolve_text_encoder
+        from collage.weighting import prepare_reference, run_reference
+
+        job = prepare_reference(
+            self.modality,
+            open_dataset(inputs["set"] / RETRIEVED),
+            open_data(inputs["target"]),
+            self.model,
+            self.reference,
+            resolve_text_encoder("language"),
+            self.optim,
+        )
+        result = run_reference(job)
+        # Wall-clock seconds stay in the stage record: outputs are the same bytes each run.
+        write_json(work / REFERENCE, {k: v for k, v in dataclasses.asdict(result).items()
+                                      if k != "seconds"})
+
+
+@stage("weigh", cost=0.1)
+class Weigh(Stage):
+    """w = softmax(S / T) over the reference policies' scores (inputs ref:<modality>)."""
+
+    modalities: tuple[str, ...]
+    model: ModelConfig
+    optim: OptimConfig
+    reference: ReferenceConfig
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.weighting import ReferenceResult, combine
+
+        refs = [
+            ReferenceResult(**{"seconds": 0.0, **read_json(inputs[f"ref:{m}"] / REFERENCE)})
+            for m in self.modalities
+        ]
+        for r in refs:
+            r.epoch_scores = {int(e): s for e, s in r.epoch_scores.items()}
+        doc = combine(refs, self.model, self.reference, self.optim).to_json()
+        for r in doc["references"]:
+            r.pop("seconds", None)
+        write_json(work / WEIGHTS, doc)
+
+
+def read_weights(stage_dir: Path) -> dict[str, float]:
+    return {k: float(v) for k, v in read_json(stage_dir / WEIGHTS)["weights"].items()}
+
+
+@stage("train", cost=10.0)
+class Train(Stage):
+    """The final policy of one method and seed; resumes from its own checkpoints.
+
+    Inputs: target; set:<name> for each retrieved set; weights (weighted mixing); prior
+    (prior mixing)."""
+
+    mixing: str  # a mixing of collage.policy.mixing
+    sets: tuple[str, ...]
+    profile: str
+    model: ModelConfig
+    optim: OptimConfig
+    train: TrainConfig
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.data import open_dataset
+        from collage.policy.config import DataConfig, RunConfig
+        from collage.policy.mixing import MIXINGS
+        from collage.policy.train import train_final
+
+        out = work / POLICY_DIR
+        if (out / "policy.pt").exists():
+            return  # trained before an interruption; only the stage record was missing
+        if out.exists() and not list((out / "checkpoints").glob("step_*.pt")):
+            shutil.rmtree(out)  # interrupted before its first checkpoint: start it afresh
+        mixing = MIXINGS[self.mixing]
+        sets = [inputs[f"set:{s}"] / RETRIEVED for s in self.sets]
+        weights = read_weights(inputs["weights"]) if mixing.weighted else {}
+        target = open_data(inputs["target"])
+        prior = open_data(inputs["prior"]) if mixing.uses_prior else None
+        data = DataConfig(
+            mode=self.mixing,
+            target=target.path or "target",
+            retrieved=tuple(str(p) for p in sets),
+            modalities=tuple(self.sets),
+            prior=(prior.path or "prior") if prior is not None else "",
+            weight_values=tuple(weights[s] for s in self.sets) if mixing.weighted else (),
+        )
+        run = RunConfig(out=str(out), profile=self.profile, data=data, model=self.model,
+                        optim=self.optim, train=self.train)
+        train_final(run, target, [open_dataset(p) for p in sets], prior)

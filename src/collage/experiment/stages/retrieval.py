@@ -1,0 +1,106 @@
+"""Retrieval stages: segment the target demonstrations, retrieve one set per modality."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from collage.experiment.graph import Stage, stage
+from collage.experiment.stages.common import (
+    MATCHES,
+    RETRIEVED,
+    SEGMENTS,
+    SUMMARY,
+    open_data,
+    read_json,
+    write_json,
+)
+from collage.experiment.stages.features import load_embedded
+from collage.retrieval.kinds import RetrievalOptions
+
+
+@stage("segment", cost=0.1)
+class Segment(Stage):
+    """Target demonstrations cut into sub-trajectories at end-effector pauses."""
+
+    epsilon: float
+    min_length: int
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.retrieval import SegmentParams, segment_bounds
+
+        params = SegmentParams(eps=self.epsilon, min_len=self.min_length)
+        segs = []
+        for i, ep in enumerate(open_data(inputs["target"])):
+            for s, e in segment_bounds(np.asarray(ep.ee_pos), params):
+                segs.append({"episode": i, "key": ep.key, "start": int(s), "end": int(e)})
+        write_json(work / SEGMENTS, segs)
+
+
+def load_segments(stage_dir: Path) -> list[dict[str, Any]]:
+    return list(read_json(stage_dir / SEGMENTS))
+
+
+@stage("retrieve", cost=1.0)
+class Retrieve(Stage):
+    """One retrieved set: its matches, the set itself (robomimic HDF5, padded windows) and
+    its make-up by source task.
+
+    Inputs: prior, prior_emb, target_emb, segments, and for kinds with a frame budget the
+    retrieved set whose size it takes ("budget").
+    """
+
+    name: str  # the retrieved set's name (a modality, or e.g. visual-k400)
+    modality: str
+    retrieval: str  # a retrieval kind of collage.retrieval.kinds
+    options: RetrievalOptions
+    frame_stack: int
+    action_chunk: int
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.retrieval import TargetSegment, write_matches
+        from collage.retrieval.kinds import RetrievalInputs, retrieve
+        from collage.retrieval.materialize import write_retrieved_set
+
+        prior = open_data(inputs["prior"])
+        segments = [
+            TargetSegment(int(s["episode"]), int(s["start"]), int(s["end"]))
+            for s in load_segments(inputs["segments"])
+        ]
+        budget = int(read_json(inputs["budget"] / SUMMARY)["frames"]) if "budget" in inputs else 0
+        matches = retrieve(
+            self.retrieval,
+            RetrievalInputs(
+                target=load_embedded(inputs["target_emb"]),
+                prior=load_embedded(inputs["prior_emb"]),
+                prior_lengths=[int(n) for n in prior.lengths()],
+                segments=segments,
+                budget=budget,
+                modality=self.name,
+                prior_dataset=prior.path,
+            ),
+            self.options,
+        )
+        write_matches(work / MATCHES, matches, overwrite=True)
+        write_retrieved_set(
+            work / RETRIEVED,
+            matches,
+            prior,
+            frame_stack=self.frame_stack,
+            action_chunk=self.action_chunk,
+            overwrite=True,
+        )
+        tasks = [ep.task for ep in prior]
+        counts = Counter(tasks[m.episode_index] for m in matches)
+        write_json(
+            work / SUMMARY,
+            {
+                "matches": len(matches),
+                "frames": int(sum(m.end - m.start for m in matches)),
+                "by_task": dict(sorted(counts.items())),
+            },
+        )

@@ -1,0 +1,154 @@
+"""The registry of retrieval kinds, and the one set of retrieval options with its defaults.
+
+A retrieval kind turns target and prior embeddings into matches:
+  sdtw      sub-trajectories: each target segment's best S-DTW matches in the prior (STRAP)
+  language  whole demonstrations whose instruction is similar, within a frame budget
+  state     per-state nearest neighbours of any target state (BR / FR)
+
+`RetrievalOptions` is the experiment config's `[retrieval]` table and the defaults of
+`collage retrieve`'s flags; `retrieve(kind, ...)` is what both the command and the
+stage graph call, so there is one dispatch and one vocabulary.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+from pydantic import Field
+
+from collage.errors import UserError
+from collage.settings import settings
+
+if TYPE_CHECKING:
+    from collage.features.types import FrameEmbeddings
+    from collage.retrieval.matches import Match
+    from collage.retrieval.segment import TargetSegment
+
+
+@settings
+@dataclass(frozen=True)
+class RetrievalOptions:
+    """k: sub-trajectories per modality, split evenly over the target's segments (K // n)
+    unless per_segment. pattern/metric: S-DTW steps and frame cost. language_threshold:
+    cosine threshold (None: the encoder's default, 0.90 ada-002, 0.70 MiniLM).
+    state_fraction: BR/FR, the fraction of prior states kept. prune_dims: S-DTW exact
+    lower-bound pruning dimensions (None: automatic for large priors, 0: off)."""
+
+    k: Annotated[int, Field(ge=1)] = 100
+    per_segment: bool = False
+    pattern: Literal["strap", "symmetric"] = "strap"
+    metric: Literal["euclidean", "sqeuclidean"] = "euclidean"
+    language_threshold: Annotated[float, Field(ge=-1.0, le=1.0)] | None = None
+    state_fraction: Annotated[float, Field(gt=0.0, le=1.0)] = 0.01
+    prune_dims: Annotated[int, Field(ge=0)] | None = None
+
+
+@dataclass(frozen=True)
+class RetrievalInputs:
+    """What any kind may read; each kind uses its part."""
+
+    target: FrameEmbeddings
+    prior: FrameEmbeddings
+    prior_lengths: Sequence[int]
+    segments: Sequence[TargetSegment] = ()
+    budget: int = 0  # language: frames to retrieve
+    modality: str = ""
+    prior_dataset: str = ""
+    backend: str = "numba"  # sdtw: "numba" (CPU) or "torch"
+    device: str = "cpu"
+    progress: bool = False
+
+
+@dataclass(frozen=True)
+class RetrievalKind:
+    name: str
+    description: str
+    per_episode: bool  # matches whole demonstrations from one vector per episode
+    needs_segments: bool
+    needs_budget: bool
+    run: Callable[[RetrievalInputs, RetrievalOptions], list[Match]]
+
+
+def _sdtw(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+    from collage.retrieval.engine import EngineOptions
+    from collage.retrieval.sdtw import SDTWParams
+    from collage.retrieval.subtraj import retrieve_subtrajectories
+
+    return retrieve_subtrajectories(
+        x.target,
+        x.segments,
+        x.prior,
+        modality=x.modality,
+        k=o.k,
+        per_segment=o.per_segment,
+        prior_dataset=x.prior_dataset,
+        params=SDTWParams(pattern=o.pattern, metric=o.metric),
+        options=EngineOptions(
+            backend=x.backend, device=x.device, progress=x.progress, prune_dims=o.prune_dims
+        ),
+    )
+
+
+def _language(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+    from collage.retrieval.language import LanguageParams, default_threshold, retrieve_language
+
+    threshold = o.language_threshold
+    if threshold is None:
+        threshold = default_threshold(x.target.encoder_id)
+    return retrieve_language(
+        x.target,
+        x.prior,
+        list(x.prior_lengths),
+        x.budget,
+        params=LanguageParams(threshold=threshold),
+        modality=x.modality,
+        prior_dataset=x.prior_dataset,
+    )
+
+
+def _state(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+    from collage.retrieval.per_state import retrieve_states
+
+    return retrieve_states(
+        x.target,
+        x.prior,
+        fraction=o.state_fraction,
+        modality=x.modality,
+        prior_dataset=x.prior_dataset,
+        progress=x.progress,
+    )
+
+
+_KINDS = (
+    RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw),
+    RetrievalKind(
+        "language", "whole demonstrations with a similar instruction", True, False, True, _language
+    ),
+    RetrievalKind("state", "nearest prior states of any target state (BR, FR)", False, False,
+                  False, _state),
+)
+RETRIEVAL_KINDS: Mapping[str, RetrievalKind] = MappingProxyType({k.name: k for k in _KINDS})
+
+
+def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions) -> list[Match]:
+    """Matches of one retrieval kind (the command's and the stage graph's one dispatch)."""
+    if kind not in RETRIEVAL_KINDS:
+        raise UserError(f"unknown retrieval kind {kind!r} (known: {', '.join(RETRIEVAL_KINDS)})")
+    spec = RETRIEVAL_KINDS[kind]
+    for name, emb in (("target", inputs.target), ("prior", inputs.prior)):
+        if emb.per_episode != spec.per_episode:
+            want = "one embedding per episode (an instruction encoder)" if spec.per_episode \
+                else "per-frame embeddings"
+            raise UserError(f"retrieval {kind}: needs {want}; the {name} embeddings "
+                            f"({emb.encoder_id}) are not")
+    if spec.needs_budget and inputs.budget < 1:
+        raise UserError(f"retrieval {kind}: needs a frame budget >= 1")
+    return spec.run(inputs, options)
+
+
+def describe() -> dict[str, Any]:
+    """Kind name → description (for help texts)."""
+    return {k.name: k.description for k in _KINDS}

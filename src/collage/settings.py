@@ -1,0 +1,204 @@
+"""One configuration system: typed frozen dataclasses, validated by pydantic.
+
+Every configuration in the project — the experiment config's sections, the policy's
+model/optim/train tables, each encoder's options — is a frozen dataclass marked with
+`@settings`. `validate(cls, table, where)` builds one from a TOML table: pydantic checks
+every key and value (strict types: no "5" for 5, no true for 1; lists become tuples;
+unknown keys are refused; `Annotated[..., Field(ge=...)]` bounds), and the first problem
+becomes one `UserError` line naming the file, the section and the key, e.g.
+`exp.toml: [retrieval].k: must be >= 1, got 0`.
+
+`apply_overrides` is the one `--set TABLE.KEY=VALUE` syntax of every command: dotted keys
+into the command's TOML document, values in TOML syntax.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import tomllib
+import typing
+from collections.abc import Mapping, Sequence
+from typing import Any, TypeVar
+
+from pydantic import ConfigDict, TypeAdapter, ValidationError, with_config
+
+from collage.errors import UserError
+
+T = TypeVar("T")
+
+# strict: a TOML string never becomes a number, an integer never a bool.
+_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+def settings(cls: type[T]) -> type[T]:
+    """Mark a frozen dataclass as a validated configuration (strict, no unknown keys)."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"@settings expects a dataclass, got {cls!r}")
+    return with_config(_STRICT)(cls)  # type: ignore[return-value]
+
+
+@functools.cache
+def _adapter(cls: type) -> TypeAdapter[Any]:
+    return TypeAdapter(cls)
+
+
+def validate(cls: type[T], table: Any, where: str) -> T:
+    """`cls` built from a TOML table, or a `UserError` naming `where` and the key.
+
+    `where` is the location of the table, e.g. "exp.toml: [retrieval]"; errors append the
+    key path to it.
+    """
+    if not isinstance(table, Mapping):
+        raise UserError(f"{where}: expected a table, got {table!r}")
+    try:
+        # JSON mode: strict checks that still take lists for tuples (TOML has no tuples).
+        blob = json.dumps(table, default=str)
+        return _adapter(cls).validate_json(blob, strict=True)
+    except ValidationError as err:
+        raise UserError(describe(err, cls, where)) from None
+    except ValueError as err:  # a __post_init__ check outside pydantic's wrapping
+        raise UserError(f"{where}: {err}") from None
+
+
+def describe(err: ValidationError, cls: type, where: str) -> str:
+    """The first validation problem as one line: `<where>.<key path>: <what is wrong>`."""
+    first = err.errors(include_url=False)[0]
+    loc = tuple(str(p) for p in first["loc"])
+    kind = first["type"]
+    got = first.get("input")
+    ctx = first.get("ctx") or {}
+    if kind in ("unexpected_keyword_argument", "extra_forbidden"):
+        known = _field_names(cls, loc[:-1])
+        return (
+            f"{_at(where, loc[:-1])}: unknown key {loc[-1]!r}"
+            + (f" (known: {', '.join(known)})" if known else "")
+        )
+    if kind in ("missing", "missing_argument", "missing_keyword_only_argument"):
+        return f"{_at(where, loc[:-1])}: missing key {loc[-1]!r}"
+    text = _message(kind, got, ctx, first["msg"])
+    # A check across fields (__post_init__) that names its field: "steps: must be ..."
+    field, sep, rest = text.partition(": ")
+    if kind == "value_error" and sep and field in _field_names(cls, loc):
+        return f"{_at(where, (*loc, field))}: {rest}"
+    return f"{_at(where, loc)}: {text}"
+
+
+def _at(where: str, loc: Sequence[str]) -> str:
+    return where + "".join(f"[{p}]" if p.isdigit() else f".{p}" for p in loc)
+
+
+def _field_names(cls: type, loc: Sequence[str]) -> list[str]:
+    """Field names of the dataclass found at `loc` inside `cls` (empty when unknown)."""
+    tp: Any = cls
+    for part in loc:
+        tp = _unwrap(tp)
+        if not dataclasses.is_dataclass(tp):
+            return []
+        hints = typing.get_type_hints(tp)
+        if part not in hints:
+            return []
+        tp = hints[part]
+    tp = _unwrap(tp)
+    return [f.name for f in dataclasses.fields(tp)] if dataclasses.is_dataclass(tp) else []
+
+
+def _unwrap(tp: Any) -> Any:
+    """The dataclass inside Annotated[...] / Optional[...], else `tp`."""
+    while typing.get_origin(tp) is typing.Annotated:
+        tp = typing.get_args(tp)[0]
+    args = [a for a in typing.get_args(tp) if dataclasses.is_dataclass(a)]
+    return args[0] if args else tp
+
+
+_TYPE_WORDS = {
+    "int_type": "an integer",
+    "int_from_float": "an integer",
+    "float_type": "a number",
+    "bool_type": "true or false",
+    "string_type": "a string",
+    "tuple_type": "a list",
+    "list_type": "a list",
+    "dict_type": "a table",
+    "mapping_type": "a table",
+    "dataclass_type": "a table",
+    "dataclass_exact_type": "a table",
+    "model_type": "a table",
+}
+
+_BOUNDS = {
+    "greater_than": (">", "gt"),
+    "greater_than_equal": (">=", "ge"),
+    "less_than": ("<", "lt"),
+    "less_than_equal": ("<=", "le"),
+}
+
+
+def _message(kind: str, got: Any, ctx: Mapping[str, Any], fallback: str) -> str:
+    if kind in _TYPE_WORDS:
+        return f"expected {_TYPE_WORDS[kind]}, got {got!r}"
+    if kind in _BOUNDS:
+        op, key = _BOUNDS[kind]
+        return f"must be {op} {ctx.get(key)}, got {got!r}"
+    if kind == "literal_error":
+        return f"must be {ctx.get('expected', '?')}, got {got!r}"
+    if kind in ("value_error", "assertion_error"):
+        error = ctx.get("error")
+        return str(error) if error is not None else fallback.removeprefix("Value error, ")
+    if kind == "finite_number":
+        return f"must be a finite number, got {got!r}"
+    return f"{fallback[:1].lower()}{fallback[1:]} (got {got!r})"
+
+
+def plain(value: Any) -> Any:
+    """JSON/TOML-friendly values of a config (dataclasses as dicts, tuples as lists)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = dataclasses.asdict(value)
+    if isinstance(value, Mapping):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain(v) for v in value]
+    return value
+
+
+# --- --set TABLE.KEY=VALUE ---------------------------------------------------------------
+
+
+def parse_value(text: str) -> Any:
+    """A `--set` value in TOML syntax (numbers, booleans, lists, "strings"); a bare word
+    that is not TOML (a path, a name) is taken as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if text[:1] in "[{\"'" or not text:
+            raise UserError(f"--set: {text!r} is not a TOML value") from None
+        return text
+
+
+def apply_overrides(doc: dict[str, Any], items: Sequence[str]) -> dict[str, Any]:
+    """Apply `--set TABLE.KEY=VALUE` items to a parsed TOML document, in order.
+
+    Keys are dotted paths into the document (tables are created as needed); values use
+    TOML syntax. Returns `doc`, changed in place.
+    """
+    for item in items:
+        key, sep, value = item.partition("=")
+        path = [p.strip() for p in key.split(".")]
+        if not sep or not all(path):
+            raise UserError(f"--set {item}: expected TABLE.KEY=VALUE (e.g. retrieval.k=50)")
+        node = doc
+        for i, part in enumerate(path[:-1]):
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise UserError(f"--set {item}: {'.'.join(path[: i + 1])} is not a table")
+        node[path[-1]] = parse_value(value.strip())
+    return doc
+
+
+# The help text of every command's --set option (the syntax is documented once, in
+# README.md "Configuration reference").
+SET_HELP = (
+    "Override a value of {root}: dotted TABLE.KEY=VALUE with a TOML value, e.g. "
+    "--set {example} (repeatable; README: Configuration reference)."
+)
