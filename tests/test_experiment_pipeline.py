@@ -21,9 +21,9 @@ from pathlib import Path
 import pytest
 
 from collage.config import parse_config
+from collage.experiment.executors import Event
 from collage.experiment.report import write_report
 from collage.experiment.results import RunResults
-from collage.experiment.executors import Event
 from collage.experiment.runner import Runner
 
 if importlib.util.find_spec("metaworld") is None:

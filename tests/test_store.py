@@ -239,7 +239,8 @@ def test_cli_embed_bad_option_type_and_model_file(tmp_path, capsys) -> None:
     blocker = tmp_path / "afile"
     blocker.write_text("x")
     cases = [
-        (["--modality", "visual", "--set", "image_size=abc"], "--set image_size: expected an integer"),
+        (["--modality", "visual", "--set", "image_size=abc"],
+         "--set image_size: expected an integer"),
         (["--modality", "language", "--set", "model=3"], "--set model: expected a string"),
         (["--modality", "br", "--model", str(bad_model)], "not a readable model file"),
         (["--modality", "br", "--model", str(blocker / "m.pt")], "afile is a file"),

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from collage.errors import UserError
-from collage.settings import validate
 from collage.policy.config import OptimConfig, ReferenceConfig, model_profile
+from collage.settings import validate
 from collage.weighting import estimate_weights, softmax_weights, write_weights
 from policy_synth import TEXT_DIM, hash_text_encoder, reach_dataset
 
