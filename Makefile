@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[dev,sim]'
+	$(BIN)/python -m pip install -q -e '.[dev,sim,ray]'
 	touch $(STAMP)
 
 setup: $(STAMP)

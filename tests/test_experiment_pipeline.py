@@ -254,3 +254,61 @@ def test_own_files_as_prior_and_target_without_a_simulator(
     assert list((tmp_path / "cache" / "train").glob("*/policy/policy.pt"))
     md, _ = write_report(tmp_path / "r")
     assert "No evaluations in this run." in md.read_text()
+
+
+def _outcome(cache: Path) -> dict[str, object]:
+    """What a run computed, by stage key: matches, weights, policy weights, success."""
+    import torch
+
+    from collage.retrieval import read_matches
+
+    out: dict[str, object] = {}
+    for folder in sorted((cache / "retrieve").glob("[!.]*")):
+        out[f"retrieve/{folder.name}"] = read_matches(folder / "matches.parquet")
+    for folder in sorted((cache / "weigh").glob("[!.]*")):
+        out[f"weigh/{folder.name}"] = json.loads((folder / "weights.json").read_text())
+    for folder in sorted((cache / "train").glob("[!.]*")):
+        ckpt = torch.load(folder / "policy" / "policy.pt", map_location="cpu", weights_only=False)
+        out[f"train/{folder.name}"] = {k: v.numpy().tobytes() for k, v in ckpt["model"].items()}
+    for folder in sorted((cache / "evaluate").glob("[!.]*")):
+        out[f"evaluate/{folder.name}"] = json.loads((folder / "eval.json").read_text())
+    return out
+
+
+def _same_outcome(cache: Path, reference: Path) -> None:
+    """Every stage output of `cache` equals the one with the same key in `reference` (a
+    cache other tests may have added to)."""
+    got, ref = _outcome(cache), _outcome(reference)
+    assert got and set(got) <= set(ref)
+    for key, value in got.items():
+        assert value == ref[key], key
+
+
+def _with_executor(text: str, executor: str) -> str:
+    return text.replace('executor = "inline"', f'executor = "{executor}"\ncpus = 2')
+
+
+def test_local_executor_gives_identical_results(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    root, results, _ = first
+    local, events = _run(_with_executor(_config(tmp_path / "cache"), "local"), tmp_path / "run")
+    assert local.evaluations == results.evaluations and local.weights == results.weights
+    _same_outcome(tmp_path / "cache", root / "cache")
+    # at some point two stages ran at once on the two cpus
+    assert max(len(e.running) for e in events) == 2
+
+
+def test_ray_executor_gives_identical_results(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install "
+                              "-e '.[ray]'; make test installs it)")
+    root, results, _ = first
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        got, _ = _run(_with_executor(_config(tmp_path / "cache"), "ray"), tmp_path / "run")
+    finally:
+        ray.shutdown()
+    assert got.evaluations == results.evaluations and got.weights == results.weights
+    _same_outcome(tmp_path / "cache", root / "cache")

@@ -474,8 +474,7 @@ class RayBackend(Backend):
                     ) from None
         res = ray.cluster_resources()
         self.capacity = Capacity(float(res.get("CPU", 1)), 0.0, float(res.get("GPU", 0)))
-        self._remote = ray.remote(_ray_execute).options(max_retries=retries,
-                                                        retry_exceptions=False)
+        self._remote = ray.remote(max_retries=retries, retry_exceptions=False)(_ray_execute)
         self._refs: dict[Any, str] = {}
 
     def fits(self, res: Resources, running: Mapping[str, Node]) -> bool:
