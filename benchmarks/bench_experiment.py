@@ -118,7 +118,7 @@ def main() -> None:
         run = RunConfig(
             out=str(tmp / out),
             profile="paper",
-            data=DataConfig(mode="bc", target="t"),
+            data=DataConfig(mode="target", target="t"),
             model=model,
             optim=OptimConfig(),
             train=TrainConfig(steps=steps, batch_size=32),

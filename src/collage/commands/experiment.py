@@ -26,8 +26,7 @@ def _printer(t0: float) -> Any:
             state = f"done in {e.seconds:.1f} s"
         else:
             state = f"{e.status} after {e.seconds:.1f} s: {e.message}"
-        done = e.done + (e.status in ("done", "cached"))
-        line = (f"[{time.perf_counter() - t0:7.1f} s] [{done:>3}/{e.total}] "
+        line = (f"[{time.perf_counter() - t0:7.1f} s] [{e.done:>3}/{e.total}] "
                 f"{e.node.kind:<9} {e.node.label.text()}  {state}")
         others = [n for n in e.running if n.key != e.node.key]
         if e.status != "cached" and others:
@@ -63,13 +62,13 @@ def _write_config(run_dir: Path, cfg: Any) -> None:
 def print_dry_run(runner: Any) -> None:
     rows = runner.dry_run()
     todo = sum(not r.cached for r in rows)
-    click.echo(f"{len(rows)} stages: {len(rows) - todo} cached, {todo} to run "
+    click.echo(f"{len(rows)} stages: {len(rows) - todo} cached, {todo} to do "
                f"(executor {runner.cfg.run.executor}, cache {runner.store.root})")
     click.echo(f"{'stage':<9} {'key':<12} {'status':<7} {'threads':>7} {'mem GB':>6} "
                f"{'gpus':>4}  label")
     for r in rows:
         res = r.resources
-        click.echo(f"{r.kind:<9} {r.key[:12]:<12} {'cached' if r.cached else 'to run':<7} "
+        click.echo(f"{r.kind:<9} {r.key[:12]:<12} {'cached' if r.cached else 'todo':<7} "
                    f"{res.threads:>7} {res.memory_gb:>6g} {res.gpus:>4g}  {r.label}")
 
 

@@ -274,7 +274,7 @@ _STAGE_HEADER = [
     "stage",
     "computed",
     "wall s",
-    "CPU s (main process)",
+    "CPU s (all processes)",
     "reused",
     "wall s when computed",
 ]

@@ -51,8 +51,8 @@ class StageTime:
     method: str = ""
     seed: int | None = None
     detail: str = ""
-    # CPU of the main process (all its threads) and of child processes it reaped; the
-    # simulator's worker pools run under a fork server and are not included.
+    # CPU of the process that ran the stage (all its threads), the children it reaped and
+    # the simulator workers it used (they report theirs: collage.cputime).
     cpu_seconds: float = 0.0
 
 

@@ -1,0 +1,143 @@
+"""`collage run` as a user meets it: --dry-run, --set, fused modalities checked against
+the data, resources in the plan, a run folder that belongs to one configuration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from test_data_robomimic import make_episode
+
+from collage.cli import main
+from collage.data import write_robomimic
+
+TINY = """
+[run]
+methods = {methods}
+seeds = [0]
+executor = "inline"
+{run_extra}
+[data]
+source = "files"
+prior = ["prior.hdf5"]
+targets = ["target.hdf5"]
+target_demos = 2
+
+[features.visual]
+image_size = 32
+
+[retrieval]
+k = 2
+
+[weighting]
+epochs = 1
+
+[policy]
+profile = "cpu"
+
+[policy.model]
+obs_keys = ["joint_pos"]
+embed_dim = 16
+num_heads = 2
+num_layers = 1
+lowdim_hidden = 16
+frame_stack = 2
+action_chunk = 2
+
+[policy.train]
+steps = 3
+batch_size = 4
+checkpoint_every = 10
+
+[eval]
+env = "none"
+"""
+
+
+@pytest.fixture()
+def rgb_only(tmp_path: Path) -> Path:
+    """A prior and a target with RGB and instructions but no depth or masks (like Bridge,
+    DROID or the official LIBERO files)."""
+    write_robomimic(tmp_path / "prior.hdf5",
+                    [make_episode(i, t=12, rich=False, instruction=f"task {i % 2}")
+                     for i in range(4)])
+    write_robomimic(tmp_path / "target.hdf5",
+                    [make_episode(10 + i, t=12, rich=False, instruction="task 0")
+                     for i in range(2)])
+    return tmp_path
+
+
+def _config(folder: Path, methods: str, run_extra: str = "") -> Path:
+    cfg = folder / "exp.toml"
+    cfg.write_text(TINY.format(methods=methods, run_extra=run_extra))
+    return cfg
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_fused_modalities_are_checked_against_the_data(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = _config(rgb_only, '["bc", "na-fusion", "collage"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run")]
+    assert main([*run, "--dry-run"]) == 2
+    err = _one_line_error(capsys)
+    assert "na-fusion, collage use(s) the shape modality" in err
+    assert "depth, segmentation masks and intrinsics" in err and "set [run].fuse" in err
+    assert not (rgb_only / "run").exists()
+    fused = '--set=run.fuse=["visual", "language"]'
+    assert main([*run, fused, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines()[2:]]
+    kinds = [r[0] for r in rows]
+    assert kinds.count("reference") == 2 and "fit" not in kinds
+    assert all(r[2] == "todo" for r in rows)  # nothing is cached yet
+    assert {r[-1] for r in rows if r[0] == "reference"} == {"visual", "language"}
+    assert not (rgb_only / "run").exists()  # a dry run writes nothing
+
+
+def test_collage_runs_on_the_modalities_the_data_has(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = _config(rgb_only, '["visual", "collage"]', 'fuse = ["visual", "language"]')
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--no-report"]) == 0
+    from collage.experiment.results import RunResults
+
+    results = RunResults.load(rgb_only / "run")
+    (w,) = results.weights
+    assert set(w.weights) == {"visual", "language"}
+    assert sum(w.weights.values()) == pytest.approx(1.0)
+    trained = sorted((rgb_only / "run" / "cache" / "train").glob("*/policy/policy.pt"))
+    assert len(trained) == 2
+    # the run folder belongs to this configuration: another one is refused
+    capsys.readouterr()
+    other = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "retrieval.k=3"]
+    assert main(other) == 2
+    assert "different configuration" in _one_line_error(capsys)
+
+
+def test_set_and_resources_reach_the_plan(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = _config(rgb_only, '["bc"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+    assert main(run) == 0
+    one = [line for line in capsys.readouterr().out.splitlines() if line.startswith("train")]
+    assert main([*run, "--set", "resources.train.threads=2"]) == 0
+    two = [line for line in capsys.readouterr().out.splitlines() if line.startswith("train")]
+    assert one[0].split()[3] == "1" and two[0].split()[3] == "2"
+    assert one[0].split()[1] != two[0].split()[1]  # threads are part of the key
+    for bad, message in [
+        ("retrieval.k=0", "[retrieval].k: must be >= 1, got 0"),
+        ("retrieval", "--set retrieval: expected TABLE.KEY=VALUE"),
+        ("run.seeds=[0", "is not a TOML value"),
+        ("resources.evaluate.threads=2", "set by [run].workers"),
+        ("policy.train.num_threads=2", "set by [resources.train].threads"),
+        ("run.executor='cluster'", "unknown executor 'cluster'"),
+    ]:
+        assert main([*run, "--set", bad]) == 2, bad
+        assert message in _one_line_error(capsys), bad
