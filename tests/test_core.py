@@ -82,15 +82,17 @@ def test_cli_help_and_unknown_command(capsys) -> None:
     assert main(["no-such-command"]) == 2
 
 
-def test_fingerprint_follows_a_rewritten_source_file(tmp_path) -> None:
-    src = tmp_path / "data.bin"
-    src.write_bytes(b"v1")
+def test_fingerprint_covers_every_frame_of_an_unlocated_stream() -> None:
+    # A stream whose reader gives no stored location is hashed frame by frame (all of
+    # them), never by a sample: a change in a middle frame changes the fingerprint.
+    before = Dataset([_episode()]).fingerprint
     ep = _episode()
-    ep.provenance = Provenance(source=str(src), episode_key="demo_0", task="t")
-    before = Dataset([ep]).fingerprint
-    assert Dataset([ep]).fingerprint == before
-    src.write_bytes(b"v2 with other pixels")
+    rgb = np.asarray(ep.cameras["front"].rgb).copy()
+    rgb[2, 4, 4, 0] ^= 1
+    ep.cameras["front"].rgb = LazyArray(rgb.shape, np.uint8, lambda i: rgb[i])
     assert Dataset([ep]).fingerprint != before
+    assert Dataset([ep]).fingerprint_of(["instruction"]) == Dataset(
+        [_episode()]).fingerprint_of(["instruction"])
 
 
 def test_atomic_outputs_refuse_bad_places_as_user_errors(tmp_path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from collage.cli import main
-from collage.data import open_dataset, write_robomimic
+from collage.data import episode_fingerprint, open_dataset, write_robomimic
 from collage.errors import UserError
 from test_data_robomimic import make_episode
 
@@ -79,10 +80,13 @@ def test_convert_real_lift_keeps_env_args(tmp_path: Path, capsys: pytest.Capture
         assert sorted(k for k in f["data/demo_0/obs"] if k.endswith("_image")) == [
             "agentview_image"]
     back = open_dataset(dst)[3]
-    orig = open_dataset(src)[3]
+    orig = open_dataset(src, cameras=("agentview",))[3]
     np.testing.assert_array_equal(back.cameras["agentview"].rgb[7],
                                   orig.cameras["agentview"].rgb[7])
-    assert back.provenance == orig.provenance
+    # Provenance: where it came from (absolute) and what was read (its fingerprint).
+    assert back.provenance == dataclasses.replace(orig.provenance,
+                                                  fingerprint=episode_fingerprint(orig))
+    assert back.provenance.source == str(src.absolute())
 
 
 def _demo_file(path: Path, *, actions: np.ndarray | None, ee_steps: int | None = None) -> Path:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from collage.data import open_dataset, write_robomimic
+from collage.data import episode_fingerprint, open_dataset, write_robomimic
 from collage.errors import UserError
 
 FPS = 10
@@ -178,7 +179,8 @@ def test_convert_lerobot_to_robomimic(v30: Path, tmp_path: Path) -> None:
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(np.asarray(a.cameras["top"].rgb),
                                       np.asarray(b.cameras["top"].rgb))
-        assert b.provenance == a.provenance
+        assert b.provenance == dataclasses.replace(a.provenance,
+                                                   fingerprint=episode_fingerprint(a))
 
 
 def test_camera_selection_and_orientation(v21: Path) -> None:
@@ -190,7 +192,7 @@ def test_camera_selection_and_orientation(v21: Path) -> None:
 
 def test_video_length_mismatch_is_reported(tmp_path: Path) -> None:
     root = make_v30(tmp_path / "bad", bad_timestamps=True)
-    with pytest.raises(UserError, match="differ in length"):
+    with pytest.raises(UserError, match="spans 9 frames .* 7 rows .* more than one frame"):
         open_dataset(root)
 
 

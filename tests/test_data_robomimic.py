@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from collage.data import (
     Episode,
     Provenance,
     ReaderOptions,
+    episode_fingerprint,
     open_dataset,
     write_robomimic,
 )
@@ -48,9 +50,13 @@ def make_episode(i: int, t: int = 6, *, instruction: str = "pick up the cube",
 
 
 def assert_same(a: Episode, b: Episode) -> None:
+    """b is a read back from a file written from a (its provenance gains a fingerprint)."""
     assert a.key == b.key
     assert a.instruction == b.instruction
-    assert a.provenance == b.provenance
+    assert a.provenance is not None and b.provenance is not None
+    assert dataclasses.replace(a.provenance, fingerprint="") == dataclasses.replace(
+        b.provenance, fingerprint="")
+    assert b.provenance.fingerprint == (a.provenance.fingerprint or episode_fingerprint(a))
     assert a.attrs == b.attrs
     np.testing.assert_array_equal(a.actions, b.actions)
     assert b.actions.dtype == np.float32
@@ -87,7 +93,7 @@ def test_round_trip_exact(tmp_path: Path) -> None:
         demo = data["demo_1"]
         assert demo.attrs["num_samples"] == 6
         assert demo["obs/agentview_image"].chunks == (1, 8, 10, 3)
-        assert demo["obs/agentview_image"].compression == "lzf"
+        assert demo["obs/agentview_image"].compression == "gzip"
         assert json.loads(demo.attrs["ep_meta"]) == {"lang": "pick up the cube", "task": "lift"}
         assert demo.attrs["end"] == -1 and data["demo_0"].attrs["end"] == 9
 

@@ -7,15 +7,15 @@ opening a folder of thousands of episodes reads no pixels.
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
-import os
 from collections import Counter
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from collage.data.fingerprint import StoredBytes
 
 Index = int | slice | np.ndarray | Sequence[int]
 
@@ -24,7 +24,8 @@ class LazyArray:
     """An array-like that loads on indexing: `shape`, `dtype`, `len()`, `[...]`, `np.asarray`.
 
     `loader(index)` must return `np.ndarray` for an int, slice or sorted int array along
-    the first axis. Readers give one per camera stream (HDF5 dataset, video, JPEG list).
+    the first axis. Readers give one per camera stream (HDF5 dataset, video, JPEG list),
+    with `stored` saying where its bytes are (see `collage.data.fingerprint`).
     """
 
     def __init__(
@@ -32,10 +33,14 @@ class LazyArray:
         shape: tuple[int, ...],
         dtype: np.dtype | type,
         loader: Callable[[Index], np.ndarray],
+        *,
+        stored: StoredBytes | None = None,
     ) -> None:
         self.shape = tuple(int(s) for s in shape)
         self.dtype = np.dtype(dtype)
         self._loader = loader
+        # Where the file keeps this stream's bytes: fingerprints hash them, undecoded.
+        self.stored = stored
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -85,6 +90,7 @@ class Provenance:
     task: str
     start: int = 0
     end: int | None = None  # exclusive; None means the episode's end
+    fingerprint: str = ""  # content hash of the source episode (`episode_fingerprint`)
 
 
 @dataclass
@@ -94,6 +100,8 @@ class Episode:
     actions [T, A] float32; ee_pos [T, 3] float32 (end-effector position); low_dim:
     per-step low-dimensional observations by name, each [T, ...]; cameras by name.
     attrs: small per-episode facts (success flag, seed, task variation, ...).
+    rewards [T] float32 and dones [T] uint8: the source's, where it has them (robomimic
+    trains on both; the writer fills in zeros and a final done when they are absent).
     """
 
     key: str
@@ -104,6 +112,8 @@ class Episode:
     cameras: dict[str, Camera] = field(default_factory=dict)
     provenance: Provenance | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
+    rewards: np.ndarray | None = None
+    dones: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -113,61 +123,20 @@ class Episode:
         return self.provenance.task if self.provenance else self.instruction
 
 
-def _hash_array(h: Any, arr: ArrayLike) -> None:
-    h.update(str(tuple(arr.shape)).encode())
-    h.update(str(np.dtype(arr.dtype)).encode())
-    h.update(np.ascontiguousarray(np.asarray(arr)).tobytes())
+def episode_fingerprint(ep: Episode) -> str:
+    """Content hash of every stream of an episode (see `collage.data.fingerprint`)."""
+    from collage.data.fingerprint import episode_digest
 
-
-def episode_fingerprint(ep: Episode, *, pixels: bool = False) -> str:
-    """Content hash of an episode.
-
-    Always covers key, instruction, actions, ee_pos, low_dim and camera shapes. With
-    `pixels=False` (the default, so fingerprinting reads no full videos) each camera
-    stream contributes its first, middle and last frame, and an episode read from a file
-    also hashes that file's size and modification time, so a file rewritten with other
-    pixels changes the fingerprint even where the sampled frames agree (a rewrite with
-    identical content only costs a cache miss, never a stale hit). `pixels=True` hashes
-    every frame instead of the file's stat.
-    """
-    h = hashlib.blake2b(digest_size=16)
-    if not pixels and ep.provenance is not None:
-        with contextlib.suppress(OSError):
-            st = os.stat(ep.provenance.source)
-            h.update(f"stat:{st.st_size}:{st.st_mtime_ns}".encode())
-    h.update(ep.key.encode())
-    h.update(b"\0" + ep.instruction.encode())
-    _hash_array(h, ep.actions)
-    _hash_array(h, ep.ee_pos)
-    for name in sorted(ep.low_dim):
-        h.update(name.encode())
-        _hash_array(h, ep.low_dim[name])
-    for cam_name in sorted(ep.cameras):
-        cam = ep.cameras[cam_name]
-        h.update(cam_name.encode())
-        for stream_name in ("rgb", "depth", "segmentation"):
-            stream = getattr(cam, stream_name)
-            if stream is None:
-                continue
-            h.update(stream_name.encode() + str(tuple(stream.shape)).encode())
-            n = stream.shape[0]
-            if pixels:
-                _hash_array(h, stream)
-            elif n:
-                idx = sorted({0, n // 2, n - 1})
-                _hash_array(h, stream[np.asarray(idx)])
-        for mat_name in ("intrinsics", "extrinsics"):
-            mat = getattr(cam, mat_name)
-            if mat is not None:
-                _hash_array(h, np.asarray(mat))
-    return h.hexdigest()
+    return episode_digest(ep)
 
 
 class Dataset(Sequence[Episode]):
-    """An indexable sequence of episodes with a stable content fingerprint.
+    """An indexable sequence of episodes with stable content fingerprints.
 
     `episodes` may be a list or any sequence that builds episodes on access (readers use
-    this to stay lazy). `fingerprint` is computed once, on first use.
+    this to stay lazy). `fingerprint` covers every stream; `fingerprint_of(streams,
+    cameras)` only what a result reads (see `collage.data.fingerprint`). Each is computed
+    once, on first use.
     """
 
     def __init__(
@@ -182,7 +151,7 @@ class Dataset(Sequence[Episode]):
         self.path = path
         self.format = format
         self.meta: dict[str, Any] = dict(meta or {})
-        self._fingerprint: str | None = None
+        self._fingerprints: dict[tuple[Any, ...], str] = {}
 
     def __len__(self) -> int:
         return len(self._episodes)
@@ -196,12 +165,21 @@ class Dataset(Sequence[Episode]):
 
     @property
     def fingerprint(self) -> str:
-        if self._fingerprint is None:
-            h = hashlib.blake2b(digest_size=16)
-            for ep in self:
-                h.update(episode_fingerprint(ep).encode())
-            self._fingerprint = h.hexdigest()
-        return self._fingerprint
+        """Fingerprint of every stream of every camera."""
+        return self.fingerprint_of()
+
+    def fingerprint_of(
+        self, streams: Iterable[str] | None = None, cameras: Sequence[str] | None = None
+    ) -> str:
+        """Fingerprint of `streams` only (None: all; names in
+        `collage.data.fingerprint.ALL_STREAMS`, or `low_dim/<key>`) of `cameras` (None:
+        every camera). An encoder's `reads()` names its streams."""
+        from collage.data.fingerprint import fingerprint, parse_streams
+
+        key = (parse_streams(streams), None if cameras is None else tuple(cameras))
+        if key not in self._fingerprints:
+            self._fingerprints[key] = fingerprint(self, streams=key[0], cameras=key[1])
+        return self._fingerprints[key]
 
     def lengths(self) -> np.ndarray:
         return np.array([len(ep) for ep in self], dtype=np.int64)

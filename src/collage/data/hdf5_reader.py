@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -18,8 +19,17 @@ from typing import Any
 import h5py
 import numpy as np
 
+from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
-from collage.data.lazy import EpisodeInfo, HandleCache, LazyEpisodes, normalize_index
+from collage.data.fingerprint import StoredBytes
+from collage.data.lazy import (
+    EpisodeInfo,
+    HandleCache,
+    LazyEpisodes,
+    ee_pos_meta,
+    normalize_index,
+    warn_once,
+)
 from collage.data.options import ReaderOptions, orient
 from collage.data.robomimic_writer import RESERVED_DEMO_ATTRS
 from collage.errors import UserError
@@ -61,8 +71,11 @@ class _DemoRecord:
     action_key: str
     action_dim: tuple[int, ...]
     ee_key: str
+    ee_from_state: bool  # ee_pos is the first 3 entries of a state (no end-effector key)
     low_dim: tuple[tuple[str, tuple[int, ...]], ...]  # (name, per-step shape)
     cameras: tuple[tuple[str, _CameraIndex], ...]
+    instruction_source: str  # "problem_info", "ep_meta" or "file name"
+    extras: tuple[str, ...] = ()  # rewards, dones: present in the demo
 
 
 def _demo_sort_key(name: str) -> tuple[int, str]:
@@ -188,8 +201,8 @@ def _index_demo(
     file_instruction: Any,
 ) -> _DemoRecord:
     dwhere = f"{where}: data/{demo}"
-    # Only the members we use: LIBERO demos also hold states, rewards, dones, ...
-    wanted = (*options.action_keys, "obs", "camera")
+    # Only the members we use: LIBERO demos also hold states, ...
+    wanted = (*options.action_keys, "obs", "camera", "rewards", "dones")
     members = {k: m for k in wanted if (m := _member(gid, k)) is not None}
     action_key = next((k for k in options.action_keys if k in members), None)
     if action_key is None or not isinstance(members[action_key], h5py.h5d.DatasetID):
@@ -215,18 +228,26 @@ def _index_demo(
                 f"(actions and observations differ in length)"
             )
         shapes[name] = (shape, obs[name].dtype)
-    ee_key = next((k for k in options.ee_pos_keys if k in shapes), None)
+    ee_key = next((k for k in options.ee_candidates if k in shapes), None)
+    ee_from_state = False
+    if ee_key is None and options.state_fallback:
+        ee_key = next((k for k in options.state_keys if k in shapes
+                       and len(shapes[k][0]) == 2 and shapes[k][0][1] >= 3), None)
+        ee_from_state = ee_key is not None
     if ee_key is None:
+        keys = (*options.ee_candidates, *(options.state_keys if options.state_fallback else ()))
         raise UserError(
-            f"{dwhere}: missing required key: none of obs/{{{', '.join(options.ee_pos_keys)}}}"
-            " (end-effector position; set ReaderOptions.ee_pos_keys)"
+            f"{dwhere}: missing required key: none of obs/{{{', '.join(keys)}}}"
+            " (end-effector position; name it with --ee-pos-key / ReaderOptions.ee_pos_keys; "
+            f"obs has: {', '.join(sorted(shapes)) or 'nothing'})"
         )
-    if shapes[ee_key][0][1:] != (3,):
+    if not ee_from_state and shapes[ee_key][0][1:] != (3,):
         raise UserError(f"{dwhere}: obs/{ee_key} must be [T, 3], got {shapes[ee_key][0]}")
     cams: dict[str, dict[str, Any]] = {}
+    all_cams: set[str] = set()
     low_dim = []
     for name, (shape, dtype) in shapes.items():
-        if name == ee_key:
+        if name == ee_key and not ee_from_state:
             continue
         split = _split_camera(name)
         if split is None or len(shape) < 3 or (
@@ -235,21 +256,29 @@ def _index_demo(
             low_dim.append((name, shape[1:]))
             continue
         cam, kind = split
+        all_cams.add(cam)
         if options.wants_camera(cam):
             cams.setdefault(cam, {})[kind] = _Stream(base + name, shape, dtype)
     camera_id = members.get("camera")
     if isinstance(camera_id, h5py.h5g.GroupID):
         for cam, cam_id in _members(camera_id).items():
-            if not options.wants_camera(cam) or not isinstance(cam_id, h5py.h5g.GroupID):
+            if not isinstance(cam_id, h5py.h5g.GroupID):
+                continue
+            all_cams.add(cam)
+            if not options.wants_camera(cam):
                 continue
             entry = cams.setdefault(cam, {})
             for mat in _members(cam_id):
                 if mat in ("intrinsics", "extrinsics"):
                     entry[mat] = f"data/{demo}/camera/{cam}/{mat}"
-    if options.cameras is not None:
-        missing = [c for c in options.cameras if c not in cams]
-        if missing:
-            raise UserError(f"{dwhere}: camera(s) {', '.join(missing)} not found")
+    options.missing_cameras(sorted(all_cams), dwhere)
+    extras = []
+    for name in ("rewards", "dones"):
+        m = members.get(name)
+        if isinstance(m, h5py.h5d.DatasetID):
+            if m.shape[:1] != (t,) or len(m.shape) > 2 or (len(m.shape) == 2 and m.shape[1] != 1):
+                raise UserError(f"{dwhere}: {name} must be [{t}], got shape {m.shape}")
+            extras.append(name)
     ep_meta: dict[str, Any] = {}
     raw_meta = _attr(gid, "ep_meta")
     if isinstance(raw_meta, str):
@@ -258,11 +287,14 @@ def _index_demo(
             ep_meta = parsed if isinstance(parsed, dict) else {}
         except json.JSONDecodeError:
             log.warning("%s: attribute ep_meta is not valid JSON; ignored", dwhere)
-    instruction = (
-        file_instruction
-        if isinstance(file_instruction, str) and file_instruction
-        else ep_meta.get("lang") or instruction_from_filename(where)
-    )
+    # A "lang" the project's writer stored is kept even when empty (an empty instruction
+    # round-trips as empty); only files without any instruction fall back to their name.
+    if isinstance(file_instruction, str) and file_instruction:
+        instruction, instruction_source = file_instruction, "problem_info"
+    elif isinstance(ep_meta.get("lang"), str):
+        instruction, instruction_source = ep_meta["lang"], "ep_meta"
+    else:
+        instruction, instruction_source = instruction_from_filename(where), "file name"
     task = _attr(gid, "task") or ep_meta.get("task") or instruction
     key = f"{key_prefix}{_attr(gid, 'key') or demo}"
     return _DemoRecord(
@@ -275,6 +307,7 @@ def _index_demo(
         action_key=action_key,
         action_dim=tuple(int(x) for x in a_shape[1:]),
         ee_key=ee_key,
+        ee_from_state=ee_from_state,
         low_dim=tuple(low_dim),
         cameras=tuple(
             (
@@ -289,6 +322,8 @@ def _index_demo(
             )
             for cam, entry in sorted(cams.items())
         ),
+        instruction_source=instruction_source,
+        extras=tuple(extras),
     )
 
 
@@ -319,20 +354,30 @@ class _Hdf5Source:
                 f"{path}: cannot read {dataset} (corrupt or truncated?): {err}"
             ) from None
 
-    def _lazy(self, path: str, stream: _Stream, dtype: np.dtype, squeeze: bool) -> LazyArray:
+    def _lazy(self, rec: _DemoRecord, stream: _Stream, dtype: np.dtype, squeeze: bool
+              ) -> LazyArray:
+        path = rec.file
         shape = stream.shape[:-1] if squeeze else stream.shape
         orientation = self.options.image_orientation
+        # Float-stored frames (depth, float images) are checked; integer pixels cannot be NaN.
+        check = np.dtype(stream.dtype).kind in "fc"
+        key = stream.dataset.rsplit("/", 1)[-1]
 
         def load(index: Index) -> np.ndarray:
             selector, inverse, single = normalize_index(index, stream.shape[0])
             frames = self._read(path, stream.dataset, selector)
+            if check:
+                times = np.arange(stream.shape[0])[selector]
+                check_finite(np.asarray(frames).reshape((-1, *stream.shape[1:])), file=path,
+                             episode=rec.key, key=f"obs/{key}", times=times)
             if inverse is not None:
                 frames = frames[inverse]
             if squeeze:
                 frames = frames[..., 0]
             return orient(np.asarray(frames, dtype=dtype), orientation, single=single)
 
-        return LazyArray(shape, dtype, load)
+        stored = StoredBytes("hdf5", path, stream.dataset, params=f"orientation={orientation}")
+        return LazyArray(shape, dtype, load, stored=stored)
 
     def _read_small(self, rec: _DemoRecord, gid: Any, name: str) -> np.ndarray:
         """A whole dataset, read through the low-level API (no wrapper objects)."""
@@ -361,12 +406,19 @@ class _Hdf5Source:
             gid = h5py.h5g.open(self._file(rec.file).id, f"data/{rec.demo}".encode())
         except (OSError, KeyError) as err:
             raise UserError(f"{rec.file}: cannot open data/{rec.demo}: {err}") from None
-        actions = self._read_small(rec, gid, rec.action_key).astype(np.float32)
-        ee_pos = self._read_small(rec, gid, f"obs/{rec.ee_key}").astype(np.float32)
-        low_dim = {
-            name: self._read_small(rec, gid, f"obs/{name}").astype(np.float32)
-            for name, _ in rec.low_dim
-        }
+        def numeric(name: str) -> np.ndarray:
+            arr = self._read_small(rec, gid, name)
+            check_finite(arr, file=rec.file, episode=rec.key, key=name)
+            return arr.astype(np.float32)
+
+        actions = numeric(rec.action_key)
+        ee_pos = numeric(f"obs/{rec.ee_key}")
+        if rec.ee_from_state:
+            ee_pos = np.ascontiguousarray(ee_pos.reshape(rec.length, -1)[:, :3])
+        low_dim = {name: numeric(f"obs/{name}") for name, _ in rec.low_dim}
+        rewards = numeric("rewards").reshape(-1) if "rewards" in rec.extras else None
+        dones = (self._read_small(rec, gid, "dones").reshape(-1) != 0).astype(np.uint8) if (
+            "dones" in rec.extras) else None
         root = self._file(rec.file).id
         cameras = {}
         for cam_name, ci in rec.cameras:
@@ -374,7 +426,7 @@ class _Hdf5Source:
                 if s is None:
                     return None
                 squeeze = len(s.shape) == 4 and s.shape[-1] == 1
-                return self._lazy(rec.file, s, np.dtype(dtype), squeeze)
+                return self._lazy(rec, s, np.dtype(dtype), squeeze)
 
             def matrix(path: str | None) -> np.ndarray | None:
                 return None if path is None else self._read_small(rec, root, path)
@@ -401,6 +453,7 @@ class _Hdf5Source:
                 task=rec.task,
                 start=int(attrs_raw.get("start", 0)),
                 end=None if end < 0 else end,
+                fingerprint=str(attrs_raw.get("source_fingerprint", "")),
             )
         else:
             provenance = Provenance(source=rec.file, episode_key=rec.demo, task=rec.task)
@@ -413,6 +466,8 @@ class _Hdf5Source:
             cameras=cameras,
             provenance=provenance,
             attrs=attrs,
+            rewards=rewards,
+            dones=dones,
         )
 
 
@@ -434,6 +489,8 @@ def describe(rec: _DemoRecord) -> EpisodeInfo:
         ee_pos=(3,),
         low_dim=dict(rec.low_dim),
         cameras=cams,
+        ee_pos_key=f"obs/{rec.ee_key}",
+        ee_from_state=rec.ee_from_state,
     )
 
 
@@ -447,12 +504,15 @@ def hdf5_files(path: Path) -> list[Path]:
 
 def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None = None) -> Dataset:
     """Open one robomimic/LIBERO HDF5 file or a folder of them."""
+    # Absolute paths: provenance and fingerprints name the file actually read.
+    path = Path(os.path.abspath(path))
     if path.is_dir():
         files = list(files) if files is not None else hdf5_files(path)
         if not files:
             raise UserError(f"{path}: no HDF5 files in folder")
         records: list[_DemoRecord] = []
         for file in files:
+            file = Path(os.path.abspath(file))
             prefix = f"{file.relative_to(path).with_suffix('').as_posix()}/"
             records.extend(_index_file(file, options, prefix))
     else:
@@ -462,6 +522,15 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
     log.info("%s: %d episodes in %d file(s)", path, len(records),
              len({r.file for r in records}))
     episodes = LazyEpisodes(records, source.build, describe)
+    if all(r.instruction_source == "file name" for r in records):
+        names = sorted({r.instruction for r in records})
+        warn_once(str(path), f"{path}: no language instructions in the data; using the file "
+                  f"name as every episode's instruction ({', '.join(map(repr, names[:3]))}"
+                  f"{', ...' if len(names) > 3 else ''})")
+    elif any(r.instruction == "" for r in records):
+        n = sum(r.instruction == "" for r in records)
+        warn_once(str(path), f"{path}: {n} of {len(records)} episodes have an empty "
+                  "instruction")
     return Dataset(
         episodes,
         path=str(path),
@@ -470,5 +539,7 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             "files": sorted({r.file for r in records}),
             "env_args": read_env_args(first),
             "index": episodes,
+            "ee_pos": ee_pos_meta((f"obs/{r.ee_key}", r.ee_from_state) for r in records),
+            "instruction_source": sorted({r.instruction_source for r in records}),
         },
     )

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
@@ -14,6 +15,26 @@ from collage.data.episode import Dataset, Episode, Index
 
 R = TypeVar("R")
 H = TypeVar("H")
+log = logging.getLogger("collage.data")
+_warned: set[str] = set()
+
+
+def warn_once(key: str, message: str) -> None:
+    """Log `message` as a warning the first time `key` is seen in this process."""
+    if key not in _warned:
+        _warned.add(key)
+        log.warning("%s", message)
+
+
+def ee_pos_meta(sources: Iterable[tuple[str, bool]]) -> dict[str, Any]:
+    """`Dataset.meta["ee_pos"]`: where the end-effector positions come from.
+
+    `sources` gives (key, from_state) per episode; "from_state" means no end-effector key
+    exists and ee_pos is the first three entries of that state (joint angles on a
+    joint-space robot: segmentation then has no pauses to find).
+    """
+    seen = sorted(set(sources))
+    return {"keys": [k for k, _ in seen], "from_state": any(f for _, f in seen)}
 
 
 @dataclass(frozen=True)
@@ -30,6 +51,10 @@ class EpisodeInfo:
     ee_pos: tuple[int, ...]
     low_dim: dict[str, tuple[int, ...]] = field(default_factory=dict)
     cameras: dict[str, dict[str, tuple[int, ...]]] = field(default_factory=dict)
+    # What the reader's index knows beyond the episode's contents (not compared):
+    ee_pos_key: str = field(default="", compare=False)  # the key ee_pos is read from
+    ee_from_state: bool = field(default=False, compare=False)  # ee_pos is state[:3]
+    missing_cameras: tuple[str, ...] = field(default=(), compare=False)  # files absent
 
     @classmethod
     def of(cls, ep: Episode) -> EpisodeInfo:

@@ -13,8 +13,10 @@ table per data file), video frames decode only when indexed.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,8 +25,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
-from collage.data.lazy import EpisodeInfo, HandleCache, LazyEpisodes, normalize_index
+from collage.data.fingerprint import StoredBytes
+from collage.data.lazy import (
+    EpisodeInfo,
+    HandleCache,
+    LazyEpisodes,
+    ee_pos_meta,
+    normalize_index,
+    warn_once,
+)
 from collage.data.options import ReaderOptions, orient
 from collage.data.video import decode_frames
 from collage.errors import UserError
@@ -36,6 +47,8 @@ V2_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:
 V3_DATA = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V3_VIDEO = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 BOOKKEEPING = frozenset({"timestamp", "frame_index", "episode_index", "index", "task_index"})
+REWARD_KEYS = ("next.reward", "reward")
+DONE_KEYS = ("next.done", "done")
 NUMERIC = frozenset({"float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8",
                      "uint16", "uint32", "bool"})
 
@@ -45,6 +58,7 @@ class _VideoRef:
     camera: str
     path: str
     from_ts: float
+    missing: bool = False  # listed in info.json, but the file does not exist
 
 
 @dataclass(frozen=True)
@@ -69,7 +83,12 @@ class _Layout:
     low_dim: tuple[str, ...]
     cameras: dict[str, tuple[str, tuple[int, int, int], str]]  # name -> (key, HWC, dtype)
     shapes: dict[str, tuple[int, ...]]  # feature key -> per-step shape from info.json
+    reward: str | None = None
+    done: str | None = None
 
+
+def _low_dim_name(key: str) -> str:
+    return key.removeprefix("observation.")
 
 def _read_json(path: Path) -> Any:
     try:
@@ -133,33 +152,49 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
     if action is None:
         raise UserError(f"{where}: missing required key: none of "
                         f"{', '.join(options.action_keys)} in features")
-    ee = next((f"observation.{k}" for k in options.ee_pos_keys if f"observation.{k}" in features),
-              None)
-    ee_is_state = ee is None
+
+    def numeric_key(name: str) -> str | None:
+        # `observation.<name>` as specified, or a top-level `<name>` as some projects publish.
+        for key in (f"observation.{name}", name):
+            feat = features.get(key)
+            if (feat is not None and str(feat.get("dtype", "")) in NUMERIC
+                    and key not in BOOKKEEPING and key != action):
+                return key
+        return None
+
+    ee = next((k for n in options.ee_candidates if (k := numeric_key(n))), None)
+    ee_is_state = False
+    if ee is None and options.state_fallback:
+        ee = next((k for n in options.state_keys if (k := numeric_key(n))), None)
+        ee_is_state = ee is not None
     if ee is None:
-        ee = next((f"observation.{k}" for k in options.state_keys
-                   if f"observation.{k}" in features), None)
-    if ee is None:
-        keys = (*options.ee_pos_keys, *options.state_keys)
-        raise UserError(f"{where}: missing required key: none of observation.{{{', '.join(keys)}}}"
-                        " (end-effector position or a state starting with xyz)")
+        keys = (*options.ee_candidates, *(options.state_keys if options.state_fallback else ()))
+        numeric = sorted(k for k, f in features.items()
+                         if str(f.get("dtype", "")) in NUMERIC and k not in BOOKKEEPING)
+        raise UserError(
+            f"{where}: missing required key: none of {', '.join(keys)} (as observation.<key> "
+            "or a top-level key) for the end-effector position; name it with --ee-pos-key "
+            f"(numeric features: {', '.join(numeric) or 'none'})"
+        )
     cameras = {}
     low_dim = []
     for key, feat in sorted(features.items()):
         dtype = str(feat.get("dtype", ""))
         if dtype in ("video", "image"):
             name = key.removeprefix("observation.images.").removeprefix("observation.")
-            if options.wants_camera(name):
-                cameras[name] = (key, _camera_shape(feat), dtype)
+            cameras[name] = (key, _camera_shape(feat), dtype)
         elif (key.startswith("observation.") and dtype in NUMERIC
               and (key != ee or ee_is_state)):
             low_dim.append(key)
-    if options.cameras is not None:
-        missing = [c for c in options.cameras if c not in cameras]
-        if missing:
-            raise UserError(f"{where}: camera(s) {', '.join(missing)} not found")
+    if ee_is_state and not ee.startswith("observation."):
+        low_dim.append(ee)  # a top-level state is still a state
+    options.missing_cameras(sorted(cameras), where)
+    cameras = {n: c for n, c in cameras.items() if options.wants_camera(n)}
     shapes = {k: tuple(int(d) for d in f.get("shape", [])) for k, f in features.items()}
-    return _Layout(root, version, fps, action, ee, ee_is_state, tuple(low_dim), cameras, shapes)
+    reward = next((k for k in REWARD_KEYS if k in features), None)
+    done = next((k for k in DONE_KEYS if k in features), None)
+    return _Layout(root, version, fps, action, ee, ee_is_state, tuple(sorted(low_dim)), cameras,
+                   shapes, reward, done)
 
 
 def _first_task(tasks: Any) -> str:
@@ -179,7 +214,7 @@ def _index_v2(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
         fmt = {"episode_chunk": idx // chunks, "episode_index": idx}
         instruction = _first_task(ep.get("tasks"))
         videos = tuple(
-            _VideoRef(name, str(root / video_tpl.format(video_key=key, **fmt)), 0.0)
+            _video_ref(name, root / video_tpl.format(video_key=key, **fmt), 0.0)
             for name, (key, _, dtype) in layout.cameras.items() if dtype == "video"
         )
         records.append(_LeRecord(
@@ -192,6 +227,10 @@ def _index_v2(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
             images=tuple((n, k) for n, (k, _, d) in layout.cameras.items() if d == "image"),
         ))
     return records
+
+
+def _video_ref(camera: str, path: Path, from_ts: float) -> _VideoRef:
+    return _VideoRef(camera, str(path), from_ts, missing=not path.is_file())
 
 
 def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeRecord]:
@@ -229,12 +268,22 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
             except KeyError as err:
                 raise UserError(f"{where}: episode metadata lacks {err}") from None
             n_frames = round((to_ts - from_ts) * layout.fps)
-            if n_frames != length:
+            if abs(n_frames - length) == 1:
+                # Published v3 datasets are often one frame off at an episode's end; the
+                # frames are indexed from from_timestamp, so the data rows decide the count.
+                warn_once(f"{root}:{key}:slack", (
+                    f"{where}: video {key}: from_timestamp {from_ts:.4f} s to to_timestamp "
+                    f"{to_ts:.4f} s spans {n_frames} frames at {layout.fps:g} fps, the data "
+                    f"has {length} rows; reading {length} frames from from_timestamp (one "
+                    "frame of slack allowed; later episodes are not reported)"))
+            elif n_frames != length:
                 raise UserError(
-                    f"{where}: video {key} spans {n_frames} frames but the episode has {length} "
-                    "steps (actions and observations differ in length)"
+                    f"{where}: video {key}: from_timestamp {from_ts:.4f} s to to_timestamp "
+                    f"{to_ts:.4f} s spans {n_frames} frames at {layout.fps:g} fps, but the "
+                    f"data has {length} rows for this episode (meta/episodes and the data "
+                    "disagree by more than one frame)"
                 )
-            videos.append(_VideoRef(name, str(path), from_ts))
+            videos.append(_video_ref(name, path, from_ts))
         records.append(_LeRecord(
             episode=idx,
             length=length,
@@ -286,7 +335,9 @@ class _LeRobotSource:
         self.layout = layout
         self.tasks = tasks
         self.options = options
-        self.columns = [layout.action, layout.ee, *layout.low_dim]
+        self.columns = list(dict.fromkeys(
+            [layout.action, layout.ee, *layout.low_dim,
+             *(k for k in (layout.reward, layout.done) if k)]))
         self.tables: HandleCache[pa.Table] = HandleCache(self._load_table, _drop, maxsize=4)
 
     def describe(self, rec: _LeRecord) -> EpisodeInfo:
@@ -299,8 +350,11 @@ class _LeRobotSource:
             task=rec.instruction,
             actions=lay.shapes[lay.action],
             ee_pos=(3,),
-            low_dim={k.removeprefix("observation."): lay.shapes[k] for k in lay.low_dim},
+            low_dim={_low_dim_name(k): lay.shapes[k] for k in lay.low_dim},
             cameras={n: {"rgb": lay.cameras[n][1]} for n in sorted(names)},
+            ee_pos_key=lay.ee,
+            ee_from_state=lay.ee_is_state,
+            missing_cameras=tuple(sorted(v.camera for v in rec.videos if v.missing)),
         )
 
     def _load_table(self, path: str) -> pa.Table:
@@ -327,8 +381,14 @@ class _LeRobotSource:
                shape: tuple[int, int, int]) -> LazyArray:
         orientation = self.options.image_orientation
         fps = self.layout.fps
+        key = self.layout.cameras[ref.camera][0]
 
         def load(index: Index) -> np.ndarray:
+            if ref.missing or not os.path.isfile(ref.path):
+                raise UserError(
+                    f"{ref.path}: video file missing (camera {ref.camera}, feature {key} in "
+                    "meta/info.json); choose other cameras with --camera"
+                )
             selector, inverse, single = normalize_index(index, rec.length)
             ts = np.atleast_1d(timestamps[selector])
             if ts.size == 0:
@@ -339,7 +399,10 @@ class _LeRobotSource:
             out = frames[0] if single else frames
             return orient(out, orientation, single=single)
 
-        return LazyArray((rec.length, *shape), np.uint8, load)
+        ts_id = hashlib.blake2b(np.ascontiguousarray(timestamps).tobytes(), digest_size=8)
+        stored = StoredBytes("file", ref.path, ident=key, params=(
+            f"from={ref.from_ts!r}|ts={ts_id.hexdigest()}|orientation={orientation}"))
+        return LazyArray((rec.length, *shape), np.uint8, load, stored=stored)
 
     def _images(self, rec: _LeRecord, column: str, shape: tuple[int, int, int]) -> LazyArray:
         orientation = self.options.image_orientation
@@ -366,7 +429,10 @@ class _LeRobotSource:
                 arr = arr[inverse]
             return orient(arr[0] if single else arr, orientation, single=single)
 
-        return LazyArray((rec.length, *shape), np.uint8, load)
+        # The image bytes live in the data file: its bytes (all of them) stand for them.
+        stored = StoredBytes("file", rec.data_file, ident=column, params=(
+            f"episode={rec.episode}|rows={rec.row_range}|orientation={orientation}"))
+        return LazyArray((rec.length, *shape), np.uint8, load, stored=stored)
 
     def build(self, rec: _LeRecord) -> Episode:
         table = self._rows(rec)
@@ -376,24 +442,40 @@ class _LeRobotSource:
                 f"{rec.data_file}: episode {rec.episode} has {n} rows but its metadata says "
                 f"{rec.length} steps (actions and observations differ in length)"
             )
-        actions = _column(table, self.layout.action)
-        ee = _column(table, self.layout.ee)
+        key = f"episode_{rec.episode:06d}"
+
+        def numeric(name: str) -> np.ndarray:
+            arr = _column(table, name)
+            check_finite(arr, file=rec.data_file, episode=key, key=name)
+            return arr
+
+        actions = numeric(self.layout.action)
+        ee = numeric(self.layout.ee)
         if ee.shape[1] < 3:
             raise UserError(f"{rec.data_file}: {self.layout.ee} has {ee.shape[1]} dims, need 3")
-        low_dim = {k.removeprefix("observation."): _column(table, k) for k in self.layout.low_dim}
+        low_dim = {_low_dim_name(k): numeric(k) for k in self.layout.low_dim}
+        rewards = numeric(self.layout.reward).reshape(-1) if self.layout.reward else None
+        dones = ((_column(table, self.layout.done).reshape(-1) != 0).astype(np.uint8)
+                 if self.layout.done else None)
         if "timestamp" in table.column_names:
             ts = table.column("timestamp").to_numpy().astype(np.float64)
         elif "frame_index" in table.column_names:
             ts = table.column("frame_index").to_numpy() / self.layout.fps
         else:
             ts = np.arange(n) / self.layout.fps
+        if n and abs(ts[0]) > 1e-9:
+            # Some datasets count from one frame period: index frames relative to the
+            # episode's first timestamp, so frame i is the episode's i-th video frame.
+            warn_once(f"{self.layout.root}:ts0", (
+                f"{rec.data_file}: episode {rec.episode}'s timestamps start at {ts[0]:.4f} s, "
+                "not 0; video frames are read relative to each episode's first timestamp"))
+            ts = ts - ts[0]
         cameras: dict[str, Camera] = {}
         for ref in rec.videos:
             shape = self.layout.cameras[ref.camera][1]
             cameras[ref.camera] = Camera(rgb=self._video(rec, ref, ts, shape))
         for name, column in rec.images:
             cameras[name] = Camera(rgb=self._images(rec, column, self.layout.cameras[name][1]))
-        key = f"episode_{rec.episode:06d}"
         instruction = rec.instruction
         if not instruction and "task_index" in table.column_names and n:
             instruction = self.tasks.get(int(table.column("task_index")[0].as_py()), "")
@@ -407,6 +489,8 @@ class _LeRobotSource:
             provenance=Provenance(source=str(self.layout.root), episode_key=key,
                                   task=instruction),
             attrs={"episode_index": rec.episode},
+            rewards=rewards,
+            dones=dones,
         )
 
 
@@ -421,6 +505,7 @@ def _schema_names(path: Path) -> list[str]:
 
 def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
     """Open a LeRobot v2.x or v3.0 dataset folder."""
+    root = Path(os.path.abspath(root))
     info = _read_json(root / "meta" / "info.json")
     if not isinstance(info, dict):
         raise UserError(f"{root / 'meta' / 'info.json'}: expected a JSON object")
@@ -432,7 +517,15 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
         if rec.length <= 0:
             raise UserError(f"{root}: episode {rec.episode} is empty (0 steps)")
     log.info("%s: LeRobot %s, %d episodes", root, layout.version, len(records))
+    for name in sorted({v.camera for r in records for v in r.videos if v.missing}):
+        n = sum(any(v.camera == name and v.missing for v in r.videos) for r in records)
+        warn_once(f"{root}:{name}:missing", (
+            f"{root}: camera {name} is listed in meta/info.json but its video files are "
+            f"missing for {n} of {len(records)} episodes; reading it will fail"))
     tasks = load_task_names(root)
+    if not tasks and all(not r.instruction for r in records):
+        warn_once(str(root), f"{root}: no language instructions (no tasks in the episode "
+                  "metadata or the tasks file); every instruction is empty")
     source = _LeRobotSource(layout, options, tasks)
     if any(not r.instruction for r in records) and tasks:
         # No per-episode task list: the task is only known from the data rows.
@@ -443,5 +536,8 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
         episodes,
         path=str(root),
         format=f"lerobot-{layout.version}",
-        meta={"fps": layout.fps, "codebase_version": layout.version, "index": episodes},
+        meta={"fps": layout.fps, "codebase_version": layout.version, "index": episodes,
+              "ee_pos": ee_pos_meta([(layout.ee, layout.ee_is_state)]),
+              "missing_cameras": sorted({v.camera for r in records for v in r.videos
+                                         if v.missing})},
     )

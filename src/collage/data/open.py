@@ -32,8 +32,40 @@ def _is_tfrecord_dir(path: Path) -> bool:
     )
 
 
+def _kinds_found(path: Path) -> dict[str, list[str]]:
+    """Dataset files of each kind in the folder `path` (names, for messages)."""
+    from collage.data.hdf5_reader import HDF5_SUFFIXES, hdf5_files
+
+    top = [p for p in path.iterdir() if p.is_file()]
+    found: dict[str, list[str]] = {}
+    if (path / "meta" / "info.json").is_file():
+        found["LeRobot"] = ["meta/info.json"]
+    shards = sorted(p.name for p in top if ".tfrecord" in p.name)
+    if shards:
+        found["RLDS shards"] = shards
+    if "LeRobot" in found:  # never walk a LeRobot folder's thousands of videos
+        h5 = sorted(p.name for p in top if p.suffix.lower() in HDF5_SUFFIXES)
+    else:
+        h5 = [p.relative_to(path).as_posix() for p in hdf5_files(path)]
+    if h5:
+        found["HDF5 files"] = h5
+    return found
+
+
+def _describe_kinds(found: dict[str, list[str]]) -> str:
+    parts = []
+    for kind, names in found.items():
+        shown = ", ".join(names[:3]) + (f", ... ({len(names)} in all)" if len(names) > 3 else "")
+        parts.append(f"{kind} ({shown})")
+    return " and ".join(parts)
+
+
 def detect_format(path: Path) -> str:
-    """One of "robomimic-hdf5", "lerobot", "rlds"; a `UserError` when none fits."""
+    """One of "robomimic-hdf5", "lerobot", "rlds"; a `UserError` when none fits.
+
+    A folder holding more than one kind (HDF5 files beside RLDS shards, say) is refused,
+    naming what it found: reading only one kind would silently drop the other.
+    """
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
     if path.is_file():
@@ -44,14 +76,21 @@ def detect_format(path: Path) -> str:
         raise UserError(
             f"{path}: unknown dataset format (expected an HDF5 file, or a LeRobot or RLDS folder)"
         )
-    if (path / "meta" / "info.json").is_file():
+    found = _kinds_found(path)
+    if len(found) > 1:
+        raise UserError(
+            f"{path}: holds more than one kind of dataset: {_describe_kinds(found)}; "
+            "put each kind in its own folder and pass them separately"
+        )
+    if "LeRobot" in found:
         return "lerobot"
     if _is_tfrecord_dir(path):
         return "rlds"
-    from collage.data.hdf5_reader import hdf5_files
-
-    if hdf5_files(path):
+    if "HDF5 files" in found:
         return "robomimic-hdf5"
+    if "RLDS shards" in found:
+        raise UserError(f"{path}: has *.tfrecord* shards but no features.json (the TFDS feature "
+                        "spec is needed to read them)")
     raise UserError(
         f"{path}: not a dataset (no HDF5 files, no meta/info.json, no *.tfrecord* shards "
         "with features.json)"

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -11,6 +12,12 @@ from collage.errors import UserError
 
 Orientation = Literal["as-stored", "rotate-180", "flip-vertical"]
 ORIENTATIONS: tuple[str, ...] = get_args(Orientation)
+DEFAULT_EE_POS_KEYS: tuple[str, ...] = ("ee_pos", "robot0_eef_pos", "eef_pos")
+DEFAULT_STATE_KEYS: tuple[str, ...] = ("state", "cartesian_position")
+DEFAULT_ACTION_KEYS: tuple[str, ...] = ("actions", "action")
+DEFAULT_INSTRUCTION_KEYS: tuple[str, ...] = (
+    "language_instruction", "natural_language_instruction", "instruction", "task"
+)
 
 
 @dataclass(frozen=True)
@@ -18,12 +25,17 @@ class ReaderOptions:
     """How readers map a file's keys onto an `Episode`.
 
     Key names are matched relative to the format's observation namespace
-    (HDF5 `obs/<name>`, RLDS `observation/<name>`, LeRobot `observation.<name>`).
+    (HDF5 `obs/<name>`, RLDS `observation/<name>`, LeRobot `observation.<name>` or a
+    top-level `<name>`).
 
     ee_pos_keys: candidates for a [T, 3] end-effector position; first present wins.
-    state_keys: fallback when no ee_pos key exists: a state vector whose first three
+        None (the default) tries `DEFAULT_EE_POS_KEYS` and then falls back to the first
+        three entries of a state (`state_keys`); naming keys turns the fallback off, so a
+        misspelt key fails instead of silently becoming state[:3].
+    state_keys: the fallback when no ee_pos key exists: a state vector whose first three
         entries are the end-effector xyz (Bridge `state`, DROID `cartesian_position`,
-        LeRobot `observation.state`).
+        LeRobot `observation.state`). On a joint-space robot these are joint angles:
+        readers record it in `Dataset.meta["ee_pos"]`, `collage info` shows it.
     action_keys: candidates for the [T, A] action array.
     instruction_keys: candidates for the language instruction (RLDS step or
         episode_metadata features).
@@ -35,12 +47,10 @@ class ReaderOptions:
         The default keeps frames as stored: nothing is ever flipped silently.
     """
 
-    ee_pos_keys: tuple[str, ...] = ("ee_pos", "robot0_eef_pos", "eef_pos")
-    state_keys: tuple[str, ...] = ("state", "cartesian_position")
-    action_keys: tuple[str, ...] = ("actions", "action")
-    instruction_keys: tuple[str, ...] = (
-        "language_instruction", "natural_language_instruction", "instruction", "task"
-    )
+    ee_pos_keys: tuple[str, ...] | None = None
+    state_keys: tuple[str, ...] = DEFAULT_STATE_KEYS
+    action_keys: tuple[str, ...] = DEFAULT_ACTION_KEYS
+    instruction_keys: tuple[str, ...] = DEFAULT_INSTRUCTION_KEYS
     cameras: tuple[str, ...] | None = None
     image_orientation: Orientation = "as-stored"
     split: str | None = None
@@ -52,15 +62,70 @@ class ReaderOptions:
                 f"image_orientation: {self.image_orientation!r} is not one of "
                 f"{', '.join(ORIENTATIONS)}"
             )
-        for name in ("ee_pos_keys", "state_keys", "action_keys", "instruction_keys"):
+        for name in ("ee_pos_keys", "state_keys", "action_keys", "instruction_keys", "cameras"):
             value = getattr(self, name)
             if isinstance(value, str):  # a bare string would be iterated per character
                 object.__setattr__(self, name, (value,))
-        if isinstance(self.cameras, str):
-            object.__setattr__(self, "cameras", (self.cameras,))
+            elif isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+
+    @property
+    def ee_candidates(self) -> tuple[str, ...]:
+        """The end-effector keys to try, in order."""
+        return DEFAULT_EE_POS_KEYS if self.ee_pos_keys is None else self.ee_pos_keys
+
+    @property
+    def state_fallback(self) -> bool:
+        """Whether a state's first three entries may stand in for a missing ee_pos key."""
+        return self.ee_pos_keys is None
 
     def wants_camera(self, name: str) -> bool:
         return self.cameras is None or name in self.cameras
+
+    def missing_cameras(self, have: Sequence[str], where: str) -> None:
+        """Raise when a requested camera is absent, listing the cameras that exist."""
+        if self.cameras is None:
+            return
+        missing = [c for c in self.cameras if c not in have]
+        if missing:
+            raise UserError(
+                f"{where}: camera(s) {', '.join(missing)} not found "
+                f"(cameras: {', '.join(sorted(have)) or 'none'})"
+            )
+
+    @classmethod
+    def from_settings(
+        cls,
+        *,
+        cameras: Sequence[str] | None = None,
+        image_orientation: str = "as-stored",
+        ee_pos_keys: Sequence[str] | None = None,
+        state_keys: Sequence[str] | None = None,
+        action_keys: Sequence[str] | None = None,
+        instruction_keys: Sequence[str] | None = None,
+        split: str | None = None,
+    ) -> ReaderOptions:
+        """Options from CLI flags or a config's `[data]` table: an empty or missing value
+        keeps the default."""
+        kw: dict[str, Any] = {"image_orientation": image_orientation or "as-stored",
+                              "split": split or None}
+        for name, value in (("cameras", cameras), ("ee_pos_keys", ee_pos_keys),
+                            ("state_keys", state_keys), ("action_keys", action_keys),
+                            ("instruction_keys", instruction_keys)):
+            if value:
+                kw[name] = (value,) if isinstance(value, str) else tuple(value)
+        return cls(**kw)
+
+
+def reader_options_for(data: Any) -> ReaderOptions:
+    """The reader options of a config's `[data]` table (`collage.config.FilesDataConfig`
+    or anything with its field names): cameras, image_orientation, ee_pos_keys,
+    state_keys, action_keys, instruction_keys, split."""
+    return ReaderOptions.from_settings(**{
+        name: getattr(data, name, None)
+        for name in ("cameras", "image_orientation", "ee_pos_keys", "state_keys",
+                     "action_keys", "instruction_keys", "split")
+    })
 
 
 def orient(frames: np.ndarray, orientation: str, *, single: bool) -> np.ndarray:

@@ -13,15 +13,19 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
-from collage.data.lazy import EpisodeInfo, LazyEpisodes, normalize_index
+from collage.data.fingerprint import StoredBytes
+from collage.data.lazy import EpisodeInfo, LazyEpisodes, ee_pos_meta, normalize_index, warn_once
 from collage.data.options import ReaderOptions, orient
 from collage.data.tfexample import BYTES, FeatureSpans, WireError, decode_numeric, parse_example
 from collage.data.tfrecord import iter_records
@@ -32,6 +36,8 @@ log = logging.getLogger(__name__)
 STEPS = "steps/"
 OBS = "steps/observation/"
 META = "episode_metadata/"
+REWARD = STEPS + "reward"
+DONE = STEPS + "is_terminal"
 
 
 @dataclass(frozen=True)
@@ -97,6 +103,7 @@ class _EpisodeRecord:
     key: str
     length: int
     instruction: str
+    has_instruction: bool  # False: `instruction` is the dataset name (none in the data)
     attrs: tuple[tuple[str, Any], ...]
     numeric: tuple[tuple[str, str, tuple[int, ...], np.ndarray, tuple[int, ...]], ...]
     # (role/name, kind, shape per step, spans [n, 2] relative to offset, wire types)
@@ -114,6 +121,7 @@ class _Plan:
     cameras: tuple[str, ...]
     instruction: tuple[str, ...]
     attrs: tuple[str, ...]
+    extras: tuple[tuple[str, str], ...] = ()  # (role, feature): reward, done
 
 
 def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _Plan:
@@ -123,21 +131,23 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
             f"{where}: missing required key: none of steps/{{{', '.join(options.action_keys)}}}"
             " (set ReaderOptions.action_keys)"
         )
-    ee = next((OBS + k for k in options.ee_pos_keys if OBS + k in spec), None)
+    ee = next((OBS + k for k in options.ee_candidates if OBS + k in spec), None)
     ee_is_state = False
-    if ee is None:
+    if ee is None and options.state_fallback:
         ee = next((OBS + k for k in options.state_keys if OBS + k in spec), None)
-        ee_is_state = True
+        ee_is_state = ee is not None
     if ee is None:
-        keys = (*options.ee_pos_keys, *options.state_keys)
+        keys = (*options.ee_candidates, *(options.state_keys if options.state_fallback else ()))
+        have = sorted(n[len(OBS):] for n, s in spec.items()
+                      if n.startswith(OBS) and s.cls in ("Tensor", "Scalar"))
         raise UserError(
             f"{where}: missing required key: none of steps/observation/{{{', '.join(keys)}}}"
-            " (end-effector position or a state starting with xyz; set ReaderOptions.ee_pos_keys"
-            " or state_keys)"
+            " (end-effector position, or a state starting with xyz; name it with --ee-pos-key "
+            f"or --state-key; observation tensors: {', '.join(have) or 'none'})"
         )
     if spec[ee].size < 3:
         raise UserError(f"{where}: {ee} has {spec[ee].size} entries, need at least 3 (xyz)")
-    cameras, low_dim = [], []
+    cameras, low_dim, all_cameras = [], [], []
     for name, s in sorted(spec.items()):
         if not name.startswith(OBS):
             continue
@@ -146,24 +156,24 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
             len(s.shape) == 3 and s.shape[-1] == 3
         )
         if is_rgb:
+            all_cameras.append(short)
             if options.wants_camera(short):
                 cameras.append(name)
         elif (name != ee or ee_is_state) and (
             s.cls in ("Tensor", "Scalar") and s.dtype not in ("string", "bool")
         ):
             low_dim.append(name)
-    if options.cameras is not None:
-        have = {c[len(OBS):].replace("/", ".") for c in cameras}
-        missing = [c for c in options.cameras if c not in have]
-        if missing:
-            raise UserError(f"{where}: camera(s) {', '.join(missing)} not found")
+    options.missing_cameras(all_cameras, where)
     instruction = tuple(
         p + k for k in options.instruction_keys for p in (STEPS, OBS, META) if p + k in spec
     )
     attrs = tuple(
         n for n, s in spec.items() if n.startswith(META) and not s.shape and n not in instruction
     )
-    return _Plan(action, ee, ee_is_state, tuple(low_dim), tuple(cameras), instruction, attrs)
+    extras = tuple((role, name) for role, name in (("reward", REWARD), ("done", DONE))
+                   if name in spec)
+    return _Plan(action, ee, ee_is_state, tuple(low_dim), tuple(cameras), instruction, attrs,
+                 extras)
 
 
 def _text(data: bytes, fs: FeatureSpans) -> list[str]:
@@ -211,7 +221,9 @@ def _index_record(
     if t == 0:
         raise UserError(f"{where}: empty episode (0 steps)")
     numeric = []
-    for role, name in (("action", plan.action), ("ee", plan.ee), *((n, n) for n in plan.low_dim)):
+    roles = (("action", plan.action), ("ee", plan.ee), *((n, n) for n in plan.low_dim),
+             *plan.extras)
+    for role, name in roles:
         fs = feats.get(name)
         if fs is None:
             if role in ("action", "ee"):
@@ -255,6 +267,7 @@ def _index_record(
         key=f"{file.name}/{record}",
         length=t,
         instruction=instruction or default_instruction,
+        has_instruction=bool(instruction),
         attrs=attrs,
         numeric=tuple(numeric),
         cameras=tuple(cameras),
@@ -281,8 +294,9 @@ def _decode_frame(buf: bytes, shape: tuple[int, ...], where: str) -> np.ndarray:
 
 
 class _RldsSource:
-    def __init__(self, options: ReaderOptions) -> None:
+    def __init__(self, options: ReaderOptions, plan: _Plan) -> None:
         self.options = options
+        self.plan = plan
 
     def _camera(self, rec: _EpisodeRecord, name: str, shape: tuple[int, ...],
                 spans: np.ndarray) -> LazyArray:
@@ -302,21 +316,30 @@ class _RldsSource:
                 frames = frames[inverse]
             return orient(frames, orientation, single=single)
 
-        return LazyArray((rec.length, *shape), np.uint8, load)
+        stored = StoredBytes(
+            "ranges", rec.file, ident=f"record {rec.record}/{name}",
+            ranges=tuple((rec.offset + int(s), int(e - s)) for s, e in spans),
+            params=f"orientation={orientation}",
+        )
+        return LazyArray((rec.length, *shape), np.uint8, load, stored=stored)
 
     def build(self, rec: _EpisodeRecord) -> Episode:
         arrays: dict[str, np.ndarray] = {}
+        names = {"action": self.plan.action, "ee": self.plan.ee, "reward": REWARD, "done": DONE}
         with open(rec.file, "rb") as f:
             for role, kind, shape, spans, wires in rec.numeric:
                 chunks = _read_spans(f, rec.offset, spans)
-                arr = decode_numeric(kind, chunks, wires).astype(np.float32)
-                arrays[role] = arr.reshape(rec.length, *shape)
+                arr = decode_numeric(kind, chunks, wires)
+                check_finite(arr, file=rec.file, episode=rec.key, key=names.get(role, role))
+                arrays[role] = arr.astype(np.float32).reshape(rec.length, *shape)
         ee = arrays["ee"].reshape(rec.length, -1)[:, :3]
         low_dim = {
             name[len(OBS):].replace("/", "."): arr
             for name, arr in arrays.items()
-            if name not in ("action", "ee")
+            if name not in ("action", "ee", "reward", "done")
         }
+        rewards = arrays["reward"].reshape(-1) if "reward" in arrays else None
+        dones = (arrays["done"].reshape(-1) != 0).astype(np.uint8) if "done" in arrays else None
         actions = arrays["action"].reshape(rec.length, -1)
         cameras = {
             name: Camera(rgb=self._camera(rec, name, shape, spans))
@@ -331,10 +354,12 @@ class _RldsSource:
             cameras=cameras,
             provenance=Provenance(source=rec.file, episode_key=rec.key, task=rec.instruction),
             attrs=dict(rec.attrs),
+            rewards=rewards,
+            dones=dones,
         )
 
 
-def describe(rec: _EpisodeRecord) -> EpisodeInfo:
+def describe(plan: _Plan, rec: _EpisodeRecord) -> EpisodeInfo:
     """What an episode holds, from the index alone."""
     shapes = {role: shape for role, _, shape, _, _ in rec.numeric}
     return EpisodeInfo(
@@ -346,9 +371,11 @@ def describe(rec: _EpisodeRecord) -> EpisodeInfo:
         low_dim={
             name[len(OBS):].replace("/", "."): shape
             for name, shape in shapes.items()
-            if name not in ("action", "ee")
+            if name not in ("action", "ee", "reward", "done")
         },
         cameras={name: {"rgb": shape} for name, shape, _ in rec.cameras},
+        ee_pos_key=plan.ee,
+        ee_from_state=plan.ee_is_state,
     )
 
 
@@ -358,6 +385,7 @@ def rlds_shards(path: Path) -> list[Path]:
 
 def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
     """Open an RLDS/TFDS folder: index every shard, return a lazy `Dataset`."""
+    path = Path(os.path.abspath(path))
     spec_path = path / "features.json"
     if not spec_path.exists():
         raise UserError(f"{path}: features.json missing (the TFDS feature spec is needed)")
@@ -391,10 +419,15 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
     if not records:
         raise UserError(f"{path}: the shards hold no episodes")
     log.info("%s: %d episodes in %d shard(s)", path, len(records), len(shards))
-    episodes = LazyEpisodes(records, _RldsSource(options).build, describe)
+    if not any(r.has_instruction for r in records):
+        warn_once(str(path), f"{path}: no language instructions (none of "
+                  f"{', '.join(options.instruction_keys)} holds text); using the dataset name "
+                  f"{name!r} as every episode's instruction")
+    episodes = LazyEpisodes(records, _RldsSource(options, plan).build, partial(describe, plan))
     return Dataset(
         episodes,
         path=str(path),
         format="rlds",
-        meta={"name": name, "shards": [str(s) for s in shards], "index": episodes},
+        meta={"name": name, "shards": [str(s) for s in shards], "index": episodes,
+              "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)])},
     )

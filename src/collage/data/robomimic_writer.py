@@ -1,7 +1,13 @@
 """Write episodes as one robomimic-layout HDF5 file (the layout in docs/datasets.md).
 
-robomimic and STRAP train on this file as it is; provenance (source, episode key, task,
-start, end) goes into each demo's attributes so a selected set can be traced back.
+robomimic and STRAP train on this file as it is (`rewards` and `dones` included, which
+robomimic's `SequenceDataset` reads by default); provenance (absolute source path, episode
+key, task, start, end and the source episode's content fingerprint) goes into each demo's
+attributes so a selected set can be traced back.
+
+The same episodes give the same bytes: no dataset records its creation time, and
+compression is deterministic. HDF5 writes through `DeferredErrorFile`, so a full disk is
+one clean error instead of a crash inside the HDF5 library.
 """
 
 from __future__ import annotations
@@ -17,17 +23,20 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from collage.atomic import atomic_file
-from collage.data.episode import Episode
+from collage.atomic import DeferredErrorFile, atomic_file, disk_full_error
+from collage.data.checks import check_finite
+from collage.data.episode import Episode, episode_fingerprint
 from collage.errors import UserError
 
 log = logging.getLogger(__name__)
 
 # Attribute names the writer owns; Episode.attrs entries with these names are not copied.
 RESERVED_DEMO_ATTRS = frozenset(
-    {"num_samples", "ep_meta", "key", "source", "episode_key", "task", "start", "end"}
+    {"num_samples", "ep_meta", "key", "source", "episode_key", "task", "start", "end",
+     "source_fingerprint"}
 )
 DEFAULT_ENV_META: dict[str, Any] = {"env_name": "unknown", "type": 0, "env_kwargs": {}}
+GZIP_LEVEL = 1  # twice lzf's write time here, 20% smaller files, the same read speed
 
 
 def _scalar_attr(value: Any) -> Any | None:
@@ -46,20 +55,40 @@ def _image_chunks(shape: tuple[int, ...]) -> tuple[int, ...]:
     return (1, *shape[1:])
 
 
-def _write_frames(group: h5py.Group, name: str, data: Any, dtype: np.dtype) -> None:
+class _DiskFull(Exception):
+    """Raised inside the writer to stop early once the output file reports a failed write."""
+
+
+def _write_frames(group: h5py.Group, name: str, data: Any, dtype: np.dtype,
+                  out: DeferredErrorFile, where: tuple[str, str]) -> None:
     shape = tuple(int(s) for s in data.shape)
     ds = group.create_dataset(
         name,
         shape=shape,
         dtype=dtype,
         chunks=_image_chunks(shape) if shape[0] > 0 else None,
-        compression="lzf" if shape[0] > 0 else None,
+        # gzip, not lzf: h5py's lzf leaves its hash table uninitialised, so the same frames
+        # can compress to different bytes; zlib is deterministic (and readable without h5py).
+        compression="gzip" if shape[0] > 0 else None,
+        compression_opts=GZIP_LEVEL if shape[0] > 0 else None,
+        track_times=False,
     )
     # Copy in blocks so a lazy source (video, JPEG) never has to sit in memory whole.
     block = 64
     for start in range(0, shape[0], block):
         stop = min(start + block, shape[0])
-        ds[start:stop] = np.asarray(data[slice(start, stop)], dtype=dtype)
+        frames = np.asarray(data[slice(start, stop)])
+        if frames.dtype.kind == "f":
+            check_finite(frames, file=where[0], episode=where[1], key=f"obs/{name}",
+                         times=np.arange(start, stop))
+        ds[start:stop] = frames.astype(dtype, copy=False)
+        if out.error is not None:
+            raise _DiskFull
+
+
+def _source(ep: Episode) -> str:
+    """Where the episode came from: the reader's file (absolute), or the episode's key."""
+    return ep.provenance.source if ep.provenance else ""
 
 
 def _check_episode(ep: Episode, where: str) -> None:
@@ -76,6 +105,16 @@ def _check_episode(ep: Episode, where: str) -> None:
             raise UserError(
                 f"{where}: episode {ep.key!r} obs {name!r} has {arr.shape[0]} steps, actions {t}"
             )
+    for key, value in (("rewards", ep.rewards), ("dones", ep.dones)):
+        if value is not None and np.asarray(value).reshape(-1).shape != (t,):
+            raise UserError(f"{where}: episode {ep.key!r} {key} must be [{t}], got "
+                            f"{np.asarray(value).shape}")
+    src = _source(ep) or where
+    arrays = {"actions": ep.actions, "obs/ee_pos": ep.ee_pos, "rewards": ep.rewards,
+              **{f"obs/{k}": v for k, v in ep.low_dim.items()}}
+    for key, arr in arrays.items():
+        if arr is not None:
+            check_finite(arr, file=src, episode=ep.key, key=key)
     for cam_name, cam in ep.cameras.items():
         for stream in (cam.rgb, cam.depth, cam.segmentation):
             if stream is not None and stream.shape[0] != t:
@@ -85,7 +124,11 @@ def _check_episode(ep: Episode, where: str) -> None:
                 )
 
 
-def _write_demo(group: h5py.Group, ep: Episode) -> None:
+def _dataset(group: h5py.Group, name: str, data: Any) -> None:
+    group.create_dataset(name, data=data, track_times=False)
+
+
+def _write_demo(group: h5py.Group, ep: Episode, out: DeferredErrorFile, where: str) -> None:
     t = len(ep)
     group.attrs["num_samples"] = t
     group.attrs["key"] = ep.key  # demos are renamed demo_<i>; the key survives a round trip
@@ -100,36 +143,51 @@ def _write_demo(group: h5py.Group, ep: Episode) -> None:
     task = ep.task
     group.attrs["ep_meta"] = json.dumps({"lang": ep.instruction, "task": task})
     prov = ep.provenance
-    group.attrs["source"] = prov.source if prov else ""
+    source = prov.source if prov else ""
+    if source and os.path.exists(source):
+        source = os.path.abspath(source)  # a path as typed would not find it from elsewhere
+    group.attrs["source"] = source
     group.attrs["episode_key"] = prov.episode_key if prov else ep.key
     group.attrs["task"] = task
     group.attrs["start"] = int(prov.start) if prov else 0
     group.attrs["end"] = int(prov.end) if prov and prov.end is not None else -1
+    # The source episode's content: the provenance says what was read, not only where.
+    group.attrs["source_fingerprint"] = (prov.fingerprint if prov and prov.fingerprint
+                                         else episode_fingerprint(ep))
 
-    group.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
+    _dataset(group, "actions", np.asarray(ep.actions, dtype=np.float32))
+    rewards = np.zeros(t, np.float32) if ep.rewards is None else ep.rewards
+    _dataset(group, "rewards", np.asarray(rewards, dtype=np.float32).reshape(t))
+    if ep.dones is None:  # robomimic's convention: done at the last step
+        dones = np.zeros(t, np.int64)
+        dones[-1] = 1
+    else:
+        dones = np.asarray(ep.dones).reshape(t).astype(np.int64)
+    _dataset(group, "dones", dones)
     obs = group.create_group("obs")
-    obs.create_dataset("ee_pos", data=np.asarray(ep.ee_pos, dtype=np.float32))
+    _dataset(obs, "ee_pos", np.asarray(ep.ee_pos, dtype=np.float32))
     for name, arr in ep.low_dim.items():
         if name == "ee_pos":
             continue
-        obs.create_dataset(name, data=np.asarray(arr, dtype=np.float32))
+        _dataset(obs, name, np.asarray(arr, dtype=np.float32))
+    here = (_source(ep) or where, ep.key)
     for cam_name, cam in ep.cameras.items():
         if cam.rgb is not None:
-            _write_frames(obs, f"{cam_name}_image", cam.rgb, np.dtype(np.uint8))
+            _write_frames(obs, f"{cam_name}_image", cam.rgb, np.dtype(np.uint8), out, here)
         if cam.depth is not None:
-            _write_frames(obs, f"{cam_name}_depth", cam.depth, np.dtype(np.float32))
+            _write_frames(obs, f"{cam_name}_depth", cam.depth, np.dtype(np.float32), out, here)
         if cam.segmentation is not None:
             # uint8 unless the ids need a wider integer type (never wrap ids silently)
             seg_dtype = np.dtype(cam.segmentation.dtype)
             if seg_dtype.kind not in "iu":
                 seg_dtype = np.dtype(np.uint8)
-            _write_frames(obs, f"{cam_name}_mask", cam.segmentation, seg_dtype)
+            _write_frames(obs, f"{cam_name}_mask", cam.segmentation, seg_dtype, out, here)
         if cam.intrinsics is not None or cam.extrinsics is not None:
             cg = group.require_group(f"camera/{cam_name}")
             if cam.intrinsics is not None:
-                cg.create_dataset("intrinsics", data=np.asarray(cam.intrinsics, dtype=np.float64))
+                _dataset(cg, "intrinsics", np.asarray(cam.intrinsics, dtype=np.float64))
             if cam.extrinsics is not None:
-                cg.create_dataset("extrinsics", data=np.asarray(cam.extrinsics, dtype=np.float64))
+                _dataset(cg, "extrinsics", np.asarray(cam.extrinsics, dtype=np.float64))
 
 
 def write_robomimic(
@@ -148,35 +206,58 @@ def write_robomimic(
     """
     path = Path(path)
     meta = dict(DEFAULT_ENV_META if env_meta is None else env_meta)
+    n = total = 0
+    with atomic_file(path, overwrite=overwrite) as tmp:
+        out = DeferredErrorFile(tmp)
+        try:
+            try:
+                with h5py.File(out, "w") as f:
+                    n, total = _write_file(f, path, episodes, meta, masks, out)
+            except _DiskFull:
+                pass
+            if out.error is None:
+                out.fsync()
+        finally:
+            out.close()
+        if out.error is not None:
+            raise disk_full_error(path, out.error)
+    log.info("wrote %d episodes (%d frames) to %s", n, total, path)
+    return path
+
+
+def _write_file(f: h5py.File, path: Path, episodes: Iterable[Episode], meta: dict[str, Any],
+                masks: Mapping[str, Iterable[int]] | None, out: DeferredErrorFile
+                ) -> tuple[int, int]:
     instructions: set[str] = set()
     tasks: set[str] = set()
     total = 0
     n = 0
-    with atomic_file(path, overwrite=overwrite) as tmp, h5py.File(tmp, "w") as f:
-        data = f.create_group("data")
-        for i, ep in enumerate(tqdm(episodes, desc=f"writing {path.name}", unit="ep",
-                                    leave=False, disable=None)):
-            _check_episode(ep, str(path))
-            _write_demo(data.create_group(f"demo_{i}"), ep)
-            instructions.add(ep.instruction)
-            tasks.add(ep.task)
-            total += len(ep)
-            n = i + 1
-        if n == 0:
-            raise UserError(f"{path}: no episodes to write")
-        data.attrs["total"] = total
-        data.attrs["env_args"] = json.dumps(meta)
-        if len(instructions) == 1:
-            (instruction,) = instructions
-            problem = {
-                "language_instruction": instruction,
-                "problem_name": next(iter(tasks)) if len(tasks) == 1 else instruction,
-            }
-            data.attrs["problem_info"] = json.dumps(problem)
-        if masks:
-            mask_group = f.create_group("mask")
-            for name, idx in masks.items():
-                names = [f"demo_{int(j)}" for j in idx]
-                mask_group.create_dataset(name, data=np.array(names, dtype="S"))
-    log.info("wrote %d episodes (%d frames) to %s", n, total, path)
-    return path
+    data = f.create_group("data")
+    for i, ep in enumerate(tqdm(episodes, desc=f"writing {path.name}", unit="ep",
+                                leave=False, disable=None)):
+        _check_episode(ep, str(path))
+        _write_demo(data.create_group(f"demo_{i}"), ep, out, str(path))
+        f.flush()  # a full disk shows now, not when the file closes
+        if out.error is not None:
+            raise _DiskFull
+        instructions.add(ep.instruction)
+        tasks.add(ep.task)
+        total += len(ep)
+        n = i + 1
+    if n == 0:
+        raise UserError(f"{path}: no episodes to write")
+    data.attrs["total"] = total
+    data.attrs["env_args"] = json.dumps(meta)
+    if len(instructions) == 1:
+        (instruction,) = instructions
+        problem = {
+            "language_instruction": instruction,
+            "problem_name": next(iter(tasks)) if len(tasks) == 1 else instruction,
+        }
+        data.attrs["problem_info"] = json.dumps(problem)
+    if masks:
+        mask_group = f.create_group("mask")
+        for name, idx in masks.items():
+            names = [f"demo_{int(j)}" for j in idx]
+            mask_group.create_dataset(name, data=np.array(names, dtype="S"), track_times=False)
+    return n, total
