@@ -192,7 +192,7 @@ def test_camera_selection_and_orientation(v21: Path) -> None:
 
 def test_video_length_mismatch_is_reported(tmp_path: Path) -> None:
     root = make_v30(tmp_path / "bad", bad_timestamps=True)
-    with pytest.raises(UserError, match="spans 9 frames .* 7 rows .* more than one frame"):
+    with pytest.raises(UserError, match=r"spans 9 frames .* 7 rows .* more than one frame"):
         open_dataset(root)
 
 

@@ -185,7 +185,8 @@ def test_flow_autoencoder_trains_saves_and_loads(tmp_path) -> None:
         enc.encode_episode(ds[0])
     untrained_id = enc.id
     enc.fit(ds, batch_size=8, progress=False)
-    assert enc.id != untrained_id and enc.trained_on["data_fingerprint"] == ds.fingerprint
+    assert enc.id != untrained_id
+    assert enc.trained_on["data_fingerprint"] == ds.fingerprint_of(enc.reads())
     v = enc.encode_episode(ds[0])
     assert v.shape == (8, 16) and np.isfinite(v).all() and v.std() > 0
     # Deterministic training: same seed, same data → same weights and id.

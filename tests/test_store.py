@@ -40,13 +40,13 @@ def test_store_layout_and_reuse(tmp_path, visual) -> None:
     assert isinstance(emb.vectors, np.memmap) and not emb.vectors.flags.writeable
     assert emb.vectors.shape == (int(ds.lengths().sum()), 1280)
     assert emb.offsets.tolist() == [0, 5, 11, 18] and emb.episode_keys == ("ep0", "ep1", "ep2")
-    assert emb.encoder_id == visual.id and emb.dataset_fingerprint == ds.fingerprint
+    assert emb.encoder_id == visual.id and emb.dataset_fingerprint == ds.fingerprint_of(["rgb"])
     for i, ep in enumerate(ds):
         np.testing.assert_allclose(emb.episode(i), visual.encode_episode(ep), atol=1e-5)
     meta = read_meta(root)
     assert meta["encoder"]["config"]["image_size"] == 32 and meta["modality"] == "visual"
-    assert sorted(p.name for p in root.iterdir()) == [".lock", "meta.json", "plan.json",
-                                                      "vectors.npy"]
+    assert sorted(p.name for p in root.iterdir()) == [".lock", "checksums.json", "meta.json",
+                                                      "plan.json", "vectors.npy"]
     # A second call reads the finished store: no recomputation, no rewrite.
     mtime = (root / "vectors.npy").stat().st_mtime_ns
     again = embed_dataset(ds, visual, tmp_path, batch_size=4, shard_rows=4, progress=False)

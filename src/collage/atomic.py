@@ -437,3 +437,19 @@ def write_json(
     with atomic_file(path, overwrite=overwrite) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+
+def save_torch(obj: Any, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """`torch.save` atomically and reproducibly.
+
+    torch names the records inside its zip after the file it writes; saving straight
+    into a random temporary name would put that name into the bytes. Saving into memory
+    first gives the same bytes for the same object wherever it goes.
+    """
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    with atomic_file(path, overwrite=overwrite) as tmp:
+        tmp.write_bytes(buf.getbuffer())
+    return Path(path)

@@ -17,7 +17,6 @@ The k reference trainings are independent; they run in parallel processes, each 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -29,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from collage.atomic import atomic_file
+from collage.atomic import atomic_files, dumps_json
 from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy.config import ModelConfig, OptimConfig, ReferenceConfig, to_dict
@@ -134,12 +133,17 @@ class WeightsResult:
                 r.modality: {str(e): s for e, s in sorted(r.epoch_scores.items())}
                 for r in self.references
             },
+            # Wall-clock seconds are not results: they live in `timings_json` (a separate
+            # file), so the same inputs give the same weights file, byte for byte.
             "references": [
-                {k: v for k, v in asdict(r).items() if k != "epoch_scores"}
+                {k: v for k, v in asdict(r).items() if k not in ("epoch_scores", "seconds")}
                 for r in self.references
             ],
             "config": self.config,
         }
+
+    def timings_json(self) -> dict[str, Any]:
+        return {"seconds": {r.modality: r.seconds for r in self.references}}
 
 
 def estimate_weights(
@@ -211,6 +215,13 @@ def estimate_weights(
                 bar.update(1)
     bar.close()
     refs = [results[n] for n in names]
+    bad = [r.modality for r in refs if not np.isfinite(r.score)]
+    if bad:
+        raise UserError(
+            f"weigh: the reference policy of {', '.join(bad)} scored "
+            f"{', '.join(str(results[n].score) for n in bad)} on the target (a non-finite "
+            "log-likelihood); check the data for NaN/inf and the reference settings"
+        )
     weights = softmax_weights([r.score for r in refs], reference.temperature)
     return WeightsResult(
         modalities=names,
@@ -223,7 +234,19 @@ def estimate_weights(
     )
 
 
+def timings_path(path: str | Path) -> Path:
+    """Where `write_weights` puts the wall-clock timings: `weights.json` ->
+    `weights.timings.json`."""
+    p = Path(path)
+    return p.with_name(f"{p.stem}.timings.json")
+
+
 def write_weights(result: WeightsResult, path: str | Path, *, overwrite: bool = False) -> None:
-    """Write the weights JSON atomically (refusing to replace an existing file)."""
-    with atomic_file(path, overwrite=overwrite) as tmp:
-        tmp.write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    """Write the weights JSON and, beside it, the timings JSON (`timings_path`), together
+    and atomically (refusing to replace existing files, and NaN/inf, which JSON lacks)."""
+    weights = dumps_json(result.to_json(), what=str(path), indent=2) + "\n"
+    timings = dumps_json(result.timings_json(), what=str(timings_path(path)), indent=2) + "\n"
+    # The weights file last: whoever finds it finds its timings too.
+    with atomic_files([timings_path(path), path], overwrite=overwrite) as (t_tmp, w_tmp):
+        t_tmp.write_text(timings)
+        w_tmp.write_text(weights)

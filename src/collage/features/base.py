@@ -21,6 +21,15 @@ import numpy as np
 from collage.data.episode import Episode
 from collage.errors import UserError
 
+# What each modality's encoders read, unless an encoder says more precisely (`reads`).
+READS_BY_MODALITY: dict[str, tuple[str, ...]] = {
+    "visual": ("rgb",),
+    "motion": ("rgb",),
+    "shape": ("depth", "segmentation", "intrinsics"),
+    "language": ("instruction",),
+    "state": ("ee_pos", "low_dim", "actions"),
+}
+
 
 def stable_hash(obj: Any, *, size: int = 16) -> str:
     """Hex digest of a JSON-serialisable value (keys sorted), for ids and cache keys."""
@@ -167,6 +176,12 @@ class Encoder(ABC):
         return {**self.identity(), "id": self.id, "modality": self.modality, "dim": self.dim}
 
     # -- computation --------------------------------------------------------------
+
+    def reads(self) -> tuple[str, ...]:
+        """The episode streams the vectors depend on (names of
+        `collage.data.fingerprint.ALL_STREAMS`); the store keys its folders by the
+        fingerprint of exactly these, so nothing else can make them stale or break them."""
+        return READS_BY_MODALITY[self.modality]
 
     def rows(self, episode: Episode) -> int:
         """Vectors this encoder gives an episode: one per frame, or one if `per_episode`."""

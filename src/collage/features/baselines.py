@@ -95,6 +95,11 @@ class BehaviorRetrievalVAE(TrainableEncoder):
 
         return StateActionVAE()
 
+    def reads(self) -> tuple[str, ...]:
+        keys = self.config.state_keys
+        low_dim = ("low_dim",) if keys is None else tuple(f"low_dim/{k}" for k in keys)
+        return ("ee_pos", *low_dim, "actions")
+
     def features(self, episode: Episode, start: int, stop: int) -> np.ndarray:
         keys = self.config.state_keys
         names = sorted(episode.low_dim) if keys is None else list(keys)

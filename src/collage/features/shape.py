@@ -277,6 +277,10 @@ class PointNet2Encoder(TrainableEncoder):
             self._weights_hash = hash_state_dict(state)
         return self._weights_hash
 
+    def reads(self) -> tuple[str, ...]:
+        streams = ("depth", "segmentation") if self.config.require_mask else ("depth",)
+        return (*streams, "intrinsics")
+
     def prepare(
         self, episode: Episode, cameras: Sequence[str] | None, start: int, stop: int
     ) -> np.ndarray:

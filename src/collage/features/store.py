@@ -11,7 +11,16 @@ batches never cross a shard boundary and are cut the same way every run, so a re
 run is bitwise identical to an uninterrupted one. The folder name hashes the dataset
 fingerprint and the encoder id (weights included), so a changed dataset or encoder
 never finds stale vectors; `plan.json` pins the layout (rows, dim, shard size, batch
-size) and a mismatch starts the folder afresh.
+size) and a mismatch starts the folder afresh. The fingerprint covers exactly the streams
+the encoder reads (`Encoder.reads()`: RGB of its cameras for visual, instructions for
+language, ...), so a broken camera never blocks another modality.
+
+Damage. Every time a completed folder is opened its cheap facts are checked (meta.json
+parses and agrees with vectors.npy's header and size, every file has the size recorded in
+`checksums.json`); `embed_dataset` rebuilds a damaged folder with one warning,
+`load_embeddings` refuses it with one line. `checksums.json` (blake2b of every file,
+written before meta.json) lets `collage cache verify` check the bytes on demand. A full
+disk is found when the vectors file is preallocated, before any work.
 
 Speed and memory. A background thread runs `encoder.prepare` (decode, resize, flow,
 point clouds) up to `prefetch` batches ahead while the main thread runs the model;
@@ -38,11 +47,18 @@ from typing import Any
 
 import numpy as np
 
-from collage.atomic import make_dir
+from collage.atomic import (
+    disk_full_as_user_error,
+    dumps_json,
+    make_dir,
+    partial_prefix,
+    remove_stale_partials,
+)
 from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.features.base import Encoder, stable_hash
 from collage.features.types import FrameEmbeddings
+from collage.integrity import MANIFEST, check_sizes, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -61,11 +77,16 @@ def store_dir(
 ) -> Path:
     """The folder holding `dataset`'s embeddings by `encoder` (it may not exist yet)."""
     cams = list(cameras) if cameras is not None else None
-    key = stable_hash(
-        {"layout": LAYOUT, "dataset": dataset.fingerprint, "encoder": encoder.id, "cameras": cams}
-    )
+    fp = dataset_fingerprint(dataset, encoder, cams)
+    key = stable_hash({"layout": LAYOUT, "dataset": fp, "encoder": encoder.id, "cameras": cams})
     name = re.sub(r"[^A-Za-z0-9_.-]+", "_", encoder.name)
-    return Path(cache_dir) / f"{name}-{dataset.fingerprint[:12]}-{key[:16]}"
+    return Path(cache_dir) / f"{name}-{fp[:12]}-{key[:16]}"
+
+
+def dataset_fingerprint(dataset: Dataset, encoder: Encoder,
+                        cameras: Sequence[str] | None) -> str:
+    """The fingerprint of what `encoder` reads of `dataset` (its streams, these cameras)."""
+    return dataset.fingerprint_of(encoder.reads(), cameras)
 
 
 @dataclass(frozen=True)
@@ -98,13 +119,22 @@ class _Plan:
         }
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def _json_bytes(path: Path, obj: Any) -> bytes:
+    return (dumps_json(obj, what=str(path), indent=1) + "\n").encode()
+
+
+def _write_json(path: Path, obj: Any, data: bytes | None = None) -> None:
+    data = _json_bytes(path, obj) if data is None else data
+    tmp = path.with_name(f"{partial_prefix(path.name)}tmp.partial")
+    with disk_full_as_user_error(path):
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
     _fsync_dir(path.parent)
 
 
@@ -127,16 +157,81 @@ def _locked(root: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+_META_KEYS = {"layout": str, "n_rows": int, "dim": int, "offsets": list, "episode_keys": list,
+              "encoder_id": str, "dataset_fingerprint": str, "per_episode": bool}
+
+
+def is_entry(root: Path) -> bool:
+    """Whether `root` looks like a completed store folder (its completion mark exists)."""
+    return (root / META).is_file()
+
+
+def _read_meta_checked(root: Path) -> tuple[dict[str, Any] | None, list[str]]:
+    try:
+        meta = json.loads((root / META).read_text())
+    except FileNotFoundError:
+        return None, [f"{META} is missing"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return None, [f"{META} is not readable JSON ({err})"]
+    if not isinstance(meta, dict):
+        return None, [f"{META} is not a JSON object"]
+    bad = [k for k, t in _META_KEYS.items() if not isinstance(meta.get(k), t)]
+    if bad:
+        return None, [f"{META} lacks or garbles {', '.join(bad)}"]
+    if meta["layout"] != LAYOUT:
+        return None, [f"{META}: layout {meta['layout']!r}, expected {LAYOUT!r}"]
+    problems = []
+    if len(meta["offsets"]) != len(meta["episode_keys"]) + 1 or (
+            meta["offsets"] and meta["offsets"][-1] != meta["n_rows"]):
+        problems.append(f"{META}: offsets do not match n_rows and the episode keys")
+    return meta, problems
+
+
+def check_entry(root: str | os.PathLike[str]) -> list[str]:
+    """The cheap checks run every time a completed store folder is opened (no hashing):
+    meta.json parses and is complete, vectors.npy's header says [n_rows, dim] float32,
+    its size is exactly header + data, and every file has its recorded size."""
+    root = Path(root)
+    meta, problems = _read_meta_checked(root)
+    if meta is None:
+        return problems
+    path = root / VECTORS
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(f)
+            header = f.tell()
+        size = path.stat().st_size
+    except FileNotFoundError:
+        return [*problems, f"{VECTORS} is missing"]
+    except (OSError, ValueError) as err:
+        return [*problems, f"{VECTORS} has no readable .npy header ({err})"]
+    want = (meta["n_rows"], meta["dim"])
+    if tuple(shape) != want or dtype != np.float32 or fortran:
+        problems.append(f"{VECTORS} holds {dtype} {tuple(shape)}, {META} says float32 {want}")
+    elif size != header + want[0] * want[1] * 4:
+        problems.append(f"{VECTORS} has {size} bytes, expected {header + want[0] * want[1] * 4} "
+                        "(truncated or appended to)")
+    return problems + check_sizes(root)
+
+
 def load_embeddings(root: str | os.PathLike[str]) -> FrameEmbeddings | None:
-    """A completed store folder as `FrameEmbeddings` (vectors memory-mapped), else None."""
+    """A completed store folder as `FrameEmbeddings` (vectors memory-mapped), else None.
+
+    A folder whose completion mark exists but whose cheap checks fail (`check_entry`) is
+    refused with one line naming what is wrong.
+    """
     root = Path(root)
     meta_path = root / META
-    if not meta_path.is_file() or not (root / VECTORS).is_file():
+    if not meta_path.is_file():
         return None
+    problems = check_entry(root)
+    if problems:
+        raise DamagedEntry(root, problems)
     meta = json.loads(meta_path.read_text())
     vectors = np.load(root / VECTORS, mmap_mode="r")
-    if vectors.shape != (meta["n_rows"], meta["dim"]):
-        raise UserError(f"{root}: vectors.npy does not match meta.json (delete the folder)")
     return FrameEmbeddings(
         vectors=vectors,
         offsets=np.asarray(meta["offsets"], dtype=np.int64),
@@ -147,9 +242,30 @@ def load_embeddings(root: str | os.PathLike[str]) -> FrameEmbeddings | None:
     )
 
 
+class DamagedEntry(UserError):
+    """A completed store folder that fails its checks."""
+
+    def __init__(self, root: Path, problems: list[str]) -> None:
+        self.root = root
+        self.problems = problems
+        super().__init__(f"{root}: damaged embedding store entry: {'; '.join(problems)} "
+                         "(delete the folder, or embed again to rebuild it)")
+
+
 def read_meta(root: str | os.PathLike[str]) -> dict[str, Any]:
     """The metadata of a completed store folder."""
-    return json.loads((Path(root) / META).read_text())
+    root = Path(root)
+    meta, problems = _read_meta_checked(root)
+    if meta is None or problems:
+        raise DamagedEntry(root, problems)
+    return meta
+
+
+def _clear(root: Path) -> None:
+    """Remove a folder's contents except its lock: a fresh start in the same place."""
+    for name in (PARTIAL, VECTORS, META, PLAN, MANIFEST):
+        (root / name).unlink(missing_ok=True)
+    shutil.rmtree(root / "done", ignore_errors=True)
 
 
 def _make_plan(
@@ -171,14 +287,25 @@ def _start_folder(root: Path, plan: _Plan) -> None:
         if json.loads(plan_path.read_text()) == plan.as_json():
             return
         log.warning("%s: layout changed, starting this store afresh", root)
-    for name in (PARTIAL, VECTORS, META, PLAN):
-        (root / name).unlink(missing_ok=True)
-    shutil.rmtree(root / "done", ignore_errors=True)
-    tmp = root / f".{PARTIAL}.{os.getpid()}"
-    arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
-                                    shape=(plan.n_rows, plan.dim))
-    del arr  # only the header and the file size are needed: shards fill it in
-    os.replace(tmp, root / PARTIAL)
+    _clear(root)
+    remove_stale_partials(root)
+    tmp = root / f"{partial_prefix(PARTIAL)}tmp.partial"
+    try:
+        with disk_full_as_user_error(root / VECTORS):
+            arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
+                                            shape=(plan.n_rows, plan.dim))
+            del arr  # only the header and the file size are needed: shards fill it in
+            # Reserve the blocks now: a full disk fails here, before hours of embedding,
+            # not in the middle of a shard.
+            fd = os.open(tmp, os.O_RDWR)
+            try:
+                if hasattr(os, "posix_fallocate"):
+                    os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+            finally:
+                os.close(fd)
+        os.replace(tmp, root / PARTIAL)
+    finally:
+        tmp.unlink(missing_ok=True)
     (root / "done").mkdir(exist_ok=True)
     _write_json(plan_path, plan.as_json())
 
@@ -313,8 +440,9 @@ def embed_dataset(
                     f"(has: {', '.join(sorted(first.cameras)) or 'none'})"
                 )
     root = store_dir(cache_dir, dataset, encoder, cams)
-    if (done := load_embeddings(root)) is not None:
-        return done
+    with contextlib.suppress(DamagedEntry):  # rebuilt below, under the lock
+        if (done := load_embeddings(root)) is not None:
+            return done
     created = not root.exists()
     make_dir(root)
     try:
@@ -331,7 +459,7 @@ def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str
                   batch_size: int, shard_rows: int, prefetch: int, progress: bool,
                   tqdm: Any) -> FrameEmbeddings:
     with _locked(root):
-        if (done := load_embeddings(root)) is not None:  # another process finished it
+        if (done := _load_or_rebuild(root)) is not None:  # another process finished it
             return done
         plan = _make_plan(dataset, encoder, batch_size, shard_rows)
         if (root / PLAN).is_file():
@@ -348,10 +476,32 @@ def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str
         if pending:
             log.info("%s: %d of %d shards to compute", root, len(pending), plan.n_shards)
             _compute(root, dataset, encoder, cams, plan, pending, prefetch, progress, tqdm)
-        _finish(root, dataset, encoder, cams, plan)
+        known = None
+        if (root / PARTIAL).exists():
+            bad, known = _check_shards(root / PARTIAL, done_dir, plan)
+            if bad:  # recompute what did not read back as written, once
+                log.warning("%s: shard(s) %s did not read back as committed; recomputing",
+                            root, bad[:5])
+                _compute(root, dataset, encoder, cams, plan, bad, prefetch, progress, tqdm)
+                bad, known = _check_shards(root / PARTIAL, done_dir, plan)
+            if bad:
+                raise UserError(f"{root / PARTIAL}: shard(s) {bad[:5]} do not read back as "
+                                "written twice in a row (a failing disk?)")
+        _finish(root, dataset, encoder, cams, plan, known)
     result = load_embeddings(root)
     assert result is not None
     return result
+
+
+def _load_or_rebuild(root: Path) -> FrameEmbeddings | None:
+    """A sound completed folder, or None; a damaged one is cleared (one warning) so the
+    caller rebuilds it."""
+    try:
+        return load_embeddings(root)
+    except DamagedEntry as err:
+        log.warning("%s: damaged (%s); rebuilding it", root, "; ".join(err.problems))
+        _clear(root)
+        return None
 
 
 def _compute(
@@ -397,10 +547,11 @@ def _compute(
                     continue
                 if pos != hi - lo:
                     raise RuntimeError(f"shard {s}: {pos} rows computed, {hi - lo} expected")
-                out.seek(header + lo * plan.dim * 4)
-                out.write(buf.tobytes())
-                out.flush()
-                os.fsync(out.fileno())
+                with disk_full_as_user_error(root / VECTORS):
+                    out.seek(header + lo * plan.dim * 4)
+                    out.write(buf.tobytes())
+                    out.flush()
+                    os.fsync(out.fileno())
                 # The commit: only now does this shard count as done.
                 _write_json(root / "done" / f"{s:06d}.json", {
                     "rows": [lo, hi],
@@ -415,18 +566,21 @@ def _compute(
 
 
 def _finish(
-    root: Path, dataset: Dataset, encoder: Encoder, cams: list[str] | None, plan: _Plan
+    root: Path, dataset: Dataset, encoder: Encoder, cams: list[str] | None, plan: _Plan,
+    vectors_checksum: tuple[int, str] | None,
 ) -> None:
     missing = [s for s in range(plan.n_shards) if not (root / "done" / f"{s:06d}.json").exists()]
     if missing:
         raise RuntimeError(f"{root}: shards {missing[:5]} not committed")
+    known = {VECTORS: vectors_checksum} if vectors_checksum else {}
     if (root / PARTIAL).exists():
         os.replace(root / PARTIAL, root / VECTORS)
         _fsync_dir(root)
     meta = {
         "layout": LAYOUT,
-        "dataset_fingerprint": dataset.fingerprint,
-        "dataset_path": dataset.path,
+        "dataset_fingerprint": dataset_fingerprint(dataset, encoder, cams),
+        "dataset_streams": list(encoder.reads()),
+        "dataset_path": os.path.abspath(dataset.path) if dataset.path else "",
         "dataset_format": dataset.format,
         "encoder_id": encoder.id,
         "encoder": encoder.metadata(),
@@ -440,5 +594,36 @@ def _finish(
         "shard_rows": plan.shard_rows,
         "batch_size": plan.batch_size,
     }
-    _write_json(root / META, meta)
+    data = _json_bytes(root / META, meta)
+    # Checksums first, the completion mark last: a complete folder always has both.
+    with disk_full_as_user_error(root / MANIFEST):
+        write_manifest(root, [] if known else [VECTORS], pending={META: data}, known=known)
+    _write_json(root / META, meta, data)
     shutil.rmtree(root / "done", ignore_errors=True)
+
+
+def _check_shards(path: Path, done: Path, plan: _Plan) -> tuple[list[int], tuple[int, str]]:
+    """Read every committed shard back and compare it with the hash recorded at commit:
+    what a completed folder holds is what was computed (a torn or lost write is caught
+    here; its commit mark is removed so it is recomputed). Returns the bad shards and the
+    file's (size, checksum), computed in the same pass."""
+    header = _data_offset(path)
+    bad = []
+    whole = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        whole.update(f.read(header))
+        for s in range(plan.n_shards):
+            lo, hi = plan.shard(s)
+            f.seek(header + lo * plan.dim * 4)
+            block = f.read((hi - lo) * plan.dim * 4)
+            whole.update(block)
+            got = hashlib.blake2b(block, digest_size=16).hexdigest()
+            marker = done / f"{s:06d}.json"
+            try:
+                want = json.loads(marker.read_text()).get("blake2b")
+            except (OSError, json.JSONDecodeError):
+                want = None
+            if got != want:
+                bad.append(s)
+                marker.unlink(missing_ok=True)
+    return bad, (path.stat().st_size, whole.hexdigest())

@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from collage.atomic import atomic_file
+from collage.atomic import save_torch
 from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.features.base import Encoder, hash_state_dict
@@ -159,7 +159,8 @@ class TrainableEncoder(TorchEncoder):
             last = self._train(data, gen, opt, n_epochs, batch_size, bar)
         self._weights_hash = None
         self.trained_on = {
-            "data_fingerprint": dataset.fingerprint,
+            "data_fingerprint": dataset.fingerprint_of(
+                self.reads(), list(cameras) if cameras is not None else None),
             "cameras": list(cameras) if cameras is not None else None,
             "samples": len(data),
             "epochs": n_epochs,
@@ -183,6 +184,11 @@ class TrainableEncoder(TorchEncoder):
                     if len(idx) == 1 < len(data):
                         continue  # batch norm cannot train on a single sample
                     loss = self.loss(data[idx])
+                    if not torch.isfinite(loss):
+                        raise UserError(
+                            f"encoder {self.name}: training loss is {float(loss)} at step "
+                            f"{bar.n + 1} (non-finite inputs, or lower lr); nothing was saved"
+                        )
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     opt.step()
@@ -201,7 +207,6 @@ class TrainableEncoder(TorchEncoder):
 
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
         """Write the trained model to `path` (atomically)."""
-        import torch
 
         if not self.ready:
             raise UserError(f"encoder {self.name}: nothing to save, it is not trained")
@@ -213,8 +218,7 @@ class TrainableEncoder(TorchEncoder):
             "trained_on": self.trained_on,
             "state_dict": self.module.state_dict(),
         }
-        with atomic_file(path, overwrite=overwrite) as tmp:
-            torch.save(payload, tmp)
+        save_torch(payload, path, overwrite=overwrite)
         return Path(path)
 
     @classmethod

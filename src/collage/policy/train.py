@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from collage.atomic import atomic_file, check_dir_location, make_dir
+from collage.atomic import atomic_file, check_dir_location, make_dir, save_torch
 from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy.config import ModelConfig, OptimConfig, RunConfig, to_dict
@@ -141,6 +141,12 @@ class Trainer:
         nll = -self.model.log_prob(low, imgs, text, acts).sum(-1).mean()
         reg = l2_penalty(self.model) if self.optim_cfg.l2 else torch.zeros((), device=self.device)
         loss = nll + self.optim_cfg.l2 * reg
+        if not torch.isfinite(loss):
+            # A NaN step would poison every later one; stop before it reaches the weights.
+            raise UserError(
+                f"training: loss is {loss.item()} at step {self.step_count + 1} (non-finite "
+                "data or a diverging run; lower optim.lr); no policy was written"
+            )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.optim_cfg.grad_clip:
@@ -314,8 +320,7 @@ def config_digest(run: RunConfig) -> str:
 
 
 def _save_torch(obj: Any, path: Path, overwrite: bool = True) -> None:
-    with atomic_file(path, overwrite=overwrite) as tmp:
-        torch.save(obj, tmp)
+    save_torch(obj, path, overwrite=overwrite)  # in memory first: no temp name in the zip
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

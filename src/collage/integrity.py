@@ -1,0 +1,180 @@
+"""Checksums for cache entries, and `verify_tree`, which checks every entry under a folder.
+
+A cache entry (an embedding store folder, a stage-cache folder, ...) records at commit,
+before its completion mark, a `checksums.json`:
+
+    {"format": "collage-checksums/1", "algorithm": "blake2b-128",
+     "files": {"vectors.npy": {"size": 123, "blake2b": "..."}, "meta.json": {...}}}
+
+(paths relative to the entry, `/`-separated). Opening an entry checks what is cheap
+(`check_sizes`: every listed file exists with its size, plus the kind's own checks, such
+as a parseable meta.json); `collage cache verify PATH` re-hashes every file
+(`verify_tree`). A kind of entry registers a detector and a cheap check in `ENTRY_KINDS`;
+any folder holding a `checksums.json` is verified by its manifest alone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from collage.atomic import dumps_json, partial_prefix
+
+MANIFEST = "checksums.json"
+FORMAT = "collage-checksums/1"
+ALGORITHM = "blake2b-128"
+_BLOCK = 1 << 22
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong with a cache entry: the entry's folder and what is wrong."""
+
+    entry: str
+    what: str
+    kind: str = ""
+
+    def __str__(self) -> str:
+        return f"{self.entry}: {self.what}"
+
+
+def hash_file(path: str | os.PathLike[str]) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        while block := f.read(_BLOCK):
+            h.update(block)
+    return h.hexdigest()
+
+
+def manifest_of(folder: Path, names: Iterable[str], pending: Mapping[str, bytes] | None = None,
+                known: Mapping[str, tuple[int, str]] | None = None) -> dict[str, Any]:
+    """The manifest of files `names` in `folder` (hashed now); `pending` gives files not
+    yet written (name -> the exact bytes they will hold), such as the completion mark
+    itself; `known` gives (size, blake2b) already computed while writing."""
+    files: dict[str, Any] = {}
+    for name in names:
+        p = folder / name
+        files[name] = {"size": p.stat().st_size, "blake2b": hash_file(p)}
+    for name, (size, digest) in (known or {}).items():
+        files[name] = {"size": size, "blake2b": digest}
+    for name, data in (pending or {}).items():
+        files[name] = {"size": len(data),
+                       "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest()}
+    return {"format": FORMAT, "algorithm": ALGORITHM, "files": dict(sorted(files.items()))}
+
+
+def write_manifest(folder: str | os.PathLike[str], names: Iterable[str],
+                   pending: Mapping[str, bytes] | None = None,
+                   known: Mapping[str, tuple[int, str]] | None = None) -> Path:
+    """Write `checksums.json` for `names`, `pending` and `known` (see `manifest_of`) into
+    `folder`, durably. Call it before writing the entry's completion mark."""
+    folder = Path(folder)
+    text = dumps_json(manifest_of(folder, names, pending, known), what=str(folder / MANIFEST),
+                      indent=1) + "\n"
+    tmp = folder / f"{partial_prefix(MANIFEST)}tmp.partial"
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, folder / MANIFEST)
+    return folder / MANIFEST
+
+
+def read_manifest(folder: Path) -> dict[str, Any] | str | None:
+    """The manifest, None when absent, or a string saying why it cannot be read."""
+    p = folder / MANIFEST
+    if not p.is_file():
+        return None
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return f"{MANIFEST} is not readable JSON ({err})"
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(
+            doc.get("files"), dict):
+        return f"{MANIFEST} is not a {FORMAT} manifest"
+    return doc
+
+
+def check_sizes(folder: Path) -> list[str]:
+    """Cheap: every file the manifest lists exists with its recorded size."""
+    doc = read_manifest(folder)
+    if doc is None:
+        return []
+    if isinstance(doc, str):
+        return [doc]
+    out = []
+    for name, entry in doc["files"].items():
+        p = folder / name
+        if not p.is_file():
+            out.append(f"{name} is missing")
+        elif p.stat().st_size != entry.get("size"):
+            out.append(f"{name} has {p.stat().st_size} bytes, {entry.get('size')} recorded")
+    return out
+
+
+def check_hashes(folder: Path) -> list[str]:
+    """Full: sizes, then every listed file's checksum."""
+    problems = check_sizes(folder)
+    doc = read_manifest(folder)
+    if problems or not isinstance(doc, dict):
+        return problems
+    for name, entry in doc["files"].items():
+        if hash_file(folder / name) != entry.get("blake2b"):
+            problems.append(f"{name} does not match its checksum (changed or corrupt)")
+    return problems
+
+
+@dataclass(frozen=True)
+class EntryKind:
+    """A kind of cache entry: how to recognise one, and its cheap checks."""
+
+    name: str
+    detect: Callable[[Path], bool]
+    check: Callable[[Path], list[str]]
+
+
+def _embedding_kind() -> EntryKind:
+    from collage.features.store import check_entry, is_entry
+
+    return EntryKind("embedding store", is_entry, check_entry)
+
+
+ENTRY_KINDS: list[Callable[[], EntryKind]] = [_embedding_kind]
+
+
+def _kinds() -> list[EntryKind]:
+    return [make() for make in ENTRY_KINDS]
+
+
+def verify_entry(folder: str | os.PathLike[str], *, deep: bool = True) -> list[Problem]:
+    """Problems of the one entry `folder` (empty: it is sound)."""
+    folder = Path(folder)
+    kind = next((k for k in _kinds() if k.detect(folder)), None)
+    what = (kind.check(folder) if kind else []) + (
+        check_hashes(folder) if deep else check_sizes(folder))
+    name = kind.name if kind else "entry"
+    return [Problem(str(folder), w, name) for w in dict.fromkeys(what)]
+
+
+def verify_tree(path: str | os.PathLike[str], *, deep: bool = True
+                ) -> tuple[list[Path], list[Problem]]:
+    """Every entry under `path` (or `path` itself): (entries found, their problems).
+
+    Hidden folders (work in progress, `.partial`s) are skipped: they are not entries yet.
+    """
+    root = Path(path)
+    kinds = _kinds()
+    entries: list[Path] = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        here = Path(dirpath)
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        if MANIFEST in filenames or any(k.detect(here) for k in kinds):
+            entries.append(here)
+            dirnames[:] = []  # an entry's subfolders belong to it
+    problems = [p for e in entries for p in verify_entry(e, deep=deep)]
+    return entries, problems
