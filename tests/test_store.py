@@ -186,7 +186,7 @@ def test_cli_embed_real_robomimic(tmp_path) -> None:
     if not data.is_file():
         pytest.skip(f"real test data absent: {data}")
     code = main(["embed", str(data), "--modality", "visual", "--set", "image_size=32",
-                 "--camera", "agentview", "--cache", str(tmp_path), "--quiet"])
+                 "--embed-camera", "agentview", "--cache", str(tmp_path), "--quiet"])
     assert code == 0
     (folder,) = [p for p in tmp_path.iterdir() if p.name.startswith("efficientnet-lite0")]
     meta = read_meta(folder)

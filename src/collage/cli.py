@@ -61,24 +61,41 @@ def _terminate_like_ctrl_c(main_pid: int) -> Iterator[None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: user errors become one line on stderr and exit code 2."""
+    """Entry point: user errors, usage errors and a full disk become one line on stderr
+    and exit code 2."""
+    from collage.atomic import disk_full_error, is_disk_full
+
+    def one_line(text: str) -> str:
+        # One line, even when the message quotes a library's multi-line error.
+        return " ".join(line.strip() for line in str(text).splitlines() if line.strip())
+
     try:
         with _terminate_like_ctrl_c(os.getpid()):
             cli.main(args=argv, prog_name="collage", standalone_mode=False)
     except UserError as err:
-        # One line, even when the message quotes a library's multi-line error.
-        text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
-        click.echo(f"collage: error: {text}", err=True)
+        click.echo(f"collage: error: {one_line(str(err))}", err=True)
         return 2
     except click.exceptions.Abort:
         click.echo("collage: aborted", err=True)
         return 130
+    except click.UsageError as err:
+        path = err.ctx.command_path if err.ctx is not None else "collage"
+        click.echo(f"{path}: error: {one_line(err.format_message())} (see `{path} --help`)",
+                   err=True)
+        return err.exit_code
     except click.ClickException as err:
-        err.show()
+        click.echo(f"collage: error: {one_line(err.format_message())}", err=True)
         return err.exit_code
     except KeyboardInterrupt:
         click.echo("collage: interrupted", err=True)
         return 130
+    except (OSError, RuntimeError) as err:
+        # A writer that did not name its file: still one line, never a traceback.
+        if not is_disk_full(err):
+            raise
+        where = getattr(err, "filename", None) or "output"
+        click.echo(f"collage: error: {one_line(str(disk_full_error(where, err)))}", err=True)
+        return 2
     return 0
 
 

@@ -10,6 +10,8 @@ from typing import Any
 
 import click
 
+from collage.commands.reader_options import reader_options
+
 MODALITIES = ("visual", "motion", "shape", "language", "state")
 
 
@@ -29,7 +31,7 @@ def parse_key_values(items: tuple[str, ...]) -> dict[str, Any]:
 
 
 def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, cameras: Any,
-             batch_size: int, epochs: int | None, progress: bool) -> Any:
+             batch_size: int, epochs: int | None, progress: bool, reader: Any) -> Any:
     """Load the trained model from --model or the cache, else fit on the prior and save."""
     from collage.data import open_dataset
     from collage.features import load_encoder
@@ -42,10 +44,11 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
 
             raise UserError(f"--model {model}: holds a {loaded.name}, not a {encoder.name}")
         return loaded
-    prior = open_dataset(prior_path)
+    prior = open_dataset(prior_path, reader)
     key = stable_hash({"config": dataclasses.asdict(encoder.config), "cameras": cameras,
                        "epochs": epochs, "batch_size": batch_size})
-    cached = cache / "models" / f"{encoder.name}-{prior.fingerprint[:12]}-{key[:12]}.pt"
+    fp = prior.fingerprint_of(encoder.reads(), cameras)
+    cached = cache / "models" / f"{encoder.name}-{fp[:12]}-{key[:12]}.pt"
     if cached.is_file():
         enc = load_encoder(cached)
     else:
@@ -67,8 +70,9 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
                    "encoders`).")
 @click.option("--cache", required=True, type=click.Path(file_okay=False),
               help="Embedding store folder.")
-@click.option("--camera", "cameras", multiple=True,
-              help="Camera to use (repeatable; default: all; several are averaged).")
+@click.option("--embed-camera", "embed_cameras", multiple=True, metavar="NAME",
+              help="Camera to embed (repeatable; default: every loaded camera with the "
+                   "streams the encoder needs); several are averaged per frame.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Encoder option, e.g. --set image_size=224 --set model=DIR (repeatable).")
 @click.option("--prior", default=None, type=click.Path(),
@@ -79,9 +83,11 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
               help="Trainable encoders: training epochs (default: the encoder's).")
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@reader_options
 def embed_command(path: str, modality: str, encoder_name: str | None, cache: str,
-                  cameras: tuple[str, ...], sets: tuple[str, ...], prior: str | None,
-                  model: str | None, epochs: int | None, batch_size: int, quiet: bool) -> None:
+                  embed_cameras: tuple[str, ...], sets: tuple[str, ...], prior: str | None,
+                  model: str | None, epochs: int | None, batch_size: int, quiet: bool,
+                  reader: Any) -> None:
     """Embed every frame (language: every episode) of the dataset at PATH."""
     from collage.atomic import check_dir_location, check_output
     from collage.data import open_dataset
@@ -91,11 +97,11 @@ def embed_command(path: str, modality: str, encoder_name: str | None, cache: str
     if model and not Path(model).is_file():
         check_output(model)  # the fitted model is saved there: fail before fitting
     encoder = get_encoder(modality, encoder_name, **parse_key_values(sets))
-    cams = list(cameras) or None
-    dataset = open_dataset(path)
+    cams = list(embed_cameras) or None
+    dataset = open_dataset(path, reader)
     if encoder.trainable and not encoder.ready:
         encoder = _trained(encoder, prior or path, model, Path(cache), cams, batch_size,
-                           epochs, not quiet)
+                           epochs, not quiet, reader)
     emb = embed_dataset(dataset, encoder, cache, batch_size=batch_size, cameras=cams,
                         progress=not quiet)
     click.echo(f"{store_dir(cache, dataset, encoder, cams)}")

@@ -8,6 +8,7 @@ from typing import Any
 
 import click
 
+from collage.commands.reader_options import reader_options
 from collage.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -85,6 +86,7 @@ def _check_new_output(path: Path, what: str) -> None:
               help="Override any config value, e.g. --set model.cameras='[\"corner\"]'.")
 @click.option("--text-encoder", default="language", show_default=True,
               help="collage.features encoder for instructions.")
+@reader_options
 def weigh(
     retrieved: tuple[str, ...],
     more_retrieved: tuple[str, ...],
@@ -100,6 +102,7 @@ def weigh(
     seed: int | None,
     sets: tuple[str, ...],
     text_encoder: str,
+    reader: Any,
 ) -> None:
     """Weigh retrieved sets by how well a reference policy on each explains the target."""
     from collage.data import open_dataset
@@ -126,8 +129,8 @@ def weigh(
     if names and len(names) != len(paths):
         raise UserError(f"--name: got {len(names)} names for {len(paths)} retrieved sets")
     mods = modality_names(paths, names)
-    datasets = {n: open_dataset(p) for n, p in zip(mods, paths, strict=True)}
-    target_ds = open_dataset(target)
+    datasets = {n: open_dataset(p, reader) for n, p in zip(mods, paths, strict=True)}
+    target_ds = open_dataset(target, reader)
     encoder = resolve_text_encoder(text_encoder)
     result = estimate_weights(datasets, target_ds, model, reference, encoder, optim)
     write_weights(result, out)
@@ -154,6 +157,7 @@ def weigh(
               help="Override any config value, e.g. --set optim.lr=3e-4.")
 @click.option("--resume/--no-resume", default=True, show_default=True,
               help="Continue from the latest checkpoint in --out.")
+@reader_options
 def train(
     config_path: str,
     out: str | None,
@@ -167,6 +171,7 @@ def train(
     threads: int | None,
     sets: tuple[str, ...],
     resume: bool,
+    reader: Any,
 ) -> None:
     """Train the final policy (weighted sampling over the retrieved sets)."""
     from collage.data import open_dataset
@@ -204,10 +209,10 @@ def train(
     run = run_config_from_mapping(doc, config_path)
     if run.data.weights and not Path(run.data.weights).is_file():
         raise UserError(f"data.weights: {run.data.weights}: no such file")
-    target = open_dataset(run.data.target)
-    retrieved = [open_dataset(p) for p in run.data.retrieved] if run.data.mode in (
+    target = open_dataset(run.data.target, reader)
+    retrieved = [open_dataset(p, reader) for p in run.data.retrieved] if run.data.mode in (
         "collage", "na_fusion") else []
-    prior = open_dataset(run.data.prior) if run.data.mode == "multitask" else None
+    prior = open_dataset(run.data.prior, reader) if run.data.mode == "multitask" else None
     path = train_final(run, target, retrieved, prior, resume=resume)
     click.echo(f"wrote {path}")
 

@@ -8,6 +8,8 @@ from typing import Any
 
 import click
 
+from collage.commands.reader_options import reader_options
+
 log = logging.getLogger(__name__)
 
 MODALITIES = ("visual", "motion", "shape", "language", "state")
@@ -47,12 +49,15 @@ def _segment_params(eps: float, min_len: int) -> Any:
     help="Segments shorter than this merge into the next.",
 )
 @click.option("--json", "as_json", is_flag=True, help="One JSON object: episode key → bounds.")
-def segment_command(target: str, eps: float, min_len: int, as_json: bool) -> None:
+@reader_options
+def segment_command(target: str, eps: float, min_len: int, as_json: bool, reader: Any) -> None:
     """Split every demo of TARGET into sub-trajectories at end-effector pauses."""
-    from collage.data import open_dataset
+    from collage.data import ee_pos_note, open_dataset
     from collage.retrieval.segment import segment_episodes
 
-    ds = open_dataset(target)
+    ds = open_dataset(target, reader)
+    if (note := ee_pos_note(ds)) is not None:
+        log.warning("%s: %s", target, note)
     params = _segment_params(eps, min_len)
     segs = segment_episodes([ep.ee_pos for ep in ds], params)
     keys = [ds[i].key for i in range(len(ds))]
@@ -121,7 +126,9 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     help="A trained encoder saved by `collage embed --model` (BR/FR, flow-ae).",
 )
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Encoder option.")
-@click.option("--camera", "cameras", multiple=True, help="Camera(s) to embed (default: all).")
+@click.option("--embed-camera", "embed_cameras", multiple=True, metavar="NAME",
+              help="Camera to embed (repeatable; default: every loaded camera); several are "
+                   "averaged per frame.")
 @click.option(
     "--k",
     "k",
@@ -209,6 +216,7 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
 @click.option("--overwrite", is_flag=True, help="Replace existing output files.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@reader_options
 def retrieve_command(
     prior: str,
     target: str,
@@ -216,7 +224,7 @@ def retrieve_command(
     encoder_name: str | None,
     model: str | None,
     sets: tuple[str, ...],
-    cameras: tuple[str, ...],
+    embed_cameras: tuple[str, ...],
     k: int,
     per_segment: bool,
     cache: str,
@@ -238,11 +246,12 @@ def retrieve_command(
     batch_size: int,
     overwrite: bool,
     quiet: bool,
+    reader: Any,
 ) -> None:
     """Retrieve prior data for the TARGET demos with one feature modality."""
-    from collage.atomic import check_dir_location, check_output
+    from collage.atomic import atomic_files, check_dir_location, check_output
     from collage.commands.embed import parse_key_values
-    from collage.data import open_dataset
+    from collage.data import ee_pos_note, open_dataset
     from collage.errors import UserError
     from collage.features import embed_dataset
     from collage.retrieval.engine import EngineOptions
@@ -259,9 +268,9 @@ def retrieve_command(
             check_output(path, overwrite=overwrite)
     check_dir_location(cache)
     progress = not quiet
-    cams = list(cameras) or None
-    prior_ds = open_dataset(prior)
-    target_ds = open_dataset(target)
+    cams = list(embed_cameras) or None
+    prior_ds = open_dataset(prior, reader)
+    target_ds = open_dataset(target, reader)
     encoder = _encoder(modality, encoder_name, parse_key_values(sets), model, cache)
     if method == "auto":
         if modality == "language":
@@ -284,7 +293,7 @@ def retrieve_command(
         embed_dataset(ds, encoder, cache, batch_size=batch_size, cameras=cams, progress=progress)
         for ds in (prior_ds, target_ds)
     )
-    name = str(prior)
+    name = prior_ds.path  # absolute: the table says which prior it indexes
     if method == "language":
         matches = retrieve_language(
             target_emb,
@@ -310,6 +319,8 @@ def retrieve_command(
             raise UserError(
                 f"{cache}: target embeddings do not list the target's episodes in order"
             )
+        if (note := ee_pos_note(target_ds)) is not None:
+            log.warning("%s: %s", target, note)
         segs = segment_episodes([ep.ee_pos for ep in episodes], _segment_params(eps, min_len))
         backend = "numba" if device == "cpu" else "torch"
         matches = retrieve_subtrajectories(
@@ -325,21 +336,26 @@ def retrieve_command(
                 backend=backend, device=device, progress=progress, prune_dims=prune_dims
             ),
         )
-    write_matches(out, matches, overwrite=overwrite)
+    # The matches table and the retrieved set belong together: both are written under
+    # temporary names and renamed only when both are complete, the table last.
+    outputs = [retrieved, out] if retrieved else [out]
+    with atomic_files(outputs, overwrite=overwrite) as tmps:
+        if retrieved:
+            write_retrieved_set(
+                tmps[0],
+                matches,
+                prior_ds,
+                frame_stack=frame_stack,
+                action_chunk=action_chunk,
+                overwrite=True,
+                env_meta=prior_ds.meta.get("env_args"),
+            )
+        write_matches(tmps[-1], matches, overwrite=True)
     click.echo(
         f"{out}: {len(matches)} matches ({method}, {modality}, "
         f"{sum(m.length for m in matches)} frames)"
     )
     if retrieved:
-        write_retrieved_set(
-            retrieved,
-            matches,
-            prior_ds,
-            frame_stack=frame_stack,
-            action_chunk=action_chunk,
-            overwrite=overwrite,
-            env_meta=prior_ds.meta.get("env_meta"),
-        )
         click.echo(f"{retrieved}: retrieved set, {len(matches)} windows")
 
 

@@ -13,8 +13,9 @@ from collage.data.episode import (
     episode_fingerprint,
 )
 from collage.data.open import detect_format, open_dataset
-from collage.data.options import ORIENTATIONS, ReaderOptions
+from collage.data.options import ORIENTATIONS, ReaderOptions, reader_options_for
 from collage.data.robomimic_writer import write_robomimic
+from collage.data.summary import ee_pos_note
 
 __all__ = [
     "ORIENTATIONS",
@@ -25,7 +26,9 @@ __all__ = [
     "Provenance",
     "ReaderOptions",
     "detect_format",
+    "ee_pos_note",
     "episode_fingerprint",
     "open_dataset",
+    "reader_options_for",
     "write_robomimic",
 ]

@@ -12,6 +12,19 @@ from collage.data.episode import Dataset
 from collage.data.lazy import episode_infos
 
 
+def ee_pos_note(ds: Dataset) -> str | None:
+    """A warning when ee_pos is a state's first three entries (no end-effector key), else
+    None. `segment` and the experiment runner print it; `info` shows it."""
+    info = ds.meta.get("ee_pos") or {}
+    if not info.get("from_state"):
+        return None
+    keys = ", ".join(info.get("keys") or ["a state"])
+    return (f"no end-effector position key: ee_pos is the first 3 entries of {keys} "
+            "(joint angles on a joint-space robot, where segmenting at end-effector pauses "
+            "finds none and cuts fixed-length pieces); name the key with --ee-pos-key "
+            "([data].ee_pos_keys in a config)")
+
+
 def _shape_list(shapes: set[tuple[int, ...]]) -> list[list[int]]:
     return [list(s) for s in sorted(shapes)]
 
@@ -30,6 +43,9 @@ class DatasetSummary:
     low_dim: dict[str, set[tuple[int, ...]]] = field(default_factory=dict)
     cameras: dict[str, dict[str, set[tuple[int, ...]]]] = field(default_factory=dict)
     camera_episodes: Counter[str] = field(default_factory=Counter)
+    camera_missing: Counter[str] = field(default_factory=Counter)  # episodes lacking files
+    ee_keys: Counter[str] = field(default_factory=Counter)
+    ee_from_state: bool = False
 
     def to_json(self) -> dict[str, Any]:
         """One JSON object; `tasks` maps task (or instruction) to its episode count."""
@@ -39,6 +55,7 @@ class DatasetSummary:
             "episodes": self.episodes,
             "frames": self.frames,
             "episode_length": {"min": self.min_length, "max": self.max_length},
+            "ee_pos": {"keys": sorted(self.ee_keys), "from_state": self.ee_from_state},
             "tasks": dict(sorted(self.tasks.items(), key=lambda kv: (-kv[1], kv[0]))),
             "keys": {
                 "actions": _shape_list(self.actions),
@@ -54,6 +71,8 @@ class DatasetSummary:
                     ),
                     **{stream: _shape_list(streams[stream])
                        for stream in ("rgb", "depth", "segmentation") if stream in streams},
+                    **({"missing_files": self.camera_missing[name]}
+                       if self.camera_missing[name] else {}),
                 }
                 for name, streams in sorted(self.cameras.items())
             },
@@ -65,6 +84,7 @@ class DatasetSummary:
             f"{self.path}  ({self.format})",
             f"episodes: {self.episodes}   frames: {self.frames}   "
             f"length: {self.min_length}..{self.max_length}",
+            f"ee_pos: {self._ee_text()}",
             f"tasks: {len(self.tasks)}",
         ]
         lines += [f"  {n:6d}  {task}" for task, n in j["tasks"].items()]
@@ -74,12 +94,22 @@ class DatasetSummary:
         for name, info in j["cameras"].items():
             streams = ", ".join(
                 f"{stream} {' | '.join('x'.join(map(str, s)) for s in shapes)}"
-                for stream, shapes in info.items() if stream not in ("episodes", "resolution")
+                for stream, shapes in info.items()
+                if stream not in ("episodes", "resolution", "missing_files")
             )
-            lines.append(f"  {name}: {streams}  ({info['episodes']} episodes)")
+            missing = (f"; MISSING: its files are absent for {info['missing_files']} episodes"
+                       if info.get("missing_files") else "")
+            lines.append(f"  {name}: {streams}  ({info['episodes']} episodes{missing})")
         if not j["cameras"]:
             lines.append("  (none)")
         return "\n".join(lines)
+
+    def _ee_text(self) -> str:
+        keys = ", ".join(sorted(self.ee_keys)) or "?"
+        if not self.ee_from_state:
+            return keys
+        return (f"first 3 entries of {keys} (no end-effector key found: on a joint-space "
+                "robot these are joint angles; name the key with --ee-pos-key)")
 
 
 def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
@@ -92,6 +122,11 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
         s.tasks[info.task] += 1
         s.actions.add(info.actions)
         s.ee_pos.add(info.ee_pos)
+        if info.ee_pos_key:
+            s.ee_keys[info.ee_pos_key] += 1
+        s.ee_from_state |= info.ee_from_state
+        for name in info.missing_cameras:
+            s.camera_missing[name] += 1
         for k, shape in info.low_dim.items():
             s.low_dim.setdefault(k, set()).add(shape)
         for name, streams in info.cameras.items():
@@ -99,6 +134,10 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
             entry = s.cameras.setdefault(name, {})
             for stream, shape in streams.items():
                 entry.setdefault(stream, set()).add(shape)
+    meta_ee = ds.meta.get("ee_pos") or {}
+    if not s.ee_keys and meta_ee:  # episodes described by building them know no key
+        s.ee_keys.update({k: 0 for k in meta_ee.get("keys", [])})
+        s.ee_from_state = bool(meta_ee.get("from_state"))
     s.episodes = len(lengths)
     s.frames = int(sum(lengths))
     s.min_length = min(lengths, default=0)

@@ -1,0 +1,79 @@
+"""The reader flags every command that opens a dataset takes, with one meaning per name.
+
+`@reader_options` adds `--camera` (cameras to load), `--image-orientation`,
+`--ee-pos-key`, `--state-key`, `--action-key`, `--instruction-key` and `--split`, and
+hands the command one `reader: ReaderOptions` argument built by
+`options_from_flags`. The config file's `[data]` table takes the same keys
+(`collage.data.options.reader_options_for`). Cameras to embed and average are another
+thing, `--embed-camera` on `embed` and `retrieve`.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import click
+
+ORIENTATION_CHOICES = ("as-stored", "rotate-180", "flip-vertical")
+FLAGS = ("cameras", "image_orientation", "ee_pos_keys", "state_keys", "action_keys",
+         "instruction_keys", "split")
+
+
+def options_from_flags(
+    *,
+    cameras: Sequence[str] = (),
+    image_orientation: str = "as-stored",
+    ee_pos_keys: Sequence[str] = (),
+    state_keys: Sequence[str] = (),
+    action_keys: Sequence[str] = (),
+    instruction_keys: Sequence[str] = (),
+    split: str | None = None,
+) -> Any:
+    """The `ReaderOptions` for the flags' values (an empty flag keeps the default)."""
+    from collage.data import ReaderOptions
+
+    return ReaderOptions.from_settings(
+        cameras=cameras, image_orientation=image_orientation, ee_pos_keys=ee_pos_keys,
+        state_keys=state_keys, action_keys=action_keys, instruction_keys=instruction_keys,
+        split=split,
+    )
+
+
+def reader_options(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Decorate a click command: add the reader flags, pass `reader=ReaderOptions(...)`."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        flags = {name: kwargs.pop(name) for name in FLAGS}
+        return func(*args, reader=options_from_flags(**flags), **kwargs)
+
+    decorators = [
+        click.option("--camera", "cameras", multiple=True, metavar="NAME",
+                     help="Load only this camera (repeatable; default: all). A name the data "
+                          "lacks is an error listing the cameras it has."),
+        click.option("--image-orientation", type=click.Choice(ORIENTATION_CHOICES),
+                     default="as-stored", show_default=True,
+                     help="Turn frames on read; LIBERO stores them upside down (rotate-180)."),
+        click.option("--ee-pos-key", "ee_pos_keys", multiple=True, metavar="KEY",
+                     help="End-effector position key (repeatable, first present wins). "
+                          "Default: ee_pos, robot0_eef_pos, eef_pos, else the first 3 entries "
+                          "of a state (--state-key); naming a key turns that fallback off."),
+        click.option("--state-key", "state_keys", multiple=True, metavar="KEY",
+                     help="State whose first 3 entries are the end-effector xyz, used when no "
+                          "end-effector key exists (repeatable; default: state, "
+                          "cartesian_position)."),
+        click.option("--action-key", "action_keys", multiple=True, metavar="KEY",
+                     help="Action key (repeatable, first present wins; default: actions, "
+                          "action)."),
+        click.option("--instruction-key", "instruction_keys", multiple=True, metavar="KEY",
+                     help="RLDS: the feature holding the instruction (repeatable; default: "
+                          "language_instruction, natural_language_instruction, instruction, "
+                          "task)."),
+        click.option("--split", default=None, metavar="NAME",
+                     help="RLDS/TFDS: read only this split's shards."),
+    ]
+    for deco in reversed(decorators):
+        wrapper = deco(wrapper)
+    return wrapper
