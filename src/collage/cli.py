@@ -19,7 +19,7 @@ import click
 from collage import __version__
 from collage.errors import UserError
 
-COMMAND_MODULES = ("data", "generate", "embed", "retrieve", "policy", "experiment")
+COMMAND_MODULES = ("data", "generate", "embed", "retrieve", "policy", "experiment", "cache")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         with _terminate_like_ctrl_c(os.getpid()):
-            cli.main(args=argv, prog_name="collage", standalone_mode=False)
+            code = cli.main(args=argv, prog_name="collage", standalone_mode=False)
     except UserError as err:
         click.echo(f"collage: error: {one_line(str(err))}", err=True)
         return 2
@@ -80,8 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except click.UsageError as err:
         path = err.ctx.command_path if err.ctx is not None else "collage"
-        click.echo(f"{path}: error: {one_line(err.format_message())} (see `{path} --help`)",
-                   err=True)
+        message = one_line(err.format_message()).rstrip(".")
+        click.echo(f"{path}: error: {message} (see `{path} --help`)", err=True)
         return err.exit_code
     except click.ClickException as err:
         click.echo(f"collage: error: {one_line(err.format_message())}", err=True)
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         where = getattr(err, "filename", None) or "output"
         click.echo(f"collage: error: {one_line(str(disk_full_error(where, err)))}", err=True)
         return 2
-    return 0
+    return code if isinstance(code, int) else 0  # a command's ctx.exit(n)
 
 
 if __name__ == "__main__":

@@ -70,7 +70,11 @@ class FilesDataConfig:
     """Datasets on disk, read with `collage.data.open_dataset`.
 
     prior: files or folders forming D_prior. targets: one dataset per target task; the
-    first `target_demos` episodes of each are D_target.
+    first `target_demos` episodes of each are D_target. The reader keys mean what the
+    CLI's reader flags mean (`collage.data.reader_options_for` turns this table into
+    `ReaderOptions`; empty keeps the default): cameras to load, image_orientation,
+    ee_pos_keys (naming keys turns off the state[:3] fallback), state_keys, action_keys,
+    instruction_keys, split (RLDS).
     """
 
     prior: tuple[str, ...] = ()
@@ -78,6 +82,11 @@ class FilesDataConfig:
     target_demos: int = 5
     image_orientation: str = "as-stored"
     cameras: tuple[str, ...] = ()
+    ee_pos_keys: tuple[str, ...] = ()
+    state_keys: tuple[str, ...] = ()
+    action_keys: tuple[str, ...] = ()
+    instruction_keys: tuple[str, ...] = ()
+    split: str = ""
 
 
 @dataclass(frozen=True)

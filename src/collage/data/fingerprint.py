@@ -14,8 +14,9 @@ changes (and breaks) nothing else. Every byte of a selected stream counts:
   hashed beside them.
 
 Hashing stored bytes reads the file once (no decoding, far cheaper than embedding), and
-the result is remembered per (file, device, inode, size, mtime) in memory and in a small
-SQLite file (`COLLAGE_FINGERPRINT_CACHE`, default `~/.cache/collage/fingerprints.sqlite3`),
+the result is remembered per (file, device, inode, size, ctime, mtime) in memory and in a
+small SQLite file (`COLLAGE_FINGERPRINT_CACHE`, default
+`~/.cache/collage/fingerprints.sqlite3`; "off" keeps it in memory only),
 so a second fingerprint of an unchanged file costs a `stat`. Any write to a file changes
 its size or mtime; a file whose mtime is within `RACY_SECONDS` of now is never remembered
 (it could change again within the clock's resolution), as git does for its index.
@@ -164,14 +165,18 @@ STATS = {"hashed_bytes": 0, "memo_hits": 0}  # for tests and the benchmark
 
 
 def _file_key(path: str) -> tuple[Any, ...] | None:
-    """(path, dev, inode, size, mtime) of a file, or None if it is missing."""
+    """(path, dev, inode, size, ctime, mtime) of a file, or None if it is missing.
+
+    ctime too: an edit whose mtime was put back (`touch -r`) still changes the ctime.
+    """
     try:
         st = os.stat(path)
     except FileNotFoundError:
         return None
     except OSError as err:
         raise UserError(f"{path}: cannot read ({err.strerror})") from None
-    return (os.path.abspath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    return (os.path.abspath(path), st.st_dev, st.st_ino, st.st_size, st.st_ctime_ns,
+            st.st_mtime_ns)
 
 
 def stored_digest(ref: StoredBytes) -> str:

@@ -329,9 +329,9 @@ class _RldsSource:
         with open(rec.file, "rb") as f:
             for role, kind, shape, spans, wires in rec.numeric:
                 chunks = _read_spans(f, rec.offset, spans)
-                arr = decode_numeric(kind, chunks, wires)
+                arr = decode_numeric(kind, chunks, wires).reshape(rec.length, *shape)
                 check_finite(arr, file=rec.file, episode=rec.key, key=names.get(role, role))
-                arrays[role] = arr.astype(np.float32).reshape(rec.length, *shape)
+                arrays[role] = arr.astype(np.float32)
         ee = arrays["ee"].reshape(rec.length, -1)[:, :3]
         low_dim = {
             name[len(OBS):].replace("/", "."): arr

@@ -2,8 +2,10 @@
 
 Each match [start, end) becomes the frames start - frame_stack .. end + action_chunk - 1 of
 its prior episode, indices clamped to the episode so edge frames repeat (STRAP pads the
-same way for frame stacking and action chunking). Provenance keeps the source file, the
-prior episode key, its task and the unpadded [start, end); attrs keep the match itself.
+same way for frame stacking and action chunking). Provenance keeps the source file
+(absolute), the prior episode key, its task, the unpadded [start, end) and the prior
+episode's content fingerprint; attrs keep the match itself. Rewards and dones are the
+prior's at the window's frames where it has them (else the writer's zeros and final 1).
 """
 
 from __future__ import annotations
@@ -15,7 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from collage.data.episode import Camera, Dataset, Episode, LazyArray, Provenance
+from collage.data.episode import (
+    Camera,
+    Dataset,
+    Episode,
+    LazyArray,
+    Provenance,
+    episode_fingerprint,
+)
 from collage.errors import UserError
 from collage.retrieval.matches import Match
 
@@ -58,6 +67,10 @@ def window_episode(
         )
     idx = window_indices(match.start, match.end, t, frame_stack, action_chunk)
     prov = ep.provenance
+    source = prov.source if prov and prov.source else source
+    if source and os.path.exists(source):
+        source = os.path.abspath(source)
+    fingerprint = prov.fingerprint if prov and prov.fingerprint else episode_fingerprint(ep)
     return Episode(
         key=f"{match.modality}/{match.episode_key}/{match.start}-{match.end}",
         instruction=ep.instruction,
@@ -66,11 +79,12 @@ def window_episode(
         low_dim={k: _take(v, idx) for k, v in ep.low_dim.items()},
         cameras={k: _slice_camera(c, idx) for k, c in ep.cameras.items()},
         provenance=Provenance(
-            source=prov.source if prov and prov.source else source,
+            source=source,
             episode_key=prov.episode_key if prov else ep.key,
             task=ep.task,
             start=(prov.start if prov else 0) + match.start,
             end=(prov.start if prov else 0) + match.end,
+            fingerprint=fingerprint,
         ),
         attrs={
             "modality": match.modality,
@@ -82,6 +96,8 @@ def window_episode(
             "pad_before": frame_stack,
             "pad_after": action_chunk,
         },
+        rewards=None if ep.rewards is None else _take(ep.rewards, idx),
+        dones=None if ep.dones is None else _take(ep.dones, idx),
     )
 
 
