@@ -341,7 +341,7 @@ def fingerprint(
 
     selected = parse_streams(streams)
     h = hashlib.blake2b(digest_size=16)
-    h.update(f"{FORMAT}|{len(dataset)}|{selected}|{cameras}".encode())
+    h.update(f"{FORMAT}|{len(dataset)}|{selected}".encode())  # cameras: per episode
     bar = tqdm(total=len(dataset), desc="fingerprint", unit="ep", leave=False,
                disable=not progress)
     with contextlib.closing(bar):
