@@ -363,8 +363,20 @@ def atomic_files(
     try:
         for dst in paths:
             tmps.append(_tmp_sibling(dst))
-        with disk_full_as_user_error(paths[0], shown=", ".join(str(p) for p in paths)):
-            yield tuple(tmps)
+        try:
+            with disk_full_as_user_error(paths[0], shown=", ".join(str(p) for p in paths)):
+                yield tuple(tmps)
+        except UserError as err:
+            # A writer told to write into one of our temporaries names it (or its own
+            # temporary beside it): name the destination instead.
+            text = str(err)
+            for tmp, dst in zip(tmps, paths, strict=True):
+                own = re.escape(str(tmp.parent / f".{tmp.name}.")) + r"[^\s:]*\.partial"
+                text = re.sub(own, lambda _, d=dst: str(d), text)  # type: ignore[misc]
+                text = text.replace(str(tmp), str(dst))
+            if text == str(err):
+                raise
+            raise UserError(text) from None
         for tmp, dst in zip(tmps, paths, strict=True):
             os.replace(tmp, dst)
     finally:

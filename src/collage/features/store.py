@@ -162,8 +162,9 @@ _META_KEYS = {"layout": str, "n_rows": int, "dim": int, "offsets": list, "episod
 
 
 def is_entry(root: Path) -> bool:
-    """Whether `root` looks like a completed store folder (its completion mark exists)."""
-    return (root / META).is_file()
+    """Whether `root` looks like a completed store folder (its completion mark beside its
+    plan or vectors; other caches' entries have a meta.json too)."""
+    return (root / META).is_file() and ((root / PLAN).is_file() or (root / VECTORS).exists())
 
 
 def _read_meta_checked(root: Path) -> tuple[dict[str, Any] | None, list[str]]:
