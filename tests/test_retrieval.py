@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from collage.data.episode import Camera, Dataset, Episode, Provenance
+from collage.data.episode import Camera, Dataset, Episode, Provenance, episode_fingerprint
 from collage.errors import UserError
 from collage.features.types import FrameEmbeddings
 from collage.retrieval import (
@@ -257,7 +257,9 @@ def test_retrieved_set_windows_and_provenance(tmp_path) -> None:  # type: ignore
     (ep,) = list(iter_windows([match], prior, frame_stack=2, action_chunk=3))
     np.testing.assert_array_equal(ep.actions[:, 0], [0, 0, 1, 2, 3, 4, 5, 5])
     np.testing.assert_array_equal(ep.cameras["front"].rgb[:, 0, 0, 0], [0, 0, 1, 2, 3, 4, 5, 5])
-    assert ep.provenance == Provenance("prior.hdf5", "b", "drawer-open", 1, 4)
+    # Where it came from, and what the source episode held (its content fingerprint).
+    assert ep.provenance == Provenance("prior.hdf5", "b", "drawer-open", 1, 4,
+                                       fingerprint=episode_fingerprint(prior[1]))
     assert ep.attrs["modality"] == "visual" and ep.attrs["cost"] == 0.5
     bad = dataclasses.replace(match, episode_key="zzz")
     with pytest.raises(UserError, match="no episode"):
