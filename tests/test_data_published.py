@@ -382,7 +382,7 @@ def test_non_finite_numbers_stop_with_file_episode_key_and_index(
 def test_nan_actions_stop_state_embedding(tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     path = _nan_file(tmp_path / "nan.hdf5", "actions", (2, 0))
-    code, _, err = run(["embed", str(path), "--modality", "state", "--cache",
+    code, _, err = run(["embed", str(path), "--modality", "br", "--cache",
                         str(tmp_path / "cache"), "--epochs", "1", "--quiet"], capsys)
     assert code == 2 and "actions is nan at index [2, 0]" in one_line_error(err)
     assert not any((tmp_path / "cache").glob("br-vae-*/vectors.npy"))
