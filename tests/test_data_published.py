@@ -212,6 +212,10 @@ def test_config_data_table_gives_the_same_reader_options() -> None:
         state_keys=("joints",), action_keys=("act",), instruction_keys=("lang",),
         split="train")
     assert reader_options_for(FilesDataConfig()) == ReaderOptions()
+    # As open_dataset keywords: only what differs from the defaults.
+    assert reader_options_for(FilesDataConfig()).overrides() == {}
+    assert reader_options_for(files).overrides()["ee_pos_keys"] == ["tcp"]
+    assert ReaderOptions(**reader_options_for(files).overrides()) == reader_options_for(files)
 
 
 # -------------------------------------------------------- 4: joint-space robots

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
@@ -92,6 +93,14 @@ class ReaderOptions:
                 f"{where}: camera(s) {', '.join(missing)} not found "
                 f"(cameras: {', '.join(sorted(have)) or 'none'})"
             )
+
+    def overrides(self) -> dict[str, Any]:
+        """The fields that differ from the defaults, as `open_dataset(path, **overrides)`
+        keywords (JSON-able: a stage key can hash them; defaults add nothing to it)."""
+        default = ReaderOptions()
+        return {f.name: list(v) if isinstance(v, tuple) else v
+                for f in dataclasses.fields(self)
+                if (v := getattr(self, f.name)) != getattr(default, f.name)}
 
     @classmethod
     def from_settings(
