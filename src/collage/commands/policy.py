@@ -8,6 +8,7 @@ from typing import Any
 
 import click
 
+from collage.commands.reader_options import reader_options
 from collage.errors import UserError
 from collage.policy.mixing import MIXINGS
 from collage.settings import SET_HELP, apply_overrides
@@ -64,6 +65,7 @@ def _check_new_output(path: Path, what: str) -> None:
               help=SET_HELP.format(root="the --config file", example="model.embed_dim=64"))
 @click.option("--text-encoder", default="language", show_default=True,
               help="collage.features encoder for instructions.")
+@reader_options
 def weigh(
     retrieved: tuple[str, ...],
     more_retrieved: tuple[str, ...],
@@ -79,6 +81,7 @@ def weigh(
     seed: int | None,
     sets: tuple[str, ...],
     text_encoder: str,
+    reader: Any,
 ) -> None:
     """Weigh retrieved sets by how well a reference policy on each explains the target."""
     from collage.data import open_dataset
@@ -104,8 +107,8 @@ def weigh(
     if names and len(names) != len(paths):
         raise UserError(f"--name: got {len(names)} names for {len(paths)} retrieved sets")
     mods = modality_names(paths, names)
-    datasets = {n: open_dataset(p) for n, p in zip(mods, paths, strict=True)}
-    target_ds = open_dataset(target)
+    datasets = {n: open_dataset(p, reader) for n, p in zip(mods, paths, strict=True)}
+    target_ds = open_dataset(target, reader)
     encoder = resolve_text_encoder(text_encoder)
     result = estimate_weights(datasets, target_ds, model, reference, encoder, optim)
     write_weights(result, out)
@@ -133,6 +136,7 @@ def weigh(
               help=SET_HELP.format(root="the --config file", example="optim.lr=3e-4"))
 @click.option("--resume/--no-resume", default=True, show_default=True,
               help="Continue from the latest checkpoint in --out.")
+@reader_options
 def train(
     config_path: str,
     out: str | None,
@@ -146,6 +150,7 @@ def train(
     threads: int | None,
     sets: tuple[str, ...],
     resume: bool,
+    reader: Any,
 ) -> None:
     """Train the final policy (weighted sampling over the retrieved sets)."""
     from collage.data import open_dataset
@@ -182,10 +187,10 @@ def train(
     run = run_config_from_mapping(doc, config_path)
     if run.data.weights and not Path(run.data.weights).is_file():
         raise UserError(f"data.weights: {run.data.weights}: no such file")
-    target = open_dataset(run.data.target)
+    target = open_dataset(run.data.target, reader)
     mixing = MIXINGS[run.data.mode]
-    retrieved = [open_dataset(p) for p in run.data.retrieved] if mixing.uses_sets else []
-    prior = open_dataset(run.data.prior) if mixing.uses_prior else None
+    retrieved = [open_dataset(p, reader) for p in run.data.retrieved] if mixing.uses_sets else []
+    prior = open_dataset(run.data.prior, reader) if mixing.uses_prior else None
     path = train_final(run, target, retrieved, prior, resume=resume)
     click.echo(f"wrote {path}")
 

@@ -8,6 +8,8 @@ from typing import Any
 
 import click
 
+from collage.commands.reader_options import reader_options
+
 log = logging.getLogger(__name__)
 
 # Choices come from the registries (collage.modalities, collage.retrieval.kinds), and
@@ -49,12 +51,15 @@ PRUNE_DIMS_OPTION = click.option(
     help="Segments shorter than this merge into the next.",
 )
 @click.option("--json", "as_json", is_flag=True, help="One JSON object: episode key → bounds.")
-def segment_command(target: str, eps: float, min_len: int, as_json: bool) -> None:
+@reader_options
+def segment_command(target: str, eps: float, min_len: int, as_json: bool, reader: Any) -> None:
     """Split every demo of TARGET into sub-trajectories at end-effector pauses."""
-    from collage.data import open_dataset
+    from collage.data import ee_pos_note, open_dataset
     from collage.retrieval.segment import segment_episodes
 
-    ds = open_dataset(target)
+    ds = open_dataset(target, reader)
+    if (note := ee_pos_note(ds)) is not None:
+        log.warning("%s: %s", target, note)
     params = SegmentParams(eps=eps, min_len=min_len)
     segs = segment_episodes([ep.ee_pos for ep in ds], params)
     keys = [ds[i].key for i in range(len(ds))]
@@ -129,7 +134,9 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help=SET_HELP.format(root="the encoder's options ([features.<modality>])",
                                    example="image_size=64"))
-@click.option("--camera", "cameras", multiple=True, help="Camera(s) to embed (default: all).")
+@click.option("--embed-camera", "embed_cameras", multiple=True, metavar="NAME",
+              help="Camera to embed (repeatable; default: every loaded camera); several are "
+                   "averaged per frame.")
 @click.option(
     "--retrieval",
     "kind",
@@ -221,6 +228,7 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
 @click.option("--overwrite", is_flag=True, help="Replace existing output files.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@reader_options
 def retrieve_command(
     prior: str,
     target: str,
@@ -228,7 +236,7 @@ def retrieve_command(
     encoder_name: str | None,
     model: str | None,
     sets: tuple[str, ...],
-    cameras: tuple[str, ...],
+    embed_cameras: tuple[str, ...],
     kind: str | None,
     k: int,
     per_segment: bool,
@@ -250,10 +258,11 @@ def retrieve_command(
     batch_size: int,
     overwrite: bool,
     quiet: bool,
+    reader: Any,
 ) -> None:
     """Retrieve prior data for the TARGET demos with one feature modality."""
-    from collage.atomic import check_dir_location, check_output
-    from collage.data import open_dataset
+    from collage.atomic import atomic_files, check_dir_location, check_output
+    from collage.data import ee_pos_note, open_dataset
     from collage.errors import UserError
     from collage.features import embed_dataset
     from collage.retrieval.kinds import RetrievalInputs, retrieve
@@ -267,7 +276,7 @@ def retrieve_command(
             check_output(path, overwrite=overwrite)
     check_dir_location(cache)
     progress = not quiet
-    cams = list(cameras) or None
+    cams = list(embed_cameras) or None
     kind = kind or MODALITIES[modality].retrieval
     spec = RETRIEVAL_KINDS[kind]
     # Every option checked by the one config checker, before the (possibly long) embedding.
@@ -276,8 +285,8 @@ def retrieve_command(
         "language_threshold": language_threshold, "state_fraction": state_fraction,
         "prune_dims": prune_dims}, "retrieve: option")
     n_frames = _budget(budget, budget_from) if spec.needs_budget else 0
-    prior_ds = open_dataset(prior)
-    target_ds = open_dataset(target)
+    prior_ds = open_dataset(prior, reader)
+    target_ds = open_dataset(target, reader)
     encoder = _encoder(modality, encoder_name, sets, model, cache)
     if bool(encoder.per_episode) != spec.per_episode:
         raise UserError(f"--retrieval {kind}: {encoder.name} embeds "
@@ -297,6 +306,8 @@ def retrieve_command(
             )
         from collage.retrieval.segment import SegmentParams
 
+        if (note := ee_pos_note(target_ds)) is not None:
+            log.warning("%s: %s", target, note)
         segments = segment_episodes([ep.ee_pos for ep in episodes],
                                     SegmentParams(eps=eps, min_len=min_len))
     matches = retrieve(
@@ -308,28 +319,33 @@ def retrieve_command(
             segments=segments,
             budget=n_frames,
             modality=modality,
-            prior_dataset=str(prior),
+            prior_dataset=prior_ds.path,  # absolute: the table says which prior it indexes
             backend="numba" if device == "cpu" else "torch",
             device=device,
             progress=progress,
         ),
         options,
     )
-    write_matches(out, matches, overwrite=overwrite)
+    # The matches table and the retrieved set belong together: both are written under
+    # temporary names and renamed only when both are complete, the table last.
+    outputs = [retrieved, out] if retrieved else [out]
+    with atomic_files(outputs, overwrite=overwrite) as tmps:
+        if retrieved:
+            write_retrieved_set(
+                tmps[0],
+                matches,
+                prior_ds,
+                frame_stack=frame_stack,
+                action_chunk=action_chunk,
+                overwrite=True,
+                env_meta=prior_ds.meta.get("env_args"),
+            )
+        write_matches(tmps[-1], matches, overwrite=True)
     click.echo(
         f"{out}: {len(matches)} matches ({kind}, {modality}, "
         f"{sum(m.length for m in matches)} frames)"
     )
     if retrieved:
-        write_retrieved_set(
-            retrieved,
-            matches,
-            prior_ds,
-            frame_stack=frame_stack,
-            action_chunk=action_chunk,
-            overwrite=overwrite,
-            env_meta=prior_ds.meta.get("env_meta"),
-        )
         click.echo(f"{retrieved}: retrieved set, {len(matches)} windows")
 
 
