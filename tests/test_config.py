@@ -164,6 +164,15 @@ def test_target_inside_the_prior_is_refused(
     text = _files_config(tmp_path, "folder/t.hdf5").replace('"prior.hdf5"', '"folder"')
     err = _cli_errors(tmp_path, text, capsys)
     assert "inside the prior" in err
+    # a copy of the target elsewhere in the prior: the same demonstrations
+    (tmp_path / "prior2").mkdir()
+    import shutil
+
+    shutil.copy(tmp_path / "folder" / "t.hdf5", tmp_path / "prior2" / "copy.hdf5")
+    lowdim = '[policy.model]\nobs_keys = ["joint_pos"]\n'
+    text = _files_config(tmp_path, "folder/t.hdf5", lowdim).replace('"prior.hdf5"', '"prior2"')
+    err = _cli_errors(tmp_path, text, capsys)
+    assert "is a copy of the target demonstration" in err
 
 
 def test_cli_unused_feature_section_and_run_dir_are_checked(

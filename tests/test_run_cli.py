@@ -6,10 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from test_data_robomimic import make_episode
 
 from collage.cli import main
 from collage.data import write_robomimic
+from test_data_robomimic import make_episode
 
 TINY = """
 [run]

@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 
 import pytest
-from graph_stages import Add, Fail, Parts, read_n, record
 
 from collage.errors import UserError
 from collage.experiment import store as store_mod
@@ -34,6 +33,7 @@ from collage.experiment.executors import (
 )
 from collage.experiment.graph import Graph, Label, Node, Resources
 from collage.experiment.store import OWNER, StageStore
+from graph_stages import Add, Fail, Parts, read_n, record
 
 HERE = Path(__file__).resolve().parent
 
@@ -87,7 +87,8 @@ def test_store_reuses_and_records(tmp_path: Path) -> None:
     assert read_n(outs[last.key].path) == 1 + (2 + 1) + 3
     rec = record(outs[last.key].path)
     assert rec["key"] == last.key and rec["threads"] == 1 and set(rec["inputs"]) == {"x", "y"}
-    assert rec["files"]["n.txt"][0] == len("7")
+    listed = json.loads((outs[last.key].path / "checksums.json").read_text())["files"]
+    assert listed["n.txt"]["size"] == len("7") and "_stage.json" in listed
     events: list = []
     again = run_graph(g, store, InlineBackend(), on_event=events.append)
     assert {e.status for e in events} == {"cached"} and again[last.key].path == outs[last.key].path
@@ -99,13 +100,13 @@ def test_a_killed_attempt_is_adopted_and_resumed(tmp_path: Path) -> None:
     clean = _build(StageStore(tmp_path / "clean"), node)
     store = StageStore(tmp_path / "killed")
     code = (
-        "import sys; sys.path.insert(0, %r)\n"
+        f"import sys; sys.path.insert(0, {str(HERE)!r})\n"
         "from graph_stages import Parts\n"
         "from collage.experiment.executors import execute, task_of\n"
         "from collage.experiment.graph import Node\n"
         "from collage.experiment.store import StageStore\n"
-        "execute(task_of(Node(Parts(6, delay=0.3)), StageStore(%r)))\n"
-    ) % (str(HERE), str(store.root))
+        f"execute(task_of(Node(Parts(6, delay=0.3)), StageStore({str(store.root)!r})))\n"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code])
     deadline = time.monotonic() + 120
     while not list(store.root.glob("test-parts/.*.work/part2")) and time.monotonic() < deadline:
@@ -189,8 +190,12 @@ def test_a_damaged_entry_is_found_and_rebuilt(tmp_path: Path) -> None:
     node = Node(Add(7))
     out = _build(store, node)
     (out.path / "n.txt").write_text("8")  # same size, other content: only verify sees it
-    assert store.verify(node.kind, node.key) == [f"{out.path / 'n.txt'}: content differs "
-                                                 "from the record"]
+    assert store.verify(node.kind, node.key) == [
+        "n.txt does not match its checksum (changed or corrupt)"]
+    from collage.integrity import verify_tree
+
+    entries, problems = verify_tree(tmp_path)
+    assert entries == [out.path] and [p.kind for p in problems] == ["stage"]
     (out.path / "n.txt").write_text("")  # truncated: every lookup sees it
     assert store.lookup(node.kind, node.key) is None
     assert list((tmp_path / node.kind).glob(f".{node.key}.damaged-*"))
@@ -273,7 +278,7 @@ def test_stage_errors_reach_the_caller(tmp_path: Path, backend: str) -> None:
         with pytest.raises(ValueError, match="a bug"):
             run_graph(g, StageStore(tmp_path / "b"), make())
     else:
-        with pytest.raises(StageFailed, match="(?s)a bug.*Traceback"):
+        with pytest.raises(StageFailed, match=r"(?s)a bug.*Traceback"):
             run_graph(g, StageStore(tmp_path / "b"), make())
 
 

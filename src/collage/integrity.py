@@ -144,7 +144,13 @@ def _embedding_kind() -> EntryKind:
     return EntryKind("embedding store", is_entry, check_entry)
 
 
-ENTRY_KINDS: list[Callable[[], EntryKind]] = [_embedding_kind]
+def _stage_kind() -> EntryKind:
+    from collage.experiment.store import check_stage_entry, is_stage_entry
+
+    return EntryKind("stage", is_stage_entry, check_stage_entry)
+
+
+ENTRY_KINDS: list[Callable[[], EntryKind]] = [_stage_kind, _embedding_kind]
 
 
 def _kinds() -> list[EntryKind]:

@@ -347,7 +347,7 @@ def _die_with_parent() -> None:
             os._exit(1)
 
 
-@dataclass
+@dataclass(eq=False)
 class _Worker:
     process: Any
     conn: Any
@@ -417,7 +417,7 @@ class LocalBackend(Backend):
                 self._discard(w)
             else:
                 out.append(reply)
-                w.key = ""
+            w.key = ""
         return out
 
     def _discard(self, w: _Worker) -> None:

@@ -11,8 +11,10 @@ report. Everything checkable is checked by `validate()` before the first stage r
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib.metadata
 import logging
+import os
 import platform
 import shutil
 import time
@@ -21,9 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from collage.atomic import atomic_file, check_dir_location
 from collage.config import ExperimentConfig, StageResources, resolve_path
 from collage.data.episode import Dataset, Episode
+from collage.data.options import reader_options_for
+from collage.data.summary import ee_pos_note
 from collage.errors import UserError
 from collage.experiment import stages
 from collage.experiment.executors import Event, make_backend, run_graph
@@ -166,7 +172,8 @@ class Runner:
         priors = [resolve_path(self.cfg, p).resolve() for p in files.prior]
         for p in files.targets:
             target = resolve_path(self.cfg, p).resolve()
-            inside = [q for q in priors if target == q or q in target.parents]
+            inside = [q for q in priors if target == q or q in target.parents
+                      or (q.is_file() and os.path.samefile(q, target))]
             if inside:
                 raise UserError(
                     f"{where}: [data].targets: {p} is inside the prior ({inside[0]}); its "
@@ -184,6 +191,28 @@ class Runner:
             if Path(path) not in priors or uses_prior:
                 self._check_policy_inputs(ds[0], path)
             self._check_needs(ds[0], path)
+            if note := ee_pos_note(ds):
+                log.warning("%s: %s", path, note)
+        self._check_copies(priors)
+
+    def _check_copies(self, priors: Sequence[Path]) -> None:
+        """A copy of a target demonstration in the prior would be retrieved for itself at
+        cost 0: refuse it (the same actions, bit for bit, are the same demonstration)."""
+        files = self.cfg.data.files
+        assert files is not None
+        wanted: dict[str, str] = {}
+        for p in files.targets:
+            ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
+            for i in range(min(len(ds), files.target_demos)):
+                wanted[_actions_digest(ds[i])] = f"{p} episode {ds[i].key!r}"
+        for q in priors:
+            for ep in self._opened[str(q)]:
+                if (twin := wanted.get(_actions_digest(ep))) is not None:
+                    raise UserError(
+                        f"{self.cfg.path}: [data].prior: {q} episode {ep.key!r} is a copy of "
+                        f"the target demonstration {twin}; it would be retrieved for itself. "
+                        "Remove the target's demonstrations from the prior"
+                    )
 
     def _check_needs(self, ep: Episode, path: str) -> None:
         """Each modality a method uses against what the data carries; one line that names
@@ -223,13 +252,10 @@ class Runner:
                 )
 
     def _reader_options(self) -> dict[str, Any]:
+        """The `[data]` reader keys as `open_dataset` keywords (JSON values: the data
+        stage's key hashes them)."""
         files = self.cfg.data.files
-        if files is None:
-            return {}
-        opts: dict[str, Any] = {"image_orientation": files.image_orientation}
-        if files.cameras:
-            opts["cameras"] = tuple(files.cameras)
-        return opts
+        return reader_options_for(files).overrides() if files is not None else {}
 
     # -- the graph ------------------------------------------------------------------------
 
@@ -500,6 +526,11 @@ class DryRunRow:
     cached: bool
     resources: Resources
     inputs: Sequence[str]
+
+
+def _actions_digest(ep: Episode) -> str:
+    actions = np.ascontiguousarray(np.asarray(ep.actions, dtype=np.float32))
+    return hashlib.blake2b(actions.tobytes(), digest_size=16).hexdigest() + str(actions.shape)
 
 
 def _has(ep: Episode, need: str, cameras: Sequence[str]) -> bool:

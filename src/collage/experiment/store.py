@@ -9,6 +9,9 @@ rename wins and the loser, whose rename finds the key taken, deletes its attempt
 uses the winner's folder. Nothing is locked, so this holds on storage shared by many
 machines as long as rename is atomic there (POSIX file systems, NFS).
 
+Its files are listed with sizes and hashes in `checksums.json` (collage.integrity, the
+format the embedding store uses too), so `collage cache verify` checks stage entries.
+
 An attempt folder is also where an interrupted stage resumes from (generated task files,
 committed embedding shards, training checkpoints): a new attempt adopts, by an atomic
 rename, a folder whose owner is provably dead (a process on this host that no longer
@@ -21,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import hashlib
 import json
 import logging
 import os
@@ -34,6 +36,8 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from collage.integrity import MANIFEST, check_hashes, check_sizes, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -92,24 +96,6 @@ def _alive(pid: int, started: str) -> bool:
     return not started or _start_time(pid) in ("", started)
 
 
-def hash_file(path: Path, *, chunk: int = 1 << 22) -> str:
-    h = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def manifest(folder: Path) -> dict[str, list[Any]]:
-    """[size, blake2b] of every file under `folder`, by relative path (the record aside)."""
-    out: dict[str, list[Any]] = {}
-    for p in sorted(folder.rglob("*")):
-        rel = p.relative_to(folder).as_posix()
-        if p.is_file() and rel not in (RECORD, OWNER, HEARTBEAT):
-            out[rel] = [p.stat().st_size, hash_file(p)]
-    return out
-
-
 @dataclass(frozen=True)
 class Attempt:
     """One attempt folder and who owns it."""
@@ -148,11 +134,11 @@ class StageStore:
             return None
         try:
             record = json.loads((final / RECORD).read_text())
-            files = record["files"]
-            for rel, (size, _) in files.items():
-                if (final / rel).stat().st_size != size:
-                    raise DamagedEntry(f"{rel} has changed size")
-        except (OSError, ValueError, KeyError, TypeError, DamagedEntry) as err:
+            problems = check_sizes(final) if (final / MANIFEST).is_file() else [
+                f"{MANIFEST} is missing"]
+            if problems:
+                raise DamagedEntry("; ".join(problems))
+        except (OSError, ValueError, DamagedEntry) as err:
             self._set_aside(final, err)
             return None
         return StageOutput(
@@ -162,19 +148,8 @@ class StageStore:
 
     def verify(self, kind: str, key: str) -> list[str]:
         """Problems with a finished stage's files (hash mismatches included); [] if sound."""
-        final = self.final_dir(kind, key)
-        try:
-            record = json.loads((final / RECORD).read_text())
-        except (OSError, ValueError) as err:
-            return [f"{final}: record unreadable ({err})"]
-        problems = []
-        for rel, (size, digest) in record.get("files", {}).items():
-            p = final / rel
-            if not p.is_file():
-                problems.append(f"{p}: missing")
-            elif p.stat().st_size != size or hash_file(p) != digest:
-                problems.append(f"{p}: content differs from the record")
-        return problems
+        return check_stage_entry(self.final_dir(kind, key)) + check_hashes(
+            self.final_dir(kind, key))
 
     def _set_aside(self, final: Path, err: BaseException) -> None:
         """A damaged entry is renamed out of the way (kept for inspection) and rebuilt."""
@@ -278,10 +253,12 @@ class StageStore:
             "resumed": resumed,
             "host": socket.gethostname(),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "files": manifest(work),
         }
+        text = json.dumps(full, indent=1, sort_keys=True)
+        outputs = [p.relative_to(work).as_posix() for p in sorted(work.rglob("*")) if p.is_file()]
+        write_manifest(work, outputs, pending={RECORD: text.encode()})
         tmp = work / f".{RECORD}.partial"
-        tmp.write_text(json.dumps(full, indent=1, sort_keys=True))
+        tmp.write_text(text)
         os.replace(tmp, work / RECORD)
         final = self.final_dir(kind, key)
         try:
@@ -293,6 +270,21 @@ class StageStore:
             shutil.rmtree(work, ignore_errors=True)
             raise FileExistsError(final) from None
         return StageOutput(kind, key, final, seconds, cpu, cached=False, record=full)
+
+
+def is_stage_entry(folder: Path) -> bool:
+    return (folder / RECORD).is_file()
+
+
+def check_stage_entry(folder: Path) -> list[str]:
+    """Cheap checks of a finished stage: its record parses and names its key."""
+    try:
+        record = json.loads((folder / RECORD).read_text())
+    except (OSError, ValueError) as err:
+        return [f"{RECORD} is not readable JSON ({err})"]
+    if not isinstance(record, dict) or record.get("key") != folder.name:
+        return [f"{RECORD} does not describe this folder's key"]
+    return []
 
 
 def _write_owner(folder: Path) -> None:
