@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,6 +34,9 @@ from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy.config import ModelConfig, OptimConfig, ReferenceConfig, to_dict
 from collage.policy.windows import FrameStore, TextEncoder, build_store, encode_instructions
+
+if TYPE_CHECKING:
+    from collage.policy.frozen import FrozenFeatures, VisualSpec
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +61,7 @@ class ReferenceJob:
     model: ModelConfig
     optim: OptimConfig
     reference: ReferenceConfig
+    visual: VisualSpec | None = None
 
 
 @dataclass
@@ -83,7 +87,8 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     ref = job.reference
     torch.set_num_threads(ref.threads_per_worker)
     t0 = time.perf_counter()
-    spec = make_spec(job.model, job.retrieved, job.retrieved_text, text_encoder_name="")
+    spec = make_spec(job.model, job.retrieved, job.retrieved_text, text_encoder_name="",
+                     visual=job.visual)
     source = make_source(job.retrieved, spec.norm, job.retrieved_text, job.model)
     target_source = make_source(job.target, spec.norm, job.target_text, job.model)
     windows = job.retrieved.frames_of_sources([0])
@@ -151,21 +156,33 @@ def estimate_weights(
     optim: OptimConfig | None = None,
     *,
     progress: bool = True,
+    features: FrozenFeatures | None = None,
 ) -> WeightsResult:
-    """Train one reference policy per retrieved set and turn their scores into weights."""
+    """Train one reference policy per retrieved set and turn their scores into weights.
+
+    A model with `visual_features` needs `features`: the target's and the prior's
+    embedding-store folders (retrieved windows are looked up in the prior's).
+    """
     from tqdm.auto import tqdm
 
     if not retrieved:
         raise UserError("retrieved: at least one retrieved set is needed")
+    if model.visual_features and features is None:
+        raise UserError(
+            f"model.visual_features = {model.visual_features!r}: the reference policies need "
+            "the target's and the prior's embedding-store folders (features)"
+        )
     optim = optim or OptimConfig()
     names = list(retrieved)
+    index = features.open(model) if features is not None else None
     target_store = build_store([target], model.obs_keys, model.cameras, model.image_size,
-                               progress=progress)
+                               progress=progress, features=index)
     stores = {
         n: build_store([retrieved[n]], model.obs_keys, model.cameras, model.image_size,
-                       progress=progress)
+                       progress=progress, features=index)
         for n in names
     }
+    visual = index.spec() if index is not None else None
     for n, st in stores.items():
         for what, a, b in (("actions", st.actions, target_store.actions),
                            ("low-dim observations", st.low_dim, target_store.low_dim)):
@@ -183,7 +200,7 @@ def estimate_weights(
 
     jobs = [
         ReferenceJob(n, stores[n], text_of(stores[n]), target_store, text_of(target_store),
-                     model, optim, reference)
+                     model, optim, reference, visual)
         for n in names
     ]
     workers = reference.workers or min(len(jobs), os.cpu_count() or 1)
@@ -219,7 +236,8 @@ def estimate_weights(
         temperature=reference.temperature,
         reduction=reference.reduction,
         config={"model": to_dict(model), "optim": to_dict(optim),
-                "reference": to_dict(reference)},
+                "reference": to_dict(reference),
+                **({"features": features.identity()} if features is not None else {})},
     )
 
 

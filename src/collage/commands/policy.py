@@ -85,6 +85,10 @@ def _check_new_output(path: Path, what: str) -> None:
               help="Override any config value, e.g. --set model.cameras='[\"corner\"]'.")
 @click.option("--text-encoder", default="language", show_default=True,
               help="collage.features encoder for instructions.")
+@click.option("--target-features", type=click.Path(), default=None,
+              help="Embedding-store folder of the target (model.visual_features).")
+@click.option("--prior-features", type=click.Path(), default=None,
+              help="Embedding-store folder of the prior the sets were retrieved from.")
 def weigh(
     retrieved: tuple[str, ...],
     more_retrieved: tuple[str, ...],
@@ -100,10 +104,13 @@ def weigh(
     seed: int | None,
     sets: tuple[str, ...],
     text_encoder: str,
+    target_features: str | None,
+    prior_features: str | None,
 ) -> None:
     """Weigh retrieved sets by how well a reference policy on each explains the target."""
     from collage.data import open_dataset
     from collage.policy.config import reference_setup_from_mapping
+    from collage.policy.frozen import FrozenFeatures
     from collage.policy.text import resolve_text_encoder
     from collage.policy.train import modality_names
     from collage.weighting import estimate_weights, write_weights
@@ -126,10 +133,18 @@ def weigh(
     if names and len(names) != len(paths):
         raise UserError(f"--name: got {len(names)} names for {len(paths)} retrieved sets")
     mods = modality_names(paths, names)
+    features = None
+    if target_features or prior_features:
+        if not model.visual_features:
+            raise UserError("--target-features/--prior-features: set only with "
+                            "model.visual_features")
+        features = FrozenFeatures(target=target_features or "", prior=prior_features or "")
+        features.open(model)  # a wrong folder fails before any data loads
     datasets = {n: open_dataset(p) for n, p in zip(mods, paths, strict=True)}
     target_ds = open_dataset(target)
     encoder = resolve_text_encoder(text_encoder)
-    result = estimate_weights(datasets, target_ds, model, reference, encoder, optim)
+    result = estimate_weights(datasets, target_ds, model, reference, encoder, optim,
+                              features=features)
     write_weights(result, out)
     for n, w, r in zip(result.modalities, result.weights, result.references, strict=True):
         click.echo(f"{n}: w = {w:.3f}  S = {r.score:.4f}")
@@ -177,7 +192,7 @@ def train(
     base = Path(config_path).resolve().parent
     data = doc.get("data")
     if isinstance(data, dict):  # paths in the file are relative to the file
-        for key in ("target", "prior", "weights"):
+        for key in ("target", "prior", "weights", "target_features", "prior_features"):
             if isinstance(data.get(key), str) and data[key]:
                 data[key] = _resolve(base, data[key])
         if isinstance(data.get("retrieved"), list):

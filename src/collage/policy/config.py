@@ -28,6 +28,14 @@ class ModelConfig:
     kind of machine. `obs_keys` names low-dimensional observations ("ee_pos" is the
     episode's end-effector position, other names come from `Episode.low_dim`); `cameras`
     names RGB cameras, each read by its own ResNet-18 (GroupNorm, spatial softmax).
+
+    `visual_features` names a visual encoder of `collage.features` (e.g.
+    "efficientnet-lite0"); the observation token then also reads that encoder's frozen
+    per-frame vector (from the embedding store in training, embedded live in rollouts)
+    through a small MLP, instead of a ResNet on pixels. `visual_options` are the encoder's
+    options (as `collage embed --set`) and `visual_cameras` the cameras it reads (empty:
+    the cameras the embedding store used); several cameras' vectors are averaged, as the
+    store does.
     """
 
     obs_keys: tuple[str, ...] = ("state",)
@@ -46,6 +54,9 @@ class ModelConfig:
     spatial_keypoints: int = 32
     image_feature_dim: int = 64
     text_dim: int = 384  # width of the instruction embedding (MiniLM)
+    visual_features: str = ""  # a visual encoder's registry name; "" = off
+    visual_options: Mapping[str, Any] = field(default_factory=dict)
+    visual_cameras: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         positive = (
@@ -72,8 +83,41 @@ class ModelConfig:
                 f"model.resnet_width: must be a multiple of 16 (GroupNorm groups), "
                 f"got {self.resnet_width}"
             )
-        if not self.obs_keys and not self.cameras:
-            raise UserError("model: needs at least one of obs_keys or cameras")
+        if not self.obs_keys and not self.cameras and not self.visual_features:
+            raise UserError("model: needs at least one of obs_keys, cameras or visual_features")
+        self._check_visual()
+
+    def _check_visual(self) -> None:
+        if not self.visual_features:
+            for name in ("visual_options", "visual_cameras"):
+                if getattr(self, name):
+                    raise UserError(f"model.{name}: set only with model.visual_features")
+            return
+        from collage.features.registry import ENCODERS
+
+        visual = sorted(n for m, n in ENCODERS if m == "visual")
+        cls = ENCODERS.get(("visual", self.visual_features))
+        if cls is None:
+            raise UserError(
+                f"model.visual_features: {self.visual_features!r} is not a visual encoder "
+                f"(choose from {', '.join(visual)})"
+            )
+        try:
+            cls.config_from_options(**dict(self.visual_options))
+        except UserError as err:
+            raise UserError(f"model.visual_options: {err}") from None
+        cams = self.visual_cameras
+        if any(not c for c in cams) or len(set(cams)) != len(cams):
+            raise UserError(
+                f"model.visual_cameras: names must be non-empty and distinct, got {list(cams)}"
+            )
+
+    def visual_encoder_config(self) -> dict[str, Any]:
+        """The full option set of the visual encoder (defaults filled in), for comparisons."""
+        from collage.features.registry import encoder_class
+
+        cls = encoder_class("visual", self.visual_features)
+        return dataclasses.asdict(cls.config_from_options(**dict(self.visual_options)))
 
 
 @dataclass(frozen=True)
@@ -191,6 +235,10 @@ class DataConfig:
     prior: str = ""
     weights: str = ""
     weight_values: tuple[float, ...] = ()
+    # Embedding-store folders (`collage embed` outputs) of the target and the prior, for
+    # a model with visual_features; retrieved windows find their vectors in the prior's.
+    target_features: str = ""
+    prior_features: str = ""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -1,7 +1,8 @@
 """The language-conditioned transformer-GMM policy (paper §3.3).
 
 Tokens: one instruction token, `frame_stack` observation tokens (each fusing that step's
-low-dim and camera features), and `action_chunk` learned action-query tokens, with learned
+low-dim features, camera features and, with `visual_features`, an MLP of the frame's frozen
+encoder vector), and `action_chunk` learned action-query tokens, with learned
 positional embeddings. A pre-norm transformer encoder attends over all of them (the
 observations are all in the past, so nothing leaks from the future); the query tokens'
 outputs feed the per-step GMM head, giving a distribution over a_{t..t+h-1}.
@@ -18,10 +19,15 @@ from collage.policy.gmm import GMMHead, GMMParams, gmm_log_prob
 
 
 class TransformerGMMPolicy(nn.Module):
-    """Maps (low_dim [B, h, D], images {cam: [B, h, H, W, 3] uint8}, text [B, E]) → GMM."""
+    """Maps (low_dim [B, h, D], images {cam: [B, h, H, W, 3] uint8}, text [B, E],
+    features [B, h, F] normalised frozen vectors) → GMM."""
 
-    def __init__(self, cfg: ModelConfig, lowdim_dim: int, action_dim: int) -> None:
+    def __init__(
+        self, cfg: ModelConfig, lowdim_dim: int, action_dim: int, feature_dim: int = 0
+    ) -> None:
         super().__init__()
+        if bool(cfg.visual_features) != (feature_dim > 0):
+            raise ValueError("feature_dim must be positive exactly when visual_features is set")
         self.cfg = cfg
         self.lowdim_dim = lowdim_dim
         self.action_dim = action_dim
@@ -38,6 +44,11 @@ class TransformerGMMPolicy(nn.Module):
             }
         )
         fused += cfg.image_feature_dim * len(cfg.cameras)
+        self.visual = None
+        if feature_dim:
+            # The frozen vector's projection: as wide as one camera's ResNet features.
+            self.visual = LowDimEncoder(feature_dim, cfg.lowdim_hidden, cfg.image_feature_dim)
+            fused += cfg.image_feature_dim
         self.obs_proj = nn.Linear(fused, d)
         self.text_proj = nn.Linear(cfg.text_dim, d)
         n_tokens = 1 + cfg.frame_stack + cfg.action_chunk
@@ -66,6 +77,7 @@ class TransformerGMMPolicy(nn.Module):
         low_dim: torch.Tensor,
         images: dict[str, torch.Tensor],
         text: torch.Tensor,
+        features: torch.Tensor | None = None,
     ) -> GMMParams:
         b, h = low_dim.shape[:2]
         parts: list[torch.Tensor] = []
@@ -75,6 +87,10 @@ class TransformerGMMPolicy(nn.Module):
             frames = images[cam]
             feats = enc(frames.reshape(b * h, *frames.shape[2:]))
             parts.append(feats.reshape(b, h, -1))
+        if self.visual is not None:
+            if features is None:
+                raise ValueError("this policy reads frozen visual features; none were given")
+            parts.append(self.visual(features))
         obs = self.obs_proj(torch.cat(parts, dim=-1))
         tokens = torch.cat(
             [
@@ -93,9 +109,10 @@ class TransformerGMMPolicy(nn.Module):
         images: dict[str, torch.Tensor],
         text: torch.Tensor,
         actions: torch.Tensor,
+        features: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Per-step log-likelihood of normalised actions [B, h, A] → [B, h]."""
-        return gmm_log_prob(self(low_dim, images, text), actions)
+        return gmm_log_prob(self(low_dim, images, text, features), actions)
 
 
 def l2_penalty(model: nn.Module) -> torch.Tensor:

@@ -4,6 +4,11 @@ The policy keeps the last `frame_stack` observations it was shown; at an episode
 history is padded by repeating the first observation, as training windows are. It pickles
 without its torch module (the weights travel as a state dict and the module is rebuilt on
 first use), so an evaluator can send it to worker processes.
+
+A policy trained on frozen visual features embeds the frames it is shown with the encoder
+its checkpoint names (`collage.policy.frozen.live_encoder`: built once per process, never
+pickled), and remembers the vectors of the frames still in its window, so each rendered
+frame is embedded once.
 """
 
 from __future__ import annotations
@@ -42,7 +47,12 @@ class CheckpointPolicy:
         text_encoder: TextEncoder | None = None,
     ) -> None:
         self.spec = spec
-        self.cameras: tuple[str, ...] = tuple(spec.model.cameras)
+        visual_cams = spec.visual.cameras if spec.visual is not None else ()
+        # The cameras the environment must render: the ResNet's and the visual features'.
+        self.cameras: tuple[str, ...] = tuple(dict.fromkeys((*spec.model.cameras, *visual_cams)))
+        # The square frame size the visual features were computed from (0: any size).
+        size = spec.visual.frame_size if spec.visual is not None else (0, 0)
+        self.render_size = size[0] if size[0] == size[1] else 0
         self.device = device
         self.sample = sample
         self.seed = seed
@@ -54,11 +64,14 @@ class CheckpointPolicy:
         self._text_cache: dict[str, np.ndarray] = {
             k: np.asarray(v, np.float32) for k, v in spec.instructions.items()
         }
+        # id(observation) -> (observation, its frozen vector), for the frames in the window.
+        self._feature_cache: dict[int, tuple[Observation, np.ndarray]] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_model"] = None
         state["_generator"] = None
+        state["_feature_cache"] = {}
         # An encoder built from the checkpoint's name is rebuilt in the worker; a callable
         # the caller passed travels only if it pickles.
         if self._encoder_from_name or not _picklable(state["_text_encoder"]):
@@ -79,6 +92,27 @@ class CheckpointPolicy:
     def reset(self) -> None:
         # History comes with each call; what resets is the sampling stream.
         self._generator = None
+        self._feature_cache = {}
+
+    def frame_features(self, window: Sequence[Observation]) -> np.ndarray:
+        """The frozen visual vectors [len(window), dim] of the observations' frames (raw,
+        before normalisation), embedding only frames not seen in the previous call."""
+        from collage.policy.frozen import embed_frames, frames_of
+
+        visual = self.spec.visual
+        if visual is None:
+            raise ValueError("this policy reads no visual features")
+        cache = self._feature_cache
+        new = list({id(o): o for o in window if cache.get(id(o), (None,))[0] is not o}.values())
+        if new:
+            vecs = embed_frames(visual, frames_of(new, visual.cameras))
+            for o, v in zip(new, vecs, strict=True):
+                cache[id(o)] = (o, v)
+        out = np.stack([cache[id(o)][1] for o in window])
+        keep = {id(o) for o in window}
+        for k in [k for k in cache if k not in keep]:
+            del cache[k]
+        return out
 
     def _embed(self, instruction: str) -> np.ndarray:
         if instruction not in self._text_cache:
@@ -119,9 +153,13 @@ class CheckpointPolicy:
             images[cam] = torch.from_numpy(resize_frames(frames, cfg.image_size)[None]).to(
                 self.device
             )
+        feats = None
+        if self.spec.visual is not None:
+            raw = self.frame_features(window)
+            feats = torch.from_numpy(self.spec.norm.feats(raw)[None]).to(self.device)
         text = torch.from_numpy(self._embed(instruction)[None]).to(self.device)
         with torch.no_grad():
-            params = self.model(torch.from_numpy(low).to(self.device), images, text)
+            params = self.model(torch.from_numpy(low).to(self.device), images, text, feats)
             if self.sample:
                 if self._generator is None:
                     self._generator = torch.Generator(device=self.device).manual_seed(self.seed)

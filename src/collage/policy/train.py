@@ -15,10 +15,10 @@ import json
 import logging
 import math
 import random
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -39,6 +39,9 @@ from collage.policy.windows import (
     encode_instructions,
 )
 
+if TYPE_CHECKING:
+    from collage.policy.frozen import FeatureIndex, FrozenFeatures, VisualSpec
+
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "collage-policy/1"
@@ -55,11 +58,13 @@ def lr_at(step: int, total: int, cfg: OptimConfig) -> float:
 
 
 def to_torch(batch: Batch, device: torch.device) -> tuple[Any, ...]:
+    """(low_dim, images, text, actions, features or None) as tensors on `device`."""
     return (
         torch.from_numpy(batch.low_dim).to(device),
         {cam: torch.from_numpy(v).to(device) for cam, v in batch.images.items()},
         torch.from_numpy(batch.text).to(device),
         torch.from_numpy(batch.actions).to(device),
+        None if batch.features is None else torch.from_numpy(batch.features).to(device),
     )
 
 
@@ -73,9 +78,14 @@ class PolicySpec:
     norm: Normalizer
     text_encoder: str  # name for `resolve_text_encoder`; "" when a custom callable was used
     instructions: dict[str, list[float]]  # embeddings of the training instructions
+    visual: VisualSpec | None = None  # the frozen visual features' encoder, cameras, size
+
+    @property
+    def feature_dim(self) -> int:
+        return self.visual.dim if self.visual is not None else 0
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "model": to_dict(self.model),
             "lowdim_dim": self.lowdim_dim,
             "action_dim": self.action_dim,
@@ -83,10 +93,14 @@ class PolicySpec:
             "text_encoder": self.text_encoder,
             "instructions": self.instructions,
         }
+        if self.visual is not None:
+            out["visual"] = self.visual.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicySpec:
         from collage.policy.config import from_mapping
+        from collage.policy.frozen import VisualSpec
 
         return cls(
             model=from_mapping(ModelConfig, d["model"], "checkpoint model"),
@@ -95,10 +109,12 @@ class PolicySpec:
             norm=Normalizer.from_dict(d["norm"]),
             text_encoder=str(d["text_encoder"]),
             instructions={k: list(v) for k, v in d["instructions"].items()},
+            visual=VisualSpec.from_dict(d["visual"]) if d.get("visual") else None,
         )
 
     def build_model(self) -> TransformerGMMPolicy:
-        return TransformerGMMPolicy(self.model, self.lowdim_dim, self.action_dim)
+        return TransformerGMMPolicy(self.model, self.lowdim_dim, self.action_dim,
+                                    self.feature_dim)
 
 
 class Trainer:
@@ -137,8 +153,8 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         batch = self.source.gather(self.sampler.sample(self.batch_size))
-        low, imgs, text, acts = to_torch(batch, self.device)
-        nll = -self.model.log_prob(low, imgs, text, acts).sum(-1).mean()
+        low, imgs, text, acts, feats = to_torch(batch, self.device)
+        nll = -self.model.log_prob(low, imgs, text, acts, feats).sum(-1).mean()
         reg = l2_penalty(self.model) if self.optim_cfg.l2 else torch.zeros((), device=self.device)
         loss = nll + self.optim_cfg.l2 * reg
         self.optimizer.zero_grad(set_to_none=True)
@@ -197,8 +213,9 @@ def first_step_log_likelihood(
     model.eval()
     out = []
     for i in range(0, len(anchors), batch_size):
-        low, imgs, text, acts = to_torch(source.gather(anchors[i : i + batch_size]), device)
-        out.append(model.log_prob(low, imgs, text, acts)[:, 0].cpu().numpy())
+        low, imgs, text, acts, feats = to_torch(source.gather(anchors[i : i + batch_size]),
+                                                device)
+        out.append(model.log_prob(low, imgs, text, acts, feats)[:, 0].cpu().numpy())
     model.train(was_training)
     ll = np.concatenate(out) if out else np.zeros(0)
     return ll.astype(np.float64) + spec.norm.act_log_det()
@@ -219,14 +236,20 @@ def make_spec(
     embeddings: np.ndarray,
     text_encoder_name: str,
     norm: Normalizer | None = None,
+    visual: VisualSpec | None = None,
 ) -> PolicySpec:
+    if bool(cfg.visual_features) != (store.features is not None) or (
+        store.features is not None and (visual is None or visual.dim != store.features.shape[1])
+    ):
+        raise ValueError("model.visual_features needs the store's features and their VisualSpec")
     return PolicySpec(
         model=cfg,
         lowdim_dim=int(store.low_dim.shape[1]),
         action_dim=int(store.actions.shape[1]),
-        norm=norm or Normalizer.fit(store.low_dim, store.actions),
+        norm=norm or Normalizer.fit(store.low_dim, store.actions, store.features),
         text_encoder=text_encoder_name,
         instructions={t: embeddings[i].tolist() for i, t in enumerate(store.instructions)},
+        visual=visual,
     )
 
 
@@ -241,6 +264,7 @@ class TrainingData:
     groups: list[np.ndarray]
     weights: list[float]
     group_names: list[str]
+    visual: VisualSpec | None = None
 
 
 def modality_names(paths: Sequence[str], names: Sequence[str]) -> list[str]:
@@ -273,8 +297,12 @@ def assemble(
     prior: Dataset | None,
     *,
     progress: bool = True,
+    features: FeatureIndex | None = None,
 ) -> TrainingData:
-    """Load the run's datasets into one store and build the sampler groups of its mode."""
+    """Load the run's datasets into one store and build the sampler groups of its mode.
+
+    With `features` (model.visual_features), every frame's frozen vector is loaded too.
+    """
     d, m = run.data, run.model
     mode = d.mode
     if mode == "multitask":
@@ -292,25 +320,62 @@ def assemble(
         weights = list(d.weight_values) if d.weight_values else load_weights_file(d.weights, names)
         if len(retrieved) != len(names):
             raise ValueError("one dataset per data.retrieved entry is required")
-    store = build_store(datasets, m.obs_keys, m.cameras, m.image_size, progress=progress)
+    store = build_store(datasets, m.obs_keys, m.cameras, m.image_size, progress=progress,
+                        features=features)
+    visual = features.spec() if features is not None else None
     if mode == "bc":
-        return TrainingData(store, [store.frames_of_sources([0])], [1.0], ["target"])
+        return TrainingData(store, [store.frames_of_sources([0])], [1.0], ["target"], visual)
     if mode == "multitask":
-        return TrainingData(store, [store.frames_of_sources([0, 1])], [1.0], ["target+prior"])
+        return TrainingData(store, [store.frames_of_sources([0, 1])], [1.0], ["target+prior"],
+                            visual)
     if mode == "na_fusion":
         all_sources = list(range(len(datasets)))
-        return TrainingData(store, [store.frames_of_sources(all_sources)], [1.0], ["union"])
+        return TrainingData(store, [store.frames_of_sources(all_sources)], [1.0], ["union"],
+                            visual)
     groups = [store.frames_of_sources([0, i + 1]) for i in range(len(names))]
-    return TrainingData(store, groups, weights, names)
+    return TrainingData(store, groups, weights, names, visual)
 
 
-def config_digest(run: RunConfig) -> str:
-    """Hash of what determines a run's result (not device, threads, logging or checkpoints)."""
+def config_digest(run: RunConfig, features: Mapping[str, Any] | None = None) -> str:
+    """Hash of what determines a run's result (not device, threads, logging or checkpoints).
+
+    `features`: the frozen features' identity (encoder id and dataset fingerprint per
+    store), in place of the store folders' paths.
+    """
     d = to_dict(run)
     d.pop("out", None)
     for k in ("device", "num_threads", "checkpoint_every", "keep_checkpoints", "log_every"):
         d["train"].pop(k, None)
+    for k in ("target_features", "prior_features"):
+        d["data"].pop(k, None)
+    if not run.model.visual_features:  # digests of runs without them stay as they were
+        for k in ("visual_features", "visual_options", "visual_cameras"):
+            d["model"].pop(k, None)
+    if features:
+        d["features"] = dict(features)
     return hashlib.blake2b(json.dumps(d, sort_keys=True).encode(), digest_size=12).hexdigest()
+
+
+def run_features(run: RunConfig, features: FrozenFeatures | None) -> FrozenFeatures | None:
+    """The run's frozen features: `features`, else data.target_features / prior_features.
+
+    A model with visual_features needs them; a model without refuses them.
+    """
+    from collage.policy.frozen import FrozenFeatures
+
+    d = run.data
+    if features is None and (d.target_features or d.prior_features):
+        features = FrozenFeatures(target=d.target_features, prior=d.prior_features)
+    if run.model.visual_features and features is None:
+        raise UserError(
+            f"model.visual_features = {run.model.visual_features!r} reads vectors from the "
+            "embedding store: set data.target_features and data.prior_features (the store "
+            "folders of the target and the prior)"
+        )
+    if features is not None and not run.model.visual_features:
+        raise UserError("data.target_features / prior_features: set only with "
+                        "model.visual_features")
+    return features
 
 
 def _save_torch(obj: Any, path: Path, overwrite: bool = True) -> None:
@@ -350,11 +415,14 @@ def train_final(
     resume: bool = True,
     progress: bool = True,
     on_step: Callable[[dict[str, float]], None] | None = None,
+    features: FrozenFeatures | None = None,
 ) -> Path:
     """Train the final policy into `run.out`; returns the path of `policy.pt`.
 
     An existing output folder with checkpoints of the same configuration is resumed from
-    its latest checkpoint (unless `resume` is False, which refuses it instead).
+    its latest checkpoint (unless `resume` is False, which refuses it instead). A model
+    with `visual_features` reads its vectors from `features` (else from the run's
+    data.target_features / prior_features).
     """
     from tqdm.auto import tqdm
 
@@ -369,7 +437,8 @@ def train_final(
     final = out / "policy.pt"
     if final.exists():
         raise UserError(f"{final}: already exists (the run is complete; choose another --out)")
-    digest = config_digest(run)
+    features = run_features(run, features)
+    digest = config_digest(run, features.identity() if features is not None else None)
     existing = _checkpoints(out) if out.exists() else []
     ours = {"config.json", "metrics.jsonl", "checkpoints"}
     if out.exists() and not existing and any(p.name not in ours for p in out.iterdir()):
@@ -382,10 +451,11 @@ def train_final(
     if run.train.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"train.device: {run.train.device!r} requested but CUDA is not available")
 
-    data = assemble(run, target, retrieved, prior, progress=progress)
+    index = features.open(run.model) if features is not None else None
+    data = assemble(run, target, retrieved, prior, progress=progress, features=index)
     encoder = text_encoder or resolve_text_encoder(text_encoder_name)
     emb = encode_instructions(data.store.instructions, encoder, run.model.text_dim)
-    spec = make_spec(run.model, data.store, emb, text_encoder_name)
+    spec = make_spec(run.model, data.store, emb, text_encoder_name, visual=data.visual)
     source = make_source(data.store, spec.norm, emb, run.model)
     sampler = MixtureSampler(data.groups, data.weights, seed=run.train.seed)
     trainer = Trainer(
@@ -414,7 +484,9 @@ def train_final(
     else:
         with atomic_file(out / "config.json", overwrite=True) as tmp:
             tmp.write_text(json.dumps({**to_dict(run), "groups": data.group_names,
-                                       "weights": data.weights}, indent=2))
+                                       "weights": data.weights,
+                                       "features": features.identity() if features else None},
+                                      indent=2))
         metrics.write_text("")  # a run stopped before its first checkpoint starts over
 
     cfg = run.train

@@ -6,7 +6,8 @@ action repeat at the edges (the same padding the rollout policy applies at an ep
 start). Retrieved sets are datasets whose episodes are the retrieved windows, padded by
 retrieval with `pad_before` frames of context and `pad_after` frames of future actions
 (episode attrs); those are anchored on the matched frames only (see `anchor_range`).
-Pixels are loaded once, as uint8, resized to the configured size; batches are numpy
+Pixels are loaded once, as uint8, resized to the configured size; frozen visual features
+(`collage.policy.frozen`) are loaded once as float32 vectors per frame; batches are numpy
 fancy-indexing into those arrays.
 """
 
@@ -15,11 +16,15 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from collage.data.episode import Dataset, Episode
 from collage.errors import UserError
+
+if TYPE_CHECKING:
+    from collage.policy.frozen import FeatureIndex
 
 log = logging.getLogger(__name__)
 
@@ -77,10 +82,11 @@ def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
 class FrameStore:
     """Episodes of one or more datasets as flat arrays.
 
-    low_dim [N, D] float32, actions [N, A] float32, images {cam: [N, S, S, 3] uint8};
-    per episode: start/end (global frame offsets, end exclusive), anchor_start/anchor_end
-    (the frames windows are anchored at), source (index of the dataset it came from) and
-    instruction (index into `instructions`).
+    low_dim [N, D] float32, actions [N, A] float32, images {cam: [N, S, S, 3] uint8},
+    features [N, F] float32 (frozen visual vectors) or None; per episode: start/end
+    (global frame offsets, end exclusive), anchor_start/anchor_end (the frames windows are
+    anchored at), source (index of the dataset it came from) and instruction (index into
+    `instructions`).
     """
 
     low_dim: np.ndarray
@@ -94,6 +100,7 @@ class FrameStore:
     ep_instruction: np.ndarray
     instructions: list[str]
     frame_episode: np.ndarray
+    features: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -114,13 +121,16 @@ def build_store(
     image_size: int,
     *,
     progress: bool = True,
+    features: FeatureIndex | None = None,
 ) -> FrameStore:
-    """Load every episode of `datasets` (low-dim, actions, and the named cameras' RGB)."""
+    """Load every episode of `datasets` (low-dim, actions, the named cameras' RGB and, with
+    `features`, each frame's frozen visual vector)."""
     from tqdm.auto import tqdm
 
     lows: list[np.ndarray] = []
     acts: list[np.ndarray] = []
     imgs: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+    feats: list[np.ndarray] = []
     starts, ends, a_starts, a_ends, sources, instr = [], [], [], [], [], []
     instructions: dict[str, int] = {}
     offset = 0
@@ -129,7 +139,8 @@ def build_store(
     bar = tqdm(total=total, desc="loading episodes", unit="ep", disable=not progress or total < 50)
     for src, ds in enumerate(datasets):
         where = ds.path or f"dataset {src}"
-        for ep in ds:
+        rows = features.for_dataset(ds, where) if features is not None else None
+        for j, ep in enumerate(ds):
             t = len(ep)
             if t == 0:
                 bar.update(1)
@@ -153,6 +164,8 @@ def build_store(
                     )
                 frames = np.asarray(c.rgb[slice(None)], dtype=np.uint8)
                 imgs[cam].append(resize_frames(frames, image_size))
+            if rows is not None:
+                feats.append(rows(j, ep))
             lo, hi = anchor_range(ep)
             starts.append(offset)
             ends.append(offset + t)
@@ -189,20 +202,35 @@ def build_store(
         ep_instruction=np.asarray(instr, np.int64),
         instructions=list(instructions),
         frame_episode=frame_episode,
+        features=np.concatenate(feats) if features is not None else None,
     )
 
 
 @dataclass
 class Normalizer:
-    """Observation standardisation and action scaling to [-1, 1], from training data."""
+    """Observation standardisation and action scaling to [-1, 1], from training data.
+
+    Frozen visual vectors are centred per dimension and divided by one scale (their RMS
+    about the mean), not standardised per dimension: encoder features have many nearly
+    constant dimensions, which per-dimension scaling would blow up.
+    """
 
     obs_mean: np.ndarray
     obs_std: np.ndarray
     act_low: np.ndarray
     act_high: np.ndarray
+    feat_mean: np.ndarray | None = None
+    feat_scale: float = 1.0
 
     @classmethod
-    def fit(cls, low_dim: np.ndarray, actions: np.ndarray) -> Normalizer:
+    def fit(
+        cls, low_dim: np.ndarray, actions: np.ndarray, features: np.ndarray | None = None
+    ) -> Normalizer:
+        feat_mean, feat_scale = None, 1.0
+        if features is not None:
+            feat_mean = features.mean(0, dtype=np.float64)
+            rms = float(np.sqrt(np.mean((features - feat_mean) ** 2))) if len(features) else 0.0
+            feat_mean, feat_scale = feat_mean.astype(np.float32), max(rms, 1e-6)
         std = low_dim.std(0) if len(low_dim) else np.zeros(low_dim.shape[1], np.float32)
         low = actions.min(0)
         high = actions.max(0)
@@ -215,7 +243,13 @@ class Normalizer:
             obs_std=np.maximum(std, 1e-3).astype(np.float32),
             act_low=low.astype(np.float32),
             act_high=high.astype(np.float32),
+            feat_mean=feat_mean,
+            feat_scale=feat_scale,
         )
+
+    def feats(self, x: np.ndarray) -> np.ndarray:
+        assert self.feat_mean is not None, "normaliser fitted without features"
+        return ((x - self.feat_mean) / np.float32(self.feat_scale)).astype(np.float32)
 
     def obs(self, x: np.ndarray) -> np.ndarray:
         return ((x - self.obs_mean) / self.obs_std).astype(np.float32)
@@ -234,24 +268,29 @@ class Normalizer:
         """log |d act(a) / da| per step: converts normalised log-densities to raw actions."""
         return float(np.sum(np.log(2.0 / (self.act_high - self.act_low))))
 
-    def to_dict(self) -> dict[str, list[float]]:
+    def to_dict(self) -> dict[str, Any]:
         keys = ("obs_mean", "obs_std", "act_low", "act_high")
-        return {k: getattr(self, k).tolist() for k in keys}
+        out: dict[str, Any] = {k: getattr(self, k).tolist() for k in keys}
+        if self.feat_mean is not None:
+            out.update(feat_mean=self.feat_mean.tolist(), feat_scale=self.feat_scale)
+        return out
 
     @classmethod
-    def from_dict(cls, d: dict[str, list[float]]) -> Normalizer:
-        return cls(**{k: np.asarray(v, np.float32) for k, v in d.items()})
+    def from_dict(cls, d: dict[str, Any]) -> Normalizer:
+        arrays = {k: np.asarray(v, np.float32) for k, v in d.items() if k != "feat_scale"}
+        return cls(**arrays, feat_scale=float(d.get("feat_scale", 1.0)))
 
 
 @dataclass
 class Batch:
     """Normalised numpy batch: low_dim [B, h, D], images {cam: [B, h, S, S, 3]}, text
-    [B, E], actions [B, h', A]."""
+    [B, E], actions [B, h', A], features [B, h, F] or None."""
 
     low_dim: np.ndarray
     images: dict[str, np.ndarray]
     text: np.ndarray
     actions: np.ndarray
+    features: np.ndarray | None = None
 
 
 class WindowSource:
@@ -268,6 +307,7 @@ class WindowSource:
         if text_embeddings.shape[0] != len(store.instructions):
             raise ValueError("one text embedding per instruction is required")
         self.store = store
+        self.norm = norm
         self.low_dim = norm.obs(store.low_dim)
         self.actions = norm.act(store.actions)
         self.text = np.asarray(text_embeddings, np.float32)
@@ -284,6 +324,9 @@ class WindowSource:
             images={cam: arr[obs_idx] for cam, arr in st.images.items()},
             text=self.text[st.ep_instruction[ep]],
             actions=self.actions[act_idx],
+            # Normalised per batch: a second, normalised copy of every vector would double
+            # the largest array of the run.
+            features=None if st.features is None else self.norm.feats(st.features[obs_idx]),
         )
 
 

@@ -3,7 +3,10 @@
 Each match [start, end) becomes the frames start - frame_stack .. end + action_chunk - 1 of
 its prior episode, indices clamped to the episode so edge frames repeat (STRAP pads the
 same way for frame stacking and action chunking). Provenance keeps the source file, the
-prior episode key, its task and the unpadded [start, end); attrs keep the match itself.
+prior episode key, its task and the unpadded [start, end); attrs keep the match itself:
+the prior dataset's episode key and frame range (prior_episode, prior_start, prior_end:
+the prior's embedding-store rows, which the provenance need not name when the prior's
+episodes carry provenance of their own) and the padding (pad_before, pad_after).
 """
 
 from __future__ import annotations
@@ -81,6 +84,9 @@ def window_episode(
             "rank": match.rank,
             "pad_before": frame_stack,
             "pad_after": action_chunk,
+            "prior_episode": match.episode_key,
+            "prior_start": match.start,
+            "prior_end": match.end,
         },
     )
 

@@ -180,14 +180,16 @@ def evaluate(
     workers: int = 1,
     max_steps: int = 500,
     video_path: str | os.PathLike[str] | None = None,
-    image_size: int = 128,
+    image_size: int | None = None,
     video_camera: str | None = None,
     video_size: int = 256,
 ) -> EvalResult:
     """Success rate of `policy` on `task` over `episodes` seeded rollouts.
 
     `image_size` must be the demos' size (the policy sees "image/<cam>" frames exactly
-    as stored there). `video_path` (.mp4 or .gif) records episode 0 from `video_camera`
+    as stored there); None takes the policy's `render_size` where it names one (a policy
+    on frozen visual features records the size its vectors came from), else 128.
+    `video_path` (.mp4 or .gif) records episode 0 from `video_camera`
     (default: the policy's first camera, else "corner") at `video_size`². `workers=0`
     runs in this process. The policy is pickled to each worker.
     """
@@ -203,6 +205,14 @@ def evaluate(
     cams = tuple(getattr(policy, "cameras", ()))
     for cam in cams:
         check_camera(cam)
+    wanted = int(getattr(policy, "render_size", 0) or 0)
+    if image_size is None:
+        image_size = wanted or 128
+    elif wanted and cams and image_size != wanted:
+        raise UserError(
+            f"image_size: {image_size}, but the policy's visual features were computed from "
+            f"{wanted}×{wanted} frames; render at {wanted}"
+        )
     video = _check_video_path(video_path)
     cam_for_video = check_camera(video_camera or (cams[0] if cams else DEFAULT_CAMERA))
     seeds = [eval_seed(seed, e) for e in range(episodes)]
