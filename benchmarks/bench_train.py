@@ -1,10 +1,12 @@
 """Training speed of the transformer-GMM policy: optimizer steps per second.
 
 Synthetic Meta-World-shaped data (state 39-d, actions 4-d, 20 episodes × 80 steps, one
-RGB camera) through the real training step (window gather, forward, NLL + l2, backward,
-Adam). Profiles: "cpu" and "paper" (embed 256, 4 heads, 8 layers), each low-dim only and
-with one camera. Run: `.venv/bin/python benchmarks/bench_train.py [--steps N] [--threads T]
-[--image-size 84] [--device cuda]`.
+RGB camera, one 1280-d frozen visual vector per frame: EfficientNet-lite0's width) through
+the real training step (window gather, forward, NLL + l2, backward, Adam). Profiles: "cpu"
+and "paper" (embed 256, 4 heads, 8 layers); inputs: low-dim only ("lowdim"), low-dim +
+frozen visual features ("frozen", model.visual_features), low-dim + the end-to-end ResNet
+on one camera ("rgb"). Run: `.venv/bin/python benchmarks/bench_train.py [--steps N]
+[--threads T] [--image-size 84] [--device cuda] [--inputs lowdim,frozen,rgb]`.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import torch
 
 from collage.data.episode import Camera, Dataset, Episode
 from collage.policy.config import OptimConfig, model_profile
+from collage.policy.frozen import VisualSpec
 from collage.policy.sampler import MixtureSampler
 from collage.policy.train import Trainer, make_source, make_spec
 from collage.policy.windows import build_store
@@ -38,12 +41,23 @@ def synthetic(n_eps: int, t: int, image_size: int) -> Dataset:
     return Dataset(eps)
 
 
-def bench(profile: str, camera: bool, ds: Dataset, steps: int, warmup: int, device: str,
-          batch: int) -> tuple[float, int]:
-    cfg = model_profile(profile, cameras=("corner",) if camera else ())
+FEATURE_DIM = 1280  # EfficientNet-lite0's vector
+
+
+def bench(profile: str, inputs: str, ds: Dataset, steps: int, warmup: int, device: str,
+          batch: int, image_size: int) -> tuple[float, int]:
+    camera, frozen = inputs == "rgb", inputs == "frozen"
+    cfg = model_profile(profile, cameras=("corner",) if camera else (),
+                        visual_features="efficientnet-lite0" if frozen else "")
     store = build_store([ds], cfg.obs_keys, cfg.cameras, cfg.image_size, progress=False)
+    visual = None
+    if frozen:  # what the embedding store would give: one vector per frame
+        rng = np.random.default_rng(2)
+        store.features = np.abs(rng.normal(size=(store.n_frames, FEATURE_DIM))).astype(np.float32)
+        visual = VisualSpec("efficientnet-lite0", {}, "bench", ("corner",),
+                            (image_size, image_size), FEATURE_DIM)
     emb = np.random.default_rng(1).normal(size=(len(store.instructions), 384)).astype(np.float32)
-    spec = make_spec(cfg, store, emb, "")
+    spec = make_spec(cfg, store, emb, "", visual=visual)
     source = make_source(store, spec.norm, emb, cfg)
     sampler = MixtureSampler([store.frames_of_sources([0])], [1.0], seed=0)
     trainer = Trainer(spec, source, sampler, OptimConfig(), warmup + steps, batch, 0, device)
@@ -69,7 +83,12 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--only", choices=["cpu", "paper"], default=None)
+    ap.add_argument("--inputs", default="lowdim,frozen,rgb",
+                    help="comma-separated: lowdim, frozen, rgb")
     args = ap.parse_args()
+    kinds = [k.strip() for k in args.inputs.split(",") if k.strip()]
+    if any(k not in ("lowdim", "frozen", "rgb") for k in kinds):
+        ap.error(f"--inputs: unknown input in {kinds}")
     if args.threads:
         torch.set_num_threads(args.threads)
     ds = synthetic(20, 80, args.image_size)
@@ -78,14 +97,15 @@ def main() -> None:
     for profile in ("cpu", "paper"):
         if args.only and profile != args.only:
             continue
-        for camera in (False, True):
+        for kind in kinds:
             # Image models are much slower on CPU: fewer timed steps keep the run short.
-            n = args.steps if not camera else max(3, args.steps // 4)
-            rate, params = bench(profile, camera, ds, n, args.warmup, args.device,
-                                 args.batch_size)
-            what = f"low-dim + RGB {args.image_size}²" if camera else "low-dim"
-            print(f"{profile:>5} {what:<18} {params / 1e6:6.2f} M params  "
-                  f"{rate:8.2f} steps/s  ({n} steps)")
+            n = args.steps if kind != "rgb" or args.device != "cpu" else max(3, args.steps // 4)
+            rate, params = bench(profile, kind, ds, n, args.warmup, args.device,
+                                 args.batch_size, args.image_size)
+            what = {"lowdim": "low-dim", "frozen": f"low-dim + frozen {FEATURE_DIM}-d",
+                    "rgb": f"low-dim + RGB {args.image_size}²"}[kind]
+            print(f"{profile:>5} {what:<22} {params / 1e6:6.2f} M params  "
+                  f"{rate:8.2f} steps/s  ({n} steps)", flush=True)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ by EfficientNet-lite0 at 32² to keep the tests fast.
 from __future__ import annotations
 
 import dataclasses
+import json
 import pickle
 from pathlib import Path
 
@@ -75,16 +76,33 @@ def _stores(lift: dict, tmp: Path) -> FrozenFeatures:
 
 
 def _match(key: str, index: int, start: int, end: int, rank: int) -> Match:
-    return Match(modality="visual", target_episode="demo_0", seg_start=0, seg_end=10,
-                 prior_dataset="lift", episode_key=key, episode_index=index, start=start,
-                 end=end, cost=0.1 * rank, rank=rank)
+    return Match(
+        modality="visual",
+        target_episode="demo_0",
+        seg_start=0,
+        seg_end=10,
+        prior_dataset="lift",
+        episode_key=key,
+        episode_index=index,
+        start=start,
+        end=end,
+        cost=0.1 * rank,
+        rank=rank,
+    )
 
 
 def _model(options: dict | None = None, **kw: object) -> ModelConfig:
-    return model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1,
-                         lowdim_hidden=32, obs_keys=("ee_pos",),
-                         visual_features="efficientnet-lite0",
-                         visual_options=OPTIONS if options is None else options, **kw)
+    return model_profile(
+        "cpu",
+        text_dim=TEXT_DIM,
+        embed_dim=32,
+        num_layers=1,
+        lowdim_hidden=32,
+        obs_keys=("ee_pos",),
+        visual_features="efficientnet-lite0",
+        visual_options=OPTIONS if options is None else options,
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -94,13 +112,14 @@ def stores(lift: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
     prior = lift["prior"]
     t3, t7 = len(prior[3]), len(prior[7])
     # Clamped at the start, in the middle, clamped at the end.
-    matches = [_match("demo_3", 3, 0, 6, 0), _match("demo_5", 5, 20, 30, 1),
-               _match("demo_7", 7, t7 - 4, t7, 2)]
-    path = write_retrieved_set(tmp / "visual.hdf5", matches, prior, frame_stack=5,
-                               action_chunk=5)
+    matches = [
+        _match("demo_3", 3, 0, 6, 0),
+        _match("demo_5", 5, 20, 30, 1),
+        _match("demo_7", 7, t7 - 4, t7, 2),
+    ]
+    path = write_retrieved_set(tmp / "visual.hdf5", matches, prior, frame_stack=5, action_chunk=5)
     assert t3 > 11
-    return {"features": features, "retrieved": open_dataset(path), "matches": matches,
-            "tmp": tmp}
+    return {"features": features, "retrieved": open_dataset(path), "matches": matches, "tmp": tmp}
 
 
 def test_window_vectors_are_the_prior_rows_and_the_encoders_vectors(lift, stores) -> None:
@@ -109,8 +128,13 @@ def test_window_vectors_are_the_prior_rows_and_the_encoders_vectors(lift, stores
     index = stores["features"].open(_model())
     retrieved = stores["retrieved"]
     rows = index.for_dataset(retrieved, "visual.hdf5")
-    prior_emb = embed_dataset(lift["prior"], lift["enc"], Path(stores["features"].prior).parent,
-                              cameras=list(CAMS), progress=False)
+    prior_emb = embed_dataset(
+        lift["prior"],
+        lift["enc"],
+        Path(stores["features"].prior).parent,
+        cameras=list(CAMS),
+        progress=False,
+    )
     for j, (ep, m) in enumerate(zip(retrieved, stores["matches"], strict=True)):
         got = rows(j, ep)
         t = len(lift["prior"][m.episode_index])
@@ -120,8 +144,9 @@ def test_window_vectors_are_the_prior_rows_and_the_encoders_vectors(lift, stores
         # The window's own pixels (read back from the retrieved file), embedded afresh.
         assert rel_err(got, lift["enc"].encode_episode(ep, list(CAMS))) < REL_TOL
         # A file without the match attrs: the provenance (key, range) finds the same rows.
-        bare = dataclasses.replace(ep, attrs={k: v for k, v in ep.attrs.items()
-                                              if not k.startswith("prior_")})
+        bare = dataclasses.replace(
+            ep, attrs={k: v for k, v in ep.attrs.items() if not k.startswith("prior_")}
+        )
         np.testing.assert_array_equal(rows(j, bare), got)
     assert index.spec().cameras == CAMS and index.spec().frame_size == (84, 84)
 
@@ -136,16 +161,25 @@ def test_windows_of_a_folder_prior_need_the_match_attrs(tmp_path) -> None:
     assert prior[2].key == "b/demo_0" and prior[2].provenance.episode_key == "demo_0"
     enc = get_encoder("visual", "efficientnet-lite0", **OPTIONS)
     emb = embed_dataset(prior, enc, tmp_path / "cache", progress=False)
-    win = open_dataset(write_retrieved_set(tmp_path / "r.hdf5", [_match("b/demo_0", 2, 3, 7, 0)],
-                                           prior, frame_stack=2, action_chunk=3))
+    win = open_dataset(
+        write_retrieved_set(
+            tmp_path / "r.hdf5",
+            [_match("b/demo_0", 2, 3, 7, 0)],
+            prior,
+            frame_stack=2,
+            action_chunk=3,
+        )
+    )
     features = FrozenFeatures(prior=str(store_dir(tmp_path / "cache", prior, enc)))
-    index = features.open(model_profile("cpu", visual_features="efficientnet-lite0",
-                                        visual_options=OPTIONS))
+    index = features.open(
+        model_profile("cpu", visual_features="efficientnet-lite0", visual_options=OPTIONS)
+    )
     rows = index.for_dataset(win, "r.hdf5")
     np.testing.assert_array_equal(rows(0, win[0]), emb.episode(2)[window_indices(3, 7, 12, 2, 3)])
     assert index.spec().cameras == ("front",)  # the store read every RGB camera
-    bare = dataclasses.replace(win[0], attrs={k: v for k, v in win[0].attrs.items()
-                                              if not k.startswith("prior_")})
+    bare = dataclasses.replace(
+        win[0], attrs={k: v for k, v in win[0].attrs.items() if not k.startswith("prior_")}
+    )
     with pytest.raises(UserError, match="does not hold"):
         rows(0, bare)
 
@@ -154,21 +188,37 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
     features, retrieved, tmp = stores["features"], stores["retrieved"], stores["tmp"]
     model = _model()
     weights = estimate_weights(
-        {"visual": retrieved, "again": retrieved}, lift["target"], model,
-        ReferenceConfig(epochs=2, batch_size=8, workers=1), hash_text_encoder,
-        OptimConfig(lr=1e-3, warmup_steps=0), progress=False, features=features,
+        {"visual": retrieved, "again": retrieved},
+        lift["target"],
+        model,
+        ReferenceConfig(epochs=2, batch_size=8, workers=1),
+        hash_text_encoder,
+        OptimConfig(lr=1e-3, warmup_steps=0),
+        progress=False,
+        features=features,
     )
     assert np.isfinite([r.score for r in weights.references]).all()
     assert weights.config["features"]["prior"]["encoder_id"] == lift["enc"].id
     with pytest.raises(UserError, match="embedding-store folders"):
-        estimate_weights({"visual": retrieved}, lift["target"], model, ReferenceConfig(),
-                         hash_text_encoder, progress=False)
+        estimate_weights(
+            {"visual": retrieved},
+            lift["target"],
+            model,
+            ReferenceConfig(),
+            hash_text_encoder,
+            progress=False,
+        )
 
     def run(mode: str, out: str) -> RunConfig:
         return RunConfig(
             out=str(tmp / out),
-            data=DataConfig(mode=mode, target="t", retrieved=("visual.hdf5",), prior="p",
-                            weight_values=(1.0,) if mode == "collage" else ()),
+            data=DataConfig(
+                mode=mode,
+                target="t",
+                retrieved=("visual.hdf5",),
+                prior="p",
+                weight_values=(1.0,) if mode == "collage" else (),
+            ),
             model=model,
             optim=OptimConfig(lr=1e-3, warmup_steps=0),
             train=TrainConfig(steps=3, batch_size=8, log_every=1, checkpoint_every=100),
@@ -179,8 +229,9 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
         train_final(run("collage", "none"), lift["target"], [retrieved], **kw)
     path = train_final(run("collage", "c"), lift["target"], [retrieved], features=features, **kw)
     # Multi-task reads the prior whole, found in its store by fingerprint.
-    train_final(run("multitask", "mt"), lift["target"], prior=lift["prior"],
-                features=features, **kw)
+    train_final(
+        run("multitask", "mt"), lift["target"], prior=lift["prior"], features=features, **kw
+    )
 
     visual = load_checkpoint(path)["policy"]["visual"]
     assert visual["encoder"] == "efficientnet-lite0" and visual["encoder_id"] == lift["enc"].id
@@ -190,10 +241,17 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
     policy = load_policy(path, text_encoder=hash_text_encoder)
     assert policy.cameras == CAMS and policy.render_size == 84
     ep = lift["target"][1]
-    store_rows = embed_dataset(lift["target"], lift["enc"], Path(features.target).parent,
-                               cameras=list(CAMS), progress=False).episode(1)
-    history = [{"ee_pos": ep.ee_pos[t], **{f"image/{c}": ep.cameras[c].rgb[t] for c in CAMS}}
-               for t in range(8)]
+    store_rows = embed_dataset(
+        lift["target"],
+        lift["enc"],
+        Path(features.target).parent,
+        cameras=list(CAMS),
+        progress=False,
+    ).episode(1)
+    history = [
+        {"ee_pos": ep.ee_pos[t], **{f"image/{c}": ep.cameras[c].rgb[t] for c in CAMS}}
+        for t in range(8)
+    ]
     chunk = policy(history[:1], ep.instruction)
     assert chunk.shape == (5, 7) and np.isfinite(chunk).all()
     # The vectors the policy computes from frames equal the store's for those frames.
@@ -202,10 +260,15 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
     # The pickled policy carries neither the encoder nor cached vectors; a copy acts the same.
     state = policy.__getstate__()
     assert state["_feature_cache"] == {} and all(
-        type(v).__module__.split(".")[:2] != ["collage", "features"] for v in state.values())
+        type(v).__module__.split(".")[:2] != ["collage", "features"] for v in state.values()
+    )
     clone = pickle.loads(pickle.dumps(policy))
-    np.testing.assert_allclose(clone(history[:6], ep.instruction),
-                               policy(history[:6], ep.instruction), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        clone(history[:6], ep.instruction),
+        policy(history[:6], ep.instruction),
+        rtol=1e-5,
+        atol=1e-6,
+    )
     small = dict(history[0], **{f"image/{CAMS[0]}": ep.cameras[CAMS[0]].rgb[0][:64, :64]})
     with pytest.raises(UserError, match="84×84"):
         policy.frame_features([small])
@@ -229,8 +292,9 @@ def test_stores_are_checked_against_the_model_and_the_data(lift, stores, tmp_pat
     with pytest.raises(UserError, match=r"features\.prior"):
         only_target.for_dataset(retrieved, "r")(0, retrieved[0])
     # Windows of another prior: the store does not hold their episode.
-    foreign = dataclasses.replace(retrieved[0], attrs={**retrieved[0].attrs,
-                                                       "prior_episode": "demo_99"})
+    foreign = dataclasses.replace(
+        retrieved[0], attrs={**retrieved[0].attrs, "prior_episode": "demo_99"}
+    )
     with pytest.raises(UserError, match="does not hold"):
         index.for_dataset(retrieved, "r")(0, foreign)
 
@@ -242,10 +306,14 @@ def test_model_config_checks_the_visual_fields() -> None:
     for kw, message in (
         ({"visual_features": "resnet"}, "not a visual encoder"),
         ({"visual_features": "minilm"}, "not a visual encoder"),
-        ({"visual_features": "efficientnet-lite0", "visual_options": {"size": 3}},
-         "unknown option"),
-        ({"visual_features": "efficientnet-lite0", "visual_options": {"image_size": 8}},
-         "image_size must be >= 32"),
+        (
+            {"visual_features": "efficientnet-lite0", "visual_options": {"size": 3}},
+            "unknown option",
+        ),
+        (
+            {"visual_features": "efficientnet-lite0", "visual_options": {"image_size": 8}},
+            "image_size must be >= 32",
+        ),
         ({"visual_options": {"image_size": 64}}, "only with model.visual_features"),
         ({"visual_cameras": ("corner",)}, "only with model.visual_features"),
         ({"visual_features": "efficientnet-lite0", "visual_cameras": ("a", "a")}, "distinct"),
@@ -253,15 +321,101 @@ def test_model_config_checks_the_visual_fields() -> None:
         with pytest.raises(UserError, match=message):
             ModelConfig(**kw)  # type: ignore[arg-type]
     run = run_config_from_mapping(
-        {"profile": "cpu",
-         "data": {"mode": "bc", "target": "t.hdf5", "target_features": "cache/x"},
-         "model": {"obs_keys": ["ee_pos"], "visual_features": "efficientnet-lite0",
-                   "visual_options": {"image_size": 128}, "visual_cameras": ["corner"]}},
+        {
+            "profile": "cpu",
+            "data": {"mode": "bc", "target": "t.hdf5", "target_features": "cache/x"},
+            "model": {
+                "obs_keys": ["ee_pos"],
+                "visual_features": "efficientnet-lite0",
+                "visual_options": {"image_size": 128},
+                "visual_cameras": ["corner"],
+            },
+        },
         "run.toml",
     )
     assert run.model.visual_options == {"image_size": 128}
     assert run.data.target_features == "cache/x"
     with pytest.raises(UserError, match="expected a table"):
-        run_config_from_mapping({"data": {"mode": "bc", "target": "t"},
-                                 "model": {"visual_features": "efficientnet-lite0",
-                                           "visual_options": "image_size=3"}}, "run.toml")
+        run_config_from_mapping(
+            {
+                "data": {"mode": "bc", "target": "t"},
+                "model": {
+                    "visual_features": "efficientnet-lite0",
+                    "visual_options": "image_size=3",
+                },
+            },
+            "run.toml",
+        )
+
+
+def test_cli_embed_weigh_train_with_frozen_features(lift, tmp_path, monkeypatch, capsys) -> None:
+    from collage.cli import main
+    from collage.policy import text
+
+    monkeypatch.setattr(
+        text, "resolve_text_encoder", lambda name: lambda t: np.tile(hash_text_encoder(t), (1, 24))
+    )
+    monkeypatch.chdir(tmp_path)
+    write_robomimic(tmp_path / "target.hdf5", [lift["prior"][0], lift["prior"][1]])
+    write_retrieved_set(
+        tmp_path / "visual.hdf5",
+        [_match("demo_4", 4, 10, 20, 0)],
+        lift["prior"],
+        frame_stack=5,
+        action_chunk=5,
+    )
+    folders = []
+    for path in ("target.hdf5", str(LIFT)):
+        assert (
+            main(
+                [
+                    "embed",
+                    path,
+                    "--modality",
+                    "visual",
+                    "--set",
+                    "image_size=32",
+                    "--camera",
+                    "agentview",
+                    "--cache",
+                    "cache",
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
+        folders.append(capsys.readouterr().out.splitlines()[0])
+    target_store, prior_store = folders  # relative to the working directory and the config
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(
+        'profile = "cpu"\nout = "run"\n'
+        '[model]\nembed_dim = 32\nnum_layers = 1\nobs_keys = ["ee_pos"]\n'
+        'visual_features = "efficientnet-lite0"\nvisual_options = {image_size = 32}\n'
+        "[reference]\nepochs = 2\nworkers = 1\n"
+        '[data]\nmode = "collage"\ntarget = "target.hdf5"\nretrieved = ["visual.hdf5"]\n'
+        f'weights = "weights.json"\ntarget_features = "{target_store}"\n'
+        f'prior_features = "{prior_store}"\n'
+        "[train]\nsteps = 3\nbatch_size = 4\nlog_every = 1\n"
+    )
+    weigh = [
+        "weigh",
+        "--retrieved",
+        "visual.hdf5",
+        "--target",
+        "target.hdf5",
+        "--out",
+        "weights.json",
+        "--config",
+        str(cfg),
+    ]
+    assert main(weigh) == 2  # the reference policies need the store folders
+    assert "embedding-store folders" in capsys.readouterr().err
+    assert main([*weigh, "--target-features", target_store, "--prior-features", "nowhere"]) == 2
+    assert "nowhere: no such folder" in capsys.readouterr().err
+    assert not (tmp_path / "weights.json").exists()
+    assert main([*weigh, "--target-features", target_store, "--prior-features", prior_store]) == 0
+    assert main(["train", "--config", str(cfg)]) == 0
+    policy = load_policy(tmp_path / "run")
+    assert policy.cameras == ("agentview",) and policy.render_size == 84
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["features"]["prior"]["encoder_id"] == lift["enc"].id

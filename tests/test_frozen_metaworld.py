@@ -56,19 +56,32 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("frozen-mw")
-    generate_demos(GenerateConfig(out=tmp / "demos", tasks=("reach",), demos=1,
-                                  image_size=SIZE, seed=3, workers=0))
+    generate_demos(
+        GenerateConfig(
+            out=tmp / "demos", tasks=("reach",), demos=1, image_size=SIZE, seed=3, workers=0
+        )
+    )
     ds = open_dataset(tmp / "demos" / "reach.hdf5")
     enc = get_encoder("visual", "efficientnet-lite0")  # 128² inputs: the 64² frames upscaled
     emb = embed_dataset(ds, enc, tmp / "cache", cameras=["corner"], progress=False)
     features = FrozenFeatures(target=str(store_dir(tmp / "cache", ds, enc, ["corner"])))
-    model = model_profile("cpu", text_dim=16, embed_dim=32, num_layers=1, lowdim_hidden=32,
-                          obs_keys=("ee_pos", "gripper"), visual_features="efficientnet-lite0")
-    run = RunConfig(out=str(tmp / "policy"), data=DataConfig(mode="bc", target="reach"),
-                    model=model, optim=OptimConfig(warmup_steps=0),
-                    train=TrainConfig(steps=2, batch_size=4, checkpoint_every=100))
-    path = train_final(run, ds, features=features, text_encoder=hash_text_encoder,
-                       progress=False)
+    model = model_profile(
+        "cpu",
+        text_dim=16,
+        embed_dim=32,
+        num_layers=1,
+        lowdim_hidden=32,
+        obs_keys=("ee_pos", "gripper"),
+        visual_features="efficientnet-lite0",
+    )
+    run = RunConfig(
+        out=str(tmp / "policy"),
+        data=DataConfig(mode="bc", target="reach"),
+        model=model,
+        optim=OptimConfig(warmup_steps=0),
+        train=TrainConfig(steps=2, batch_size=4, checkpoint_every=100),
+    )
+    path = train_final(run, ds, features=features, text_encoder=hash_text_encoder, progress=False)
     return {"ds": ds, "vectors": np.asarray(emb.episode(0)), "path": path}
 
 
@@ -113,9 +126,17 @@ def test_live_vectors_in_the_simulator_equal_the_stores(trained: dict) -> None:
             return actions[self.t - 1]
 
     replay = Replay()
-    job = _EvalJob(task="reach", policy=replay, episodes=(0,), seeds=(int(ep.attrs["seed"]),),
-                   max_steps=STEPS, image_size=SIZE, video_episode=-1, video_camera="corner",
-                   video_size=SIZE)
+    job = _EvalJob(
+        task="reach",
+        policy=replay,
+        episodes=(0,),
+        seeds=(int(ep.attrs["seed"]),),
+        max_steps=STEPS,
+        image_size=SIZE,
+        video_episode=-1,
+        video_camera="corner",
+        video_size=SIZE,
+    )
     cache = WorkerCache(BACKEND)
     try:
         run_episodes(job, cache)
@@ -141,8 +162,10 @@ def test_live_vectors_in_the_simulator_equal_the_stores(trained: dict) -> None:
         big = cache.rig("reach", "corner", 2 * SIZE, depth=False, mask=False).rgb()
         small = cv2.resize(big, (SIZE, SIZE), interpolation=cv2.INTER_AREA)[None]
         native = cache.rig("reach", "corner", SIZE, depth=False, mask=False).rgb()[None]
-        assert rel_err(embed_frames(spec, {"corner": small}),
-                       embed_frames(spec, {"corner": native})) > 100 * REL_TOL
+        assert (
+            rel_err(embed_frames(spec, {"corner": small}), embed_frames(spec, {"corner": native}))
+            > 100 * REL_TOL
+        )
     finally:
         cache.close()
 

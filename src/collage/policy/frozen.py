@@ -98,8 +98,10 @@ class FrozenFeatures:
     def identity(self) -> dict[str, Any]:
         """What the vectors depend on (encoder id, dataset fingerprint per store)."""
         return {
-            role: {"encoder_id": s.meta["encoder_id"],
-                   "dataset_fingerprint": s.meta["dataset_fingerprint"]}
+            role: {
+                "encoder_id": s.meta["encoder_id"],
+                "dataset_fingerprint": s.meta["dataset_fingerprint"],
+            }
             for role, s in _open_stores(self).items()
         }
 
@@ -143,8 +145,15 @@ def _open_stores(features: FrozenFeatures) -> dict[str, _Store]:
                 f"features.{role}: {folder}: holds one vector per episode ({meta.get('modality')}"
                 "), not per frame"
             )
-        out[role] = _Store(role, folder, meta, emb.vectors, emb.offsets, emb.episode_keys,
-                           {k: i for i, k in enumerate(emb.episode_keys)})
+        out[role] = _Store(
+            role,
+            folder,
+            meta,
+            emb.vectors,
+            emb.offsets,
+            emb.episode_keys,
+            {k: i for i, k in enumerate(emb.episode_keys)},
+        )
     return out
 
 
@@ -224,8 +233,9 @@ class FeatureIndex:
             )
         return np.array(s.rows(j), dtype=np.float32)
 
-    def _window_rows(self, prior: _Store | None, ds: Dataset, ep: Episode,
-                     where: str) -> np.ndarray:
+    def _window_rows(
+        self, prior: _Store | None, ds: Dataset, ep: Episode, where: str
+    ) -> np.ndarray:
         pad_before, pad_after = ep.attrs.get("pad_before"), ep.attrs.get("pad_after")
         if pad_before is None or pad_after is None:
             holders = ", ".join(f"{r} {s.folder}" for r, s in self.stores.items())
@@ -285,10 +295,14 @@ class FeatureIndex:
             raise RuntimeError("spec() before any episode was loaded")
         size = next(iter(self._sizes)) if len(self._sizes) == 1 else (0, 0)
         if len(self._sizes) > 1:
-            log.warning("visual features: training frames of several sizes %s; rollouts will "
-                        "not check the frame size", sorted(self._sizes))
-        return VisualSpec(self.encoder, dict(self.options), self.encoder_id, self.cameras,
-                          size, self.dim)
+            log.warning(
+                "visual features: training frames of several sizes %s; rollouts will "
+                "not check the frame size",
+                sorted(self._sizes),
+            )
+        return VisualSpec(
+            self.encoder, dict(self.options), self.encoder_id, self.cameras, size, self.dim
+        )
 
 
 def _window_source(ep: Episode, where: str) -> tuple[str, int, int]:
@@ -342,8 +356,9 @@ def live_encoder(spec: VisualSpec) -> Any:
     return enc
 
 
-def embed_frames(spec: VisualSpec, frames: Mapping[str, np.ndarray],
-                 batch_size: int = 64) -> np.ndarray:
+def embed_frames(
+    spec: VisualSpec, frames: Mapping[str, np.ndarray], batch_size: int = 64
+) -> np.ndarray:
     """Vectors [n, dim] of live frames {camera: [n, H, W, 3] uint8}, as the store computes them.
 
     Frames must be in the training data's orientation and colour order (the harness
@@ -365,13 +380,19 @@ def embed_frames(spec: VisualSpec, frames: Mapping[str, np.ndarray],
                 f"features were computed from {h}×{w} frames (render at that size)"
             )
         cams[c] = Camera(rgb=f)
-    ep = Episode(key="live", instruction="", actions=np.zeros((n, 0), np.float32),
-                 ee_pos=np.zeros((n, 3), np.float32), cameras=cams)
+    ep = Episode(
+        key="live",
+        instruction="",
+        actions=np.zeros((n, 0), np.float32),
+        ee_pos=np.zeros((n, 3), np.float32),
+        cameras=cams,
+    )
     return live_encoder(spec).encode_episode(ep, list(spec.cameras), batch_size=batch_size)
 
 
-def frames_of(window: Sequence[Mapping[str, np.ndarray]], cameras: Sequence[str]
-              ) -> dict[str, np.ndarray]:
+def frames_of(
+    window: Sequence[Mapping[str, np.ndarray]], cameras: Sequence[str]
+) -> dict[str, np.ndarray]:
     """{camera: [n, H, W, 3]} from a list of observations."""
     out = {}
     for c in cameras:
