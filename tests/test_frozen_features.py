@@ -269,6 +269,37 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
         rtol=1e-5,
         atol=1e-6,
     )
+    # Each frame is embedded once while it stays in the window, recognised by content.
+    import collage.policy.frozen as frozen
+
+    embedded: list[int] = []
+    real = frozen.embed_frames
+
+    def counting(spec, frames, **kw):  # type: ignore[no-untyped-def]
+        embedded.append(len(frames[CAMS[0]]))
+        return real(spec, frames, **kw)
+
+    frozen.embed_frames = counting
+    try:
+        policy.reset()
+        policy(history[:1], ep.instruction)
+        policy(history[:6], ep.instruction)
+        reused = [dict(o) for o in history[2:7]]  # same frames, new observation objects
+        policy(reused, ep.instruction)
+        buffer = dict(history[7])  # an environment writing new frames into one buffer
+        policy([*history[3:7], buffer], ep.instruction)
+        buffer[f"image/{CAMS[0]}"] = ep.cameras[CAMS[0]].rgb[9]
+        last = policy.frame_features([*history[3:7], buffer])
+    finally:
+        frozen.embed_frames = real
+    assert embedded == [1, 5, 1, 1, 1]
+    assert (
+        rel_err(
+            last[-1:],
+            real(policy.spec.visual, {c: np.asarray(buffer[f"image/{c}"])[None] for c in CAMS}),
+        )
+        < REL_TOL
+    )
     small = dict(history[0], **{f"image/{CAMS[0]}": ep.cameras[CAMS[0]].rgb[0][:64, :64]})
     with pytest.raises(UserError, match="84×84"):
         policy.frame_features([small])

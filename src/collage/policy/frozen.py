@@ -336,6 +336,7 @@ def _window_source(ep: Episode, where: str) -> tuple[str, int, int]:
 # One encoder per process and configuration: evaluation jobs unpickle a policy per job,
 # but the encoder's weights are loaded once per worker.
 _LIVE: dict[str, Any] = {}
+_VERIFIED: dict[str, set[str]] = {}  # ids already checked against each built encoder
 
 
 def live_encoder(spec: VisualSpec) -> Any:
@@ -348,11 +349,12 @@ def live_encoder(spec: VisualSpec) -> Any:
     if enc is None:
         enc = get_encoder("visual", spec.encoder, **spec.options)
         _LIVE[key] = enc
-    if enc.id != spec.encoder_id:
+    if spec.encoder_id not in _VERIFIED.setdefault(key, set()) and enc.id != spec.encoder_id:
         raise UserError(
             f"visual features: encoder {spec.encoder} here has id {enc.id}, the policy was "
             f"trained on vectors of {spec.encoder_id} (other weights installed?)"
         )
+    _VERIFIED[key].add(spec.encoder_id)
     return enc
 
 

@@ -64,8 +64,9 @@ class CheckpointPolicy:
         self._text_cache: dict[str, np.ndarray] = {
             k: np.asarray(v, np.float32) for k, v in spec.instructions.items()
         }
-        # id(observation) -> (observation, its frozen vector), for the frames in the window.
-        self._feature_cache: dict[int, tuple[Observation, np.ndarray]] = {}
+        # Content digest of an observation's frames -> their frozen vector, for the frames in
+        # the last window (by content, so an environment that reuses its buffers is safe).
+        self._feature_cache: dict[bytes, np.ndarray] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -102,15 +103,16 @@ class CheckpointPolicy:
         visual = self.spec.visual
         if visual is None:
             raise ValueError("this policy reads no visual features")
+        frames = frames_of(window, visual.cameras)
+        keys = [_digest([frames[c][i] for c in visual.cameras]) for i in range(len(window))]
         cache = self._feature_cache
-        new = list({id(o): o for o in window if cache.get(id(o), (None,))[0] is not o}.values())
+        new = [i for i, k in enumerate(keys) if k not in cache and k not in keys[:i]]
         if new:
-            vecs = embed_frames(visual, frames_of(new, visual.cameras))
-            for o, v in zip(new, vecs, strict=True):
-                cache[id(o)] = (o, v)
-        out = np.stack([cache[id(o)][1] for o in window])
-        keep = {id(o) for o in window}
-        for k in [k for k in cache if k not in keep]:
+            vecs = embed_frames(visual, {c: f[new] for c, f in frames.items()})
+            for i, v in zip(new, vecs, strict=True):
+                cache[keys[i]] = v
+        out = np.stack([cache[k] for k in keys])
+        for k in [k for k in cache if k not in keys]:
             del cache[k]
         return out
 
@@ -167,6 +169,16 @@ class CheckpointPolicy:
             else:
                 acts = gmm_mode_mean(params)
         return self.spec.norm.unact(acts[0].cpu().numpy())
+
+
+def _digest(frames: Sequence[np.ndarray]) -> bytes:
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for f in frames:
+        h.update(str(f.shape).encode())
+        h.update(np.ascontiguousarray(f).data)
+    return h.digest()
 
 
 def _picklable(obj: object) -> bool:
