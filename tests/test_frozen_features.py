@@ -186,6 +186,7 @@ def test_windows_of_a_folder_prior_need_the_match_attrs(tmp_path) -> None:
 
 def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> None:
     features, retrieved, tmp = stores["features"], stores["retrieved"], stores["tmp"]
+    assert pickle.loads(pickle.dumps(features)) == features  # paths only: crosses processes
     model = _model()
     weights = estimate_weights(
         {"visual": retrieved, "again": retrieved},
