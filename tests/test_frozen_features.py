@@ -334,6 +334,7 @@ def test_stores_are_checked_against_the_model_and_the_data(lift, stores, tmp_pat
 def test_model_config_checks_the_visual_fields() -> None:
     cfg = _model(visual_cameras=("agentview",))
     assert cfg.visual_encoder_config() == {"image_size": 32, "channels_last": True}
+    assert hash(cfg) == hash(_model(visual_cameras=("agentview",)))  # a table, hashed by value
     assert ModelConfig(obs_keys=(), visual_features="efficientnet-lite0").visual_features
     for kw, message in (
         ({"visual_features": "resnet"}, "not a visual encoder"),

@@ -8,6 +8,7 @@ a typo fails before any work starts.
 from __future__ import annotations
 
 import dataclasses
+import json
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -111,6 +112,10 @@ class ModelConfig:
             raise UserError(
                 f"model.visual_cameras: names must be non-empty and distinct, got {list(cams)}"
             )
+
+    def __hash__(self) -> int:
+        # visual_options is a table (dict); hash by value so configs stay usable as keys.
+        return hash(json.dumps(dataclasses.asdict(self), sort_keys=True, default=str))
 
     def visual_encoder_config(self) -> dict[str, Any]:
         """The full option set of the visual encoder (defaults filled in), for comparisons."""
