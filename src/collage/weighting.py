@@ -24,7 +24,7 @@ from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy.config import ModelConfig, OptimConfig, ReferenceConfig, to_dict
 from collage.policy.windows import FrameStore, TextEncoder, build_store, encode_instructions
+
+if TYPE_CHECKING:
+    from collage.policy.frozen import FrozenFeatures, VisualSpec
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +60,7 @@ class ReferenceJob:
     model: ModelConfig
     optim: OptimConfig
     reference: ReferenceConfig
+    visual: VisualSpec | None = None
 
 
 @dataclass
@@ -82,7 +86,8 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     ref = job.reference
     torch.set_num_threads(ref.threads_per_worker)
     t0 = time.perf_counter()
-    spec = make_spec(job.model, job.retrieved, job.retrieved_text, text_encoder_name="")
+    spec = make_spec(job.model, job.retrieved, job.retrieved_text, text_encoder_name="",
+                     visual=job.visual)
     source = make_source(job.retrieved, spec.norm, job.retrieved_text, job.model)
     target_source = make_source(job.target, spec.norm, job.target_text, job.model)
     windows = job.retrieved.frames_of_sources([0])
@@ -156,12 +161,17 @@ def prepare_reference(
     optim: OptimConfig | None = None,
     *,
     progress: bool = False,
+    features: FrozenFeatures | None = None,
 ) -> ReferenceJob:
-    """One reference training's inputs: the set's and the target's windows and texts."""
+    """One reference training's inputs: the set's and the target's windows and texts.
+
+    A model with `visual_features` reads frozen vectors from `features` (the target's and
+    the prior's embedding stores; retrieved windows are looked up in the prior's)."""
+    index = features.open(model) if features is not None else None
     target_store = build_store([target], model.obs_keys, model.cameras, model.image_size,
-                               progress=progress)
+                               progress=progress, features=index)
     store = build_store([retrieved], model.obs_keys, model.cameras, model.image_size,
-                        progress=progress)
+                        progress=progress, features=index)
     for what, a, b in (("actions", store.actions, target_store.actions),
                        ("low-dim observations", store.low_dim, target_store.low_dim)):
         if a.shape[1] != b.shape[1]:
@@ -177,7 +187,8 @@ def prepare_reference(
         return emb[[row[t] for t in st.instructions]]
 
     return ReferenceJob(modality, store, text_of(store), target_store, text_of(target_store),
-                        model, optim or OptimConfig(), reference)
+                        model, optim or OptimConfig(), reference,
+                        index.spec() if index is not None else None)
 
 
 def combine(
@@ -185,6 +196,8 @@ def combine(
     model: ModelConfig,
     reference: ReferenceConfig,
     optim: OptimConfig | None = None,
+    *,
+    features: FrozenFeatures | None = None,
 ) -> WeightsResult:
     """w = softmax(S / T) over the reference policies' scores, in their order."""
     bad = [r for r in references if not np.isfinite(r.score)]
@@ -202,7 +215,8 @@ def combine(
         temperature=reference.temperature,
         reduction=reference.reduction,
         config={"model": to_dict(model), "optim": to_dict(optim or OptimConfig()),
-                "reference": to_dict(reference)},
+                "reference": to_dict(reference),
+                **({"features": features.identity()} if features is not None else {})},
     )
 
 
@@ -215,15 +229,25 @@ def estimate_weights(
     optim: OptimConfig | None = None,
     *,
     progress: bool = True,
+    features: FrozenFeatures | None = None,
 ) -> WeightsResult:
-    """Train one reference policy per retrieved set and turn their scores into weights."""
+    """Train one reference policy per retrieved set and turn their scores into weights.
+
+    A model with `visual_features` needs `features`: the target's and the prior's
+    embedding-store folders (retrieved windows are looked up in the prior's).
+    """
     from tqdm.auto import tqdm
 
     if not retrieved:
         raise UserError("retrieved: at least one retrieved set is needed")
+    if model.visual_features and features is None:
+        raise UserError(
+            f"model.visual_features = {model.visual_features!r}: the reference policies need "
+            "the target's and the prior's embedding-store folders (features)"
+        )
     names = list(retrieved)
     jobs = [prepare_reference(n, retrieved[n], target, model, reference, text_encoder, optim,
-                              progress=progress) for n in names]
+                              progress=progress, features=features) for n in names]
     workers = reference.workers or min(len(jobs), os.cpu_count() or 1)
     results: dict[str, ReferenceResult] = {}
     bar = tqdm(total=len(jobs), desc="reference policies", unit="policy", disable=not progress)
@@ -248,7 +272,7 @@ def estimate_weights(
                 results[res.modality] = res
                 bar.update(1)
     bar.close()
-    return combine([results[n] for n in names], model, reference, optim)
+    return combine([results[n] for n in names], model, reference, optim, features=features)
 
 
 def timings_path(path: str | Path) -> Path:

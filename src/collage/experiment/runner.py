@@ -244,12 +244,13 @@ class Runner:
             episode_lowdim(ep, model.obs_keys, path)
         except UserError as err:
             raise UserError(f"{where}: [policy.model].obs_keys: {err}") from None
-        for cam in model.cameras:
-            if cam not in ep.cameras:
-                raise UserError(
-                    f"{where}: [policy.model].cameras: {path}: episode {ep.key!r} has no "
-                    f"camera {cam!r} (has: {', '.join(sorted(ep.cameras)) or 'none'})"
-                )
+        for key, cams in (("cameras", model.cameras), ("visual_cameras", model.visual_cameras)):
+            for cam in cams:
+                if cam not in ep.cameras:
+                    raise UserError(
+                        f"{where}: [policy.model].{key}: {path}: episode {ep.key!r} has no "
+                        f"camera {cam!r} (has: {', '.join(sorted(ep.cameras)) or 'none'})"
+                    )
 
     def _reader_options(self) -> dict[str, Any]:
         """The `[data]` reader keys as `open_dataset` keywords (JSON values: the data
@@ -282,6 +283,9 @@ class Runner:
         prior_emb = {m: self._embed(g, m, prior, fitted[m], "prior") for m in self.modalities()}
         model = cfg.policy.model
         for task, target in targets.items():
+            # A policy reading frozen visual features gets the embed stages of the target
+            # and the prior (the visual modality's own, when encoder and options agree).
+            features = self._features(g, prior, target, task)
             segments = g.add(
                 Segment(cfg.segment.epsilon, cfg.segment.min_length),
                 {"target": target},
@@ -312,11 +316,27 @@ class Runner:
                     label=Label(task=task),
                 )
             if any(m.needs_weights for m in self.methods):
-                plan.weigh[task] = self._weigh(g, plan, task, target)
+                plan.weigh[task] = self._weigh(g, plan, task, target, features)
             for method in self.methods:
                 for seed in cfg.run.seeds:
-                    self._train_and_eval(g, plan, task, method, seed, target, prior)
+                    self._train_and_eval(g, plan, task, method, seed, target, prior, features)
         return plan
+
+    def _features(self, g: Graph, prior: Node, target: Node, task: str) -> dict[str, Node]:
+        model = self.cfg.policy.model
+        if not model.visual_features:
+            return {}
+        spec = {**self._encoding("visual"), "encoder": model.visual_features,
+                "options": dict(model.visual_options)}
+        if model.visual_cameras:
+            spec["cameras"] = tuple(model.visual_cameras)
+        res = self._resources("embed")
+        return {
+            "features:prior": g.add(Embed(**spec), {"data": prior}, resources=res,
+                                    label=Label(task="prior", detail="visual features")),
+            "features:target": g.add(Embed(**spec), {"data": target}, resources=res,
+                                     label=Label(task=task, detail="visual features")),
+        }
 
     def _data_nodes(self, g: Graph) -> tuple[Node, dict[str, Node]]:
         cfg = self.cfg
@@ -385,7 +405,8 @@ class Runner:
         return g.add(Embed(**self._encoding(modality)), inputs,
                      resources=self._resources("embed"), label=Label(task=name, detail=modality))
 
-    def _weigh(self, g: Graph, plan: Plan, task: str, target: Node) -> Node:
+    def _weigh(self, g: Graph, plan: Plan, task: str, target: Node,
+               features: Mapping[str, Node]) -> Node:
         cfg = self.cfg
         fused = list(cfg.run.fuse)
         res = self._resources("reference")
@@ -393,7 +414,7 @@ class Runner:
         model, optim = cfg.policy.model, cfg.policy.optim
         refs = {
             m: g.add(Reference(m, model, optim, reference),
-                     {"target": target, "set": plan.retrieve[(task, m)]},
+                     {"target": target, "set": plan.retrieve[(task, m)], **features},
                      resources=res, label=Label(task=task, detail=m))
             for m in fused
         }
@@ -402,14 +423,14 @@ class Runner:
                      label=Label(task=task, detail=", ".join(fused)))
 
     def _train_and_eval(self, g: Graph, plan: Plan, task: str, method: Method, seed: int,
-                        target: Node, prior: Node) -> None:
+                        target: Node, prior: Node, features: Mapping[str, Node]) -> None:
         cfg = self.cfg
         pol = cfg.policy
         res = self._resources("train")
         train_cfg = dataclasses.replace(pol.train, seed=seed, device=cfg.run.device,
                                         num_threads=res.threads)
         sets = method.retrieved_sets(cfg.run.fuse)
-        inputs: dict[str, Node] = {"target": target}
+        inputs: dict[str, Node] = {"target": target, **features}
         inputs |= {f"set:{s.name}": plan.retrieve[(task, s.name)] for s in sets}
         if method.needs_weights:
             inputs["weights"] = plan.weigh[task]

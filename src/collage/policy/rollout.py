@@ -4,6 +4,11 @@ The policy keeps the last `frame_stack` observations it was shown; at an episode
 history is padded by repeating the first observation, as training windows are. It pickles
 without its torch module (the weights travel as a state dict and the module is rebuilt on
 first use), so an evaluator can send it to worker processes.
+
+A policy trained on frozen visual features embeds the frames it is shown with the encoder
+its checkpoint names (`collage.policy.frozen.live_encoder`: built once per process, never
+pickled), and remembers the vectors of the frames still in its window, so each rendered
+frame is embedded once.
 """
 
 from __future__ import annotations
@@ -42,7 +47,12 @@ class CheckpointPolicy:
         text_encoder: TextEncoder | None = None,
     ) -> None:
         self.spec = spec
-        self.cameras: tuple[str, ...] = tuple(spec.model.cameras)
+        visual_cams = spec.visual.cameras if spec.visual is not None else ()
+        # The cameras the environment must render: the ResNet's and the visual features'.
+        self.cameras: tuple[str, ...] = tuple(dict.fromkeys((*spec.model.cameras, *visual_cams)))
+        # The square frame size the visual features were computed from (0: any size).
+        size = spec.visual.frame_size if spec.visual is not None else (0, 0)
+        self.render_size = size[0] if size[0] == size[1] else 0
         self.device = device
         self.sample = sample
         self.seed = seed
@@ -54,11 +64,15 @@ class CheckpointPolicy:
         self._text_cache: dict[str, np.ndarray] = {
             k: np.asarray(v, np.float32) for k, v in spec.instructions.items()
         }
+        # Content digest of an observation's frames -> their frozen vector, for the frames in
+        # the last window (by content, so an environment that reuses its buffers is safe).
+        self._feature_cache: dict[bytes, np.ndarray] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_model"] = None
         state["_generator"] = None
+        state["_feature_cache"] = {}
         # An encoder built from the checkpoint's name is rebuilt in the worker; a callable
         # the caller passed travels only if it pickles.
         if self._encoder_from_name or not _picklable(state["_text_encoder"]):
@@ -79,6 +93,28 @@ class CheckpointPolicy:
     def reset(self) -> None:
         # History comes with each call; what resets is the sampling stream.
         self._generator = None
+        self._feature_cache = {}
+
+    def frame_features(self, window: Sequence[Observation]) -> np.ndarray:
+        """The frozen visual vectors [len(window), dim] of the observations' frames (raw,
+        before normalisation), embedding only frames not seen in the previous call."""
+        from collage.policy.frozen import embed_frames, frames_of
+
+        visual = self.spec.visual
+        if visual is None:
+            raise ValueError("this policy reads no visual features")
+        frames = frames_of(window, visual.cameras)
+        keys = [_digest([frames[c][i] for c in visual.cameras]) for i in range(len(window))]
+        cache = self._feature_cache
+        new = [i for i, k in enumerate(keys) if k not in cache and k not in keys[:i]]
+        if new:
+            vecs = embed_frames(visual, {c: f[new] for c, f in frames.items()})
+            for i, v in zip(new, vecs, strict=True):
+                cache[keys[i]] = v
+        out = np.stack([cache[k] for k in keys])
+        for k in [k for k in cache if k not in keys]:
+            del cache[k]
+        return out
 
     def _embed(self, instruction: str) -> np.ndarray:
         if instruction not in self._text_cache:
@@ -119,9 +155,13 @@ class CheckpointPolicy:
             images[cam] = torch.from_numpy(resize_frames(frames, cfg.image_size)[None]).to(
                 self.device
             )
+        feats = None
+        if self.spec.visual is not None:
+            raw = self.frame_features(window)
+            feats = torch.from_numpy(self.spec.norm.feats(raw)[None]).to(self.device)
         text = torch.from_numpy(self._embed(instruction)[None]).to(self.device)
         with torch.no_grad():
-            params = self.model(torch.from_numpy(low).to(self.device), images, text)
+            params = self.model(torch.from_numpy(low).to(self.device), images, text, feats)
             if self.sample:
                 if self._generator is None:
                     self._generator = torch.Generator(device=self.device).manual_seed(self.seed)
@@ -129,6 +169,16 @@ class CheckpointPolicy:
             else:
                 acts = gmm_mode_mean(params)
         return self.spec.norm.unact(acts[0].cpu().numpy())
+
+
+def _digest(frames: Sequence[np.ndarray]) -> bytes:
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for f in frames:
+        h.update(str(f.shape).encode())
+        h.update(np.ascontiguousarray(f).data)
+    return h.digest()
 
 
 def _picklable(obj: object) -> bool:

@@ -4,8 +4,11 @@ Each match [start, end) becomes the frames start - frame_stack .. end + action_c
 its prior episode, indices clamped to the episode so edge frames repeat (STRAP pads the
 same way for frame stacking and action chunking). Provenance keeps the source file
 (absolute), the prior episode key, its task, the unpadded [start, end) and the prior
-episode's content fingerprint; attrs keep the match itself. Rewards and dones are the
-prior's at the window's frames where it has them (else the writer's zeros and final 1).
+episode's content fingerprint; attrs keep the match itself: the prior dataset's episode
+key and frame range (prior_episode, prior_start, prior_end: the prior's embedding-store
+rows, which the provenance need not name when the prior's episodes carry provenance of
+their own) and the padding (pad_before, pad_after). Rewards and dones are the prior's at
+the window's frames where it has them (else the writer's zeros and final 1).
 """
 
 from __future__ import annotations
@@ -95,6 +98,9 @@ def window_episode(
             "rank": match.rank,
             "pad_before": frame_stack,
             "pad_after": action_chunk,
+            "prior_episode": match.episode_key,
+            "prior_start": match.start,
+            "prior_end": match.end,
         },
         rewards=None if ep.rewards is None else _take(ep.rewards, idx),
         dones=None if ep.dones is None else _take(ep.dones, idx),

@@ -6,9 +6,11 @@ import dataclasses
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from collage.experiment.graph import Stage, stage
 from collage.experiment.stages.common import (
+    EMBED_INFO,
     POLICY_DIR,
     REFERENCE,
     RETRIEVED,
@@ -20,12 +22,27 @@ from collage.experiment.stages.common import (
 from collage.policy.config import ModelConfig, OptimConfig, ReferenceConfig, TrainConfig
 
 
+def frozen_features(inputs: Mapping[str, Path]) -> Any:
+    """The target's and the prior's embedding stores for a model with visual_features
+    (inputs features:target and features:prior: embed stages), else None."""
+    if "features:target" not in inputs:
+        return None
+    from collage.policy.frozen import FrozenFeatures
+
+    def store(stage_dir: Path) -> str:
+        return str(stage_dir / read_json(stage_dir / EMBED_INFO)["folder"])
+
+    return FrozenFeatures(target=store(inputs["features:target"]),
+                          prior=store(inputs["features:prior"]))
+
+
 @stage("reference", cost=5.0)
 class Reference(Stage):
     """One retrieved set's reference policy: trained on the set alone, it scores the
     target demonstrations' log-likelihood at the scoring epochs (paper §3.2).
 
-    Inputs: target, set."""
+    Inputs: target, set; features:target and features:prior (embed stages) when the model
+    reads frozen visual features."""
 
     modality: str
     model: ModelConfig
@@ -45,6 +62,7 @@ class Reference(Stage):
             self.reference,
             resolve_text_encoder("language"),
             self.optim,
+            features=frozen_features(inputs),
         )
         result = run_reference(job)
         # Wall-clock seconds stay in the stage record: outputs are the same bytes each run.
@@ -85,7 +103,7 @@ class Train(Stage):
     """The final policy of one method and seed; resumes from its own checkpoints.
 
     Inputs: target; set:<name> for each retrieved set; weights (weighted mixing); prior
-    (prior mixing)."""
+    (prior mixing); features:target and features:prior (frozen visual features)."""
 
     mixing: str  # a mixing of collage.policy.mixing
     sets: tuple[str, ...]
@@ -120,4 +138,5 @@ class Train(Stage):
         )
         run = RunConfig(out=str(out), profile=self.profile, data=data, model=self.model,
                         optim=self.optim, train=self.train)
-        train_final(run, target, [open_dataset(p) for p in sets], prior)
+        train_final(run, target, [open_dataset(p) for p in sets], prior,
+                    features=frozen_features(inputs))

@@ -45,7 +45,7 @@ def load_segments(stage_dir: Path) -> list[dict[str, Any]]:
     return list(read_json(stage_dir / SEGMENTS))
 
 
-@stage("retrieve", cost=1.0)
+@stage("retrieve", version=2, cost=1.0)
 class Retrieve(Stage):
     """One retrieved set: its matches, the set itself (robomimic HDF5, padded windows) and
     its make-up by source task.
