@@ -312,3 +312,27 @@ def test_ray_executor_gives_identical_results(
         ray.shutdown()
     assert got.evaluations == results.evaluations and got.weights == results.weights
     _same_outcome(tmp_path / "cache", root / "cache")
+
+
+def test_policies_reading_frozen_visual_features(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    """The policy's image token from the visual store: the graph gives train and reference
+    stages the visual modality's own embed stages (shared, not recomputed), and rollouts
+    embed live frames with the same encoder."""
+    root, _, _ = first
+    text = _config(root / "cache", methods=("bc", "collage")).replace(
+        "[policy.model]\n",
+        '[policy.model]\nobs_keys = ["ee_pos", "gripper"]\n'
+        'visual_features = "efficientnet-lite0"\n',
+    )
+    results, events = _run(text, tmp_path / "run")
+    done = {e.node.kind for e in events if e.status == "done"}
+    assert done == {"reference", "weigh", "train", "evaluate"}  # embeddings were reused
+    assert len(results.evaluations) == 2 and len(results.weights) == 1
+    import torch
+
+    policies = [torch.load(p, map_location="cpu", weights_only=False)
+                for p in (root / "cache" / "train").glob("*/policy/policy.pt")]
+    visual = [p["policy"]["visual"] for p in policies if p["policy"].get("visual")]
+    assert len(visual) == 2 and {v["encoder"] for v in visual} == {"efficientnet-lite0"}

@@ -19,7 +19,6 @@ import pytest
 from collage.data import open_dataset, write_robomimic
 from collage.data.episode import Dataset
 from collage.errors import UserError
-from collage.settings import validate
 from collage.features import embed_dataset, get_encoder
 from collage.features.store import store_dir
 from collage.policy.config import (
@@ -37,6 +36,7 @@ from collage.policy.rollout import load_policy
 from collage.policy.train import load_checkpoint, train_final
 from collage.retrieval.matches import Match
 from collage.retrieval.materialize import window_indices, write_retrieved_set
+from collage.settings import validate
 from collage.weighting import estimate_weights
 from policy_synth import TEXT_DIM, hash_text_encoder, reach_dataset
 
