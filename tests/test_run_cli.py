@@ -103,16 +103,28 @@ def test_fused_modalities_are_checked_against_the_data(
 def test_collage_runs_on_the_modalities_the_data_has(
     rgb_only: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    cfg = _config(rgb_only, '["visual", "collage"]', 'fuse = ["visual", "language"]')
+    cfg = _config(rgb_only, '["visual", "collage", "collage-fallback"]',
+                  'fuse = ["visual", "language"]')
     assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--no-report"]) == 0
+    import json
+
     from collage.experiment.results import RunResults
 
     results = RunResults.load(rgb_only / "run")
-    (w,) = results.weights
-    assert set(w.weights) == {"visual", "language"}
-    assert sum(w.weights.values()) == pytest.approx(1.0)
+    weights = {w.method: w for w in results.weights}
+    assert set(weights["collage"].weights) == {"visual", "language"}
+    # the fallback also weighs D_target alone, scored leave-one-out
+    assert set(weights["collage-fallback"].weights) == {"visual", "language", "target"}
+    for w in weights.values():
+        assert sum(w.weights.values()) == pytest.approx(1.0)
+    # the two share the modalities' reference policies (one stage each)
+    refs = [json.loads(p.read_text())["params"]["modality"]
+            for p in (rgb_only / "run" / "cache" / "reference").glob("*/_stage.json")]
+    assert sorted(refs) == ["language", "target", "visual"]
     trained = sorted((rgb_only / "run" / "cache" / "train").glob("*/policy/policy.pt"))
-    assert len(trained) == 2
+    assert len(trained) == 3
+    groups = [json.loads((p.parent / "config.json").read_text())["groups"] for p in trained]
+    assert ["visual", "language", "target"] in groups
     # the run folder belongs to this configuration: another one is refused
     capsys.readouterr()
     other = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "retrieval.k=3"]

@@ -84,3 +84,32 @@ def test_parallel_reference_training_is_deterministic_and_sum_scales() -> None:
                               hash_text_encoder, optim, progress=False)
     for s, m in zip(summed.references, serial.references, strict=True):
         np.testing.assert_allclose(s.score, 20 * m.score, rtol=1e-9)
+
+
+def test_the_target_candidate_is_scored_leave_one_out() -> None:
+    from collage.policy.windows import build_store
+    from collage.weighting import TARGET, pool_folds, prepare_target_folds, run_reference
+
+    target = reach_dataset(3, seed=100, t=12)
+    model = model_profile("cpu", obs_keys=("ee_pos",), text_dim=TEXT_DIM, embed_dim=32,
+                          num_layers=1, lowdim_hidden=32, frame_stack=2, action_chunk=2)
+    ref = ReferenceConfig(epochs=2, batch_size=8)
+    folds = prepare_target_folds(target, model, ref, hash_text_encoder)
+    whole = build_store([target], model.obs_keys, (), 0, progress=False)
+    assert len(folds) == 3
+    for i, job in enumerate(folds):
+        held_out = whole.actions[whole.ep_start[i]:whole.ep_end[i]]
+        np.testing.assert_array_equal(job.target.actions, held_out)  # scored on demo i only
+        assert len(job.retrieved.ep_start) == 2 and job.retrieved.n_frames + len(held_out) \
+            == whole.n_frames  # trained on every other demo
+        assert not any(np.array_equal(job.retrieved.actions[s:e], held_out)
+                       for s, e in zip(job.retrieved.ep_start, job.retrieved.ep_end,
+                                       strict=True))
+    results = [run_reference(j) for j in folds]
+    pooled = pool_folds(results, "mean")
+    assert pooled.modality == TARGET and pooled.n_pairs == sum(r.n_pairs for r in results)
+    expect = sum(r.score * r.n_pairs for r in results) / pooled.n_pairs
+    assert pooled.score == pytest.approx(expect)
+    assert pool_folds(results, "sum").score == pytest.approx(sum(r.score for r in results))
+    with pytest.raises(UserError, match="at least 2"):
+        prepare_target_folds(reach_dataset(1, seed=3, t=12), model, ref, hash_text_encoder)

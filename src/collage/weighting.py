@@ -191,6 +191,60 @@ def prepare_reference(
                         index.spec() if index is not None else None)
 
 
+TARGET = "target"  # the candidate "D_target alone" (leave-one-out scored)
+
+
+def prepare_target_folds(
+    target: Dataset,
+    model: ModelConfig,
+    reference: ReferenceConfig,
+    text_encoder: TextEncoder,
+    optim: OptimConfig | None = None,
+    *,
+    features: FrozenFeatures | None = None,
+) -> list[ReferenceJob]:
+    """Leave-one-out jobs for the candidate D_target: fold i trains a reference policy on
+    every target demonstration but i and scores demonstration i, so the candidate is never
+    scored on its own training data (as the retrieved sets are not)."""
+    if len(target) < 2:
+        raise UserError(f"{target.path or 'target'}: the D_target candidate needs at least 2 "
+                        "target demonstrations (leave-one-out)")
+    index = features.open(model) if features is not None else None
+    store = build_store([target], model.obs_keys, model.cameras, model.image_size,
+                        progress=False, features=index)
+    text = encode_instructions(store.instructions, text_encoder, model.text_dim)
+    visual = index.spec() if index is not None else None
+    n = len(store.ep_start)
+    return [
+        ReferenceJob(TARGET, store.select([j for j in range(n) if j != i]), text,
+                     store.select([i]), text, model, optim or OptimConfig(), reference, visual)
+        for i in range(n)
+    ]
+
+
+def pool_folds(folds: Sequence[ReferenceResult], reduction: str) -> ReferenceResult:
+    """One candidate's score from its leave-one-out folds: per scoring epoch, the mean over
+    every held-out pair ("mean") or the sum over all of them ("sum")."""
+    epochs = sorted(folds[0].epoch_scores)
+    pairs = sum(f.n_pairs for f in folds)
+
+    def pooled(e: int) -> float:
+        if reduction == "sum":
+            return float(sum(f.epoch_scores[e] for f in folds))
+        return float(sum(f.epoch_scores[e] * f.n_pairs for f in folds) / pairs)
+
+    scores = {e: pooled(e) for e in epochs}
+    return ReferenceResult(
+        modality=folds[0].modality,
+        epoch_scores=scores,
+        score=float(np.mean(list(scores.values()))),
+        n_pairs=pairs,
+        n_windows=sum(f.n_windows for f in folds),
+        steps_per_epoch=max(f.steps_per_epoch for f in folds),
+        seconds=sum(f.seconds for f in folds),
+    )
+
+
 def combine(
     references: Sequence[ReferenceResult],
     model: ModelConfig,

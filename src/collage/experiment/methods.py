@@ -45,6 +45,9 @@ class Method:
     description: str
     mixing: str
     sets: tuple[RetrievedSet, ...] | str = ()
+    # The weights also score D_target alone (leave-one-out): COLLAGE can fall back to the
+    # target demonstrations when no retrieved set explains them (beyond the paper).
+    target_candidate: bool = False
 
     def __post_init__(self) -> None:
         if self.mixing not in MIXINGS:
@@ -89,6 +92,9 @@ _ENTRIES = (
            "uniform over every fused modality's retrieved set and the target", "union", FUSE),
     Method("collage", "COLLAGE", "adaptive modality weights over the fused modalities",
            "weighted", FUSE),
+    Method("collage-fallback", "COLLAGE+T",
+           "COLLAGE with D_target alone as one more candidate, scored leave-one-out",
+           "weighted", FUSE, target_candidate=True),
     # Table 3: one modality with COLLAGE's total budget (4 × K).
     Method("visual-k400", "Visual (4K)",
            "visual only, with COLLAGE's total retrieval budget (4 × K)", "union",

@@ -64,6 +64,7 @@ class TaskWeights:
     seed: int
     weights: Mapping[str, float]
     scores: Mapping[str, float] = field(default_factory=dict)
+    method: str = "collage"  # the weighted method they belong to
 
 
 @dataclass(frozen=True)

@@ -92,7 +92,7 @@ class Plan:
 
     graph: Graph
     retrieve: dict[tuple[str, str], Node] = field(default_factory=dict)  # (task, set)
-    weigh: dict[str, Node] = field(default_factory=dict)
+    weigh: dict[tuple[str, str], Node] = field(default_factory=dict)  # (task, method)
     train: dict[tuple[str, str, int], Node] = field(default_factory=dict)  # task, method, seed
     evaluate: dict[tuple[str, str, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
@@ -315,8 +315,10 @@ class Runner:
                     resources=self._resources("preview"),
                     label=Label(task=task),
                 )
-            if any(m.needs_weights for m in self.methods):
-                plan.weigh[task] = self._weigh(g, plan, task, target, features)
+            for method in self.methods:
+                if method.needs_weights:
+                    plan.weigh[(task, method.name)] = self._weigh(
+                        g, plan, task, target, features, with_target=method.target_candidate)
             for method in self.methods:
                 for seed in cfg.run.seeds:
                     self._train_and_eval(g, plan, task, method, seed, target, prior, features)
@@ -406,7 +408,11 @@ class Runner:
                      resources=self._resources("embed"), label=Label(task=name, detail=modality))
 
     def _weigh(self, g: Graph, plan: Plan, task: str, target: Node,
-               features: Mapping[str, Node]) -> Node:
+               features: Mapping[str, Node], *, with_target: bool) -> Node:
+        """One reference policy per fused modality (shared by every weighted method) and,
+        with the fallback candidate, one for D_target alone; then the softmax."""
+        from collage.weighting import TARGET
+
         cfg = self.cfg
         fused = list(cfg.run.fuse)
         res = self._resources("reference")
@@ -418,9 +424,13 @@ class Runner:
                      resources=res, label=Label(task=task, detail=m))
             for m in fused
         }
-        return g.add(Weigh(tuple(fused), model, optim, reference),
+        if with_target:
+            refs[TARGET] = g.add(Reference(TARGET, model, optim, reference),
+                                 {"target": target, **features}, resources=res,
+                                 label=Label(task=task, detail="target (leave-one-out)"))
+        return g.add(Weigh(tuple(refs), model, optim, reference),
                      {f"ref:{m}": n for m, n in refs.items()},
-                     label=Label(task=task, detail=", ".join(fused)))
+                     label=Label(task=task, detail=", ".join(refs)))
 
     def _train_and_eval(self, g: Graph, plan: Plan, task: str, method: Method, seed: int,
                         target: Node, prior: Node, features: Mapping[str, Node]) -> None:
@@ -433,7 +443,7 @@ class Runner:
         inputs: dict[str, Node] = {"target": target, **features}
         inputs |= {f"set:{s.name}": plan.retrieve[(task, s.name)] for s in sets}
         if method.needs_weights:
-            inputs["weights"] = plan.weigh[task]
+            inputs["weights"] = plan.weigh[(task, method.name)]
         if method.mixing == "prior":
             inputs["prior"] = prior
         label = Label(task=task, method=method.name, seed=seed)
@@ -500,11 +510,11 @@ class Runner:
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
                 res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"])))
-        for task, node in plan.weigh.items():
+        for (task, method), node in plan.weigh.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.WEIGHTS))
                 res.weights.append(TaskWeights(task, cfg.weighting.seed, doc["weights"],
-                                               doc.get("scores", {})))
+                                               doc.get("scores", {}), method))
         for (task, method, seed), node in plan.evaluate.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))

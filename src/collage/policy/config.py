@@ -191,6 +191,9 @@ class DataConfig:
     prior: str = ""
     weights: str = ""
     weight_values: tuple[Annotated[float, Field(ge=0.0)], ...] = ()
+    # weighted mode: the probability of drawing from D_target alone (the fallback
+    # candidate of collage.weighting); the sets' weights are scaled to the rest.
+    target_weight: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0
     # Embedding-store folders (`collage embed` outputs) of the target and the prior, for
     # a model with visual_features; retrieved windows find their vectors in the prior's.
     target_features: str = ""
@@ -216,8 +219,10 @@ class DataConfig:
                 )
             if self.weight_values and len(self.weight_values) != len(self.retrieved):
                 raise ValueError("weight_values: needs one weight per retrieved set")
-            if self.weight_values and sum(self.weight_values) <= 0:
+            if self.weight_values and sum(self.weight_values) + self.target_weight <= 0:
                 raise ValueError("weight_values: must have a positive sum")
+        elif self.target_weight:
+            raise ValueError(f"target_weight: only with a weighted mode, not {self.mode!r}")
 
 
 @settings

@@ -332,6 +332,10 @@ def assemble(
     visual = features.spec() if features is not None else None
     if mixing.weighted:
         groups = [store.frames_of_sources([0, i + 1]) for i in range(len(names))]
+        if d.target_weight:  # the fallback candidate: D_target alone
+            groups.append(store.frames_of_sources([0]))
+            weights = [*weights, d.target_weight]
+            names = [*names, "target"]
         return TrainingData(store, groups, weights, names, visual)
     everything = store.frames_of_sources(list(range(len(datasets))))
     label = "union" if mixing.uses_sets else "target+prior" if mixing.uses_prior else "target"

@@ -106,6 +106,30 @@ class FrameStore:
     def n_frames(self) -> int:
         return int(self.actions.shape[0])
 
+    def select(self, episodes: Sequence[int]) -> FrameStore:
+        """A store of only these episodes, in this order (instructions keep their indices,
+        so text embeddings made for this store serve the selection too)."""
+        rows = [np.arange(self.ep_start[e], self.ep_end[e]) for e in episodes]
+        idx = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        lengths = np.asarray([len(r) for r in rows], np.int64)
+        start = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+        ep = np.asarray(episodes, np.int64)
+        shift = start - self.ep_start[ep]
+        return FrameStore(
+            low_dim=self.low_dim[idx],
+            actions=self.actions[idx],
+            images={cam: v[idx] for cam, v in self.images.items()},
+            ep_start=start,
+            ep_end=start + lengths,
+            anchor_start=self.anchor_start[ep] + shift,
+            anchor_end=self.anchor_end[ep] + shift,
+            ep_source=self.ep_source[ep],
+            ep_instruction=self.ep_instruction[ep],
+            instructions=list(self.instructions),
+            frame_episode=np.repeat(np.arange(len(ep)), lengths),
+            features=None if self.features is None else self.features[idx],
+        )
+
     def frames_of_sources(self, sources: Sequence[int]) -> np.ndarray:
         """Global indices of every window anchor of the given datasets."""
         mask = np.isin(self.ep_source, np.asarray(sources, dtype=np.int64))

@@ -39,7 +39,8 @@ def frozen_features(inputs: Mapping[str, Path]) -> Any:
 @stage("reference", cost=5.0)
 class Reference(Stage):
     """One retrieved set's reference policy: trained on the set alone, it scores the
-    target demonstrations' log-likelihood at the scoring epochs (paper §3.2).
+    target demonstrations' log-likelihood at the scoring epochs (paper §3.2). Modality
+    "target" is the fallback candidate D_target alone, scored leave-one-out.
 
     Inputs: target, set; features:target and features:prior (embed stages) when the model
     reads frozen visual features."""
@@ -52,19 +53,26 @@ class Reference(Stage):
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
         from collage.policy.text import resolve_text_encoder
-        from collage.weighting import prepare_reference, run_reference
-
-        job = prepare_reference(
-            self.modality,
-            open_dataset(inputs["set"] / RETRIEVED),
-            open_data(inputs["target"]),
-            self.model,
-            self.reference,
-            resolve_text_encoder("language"),
-            self.optim,
-            features=frozen_features(inputs),
+        from collage.weighting import (
+            TARGET,
+            pool_folds,
+            prepare_reference,
+            prepare_target_folds,
+            run_reference,
         )
-        result = run_reference(job)
+
+        target = open_data(inputs["target"])
+        text = resolve_text_encoder("language")
+        features = frozen_features(inputs)
+        if self.modality == TARGET:  # the candidate D_target alone, leave-one-out
+            folds = prepare_target_folds(target, self.model, self.reference, text, self.optim,
+                                         features=features)
+            result = pool_folds([run_reference(j) for j in folds], self.reference.reduction)
+        else:
+            job = prepare_reference(self.modality, open_dataset(inputs["set"] / RETRIEVED),
+                                    target, self.model, self.reference, text, self.optim,
+                                    features=features)
+            result = run_reference(job)
         # Wall-clock seconds stay in the stage record: outputs are the same bytes each run.
         write_json(work / REFERENCE, {k: v for k, v in dataclasses.asdict(result).items()
                                       if k != "seconds"})
@@ -123,6 +131,8 @@ class Train(Stage):
             return  # trained before an interruption; only the stage record was missing
         if out.exists() and not list((out / "checkpoints").glob("step_*.pt")):
             shutil.rmtree(out)  # interrupted before its first checkpoint: start it afresh
+        from collage.weighting import TARGET
+
         mixing = MIXINGS[self.mixing]
         sets = [inputs[f"set:{s}"] / RETRIEVED for s in self.sets]
         weights = read_weights(inputs["weights"]) if mixing.weighted else {}
@@ -135,6 +145,7 @@ class Train(Stage):
             modalities=tuple(self.sets),
             prior=(prior.path or "prior") if prior is not None else "",
             weight_values=tuple(weights[s] for s in self.sets) if mixing.weighted else (),
+            target_weight=weights.get(TARGET, 0.0),
         )
         run = RunConfig(out=str(out), profile=self.profile, data=data, model=self.model,
                         optim=self.optim, train=self.train)
