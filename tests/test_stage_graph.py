@@ -317,3 +317,11 @@ def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> 
     assert len((out.path / "pids.txt").read_text().split()) == 2
     for name in [f"part{i}" for i in range(8)] + ["n.txt"]:
         assert (out.path / name).read_bytes() == (clean.path / name).read_bytes()
+
+
+def test_ray_missing_is_one_line_saying_how_to_install(monkeypatch) -> None:
+    from collage.experiment.executors import make_backend
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    with pytest.raises(UserError, match=r"pip install -e '\.\[ray\]'"):
+        make_backend("ray")
