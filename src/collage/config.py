@@ -388,23 +388,32 @@ def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
     return DataConfig(source=source, files=files)
 
 
+def _sub_tables(table: Any, known: Sequence[str], path: str, section: str,
+                what: str) -> dict[str, dict[str, Any]]:
+    """The `[section.<name>]` tables of a config, one per known name ({} when absent)."""
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: [{section}]: expected a table of [{section}.<{what}>]")
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise UserError(f"{path}: [{section}]: unknown {what} {unknown[0]!r} (known: "
+                        f"{', '.join(known)})")
+    out = {}
+    for name in known:
+        sub = table.get(name, {})
+        if not isinstance(sub, dict):
+            raise UserError(f"{path}: [{section}.{name}]: expected a table, got {sub!r}")
+        out[name] = sub
+    return out
+
+
 def _parse_features(table: Any, path: str) -> dict[str, EncoderConfig]:
     """Every modality's encoder, its options checked against the encoder's Config."""
     from collage.features.registry import encoder_class
 
-    where = f"{path}: [features]"
-    if not isinstance(table, dict):
-        raise UserError(f"{where}: expected a table of [features.<modality>]")
-    unknown = sorted(set(table) - set(MODALITIES))
-    if unknown:
-        raise UserError(f"{where}: unknown modality {unknown[0]!r} (known: "
-                        f"{', '.join(MODALITIES)})")
     out: dict[str, EncoderConfig] = {}
-    for name, modality in MODALITIES.items():
+    for name, sub in _sub_tables(table, list(MODALITIES), path, "features", "modality").items():
+        modality = MODALITIES[name]
         at = f"{path}: [features.{name}]"
-        sub = table.get(name, {})
-        if not isinstance(sub, dict):
-            raise UserError(f"{at}: expected a table, got {sub!r}")
         fixed = {k: v for k, v in sub.items() if k in ("encoder", "cameras")}
         options = {k: v for k, v in sub.items() if k not in fixed}
         keys = validate(_EncoderKeys, fixed, at)
@@ -419,20 +428,12 @@ def _parse_features(table: Any, path: str) -> dict[str, EncoderConfig]:
 
 
 def _parse_resources(table: Any, path: str) -> dict[str, StageResources]:
-    where = f"{path}: [resources]"
-    if not isinstance(table, dict):
-        raise UserError(f"{where}: expected a table of [resources.<stage>]")
-    unknown = sorted(set(table) - set(RESOURCE_KINDS))
-    if unknown:
-        raise UserError(f"{where}: unknown stage {unknown[0]!r} (known: "
-                        f"{', '.join(RESOURCE_KINDS)})")
     out = {}
-    for kind in RESOURCE_KINDS:
-        sub = table.get(kind, {})
-        if kind in _FIXED_THREADS and isinstance(sub, dict):
-            _refuse(sub, {"threads": "[run].workers (its simulator processes)"},
-                    f"{path}: [resources.{kind}]")
-        out[kind] = validate(StageResources, sub, f"{path}: [resources.{kind}]")
+    for kind, sub in _sub_tables(table, RESOURCE_KINDS, path, "resources", "stage").items():
+        at = f"{path}: [resources.{kind}]"
+        if kind in _FIXED_THREADS:
+            _refuse(sub, {"threads": "[run].workers (its simulator processes)"}, at)
+        out[kind] = validate(StageResources, sub, at)
     return out
 
 
