@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 import re
 from pathlib import Path
 
@@ -27,6 +28,13 @@ from collage.experiment.results import (
 )
 
 
+def _record(task: str, method: str, seed: int, k: int, episodes: int) -> EvalRecord:
+    """k successes, on the first k episodes; episode e starts from simulator seed 500 + e."""
+    successes = tuple(e < k for e in range(episodes))
+    starts = tuple(500 + e for e in range(episodes))
+    return EvalRecord(task, method, seed, k / episodes, episodes, successes, starts)
+
+
 def _results(tmp_path: Path) -> RunResults:
     rates = {
         # (method, task): per-seed success
@@ -38,7 +46,7 @@ def _results(tmp_path: Path) -> RunResults:
         ("collage", "door-unlock-v3"): [0.4, 0.6],
     }
     evals = [
-        EvalRecord(task=t, method=m, seed=s, success_rate=r, episodes=10)
+        _record(t, m, s, round(10 * r), 10)
         for (m, t), rs in rates.items()
         for s, r in zip((1, 2), rs, strict=True)
     ]
@@ -114,11 +122,14 @@ def test_report_markdown_and_self_contained_html(tmp_path: Path) -> None:
     results.save(tmp_path)
     md_path, html_path = write_report(tmp_path)
     md = md_path.read_text()
-    rows = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
-    assert "**80.0 ± 10.0**" in rows["COLLAGE"]
-    assert "30.0 ± 10.0" in rows["BC"] and "**" not in rows["BC"]
-    assert "**60.0 ± 0.0**" in rows["Visual"]  # best on door-unlock
-    assert "| door-lock-v3 | 0.50 | 0.30 | 0.10 | 0.10 |" in md
+    table = md[md.index("## Success rate") : md.index("## COLLAGE − each method")]
+    rows = {ln.split("|")[1].strip(): ln for ln in table.splitlines() if ln.startswith("| ")}
+    # 16 of 20 pooled rollouts: Wilson [58.4, 91.9] (hand-checked in test_stats)
+    assert "**80.0 ± 10.0 [58.4, 91.9]**" in rows["COLLAGE"]
+    assert "30.0 ± 10.0 [" in rows["BC"] and "**" not in rows["BC"]
+    assert "**60.0 ± 0.0 [" in rows["Visual"]  # best on door-unlock
+    assert "n = 2 seeds (1, 2) × 10 rollouts per cell" in md
+    assert "| door-lock-v3 | 0.50 | 0.30 | 0.10 | 0.10 | " in md
     assert "door-open-v3 70%" in md
     figures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert len(figures) == 3  # weights, one composition (door-unlock has none), one strip
@@ -128,7 +139,8 @@ def test_report_markdown_and_self_contained_html(tmp_path: Path) -> None:
     embedded = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", page)
     assert len(embedded) == 3
     assert all(base64.b64decode(b)[:4] == b"\x89PNG" for b in embedded)
-    assert "<b>80.0 ± 10.0</b>" in page
+    assert "<b>80.0 ± 10.0 [58.4, 91.9]</b>" in page
+    assert "n = 2 seeds (1, 2) × 10 rollouts per cell" in page
     assert "src='report" not in page and 'src="http' not in page  # nothing external
     assert "generate" in page and "numpy" in page and "[run]" in page
 
@@ -136,7 +148,9 @@ def test_report_markdown_and_self_contained_html(tmp_path: Path) -> None:
 def test_text_table_marks_best(tmp_path: Path) -> None:
     text = format_table_text(_results(tmp_path))
     line = next(x for x in text.splitlines() if x.startswith("COLLAGE"))
-    assert "80.0 ± 10.0 *" in line
+    assert "80.0 ± 10.0 [58.4, 91.9] *" in line
+    assert "n = 2 seeds (1, 2) × 10 rollouts per cell" in text
+    assert "Wilson" in text
 
 
 def test_group_small_folds_under_ten_percent() -> None:
@@ -155,3 +169,211 @@ def test_preview_roundtrip(tmp_path: Path) -> None:
     assert p.target.shape == (4, 16, 16, 3) and p.target.dtype == np.uint8
     assert [m.source_task for m in p.matches] == ["door-open-v3", "door-close-v3"]
     np.testing.assert_array_equal(p.frames[1], p.target)
+
+
+# --- statistics in the report ------------------------------------------------------------------
+
+
+def _md_section(md: str, title: str) -> dict[str, list[str]]:
+    """The table under `## title`: row label -> cells."""
+    part = md[md.index(f"## {title}") :]
+    part = part[: part.find("\n## ", 3)] if "\n## " in part[3:] else part
+    rows = [ln for ln in part.splitlines() if ln.startswith("| ")][1:]  # past the header
+    return {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]] for r in rows}
+
+
+def test_numbers_in_report_md_equal_results_json(tmp_path: Path) -> None:
+    from collage.experiment.report import fmt_cell, fmt_difference
+    from collage.experiment.stats import AVERAGE
+
+    _results(tmp_path).save(tmp_path)
+    raw = json.loads((tmp_path / "results.json").read_text())["statistics"]
+    md = write_report(tmp_path)[0].read_text()
+    success = _md_section(md, "Success rate (%)")
+    diffs = _md_section(md, "COLLAGE − each method")
+    columns = ["door-lock-v3", "door-unlock-v3", AVERAGE]
+    labels = {"bc": "BC", "visual": "Visual", "collage": "COLLAGE"}
+    assert len(raw["cells"]) == 9 and len(raw["differences"]) == 6
+    for c in raw["cells"]:
+        shown = success[labels[c["method"]]][columns.index(c["task"])].strip("*")
+        lo, hi = c["lo"], c["hi"]
+        assert shown == f"{c['mean']:.1f} ± {c['std']:.1f} [{lo:.1f}, {hi:.1f}]"
+        assert shown == fmt_cell(RunResults.load(tmp_path).statistics.cell(c["method"], c["task"]))  # type: ignore[union-attr]
+    for d in raw["differences"]:
+        shown = diffs[labels[d["baseline"]]][columns.index(d["task"])]
+        text = f"{d['mean']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]"
+        assert shown == (f"**{text}**" if d["excludes_zero"] else text)
+        assert (d["lo"] > 0 or d["hi"] < 0) == d["excludes_zero"]
+    assert fmt_difference(None) == "–"
+    # BC fails where COLLAGE succeeds on door-lock: 9 − 2 and 7 − 4 of 10 → +50 points
+    bc = next(d for d in raw["differences"] if d["baseline"] == "bc" and d["task"] == columns[0])
+    assert bc["mean"] == pytest.approx(50.0) and bc["units"] == 20 and bc["excludes_zero"]
+
+
+def _one_seed(tmp_path: Path) -> RunResults:
+    methods = ["bc", "visual", "motion", "shape", "language", "na-fusion", "collage"]
+    ks = {
+        "bc": 5,
+        "visual": 12,
+        "motion": 4,
+        "shape": 9,
+        "language": 9,
+        "na-fusion": 10,
+        "collage": 13,
+    }
+    return RunResults(
+        name="one-seed",
+        config_text="",
+        config={},
+        versions={},
+        tasks=["window-open"],
+        methods=methods,
+        seeds=[0],
+        evaluations=[_record("window-open", m, 0, ks[m], 20) for m in methods],
+        weights=[
+            TaskWeights(
+                "window-open", 0, {"visual": 0.4, "motion": 0.1, "shape": 0.3, "language": 0.2}
+            )
+        ],
+    )
+
+
+def test_one_seed_header_names_seed_and_rollouts(tmp_path: Path) -> None:
+    results = _one_seed(tmp_path)
+    results.save(tmp_path)
+    md_path, html_path = write_report(tmp_path)
+    md, page = md_path.read_text(), html_path.read_text()
+    for text in (md, page, format_table_text(results)):
+        assert "1 seed (0) × 20 rollouts" in text
+        assert "over seeds (0)" not in text
+    # one seed: no std, just the mean and its interval (13 of 20: Wilson [43.3, 81.9])
+    assert "| COLLAGE | **65.0 [43.3, 81.9]** | **65.0 [43.3, 81.9]** |" in md
+    # weights (0.4, 0.1, 0.3, 0.2) against success (60, 20, 45, 45): ranks (4, 1, 3, 2)
+    # and (4, 1, 2.5, 2.5): ρ = 4.5 / sqrt(5 · 4.5) = 0.95
+    assert "| window-open | 0.40 | 0.10 | 0.30 | 0.20 | +0.95 |" in md
+    # without the shape method, ρ is over three modalities and says which
+    results.methods.remove("shape")
+    results.evaluations = [r for r in results.evaluations if r.method != "shape"]
+    results.save(tmp_path)
+    md = write_report(tmp_path)[0].read_text()
+    # (0.4, 0.1, 0.2) against (60, 20, 45): ranks agree, ρ = +1
+    assert "| 0.20 | +1.00 (over visual, motion, language) |" in md
+
+
+def test_report_of_an_old_results_json_without_per_episode_records(tmp_path: Path) -> None:
+    results = _results(tmp_path)
+    results.save(tmp_path)
+    raw = json.loads((tmp_path / "results.json").read_text())
+    del raw["statistics"]
+    for r in raw["evaluations"]:
+        del r["successes"], r["start_seeds"]
+    (tmp_path / "results.json").write_text(json.dumps(raw))
+    assert RunResults.load(tmp_path).statistics is None
+    md_path, html_path = write_report(tmp_path)
+    md = md_path.read_text()
+    # the table and its intervals still come (from the rates and rollout counts)
+    assert "**80.0 ± 10.0 [58.4, 91.9]**" in md and "n = 2 seeds (1, 2) × 10 rollouts" in md
+    assert "no per-episode records" in md and "computed by the report" in md
+    diffs = _md_section(md, "COLLAGE − each method")
+    assert diffs["BC"] == ["–", "–", "–"] and diffs["Visual"] == ["–", "–", "–"]
+    assert "no per-episode records" in html_path.read_text()
+
+
+def test_partial_run_cells_say_their_own_n(tmp_path: Path) -> None:
+    results = _results(tmp_path)
+    results.evaluations = [r for r in results.evaluations if not (r.method == "bc" and r.seed == 2)]
+    results.save(tmp_path)
+    md = write_report(tmp_path)[0].read_text()
+    bc = _md_section(md, "Success rate (%)")["BC"]
+    assert bc[0] == "20.0 [5.7, 51.0] (n = 1 × 10)"  # 2 of 10
+    assert "n = 2 seeds (1, 2) × 10 rollouts" in md
+    assert _md_section(md, "COLLAGE − each method")["BC"][0].endswith("(n = 10)**")
+
+
+def _overlaps(fig: object) -> list[str]:
+    """Pairs of visible texts whose boxes overlap, and texts inside another pie."""
+    from matplotlib.text import Text
+
+    fig.canvas.draw()  # type: ignore[attr-defined]
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    texts = [
+        t
+        for t in fig.findobj(Text)  # type: ignore[attr-defined]
+        if t.get_visible() and t.get_text().strip()
+    ]
+    boxes = [(t, t.get_window_extent(renderer)) for t in texts]
+    bad = [
+        f"{a.get_text()!r} / {b.get_text()!r}"
+        for i, (a, ba) in enumerate(boxes)
+        for b, bb in boxes[i + 1 :]
+        if ba.overlaps(bb)
+    ]
+    for ax in fig.axes:  # type: ignore[attr-defined]
+        for patch in ax.patches:
+            pb = patch.get_window_extent(renderer)
+            bad += [
+                f"{t.get_text()!r} inside a wedge of another pie"
+                for t, tb in boxes
+                if t.axes is not ax and tb.overlaps(pb)
+            ]
+    return bad
+
+
+def test_pie_labels_never_run_into_neighbours() -> None:
+    from collage.experiment.report import composition_axes
+
+    long = [
+        "window-open",
+        "handle-press-side",
+        "button-press-topdown-wall",
+        "button-press-topdown",
+        "peg-insert-side",
+        "handle-pull-side",
+    ]
+    comps = [
+        Composition("button-press-topdown-wall", mod, dict(zip(long, counts, strict=True)))
+        for mod, counts in (
+            ("visual", (40, 30, 20, 4, 3, 3)),
+            ("motion", (5, 5, 5, 30, 30, 25)),
+            ("shape", (1, 1, 1, 1, 1, 95)),
+            ("language", (17, 17, 17, 17, 16, 16)),
+        )
+    ]
+    results = RunResults(
+        "pies", "", {}, {}, ["button-press-topdown-wall"], [], [0], compositions=comps
+    )
+    fig = composition_axes(results, "button-press-topdown-wall")
+    assert _overlaps(fig) == []
+    legend = fig.legends[0]
+    assert {t.get_text() for t in legend.get_texts()} == {*long, "others"}
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def test_the_overlap_check_catches_slice_labels() -> None:
+    # The former layout (names on the slices) fails the check the new one passes.
+    from collage.experiment.report import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(6.0, 3.2))
+    for ax in axes:
+        ax.pie(
+            [30, 30, 40],
+            labels=["window-open", "button-press-topdown-wall", "others"],
+            autopct="%1.0f%%",
+            textprops={"fontsize": 7},
+        )
+    assert _overlaps(fig)
+    plt.close(fig)
+
+
+def test_weight_figure_task_names_do_not_overlap() -> None:
+    from collage.experiment.report import weights_axes
+
+    tasks = ["window-open", "handle-press-side", "button-press-topdown-wall"]
+    fig = weights_axes(tasks, ["visual"], np.full((3, 1), 1.0))
+    assert _overlaps(fig) == []
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

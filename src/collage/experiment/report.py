@@ -4,10 +4,14 @@ Reads only `results.json` and `previews/` (collage.experiment.results). Writes
 `report/report.md` (figures as PNG files beside it) and `report/report.html` (one
 self-contained file, figures embedded as base64 PNGs).
 
-Contents: success rate per task × method, mean ± std over seeds, best in bold (Table 1);
-modality weights per task (table and bar chart, the weights figure); make-up of each
-retrieved set by source task (pie charts, the retrieved-data distribution figure); a
-target segment's frames beside its top matches per retrieved set; run metadata.
+Contents: success rate per task × method, mean ± std over seeds with a 95% interval over
+the pooled rollouts and the n it rests on, best in bold (Table 1); COLLAGE's paired
+difference to every other method with bootstrap intervals; modality weights per task with
+the Spearman correlation between weights and single-modality success (table and bar
+chart, the weights figure); make-up of each retrieved set by source task (pie charts, the
+retrieved-data distribution figure); a target segment's frames beside its top matches per
+retrieved set; run metadata. Every statistic comes from `collage.experiment.stats`, as
+stored in results.json (computed here only for files written before it was stored).
 """
 
 from __future__ import annotations
@@ -16,26 +20,28 @@ import base64
 import html
 import io
 import math
-from collections import defaultdict
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from collage.atomic import atomic_dir
 from collage.experiment.methods import METHODS
 from collage.experiment.results import PreviewMatch, RunResults
+from collage.experiment.stats import (
+    AVERAGE,
+    CellStats,
+    PairedDifference,
+    Statistics,
+    WeightRank,
+    compute_statistics,
+)
 
 REPORT_DIR = "report"
 OTHERS_FRACTION = 0.10  # the paper groups source tasks under 10% as "others"
-
-
-@dataclass(frozen=True)
-class Cell:
-    mean: float  # percent
-    std: float  # percent, population std over seeds (ddof=0)
-    n: int  # seeds
 
 
 @dataclass(frozen=True)
@@ -45,36 +51,29 @@ class SuccessTable:
     columns: tuple[str, ...]
     rows: tuple[str, ...]
     labels: tuple[str, ...]
-    cells: tuple[tuple[Cell | None, ...], ...]
+    cells: tuple[tuple[CellStats | None, ...], ...]
     best: tuple[frozenset[int], ...]
 
 
-def _cell(values: Sequence[float]) -> Cell | None:
-    if not values:
-        return None
-    arr = 100.0 * np.asarray(values, dtype=np.float64)
-    return Cell(float(arr.mean()), float(arr.std()), len(arr))
+def statistics_of(results: RunResults) -> Statistics:
+    """The statistics results.json carries, or (older files, unsaved results) computed."""
+    return results.statistics if results.statistics is not None else compute_statistics(results)
 
 
-def success_table(results: RunResults) -> SuccessTable:
-    """Table 1: success rate (%) per task and method, mean ± std over seeds.
+def _label(method: str) -> str:
+    return METHODS[method].label if method in METHODS else method
+
+
+def success_table(results: RunResults, stats: Statistics | None = None) -> SuccessTable:
+    """Table 1: success rate (%) per task and method, from `collage.experiment.stats`.
 
     The average column averages a seed's success over all tasks first, then takes mean
     ± std over seeds, so its std is the spread of the benchmark score, as in the paper.
     """
-    per: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
-    for r in results.evaluations:
-        per[(r.method, r.task)][r.seed] = r.success_rate
-    methods = [m for m in results.methods if any(k[0] == m for k in per)]
-    tasks = list(results.tasks)
-    cells: list[tuple[Cell | None, ...]] = []
-    for m in methods:
-        row: list[Cell | None] = [_cell(list(per[(m, t)].values())) for t in tasks]
-        seeds_all = [s for s in results.seeds if all(s in per[(m, t)] for t in tasks)]
-        avg = [float(np.mean([per[(m, t)][s] for t in tasks])) for s in seeds_all]
-        row.append(_cell(avg) if len(tasks) > 1 else row[0] if row else None)
-        cells.append(tuple(row))
-    columns = (*tasks, "Avg.")
+    stats = stats or statistics_of(results)
+    methods = [m for m in results.methods if any(c.method == m for c in stats.cells)]
+    columns = (*results.tasks, AVERAGE)
+    cells = [tuple(stats.cell(m, t) for t in columns) for m in methods]
     best: list[frozenset[int]] = []
     for c in range(len(columns)):
         means = [row[c].mean for row in cells if row[c] is not None]
@@ -87,14 +86,51 @@ def success_table(results: RunResults) -> SuccessTable:
                 i for i, row in enumerate(cells) if row[c] is not None and row[c].mean >= top - 1e-9
             )
         )
-    labels = tuple(METHODS[m].label if m in METHODS else m for m in methods)
+    labels = tuple(_label(m) for m in methods)
     return SuccessTable(columns, tuple(methods), labels, tuple(cells), tuple(best))
 
 
-def _fmt_cell(cell: Cell | None, bold: bool, *, markdown: bool) -> str:
+def sample_size(results: RunResults, stats: Statistics) -> tuple[int, int | None]:
+    """(seeds, rollouts per seed) most cells have: the n a table's caption states."""
+    cells = [c for c in stats.cells if c.task != AVERAGE]
+    common = Counter((len(c.seeds), c.rollouts_per_seed) for c in cells).most_common(1)
+    if not common:
+        return len(results.seeds), None
+    return common[0][0]
+
+
+def n_text(results: RunResults, stats: Statistics) -> str:
+    """ "3 seeds (0, 1, 2) × 20 rollouts": what every cell's n is, unless it says otherwise."""
+    seeds, per = sample_size(results, stats)
+    listed = (
+        results.seeds
+        if seeds == len(results.seeds)
+        else sorted({s for c in stats.cells for s in c.seeds})
+    )
+    text = f"{seeds} seed{'' if seeds == 1 else 's'} ({', '.join(str(s) for s in listed)})"
+    return text + (f" × {per} rollouts" if per is not None else " × varying rollouts")
+
+
+def _odd_n(results: RunResults, stats: Statistics, cell: CellStats) -> str:
+    """ " (n = 1 × 20)" for a cell whose n differs from the caption's (a partial run)."""
+    if cell.task == AVERAGE:
+        return ""
+    seeds, per = sample_size(results, stats)
+    if (len(cell.seeds), cell.rollouts_per_seed) == (seeds, per):
+        return ""
+    return f" (n = {len(cell.seeds)} × {cell.rollouts_per_seed or '?'})"
+
+
+def fmt_cell(cell: CellStats | None) -> str:
+    """ "mean ± std [lo, hi]" (one seed: "mean [lo, hi]"), percent with one decimal."""
     if cell is None:
         return "–"
-    text = f"{cell.mean:.1f} ± {cell.std:.1f}" if cell.n > 1 else f"{cell.mean:.1f}"
+    mean = f"{cell.mean:.1f} ± {cell.std:.1f}" if len(cell.seeds) > 1 else f"{cell.mean:.1f}"
+    return f"{mean} [{cell.lo:.1f}, {cell.hi:.1f}]"
+
+
+def _fmt_cell(cell: CellStats | None, bold: bool, *, markdown: bool, extra: str = "") -> str:
+    text = fmt_cell(cell) + (extra if cell is not None else "")
     if not bold:
         return text if markdown else html.escape(text)
     return f"**{text}**" if markdown else f"<b>{html.escape(text)}</b>"
@@ -112,15 +148,83 @@ def _html_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def _success_rows(table: SuccessTable, *, markdown: bool) -> list[list[str]]:
+def _success_rows(
+    results: RunResults, stats: Statistics, table: SuccessTable, *, markdown: bool
+) -> list[list[str]]:
     rows = []
     for i, label in enumerate(table.labels):
-        cells = [
-            _fmt_cell(table.cells[i][c], i in table.best[c], markdown=markdown)
-            for c in range(len(table.columns))
-        ]
+        cells = []
+        for c in range(len(table.columns)):
+            cell = table.cells[i][c]
+            extra = _odd_n(results, stats, cell) if cell is not None else ""
+            cells.append(_fmt_cell(cell, i in table.best[c], markdown=markdown, extra=extra))
         rows.append([label if markdown else html.escape(label), *cells])
     return rows
+
+
+def success_caption(results: RunResults, stats: Statistics) -> str:
+    pct = f"{100 * stats.confidence:.0f}%"
+    return (
+        f"n = {n_text(results, stats)} per cell. Cell: mean ± std over seeds (population "
+        f"std, ddof=0; none for one seed) [{pct} Wilson score interval of the success "
+        "proportion over the n rollouts pooled over seeds]. Avg.: each seed's mean over "
+        "the tasks, then mean ± std over seeds; its interval pools every task's rollouts. "
+        "Best mean per column in bold."
+    )
+
+
+def fmt_difference(d: PairedDifference | None) -> str:
+    """ "+12.5 [3.0, 22.5]" percentage points; "–" where it is undefined."""
+    if d is None or d.mean is None or d.lo is None or d.hi is None:
+        return "–"
+    return f"{d.mean:+.1f} [{d.lo:+.1f}, {d.hi:+.1f}]"
+
+
+def difference_caption(results: RunResults, stats: Statistics) -> str:
+    pct = f"{100 * stats.confidence:.0f}%"
+    seeds, per = sample_size(results, stats)
+    units = f"{seeds * per}" if per is not None else "seeds × rollouts"
+    return (
+        f"{_label(stats.reference)} − each method, success rate in percentage points, "
+        f"paired by (training seed, evaluation episode): episode e of every method starts "
+        f"from the same simulator state. n = {units} paired units per task "
+        f"({n_text(results, stats)}). Cell: mean difference [{pct} percentile bootstrap "
+        f"interval, {stats.bootstrap_resamples:,} resamples of the paired units within each "
+        f"task, generator seed {stats.bootstrap_seed}]; Avg.: the mean over tasks, each "
+        "resample drawn within every task. Bold: the interval excludes 0."
+    )
+
+
+def difference_rows(
+    results: RunResults, stats: Statistics, *, markdown: bool
+) -> tuple[list[list[str]], list[str]]:
+    """Rows (one per other method) and the reasons of the cells left undefined."""
+    e = (lambda x: x) if markdown else html.escape
+    seeds, per = sample_size(results, stats)
+    baselines = [m for m in results.methods if any(d.baseline == m for d in stats.differences)]
+    columns = (*results.tasks, AVERAGE)
+    rows, reasons = [], []
+    for b in baselines:
+        row = [e(_label(b))]
+        for t in columns:
+            d = stats.difference(b, t)
+            text = fmt_difference(d)
+            if d is not None and d.note and d.note not in reasons:
+                reasons.append(d.note)
+            if (
+                d is not None
+                and d.mean is not None
+                and t != AVERAGE
+                and per is not None
+                and d.units != seeds * per
+            ):
+                text += f" (n = {d.units})"
+            text = e(text)
+            if d is not None and d.excludes_zero:
+                text = f"**{text}**" if markdown else f"<b>{text}</b>"
+            row.append(text)
+        rows.append(row)
+    return rows, reasons
 
 
 # --- weights -----------------------------------------------------------------------------
@@ -161,9 +265,12 @@ def _pyplot():
     return plt
 
 
-def weights_figure(tasks: list[str], mods: list[str], mat: np.ndarray) -> bytes:
+def weights_axes(tasks: list[str], mods: list[str], mat: np.ndarray) -> Any:
+    """The weights bar chart (a matplotlib Figure); wide enough that the slanted task
+    names (10 pt, 20°) do not run into each other."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(tasks) * max(1, len(mods)) / 2), 3.2))
+    per_task = max(1.2 * max(1, len(mods)) / 2, 0.11 * max(len(t) for t in tasks))
+    fig, ax = plt.subplots(figsize=(max(4.0, per_task * len(tasks)), 3.2))
     width = 0.8 / max(1, len(mods))
     x = np.arange(len(tasks))
     for j, m in enumerate(mods):
@@ -173,7 +280,11 @@ def weights_figure(tasks: list[str], mods: list[str], mat: np.ndarray) -> bytes:
     ax.set_ylim(0, 1)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # off the bars
     ax.set_title("COLLAGE modality weights per target task")
-    return _png(fig)
+    return fig
+
+
+def weights_figure(tasks: list[str], mods: list[str], mat: np.ndarray) -> bytes:
+    return _png(weights_axes(tasks, mods, mat))
 
 
 def group_small(counts: dict[str, int], fraction: float = OTHERS_FRACTION) -> dict[str, int]:
@@ -193,29 +304,64 @@ def group_small(counts: dict[str, int], fraction: float = OTHERS_FRACTION) -> di
     return out
 
 
-def composition_figure(results: RunResults, task: str) -> bytes | None:
+def _legend_columns(names: Sequence[str], width_in: float, fontsize: float) -> int:
+    """Legend columns that fit `width_in` inches: a column is the longest name + swatch."""
+    char_in = 0.62 * fontsize / 72  # a generous average glyph width of the sans font
+    col_in = max(len(n) for n in names) * char_in + 0.55
+    return max(1, min(len(names), int(width_in // col_in)))
+
+
+def composition_axes(results: RunResults, task: str) -> Any:  # a matplotlib Figure | None
+    """The pies of `task`'s retrieved sets: no text on or beside the slices but their
+    percentages; the source tasks are named once, in a legend below all pies (one colour
+    per source task across pies), so long task names never run into a neighbour."""
     comps = [c for c in results.compositions if c.task == task and sum(c.counts.values()) > 0]
     if not comps:
         return None
     plt = _pyplot()
     n = len(comps)
-    fig, axes = plt.subplots(1, n, figsize=(3.0 * n, 3.2), squeeze=False)
     grouped_all = [group_small(dict(c.counts)) for c in comps]
-    # One colour per source task across all pies, so slices compare at a glance.
     names = sorted({k for g in grouped_all for k in g if k != "others"})
+    legend_names = [*names, *(["others"] if any("others" in g for g in grouped_all) else [])]
+    width = max(2.6 * n, 4.0)
+    pie_in = min(width / n, 3.2) * 0.8  # each pie's axes: square, with a gap either side
+    fig, axes = plt.subplots(1, n, figsize=(width, pie_in + 0.9), squeeze=False)
+    fig.subplots_adjust(left=0.02, right=0.98, bottom=0.02, top=pie_in / (pie_in + 0.9))
     cmap = plt.get_cmap("tab20")
     colors = {k: cmap(i % 20) for i, k in enumerate(names)} | {"others": (0.8, 0.8, 0.8, 1.0)}
     for ax, comp, grouped in zip(axes[0], comps, grouped_all, strict=True):
         ax.pie(
             list(grouped.values()),
-            labels=list(grouped),
             colors=[colors[k] for k in grouped],
-            autopct="%1.0f%%",
+            autopct=lambda p: f"{p:.0f}%" if p >= 5 else "",  # tiny "others": no text
+            pctdistance=0.68,
+            startangle=90,
+            counterclock=False,
+            wedgeprops={"linewidth": 0.8, "edgecolor": "white"},
             textprops={"fontsize": 7},
         )
-        ax.set_title(comp.retrieval, fontsize=9)
+        total = sum(comp.counts.values())
+        ax.set_title(f"{comp.retrieval}\n{total} matches", fontsize=8)
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor=colors[k], label=k) for k in legend_names]
+    fig.legend(
+        handles=handles,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 0.0),  # below the pies; savefig's tight box takes it in
+        ncol=_legend_columns(legend_names, width, 8),
+        fontsize=8,
+        frameon=False,
+        title="source task (under 10%: others)",
+        title_fontsize=8,
+    )
     fig.suptitle(f"retrieved data by source task: {task}", fontsize=10)
-    return _png(fig)
+    return fig
+
+
+def composition_figure(results: RunResults, task: str) -> bytes | None:
+    fig = composition_axes(results, task)
+    return None if fig is None else _png(fig)
 
 
 def _strip(frames: np.ndarray) -> np.ndarray:
@@ -284,6 +430,30 @@ def _fmt_weight(x: float) -> str:
     return f"{x:.2f}" if math.isfinite(x) else "–"
 
 
+def fmt_rho(w: WeightRank | None, columns: Sequence[str] = ()) -> str:
+    """ "+0.80"; names the modalities it is over when they are not all the `columns`."""
+    if w is None:
+        return "–"
+    if w.rho is None:
+        return w.note or "undefined"
+    over = "" if list(w.modalities) == list(columns) else f" (over {', '.join(w.modalities)})"
+    return f"{w.rho:+.2f}{over}"
+
+
+def weights_caption(results: RunResults, stats: Statistics) -> str:
+    return (
+        "ρ: Spearman rank correlation, over the modalities, between COLLAGE's weights and "
+        "the success rate (mean over seeds) of the method trained on that modality's "
+        "retrieved set alone; ties get average ranks; undefined, not 0, when fewer than 3 "
+        "modalities pair up or either side is constant. ρ near +1: the high weights went "
+        "to the modalities that work best alone."
+    )
+
+
+def _rank(stats: Statistics, task: str) -> WeightRank | None:
+    return next((w for w in stats.spearman if w.task == task), None)
+
+
 # --- rendering ---------------------------------------------------------------------------------
 
 
@@ -314,25 +484,60 @@ def build_figures(results: RunResults, run_dir: Path) -> list[Figure]:
     return figs
 
 
+def _stats_notes(results: RunResults, stats: Statistics) -> list[str]:
+    notes = list(stats.notes)
+    if results.statistics is None:
+        notes.append(
+            "Statistics computed by the report: results.json has none of this "
+            "version (written by an older collage)."
+        )
+    if results.evaluations and not any(r.successes for r in results.evaluations):
+        notes.append(
+            "results.json has no per-episode records (written by an older "
+            "collage), so the paired differences cannot be computed; the "
+            "intervals come from each record's success rate and rollout count."
+        )
+    return notes
+
+
 def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
-    table = success_table(results)
+    stats = statistics_of(results)
+    table = success_table(results, stats)
     out = [f"# COLLAGE run `{results.name}`", ""]
     out += [f"Started {results.started}, finished {results.finished or '(unfinished)'}.", ""]
     out += ["## Success rate (%)", ""]
     if table.rows:
         out += [
-            "Mean ± std over seeds "
-            f"({', '.join(str(s) for s in results.seeds)}); best per column in bold.",
+            success_caption(results, stats),
             "",
-            _md_table(["Method", *table.columns], _success_rows(table, markdown=True)),
+            _md_table(
+                ["Method", *table.columns], _success_rows(results, stats, table, markdown=True)
+            ),
+        ]
+        out += [
+            *(
+                ["", *(f"- {n}" for n in _stats_notes(results, stats))]
+                if _stats_notes(results, stats)
+                else []
+            )
         ]
     else:
         out += ["No evaluations in this run."]
+    diff_rows, reasons = difference_rows(results, stats, markdown=True)
+    if diff_rows:
+        out += ["", f"## {_label(stats.reference)} − each method (percentage points)", ""]
+        out += [difference_caption(results, stats), ""]
+        out += [_md_table(["Method", *results.tasks, AVERAGE], diff_rows)]
+        out += [*(["", *(f"- –: {r}" for r in reasons)] if reasons else [])]
     tasks, mods, mat = weights_by_task(results)
     out += ["", "## Modality weights (COLLAGE)", ""]
     if tasks:
-        rows = [[t, *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)]
-        out += [_md_table(["Task", *(f"w_{m}" for m in mods)], rows)]
+        rows = [
+            [t, *(_fmt_weight(x) for x in mat[i]), fmt_rho(_rank(stats, t), mods)]
+            for i, t in enumerate(tasks)
+        ]
+        out += [weights_caption(results, stats), ""]
+        out += [_md_table(["Task", *(f"w_{m}" for m in mods), "ρ (weights, success)"], rows)]
     else:
         out += ["No COLLAGE weights in this run."]
     out += ["", "## Retrieved data by source task", ""]
@@ -377,7 +582,8 @@ figcaption{font-size:13px;color:#555} pre{background:#f7f7f7;padding:1em;overflo
 
 def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
     e = html.escape
-    table = success_table(results)
+    stats = statistics_of(results)
+    table = success_table(results, stats)
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'>",
         f"<title>COLLAGE run {e(results.name)}</title><style>{_CSS}</style></head><body>",
@@ -386,17 +592,32 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
         "<h2>Success rate (%)</h2>",
     ]
     if table.rows:
-        seeds = ", ".join(str(s) for s in results.seeds)
-        parts.append(f"<p>Mean ± std over seeds ({e(seeds)}); best per column in bold.</p>")
+        parts.append(f"<p>{e(success_caption(results, stats))}</p>")
         header = ["Method", *(e(c) for c in table.columns)]
-        parts.append(_html_table(header, _success_rows(table, markdown=False)))
+        parts.append(_html_table(header, _success_rows(results, stats, table, markdown=False)))
+        notes = _stats_notes(results, stats)
+        if notes:
+            parts.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
     else:
         parts.append("<p>No evaluations in this run.</p>")
+    diff_rows, reasons = difference_rows(results, stats, markdown=False)
+    if diff_rows:
+        parts.append(f"<h2>{e(_label(stats.reference))} − each method (percentage points)</h2>")
+        parts.append(f"<p>{e(difference_caption(results, stats))}</p>")
+        header = ["Method", *(e(c) for c in (*results.tasks, AVERAGE))]
+        parts.append(_html_table(header, diff_rows))
+        if reasons:
+            parts.append("<ul>" + "".join(f"<li>–: {e(r)}</li>" for r in reasons) + "</ul>")
     tasks, mods, mat = weights_by_task(results)
     parts.append("<h2>Modality weights (COLLAGE)</h2>")
     if tasks:
-        rows = [[e(t), *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)]
-        parts.append(_html_table(["Task", *(f"w<sub>{e(m)}</sub>" for m in mods)], rows))
+        parts.append(f"<p>{e(weights_caption(results, stats))}</p>")
+        rows = [
+            [e(t), *(_fmt_weight(x) for x in mat[i]), e(fmt_rho(_rank(stats, t), mods))]
+            for i, t in enumerate(tasks)
+        ]
+        header = ["Task", *(f"w<sub>{e(m)}</sub>" for m in mods), "ρ (weights, success)"]
+        parts.append(_html_table(header, rows))
     else:
         parts.append("<p>No COLLAGE weights in this run.</p>")
     parts.append("<h2>Retrieved data by source task</h2>")
@@ -449,15 +670,19 @@ def write_report(run_dir: str | Path) -> tuple[Path, Path]:
 
 
 def format_table_text(results: RunResults) -> str:
-    """The success table as plain text, for the terminal."""
-    table = success_table(results)
+    """The success table as plain text, for the terminal: n, mean ± std and intervals."""
+    stats = statistics_of(results)
+    table = success_table(results, stats)
     if not table.rows:
         return "(no evaluations)"
     header = ["Method", *table.columns]
     rows = [
         [
             label,
-            *(_fmt_cell(table.cells[i][c], False, markdown=True) for c in range(len(header) - 1)),
+            *(
+                fmt_cell(cell) + (_odd_n(results, stats, cell) if cell is not None else "")
+                for cell in table.cells[i]
+            ),
         ]
         for i, label in enumerate(table.labels)
     ]
@@ -467,4 +692,8 @@ def format_table_text(results: RunResults) -> str:
     widths = [max(len(str(r[j])) for r in [header, *rows]) for j in range(len(header))]
     lines = ["  ".join(str(v).ljust(w) for v, w in zip(header, widths, strict=True))]
     lines += ["  ".join(str(v).ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows]
-    return "\n".join(lines) + "\n(* = best in column; success rate %, mean ± std over seeds)"
+    pct = f"{100 * stats.confidence:.0f}%"
+    return "\n".join(lines) + (
+        f"\n(n = {n_text(results, stats)} per cell; success rate %, mean ± std over seeds "
+        f"(population) [{pct} Wilson interval over the pooled rollouts]; * = best in column)"
+    )

@@ -4,7 +4,8 @@ The runner writes these; `collage report` reads only these, so a report can be
 rendered (again) from a run folder without the datasets or the models.
 
 Layout of a run folder:
-  results.json           RunResults (below)
+  results.json           RunResults (below), with a `statistics` section
+                         (collage.experiment.stats) computed from its records on save
   previews/<task>.npz    target segment frames and top matches per retrieved set
   report/report.md, report/report.html, report/*.png
 """
@@ -17,12 +18,15 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from collage.atomic import atomic_file
 from collage.errors import UserError
+
+if TYPE_CHECKING:
+    from collage.experiment.stats import Statistics
 
 RESULTS_FILE = "results.json"
 PREVIEW_DIR = "previews"
@@ -30,13 +34,56 @@ PREVIEW_DIR = "previews"
 
 @dataclass(frozen=True)
 class EvalRecord:
-    """The rollouts of one policy: target task × method × seed."""
+    """The rollouts of one policy: target task × method × seed.
+
+    `successes[e]` and `start_seeds[e]` belong to episode e (the simulator seed it started
+    from: the same for every method and training seed, so records pair up by episode).
+    Both are empty in results.json files written before they were recorded.
+    """
 
     task: str
     method: str
     seed: int
     success_rate: float
     episodes: int
+    successes: tuple[bool, ...] = ()
+    start_seeds: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.successes and len(self.successes) != self.episodes:
+            raise ValueError(
+                f"{self.task}/{self.method}/seed {self.seed}: {len(self.successes)} "
+                f"per-episode records for {self.episodes} episodes"
+            )
+        if self.start_seeds and len(self.start_seeds) != len(self.successes):
+            raise ValueError(
+                f"{self.task}/{self.method}/seed {self.seed}: start seeds and successes differ "
+                "in length"
+            )
+
+    @classmethod
+    def from_eval(cls, task: str, method: str, seed: int, doc: Mapping[str, Any]) -> EvalRecord:
+        """From an evaluate stage's eval.json (`EvalResult.to_dict()`), episodes in order."""
+        episodes = sorted(doc.get("episodes", []), key=lambda e: int(e["episode"]))
+        return cls(
+            task,
+            method,
+            seed,
+            float(doc["success_rate"]),
+            len(episodes),
+            tuple(bool(e["success"]) for e in episodes),
+            tuple(int(e["seed"]) for e in episodes),
+        )
+
+    @classmethod
+    def from_json(cls, raw: Mapping[str, Any]) -> EvalRecord:
+        return cls(
+            **{
+                **raw,
+                "successes": tuple(bool(x) for x in raw.get("successes", ())),
+                "start_seeds": tuple(int(x) for x in raw.get("start_seeds", ())),
+            }
+        )
 
 
 @dataclass(frozen=True)
@@ -151,8 +198,15 @@ class RunResults:
     previews: dict[str, str] = field(default_factory=dict)  # task -> path relative to run dir
     stage_times: list[StageTime] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    # collage.experiment.stats over the records above: computed by save() (so results.json
+    # carries every number the report shows); None until then, and for files written
+    # before statistics were recorded (or by another statistics version).
+    statistics: Statistics | None = None
 
     def save(self, run_dir: Path) -> Path:
+        from collage.experiment.stats import compute_statistics
+
+        self.statistics = compute_statistics(self)
         path = Path(run_dir) / RESULTS_FILE
         with atomic_file(path, overwrite=True) as tmp:
             tmp.write_text(json.dumps(dataclasses.asdict(self), indent=1))
@@ -163,16 +217,21 @@ class RunResults:
         path = Path(run_dir) / RESULTS_FILE
         if not path.is_file():
             raise UserError(f"{run_dir}: not a run folder (no {RESULTS_FILE})")
+        from collage.experiment.stats import VERSION, Statistics
+
         try:
             raw = json.loads(path.read_text())
+            stats = raw.get("statistics")
+            current = isinstance(stats, dict) and stats.get("version") == VERSION
             return cls(
                 **{
                     **raw,
-                    "evaluations": [EvalRecord(**r) for r in raw.get("evaluations", [])],
+                    "statistics": Statistics.from_dict(stats) if current else None,
+                    "evaluations": [EvalRecord.from_json(r) for r in raw.get("evaluations", [])],
                     "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
                     "compositions": [Composition(**r) for r in raw.get("compositions", [])],
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
                 }
             )
-        except (json.JSONDecodeError, TypeError, KeyError) as err:
+        except (json.JSONDecodeError, TypeError, KeyError, ValueError) as err:
             raise UserError(f"{path}: not a valid results file ({err})") from None

@@ -508,8 +508,7 @@ class Runner:
         for (task, method, seed), node in plan.evaluate.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))
-                res.evaluations.append(EvalRecord(task, method, seed,
-                                                  float(doc["success_rate"]), cfg.eval.episodes))
+                res.evaluations.append(EvalRecord.from_eval(task, method, seed, doc))
         for task, node in plan.preview.items():
             out = outputs.get(node.key)
             if out is not None and out.file(stages.PREVIEW).is_file():

@@ -1,0 +1,335 @@
+"""Statistics of a run: Wilson intervals, paired bootstrap differences, Spearman ranks."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from collage.experiment.results import EvalRecord, RunResults, TaskWeights
+from collage.experiment.stats import (
+    AVERAGE,
+    Statistics,
+    average_ranks,
+    bootstrap_means,
+    compute_statistics,
+    spearman,
+    wilson_interval,
+    z_value,
+)
+
+Z = 1.959963984540054  # the standard normal's 97.5% quantile
+
+
+def record(task: str, method: str, seed: int, successes: Sequence[int | bool]) -> EvalRecord:
+    """A record whose episode e started from simulator seed 1000 + e (as every method's)."""
+    s = tuple(bool(x) for x in successes)
+    return EvalRecord(
+        task, method, seed, sum(s) / len(s), len(s), s, tuple(1000 + e for e in range(len(s)))
+    )
+
+
+def run(
+    evaluations: list[EvalRecord],
+    *,
+    tasks: Sequence[str] = ("door-lock",),
+    methods: Sequence[str] = ("bc", "collage"),
+    seeds: Sequence[int] = (0,),
+    weights: Sequence[TaskWeights] = (),
+) -> RunResults:
+    return RunResults(
+        name="stats",
+        config_text="",
+        config={},
+        versions={},
+        tasks=list(tasks),
+        methods=list(methods),
+        seeds=list(seeds),
+        evaluations=evaluations,
+        weights=list(weights),
+    )
+
+
+# --- Wilson ----------------------------------------------------------------------------------
+
+
+def test_z_value_is_the_normal_quantile() -> None:
+    assert z_value(0.95) == pytest.approx(Z, abs=1e-12)
+
+
+def test_wilson_interval_hand_checked() -> None:
+    z2 = Z * Z
+    # 0 of 20: lo = 0, hi = z² / (n + z²) = 3.841459 / 23.841459.
+    assert wilson_interval(0, 20) == pytest.approx((0.0, z2 / (20 + z2)), abs=1e-12)
+    assert wilson_interval(0, 20)[1] == pytest.approx(0.161125, abs=1e-6)
+    # 20 of 20: lo = n / (n + z²), hi = 1.
+    assert wilson_interval(20, 20) == pytest.approx((20 / (20 + z2), 1.0), abs=1e-12)
+    # 10 of 20: centre 1/2, half-width z / (1 + z²/n) * sqrt(1/(4n) + z²/(4n²))
+    #   = 1.959964 / 1.192073 * sqrt(0.0125 + 0.0024009) = 0.200706.
+    lo, hi = wilson_interval(10, 20)
+    assert (lo, hi) == pytest.approx((0.299298, 0.700702), abs=1e-6)
+    assert lo + hi == pytest.approx(1.0)
+    # 1 of 10 (a textbook value: 0.0179 to 0.4042) and 16 of 20 (0.5840 to 0.9193).
+    assert wilson_interval(1, 10) == pytest.approx((0.017876, 0.404150), abs=1e-6)
+    assert wilson_interval(16, 20) == pytest.approx((0.583983, 0.919342), abs=1e-6)
+
+
+def test_wilson_interval_refuses_impossible_counts() -> None:
+    with pytest.raises(ValueError):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError):
+        wilson_interval(21, 20)
+
+
+# --- Spearman --------------------------------------------------------------------------------
+
+
+def test_average_ranks_share_ties() -> None:
+    np.testing.assert_array_equal(average_ranks([10, 5, 10, 7]), [3.5, 1, 3.5, 2])
+    np.testing.assert_array_equal(average_ranks([2, 2, 2]), [2, 2, 2])
+
+
+def test_spearman_with_ties_uses_average_ranks() -> None:
+    # ranks (1, 2.5, 2.5, 4) against (1, 2, 3, 4): centred dot 4.5 / sqrt(4.5 * 5).
+    rho, why = spearman([1, 2, 2, 3], [1, 2, 3, 4])
+    assert rho == pytest.approx(4.5 / math.sqrt(22.5)) and why == ""
+    # weights (0.5, 0.3, 0.1, 0.1) → ranks (4, 3, 1.5, 1.5); success (20, 55, 40, 40) →
+    # ranks (1, 4, 2.5, 2.5): centred (1.5, .5, -1, -1)·(-1.5, 1.5, 0, 0) = -1.5;
+    # norms² 4.5 and 4.5 → ρ = -1/3.
+    assert spearman([0.5, 0.3, 0.1, 0.1], [20, 55, 40, 40])[0] == pytest.approx(-1 / 3)
+    assert spearman([0.4, 0.3, 0.2, 0.1], [9, 8, 7, 6])[0] == pytest.approx(1.0)
+    assert spearman([0.4, 0.3, 0.2, 0.1], [6, 7, 8, 9])[0] == pytest.approx(-1.0)
+
+
+def test_spearman_undefined_is_none_not_zero() -> None:
+    rho, why = spearman([0.25] * 4, [10, 20, 30, 40])
+    assert rho is None and "weights are all equal" in why
+    rho, why = spearman([0.1, 0.2, 0.3, 0.4], [50, 50, 50, 50])
+    assert rho is None and "success rates are all equal" in why
+    rho, why = spearman([0.3, 0.7], [10, 20])
+    assert rho is None and "(needs 3)" in why
+
+
+# --- bootstrap -------------------------------------------------------------------------------
+
+
+def test_bootstrap_means_have_the_resampling_distribution() -> None:
+    values = np.array([1.0] * 30 + [0.0] * 100 + [-1.0] * 20)
+    reps = bootstrap_means(values, 10_000, np.random.default_rng(0))
+    assert reps.shape == (10_000,)
+    assert reps.mean() == pytest.approx(values.mean(), abs=0.002)
+    # the std of a resampled mean is the population std over sqrt(n)
+    assert reps.std() == pytest.approx(values.std() / math.sqrt(values.size), rel=0.03)
+    # every replicate is a mean of n resampled units: a multiple of 1/n
+    np.testing.assert_allclose(reps * values.size, np.round(reps * values.size), atol=1e-9)
+
+
+def _two_methods(
+    collage: Sequence[Sequence[int]], bc: Sequence[Sequence[int]], task: str = "door-lock"
+) -> list[EvalRecord]:
+    return [record(task, "collage", s, x) for s, x in enumerate(collage)] + [
+        record(task, "bc", s, x) for s, x in enumerate(bc)
+    ]
+
+
+def test_clearly_positive_paired_difference_excludes_zero() -> None:
+    good = [1] * 18 + [0] * 2
+    bad = [0] * 18 + [1] * 2
+    stats = compute_statistics(run(_two_methods([good, good], [bad, bad]), seeds=(0, 1)))
+    d = stats.difference("bc", "door-lock")
+    assert d is not None and d.units == 40
+    assert d.mean == pytest.approx(80.0)  # 90% − 10%
+    assert d.lo is not None and d.hi is not None and 0 < d.lo < 80 < d.hi <= 100
+    assert d.excludes_zero
+    avg = stats.difference("bc", AVERAGE)  # one task: the average is that task
+    assert avg is not None and (avg.mean, avg.lo, avg.hi) == (d.mean, d.lo, d.hi)
+
+
+def test_identical_records_give_a_zero_interval() -> None:
+    x = [1, 0, 1, 1, 0, 0, 1, 0, 1, 1]
+    stats = compute_statistics(run(_two_methods([x, x[::-1]], [x, x[::-1]]), seeds=(0, 1)))
+    d = stats.difference("bc", "door-lock")
+    assert d is not None and (d.mean, d.lo, d.hi) == (0.0, 0.0, 0.0)
+    assert not d.excludes_zero
+
+
+def test_pairing_is_by_episode_not_by_rate() -> None:
+    # Same success rate (50%), but the two methods succeed on different episodes: the
+    # paired differences are ±1, the mean 0 and the interval wide, with 0 inside.
+    a = [1, 0] * 10
+    b = [0, 1] * 10
+    d = compute_statistics(run(_two_methods([a], [b]))).difference("bc", "door-lock")
+    assert d is not None and d.mean == 0.0
+    assert d.lo is not None and d.hi is not None and d.lo < -10 and d.hi > 10
+    assert not d.excludes_zero
+
+
+def test_average_difference_resamples_within_each_task() -> None:
+    tasks = ("door-lock", "door-unlock")
+    evals = _two_methods([[1] * 10], [[0] * 10], tasks[0]) + _two_methods(
+        [[1, 0] * 5], [[1, 0] * 5], tasks[1]
+    )
+    stats = compute_statistics(run(evals, tasks=tasks))
+    lock, unlock = (stats.difference("bc", t) for t in tasks)
+    assert lock is not None and (lock.mean, lock.lo, lock.hi) == (100.0, 100.0, 100.0)
+    assert unlock is not None and (unlock.mean, unlock.lo, unlock.hi) == (0.0, 0.0, 0.0)
+    avg = stats.difference("bc", AVERAGE)
+    # Each replicate: (100 + 0) / 2; resampling within tasks keeps each task's units.
+    assert avg is not None and (avg.mean, avg.lo, avg.hi) == (50.0, 50.0, 50.0)
+    assert avg.units == 20 and avg.excludes_zero
+
+
+def test_statistics_are_deterministic_and_independent_of_other_methods() -> None:
+    rng = np.random.default_rng(3)
+    evals = [
+        record("door-lock", m, s, rng.random(20) < p)
+        for m, p in (("bc", 0.4), ("collage", 0.6), ("visual", 0.5))
+        for s in (0, 1, 2)
+    ]
+    full = run(evals, methods=("bc", "visual", "collage"), seeds=(0, 1, 2))
+    one, two = compute_statistics(full), compute_statistics(full)
+    assert one == two and one.bootstrap_seed == 0 and one.bootstrap_resamples == 10_000
+    without = run([r for r in evals if r.method != "visual"], seeds=(0, 1, 2))
+    assert compute_statistics(without).difference("bc", "door-lock") == one.difference(
+        "bc", "door-lock"
+    )
+    base, other = one.difference("bc", "door-lock"), compute_statistics(full, seed=1)
+    reseeded = other.difference("bc", "door-lock")
+    assert base is not None and reseeded is not None and reseeded.mean == base.mean
+    assert other.bootstrap_seed == 1
+
+
+def test_different_start_states_are_not_paired() -> None:
+    c = record("door-lock", "collage", 0, [1] * 5)
+    b = record("door-lock", "bc", 0, [0] * 5)
+    b = EvalRecord(
+        b.task,
+        b.method,
+        b.seed,
+        b.success_rate,
+        b.episodes,
+        b.successes,
+        tuple(2000 + e for e in range(5)),
+    )
+    d = compute_statistics(run([c, b])).difference("bc", "door-lock")
+    assert d is not None and d.mean is None and "different states" in d.note
+
+
+def test_no_collage_no_differences() -> None:
+    stats = compute_statistics(run([record("door-lock", "bc", 0, [1, 0])], methods=("bc",)))
+    assert stats.differences == () and "no collage" in stats.notes[0]
+
+
+# --- cells -----------------------------------------------------------------------------------
+
+
+def test_cells_mean_population_std_and_pooled_wilson() -> None:
+    tasks = ("door-lock", "door-unlock")
+    evals = [
+        record("door-lock", "bc", 0, [1] * 2 + [0] * 8),  # 20%
+        record("door-lock", "bc", 1, [1] * 4 + [0] * 6),  # 40%
+        record("door-unlock", "bc", 0, [1] * 6 + [0] * 4),  # 60%
+        record("door-unlock", "bc", 1, [1] * 6 + [0] * 4),  # 60%
+    ]
+    stats = compute_statistics(run(evals, tasks=tasks, methods=("bc",), seeds=(0, 1)))
+    c = stats.cell("bc", "door-lock")
+    assert c is not None and c.seeds == (0, 1) and c.rollouts_per_seed == 10 and c.n == 20
+    assert c.successes == 6 and c.mean == pytest.approx(30.0)
+    assert c.std == pytest.approx(10.0)  # population std of (20, 40)
+    assert (c.lo, c.hi) == pytest.approx(tuple(100 * x for x in wilson_interval(6, 20)))
+    avg = stats.cell("bc", AVERAGE)
+    # seed 0: (20 + 60) / 2 = 40, seed 1: (40 + 60) / 2 = 50 → 45 ± 5; 18 of 40 pooled.
+    assert avg is not None and avg.mean == pytest.approx(45.0) and avg.std == pytest.approx(5.0)
+    assert avg.n == 40 and avg.successes == 18 and avg.rollouts_per_seed == 20
+    assert (avg.lo, avg.hi) == pytest.approx(tuple(100 * x for x in wilson_interval(18, 40)))
+
+
+def test_cells_of_records_without_per_episode_successes() -> None:
+    old = EvalRecord("door-lock", "bc", 0, 0.35, 20)  # as an older results.json has it
+    c = compute_statistics(run([old], methods=("bc",))).cell("bc", "door-lock")
+    assert c is not None and c.successes == 7 and c.n == 20 and c.std == 0.0
+    assert (c.lo, c.hi) == pytest.approx(tuple(100 * x for x in wilson_interval(7, 20)))
+
+
+# --- Spearman over a run ---------------------------------------------------------------------
+
+
+def test_weight_ranks_pair_modalities_with_their_single_modality_methods() -> None:
+    rates = {"visual": 0.2, "motion": 0.8, "shape": 0.5, "language": 0.5, "na-fusion": 0.9}
+    evals = [
+        record("door-lock", m, 0, [1] * round(10 * p) + [0] * round(10 - 10 * p))
+        for m, p in rates.items()
+    ]
+    w = TaskWeights("door-lock", 0, {"visual": 0.1, "motion": 0.5, "shape": 0.3, "language": 0.1})
+    stats = compute_statistics(run(evals, methods=(*rates, "collage"), weights=[w]))
+    (rank,) = stats.spearman
+    assert rank.modalities == ("visual", "motion", "shape", "language")
+    assert rank.weights == (0.1, 0.5, 0.3, 0.1)
+    assert rank.success == pytest.approx((20.0, 80.0, 50.0, 50.0))
+    # weight ranks (1.5, 4, 3, 1.5), success ranks (1, 4, 2.5, 2.5)
+    assert rank.rho == pytest.approx(spearman([1.5, 4, 3, 1.5], [1, 4, 2.5, 2.5])[0])
+    # centred (-1, 1.5, .5, -1)·(-1.5, 1.5, 0, 0) = 3.75 over norms² 4.5 and 4.5
+    assert rank.rho == pytest.approx(3.75 / 4.5)
+
+
+def test_weight_ranks_undefined_with_two_single_modality_methods() -> None:
+    evals = [record("door-lock", m, 0, [1, 0]) for m in ("visual", "motion")]
+    w = TaskWeights("door-lock", 0, {"visual": 0.6, "motion": 0.2, "shape": 0.1, "language": 0.1})
+    (rank,) = compute_statistics(run(evals, methods=("visual", "motion"), weights=[w])).spearman
+    assert rank.modalities == ("visual", "motion") and rank.rho is None
+    assert "(needs 3)" in rank.note
+
+
+# --- results.json ----------------------------------------------------------------------------
+
+
+def test_statistics_roundtrip_through_results_json(tmp_path: Path) -> None:
+    evals = _two_methods([[1, 1, 0, 1], [1, 0, 0, 1]], [[0, 1, 0, 0], [0, 0, 0, 1]])
+    results = run(evals, seeds=(0, 1))
+    results.save(tmp_path)
+    raw = json.loads((tmp_path / "results.json").read_text())
+    assert raw["statistics"]["version"] == 1 and raw["statistics"]["bootstrap_seed"] == 0
+    assert raw["evaluations"][0]["successes"] == [True, True, False, True]
+    assert raw["evaluations"][0]["start_seeds"] == [1000, 1001, 1002, 1003]
+    loaded = RunResults.load(tmp_path)
+    assert loaded.evaluations == evals
+    assert loaded.statistics == compute_statistics(results) == results.statistics
+    assert Statistics.from_dict(raw["statistics"]) == loaded.statistics
+
+
+def test_old_results_json_loads_without_per_episode_records(tmp_path: Path) -> None:
+    raw = dataclasses.asdict(run([]))
+    raw.pop("statistics")
+    raw["evaluations"] = [
+        {"task": "door-lock", "method": "bc", "seed": 0, "success_rate": 0.5, "episodes": 20}
+    ]
+    (tmp_path / "results.json").write_text(json.dumps(raw))
+    loaded = RunResults.load(tmp_path)
+    assert loaded.statistics is None
+    assert loaded.evaluations == [EvalRecord("door-lock", "bc", 0, 0.5, 20)]
+
+
+def test_eval_record_from_an_eval_json() -> None:
+    doc = {
+        "task": "door-lock",
+        "instruction": "lock the door",
+        "success_rate": 2 / 3,
+        "episodes": [  # in the order the workers finished them
+            {"episode": 2, "seed": 7002, "success": True, "steps": 80},
+            {"episode": 0, "seed": 7000, "success": False, "steps": 150},
+            {"episode": 1, "seed": 7001, "success": True, "steps": 95},
+        ],
+        "video_path": None,
+    }
+    r = EvalRecord.from_eval("door-lock", "bc", 4, doc)
+    assert r == EvalRecord("door-lock", "bc", 4, 2 / 3, 3, (False, True, True), (7000, 7001, 7002))
+
+
+def test_eval_record_refuses_records_that_disagree() -> None:
+    with pytest.raises(ValueError, match="per-episode records for 3 episodes"):
+        EvalRecord("door-lock", "bc", 0, 0.5, 3, (True, False))
