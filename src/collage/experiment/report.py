@@ -495,7 +495,8 @@ def _stats_notes(results: RunResults, stats: Statistics) -> list[str]:
         notes.append(
             "results.json has no per-episode records (written by an older "
             "collage), so the paired differences cannot be computed; the "
-            "intervals come from each record's success rate and rollout count."
+            "intervals come from each record's success rate and rollout count. Running "
+            "the same `collage run` again reuses every stage from the cache and records them."
         )
     return notes
 

@@ -316,6 +316,7 @@ def _differences(
         if base == REFERENCE:
             continue
         units: dict[str, np.ndarray] = {}
+        replicates: dict[str, np.ndarray] = {}
         reasons: dict[str, str] = {}
         for t in results.tasks:
             d, why = _paired_units(per[(REFERENCE, t)], per[(base, t)], order)
@@ -324,8 +325,8 @@ def _differences(
                 out.append(PairedDifference(t, base, 0, None, None, None, False, why))
                 continue
             units[t] = d
-            reps = bootstrap_means(d, resamples, _generator(seed, t, base))
-            out.append(_difference(t, base, d.size, float(d.mean()), reps, confidence))
+            replicates[t] = bootstrap_means(d, resamples, _generator(seed, t, base))
+            out.append(_difference(t, base, d.size, float(d.mean()), replicates[t], confidence))
         if len(results.tasks) > 1:
             if reasons:
                 t, why = next(iter(reasons.items()))
@@ -342,13 +343,9 @@ def _differences(
                     )
                 )
                 continue
-            reps = np.mean(
-                [
-                    bootstrap_means(units[t], resamples, _generator(seed, AVERAGE, t, base))
-                    for t in results.tasks
-                ],
-                axis=0,
-            )
+            # Replicate b of the average: the mean of every task's replicate b, each drawn
+            # within its task (independently, so the tasks' own replicates serve).
+            reps = np.mean([replicates[t] for t in results.tasks], axis=0)
             mean = float(np.mean([units[t].mean() for t in results.tasks]))
             total = sum(u.size for u in units.values())
             out.append(_difference(AVERAGE, base, total, mean, reps, confidence))
