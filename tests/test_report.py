@@ -285,7 +285,8 @@ def test_partial_run_cells_say_their_own_n(tmp_path: Path) -> None:
     results.save(tmp_path)
     md = write_report(tmp_path)[0].read_text()
     bc = _md_section(md, "Success rate (%)")["BC"]
-    assert bc[0] == "20.0 [5.7, 51.0] (n = 1 × 10)"  # 2 of 10
+    assert bc[0] == "20.0 [5.7, 51.0] (n = 1 seed (1) × 10)"  # 2 of 10
+    assert bc[2].endswith("] (1 seed (1))")  # the average over the seeds with every task
     assert "n = 2 seeds (1, 2) × 10 rollouts" in md
     assert _md_section(md, "COLLAGE − each method")["BC"][0].endswith("(n = 10)**")
 

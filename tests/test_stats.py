@@ -333,3 +333,21 @@ def test_eval_record_from_an_eval_json() -> None:
 def test_eval_record_refuses_records_that_disagree() -> None:
     with pytest.raises(ValueError, match="per-episode records for 3 episodes"):
         EvalRecord("door-lock", "bc", 0, 0.5, 3, (True, False))
+
+
+def test_statistics_of_another_version_are_recomputed_and_malformed_ones_refused(
+    tmp_path: Path,
+) -> None:
+    from collage.errors import UserError
+
+    results = run(_two_methods([[1, 0, 1]], [[0, 0, 1]]))
+    results.save(tmp_path)
+    path = tmp_path / "results.json"
+    raw = json.loads(path.read_text())
+    raw["statistics"]["version"] = 0
+    path.write_text(json.dumps(raw))
+    assert RunResults.load(tmp_path).statistics is None  # the report computes them anew
+    raw["statistics"] = {"version": 1, "cells": [{"method": "bc"}]}
+    path.write_text(json.dumps(raw))
+    with pytest.raises(UserError, match="not a valid results file"):
+        RunResults.load(tmp_path)

@@ -90,35 +90,33 @@ def success_table(results: RunResults, stats: Statistics | None = None) -> Succe
     return SuccessTable(columns, tuple(methods), labels, tuple(cells), tuple(best))
 
 
-def sample_size(results: RunResults, stats: Statistics) -> tuple[int, int | None]:
+def sample_size(results: RunResults, stats: Statistics) -> tuple[tuple[int, ...], int | None]:
     """(seeds, rollouts per seed) most cells have: the n a table's caption states."""
     cells = [c for c in stats.cells if c.task != AVERAGE]
-    common = Counter((len(c.seeds), c.rollouts_per_seed) for c in cells).most_common(1)
+    common = Counter((c.seeds, c.rollouts_per_seed) for c in cells).most_common(1)
     if not common:
-        return len(results.seeds), None
+        return tuple(results.seeds), None
     return common[0][0]
+
+
+def _seeds_text(seeds: Sequence[int]) -> str:
+    return f"{len(seeds)} seed{'' if len(seeds) == 1 else 's'} ({', '.join(map(str, seeds))})"
 
 
 def n_text(results: RunResults, stats: Statistics) -> str:
     """ "3 seeds (0, 1, 2) × 20 rollouts": what every cell's n is, unless it says otherwise."""
     seeds, per = sample_size(results, stats)
-    listed = (
-        results.seeds
-        if seeds == len(results.seeds)
-        else sorted({s for c in stats.cells for s in c.seeds})
-    )
-    text = f"{seeds} seed{'' if seeds == 1 else 's'} ({', '.join(str(s) for s in listed)})"
-    return text + (f" × {per} rollouts" if per is not None else " × varying rollouts")
+    return _seeds_text(seeds) + (f" × {per} rollouts" if per is not None else " × varying rollouts")
 
 
 def _odd_n(results: RunResults, stats: Statistics, cell: CellStats) -> str:
     """ " (n = 1 × 20)" for a cell whose n differs from the caption's (a partial run)."""
-    if cell.task == AVERAGE:
-        return ""
     seeds, per = sample_size(results, stats)
-    if (len(cell.seeds), cell.rollouts_per_seed) == (seeds, per):
+    if cell.task == AVERAGE:  # its rollouts per seed are every task's
+        return "" if cell.seeds == seeds else f" ({_seeds_text(cell.seeds)})"
+    if (cell.seeds, cell.rollouts_per_seed) == (seeds, per):
         return ""
-    return f" (n = {len(cell.seeds)} × {cell.rollouts_per_seed or '?'})"
+    return f" (n = {_seeds_text(cell.seeds)} × {cell.rollouts_per_seed or 'varying'})"
 
 
 def fmt_cell(cell: CellStats | None) -> str:
@@ -183,7 +181,7 @@ def fmt_difference(d: PairedDifference | None) -> str:
 def difference_caption(results: RunResults, stats: Statistics) -> str:
     pct = f"{100 * stats.confidence:.0f}%"
     seeds, per = sample_size(results, stats)
-    units = f"{seeds * per}" if per is not None else "seeds × rollouts"
+    units = f"{len(seeds) * per}" if per is not None else "seeds × rollouts"
     return (
         f"{_label(stats.reference)} − each method, success rate in percentage points, "
         f"paired by (training seed, evaluation episode): episode e of every method starts "
@@ -216,7 +214,7 @@ def difference_rows(
                 and d.mean is not None
                 and t != AVERAGE
                 and per is not None
-                and d.units != seeds * per
+                and d.units != len(seeds) * per
             ):
                 text += f" (n = {d.units})"
             text = e(text)
