@@ -1,4 +1,5 @@
-"""`collage generate metaworld`: scripted-expert demonstrations, one HDF5 file per task."""
+"""`collage generate metaworld`: scripted-expert demonstrations, one HDF5 file per task;
+`collage generate libero --replay`: LIBERO demos re-rendered with depth, masks, calibration."""
 
 from __future__ import annotations
 
@@ -57,6 +58,35 @@ def metaworld(out: Path, split: str | None, tasks: str | None, demos: int, image
         click.echo(f"wrote {path} ({report.attempts[path.stem]} attempts)")
     if report.skipped:
         click.echo(f"skipped {len(report.skipped)} finished task(s) in {out}")
+
+
+@generate.command("libero")
+@click.option("--replay", "source", type=click.Path(path_type=Path), required=True,
+              help="A LIBERO HDF5 file (with `states`) or a folder of them.")
+@click.option("--out", type=click.Path(path_type=Path), required=True,
+              help="Output file (for a file) or folder (for a folder; same file names).")
+@click.option("--suite", default=None,
+              help="LIBERO suite of the demos (default: found from the file).")
+@click.option("--task", default=None,
+              help="LIBERO task name (default: the file's BDDL, name or instruction).")
+@click.option("--workers", type=int, default=0, show_default=True,
+              help="Worker processes, one file each (0 runs in this process).")
+@click.option("--overwrite", is_flag=True, help="Replace output files that exist.")
+def libero(source: Path, out: Path, suite: str | None, task: str | None, workers: int,
+           overwrite: bool) -> None:
+    """Replay a LIBERO dataset's stored states; write the same demos with depth and masks.
+
+    Depth (meters), masks (robot 1, objects 2, else 0) and intrinsics/extrinsics are added
+    pixel for pixel and in the orientation of the stored RGB. Needs LIBERO (`make libero`).
+    """
+    from collage.envs.libero.replay import describe, replay_dataset
+
+    report = replay_dataset(source, out, suite=suite, task=task, workers=workers,
+                            overwrite=overwrite)
+    for result in report.written:
+        click.echo(describe(result))
+    if report.skipped:
+        click.echo(f"skipped {len(report.skipped)} file(s) already in {out}")
 
 
 commands: list[click.Command] = [generate]

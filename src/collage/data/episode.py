@@ -94,6 +94,8 @@ class Episode:
     actions [T, A] float32; ee_pos [T, 3] float32 (end-effector position); low_dim:
     per-step low-dimensional observations by name, each [T, ...]; cameras by name.
     attrs: small per-episode facts (success flag, seed, task variation, ...).
+    states: the simulator states [T, S] float64 where the file stores them (robomimic /
+    LIBERO `states`: MuJoCo's flattened time, qpos, qvel), which a simulator can replay.
     """
 
     key: str
@@ -104,6 +106,7 @@ class Episode:
     cameras: dict[str, Camera] = field(default_factory=dict)
     provenance: Provenance | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
+    states: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])

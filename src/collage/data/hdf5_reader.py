@@ -20,7 +20,7 @@ import numpy as np
 
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.lazy import EpisodeInfo, HandleCache, LazyEpisodes, normalize_index
-from collage.data.options import ReaderOptions, orient
+from collage.data.options import ReaderOptions, orient, orient_intrinsics
 from collage.data.robomimic_writer import RESERVED_DEMO_ATTRS
 from collage.errors import UserError
 
@@ -63,6 +63,7 @@ class _DemoRecord:
     ee_key: str
     low_dim: tuple[tuple[str, tuple[int, ...]], ...]  # (name, per-step shape)
     cameras: tuple[tuple[str, _CameraIndex], ...]
+    states: bool = False  # the demo has simulator `states` [T, S]
 
 
 def _demo_sort_key(name: str) -> tuple[int, str]:
@@ -188,8 +189,8 @@ def _index_demo(
     file_instruction: Any,
 ) -> _DemoRecord:
     dwhere = f"{where}: data/{demo}"
-    # Only the members we use: LIBERO demos also hold states, rewards, dones, ...
-    wanted = (*options.action_keys, "obs", "camera")
+    # Only the members we use: LIBERO demos also hold robot_states, rewards, dones, ...
+    wanted = (*options.action_keys, "obs", "camera", "states")
     members = {k: m for k in wanted if (m := _member(gid, k)) is not None}
     action_key = next((k for k in options.action_keys if k in members), None)
     if action_key is None or not isinstance(members[action_key], h5py.h5d.DatasetID):
@@ -200,6 +201,12 @@ def _index_demo(
     t = int(a_shape[0])
     if t == 0:
         raise UserError(f"{dwhere}: empty episode (0 steps)")
+    states_id = members.get("states")
+    has_states = isinstance(states_id, h5py.h5d.DatasetID)
+    if has_states and (len(states_id.shape) != 2 or states_id.shape[0] != t):
+        raise UserError(
+            f"{dwhere}: states has shape {tuple(states_id.shape)} but actions has {t} steps"
+        )
     obs_id = members.get("obs")
     obs = _members(obs_id) if isinstance(obs_id, h5py.h5g.GroupID) else {}
     base = f"data/{demo}/obs/"
@@ -289,6 +296,7 @@ def _index_demo(
             )
             for cam, entry in sorted(cams.items())
         ),
+        states=has_states,
     )
 
 
@@ -380,11 +388,15 @@ class _Hdf5Source:
                 return None if path is None else self._read_small(rec, root, path)
 
             seg_dtype = ci.seg.dtype if ci.seg is not None else np.uint8
+            k = matrix(ci.intrinsics)
+            frames = ci.rgb or ci.depth or ci.seg
+            if k is not None and frames is not None:  # calibration follows the read frames
+                k = orient_intrinsics(k, self.options.image_orientation, *frames.shape[1:3])
             cameras[cam_name] = Camera(
                 rgb=stream(ci.rgb, np.uint8),
                 depth=stream(ci.depth, np.float32),
                 segmentation=stream(ci.seg, seg_dtype),
-                intrinsics=matrix(ci.intrinsics),
+                intrinsics=k,
                 extrinsics=matrix(ci.extrinsics),
             )
         attrs_raw = self._attrs(rec, gid)
@@ -413,6 +425,7 @@ class _Hdf5Source:
             cameras=cameras,
             provenance=provenance,
             attrs=attrs,
+            states=self._read_small(rec, gid, "states") if rec.states else None,
         )
 
 

@@ -71,3 +71,20 @@ def orient(frames: np.ndarray, orientation: str, *, single: bool) -> np.ndarray:
     if orientation == "flip-vertical":
         return np.ascontiguousarray(np.flip(frames, axis=h_axis))
     return np.ascontiguousarray(np.flip(frames, axis=(h_axis, h_axis + 1)))
+
+
+def orient_intrinsics(k: np.ndarray, orientation: str, height: int, width: int) -> np.ndarray:
+    """Pinhole intrinsics [3, 3] of frames [height, width] after `orient(..., orientation)`.
+
+    A flip mirrors pixel coordinates (v -> H-1-v, and u -> W-1-u for a rotation), so the
+    focal lengths change sign with the axes they mirror; back-projected points are then
+    the same whichever orientation the frames are read in.
+    """
+    k = np.asarray(k, dtype=np.float64)
+    if orientation == "as-stored":
+        return k
+    flip = np.eye(3)
+    flip[1, 1], flip[1, 2] = -1.0, height - 1.0
+    if orientation == "rotate-180":
+        flip[0, 0], flip[0, 2] = -1.0, width - 1.0
+    return flip @ k

@@ -76,6 +76,9 @@ def _check_episode(ep: Episode, where: str) -> None:
             raise UserError(
                 f"{where}: episode {ep.key!r} obs {name!r} has {arr.shape[0]} steps, actions {t}"
             )
+    if ep.states is not None and (ep.states.ndim != 2 or ep.states.shape[0] != t):
+        raise UserError(f"{where}: episode {ep.key!r} states must be [{t}, S], got "
+                        f"{ep.states.shape}")
     for cam_name, cam in ep.cameras.items():
         for stream in (cam.rgb, cam.depth, cam.segmentation):
             if stream is not None and stream.shape[0] != t:
@@ -107,6 +110,8 @@ def _write_demo(group: h5py.Group, ep: Episode) -> None:
     group.attrs["end"] = int(prov.end) if prov and prov.end is not None else -1
 
     group.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
+    if ep.states is not None:
+        group.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
     obs = group.create_group("obs")
     obs.create_dataset("ee_pos", data=np.asarray(ep.ee_pos, dtype=np.float32))
     for name, arr in ep.low_dim.items():

@@ -6,7 +6,8 @@ a success if the simulator reports success at any step within `max_steps`; it st
 there. Before each episode the policy is `reset()` and Python's, NumPy's and (when
 loaded) torch's global generators are seeded from the episode seed, so a stochastic
 policy is reproducible whichever worker runs the episode. Nothing is rendered unless the
-policy names cameras or a video is asked for.
+policy names cameras or a video is asked for. `EvalResult` and `EpisodeRecord` live in
+`collage.envs.results` (one format for every simulator) and are re-exported here.
 """
 
 from __future__ import annotations
@@ -14,12 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-import random
-import sys
-import tempfile
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -27,35 +23,30 @@ from tqdm import tqdm
 
 from collage.envs.metaworld.tasks import INSTRUCTIONS, canonical_task, env_name, eval_seed
 from collage.envs.metaworld.workers import WorkerCache, run_all
+from collage.envs.results import (
+    VIDEO_FPS,
+    VIDEO_SUFFIXES,
+    EpisodeRecord,
+    EvalResult,
+    check_video_path,
+    seed_globals,
+    write_video,
+)
 from collage.errors import UserError
 from collage.policy_api import Observation, RolloutPolicy
 
 log = logging.getLogger(__name__)
 
-VIDEO_SUFFIXES = (".mp4", ".gif")
-VIDEO_FPS = 30
-
-
-@dataclass(frozen=True)
-class EpisodeRecord:
-    episode: int
-    seed: int
-    success: bool
-    steps: int
-
-
-@dataclass
-class EvalResult:
-    task: str
-    instruction: str
-    success_rate: float
-    episodes: list[EpisodeRecord]
-    video_path: Path | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["video_path"] = str(self.video_path) if self.video_path else None
-        return d
+__all__ = [
+    "VIDEO_FPS",
+    "VIDEO_SUFFIXES",
+    "EpisodeRecord",
+    "EvalResult",
+    "evaluate",
+    "observation",
+    "run_episodes",
+    "write_video",
+]
 
 
 @dataclass(frozen=True)
@@ -86,14 +77,6 @@ def observation(state: np.ndarray, images: dict[str, np.ndarray]) -> dict[str, n
     return obs
 
 
-def _seed_globals(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.manual_seed(seed)
-
-
 def _actions(out: Any, task: str) -> np.ndarray:
     a = np.asarray(out, dtype=np.float64)
     if a.ndim == 1:
@@ -118,7 +101,7 @@ def run_episodes(job: _EvalJob, cache: WorkerCache) -> list[_EpisodeOut]:
             video_rig = cache.rig(job.task, job.video_camera, job.video_size, depth=False,
                                   mask=False)
         state, _ = sim.reset(seed, job.max_steps)
-        _seed_globals(seed)
+        seed_globals(seed)
         policy.reset()
         frames = [video_rig.rgb()] if video_rig is not None else []
         history: list[Observation] = [observation(state, {c: r.rgb() for c, r in rigs.items()})]
@@ -136,39 +119,6 @@ def run_episodes(job: _EvalJob, cache: WorkerCache) -> list[_EpisodeOut]:
                 break
         outs.append(_EpisodeOut(EpisodeRecord(episode, seed, success, steps), frames))
     return outs
-
-
-def _check_video_path(video_path: str | os.PathLike[str] | None) -> Path | None:
-    if video_path is None:
-        return None
-    path = Path(video_path).expanduser()
-    if path.suffix.lower() not in VIDEO_SUFFIXES:
-        raise UserError(f"{path}: video must end in {' or '.join(VIDEO_SUFFIXES)}")
-    if path.exists():
-        raise UserError(f"{path}: already exists (refusing to overwrite)")
-    return path
-
-
-def write_video(path: Path, frames: Sequence[np.ndarray], fps: int = VIDEO_FPS) -> Path:
-    """MP4 (H.264 via PyAV) or GIF (Pillow) by suffix; written to a temp name, renamed."""
-    import imageio.v3 as iio
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}",
-                                    dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        stack = np.stack(frames)
-        if path.suffix.lower() == ".gif":
-            iio.imwrite(tmp, stack, plugin="pillow", duration=1000 / fps, loop=0)
-        else:
-            iio.imwrite(tmp, stack, plugin="pyav", fps=fps, codec="libx264")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def evaluate(
@@ -203,7 +153,7 @@ def evaluate(
     cams = tuple(getattr(policy, "cameras", ()))
     for cam in cams:
         check_camera(cam)
-    video = _check_video_path(video_path)
+    video = check_video_path(video_path)
     cam_for_video = check_camera(video_camera or (cams[0] if cams else DEFAULT_CAMERA))
     seeds = [eval_seed(seed, e) for e in range(episodes)]
     n_jobs = min(episodes, max(1, 2 * workers))

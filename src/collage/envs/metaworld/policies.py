@@ -44,7 +44,7 @@ class ScriptedExpertPolicy:
 
 
 class RandomPolicy:
-    """Uniform actions in [-1, 1]^4.
+    """Uniform actions in [-1, 1]^action_dim (4 for Meta-World, 7 for LIBERO).
 
     Draws come from a generator seeded by (`seed`, a number taken from NumPy's global
     generator at `reset()`); the harness seeds that per episode, so each episode's
@@ -53,12 +53,13 @@ class RandomPolicy:
 
     cameras: tuple[str, ...] = ()
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, action_dim: int = 4) -> None:
         self.seed = int(seed)
+        self.action_dim = int(action_dim)
         self._rng = np.random.default_rng(self.seed)
 
     def reset(self) -> None:
         self._rng = np.random.default_rng([self.seed, int(np.random.randint(2**31))])
 
     def __call__(self, history: Sequence[Observation], instruction: str) -> np.ndarray:
-        return self._rng.uniform(-1.0, 1.0, size=4).astype(np.float32)
+        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)

@@ -26,6 +26,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from collage.envs.calibration import extrinsics, intrinsics
 from collage.envs.metaworld.cameras import check_camera
 from collage.errors import UserError
 
@@ -33,11 +34,6 @@ from collage.errors import UserError
 BACKGROUND_ROOTS = frozenset({"world", "tablelink", "RetainingWall"})
 ROBOT_ROOTS = frozenset({"base"})
 MASK_BACKGROUND, MASK_ROBOT, MASK_OBJECT = 0, 1, 2
-
-# MuJoCo camera axes (x right, y up, looking along -z) to OpenCV (x right, y down, z fwd).
-_MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
-# New-image camera coordinates -> old ones for one np.rot90 (counter-clockwise) turn.
-_ROT90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def upright_turns(cam_xmat: np.ndarray) -> int:
@@ -49,23 +45,6 @@ def upright_turns(cam_xmat: np.ndarray) -> int:
     angle = np.degrees(np.arctan2(up_y, up_x))  # 90 means already upright
     # One counter-clockwise turn moves image directions by +90 degrees.
     return int(np.round((90.0 - angle) / 90.0)) % 4
-
-
-def intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
-    f = 0.5 * height / np.tan(np.radians(fovy_deg) / 2.0)
-    return np.array(
-        [[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]]
-    )
-
-
-def extrinsics(cam_xpos: np.ndarray, cam_xmat: np.ndarray, turns: int) -> np.ndarray:
-    """Camera-to-world [4, 4] in OpenCV axes for the image after `turns` rot90 turns."""
-    rot = np.asarray(cam_xmat, dtype=np.float64).reshape(3, 3) @ _MJ_TO_CV
-    rot = rot @ np.linalg.matrix_power(_ROT90, turns)
-    out = np.eye(4)
-    out[:3, :3] = rot
-    out[:3, 3] = np.asarray(cam_xpos, dtype=np.float64)
-    return out
 
 
 @dataclass
