@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.collage-installed
 
-.PHONY: demo test lint setup clean-venv
+.PHONY: demo test lint setup libero clean-venv
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -17,10 +17,15 @@ $(STAMP): pyproject.toml Makefile
 
 setup: $(STAMP)
 
+# LIBERO beside torch 2.13.0: its own --no-deps install step (a pip extra cannot say
+# --no-deps); seconds when already installed. See docs/libero.md.
+libero: $(STAMP)
+	$(BIN)/python -m collage.envs.libero
+
 demo: $(STAMP)
 	$(BIN)/collage demo
 
-test: $(STAMP)
+test: $(STAMP) libero
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

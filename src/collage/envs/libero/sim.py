@@ -104,9 +104,11 @@ class DepthMaskRig:
 
     Rendered with MuJoCo's own `Renderer` (its depth conversion knows MuJoCo 3's reversed
     Z; robosuite 1.4's does not, and its segmentation overflows under NumPy 2) with
-    robosuite's scene options (visual geoms only, as the RGB is drawn), no multisampling
-    (ids and depths are per pixel centre), flipped to robosuite's OpenGL row order, so a
-    pixel here is the pixel of the RGB frame rendered from the same simulator data.
+    robosuite's geom groups (visual geoms only, as the RGB is drawn) and no sites (robosuite
+    hides them with a negative alpha, which the RGB honours and segmentation does not: the
+    gripper's grip-site markers would cover the fingers), no multisampling (ids and depths
+    are per pixel centre), flipped to robosuite's OpenGL row order, so a pixel here is the
+    pixel of the RGB frame rendered from the same simulator data.
     """
 
     def __init__(self, sim: LiberoSim, camera: str, height: int, width: int) -> None:
@@ -115,7 +117,10 @@ class DepthMaskRig:
         model = sim.model
         self._data = sim.data
         self._robosuite = sim.env.sim._render_context_offscreen
-        self._vopt = self._robosuite.vopt
+        self._vopt = mujoco.MjvOption()
+        self._vopt.geomgroup[:] = self._robosuite.vopt.geomgroup
+        self._vopt.flags[:] = self._robosuite.vopt.flags
+        self._vopt.sitegroup[:] = 0
         self.cam_id = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera))
         saved = int(model.vis.quality.offsamples)
         model.vis.quality.offsamples = 0
