@@ -30,9 +30,10 @@ from collage.envs.libero import (
     match_task,
     suite_tasks,
 )
+from collage.envs.libero.record import record_official
 from collage.envs.libero.sim import LiberoSim, SimSpec, fixture_poses
 from collage.errors import UserError
-from libero_helpers import ReplayPolicy, TrajectoryLogger, record_official
+from libero_helpers import ReplayPolicy, TrajectoryLogger
 
 LIBERO_OK, LIBERO_WHY = available()
 if not LIBERO_OK:
@@ -174,6 +175,50 @@ def test_harness_hands_the_policy_what_the_reader_gives(recorded, tmp_path: Path
 
     frames = iio.imread(video, index=None)
     assert frames.shape[0] == STEPS + 2 and frames.shape[1:3] == (64, 64)
+
+
+def test_a_policy_trained_on_the_file_rolls_out_in_libero(recorded, tmp_path: Path) -> None:
+    """configs/libero10.toml's policy inputs, end to end: trained on the LIBERO-layout file
+    as the reader gives it, loaded as a checkpoint, rolled out in the simulator."""
+    from collage.policy.config import DataConfig, OptimConfig, RunConfig, TrainConfig, model_profile
+    from collage.policy.rollout import load_policy
+    from collage.policy.train import train_final
+    from policy_synth import TEXT_DIM, hash_text_encoder
+
+    rec, _ = recorded
+    ds = open_dataset(rec.path, ReaderOptions(image_orientation=ORIENTATION))
+    model = model_profile(
+        "cpu",
+        text_dim=TEXT_DIM,
+        embed_dim=32,
+        num_layers=1,
+        num_heads=2,
+        lowdim_hidden=32,
+        resnet_width=16,
+        image_size=32,
+        obs_keys=("ee_pos", "gripper_states", "joint_states"),
+        cameras=CAMERAS,
+    )
+    run = RunConfig(
+        out=str(tmp_path / "policy"),
+        data=DataConfig(mode="bc", target="t"),
+        model=model,
+        optim=OptimConfig(),
+        train=TrainConfig(steps=2, batch_size=4),
+    )
+    ckpt = train_final(run, ds, text_encoder=hash_text_encoder, progress=False)
+    policy = load_policy(ckpt)
+    res = evaluate(
+        policy,
+        SCENE.name,
+        suite=SUITE,
+        episodes=1,
+        workers=0,
+        max_steps=6,
+        settle_steps=0,
+        image_orientation=ORIENTATION,
+    )
+    assert res.instruction == ds[0].instruction and res.episodes[0].steps == 6
 
 
 def test_replaying_actions_reproduces_the_recorded_states(recorded) -> None:
