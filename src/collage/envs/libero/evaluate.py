@@ -12,11 +12,12 @@ The protocol (the field's, as in OpenVLA's LIBERO evaluation):
   episode stops at the first success.
 
 Before each episode the policy is `reset()` and Python's, NumPy's and torch's global
-generators are seeded from the episode seed (`episode_seed(seed, e)`); each episode's
-simulation starts clean (see `sim`), so the success record is the same with 0 or N
-workers. The policy's observation names and image orientation are the readers' for
-LIBERO's HDF5 files (`sim.policy_observation`): pass the `image_orientation` the policy's
-training data was read with.
+generators are seeded from the episode seed (`episode_seed(seed, e)`), which also draws
+LIBERO's fixture placement (the ~2 cm jitter of cabinets, stoves, ... that LIBERO samples
+at every reset, outside the init state); each episode's simulation starts clean (see
+`sim`), so the success record is the same with 0 or N workers. The policy's observation
+names and image orientation are the readers' for LIBERO's HDF5 files
+(`sim.policy_observation`): pass the `image_orientation` its training data was read with.
 """
 
 from __future__ import annotations

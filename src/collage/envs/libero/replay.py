@@ -69,7 +69,8 @@ class ReplayResult:
     frames: int
     rgb_equal: float  # fraction of stored RGB pixels the replay reproduced exactly
     rgb_mae: float  # mean absolute difference, 0..255
-    seconds: float
+    seconds: float  # the whole file
+    build_seconds: float  # of which building the scene (once per task and worker)
 
 
 @dataclass
@@ -237,7 +238,9 @@ def replay_file(job: ReplayJob, cache: LiberoCache) -> ReplayResult:
     sizes = _camera_sizes(first, where)
     cameras = {name: sim_camera(name) for name in sorted(sizes)}
     h, w = next(iter(sizes.values()))
+    built = time.perf_counter()
     sim = cache.sim(SimSpec(task.suite, task.name, tuple(cameras.values()), h, w, render=True))
+    built = time.perf_counter() - built
     totals = {"frames": 0, "equal": 0, "diff": 0}
 
     import h5py
@@ -284,6 +287,7 @@ def replay_file(job: ReplayJob, cache: LiberoCache) -> ReplayResult:
         rgb_equal=totals["equal"] / pixels,
         rgb_mae=totals["diff"] / (3 * pixels),
         seconds=time.perf_counter() - start,
+        build_seconds=built,
     )
     log.info(
         "%s: %d demos, %d frames replayed in %.1f s; RGB equal on %.2f%% of pixels "
@@ -353,9 +357,10 @@ def replay_dataset(
 
 def describe(result: ReplayResult) -> str:
     """One line for the CLI."""
+    rate = result.frames / max(result.seconds - result.build_seconds, 1e-9)
     return (
-        f"wrote {result.out} ({result.episodes} demos, {result.frames} frames, "
-        f"{result.frames / max(result.seconds, 1e-9):.1f} frames/s; replayed RGB equal to the "
-        f"stored RGB on {100 * result.rgb_equal:.2f}% of pixels, mean abs diff "
+        f"wrote {result.out} ({result.episodes} demos, {result.frames} frames in "
+        f"{result.seconds:.1f} s, {rate:.1f} frames/s after building the scene; replayed RGB "
+        f"equal to the stored RGB on {100 * result.rgb_equal:.2f}% of pixels, mean abs diff "
         f"{result.rgb_mae:.3f})"
     )

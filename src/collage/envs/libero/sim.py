@@ -187,13 +187,17 @@ class LiberoSim:
             if "camera" in str(err).lower():
                 raise UserError(f"{self.task.name}: {err}") from err
             raise
-        names = {self.model.camera(i).name for i in range(self.model.ncam)}
         for cam in cams:
-            if cam not in names:
-                raise UserError(
-                    f"camera {cam!r}: not in LIBERO's scene (has {', '.join(sorted(names))})"
-                )
+            self.check_camera(cam)
         self._rigs: dict[str, DepthMaskRig] = {}
+
+    def check_camera(self, name: str) -> str:
+        names = {self.model.camera(i).name for i in range(self.model.ncam)}
+        if name not in names:
+            raise UserError(
+                f"camera {name!r}: not in LIBERO's scene (has {', '.join(sorted(names))})"
+            )
+        return name
 
     @property
     def model(self) -> Any:
@@ -266,7 +270,7 @@ class LiberoSim:
 
     def frame(self, camera: str, size: int) -> np.ndarray:
         """An upright RGB frame of a model camera (for videos)."""
-        img = self.env.sim.render(width=size, height=size, camera_name=camera)
+        img = self.env.sim.render(width=size, height=size, camera_name=self.check_camera(camera))
         return np.ascontiguousarray(img[::-1])
 
     def fixture_bodies(self) -> tuple[str, ...]:
