@@ -9,7 +9,8 @@
 2. Renderer options at one state: ms per 128² agentview frame and whether the pixels
    equal the default's (shadows off, reflections off, no multisampling).
 3. `evaluate` end to end with 2 workers (a random policy reading both cameras), with
-   Mesa's default llvmpipe threads and with LP_NUM_THREADS=1 per worker.
+   Mesa's default llvmpipe threads (one per core) and with one per worker (what the
+   workers set unless LP_NUM_THREADS is given).
 4. Replay-render frames/s of `generate libero --replay` (RGB + depth + mask, both
    cameras), on a file recorded here in LIBERO's layout.
 5. The paper-size policy's CPU per rollout step (libero10.toml's inputs, 128² frames;
@@ -44,8 +45,7 @@ class TimedPolicy:
     def __init__(self, policy: Any) -> None:
         self.policy = policy
         self.cameras = tuple(policy.cameras)
-        self.cpu = 0.0
-        self.calls = 0
+        self.times: list[float] = []
 
     def reset(self) -> None:
         self.policy.reset()
@@ -53,8 +53,7 @@ class TimedPolicy:
     def __call__(self, history: Any, instruction: str) -> np.ndarray:
         t0 = time.process_time()
         out = self.policy(history, instruction)
-        self.cpu += time.process_time() - t0
-        self.calls += 1
+        self.times.append(time.process_time() - t0)
         return out
 
 
@@ -267,6 +266,9 @@ def paper_policy_step(task: str, path: Path, steps: int) -> dict[str, float]:
         optim=OptimConfig(),
         train=TrainConfig(steps=2, batch_size=8),
     )
+    import torch
+
+    torch.set_num_threads(1)  # as in evaluate's worker processes
     policy = TimedPolicy(load_policy(train_final(run, ds, progress=False)))
     res = evaluate(
         policy,
@@ -279,10 +281,13 @@ def paper_policy_step(task: str, path: Path, steps: int) -> dict[str, float]:
         settle_steps=0,
     )
     n = res.episodes[0].steps
+    later = policy.times[1:]  # the first call also builds the model
+    per_call = float(np.median(later)) if later else policy.times[0]
     return {
         "steps": n,
-        "calls": policy.calls,
-        "policy_cpu_ms_per_step": round(1e3 * policy.cpu / n, 1),
+        "calls": len(policy.times),
+        "policy_cpu_ms_per_call": round(1e3 * per_call, 1),
+        "policy_cpu_ms_per_step": round(1e3 * per_call * len(policy.times) / n, 1),
         "action_chunk": model.action_chunk,
     }
 
@@ -344,9 +349,10 @@ def main() -> None:
                 f"default: {o['pixels_equal']}{extra}"
             )
 
+    cores = str(os.cpu_count() or 1)
     workers = {
-        "default llvmpipe threads": two_workers(task, args.steps, None),
-        "LP_NUM_THREADS=1": two_workers(task, args.steps, "1"),
+        f"Mesa's default, LP_NUM_THREADS={cores}": two_workers(task, args.steps, cores),
+        "LP_NUM_THREADS=1 (the workers' default)": two_workers(task, args.steps, None),
     }
     results["evaluate_2_workers"] = workers
     for name, w in workers.items():
@@ -379,10 +385,11 @@ def main() -> None:
         "cpu_hours_per_100_mean_steps": round(episodes * 100 * step_s / 3600, 1),
     }
     print(
-        f"paper-size policy (libero10.toml inputs): {pol['policy_cpu_ms_per_step']} ms CPU "
-        f"per step ({pol['calls']} calls for {pol['steps']} steps, action chunk "
-        f"{pol['action_chunk']}); a rollout step = {sim_ms} ms simulator and both cameras + "
-        f"that"
+        f"paper-size policy (libero10.toml inputs, 1 torch thread): "
+        f"{pol['policy_cpu_ms_per_call']} ms CPU per call (median), "
+        f"{pol['policy_cpu_ms_per_step']} ms per step ({pol['calls']} calls for "
+        f"{pol['steps']} steps, action chunk {pol['action_chunk']}); a rollout step = "
+        f"{sim_ms} ms simulator and both cameras + that"
     )
     print(
         f"LIBERO-10 evaluation ({TASKS} tasks x {EPISODES} episodes x {METHODS} methods x "

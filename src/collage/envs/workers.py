@@ -43,6 +43,10 @@ def _init_worker(render: bool, factory: CacheFactory) -> None:
     # Ctrl-C reaches the whole process group; the parent handles it and shuts us down.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # Mesa's llvmpipe renders with a thread per core by default; the workers are the
+    # parallelism, and N workers x N render threads oversubscribe the cores (LIBERO, 2
+    # workers on 2 cores: 10-35% more steps/s with one each; pixels identical).
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     backend = gl.configure_process(render=render, only_this_job=True)
     _WORKER_CACHE = factory(backend)
 
