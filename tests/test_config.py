@@ -31,7 +31,7 @@ def test_shipped_configs_parse() -> None:
     assert len(full.run.seeds) == 3 and len(full.target_tasks) == 5
     libero = load_config(REPO / "configs" / "libero10.toml", check_paths=False)
     assert libero.data.files is not None and len(libero.target_tasks) == 10
-    assert libero.eval.env == "none"
+    assert libero.eval.env == "libero" and libero.eval.suite == "libero_10"
 
 
 def test_embedded_demo_is_configs_demo_toml() -> None:

@@ -21,6 +21,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, Field
 
+from collage.envs.libero.tasks import SUITES as LIBERO_SUITES
 from collage.errors import UserError
 from collage.experiment.executors import EXECUTORS
 from collage.experiment.methods import METHODS
@@ -38,7 +39,6 @@ from collage.retrieval.kinds import RetrievalOptions
 from collage.settings import apply_overrides, plain, settings, validate
 
 DATA_SOURCES: tuple[str, ...] = ("metaworld", "files")
-EVAL_ENVS: tuple[str, ...] = ("metaworld", "none")
 
 
 def _known(registry: Mapping[str, Any] | Sequence[str], what: str) -> AfterValidator:
@@ -183,10 +183,18 @@ class PolicySection:
 @settings
 @dataclass(frozen=True)
 class EvalConfig:
-    env: Literal["metaworld", "none"] = "metaworld"
+    """Rollouts: `env` "metaworld" (its own tasks), "libero" (`suite`, official init states;
+    targets are matched to LIBERO tasks by file name or instruction) or "none".
+    max_steps: None is the environment's limit (Meta-World 500; LIBERO per suite, e.g.
+    libero_10 520). video: record episode 0 of each evaluation into its stage folder."""
+
+    env: Literal["metaworld", "libero", "none"] = "metaworld"
     episodes: Annotated[int, Field(ge=1)] = 50
-    max_steps: Annotated[int, Field(ge=1)] = 500
+    max_steps: Annotated[int, Field(ge=1)] | None = None
     seed: int = 0
+    suite: Annotated[str, _known(LIBERO_SUITES, "LIBERO suite")] | None = None
+    settle_steps: Annotated[int, Field(ge=0)] = 10  # LIBERO: no-op steps before control
+    video: bool = False
 
 
 @settings
@@ -284,6 +292,11 @@ def parse_config(
     default_env = "metaworld" if data.source == "metaworld" else "none"
     evaluation = validate(EvalConfig, {"env": default_env, **_table(raw, "eval", path)},
                           f"{path}: [eval]")
+    if evaluation.env == "libero" and (data.source != "files" or evaluation.suite is None):
+        raise UserError(
+            f"{path}: [eval]: env = 'libero' needs [data].source = 'files' (your LIBERO "
+            "datasets) and [eval].suite (e.g. 'libero_10')"
+        )
     if evaluation.env == "metaworld" and data.source != "metaworld":
         raise UserError(
             f"{path}: [eval].env: 'metaworld' rollouts need [data].source = 'metaworld' (the "

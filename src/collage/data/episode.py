@@ -102,6 +102,8 @@ class Episode:
     attrs: small per-episode facts (success flag, seed, task variation, ...).
     rewards [T] float32 and dones [T] uint8: the source's, where it has them (robomimic
     trains on both; the writer fills in zeros and a final done when they are absent).
+    states: the simulator states [T, S] float64 where the file stores them (robomimic /
+    LIBERO `states`: MuJoCo's flattened time, qpos, qvel), which a simulator can replay.
     """
 
     key: str
@@ -114,6 +116,7 @@ class Episode:
     attrs: dict[str, Any] = field(default_factory=dict)
     rewards: np.ndarray | None = None
     dones: np.ndarray | None = None
+    states: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])

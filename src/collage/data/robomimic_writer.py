@@ -115,6 +115,9 @@ def _check_episode(ep: Episode, where: str) -> None:
     for key, arr in arrays.items():
         if arr is not None:
             check_finite(arr, file=src, episode=ep.key, key=key)
+    if ep.states is not None and (ep.states.ndim != 2 or ep.states.shape[0] != t):
+        raise UserError(f"{where}: episode {ep.key!r} states must be [{t}, S], got "
+                        f"{ep.states.shape}")
     for cam_name, cam in ep.cameras.items():
         for stream in (cam.rgb, cam.depth, cam.segmentation):
             if stream is not None and stream.shape[0] != t:
@@ -164,6 +167,8 @@ def _write_demo(group: h5py.Group, ep: Episode, out: DeferredErrorFile, where: s
     else:
         dones = np.asarray(ep.dones).reshape(t).astype(np.int64)
     _dataset(group, "dones", dones)
+    if ep.states is not None:
+        _dataset(group, "states", np.asarray(ep.states, dtype=np.float64))
     obs = group.create_group("obs")
     _dataset(obs, "ee_pos", np.asarray(ep.ee_pos, dtype=np.float32))
     for name, arr in ep.low_dim.items():

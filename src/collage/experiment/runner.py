@@ -127,6 +127,7 @@ class Runner:
         self.sets: list[RetrievedSet] = retrieved_sets_for(self.methods, config.run.fuse)
         self._progress = progress or (lambda e: None)
         self._opened: dict[str, Dataset] = {}  # user files opened by validate()
+        self._libero: dict[str, LiberoTarget] = {}  # target task -> its LIBERO task
 
     # -- validation (before any work) -------------------------------------------------
 
@@ -194,6 +195,29 @@ class Runner:
             if note := ee_pos_note(ds):
                 log.warning("%s: %s", path, note)
         self._check_copies(priors)
+        if self.cfg.eval.env == "libero":
+            self._match_libero_tasks()
+
+    def _match_libero_tasks(self) -> None:
+        """Each target dataset's LIBERO task (by file name, else instruction) and the frame
+        size its policy sees; one line when LIBERO is missing or a target matches none."""
+        from collage.envs.libero import match_task, require
+
+        files, suite = self.cfg.data.files, self.cfg.eval.suite
+        assert files is not None and suite is not None
+        require()
+        model = self.cfg.policy.model
+        for p, task in zip(files.targets, self.cfg.target_tasks, strict=True):
+            ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
+            ep = ds[0]
+            try:
+                lt = match_task(suite, file=p, instruction=ep.instruction)
+            except UserError as err:
+                raise UserError(f"{self.cfg.path}: [data].targets: {err}") from None
+            cams = [c for c in (*model.cameras, *model.visual_cameras) if c in ep.cameras]
+            cams = cams or sorted(c for c, cam in ep.cameras.items() if cam.rgb is not None)
+            size = int(ep.cameras[cams[0]].rgb.shape[1]) if cams else 128
+            self._libero[task] = LiberoTarget(lt.name, ep.instruction, size)
 
     def _check_copies(self, priors: Sequence[Path]) -> None:
         """A copy of a target demonstration in the prior would be retrieved for itself at
@@ -453,17 +477,32 @@ class Runner:
             inputs, resources=res, label=label,
         )
         plan.train[(task, method.name, seed)] = trained
-        ev = cfg.eval
-        if ev.env == "none":
+        if cfg.eval.env == "none":
             return
-        mw = cfg.data.metaworld
         plan.evaluate[(task, method.name, seed)] = g.add(
-            Evaluate(ev.env, task, ev.episodes, ev.seed, ev.max_steps, cfg.run.workers,
-                     cfg.run.device, mw.image_size if mw is not None else 0),
-            {"policy": trained},
-            resources=self._resources("evaluate", max(1, cfg.run.workers)),
-            label=label,
+            self._evaluation(task), {"policy": trained},
+            resources=self._resources("evaluate", max(1, cfg.run.workers)), label=label,
         )
+
+    def _evaluation(self, task: str) -> Evaluate:
+        """The rollouts of one target task, in the simulator `[eval].env` names."""
+        cfg, ev = self.cfg, self.cfg.eval
+        common = {"episodes": ev.episodes, "seed": ev.seed, "workers": cfg.run.workers,
+                  "device": cfg.run.device}
+        if ev.env == "libero":
+            from collage.envs.libero import MAX_STEPS
+
+            assert ev.suite is not None and cfg.data.files is not None
+            lt = self._libero[task]
+            return Evaluate("libero", lt.task, max_steps=ev.max_steps or MAX_STEPS[ev.suite],
+                            image_size=lt.image_size, suite=ev.suite,
+                            image_orientation=cfg.data.files.image_orientation,
+                            instruction=lt.instruction, settle_steps=ev.settle_steps,
+                            video=ev.video, **common)
+        mw = cfg.data.metaworld
+        assert mw is not None
+        return Evaluate("metaworld", task, max_steps=ev.max_steps or 500,
+                        image_size=mw.image_size, video=ev.video, **common)
 
     # -- running ---------------------------------------------------------------------------
 
@@ -546,6 +585,15 @@ class Runner:
                       [dep.key for _, dep in n.inputs])
             for n in plan.graph
         ]
+
+
+@dataclass(frozen=True)
+class LiberoTarget:
+    """A target dataset's LIBERO task, its instruction and its frames' size."""
+
+    task: str
+    instruction: str
+    image_size: int
 
 
 @dataclass(frozen=True)

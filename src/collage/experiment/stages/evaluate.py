@@ -8,13 +8,18 @@ from pathlib import Path
 from collage.experiment.graph import Stage, stage
 from collage.experiment.stages.common import EVAL, POLICY_DIR, write_json
 
-ENVS = ("metaworld",)
+VIDEO = "episode0.mp4"
 
 
 @stage("evaluate", cost=3.0)
 class Evaluate(Stage):
     """`episodes` rollouts from fixed start states (the same for every method); success
-    as the simulator reports it. `workers` simulator processes (the stage's threads)."""
+    as the simulator reports it. `workers` simulator processes (the stage's threads).
+
+    metaworld: `task` is a Meta-World task, start states from `seed`. libero: `task` is
+    a task of `suite`; episode i starts from its official init state i, the policy sees
+    frames of `image_size` in `image_orientation` (as the reader gave the training data)
+    and the training data's `instruction`."""
 
     env: str
     task: str
@@ -24,19 +29,35 @@ class Evaluate(Stage):
     workers: int
     device: str
     image_size: int
+    suite: str = ""
+    image_orientation: str = "as-stored"
+    instruction: str = ""
+    settle_steps: int = 0
+    video: bool = False
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
-        from collage.envs.metaworld import evaluate as rollouts
         from collage.policy.rollout import load_policy
 
         policy = load_policy(inputs["policy"] / POLICY_DIR / "policy.pt", device=self.device)
-        res = rollouts(
-            policy,
-            self.task,
-            episodes=self.episodes,
-            seed=self.seed,
-            workers=self.workers,
-            max_steps=self.max_steps,
-            image_size=self.image_size,
-        )
-        write_json(work / EVAL, res.to_dict())
+        video = work / VIDEO if self.video else None
+        if self.env == "libero":
+            from collage.envs.libero import evaluate as libero_rollouts
+
+            res = libero_rollouts(
+                policy, self.task, suite=self.suite, episodes=self.episodes, seed=self.seed,
+                workers=self.workers, max_steps=self.max_steps, video_path=video,
+                image_size=self.image_size, image_orientation=self.image_orientation,
+                instruction=self.instruction or None, settle_steps=self.settle_steps,
+            )
+        else:
+            from collage.envs.metaworld import evaluate as metaworld_rollouts
+
+            res = metaworld_rollouts(
+                policy, self.task, episodes=self.episodes, seed=self.seed,
+                workers=self.workers, max_steps=self.max_steps,
+                image_size=self.image_size or None, video_path=video,
+            )
+        doc = res.to_dict()
+        if doc.get("video_path"):  # the stage folder moves when it is committed
+            doc["video_path"] = VIDEO
+        write_json(work / EVAL, doc)
