@@ -261,7 +261,7 @@ def paper_policy_step(task: str, path: Path, steps: int) -> dict[str, float]:
     run = RunConfig(
         out=str(path.parent / "policy"),
         profile="paper",
-        data=DataConfig(mode="bc", target="t"),
+        data=DataConfig(mode="target", target="t"),
         model=model,
         optim=OptimConfig(),
         train=TrainConfig(steps=2, batch_size=8),

@@ -201,7 +201,7 @@ def test_a_policy_trained_on_the_file_rolls_out_in_libero(recorded, tmp_path: Pa
     )
     run = RunConfig(
         out=str(tmp_path / "policy"),
-        data=DataConfig(mode="bc", target="t"),
+        data=DataConfig(mode="target", target="t"),
         model=model,
         optim=OptimConfig(),
         train=TrainConfig(steps=2, batch_size=4),

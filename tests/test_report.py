@@ -378,3 +378,28 @@ def test_weight_figure_task_names_do_not_overlap() -> None:
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_fallback_weights_have_their_own_table_and_do_not_mix_into_collage(
+    tmp_path: Path,
+) -> None:
+    import dataclasses
+
+    from collage.experiment.report import weights_by_task
+    from collage.experiment.stats import compute_statistics
+
+    res = _results(tmp_path)
+    fallback = TaskWeights("door-lock-v3", 1, {"visual": 0.1, "motion": 0.1, "shape": 0.1,
+                                               "language": 0.1, "target": 0.6},
+                           method="collage-fallback")
+    res = dataclasses.replace(res, weights=[*res.weights, fallback])
+    tasks, mods, mat = weights_by_task(res)
+    assert "target" not in mods and mat[0, mods.index("visual")] == pytest.approx(0.5)
+    tasks, mods, mat = weights_by_task(res, "collage-fallback")
+    assert tasks == ["door-lock-v3"] and mat[0, mods.index("target")] == pytest.approx(0.6)
+    stats = compute_statistics(res, resamples=200)
+    assert all("target" not in w.modalities for w in stats.spearman)
+    res.save(tmp_path)
+    md, _ = write_report(tmp_path)
+    text = md.read_text()
+    assert "Weights with the candidate D_target (COLLAGE+T)" in text and "w_target" in text

@@ -228,15 +228,19 @@ def difference_rows(
 # --- weights -----------------------------------------------------------------------------
 
 
-def weights_by_task(results: RunResults) -> tuple[list[str], list[str], np.ndarray]:
-    """(tasks, modalities, [tasks, modalities] weights averaged over seeds)."""
-    tasks = [t for t in results.tasks if any(w.task == t for w in results.weights)]
+def weights_by_task(
+    results: RunResults, method: str = "collage"
+) -> tuple[list[str], list[str], np.ndarray]:
+    """(tasks, modalities, [tasks, modalities] weights averaged over seeds) of one
+    weighted method ("collage", or "collage-fallback" whose candidates include D_target)."""
+    mine = [w for w in results.weights if w.method == method]
+    tasks = [t for t in results.tasks if any(w.task == t for w in mine)]
     mods: list[str] = []
-    for w in results.weights:
+    for w in mine:
         mods += [m for m in w.weights if m not in mods]
     mat = np.zeros((len(tasks), len(mods)))
     for i, t in enumerate(tasks):
-        rows = [w for w in results.weights if w.task == t]
+        rows = [w for w in mine if w.task == t]
         for j, m in enumerate(mods):
             mat[i, j] = float(np.mean([w.weights.get(m, 0.0) for w in rows]))
     return tasks, mods, mat
@@ -438,6 +442,14 @@ def fmt_rho(w: WeightRank | None, columns: Sequence[str] = ()) -> str:
     return f"{w.rho:+.2f}{over}"
 
 
+FALLBACK = "collage-fallback"
+FALLBACK_CAPTION = (
+    "Beyond the paper: the softmax also scores D_target alone (w_target), on held-out "
+    "target demonstrations (leave-one-out); a large w_target means no retrieved set "
+    "explained the target better than the target's own other demonstrations."
+)
+
+
 def weights_caption(results: RunResults, stats: Statistics) -> str:
     return (
         "ρ: Spearman rank correlation, over the modalities, between COLLAGE's weights and "
@@ -539,6 +551,12 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
         out += [_md_table(["Task", *(f"w_{m}" for m in mods), "ρ (weights, success)"], rows)]
     else:
         out += ["No COLLAGE weights in this run."]
+    tasks, mods, mat = weights_by_task(results, FALLBACK)
+    if tasks:
+        out += ["", f"## Weights with the candidate D_target ({_label(FALLBACK)})", ""]
+        out += [FALLBACK_CAPTION, ""]
+        out += [_md_table(["Task", *(f"w_{m}" for m in mods)],
+                          [[t, *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)])]
     out += ["", "## Retrieved data by source task", ""]
     comp_rows = [
         [c.task, c.retrieval, str(sum(c.counts.values())), str(c.frames), _top_sources(c.counts)]
@@ -619,6 +637,13 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
         parts.append(_html_table(header, rows))
     else:
         parts.append("<p>No COLLAGE weights in this run.</p>")
+    tasks, mods, mat = weights_by_task(results, FALLBACK)
+    if tasks:
+        parts.append(f"<h2>Weights with the candidate D_target ({e(_label(FALLBACK))})</h2>")
+        parts.append(f"<p>{e(FALLBACK_CAPTION)}</p>")
+        parts.append(_html_table(["Task", *(f"w<sub>{e(m)}</sub>" for m in mods)],
+                                 [[e(t), *(_fmt_weight(x) for x in mat[i])]
+                                  for i, t in enumerate(tasks)]))
     parts.append("<h2>Retrieved data by source task</h2>")
     comp_rows = [
         [

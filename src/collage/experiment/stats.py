@@ -379,7 +379,7 @@ def _spearman(results: RunResults, cells: Sequence[CellStats]) -> list[WeightRan
     out: list[WeightRank] = []
     methods = list(results.methods)
     for t in results.tasks:
-        rows = [w for w in results.weights if w.task == t]
+        rows = [w for w in results.weights if w.task == t and w.method == REFERENCE]
         if not rows:
             continue
         mods: list[str] = []
