@@ -399,3 +399,66 @@ def test_evaluate_refuses_bad_arguments(tmp_path: Path) -> None:
             evaluate(policy, SCENE.name, **kwargs)
     with pytest.raises(UserError, match="not a task of libero_10"):
         evaluate(policy, "no_such_task", suite=SUITE)
+
+
+def test_collage_run_rolls_out_in_libero(recorded, tmp_path: Path) -> None:
+    """[eval].env = "libero" through the stage graph: the target file is matched to its
+    LIBERO task before any work, and the evaluate stage rolls the trained policy out from
+    the official init states."""
+    from collage.cli import main
+    from collage.experiment.results import RunResults
+
+    rec, sim = recorded
+    prior = tmp_path / "prior"
+    prior.mkdir()
+    record_official(prior / "other_demo.hdf5", sim, init_states(SUITE, SCENE.name)[1],
+                    np.random.default_rng(5).uniform(-1.0, 1.0, size=(STEPS, 7)),
+                    seed=episode_seed(0, 1))
+    text = f"""
+[run]
+methods = ["bc"]
+seeds = [0]
+workers = 0
+executor = "inline"
+[data]
+source = "files"
+prior = ["{prior}"]
+targets = ["{rec.path}"]
+target_demos = 1
+image_orientation = "{ORIENTATION}"
+[policy.model]
+obs_keys = ["ee_pos", "gripper_states"]
+embed_dim = 16
+num_heads = 2
+num_layers = 1
+lowdim_hidden = 16
+frame_stack = 2
+action_chunk = 2
+[policy.train]
+steps = 2
+batch_size = 4
+[eval]
+env = "libero"
+suite = "{SUITE}"
+episodes = 2
+max_steps = 4
+settle_steps = 0
+"""
+    cfg = tmp_path / "exp.toml"
+    cfg.write_text(text)
+    assert main(["run", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-report"]) == 0
+    (record,) = RunResults.load(tmp_path / "run").evaluations
+    assert record.episodes == 2 and record.success_rate == 0.0
+    (doc,) = [json.loads(p.read_text())
+              for p in (tmp_path / "run" / "cache" / "evaluate").glob("*/eval.json")]
+    assert doc["task"] == SCENE.name and [e["steps"] for e in doc["episodes"]] == [4, 4]
+    # a target no LIBERO task matches stops before any work
+    bad = tmp_path / "nothing_demo.hdf5"
+    bad.write_bytes(rec.path.read_bytes())
+    import h5py
+
+    with h5py.File(bad, "r+") as f:  # another instruction than any libero_10 task's
+        f["data"].attrs["problem_info"] = json.dumps({"language_instruction": "juggle"})
+    cfg.write_text(text.replace(str(rec.path), str(bad)))
+    assert main(["run", str(cfg), "--run-dir", str(tmp_path / "run2"), "--no-report"]) == 2
+    assert not (tmp_path / "run2").exists()
