@@ -82,6 +82,17 @@ def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu_step: float,
     return jobs
 
 
+def critical_path(jobs: list[Job]) -> list[Job]:
+    """The longest dependency chain: no number of nodes makes the run shorter than it."""
+    by_key = {j.key: j for j in jobs}
+    best: dict[str, tuple[float, list[str]]] = {}
+    for j in jobs:  # plan order is topological
+        before = max((best[d] for d in j.deps), key=lambda b: b[0], default=(0.0, []))
+        best[j.key] = (before[0] + j.seconds, [*before[1], j.key])
+    _, chain = max(best.values(), key=lambda b: b[0])
+    return [by_key[k] for k in chain]
+
+
 def simulate(jobs: list[Job], nodes: int, cpus: int, gpus: int) -> dict[str, Any]:
     """List scheduling on `nodes` machines: ready jobs by longest remaining chain first."""
     by_key = {j.key: j for j in jobs}
@@ -163,10 +174,14 @@ def main() -> None:
     for r in rows:
         print(f"{r['nodes']:>3} nodes: {r['wall_hours']:8.1f} h wall, GPU utilisation "
               f"{100 * r['gpu_utilisation']:.0f}%")
+    chain = critical_path(jobs)
+    path = [{"stage": j.kind, "hours": j.seconds / 3600} for j in chain]
+    print(f"critical path {sum(p['hours'] for p in path):.1f} h: "
+          + " -> ".join(f"{p['stage']} {p['hours']:.1f} h" for p in path))
     if args.json:
         Path(args.json).write_text(json.dumps({"assumed_gpu_step_s": args.gpu_step_s,
-                                               "resource_hours": total, "runs": rows},
-                                              indent=1))
+                                               "resource_hours": total, "runs": rows,
+                                               "critical_path": path}, indent=1))
 
 
 if __name__ == "__main__":
