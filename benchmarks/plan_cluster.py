@@ -10,7 +10,8 @@ measured, 3 segments per demo and 300 steps per rollout.
 
     .venv/bin/python benchmarks/bench_experiment.py --json costs.json
     .venv/bin/python benchmarks/plan_cluster.py configs/metaworld-ml45.toml \\
-        --costs costs.json --nodes 1 8 32 [--gpu-step-s 0.04] [--cpus-per-node 16]
+        --costs costs.json --nodes 1 8 32 [--gpu-step-s 0.04] [--cpus-per-node 16] \\
+        [--set TABLE.KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -36,8 +37,7 @@ class Job:
     deps: list[str]
 
 
-def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu_step: float,
-              gpu_threads: int) -> list[Job]:
+def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu_step: float) -> list[Job]:
     """Every node of the plan with an estimated wall time."""
     m = costs["measured"]
     cfg = runner.cfg
@@ -76,8 +76,6 @@ def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu_step: float,
             sec = s.episodes * MEAN_ROLLOUT_STEPS * m["rollout_s_per_step"] / max(1, s.workers)
         else:  # segment, weigh, preview
             sec = 2.0
-        if gpus and kind in ("reference", "train"):
-            threads = gpu_threads
         jobs.append(Job(node.key, kind, sec, threads, gpus, [d.key for _, d in node.inputs]))
     return jobs
 
@@ -151,26 +149,27 @@ def main() -> None:
     ap.add_argument("--gpus-per-node", type=int, default=1)
     ap.add_argument("--gpu-step-s", type=float, default=0.04,
                     help="ASSUMED seconds per paper-size training step on one GPU")
-    ap.add_argument("--gpu-threads", type=int, default=4,
-                    help="CPU threads a GPU training stage occupies (data loading)")
+    ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                    help="config overrides, as `collage run --set` (the run's own settings)")
     ap.add_argument("--json", help="also write the figures here")
     args = ap.parse_args()
 
     from collage.config import load_config
     from collage.experiment.runner import Runner
 
-    cfg = load_config(args.config, overrides=('run.device="cuda"',))
+    cfg = load_config(args.config, overrides=('run.device="cuda"', *args.set))
     runner = Runner(cfg, Path("/tmp/plan-cluster-unused"))
     plan = runner.plan()
     costs = json.loads(Path(args.costs).read_text())
-    jobs = durations(runner, plan, costs, args.gpu_step_s, args.gpu_threads)
+    jobs = durations(runner, plan, costs, args.gpu_step_s)
     total = {}
     for j in jobs:
         total[j.kind] = total.get(j.kind, 0.0) + j.seconds * max(j.threads, 1) / 3600
     rows = [simulate(jobs, n, args.cpus_per_node, args.gpus_per_node) for n in args.nodes]
     print(f"{len(jobs)} stages; assumed GPU step {args.gpu_step_s} s; per-node "
           f"{args.cpus_per_node} CPUs + {args.gpus_per_node} GPU")
-    print("resource-hours by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in total.items()))
+    print("thread-hours held by stage (threads × wall): "
+          + ", ".join(f"{k} {v:.1f}" for k, v in total.items()))
     for r in rows:
         print(f"{r['nodes']:>3} nodes: {r['wall_hours']:8.1f} h wall, GPU utilisation "
               f"{100 * r['gpu_utilisation']:.0f}%")
@@ -180,7 +179,7 @@ def main() -> None:
           + " -> ".join(f"{p['stage']} {p['hours']:.1f} h" for p in path))
     if args.json:
         Path(args.json).write_text(json.dumps({"assumed_gpu_step_s": args.gpu_step_s,
-                                               "resource_hours": total, "runs": rows,
+                                               "thread_hours": total, "runs": rows,
                                                "critical_path": path}, indent=1))
 
 
