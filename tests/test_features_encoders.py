@@ -166,9 +166,14 @@ def test_dis_flow_follows_motion_and_clips_at_the_end() -> None:
     assert flow.shape == (8, 1, 2, 64, 64)
     moving = np.abs(flow[0, 0, 0]) > 1  # percent of the side; 5 px of 64 is 7.8%
     assert moving.any() and np.median(flow[0, 0, 0][moving]) > 4
-    assert np.all(flow[7] == 0)  # last frame: i + j clipped to itself
-    # Chunked preparation gives the same flow as one call (frames beyond the chunk load).
+    # i + j is clipped at the last frame; the last frame repeats the flow into it rather
+    # than a zero field that every episode's last frame would share.
+    np.testing.assert_array_equal(flow[7], flow[6])
+    assert np.abs(flow[7]).max() > 0
+    # Chunked preparation gives the same flow as one call (frames beyond the chunk load,
+    # and a chunk holding only the last frame loads the one before it).
     np.testing.assert_array_equal(flow_inputs(ep, None, 2, 4, opts), flow[2:4])
+    np.testing.assert_array_equal(flow_inputs(ep, None, 7, 8, opts), flow[7:8])
     far = flow_inputs(ep, None, 0, 8, dataclasses.replace(opts, method="farneback"))
     assert far.shape == flow.shape and np.abs(far).max() > 0
 

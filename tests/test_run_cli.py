@@ -153,3 +153,26 @@ def test_set_and_resources_reach_the_plan(
     ]:
         assert main([*run, "--set", bad]) == 2, bad
         assert message in _one_line_error(capsys), bad
+
+
+def test_encoder_defaults_and_revisions_are_part_of_the_keys(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from collage.features.visual import EfficientNetLite0Encoder as EfficientNetLite0
+
+    cfg = _config(rgb_only, '["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+
+    def embed_keys(*sets: str) -> list[str]:
+        assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0
+        out = capsys.readouterr().out.splitlines()
+        return [line.split()[1] for line in out if line.startswith("embed")]
+
+    plain = embed_keys()
+    default = EfficientNetLite0.Config().channels_last
+    # Options resolve to the whole config: naming a default is the same stage ...
+    assert embed_keys(f"features.visual.channels_last={str(default).lower()}") == plain
+    assert embed_keys(f"features.visual.channels_last={str(not default).lower()}") != plain
+    # ... and a revised encoder (its code changed its vectors) is a new stage.
+    monkeypatch.setattr(EfficientNetLite0, "revision", 1)
+    assert embed_keys() != plain

@@ -352,8 +352,7 @@ class Runner:
         model = self.cfg.policy.model
         if not model.visual_features:
             return {}
-        spec = {**self._encoding("visual"), "encoder": model.visual_features,
-                "options": dict(model.visual_options)}
+        spec = self._encoding("visual", model.visual_features, model.visual_options)
         if model.visual_cameras:
             spec["cameras"] = tuple(model.visual_cameras)
         res = self._resources("embed")
@@ -407,14 +406,25 @@ class Runner:
             )
         return prior, targets
 
-    def _encoding(self, modality: str) -> dict[str, Any]:
+    def _encoding(self, modality: str, encoder: str = "",
+                  options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """A fit or embed stage's fields: the modality's encoder (or `encoder` with
+        `options`), its options resolved to the whole config and its code revision, so a
+        changed default or a revised encoder changes the stage's key."""
+        from collage.features.registry import encoder_class
+
         enc = self.cfg.features[modality]
         cameras = enc.cameras
         mw = self.cfg.data.metaworld
         if not cameras and mw is not None and mw.camera:
             cameras = (mw.camera,)
-        return {"modality": modality, "family": MODALITIES[modality].feature,
-                "encoder": enc.encoder, "options": dict(enc.options), "cameras": tuple(cameras)}
+        family = MODALITIES[modality].feature
+        name = encoder or enc.encoder
+        cls = encoder_class(family, name)
+        config = cls.config_from_options(**dict(enc.options if options is None else options))
+        return {"modality": modality, "family": family, "encoder": name,
+                "options": dataclasses.asdict(config), "cameras": tuple(cameras),
+                "revision": cls.revision}
 
     def _fit(self, g: Graph, modality: str, prior: Node) -> Node | None:
         from collage.features.registry import encoder_class

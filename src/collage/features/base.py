@@ -91,6 +91,9 @@ class Encoder(ABC):
     per_episode: ClassVar[bool] = False
     trainable: ClassVar[bool] = False
     Config: ClassVar[type]
+    # Bump when the code changes what vectors the same config and weights give: it is part
+    # of the id, so stores and caches holding the old vectors stop matching.
+    revision: ClassVar[int] = 0
 
     def __init__(self, config: Any) -> None:
         self.config = config
@@ -119,11 +122,14 @@ class Encoder(ABC):
 
     def identity(self) -> dict[str, Any]:
         """What the id covers: name, configuration, weights (and, if trained, training)."""
-        return {
+        ident = {
             "name": self.name,
             "config": dataclasses.asdict(self.config),
             "weights": self.weights_hash(),
         }
+        if self.revision:  # absent at 0, so the ids of encoders never revised stay as they were
+            ident["revision"] = self.revision
+        return ident
 
     @property
     def id(self) -> str:

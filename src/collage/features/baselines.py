@@ -192,6 +192,7 @@ class FlowRetrievalVAE(TrainableEncoder):
     name: ClassVar[str] = "fr-vae"
     modality: ClassVar[str] = "motion"
     Config: ClassVar[type] = FRConfig
+    revision: ClassVar[int] = 1  # 1: the last frame repeats the flow before it (was 0)
 
     @property
     def dim(self) -> int:

@@ -80,10 +80,16 @@ def _gray(frames: np.ndarray, size: int) -> np.ndarray:
     return np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in small])
 
 
-def _pairs(n_rows: int, start: int, t: int, offset: int) -> list[tuple[int, int]]:
-    """(source, target) indices into a block loaded from `start`: row r flows to r + j,
-    clipped at the episode's last frame t - 1."""
-    return [(r, min(start + r + offset, t - 1) - start) for r in range(n_rows)]
+def _pairs(n_rows: int, start: int, t: int, offset: int, base: int) -> list[tuple[int, int]]:
+    """(source, target) indices into a block loaded from `base` for frames `start` onward:
+    frame i flows to min(i + j, t - 1). The last frame, which flows nowhere, repeats the
+    flow of the frame before it (t - 2 to t - 1): a constant there (zero) would be the same
+    vector in every episode, and per-state retrieval would match all episode ends exactly."""
+    pairs = []
+    for i in range(start, start + n_rows):
+        src = i if i < t - 1 else max(0, t - 2)
+        pairs.append((src - base, min(i + offset, t - 1) - base))
+    return pairs
 
 
 def flow_between(
@@ -98,7 +104,7 @@ def flow_between(
     )
     for k, (a, b) in enumerate(pairs):
         if a == b:
-            out[k] = 0.0  # the last frame flows nowhere
+            out[k] = 0.0  # a one-frame episode: no motion to see
             continue
         if dis is not None:
             f = dis.calc(gray[a], gray[b], None)
@@ -126,16 +132,18 @@ def _raft_flow(frames: np.ndarray, pairs: Sequence[tuple[int, int]], opts: FlowO
 def flow_inputs(
     episode: Episode, cameras: Sequence[str] | None, start: int, stop: int, opts: FlowOptions
 ) -> np.ndarray:
-    """Flow `[stop - start, cameras, 2, size, size]` from frame i to min(i + j, T - 1)."""
+    """Flow `[stop - start, cameras, 2, size, size]` from frame i to min(i + j, T - 1)
+    (the last frame: from T - 2, see `_pairs`)."""
     names = select_cameras(episode, cameras, ("rgb",))
     t = len(episode)
+    base = max(0, min(start, t - 2))  # the last frame needs the one before it
     end = min(t, stop + opts.offset)
     out = np.empty((stop - start, len(names), 2, opts.size, opts.size), dtype=np.float32)
     for c, name in enumerate(names):
         rgb = episode.cameras[name].rgb
         assert rgb is not None
-        frames = np.asarray(rgb[start:end])
-        pairs = _pairs(stop - start, start, t, opts.offset)
+        frames = np.asarray(rgb[base:end])
+        pairs = _pairs(stop - start, start, t, opts.offset, base)
         if opts.method == "raft":
             out[:, c] = _raft_flow(frames, pairs, opts)
         else:

@@ -115,6 +115,7 @@ class FlowAEEncoder(TrainableEncoder):
     name: ClassVar[str] = "flow-ae"
     modality: ClassVar[str] = "motion"
     Config: ClassVar[type] = FlowAEConfig
+    revision: ClassVar[int] = 1  # 1: the last frame repeats the flow before it (was 0)
 
     @property
     def dim(self) -> int:

@@ -26,6 +26,7 @@ class _Encoding(Stage):
     encoder: str
     options: Mapping[str, Any]
     cameras: tuple[str, ...]
+    revision: int = 0  # the encoder's code revision (part of the key)
 
     @property
     def camera_list(self) -> list[str] | None:
