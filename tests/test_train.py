@@ -246,3 +246,68 @@ def test_cli_output_in_a_bad_place_is_one_line(tmp_path, monkeypatch, capsys) ->
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "run.toml", "target.hdf5"]
     assert (tmp_path / "afile").read_text() == "mine"
+
+
+def test_default_warmup_scales_with_the_training() -> None:
+    from collage.policy.config import warmup_note
+    from collage.policy.train import lr_at
+
+    optim = OptimConfig(lr=1e-3)
+    assert optim.warmup_for(60_000) == 500  # the paper's runs keep 500 steps
+    assert optim.warmup_for(600) == 60
+    assert optim.warmup_for(100) == 10
+    assert optim.warmup_for(5) == 1
+    # A 100-step training reaches the full learning rate (the old 500 never got past 2e-5).
+    assert max(lr_at(s, 100, OptimConfig(lr=1e-4)) for s in range(100)) == pytest.approx(1e-4)
+    assert OptimConfig(warmup_steps=7).warmup_for(60_000) == 7
+    assert warmup_note(optim, 600) == ""
+    note = warmup_note(OptimConfig(lr=1e-4, warmup_steps=500), 100)
+    assert "500" in note and "100 steps" in note and "2e-05" in note
+
+
+def test_snapshots_are_the_model_at_their_step(tmp_path) -> None:
+    target = reach_dataset(2, seed=0, t=10)
+    retrieved = [reach_dataset(3, seed=1, t=8), reach_dataset(2, seed=2, t=9, noise=0.2)]
+    kw = {"text_encoder": hash_text_encoder, "progress": False}
+    seen: dict[int, dict] = {}
+
+    def keep(m: dict[str, float]) -> None:  # the live model after each step
+        seen[int(m["step"])] = {k: v.clone() for k, v in trainer_model[0].items()}
+
+    import collage.policy.train as train_mod
+
+    trainer_model: list = []
+    real = train_mod.Trainer.__init__
+
+    def spy(self, *a, **k) -> None:  # type: ignore[no-untyped-def]
+        real(self, *a, **k)
+        trainer_model.append(self.model.state_dict())
+
+    train_mod.Trainer.__init__ = spy  # type: ignore[method-assign]
+    try:
+        train_final(_run(str(tmp_path / "run")), target, retrieved, snapshots=(3, 7),
+                    on_step=keep, **kw)
+    finally:
+        train_mod.Trainer.__init__ = real  # type: ignore[method-assign]
+    snaps = sorted(p.name for p in (tmp_path / "run" / "snapshots").iterdir())
+    assert snaps == ["step_00000003.pt", "step_00000007.pt"]
+    for step in (3, 7):
+        ckpt = load_checkpoint(tmp_path / "run" / "snapshots" / f"step_{step:08d}.pt")
+        assert ckpt["step"] == step
+        assert all(torch.equal(ckpt["model"][k], seen[step][k]) for k in seen[step])
+    final = load_checkpoint(tmp_path / "run")["model"]
+    assert any(not torch.equal(final[k], seen[3][k]) for k in final)  # it kept training
+    with pytest.raises(UserError, match="snapshots: step 12"):
+        train_final(_run(str(tmp_path / "bad")), target, retrieved, snapshots=(12,), **kw)
+
+
+def test_same_data_elsewhere_gives_the_same_bytes(tmp_path) -> None:
+    target = reach_dataset(2, seed=0, t=10)
+    retrieved = [reach_dataset(3, seed=1, t=8), reach_dataset(2, seed=2, t=9, noise=0.2)]
+    kw = {"text_encoder": hash_text_encoder, "progress": False}
+    a = train_final(_run(str(tmp_path / "a" / "deep")), target, retrieved, **kw)
+    b = train_final(_run(str(tmp_path / "b")), target, retrieved, **kw)
+    assert a.read_bytes() == b.read_bytes()
+    cfg_a, cfg_b = (p.parent / "config.json" for p in (a, b))
+    assert cfg_a.read_text() == cfg_b.read_text()
+    assert str(tmp_path) not in cfg_a.read_text()

@@ -195,6 +195,19 @@ class EvalConfig:
     suite: Annotated[str, _known(LIBERO_SUITES, "LIBERO suite")] | None = None
     settle_steps: Annotated[int, Field(ge=0)] = 10  # LIBERO: no-op steps before control
     video: bool = False
+    # Learning curves: also roll out the training's snapshots at these steps (each at
+    # most [policy.train].steps; the last step is the final policy, always evaluated).
+    # Every point is a checkpoint of the one training, with its schedule over all steps.
+    at_steps: tuple[Annotated[int, Field(ge=1)], ...] = ()
+    # rollouts at the snapshots before the last step (None: `episodes`)
+    curve_episodes: Annotated[int, Field(ge=1)] | None = None
+
+    def __post_init__(self) -> None:
+        _distinct(self.at_steps, "at_steps: step")
+
+    def snapshot_steps(self, steps: int) -> tuple[int, ...]:
+        """The curve's points before the final step, in order."""
+        return tuple(sorted(s for s in self.at_steps if s < steps))
 
 
 @settings
@@ -297,6 +310,13 @@ def parse_config(
             f"{path}: [eval]: env = 'libero' needs [data].source = 'files' (your LIBERO "
             "datasets) and [eval].suite (e.g. 'libero_10')"
         )
+    if evaluation.at_steps and max(evaluation.at_steps) > policy.train.steps:
+        raise UserError(
+            f"{path}: [eval].at_steps: {max(evaluation.at_steps)} is beyond [policy.train]."
+            f"steps = {policy.train.steps} (a curve's points are checkpoints of that training)"
+        )
+    if evaluation.at_steps and evaluation.env == "none":
+        raise UserError(f"{path}: [eval].at_steps: needs rollouts; [eval].env is 'none'")
     if evaluation.env == "metaworld" and data.source != "metaworld":
         raise UserError(
             f"{path}: [eval].env: 'metaworld' rollouts need [data].source = 'metaworld' (the "

@@ -31,7 +31,13 @@ import numpy as np
 from collage.atomic import atomic_files, dumps_json
 from collage.data.episode import Dataset
 from collage.errors import UserError
-from collage.policy.config import ModelConfig, OptimConfig, ReferenceConfig, to_dict
+from collage.policy.config import (
+    ModelConfig,
+    OptimConfig,
+    ReferenceConfig,
+    to_dict,
+    warmup_note,
+)
 from collage.policy.windows import FrameStore, TextEncoder, build_store, encode_instructions
 
 if TYPE_CHECKING:
@@ -95,9 +101,10 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     steps_per_epoch = max(1, -(-len(windows) // ref.batch_size))
     score_epochs = set(ref.scaled_score_epochs())
     sampler = MixtureSampler([windows], [1.0], seed=ref.seed)
-    trainer = Trainer(
-        spec, source, sampler, job.optim, ref.epochs * steps_per_epoch, ref.batch_size, ref.seed
-    )
+    total = ref.epochs * steps_per_epoch
+    if note := warmup_note(job.optim, total, f"the {job.modality} reference policy"):
+        log.warning("%s", note)
+    trainer = Trainer(spec, source, sampler, job.optim, total, ref.batch_size, ref.seed)
     scores: dict[int, float] = {}
     for epoch in range(1, ref.epochs + 1):
         for _ in range(steps_per_epoch):

@@ -48,6 +48,8 @@ class EvalRecord:
     episodes: int
     successes: tuple[bool, ...] = ()
     start_seeds: tuple[int, ...] = ()
+    # the training step of the evaluated policy (0 in files written before curves)
+    step: int = 0
 
     def __post_init__(self) -> None:
         if self.successes and len(self.successes) != self.episodes:
@@ -62,7 +64,8 @@ class EvalRecord:
             )
 
     @classmethod
-    def from_eval(cls, task: str, method: str, seed: int, doc: Mapping[str, Any]) -> EvalRecord:
+    def from_eval(cls, task: str, method: str, seed: int, doc: Mapping[str, Any],
+                  step: int = 0) -> EvalRecord:
         """From an evaluate stage's eval.json (`EvalResult.to_dict()`), episodes in order."""
         episodes = sorted(doc.get("episodes", []), key=lambda e: int(e["episode"]))
         return cls(
@@ -73,6 +76,7 @@ class EvalRecord:
             len(episodes),
             tuple(bool(e["success"]) for e in episodes),
             tuple(int(e["seed"]) for e in episodes),
+            step,
         )
 
     @classmethod
@@ -193,7 +197,11 @@ class RunResults:
     seeds: list[int]
     started: str = ""
     finished: str = ""
+    # the final policies' rollouts (step = [policy.train].steps)
     evaluations: list[EvalRecord] = field(default_factory=list)
+    # learning curves: rollouts of the trainings' snapshots before the last step
+    # ([eval].at_steps), one record per task × method × seed × step
+    curve: list[EvalRecord] = field(default_factory=list)
     weights: list[TaskWeights] = field(default_factory=list)
     compositions: list[Composition] = field(default_factory=list)
     previews: dict[str, str] = field(default_factory=dict)  # task -> path relative to run dir
@@ -229,6 +237,7 @@ class RunResults:
                     **raw,
                     "statistics": Statistics.from_dict(stats) if current else None,
                     "evaluations": [EvalRecord.from_json(r) for r in raw.get("evaluations", [])],
+                    "curve": [EvalRecord.from_json(r) for r in raw.get("curve", [])],
                     "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
                     "compositions": [Composition(**r) for r in raw.get("compositions", [])],
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],

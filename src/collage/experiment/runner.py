@@ -95,6 +95,8 @@ class Plan:
     weigh: dict[tuple[str, str], Node] = field(default_factory=dict)  # (task, method)
     train: dict[tuple[str, str, int], Node] = field(default_factory=dict)  # task, method, seed
     evaluate: dict[tuple[str, str, int], Node] = field(default_factory=dict)
+    # learning curves: (task, method, seed, step) → the rollouts of that snapshot
+    curve: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
 
 
@@ -152,6 +154,11 @@ class Runner:
                         raise UserError(f"{where}: [data].{key}: {err}") from None
         check_dir_location(self.run_dir)
         check_dir_location(self.store.root)
+        from collage.policy.config import warmup_note
+
+        if note := warmup_note(self.cfg.policy.optim, self.cfg.policy.train.steps,
+                               "[policy.train].steps"):
+            log.warning("%s: [policy.optim]: %s", where, note)
         if self.cfg.data.files is not None:
             self._validate_files()
 
@@ -481,18 +488,25 @@ class Runner:
         if method.mixing == "prior":
             inputs["prior"] = prior
         label = Label(task=task, method=method.name, seed=seed)
+        snapshots = cfg.eval.snapshot_steps(pol.train.steps)
         trained = g.add(
             Train(method.mixing, tuple(s.name for s in sets), pol.profile, pol.model, pol.optim,
-                  train_cfg),
+                  train_cfg, snapshots),
             inputs, resources=res, label=label,
         )
         plan.train[(task, method.name, seed)] = trained
         if cfg.eval.env == "none":
             return
+        evaluation = self._evaluation(task)
+        ev_res = self._resources("evaluate", max(1, cfg.run.workers))
         plan.evaluate[(task, method.name, seed)] = g.add(
-            self._evaluation(task), {"policy": trained},
-            resources=self._resources("evaluate", max(1, cfg.run.workers)), label=label,
-        )
+            evaluation, {"policy": trained}, resources=ev_res, label=label)
+        episodes = cfg.eval.curve_episodes or cfg.eval.episodes
+        for step in snapshots:
+            plan.curve[(task, method.name, seed, step)] = g.add(
+                dataclasses.replace(evaluation, step=step, episodes=episodes),
+                {"policy": trained}, resources=ev_res,
+                label=dataclasses.replace(label, detail=f"step {step}"))
 
     def _evaluation(self, task: str) -> Evaluate:
         """The rollouts of one target task, in the simulator `[eval].env` names."""
@@ -525,7 +539,7 @@ class Runner:
             tmp.write_text(cfg.text)
         started = _now()
         outputs: dict[str, StageOutput] = {}
-        evaluations = set(n.key for n in plan.evaluate.values())
+        evaluations = {n.key for n in (*plan.evaluate.values(), *plan.curve.values())}
 
         def on_event(e: Event) -> None:
             self._progress(e)
@@ -567,7 +581,12 @@ class Runner:
         for (task, method, seed), node in plan.evaluate.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))
-                res.evaluations.append(EvalRecord.from_eval(task, method, seed, doc))
+                res.evaluations.append(EvalRecord.from_eval(task, method, seed, doc,
+                                                            cfg.policy.train.steps))
+        for (task, method, seed, step), node in plan.curve.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.EVAL))
+                res.curve.append(EvalRecord.from_eval(task, method, seed, doc, step))
         for task, node in plan.preview.items():
             out = outputs.get(node.key)
             if out is not None and out.file(stages.PREVIEW).is_file():

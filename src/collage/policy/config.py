@@ -115,14 +115,44 @@ class ModelConfig:
 @settings
 @dataclass(frozen=True)
 class OptimConfig:
-    """Adam on NLL + l2 * ||θ||² (the paper's loss), warmup then cosine decay."""
+    """Adam on NLL + l2 * ||θ||² (the paper's loss), warmup then cosine decay.
+
+    warmup_steps: None (the default) scales with the training: 10% of its steps, at most
+    `WARMUP_CAP` (500), so a 60,000-step paper run warms up for 500 steps and a 600-step
+    CPU run for 60. The rule is the same for final and reference policies (whose steps
+    are epochs × batches per epoch). An explicit number is used as given.
+    """
 
     lr: Annotated[float, Field(gt=0.0)] = 1e-4  # robomimic's transformer learning rate
     # λ of the loss; applied to weight matrices, not biases or norms
     l2: Annotated[float, Field(ge=0.0)] = 1e-4
-    warmup_steps: NonNegative = 500
+    warmup_steps: NonNegative | None = None
     min_lr_ratio: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
     grad_clip: Annotated[float, Field(ge=0.0)] = 1.0  # 0 disables
+
+    def warmup_for(self, total_steps: int) -> int:
+        """The warm-up steps of a training of `total_steps` (see the class docstring)."""
+        if self.warmup_steps is not None:
+            return self.warmup_steps
+        return min(WARMUP_CAP, -(-total_steps * WARMUP_SHARE_PERCENT // 100))
+
+
+def warmup_note(optim: OptimConfig, total_steps: int, what: str = "the training") -> str:
+    """A warning when an explicit warm-up covers the whole training ("" when it does not):
+    the learning rate then never reaches optim.lr."""
+    warmup = optim.warmup_for(total_steps)
+    if warmup < total_steps:
+        return ""
+    peak = optim.lr * total_steps / max(1, warmup)
+    return (f"optim.warmup_steps = {warmup} is not shorter than {what} ({total_steps} "
+            f"steps): the learning rate peaks at {peak:.3g}, not optim.lr = {optim.lr:g}; "
+            "leave warmup_steps unset for the default (10% of the steps, at most 500)")
+
+
+# The default warm-up: this share of a training's steps, capped (robomimic-scale runs keep
+# the 500 steps the project used before the rule).
+WARMUP_SHARE_PERCENT = 10
+WARMUP_CAP = 500
 
 
 Device = Annotated[str, Field(pattern=r"^(cpu|cuda(:[0-9]+)?)$")]

@@ -26,7 +26,7 @@ import torch
 from collage.atomic import atomic_file, check_dir_location, make_dir, save_torch
 from collage.data.episode import Dataset
 from collage.errors import UserError
-from collage.policy.config import ModelConfig, OptimConfig, RunConfig, to_dict
+from collage.policy.config import ModelConfig, OptimConfig, RunConfig, to_dict, warmup_note
 from collage.policy.mixing import MIXINGS
 from collage.policy.model import TransformerGMMPolicy, l2_penalty
 from collage.policy.sampler import MixtureSampler
@@ -50,10 +50,11 @@ CHECKPOINT_FORMAT = "collage-policy/1"
 
 def lr_at(step: int, total: int, cfg: OptimConfig) -> float:
     """Linear warmup, then cosine decay to min_lr_ratio · lr at the last step."""
-    if cfg.warmup_steps and step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    span = max(1, total - cfg.warmup_steps)
-    progress = min(1.0, (step - cfg.warmup_steps) / span)
+    warmup = cfg.warmup_for(total)
+    if warmup and step < warmup:
+        return cfg.lr * (step + 1) / warmup
+    span = max(1, total - warmup)
+    progress = min(1.0, (step - warmup) / span)
     cosine = 0.5 * (1 + math.cos(math.pi * progress))
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * cosine)
 
@@ -342,14 +343,24 @@ def assemble(
     return TrainingData(store, [everything], [1.0], [label], visual)
 
 
-def config_digest(run: RunConfig, features: Mapping[str, Any] | None = None) -> str:
+def config_digest(
+    run: RunConfig,
+    features: Mapping[str, Any] | None = None,
+    data: Mapping[str, str] | None = None,
+) -> str:
     """Hash of what determines a run's result (not device, threads, logging or checkpoints).
 
     `features`: the frozen features' identity (encoder id and dataset fingerprint per
-    store), in place of the store folders' paths.
+    store), in place of the store folders' paths. `data`: the datasets' identity (content
+    fingerprints, or a stage's input keys) in place of their paths, so the same data in
+    another folder gives the same digest.
     """
     d = to_dict(run)
     d.pop("out", None)
+    if data is not None:
+        for k in ("target", "retrieved", "prior", "weights"):
+            d["data"].pop(k, None)
+        d["data_identity"] = dict(data)
     for k in ("device", "num_threads", "checkpoint_every", "keep_checkpoints", "log_every"):
         d["train"].pop(k, None)
     for k in ("target_features", "prior_features"):
@@ -405,6 +416,22 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
+def snapshot_path(out: Path, step: int) -> Path:
+    """Where `train_final` keeps the model at `step` (a learning curve's checkpoint)."""
+    return out / "snapshots" / f"step_{step:08d}.pt"
+
+
+def data_identity(
+    target: Dataset, retrieved: Sequence[Dataset], prior: Dataset | None
+) -> dict[str, str]:
+    """The training data's content fingerprints, by role."""
+    out = {"target": target.fingerprint}
+    out |= {f"retrieved:{i}": ds.fingerprint for i, ds in enumerate(retrieved)}
+    if prior is not None:
+        out["prior"] = prior.fingerprint
+    return out
+
+
 def _checkpoints(out: Path) -> list[Path]:
     return sorted((out / "checkpoints").glob("step_*.pt"))
 
@@ -421,8 +448,14 @@ def train_final(
     progress: bool = True,
     on_step: Callable[[dict[str, float]], None] | None = None,
     features: FrozenFeatures | None = None,
+    identity: Mapping[str, str] | None = None,
+    snapshots: Sequence[int] = (),
 ) -> Path:
     """Train the final policy into `run.out`; returns the path of `policy.pt`.
+
+    `identity` names the datasets' content for the resume check (default: their
+    fingerprints); `snapshots`: steps before the last at which the model is also kept, as
+    `snapshots/step_<N>.pt` (loadable like `policy.pt`), for learning curves.
 
     An existing output folder with checkpoints of the same configuration is resumed from
     its latest checkpoint (unless `resume` is False, which refuses it instead). A model
@@ -443,9 +476,12 @@ def train_final(
     if final.exists():
         raise UserError(f"{final}: already exists (the run is complete; choose another --out)")
     features = run_features(run, features)
-    digest = config_digest(run, features.identity() if features is not None else None)
+    if identity is None:
+        identity = data_identity(target, retrieved, prior)
+    digest = config_digest(run, features.identity() if features is not None else None,
+                           identity)
     existing = _checkpoints(out) if out.exists() else []
-    ours = {"config.json", "metrics.jsonl", "checkpoints"}
+    ours = {"config.json", "metrics.jsonl", "checkpoints", "snapshots"}
     if out.exists() and not existing and any(p.name not in ours for p in out.iterdir()):
         raise UserError(f"{out}: exists and is not a training run folder; choose another --out")
     if existing and not resume:
@@ -456,6 +492,8 @@ def train_final(
     if run.train.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"train.device: {run.train.device!r} requested but CUDA is not available")
 
+    if note := warmup_note(run.optim, run.train.steps):
+        log.warning("%s", note)
     index = features.open(run.model) if features is not None else None
     data = assemble(run, target, retrieved, prior, progress=progress, features=index)
     encoder = text_encoder or resolve_text_encoder(text_encoder_name)
@@ -487,14 +525,20 @@ def train_final(
         with atomic_file(metrics, overwrite=True) as tmp:
             tmp.write_text("".join(line + "\n" for line in kept))
     else:
+        # No absolute paths: the folder may be an attempt that is renamed when committed.
+        recorded = {k: v for k, v in to_dict(run).items() if k != "out"}
         with atomic_file(out / "config.json", overwrite=True) as tmp:
-            tmp.write_text(json.dumps({**to_dict(run), "groups": data.group_names,
+            tmp.write_text(json.dumps({**recorded, "groups": data.group_names,
                                        "weights": data.weights,
                                        "features": features.identity() if features else None},
                                       indent=2))
         metrics.write_text("")  # a run stopped before its first checkpoint starts over
 
     cfg = run.train
+    wanted = set(snapshots)
+    if bad := sorted(s for s in wanted if not 0 < s < cfg.steps):
+        raise UserError(f"snapshots: step {bad[0]} is not between 0 and train.steps = "
+                        f"{cfg.steps} (the last step is policy.pt itself)")
     bar = tqdm(total=cfg.steps, initial=trainer.step_count, desc="training", unit="step",
                disable=not progress)
     with metrics.open("a") as log_file:
@@ -506,6 +550,13 @@ def train_final(
                 log_file.write(json.dumps(m) + "\n")
                 log_file.flush()
                 bar.set_postfix(loss=f"{m['loss']:.3f}", nll=f"{m['nll']:.3f}")
+            if step in wanted:
+                _save_torch(
+                    {"format": CHECKPOINT_FORMAT, "policy": spec.to_dict(),
+                     "model": trainer.model.state_dict(), "step": step,
+                     "config_digest": digest},
+                    snapshot_path(out, step),
+                )
             if step % cfg.checkpoint_every == 0 and step < cfg.steps:
                 _save_torch(
                     {"format": CHECKPOINT_FORMAT, "policy": spec.to_dict(),

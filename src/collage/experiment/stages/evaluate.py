@@ -34,11 +34,15 @@ class Evaluate(Stage):
     instruction: str = ""
     settle_steps: int = 0
     video: bool = False
+    step: int = 0  # a snapshot of the training (`[eval].at_steps`); 0: the final policy
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.policy.rollout import load_policy
+        from collage.policy.train import snapshot_path
 
-        policy = load_policy(inputs["policy"] / POLICY_DIR / "policy.pt", device=self.device)
+        folder = inputs["policy"] / POLICY_DIR
+        path = snapshot_path(folder, self.step) if self.step else folder / "policy.pt"
+        policy = load_policy(path, device=self.device)
         video = work / VIDEO if self.video else None
         if self.env == "libero":
             from collage.envs.libero import evaluate as libero_rollouts

@@ -106,9 +106,13 @@ def read_weights(stage_dir: Path) -> dict[str, float]:
     return {k: float(v) for k, v in read_json(stage_dir / WEIGHTS)["weights"].items()}
 
 
-@stage("train", cost=10.0)
+@stage("train", version=2, cost=10.0)
 class Train(Stage):
     """The final policy of one method and seed; resumes from its own checkpoints.
+
+    `snapshots`: steps before the last whose model is kept too (`[eval].at_steps`): a
+    learning curve's points are checkpoints of this one training, so every point shares
+    its learning-rate schedule (warm-up and cosine over `train.steps`).
 
     Inputs: target; set:<name> for each retrieved set; weights (weighted mixing); prior
     (prior mixing); features:target and features:prior (frozen visual features)."""
@@ -119,6 +123,7 @@ class Train(Stage):
     model: ModelConfig
     optim: OptimConfig
     train: TrainConfig
+    snapshots: tuple[int, ...] = ()
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
@@ -138,10 +143,11 @@ class Train(Stage):
         weights = read_weights(inputs["weights"]) if mixing.weighted else {}
         target = open_data(inputs["target"])
         prior = open_data(inputs["prior"]) if mixing.uses_prior else None
+        # Datasets by name, never by path: the stage's outputs hold no cache paths.
         data = DataConfig(
             mode=self.mixing,
             target=target.path or "target",
-            retrieved=tuple(str(p) for p in sets),
+            retrieved=tuple(f"set:{s}" for s in self.sets),
             modalities=tuple(self.sets),
             prior=(prior.path or "prior") if prior is not None else "",
             weight_values=tuple(weights[s] for s in self.sets) if mixing.weighted else (),
@@ -149,5 +155,8 @@ class Train(Stage):
         )
         run = RunConfig(out=str(out), profile=self.profile, data=data, model=self.model,
                         optim=self.optim, train=self.train)
+        # The inputs' stage keys (their folders' names) are the data's content address.
+        identity = {name: folder.name for name, folder in sorted(inputs.items())}
         train_final(run, target, [open_dataset(p) for p in sets], prior,
-                    features=frozen_features(inputs))
+                    features=frozen_features(inputs), identity=identity,
+                    snapshots=self.snapshots)
