@@ -6,7 +6,8 @@ the real training step (window gather, forward, NLL + l2, backward, Adam). Profi
 and "paper" (embed 256, 4 heads, 8 layers); inputs: low-dim only ("lowdim"), low-dim +
 frozen visual features ("frozen", model.visual_features), low-dim + the end-to-end ResNet
 on one camera ("rgb"). Run: `.venv/bin/python benchmarks/bench_train.py [--steps N]
-[--threads T] [--image-size 84] [--device cuda] [--inputs lowdim,frozen,rgb]`.
+[--threads T] [--image-size 84] [--device cuda] [--inputs lowdim,frozen,rgb] [--floor]`;
+`--floor` also times the model's forward and backward on one fixed batch.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ FEATURE_DIM = 1280  # EfficientNet-lite0's vector
 
 
 def bench(profile: str, inputs: str, ds: Dataset, steps: int, warmup: int, device: str,
-          batch: int, image_size: int) -> tuple[float, int]:
+          batch: int, image_size: int, floor: bool = False) -> tuple[float, int]:
     camera, frozen = inputs == "rgb", inputs == "frozen"
     cfg = model_profile(profile, cameras=("corner",) if camera else (),
                         visual_features="efficientnet-lite0" if frozen else "")
@@ -71,7 +72,43 @@ def bench(profile: str, inputs: str, ds: Dataset, steps: int, warmup: int, devic
         trainer.step()
     if device.startswith("cuda"):
         torch.cuda.synchronize()
-    return steps / (time.perf_counter() - t0), params
+    rate = steps / (time.perf_counter() - t0)
+    if floor:
+        print_floor(trainer, steps, rate)
+    return rate, params
+
+
+def print_floor(trainer: Trainer, steps: int, full: float) -> None:
+    """Where a step's time goes: the same model on one fixed batch (no sampling or
+    gathering), forward + backward alone and with Adam, against the full step."""
+    from collage.policy.model import l2_penalty
+    from collage.policy.train import to_torch
+
+    model, opt = trainer.model, trainer.optimizer
+    batch = to_torch(trainer.source.gather(trainer.sampler.sample(trainer.batch_size)),
+                     trainer.device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        trainer.source.gather(trainer.sampler.sample(trainer.batch_size))
+    gather = steps / (time.perf_counter() - t0)
+
+    def timed(update: bool) -> float:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            low, imgs, text, acts, feats = batch
+            loss = -model.log_prob(low, imgs, text, acts, feats).sum(-1).mean()
+            loss = loss + trainer.optim_cfg.l2 * l2_penalty(model)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if update:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+                opt.step()
+        return steps / (time.perf_counter() - t0)
+
+    fb, fba = timed(False), timed(True)
+    print(f"      floor: fwd+bwd on a fixed batch {fb:8.2f}/s, + clip + Adam {fba:8.2f}/s, "
+          f"batch sampling + gather alone {gather:8.1f}/s; full step {full:.2f}/s = "
+          f"{full / fba:.2f} of the fixed-batch step", flush=True)
 
 
 def main() -> None:
@@ -82,6 +119,8 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--floor", action="store_true",
+                    help="also time forward + backward on one fixed batch (the model's floor)")
     ap.add_argument("--only", choices=["cpu", "paper"], default=None)
     ap.add_argument("--inputs", default="lowdim,frozen,rgb",
                     help="comma-separated: lowdim, frozen, rgb")
@@ -101,7 +140,7 @@ def main() -> None:
             # Image models are much slower on CPU: fewer timed steps keep the run short.
             n = args.steps if kind != "rgb" or args.device != "cpu" else max(3, args.steps // 4)
             rate, params = bench(profile, kind, ds, n, args.warmup, args.device,
-                                 args.batch_size, args.image_size)
+                                 args.batch_size, args.image_size, args.floor)
             what = {"lowdim": "low-dim", "frozen": f"low-dim + frozen {FEATURE_DIM}-d",
                     "rgb": f"low-dim + RGB {args.image_size}²"}[kind]
             print(f"{profile:>5} {what:<22} {params / 1e6:6.2f} M params  "

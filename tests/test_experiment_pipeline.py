@@ -336,3 +336,61 @@ def test_policies_reading_frozen_visual_features(
                 for p in (root / "cache" / "train").glob("*/policy/policy.pt")]
     visual = [p["policy"]["visual"] for p in policies if p["policy"].get("visual")]
     assert len(visual) == 2 and {v["encoder"] for v in visual} == {"efficientnet-lite0"}
+
+
+def test_learning_curve_points_are_snapshots_of_one_training(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    root, _, _ = first
+    text = _config(root / "cache", methods=("bc",)).replace(
+        "[eval]\n", "[eval]\nat_steps = [5, 20]\ncurve_episodes = 1\n")
+    results, events = _run(text, tmp_path / "run")
+    done = [e.node for e in events if e.status == "done"]
+    # One training (a new key: it keeps a snapshot), the final rollouts and one more point.
+    assert sorted(n.kind for n in done) == ["evaluate", "evaluate", "train"]
+    (train,) = [n for n in done if n.kind == "train"]
+    assert train.stage.snapshots == (5,)
+    (final,) = results.evaluations
+    (point,) = results.curve
+    assert (final.step, final.episodes) == (20, 2)
+    assert (point.step, point.episodes, point.method) == (5, 1, "bc")
+    # Adding rollouts to a point costs only its rollouts.
+    more = text.replace("curve_episodes = 1", "curve_episodes = 2")
+    _, events = _run(more, tmp_path / "run2")
+    assert {e.node.kind for e in events if e.status == "done"} == {"evaluate"}
+
+
+def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None:
+    text = _config(tmp_path / "cache", methods=("visual",)).replace(
+        'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\n')
+    results, events = _run(text, tmp_path / "run")
+    kinds = [e.node.kind for e in events if e.status == "done"]
+    assert kinds.count("generate") == 3 and "combine" in kinds
+    # The control's door-lock demos are in the prior: each segment's best visual match
+    # is one of them (at 32² with 2 prior tasks the runner-up may be door-open).
+    import pyarrow.parquet as pq
+
+    (retrieved,) = [e.output.path for e in events
+                    if e.node.kind == "retrieve" and e.output is not None]
+    matches = pq.read_table(retrieved / "matches.parquet").to_pylist()
+    best = [m["episode_key"] for m in matches if m["rank"] == 0]
+    assert best and all("door-lock/" in k for k in best), best
+    assert any("Positive control" in n for n in results.notes)
+    # The control's demonstrations are not D_target's: none of their actions are equal.
+    from collage.data.checks import actions_digest
+    from collage.experiment.stages.common import open_data
+
+    folders = {e.node.stage.name: e.output.path for e in events
+               if e.node.kind == "generate" and e.output is not None}
+    target = {actions_digest(ep) for ep in open_data(folders["door-lock"])}
+    control = {actions_digest(ep) for ep in open_data(folders["control"])}
+    assert len(control) == 3 and not target & control
+
+
+def test_a_control_from_the_targets_seed_is_refused() -> None:
+    from collage.errors import UserError
+
+    text = _config(Path("/tmp/unused"), methods=("visual",)).replace(
+        'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\ncontrol_seed = 0\n')
+    with pytest.raises(UserError, match="control_seed: 0 is the targets' seed"):
+        parse_config(text, "tiny.toml")

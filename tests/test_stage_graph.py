@@ -325,3 +325,31 @@ def test_ray_missing_is_one_line_saying_how_to_install(monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
     with pytest.raises(UserError, match=r"pip install -e '\.\[ray\]'"):
         make_backend("ray")
+
+
+def test_combine_refuses_a_copy_of_a_target_demonstration(tmp_path: Path) -> None:
+    from collage.data.robomimic_writer import write_robomimic
+    from collage.experiment.stages.common import DatasetSpec, open_data, write_dataset
+    from collage.experiment.stages.data import Combine
+    from policy_synth import reach_dataset
+
+    def data_stage(name: str, ds) -> Path:  # type: ignore[no-untyped-def]
+        folder = tmp_path / "generate" / name
+        folder.mkdir(parents=True)
+        write_robomimic(folder / "demos.hdf5", ds)
+        write_dataset(folder, DatasetSpec(paths=("demos.hdf5",), name=name))
+        return folder
+
+    prior = data_stage("prior", reach_dataset(3, seed=1))
+    target = data_stage("target", reach_dataset(2, seed=2))
+    control = data_stage("control", reach_dataset(2, seed=3))
+    out = tmp_path / "combine" / "ok"
+    out.mkdir(parents=True)
+    Combine("prior+control").run({"part:0": prior, "part:1": control, "target:t": target}, out)
+    combined = open_data(out)  # relative to its own folder, like every store entry
+    assert len(combined) == 5 and combined[3].key == "1:demo_0"
+    copy = tmp_path / "combine" / "copy"
+    copy.mkdir()
+    with pytest.raises(UserError, match="is a copy of the target demonstration t episode"):
+        Combine("prior+control").run({"part:0": prior, "part:1": target, "target:t": target},
+                                     copy)

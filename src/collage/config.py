@@ -101,13 +101,31 @@ class MetaWorldDataConfig:
     image_size: Annotated[int, Field(ge=8, le=512)] = 64
     camera: str = ""  # "" = the generator's default camera
     seed: int = 0
+    # A positive control (opt-in): the prior also holds this many demonstrations of each
+    # target task itself, generated from `control_seed` (default seed + 1), so they are
+    # other demonstrations than D_target's. 0: off, and a target task in the prior is
+    # refused.
+    control_demos: Annotated[int, Field(ge=0)] = 0
+    control_seed: int | None = None
 
     def __post_init__(self) -> None:
         _distinct(self.prior_tasks, "prior_tasks: task")
         _distinct(self.target_tasks, "target_tasks: task")
         overlap = [t for t in self.target_tasks if t in self.prior_tasks]
         if overlap:
-            raise ValueError(f"target_tasks: {overlap[0]!r} is also a prior task")
+            raise ValueError(
+                f"target_tasks: {overlap[0]!r} is also a prior task (a positive control "
+                "adds the targets' own demonstrations with control_demos instead)")
+        if self.control_seed is not None and not self.control_demos:
+            raise ValueError("control_seed: set only with control_demos")
+        if self.control_demos and self.resolved_control_seed == self.seed:
+            raise ValueError(
+                f"control_seed: {self.seed} is the targets' seed, so the control's "
+                "demonstrations would be D_target's own (copies retrieved for themselves)")
+
+    @property
+    def resolved_control_seed(self) -> int:
+        return self.seed + 1 if self.control_seed is None else self.control_seed
 
 
 @settings

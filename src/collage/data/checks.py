@@ -47,3 +47,12 @@ def check_finite(
         f"{file}: episode {episode}: {key} is {value} at index [{at}] (non-finite numbers "
         "cannot be used; fix or drop this episode)"
     )
+
+
+def actions_digest(ep: Any) -> str:
+    """A demonstration's identity for copy checks: its actions, bit for bit, and their
+    shape (the same actions are the same demonstration)."""
+    import hashlib
+
+    actions = np.ascontiguousarray(np.asarray(ep.actions, dtype=np.float32))
+    return hashlib.blake2b(actions.tobytes(), digest_size=16).hexdigest() + str(actions.shape)

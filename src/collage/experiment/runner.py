@@ -11,7 +11,6 @@ report. Everything checkable is checked by `validate()` before the first stage r
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.metadata
 import logging
 import os
@@ -23,10 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from collage.atomic import atomic_file, check_dir_location
 from collage.config import ExperimentConfig, StageResources, resolve_path
+from collage.data.checks import actions_digest
 from collage.data.episode import Dataset, Episode
 from collage.data.options import reader_options_for
 from collage.data.summary import ee_pos_note
@@ -44,7 +42,7 @@ from collage.experiment.results import (
     TaskWeights,
 )
 from collage.experiment.stages.common import concat_datasets, first_episodes
-from collage.experiment.stages.data import GenerateMetaWorld, UserFiles
+from collage.experiment.stages.data import Combine, GenerateMetaWorld, UserFiles
 from collage.experiment.stages.evaluate import Evaluate
 from collage.experiment.stages.features import Embed, FitEncoder
 from collage.experiment.stages.policy import Reference, Train, Weigh
@@ -235,10 +233,10 @@ class Runner:
         for p in files.targets:
             ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
             for i in range(min(len(ds), files.target_demos)):
-                wanted[_actions_digest(ds[i])] = f"{p} episode {ds[i].key!r}"
+                wanted[actions_digest(ds[i])] = f"{p} episode {ds[i].key!r}"
         for q in priors:
             for ep in self._opened[str(q)]:
-                if (twin := wanted.get(_actions_digest(ep))) is not None:
+                if (twin := wanted.get(actions_digest(ep))) is not None:
                     raise UserError(
                         f"{self.cfg.path}: [data].prior: {q} episode {ep.key!r} is a copy of "
                         f"the target demonstration {twin}; it would be retrieved for itself. "
@@ -377,16 +375,26 @@ class Runner:
             workers = cfg.run.workers
             res = self._resources("generate", max(1, workers))
 
-            def gen(tasks: tuple[str, ...], demos: int, name: str) -> Node:
+            def gen(tasks: tuple[str, ...], demos: int, name: str, seed: int) -> Node:
                 return g.add(
-                    GenerateMetaWorld(tasks, demos, mw.image_size, mw.camera, mw.seed, workers,
+                    GenerateMetaWorld(tasks, demos, mw.image_size, mw.camera, seed, workers,
                                       name),
                     resources=res,
                     label=Label(task=name, detail=f"{len(tasks)} task(s) × {demos} demos"),
                 )
 
-            prior = gen(mw.prior_tasks, mw.prior_demos, "prior")
-            return prior, {t: gen((t,), mw.target_demos, t) for t in mw.target_tasks}
+            prior = gen(mw.prior_tasks, mw.prior_demos, "prior", mw.seed)
+            targets = {t: gen((t,), mw.target_demos, t, mw.seed) for t in mw.target_tasks}
+            if mw.control_demos:  # the positive control: the targets' own tasks join it
+                control = gen(mw.target_tasks, mw.control_demos, "control",
+                              mw.resolved_control_seed)
+                prior = g.add(
+                    Combine("prior+control"),
+                    {"part:0": prior, "part:1": control,
+                     **{f"target:{t}": n for t, n in targets.items()}},
+                    label=Label(task="prior", detail="prior + control"),
+                )
+            return prior, targets
         files = cfg.data.files
         assert files is not None
         reader = self._reader_options()
@@ -568,6 +576,12 @@ class Runner:
             methods=list(cfg.run.methods), seeds=list(cfg.run.seeds),
             started=started, finished=finished,
         )
+        mw = cfg.data.metaworld
+        if mw is not None and mw.control_demos:
+            res.notes.append(
+                f"Positive control: the prior also holds {mw.control_demos} demonstrations of "
+                f"each target task itself (generated from seed {mw.resolved_control_seed}; "
+                f"D_target from seed {mw.seed}), so retrieval can find the target's own task.")
         read = stages.read_json
         for (task, name), node in plan.retrieve.items():
             if node.key in outputs:
@@ -633,11 +647,6 @@ class DryRunRow:
     cached: bool
     resources: Resources
     inputs: Sequence[str]
-
-
-def _actions_digest(ep: Episode) -> str:
-    actions = np.ascontiguousarray(np.asarray(ep.actions, dtype=np.float32))
-    return hashlib.blake2b(actions.tobytes(), digest_size=16).hexdigest() + str(actions.shape)
 
 
 def _has(ep: Episode, need: str, cameras: Sequence[str]) -> bool:

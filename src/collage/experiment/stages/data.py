@@ -6,8 +6,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from collage.errors import UserError
 from collage.experiment.graph import Stage, stage
-from collage.experiment.stages.common import DatasetSpec, write_dataset
+from collage.experiment.stages.common import (
+    DATASET,
+    DatasetSpec,
+    open_data,
+    read_json,
+    write_dataset,
+)
 
 
 @stage("generate", cost=20.0)
@@ -63,3 +70,41 @@ class UserFiles(Stage):
             DatasetSpec(paths=tuple(self.paths), name=", ".join(self.paths),
                         reader=dict(self.reader), first=self.first),
         )
+
+
+@stage("combine", cost=0.5)
+class Combine(Stage):
+    """One dataset made of the data stages `part:0`, `part:1`, ... (e.g. the prior and the
+    positive control's demonstrations of the target tasks), not copied: `dataset.json`
+    points at the parts' folders, relative to this one (the store keeps every kind's
+    entries side by side, so the path holds wherever the cache is).
+
+    Inputs `target:<task>` are checked against: a part holding a copy of a target
+    demonstration (the same actions, bit for bit) would retrieve it for itself, so the
+    stage refuses it, naming both.
+    """
+
+    name: str
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.data.checks import actions_digest
+
+        parts = sorted((n for n in inputs if n.startswith("part:")), key=lambda n: int(n[5:]))
+        wanted = {}
+        for name in sorted(n for n in inputs if n.startswith("target:")):
+            for ep in open_data(inputs[name]):
+                wanted[actions_digest(ep)] = f"{name[7:]} episode {ep.key!r}"
+        paths: list[str] = []
+        for name in parts:
+            folder = inputs[name]
+            for ep in open_data(folder):
+                if (twin := wanted.get(actions_digest(ep))) is not None:
+                    raise UserError(
+                        f"{self.name}: episode {ep.key!r} of {name} is a copy of the target "
+                        f"demonstration {twin}; it would be retrieved for itself (generate "
+                        "it from another seed)"
+                    )
+            spec = read_json(folder / DATASET)
+            rel = Path("..", "..", folder.parent.name, folder.name)
+            paths += [p if Path(p).is_absolute() else str(rel / p) for p in spec["paths"]]
+        write_dataset(work, DatasetSpec(paths=tuple(paths), name=f"metaworld:{self.name}"))
