@@ -394,3 +394,37 @@ def test_a_control_from_the_targets_seed_is_refused() -> None:
         'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\ncontrol_seed = 0\n')
     with pytest.raises(UserError, match="control_seed: 0 is the targets' seed"):
         parse_config(text, "tiny.toml")
+
+
+def _digests(run_dir: Path) -> dict[str, str]:
+    """sha256 of every file a run wrote, by its path in the run folder, without what may
+    differ between identical runs: stage records (timings, pids), checksums.json (it
+    carries mtimes), the report, and results.json (timings)."""
+    import hashlib
+
+    skip = {"_stage.json", "checksums.json", "results.json", "config.toml"}
+    out = {}
+    for p in sorted(run_dir.rglob("*")):
+        rel = p.relative_to(run_dir)
+        if p.is_file() and p.name not in skip and "report" not in rel.parts:
+            out[str(rel)] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def test_same_inputs_give_the_same_bytes_in_another_run_folder(tmp_path: Path) -> None:
+    runs = []
+    for name in ("a", "b/deeper"):
+        run_dir = tmp_path / name
+        text = _config(run_dir / "cache", methods=("bc", "visual", "motion"), episodes=1)
+        results, _ = _run(text, run_dir)
+        runs.append((run_dir, results))
+    (a, res_a), (b, res_b) = runs
+    da, db = _digests(a), _digests(b)
+    assert len(da) > 20 and da.keys() == db.keys()
+    differ = sorted(k for k in da if da[k] != db[k])
+    assert not differ, differ
+    assert res_a.evaluations == res_b.evaluations
+    # No stage output names the cache or an attempt folder.
+    for p in (a / "cache").rglob("*.json"):
+        if p.name not in ("_stage.json", "checksums.json"):
+            assert str(a) not in p.read_text(), p

@@ -353,3 +353,20 @@ def test_combine_refuses_a_copy_of_a_target_demonstration(tmp_path: Path) -> Non
     with pytest.raises(UserError, match="is a copy of the target demonstration t episode"):
         Combine("prior+control").run({"part:0": prior, "part:1": target, "target:t": target},
                                      copy)
+
+
+def test_a_field_keyed_unless_default_moves_no_key_at_its_default() -> None:
+    from collage.experiment.graph import Stage, keyed_unless_default, stage
+
+    @stage("test-old-shape")
+    class Old(Stage):
+        n: int
+
+    @stage("test-new-shape")
+    class New(Stage):
+        n: int
+        device: str = keyed_unless_default("cpu")
+
+    assert New(1).params() == Old(1).params() == {"n": 1}
+    assert New(1, "cuda").params() == {"n": 1, "device": "cuda"}
+    assert Node(New(1, "cuda")).key != Node(New(1)).key

@@ -75,8 +75,23 @@ class Stage:
         raise NotImplementedError
 
     def params(self) -> dict[str, Any]:
-        """Every field, as plain JSON values: what the key hashes."""
-        return _plain(dataclasses.asdict(self))  # type: ignore[call-overload]
+        """Every field, as plain JSON values: what the key hashes. A field declared with
+        `keyed_unless_default` is left out while it holds its default, so adding one does
+        not move the keys of stages that do not use it."""
+        out = _plain(dataclasses.asdict(self))  # type: ignore[call-overload]
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            if f.metadata.get(_OMIT_DEFAULT) and getattr(self, f.name) == f.default:
+                out.pop(f.name)
+        return out
+
+
+_OMIT_DEFAULT = "collage.keyed_unless_default"
+
+
+def keyed_unless_default(default: Any) -> Any:
+    """A stage field that enters the key only when set to something other than `default`
+    (for a new field whose default reproduces what the stage did before it existed)."""
+    return field(default=default, metadata={_OMIT_DEFAULT: True})
 
 
 # The registry of stage kinds: kind name → class.
