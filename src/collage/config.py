@@ -219,6 +219,14 @@ class EvalConfig:
     at_steps: tuple[Annotated[int, Field(ge=1)], ...] = ()
     # rollouts at the snapshots before the last step (None: `episodes`)
     curve_episodes: Annotated[int, Field(ge=1)] | None = None
+    # Offline evaluation: leave-one-out over D_target, every fold's segments, retrieval,
+    # weights and policies from the other demonstrations, scored on the held-out one.
+    # None: on exactly when env = "none" (nothing else compares the methods then).
+    offline: bool | None = None
+
+    @property
+    def offline_on(self) -> bool:
+        return self.env == "none" if self.offline is None else self.offline
 
     def __post_init__(self) -> None:
         _distinct(self.at_steps, "at_steps: step")

@@ -91,6 +91,23 @@ class EvalRecord:
 
 
 @dataclass(frozen=True)
+class OfflineRecord:
+    """One policy of offline evaluation: target task × method × seed × fold, scored on the
+    fold's held-out target demonstration (collage.policy.offline: log-likelihoods in raw
+    action units, higher is better; squared action errors, lower is better)."""
+
+    task: str
+    method: str
+    seed: int
+    fold: int
+    log_likelihood: float
+    log_likelihood_chunk: float
+    mse: float
+    mse_chunk: float
+    anchors: int
+
+
+@dataclass(frozen=True)
 class StageTime:
     """One stage execution; `seconds` is what it took when computed (also when reused)."""
 
@@ -202,6 +219,8 @@ class RunResults:
     # learning curves: rollouts of the trainings' snapshots before the last step
     # ([eval].at_steps), one record per task × method × seed × step
     curve: list[EvalRecord] = field(default_factory=list)
+    # offline evaluation ([eval].offline): every fold's policies on its held-out demo
+    offline: list[OfflineRecord] = field(default_factory=list)
     weights: list[TaskWeights] = field(default_factory=list)
     compositions: list[Composition] = field(default_factory=list)
     previews: dict[str, str] = field(default_factory=dict)  # task -> path relative to run dir
@@ -238,6 +257,7 @@ class RunResults:
                     "statistics": Statistics.from_dict(stats) if current else None,
                     "evaluations": [EvalRecord.from_json(r) for r in raw.get("evaluations", [])],
                     "curve": [EvalRecord.from_json(r) for r in raw.get("curve", [])],
+                    "offline": [OfflineRecord(**r) for r in raw.get("offline", [])],
                     "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
                     "compositions": [Composition(**r) for r in raw.get("compositions", [])],
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],

@@ -37,13 +37,14 @@ from collage.experiment.results import (
     PREVIEW_DIR,
     Composition,
     EvalRecord,
+    OfflineRecord,
     RunResults,
     StageTime,
     TaskWeights,
 )
 from collage.experiment.stages.common import concat_datasets, first_episodes
-from collage.experiment.stages.data import Combine, GenerateMetaWorld, UserFiles
-from collage.experiment.stages.evaluate import Evaluate
+from collage.experiment.stages.data import Combine, Fold, GenerateMetaWorld, UserFiles
+from collage.experiment.stages.evaluate import Evaluate, Score
 from collage.experiment.stages.features import Embed, FitEncoder
 from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
@@ -95,6 +96,8 @@ class Plan:
     evaluate: dict[tuple[str, str, int], Node] = field(default_factory=dict)
     # learning curves: (task, method, seed, step) → the rollouts of that snapshot
     curve: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
+    # offline evaluation: (task, method, seed, fold) → the held-out demonstration's score
+    offline: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
 
 
@@ -310,48 +313,87 @@ class Runner:
         prior, targets = self._data_nodes(g)
         fitted = {m: self._fit(g, m, prior) for m in self.modalities()}
         prior_emb = {m: self._embed(g, m, prior, fitted[m], "prior") for m in self.modalities()}
-        model = cfg.policy.model
         for task, target in targets.items():
-            # A policy reading frozen visual features gets the embed stages of the target
-            # and the prior (the visual modality's own, when encoder and options agree).
-            features = self._features(g, prior, target, task)
-            segments = g.add(
-                Segment(cfg.segment.epsilon, cfg.segment.min_length),
-                {"target": target},
-                resources=self._resources("segment"),
+            self._task(g, plan, task, target, prior, fitted, prior_emb)
+            if cfg.eval.offline_on:
+                for fold in range(self._target_demos()):
+                    self._fold(g, plan, task, target, fold, prior, fitted, prior_emb)
+        return plan
+
+    def _task(self, g: Graph, plan: Plan, task: str, target: Node, prior: Node,
+              fitted: Mapping[str, Node | None], prior_emb: Mapping[str, Node], *,
+              fold: str = "") -> None:
+        """One target's stages: segments, its embeddings, the retrieved sets, the preview,
+        the weights and every method × seed's training (and rollouts). With `fold` (an
+        offline fold's label) the same stages for that fold's demonstrations, without the
+        preview and the rollouts."""
+        cfg = self.cfg
+        model = cfg.policy.model
+        tag = f"{task} ({fold})" if fold else task  # what progress lines call it
+        # A policy reading frozen visual features gets the embed stages of the target
+        # and the prior (the visual modality's own, when encoder and options agree).
+        features = self._features(g, prior, target, tag)
+        segments = g.add(
+            Segment(cfg.segment.epsilon, cfg.segment.min_length),
+            {"target": target},
+            resources=self._resources("segment"),
+            label=Label(task=tag),
+        )
+        target_emb = {m: self._embed(g, m, target, fitted[m], tag) for m in prior_emb}
+        for s in self.sets:
+            inputs = {"prior": prior, "prior_emb": prior_emb[s.modality],
+                      "target_emb": target_emb[s.modality], "segments": segments}
+            if s.budget_from is not None:
+                inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
+            options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
+            plan.retrieve[(task, s.name)] = g.add(
+                Retrieve(s.name, s.modality, MODALITIES[s.modality].retrieval, options,
+                         model.frame_stack, model.action_chunk),
+                inputs,
+                resources=self._resources("retrieve"),
+                label=Label(task=tag, detail=s.name),
+            )
+        shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
+        if shown and not fold:
+            plan.preview[task] = g.add(
+                MakePreview(task, tuple(shown)),
+                {"target": target, "prior": prior, "segments": segments,
+                 **{f"set:{n}": plan.retrieve[(task, n)] for n in shown}},
+                resources=self._resources("preview"),
                 label=Label(task=task),
             )
-            target_emb = {m: self._embed(g, m, target, fitted[m], task) for m in prior_emb}
-            for s in self.sets:
-                inputs = {"prior": prior, "prior_emb": prior_emb[s.modality],
-                          "target_emb": target_emb[s.modality], "segments": segments}
-                if s.budget_from is not None:
-                    inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
-                options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
-                plan.retrieve[(task, s.name)] = g.add(
-                    Retrieve(s.name, s.modality, MODALITIES[s.modality].retrieval, options,
-                             model.frame_stack, model.action_chunk),
-                    inputs,
-                    resources=self._resources("retrieve"),
-                    label=Label(task=task, detail=s.name),
-                )
-            shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
-            if shown:
-                plan.preview[task] = g.add(
-                    MakePreview(task, tuple(shown)),
-                    {"target": target, "prior": prior, "segments": segments,
-                     **{f"set:{n}": plan.retrieve[(task, n)] for n in shown}},
-                    resources=self._resources("preview"),
-                    label=Label(task=task),
-                )
-            for method in self.methods:
-                if method.needs_weights:
-                    plan.weigh[(task, method.name)] = self._weigh(
-                        g, plan, task, target, features, with_target=method.target_candidate)
-            for method in self.methods:
-                for seed in cfg.run.seeds:
-                    self._train_and_eval(g, plan, task, method, seed, target, prior, features)
-        return plan
+        for method in self.methods:
+            if method.needs_weights:
+                plan.weigh[(task, method.name)] = self._weigh(
+                    g, plan, task, target, features, with_target=method.target_candidate,
+                    tag=tag)
+        for method in self.methods:
+            for seed in cfg.run.seeds:
+                self._train_and_eval(g, plan, task, method, seed, target, prior, features,
+                                     tag=tag, rollouts=not fold)
+
+    def _target_demos(self) -> int:
+        d = self.cfg.data
+        return d.metaworld.target_demos if d.metaworld is not None else d.files.target_demos  # type: ignore[union-attr]
+
+    def _fold(self, g: Graph, plan: Plan, task: str, target: Node, fold: int, prior: Node,
+              fitted: Mapping[str, Node | None], prior_emb: Mapping[str, Node]) -> None:
+        """Offline evaluation's fold `fold` of `task`: the whole per-target pipeline on the
+        other demonstrations (nothing it feeds sees the held-out one), every policy scored
+        on the held-out demonstration."""
+        label = f"fold {fold}"
+        train_on = g.add(Fold(fold, held_out=False), {"data": target},
+                         label=Label(task=task, detail=f"{label}: training demos"))
+        held = g.add(Fold(fold, held_out=True), {"data": target},
+                     label=Label(task=task, detail=f"{label}: held-out demo"))
+        inner = Plan(g)  # the fold's sets, weights and trainings stay out of the report's
+        self._task(g, inner, task, train_on, prior, fitted, prior_emb, fold=label)
+        features = self._features(g, prior, held, f"{task} ({label}, held out)")
+        for (_, method, seed), trained in inner.train.items():
+            plan.offline[(task, method, seed, fold)] = g.add(
+                Score(self.cfg.run.device), {"policy": trained, "held_out": held, **features},
+                resources=self._resources("evaluate"),
+                label=Label(task=task, method=method, seed=seed, detail=label))
 
     def _features(self, g: Graph, prior: Node, target: Node, task: str) -> dict[str, Node]:
         model = self.cfg.policy.model
@@ -457,7 +499,7 @@ class Runner:
                      resources=self._resources("embed"), label=Label(task=name, detail=modality))
 
     def _weigh(self, g: Graph, plan: Plan, task: str, target: Node,
-               features: Mapping[str, Node], *, with_target: bool) -> Node:
+               features: Mapping[str, Node], *, with_target: bool, tag: str = "") -> Node:
         """One reference policy per fused modality (shared by every weighted method) and,
         with the fallback candidate, one for D_target alone; then the softmax."""
         from collage.weighting import TARGET
@@ -470,19 +512,20 @@ class Runner:
         refs = {
             m: g.add(Reference(m, model, optim, reference),
                      {"target": target, "set": plan.retrieve[(task, m)], **features},
-                     resources=res, label=Label(task=task, detail=m))
+                     resources=res, label=Label(task=tag or task, detail=m))
             for m in fused
         }
         if with_target:
             refs[TARGET] = g.add(Reference(TARGET, model, optim, reference),
                                  {"target": target, **features}, resources=res,
-                                 label=Label(task=task, detail="target (leave-one-out)"))
+                                 label=Label(task=tag or task, detail="target (leave-one-out)"))
         return g.add(Weigh(tuple(refs), model, optim, reference),
                      {f"ref:{m}": n for m, n in refs.items()},
-                     label=Label(task=task, detail=", ".join(refs)))
+                     label=Label(task=tag or task, detail=", ".join(refs)))
 
     def _train_and_eval(self, g: Graph, plan: Plan, task: str, method: Method, seed: int,
-                        target: Node, prior: Node, features: Mapping[str, Node]) -> None:
+                        target: Node, prior: Node, features: Mapping[str, Node], *,
+                        tag: str = "", rollouts: bool = True) -> None:
         cfg = self.cfg
         pol = cfg.policy
         res = self._resources("train")
@@ -495,15 +538,15 @@ class Runner:
             inputs["weights"] = plan.weigh[(task, method.name)]
         if method.mixing == "prior":
             inputs["prior"] = prior
-        label = Label(task=task, method=method.name, seed=seed)
-        snapshots = cfg.eval.snapshot_steps(pol.train.steps)
+        label = Label(task=tag or task, method=method.name, seed=seed)
+        snapshots = cfg.eval.snapshot_steps(pol.train.steps) if rollouts else ()
         trained = g.add(
             Train(method.mixing, tuple(s.name for s in sets), pol.profile, pol.model, pol.optim,
                   train_cfg, snapshots),
             inputs, resources=res, label=label,
         )
         plan.train[(task, method.name, seed)] = trained
-        if cfg.eval.env == "none":
+        if cfg.eval.env == "none" or not rollouts:
             return
         evaluation = self._evaluation(task)
         ev_res = self._resources("evaluate", max(1, cfg.run.workers))
@@ -547,7 +590,8 @@ class Runner:
             tmp.write_text(cfg.text)
         started = _now()
         outputs: dict[str, StageOutput] = {}
-        evaluations = {n.key for n in (*plan.evaluate.values(), *plan.curve.values())}
+        evaluations = {n.key for n in (*plan.evaluate.values(), *plan.curve.values(),
+                                       *plan.offline.values())}
 
         def on_event(e: Event) -> None:
             self._progress(e)
@@ -601,6 +645,10 @@ class Runner:
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))
                 res.curve.append(EvalRecord.from_eval(task, method, seed, doc, step))
+        for (task, method, seed, fold), node in plan.offline.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.OFFLINE))
+                res.offline.append(OfflineRecord(task, method, seed, fold, **doc))
         for task, node in plan.preview.items():
             out = outputs.get(node.key)
             if out is not None and out.file(stages.PREVIEW).is_file():

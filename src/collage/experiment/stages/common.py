@@ -32,6 +32,7 @@ REFERENCE = "reference.json"
 WEIGHTS = "weights.json"
 POLICY_DIR = "policy"
 EVAL = "eval.json"
+OFFLINE = "offline.json"
 PREVIEW = "preview.npz"
 
 
@@ -68,6 +69,8 @@ class DatasetSpec:
     name: str
     reader: Mapping[str, Any] = field(default_factory=dict)
     first: int = 0
+    # only these episodes (indices after `first`), in this order; empty: all
+    select: tuple[int, ...] = ()
 
 
 def write_dataset(work: Path, spec: DatasetSpec) -> None:
@@ -79,9 +82,7 @@ def open_data(folder: Path) -> Dataset:
     from collage.data import open_dataset
     from collage.data.options import ReaderOptions
 
-    raw = read_json(folder / DATASET)
-    spec = DatasetSpec(tuple(raw["paths"]), raw["name"], raw.get("reader", {}),
-                       int(raw.get("first", 0)))
+    spec = read_spec(folder)
     options = ReaderOptions(**{k: tuple(v) if isinstance(v, list) else v
                                for k, v in spec.reader.items()})
     parts = []
@@ -90,8 +91,28 @@ def open_data(folder: Path) -> Dataset:
         ds = open_dataset(path, options)
         parts.append(first_episodes(ds, spec.first) if spec.first else ds)
     out = concat_datasets(parts, spec.name)
+    if spec.select:
+        out = Dataset([out[i] for i in spec.select], path=spec.name, format=out.format,
+                      meta=out.meta)
     out.path = spec.name
     return out
+
+
+def read_spec(folder: Path) -> DatasetSpec:
+    raw = read_json(folder / DATASET)
+    return DatasetSpec(tuple(raw["paths"]), raw["name"], raw.get("reader", {}),
+                       int(raw.get("first", 0)), tuple(int(i) for i in raw.get("select", ())))
+
+
+def spec_seen_from(folder: Path) -> DatasetSpec:
+    """The data stage's spec in `folder` with its relative paths made relative to a
+    sibling stage entry (`<store>/<kind>/<key>`): the store keeps every kind's entries
+    side by side, so the paths hold wherever the cache is, and no absolute cache path is
+    written."""
+    spec = read_spec(folder)
+    rel = Path("..", "..", folder.parent.name, folder.name)
+    paths = tuple(p if Path(p).is_absolute() else str(rel / p) for p in spec.paths)
+    return dataclasses.replace(spec, paths=paths)
 
 
 class _Concat(Sequence[Episode]):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -9,10 +10,9 @@ from typing import Any
 from collage.errors import UserError
 from collage.experiment.graph import Stage, stage
 from collage.experiment.stages.common import (
-    DATASET,
     DatasetSpec,
     open_data,
-    read_json,
+    spec_seen_from,
     write_dataset,
 )
 
@@ -104,7 +104,26 @@ class Combine(Stage):
                         f"demonstration {twin}; it would be retrieved for itself (generate "
                         "it from another seed)"
                     )
-            spec = read_json(folder / DATASET)
-            rel = Path("..", "..", folder.parent.name, folder.name)
-            paths += [p if Path(p).is_absolute() else str(rel / p) for p in spec["paths"]]
+            paths += spec_seen_from(folder).paths
         write_dataset(work, DatasetSpec(paths=tuple(paths), name=f"metaworld:{self.name}"))
+
+
+@stage("fold", cost=0.1)
+class Fold(Stage):
+    """Fold `fold` of leave-one-out over the target data stage `data`: every episode but
+    `fold` (`held_out` False: what the fold trains on) or that episode alone (True: what
+    it is scored on). Episode keys stay the target's, so the held-out demonstration is
+    the same episode in both. Nothing is copied."""
+
+    fold: int
+    held_out: bool
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        spec = spec_seen_from(inputs["data"])
+        n = len(spec.select) if spec.select else len(open_data(inputs["data"]))
+        if not 0 <= self.fold < n or n < 2:
+            raise UserError(f"{spec.name}: fold {self.fold} of {n} demonstrations (offline "
+                            "evaluation needs at least 2)")
+        order = list(spec.select) if spec.select else list(range(n))
+        chosen = [order[self.fold]] if self.held_out else order[:self.fold] + order[self.fold + 1:]
+        write_dataset(work, dataclasses.replace(spec, select=tuple(chosen)))

@@ -1,4 +1,5 @@
-"""The evaluation stage: rollouts of a trained policy in a simulator."""
+"""Evaluation stages: rollouts of a trained policy in a simulator; scores on held-out
+target demonstrations (offline evaluation)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from collage.experiment.graph import Stage, stage
-from collage.experiment.stages.common import EVAL, POLICY_DIR, write_json
+from collage.experiment.stages.common import EVAL, OFFLINE, POLICY_DIR, open_data, write_json
 
 VIDEO = "episode0.mp4"
 
@@ -65,3 +66,24 @@ class Evaluate(Stage):
         if doc.get("video_path"):  # the stage folder moves when it is committed
             doc["video_path"] = VIDEO
         write_json(work / EVAL, doc)
+
+
+@stage("score", cost=0.5)
+class Score(Stage):
+    """The held-out demonstration of a fold scored by that fold's policy
+    (collage.policy.offline): action log-likelihood and error in raw action units.
+
+    Inputs: policy (the fold's train stage), held_out (the fold's held-out data stage);
+    features:target and features:prior when the policy reads frozen visual features (the
+    held-out demonstration's own embed stage and the prior's)."""
+
+    device: str
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.experiment.stages.policy import frozen_features
+        from collage.policy.offline import score_held_out
+
+        score = score_held_out(inputs["policy"] / POLICY_DIR / "policy.pt",
+                               open_data(inputs["held_out"]),
+                               features=frozen_features(inputs), device=self.device)
+        write_json(work / OFFLINE, score.to_dict())
