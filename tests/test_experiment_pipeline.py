@@ -25,6 +25,7 @@ from collage.experiment.executors import Event
 from collage.experiment.report import write_report
 from collage.experiment.results import RunResults
 from collage.experiment.runner import Runner
+from collage.experiment.stages.data import Fold
 
 if importlib.util.find_spec("metaworld") is None:
     pytest.skip("Meta-World is an optional extra ('.[sim]')", allow_module_level=True)
@@ -428,3 +429,74 @@ def test_same_inputs_give_the_same_bytes_in_another_run_folder(tmp_path: Path) -
     for p in (a / "cache").rglob("*.json"):
         if p.name not in ("_stage.json", "checksums.json"):
             assert str(a) not in p.read_text(), p
+
+
+def _ancestors_avoiding(node, target_key: str, stop_kind: str) -> bool:  # type: ignore[no-untyped-def]
+    """Whether every path from `node` up to the node `target_key` passes a `stop_kind`."""
+    if node.key == target_key:
+        return False
+    if node.kind == stop_kind:
+        return True
+    return all(_ancestors_avoiding(dep, target_key, stop_kind) for _, dep in node.inputs)
+
+
+def test_offline_folds_never_see_their_held_out_demo(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    root, _, _ = first
+    text = _config(root / "cache", methods=("bc", "visual", "collage")).replace(
+        "[eval]\n", "[eval]\noffline = true\n")
+    cfg = parse_config(text, "tiny.toml")
+    runner = Runner(cfg, tmp_path / "plan")
+    plan = runner.plan()
+    assert len(plan.offline) == 3 * 2  # methods × folds (one seed)
+    (target,) = [n for n in plan.graph if n.kind == "generate" and n.stage.name == "door-lock"]
+    for (_, method, _, fold), score in plan.offline.items():
+        policy, held = score.input("policy"), score.input("held_out")
+        assert held.stage.fold == fold and held.stage.held_out
+        # Segments, retrieval, weights and training reach the target only through the
+        # fold's own selection of the other demonstrations.
+        assert _ancestors_avoiding(policy, target.key, "fold"), method
+        folds = [n for n in _all_ancestors(policy) if n.kind == "fold"]
+        assert folds and all(n.stage == Fold(fold, held_out=False) for n in folds)
+    # The final (not offline) trainings are unchanged by adding offline evaluation.
+    base = Runner(parse_config(_config(root / "cache", methods=("bc", "visual", "collage")),
+                               "tiny.toml"), tmp_path / "base").plan()
+    assert {k: n.key for k, n in base.train.items()} == {k: n.key for k, n in plan.train.items()}
+
+
+def _all_ancestors(node):  # type: ignore[no-untyped-def]
+    seen, todo = {}, [node]
+    while todo:
+        n = todo.pop()
+        for _, dep in n.inputs:
+            if dep.key not in seen:
+                seen[dep.key] = dep
+                todo.append(dep)
+    return list(seen.values())
+
+
+def test_offline_scores_each_fold_on_its_held_out_demo(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    import math
+
+    root, _, _ = first
+    text = _config(root / "cache", methods=("bc", "visual")).replace(
+        "[eval]\n", "[eval]\nenv = \"none\"\n")
+    results, events = _run(text, tmp_path / "run")
+    assert not results.evaluations
+    records = sorted(results.offline, key=lambda r: (r.method, r.fold))
+    assert [(r.method, r.fold) for r in records] == [
+        ("bc", 0), ("bc", 1), ("visual", 0), ("visual", 1)]
+    for r in records:
+        assert r.anchors > 20
+        assert all(math.isfinite(v) for v in (r.log_likelihood, r.log_likelihood_chunk))
+        assert r.mse >= 0 and r.mse_chunk >= 0
+    # Different held-out demos (different lengths or actions) give different scores.
+    assert records[0] != records[1]
+    held = [e.output.path for e in events if e.node.kind == "fold" and e.node.stage.held_out]
+    from collage.experiment.stages.common import open_data
+
+    keys = sorted(ep.key for folder in held for ep in open_data(folder))
+    assert len(keys) == 2 and keys[0] != keys[1]
