@@ -14,10 +14,13 @@ import pytest
 from collage.experiment.results import EvalRecord, RunResults, TaskWeights
 from collage.experiment.stats import (
     AVERAGE,
+    Sample,
     Statistics,
     average_ranks,
     bootstrap_means,
     compute_statistics,
+    hierarchical_means,
+    paired_differences,
     spearman,
     wilson_interval,
     z_value,
@@ -217,7 +220,7 @@ def test_different_start_states_are_not_paired() -> None:
         tuple(2000 + e for e in range(5)),
     )
     d = compute_statistics(run([c, b])).difference("bc", "door-lock")
-    assert d is not None and d.mean is None and "different states" in d.note
+    assert d is not None and d.mean is None and "different start states" in d.note
 
 
 def test_no_collage_no_differences() -> None:
@@ -293,7 +296,7 @@ def test_statistics_roundtrip_through_results_json(tmp_path: Path) -> None:
     results = run(evals, seeds=(0, 1))
     results.save(tmp_path)
     raw = json.loads((tmp_path / "results.json").read_text())
-    assert raw["statistics"]["version"] == 1 and raw["statistics"]["bootstrap_seed"] == 0
+    assert raw["statistics"]["version"] == 2 and raw["statistics"]["bootstrap_seed"] == 0
     assert raw["evaluations"][0]["successes"] == [True, True, False, True]
     assert raw["evaluations"][0]["start_seeds"] == [1000, 1001, 1002, 1003]
     loaded = RunResults.load(tmp_path)
@@ -347,7 +350,138 @@ def test_statistics_of_another_version_are_recomputed_and_malformed_ones_refused
     raw["statistics"]["version"] = 0
     path.write_text(json.dumps(raw))
     assert RunResults.load(tmp_path).statistics is None  # the report computes them anew
-    raw["statistics"] = {"version": 1, "cells": [{"method": "bc"}]}
+    raw["statistics"] = {"version": 2, "cells": [{"method": "bc"}]}
     path.write_text(json.dumps(raw))
     with pytest.raises(UserError, match="not a valid results file"):
         RunResults.load(tmp_path)
+
+
+# --- seeds+episodes (hierarchical) bootstrap -------------------------------------------------
+
+
+def test_hierarchical_with_one_seed_is_the_episode_bootstrap() -> None:
+    values = np.array([1.0] * 7 + [0.0] * 10 + [-1.0] * 3)
+    one = hierarchical_means([values], 2000, np.random.default_rng(5))
+    np.testing.assert_array_equal(one, bootstrap_means(values, 2000, np.random.default_rng(5)))
+    # and in a run: one training seed, both intervals are the same numbers
+    good, bad = [1] * 15 + [0] * 5, [1] * 5 + [0] * 15
+    d = compute_statistics(run(_two_methods([good], [bad]))).difference("bc", "door-lock")
+    assert d is not None and d.seeds == 1 and (d.seeds_lo, d.seeds_hi) == (d.lo, d.hi)
+    c = compute_statistics(run(_two_methods([good], [bad]))).cell("collage", "door-lock")
+    assert c is not None and c.seeds_lo is not None and c.seeds_hi is not None
+
+
+def test_hierarchical_matches_index_resampling_and_its_closed_form_variance() -> None:
+    rng = np.random.default_rng(11)
+    groups = [(rng.random(12) < p).astype(float) for p in (0.1, 0.5, 0.9, 0.3)]
+    reps = hierarchical_means(groups, 40_000, np.random.default_rng(0))
+    # direct: draw 4 seed indices, then 12 episode indices within each drawn seed
+    direct = np.random.default_rng(1)
+    g = np.stack(groups)
+    seeds = direct.integers(0, 4, size=(40_000, 4))
+    eps = direct.integers(0, 12, size=(40_000, 4, 12))
+    naive = g[seeds[..., None], eps].mean(axis=(1, 2))
+    # Var = (var of seed means + mean within-seed var / n) / seeds (population variances)
+    means = g.mean(axis=1)
+    var = (means.var() + np.mean(g.var(axis=1)) / 12) / 4
+    for r in (reps, naive):
+        assert r.mean() == pytest.approx(g.mean(), abs=0.003)
+        assert r.var() == pytest.approx(var, rel=0.04)
+    # one unit per seed: rliable's stratified bootstrap over runs (runs only)
+    runs = [np.array([x]) for x in (0.2, 0.4, 0.9)]
+    r1 = hierarchical_means(runs, 40_000, np.random.default_rng(2))
+    assert r1.var() == pytest.approx(np.var([0.2, 0.4, 0.9]) / 3, rel=0.04)
+
+
+def test_seeds_that_differ_widen_the_hierarchical_interval() -> None:
+    # 8 seeds: COLLAGE either solves the task or fails it, per training seed; BC is steady.
+    collage = [[1] * 20 if s % 2 else [0] * 20 for s in range(8)]
+    bc = [[1, 0] * 10 for _ in range(8)]
+    stats = compute_statistics(run(_two_methods(collage, bc), seeds=tuple(range(8))))
+    d = stats.difference("bc", "door-lock")
+    assert d is not None and d.seeds == 8 and d.units == 160
+    assert d.lo is not None and d.hi is not None
+    assert d.seeds_lo is not None and d.seeds_hi is not None
+    assert d.seeds_hi - d.seeds_lo > 2 * (d.hi - d.lo)
+    c = stats.cell("collage", "door-lock")
+    assert c is not None and c.seeds_lo is not None and c.seeds_hi is not None
+    assert c.seeds_hi - c.seeds_lo > 2 * (c.hi - c.lo)  # wider than the pooled Wilson
+    assert compute_statistics(run(_two_methods(collage, bc), seeds=tuple(range(8)))) == stats
+
+
+def test_seeds_that_agree_keep_the_hierarchical_interval_near_the_episode_one() -> None:
+    x = [1] * 12 + [0] * 8
+    y = [1] * 4 + [0] * 16
+    stats = compute_statistics(run(_two_methods([x] * 6, [y] * 6), seeds=tuple(range(6))))
+    d = stats.difference("bc", "door-lock")
+    assert d is not None and d.lo is not None and d.hi is not None
+    assert d.seeds_lo is not None and d.seeds_hi is not None
+    assert (d.seeds_hi - d.seeds_lo) == pytest.approx(d.hi - d.lo, rel=0.15)
+
+
+# --- references ------------------------------------------------------------------------------
+
+
+def test_each_reference_has_its_own_table_and_a_baseline_is_subtracted() -> None:
+    a = [1] * 14 + [0] * 6
+    b = [1] * 8 + [0] * 12
+    c = [1] * 2 + [0] * 18
+    evals = [record("door-lock", "collage", 0, a), record("door-lock", "bc", 0, b),
+             record("door-lock", "visual", 0, c)]
+    stats = compute_statistics(run(evals, methods=("bc", "visual", "collage")))
+    assert stats.references == ("collage", "bc")
+    cb = stats.difference("bc", "door-lock")  # COLLAGE − BC
+    assert cb is not None and (cb.minuend, cb.subtrahend) == ("collage", "bc")
+    assert cb.mean == pytest.approx(30.0)
+    vb = stats.difference("visual", "door-lock", reference="bc")  # visual − BC
+    assert vb is not None and (vb.minuend, vb.subtrahend) == ("visual", "bc")
+    assert vb.mean == pytest.approx(-30.0)
+    bc_collage = stats.difference("collage", "door-lock", reference="bc")  # COLLAGE − BC
+    assert bc_collage is not None and bc_collage.mean == cb.mean
+    assert (bc_collage.lo, bc_collage.hi, bc_collage.seeds_lo) == (cb.lo, cb.hi, cb.seeds_lo)
+    assert {d.reference for d in stats.differences} == {"collage", "bc"}
+
+
+def test_paired_differences_are_generic_over_unit_values() -> None:
+    # Held-out log-likelihoods, say: 3 items per seed, named by id, in nats (scale 1).
+    samples = {
+        ("door-lock", "collage", 0): Sample(np.array([-1.0, -2.0, -1.5]), ("a", "b", "c")),
+        ("door-lock", "bc", 0): Sample(np.array([-2.0, -2.5, -2.0]), ("a", "b", "c")),
+        ("door-lock", "visual", 0): Sample(np.array([-3.0, -2.0, -1.0]), ("x", "y", "z")),
+    }
+    rows, notes = paired_differences(samples, tasks=("door-lock",), methods=("bc", "visual",
+                                     "collage"), seeds=(0,), scale=1.0, unit="item",
+                                     resamples=500)
+    got = {(d.reference, d.other, d.task): d for d in rows}
+    d = got[("collage", "bc", "door-lock")]
+    assert d.mean == pytest.approx(2 / 3) and d.units == 3 and notes == []
+    assert "items differ" in got[("collage", "visual", "door-lock")].note
+    assert got[("collage", "bc", AVERAGE)].mean == d.mean
+
+
+# --- learning curves -------------------------------------------------------------------------
+
+
+def _at(r: EvalRecord, step: int) -> EvalRecord:
+    return dataclasses.replace(r, step=step)
+
+
+def test_curve_combines_the_final_rollouts_and_the_snapshots() -> None:
+    final = [_at(r, 600) for r in _two_methods([[1] * 8 + [0] * 2], [[1] * 4 + [0] * 6])]
+    early = [_at(r, 200) for r in _two_methods([[1] * 2 + [0] * 3], [[1] * 4 + [0] * 1])]
+    results = run(final)
+    results.curve = early
+    stats = compute_statistics(results)
+    assert stats.curve_steps == (200, 600)
+    assert stats.cell("collage", "door-lock").step == 600  # type: ignore[union-attr]
+    c200 = stats.curve_cell("collage", "door-lock", 200)
+    assert c200 is not None and c200.mean == pytest.approx(40.0) and c200.n == 5
+    lo, hi = wilson_interval(2, 5)
+    assert (c200.lo, c200.hi) == pytest.approx((100 * lo, 100 * hi))
+    assert stats.curve_cell("collage", "door-lock", 600) == stats.cell("collage", "door-lock")
+    d200 = stats.curve_difference("collage", "door-lock", 200)  # COLLAGE − BC at 200
+    assert d200 is not None and d200.mean == pytest.approx(-40.0) and d200.step == 200
+    d600 = stats.curve_difference("collage", AVERAGE, 600)
+    assert d600 is not None and d600.mean == pytest.approx(40.0)
+    assert stats.curve_difference("bc", "door-lock", 200) is None  # BC is the reference
+    assert compute_statistics(run(final)).curve == ()  # no snapshots, no curve

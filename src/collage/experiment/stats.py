@@ -1,4 +1,4 @@
-"""Statistics of a run's evaluations: intervals, paired differences, weight–success ranks.
+"""Statistics of a run's evaluations: intervals, paired differences, curves, weight ranks.
 
 Computed from `RunResults` alone (so from `results.json`, without the run's models), pure
 numpy and deterministic: the bootstrap's generator is seeded from `seed` (recorded in the
@@ -10,26 +10,45 @@ change when a method is added to or removed from the run.
   a Wilson score interval for the proportion of successes over all rollouts of all seeds
   pooled (n = seeds × rollouts). The average's interval pools the rollouts of every task,
   which for equal rollouts per task is conservative for the mean of the task rates (the
-  binomial variance of the pooled rate is at least the stratified one).
-- **differences**: COLLAGE − each other method, in percentage points, paired by
-  (training seed, episode): episode e of every method and seed starts from the same
-  simulator state. Percentile bootstrap over the paired units within each task; for the
-  average, each replicate resamples every task's units and averages the task means.
+  binomial variance of the pooled rate is at least the stratified one). Beside it, the
+  "seeds+episodes" interval (below).
+- **differences**: for each reference of `REFERENCES` (COLLAGE, BC), its paired difference
+  with every other method, in percentage points: COLLAGE − X, and X − BC (a reference that
+  is a baseline is subtracted, so a positive number always favours the retrieval method).
+  Paired by (training seed, episode): episode e of every method and seed starts from the
+  same simulator state. Two percentile bootstrap intervals:
+  "episodes" resamples the paired (seed, episode) units within each task as if
+  independent, so it describes the rollout noise of the policies this run trained;
+  "seeds+episodes" (hierarchical) resamples the training seeds, then the episodes within
+  each drawn seed, so it also counts what another training seed would give, and is the
+  one a claim about a method rests on. Both are stratified by task: for the average each
+  replicate draws within every task independently and averages the task means.
+- **curve** / **curve_differences** (runs with `[eval].at_steps`): the cells and the paired
+  differences to BC at each training step, over the final policies' rollouts and those of
+  the training's snapshots (`RunResults.curve`). Every point is a checkpoint of one
+  training whose learning-rate schedule spans all its steps, not a shorter run.
 - **spearman**: per task, Spearman's ρ between COLLAGE's modality weights and the success
   rates of the single-modality methods (average ranks for ties); undefined (None), not 0,
   when fewer than 3 modalities pair up or either side is constant.
 
-The intervals describe the rollout noise of the policies this run trained; with a few
-training seeds they say little about what another training seed would give (the std over
-seeds is the only view of that).
+The paired statistics are generic over records of (task, method, seed, unit) → value
+(`Sample`): rollout successes here, and any other per-unit score (e.g. held-out
+log-likelihoods) through `paired_differences` with its own `scale`.
+
+Why not `rliable`: its stratified bootstrap is a few lines (below) and it would pull in a
+dependency with arch and scipy; it also resamples runs only, with no level for the
+episodes within a run. `hierarchical_means` with one unit per seed is rliable's stratified
+bootstrap over runs; tests/test_stats.py checks it against a direct index-resampling
+implementation and against the two-stage bootstrap's closed-form variance.
 """
 
 from __future__ import annotations
 
 import zlib
-from collections import defaultdict
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, replace
+from collections import OrderedDict, defaultdict
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from statistics import NormalDist
 from typing import Any
 
@@ -38,17 +57,34 @@ import numpy as np
 from collage.experiment.methods import METHODS, RetrievedSet
 from collage.experiment.results import EvalRecord, RunResults
 
-VERSION = 1
+VERSION = 2
 AVERAGE = "Avg."  # the `task` of the average over tasks (the report's last column)
-REFERENCE = "collage"
 CONFIDENCE = 0.95
 RESAMPLES = 10_000
 SEED = 0
+WEIGHTED = "collage"  # the method whose weights the Spearman ranks read
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A method every other one is compared with, paired: `method − other` when `ahead`
+    (the method under test), else `other − method` (a baseline)."""
+
+    method: str
+    ahead: bool
+
+    def pair(self, other: str) -> tuple[str, str]:
+        """(minuend, subtrahend) of the difference with `other`."""
+        return (self.method, other) if self.ahead else (other, self.method)
+
+
+REFERENCES: tuple[Reference, ...] = (Reference("collage", True), Reference("bc", False))
+CURVE_REFERENCES: tuple[Reference, ...] = (Reference("bc", False),)
 
 
 @dataclass(frozen=True)
 class CellStats:
-    """One method on one task (or on AVERAGE). Rates in percent."""
+    """One method on one task (or on AVERAGE) at one training step. Rates in percent."""
 
     method: str
     task: str
@@ -60,20 +96,34 @@ class CellStats:
     std: float  # population std over seeds (ddof=0)
     lo: float  # Wilson score interval of successes / n
     hi: float
+    # hierarchical (seeds+episodes) percentile bootstrap interval of the pooled rate;
+    # None without per-episode records
+    seeds_lo: float | None = None
+    seeds_hi: float | None = None
+    step: int = 0  # the training step of the evaluated policies (0: not recorded)
 
 
 @dataclass(frozen=True)
 class PairedDifference:
-    """COLLAGE − `baseline` on one task (or AVERAGE), percentage points, bootstrap CI."""
+    """`minuend − subtrahend` on one task (or AVERAGE) at one training step, percentage
+    points, with the "episodes" and the "seeds+episodes" bootstrap intervals."""
 
     task: str
-    baseline: str
+    reference: str  # the reference whose table it belongs to
+    other: str  # the method compared with it
+    minuend: str
+    subtrahend: str
     units: int  # paired (seed, episode) units (summed over tasks for AVERAGE)
     mean: float | None
-    lo: float | None
+    lo: float | None  # episodes only
     hi: float | None
     excludes_zero: bool
     note: str = ""
+    seeds: int = 0  # training seeds paired (the fewest of any task for AVERAGE)
+    seeds_lo: float | None = None  # seeds+episodes
+    seeds_hi: float | None = None
+    seeds_excludes_zero: bool = False
+    step: int = 0
 
 
 @dataclass(frozen=True)
@@ -94,20 +144,42 @@ class Statistics:
     confidence: float
     std: str
     interval: str
-    reference: str
+    references: tuple[str, ...]
     bootstrap_resamples: int
     bootstrap_seed: int
+    hierarchical: str = ""
     cells: tuple[CellStats, ...] = ()
     differences: tuple[PairedDifference, ...] = ()
     spearman: tuple[WeightRank, ...] = ()
     notes: tuple[str, ...] = ()
+    # learning curves: every step's cells and differences to CURVE_REFERENCES (the final
+    # step's too); empty for runs without snapshots
+    curve_steps: tuple[int, ...] = ()
+    curve: tuple[CellStats, ...] = ()
+    curve_differences: tuple[PairedDifference, ...] = ()
 
     def cell(self, method: str, task: str) -> CellStats | None:
         return next((c for c in self.cells if c.method == method and c.task == task), None)
 
-    def difference(self, baseline: str, task: str) -> PairedDifference | None:
+    def difference(
+        self, other: str, task: str, reference: str = "collage"
+    ) -> PairedDifference | None:
+        """The final policies' difference of `reference` with `other` on `task`."""
         return next(
-            (d for d in self.differences if d.baseline == baseline and d.task == task), None
+            (d for d in self.differences
+             if d.reference == reference and d.other == other and d.task == task), None
+        )
+
+    def curve_cell(self, method: str, task: str, step: int) -> CellStats | None:
+        return next((c for c in self.curve
+                     if c.method == method and c.task == task and c.step == step), None)
+
+    def curve_difference(
+        self, other: str, task: str, step: int, reference: str = "bc"
+    ) -> PairedDifference | None:
+        return next(
+            (d for d in self.curve_differences if d.reference == reference
+             and d.other == other and d.task == task and d.step == step), None
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -126,10 +198,14 @@ class Statistics:
         return cls(
             **{
                 **raw,
+                "references": tuple(raw["references"]),
                 "cells": rows(CellStats, raw.get("cells", [])),
                 "differences": rows(PairedDifference, raw.get("differences", [])),
                 "spearman": rows(WeightRank, raw.get("spearman", [])),
                 "notes": tuple(raw.get("notes", [])),
+                "curve_steps": tuple(raw.get("curve_steps", [])),
+                "curve": rows(CellStats, raw.get("curve", [])),
+                "curve_differences": rows(PairedDifference, raw.get("curve_differences", [])),
             }
         )
 
@@ -212,10 +288,226 @@ def bootstrap_means(values: np.ndarray, resamples: int, rng: np.random.Generator
     return draws @ distinct / values.size
 
 
+def hierarchical_means(
+    groups: Sequence[np.ndarray], resamples: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Two-stage bootstrap: `resamples` means of the units of len(groups) groups (training
+    seeds) drawn with replacement, each drawn group's units drawn with replacement.
+
+    A group drawn c times contributes c independent resamples of its n units, whose
+    value counts add up to one multinomial of c·n draws: so each replicate costs one
+    multinomial per group, whatever n. The replicate is the mean over all drawn units
+    (for groups of equal size, the mean of the drawn groups' means). One group: exactly
+    `bootstrap_means` on the same generator.
+    """
+    groups = [np.asarray(g, dtype=np.float64) for g in groups]
+    if not groups or any(g.size == 0 for g in groups):
+        raise ValueError("hierarchical_means: an empty group")
+    if len(groups) == 1:
+        return bootstrap_means(groups[0], resamples, rng)
+    s = len(groups)
+    chosen = rng.multinomial(s, np.full(s, 1 / s), size=resamples)  # [B, groups]
+    total = np.zeros(resamples)
+    drawn = np.zeros(resamples)
+    for j, g in enumerate(groups):
+        distinct, counts = np.unique(g, return_counts=True)
+        n = chosen[:, j] * g.size
+        total += rng.multinomial(n, counts / g.size) @ distinct
+        drawn += n
+    return total / drawn
+
+
 def _percentile_interval(reps: np.ndarray, confidence: float) -> tuple[float, float]:
     alpha = (1 - confidence) / 2
     lo, hi = np.quantile(reps, [alpha, 1 - alpha])
     return float(lo), float(hi)
+
+
+# --- per-unit records --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sample:
+    """The per-unit values of one (task, method, seed): `values[u]` is unit u's, `units[u]`
+    what makes it the same unit for every method (an episode's start state, a held-out
+    item's id; empty: by position). `missing`: why there are no values (then empty)."""
+
+    values: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    units: tuple[Any, ...] = ()
+    missing: str = ""
+
+
+Samples = Mapping[tuple[str, str, int], Sample]  # (task, method, seed) → its units
+
+
+def samples_of(records: Iterable[EvalRecord]) -> dict[tuple[str, str, int], Sample]:
+    """Rollout successes (1/0) per episode, the episodes named by their start states."""
+    out: dict[tuple[str, str, int], Sample] = {}
+    for r in records:
+        key = (r.task, r.method, r.seed)
+        if not r.successes:
+            out[key] = Sample(missing="no per-episode records (results.json from an older "
+                              "collage)")
+        else:
+            out[key] = Sample(np.asarray(r.successes, dtype=np.float64), r.start_seeds)
+    return out
+
+
+@dataclass(frozen=True)
+class _Replicates:
+    units: int
+    seeds: int
+    mean: float
+    episodes: np.ndarray
+    hierarchical: np.ndarray
+
+
+def _paired_seeds(
+    a: Mapping[int, Sample], b: Mapping[int, Sample], seeds: Sequence[int], unit: str
+) -> tuple[list[np.ndarray] | None, str]:
+    """Per training seed, the differences a − b over the units both have, or a reason."""
+    diffs: list[np.ndarray] = []
+    for s in [s for s in seeds if s in a and s in b]:
+        sa, sb = a[s], b[s]
+        if sa.missing or sb.missing:
+            return None, sa.missing or sb.missing
+        if sa.units and sb.units and sa.units != sb.units:
+            return None, (f"seed {s}: the two methods' {unit}s differ (different start "
+                          "states or items)")
+        if sa.values.size != sb.values.size:
+            return None, f"seed {s}: the two methods have different numbers of {unit}s"
+        if sa.values.size:
+            diffs.append(sa.values - sb.values)
+    if not diffs:
+        return None, "no training seed evaluated for both"
+    return diffs, ""
+
+
+def _row(task: str, ref: Reference, other: str, step: int, rep: _Replicates, scale: float,
+         confidence: float) -> PairedDifference:
+    lo, hi = _percentile_interval(rep.episodes, confidence)
+    hlo, hhi = _percentile_interval(rep.hierarchical, confidence)
+    minuend, subtrahend = ref.pair(other)
+    return PairedDifference(
+        task, ref.method, other, minuend, subtrahend, rep.units, scale * rep.mean,
+        scale * lo, scale * hi, lo > 0 or hi < 0, "", rep.seeds, scale * hlo, scale * hhi,
+        hlo > 0 or hhi < 0, step,
+    )
+
+
+def _undefined(task: str, ref: Reference, other: str, step: int, why: str) -> PairedDifference:
+    minuend, subtrahend = ref.pair(other)
+    return PairedDifference(task, ref.method, other, minuend, subtrahend, 0, None, None, None,
+                            False, why, step=step)
+
+
+def paired_differences(
+    samples: Samples,
+    *,
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    references: Sequence[Reference] = REFERENCES,
+    step: int = 0,
+    scale: float = 100.0,
+    unit: str = "episode",
+    confidence: float = CONFIDENCE,
+    resamples: int = RESAMPLES,
+    seed: int = SEED,
+) -> tuple[list[PairedDifference], list[str]]:
+    """Each reference's paired difference with every other method of `methods`, per task
+    and on AVERAGE, with both bootstrap intervals (values × `scale`); and notes."""
+    per: dict[tuple[str, str], dict[int, Sample]] = defaultdict(dict)
+    for (t, m, s), sample in samples.items():
+        per[(t, m)][s] = sample
+    order = list(seeds) + sorted({s for (_, _, s) in samples} - set(seeds))
+    out: list[PairedDifference] = []
+    notes: list[str] = []
+    for ref in references:
+        if ref.method not in methods:
+            notes.append(f"no paired differences to {ref.method}: the run has no "
+                         f"{ref.method} evaluations")
+            continue
+        for other in (m for m in methods if m != ref.method):
+            minuend, subtrahend = ref.pair(other)
+            data = (tuple(_data_key(per[(t, m)], order) for t in tasks
+                          for m in (minuend, subtrahend)))
+            key = ("pair", minuend, subtrahend, step, scale, unit, confidence, resamples, seed,
+                   tuple(tasks), tuple(order), data)
+            rows = _memo(key, partial(_comparison, per, order, tasks, Reference(minuend, True),
+                                      subtrahend, step, scale, unit, confidence, resamples,
+                                      seed))
+            # The same comparison in two tables (COLLAGE − BC): the same numbers.
+            out += [replace(d, reference=ref.method, other=other) for d in rows]
+    return out, notes
+
+
+def _comparison(
+    per: Mapping[tuple[str, str], Mapping[int, Sample]], order: Sequence[int],
+    tasks: Sequence[str], ref: Reference, other: str, step: int, scale: float, unit: str,
+    confidence: float, resamples: int, seed: int,
+) -> list[PairedDifference]:
+    """`ref.method − other` per task and on AVERAGE."""
+    minuend, subtrahend = ref.pair(other)
+    out: list[PairedDifference] = []
+    reps: dict[str, _Replicates] = {}
+    for t in tasks:
+        diffs, why = _paired_seeds(per.get((t, minuend), {}), per.get((t, subtrahend), {}),
+                                   order, unit)
+        if diffs is None:
+            out.append(_undefined(t, ref, other, step, why))
+            continue
+        pooled = np.concatenate(diffs)
+        names = (t, minuend, subtrahend)
+        reps[t] = _Replicates(
+            pooled.size, len(diffs), float(pooled.mean()),
+            bootstrap_means(pooled, resamples, _generator(seed, *names)),
+            hierarchical_means(diffs, resamples, _generator(seed, *names)))
+        out.append(_row(t, ref, other, step, reps[t], scale, confidence))
+    out.append(_average(tasks, ref, other, step, reps, out, scale, confidence))
+    return out
+
+
+# results.json is saved (so its statistics computed) after every evaluation stage, and
+# one stage changes one record: comparisons and cells whose records did not change are
+# looked up here by the content of their records (a bounded memo of small rows).
+_MEMO: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+_MEMO_SIZE = 4096
+
+
+def _memo(key: tuple[Any, ...], compute: Callable[[], Any]) -> Any:
+    if key in _MEMO:
+        _MEMO.move_to_end(key)
+        return _MEMO[key]
+    value = _MEMO[key] = compute()
+    while len(_MEMO) > _MEMO_SIZE:
+        _MEMO.popitem(last=False)
+    return value
+
+
+def _data_key(samples: Mapping[int, Sample], order: Sequence[int]) -> tuple[Any, ...]:
+    return tuple((s, samples[s].units, samples[s].values.tobytes(), samples[s].missing)
+                 for s in order if s in samples)
+
+
+def _average(tasks: Sequence[str], ref: Reference, other: str, step: int,
+             reps: Mapping[str, _Replicates], rows: Sequence[PairedDifference], scale: float,
+             confidence: float) -> PairedDifference:
+    """The mean over tasks: replicate b averages every task's replicate b (each drawn
+    within its task, independently: stratified by task)."""
+    if len(tasks) == 1:
+        return replace(rows[-1], task=AVERAGE)
+    missing = [t for t in tasks if t not in reps]
+    if missing:
+        why = next(d.note for d in rows if d.task == missing[0] and d.other == other
+                   and d.reference == ref.method and d.step == step)
+        return _undefined(AVERAGE, ref, other, step, f"not every task pairs ({missing[0]}: {why})")
+    avg = _Replicates(
+        sum(reps[t].units for t in tasks), min(reps[t].seeds for t in tasks),
+        float(np.mean([reps[t].mean for t in tasks])),
+        np.mean([reps[t].episodes for t in tasks], axis=0),
+        np.mean([reps[t].hierarchical for t in tasks], axis=0))
+    return _row(AVERAGE, ref, other, step, avg, scale, confidence)
 
 
 # --- over a run --------------------------------------------------------------------------------
@@ -228,15 +520,40 @@ def _successes(r: EvalRecord) -> int:
     return round(r.success_rate * r.episodes)
 
 
-def _by_cell(results: RunResults) -> dict[tuple[str, str], dict[int, EvalRecord]]:
+def _by_cell(records: Iterable[EvalRecord]) -> dict[tuple[str, str], dict[int, EvalRecord]]:
     per: dict[tuple[str, str], dict[int, EvalRecord]] = defaultdict(dict)
-    for r in results.evaluations:
+    for r in records:
         per[(r.method, r.task)][r.seed] = r
     return per
 
 
+@dataclass(frozen=True)
+class _Bootstrap:
+    confidence: float
+    resamples: int
+    seed: int
+
+
+def _seeds_interval(
+    method: str, records: Sequence[Sequence[EvalRecord]], boot: _Bootstrap
+) -> tuple[float | None, float | None]:
+    """The seeds+episodes interval of a cell (records[i]: seed i's, one per task), drawn
+    within each task (stratified) and averaged over tasks; None without per-episode
+    records."""
+    if any(not r.successes for rs in records for r in rs):
+        return None, None
+    reps = []
+    for j in range(len(records[0])):
+        groups = [np.asarray(rs[j].successes, dtype=np.float64) for rs in records]
+        rng = _generator(boot.seed, "cell", records[0][j].task, method)
+        reps.append(hierarchical_means(groups, boot.resamples, rng))
+    lo, hi = _percentile_interval(np.mean(reps, axis=0), boot.confidence)
+    return 100 * lo, 100 * hi
+
+
 def _cell(
-    method: str, task: str, records: Sequence[Sequence[EvalRecord]], confidence: float
+    method: str, task: str, records: Sequence[Sequence[EvalRecord]], boot: _Bootstrap,
+    step: int,
 ) -> CellStats:
     """records[i]: the records of seed i (one per task averaged over)."""
     seeds = tuple(rs[0].seed for rs in records)
@@ -244,7 +561,8 @@ def _cell(
     counts = {sum(r.episodes for r in rs) for rs in records}
     n = sum(r.episodes for rs in records for r in rs)
     k = sum(_successes(r) for rs in records for r in rs)
-    lo, hi = wilson_interval(k, n, confidence) if n else (0.0, 1.0)
+    lo, hi = wilson_interval(k, n, boot.confidence) if n else (0.0, 1.0)
+    seeds_lo, seeds_hi = _seeds_interval(method, records, boot) if n else (None, None)
     return CellStats(
         method=method,
         task=task,
@@ -256,25 +574,39 @@ def _cell(
         std=100 * float(per_seed.std()),
         lo=100 * lo,
         hi=100 * hi,
+        seeds_lo=seeds_lo,
+        seeds_hi=seeds_hi,
+        step=step,
     )
 
 
-def _cells(results: RunResults, methods: Sequence[str], confidence: float) -> list[CellStats]:
-    per = _by_cell(results)
+def _cells(results: RunResults, records: Sequence[EvalRecord], methods: Sequence[str],
+           boot: _Bootstrap, step: int) -> list[CellStats]:
+    per = _by_cell(records)
+    order = _seed_order(results)
     out: list[CellStats] = []
     for m in methods:
-        for t in results.tasks:
-            recs = [per[(m, t)][s] for s in sorted(per[(m, t)], key=_seed_order(results))]
-            if recs:
-                out.append(_cell(m, t, [[r] for r in recs], confidence))
-        if len(results.tasks) > 1:
-            # The benchmark score of a seed: its mean over tasks, for seeds with every task.
-            seeds = [s for s in results.seeds if all(s in per[(m, t)] for t in results.tasks)]
-            if seeds:
-                recs2 = [[per[(m, t)][s] for t in results.tasks] for s in seeds]
-                out.append(_cell(m, AVERAGE, recs2, confidence))
-        elif out and out[-1].method == m:
-            out.append(replace(out[-1], task=AVERAGE))
+        mine = {t: [per[(m, t)][s] for s in sorted(per[(m, t)], key=order)]
+                for t in results.tasks}
+        key = ("cells", m, step, boot, tuple(results.tasks), tuple(results.seeds),
+               tuple((t, tuple(mine[t])) for t in results.tasks))
+        out += _memo(key, partial(_method_cells, results, m, mine, boot, step))
+    return out
+
+
+def _method_cells(results: RunResults, m: str, mine: Mapping[str, Sequence[EvalRecord]],
+                  boot: _Bootstrap, step: int) -> list[CellStats]:
+    """One method's cells: per task (mine[task]: its records in seed order) and AVERAGE."""
+    out = [_cell(m, t, [[r] for r in mine[t]], boot, step) for t in results.tasks if mine[t]]
+    if len(results.tasks) > 1:
+        # The benchmark score of a seed: its mean over tasks, for seeds with every task.
+        by_seed = {t: {r.seed: r for r in mine[t]} for t in results.tasks}
+        seeds = [s for s in results.seeds if all(s in by_seed[t] for t in results.tasks)]
+        if seeds:
+            recs = [[by_seed[t][s] for t in results.tasks] for s in seeds]
+            out.append(_cell(m, AVERAGE, recs, boot, step))
+    elif out:
+        out.append(replace(out[-1], task=AVERAGE))
     return out
 
 
@@ -283,82 +615,9 @@ def _seed_order(results: RunResults) -> Any:
     return lambda s: (order.get(s, len(order)), s)
 
 
-def _paired_units(
-    a: Mapping[int, EvalRecord], b: Mapping[int, EvalRecord], order: Any
-) -> tuple[np.ndarray | None, str]:
-    """Per-unit differences a − b over the (seed, episode) units both have, or a reason."""
-    diffs: list[np.ndarray] = []
-    for s in sorted(set(a) & set(b), key=order):
-        ra, rb = a[s], b[s]
-        if not ra.successes or not rb.successes:
-            return None, "no per-episode records (results.json from an older collage)"
-        if ra.start_seeds and rb.start_seeds and ra.start_seeds != rb.start_seeds:
-            return None, f"seed {s}: the two methods' episodes started from different states"
-        if len(ra.successes) != len(rb.successes):
-            return None, f"seed {s}: the two methods ran different numbers of episodes"
-        diffs.append(
-            np.asarray(ra.successes, dtype=np.float64) - np.asarray(rb.successes, dtype=np.float64)
-        )
-    if not diffs:
-        return None, "no training seed evaluated for both"
-    return np.concatenate(diffs), ""
-
-
-def _differences(
-    results: RunResults, methods: Sequence[str], confidence: float, resamples: int, seed: int
-) -> tuple[list[PairedDifference], list[str]]:
-    if REFERENCE not in methods:
-        return [], [f"no paired differences: the run has no {REFERENCE} evaluations"]
-    per = _by_cell(results)
-    order = _seed_order(results)
-    out: list[PairedDifference] = []
-    for base in methods:
-        if base == REFERENCE:
-            continue
-        units: dict[str, np.ndarray] = {}
-        replicates: dict[str, np.ndarray] = {}
-        reasons: dict[str, str] = {}
-        for t in results.tasks:
-            d, why = _paired_units(per[(REFERENCE, t)], per[(base, t)], order)
-            if d is None:
-                reasons[t] = why
-                out.append(PairedDifference(t, base, 0, None, None, None, False, why))
-                continue
-            units[t] = d
-            replicates[t] = bootstrap_means(d, resamples, _generator(seed, t, base))
-            out.append(_difference(t, base, d.size, float(d.mean()), replicates[t], confidence))
-        if len(results.tasks) > 1:
-            if reasons:
-                t, why = next(iter(reasons.items()))
-                out.append(
-                    PairedDifference(
-                        AVERAGE,
-                        base,
-                        0,
-                        None,
-                        None,
-                        None,
-                        False,
-                        f"not every task pairs ({t}: {why})",
-                    )
-                )
-                continue
-            # Replicate b of the average: the mean of every task's replicate b, each drawn
-            # within its task (independently, so the tasks' own replicates serve).
-            reps = np.mean([replicates[t] for t in results.tasks], axis=0)
-            mean = float(np.mean([units[t].mean() for t in results.tasks]))
-            total = sum(u.size for u in units.values())
-            out.append(_difference(AVERAGE, base, total, mean, reps, confidence))
-        elif out and out[-1].baseline == base:
-            out.append(replace(out[-1], task=AVERAGE))
-    return out, []
-
-
-def _difference(
-    task: str, base: str, units: int, mean: float, reps: np.ndarray, confidence: float
-) -> PairedDifference:
-    lo, hi = _percentile_interval(reps, confidence)
-    return PairedDifference(task, base, units, 100 * mean, 100 * lo, 100 * hi, lo > 0 or hi < 0)
+def _final_step(results: RunResults) -> int:
+    steps = {r.step for r in results.evaluations}
+    return steps.pop() if len(steps) == 1 else 0
 
 
 def single_modality_method(modality: str, methods: Sequence[str]) -> str | None:
@@ -379,7 +638,7 @@ def _spearman(results: RunResults, cells: Sequence[CellStats]) -> list[WeightRan
     out: list[WeightRank] = []
     methods = list(results.methods)
     for t in results.tasks:
-        rows = [w for w in results.weights if w.task == t and w.method == REFERENCE]
+        rows = [w for w in results.weights if w.task == t and w.method == WEIGHTED]
         if not rows:
             continue
         mods: list[str] = []
@@ -400,6 +659,28 @@ def _spearman(results: RunResults, cells: Sequence[CellStats]) -> list[WeightRan
     return out
 
 
+def _curve(results: RunResults, boot: _Bootstrap) -> tuple[
+        tuple[int, ...], list[CellStats], list[PairedDifference]]:
+    """Every step's cells and differences to CURVE_REFERENCES: the final policies'
+    records beside the snapshots' (`RunResults.curve`)."""
+    if not results.curve:
+        return (), [], []
+    records = [*results.evaluations, *results.curve]
+    steps = tuple(sorted({r.step for r in records}))
+    cells: list[CellStats] = []
+    diffs: list[PairedDifference] = []
+    for step in steps:
+        recs = [r for r in records if r.step == step]
+        present = {r.method for r in recs}
+        methods = [m for m in results.methods if m in present]
+        cells += _cells(results, recs, methods, boot, step)
+        diffs += paired_differences(
+            samples_of(recs), tasks=results.tasks, methods=methods, seeds=results.seeds,
+            references=CURVE_REFERENCES, step=step, confidence=boot.confidence,
+            resamples=boot.resamples, seed=boot.seed)[0]
+    return steps, cells, diffs
+
+
 def compute_statistics(
     results: RunResults,
     *,
@@ -410,20 +691,30 @@ def compute_statistics(
     """Every statistic above for `results` (deterministic for a given `seed`)."""
     if resamples < 1:
         raise ValueError("compute_statistics: resamples must be >= 1")
+    boot = _Bootstrap(confidence, resamples, seed)
     evaluated = {r.method for r in results.evaluations}
     methods = [m for m in results.methods if m in evaluated]
-    cells = _cells(results, methods, confidence)
-    diffs, notes = _differences(results, methods, confidence, resamples, seed)
+    step = _final_step(results)
+    cells = _cells(results, results.evaluations, methods, boot, step)
+    diffs, notes = paired_differences(
+        samples_of(results.evaluations), tasks=results.tasks, methods=methods,
+        seeds=results.seeds, step=step, confidence=confidence, resamples=resamples, seed=seed)
+    steps, curve, curve_diffs = _curve(results, boot)
     return Statistics(
         version=VERSION,
         confidence=confidence,
         std="population (ddof=0) over seeds",
         interval="Wilson score over all rollouts pooled over seeds",
-        reference=REFERENCE,
+        references=tuple(r.method for r in REFERENCES),
         bootstrap_resamples=resamples,
         bootstrap_seed=seed,
+        hierarchical="seeds+episodes: training seeds resampled, then episodes within each "
+                     "drawn seed, within each task (stratified)",
         cells=tuple(cells),
         differences=tuple(diffs),
         spearman=tuple(_spearman(results, cells)),
         notes=tuple(notes),
+        curve_steps=steps,
+        curve=tuple(curve),
+        curve_differences=tuple(curve_diffs),
     )
