@@ -193,21 +193,32 @@ def test_numbers_in_report_md_equal_results_json(tmp_path: Path) -> None:
     diffs = _md_section(md, "COLLAGE − each method")
     columns = ["door-lock-v3", "door-unlock-v3", AVERAGE]
     labels = {"bc": "BC", "visual": "Visual", "collage": "COLLAGE"}
-    assert len(raw["cells"]) == 9 and len(raw["differences"]) == 6
+    assert len(raw["cells"]) == 9 and len(raw["differences"]) == 12  # COLLAGE's, BC's
     for c in raw["cells"]:
         shown = success[labels[c["method"]]][columns.index(c["task"])].strip("*")
         lo, hi = c["lo"], c["hi"]
         assert shown == f"{c['mean']:.1f} ± {c['std']:.1f} [{lo:.1f}, {hi:.1f}]"
         assert shown == fmt_cell(RunResults.load(tmp_path).statistics.cell(c["method"], c["task"]))  # type: ignore[union-attr]
+    tables = {"collage": diffs, "bc": _md_section(md, "Each method − BC")}
     for d in raw["differences"]:
-        shown = diffs[labels[d["baseline"]]][columns.index(d["task"])]
+        table = tables[d["reference"]]
+        shown = table[labels[d["other"]]][columns.index(d["task"])]
         text = f"{d['mean']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]"
         assert shown == (f"**{text}**" if d["excludes_zero"] else text)
         assert (d["lo"] > 0 or d["hi"] < 0) == d["excludes_zero"]
+        shown = table[labels[d["other"]] + " · seeds+episodes"][columns.index(d["task"])]
+        text = f"[{d['seeds_lo']:+.1f}, {d['seeds_hi']:+.1f}]"
+        assert shown == (f"**{text}**" if d["seeds_excludes_zero"] else text)
+    for c in raw["cells"]:
+        shown = success[labels[c["method"]] + " · seeds+episodes"][columns.index(c["task"])]
+        assert shown == f"[{c['seeds_lo']:.1f}, {c['seeds_hi']:.1f}]"
     assert fmt_difference(None) == "–"
     # BC fails where COLLAGE succeeds on door-lock: 9 − 2 and 7 − 4 of 10 → +50 points
-    bc = next(d for d in raw["differences"] if d["baseline"] == "bc" and d["task"] == columns[0])
+    bc = next(d for d in raw["differences"] if d["other"] == "bc" and d["task"] == columns[0])
     assert bc["mean"] == pytest.approx(50.0) and bc["units"] == 20 and bc["excludes_zero"]
+    # ... and in BC's table it is COLLAGE − BC too (a baseline is subtracted)
+    assert tables["bc"]["COLLAGE"][0] == tables["collage"]["BC"][0]
+    assert tables["bc"]["Visual"][2].lstrip("*").startswith("+")  # visual beats BC
 
 
 def _one_seed(tmp_path: Path) -> RunResults:
@@ -403,3 +414,54 @@ def test_fallback_weights_have_their_own_table_and_do_not_mix_into_collage(
     md, _ = write_report(tmp_path)
     text = md.read_text()
     assert "Weights with the candidate D_target (COLLAGE+T)" in text and "w_target" in text
+
+
+def _with_curve(tmp_path: Path) -> RunResults:
+    """The two-task run trained 600 steps, with snapshots at 200 and 400 (5 rollouts)."""
+    import dataclasses
+
+    results = _results(tmp_path)
+    results.config = {"policy": {"train": {"steps": 600}}}
+    results.evaluations = [dataclasses.replace(r, step=600) for r in results.evaluations]
+    ks = {"bc": (4, 4), "visual": (1, 3), "collage": (2, 4)}  # successes at 200, 400
+    results.curve = [
+        dataclasses.replace(_record(t, m, s, ks[m][i], 5), step=step)
+        for i, step in enumerate((200, 400)) for t in results.tasks for m in results.methods
+        for s in (1, 2)
+    ]
+    return results
+
+
+def test_learning_curves_table_plot_and_differences_to_bc(tmp_path: Path) -> None:
+    from collage.experiment.report import CURVES_PNG, fmt_cell
+
+    results = _with_curve(tmp_path)
+    results.save(tmp_path)
+    stats = RunResults.load(tmp_path).statistics
+    assert stats is not None and stats.curve_steps == (200, 400, 600)
+    md_path, html_path = write_report(tmp_path)
+    md = md_path.read_text()
+    assert (tmp_path / "report" / CURVES_PNG).is_file() and f"]({CURVES_PNG})" in md
+    part = md[md.index("## Learning curves"):]
+    assert "checkpoint of one training of 600 steps" in part and "not a shorter run" in part
+    assert "5 at step 200" in part and "10 at step 600" in part
+    lock = part[part.index("### door-lock-v3"):part.index("### door-unlock-v3")]
+    table = lock[:lock.index("Each method − BC")]
+    rows = {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]]
+            for r in table.splitlines() if r.startswith("| ")}
+    # COLLAGE: 2 of 5 at step 200 on both seeds, 4 of 5 at 400; the final 9 and 7 of 10
+    c200 = stats.curve_cell("collage", "door-lock-v3", 200)
+    assert c200 is not None and c200.mean == pytest.approx(40.0) and c200.n == 10
+    assert rows["COLLAGE"][0] == fmt_cell(c200)
+    assert rows["COLLAGE"][2] == fmt_cell(stats.cell("collage", "door-lock-v3"))
+    # COLLAGE − BC at step 200: (2 − 4) of 5 on both seeds → −40 points
+    d = stats.curve_difference("collage", "door-lock-v3", 200)
+    assert d is not None and d.mean == pytest.approx(-40.0)
+    diff_rows = [r for r in lock.splitlines() if r.startswith("| COLLAGE")]
+    assert any(f"{d.mean:+.1f} [{d.lo:+.1f}, {d.hi:+.1f}]" in r for r in diff_rows)
+    assert "### Avg." in part and "Learning curves" in html_path.read_text()
+    # a run without snapshots has no curve section
+    (tmp_path / "plain").mkdir()
+    plain = _results(tmp_path / "plain")
+    plain.save(tmp_path / "plain")
+    assert "Learning curves" not in write_report(tmp_path / "plain")[0].read_text()

@@ -157,7 +157,16 @@ def _success_rows(
             extra = _odd_n(results, stats, cell) if cell is not None else ""
             cells.append(_fmt_cell(cell, i in table.best[c], markdown=markdown, extra=extra))
         rows.append([label if markdown else html.escape(label), *cells])
+        rows.append(seeds_row(label, table.cells[i], markdown=markdown))
     return rows
+
+
+def seeds_row(label: str, cells: Sequence[CellStats | None], *, markdown: bool) -> list[str]:
+    """A method's seeds+episodes intervals, the row under its Table 1 row."""
+    e = (lambda x: x) if markdown else html.escape
+    return [e(f"{label} · seeds+episodes"),
+            *(e("–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False))
+              for c in cells)]
 
 
 def success_caption(results: RunResults, stats: Statistics) -> str:
@@ -167,7 +176,10 @@ def success_caption(results: RunResults, stats: Statistics) -> str:
         f"std, ddof=0; none for one seed) [{pct} Wilson score interval of the success "
         "proportion over the n rollouts pooled over seeds]. Avg.: each seed's mean over "
         "the tasks, then mean ± std over seeds; its interval pools every task's rollouts. "
-        "Best mean per column in bold."
+        "Best mean per column in bold. Row · seeds+episodes: the success rate's "
+        f"{pct} hierarchical bootstrap interval (training seeds resampled, then the "
+        "episodes within each drawn seed; within each task for Avg.): what another "
+        "training seed would give, not only the rollout noise."
     )
 
 
@@ -178,51 +190,240 @@ def fmt_difference(d: PairedDifference | None) -> str:
     return f"{d.mean:+.1f} [{d.lo:+.1f}, {d.hi:+.1f}]"
 
 
-def difference_caption(results: RunResults, stats: Statistics) -> str:
+def difference_title(stats: Statistics, reference: str) -> str:
+    """ "COLLAGE − each method" / "each method − BC": the way round its rows are."""
+    d = next((d for d in stats.differences if d.reference == reference), None)
+    ahead = d is None or d.minuend == reference
+    return (f"{_label(reference)} − each method" if ahead
+            else f"Each method − {_label(reference)}")
+
+
+def difference_caption(results: RunResults, stats: Statistics, reference: str = "collage") -> str:
     pct = f"{100 * stats.confidence:.0f}%"
     seeds, per = sample_size(results, stats)
     units = f"{len(seeds) * per}" if per is not None else "seeds × rollouts"
     return (
-        f"{_label(stats.reference)} − each method, success rate in percentage points, "
+        f"{difference_title(stats, reference)}, success rate in percentage points, "
         f"paired by (training seed, evaluation episode): episode e of every method starts "
         f"from the same simulator state. n = {units} paired units per task "
-        f"({n_text(results, stats)}). Cell: mean difference [{pct} percentile bootstrap "
-        f"interval, {stats.bootstrap_resamples:,} resamples of the paired units within each "
-        f"task, generator seed {stats.bootstrap_seed}]; Avg.: the mean over tasks, each "
-        "resample drawn within every task. Bold: the interval excludes 0."
+        f"({n_text(results, stats)}). Row <method> (episodes): mean difference [{pct} "
+        f"percentile bootstrap interval, {stats.bootstrap_resamples:,} resamples of the "
+        f"paired units within each task, generator seed {stats.bootstrap_seed}]: the rollout "
+        "noise of the policies this run trained. Row · seeds+episodes: the same mean "
+        f"[{pct} hierarchical bootstrap: the training seeds resampled, then the episodes "
+        "within each drawn seed], which also counts what another training seed would give; "
+        "claims rest on it. Avg.: the mean over tasks, each resample drawn within every "
+        "task (stratified). Bold: the row's interval excludes 0."
     )
 
 
+def fmt_seeds_interval(lo: float | None, hi: float | None, signed: bool = True) -> str:
+    if lo is None or hi is None:
+        return "–"
+    return f"[{lo:+.1f}, {hi:+.1f}]" if signed else f"[{lo:.1f}, {hi:.1f}]"
+
+
+def _bold(text: str, bold: bool, markdown: bool) -> str:
+    if not bold:
+        return text
+    return f"**{text}**" if markdown else f"<b>{text}</b>"
+
+
 def difference_rows(
-    results: RunResults, stats: Statistics, *, markdown: bool
+    results: RunResults, stats: Statistics, *, markdown: bool, reference: str = "collage",
+    differences: Sequence[PairedDifference] | None = None, columns: Sequence[str] = (),
 ) -> tuple[list[list[str]], list[str]]:
-    """Rows (one per other method) and the reasons of the cells left undefined."""
+    """Two rows per other method (episodes, seeds+episodes) of `reference`'s table, and
+    the reasons of the cells left undefined. `differences`/`columns`: another set of
+    rows (a curve's steps as columns) instead of the final policies' per task."""
     e = (lambda x: x) if markdown else html.escape
     seeds, per = sample_size(results, stats)
-    baselines = [m for m in results.methods if any(d.baseline == m for d in stats.differences)]
-    columns = (*results.tasks, AVERAGE)
+    mine = [d for d in (stats.differences if differences is None else differences)
+            if d.reference == reference]
+    others = [m for m in results.methods if any(d.other == m for d in mine)]
+    columns = tuple(columns) or (*results.tasks, AVERAGE)
     rows, reasons = [], []
-    for b in baselines:
-        row = [e(_label(b))]
-        for t in columns:
-            d = stats.difference(b, t)
+    for b in others:
+        row, hier = [e(_label(b))], [e(f"{_label(b)} · seeds+episodes")]
+        for c in columns:
+            d = next((d for d in mine if d.other == b
+                      and (d.step == c if differences is not None else d.task == c)), None)
             text = fmt_difference(d)
             if d is not None and d.note and d.note not in reasons:
                 reasons.append(d.note)
-            if (
-                d is not None
-                and d.mean is not None
-                and t != AVERAGE
-                and per is not None
-                and d.units != len(seeds) * per
-            ):
+            if (d is not None and d.mean is not None and d.task != AVERAGE and per is not None
+                    and differences is None and d.units != len(seeds) * per):
                 text += f" (n = {d.units})"
-            text = e(text)
-            if d is not None and d.excludes_zero:
-                text = f"**{text}**" if markdown else f"<b>{text}</b>"
-            row.append(text)
-        rows.append(row)
+            row.append(_bold(e(text), d is not None and d.excludes_zero, markdown))
+            htext = "–" if d is None else fmt_seeds_interval(d.seeds_lo, d.seeds_hi)
+            if d is not None and d.mean is not None and d.seeds != len(seeds):
+                htext += f" ({d.seeds} seed{'' if d.seeds == 1 else 's'})"
+            hier.append(_bold(e(htext), d is not None and d.seeds_excludes_zero, markdown))
+        rows += [row, hier]
     return rows, reasons
+
+
+def md_differences(results: RunResults, stats: Statistics) -> list[str]:
+    """One section per reference (COLLAGE − each method, each method − BC)."""
+    out: list[str] = []
+    for ref in stats.references:
+        rows, reasons = difference_rows(results, stats, markdown=True, reference=ref)
+        if not rows:
+            continue
+        out += ["", f"## {difference_title(stats, ref)} (percentage points)", ""]
+        out += [difference_caption(results, stats, ref), ""]
+        out += [_md_table(["Method", *results.tasks, AVERAGE], rows)]
+        out += [*(["", *(f"- –: {r}" for r in reasons)] if reasons else [])]
+    return out
+
+
+def html_differences(results: RunResults, stats: Statistics) -> list[str]:
+    e = html.escape
+    parts: list[str] = []
+    for ref in stats.references:
+        rows, reasons = difference_rows(results, stats, markdown=False, reference=ref)
+        if not rows:
+            continue
+        parts.append(f"<h2>{e(difference_title(stats, ref))} (percentage points)</h2>")
+        parts.append(f"<p>{e(difference_caption(results, stats, ref))}</p>")
+        header = ["Method", *(e(c) for c in (*results.tasks, AVERAGE))]
+        parts.append(_html_table(header, rows))
+        if reasons:
+            parts.append("<ul>" + "".join(f"<li>–: {e(r)}</li>" for r in reasons) + "</ul>")
+    return parts
+
+
+# --- learning curves --------------------------------------------------------------------------
+
+
+def final_steps(results: RunResults, stats: Statistics) -> int:
+    """[policy.train].steps of the run (the curve's last point)."""
+    train = results.config.get("policy", {}).get("train", {}) if results.config else {}
+    steps = train.get("steps") if isinstance(train, dict) else None
+    return int(steps) if isinstance(steps, int) else max(stats.curve_steps, default=0)
+
+
+def curve_caption(results: RunResults, stats: Statistics) -> str:
+    pct = f"{100 * stats.confidence:.0f}%"
+    total = final_steps(results, stats)
+    per = sorted({(c.step, c.rollouts_per_seed) for c in stats.curve
+                  if c.task != AVERAGE and c.rollouts_per_seed is not None})
+    rollouts = ", ".join(f"{n} at step {s:,}" for s, n in per)
+    return (
+        f"Success rate (%) against training steps. Every point is a checkpoint of one "
+        f"training of {total:,} steps whose learning-rate schedule (warm-up and decay) "
+        f"spans all {total:,} steps, evaluated at that step: not a shorter run, which "
+        "would have decayed its learning rate by then. Rollouts per training seed: "
+        f"{rollouts or 'varying'}. Cell: mean ± std over seeds [{pct} Wilson interval over "
+        f"the pooled rollouts]; row · seeds+episodes: the {pct} hierarchical bootstrap "
+        "interval (training seeds, then episodes). Below each: every method − BC at each "
+        "step, paired as the table above."
+    )
+
+
+def curve_rows(results: RunResults, stats: Statistics, task: str, *,
+               markdown: bool) -> list[list[str]]:
+    """Two rows per method (Wilson, seeds+episodes), one column per step, on `task`."""
+    e = (lambda x: x) if markdown else html.escape
+    rows = []
+    for m in results.methods:
+        cells = [stats.curve_cell(m, task, step) for step in stats.curve_steps]
+        if not any(cells):
+            continue
+        rows.append([e(_label(m)), *(e(fmt_cell(c)) for c in cells)])
+        rows.append([e(f"{_label(m)} · seeds+episodes"),
+                     *(e("–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi,
+                                                                  signed=False))
+                       for c in cells)])
+    return rows
+
+
+def _curve_blocks(results: RunResults, stats: Statistics, *, markdown: bool) -> list[
+        tuple[str, list[list[str]], list[list[str]], list[str]]]:
+    """(column, success rows, − BC rows, reasons) per task and the average."""
+    blocks = []
+    for task in (*results.tasks, AVERAGE):
+        rows = curve_rows(results, stats, task, markdown=markdown)
+        if not rows:
+            continue
+        mine = [d for d in stats.curve_differences if d.task == task]
+        diff, reasons = difference_rows(results, stats, markdown=markdown, reference="bc",
+                                        differences=mine, columns=stats.curve_steps)
+        blocks.append((task, rows, diff, reasons))
+    return blocks
+
+
+def md_curves(results: RunResults, stats: Statistics, figures: Sequence[Figure] = ()) -> list[str]:
+    blocks = _curve_blocks(results, stats, markdown=True)
+    if not blocks:
+        return []
+    steps = [f"step {s:,}" for s in stats.curve_steps]
+    out = ["", "## Learning curves", "", curve_caption(results, stats)]
+    if any(f.name == CURVES_PNG for f in figures):
+        out += ["", f"![success against training steps]({CURVES_PNG})"]
+    for task, rows, diff, reasons in blocks:
+        out += ["", f"### {task}", "", _md_table(["Method", *steps], rows)]
+        if diff:
+            out += ["", f"Each method − BC (percentage points), {task}:", ""]
+            out += [_md_table(["Method", *steps], diff)]
+            out += [*(["", *(f"- –: {r}" for r in reasons)] if reasons else [])]
+    return out
+
+
+def html_curves(results: RunResults, stats: Statistics) -> list[str]:
+    e = html.escape
+    blocks = _curve_blocks(results, stats, markdown=False)
+    if not blocks:
+        return []
+    steps = [f"step {s:,}" for s in stats.curve_steps]
+    parts = ["<h2>Learning curves</h2>", f"<p>{e(curve_caption(results, stats))}</p>"]
+    for task, rows, diff, reasons in blocks:
+        parts += [f"<h3>{e(task)}</h3>", _html_table(["Method", *steps], rows)]
+        if diff:
+            parts.append(f"<p>Each method − BC (percentage points), {e(task)}:</p>")
+            parts.append(_html_table(["Method", *steps], diff))
+            if reasons:
+                parts.append("<ul>" + "".join(f"<li>–: {e(r)}</li>" for r in reasons) + "</ul>")
+    return parts
+
+
+CURVES_PNG = "curves.png"
+
+
+def curves_axes(results: RunResults, stats: Statistics) -> Any:  # a matplotlib Figure | None
+    """Success against training steps, one panel per task and the average, a line per
+    method with its Wilson band."""
+    columns = [t for t in (*results.tasks, AVERAGE)
+               if any(c.task == t for c in stats.curve)]
+    if not columns or not stats.curve_steps:
+        return None
+    plt = _pyplot()
+    ncols = min(3, len(columns))
+    nrows = math.ceil(len(columns) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.0 * nrows), squeeze=False)
+    for ax in axes.flat[len(columns):]:
+        ax.set_axis_off()
+    for ax, task in zip(axes.flat, columns, strict=False):
+        for m in results.methods:
+            pts = [c for c in (stats.curve_cell(m, task, s) for s in stats.curve_steps) if c]
+            if not pts:
+                continue
+            x = [c.step for c in pts]
+            (line,) = ax.plot(x, [c.mean for c in pts], marker="o", ms=3, label=_label(m))
+            ax.fill_between(x, [c.lo for c in pts], [c.hi for c in pts],
+                            color=line.get_color(), alpha=0.12, linewidth=0)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("training step", fontsize=8)
+        ax.set_ylabel("success (%)", fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.tick_params(labelsize=7)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), fontsize=8,
+               ncol=min(len(labels), 6), frameon=False)
+    fig.suptitle("success against training steps (checkpoints of one training; band: Wilson "
+                 f"{100 * stats.confidence:.0f}%)", fontsize=10)
+    fig.tight_layout()
+    return fig
 
 
 # --- weights -----------------------------------------------------------------------------
@@ -476,6 +677,9 @@ class Figure:
 
 def build_figures(results: RunResults, run_dir: Path) -> list[Figure]:
     figs: list[Figure] = []
+    curves = curves_axes(results, statistics_of(results))
+    if curves is not None:
+        figs.append(Figure(CURVES_PNG, "success against training steps", _png(curves)))
     tasks, mods, mat = weights_by_task(results)
     if tasks:
         figs.append(
@@ -534,12 +738,8 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
         ]
     else:
         out += ["No evaluations in this run."]
-    diff_rows, reasons = difference_rows(results, stats, markdown=True)
-    if diff_rows:
-        out += ["", f"## {_label(stats.reference)} − each method (percentage points)", ""]
-        out += [difference_caption(results, stats), ""]
-        out += [_md_table(["Method", *results.tasks, AVERAGE], diff_rows)]
-        out += [*(["", *(f"- –: {r}" for r in reasons)] if reasons else [])]
+    out += md_differences(results, stats)
+    out += md_curves(results, stats, figures)
     tasks, mods, mat = weights_by_task(results)
     out += ["", "## Modality weights (COLLAGE)", ""]
     if tasks:
@@ -617,14 +817,8 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
             parts.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
     else:
         parts.append("<p>No evaluations in this run.</p>")
-    diff_rows, reasons = difference_rows(results, stats, markdown=False)
-    if diff_rows:
-        parts.append(f"<h2>{e(_label(stats.reference))} − each method (percentage points)</h2>")
-        parts.append(f"<p>{e(difference_caption(results, stats))}</p>")
-        header = ["Method", *(e(c) for c in (*results.tasks, AVERAGE))]
-        parts.append(_html_table(header, diff_rows))
-        if reasons:
-            parts.append("<ul>" + "".join(f"<li>–: {e(r)}</li>" for r in reasons) + "</ul>")
+    parts += html_differences(results, stats)
+    parts += html_curves(results, stats)
     tasks, mods, mat = weights_by_task(results)
     parts.append("<h2>Modality weights (COLLAGE)</h2>")
     if tasks:
