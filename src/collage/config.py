@@ -57,6 +57,18 @@ def _distinct(values: Sequence[Any], what: str) -> None:
 
 
 MethodName = Annotated[str, _known(METHODS, "method")]
+# `[data].relevant`: per target task, the prior tasks (Episode.task: a Meta-World task, else
+# the instruction) whose frames count as relevant to it in the report's retrieval
+# precision. Read by the report only, never by a stage (so it moves no stage key).
+Relevance = dict[str, Annotated[tuple[str, ...], Field(min_length=1)]]
+
+
+def _check_relevant(relevant: Mapping[str, Sequence[str]], targets: Sequence[str]) -> None:
+    for target, tasks in relevant.items():
+        if target not in targets:
+            raise ValueError(f"relevant: {target!r} is not a target task (targets: "
+                             f"{', '.join(targets)})")
+        _distinct(tuple(tasks), f"relevant.{target}: task")
 ModalityName = Annotated[str, _known(MODALITIES, "modality")]
 
 
@@ -101,6 +113,7 @@ class MetaWorldDataConfig:
     image_size: Annotated[int, Field(ge=8, le=512)] = 64
     camera: str = ""  # "" = the generator's default camera
     seed: int = 0
+    relevant: Relevance = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _distinct(self.prior_tasks, "prior_tasks: task")
@@ -108,6 +121,7 @@ class MetaWorldDataConfig:
         overlap = [t for t in self.target_tasks if t in self.prior_tasks]
         if overlap:
             raise ValueError(f"target_tasks: {overlap[0]!r} is also a prior task")
+        _check_relevant(self.relevant, self.target_tasks)
 
 
 @settings
@@ -133,6 +147,7 @@ class FilesDataConfig:
     action_keys: tuple[str, ...] = ()
     instruction_keys: tuple[str, ...] = ()
     split: str = ""
+    relevant: Relevance = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -418,6 +433,10 @@ def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
     names = [target_name(p) for p in files.targets]
     if len(set(names)) != len(names):
         raise UserError(f"{where}.targets: two targets share a file name")
+    try:
+        _check_relevant(files.relevant, names)
+    except ValueError as err:
+        raise UserError(f"{where}.{err}") from None
     return DataConfig(source=source, files=files)
 
 

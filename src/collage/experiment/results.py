@@ -24,6 +24,7 @@ import numpy as np
 
 from collage.atomic import atomic_file
 from collage.errors import UserError
+from collage.experiment.precision import SetPrecision
 
 if TYPE_CHECKING:
     from collage.experiment.stats import Statistics
@@ -207,6 +208,9 @@ class RunResults:
     previews: dict[str, str] = field(default_factory=dict)  # task -> path relative to run dir
     stage_times: list[StageTime] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    # retrieval precision against task labels, per target × retrieved set
+    # (collage.experiment.precision); empty where no target has relevant prior tasks
+    precision: list[SetPrecision] = field(default_factory=list)
     # collage.experiment.stats over the records above: computed by save() (so results.json
     # carries every number the report shows); None until then, and for files written
     # before statistics were recorded (or by another statistics version).
@@ -241,6 +245,8 @@ class RunResults:
                     "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
                     "compositions": [Composition(**r) for r in raw.get("compositions", [])],
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
+                    "precision": [SetPrecision(**{**r, "relevant": tuple(r["relevant"])})
+                                  for r in raw.get("precision", [])],
                 }
             )
         except (json.JSONDecodeError, TypeError, KeyError, ValueError) as err:

@@ -35,6 +35,7 @@ from collage.experiment import stages
 from collage.experiment.executors import Event, make_backend, run_graph
 from collage.experiment.graph import Graph, Label, Node, Resources
 from collage.experiment.methods import FUSE, METHODS, Method, RetrievedSet, retrieved_sets_for
+from collage.experiment.precision import PriorLabels, SetPrecision, relevant_tasks, set_precision
 from collage.experiment.results import (
     PREVIEW_DIR,
     Composition,
@@ -129,6 +130,11 @@ class Runner:
         self.sets: list[RetrievedSet] = retrieved_sets_for(self.methods, config.run.fuse)
         self._progress = progress or (lambda e: None)
         self._opened: dict[str, Dataset] = {}  # user files opened by validate()
+        # what collect() reads beyond the stages' summaries, once: the prior's labels and
+        # each target's own task, per data stage key; each set's precision
+        self._labels: dict[str, PriorLabels] = {}
+        self._own_tasks: dict[str, str] = {}
+        self._precision: dict[tuple[str, tuple[str, ...]], SetPrecision] = {}
         self._libero: dict[str, LiberoTarget] = {}  # target task -> its LIBERO task
 
     # -- validation (before any work) -------------------------------------------------
@@ -573,6 +579,7 @@ class Runner:
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
                 res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"])))
+        res.precision = self._set_precisions(plan, outputs)
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.WEIGHTS))
@@ -602,6 +609,45 @@ class Runner:
                     node.kind, out.seconds, out.cached, node.key, lab.task, lab.method,
                     lab.seed, lab.detail, out.cpu_seconds))
         return res
+
+    def _set_precisions(self, plan: Plan, outputs: Mapping[str, StageOutput]
+                        ) -> list[SetPrecision]:
+        """Each finished retrieved set's precision against the relevant prior tasks
+        (`[data].relevant`, else the target's own task where the prior holds it)."""
+        from collage.retrieval import read_matches
+
+        data = self.cfg.data.metaworld or self.cfg.data.files
+        relevant = data.relevant if data is not None else {}
+        out: list[SetPrecision] = []
+        for (task, name), node in plan.retrieve.items():
+            prior_node = node.input("prior")
+            done, prior_out = outputs.get(node.key), outputs.get(prior_node.key)
+            if done is None or prior_out is None:
+                continue
+            if prior_node.key not in self._labels:  # once: it reads every prior episode
+                self._labels[prior_node.key] = PriorLabels.of(stages.open_data(prior_out.path))
+            labels = self._labels[prior_node.key]
+            chosen = relevant_tasks(task, relevant, labels,
+                                    self._own_task(task, node.input("segments"), outputs))
+            if chosen is None:
+                continue
+            key = (node.key, chosen[0])
+            if key not in self._precision:
+                matches = read_matches(done.file(stages.MATCHES))
+                self._precision[key] = set_precision(task, name, matches, labels, *chosen)
+            out.append(self._precision[key])
+        return out
+
+    def _own_task(self, task: str, segments: Node, outputs: Mapping[str, StageOutput]
+                  ) -> str | None:
+        """The task label of a target's own demonstrations (Meta-World: its name)."""
+        if self.cfg.data.metaworld is not None:
+            return task
+        target = segments.input("target")
+        if target.key not in self._own_tasks and target.key in outputs:
+            ds = stages.open_data(outputs[target.key].path)
+            self._own_tasks[target.key] = ds[0].task if len(ds) else task
+        return self._own_tasks.get(target.key)
 
     # -- dry run ---------------------------------------------------------------------------
 

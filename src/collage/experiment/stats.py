@@ -29,7 +29,9 @@ change when a method is added to or removed from the run.
   training whose learning-rate schedule spans all its steps, not a shorter run.
 - **spearman**: per task, Spearman's ρ between COLLAGE's modality weights and the success
   rates of the single-modality methods (average ranks for ties); undefined (None), not 0,
-  when fewer than 3 modalities pair up or either side is constant.
+  when fewer than 3 modalities pair up or either side is constant. **precision_ranks**:
+  the same ρ between the weights and each modality's retrieval precision
+  (`RunResults.precision`, collage.experiment.precision).
 
 The paired statistics are generic over records of (task, method, seed, unit) → value
 (`Sample`): rollout successes here, and any other per-unit score (e.g. held-out
@@ -139,6 +141,19 @@ class WeightRank:
 
 
 @dataclass(frozen=True)
+class PrecisionRank:
+    """Spearman ρ between COLLAGE's weights and its retrieved sets' precision on one task
+    (`RunResults.precision`, collage.experiment.precision)."""
+
+    task: str
+    modalities: tuple[str, ...]
+    weights: tuple[float, ...]
+    precision: tuple[float, ...]  # shares in [0, 1]
+    rho: float | None
+    note: str = ""
+
+
+@dataclass(frozen=True)
 class Statistics:
     version: int
     confidence: float
@@ -157,6 +172,7 @@ class Statistics:
     curve_steps: tuple[int, ...] = ()
     curve: tuple[CellStats, ...] = ()
     curve_differences: tuple[PairedDifference, ...] = ()
+    precision_ranks: tuple[PrecisionRank, ...] = ()
 
     def cell(self, method: str, task: str) -> CellStats | None:
         return next((c for c in self.cells if c.method == method and c.task == task), None)
@@ -206,6 +222,7 @@ class Statistics:
                 "curve_steps": tuple(raw.get("curve_steps", [])),
                 "curve": rows(CellStats, raw.get("curve", [])),
                 "curve_differences": rows(PairedDifference, raw.get("curve_differences", [])),
+                "precision_ranks": rows(PrecisionRank, raw.get("precision_ranks", [])),
             }
         )
 
@@ -249,19 +266,23 @@ def average_ranks(values: Sequence[float]) -> np.ndarray:
     return ranks
 
 
-def spearman(a: Sequence[float], b: Sequence[float]) -> tuple[float | None, str]:
-    """(ρ, why undefined): Pearson correlation of average ranks; None when undefined."""
+def spearman(
+    a: Sequence[float], b: Sequence[float], what: str = "success rates",
+    paired: str = "a single-modality result",
+) -> tuple[float | None, str]:
+    """(ρ, why undefined): Pearson correlation of average ranks; None when undefined.
+    `what`: the second side's name, `paired`: what a modality needs to count (notes)."""
     if len(a) != len(b):
         raise ValueError("spearman: sequences of different lengths")
     if len(a) < 3:
         n = len(a)
         return (
             None,
-            f"undefined: {n} modalit{'y' if n == 1 else 'ies'} with a single-modality "
-            "result (needs 3)",
+            f"undefined: {n} modalit{'y' if n == 1 else 'ies'} with "
+            f"{paired.removeprefix('a ')} (needs 3)",
         )
     ra, rb = average_ranks(a), average_ranks(b)
-    for name, r in (("weights", ra), ("success rates", rb)):
+    for name, r in (("weights", ra), (what, rb)):
         if np.all(r == r[0]):
             return None, f"undefined: the {name} are all equal"
     ra, rb = ra - ra.mean(), rb - rb.mean()
@@ -659,6 +680,32 @@ def _spearman(results: RunResults, cells: Sequence[CellStats]) -> list[WeightRan
     return out
 
 
+def _precision_ranks(results: RunResults) -> list[PrecisionRank]:
+    """Per task, COLLAGE's weights (mean over seeds) against the precision of the set of
+    each weighted modality (the set named by the modality)."""
+    out: list[PrecisionRank] = []
+    for t in results.tasks:
+        rows = [w for w in results.weights if w.task == t and w.method == WEIGHTED]
+        sets = {p.retrieval: p for p in results.precision if p.task == t}
+        if not rows or not sets:
+            continue
+        mods: list[str] = []
+        for w in rows:
+            mods += [m for m in w.weights if m not in mods]
+        names, weights, precision = [], [], []
+        for mod in mods:
+            ws = [float(w.weights[mod]) for w in rows if mod in w.weights]
+            p = sets.get(mod)
+            if p is None or p.precision is None or not np.all(np.isfinite(ws)):
+                continue
+            names.append(mod)
+            weights.append(float(np.mean(ws)))
+            precision.append(p.precision)
+        rho, why = spearman(weights, precision, "precisions", "a precision")
+        out.append(PrecisionRank(t, tuple(names), tuple(weights), tuple(precision), rho, why))
+    return out
+
+
 def _curve(results: RunResults, boot: _Bootstrap) -> tuple[
         tuple[int, ...], list[CellStats], list[PairedDifference]]:
     """Every step's cells and differences to CURVE_REFERENCES: the final policies'
@@ -717,4 +764,5 @@ def compute_statistics(
         curve_steps=steps,
         curve=tuple(curve),
         curve_differences=tuple(curve_diffs),
+        precision_ranks=tuple(_precision_ranks(results)),
     )
