@@ -465,3 +465,32 @@ def test_learning_curves_table_plot_and_differences_to_bc(tmp_path: Path) -> Non
     plain = _results(tmp_path / "plain")
     plain.save(tmp_path / "plain")
     assert "Learning curves" not in write_report(tmp_path / "plain")[0].read_text()
+
+
+def test_precision_table_beside_the_pies_and_its_rank(tmp_path: Path) -> None:
+    from collage.experiment.precision import FROM_CONFIG, OWN_TASK, SetPrecision
+
+    results = _results(tmp_path)
+    assert "Retrieval precision" not in (results.save(tmp_path) and
+                                         write_report(tmp_path)[0].read_text())
+    results.precision = [
+        SetPrecision("door-lock-v3", "visual", ("door-open-v3",), FROM_CONFIG, 200, 150, 3000,
+                     300, 0.75, 0.5, 0.1),
+        SetPrecision("door-lock-v3", "motion", ("door-open-v3",), FROM_CONFIG, 100, 10, 3000,
+                     300, 0.1, 10 / 300, 0.1),
+        SetPrecision("door-lock-v3", "shape", ("door-open-v3",), FROM_CONFIG, 0, 0, 3000,
+                     300, None, 0.0, 0.1),
+        SetPrecision("door-unlock-v3", "visual", ("door-unlock-v3",), OWN_TASK, 50, 50, 3000,
+                     100, 1.0, 0.5, 100 / 3000),
+    ]
+    results.save(tmp_path)
+    md_path, html_path = write_report(tmp_path)
+    md = md_path.read_text()
+    part = _md_section(md, "Retrieval precision (task labels)")
+    assert "| door-lock-v3 | visual | door-open-v3 | 200 | 75.0% | 50.0% | 10.0% | 0.50 |" in md
+    assert "| door-lock-v3 | shape | door-open-v3 | 0 | – | 0.0% | 10.0% | 0.10 |" in md
+    assert "| door-unlock-v3 | visual | door-unlock-v3 (own task) | 50 | 100.0% |" in md
+    assert "padding" in md and "Retrieval precision" in html_path.read_text()
+    # door-lock: weights (0.5, 0.3) over two precisions: undefined; door-unlock: one
+    assert part["door-lock-v3"][0].startswith("undefined: 2 modalities with precision")
+    assert md.index("## Retrieved data by source task") < md.index("## Retrieval precision")

@@ -5,13 +5,17 @@ Reads only `results.json` and `previews/` (collage.experiment.results). Writes
 self-contained file, figures embedded as base64 PNGs).
 
 Contents: success rate per task × method, mean ± std over seeds with a 95% interval over
-the pooled rollouts and the n it rests on, best in bold (Table 1); COLLAGE's paired
-difference to every other method with bootstrap intervals; modality weights per task with
+the pooled rollouts and the n it rests on, best in bold, and a seeds+episodes row (Table
+1); per reference (COLLAGE − each method, each method − BC) the paired differences with
+the episodes and the seeds+episodes bootstrap intervals; learning curves (runs with
+`[eval].at_steps`: a plot, success and − BC tables per step); modality weights per task with
 the Spearman correlation between weights and single-modality success (table and bar
 chart, the weights figure); make-up of each retrieved set by source task (pie charts, the
-retrieved-data distribution figure); a target segment's frames beside its top matches per
-retrieved set; run metadata. Every statistic comes from `collage.experiment.stats`, as
-stored in results.json (computed here only for files written before it was stored).
+retrieved-data distribution figure) and, where the run knows the relevant prior tasks,
+each set's precision, recall and chance with ρ(weights, precision); a target segment's
+frames beside its top matches per retrieved set; run metadata. Every statistic comes
+from `collage.experiment.stats`, as stored in results.json (computed here only for
+files written before it was stored).
 """
 
 from __future__ import annotations
@@ -30,11 +34,13 @@ import numpy as np
 
 from collage.atomic import atomic_dir
 from collage.experiment.methods import METHODS
+from collage.experiment.precision import OWN_TASK
 from collage.experiment.results import PreviewMatch, RunResults
 from collage.experiment.stats import (
     AVERAGE,
     CellStats,
     PairedDifference,
+    PrecisionRank,
     Statistics,
     WeightRank,
     compute_statistics,
@@ -290,6 +296,79 @@ def html_differences(results: RunResults, stats: Statistics) -> list[str]:
         parts.append(_html_table(header, rows))
         if reasons:
             parts.append("<ul>" + "".join(f"<li>–: {e(r)}</li>" for r in reasons) + "</ul>")
+    return parts
+
+
+# --- retrieval precision ----------------------------------------------------------------------
+
+
+PRECISION_CAPTION = (
+    "Per target and retrieved set, against the prior tasks relevant to the target "
+    "([data].relevant; else the target's own task, where the prior holds episodes of it: "
+    "\"own task\"). Frames: the set's distinct prior frames (matched spans before the "
+    "windows' padding, each frame once however many matches cover it). Precision: the "
+    "share of them from relevant tasks; recall: the share of the prior's relevant frames "
+    "the set holds; chance: the relevant share of the prior's frames (a random draw's "
+    "precision). w: COLLAGE's weight of that modality (mean over seeds). A task label "
+    "says what an episode demonstrates, not whether it helps the target."
+)
+
+
+def _share(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f}%"
+
+
+def precision_rows(results: RunResults, *, markdown: bool) -> list[list[str]]:
+    e = (lambda x: x) if markdown else html.escape
+    tasks, mods, mat = weights_by_task(results)
+    rows = []
+    for p in results.precision:
+        w = (_fmt_weight(mat[tasks.index(p.task), mods.index(p.retrieval)])
+             if p.task in tasks and p.retrieval in mods else "–")
+        relevant = ", ".join(p.relevant) + (" (own task)" if p.source == OWN_TASK else "")
+        rows.append([e(p.task), e(p.retrieval), e(relevant), str(p.frames),
+                     _share(p.precision), _share(p.recall), _share(p.chance), w])
+    return rows
+
+
+_PRECISION_HEADER = ["Target", "Retrieved set", "relevant tasks", "frames", "precision",
+                     "recall", "chance", "w (COLLAGE)"]
+
+
+def fmt_precision_rho(r: PrecisionRank) -> str:
+    if r.rho is None:
+        return r.note or "undefined"
+    return f"{r.rho:+.2f} (over {', '.join(r.modalities)})"
+
+
+def md_precision(results: RunResults, stats: Statistics) -> list[str]:
+    rows = precision_rows(results, markdown=True)
+    if not rows:
+        return []
+    out = ["", "## Retrieval precision (task labels)", "", PRECISION_CAPTION, ""]
+    out += [_md_table(_PRECISION_HEADER, rows)]
+    if stats.precision_ranks:
+        out += ["", "Spearman ρ between COLLAGE's weights and the precision of each "
+                "modality's set (ties: average ranks; undefined, not 0, when fewer than 3 "
+                "modalities pair up or either side is constant):", ""]
+        out += [_md_table(["Target", "ρ (weights, precision)"],
+                          [[r.task, fmt_precision_rho(r)] for r in stats.precision_ranks])]
+    return out
+
+
+def html_precision(results: RunResults, stats: Statistics) -> list[str]:
+    e = html.escape
+    rows = precision_rows(results, markdown=False)
+    if not rows:
+        return []
+    parts = ["<h2>Retrieval precision (task labels)</h2>", f"<p>{e(PRECISION_CAPTION)}</p>",
+             _html_table(_PRECISION_HEADER, rows)]
+    if stats.precision_ranks:
+        parts.append("<p>Spearman ρ between COLLAGE's weights and the precision of each "
+                     "modality's set.</p>")
+        parts.append(_html_table(["Target", "ρ (weights, precision)"],
+                                 [[e(r.task), e(fmt_precision_rho(r))]
+                                  for r in stats.precision_ranks]))
     return parts
 
 
@@ -767,6 +846,7 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
         out += [_md_table(header, comp_rows)]
     else:
         out += ["No retrieval in this run."]
+    out += md_precision(results, statistics_of(results))
     out += ["", "## Figures", ""]
     for f in figures:
         alt = f.caption.replace("[", "(").replace("]", ")")
@@ -852,6 +932,7 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
     if comp_rows:
         header = ["Target", "Retrieved set", "matches", "frames", "largest sources"]
         parts.append(_html_table(header, comp_rows))
+    parts += html_precision(results, statistics_of(results))
     parts.append("<h2>Figures</h2>")
     for f in figures:
         b64 = base64.b64encode(f.png).decode("ascii")
