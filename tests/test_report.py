@@ -202,7 +202,7 @@ def test_numbers_in_report_md_equal_results_json(tmp_path: Path) -> None:
     tables = {"collage": diffs, "bc": _md_section(md, "Each method − BC")}
     for d in raw["differences"]:
         table = tables[d["reference"]]
-        shown = table[labels[d["other"]]][columns.index(d["task"])]
+        shown = table[labels[d["other"]] + " · episodes"][columns.index(d["task"])]
         text = f"{d['mean']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]"
         assert shown == (f"**{text}**" if d["excludes_zero"] else text)
         assert (d["lo"] > 0 or d["hi"] < 0) == d["excludes_zero"]
@@ -217,8 +217,8 @@ def test_numbers_in_report_md_equal_results_json(tmp_path: Path) -> None:
     bc = next(d for d in raw["differences"] if d["other"] == "bc" and d["task"] == columns[0])
     assert bc["mean"] == pytest.approx(50.0) and bc["units"] == 20 and bc["excludes_zero"]
     # ... and in BC's table it is COLLAGE − BC too (a baseline is subtracted)
-    assert tables["bc"]["COLLAGE"][0] == tables["collage"]["BC"][0]
-    assert tables["bc"]["Visual"][2].lstrip("*").startswith("+")  # visual beats BC
+    assert tables["bc"]["COLLAGE · episodes"][0] == tables["collage"]["BC · episodes"][0]
+    assert tables["bc"]["Visual · episodes"][2].lstrip("*").startswith("+")  # visual beats BC
 
 
 def _one_seed(tmp_path: Path) -> RunResults:
@@ -286,7 +286,7 @@ def test_report_of_an_old_results_json_without_per_episode_records(tmp_path: Pat
     assert "**80.0 ± 10.0 [58.4, 91.9]**" in md and "n = 2 seeds (1, 2) × 10 rollouts" in md
     assert "no per-episode records" in md and "computed by the report" in md
     diffs = _md_section(md, "COLLAGE − each method")
-    assert diffs["BC"] == ["–", "–", "–"] and diffs["Visual"] == ["–", "–", "–"]
+    assert diffs["BC · episodes"] == ["–", "–", "–"] == diffs["Visual · seeds+episodes"]
     assert "no per-episode records" in html_path.read_text()
 
 
@@ -299,7 +299,7 @@ def test_partial_run_cells_say_their_own_n(tmp_path: Path) -> None:
     assert bc[0] == "20.0 [5.7, 51.0] (n = 1 seed (1) × 10)"  # 2 of 10
     assert bc[2].endswith("] (1 seed (1))")  # the average over the seeds with every task
     assert "n = 2 seeds (1, 2) × 10 rollouts" in md
-    assert _md_section(md, "COLLAGE − each method")["BC"][0].endswith("(n = 10)**")
+    assert _md_section(md, "COLLAGE − each method")["BC · episodes"][0].endswith("(n = 10)**")
 
 
 def _overlaps(fig: object) -> list[str]:

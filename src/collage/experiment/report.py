@@ -212,7 +212,7 @@ def difference_caption(results: RunResults, stats: Statistics, reference: str = 
         f"{difference_title(stats, reference)}, success rate in percentage points, "
         f"paired by (training seed, evaluation episode): episode e of every method starts "
         f"from the same simulator state. n = {units} paired units per task "
-        f"({n_text(results, stats)}). Row <method> (episodes): mean difference [{pct} "
+        f"({n_text(results, stats)}). Row · episodes: mean difference [{pct} "
         f"percentile bootstrap interval, {stats.bootstrap_resamples:,} resamples of the "
         f"paired units within each task, generator seed {stats.bootstrap_seed}]: the rollout "
         "noise of the policies this run trained. Row · seeds+episodes: the same mean "
@@ -250,7 +250,7 @@ def difference_rows(
     columns = tuple(columns) or (*results.tasks, AVERAGE)
     rows, reasons = [], []
     for b in others:
-        row, hier = [e(_label(b))], [e(f"{_label(b)} · seeds+episodes")]
+        row, hier = [e(f"{_label(b)} · episodes")], [e(f"{_label(b)} · seeds+episodes")]
         for c in columns:
             d = next((d for d in mine if d.other == b
                       and (d.step == c if differences is not None else d.task == c)), None)
