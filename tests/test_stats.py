@@ -13,6 +13,7 @@ import pytest
 
 from collage.experiment.results import EvalRecord, RunResults, TaskWeights
 from collage.experiment.stats import (
+    _MEMO,
     AVERAGE,
     Sample,
     Statistics,
@@ -195,7 +196,9 @@ def test_statistics_are_deterministic_and_independent_of_other_methods() -> None
         for s in (0, 1, 2)
     ]
     full = run(evals, methods=("bc", "visual", "collage"), seeds=(0, 1, 2))
-    one, two = compute_statistics(full), compute_statistics(full)
+    one = compute_statistics(full)
+    _MEMO.clear()  # computed afresh, not looked up
+    two = compute_statistics(full)
     assert one == two and one.bootstrap_seed == 0 and one.bootstrap_resamples == 10_000
     without = run([r for r in evals if r.method != "visual"], seeds=(0, 1, 2))
     assert compute_statistics(without).difference("bc", "door-lock") == one.difference(
@@ -406,7 +409,11 @@ def test_seeds_that_differ_widen_the_hierarchical_interval() -> None:
     c = stats.cell("collage", "door-lock")
     assert c is not None and c.seeds_lo is not None and c.seeds_hi is not None
     assert c.seeds_hi - c.seeds_lo > 2 * (c.hi - c.lo)  # wider than the pooled Wilson
+    _MEMO.clear()  # deterministic given the seed, computed afresh
     assert compute_statistics(run(_two_methods(collage, bc), seeds=tuple(range(8)))) == stats
+    other = compute_statistics(run(_two_methods(collage, bc), seeds=tuple(range(8))), seed=7)
+    moved = other.difference("bc", "door-lock")
+    assert moved is not None and moved.mean == d.mean and moved.seeds_lo is not None
 
 
 def test_seeds_that_agree_keep_the_hierarchical_interval_near_the_episode_one() -> None:
@@ -485,3 +492,18 @@ def test_curve_combines_the_final_rollouts_and_the_snapshots() -> None:
     assert d600 is not None and d600.mean == pytest.approx(40.0)
     assert stats.curve_difference("bc", "door-lock", 200) is None  # BC is the reference
     assert compute_statistics(run(final)).curve == ()  # no snapshots, no curve
+
+
+def test_a_changed_record_is_recomputed_not_looked_up() -> None:
+    rng = np.random.default_rng(8)
+    evals = [record(t, m, s, rng.random(10) < 0.5) for t in ("door-lock", "door-unlock")
+             for m in ("bc", "visual", "collage") for s in (0, 1)]
+    results = run(evals, tasks=("door-lock", "door-unlock"), methods=("bc", "visual",
+                                                                      "collage"), seeds=(0, 1))
+    compute_statistics(results)  # warms the memo
+    flipped = tuple(not x for x in evals[0].successes)
+    results.evaluations[0] = dataclasses.replace(evals[0], successes=flipped,
+                                                 success_rate=sum(flipped) / 10)
+    warm = compute_statistics(results)
+    _MEMO.clear()
+    assert warm == compute_statistics(results)
