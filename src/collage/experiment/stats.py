@@ -304,9 +304,21 @@ def bootstrap_means(values: np.ndarray, resamples: int, rng: np.random.Generator
     values = np.asarray(values, dtype=np.float64)
     if values.size == 0:
         raise ValueError("bootstrap_means: no values")
+    n = np.full(resamples, values.size)
+    return _value_sums(values, n, rng) / values.size
+
+
+def _value_sums(values: np.ndarray, n: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Sums of n[b] draws with replacement from `values`, for each b: the multinomial
+    counts of its distinct values (a binomial for two, as successes are: the same
+    distribution, at half the cost)."""
     distinct, counts = np.unique(values, return_counts=True)
-    draws = rng.multinomial(values.size, counts / values.size, size=resamples)
-    return draws @ distinct / values.size
+    if distinct.size == 1:
+        return n * distinct[0]
+    if distinct.size == 2:
+        high = rng.binomial(n, counts[1] / values.size)
+        return high * distinct[1] + (n - high) * distinct[0]
+    return rng.multinomial(n, counts / values.size) @ distinct
 
 
 def hierarchical_means(
@@ -331,9 +343,8 @@ def hierarchical_means(
     total = np.zeros(resamples)
     drawn = np.zeros(resamples)
     for j, g in enumerate(groups):
-        distinct, counts = np.unique(g, return_counts=True)
         n = chosen[:, j] * g.size
-        total += rng.multinomial(n, counts / g.size) @ distinct
+        total += _value_sums(g, n, rng)
         drawn += n
     return total / drawn
 
@@ -556,25 +567,29 @@ class _Bootstrap:
 
 
 def _seeds_interval(
-    method: str, records: Sequence[Sequence[EvalRecord]], boot: _Bootstrap
+    method: str, records: Sequence[Sequence[EvalRecord]], boot: _Bootstrap,
+    reps: dict[tuple[EvalRecord, ...], np.ndarray],
 ) -> tuple[float | None, float | None]:
     """The seeds+episodes interval of a cell (records[i]: seed i's, one per task), drawn
     within each task (stratified) and averaged over tasks; None without per-episode
-    records."""
+    records. `reps`: each task's replicates by its records, shared with the average."""
     if any(not r.successes for rs in records for r in rs):
         return None, None
-    reps = []
     for j in range(len(records[0])):
-        groups = [np.asarray(rs[j].successes, dtype=np.float64) for rs in records]
-        rng = _generator(boot.seed, "cell", records[0][j].task, method)
-        reps.append(hierarchical_means(groups, boot.resamples, rng))
-    lo, hi = _percentile_interval(np.mean(reps, axis=0), boot.confidence)
+        key = tuple(rs[j] for rs in records)
+        if key not in reps:
+            groups = [np.asarray(r.successes, dtype=np.float64) for r in key]
+            rng = _generator(boot.seed, "cell", key[0].task, method)
+            reps[key] = hierarchical_means(groups, boot.resamples, rng)
+    mean = np.mean([reps[tuple(rs[j] for rs in records)] for j in range(len(records[0]))],
+                   axis=0)
+    lo, hi = _percentile_interval(mean, boot.confidence)
     return 100 * lo, 100 * hi
 
 
 def _cell(
     method: str, task: str, records: Sequence[Sequence[EvalRecord]], boot: _Bootstrap,
-    step: int,
+    step: int, reps: dict[tuple[EvalRecord, ...], np.ndarray],
 ) -> CellStats:
     """records[i]: the records of seed i (one per task averaged over)."""
     seeds = tuple(rs[0].seed for rs in records)
@@ -583,7 +598,7 @@ def _cell(
     n = sum(r.episodes for rs in records for r in rs)
     k = sum(_successes(r) for rs in records for r in rs)
     lo, hi = wilson_interval(k, n, boot.confidence) if n else (0.0, 1.0)
-    seeds_lo, seeds_hi = _seeds_interval(method, records, boot) if n else (None, None)
+    seeds_lo, seeds_hi = _seeds_interval(method, records, boot, reps) if n else (None, None)
     return CellStats(
         method=method,
         task=task,
@@ -618,14 +633,16 @@ def _cells(results: RunResults, records: Sequence[EvalRecord], methods: Sequence
 def _method_cells(results: RunResults, m: str, mine: Mapping[str, Sequence[EvalRecord]],
                   boot: _Bootstrap, step: int) -> list[CellStats]:
     """One method's cells: per task (mine[task]: its records in seed order) and AVERAGE."""
-    out = [_cell(m, t, [[r] for r in mine[t]], boot, step) for t in results.tasks if mine[t]]
+    reps: dict[tuple[EvalRecord, ...], np.ndarray] = {}
+    out = [_cell(m, t, [[r] for r in mine[t]], boot, step, reps)
+           for t in results.tasks if mine[t]]
     if len(results.tasks) > 1:
         # The benchmark score of a seed: its mean over tasks, for seeds with every task.
         by_seed = {t: {r.seed: r for r in mine[t]} for t in results.tasks}
         seeds = [s for s in results.seeds if all(s in by_seed[t] for t in results.tasks)]
         if seeds:
             recs = [[by_seed[t][s] for t in results.tasks] for s in seeds]
-            out.append(_cell(m, AVERAGE, recs, boot, step))
+            out.append(_cell(m, AVERAGE, recs, boot, step, reps))
     elif out:
         out.append(replace(out[-1], task=AVERAGE))
     return out
