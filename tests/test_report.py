@@ -494,3 +494,20 @@ def test_precision_table_beside_the_pies_and_its_rank(tmp_path: Path) -> None:
     # door-lock: weights (0.5, 0.3) over two precisions: undefined; door-unlock: one
     assert part["door-lock-v3"][0].startswith("undefined: 2 modalities with precision")
     assert md.index("## Retrieved data by source task") < md.index("## Retrieval precision")
+
+
+def test_offline_evaluation_in_the_report(tmp_path: Path) -> None:
+    from collage.experiment.results import OfflineRecord
+
+    res = RunResults("offline", "", {}, {}, ["door-lock"], ["bc", "visual"], [0])
+    res.offline = [OfflineRecord("door-lock", m, 0, f, -4.0 + (m == "visual") + f / 10,
+                                 -20.0, 0.5, 0.6, 30)
+                   for m in ("bc", "visual") for f in range(3)]
+    res.save(tmp_path)
+    md_path, html_path = write_report(tmp_path)
+    md, page = md_path.read_text(), html_path.read_text()
+    assert "## Offline evaluation (held-out target demonstrations)" in md
+    assert "leave-one-out over the 3 target demonstrations" in md
+    assert "| Visual − BC | +1 [+1, +1] / [+1, +1] |" in md
+    assert "| BC | -3.9 [" in md and "higher is better" in md
+    assert "Offline evaluation" in page and "Visual − BC" in page

@@ -507,3 +507,43 @@ def test_a_changed_record_is_recomputed_not_looked_up() -> None:
     warm = compute_statistics(results)
     _MEMO.clear()
     assert warm == compute_statistics(results)
+
+
+def test_offline_records_give_cells_and_paired_differences_to_bc() -> None:
+    from collage.experiment.results import OfflineRecord
+    from collage.experiment.stats import compute_statistics
+
+    rng = np.random.default_rng(0)
+    recs = []
+    for task in ("a", "b"):
+        for seed in (0, 1, 2):
+            for fold in range(5):
+                base = rng.normal(-5.0, 0.3)  # the fold's own difficulty, shared by methods
+                for method, shift in (("bc", 0.0), ("visual", 1.0), ("collage", 0.0)):
+                    ll = base + shift + rng.normal(0, 0.05)
+                    recs.append(OfflineRecord(task, method, seed, fold, ll, 5 * ll,
+                                              0.1 - shift / 20, 0.2, 40))
+    res = RunResults("r", "", {}, {}, ["a", "b"], ["bc", "visual", "collage"], [0, 1, 2],
+                     offline=recs)
+    stats = compute_statistics(res, resamples=2000)
+    cell = next(c for c in stats.offline
+                if (c.method, c.task, c.metric) == ("visual", "a", "log_likelihood"))
+    assert cell.units == 15 and cell.seeds == 3 and cell.lo < cell.mean < cell.hi
+    avg = next(c for c in stats.offline
+               if (c.method, c.task, c.metric) == ("visual", "Avg.", "log_likelihood"))
+    assert avg.units == 30
+    diff = {(d.other, d.task, d.metric): d for d in stats.offline_differences}
+    # Paired by fold, the fold's shared difficulty cancels: visual's +1 is clear, collage's 0
+    # is not told apart from BC.
+    v = diff[("visual", "Avg.", "log_likelihood")]
+    assert v.minuend == "visual" and v.subtrahend == "bc"
+    assert v.mean == pytest.approx(1.0, abs=0.05) and v.seeds_excludes_zero
+    assert 0.9 < v.seeds_lo < v.seeds_hi < 1.1
+    c = diff[("collage", "Avg.", "log_likelihood")]
+    assert c.seeds_lo < 0 < c.seeds_hi
+    assert diff[("visual", "a", "mse")].mean == pytest.approx(-0.05)
+    # It round-trips through results.json's statistics section.
+    from collage.experiment.stats import Statistics
+
+    again = Statistics.from_dict(stats.to_dict())
+    assert again.offline == stats.offline and again.offline_differences == stats.offline_differences

@@ -91,6 +91,12 @@ class EvalRecord:
         )
 
 
+# OfflineRecord's scores: log-likelihoods (higher is better), squared errors (lower).
+OFFLINE_METRICS = ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk")
+HIGHER_IS_BETTER = {"log_likelihood": True, "log_likelihood_chunk": True, "mse": False,
+                    "mse_chunk": False}
+
+
 @dataclass(frozen=True)
 class OfflineRecord:
     """One policy of offline evaluation: target task × method × seed × fold, scored on the

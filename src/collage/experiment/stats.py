@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from collage.experiment.methods import METHODS, RetrievedSet
-from collage.experiment.results import EvalRecord, RunResults
+from collage.experiment.results import OFFLINE_METRICS, EvalRecord, RunResults
 
 VERSION = 2
 AVERAGE = "Avg."  # the `task` of the average over tasks (the report's last column)
@@ -154,6 +154,30 @@ class PrecisionRank:
 
 
 @dataclass(frozen=True)
+class OfflineCell:
+    """One method on one task (or AVERAGE) in offline evaluation: the mean of `metric`
+    (collage.experiment.results.OFFLINE_METRICS) over its held-out folds and training
+    seeds, with the seeds+folds bootstrap interval (seeds, then folds within each)."""
+
+    method: str
+    task: str
+    metric: str
+    units: int  # (seed, fold) pairs (summed over tasks for AVERAGE)
+    seeds: int
+    mean: float
+    lo: float
+    hi: float
+
+
+@dataclass(frozen=True)
+class OfflineDifference(PairedDifference):
+    """A paired difference (method − BC, paired by training seed and fold) of `metric`,
+    in its own units: "lo"/"hi" over folds only, "seeds_lo"/"seeds_hi" over seeds+folds."""
+
+    metric: str = ""
+
+
+@dataclass(frozen=True)
 class Statistics:
     version: int
     confidence: float
@@ -173,6 +197,9 @@ class Statistics:
     curve: tuple[CellStats, ...] = ()
     curve_differences: tuple[PairedDifference, ...] = ()
     precision_ranks: tuple[PrecisionRank, ...] = ()
+    # offline evaluation (RunResults.offline): cells and differences to BC per metric
+    offline: tuple[OfflineCell, ...] = ()
+    offline_differences: tuple[OfflineDifference, ...] = ()
 
     def cell(self, method: str, task: str) -> CellStats | None:
         return next((c for c in self.cells if c.method == method and c.task == task), None)
@@ -223,6 +250,9 @@ class Statistics:
                 "curve": rows(CellStats, raw.get("curve", [])),
                 "curve_differences": rows(PairedDifference, raw.get("curve_differences", [])),
                 "precision_ranks": rows(PrecisionRank, raw.get("precision_ranks", [])),
+                "offline": rows(OfflineCell, raw.get("offline", [])),
+                "offline_differences": rows(OfflineDifference,
+                                            raw.get("offline_differences", [])),
             }
         )
 
@@ -764,6 +794,7 @@ def compute_statistics(
         samples_of(results.evaluations), tasks=results.tasks, methods=methods,
         seeds=results.seeds, step=step, confidence=confidence, resamples=resamples, seed=seed)
     steps, curve, curve_diffs = _curve(results, boot)
+    offline_cells, offline_diffs = _offline(results, boot)
     return Statistics(
         version=VERSION,
         confidence=confidence,
@@ -782,4 +813,57 @@ def compute_statistics(
         curve=tuple(curve),
         curve_differences=tuple(curve_diffs),
         precision_ranks=tuple(_precision_ranks(results)),
+        offline=tuple(offline_cells),
+        offline_differences=tuple(offline_diffs),
     )
+
+
+OFFLINE_REFERENCES = (Reference("bc", ahead=False),)
+
+
+def _offline(results: RunResults, boot: _Bootstrap) -> tuple[
+        list[OfflineCell], list[OfflineDifference]]:
+    """Offline evaluation's cells and paired differences to BC, per metric: the units are
+    the held-out folds (the same demonstration for every method), within training seeds."""
+    if not results.offline:
+        return [], []
+    methods = [m for m in results.methods if any(r.method == m for r in results.offline)]
+    tasks = [t for t in results.tasks if any(r.task == t for r in results.offline)]
+    by: dict[tuple[str, str, int], list[Any]] = defaultdict(list)
+    for r in results.offline:
+        by[(r.task, r.method, r.seed)].append(r)
+    cells: list[OfflineCell] = []
+    diffs: list[OfflineDifference] = []
+    for metric in OFFLINE_METRICS:
+        samples = {
+            k: Sample(np.asarray([getattr(r, metric) for r in sorted(v, key=lambda r: r.fold)]),
+                      tuple(r.fold for r in sorted(v, key=lambda r: r.fold)))
+            for k, v in by.items()
+        }
+        for m in methods:
+            reps: list[np.ndarray] = []
+            values: list[np.ndarray] = []
+            units = 0
+            for t in tasks:
+                groups = [samples[(t, m, s)].values for s in results.seeds if (t, m, s) in samples]
+                if not groups:
+                    continue
+                rng = _generator(boot.seed, "offline", metric, m, t)
+                rep = hierarchical_means(groups, boot.resamples, rng)
+                reps.append(rep)
+                values.append(np.concatenate(groups))
+                units += sum(g.size for g in groups)
+                lo, hi = _percentile_interval(rep, boot.confidence)
+                cells.append(OfflineCell(m, t, metric, int(sum(g.size for g in groups)),
+                                         len(groups), float(np.concatenate(groups).mean()),
+                                         lo, hi))
+            if len(reps) == len(tasks) and reps:  # the average is stratified by task
+                lo, hi = _percentile_interval(np.mean(reps, axis=0), boot.confidence)
+                cells.append(OfflineCell(m, AVERAGE, metric, units, len(results.seeds),
+                                         float(np.mean([v.mean() for v in values])), lo, hi))
+        rows, _ = paired_differences(
+            samples, tasks=tasks, methods=methods, seeds=results.seeds,
+            references=OFFLINE_REFERENCES, scale=1.0, unit="fold",
+            confidence=boot.confidence, resamples=boot.resamples, seed=boot.seed)
+        diffs += [OfflineDifference(**asdict(d), metric=metric) for d in rows]
+    return cells, diffs

@@ -29,10 +29,6 @@ from collage.data.episode import Dataset
 if TYPE_CHECKING:
     from collage.policy.frozen import FrozenFeatures
 
-# Higher is better for the log-likelihoods, lower for the errors (the report says so).
-METRICS = ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk")
-
-
 @dataclass(frozen=True)
 class HeldOutScore:
     """Means over the anchors of one held-out demonstration (see the module docstring)."""
