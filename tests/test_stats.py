@@ -547,3 +547,27 @@ def test_offline_records_give_cells_and_paired_differences_to_bc() -> None:
 
     again = Statistics.from_dict(stats.to_dict())
     assert again.offline == stats.offline and again.offline_differences == stats.offline_differences
+
+
+def test_offline_validity_ranks_offline_scores_against_success() -> None:
+    from collage.experiment.results import OfflineRecord
+    from collage.experiment.stats import compute_statistics
+
+    methods = ["bc", "visual", "collage", "motion"]
+    quality = {"bc": 0.6, "visual": 0.3, "collage": 0.45, "motion": 0.1}
+    evals, offline = [], []
+    for task in ("a", "b"):
+        for m in methods:
+            k = round(20 * quality[m])
+            evals.append(EvalRecord(task, m, 0, k / 20, 20, tuple([True] * k + [False] * (20 - k)),
+                                    tuple(range(20))))
+            offline += [OfflineRecord(task, m, 0, f, -10 + 10 * quality[m] + f / 100, 0.0,
+                                      1 - quality[m], 0.0, 10) for f in range(3)]
+    res = RunResults("r", "", {}, {}, ["a", "b"], methods, [0], evaluations=evals,
+                     offline=offline)
+    v = {x.metric: x for x in compute_statistics(res, resamples=500).offline_validity}
+    assert v["log_likelihood"].pairs == 8
+    assert v["log_likelihood"].rho == pytest.approx(1.0)
+    assert v["mse"].rho == pytest.approx(-1.0)
+    assert v["log_likelihood_chunk"].rho is None  # constant: undefined, not 0
+    assert v["log_likelihood"].lo is not None and v["log_likelihood"].lo <= 1.0

@@ -531,12 +531,28 @@ def offline_blocks(results: RunResults, stats: Statistics) -> list[
     return out
 
 
+def validity_lines(stats: Statistics) -> list[str]:
+    """Whether the offline scores rank methods as rollouts do (runs with both)."""
+    out = []
+    for v in stats.offline_validity:
+        what = _OFFLINE_TITLES[v.metric].split(" (")[0]
+        if v.rho is None:
+            out.append(f"ρ({what}, rollout success): {v.note}")
+        else:
+            out.append(f"ρ({what}, rollout success) = {v.rho:+.2f} [{_fmt_num(v.lo, True)}, "
+                       f"{_fmt_num(v.hi, True)}] over {v.pairs} method × task pairs")
+    return out
+
+
 def md_offline(results: RunResults, stats: Statistics) -> list[str]:
     blocks = offline_blocks(results, stats)
     if not blocks:
         return []
     out = ["", "## Offline evaluation (held-out target demonstrations)", "",
            offline_caption(results, stats)]
+    if lines := validity_lines(stats):
+        out += ["", "Against rollouts (Spearman, bootstrap over pairs):", "",
+                *(f"- {line}" for line in lines)]
     for title, columns, rows, drows in blocks:
         out += ["", f"### {title[0].upper()}{title[1:]}", "",
                 _md_table(["Method", *columns], rows)]
@@ -552,6 +568,8 @@ def html_offline(results: RunResults, stats: Statistics) -> list[str]:
         return []
     parts = ["<h2>Offline evaluation (held-out target demonstrations)</h2>",
              f"<p>{e(offline_caption(results, stats))}</p>"]
+    if lines := validity_lines(stats):
+        parts.append("<ul>" + "".join(f"<li>{e(line)}</li>" for line in lines) + "</ul>")
     for title, columns, rows, drows in blocks:
         parts += [f"<h3>{e(title[0].upper() + title[1:])}</h3>",
                   _html_table(["Method", *columns], rows)]

@@ -178,6 +178,21 @@ class OfflineDifference(PairedDifference):
 
 
 @dataclass(frozen=True)
+class OfflineValidity:
+    """Does an offline score rank methods as rollouts do? Spearman's ρ over the method ×
+    task pairs that have both, between the pair's mean offline `metric` and its success
+    rate, with a percentile bootstrap interval over the pairs. A log-likelihood that
+    means something correlates positively, an error negatively."""
+
+    metric: str
+    pairs: int
+    rho: float | None
+    lo: float | None
+    hi: float | None
+    note: str = ""
+
+
+@dataclass(frozen=True)
 class Statistics:
     version: int
     confidence: float
@@ -200,6 +215,7 @@ class Statistics:
     # offline evaluation (RunResults.offline): cells and differences to BC per metric
     offline: tuple[OfflineCell, ...] = ()
     offline_differences: tuple[OfflineDifference, ...] = ()
+    offline_validity: tuple[OfflineValidity, ...] = ()
 
     def cell(self, method: str, task: str) -> CellStats | None:
         return next((c for c in self.cells if c.method == method and c.task == task), None)
@@ -253,6 +269,7 @@ class Statistics:
                 "offline": rows(OfflineCell, raw.get("offline", [])),
                 "offline_differences": rows(OfflineDifference,
                                             raw.get("offline_differences", [])),
+                "offline_validity": rows(OfflineValidity, raw.get("offline_validity", [])),
             }
         )
 
@@ -815,7 +832,37 @@ def compute_statistics(
         precision_ranks=tuple(_precision_ranks(results)),
         offline=tuple(offline_cells),
         offline_differences=tuple(offline_diffs),
+        offline_validity=tuple(offline_validity(offline_cells, cells, boot)),
     )
+
+
+def offline_validity(offline: Sequence[OfflineCell], success: Sequence[CellStats],
+                     boot: _Bootstrap) -> list[OfflineValidity]:
+    """Per offline metric, ρ(offline mean, success rate) over method × task (not the
+    average) with a bootstrap interval over those pairs (see OfflineValidity)."""
+    rates = {(c.method, c.task): c.mean for c in success if c.task != AVERAGE}
+    out = []
+    for metric in OFFLINE_METRICS:
+        pairs = [(c.mean, rates[(c.method, c.task)]) for c in offline
+                 if c.metric == metric and c.task != AVERAGE and (c.method, c.task) in rates]
+        if not pairs:
+            continue
+        a, b = np.array(pairs).T
+        rho, why = spearman(a, b, "success rates", "an offline score and a success rate")
+        if rho is None:
+            out.append(OfflineValidity(metric, len(pairs), None, None, None, why))
+            continue
+        rng = _generator(boot.seed, "offline-validity", metric)
+        reps = []
+        for _ in range(min(boot.resamples, 2000)):  # ranks per replicate: keep it cheap
+            idx = rng.integers(0, len(pairs), len(pairs))
+            r, _ = spearman(a[idx], b[idx])
+            if r is not None:
+                reps.append(r)
+        lo, hi = _percentile_interval(np.asarray(reps), boot.confidence) if reps else (None,
+                                                                                        None)
+        out.append(OfflineValidity(metric, len(pairs), rho, lo, hi))
+    return out
 
 
 OFFLINE_REFERENCES = (Reference("bc", ahead=False),)
