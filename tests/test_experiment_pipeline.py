@@ -495,7 +495,8 @@ def test_offline_scores_each_fold_on_its_held_out_demo(
         assert r.mse >= 0 and r.mse_chunk >= 0
     # Different held-out demos (different lengths or actions) give different scores.
     assert records[0] != records[1]
-    held = [e.output.path for e in events if e.node.kind == "fold" and e.node.stage.held_out]
+    held = [e.output.path for e in events if e.node.kind == "fold" and e.node.stage.held_out
+            and e.output is not None]
     from collage.experiment.stages.common import open_data
 
     keys = sorted(ep.key for folder in held for ep in open_data(folder))
