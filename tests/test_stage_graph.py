@@ -189,7 +189,7 @@ def test_a_damaged_entry_is_found_and_rebuilt(tmp_path: Path) -> None:
     store = StageStore(tmp_path)
     node = Node(Add(7))
     out = _build(store, node)
-    (out.path / "n.txt").write_text("8")  # same size, other content: only verify sees it
+    (out.path / "n.txt").write_text("8")  # same size, other content
     assert store.verify(node.kind, node.key) == [
         "n.txt does not match its checksum (changed or corrupt)"]
     from collage.integrity import verify_tree

@@ -228,13 +228,12 @@ def test_cache_verify_finds_a_changed_byte(tmp_path: Path, visual,  # type: igno
         byte = f.read(1)
         f.seek(-1, 1)
         f.write(bytes([byte[0] ^ 0x40]))
-    assert main(["cache", "verify", str(tmp_path), "--quick"]) == 0
-    capsys.readouterr()
-    assert main(["cache", "verify", str(tmp_path)]) == 1
-    out = capsys.readouterr().out.splitlines()
-    assert out[0] == f"damaged: {vectors.parent}: vectors.npy does not match its checksum " \
-                     "(changed or corrupt)"
-    assert out[-1] == "2 entries, 1 damaged"
+    for quick in ([], ["--quick"]):  # --quick too: the file's mtime moved
+        assert main(["cache", "verify", str(tmp_path), *quick]) == 1
+        out = capsys.readouterr().out.splitlines()
+        assert out[0] == f"damaged: {vectors.parent}: vectors.npy does not match its " \
+                         "checksum (changed or corrupt)"
+        assert out[-1] == "2 entries, 1 damaged"
 
 
 def test_verify_tree_takes_any_folder_with_a_manifest(tmp_path: Path) -> None:

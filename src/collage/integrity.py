@@ -4,11 +4,16 @@ A cache entry (an embedding store folder, a stage-cache folder, ...) records at 
 before its completion mark, a `checksums.json`:
 
     {"format": "collage-checksums/1", "algorithm": "blake2b-128",
-     "files": {"vectors.npy": {"size": 123, "blake2b": "..."}, "meta.json": {...}}}
+     "files": {"vectors.npy": {"size": 123, "mtime_ns": 17..., "blake2b": "..."}, ...}}
 
-(paths relative to the entry, `/`-separated). Opening an entry checks what is cheap
-(`check_sizes`: every listed file exists with its size, plus the kind's own checks, such
-as a parseable meta.json); `collage cache verify PATH` re-hashes every file
+(paths relative to the entry, `/`-separated). Opening an entry (`check_on_open`) checks
+every listed file's size, re-hashes every small file (JSON, small tables: cheap, and a
+one-digit edit keeps the size) and every file whose mtime differs from the one recorded
+(an edit in place), plus the kind's own checks (such as a parseable meta.json). A large
+file whose mtime is unchanged is not re-read, so a lookup of gigabytes of vectors costs a
+few `stat`s. Files recorded without an mtime (entries committed before mtimes were
+recorded, and completion marks, which are written after their manifest) are checked by
+size, and by hash when small. `collage cache verify PATH` re-hashes every file
 (`verify_tree`). A kind of entry registers a detector and a cheap check in `ENTRY_KINDS`;
 any folder holding a `checksums.json` is verified by its manifest alone.
 """
@@ -29,6 +34,8 @@ MANIFEST = "checksums.json"
 FORMAT = "collage-checksums/1"
 ALGORITHM = "blake2b-128"
 _BLOCK = 1 << 22
+# Files up to this size are re-hashed on every lookup (the JSON records, small tables).
+SMALL_BYTES = 4 << 20
 
 
 @dataclass(frozen=True)
@@ -59,9 +66,11 @@ def manifest_of(folder: Path, names: Iterable[str], pending: Mapping[str, bytes]
     files: dict[str, Any] = {}
     for name in names:
         p = folder / name
-        files[name] = {"size": p.stat().st_size, "blake2b": hash_file(p)}
+        st = p.stat()
+        files[name] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "blake2b": hash_file(p)}
     for name, (size, digest) in (known or {}).items():
-        files[name] = {"size": size, "blake2b": digest}
+        files[name] = {"size": size, "mtime_ns": (folder / name).stat().st_mtime_ns,
+                       "blake2b": digest}
     for name, data in (pending or {}).items():
         files[name] = {"size": len(data),
                        "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest()}
@@ -117,6 +126,27 @@ def check_sizes(folder: Path) -> list[str]:
     return out
 
 
+def _mismatch(name: str) -> str:
+    return f"{name} does not match its checksum (changed or corrupt)"
+
+
+def check_on_open(folder: Path) -> list[str]:
+    """What every lookup checks: sizes, then the checksum of each small file and of each
+    file whose mtime is not the one recorded (see the module's docstring)."""
+    problems = check_sizes(folder)
+    doc = read_manifest(folder)
+    if problems or not isinstance(doc, dict):
+        return problems
+    for name, entry in doc["files"].items():
+        p = folder / name
+        st = p.stat()
+        recorded = entry.get("mtime_ns")
+        moved = isinstance(recorded, int) and recorded != st.st_mtime_ns
+        if (st.st_size <= SMALL_BYTES or moved) and hash_file(p) != entry.get("blake2b"):
+            problems.append(_mismatch(name))
+    return problems
+
+
 def check_hashes(folder: Path) -> list[str]:
     """Full: sizes, then every listed file's checksum."""
     problems = check_sizes(folder)
@@ -125,7 +155,7 @@ def check_hashes(folder: Path) -> list[str]:
         return problems
     for name, entry in doc["files"].items():
         if hash_file(folder / name) != entry.get("blake2b"):
-            problems.append(f"{name} does not match its checksum (changed or corrupt)")
+            problems.append(_mismatch(name))
     return problems
 
 
@@ -158,11 +188,15 @@ def _kinds() -> list[EntryKind]:
 
 
 def verify_entry(folder: str | os.PathLike[str], *, deep: bool = True) -> list[Problem]:
-    """Problems of the one entry `folder` (empty: it is sound)."""
+    """Problems of the one entry `folder` (empty: it is sound). `deep`: every file's
+    checksum; otherwise what a lookup checks (`check_on_open`). An entry without its
+    manifest is damaged: its bytes cannot be checked."""
     folder = Path(folder)
     kind = next((k for k in _kinds() if k.detect(folder)), None)
     what = (kind.check(folder) if kind else []) + (
-        check_hashes(folder) if deep else check_sizes(folder))
+        check_hashes(folder) if deep else check_on_open(folder))
+    if read_manifest(folder) is None:
+        what.append(f"{MANIFEST} is missing")
     name = kind.name if kind else "entry"
     return [Problem(str(folder), w, name) for w in dict.fromkeys(what)]
 

@@ -15,26 +15,27 @@ def cache_group() -> None:
 @cache_group.command("verify")
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--quick", is_flag=True,
-              help="Only the cheap checks (sizes, readable metadata), no checksums.")
+              help="Only what every lookup checks (sizes, readable metadata, checksums of "
+                   "small files and of files touched since commit).")
 def verify_command(path: Path, quick: bool) -> None:
     """Check every entry under PATH against the checksums recorded when it was committed.
 
-    Exit 0 when every entry is sound, 1 when any is damaged (each problem is one line);
-    a damaged embedding entry is rebuilt by the next `collage embed` of its dataset.
+    Exit 0 when every entry is sound, 1 when any is damaged (each problem is one line;
+    an entry without its checksums.json is damaged), 2 when PATH holds no entries; a
+    damaged entry is rebuilt by the next `collage embed` or `collage run` that needs it.
     """
     from collage.errors import UserError
-    from collage.integrity import MANIFEST, read_manifest, verify_tree
+    from collage.integrity import verify_tree
 
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
     entries, problems = verify_tree(path, deep=not quick)
+    if not entries:
+        raise UserError(f"no cache entries under {path}")
     for p in problems:
         click.echo(f"damaged: {p}")
-    unchecked = [e for e in entries if read_manifest(e) is None]
-    note = (f" ({len(unchecked)} without {MANIFEST}: contents checked, bytes not)"
-            if unchecked and not quick else "")
     bad = len({p.entry for p in problems})
-    click.echo(f"{len(entries)} entries, {bad} damaged{note}")
+    click.echo(f"{len(entries)} entries, {bad} damaged")
     if problems:
         click.get_current_context().exit(1)
 

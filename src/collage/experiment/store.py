@@ -9,8 +9,10 @@ rename wins and the loser, whose rename finds the key taken, deletes its attempt
 uses the winner's folder. Nothing is locked, so this holds on storage shared by many
 machines as long as rename is atomic there (POSIX file systems, NFS).
 
-Its files are listed with sizes and hashes in `checksums.json` (collage.integrity, the
-format the embedding store uses too), so `collage cache verify` checks stage entries.
+Its files are listed with sizes, mtimes and hashes in `checksums.json` (collage.integrity,
+the format the embedding store uses too). Every lookup checks the sizes and re-hashes the
+small files and any file whose mtime changed (`check_on_open`): an entry edited in place
+is set aside and rebuilt, never served; `collage cache verify` re-hashes everything.
 
 An attempt folder is also where an interrupted stage resumes from (generated task files,
 committed embedding shards, training checkpoints): a new attempt adopts, by an atomic
@@ -37,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from collage.integrity import MANIFEST, check_hashes, check_sizes, write_manifest
+from collage.integrity import MANIFEST, check_hashes, check_on_open, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -127,14 +129,15 @@ class StageStore:
         return self.root / kind / key
 
     def lookup(self, kind: str, key: str) -> StageOutput | None:
-        """The finished stage, or None. Cheap checks each time (the record parses and every
-        file it lists exists with its size); `verify` also checks the hashes."""
+        """The finished stage, or None (a damaged one is set aside, so it is rebuilt). Each
+        time: the record parses, every file it lists has its size, and small or touched
+        files their hash (`check_on_open`); `verify` checks every hash."""
         final = self.final_dir(kind, key)
         if not final.exists():
             return None
         try:
             record = json.loads((final / RECORD).read_text())
-            problems = check_sizes(final) if (final / MANIFEST).is_file() else [
+            problems = check_on_open(final) if (final / MANIFEST).is_file() else [
                 f"{MANIFEST} is missing"]
             if problems:
                 raise DamagedEntry("; ".join(problems))
@@ -153,7 +156,9 @@ class StageStore:
 
     def _set_aside(self, final: Path, err: BaseException) -> None:
         """A damaged entry is renamed out of the way (kept for inspection) and rebuilt."""
-        aside = final.with_name(f".{final.name}.damaged-{int(time.time())}")
+        # A nonce: two entries set aside within a second must not collide (a failed
+        # rename would leave the damage in place and the build loop would spin).
+        aside = final.with_name(f".{final.name}.damaged-{int(time.time())}-{secrets.token_hex(3)}")
         log.warning("%s: damaged stage output (%s); set aside as %s, recomputing",
                     final, err, aside.name)
         with contextlib.suppress(OSError):

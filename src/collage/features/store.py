@@ -16,11 +16,12 @@ the encoder reads (`Encoder.reads()`: RGB of its cameras for visual, instruction
 language, ...), so a broken camera never blocks another modality.
 
 Damage. Every time a completed folder is opened its cheap facts are checked (meta.json
-parses and agrees with vectors.npy's header and size, every file has the size recorded in
-`checksums.json`); `embed_dataset` rebuilds a damaged folder with one warning,
-`load_embeddings` refuses it with one line. `checksums.json` (blake2b of every file,
-written before meta.json) lets `collage cache verify` check the bytes on demand. A full
-disk is found when the vectors file is preallocated, before any work.
+parses and agrees with vectors.npy's header and size; `checksums.json`, written before
+meta.json, is there, every file has its recorded size, and the small files and any file
+whose mtime changed since commit match their blake2b: `collage.integrity.check_on_open`);
+`embed_dataset` rebuilds a damaged folder with one warning, `load_embeddings` refuses it
+with one line. `collage cache verify` checks every byte on demand. A full disk is found
+when the vectors file is preallocated, before any work.
 
 Speed and memory. A background thread runs `encoder.prepare` (decode, resize, flow,
 point clouds) up to `prefetch` batches ahead while the main thread runs the model;
@@ -58,7 +59,7 @@ from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.features.base import Encoder, stable_hash
 from collage.features.types import FrameEmbeddings
-from collage.integrity import MANIFEST, check_sizes, write_manifest
+from collage.integrity import MANIFEST, check_on_open, read_manifest, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -189,9 +190,10 @@ def _read_meta_checked(root: Path) -> tuple[dict[str, Any] | None, list[str]]:
 
 
 def check_entry(root: str | os.PathLike[str]) -> list[str]:
-    """The cheap checks run every time a completed store folder is opened (no hashing):
-    meta.json parses and is complete, vectors.npy's header says [n_rows, dim] float32,
-    its size is exactly header + data, and every file has its recorded size."""
+    """The checks run every time a completed store folder is opened: meta.json parses and
+    is complete, vectors.npy's header says [n_rows, dim] float32, its size is exactly
+    header + data, and `checksums.json` is there and its files pass `check_on_open`
+    (sizes; hashes of small files and of files touched since commit)."""
     root = Path(root)
     meta, problems = _read_meta_checked(root)
     if meta is None:
@@ -215,7 +217,9 @@ def check_entry(root: str | os.PathLike[str]) -> list[str]:
     elif size != header + want[0] * want[1] * 4:
         problems.append(f"{VECTORS} has {size} bytes, expected {header + want[0] * want[1] * 4} "
                         "(truncated or appended to)")
-    return problems + check_sizes(root)
+    if read_manifest(root) is None:
+        return [*problems, f"{MANIFEST} is missing"]
+    return problems + check_on_open(root)
 
 
 def load_embeddings(root: str | os.PathLike[str]) -> FrameEmbeddings | None:
