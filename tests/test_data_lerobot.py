@@ -227,3 +227,28 @@ def test_v30_task_from_task_index_when_episodes_lack_tasks(tmp_path: Path) -> No
     ds = open_dataset(root)
     assert [ep.instruction for ep in ds] == [TASKS[0], TASKS[1], TASKS[0]]
     assert ds.task_counts() == {TASKS[0]: 2, TASKS[1]: 1}
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "garbage", "no-index"])
+def test_damaged_v30_episode_metadata_is_one_line(v30: Path, tmp_path: Path, damage: str,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    from collage.cli import main
+
+    root = tmp_path / "copy"
+    shutil.copytree(v30, root)
+    meta = root / "meta/episodes/chunk-000/file-000.parquet"
+    data = meta.read_bytes()
+    if damage == "no-index":
+        pq.write_table(pq.read_table(meta).drop_columns(["episode_index"]), meta)
+    else:
+        meta.write_bytes({"empty": b"", "truncated": data[: len(data) // 2],
+                          "garbage": b"not a parquet file at all\n" * 40}[damage])
+    for argv in (["info", str(root)], ["convert", str(root), str(tmp_path / "out.hdf5"),
+                                           "--to", "robomimic"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+        assert str(meta) in err, err
+    assert not (tmp_path / "out.hdf5").exists()

@@ -403,3 +403,15 @@ def test_fallback_weights_have_their_own_table_and_do_not_mix_into_collage(
     md, _ = write_report(tmp_path)
     text = md.read_text()
     assert "Weights with the candidate D_target (COLLAGE+T)" in text and "w_target" in text
+
+
+@pytest.mark.parametrize("text", ["[]", "null", "[1, 2]", '{"evaluations": [1]}'])
+def test_report_of_a_results_json_that_is_not_an_object(
+        tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from collage.cli import main
+
+    (tmp_path / "results.json").write_text(text)
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert "results.json: not a valid results file" in err

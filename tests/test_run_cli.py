@@ -176,3 +176,15 @@ def test_encoder_defaults_and_revisions_are_part_of_the_keys(
     # ... and a revised encoder (its code changed its vectors) is a new stage.
     monkeypatch.setattr(EfficientNetLite0, "revision", 1)
     assert embed_keys() != plain
+
+
+@pytest.mark.parametrize("text", ["{\"run\": {", "[]", "null"])
+def test_a_damaged_config_json_in_the_run_folder_is_one_line(
+        rgb_only: Path, text: str, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = _config(rgb_only, '["bc"]')
+    run = rgb_only / "run"
+    run.mkdir()
+    (run / "config.json").write_text(text)
+    assert main(["run", str(cfg), "--run-dir", str(run), "--dry-run"]) == 2
+    err = _one_line_error(capsys)
+    assert f"{run}: config.json is damaged" in err and "different configuration" not in err

@@ -41,8 +41,18 @@ def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
     import json
 
     old = run_dir / "config.json"
-    if old.is_file() and not overwrite and json.loads(old.read_text()) != json.loads(
-            json.dumps(cfg.to_dict())):
+    if not old.is_file() or overwrite:
+        return
+    try:
+        recorded = json.loads(old.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        recorded = err
+    if not isinstance(recorded, dict):  # not written by a run: not another configuration
+        why = "not valid JSON" if isinstance(recorded, Exception) else "not a config object"
+        raise UserError(
+            f"{run_dir}: config.json is damaged ({why}); pass --overwrite to replace it (the "
+            "cached stages are kept), or choose another --run-dir")
+    if recorded != json.loads(json.dumps(cfg.to_dict())):
         raise UserError(
             f"{run_dir}: holds a run of a different configuration (see its config.toml); "
             "choose another --run-dir, or pass --overwrite to replace its results"

@@ -240,10 +240,12 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
     data_tpl = info.get("data_path") or V3_DATA
     video_tpl = info.get("video_path") or V3_VIDEO
     rows: list[dict[str, Any]] = []
-    for f in files:
-        names = pq.read_schema(f).names
-        wanted = [c for c in names if not c.startswith("stats/")]
-        rows.extend(_read_parquet(f, wanted).to_pylist())
+    for f in files:  # an empty, truncated or garbage file is one line naming it
+        wanted = [c for c in _schema_names(f) if not c.startswith("stats/")]
+        part = _read_parquet(f, wanted).to_pylist()
+        if part and not all(isinstance(r.get("episode_index"), int) for r in part):
+            raise UserError(f"{f}: episode metadata without an integer episode_index column")
+        rows.extend(part)
     records = []
     for ep in sorted(rows, key=lambda e: int(e["episode_index"])):
         idx = int(ep["episode_index"])

@@ -222,6 +222,9 @@ class RunResults:
 
         try:
             raw = json.loads(path.read_text())
+            if not isinstance(raw, dict):
+                raise TypeError(f"it holds {type(raw).__name__ if raw is not None else 'null'}"
+                                ", not a JSON object")
             stats = raw.get("statistics")
             current = isinstance(stats, dict) and stats.get("version") == VERSION
             return cls(
@@ -234,5 +237,5 @@ class RunResults:
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
                 }
             )
-        except (json.JSONDecodeError, TypeError, KeyError, ValueError) as err:
+        except (json.JSONDecodeError, TypeError, KeyError, ValueError, AttributeError) as err:
             raise UserError(f"{path}: not a valid results file ({err})") from None
