@@ -383,6 +383,28 @@ def test_non_finite_numbers_stop_with_file_episode_key_and_index(
     assert not (tmp_path / "out.hdf5").exists()
 
 
+@pytest.mark.parametrize("key", ["actions", "obs/joint_pos"])
+def test_a_float64_value_beyond_float32_is_named_with_the_range(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], key: str) -> None:
+    import warnings
+
+    path = tmp_path / "big.hdf5"
+    write_robomimic(path, [make_episode(0, t=8), make_episode(1, t=8)])
+    with h5py.File(path, "a") as f:
+        arr = f[f"data/demo_1/{key}"][()].astype(np.float64)
+        arr[4, 1] = -1e39  # finite in float64, -inf in float32
+        del f[f"data/demo_1/{key}"]
+        f["data/demo_1"].create_dataset(key, data=arr)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy "overflow encountered in cast"
+        code, _, err = run(["convert", str(path), str(tmp_path / "out.hdf5"), "--to",
+                            "robomimic"], capsys)
+    line = one_line_error(err)
+    assert code == 2 and "episode ep1" in line and "RuntimeWarning" not in err
+    assert f"{key} is -1e+39 at index [4, 1], outside float32's range (±3.402823e+38)" in line
+    assert not (tmp_path / "out.hdf5").exists()
+
+
 def test_nan_actions_stop_state_embedding(tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     path = _nan_file(tmp_path / "nan.hdf5", "actions", (2, 0))

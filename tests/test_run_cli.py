@@ -188,3 +188,62 @@ def test_a_damaged_config_json_in_the_run_folder_is_one_line(
     assert main(["run", str(cfg), "--run-dir", str(run), "--dry-run"]) == 2
     err = _one_line_error(capsys)
     assert f"{run}: config.json is damaged" in err and "different configuration" not in err
+
+
+
+def test_a_dead_raylet_mid_stage_is_one_line_and_exit_1(
+        rgb_only: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The translation of Ray's errors when the cluster goes (a raylet killed mid-stage
+    raises LocalRayletDiedError from ray.wait): one line, exit 1, how to resume."""
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed")
+    from types import SimpleNamespace
+
+    from collage.experiment import executors
+
+    class DeadCluster(executors.RayBackend):
+        def __init__(self, *_: object, **__: object) -> None:
+            def wait(*_: object, **__: object) -> None:
+                raise ray.exceptions.LocalRayletDiedError()
+
+            self._ray = SimpleNamespace(exceptions=ray.exceptions, wait=wait)
+            self._lost = executors.ray_cluster_lost(ray)
+            self.capacity = executors.Capacity(4.0, 0.0, 0.0)
+            self._remote = SimpleNamespace(
+                options=lambda **_: SimpleNamespace(remote=lambda task: object()))
+            self._refs = {}
+
+    monkeypatch.setattr("collage.experiment.runner.make_backend", lambda *a, **k: DeadCluster())
+    cfg = _config(rgb_only, '["bc"]', 'executor = "ray"').read_text()
+    (rgb_only / "exp.toml").write_text(cfg.replace('executor = "inline"\n', ""))
+    assert main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"),
+                 "--no-report"]) == 1
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and "started" in err.splitlines()[0], err  # mid-run
+    assert last.startswith("collage: error: the Ray cluster was lost mid-run "
+                           "(LocalRayletDiedError"), err
+    assert last.endswith("rerun the same command to resume")
+
+
+def test_an_unreachable_ray_address_is_our_one_line_only(
+        rgb_only: Path, monkeypatch: pytest.MonkeyPatch,
+        capfd: pytest.CaptureFixture[str]) -> None:
+    """Ray's own retry warnings (written by its C++ core straight to fd 2) stay out."""
+    import os
+
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed")
+
+    def unreachable(*_: object, **__: object) -> None:
+        os.write(2, b"[W rpc_client.h:153] Failed to connect to GCS within 5 seconds.\n")
+        raise ConnectionError("Could not find any running Ray instance")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", unreachable)
+    cfg = _config(rgb_only, '["bc"]', 'ray_address = "192.0.2.1:6379"').read_text()
+    (rgb_only / "exp.toml").write_text(cfg.replace('executor = "inline"', 'executor = "ray"'))
+    assert main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"),
+                 "--no-report"]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "GCS" not in err, err
+    assert "[run].ray_address '192.0.2.1:6379': no Ray cluster to connect to" in err

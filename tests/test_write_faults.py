@@ -364,3 +364,20 @@ def test_a_trained_policy_is_byte_reproducible(tmp_path: Path) -> None:
     assert sha256(paths[0]) == sha256(paths[1])
     ckpts = [sorted((p.parent / "checkpoints").glob("*.pt")) for p in paths]
     assert [sha256(c) for c in ckpts[0]] == [sha256(c) for c in ckpts[1]]
+
+
+def test_a_file_size_limit_is_named_not_free_space(noisy: dict[str, Path],
+                                                   tmp_path: Path) -> None:
+    """`ulimit -f` (EFBIG), set in the child whether or not a tmpfs could be mounted."""
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, resource.RLIM_INFINITY))
+
+    out = tmp_path / "out.hdf5"
+    res = collage(["convert", str(noisy["prior"]), str(out), "--to", "robomimic"],
+                  preexec_fn=limit)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    lines = [ln for ln in res.stderr.strip().splitlines() if not ln.startswith("WARNING")]
+    assert len(lines) == 1 and str(out) in lines[0], res.stderr
+    assert "the file size limit of this process was reached (195.3 KiB, `ulimit -f`)" \
+        in lines[0] and "free" not in lines[0], lines[0]
+    assert list(tmp_path.iterdir()) == []

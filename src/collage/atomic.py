@@ -67,6 +67,17 @@ def free_bytes(path: str | os.PathLike[str]) -> int | None:
         return None
 
 
+def file_size_limit() -> str:
+    """What stopped a write with EFBIG: this process's file size limit (`ulimit -f`),
+    or, when that is unlimited, the file system's largest file."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    if soft == resource.RLIM_INFINITY:
+        return "the file system's largest file size was reached"
+    return f"the file size limit of this process was reached ({_size(soft)}, `ulimit -f`)"
+
+
 def _size(n: int) -> str:
     for unit in ("B", "KiB", "MiB", "GiB"):
         if n < 1024 or unit == "GiB":
@@ -82,8 +93,11 @@ def disk_full_error(
     why = "no space left on device"
     if isinstance(err, OSError) and err.errno == errno.EDQUOT:
         why = "disk quota exceeded"
-    elif isinstance(err, OSError) and err.errno == errno.EFBIG:
-        why = "file size limit reached"
+    elif (isinstance(err, OSError) and err.errno == errno.EFBIG) or (
+            err is not None and "file too large" in str(err).lower()):
+        # Not the disk: free space is beside the point.
+        return UserError(f"{shown or path}: cannot write: {file_size_limit()} (nothing was "
+                         "written; raise the limit, or write somewhere that allows it)")
     free = free_bytes(Path(path).parent)
     where = f"; {_size(free)} free there" if free is not None else ""
     return UserError(f"{shown or path}: cannot write: {why}{where} (nothing was written; "

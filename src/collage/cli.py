@@ -17,7 +17,7 @@ from collections.abc import Iterator
 import click
 
 from collage import __version__
-from collage.errors import UserError
+from collage.errors import ResumableError, UserError
 
 COMMAND_MODULES = ("data", "generate", "embed", "retrieve", "policy", "experiment", "cache")
 
@@ -75,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as err:
         click.echo(f"collage: error: {one_line(str(err))}", err=True)
         return 2
+    except ResumableError as err:
+        click.echo(f"collage: error: {one_line(str(err))}", err=True)
+        return 1
     except click.exceptions.Abort:
         click.echo("collage: aborted", err=True)
         return 130

@@ -16,26 +16,34 @@ import numpy as np
 from collage.errors import UserError
 
 
-def first_non_finite(arr: Any) -> tuple[int, ...] | None:
-    """Index of the first NaN/inf in `arr` (None if all finite or not a float array)."""
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def first_non_finite(arr: Any, *, float32: bool = False) -> tuple[int, ...] | None:
+    """Index of the first NaN/inf in `arr` (None if all finite or not a float array);
+    `float32`: also the first value too large for float32 (it would become inf)."""
     a = np.asarray(arr)
     if a.dtype.kind not in "fc" or a.size == 0:
         return None
     bad = ~np.isfinite(a)
+    if float32 and a.dtype.itemsize > (8 if a.dtype.kind == "c" else 4):
+        with np.errstate(invalid="ignore"):
+            bad |= np.abs(a) > FLOAT32_MAX
     if not bad.any():
         return None
     return tuple(int(i) for i in np.unravel_index(int(np.argmax(bad)), a.shape))
 
 
 def check_finite(
-    arr: Any, *, file: str, episode: str, key: str, times: Any = None
+    arr: Any, *, file: str, episode: str, key: str, times: Any = None, float32: bool = True
 ) -> None:
-    """Raise a one-line `UserError` if the float array `arr` holds NaN or infinity.
+    """Raise a one-line `UserError` if the float array `arr` holds NaN or infinity, or
+    (`float32`, the default: readers hand out float32) a value beyond float32's range.
 
     `times` maps the first axis to time indices, for arrays that hold some frames of a
     longer stream (a camera's frames 10, 20, 30: `times=[10, 20, 30]`).
     """
-    index = first_non_finite(arr)
+    index = first_non_finite(arr, float32=float32)
     if index is None:
         return
     value = np.asarray(arr)[index]
@@ -43,7 +51,9 @@ def check_finite(
     if times is not None and index:
         shown = (int(np.asarray(times).reshape(-1)[index[0]]), *index[1:])
     at = ", ".join(str(i) for i in shown)
-    raise UserError(
-        f"{file}: episode {episode}: {key} is {value} at index [{at}] (non-finite numbers "
-        "cannot be used; fix or drop this episode)"
-    )
+    where = f"{file}: episode {episode}: {key} is {value} at index [{at}]"
+    if np.isfinite(value):
+        raise UserError(
+            f"{where}, outside float32's range (±{FLOAT32_MAX:.7g}), which the data is "
+            "read as; fix or drop this episode")
+    raise UserError(f"{where} (non-finite numbers cannot be used; fix or drop this episode)")

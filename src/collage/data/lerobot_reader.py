@@ -316,7 +316,7 @@ def load_task_names(root: Path) -> dict[int, str]:
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:
-    """A list or scalar column as a 2-D float32 array [rows, dims]."""
+    """A list or scalar column as a 2-D array [rows, dims], in its stored dtype."""
     col = table.column(name).combine_chunks()
     n = len(col)
     if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or (
@@ -324,8 +324,8 @@ def _column(table: pa.Table, name: str) -> np.ndarray:
         flat = col.flatten().to_numpy(zero_copy_only=False)
         if n and flat.size % n:
             raise UserError(f"column {name} has ragged rows")
-        return flat.reshape(n, -1).astype(np.float32)
-    return col.to_numpy(zero_copy_only=False).reshape(n, 1).astype(np.float32)
+        return flat.reshape(n, -1)
+    return col.to_numpy(zero_copy_only=False).reshape(n, 1)
 
 
 def _drop(table: pa.Table) -> None:
@@ -449,7 +449,7 @@ class _LeRobotSource:
         def numeric(name: str) -> np.ndarray:
             arr = _column(table, name)
             check_finite(arr, file=rec.data_file, episode=key, key=name)
-            return arr
+            return arr.astype(np.float32)
 
         actions = numeric(self.layout.action)
         ee = numeric(self.layout.ee)

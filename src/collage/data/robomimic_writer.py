@@ -80,7 +80,8 @@ def _write_frames(group: h5py.Group, name: str, data: Any, dtype: np.dtype,
         frames = np.asarray(data[slice(start, stop)])
         if frames.dtype.kind == "f":
             check_finite(frames, file=where[0], episode=where[1], key=f"obs/{name}",
-                         times=np.arange(start, stop))
+                         times=np.arange(start, stop),
+                         float32=np.dtype(dtype) == np.float32)
         ds[start:stop] = frames.astype(dtype, copy=False)
         if out.error is not None:
             raise _DiskFull
