@@ -15,7 +15,6 @@ import numpy as np
 
 from collage.errors import UserError
 
-
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
