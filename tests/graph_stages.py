@@ -89,6 +89,32 @@ class Fail(Stage):
         raise ValueError("test-fail: a bug")
 
 
+@stage("test-bar")
+class Bar(Stage):
+    """A stage with a tqdm bar (which makes a multiprocessing lock in its process) that
+    runs for `seconds`; with `fail`, it waits until a bar has started in `board`, then
+    raises a UserError (the run fails while the other is mid-stage)."""
+
+    seconds: float
+    board: str
+    fail: bool = False
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        board = Path(self.board)
+        if self.fail:
+            deadline = time.monotonic() + 120
+            while not (board / "bar-started").exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            raise UserError("test-bar: failed while another stage runs")
+        from tqdm.auto import tqdm
+
+        with tqdm(total=1, disable=False) as bar:
+            (board / "bar-started").write_text(str(os.getpid()))
+            time.sleep(self.seconds)
+            bar.update(1)
+        (work / "n.txt").write_text("1")
+
+
 def read_n(folder: Path) -> int:
     return int((folder / "n.txt").read_text())
 

@@ -257,6 +257,7 @@ def test_a_killed_pool_worker_is_retried_with_the_same_result(tmp_path: Path) ->
     runner.join(timeout=300)
     assert not runner.is_alive()
     assert [e.status for e in events] == ["start", "retry", "start", "done"]
+    assert "its worker died (killed by SIGKILL); retrying" in events[1].message
     out = result[node.key]
     assert out.record["resumed"] is True
     assert len((out.path / "pids.txt").read_text().split()) == 2
@@ -280,6 +281,35 @@ def test_stage_errors_reach_the_caller(tmp_path: Path, backend: str) -> None:
     else:
         with pytest.raises(StageFailed, match=r"(?s)a bug.*Traceback"):
             run_graph(g, StageStore(tmp_path / "b"), make())
+
+
+def test_a_failed_local_pool_run_leaks_no_semaphore(tmp_path: Path) -> None:
+    """A stage fails while another (holding tqdm's multiprocessing lock) runs: the pool's
+    terminate() lets that worker exit normally, so Python warns of no leaked semaphore."""
+    script = (
+        "from pathlib import Path\n"
+        "from collage.errors import UserError\n"
+        "from collage.experiment.executors import LocalBackend, run_graph\n"
+        "from collage.experiment.graph import Graph\n"
+        "from collage.experiment.store import StageStore\n"
+        "from graph_stages import Bar\n"
+        "if __name__ == '__main__':\n"
+        "    g = Graph()\n"
+        f"    g.add(Bar(60.0, {str(tmp_path)!r}))\n"
+        f"    g.add(Bar(0.0, {str(tmp_path)!r}, fail=True))\n"
+        "    try:\n"
+        f"        run_graph(g, StageStore({str(tmp_path / 'store')!r}), LocalBackend(cpus=2))\n"
+        "    except UserError as err:\n"
+        "        print('failed:', err)\n"
+    )
+    (tmp_path / "run.py").write_text(script)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent),
+                                                         *sys.path])}
+    res = subprocess.run([sys.executable, str(tmp_path / "run.py")], capture_output=True,
+                         text=True, env=env, timeout=300)
+    assert res.returncode == 0 and "failed: test-bar: failed" in res.stdout, res.stderr[-3000:]
+    assert (tmp_path / "bar-started").exists()  # the other stage was mid-run
+    assert "leaked semaphore" not in res.stderr, res.stderr[-3000:]
 
 
 def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> None:

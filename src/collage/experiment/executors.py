@@ -140,6 +140,7 @@ class Completion:
     user_error: str = ""  # a UserError's message
     error: str = ""  # a bug: exception and traceback
     lost: bool = False  # the worker died (kill -9, out of memory)
+    exit: str = ""  # how a lost worker ended ("killed by SIGKILL", "exit code 1")
 
 
 class StageFailed(RuntimeError):
@@ -233,10 +234,12 @@ def run_graph(
                 elif c.lost and tries[c.key] < retries:
                     tries[c.key] += 1
                     event(node, "retry", time.perf_counter() - started[c.key],
-                          "its worker died; retrying (it resumes from its attempt folder)")
+                          f"its worker died{f' ({c.exit})' if c.exit else ''}; retrying (it "
+                          "resumes from its attempt folder)")
                     ready.append(node)
                 else:
-                    why = c.user_error or c.error or "its worker died and retries ran out"
+                    why = c.user_error or c.error or (
+                        f"its worker died{f' ({c.exit})' if c.exit else ''} and retries ran out")
                     event(node, "failed", time.perf_counter() - started[c.key], why)
                     if c.user_error:
                         raise UserError(c.user_error)
@@ -315,6 +318,10 @@ def _worker_main(conn: Any) -> None:
     """A pool worker: run tasks from the pipe until told to stop or the parent is gone."""
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    # The parent's terminate() unwinds the stage and exits normally, so multiprocessing's
+    # finalizers release what the stage made (tqdm's semaphores: no "leaked semaphore"
+    # warning at the end of a failed run).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     while True:
         try:
             task = conn.recv()
@@ -326,6 +333,8 @@ def _worker_main(conn: Any) -> None:
             reply = Completion(task.key, output=execute(task))
         except UserError as err:
             reply = Completion(task.key, user_error=str(err))
+        except SystemExit:
+            raise
         except BaseException as err:  # a bug: the traceback travels to the parent
             reply = Completion(task.key, error=f"{type(err).__name__}: {err}\n"
                                f"{traceback.format_exc()}")
@@ -333,6 +342,18 @@ def _worker_main(conn: Any) -> None:
             conn.send(reply)
         except (BrokenPipeError, OSError):
             return
+
+
+def exit_text(code: int | None) -> str:
+    """A process's end in words: "killed by SIGKILL", "exit code 1"."""
+    if code is None:
+        return "exit code unknown"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
 
 
 def _die_with_parent() -> None:
@@ -411,9 +432,10 @@ class LocalBackend(Backend):
             except (EOFError, OSError):
                 reply = None
             if reply is None:  # the process died mid-stage
-                log.warning("stage worker %s died (exit code %s)", w.process.pid,
-                            w.process.exitcode)
-                out.append(Completion(w.key, lost=True))
+                w.process.join(timeout=5)  # its pipe closes a moment before its exit code
+                how = exit_text(w.process.exitcode)
+                log.warning("stage worker %s died (%s)", w.process.pid, how)
+                out.append(Completion(w.key, lost=True, exit=how))
                 self._discard(w)
             else:
                 out.append(reply)
