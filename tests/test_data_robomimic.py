@@ -231,3 +231,22 @@ def test_segmentation_ids_keep_a_wide_integer_type(tmp_path: Path) -> None:
     seg = back.cameras["agentview"].segmentation
     assert seg is not None and seg.dtype == np.int32
     np.testing.assert_array_equal(np.asarray(seg), ids)
+
+
+def test_an_image_stream_with_two_channels_in_one_episode_is_refused(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import h5py
+
+    from collage.cli import main
+
+    path = write_robomimic(tmp_path / "x.hdf5", [make_episode(i) for i in range(3)])
+    with h5py.File(path, "a") as f:
+        rgb = f["data/demo_2/obs/agentview_image"][()]
+        del f["data/demo_2/obs/agentview_image"]
+        f["data/demo_2/obs"].create_dataset("agentview_image", data=rgb[..., :2])
+    with pytest.raises(UserError, match=r"demo_2.*obs/agentview_image is an image stream "
+                                        r"\[T, H, W, C\] with 2 channel\(s\)"):
+        open_dataset(path)
+    assert main(["info", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "RGB needs 3" in err, err

@@ -257,6 +257,13 @@ def _index_demo(
         if name == ee_key and not ee_from_state:
             continue
         split = _split_camera(name)
+        if split is not None and split[1] == "rgb" and len(shape) == 4 and shape[-1] != 3 \
+                and options.wants_camera(split[0]):
+            # An image by its name and layout, with the wrong channels: never low-dim data.
+            raise UserError(
+                f"{dwhere}: obs/{name} is an image stream [T, H, W, C] with {shape[-1]} "
+                f"channel(s) (shape {list(shape)}); RGB needs 3. Fix this episode, or leave "
+                f"the camera out (--camera / [data].cameras without {split[0]!r})")
         if split is None or len(shape) < 3 or (
             split[1] == "rgb" and (len(shape) != 4 or shape[-1] != 3)
         ):
