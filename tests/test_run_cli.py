@@ -247,3 +247,66 @@ def test_an_unreachable_ray_address_is_our_one_line_only(
     err = capfd.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err and "GCS" not in err, err
     assert "[run].ray_address '192.0.2.1:6379': no Ray cluster to connect to" in err
+
+
+# --- checks before any work (issue 21, item 3) ------------------------------------------
+
+
+def test_a_prior_of_one_frame_episodes_is_refused_before_work(
+        rgb_only: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    write_robomimic(rgb_only / "prior.hdf5",
+                    [make_episode(i, t=1, rich=False, instruction="task 0") for i in range(4)],
+                    overwrite=True)
+    cfg = _config(rgb_only, '["visual"]')
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 2
+    err = _one_line_error(capsys)
+    assert f"[data].prior: {rgb_only / 'prior.hdf5'}: its longest episode has 1 frame(s)" in err
+    assert "[segment].min_length = 20" in err and "retrieved.hdf5" not in err
+    # The symmetric step pattern matches any episode with a frame.
+    symmetric = '--set=retrieval.pattern="symmetric"'
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), symmetric,
+                 "--dry-run"]) == 0
+
+
+def test_a_target_of_one_frame_demos_is_warned_of(
+        rgb_only: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+
+    write_robomimic(rgb_only / "target.hdf5",
+                    [make_episode(10 + i, t=1, rich=False, instruction="task 0")
+                     for i in range(2)], overwrite=True)
+    cfg = _config(rgb_only, '["bc"]')
+    with caplog.at_level(logging.WARNING):
+        assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 0
+    assert "[data].targets: target.hdf5: 2 of 2 demos have fewer than 2 frames " \
+           "(episode 'ep10': 1)" in caplog.text
+
+
+def _two_cameras(path: Path, first: int, names: tuple[str, ...]) -> None:
+    import dataclasses
+
+    eps = []
+    for i in range(first, first + 4):
+        ep = make_episode(i, t=12, rich=False, instruction="task 0")
+        cam = ep.cameras["agentview"]
+        eps.append(dataclasses.replace(ep, cameras={n: cam for n in names}))
+    write_robomimic(path, eps, overwrite=True)
+
+
+def test_the_cameras_a_modality_averages_are_compared_before_work(
+        rgb_only: Path, caplog: pytest.LogCaptureFixture,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import logging
+
+    _two_cameras(rgb_only / "target.hdf5", 10, ("agentview", "wrist"))
+    _two_cameras(rgb_only / "prior.hdf5", 0, ("agentview", "front"))
+    cfg = _config(rgb_only, '["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+    with caplog.at_level(logging.WARNING):
+        assert main(run) == 0
+    assert "the visual modality averages different cameras in the prior and the targets " \
+           "(prior.hdf5: agentview, front; target.hdf5: agentview, wrist)" in caplog.text
+    assert main([*run, '--set=features.visual.cameras=["agentview", "wrist"]']) == 2
+    err = _one_line_error(capsys)
+    assert f"[features.visual].cameras: {rgb_only / 'prior.hdf5'} (in [data].prior): " \
+           "episode 'ep0' has no camera 'wrist'" in err and "(has: agentview, front)" in err

@@ -195,6 +195,8 @@ class Runner:
             if note := ee_pos_note(ds):
                 log.warning("%s: %s", path, note)
         self._check_copies(priors)
+        self._check_lengths(priors)
+        self._check_cameras(priors)
         if self.cfg.eval.env == "libero":
             self._match_libero_tasks()
 
@@ -237,6 +239,72 @@ class Runner:
                         f"the target demonstration {twin}; it would be retrieved for itself. "
                         "Remove the target's demonstrations from the prior"
                     )
+
+    def _targets(self) -> list[tuple[str, Dataset]]:
+        """Each target file as the config names it, with the demos D_target takes."""
+        files = self.cfg.data.files
+        assert files is not None
+        return [(p, first_episodes(self._opened[str(resolve_path(self.cfg, p).resolve())],
+                                   files.target_demos)) for p in files.targets]
+
+    def _check_lengths(self, priors: Sequence[Path]) -> None:
+        """Episode lengths against [segment].min_length and the policy's frame_stack: a
+        prior no target segment can match (S-DTW, "strap": a match spans at least the
+        query's frames) is refused; target demos too short for the history are warned of."""
+        where, cfg = self.cfg.path, self.cfg
+        stack = cfg.policy.model.frame_stack
+        shortest_query = cfg.segment.min_length
+        for p, ds in self._targets():
+            lengths = ds.lengths()
+            shortest_query = min(shortest_query, int(lengths.min()))
+            short = [i for i, n in enumerate(lengths) if n < max(2, stack)]
+            if short:
+                log.warning(
+                    "%s: [data].targets: %s: %d of %d demos have fewer than %d frames "
+                    "(episode %r: %d); [policy.model].frame_stack = %d repeats a demo's first "
+                    "frame to fill the history, and so short a demo has little motion to "
+                    "retrieve by", where, p, len(short), len(lengths), max(2, stack),
+                    ds[short[0]].key, int(lengths[short[0]]), stack)
+        sdtw = [s.name for s in self.sets if MODALITIES[s.modality].retrieval == "sdtw"]
+        if not sdtw or cfg.retrieval.pattern != "strap":
+            return
+        longest = {str(q): int(self._opened[str(q)].lengths().max()) for q in priors}
+        if max(longest.values()) < shortest_query:
+            q, n = max(longest.items(), key=lambda kv: kv[1])
+            raise UserError(
+                f"{where}: [data].prior: {q}: its longest episode has {n} frame(s), fewer than "
+                f"every target segment ({shortest_query} or more: [segment].min_length = "
+                f"{cfg.segment.min_length}), so S-DTW retrieval ({', '.join(sdtw)}) can match "
+                "nothing; use a prior of longer episodes, a smaller min_length, or "
+                '[retrieval].pattern = "symmetric"')
+
+    def _check_cameras(self, priors: Sequence[Path]) -> None:
+        """The cameras each image modality averages, prior against targets: a camera the
+        config names must be in every dataset; different default sets are warned of."""
+        where = self.cfg.path
+        for name in self.modalities():
+            need = next((n for n in MODALITIES[name].needs if n in ("rgb", "depth")), None)
+            if need is None:
+                continue
+            chosen = self.cfg.features[name].cameras
+            seen: dict[str, list[str]] = {}
+            for label, path in [("prior", str(q)) for q in priors] + [
+                    ("targets", str(resolve_path(self.cfg, p).resolve())) for p, _ in
+                    self._targets()]:
+                ep = self._opened[path][0]
+                has = sorted(c for c in ep.cameras if _has(ep, need, [c]))
+                if missing := [c for c in chosen if c not in has]:
+                    raise UserError(
+                        f"{where}: [features.{name}].cameras: {path} (in [data].{label}): "
+                        f"episode {ep.key!r} has no camera {missing[0]!r} with "
+                        f"{_NEED_TEXT[need]} (has: {', '.join(has) or 'none'})")
+                seen[path] = list(chosen) or has
+            if len({tuple(c) for c in seen.values()}) > 1:
+                sets = "; ".join(f"{Path(p).name}: {', '.join(c)}" for p, c in seen.items())
+                log.warning(
+                    "%s: the %s modality averages different cameras in the prior and the "
+                    "targets (%s); their embeddings compare different views. Set "
+                    "[features.%s].cameras to the cameras to compare", where, name, sets, name)
 
     def _check_needs(self, ep: Episode, path: str) -> None:
         """Each modality a method uses against what the data carries; one line that names
