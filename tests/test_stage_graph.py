@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -347,6 +348,62 @@ def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> 
     assert len((out.path / "pids.txt").read_text().split()) == 2
     for name in [f"part{i}" for i in range(8)] + ["n.txt"]:
         assert (out.path / name).read_bytes() == (clean.path / name).read_bytes()
+
+
+_DEAD_RAYLET = """
+import os, sys
+from collage.errors import ResumableError
+from collage.experiment.executors import InlineBackend, RayBackend, run_graph
+from collage.experiment.graph import Graph
+from collage.experiment.store import StageStore
+from graph_stages import Add, Parts
+if __name__ == "__main__":
+    g = Graph()
+    first = g.add(Parts(8, delay=0.5))
+    g.add(Add(1), {"x": first})
+    ray = sys.argv[2] == "ray"
+    events = []
+    try:
+        run_graph(g, StageStore(sys.argv[1]), RayBackend("local") if ray else InlineBackend(),
+                  on_event=lambda e: events.append(e))
+    except ResumableError as err:
+        print("lost:", err, flush=True)
+        os._exit(1)
+    done = {e.node.kind: (e.status, e.output.record.get("resumed")) for e in events
+            if e.output is not None}
+    print("finished:", done["test-parts"], flush=True)
+"""
+
+
+def test_a_dead_raylet_stops_the_run_with_one_line_and_it_resumes(tmp_path: Path) -> None:
+    """The local raylet killed while a stage runs: the next stage cannot be placed, and
+    the run stops with ResumableError (the CLI's one line and exit 1); the same graph run
+    again finishes, reusing or resuming the first stage."""
+    pytest.importorskip("ray", reason="the ray extra is not installed")
+    psutil = pytest.importorskip("psutil")
+    (tmp_path / "run.py").write_text(_DEAD_RAYLET)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), *sys.path])}
+    cmd = [sys.executable, str(tmp_path / "run.py"), str(tmp_path / "store")]
+    proc = subprocess.Popen([*cmd, "ray"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and proc.poll() is None and not list(
+            (tmp_path / "store").glob("test-parts/.*.work/part2")):
+        time.sleep(0.05)
+    raylets = [p for p in psutil.Process(proc.pid).children(recursive=True)
+               if "raylet" in p.name()]
+    assert raylets, proc.communicate(timeout=60)
+    for p in raylets:
+        p.kill()
+    out, err = proc.communicate(timeout=180)
+    # (Ray's own report of the raylet's death goes to stdout too, from another thread.)
+    lost = re.findall(r"lost: (the Ray cluster was lost mid-run \(.*)$", out, re.M)
+    assert proc.returncode == 1 and len(lost) == 1, (out[-2000:], err[-2000:])
+    assert lost[0].endswith("rerun the same command to resume"), lost[0]
+    again = subprocess.run([*cmd, "inline"], capture_output=True, text=True, env=env,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.strip() in ("finished: ('cached', False)", "finished: ('done', True)")
 
 
 def test_ray_missing_is_one_line_saying_how_to_install(monkeypatch) -> None:
