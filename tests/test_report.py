@@ -511,3 +511,15 @@ def test_offline_evaluation_in_the_report(tmp_path: Path) -> None:
     assert "| Visual − BC | +1 [+1, +1] / [+1, +1] |" in md
     assert "| BC | -3.9 [" in md and "higher is better" in md
     assert "Offline evaluation" in page and "Visual − BC" in page
+
+
+@pytest.mark.parametrize("text", ["[]", "null", "[1, 2]", '{"evaluations": [1]}'])
+def test_report_of_a_results_json_that_is_not_an_object(
+        tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from collage.cli import main
+
+    (tmp_path / "results.json").write_text(text)
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert "results.json: not a valid results file" in err

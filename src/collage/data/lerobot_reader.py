@@ -240,10 +240,12 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
     data_tpl = info.get("data_path") or V3_DATA
     video_tpl = info.get("video_path") or V3_VIDEO
     rows: list[dict[str, Any]] = []
-    for f in files:
-        names = pq.read_schema(f).names
-        wanted = [c for c in names if not c.startswith("stats/")]
-        rows.extend(_read_parquet(f, wanted).to_pylist())
+    for f in files:  # an empty, truncated or garbage file is one line naming it
+        wanted = [c for c in _schema_names(f) if not c.startswith("stats/")]
+        part = _read_parquet(f, wanted).to_pylist()
+        if part and not all(isinstance(r.get("episode_index"), int) for r in part):
+            raise UserError(f"{f}: episode metadata without an integer episode_index column")
+        rows.extend(part)
     records = []
     for ep in sorted(rows, key=lambda e: int(e["episode_index"])):
         idx = int(ep["episode_index"])
@@ -314,7 +316,7 @@ def load_task_names(root: Path) -> dict[int, str]:
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:
-    """A list or scalar column as a 2-D float32 array [rows, dims]."""
+    """A list or scalar column as a 2-D array [rows, dims], in its stored dtype."""
     col = table.column(name).combine_chunks()
     n = len(col)
     if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or (
@@ -322,8 +324,8 @@ def _column(table: pa.Table, name: str) -> np.ndarray:
         flat = col.flatten().to_numpy(zero_copy_only=False)
         if n and flat.size % n:
             raise UserError(f"column {name} has ragged rows")
-        return flat.reshape(n, -1).astype(np.float32)
-    return col.to_numpy(zero_copy_only=False).reshape(n, 1).astype(np.float32)
+        return flat.reshape(n, -1)
+    return col.to_numpy(zero_copy_only=False).reshape(n, 1)
 
 
 def _drop(table: pa.Table) -> None:
@@ -447,7 +449,7 @@ class _LeRobotSource:
         def numeric(name: str) -> np.ndarray:
             arr = _column(table, name)
             check_finite(arr, file=rec.data_file, episode=key, key=name)
-            return arr
+            return arr.astype(np.float32)
 
         actions = numeric(self.layout.action)
         ee = numeric(self.layout.ee)
