@@ -89,6 +89,43 @@ class Fail(Stage):
         raise ValueError("test-fail: a bug")
 
 
+@stage("test-progress")
+class Counting(Stage):
+    """Counts `steps` on a progress bar (`delay` s each) that would draw on stderr outside
+    the executor (disable=False), and a tqdm bar in a process it starts; with `board`, it
+    first waits until the stage counting to `wait_for` has started (proof of overlap)."""
+
+    steps: int
+    delay: float = 0.02
+    board: str = ""
+    wait_for: int = -1
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        import subprocess
+        import sys
+
+        from collage.progress import bar
+
+        if self.board:
+            board = Path(self.board)
+            board.mkdir(parents=True, exist_ok=True)
+            (board / f"started-{self.steps}").write_text("")
+            deadline = time.monotonic() + 120
+            while not (board / f"started-{self.wait_for}").exists():
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"stage {self.wait_for} never ran beside {self.steps}")
+                time.sleep(0.02)
+        # A helper process's own bar (it inherits COLLAGE_PROGRESS=off).
+        subprocess.run([sys.executable, "-c", "from collage.progress import bar\n"
+                        "with bar(3, desc='helper', disable=False) as b: b.update(3)"],
+                       check=True)
+        with bar(self.steps, desc=f"count to {self.steps}", unit="tick", disable=False) as b:
+            for _ in range(self.steps):
+                time.sleep(self.delay)
+                b.update(1)
+        (work / "n.txt").write_text(str(self.steps))
+
+
 def read_n(folder: Path) -> int:
     return int((folder / "n.txt").read_text())
 

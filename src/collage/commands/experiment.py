@@ -13,29 +13,6 @@ from collage.experiment.executors import EXECUTORS
 from collage.settings import SET_HELP
 
 
-def _printer(t0: float) -> Any:
-    """Progress lines: elapsed time, done/total, the stage and its label, and what else is
-    running."""
-
-    def show(e: Any) -> None:
-        if e.status == "start":
-            state = "started"
-        elif e.status == "cached":
-            state = "cached"
-        elif e.status == "done":
-            state = f"done in {e.seconds:.1f} s"
-        else:
-            state = f"{e.status} after {e.seconds:.1f} s: {e.message}"
-        line = (f"[{time.perf_counter() - t0:7.1f} s] [{e.done:>3}/{e.total}] "
-                f"{e.node.kind:<9} {e.node.label.text()}  {state}")
-        others = [n for n in e.running if n.key != e.node.key]
-        if e.status != "cached" and others:
-            line += "  · running: " + "; ".join(f"{n.kind} {n.label.text()}" for n in others)
-        click.echo(line, err=True)
-
-    return show
-
-
 def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
     """A run folder belongs to one configuration: reusing it resumes, another is refused."""
     import json
@@ -81,8 +58,13 @@ def run_experiment(
     report: bool = True,
     overrides: tuple[str, ...] = (),
     dry_run: bool = False,
+    quiet: bool = False,
 ) -> Path:
-    """Validate, run every stage, write the report; return the run folder."""
+    """Validate, run every stage, write the report; return the run folder. Stage lines go
+    to stderr (see `RunView`); `quiet` keeps only failures and the results."""
+    import sys
+
+    from collage.commands.run_view import RunView
     from collage.config import load_config, parse_config
     from collage.experiment.report import format_table_text, write_report
     from collage.experiment.runner import Runner
@@ -95,14 +77,16 @@ def run_experiment(
     out = Path(run_dir) if run_dir else Path("runs") / cfg.run.name
     _check_run_dir(out, cfg, overwrite)
     t0 = time.perf_counter()
-    runner = Runner(cfg, out, progress=_printer(t0))
+    view = RunView(sys.stderr, quiet=quiet)
+    runner = Runner(cfg, out, progress=view)
     runner.validate()  # everything checkable is checked before the first stage runs
     plan = runner.plan()
     if dry_run:
         print_dry_run(runner)
         return out
     _write_config(out, cfg)
-    results = runner.run(plan)
+    with view.active():
+        results = runner.run(plan)
     click.echo("")
     click.echo(f"Success rate (%) — {cfg.run.name}, {len(cfg.run.seeds)} seed(s):")
     click.echo(format_table_text(results))
@@ -128,14 +112,19 @@ _SET = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALU
               help="Print the stage graph (key, cached or to run, resources); run nothing.")
 @click.option("--overwrite", is_flag=True, help="Reuse a run folder made for another config.")
 @click.option("--no-report", is_flag=True, help="Skip writing the report.")
+@click.option("-q", "--quiet", is_flag=True,
+              help="No stage lines or progress: only failures and the results.")
 def run_command(config: str, run_dir: str | None, executor: str | None,
                 overrides: tuple[str, ...], dry_run: bool, overwrite: bool,
-                no_report: bool) -> None:
-    """Run (or resume) the experiment in CONFIG.toml: every stage, method and seed."""
+                no_report: bool, quiet: bool) -> None:
+    """Run (or resume) the experiment in CONFIG.toml: every stage, method and seed.
+
+    While it runs, each running stage has a line on stderr with its progress (redrawn
+    in place on a terminal; a plain line every 30 s in a log)."""
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
     run_experiment(config, run_dir, overwrite=overwrite, report=not no_report,
-                   overrides=overrides, dry_run=dry_run)
+                   overrides=overrides, dry_run=dry_run, quiet=quiet)
 
 
 @click.command("report")

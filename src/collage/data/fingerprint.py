@@ -337,12 +337,12 @@ def fingerprint(
     """Content fingerprint of `dataset` restricted to `streams` (None: all) of `cameras`
     (None: every camera an episode has). Changes whenever any byte of a selected stream,
     an episode key or length, or the episode count changes."""
-    from tqdm.auto import tqdm
+    from collage.progress import bar as progress_bar
 
     selected = parse_streams(streams)
     h = hashlib.blake2b(digest_size=16)
     h.update(f"{FORMAT}|{len(dataset)}|{selected}".encode())  # cameras: per episode
-    bar = tqdm(total=len(dataset), desc="fingerprint", unit="ep", leave=False,
+    bar = progress_bar(total=len(dataset), desc="fingerprint", unit="ep", leave=False,
                disable=not progress)
     with contextlib.closing(bar):
         for ep in dataset:

@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
@@ -30,6 +29,7 @@ from collage.data.options import ReaderOptions, orient
 from collage.data.tfexample import BYTES, FeatureSpans, WireError, decode_numeric, parse_example
 from collage.data.tfrecord import iter_records
 from collage.errors import UserError
+from collage.progress import bar as progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -410,7 +410,7 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         raise UserError(f"{path}: no *.tfrecord* shards")
     records: list[_EpisodeRecord] = []
     total = sum(s.stat().st_size for s in shards)
-    with tqdm(total=total, unit="B", unit_scale=True, desc=f"indexing {name}", leave=False,
+    with progress_bar(total=total, unit="B", unit_scale=True, desc=f"indexing {name}", leave=False,
               disable=None) as bar:
         for shard in shards:
             for i, rec in enumerate(iter_records(shard, verify=options.verify_checksums)):

@@ -6,10 +6,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-from tqdm import tqdm
-
 from collage.data.episode import Dataset
 from collage.data.lazy import episode_infos
+from collage.progress import track
 
 
 def ee_pos_note(ds: Dataset) -> str | None:
@@ -116,7 +115,7 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
     """Describe every episode from the reader's index (no pixels, usually no arrays)."""
     s = DatasetSummary(path=ds.path, format=ds.format)
     lengths = []
-    for info in tqdm(episode_infos(ds), total=len(ds), desc="scanning", unit="ep",
+    for info in track(episode_infos(ds), total=len(ds), desc="scanning", unit="ep",
                      leave=False, disable=None if progress else True):
         lengths.append(info.length)
         s.tasks[info.task] += 1

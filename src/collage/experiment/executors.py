@@ -38,6 +38,7 @@ from collage.cputime import cpu_seconds
 from collage.errors import UserError
 from collage.experiment.graph import Graph, Label, Node, Resources, Stage
 from collage.experiment.store import StageOutput, StageStore
+from collage.progress import Report, Sink, reporting
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +65,14 @@ def task_of(node: Node, store: StageStore) -> Task:
     )
 
 
-def execute(task: Task) -> StageOutput:
-    """Run one task in this process (what every backend calls)."""
+PROGRESS_FILE = ".progress.json"  # a Ray stage's latest progress, in its attempt folder
+
+
+def execute(task: Task, sink: Sink | None = None, *,
+            progress_file: bool = False) -> StageOutput:
+    """Run one task in this process (what every backend calls). Its bars report to `sink`,
+    or with `progress_file` to PROGRESS_FILE in its attempt folder (for a driver on
+    another machine to read); with neither they are silent."""
     store = StageStore(task.store_root)
     stage = task.stage
     inputs = {name: store.final_dir(kind, key) for name, kind, key in task.inputs}
@@ -77,11 +84,39 @@ def execute(task: Task) -> StageOutput:
         "inputs": {name: {"stage": kind, "key": key} for name, kind, key in task.inputs},
         "label": {k: v for k, v in vars(task.label).items()},
     }
+
+    def build(work: Path) -> None:
+        to = _file_sink(work / PROGRESS_FILE) if progress_file else sink or (lambda r: None)
+        with reporting(to):
+            stage.run(inputs, work)
+        for name in (PROGRESS_FILE, f"{PROGRESS_FILE}.partial"):
+            (work / name).unlink(missing_ok=True)  # not part of the stage's output
+
     with thread_limits(task.resources.threads):
-        return store.build(
-            stage.kind, task.key, lambda work: stage.run(inputs, work), record,
-            cpu_clock=cpu_seconds,
-        )
+        return store.build(stage.kind, task.key, build, record, cpu_clock=cpu_seconds)
+
+
+def _file_sink(path: Path) -> Sink:
+    """Reports written to `path`, replaced whole each time (a reader never sees half)."""
+    import json
+    from dataclasses import asdict
+
+    def write(rep: Report) -> None:
+        tmp = path.with_name(f"{path.name}.partial")
+        with contextlib.suppress(OSError):
+            tmp.write_text(json.dumps(asdict(rep)))
+            os.replace(tmp, path)
+
+    return write
+
+
+def read_progress_file(path: Path) -> Report | None:
+    import json
+
+    try:
+        return Report(**json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError):
+        return None
 
 
 _THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -121,7 +156,8 @@ def thread_limits(threads: int) -> Iterator[None]:
 
 @dataclass(frozen=True)
 class Event:
-    """Progress: status is start, done (computed), cached (reused), retry or failed."""
+    """What happened: status is start, done (computed), cached (reused), retry, failed,
+    or progress (a running stage's bar moved: `progress` holds its report)."""
 
     node: Node
     status: str
@@ -131,6 +167,7 @@ class Event:
     running: tuple[Node, ...] = ()
     message: str = ""
     output: StageOutput | None = None  # for done and cached
+    progress: Report | None = None  # for progress
 
 
 @dataclass(frozen=True)
@@ -148,7 +185,11 @@ class StageFailed(RuntimeError):
 
 class Backend:
     """Where tasks run. `fits` says whether a node may start now; `start` begins it;
-    `wait` blocks until at least one running task completes."""
+    `wait` blocks until at least one running task completes, passing the running
+    stages' progress reports to `on_progress(key, report)` meanwhile."""
+
+    def on_progress(self, key: str, rep: Report) -> None:
+        """Replaced by `run_graph` with its own."""
 
     def __enter__(self) -> Backend:
         return self
@@ -189,9 +230,15 @@ def run_graph(
     started: dict[str, float] = {}
 
     def event(node: Node, status: str, seconds: float = 0.0, message: str = "",
-              output: StageOutput | None = None) -> None:
+              output: StageOutput | None = None, rep: Report | None = None) -> None:
         emit(Event(node, status, seconds, len(outputs), total, tuple(running.values()), message,
-                   output))
+                   output, rep))
+
+    def moved(key: str, rep: Report) -> None:
+        if key in running:
+            event(running[key], "progress", time.perf_counter() - started[key], rep=rep)
+
+    backend.on_progress = moved  # type: ignore[method-assign]
 
     def finish(node: Node, out: StageOutput) -> None:
         outputs[node.key] = out
@@ -299,7 +346,8 @@ class InlineBackend(Backend):
 
     def start(self, node: Node, task: Task) -> None:
         try:
-            self._done.append(Completion(task.key, output=execute(task)))
+            out = execute(task, lambda rep: self.on_progress(task.key, rep))
+            self._done.append(Completion(task.key, output=out))
         except UserError as err:
             self._done.append(Completion(task.key, user_error=str(err)))
 
@@ -311,8 +359,29 @@ class InlineBackend(Backend):
 # --- local process pool ------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Progress:
+    """A pool worker's message between a task's start and its Completion."""
+
+    key: str
+    report: Report
+
+
+def _pipe_sink(conn: Any, key: str) -> Sink:
+    import threading
+
+    lock = threading.Lock()  # a stage's helper threads may report too
+
+    def send(rep: Report) -> None:
+        with lock, contextlib.suppress(BrokenPipeError, OSError):
+            conn.send(Progress(key, rep))
+
+    return send
+
+
 def _worker_main(conn: Any) -> None:
-    """A pool worker: run tasks from the pipe until told to stop or the parent is gone."""
+    """A pool worker: run tasks from the pipe until told to stop or the parent is gone;
+    a task's progress goes up the same pipe before its Completion."""
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
     while True:
@@ -323,7 +392,7 @@ def _worker_main(conn: Any) -> None:
         if task is None:
             return
         try:
-            reply = Completion(task.key, output=execute(task))
+            reply = Completion(task.key, output=execute(task, _pipe_sink(conn, task.key)))
         except UserError as err:
             reply = Completion(task.key, user_error=str(err))
         except BaseException as err:  # a bug: the traceback travels to the parent
@@ -402,14 +471,25 @@ class LocalBackend(Backend):
             handles[w.conn] = w
             handles[w.process.sentinel] = w
         out: list[Completion] = []
-        for h in wait(list(handles)):
-            w = handles[h]
-            if not w.key:
-                continue  # both its pipe and its sentinel fired
+        while not out:
+            for h in wait(list(handles)):
+                w = handles[h]
+                if w.key:  # (not when both its pipe and its sentinel fired)
+                    self._receive(w, h is w.conn, out)
+        return out
+
+    def _receive(self, w: _Worker, readable: bool, out: list[Completion]) -> None:
+        """One message from a busy worker: progress, its completion, or its death."""
+        while True:
             try:
-                reply = w.conn.recv() if h is w.conn else None
+                reply = w.conn.recv() if readable else None
             except (EOFError, OSError):
                 reply = None
+            if isinstance(reply, Progress):
+                self.on_progress(reply.key, reply.report)
+                if readable := w.conn.poll():
+                    continue
+                return  # (if it died meanwhile, its sentinel says so next)
             if reply is None:  # the process died mid-stage
                 log.warning("stage worker %s died (exit code %s)", w.process.pid,
                             w.process.exitcode)
@@ -418,7 +498,7 @@ class LocalBackend(Backend):
             else:
                 out.append(reply)
             w.key = ""
-        return out
+            return
 
     def _discard(self, w: _Worker) -> None:
         with contextlib.suppress(Exception):
@@ -476,6 +556,9 @@ class RayBackend(Backend):
         self.capacity = Capacity(float(res.get("CPU", 1)), 0.0, float(res.get("GPU", 0)))
         self._remote = ray.remote(max_retries=retries, retry_exceptions=False)(_ray_execute)
         self._refs: dict[Any, str] = {}
+        # Progress: each running task's report file, found in its attempt folder.
+        self._where: dict[str, tuple[StageStore, str]] = {}
+        self._seen: dict[str, float] = {}
 
     def fits(self, res: Resources, running: Mapping[str, Node]) -> bool:
         if res.gpus > self.capacity.gpus:
@@ -489,13 +572,18 @@ class RayBackend(Backend):
         if r.memory_gb:
             opts["memory"] = int(r.memory_gb * 2**30)
         self._refs[self._remote.options(**opts).remote(task)] = task.key
+        self._where[task.key] = (StageStore(task.store_root), node.kind)
 
     def wait(self) -> list[Completion]:
         ray = self._ray
-        done, _ = ray.wait(list(self._refs), num_returns=1)
+        done: list[Any] = []
+        while not done:
+            done, _ = ray.wait(list(self._refs), num_returns=1, timeout=RAY_POLL_S)
+            self._poll_progress()
         out = []
         for ref in done:
             key = self._refs.pop(ref)
+            self._where.pop(key, None)
             try:
                 out.append(ray.get(ref))
             except ray.exceptions.RayTaskError as err:
@@ -503,6 +591,19 @@ class RayBackend(Backend):
             except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as err:
                 out.append(Completion(key, error=f"worker lost after Ray's retries: {err}"))
         return out
+
+    def _poll_progress(self) -> None:
+        """Report what the running tasks' progress files say, when they changed."""
+        for key, (store, kind) in self._where.items():
+            for attempt in store.attempts(kind, key):
+                path = attempt.path / PROGRESS_FILE
+                with contextlib.suppress(OSError):
+                    stamp = path.stat().st_mtime
+                    if stamp != self._seen.get(key):
+                        self._seen[key] = stamp
+                        rep = read_progress_file(path)
+                        if rep is not None:
+                            self.on_progress(key, rep)
 
     def close(self, terminate: bool) -> None:
         if terminate:
@@ -512,9 +613,12 @@ class RayBackend(Backend):
         self._refs.clear()
 
 
+RAY_POLL_S = 2.0  # how often the driver reads running Ray tasks' progress files
+
+
 def _ray_execute(task: Task) -> Completion:
     try:
-        return Completion(task.key, output=execute(task))
+        return Completion(task.key, output=execute(task, progress_file=True))
     except UserError as err:
         return Completion(task.key, user_error=str(err))
 

@@ -423,7 +423,7 @@ def embed_dataset(
     shards (resuming an interrupted run) and returns the memory-mapped result.
     `batch_size` counts model inputs (frames × cameras) per forward pass.
     """
-    from tqdm.auto import tqdm
+    from collage.progress import bar as tqdm  # tqdm, or in a stage a report to the driver
 
     if batch_size < 1 or shard_rows < 1:
         raise UserError("--batch-size: batch size and shard rows must be >= 1")

@@ -106,7 +106,7 @@ class TrainableEncoder(TorchEncoder):
         progress: bool = False,
     ) -> np.ndarray:
         """Inputs of an evenly spaced sample of at most `max_frames` rows, cameras flattened."""
-        from tqdm.auto import tqdm
+        from collage.progress import track
 
         lengths = np.array([self.rows(ep) for ep in dataset], dtype=np.int64)
         total = int(lengths.sum())
@@ -115,7 +115,7 @@ class TrainableEncoder(TorchEncoder):
         picks = np.unique(np.linspace(0, total - 1, min(total, max_frames)).round().astype(int))
         offsets = np.concatenate([[0], np.cumsum(lengths)])
         parts: list[np.ndarray] = []
-        episodes = tqdm(dataset, desc=f"inputs for {self.name}", unit="episode",
+        episodes = track(dataset, desc=f"inputs for {self.name}", unit="episode",
                         disable=not progress)
         for i, ep in enumerate(episodes):
             rows = picks[(picks >= offsets[i]) & (picks < offsets[i + 1])] - offsets[i]
@@ -139,7 +139,8 @@ class TrainableEncoder(TorchEncoder):
     ) -> TrainableEncoder:
         """Train on `dataset` (the prior); deterministic for the config's seed."""
         import torch
-        from tqdm.auto import tqdm
+
+        from collage.progress import bar as progress_bar
 
         cfg = self.config
         n_epochs = int(cfg.epochs if epochs is None else epochs)
@@ -152,7 +153,7 @@ class TrainableEncoder(TorchEncoder):
         opt = torch.optim.Adam(self.module.parameters(), lr=float(cfg.lr))
         self.module.train()
         steps = n_epochs * ((len(data) + batch_size - 1) // batch_size)
-        bar = tqdm(total=steps, desc=f"fit {self.name}", disable=not progress, unit="step")
+        bar = progress_bar(total=steps, desc=f"fit {self.name}", disable=not progress, unit="step")
         # VAE sampling draws from the global RNG: seed it, and restore it afterwards.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(cfg.seed))

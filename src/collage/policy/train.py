@@ -429,9 +429,8 @@ def train_final(
     with `visual_features` reads its vectors from `features` (else from the run's
     data.target_features / prior_features).
     """
-    from tqdm.auto import tqdm
-
     from collage.policy.text import resolve_text_encoder
+    from collage.progress import bar as progress_bar
 
     if not run.out:
         raise UserError("out: missing (the output folder of the run)")
@@ -495,7 +494,7 @@ def train_final(
         metrics.write_text("")  # a run stopped before its first checkpoint starts over
 
     cfg = run.train
-    bar = tqdm(total=cfg.steps, initial=trainer.step_count, desc="training", unit="step",
+    bar = progress_bar(total=cfg.steps, initial=trainer.step_count, desc="training", unit="step",
                disable=not progress)
     with metrics.open("a") as log_file:
         while trainer.step_count < cfg.steps:

@@ -149,7 +149,7 @@ def build_store(
 ) -> FrameStore:
     """Load every episode of `datasets` (low-dim, actions, the named cameras' RGB and, with
     `features`, each frame's frozen visual vector)."""
-    from tqdm.auto import tqdm
+    from collage.progress import bar as progress_bar
 
     lows: list[np.ndarray] = []
     acts: list[np.ndarray] = []
@@ -160,7 +160,8 @@ def build_store(
     offset = 0
     action_dim: int | None = None
     total = sum(len(d) for d in datasets)
-    bar = tqdm(total=total, desc="loading episodes", unit="ep", disable=not progress or total < 50)
+    bar = progress_bar(total=total, desc="loading episodes", unit="ep",
+                       disable=not progress or total < 50)
     for src, ds in enumerate(datasets):
         where = ds.path or f"dataset {src}"
         rows = features.for_dataset(ds, where) if features is not None else None

@@ -23,9 +23,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from collage.errors import UserError
+from collage.progress import track
 from collage.retrieval import kernels, prune
 from collage.retrieval.prune import Projection
 from collage.retrieval.sdtw import SDTWParams, sdtw_pair
@@ -336,7 +336,7 @@ def _scan(
     row_bytes = max(vectors.shape[1], len(x)) * 4
     blocks = _episode_blocks(offsets, max(1, options.block_bytes // row_bytes))
     runner = _TorchRunner(x, options.device) if options.backend == "torch" else None
-    for e0, e1 in tqdm(
+    for e0, e1 in track(
         blocks, desc="S-DTW", unit="block", disable=not options.progress, leave=False
     ):
         r0, r1 = int(offsets[e0]), int(offsets[e1])

@@ -12,10 +12,10 @@ import logging
 import math
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from collage.errors import UserError
 from collage.features.types import FrameEmbeddings
+from collage.progress import track
 from collage.retrieval import kernels
 from collage.retrieval.engine import check_vectors
 from collage.retrieval.matches import Match
@@ -40,7 +40,7 @@ def nearest_target_distance(
     out = np.empty(prior.shape[0])
     block_rows = max(1, block_bytes // (8 * max(len(t), prior.shape[1])))
     starts = range(0, prior.shape[0], block_rows)
-    for lo in tqdm(starts, desc="per-state", unit="block", disable=not progress, leave=False):
+    for lo in track(starts, desc="per-state", unit="block", disable=not progress, leave=False):
         y = np.ascontiguousarray(prior[lo : lo + block_rows], dtype=np.float32)
         yy = kernels.sqnorms(y)
         if not np.isfinite(yy).all():

@@ -16,8 +16,8 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm.auto import tqdm
 
+from collage.progress import track
 from collage.retrieval import kernels
 from collage.retrieval.sdtw import SDTWParams
 
@@ -69,7 +69,7 @@ def build_projection(
     slack = float(np.sqrt(np.linalg.norm(gram, 2)) - 1.0) + 1e-12
     projected = np.empty((n, dims), dtype=np.float32)
     sq = np.empty(n)
-    for lo in tqdm(
+    for lo in track(
         range(0, n, block_rows), desc="projection", unit="block", disable=not progress, leave=False
     ):
         y = np.ascontiguousarray(vectors[lo : lo + block_rows], dtype=np.float32)
@@ -128,7 +128,8 @@ def lower_bounds(
         blocks.append((e0, e1))
         e0 = e1
     xx32 = xx.astype(np.float32)
-    for e0, e1 in tqdm(blocks, desc="S-DTW bound", unit="block", disable=not progress, leave=False):
+    for e0, e1 in track(blocks, desc="S-DTW bound", unit="block", disable=not progress,
+                        leave=False):
         r0, r1 = int(offsets[e0]), int(offsets[e1])
         y = proj.projected[r0:r1]
         yy = kernels.sqnorms(y)

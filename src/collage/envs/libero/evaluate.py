@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from collage.data.options import ORIENTATIONS
 from collage.envs.libero.install import require
@@ -58,6 +57,7 @@ from collage.envs.results import (
 from collage.envs.workers import run_all
 from collage.errors import UserError
 from collage.policy_api import Observation, RolloutPolicy
+from collage.progress import bar as progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -205,7 +205,8 @@ def evaluate(
     records: list[EpisodeRecord] = []
     frames: list[np.ndarray] = []
     # LIBERO's robosuite imports its EGL context even without cameras: workers render-capable.
-    with tqdm(total=episodes, desc=f"eval {spec_task.name[:40]}", unit="ep", disable=None) as bar:
+    with progress_bar(total=episodes, desc=f"eval {spec_task.name[:40]}", unit="ep",
+                      disable=None) as bar:
         for _job, outs in run_all(
             run_episodes, jobs, workers=workers, render=True, cache=LiberoCache
         ):

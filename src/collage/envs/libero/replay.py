@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from collage.atomic import check_output, make_dir
 from collage.data.options import orient_intrinsics
@@ -44,6 +43,8 @@ from collage.envs.libero.install import require
 from collage.envs.libero.sim import LiberoCache, LiberoSim, SimSpec, sim_camera
 from collage.envs.libero.tasks import SUITES, LiberoTask, check_suite, find_task, get_task
 from collage.errors import UserError
+from collage.progress import bar as progress_bar
+from collage.progress import track
 
 log = logging.getLogger(__name__)
 
@@ -249,7 +250,7 @@ def replay_file(job: ReplayJob, cache: LiberoCache) -> ReplayResult:
 
     def episodes() -> Iterator[Any]:
         with h5py.File(job.source, "r") as f:
-            for i in tqdm(
+            for i in track(
                 range(len(ds)),
                 desc=f"replay {job.source.name[:40]}",
                 unit="demo",
@@ -345,7 +346,7 @@ def replay_dataset(
             raise UserError(f"--out: {target} is the file being replayed")
         check_output(target, overwrite=overwrite)
         jobs.append(ReplayJob(src, target, suite, task, overwrite))
-    with tqdm(total=len(jobs), desc="libero replay", unit="file", disable=None) as bar:
+    with progress_bar(total=len(jobs), desc="libero replay", unit="file", disable=None) as bar:
         for _job, result in run_all(
             replay_file, jobs, workers=workers, render=True, cache=LiberoCache
         ):

@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from collage.envs.metaworld.tasks import INSTRUCTIONS, canonical_task, env_name, eval_seed
 from collage.envs.metaworld.workers import WorkerCache, run_all
@@ -34,6 +33,7 @@ from collage.envs.results import (
 )
 from collage.errors import UserError
 from collage.policy_api import Observation, RolloutPolicy
+from collage.progress import bar as progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -185,7 +185,8 @@ def evaluate(
     render = bool(cams) or video is not None
     records: list[EpisodeRecord] = []
     frames: list[np.ndarray] = []
-    with tqdm(total=episodes, desc=f"eval {env_name(task)}", unit="ep", disable=None) as bar:
+    with progress_bar(total=episodes, desc=f"eval {env_name(task)}", unit="ep",
+                      disable=None) as bar:
         for _job, outs in run_all(run_episodes, jobs, workers=workers, render=render):
             for out in outs:
                 records.append(out.record)

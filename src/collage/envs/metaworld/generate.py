@@ -17,12 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from collage.atomic import make_dir
 from collage.envs.metaworld.tasks import INSTRUCTIONS, demo_seed, env_name
 from collage.envs.metaworld.workers import JobRunner, WorkerCache
 from collage.errors import UserError
+from collage.progress import bar as progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -265,7 +265,7 @@ def generate_demos(config: GenerateConfig) -> GenerateReport:
     max_attempts = config.max_attempts_per_demo * config.demos + 10
     queue = list(todo)
     open_tasks: list[_TaskState] = []
-    bar = tqdm(total=len(todo) * config.demos, desc="metaworld demos", unit="demo",
+    bar = progress_bar(total=len(todo) * config.demos, desc="metaworld demos", unit="demo",
                disable=None)
     with bar, JobRunner(run_demo, workers=config.workers, render=config.render) as runner:
 
