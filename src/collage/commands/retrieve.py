@@ -9,6 +9,7 @@ from typing import Any
 import click
 
 from collage.commands.reader_options import reader_options
+from collage.commands.settings_options import field_option, settings_options
 
 log = logging.getLogger(__name__)
 
@@ -20,39 +21,23 @@ from collage.retrieval.kinds import RETRIEVAL_KINDS, RetrievalOptions  # noqa: E
 from collage.retrieval.segment import SegmentParams  # noqa: E402
 from collage.settings import SET_HELP  # noqa: E402
 
-_DEFAULTS = RetrievalOptions()
-_SEGMENT = SegmentParams()
+_segment_options = settings_options(SegmentParams, "segment")
 
-# Shared by `retrieve` and `bench sdtw`: pruning is exact, it only changes the time.
-PRUNE_DIMS_OPTION = click.option(
-    "--prune-dims",
-    default=None,
-    type=click.IntRange(min=0),
-    help="S-DTW: exact lower-bound pruning via a PCA projection to this many dimensions "
-    "(0: off; default: 64 for priors of at least 200k frames, else off). In the benchmark "
-    "its build time counts in the engine's time.",
-)
+
+def _segment_params(values: dict[str, Any]) -> SegmentParams:
+    return SegmentParams(**values)  # its own checks: one line each
+
+# `bench sdtw` shares the retrieval option: pruning is exact, it only changes the time.
+PRUNE_DIMS_OPTION = field_option(RetrievalOptions, "prune_dims", help_extra=(
+    "In the benchmark its build time counts in the engine's time."))
 
 
 @click.command("segment")
 @click.argument("target", type=click.Path())
-@click.option(
-    "--eps",
-    default=_SEGMENT.eps,
-    show_default=True,
-    type=float,
-    help="Pause threshold on the L1 end-effector velocity (real robot: 2e-3).",
-)
-@click.option(
-    "--min-len",
-    default=_SEGMENT.min_len,
-    show_default=True,
-    type=click.IntRange(min=1),
-    help="Segments shorter than this merge into the next.",
-)
+@_segment_options
 @click.option("--json", "as_json", is_flag=True, help="One JSON object: episode key → bounds.")
 @reader_options
-def segment_command(target: str, eps: float, min_len: int, as_json: bool, reader: Any) -> None:
+def segment_command(target: str, segment: dict[str, Any], as_json: bool, reader: Any) -> None:
     """Split every demo of TARGET into sub-trajectories at end-effector pauses."""
     from collage.data import ee_pos_note, open_dataset
     from collage.retrieval.segment import segment_episodes
@@ -60,8 +45,7 @@ def segment_command(target: str, eps: float, min_len: int, as_json: bool, reader
     ds = open_dataset(target, reader)
     if (note := ee_pos_note(ds)) is not None:
         log.warning("%s: %s", target, note)
-    params = SegmentParams(eps=eps, min_len=min_len)
-    segs = segment_episodes([ep.ee_pos for ep in ds], params)
+    segs = segment_episodes([ep.ee_pos for ep in ds], _segment_params(segment))
     keys = [ds[i].key for i in range(len(ds))]
     by_key: dict[str, list[list[int]]] = {k: [] for k in keys}
     for s in segs:
@@ -146,15 +130,6 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     + "; ".join(f"{k.name}: {k.description}" for k in RETRIEVAL_KINDS.values()) + ".",
 )
 @click.option(
-    "--k",
-    "k",
-    default=_DEFAULTS.k,
-    show_default=True,
-    type=click.IntRange(min=1),
-    help="Matches per modality, split over the target's segments (K // n).",
-)
-@click.option("--per-segment", is_flag=True, help="--k counts matches per segment instead.")
-@click.option(
     "--cache", required=True, type=click.Path(file_okay=False), help="Embedding store folder."
 )
 @click.option(
@@ -169,35 +144,7 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     type=click.Path(dir_okay=False),
     help="Also write the retrieved set here (robomimic HDF5, padded windows).",
 )
-@click.option(
-    "--pattern",
-    default=_DEFAULTS.pattern,
-    show_default=True,
-    type=click.Choice(["strap", "symmetric"]),
-    help="S-DTW step pattern.",
-)
-@click.option(
-    "--metric",
-    default=_DEFAULTS.metric,
-    show_default=True,
-    type=click.Choice(["euclidean", "sqeuclidean"]),
-    help="S-DTW frame cost.",
-)
-@click.option(
-    "--eps",
-    default=_SEGMENT.eps,
-    show_default=True,
-    type=float,
-    help="Segmentation pause threshold (real robot: 2e-3).",
-)
-@click.option("--min-len", default=_SEGMENT.min_len, show_default=True,
-              type=click.IntRange(min=1))
-@click.option(
-    "--language-threshold",
-    default=None,
-    type=float,
-    help="Language: cosine threshold (default 0.90 ada-002, 0.70 MiniLM).",
-)
+@_segment_options
 @click.option(
     "--budget", default=None, type=click.IntRange(min=1), help="Language: frames to retrieve."
 )
@@ -206,13 +153,6 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     default=None,
     type=click.Path(dir_okay=False),
     help="Language: take the budget from this matches table (its total frames).",
-)
-@click.option(
-    "--state-fraction",
-    default=_DEFAULTS.state_fraction,
-    show_default=True,
-    type=float,
-    help="Per-state: fraction of prior states kept (FR: 1%).",
 )
 @click.option("--frame-stack", default=ModelConfig.frame_stack, show_default=True,
               type=click.IntRange(min=0))
@@ -224,7 +164,7 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     show_default=True,
     help="S-DTW device: cpu (numba) or a torch device (cuda, cuda:1, ...).",
 )
-@PRUNE_DIMS_OPTION
+@settings_options(RetrievalOptions, "options")
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
 @click.option("--overwrite", is_flag=True, help="Replace existing output files.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
@@ -238,23 +178,16 @@ def retrieve_command(
     sets: tuple[str, ...],
     embed_cameras: tuple[str, ...],
     kind: str | None,
-    k: int,
-    per_segment: bool,
     cache: str,
     out: str,
     retrieved: str | None,
-    pattern: str,
-    metric: str,
-    eps: float,
-    min_len: int,
-    language_threshold: float | None,
+    segment: dict[str, Any],
     budget: int | None,
     budget_from: str | None,
-    state_fraction: float,
     frame_stack: int,
     action_chunk: int,
     device: str,
-    prune_dims: int | None,
+    options: dict[str, Any],
     batch_size: int,
     overwrite: bool,
     quiet: bool,
@@ -280,10 +213,8 @@ def retrieve_command(
     kind = kind or MODALITIES[modality].retrieval
     spec = RETRIEVAL_KINDS[kind]
     # Every option checked by the one config checker, before the (possibly long) embedding.
-    options = validate(RetrievalOptions, {
-        "k": k, "per_segment": per_segment, "pattern": pattern, "metric": metric,
-        "language_threshold": language_threshold, "state_fraction": state_fraction,
-        "prune_dims": prune_dims}, "retrieve: option")
+    checked = validate(RetrievalOptions, options, "retrieve: option")
+    seg_params = _segment_params(segment)
     n_frames = _budget(budget, budget_from) if spec.needs_budget else 0
     prior_ds = open_dataset(prior, reader)
     target_ds = open_dataset(target, reader)
@@ -304,12 +235,9 @@ def retrieve_command(
             raise UserError(
                 f"{cache}: target embeddings do not list the target's episodes in order"
             )
-        from collage.retrieval.segment import SegmentParams
-
         if (note := ee_pos_note(target_ds)) is not None:
             log.warning("%s: %s", target, note)
-        segments = segment_episodes([ep.ee_pos for ep in episodes],
-                                    SegmentParams(eps=eps, min_len=min_len))
+        segments = segment_episodes([ep.ee_pos for ep in episodes], seg_params)
     matches = retrieve(
         kind,
         RetrievalInputs(
@@ -324,7 +252,7 @@ def retrieve_command(
             device=device,
             progress=progress,
         ),
-        options,
+        checked,
     )
     # The matches table and the retrieved set belong together: both are written under
     # temporary names and renamed only when both are complete, the table last.

@@ -31,19 +31,25 @@ if TYPE_CHECKING:
 @settings
 @dataclass(frozen=True)
 class RetrievalOptions:
-    """k: sub-trajectories per modality, split evenly over the target's segments (K // n)
-    unless per_segment. pattern/metric: S-DTW steps and frame cost. language_threshold:
-    cosine threshold (None: the encoder's default, 0.90 ada-002, 0.70 MiniLM).
-    state_fraction: BR/FR, the fraction of prior states kept. prune_dims: S-DTW exact
-    lower-bound pruning dimensions (None: automatic for large priors, 0: off)."""
+    """How matches are chosen: the config's `[retrieval]` table, and `collage retrieve`'s
+    flags (generated from these fields; their descriptions are the flags' help)."""
 
-    k: Annotated[int, Field(ge=1)] = 100
-    per_segment: bool = False
-    pattern: Literal["strap", "symmetric"] = "strap"
-    metric: Literal["euclidean", "sqeuclidean"] = "euclidean"
-    language_threshold: Annotated[float, Field(ge=-1.0, le=1.0)] | None = None
-    state_fraction: Annotated[float, Field(gt=0.0, le=1.0)] = 0.01
-    prune_dims: Annotated[int, Field(ge=0)] | None = None
+    k: Annotated[int, Field(ge=1, description=(
+        "Matches per modality, split evenly over the target's segments (K // n)."))] = 100
+    per_segment: Annotated[bool, Field(description=(
+        "k counts matches per target segment instead."))] = False
+    pattern: Annotated[Literal["strap", "symmetric"], Field(description=(
+        "S-DTW step pattern."))] = "strap"
+    metric: Annotated[Literal["euclidean", "sqeuclidean"], Field(description=(
+        "S-DTW frame cost."))] = "euclidean"
+    language_threshold: Annotated[float | None, Field(ge=-1.0, le=1.0, description=(
+        "Language: cosine similarity threshold (default: the encoder's, 0.90 ada-002, "
+        "0.70 MiniLM)."))] = None
+    state_fraction: Annotated[float, Field(gt=0.0, le=1.0, description=(
+        "Per-state (BR, FR): fraction of prior states kept (FR: 1%)."))] = 0.01
+    prune_dims: Annotated[int | None, Field(ge=0, description=(
+        "S-DTW: exact lower-bound pruning via a PCA projection to this many dimensions "
+        "(0: off; default: 64 for priors of at least 200k frames, else off)."))] = None
 
 
 @dataclass(frozen=True)

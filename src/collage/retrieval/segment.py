@@ -12,8 +12,10 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field
 
 from collage.errors import UserError
 
@@ -23,10 +25,13 @@ EPS_REAL = 2e-3
 
 @dataclass(frozen=True)
 class SegmentParams:
-    """eps: pause threshold on the L1 velocity; min_len: shortest segment kept on its own."""
+    """How target demonstrations split (also `collage segment`'s and `collage retrieve`'s
+    flags, generated from these fields)."""
 
-    eps: float = EPS_SIM
-    min_len: int = 20
+    eps: Annotated[float, Field(description=(
+        "Pause threshold on the L1 end-effector velocity (real robot: 2e-3)."))] = EPS_SIM
+    min_len: Annotated[int, Field(description=(
+        "Segments shorter than this merge into the next."))] = 20
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.eps) or self.eps < 0:
