@@ -6,83 +6,195 @@ retrieval kind of `collage.retrieval.kinds` finds matches, and what each episode
 carry for it to work. The paper's four (visual, motion, shape, language) are fused by
 COLLAGE and NA-Fusion; `br` and `fr` are the per-state baselines' embeddings.
 
-Everything else reads this table: the experiment config's `[features.<name>]` sections
-and `[run].fuse`, the methods in `collage.experiment.methods`, the stage graph, and the
-`--modality` choices of `collage embed` / `collage retrieve`. Adding a modality is one
-entry here plus its encoder class in `collage.features.registry` (docs/architecture.md).
+Beside the modalities live what they are made of: the encoder families (each with its
+default encoder and the episode streams its encoders read) and the needs (what an episode
+must carry, each with its own check). Everything else reads these tables: the experiment
+config's `[features.<name>]` sections and `[run].fuse`, the methods in
+`collage.experiment.methods` (single-modality methods come from `Modality.method`), the
+data checks and the stage graph, and the `--modality` choices of `collage embed` /
+`collage retrieve`. Adding a modality is one `register_modality` (or one entry here)
+plus its encoder class (docs/architecture.md, "Registries").
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import TYPE_CHECKING, Any
 
 from collage.errors import UserError
 
-# What an episode can be asked to carry (checked against the data before any work):
-#   rgb          a camera with RGB frames
-#   depth        a camera with depth, segmentation masks and intrinsics (point clouds)
-#   instruction  a language instruction
-#   state        actions and low-dimensional observations
-NEEDS = ("rgb", "depth", "instruction", "state")
+if TYPE_CHECKING:
+    from collage.data.episode import Episode
+
+
+@dataclass(frozen=True)
+class Need:
+    """Something an episode must carry for a modality to work: `text` says what (for the
+    message when it does not), `check(episode, cameras, options)` looks, given the cameras
+    the modality reads and its encoder's resolved options. Checked on the first episode of
+    every dataset before any stage runs."""
+
+    name: str
+    text: str
+    check: Callable[[Episode, Sequence[str], Mapping[str, Any]], bool]
+
+
+def _cameras(ep: Episode, cameras: Sequence[str]) -> list[Any]:
+    return [ep.cameras[c] for c in cameras if c in ep.cameras]
+
+
+_NEEDS: dict[str, Need] = {n.name: n for n in (
+    Need("rgb", "a camera with RGB frames",
+         lambda ep, cams, opts: any(c.rgb is not None for c in _cameras(ep, cams))),
+    Need("depth", "a camera with depth, segmentation masks and intrinsics",
+         lambda ep, cams, opts: any(c.depth is not None and c.segmentation is not None
+                                    and c.intrinsics is not None for c in _cameras(ep, cams))),
+    Need("instruction", "a language instruction",
+         lambda ep, cams, opts: bool(ep.instruction.strip())),
+    Need("state", "actions and low-dimensional observations",
+         lambda ep, cams, opts: len(ep.actions) > 0),
+)}
+NEEDS: Mapping[str, Need] = MappingProxyType(_NEEDS)
+
+
+@dataclass(frozen=True)
+class Family:
+    """An encoder family of `collage.features` (the encoders' `modality` attribute): its
+    offline default encoder and the episode streams its encoders read (names of
+    `collage.data.fingerprint.ALL_STREAMS`; an encoder may say more precisely)."""
+
+    name: str
+    encoder: str
+    reads: tuple[str, ...]
+
+
+_FAMILIES: dict[str, Family] = {f.name: f for f in (
+    Family("visual", "efficientnet-lite0", ("rgb",)),
+    Family("motion", "flow-ae", ("rgb",)),
+    Family("shape", "pointnet2", ("depth", "segmentation", "intrinsics")),
+    Family("language", "minilm", ("instruction",)),
+    Family("state", "br-vae", ("ee_pos", "low_dim", "actions")),
+)}
+FAMILIES: Mapping[str, Family] = MappingProxyType(_FAMILIES)
 
 
 @dataclass(frozen=True)
 class Modality:
     name: str
     label: str
-    feature: str  # encoder family in collage.features (visual, motion, shape, language, state)
-    encoder: str  # the offline default encoder of that family
+    feature: str  # its encoder family (FAMILIES)
+    encoder: str  # its default encoder (in the paper's four, the family's default)
     retrieval: str  # retrieval kind: sdtw | language | state
-    needs: tuple[str, ...]
+    needs: tuple[str, ...]  # NEEDS
     fused: bool  # one of the paper's four, fused by COLLAGE and NA-Fusion by default
     description: str
     # Trajectory-level language retrieval takes as many frames as this modality's set.
     budget_from: str | None = None
+    # Non-empty: the description of its single-modality method (collage.experiment.methods
+    # adds one, named like the modality: its retrieved set and the target, uniformly).
+    method: str = ""
 
     def __post_init__(self) -> None:
         unknown = set(self.needs) - set(NEEDS)
         if unknown:
             raise ValueError(f"modality {self.name}: unknown needs {sorted(unknown)}")
+        if self.feature not in FAMILIES:
+            raise ValueError(f"modality {self.name}: unknown encoder family {self.feature!r}")
 
 
 _ENTRIES = (
     Modality(
         "visual", "Visual", "visual", "efficientnet-lite0", "sdtw", ("rgb",), True,
         "per-frame image features (DINOv2 in the paper), S-DTW sub-trajectories",
+        method="STRAP: S-DTW sub-trajectories, visual",
     ),
     Modality(
         "motion", "Motion", "motion", "flow-ae", "sdtw", ("rgb",), True,
         "optical flow through an autoencoder, S-DTW sub-trajectories",
+        method="S-DTW sub-trajectories, optical flow",
     ),
     Modality(
         "shape", "Shape", "shape", "pointnet2", "sdtw", ("depth",), True,
         "point clouds from depth and masks through PointNet++, S-DTW sub-trajectories",
+        method="S-DTW sub-trajectories, point clouds",
     ),
     Modality(
         "language", "Language", "language", "minilm", "language", ("instruction",), True,
         "instruction embeddings, whole demonstrations above a similarity threshold",
-        budget_from="visual",
+        budget_from="visual", method="trajectory level, instruction",
     ),
     Modality(
         "br", "BR", "state", "br-vae", "state", ("state",), False,
         "Behavior Retrieval: state-action VAE, nearest prior states",
+        method="Behavior Retrieval: per-state, state-action VAE",
     ),
     Modality(
         "fr", "FR", "motion", "fr-vae", "state", ("rgb",), False,
         "FlowRetrieval: optical-flow VAE, nearest prior states",
+        method="FlowRetrieval: per-state, optical-flow VAE",
     ),
 )
 
-MODALITIES: Mapping[str, Modality] = MappingProxyType({m.name: m for m in _ENTRIES})
-# The paper's four, in the order tables and weights list them.
+_MODALITIES: dict[str, Modality] = {m.name: m for m in _ENTRIES}
+MODALITIES: Mapping[str, Modality] = MappingProxyType(_MODALITIES)
+# The paper's four, in the order tables and weights list them (the default [run].fuse).
 FUSED: tuple[str, ...] = tuple(m.name for m in _ENTRIES if m.fused)
-# Each encoder family's default: the encoder of its first modality above.
-FAMILY_DEFAULTS: Mapping[str, str] = MappingProxyType(
-    {f: next(m.encoder for m in _ENTRIES if m.feature == f) for f in
-     dict.fromkeys(m.feature for m in _ENTRIES)}
-)
+
+
+class _FamilyDefaults(Mapping[str, str]):
+    """Each encoder family's default encoder (a live view of FAMILIES)."""
+
+    def __getitem__(self, family: str) -> str:
+        return FAMILIES[family].encoder
+
+    def __iter__(self) -> Any:
+        return iter(FAMILIES)
+
+    def __len__(self) -> int:
+        return len(FAMILIES)
+
+
+FAMILY_DEFAULTS: Mapping[str, str] = _FamilyDefaults()
+
+
+# --- registration (docs/architecture.md, "Registries") ---------------------------------
+
+
+def _add(table: dict[str, Any], entry: Any, what: str) -> None:
+    if entry.name in table:
+        raise ValueError(f"{what} {entry.name!r} is registered already")
+    table[entry.name] = entry
+
+
+def register_need(need: Need) -> Need:
+    """Add a need modalities may name (before the modalities that name it)."""
+    _add(_NEEDS, need, "need")
+    return need
+
+
+def register_family(family: Family) -> Family:
+    """Add an encoder family; its encoder classes go to collage.features.register_encoder."""
+    _add(_FAMILIES, family, "encoder family")
+    return family
+
+
+def register_modality(modality: Modality) -> Modality:
+    """Add a modality: config sections, CLI choices, data checks, the graph and, with
+    `method`, its single-modality method follow. Register it at import of a module every
+    process of the run imports (the local and Ray executors' workers start fresh)."""
+    if modality.retrieval not in _retrieval_kinds():
+        raise ValueError(f"modality {modality.name}: unknown retrieval kind "
+                         f"{modality.retrieval!r}")
+    _add(_MODALITIES, modality, "modality")
+    return modality
+
+
+def _retrieval_kinds() -> Mapping[str, Any]:
+    from collage.retrieval.kinds import RETRIEVAL_KINDS
+
+    return RETRIEVAL_KINDS
 
 
 def get_modality(name: str) -> Modality:

@@ -3,20 +3,21 @@
 A method is a recipe for a training set: which retrieved sets it uses (sets of modalities
 from `collage.modalities`) and how a batch is drawn from them and the target
 demonstrations (a mixing from `collage.policy.mixing`). NA-Fusion and COLLAGE fuse the
-config's `[run].fuse` modalities (default: the paper's four). The runner turns recipes
-into stages; nothing here knows how retrieval or training is done. A config names
-methods by these names and nothing translates them.
+config's `[run].fuse` modalities (default: the paper's four). Each modality with a
+`method` description (collage.modalities) has its single-modality method, named like it:
+its retrieved set and the target, uniformly. The runner turns recipes into stages;
+nothing here knows how retrieval or training is done. A config names methods by these
+names and nothing translates them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from types import MappingProxyType
 
 from collage.errors import UserError
 from collage.modalities import FUSED, MODALITIES
-from collage.policy.mixing import MIXINGS
+from collage.policy.mixing import MIXINGS, Mixing
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,8 @@ class Method:
     # The weights also score D_target alone (leave-one-out): COLLAGE can fall back to the
     # target demonstrations when no retrieved set explains them (beyond the paper).
     target_candidate: bool = False
+    # The modality this method evaluates alone (its single-modality method), if it is one.
+    single: str = ""
 
     def __post_init__(self) -> None:
         if self.mixing not in MIXINGS:
@@ -56,8 +59,12 @@ class Method:
             raise ValueError(f"method {self.name}: {self.mixing} needs retrieved sets")
 
     @property
+    def mix(self) -> Mixing:
+        return MIXINGS[self.mixing]
+
+    @property
     def needs_weights(self) -> bool:
-        return MIXINGS[self.mixing].weighted
+        return self.mix.weighted
 
     def retrieved_sets(self, fuse: Sequence[str] = FUSED) -> tuple[RetrievedSet, ...]:
         if self.sets == FUSE:
@@ -78,16 +85,17 @@ def _one(modality: str) -> tuple[RetrievedSet, ...]:
     return (RetrievedSet(modality, modality),)
 
 
-_ENTRIES = (
+def single_modality_method(modality: str) -> Method:
+    """A modality's own method: its retrieved set and the target, uniformly."""
+    m = MODALITIES[modality]
+    return Method(m.name, m.label, m.method, "union", _one(m.name), single=m.name)
+
+
+_HEAD = (
     Method("bc", "BC", "target demonstrations only", "target"),
     Method("mt", "MT", "multi-task: target ∪ the whole prior", "prior"),
-    Method("br", "BR", "Behavior Retrieval: per-state, state-action VAE", "union", _one("br")),
-    Method("fr", "FR", "FlowRetrieval: per-state, optical-flow VAE", "union", _one("fr")),
-    Method("visual", "Visual", "STRAP: S-DTW sub-trajectories, visual", "union",
-           _one("visual")),
-    Method("motion", "Motion", "S-DTW sub-trajectories, optical flow", "union", _one("motion")),
-    Method("shape", "Shape", "S-DTW sub-trajectories, point clouds", "union", _one("shape")),
-    Method("language", "Language", "trajectory level, instruction", "union", _one("language")),
+)
+_TAIL = (
     Method("na-fusion", "NA-Fusion",
            "uniform over every fused modality's retrieved set and the target", "union", FUSE),
     Method("collage", "COLLAGE", "adaptive modality weights over the fused modalities",
@@ -100,9 +108,40 @@ _ENTRIES = (
            "visual only, with COLLAGE's total retrieval budget (4 × K)", "union",
            (RetrievedSet("visual-k400", "visual", k_scale=len(FUSED)),)),
 )
+_REGISTERED: dict[str, Method] = {}
 
-# A read-only view: the registry is a constant, not shared mutable state.
-METHODS: Mapping[str, Method] = MappingProxyType({m.name: m for m in _ENTRIES})
+
+class _Methods(Mapping[str, Method]):
+    """Every method: BC and MT, one per modality with a `method` (in the registry's
+    order, registered modalities included), the fusions, then registered methods. A
+    read-only live view: a modality registered later brings its method."""
+
+    def _all(self) -> dict[str, Method]:
+        single = [single_modality_method(m.name) for m in MODALITIES.values() if m.method]
+        return {m.name: m for m in (*_HEAD, *single, *_TAIL, *_REGISTERED.values())}
+
+    def __getitem__(self, name: str) -> Method:
+        return self._all()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._all())
+
+    def __len__(self) -> int:
+        return len(self._all())
+
+
+METHODS: Mapping[str, Method] = _Methods()
+
+
+def register_method(method: Method) -> Method:
+    """Add a method (a baseline: its mixing and retrieved sets); `[run].methods` accepts it."""
+    if method.name in METHODS:
+        raise ValueError(f"method {method.name!r} is registered already")
+    for s in method.retrieved_sets():
+        if s.modality not in MODALITIES:
+            raise ValueError(f"method {method.name}: unknown modality {s.modality!r}")
+    _REGISTERED[method.name] = method
+    return method
 
 
 def get_method(name: str) -> Method:

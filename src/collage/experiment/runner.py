@@ -51,7 +51,8 @@ from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
 from collage.experiment.stages.retrieval import Retrieve, Segment
 from collage.experiment.store import StageOutput, StageStore
-from collage.modalities import MODALITIES
+from collage.modalities import MODALITIES, NEEDS
+from collage.retrieval.kinds import RETRIEVAL_KINDS
 
 log = logging.getLogger(__name__)
 
@@ -96,15 +97,6 @@ class Plan:
     train: dict[tuple[str, str, int], Node] = field(default_factory=dict)  # task, method, seed
     evaluate: dict[tuple[str, str, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
-
-
-# What each need of collage.modalities means, for error messages.
-_NEED_TEXT = {
-    "rgb": "a camera with RGB frames",
-    "depth": "a camera with depth, segmentation masks and intrinsics",
-    "instruction": "a language instruction",
-    "state": "actions and low-dimensional observations",
-}
 
 
 class Runner:
@@ -185,7 +177,7 @@ class Runner:
             if n < files.target_demos:
                 raise UserError(f"{where}: [data].target_demos: {p} has {n} episodes, the "
                                 f"config asks for {files.target_demos}")
-        uses_prior = any(m.mixing != "target" for m in self.methods)
+        uses_prior = any(not m.mix.target_only for m in self.methods)
         for path, ds in self._opened.items():
             if not len(ds):
                 raise UserError(f"{where}: [data]: {path} has no episodes")
@@ -244,8 +236,9 @@ class Runner:
         for name in self.modalities():
             modality = MODALITIES[name]
             cameras = self.cfg.features[name].cameras or tuple(sorted(ep.cameras))
+            options = self._encoding(name)["options"]  # the encoder's, resolved
             for need in modality.needs:
-                if _has(ep, need, cameras):
+                if NEEDS[need].check(ep, cameras, options):
                     continue
                 users = [m for m in self.methods if name in m.modalities(self.cfg.run.fuse)]
                 names = ", ".join(m.name for m in users)
@@ -255,7 +248,7 @@ class Runner:
                            f"{list(self.cfg.run.fuse)}), or {fix}")
                 raise UserError(
                     f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
-                    f"which needs {_NEED_TEXT[need]}; {path} has none (cameras: "
+                    f"which needs {NEEDS[need].text}; {path} has none (cameras: "
                     f"{_camera_streams(ep)}); {fix}"
                 )
 
@@ -330,7 +323,8 @@ class Runner:
                     resources=self._resources("retrieve"),
                     label=Label(task=task, detail=s.name),
                 )
-            shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
+            shown = [s.name for s in self.sets
+                     if RETRIEVAL_KINDS[MODALITIES[s.modality].retrieval].previewed]
             if shown:
                 plan.preview[task] = g.add(
                     MakePreview(task, tuple(shown)),
@@ -478,7 +472,7 @@ class Runner:
         inputs |= {f"set:{s.name}": plan.retrieve[(task, s.name)] for s in sets}
         if method.needs_weights:
             inputs["weights"] = plan.weigh[(task, method.name)]
-        if method.mixing == "prior":
+        if method.mix.uses_prior:
             inputs["prior"] = prior
         label = Label(task=task, method=method.name, seed=seed)
         trained = g.add(
@@ -619,20 +613,6 @@ class DryRunRow:
 def _actions_digest(ep: Episode) -> str:
     actions = np.ascontiguousarray(np.asarray(ep.actions, dtype=np.float32))
     return hashlib.blake2b(actions.tobytes(), digest_size=16).hexdigest() + str(actions.shape)
-
-
-def _has(ep: Episode, need: str, cameras: Sequence[str]) -> bool:
-    cams = [ep.cameras[c] for c in cameras if c in ep.cameras]
-    if need == "rgb":
-        return any(c.rgb is not None for c in cams)
-    if need == "depth":
-        return any(c.depth is not None and c.segmentation is not None
-                   and c.intrinsics is not None for c in cams)
-    if need == "instruction":
-        return bool(ep.instruction.strip())
-    if need == "state":
-        return len(ep.actions) > 0
-    raise ValueError(f"unknown need {need!r}")
 
 
 def _camera_streams(ep: Episode) -> str:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from collage.experiment.methods import METHODS, RetrievedSet
+from collage.experiment.methods import METHODS
 from collage.experiment.results import EvalRecord, RunResults
 
 VERSION = 1
@@ -365,12 +365,7 @@ def single_modality_method(modality: str, methods: Sequence[str]) -> str | None:
     """The run's method that trains on `modality`'s retrieved set alone, if any."""
     for m in methods:
         meth = METHODS.get(m)
-        if (
-            meth is not None
-            and meth.mixing == "union"
-            and not isinstance(meth.sets, str)
-            and meth.sets == (RetrievedSet(modality, modality),)
-        ):
+        if meth is not None and meth.single == modality:
             return m
     return None
 

@@ -9,6 +9,7 @@ from collage.features.registry import (
     get_encoder,
     list_encoders,
     load_encoder,
+    register_encoder,
 )
 from collage.features.store import embed_dataset, load_embeddings, read_meta, store_dir
 from collage.features.trainable import TrainableEncoder
@@ -27,5 +28,6 @@ __all__ = [
     "load_embeddings",
     "load_encoder",
     "read_meta",
+    "register_encoder",
     "store_dir",
 ]

@@ -21,15 +21,6 @@ import numpy as np
 from collage.data.episode import Episode
 from collage.errors import UserError
 
-# What each modality's encoders read, unless an encoder says more precisely (`reads`).
-READS_BY_MODALITY: dict[str, tuple[str, ...]] = {
-    "visual": ("rgb",),
-    "motion": ("rgb",),
-    "shape": ("depth", "segmentation", "intrinsics"),
-    "language": ("instruction",),
-    "state": ("ee_pos", "low_dim", "actions"),
-}
-
 
 def stable_hash(obj: Any, *, size: int = 16) -> str:
     """Hex digest of a JSON-serialisable value (keys sorted), for ids and cache keys."""
@@ -146,7 +137,9 @@ class Encoder(ABC):
         """The episode streams the vectors depend on (names of
         `collage.data.fingerprint.ALL_STREAMS`); the store keys its folders by the
         fingerprint of exactly these, so nothing else can make them stale or break them."""
-        return READS_BY_MODALITY[self.modality]
+        from collage.modalities import FAMILIES  # what the family declares
+
+        return FAMILIES[self.modality].reads
 
     def rows(self, episode: Episode) -> int:
         """Vectors this encoder gives an episode: one per frame, or one if `per_episode`."""

@@ -22,7 +22,7 @@ from collage.features.motion import FlowAEEncoder
 from collage.features.shape import PointNet2Encoder
 from collage.features.trainable import TrainableEncoder, read_checkpoint
 from collage.features.visual import Dinov2Encoder, EfficientNetLite0Encoder
-from collage.modalities import FAMILY_DEFAULTS
+from collage.modalities import FAMILIES, FAMILY_DEFAULTS
 
 _CLASSES: tuple[type[Encoder], ...] = (
     EfficientNetLite0Encoder,
@@ -34,9 +34,20 @@ _CLASSES: tuple[type[Encoder], ...] = (
     OpenAIEncoder,
     BehaviorRetrievalVAE,
 )
-ENCODERS = MappingProxyType({(c.modality, c.name): c for c in _CLASSES})
-DEFAULTS = FAMILY_DEFAULTS
-FAMILIES = tuple(DEFAULTS)
+_ENCODERS: dict[tuple[str, str], type[Encoder]] = {(c.modality, c.name): c for c in _CLASSES}
+ENCODERS = MappingProxyType(_ENCODERS)
+DEFAULTS = FAMILY_DEFAULTS  # family -> its default encoder (collage.modalities.FAMILIES)
+
+
+def register_encoder(cls: type[Encoder]) -> type[Encoder]:
+    """Add an encoder class (usable as a decorator); its `modality` names its family
+    (collage.modalities.register_family for a new one)."""
+    if cls.modality not in FAMILIES:
+        raise ValueError(f"encoder {cls.name}: unknown family {cls.modality!r}")
+    if (cls.modality, cls.name) in _ENCODERS:
+        raise ValueError(f"encoder {cls.modality}/{cls.name} is registered already")
+    _ENCODERS[(cls.modality, cls.name)] = cls
+    return cls
 
 
 @dataclass(frozen=True)

@@ -221,13 +221,13 @@ class FeatureIndex:
     def _whole(self, ds: Dataset) -> _Store | None:
         """The store that embedded `ds` whole: it records the fingerprint of the streams a
         visual encoder reads, on its cameras (collage.features.store)."""
-        from collage.features.base import READS_BY_MODALITY
+        from collage.modalities import FAMILIES
 
         for s in self.stores.values():
             if len(s.keys) != len(ds):
                 continue
             cams = s.meta.get("cameras") or None
-            if s.meta["dataset_fingerprint"] == ds.fingerprint_of(READS_BY_MODALITY["visual"],
+            if s.meta["dataset_fingerprint"] == ds.fingerprint_of(FAMILIES["visual"].reads,
                                                                   cams):
                 return s
         return None

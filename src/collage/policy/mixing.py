@@ -12,9 +12,16 @@ mixings from this table; `collage.policy.train.assemble` implements them.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from collage.data.episode import Dataset
+
+# (target, retrieved sets, prior or None) -> the datasets one uniform draw covers.
+Compose = Callable[["Dataset", Sequence["Dataset"], "Dataset | None"], Sequence["Dataset"]]
 
 
 @dataclass(frozen=True)
@@ -22,8 +29,26 @@ class Mixing:
     name: str
     description: str
     uses_sets: bool  # draws from retrieved sets
-    uses_prior: bool  # draws from the whole prior
+    uses_prior: bool  # draws from the whole prior (the train stage gets it as an input)
     weighted: bool  # needs one weight per retrieved set
+    # Unweighted mixings: the datasets drawn uniformly, when not the flags' default
+    # (target ∪ prior with uses_prior, else target ∪ the sets with uses_sets, else target).
+    compose: Compose | None = None
+
+    @property
+    def target_only(self) -> bool:
+        """Trains on the target demonstrations alone (reads nothing from the prior)."""
+        return not (self.uses_sets or self.uses_prior)
+
+    def datasets(self, target: Dataset, retrieved: Sequence[Dataset],
+                 prior: Dataset | None) -> list[Dataset]:
+        """The datasets a batch is drawn from, the target first."""
+        if self.compose is not None:
+            return list(self.compose(target, retrieved, prior))
+        if self.uses_prior:
+            assert prior is not None
+            return [target, prior]
+        return [target, *retrieved] if self.uses_sets else [target]
 
 
 _ENTRIES = (
@@ -33,4 +58,16 @@ _ENTRIES = (
     Mixing("weighted", "retrieved set f with probability w_f, then uniform over it and the "
            "target", True, False, True),
 )
-MIXINGS: Mapping[str, Mixing] = MappingProxyType({m.name: m for m in _ENTRIES})
+_MIXINGS: dict[str, Mixing] = {m.name: m for m in _ENTRIES}
+MIXINGS: Mapping[str, Mixing] = MappingProxyType(_MIXINGS)
+
+
+def register_mixing(mixing: Mixing) -> Mixing:
+    """Add a mixing (`collage train --mode` choices are fixed when the CLI loads; configs,
+    methods and the trainer see it at once)."""
+    if mixing.name in _MIXINGS:
+        raise ValueError(f"mixing {mixing.name!r} is registered already")
+    if mixing.weighted and mixing.compose is not None:
+        raise ValueError(f"mixing {mixing.name}: a weighted mixing draws per set; no compose")
+    _MIXINGS[mixing.name] = mixing
+    return mixing

@@ -312,14 +312,9 @@ def assemble(
     """
     d, m = run.data, run.model
     mixing = MIXINGS[d.mode]
-    if mixing.uses_prior:
-        if prior is None:
-            raise UserError(f"data.prior: mode {d.mode!r} needs the prior dataset")
-        datasets = [target, prior]
-    elif mixing.uses_sets:
-        datasets = [target, *retrieved]
-    else:
-        datasets = [target]
+    if mixing.uses_prior and prior is None:
+        raise UserError(f"data.prior: mode {d.mode!r} needs the prior dataset")
+    datasets = mixing.datasets(target, retrieved, prior)
     names: list[str] = []
     weights: list[float] = []
     if mixing.weighted:  # read the weights first: a bad file fails before pixels load
@@ -338,7 +333,8 @@ def assemble(
             names = [*names, "target"]
         return TrainingData(store, groups, weights, names, visual)
     everything = store.frames_of_sources(list(range(len(datasets))))
-    label = "union" if mixing.uses_sets else "target+prior" if mixing.uses_prior else "target"
+    label = mixing.name if mixing.compose is not None else "union" if mixing.uses_sets \
+        else "target+prior" if mixing.uses_prior else "target"
     return TrainingData(store, [everything], [1.0], [label], visual)
 
 

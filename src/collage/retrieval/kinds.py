@@ -76,6 +76,8 @@ class RetrievalKind:
     needs_segments: bool
     needs_budget: bool
     run: Callable[[RetrievalInputs, RetrievalOptions], list[Match]]
+    # The report previews its matches (windows of frames; single states are not shown).
+    previewed: bool = True
 
 
 def _sdtw(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
@@ -134,7 +136,7 @@ _KINDS = (
         "language", "whole demonstrations with a similar instruction", True, False, True, _language
     ),
     RetrievalKind("state", "nearest prior states of any target state (BR, FR)", False, False,
-                  False, _state),
+                  False, _state, previewed=False),
 )
 RETRIEVAL_KINDS: Mapping[str, RetrievalKind] = MappingProxyType({k.name: k for k in _KINDS})
 
