@@ -165,6 +165,9 @@ def test_outside_a_stage_bars_are_tqdm_and_inside_they_report() -> None:
             pass
         with progress.bar(2, disable=True) as quiet:  # the caller's "no progress" holds
             quiet.update(2)
+        progress.report(3, None, "shard", "one-off")
+    progress.report(9, 9)  # outside a stage: nothing
+    assert got.pop() == progress.Report("one-off", 3, None, "shard")
     assert got[0].done == 0 and got[-1].done == 4 and got[-1].total == 4
     assert all(r.desc == "loop" for r in got)
     assert got[-1].text().startswith("loop: 4/4 ep 100%")
@@ -174,3 +177,24 @@ def test_outside_a_stage_bars_are_tqdm_and_inside_they_report() -> None:
                                             (0.25, "demo", "4 s/demo")])
 def test_report_text_rates(rate: float, unit: str, text: str) -> None:
     assert text in progress.Report("d", 1, 10, unit, rate).text()
+
+
+def test_ray_tasks_report_through_their_attempt_folder(tmp_path: Path) -> None:
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install "
+                              "-e '.[ray]'; make test installs it)")
+    from collage.experiment.executors import RayBackend
+
+    here = Path(__file__).resolve().parent
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": f"{here}:{here.parent / 'src'}"}})
+    try:
+        g = Graph()
+        node = g.add(Counting(50, delay=0.1))
+        events: list = []
+        outs = run_graph(g, StageStore(tmp_path / "s"), RayBackend(), on_event=events.append)
+    finally:
+        ray.shutdown()
+    reps = [e.progress for e in events if e.status == "progress"]
+    assert reps and all(r.desc == "count to 50" and r.unit == "tick" for r in reps)
+    assert 0 < reps[-1].done <= 50
+    assert not list(outs[node.key].path.glob(".progress*"))

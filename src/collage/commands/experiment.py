@@ -143,8 +143,10 @@ def report_command(run_dir: str) -> None:
               help="Where stages run (default: local, a process pool).")
 @_SET
 @click.option("--dry-run", is_flag=True, help="Print the stage graph; run nothing.")
+@click.option("-q", "--quiet", is_flag=True,
+              help="No stage lines or progress: only failures and the results.")
 def demo_command(run_dir: str, executor: str | None, overrides: tuple[str, ...],
-                 dry_run: bool) -> None:
+                 dry_run: bool, quiet: bool) -> None:
     """The embedded demo: Meta-World, a small ML45 prior, COLLAGE vs baselines (CPU).
 
     The demo's run folder is its own: a demo config of another version replaces the
@@ -155,7 +157,7 @@ def demo_command(run_dir: str, executor: str | None, overrides: tuple[str, ...],
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
     run_experiment(None, run_dir, text=DEMO_CONFIG, overwrite=True, overrides=overrides,
-                   dry_run=dry_run)
+                   dry_run=dry_run, quiet=quiet)
 
 
 commands: list[click.Command] = [run_command, report_command, demo_command]
