@@ -33,6 +33,8 @@ from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy.config import ModelConfig, OptimConfig, ReferenceConfig, to_dict
 from collage.policy.windows import FrameStore, TextEncoder, build_store, encode_instructions
+from collage.progress import bar as progress_bar
+from collage.progress import report
 
 if TYPE_CHECKING:
     from collage.policy.frozen import FrozenFeatures, VisualSpec
@@ -102,6 +104,7 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     for epoch in range(1, ref.epochs + 1):
         for _ in range(steps_per_epoch):
             trainer.step()
+        report(epoch, ref.epochs, "epoch", f"reference {job.modality}")  # (in a stage)
         if epoch in score_epochs:
             ll = trainer.first_step_log_likelihood(target_source, target_anchors)
             scores[epoch] = float(ll.mean() if ref.reduction == "mean" else ll.sum())
@@ -290,8 +293,6 @@ def estimate_weights(
     A model with `visual_features` needs `features`: the target's and the prior's
     embedding-store folders (retrieved windows are looked up in the prior's).
     """
-    from tqdm.auto import tqdm
-
     if not retrieved:
         raise UserError("retrieved: at least one retrieved set is needed")
     if model.visual_features and features is None:
@@ -304,7 +305,8 @@ def estimate_weights(
                               progress=progress, features=features) for n in names]
     workers = reference.workers or min(len(jobs), os.cpu_count() or 1)
     results: dict[str, ReferenceResult] = {}
-    bar = tqdm(total=len(jobs), desc="reference policies", unit="policy", disable=not progress)
+    bar = progress_bar(total=len(jobs), desc="reference policies", unit="policy",
+                       disable=not progress)
     if workers <= 1 or len(jobs) == 1:
         import torch
 

@@ -21,12 +21,12 @@ from typing import Any
 
 import h5py
 import numpy as np
-from tqdm import tqdm
 
 from collage.atomic import DeferredErrorFile, atomic_file, disk_full_error
 from collage.data.checks import check_finite
 from collage.data.episode import Episode, episode_fingerprint
 from collage.errors import UserError
+from collage.progress import track
 
 log = logging.getLogger(__name__)
 
@@ -238,8 +238,8 @@ def _write_file(f: h5py.File, path: Path, episodes: Iterable[Episode], meta: dic
     total = 0
     n = 0
     data = f.create_group("data")
-    for i, ep in enumerate(tqdm(episodes, desc=f"writing {path.name}", unit="ep",
-                                leave=False, disable=None)):
+    for i, ep in enumerate(track(episodes, desc=f"writing {path.name}", unit="ep",
+                                 leave=False, disable=None)):
         _check_episode(ep, str(path))
         _write_demo(data.create_group(f"demo_{i}"), ep, out, str(path))
         f.flush()  # a full disk shows now, not when the file closes

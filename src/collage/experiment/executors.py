@@ -584,6 +584,7 @@ class RayBackend(Backend):
         for ref in done:
             key = self._refs.pop(ref)
             self._where.pop(key, None)
+            self._seen.pop(key, None)
             try:
                 out.append(ray.get(ref))
             except ray.exceptions.RayTaskError as err:

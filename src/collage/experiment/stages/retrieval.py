@@ -82,6 +82,7 @@ class Retrieve(Stage):
                 budget=budget,
                 modality=self.name,
                 prior_dataset=prior.path,
+                progress=True,  # reported on the stage's line (collage.progress)
             ),
             self.options,
         )
