@@ -7,6 +7,7 @@ packing without timing anything.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from collections.abc import Mapping
@@ -93,12 +94,15 @@ class Fail(Stage):
 class Counting(Stage):
     """Counts `steps` on a progress bar (`delay` s each) that would draw on stderr outside
     the executor (disable=False), and a tqdm bar in a process it starts; with `board`, it
-    first waits until the stage counting to `wait_for` has started (proof of overlap)."""
+    first waits until the stage counting to `wait_for` has started (proof of overlap);
+    with `warn`, it logs that warning halfway."""
 
     steps: int
     delay: float = 0.02
     board: str = ""
     wait_for: int = -1
+    warn: str = ""  # logged as a warning halfway
+
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         import subprocess
@@ -120,9 +124,11 @@ class Counting(Stage):
                         "with bar(3, desc='helper', disable=False) as b: b.update(3)"],
                        check=True)
         with bar(self.steps, desc=f"count to {self.steps}", unit="tick", disable=False) as b:
-            for _ in range(self.steps):
+            for i in range(self.steps):
                 time.sleep(self.delay)
                 b.update(1)
+                if self.warn and i == self.steps // 2:
+                    logging.getLogger("graph_stages").warning("%s", self.warn)
         (work / "n.txt").write_text(str(self.steps))
 
 

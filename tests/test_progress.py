@@ -25,7 +25,7 @@ from graph_stages import Counting, read_n
 def _two_at_once(tmp_path: Path) -> Graph:
     board = str(tmp_path / "board")
     g = Graph()
-    g.add(Counting(40, board=board, wait_for=60))
+    g.add(Counting(40, board=board, wait_for=60, warn="halfway to 40"))
     g.add(Counting(60, board=board, wait_for=40))
     return g
 
@@ -38,6 +38,10 @@ def test_two_concurrent_stages_report_to_the_driver_not_to_stderr(tmp_path: Path
     assert sorted(read_n(o.path) for o in outs.values()) == [40, 60]
     err = capfd.readouterr().err
     assert "\r" not in err and "tick" not in err and "helper" not in err, err
+    assert "halfway" not in err  # a worker's log record travels to the driver too
+    logs = [e for e in events if e.status == "log"]
+    assert [e.message for e in logs] == ["WARNING graph_stages: halfway to 40"]
+    assert logs[0].node.stage.steps == 40
     reports = [e for e in events if e.status == "progress"]
     keys = {e.node.key for e in reports}
     assert len(keys) == 2
@@ -82,6 +86,7 @@ class _Terminal(io.StringIO):
 
 
 EVENT = re.compile(r"^\[ *\d+\.\d s\] \[ *\d+/2\] test-progress +.*  (started|done in .* s)$")
+WARNING = "WARNING graph_stages: halfway to 40"
 LINE = re.compile(r"^  ▸ test-progress [^▸]*  (running|count to (40|60): \d+/(40|60) tick .*)"
                   r"  \(\d+ s\)$")
 
@@ -95,13 +100,14 @@ def test_the_terminal_shows_one_whole_line_per_running_stage(tmp_path: Path) -> 
     assert not term.partial
     for screen in term.screens:
         for line in screen:
-            assert EVENT.match(line) or LINE.match(line), line
+            assert EVENT.match(line) or LINE.match(line) or line == WARNING, line
         block = [line for line in screen if line.startswith("  ▸")]
         assert screen[len(screen) - len(block):] == block  # the block is at the bottom
     assert max(sum(line.startswith("  ▸") for line in s) for s in term.screens) == 2
     assert any("count to 60: " in line for s in term.screens for line in s)
     final = term.screens[-1]
-    assert len(final) == 4 and all(EVENT.match(line) for line in final)  # block cleared
+    assert len(final) == 5 and WARNING in final  # the block cleared, the warning kept
+    assert all(EVENT.match(line) for line in final if line != WARNING)
 
 
 def test_off_a_terminal_plain_lines_at_an_interval(tmp_path: Path) -> None:
@@ -116,7 +122,7 @@ def test_off_a_terminal_plain_lines_at_an_interval(tmp_path: Path) -> None:
     progress_lines = [line for line in lines if "tick" in line]
     assert progress_lines
     for line in lines:
-        assert re.match(r"^\[ *\d+\.\d s\] ", line), line
+        assert re.match(r"^\[ *\d+\.\d s\] ", line) or line == WARNING, line
         assert line.count("test-progress") <= 2  # its own, and "running: the other"
     for line in progress_lines:
         assert re.search(r"test-progress +count to (40|60): \d+/(40|60) tick", line), line

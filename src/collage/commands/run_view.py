@@ -56,6 +56,9 @@ class RunView:
                     run.report = e.progress
                     self._plain_progress(time.perf_counter()) if not self.tty else self._draw()
                 return
+            if e.status == "log":  # at the level the user asked for, even when quiet
+                self.above(e.message)
+                return
             if e.status == "start":
                 self._running[e.node.key] = _Running(
                     f"{e.node.kind} {e.node.label.text()}", time.perf_counter())

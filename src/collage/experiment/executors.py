@@ -157,7 +157,8 @@ def thread_limits(threads: int) -> Iterator[None]:
 @dataclass(frozen=True)
 class Event:
     """What happened: status is start, done (computed), cached (reused), retry, failed,
-    or progress (a running stage's bar moved: `progress` holds its report)."""
+    progress (a running stage's bar moved: `progress` holds its report) or log (a pool
+    worker's log record for the stage, in `message`)."""
 
     node: Node
     status: str
@@ -190,6 +191,10 @@ class Backend:
 
     def on_progress(self, key: str, rep: Report) -> None:
         """Replaced by `run_graph` with its own."""
+
+    def on_log(self, key: str, text: str) -> None:
+        """A worker's log record (pool workers); `run_graph` with `on_event` replaces it."""
+        sys.stderr.write(text + "\n")
 
     def __enter__(self) -> Backend:
         return self
@@ -238,7 +243,13 @@ def run_graph(
         if key in running:
             event(running[key], "progress", time.perf_counter() - started[key], rep=rep)
 
+    def logged(key: str, text: str) -> None:
+        if key in running:
+            event(running[key], "log", message=text)
+
     backend.on_progress = moved  # type: ignore[method-assign]
+    if on_event is not None:
+        backend.on_log = logged  # type: ignore[method-assign]
 
     def finish(node: Node, out: StageOutput) -> None:
         outputs[node.key] = out
@@ -367,23 +378,62 @@ class Progress:
     report: Report
 
 
-def _pipe_sink(conn: Any, key: str) -> Sink:
-    import threading
+@dataclass(frozen=True)
+class LogLine:
+    """A log record of a pool worker's task, formatted (the driver shows it above the
+    stage lines instead of the worker writing into the shared terminal)."""
 
-    lock = threading.Lock()  # a stage's helper threads may report too
-
-    def send(rep: Report) -> None:
-        with lock, contextlib.suppress(BrokenPipeError, OSError):
-            conn.send(Progress(key, rep))
-
-    return send
+    key: str
+    text: str
 
 
-def _worker_main(conn: Any) -> None:
+class _Pipe:
+    """A worker's end of its pipe, shared by progress, log records (from any thread of
+    the stage) and the task's reply."""
+
+    def __init__(self, conn: Any) -> None:
+        import threading
+
+        self.conn = conn
+        self.key = ""  # the task running now
+        self._lock = threading.Lock()
+
+    def send(self, msg: Any) -> bool:
+        with self._lock:
+            try:
+                self.conn.send(msg)
+                return True
+            except (BrokenPipeError, OSError):
+                return False
+
+    def progress(self, rep: Report) -> None:
+        self.send(Progress(self.key, rep))
+
+
+class _PipeLog(logging.Handler):
+    """Log records of a worker: up the pipe while a task runs, else to stderr."""
+
+    def __init__(self, pipe: _Pipe) -> None:
+        super().__init__()
+        self.pipe = pipe
+        self.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = self.format(record)
+        if not (self.pipe.key and self.pipe.send(LogLine(self.pipe.key, text))):
+            sys.stderr.write(text + "\n")
+
+
+def _worker_main(conn: Any, log_level: int = logging.WARNING) -> None:
     """A pool worker: run tasks from the pipe until told to stop or the parent is gone;
-    a task's progress goes up the same pipe before its Completion."""
+    a task's progress and log records (at the driver's level) go up the same pipe
+    before its Completion."""
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    pipe = _Pipe(conn)
+    root = logging.getLogger()
+    root.addHandler(_PipeLog(pipe))
+    root.setLevel(log_level)
     while True:
         try:
             task = conn.recv()
@@ -391,16 +441,16 @@ def _worker_main(conn: Any) -> None:
             return
         if task is None:
             return
+        pipe.key = task.key
         try:
-            reply = Completion(task.key, output=execute(task, _pipe_sink(conn, task.key)))
+            reply = Completion(task.key, output=execute(task, pipe.progress))
         except UserError as err:
             reply = Completion(task.key, user_error=str(err))
         except BaseException as err:  # a bug: the traceback travels to the parent
             reply = Completion(task.key, error=f"{type(err).__name__}: {err}\n"
                                f"{traceback.format_exc()}")
-        try:
-            conn.send(reply)
-        except (BrokenPipeError, OSError):
+        pipe.key = ""
+        if not pipe.send(reply):
             return
 
 
@@ -449,8 +499,9 @@ class LocalBackend(Backend):
             if not w.key and w.process.is_alive():
                 return w
         parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_worker_main, args=(child,), name="collage-stage",
-                                 daemon=False)
+        level = logging.getLogger().getEffectiveLevel()  # -v reaches the workers
+        proc = self._ctx.Process(target=_worker_main, args=(child, level),
+                                 name="collage-stage", daemon=False)
         proc.start()
         child.close()
         worker = _Worker(proc, parent)
@@ -485,8 +536,11 @@ class LocalBackend(Backend):
                 reply = w.conn.recv() if readable else None
             except (EOFError, OSError):
                 reply = None
-            if isinstance(reply, Progress):
-                self.on_progress(reply.key, reply.report)
+            if isinstance(reply, Progress | LogLine):
+                if isinstance(reply, Progress):
+                    self.on_progress(reply.key, reply.report)
+                else:
+                    self.on_log(reply.key, reply.text)
                 if readable := w.conn.poll():
                     continue
                 return  # (if it died meanwhile, its sentinel says so next)
