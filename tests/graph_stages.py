@@ -7,6 +7,7 @@ packing without timing anything.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from collections.abc import Mapping
@@ -113,6 +114,48 @@ class Bar(Stage):
             time.sleep(self.seconds)
             bar.update(1)
         (work / "n.txt").write_text("1")
+
+
+@stage("test-progress")
+class Counting(Stage):
+    """Counts `steps` on a progress bar (`delay` s each) that would draw on stderr outside
+    the executor (disable=False), and a tqdm bar in a process it starts; with `board`, it
+    first waits until the stage counting to `wait_for` has started (proof of overlap);
+    with `warn`, it logs that warning halfway."""
+
+    steps: int
+    delay: float = 0.02
+    board: str = ""
+    wait_for: int = -1
+    warn: str = ""  # logged as a warning halfway
+
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        import subprocess
+        import sys
+
+        from collage.progress import bar
+
+        if self.board:
+            board = Path(self.board)
+            board.mkdir(parents=True, exist_ok=True)
+            (board / f"started-{self.steps}").write_text("")
+            deadline = time.monotonic() + 120
+            while not (board / f"started-{self.wait_for}").exists():
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"stage {self.wait_for} never ran beside {self.steps}")
+                time.sleep(0.02)
+        # A helper process's own bar (it inherits COLLAGE_PROGRESS=off).
+        subprocess.run([sys.executable, "-c", "from collage.progress import bar\n"
+                        "with bar(3, desc='helper', disable=False) as b: b.update(3)"],
+                       check=True)
+        with bar(self.steps, desc=f"count to {self.steps}", unit="tick", disable=False) as b:
+            for i in range(self.steps):
+                time.sleep(self.delay)
+                b.update(1)
+                if self.warn and i == self.steps // 2:
+                    logging.getLogger("graph_stages").warning("%s", self.warn)
+        (work / "n.txt").write_text(str(self.steps))
 
 
 def read_n(folder: Path) -> int:

@@ -250,11 +250,16 @@ def test_own_files_as_prior_and_target_without_a_simulator(
     )
     results, events = _run(text.replace("[eval]\n", '[eval]\nenv = "none"\n'), tmp_path / "r")
     assert results.tasks == ["door-lock"] and results.evaluations == []
-    trained = [e.node.label.method for e in events if e.node.kind == "train" and e.status == "done"]
-    assert trained == ["bc"]
+    trained = [e.node.label for e in events if e.node.kind == "train" and e.status == "done"]
+    # The final policy, and (offline evaluation: on without a simulator) one per fold.
+    assert sorted(lab.task for lab in trained) == [
+        "door-lock", "door-lock (fold 0)", "door-lock (fold 1)"]
     assert list((tmp_path / "cache" / "train").glob("*/policy/policy.pt"))
+    assert sorted((r.method, r.fold) for r in results.offline) == [("bc", 0), ("bc", 1)]
     md, _ = write_report(tmp_path / "r")
-    assert "No evaluations in this run." in md.read_text()
+    text = md.read_text()
+    assert "No evaluations in this run." in text
+    assert "## Offline evaluation (held-out target demonstrations)" in text
 
 
 def _outcome(cache: Path) -> dict[str, object]:

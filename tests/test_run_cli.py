@@ -83,7 +83,8 @@ def test_fused_modalities_are_checked_against_the_data(
     rgb_only: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cfg = _config(rgb_only, '["bc", "na-fusion", "collage"]')
-    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run")]
+    # (offline folds, which env = "none" turns on, would repeat the references per fold)
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "eval.offline=false"]
     assert main([*run, "--dry-run"]) == 2
     err = _one_line_error(capsys)
     assert "na-fusion, collage use(s) the shape modality" in err
@@ -105,7 +106,9 @@ def test_collage_runs_on_the_modalities_the_data_has(
 ) -> None:
     cfg = _config(rgb_only, '["visual", "collage", "collage-fallback"]',
                   'fuse = ["visual", "language"]')
-    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--no-report"]) == 0
+    no_folds = ["--set", "eval.offline=false"]  # one reference per modality, one training
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--no-report",
+                 *no_folds]) == 0
     import json
 
     from collage.experiment.results import RunResults
@@ -127,7 +130,8 @@ def test_collage_runs_on_the_modalities_the_data_has(
     assert ["visual", "language", "target"] in groups
     # the run folder belongs to this configuration: another one is refused
     capsys.readouterr()
-    other = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "retrieval.k=3"]
+    other = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "retrieval.k=3",
+             *no_folds]
     assert main(other) == 2
     assert "different configuration" in _one_line_error(capsys)
 
@@ -212,6 +216,7 @@ def test_a_dead_raylet_mid_stage_is_one_line_and_exit_1(
             self._remote = SimpleNamespace(
                 options=lambda **_: SimpleNamespace(remote=lambda task: object()))
             self._refs = {}
+            self._where = {}
 
     monkeypatch.setattr("collage.experiment.runner.make_backend", lambda *a, **k: DeadCluster())
     cfg = _config(rgb_only, '["bc"]', 'executor = "ray"').read_text()

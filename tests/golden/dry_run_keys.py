@@ -8,7 +8,8 @@ file with
     python tests/golden/dry_run_keys.py --write
 
 and says in its commit which stage kinds moved and why. Configs with user files
-(libero10.toml) name placeholder paths, so only the generated-data configs are covered.
+(libero10.toml) name placeholder paths, so only the generated-data configs are covered,
+and the config `collage demo` runs.
 """
 
 from __future__ import annotations
@@ -21,19 +22,25 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = Path(__file__).with_suffix(".json")
-CONFIGS = ("demo.toml", "metaworld-ml45-cpu.toml", "metaworld-ml45.toml")
+CONFIGS = ("demo.toml", "metaworld-ml45-cpu.toml", "metaworld-ml45.toml",
+           "metaworld-ml45-curves.toml", "metaworld-control.toml")
+DEMO = "collage demo"  # the config the demo command embeds
 
 
 def planned_keys() -> dict[str, dict[str, str]]:
     """{config: {"<kind> <label>": key}} for every stage of each config's plan."""
-    from collage.config import load_config
+    from collage.config import load_config, parse_config
+    from collage.experiment.demo import DEMO_CONFIG
     from collage.experiment.runner import Runner
 
+    configs = {DEMO: parse_config(DEMO_CONFIG, "<demo config>")}
+    configs |= {name: load_config(ROOT / "configs" / name) for name in CONFIGS}
     out: dict[str, dict[str, str]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in CONFIGS:
-            cfg = load_config(ROOT / "configs" / name)
-            plan = Runner(cfg, Path(tmp) / name).plan()
+        for name, cfg in configs.items():
+            runner = Runner(cfg, Path(tmp) / name)
+            runner.validate()  # what `collage run` checks first (no data is made)
+            plan = runner.plan()
             rows: dict[str, str] = {}
             for node in plan.graph:
                 label = f"{node.kind} {node.label.text()}".strip()
