@@ -212,7 +212,7 @@ def test_real_robomimic_lift() -> None:
     assert len(ds) == 10
     lengths = ds.lengths()
     assert lengths.min() == 44 and lengths.max() == 59
-    assert ds.task_counts() == {"test": 10}
+    assert ds.task_counts() == {"Lift": 10}  # env_args names it before the file name
     ep = ds[0]
     assert ep.actions.shape == (len(ep), 7) and ep.actions.dtype == np.float32
     assert ep.ee_pos.shape == (len(ep), 3)

@@ -36,13 +36,29 @@ def info(path: Path, as_json: bool, reader: Any) -> None:
 @click.option("--overwrite", is_flag=True, help="Replace DST if it exists.")
 @reader_options
 def convert(src: Path, dst: Path, target: str, overwrite: bool, reader: Any) -> None:
-    """Convert the dataset at SRC into one robomimic HDF5 file DST."""
+    """Convert the dataset at SRC into one robomimic HDF5 file DST.
+
+    Absent files stop it before anything is decoded; --skip-missing leaves those episodes
+    out, --no-cameras (or --camera) converts without the missing cameras. robomimic
+    filter keys (mask/) and the note that ee_pos is a state's first entries are kept.
+    """
     from collage.atomic import check_output
     from collage.data import open_dataset, write_robomimic
+    from collage.data.summary import missing_text
+    from collage.errors import UserError
 
     check_output(dst, overwrite=overwrite)
     ds = open_dataset(src, reader)
-    out = write_robomimic(dst, ds, overwrite=overwrite, env_meta=ds.meta.get("env_args"))
+    absent = missing_text(ds)
+    if absent:
+        raise UserError(f"{src}: {absent}; --skip-missing leaves those episodes out, "
+                        "--no-cameras or --camera converts without the missing cameras")
+    out = write_robomimic(dst, ds, overwrite=overwrite, env_meta=ds.meta.get("env_args"),
+                          masks=ds.meta.get("masks"), ee_pos_source=ds.meta.get("ee_pos"))
+    skipped = ds.meta.get("skipped") or {}
+    if skipped:
+        click.echo(f"left out {len(skipped)} episodes whose files are absent (--skip-missing): "
+                   f"{', '.join(skipped)}")
     click.echo(f"wrote {len(ds)} episodes to {out}")
 
 

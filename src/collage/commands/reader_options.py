@@ -1,7 +1,8 @@
 """The reader flags every command that opens a dataset takes, with one meaning per name.
 
 `@reader_options` adds `--camera` (cameras to load), `--image-orientation`,
-`--ee-pos-key`, `--state-key`, `--action-key`, `--instruction-key` and `--split`, and
+`--ee-pos-key`, `--state-key`, `--action-key`, `--instruction-key`, `--split`, the
+episode selection `--episodes`, `--tasks`, `--skip-missing` and `--no-cameras`, and
 hands the command one `reader: ReaderOptions` argument built by
 `options_from_flags`. The config file's `[data]` table takes the same keys
 (`collage.data.options.reader_options_for`). Cameras to embed and average are another
@@ -18,7 +19,7 @@ import click
 
 ORIENTATION_CHOICES = ("as-stored", "rotate-180", "flip-vertical")
 FLAGS = ("cameras", "image_orientation", "ee_pos_keys", "state_keys", "action_keys",
-         "instruction_keys", "split")
+         "instruction_keys", "split", "episodes", "tasks", "skip_missing", "no_cameras")
 
 
 def options_from_flags(
@@ -30,6 +31,10 @@ def options_from_flags(
     action_keys: Sequence[str] = (),
     instruction_keys: Sequence[str] = (),
     split: str | None = None,
+    episodes: str | None = None,
+    tasks: Sequence[str] = (),
+    skip_missing: bool = False,
+    no_cameras: bool = False,
 ) -> Any:
     """The `ReaderOptions` for the flags' values (an empty flag keeps the default)."""
     from collage.data import ReaderOptions
@@ -37,7 +42,8 @@ def options_from_flags(
     return ReaderOptions.from_settings(
         cameras=cameras, image_orientation=image_orientation, ee_pos_keys=ee_pos_keys,
         state_keys=state_keys, action_keys=action_keys, instruction_keys=instruction_keys,
-        split=split,
+        split=split, episodes=episodes, tasks=tasks, skip_missing=skip_missing,
+        no_cameras=no_cameras,
     )
 
 
@@ -72,7 +78,19 @@ def reader_options(func: Callable[..., Any]) -> Callable[..., Any]:
                           "language_instruction, natural_language_instruction, instruction, "
                           "task)."),
         click.option("--split", default=None, metavar="NAME",
-                     help="RLDS/TFDS: read only this split's shards."),
+                     help="RLDS/TFDS: read only this split's shards; robomimic HDF5: only "
+                          "the demos of this filter key (mask/NAME), as robomimic does."),
+        click.option("--episodes", default=None, metavar="LIST",
+                     help="Keep only these episodes: indices and ranges, e.g. 0-9,12 "
+                          "(positions as `collage info` counts them; LeRobot: "
+                          "episode_index)."),
+        click.option("--tasks", "tasks", multiple=True, metavar="TEXT",
+                     help="Keep only episodes with this instruction or task (repeatable)."),
+        click.option("--skip-missing", is_flag=True,
+                     help="Leave out episodes whose files are absent (listing them) instead "
+                          "of failing."),
+        click.option("--no-cameras", is_flag=True,
+                     help="Load no camera: low-dimensional data only."),
     ]
     for deco in reversed(decorators):
         wrapper = deco(wrapper)

@@ -7,6 +7,7 @@ Files are opened through a small LRU of handles, never thousands at once.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -74,9 +75,15 @@ class _DemoRecord:
     ee_from_state: bool  # ee_pos is the first 3 entries of a state (no end-effector key)
     low_dim: tuple[tuple[str, tuple[int, ...]], ...]  # (name, per-step shape)
     cameras: tuple[tuple[str, _CameraIndex], ...]
-    instruction_source: str  # "problem_info", "ep_meta" or "file name"
+    instruction_source: str  # "problem_info", "ep_meta", "env_args" or "file name"
     extras: tuple[str, ...] = ()  # rewards, dones: present in the demo
     states: bool = False  # the demo has simulator `states` [T, S]
+    # Where ee_pos came from before a conversion (key, from_state), when the file says so
+    ee_source: tuple[str, bool] | None = None
+
+    @property
+    def ee_meta(self) -> tuple[str, bool]:
+        return self.ee_source or (f"obs/{self.ee_key}", self.ee_from_state)
 
 
 def _demo_sort_key(name: str) -> tuple[int, str]:
@@ -177,14 +184,35 @@ def _index_open_file(
     file_instruction = problem.get("language_instruction")
     if isinstance(file_instruction, list):  # some LIBERO files store a one-element list
         file_instruction = " ".join(str(x) for x in file_instruction)
+    env_name = (_json_attr(data.attrs, "env_args", where) or {}).get("env_name")
+    env_name = env_name if isinstance(env_name, str) and env_name not in ("", "unknown") else None
+    ee_source = _json_attr(data.attrs, "ee_pos_source", where) or {}
     groups = {k: obj for k, obj in _members(data.id).items()
               if isinstance(obj, h5py.h5g.GroupID)}
     if not groups:
         raise UserError(f"{where}: no demos under 'data'")
-    return [
-        _index_demo(groups[demo], demo, where, options, key_prefix, file_instruction)
+    records = [
+        _index_demo(groups[demo], demo, where, options, key_prefix, file_instruction, env_name)
         for demo in sorted(groups, key=_demo_sort_key)
     ]
+    if ee_source.get("from_state"):  # a conversion kept that ee_pos is a state's xyz
+        keys = ", ".join(str(k) for k in ee_source.get("keys") or []) or "a state"
+        records = [dataclasses.replace(r, ee_source=(keys, True)) if r.ee_key == "ee_pos"
+                   else r for r in records]
+    return records
+
+
+def read_masks(path: Path) -> dict[str, list[str]]:
+    """robomimic's filter keys of one file: `mask/<name>` -> demo names."""
+    try:
+        with h5py.File(path, "r") as f:
+            group = f.get("mask")
+            if not isinstance(group, h5py.Group):
+                return {}
+            return {name: [_decode(x) for x in ds[()].reshape(-1)]
+                    for name, ds in group.items() if isinstance(ds, h5py.Dataset)}
+    except (OSError, KeyError, ValueError) as err:
+        raise UserError(f"{path}: cannot read mask/ (corrupt file?): {err}") from None
 
 
 def _member(gid: h5py.h5g.GroupID, name: str) -> Any | None:
@@ -200,6 +228,7 @@ def _index_demo(
     options: ReaderOptions,
     key_prefix: str,
     file_instruction: Any,
+    env_name: str | None = None,
 ) -> _DemoRecord:
     dwhere = f"{where}: data/{demo}"
     # Only the members we use: LIBERO demos also hold robot_states, ...
@@ -300,6 +329,8 @@ def _index_demo(
         instruction, instruction_source = file_instruction, "problem_info"
     elif isinstance(ep_meta.get("lang"), str):
         instruction, instruction_source = ep_meta["lang"], "ep_meta"
+    elif env_name:  # robomimic: env_args names the environment ("Lift")
+        instruction, instruction_source = env_name, "env_args"
     else:
         instruction, instruction_source = instruction_from_filename(where), "file name"
     task = _attr(gid, "task") or ep_meta.get("task") or instruction
@@ -502,8 +533,9 @@ def describe(rec: _DemoRecord) -> EpisodeInfo:
         ee_pos=(3,),
         low_dim=dict(rec.low_dim),
         cameras=cams,
-        ee_pos_key=f"obs/{rec.ee_key}",
-        ee_from_state=rec.ee_from_state,
+        ee_pos_key=rec.ee_meta[0],
+        ee_from_state=rec.ee_meta[1],
+        extras=(*rec.extras, *(("states",) if rec.states else ())),
     )
 
 
@@ -513,6 +545,41 @@ def hdf5_files(path: Path) -> list[Path]:
     if not files:
         files = sorted(p for p in path.rglob("*") if p.suffix.lower() in HDF5_SUFFIXES)
     return files
+
+
+def _split_records(records: list[_DemoRecord], split: str, where: Path
+                   ) -> list[_DemoRecord]:
+    """The demos of filter key `split` (robomimic's `mask/<split>`) in every file."""
+    keep: list[_DemoRecord] = []
+    for file in dict.fromkeys(r.file for r in records):
+        masks = read_masks(Path(file))
+        if split not in masks:
+            raise UserError(
+                f"{file}: no filter key {split!r} (mask/{split}) for --split; it has: "
+                f"{', '.join(sorted(masks)) or 'no mask/ group'}")
+        names = set(masks[split])
+        keep.extend(r for r in records if r.file == file and r.demo in names)
+    if not keep:
+        raise UserError(f"{where}: filter key {split!r} selects no demo")
+    return keep
+
+
+def _masks_of(records: Sequence[_DemoRecord]) -> dict[str, list[int]]:
+    """Each filter key as positions among `records` (robomimic masks, kept by convert)."""
+    files = {f: read_masks(Path(f)) for f in dict.fromkeys(r.file for r in records)}
+    names = sorted({m for masks in files.values() for m in masks})
+    out = {}
+    for name in names:
+        idx = [i for i, r in enumerate(records) if r.demo in set(files[r.file].get(name, ()))]
+        if idx:
+            out[name] = idx
+    return out
+
+
+def control_fps(env_args: dict[str, Any] | None) -> float | None:
+    """robosuite's control frequency from robomimic's `env_args`, or None."""
+    freq = ((env_args or {}).get("env_kwargs") or {}).get("control_freq")
+    return float(freq) if isinstance(freq, int | float) and freq > 0 else None
 
 
 def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None = None) -> Dataset:
@@ -530,29 +597,46 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             records.extend(_index_file(file, options, prefix))
     else:
         records = _index_file(path, options, "")
+    if options.split is not None:
+        records = _split_records(records, options.split, path)
+    if options.episodes is not None or options.tasks is not None:
+        keep = options.select(range(len(records)), [(r.instruction, r.task) for r in records],
+                              str(path))
+        records = [records[i] for i in keep]
     source = _Hdf5Source(options)
     first = Path(records[0].file)
     log.info("%s: %d episodes in %d file(s)", path, len(records),
              len({r.file for r in records}))
     episodes = LazyEpisodes(records, source.build, describe)
-    if all(r.instruction_source == "file name" for r in records):
-        names = sorted({r.instruction for r in records})
-        warn_once(str(path), f"{path}: no language instructions in the data; using the file "
-                  f"name as every episode's instruction ({', '.join(map(repr, names[:3]))}"
-                  f"{', ...' if len(names) > 3 else ''})")
-    elif any(r.instruction == "" for r in records):
-        n = sum(r.instruction == "" for r in records)
-        warn_once(str(path), f"{path}: {n} of {len(records)} episodes have an empty "
-                  "instruction")
+    _warn_instructions(path, records)
+    env_args = read_env_args(first)
     return Dataset(
         episodes,
         path=str(path),
         format="robomimic-hdf5",
         meta={
             "files": sorted({r.file for r in records}),
-            "env_args": read_env_args(first),
+            "env_args": env_args,
             "index": episodes,
-            "ee_pos": ee_pos_meta((f"obs/{r.ee_key}", r.ee_from_state) for r in records),
+            "ee_pos": ee_pos_meta(r.ee_meta for r in records),
             "instruction_source": sorted({r.instruction_source for r in records}),
+            "masks": _masks_of(records),
+            **({"fps": fps, "fps_source": "env_args control_freq"}
+               if (fps := control_fps(env_args)) else {}),
         },
     )
+
+
+def _warn_instructions(path: Path, records: Sequence[_DemoRecord]) -> None:
+    sources = {r.instruction_source for r in records}
+    if sources <= {"file name", "env_args"}:
+        names = sorted({r.instruction for r in records})
+        what = ("the environment name in env_args" if sources == {"env_args"}
+                else "the file name")
+        warn_once(str(path), f"{path}: no language instructions in the data; using {what} "
+                  f"as every episode's instruction ({', '.join(map(repr, names[:3]))}"
+                  f"{', ...' if len(names) > 3 else ''})")
+    elif any(r.instruction == "" for r in records):
+        n = sum(r.instruction == "" for r in records)
+        warn_once(str(path), f"{path}: {n} of {len(records)} episodes have an empty "
+                  "instruction")

@@ -55,6 +55,7 @@ class EpisodeInfo:
     ee_pos_key: str = field(default="", compare=False)  # the key ee_pos is read from
     ee_from_state: bool = field(default=False, compare=False)  # ee_pos is state[:3]
     missing_cameras: tuple[str, ...] = field(default=(), compare=False)  # files absent
+    extras: tuple[str, ...] = field(default=(), compare=False)  # rewards, dones, states
 
     @classmethod
     def of(cls, ep: Episode) -> EpisodeInfo:

@@ -355,6 +355,8 @@ class _LeRobotSource:
             ee_pos_key=lay.ee,
             ee_from_state=lay.ee_is_state,
             missing_cameras=tuple(sorted(v.camera for v in rec.videos if v.missing)),
+            extras=tuple(name for name, key in (("rewards", lay.reward), ("dones", lay.done))
+                         if key),
         )
 
     def _load_table(self, path: str) -> pa.Table:
@@ -503,6 +505,53 @@ def _schema_names(path: Path) -> list[str]:
         raise UserError(f"{path}: not a readable parquet file (corrupt?): {err}") from None
 
 
+def _missing_files(rec: _LeRecord) -> list[str]:
+    """The files an episode needs that do not exist (its data file, its videos)."""
+    out = [] if os.path.isfile(rec.data_file) else [rec.data_file]
+    return out + [v.path for v in rec.videos if v.missing]
+
+
+def _task_index_of(rec: _LeRecord, tasks: dict[int, str]) -> str:
+    """An episode's task from its data rows' task_index (no per-episode task list)."""
+    if not os.path.isfile(rec.data_file) or "task_index" not in _schema_names(
+            Path(rec.data_file)):
+        return ""
+    table = _read_parquet(Path(rec.data_file), ["task_index", "episode_index"])
+    ep = table.column("episode_index").to_numpy()
+    idx = table.column("task_index").to_numpy()[ep == rec.episode]
+    return tasks.get(int(idx[0]), "") if idx.size else ""
+
+
+def _templates(root: Path, info: dict[str, Any], version: str) -> dict[str, str]:
+    v3 = version.startswith("v3")
+    return {"data": str(info.get("data_path") or (V3_DATA if v3 else V2_DATA)),
+            "video": str(info.get("video_path") or (V3_VIDEO if v3 else V2_VIDEO))}
+
+
+def _select(root: Path, records: list[_LeRecord], options: ReaderOptions,
+            tasks: dict[int, str]) -> tuple[list[_LeRecord], dict[str, list[str]]]:
+    """Apply --episodes/--tasks, then find absent files (before any decoding); with
+    skip_missing, leave those episodes out. Returns the records and the absent files of
+    each episode still listed (skipped ones, with skip_missing)."""
+    if options.episodes is not None or options.tasks is not None:
+        names = [(r.instruction or (_task_index_of(r, tasks) if options.tasks else ""),)
+                 for r in records]
+        keep = options.select([r.episode for r in records], names, str(root))
+        records = [records[i] for i in keep]
+    missing = {f"episode_{r.episode:06d}": m for r in records if (m := _missing_files(r))}
+    if options.skip_missing and missing:
+        kept = [r for r in records if f"episode_{r.episode:06d}" not in missing]
+        if not kept:
+            raise UserError(f"{root}: --skip-missing leaves no episode (files are absent for "
+                            f"all {len(records)})")
+        warn_once(f"{root}:skipped", (
+            f"{root}: --skip-missing: left out {len(missing)} of {len(records)} episodes "
+            f"whose files are absent: {', '.join(list(missing)[:10])}"
+            f"{', ...' if len(missing) > 10 else ''}"))
+        records = kept
+    return records, missing
+
+
 def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
     """Open a LeRobot v2.x or v3.0 dataset folder."""
     root = Path(os.path.abspath(root))
@@ -517,12 +566,15 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
         if rec.length <= 0:
             raise UserError(f"{root}: episode {rec.episode} is empty (0 steps)")
     log.info("%s: LeRobot %s, %d episodes", root, layout.version, len(records))
-    for name in sorted({v.camera for r in records for v in r.videos if v.missing}):
-        n = sum(any(v.camera == name and v.missing for v in r.videos) for r in records)
-        warn_once(f"{root}:{name}:missing", (
-            f"{root}: camera {name} is listed in meta/info.json but its video files are "
-            f"missing for {n} of {len(records)} episodes; reading it will fail"))
     tasks = load_task_names(root)
+    records, missing = _select(root, records, options, tasks)
+    if not options.skip_missing:
+        for name in sorted({v.camera for r in records for v in r.videos if v.missing}):
+            n = sum(any(v.camera == name and v.missing for v in r.videos) for r in records)
+            warn_once(f"{root}:{name}:missing", (
+                f"{root}: camera {name} is listed in meta/info.json but its video files are "
+                f"missing for {n} of {len(records)} episodes; reading it will fail "
+                "(--skip-missing leaves those episodes out)"))
     if not tasks and all(not r.instruction for r in records):
         warn_once(str(root), f"{root}: no language instructions (no tasks in the episode "
                   "metadata or the tasks file); every instruction is empty")
@@ -530,14 +582,23 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
     if any(not r.instruction for r in records) and tasks:
         # No per-episode task list: the task is only known from the data rows.
         episodes = LazyEpisodes(records, source.build)
+        instruction_source = "task_index in the data rows (meta/tasks)"
     else:
         episodes = LazyEpisodes(records, source.build, source.describe)
+        instruction_source = ("tasks in the episode metadata"
+                              if any(r.instruction for r in records) else "none")
     return Dataset(
         episodes,
         path=str(root),
         format=f"lerobot-{layout.version}",
-        meta={"fps": layout.fps, "codebase_version": layout.version, "index": episodes,
+        meta={"fps": layout.fps, "fps_source": "meta/info.json",
+              "codebase_version": layout.version, "index": episodes,
               "ee_pos": ee_pos_meta([(layout.ee, layout.ee_is_state)]),
               "missing_cameras": sorted({v.camera for r in records for v in r.videos
-                                         if v.missing})},
+                                         if v.missing}),
+              # absent files of the episodes read, and of those --skip-missing left out
+              "missing_files": {} if options.skip_missing else missing,
+              "skipped": missing if options.skip_missing else {},
+              "path_templates": _templates(root, info, layout.version),
+              "instruction_source": [instruction_source]},
     )

@@ -46,6 +46,14 @@ class ReaderOptions:
     image_orientation: applied to every pixel stream on read. LIBERO stores frames
         upside down; pass "rotate-180" (or "flip-vertical") to see them upright.
         The default keeps frames as stored: nothing is ever flipped silently.
+    episodes: keep only these episodes (positions in the reader's order, 0-based, as
+        `collage info` counts them; LeRobot: the episode_index). None keeps all.
+    tasks: keep only episodes whose instruction (or task name) is one of these.
+    skip_missing: leave out episodes whose files are absent (LeRobot videos or data
+        files) instead of failing when they are read; the reader lists them.
+    An empty `cameras` tuple loads no camera at all (low-dimensional data only).
+    `split` also selects a robomimic HDF5 file's filter key (`mask/<split>`), as
+    robomimic's `filter_key` does.
     """
 
     ee_pos_keys: tuple[str, ...] | None = None
@@ -56,6 +64,9 @@ class ReaderOptions:
     image_orientation: Orientation = "as-stored"
     split: str | None = None
     verify_checksums: bool = True
+    episodes: tuple[int, ...] | None = None
+    tasks: tuple[str, ...] | None = None
+    skip_missing: bool = False
 
     def __post_init__(self) -> None:
         if self.image_orientation not in ORIENTATIONS:
@@ -63,7 +74,8 @@ class ReaderOptions:
                 f"image_orientation: {self.image_orientation!r} is not one of "
                 f"{', '.join(ORIENTATIONS)}"
             )
-        for name in ("ee_pos_keys", "state_keys", "action_keys", "instruction_keys", "cameras"):
+        for name in ("ee_pos_keys", "state_keys", "action_keys", "instruction_keys", "cameras",
+                     "tasks", "episodes"):
             value = getattr(self, name)
             if isinstance(value, str):  # a bare string would be iterated per character
                 object.__setattr__(self, name, (value,))
@@ -79,6 +91,39 @@ class ReaderOptions:
     def state_fallback(self) -> bool:
         """Whether a state's first three entries may stand in for a missing ee_pos key."""
         return self.ee_pos_keys is None
+
+    def select(self, keys: Sequence[Any], tasks: Sequence[Sequence[str]], where: str
+               ) -> list[int]:
+        """Positions of the episodes `episodes` and `tasks` keep, in order.
+
+        `keys[i]` is episode i's number as `episodes` names it; `tasks[i]` the strings
+        (instruction, task name) a `tasks` entry may match. A number or task the data
+        lacks is an error naming what exists.
+        """
+        keep = list(range(len(keys)))
+        if self.episodes is not None:
+            pos = {int(k): i for i, k in enumerate(keys)}
+            absent = [e for e in self.episodes if e not in pos]
+            if absent:
+                raise UserError(
+                    f"{where}: episode(s) {format_ranges(absent)} not in the data "
+                    f"(it has {format_ranges(sorted(pos))})")
+            wanted = set(self.episodes)
+            keep = [i for i in keep if int(keys[i]) in wanted]
+        if self.tasks is not None:
+            have = {t for names in tasks for t in names}
+            absent_t = [t for t in self.tasks if t not in have]
+            if absent_t:
+                shown = sorted(have)
+                raise UserError(
+                    f"{where}: task(s) {', '.join(map(repr, absent_t))} not in the data "
+                    f"(it has {len(shown)}: {', '.join(map(repr, shown[:5]))}"
+                    f"{', ...' if len(shown) > 5 else ''})")
+            wanted_t = set(self.tasks)
+            keep = [i for i in keep if wanted_t.intersection(tasks[i])]
+        if not keep:
+            raise UserError(f"{where}: the --episodes and --tasks given select no episode")
+        return keep
 
     def wants_camera(self, name: str) -> bool:
         return self.cameras is None or name in self.cameras
@@ -113,17 +158,65 @@ class ReaderOptions:
         action_keys: Sequence[str] | None = None,
         instruction_keys: Sequence[str] | None = None,
         split: str | None = None,
+        episodes: str | Sequence[int] | None = None,
+        tasks: Sequence[str] | None = None,
+        skip_missing: bool = False,
+        no_cameras: bool = False,
     ) -> ReaderOptions:
         """Options from CLI flags or a config's `[data]` table: an empty or missing value
-        keeps the default."""
+        keeps the default. `episodes` may be a string of indices and ranges ("0-9,12");
+        `no_cameras` loads no camera (it excludes naming cameras)."""
         kw: dict[str, Any] = {"image_orientation": image_orientation or "as-stored",
-                              "split": split or None}
+                              "split": split or None, "skip_missing": bool(skip_missing)}
+        if no_cameras and cameras:
+            raise UserError("--no-cameras and --camera exclude each other")
+        if no_cameras:
+            kw["cameras"] = ()
+        if isinstance(episodes, str):
+            kw["episodes"] = parse_ranges(episodes) if episodes.strip() else None
+        elif episodes is not None and len(episodes):
+            kw["episodes"] = tuple(int(e) for e in episodes)
+        if tasks:
+            kw["tasks"] = (tasks,) if isinstance(tasks, str) else tuple(tasks)
         for name, value in (("cameras", cameras), ("ee_pos_keys", ee_pos_keys),
                             ("state_keys", state_keys), ("action_keys", action_keys),
                             ("instruction_keys", instruction_keys)):
             if value:
                 kw[name] = (value,) if isinstance(value, str) else tuple(value)
         return cls(**kw)
+
+
+def parse_ranges(text: str) -> tuple[int, ...]:
+    """ "0-9,12" -> (0, 1, ..., 9, 12): indices and inclusive ranges, in the order given,
+    each once."""
+    out: dict[int, None] = {}
+    for part in text.split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if sep else a
+        except ValueError:
+            raise UserError(f"--episodes: {part!r} is not an index or a range like 0-9 "
+                            f"(in {text!r})") from None
+        if a < 0 or b < a:
+            raise UserError(f"--episodes: {part!r} is not a range of indices >= 0")
+        out.update(dict.fromkeys(range(a, b + 1)))
+    return tuple(out)
+
+
+def format_ranges(values: Sequence[int]) -> str:
+    """(0, 1, 2, 5) -> "0-2, 5" (sorted)."""
+    vals = sorted(set(int(v) for v in values))
+    parts: list[str] = []
+    i = 0
+    while i < len(vals):
+        j = i
+        while j + 1 < len(vals) and vals[j + 1] == vals[j] + 1:
+            j += 1
+        parts.append(str(vals[i]) if i == j else f"{vals[i]}-{vals[j]}")
+        i = j + 1
+    return ", ".join(parts) or "none"
 
 
 def reader_options_for(data: Any) -> ReaderOptions:

@@ -376,6 +376,7 @@ def describe(plan: _Plan, rec: _EpisodeRecord) -> EpisodeInfo:
         cameras={name: {"rgb": shape} for name, shape, _ in rec.cameras},
         ee_pos_key=plan.ee,
         ee_from_state=plan.ee_is_state,
+        extras=tuple(f"{role}s" for role, _ in plan.extras if role in shapes),
     )
 
 
@@ -418,6 +419,10 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
                 bar.update(len(rec.data) + 16)
     if not records:
         raise UserError(f"{path}: the shards hold no episodes")
+    if options.episodes is not None or options.tasks is not None:
+        keep = options.select(range(len(records)), [(r.instruction,) for r in records],
+                              str(path))
+        records = [records[i] for i in keep]
     log.info("%s: %d episodes in %d shard(s)", path, len(records), len(shards))
     if not any(r.has_instruction for r in records):
         warn_once(str(path), f"{path}: no language instructions (none of "
@@ -429,5 +434,9 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         path=str(path),
         format="rlds",
         meta={"name": name, "shards": [str(s) for s in shards], "index": episodes,
-              "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)])},
+              "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),
+              "instruction_source": (
+                  [f"features {', '.join(plan.instruction)}"] * any(
+                      r.has_instruction for r in records)
+                  + ["dataset name"] * (not all(r.has_instruction for r in records)))},
     )

@@ -202,15 +202,23 @@ def write_robomimic(
     overwrite: bool = False,
     env_meta: Mapping[str, Any] | None = None,
     masks: Mapping[str, Iterable[int]] | None = None,
+    ee_pos_source: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write `episodes` to `path` as robomimic HDF5, atomically; return the path.
 
     Demos are named demo_0..demo_{N-1} in input order. `env_meta` becomes `data.attrs
     ["env_args"]` (robomimic style). `masks` maps a filter key (e.g. "train") to episode
-    indices, written under `mask/`. Refuses an existing `path` unless `overwrite`.
+    indices, written under `mask/`. `ee_pos_source` is a reader's `Dataset.meta
+    ["ee_pos"]`: when ee_pos is a state's first entries ("from_state") it is kept as
+    `data.attrs["ee_pos_source"]`, so the file read back still says so. Refuses an
+    existing `path` unless `overwrite`.
     """
     path = Path(path)
     meta = dict(DEFAULT_ENV_META if env_meta is None else env_meta)
+    if ee_pos_source and ee_pos_source.get("from_state"):
+        meta_ee = {"keys": list(ee_pos_source.get("keys") or []), "from_state": True}
+    else:
+        meta_ee = None
     n = total = 0
     with atomic_file(path, overwrite=overwrite) as tmp:
         out = DeferredErrorFile(tmp)
@@ -218,6 +226,8 @@ def write_robomimic(
             try:
                 with h5py.File(out, "w") as f:
                     n, total = _write_file(f, path, episodes, meta, masks, out)
+                    if meta_ee is not None and n:
+                        f["data"].attrs["ee_pos_source"] = json.dumps(meta_ee)
             except _DiskFull:
                 pass
             if out.error is None:

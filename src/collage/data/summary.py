@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
@@ -23,6 +24,37 @@ def ee_pos_note(ds: Dataset) -> str | None:
             "(joint angles on a joint-space robot, where segmenting at end-effector pauses "
             "finds none and cuts fixed-length pieces); name the key with --ee-pos-key "
             "([data].ee_pos_keys in a config)")
+
+
+def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> str | None:
+    """The absent files a reader found (`Dataset.meta[key]`: episode -> paths) as one
+    line: a few paths, a count for the rest, the path templates used and, when a
+    template's top folder does not exist, the folders that do. None when none."""
+    missing: dict[str, list[str]] = ds.meta.get(key) or {}
+    if not missing:
+        return None
+    files = [f for paths in missing.values() for f in paths]
+    root = Path(ds.path)
+    shown = ", ".join(_rel(f, root) for f in files[:limit])
+    more = f" and {len(files) - limit} more" if len(files) > limit else ""
+    text = f"{len(files)} file(s) absent for {len(missing)} episode(s): {shown}{more}"
+    templates = ds.meta.get("path_templates") or {}
+    if templates:
+        text += "; looked for " + ", ".join(f"{k} at {v}" for k, v in templates.items())
+        for tpl in templates.values():
+            top = tpl.split("/", 1)[0]
+            if "{" not in top and root.is_dir() and not (root / top).is_dir():
+                have = sorted(p.name for p in root.iterdir() if p.is_dir())
+                text += (f" (no folder {top}/ under {root}; it has {', '.join(have) or 'none'})")
+                break
+    return text
+
+
+def _rel(path: str, root: Path) -> str:
+    try:
+        return Path(path).relative_to(root).as_posix()
+    except ValueError:
+        return path
 
 
 def _shape_list(shapes: set[tuple[int, ...]]) -> list[list[int]]:
@@ -46,6 +78,13 @@ class DatasetSummary:
     camera_missing: Counter[str] = field(default_factory=Counter)  # episodes lacking files
     ee_keys: Counter[str] = field(default_factory=Counter)
     ee_from_state: bool = False
+    extras: Counter[str] = field(default_factory=Counter)  # episodes with rewards, ...
+    fps: float | None = None
+    fps_source: str = ""
+    instruction_source: list[str] = field(default_factory=list)
+    masks: dict[str, int] = field(default_factory=dict)  # robomimic filter key -> demos
+    missing: str | None = None  # `missing_text` of the files absent
+    skipped: str | None = None  # ... of the episodes --skip-missing left out
 
     def to_json(self) -> dict[str, Any]:
         """One JSON object; `tasks` maps task (or instruction) to its episode count."""
@@ -56,6 +95,13 @@ class DatasetSummary:
             "frames": self.frames,
             "episode_length": {"min": self.min_length, "max": self.max_length},
             "ee_pos": {"keys": sorted(self.ee_keys), "from_state": self.ee_from_state},
+            "fps": self.fps,
+            "fps_source": self.fps_source or None,
+            "instruction_source": self.instruction_source,
+            "extras": dict(sorted(self.extras.items())),
+            "masks": self.masks,
+            "missing_files": self.missing,
+            "skipped": self.skipped,
             "tasks": dict(sorted(self.tasks.items(), key=lambda kv: (-kv[1], kv[0]))),
             "keys": {
                 "actions": _shape_list(self.actions),
@@ -85,8 +131,19 @@ class DatasetSummary:
             f"episodes: {self.episodes}   frames: {self.frames}   "
             f"length: {self.min_length}..{self.max_length}",
             f"ee_pos: {self._ee_text()}",
-            f"tasks: {len(self.tasks)}",
+            f"fps: {f'{self.fps:g} ({self.fps_source})' if self.fps else 'not recorded'}",
+            "also: " + (", ".join(f"{k} ({n} episodes)" for k, n in sorted(self.extras.items()))
+                        or "no rewards, dones or states"),
+            f"instructions from: {', '.join(self.instruction_source) or '?'}",
         ]
+        if self.masks:
+            lines.append("filter keys (mask/, --split): " + ", ".join(
+                f"{k} ({n} demos)" for k, n in self.masks.items()))
+        if self.missing:
+            lines.append(f"MISSING: {self.missing}")
+        if self.skipped:
+            lines.append(f"skipped (--skip-missing): {self.skipped}")
+        lines.append(f"tasks: {len(self.tasks)}")
         lines += [f"  {n:6d}  {task}" for task, n in j["tasks"].items()]
         lines.append("keys (per-step shape):")
         lines += [f"  {k}: {' | '.join(str(tuple(s)) for s in v)}" for k, v in j["keys"].items()]
@@ -125,6 +182,7 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
         if info.ee_pos_key:
             s.ee_keys[info.ee_pos_key] += 1
         s.ee_from_state |= info.ee_from_state
+        s.extras.update(info.extras)
         for name in info.missing_cameras:
             s.camera_missing[name] += 1
         for k, shape in info.low_dim.items():
@@ -138,6 +196,12 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
     if not s.ee_keys and meta_ee:  # episodes described by building them know no key
         s.ee_keys.update({k: 0 for k in meta_ee.get("keys", [])})
         s.ee_from_state = bool(meta_ee.get("from_state"))
+    s.fps = ds.meta.get("fps")
+    s.fps_source = str(ds.meta.get("fps_source") or "")
+    s.instruction_source = list(ds.meta.get("instruction_source") or [])
+    s.masks = {k: len(v) for k, v in sorted((ds.meta.get("masks") or {}).items())}
+    s.missing = missing_text(ds)
+    s.skipped = missing_text(ds, key="skipped", limit=10)
     s.episodes = len(lengths)
     s.frames = int(sum(lengths))
     s.min_length = min(lengths, default=0)

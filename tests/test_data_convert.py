@@ -1,0 +1,244 @@
+"""Convert what is there (issue 20, item 4): episode and task selection, absent files found
+before any decoding, low-dim-only reads, what `info` says, what conversion keeps. Each case
+is a generated file that shows it."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from collage.data import open_dataset, write_robomimic
+from collage.data.options import ReaderOptions, format_ranges, parse_ranges
+from collage.errors import UserError
+from test_data_lerobot import FPS, TASKS
+from test_data_published import make_lerobot, one_line_error, run
+from test_data_rlds import droid_episode, make_rlds
+from test_data_robomimic import make_episode
+
+
+def test_episode_ranges_parse_and_print() -> None:
+    assert parse_ranges("0-2,5, 7-8") == (0, 1, 2, 5, 7, 8)
+    assert parse_ranges("3,1,3") == (3, 1)
+    assert format_ranges([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
+    for bad in ("a", "3-1", "-2", "1,,2"):
+        with pytest.raises(UserError, match="--episodes"):
+            parse_ranges(bad)
+    assert ReaderOptions.from_settings(episodes="0-1").episodes == (0, 1)
+    assert ReaderOptions.from_settings(no_cameras=True).cameras == ()
+    with pytest.raises(UserError, match="exclude each other"):
+        ReaderOptions.from_settings(no_cameras=True, cameras=("top",))
+
+
+def test_episodes_and_tasks_select_in_every_reader(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    h5 = write_robomimic(tmp_path / "a.hdf5", [make_episode(i, instruction=f"task {i % 2}")
+                                               for i in range(5)])
+    lerobot = make_lerobot(tmp_path / "le")  # episodes 0 and 1, TASKS[0] and TASKS[1]
+    rlds = make_rlds(tmp_path / "rlds", [droid_episode(i, 3) for i in range(4)])
+    assert [e.key for e in open_dataset(h5, episodes=(0, 2, 3))] == ["ep0", "ep2", "ep3"]
+    assert [e.key for e in open_dataset(h5, tasks=("task 1",))] == ["ep1", "ep3"]
+    assert [e.key for e in open_dataset(h5, episodes=(0, 1, 2), tasks=("task 0",))] == [
+        "ep0", "ep2"]
+    assert [e.key for e in open_dataset(lerobot, episodes=(1,))] == ["episode_000001"]
+    assert [e.instruction for e in open_dataset(lerobot, tasks=(TASKS[0],))] == [TASKS[0]]
+    ds = open_dataset(rlds, episodes=(1, 3))
+    assert len(ds) == 2 and ds[0].key.endswith("/1") and ds[1].key.endswith("/3")
+    # A number or task the data lacks: one line naming what exists.
+    with pytest.raises(UserError, match=r"episode\(s\) 5, 9 not in the data \(it has 0-4\)"):
+        open_dataset(h5, episodes=(1, 5, 9))
+    with pytest.raises(UserError, match=r"task\(s\) 'fly' not in the data \(it has 2: "):
+        open_dataset(lerobot, tasks=("fly",))
+    dst = tmp_path / "sel.hdf5"
+    code, out, _ = run(["convert", str(h5), str(dst), "--to", "robomimic", "--episodes",
+                        "1-3", "--tasks", "task 1"], capsys)
+    assert code == 0 and "wrote 2 episodes" in out
+    assert [e.key for e in open_dataset(dst)] == ["ep1", "ep3"]
+    code, _, err = run(["info", str(h5), "--episodes", "x-1"], capsys)
+    assert code == 2 and "is not an index or a range" in one_line_error(err)
+
+
+def _lerobot_with_absent_video(root: Path) -> tuple[Path, Path]:
+    root = make_lerobot(root)
+    gone = root / "videos/chunk-000/observation.images.top/episode_000001.mp4"
+    gone.unlink()
+    return root, gone
+
+
+def test_absent_files_stop_convert_before_any_decoding(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    root, _ = _lerobot_with_absent_video(tmp_path / "le")
+
+    def no_decoding(*args: object, **kwargs: object) -> None:
+        raise AssertionError("decoded a frame before finding the absent file")
+
+    monkeypatch.setattr("collage.data.lerobot_reader.decode_frames", no_decoding)
+    dst = tmp_path / "out.hdf5"
+    code, _, err = run(["convert", str(root), str(dst), "--to", "robomimic"], capsys)
+    line = one_line_error(err)
+    assert code == 2 and not dst.exists()
+    assert "1 file(s) absent for 1 episode(s): " in line
+    assert "videos/chunk-000/observation.images.top/episode_000001.mp4" in line
+    assert "looked for data at data/chunk-" in line and "video at videos/chunk-" in line
+    assert "--skip-missing" in line
+    # Low-dimensional data alone converts every episode, without decoding anything.
+    code, out, _ = run(["convert", str(root), str(dst), "--to", "robomimic",
+                        "--no-cameras"], capsys)
+    assert code == 0 and "wrote 2 episodes" in out
+    back = open_dataset(dst)
+    assert [len(e) for e in back] == [5, 7] and all(not e.cameras for e in back)
+
+
+def test_skip_missing_leaves_out_and_lists_the_episodes(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
+    root, _ = _lerobot_with_absent_video(tmp_path / "le")
+    dst = tmp_path / "out.hdf5"
+    with caplog.at_level(logging.WARNING):
+        code, out, _ = run(["convert", str(root), str(dst), "--to", "robomimic",
+                            "--skip-missing"], capsys)
+    assert code == 0 and "left out 1 episodes whose files are absent" in out
+    assert "episode_000001" in out and "wrote 1 episodes" in out
+    (ep,) = open_dataset(dst)
+    assert ep.cameras["top"].rgb.shape == (5, 16, 24, 3)
+    assert ep.provenance is not None and ep.provenance.episode_key == "episode_000000"
+    # An absent data file is found the same way.
+    (root / "data/chunk-000/episode_000000.parquet").unlink()
+    with pytest.raises(UserError, match="leaves no episode"):
+        open_dataset(root, skip_missing=True)
+
+
+def test_info_names_absent_files_and_the_template_it_used(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = make_lerobot(tmp_path / "le")
+    info = json.loads((root / "meta/info.json").read_text())
+    info["video_path"] = ("videos/chunk-{episode_chunk:03d}/{video_key}/"
+                          "episode_{episode_index:06d}.mp4")
+    (root / "meta/info.json").write_text(json.dumps(info))
+    shutil.move(root / "videos", root / "video")  # the folder is not what info.json says
+    code, out, _ = run(["info", str(root)], capsys)
+    assert code == 0
+    line = next(ln for ln in out.splitlines() if ln.startswith("MISSING"))
+    assert "2 file(s) absent for 2 episode(s)" in line
+    assert "videos/chunk-000/observation.images.top/episode_000000.mp4" in line
+    assert "video at videos/chunk-{episode_chunk:03d}/{video_key}/" in line
+    assert "no folder videos/ under" in line and "it has data, meta, video" in line
+    code, out, _ = run(["info", str(root), "--json"], capsys)
+    assert "2 file(s) absent" in json.loads(out)["missing_files"]
+    # Many absent files: a few named, a count for the rest.
+    many = make_lerobot(tmp_path / "many", missing_video=True)  # wrist: none of its files
+    shutil.rmtree(many / "videos")
+    code, out, _ = run(["info", str(many), "--json"], capsys)
+    assert "4 file(s) absent for 2 episode(s)" in json.loads(out)["missing_files"]
+    assert "and 1 more" in json.loads(out)["missing_files"]
+
+
+def test_info_shows_fps_extras_and_instruction_source(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = make_lerobot(tmp_path / "le", rewards=True)
+    code, out, _ = run(["info", str(root), "--json"], capsys)
+    j = json.loads(out)
+    assert j["fps"] == FPS and j["fps_source"] == "meta/info.json"
+    assert j["extras"] == {"dones": 2, "rewards": 2}
+    assert j["instruction_source"] == ["tasks in the episode metadata"]
+    code, out, _ = run(["info", str(root)], capsys)
+    assert "fps: 10 (meta/info.json)" in out
+    assert "also: dones (2 episodes), rewards (2 episodes)" in out
+    path = tmp_path / "sim.hdf5"
+    with h5py.File(path, "w") as f:
+        f.create_group("data").attrs["env_args"] = json.dumps(
+            {"env_name": "Lift", "type": 1, "env_kwargs": {"control_freq": 20}})
+        for i in range(2):
+            g = f.create_group(f"data/demo_{i}")
+            g.create_dataset("actions", data=np.zeros((4, 7)))
+            g.create_dataset("states", data=np.zeros((4, 9)))
+            g.create_dataset("obs/eef_pos", data=np.zeros((4, 3)))
+    code, out, _ = run(["info", str(path), "--json"], capsys)
+    j = json.loads(out)
+    assert j["fps"] == 20 and j["fps_source"] == "env_args control_freq"
+    assert j["extras"] == {"states": 2} and j["instruction_source"] == ["env_args"]
+    rlds = make_rlds(tmp_path / "rlds", [droid_episode(0, 3)])
+    code, out, _ = run(["info", str(rlds)], capsys)
+    assert code == 0
+    assert "fps: not recorded" in out and "instructions from: features " in out
+
+
+def test_robomimic_without_instructions_uses_env_args_before_the_file_name(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    for env, expected in (("Lift", "Lift"), ("unknown", "test"), (None, "test")):
+        path = tmp_path / str(env) / "test.hdf5"
+        path.parent.mkdir()
+        with h5py.File(path, "w") as f:
+            if env is not None:
+                f.create_group("data").attrs["env_args"] = json.dumps({"env_name": env})
+            g = f.create_group("data/demo_0")
+            g.create_dataset("actions", data=np.zeros((3, 2)))
+            g.create_dataset("obs/eef_pos", data=np.zeros((3, 3)))
+        with caplog.at_level(logging.WARNING):
+            ds = open_dataset(path)
+        assert ds[0].instruction == expected, env
+        assert ds.meta["instruction_source"] == (["env_args"] if env == "Lift"
+                                                 else ["file name"])
+    assert "using the environment name in env_args" in caplog.text
+
+
+def _robomimic_filter_key(path: Path, key: str) -> list[str]:
+    """robomimic's FileUtils.get_demos_for_filter_key: decoded mask/<key> entries."""
+    with h5py.File(path, "r") as f:
+        return [elem.decode("utf-8") for elem in np.array(f[f"mask/{key}"][:])]
+
+
+def test_masks_survive_convert_and_split_reads_them(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    src = write_robomimic(tmp_path / "src.hdf5", [make_episode(i) for i in range(5)],
+                          masks={"train": [0, 1, 3], "valid": [2, 4]})
+    assert [e.key for e in open_dataset(src, split="valid")] == ["ep2", "ep4"]
+    with pytest.raises(UserError, match=r"no filter key 'test' .*it has: train, valid"):
+        open_dataset(src, split="test")
+    dst = tmp_path / "dst.hdf5"
+    assert run(["convert", str(src), str(dst), "--to", "robomimic"], capsys)[0] == 0
+    assert _robomimic_filter_key(dst, "train") == ["demo_0", "demo_1", "demo_3"]
+    assert _robomimic_filter_key(dst, "valid") == ["demo_2", "demo_4"]
+    code, out, _ = run(["info", str(dst)], capsys)
+    assert code == 0
+    assert "filter keys (mask/, --split): train (3 demos), valid (2 demos)" in out
+    # A selection renumbers the demos; the masks follow them (empty ones are left out).
+    sub = tmp_path / "sub.hdf5"
+    assert run(["convert", str(src), str(sub), "--to", "robomimic", "--episodes", "1-3"],
+               capsys)[0] == 0
+    assert _robomimic_filter_key(sub, "train") == ["demo_0", "demo_2"]
+    assert _robomimic_filter_key(sub, "valid") == ["demo_1"]
+    val = tmp_path / "val.hdf5"
+    assert run(["convert", str(src), str(val), "--to", "robomimic", "--split", "valid"],
+               capsys)[0] == 0
+    with h5py.File(val) as f:
+        assert sorted(f["mask"]) == ["valid"]
+    with pytest.raises(UserError, match="no filter key 'train'"):
+        open_dataset(val, split="train")
+
+
+def test_convert_keeps_that_ee_pos_is_a_joint_state(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
+    root = make_lerobot(tmp_path / "joints")  # only observation.state
+    dst = tmp_path / "joints.hdf5"
+    assert run(["convert", str(root), str(dst), "--to", "robomimic"], capsys)[0] == 0
+    back = open_dataset(dst)
+    assert back.meta["ee_pos"] == {"keys": ["observation.state"], "from_state": True}
+    code, out, _ = run(["info", str(dst), "--json"], capsys)
+    assert code == 0
+    assert json.loads(out)["ee_pos"] == {"keys": ["observation.state"], "from_state": True}
+    with caplog.at_level(logging.WARNING):
+        assert run(["segment", str(dst)], capsys)[0] == 0
+    assert "no end-effector position key" in caplog.text
+    # A real end-effector key stays one.
+    plain = write_robomimic(tmp_path / "plain.hdf5", [make_episode(0)])
+    again = tmp_path / "again.hdf5"
+    assert run(["convert", str(plain), str(again), "--to", "robomimic"], capsys)[0] == 0
+    assert open_dataset(again).meta["ee_pos"] == {"keys": ["obs/ee_pos"], "from_state": False}
