@@ -195,6 +195,7 @@ class Runner:
             if note := ee_pos_note(ds):
                 log.warning("%s: %s", path, note)
         self._check_copies(priors)
+        self._check_prior_matches_targets()
         if self.cfg.eval.env == "libero":
             self._match_libero_tasks()
 
@@ -237,6 +238,27 @@ class Runner:
                         f"the target demonstration {twin}; it would be retrieved for itself. "
                         "Remove the target's demonstrations from the prior"
                     )
+
+    def _check_prior_matches_targets(self) -> None:
+        """Every prior dataset against every target: action dimension, the policy's
+        low-dim keys and cameras, fps where recorded. A mismatch the methods cannot train
+        through is one line naming both; otherwise (no method trains on or embeds prior
+        actions, frames resized by image_size, another fps) a warning."""
+        files, model = self.cfg.data.files, self.cfg.policy.model
+        assert files is not None
+        strict = any(m.mixing != "target" for m in self.methods) or "br" in self.modalities()
+        for t in files.targets:
+            tds = self._opened[str(resolve_path(self.cfg, t).resolve())]
+            for q in files.prior:
+                qds = self._opened[str(resolve_path(self.cfg, q).resolve())]
+                hard, soft = _mismatches(qds, tds, model.obs_keys, model.cameras,
+                                         model.image_size)
+                both = f"[data].prior {q} and [data].targets {t}"
+                if hard and strict:
+                    raise UserError(f"{self.cfg.path}: {both} do not match: "
+                                    f"{'; '.join(hard)} (prior vs target)")
+                for text in (hard if not strict else []) + soft:
+                    log.warning("%s: %s: %s (prior vs target)", self.cfg.path, both, text)
 
     def _check_needs(self, ep: Episode, path: str) -> None:
         """Each modality a method uses against what the data carries; one line that names
@@ -619,6 +641,41 @@ class DryRunRow:
 def _actions_digest(ep: Episode) -> str:
     actions = np.ascontiguousarray(np.asarray(ep.actions, dtype=np.float32))
     return hashlib.blake2b(actions.tobytes(), digest_size=16).hexdigest() + str(actions.shape)
+
+
+def _mismatches(prior: Dataset, target: Dataset, obs_keys: Sequence[str],
+                cameras: Sequence[str], image_size: int) -> tuple[list[str], list[str]]:
+    """(what training on both cannot bridge, what it can) between two datasets' first
+    episodes: shapes only, no pixels are read."""
+    p, t = prior[0], target[0]
+    hard, soft = [], []
+    pa, ta = p.actions.shape[1:], t.actions.shape[1:]
+    if pa != ta:
+        hard.append(f"actions are {_dims(pa)} vs {_dims(ta)}")
+    for key in obs_keys:
+        shapes = [ep.ee_pos.shape[1:] if key == "ee_pos" else
+                  (ep.low_dim[key].shape[1:] if key in ep.low_dim else None) for ep in (p, t)]
+        if shapes[0] != shapes[1]:
+            hard.append(f"obs key {key!r} is " + " vs ".join(
+                "absent" if s is None else _dims(s) for s in shapes))
+    for cam in cameras:
+        sizes = [tuple(ep.cameras[cam].rgb.shape[1:3]) if cam in ep.cameras
+                 and ep.cameras[cam].rgb is not None else None for ep in (p, t)]
+        if sizes[0] == sizes[1]:
+            continue
+        text = f"camera {cam!r} is " + " vs ".join(
+            "absent" if s is None else "x".join(map(str, s)) for s in sizes)
+        (soft if image_size and None not in sizes else hard).append(
+            text + (f" (both resized to {image_size}x{image_size})" if image_size else ""))
+    pf, tf = prior.meta.get("fps"), target.meta.get("fps")
+    if pf and tf and abs(float(pf) - float(tf)) > 1e-6:
+        soft.append(f"recorded at {float(pf):g} vs {float(tf):g} fps (an action chunk or a "
+                    "retrieved segment spans different times)")
+    return hard, soft
+
+
+def _dims(shape: Sequence[int]) -> str:
+    return "x".join(map(str, shape)) + "-d" if shape else "scalar"
 
 
 def _has(ep: Episode, need: str, cameras: Sequence[str]) -> bool:
