@@ -565,6 +565,8 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
     if comp_rows:
         header = ["Target", "Retrieved set", "matches", "frames", "largest sources"]
         out += [_md_table(header, comp_rows)]
+        out += [*(["", *(f"- {n}" for n in fallback_notes(results))]
+                  if fallback_notes(results) else [])]
     else:
         out += ["No retrieval in this run."]
     out += ["", "## Figures", ""]
@@ -579,6 +581,12 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
         out += ["", "### Notes", "", *(f"- {n}" for n in results.notes)]
     out += ["", "### Configuration", "", "```toml", results.config_text.rstrip(), "```", ""]
     return "\n".join(out)
+
+
+def fallback_notes(results: RunResults) -> list[str]:
+    """The fallbacks each retrieved set's retrieval took, as "target / set: note" lines
+    (shown under the table of retrieved data)."""
+    return [f"{c.task} / {c.retrieval}: {n}" for c in results.compositions for n in c.notes]
 
 
 def _top_sources(counts: dict[str, int] | object, n: int = 3) -> str:
@@ -658,6 +666,9 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
     if comp_rows:
         header = ["Target", "Retrieved set", "matches", "frames", "largest sources"]
         parts.append(_html_table(header, comp_rows))
+        if fallback_notes(results):
+            parts.append("<ul class='notes'>" + "".join(
+                f"<li>{e(n)}</li>" for n in fallback_notes(results)) + "</ul>")
     parts.append("<h2>Figures</h2>")
     for f in figures:
         b64 = base64.b64encode(f.png).decode("ascii")

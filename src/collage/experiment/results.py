@@ -116,12 +116,15 @@ class TaskWeights:
 
 @dataclass(frozen=True)
 class Composition:
-    """Make-up of one retrieved set: number of matches per source (prior) task."""
+    """Make-up of one retrieved set: number of matches per source (prior) task, and the
+    fallbacks its retrieval took (`notes`: language below its threshold, fewer than K, a
+    per-state budget cut through ties)."""
 
     task: str
     retrieval: str
     counts: Mapping[str, int]
     frames: int = 0
+    notes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -230,7 +233,8 @@ class RunResults:
                     "statistics": Statistics.from_dict(stats) if current else None,
                     "evaluations": [EvalRecord.from_json(r) for r in raw.get("evaluations", [])],
                     "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
-                    "compositions": [Composition(**r) for r in raw.get("compositions", [])],
+                    "compositions": [Composition(**{**r, "notes": tuple(r.get("notes", ()))})
+                                     for r in raw.get("compositions", [])],
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
                 }
             )

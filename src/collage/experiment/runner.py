@@ -580,7 +580,8 @@ class Runner:
         for (task, name), node in plan.retrieve.items():
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
-                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"])))
+                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"]),
+                                                    tuple(s.get("notes", ()))))
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.WEIGHTS))

@@ -69,10 +69,11 @@ class RetrievalKind:
     per_episode: bool  # matches whole demonstrations from one vector per episode
     needs_segments: bool
     needs_budget: bool
-    run: Callable[[RetrievalInputs, RetrievalOptions], list[Match]]
+    # (inputs, options, notes): matches; each fallback taken appends one line to notes
+    run: Callable[[RetrievalInputs, RetrievalOptions, list[str]], list[Match]]
 
 
-def _sdtw(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+def _sdtw(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
     from collage.retrieval.engine import EngineOptions
     from collage.retrieval.sdtw import SDTWParams
     from collage.retrieval.subtraj import retrieve_subtrajectories
@@ -89,10 +90,11 @@ def _sdtw(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
         options=EngineOptions(
             backend=x.backend, device=x.device, progress=x.progress, prune_dims=o.prune_dims
         ),
+        notes=notes,
     )
 
 
-def _language(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+def _language(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
     from collage.retrieval.language import LanguageParams, default_threshold, retrieve_language
 
     threshold = o.language_threshold
@@ -106,10 +108,11 @@ def _language(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
         params=LanguageParams(threshold=threshold),
         modality=x.modality,
         prior_dataset=x.prior_dataset,
+        notes=notes,
     )
 
 
-def _state(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+def _state(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
     from collage.retrieval.per_state import retrieve_states
 
     return retrieve_states(
@@ -119,6 +122,7 @@ def _state(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
         modality=x.modality,
         prior_dataset=x.prior_dataset,
         progress=x.progress,
+        notes=notes,
     )
 
 
@@ -133,8 +137,11 @@ _KINDS = (
 RETRIEVAL_KINDS: Mapping[str, RetrievalKind] = MappingProxyType({k.name: k for k in _KINDS})
 
 
-def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions) -> list[Match]:
-    """Matches of one retrieval kind (the command's and the stage graph's one dispatch)."""
+def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions,
+             notes: list[str] | None = None) -> list[Match]:
+    """Matches of one retrieval kind (the command's and the stage graph's one dispatch).
+    `notes`, when given, receives one line per fallback the retrieval took (language
+    below its threshold, fewer than K, a per-state budget cut through ties)."""
     if kind not in RETRIEVAL_KINDS:
         raise UserError(f"unknown retrieval kind {kind!r} (known: {', '.join(RETRIEVAL_KINDS)})")
     spec = RETRIEVAL_KINDS[kind]
@@ -146,7 +153,7 @@ def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions) -> l
                             f"({emb.encoder_id}) are not")
     if spec.needs_budget and inputs.budget < 1:
         raise UserError(f"retrieval {kind}: needs a frame budget >= 1")
-    return spec.run(inputs, options)
+    return spec.run(inputs, options, [] if notes is None else notes)
 
 
 def describe() -> dict[str, Any]:

@@ -59,6 +59,10 @@ def _unit(v: np.ndarray, name: str) -> np.ndarray:
     return v / norm
 
 
+def _closest(n: int) -> str:
+    return "single closest episode" if n == 1 else f"{n} closest episodes"
+
+
 def spread_budget(budget: int, lengths: Sequence[int]) -> list[int]:
     """Frames per demo: as even as possible, never more than a demo has (water-filling)."""
     lengths = [int(n) for n in lengths]
@@ -88,13 +92,17 @@ def retrieve_language(
     params: LanguageParams | None = None,
     modality: str = "language",
     prior_dataset: str = "",
+    notes: list[str] | None = None,
 ) -> list[Match]:
     """Demos whose instruction matches the target's, windowed to share `budget` frames.
 
     target/prior: per-episode embeddings (one row per demo). prior_lengths: frames per
     prior demo. Matches are ranked by similarity (cost = 1 − cosine); seg_start/seg_end
     are -1 (the match answers the whole target episode named in target_episode).
+    `notes`, when given, receives one line per fallback: no demo at the threshold (the
+    closest kept), or selected demos too short for the budget.
     """
+    notes = [] if notes is None else notes
     params = params or LanguageParams()
     if len(target) == 0:
         raise UserError("target: no target episodes (empty target embeddings)")
@@ -125,11 +133,19 @@ def retrieve_language(
             float(best[order[0]]),
             prior.episode_keys[int(order[0])],
         )
+        kept = ", ".join(repr(prior.episode_keys[i]) for i in selected)
+        notes.append(
+            f"no prior instruction reached the similarity threshold {params.threshold:.2f} "
+            f"(best {float(best[order[0]]):.3f}); kept the {_closest(len(selected))}: {kept}")
     else:
         log.info(
             "%s: %d prior demos at similarity >= %.3f", modality, len(selected), params.threshold
         )
     takes = spread_budget(budget, [prior_lengths[i] for i in selected])
+    if sum(takes) < budget:
+        demos = "demo holds" if len(selected) == 1 else "demos hold"
+        notes.append(f"the {len(selected)} selected {demos} {sum(takes)} frames, fewer "
+                     f"than the {budget}-frame budget")
     out: list[Match] = []
     for i, take in zip(selected, takes, strict=True):
         if take == 0:

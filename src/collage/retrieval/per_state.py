@@ -58,11 +58,14 @@ def retrieve_states(
     modality: str = "fr",
     prior_dataset: str = "",
     progress: bool = True,
+    notes: list[str] | None = None,
 ) -> list[Match]:
     """The ceil(fraction · N_prior) prior states nearest to any target state (FR: 1%).
 
     Ties are broken by frame order. Matches are ranked by distance; target_episode is "*"
-    (a state answers the whole target set) and seg_start/seg_end are -1.
+    (a state answers the whole target set) and seg_start/seg_end are -1. `notes`, when
+    given, receives a line when the budget cuts through states at one distance (frame
+    order, not distance, chose among them).
     """
     if not 0.0 < fraction <= 1.0:
         raise UserError(f"fraction: must be in (0, 1], got {fraction}")
@@ -94,4 +97,20 @@ def retrieve_states(
             )
         )
     log.info("%s: kept %d of %d prior states", modality, n_keep, len(dist))
+    if notes is not None and (note := budget_cut(dist, order, n_keep)):
+        notes.append(note)
     return out
+
+
+def budget_cut(dist: np.ndarray, order: np.ndarray, n_keep: int) -> str | None:
+    """A line when the n_keep-state budget cuts through exactly tied distances, else None."""
+    if n_keep >= len(dist):
+        return None
+    edge = dist[order[n_keep - 1]]
+    tied = int(np.count_nonzero(dist == edge))
+    kept = int(np.count_nonzero(dist[order] == edge))
+    if tied == kept:
+        return None
+    return (f"the budget of {n_keep} states (state_fraction) cut through {tied} states at "
+            f"the same distance {float(edge):.4g}: {kept} kept, {tied - kept} left out, "
+            "by frame order")

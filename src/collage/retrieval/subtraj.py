@@ -24,12 +24,15 @@ def retrieve_subtrajectories(
     episode_base: int = 0,
     params: SDTWParams | None = None,
     options: EngineOptions | None = None,
+    notes: list[str] | None = None,
 ) -> list[Match]:
     """Top matches of every target segment in the prior.
 
     k is the modality's total, split as k // len(segments) per segment (STRAP), or, with
     per_segment, the count per segment. episode_base offsets the prior's episode indices
-    (a shard of a larger prior), so shard results merge with `merge_shards`.
+    (a shard of a larger prior), so shard results merge with `merge_shards`. `notes`, when
+    given, receives a line when fewer than k matches came back, or k was below the number
+    of segments.
     """
     if len(target) == 0 or target.vectors.shape[0] == 0:
         raise UserError("target: no target episodes (empty target embeddings)")
@@ -54,6 +57,8 @@ def retrieve_subtrajectories(
             raise UserError(f"target segment {seg}: out of range for episode of {len(ep)} frames")
         queries.append(ep[seg.start : seg.end])
     hits = search(queries, prior.vectors, prior.offsets, k_seg, params, options)
+    if notes is not None:
+        notes.extend(_shortfall(k, k_seg, per_segment, [len(h) for h in hits], len(prior)))
     out: list[Match] = []
     for seg, seg_hits in zip(segments, hits, strict=True):
         for rank, h in enumerate(seg_hits):
@@ -72,4 +77,20 @@ def retrieve_subtrajectories(
                     rank=rank,
                 )
             )
+    return out
+
+
+def _shortfall(k: int, k_seg: int, per_segment: bool, got: Sequence[int],
+               n_prior: int) -> list[str]:
+    """Lines for a retrieval that returned other than K matches."""
+    out = []
+    if not per_segment and k < len(got):
+        out.append(f"k={k} is smaller than the {len(got)} target segments: 1 match per "
+                   f"segment, {len(got)} in all")
+    short = [n for n in got if n < k_seg]
+    if short:
+        out.append(
+            f"retrieved {sum(got)} of {k_seg * len(got)} sub-trajectories ({k_seg} per "
+            f"segment x {len(got)} segments): {len(short)} segment(s) got fewer (at most one "
+            f"match per prior episode; the prior has {n_prior})")
     return out

@@ -47,8 +47,9 @@ def load_segments(stage_dir: Path) -> list[dict[str, Any]]:
 
 @stage("retrieve", version=2, cost=1.0)
 class Retrieve(Stage):
-    """One retrieved set: its matches, the set itself (robomimic HDF5, padded windows) and
-    its make-up by source task.
+    """One retrieved set: its matches, the set itself (robomimic HDF5, padded windows), its
+    make-up by source task and the fallbacks its retrieval took (summary.json "notes";
+    absent from summaries written before they were recorded).
 
     Inputs: prior, prior_emb, target_emb, segments, and for kinds with a frame budget the
     retrieved set whose size it takes ("budget").
@@ -72,6 +73,7 @@ class Retrieve(Stage):
             for s in load_segments(inputs["segments"])
         ]
         budget = int(read_json(inputs["budget"] / SUMMARY)["frames"]) if "budget" in inputs else 0
+        notes: list[str] = []
         matches = retrieve(
             self.retrieval,
             RetrievalInputs(
@@ -84,6 +86,7 @@ class Retrieve(Stage):
                 prior_dataset=prior.path,
             ),
             self.options,
+            notes,
         )
         write_matches(work / MATCHES, matches, overwrite=True)
         write_retrieved_set(
@@ -102,5 +105,6 @@ class Retrieve(Stage):
                 "matches": len(matches),
                 "frames": int(sum(m.end - m.start for m in matches)),
                 "by_task": dict(sorted(counts.items())),
+                "notes": notes,
             },
         )
