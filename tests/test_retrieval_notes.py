@@ -25,6 +25,7 @@ from collage.retrieval import (
 from collage.retrieval.kinds import RetrievalInputs, RetrievalOptions, retrieve
 from test_data_robomimic import make_episode
 from test_retrieval import OPTS, _lang, embeddings
+from test_retrieval_cli import files  # noqa: F401 (a fixture)
 from test_run_cli import TINY
 
 
@@ -124,3 +125,15 @@ def test_notes_reach_results_json_and_the_report(tmp_path: Path,
     assert RunResults.load(run_dir).compositions[0].notes == ()
     assert fallback_notes(RunResults.load(run_dir)) == []
     assert Composition("t", "v", {}).notes == ()
+
+
+def test_collage_retrieve_prints_the_notes(files: dict[str, Path],  # noqa: F811
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    root = files["root"]
+    out = root / "notes.parquet"
+    assert main(["retrieve", "--prior", str(files["prior"]), "--target", str(files["target"]),
+                 "--cache", str(root / "cache"), "--quiet", "--modality", "visual", "--set",
+                 "image_size=32", "--k", "20", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "note: retrieved 12 of 20 sub-trajectories (10 per segment x 2 segments)" in (
+        lines[-1])

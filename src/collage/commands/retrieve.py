@@ -310,6 +310,7 @@ def retrieve_command(
             log.warning("%s: %s", target, note)
         segments = segment_episodes([ep.ee_pos for ep in episodes],
                                     SegmentParams(eps=eps, min_len=min_len))
+    notes: list[str] = []
     matches = retrieve(
         kind,
         RetrievalInputs(
@@ -325,6 +326,7 @@ def retrieve_command(
             progress=progress,
         ),
         options,
+        notes,
     )
     # The matches table and the retrieved set belong together: both are written under
     # temporary names and renamed only when both are complete, the table last.
@@ -347,6 +349,8 @@ def retrieve_command(
     )
     if retrieved:
         click.echo(f"{retrieved}: retrieved set, {len(matches)} windows")
+    for note in notes:  # the fallbacks the retrieval took
+        click.echo(f"note: {note}")
 
 
 @click.group("bench")
