@@ -63,6 +63,16 @@ def test_episodes_and_tasks_select_in_every_reader(tmp_path: Path,
     assert code == 2 and "is not an index or a range" in one_line_error(err)
 
 
+def test_tasks_known_only_from_the_data_rows_select_too(tmp_path: Path) -> None:
+    root = make_lerobot(tmp_path / "le")
+    lines = (root / "meta/episodes.jsonl").read_text().splitlines()
+    (root / "meta/episodes.jsonl").write_text("\n".join(
+        json.dumps({k: v for k, v in json.loads(ln).items() if k != "tasks"}) for ln in lines))
+    ds = open_dataset(root, tasks=(TASKS[1],))  # episode 1's task_index is 1
+    assert [e.key for e in ds] == ["episode_000001"] and ds[0].instruction == TASKS[1]
+    assert ds.meta["instruction_source"] == ["task_index in the data rows (meta/tasks)"]
+
+
 def _lerobot_with_absent_video(root: Path) -> tuple[Path, Path]:
     root = make_lerobot(root)
     gone = root / "videos/chunk-000/observation.images.top/episode_000001.mp4"
