@@ -26,7 +26,7 @@ def test_episode_ranges_parse_and_print() -> None:
     assert parse_ranges("0-2,5, 7-8") == (0, 1, 2, 5, 7, 8)
     assert parse_ranges("3,1,3") == (3, 1)
     assert format_ranges([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
-    for bad in ("a", "3-1", "-2", "1,,2"):
+    for bad in ("a", "3-1", "-2", "1,,2", "0-99999999999"):
         with pytest.raises(UserError, match="--episodes"):
             parse_ranges(bad)
     assert ReaderOptions.from_settings(episodes="0-1").episodes == (0, 1)

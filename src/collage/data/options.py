@@ -16,6 +16,7 @@ ORIENTATIONS: tuple[str, ...] = get_args(Orientation)
 DEFAULT_EE_POS_KEYS: tuple[str, ...] = ("ee_pos", "robot0_eef_pos", "eef_pos")
 DEFAULT_STATE_KEYS: tuple[str, ...] = ("state", "cartesian_position")
 DEFAULT_ACTION_KEYS: tuple[str, ...] = ("actions", "action")
+MAX_RANGE = 10_000_000  # one --episodes range; a typo must not allocate gigabytes
 DEFAULT_INSTRUCTION_KEYS: tuple[str, ...] = (
     "language_instruction", "natural_language_instruction", "instruction", "task"
 )
@@ -199,8 +200,9 @@ def parse_ranges(text: str) -> tuple[int, ...]:
         except ValueError:
             raise UserError(f"--episodes: {part!r} is not an index or a range like 0-9 "
                             f"(in {text!r})") from None
-        if a < 0 or b < a:
-            raise UserError(f"--episodes: {part!r} is not a range of indices >= 0")
+        if a < 0 or b < a or b - a > MAX_RANGE:
+            raise UserError(f"--episodes: {part!r} is not a range of indices >= 0 "
+                            f"(at most {MAX_RANGE + 1} in one range)")
         out.update(dict.fromkeys(range(a, b + 1)))
     return tuple(out)
 
