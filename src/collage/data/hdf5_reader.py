@@ -566,11 +566,12 @@ def _split_records(records: list[_DemoRecord], split: str, where: Path
 
 def _masks_of(records: Sequence[_DemoRecord]) -> dict[str, list[int]]:
     """Each filter key as positions among `records` (robomimic masks, kept by convert)."""
-    files = {f: read_masks(Path(f)) for f in dict.fromkeys(r.file for r in records)}
+    files = {f: {name: set(demos) for name, demos in read_masks(Path(f)).items()}
+             for f in dict.fromkeys(r.file for r in records)}
     names = sorted({m for masks in files.values() for m in masks})
     out = {}
     for name in names:
-        idx = [i for i, r in enumerate(records) if r.demo in set(files[r.file].get(name, ()))]
+        idx = [i for i, r in enumerate(records) if r.demo in files[r.file].get(name, ())]
         if idx:
             out[name] = idx
     return out

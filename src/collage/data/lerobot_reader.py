@@ -505,9 +505,12 @@ def _schema_names(path: Path) -> list[str]:
         raise UserError(f"{path}: not a readable parquet file (corrupt?): {err}") from None
 
 
-def _missing_files(rec: _LeRecord) -> list[str]:
-    """The files an episode needs that do not exist (its data file, its videos)."""
-    out = [] if os.path.isfile(rec.data_file) else [rec.data_file]
+def _missing_files(rec: _LeRecord, present: dict[str, bool]) -> list[str]:
+    """The files an episode needs that do not exist (its data file, its videos);
+    `present` memoises data files (v3 episodes share them)."""
+    if rec.data_file not in present:
+        present[rec.data_file] = os.path.isfile(rec.data_file)
+    out = [] if present[rec.data_file] else [rec.data_file]
     return out + [v.path for v in rec.videos if v.missing]
 
 
@@ -538,7 +541,9 @@ def _select(root: Path, records: list[_LeRecord], options: ReaderOptions,
                  for r in records]
         keep = options.select([r.episode for r in records], names, str(root))
         records = [records[i] for i in keep]
-    missing = {f"episode_{r.episode:06d}": m for r in records if (m := _missing_files(r))}
+    present: dict[str, bool] = {}
+    missing = {f"episode_{r.episode:06d}": m for r in records
+               if (m := _missing_files(r, present))}
     if options.skip_missing and missing:
         kept = [r for r in records if f"episode_{r.episode:06d}" not in missing]
         if not kept:

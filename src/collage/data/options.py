@@ -16,10 +16,10 @@ ORIENTATIONS: tuple[str, ...] = get_args(Orientation)
 DEFAULT_EE_POS_KEYS: tuple[str, ...] = ("ee_pos", "robot0_eef_pos", "eef_pos")
 DEFAULT_STATE_KEYS: tuple[str, ...] = ("state", "cartesian_position")
 DEFAULT_ACTION_KEYS: tuple[str, ...] = ("actions", "action")
-MAX_RANGE = 10_000_000  # one --episodes range; a typo must not allocate gigabytes
 DEFAULT_INSTRUCTION_KEYS: tuple[str, ...] = (
     "language_instruction", "natural_language_instruction", "instruction", "task"
 )
+MAX_RANGE = 10_000_000  # one --episodes range; a typo must not allocate gigabytes
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,8 @@ class ReaderOptions:
         upside down; pass "rotate-180" (or "flip-vertical") to see them upright.
         The default keeps frames as stored: nothing is ever flipped silently.
     episodes: keep only these episodes (positions in the reader's order, 0-based, as
-        `collage info` counts them; LeRobot: the episode_index). None keeps all.
+        `collage info` counts them, after `split`; LeRobot: the episode_index). None
+        keeps all.
     tasks: keep only episodes whose instruction (or task name) is one of these.
     skip_missing: leave out episodes whose files are absent (LeRobot videos or data
         files) instead of failing when they are read; the reader lists them.
