@@ -9,6 +9,8 @@ import logging
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from collage.cli import main
@@ -98,3 +100,24 @@ def test_fps_where_the_format_records_it(tmp_path: Path) -> None:
     assert same == ([], [])
     h5 = write_robomimic(tmp_path / "a.hdf5", [make_episode(0)])  # no fps recorded
     assert _mismatches(open_dataset(h5), open_dataset(h5), ["joint_pos"], [], 0) == ([], [])
+
+
+def test_absent_files_stop_the_run_before_any_stage(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    prior, target = make_v21(tmp_path / "prior"), make_v21(tmp_path / "target")
+    # Another target: its actions are not copies of the prior's.
+    for f in (target / "data/chunk-000").glob("*.parquet"):
+        t = pq.read_table(f)
+        acts = np.asarray(t.column("action").to_pylist(), np.float32) + 7
+        pq.write_table(t.set_column(t.column_names.index("action"), "action",
+                                    pa.array(acts.tolist())), f)
+    (prior / "videos/chunk-000/observation.images.top/episode_000001.mp4").unlink()
+    text = TINY.format(methods='["visual"]', run_extra="")
+    text = (text.replace('"prior.hdf5"', f'"{prior}"').replace('"target.hdf5"', f'"{target}"')
+            .replace('obs_keys = ["joint_pos"]', 'obs_keys = ["state"]'))
+    (tmp_path / "exp.toml").write_text(text)
+    assert main(["run", str(tmp_path / "exp.toml"), "--run-dir", str(tmp_path / "run"),
+                 "--dry-run"]) == 2
+    line = _error(capsys)
+    assert "1 file(s) absent for 1 episode(s): videos/chunk-000/observation.images.top/" in line
+    assert "[data].cameras" in line and not (tmp_path / "run").exists()

@@ -29,7 +29,7 @@ from collage.atomic import atomic_file, check_dir_location
 from collage.config import ExperimentConfig, StageResources, resolve_path
 from collage.data.episode import Dataset, Episode
 from collage.data.options import reader_options_for
-from collage.data.summary import ee_pos_note
+from collage.data.summary import ee_pos_note, missing_text
 from collage.errors import UserError
 from collage.experiment import stages
 from collage.experiment.executors import Event, make_backend, run_graph
@@ -240,12 +240,18 @@ class Runner:
                     )
 
     def _check_prior_matches_targets(self) -> None:
-        """Every prior dataset against every target: action dimension, the policy's
-        low-dim keys and cameras, fps where recorded. A mismatch the methods cannot train
-        through is one line naming both; otherwise (no method trains on or embeds prior
-        actions, frames resized by image_size, another fps) a warning."""
+        """Absent files first (LeRobot), then every prior dataset against every target:
+        action dimension, the policy's low-dim keys and cameras, fps where recorded. A
+        mismatch the methods cannot train through is one line naming both; otherwise (no
+        method trains on or embeds prior actions, frames resized by image_size, another
+        fps) a warning."""
         files, model = self.cfg.data.files, self.cfg.policy.model
         assert files is not None
+        for path, ds in self._opened.items():  # a stage would fail on them, after work
+            if absent := missing_text(ds):
+                raise UserError(f"{self.cfg.path}: [data]: {path}: {absent}; list the cameras "
+                                "to read in [data].cameras, or convert the episodes that are "
+                                "complete (collage convert --skip-missing)")
         strict = any(m.mixing != "target" for m in self.methods) or "br" in self.modalities()
         for t in files.targets:
             tds = self._opened[str(resolve_path(self.cfg, t).resolve())]
