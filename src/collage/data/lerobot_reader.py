@@ -547,8 +547,11 @@ def _select(root: Path, records: list[_LeRecord], options: ReaderOptions,
     if options.skip_missing and missing:
         kept = [r for r in records if f"episode_{r.episode:06d}" not in missing]
         if not kept:
+            cams = sorted({v.camera for r in records for v in r.videos if v.missing})
             raise UserError(f"{root}: --skip-missing leaves no episode (files are absent for "
-                            f"all {len(records)})")
+                            f"all {len(records)}; cameras with absent files: "
+                            f"{', '.join(cams) or 'none'}: --camera or --no-cameras reads "
+                            "without them)")
         warn_once(f"{root}:skipped", (
             f"{root}: --skip-missing: left out {len(missing)} of {len(records)} episodes "
             f"whose files are absent: {', '.join(list(missing)[:10])}"
