@@ -25,6 +25,7 @@ from collage.experiment.executors import Event
 from collage.experiment.report import write_report
 from collage.experiment.results import RunResults
 from collage.experiment.runner import Runner
+from collage.experiment.stages.data import Fold
 
 if importlib.util.find_spec("metaworld") is None:
     pytest.skip("Meta-World is an optional extra ('.[sim]')", allow_module_level=True)
@@ -336,3 +337,167 @@ def test_policies_reading_frozen_visual_features(
                 for p in (root / "cache" / "train").glob("*/policy/policy.pt")]
     visual = [p["policy"]["visual"] for p in policies if p["policy"].get("visual")]
     assert len(visual) == 2 and {v["encoder"] for v in visual} == {"efficientnet-lite0"}
+
+
+def test_learning_curve_points_are_snapshots_of_one_training(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    root, _, _ = first
+    text = _config(root / "cache", methods=("bc",)).replace(
+        "[eval]\n", "[eval]\nat_steps = [5, 20]\ncurve_episodes = 1\n")
+    results, events = _run(text, tmp_path / "run")
+    done = [e.node for e in events if e.status == "done"]
+    # One training (a new key: it keeps a snapshot), the final rollouts and one more point.
+    assert sorted(n.kind for n in done) == ["evaluate", "evaluate", "train"]
+    (train,) = [n for n in done if n.kind == "train"]
+    assert train.stage.snapshots == (5,)
+    (final,) = results.evaluations
+    (point,) = results.curve
+    assert (final.step, final.episodes) == (20, 2)
+    assert (point.step, point.episodes, point.method) == (5, 1, "bc")
+    # Adding rollouts to a point costs only its rollouts.
+    more = text.replace("curve_episodes = 1", "curve_episodes = 2")
+    _, events = _run(more, tmp_path / "run2")
+    assert {e.node.kind for e in events if e.status == "done"} == {"evaluate"}
+
+
+def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None:
+    text = _config(tmp_path / "cache", methods=("visual",)).replace(
+        'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\n')
+    results, events = _run(text, tmp_path / "run")
+    kinds = [e.node.kind for e in events if e.status == "done"]
+    assert kinds.count("generate") == 3 and "combine" in kinds
+    # The control's door-lock demos are in the prior: each segment's best visual match
+    # is one of them (at 32² with 2 prior tasks the runner-up may be door-open).
+    import pyarrow.parquet as pq
+
+    (retrieved,) = [e.output.path for e in events
+                    if e.node.kind == "retrieve" and e.output is not None]
+    matches = pq.read_table(retrieved / "matches.parquet").to_pylist()
+    best = [m["episode_key"] for m in matches if m["rank"] == 0]
+    assert best and all("door-lock/" in k for k in best), best
+    assert any("Positive control" in n for n in results.notes)
+    # The control's demonstrations are not D_target's: none of their actions are equal.
+    from collage.data.checks import actions_digest
+    from collage.experiment.stages.common import open_data
+
+    folders = {e.node.stage.name: e.output.path for e in events
+               if e.node.kind == "generate" and e.output is not None}
+    target = {actions_digest(ep) for ep in open_data(folders["door-lock"])}
+    control = {actions_digest(ep) for ep in open_data(folders["control"])}
+    assert len(control) == 3 and not target & control
+
+
+def test_a_control_from_the_targets_seed_is_refused() -> None:
+    from collage.errors import UserError
+
+    text = _config(Path("/tmp/unused"), methods=("visual",)).replace(
+        'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\ncontrol_seed = 0\n')
+    with pytest.raises(UserError, match="control_seed: 0 is the targets' seed"):
+        parse_config(text, "tiny.toml")
+
+
+def _digests(run_dir: Path) -> dict[str, str]:
+    """sha256 of every file a run wrote, by its path in the run folder, without what may
+    differ between identical runs: stage records (timings, pids), checksums.json (it
+    carries mtimes), the report, and results.json (timings)."""
+    import hashlib
+
+    skip = {"_stage.json", "checksums.json", "results.json", "config.toml"}
+    out = {}
+    for p in sorted(run_dir.rglob("*")):
+        rel = p.relative_to(run_dir)
+        if p.is_file() and p.name not in skip and "report" not in rel.parts:
+            out[str(rel)] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def test_same_inputs_give_the_same_bytes_in_another_run_folder(tmp_path: Path) -> None:
+    runs = []
+    for name in ("a", "b/deeper"):
+        run_dir = tmp_path / name
+        text = _config(run_dir / "cache", methods=("bc", "visual", "motion"), episodes=1)
+        results, _ = _run(text, run_dir)
+        runs.append((run_dir, results))
+    (a, res_a), (b, res_b) = runs
+    da, db = _digests(a), _digests(b)
+    assert len(da) > 20 and da.keys() == db.keys()
+    differ = sorted(k for k in da if da[k] != db[k])
+    assert not differ, differ
+    assert res_a.evaluations == res_b.evaluations
+    # No stage output names the cache or an attempt folder.
+    for p in (a / "cache").rglob("*.json"):
+        if p.name not in ("_stage.json", "checksums.json"):
+            assert str(a) not in p.read_text(), p
+
+
+def _ancestors_avoiding(node, target_key: str, stop_kind: str) -> bool:  # type: ignore[no-untyped-def]
+    """Whether every path from `node` up to the node `target_key` passes a `stop_kind`."""
+    if node.key == target_key:
+        return False
+    if node.kind == stop_kind:
+        return True
+    return all(_ancestors_avoiding(dep, target_key, stop_kind) for _, dep in node.inputs)
+
+
+def test_offline_folds_never_see_their_held_out_demo(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    root, _, _ = first
+    text = _config(root / "cache", methods=("bc", "visual", "collage")).replace(
+        "[eval]\n", "[eval]\noffline = true\n")
+    cfg = parse_config(text, "tiny.toml")
+    runner = Runner(cfg, tmp_path / "plan")
+    plan = runner.plan()
+    assert len(plan.offline) == 3 * 2  # methods × folds (one seed)
+    (target,) = [n for n in plan.graph if n.kind == "generate" and n.stage.name == "door-lock"]
+    for (_, method, _, fold), score in plan.offline.items():
+        policy, held = score.input("policy"), score.input("held_out")
+        assert held.stage.fold == fold and held.stage.held_out
+        # Segments, retrieval, weights and training reach the target only through the
+        # fold's own selection of the other demonstrations.
+        assert _ancestors_avoiding(policy, target.key, "fold"), method
+        folds = [n for n in _all_ancestors(policy) if n.kind == "fold"]
+        assert folds and all(n.stage == Fold(fold, held_out=False) for n in folds)
+    # The final (not offline) trainings are unchanged by adding offline evaluation.
+    base = Runner(parse_config(_config(root / "cache", methods=("bc", "visual", "collage")),
+                               "tiny.toml"), tmp_path / "base").plan()
+    assert {k: n.key for k, n in base.train.items()} == {k: n.key for k, n in plan.train.items()}
+
+
+def _all_ancestors(node):  # type: ignore[no-untyped-def]
+    seen, todo = {}, [node]
+    while todo:
+        n = todo.pop()
+        for _, dep in n.inputs:
+            if dep.key not in seen:
+                seen[dep.key] = dep
+                todo.append(dep)
+    return list(seen.values())
+
+
+def test_offline_scores_each_fold_on_its_held_out_demo(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    import math
+
+    root, _, _ = first
+    text = _config(root / "cache", methods=("bc", "visual")).replace(
+        "[eval]\n", "[eval]\nenv = \"none\"\n")
+    results, events = _run(text, tmp_path / "run")
+    assert not results.evaluations
+    records = sorted(results.offline, key=lambda r: (r.method, r.fold))
+    assert [(r.method, r.fold) for r in records] == [
+        ("bc", 0), ("bc", 1), ("visual", 0), ("visual", 1)]
+    for r in records:
+        assert r.anchors > 20
+        assert all(math.isfinite(v) for v in (r.log_likelihood, r.log_likelihood_chunk))
+        assert r.mse >= 0 and r.mse_chunk >= 0
+    # Different held-out demos (different lengths or actions) give different scores.
+    assert records[0] != records[1]
+    held = [e.output.path for e in events if e.node.kind == "fold" and e.node.stage.held_out
+            and e.output is not None]
+    from collage.experiment.stages.common import open_data
+
+    keys = sorted(ep.key for folder in held for ep in open_data(folder))
+    assert len(keys) == 2 and keys[0] != keys[1]

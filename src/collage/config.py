@@ -57,6 +57,18 @@ def _distinct(values: Sequence[Any], what: str) -> None:
 
 
 MethodName = Annotated[str, _known(METHODS, "method")]
+# `[data].relevant`: per target task, the prior tasks (Episode.task: a Meta-World task, else
+# the instruction) whose frames count as relevant to it in the report's retrieval
+# precision. Read by the report only, never by a stage (so it moves no stage key).
+Relevance = dict[str, Annotated[tuple[str, ...], Field(min_length=1)]]
+
+
+def _check_relevant(relevant: Mapping[str, Sequence[str]], targets: Sequence[str]) -> None:
+    for target, tasks in relevant.items():
+        if target not in targets:
+            raise ValueError(f"relevant: {target!r} is not a target task (targets: "
+                             f"{', '.join(targets)})")
+        _distinct(tuple(tasks), f"relevant.{target}: task")
 ModalityName = Annotated[str, _known(MODALITIES, "modality")]
 
 
@@ -101,13 +113,33 @@ class MetaWorldDataConfig:
     image_size: Annotated[int, Field(ge=8, le=512)] = 64
     camera: str = ""  # "" = the generator's default camera
     seed: int = 0
+    # A positive control (opt-in): the prior also holds this many demonstrations of each
+    # target task itself, generated from `control_seed` (default seed + 1), so they are
+    # other demonstrations than D_target's. 0: off, and a target task in the prior is
+    # refused.
+    control_demos: Annotated[int, Field(ge=0)] = 0
+    control_seed: int | None = None
+    relevant: Relevance = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _distinct(self.prior_tasks, "prior_tasks: task")
         _distinct(self.target_tasks, "target_tasks: task")
         overlap = [t for t in self.target_tasks if t in self.prior_tasks]
         if overlap:
-            raise ValueError(f"target_tasks: {overlap[0]!r} is also a prior task")
+            raise ValueError(
+                f"target_tasks: {overlap[0]!r} is also a prior task (a positive control "
+                "adds the targets' own demonstrations with control_demos instead)")
+        _check_relevant(self.relevant, self.target_tasks)
+        if self.control_seed is not None and not self.control_demos:
+            raise ValueError("control_seed: set only with control_demos")
+        if self.control_demos and self.resolved_control_seed == self.seed:
+            raise ValueError(
+                f"control_seed: {self.seed} is the targets' seed, so the control's "
+                "demonstrations would be D_target's own (copies retrieved for themselves)")
+
+    @property
+    def resolved_control_seed(self) -> int:
+        return self.seed + 1 if self.control_seed is None else self.control_seed
 
 
 @settings
@@ -133,6 +165,7 @@ class FilesDataConfig:
     action_keys: tuple[str, ...] = ()
     instruction_keys: tuple[str, ...] = ()
     split: str = ""
+    relevant: Relevance = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -195,6 +228,27 @@ class EvalConfig:
     suite: Annotated[str, _known(LIBERO_SUITES, "LIBERO suite")] | None = None
     settle_steps: Annotated[int, Field(ge=0)] = 10  # LIBERO: no-op steps before control
     video: bool = False
+    # Learning curves: also roll out the training's snapshots at these steps (each at
+    # most [policy.train].steps; the last step is the final policy, always evaluated).
+    # Every point is a checkpoint of the one training, with its schedule over all steps.
+    at_steps: tuple[Annotated[int, Field(ge=1)], ...] = ()
+    # rollouts at the snapshots before the last step (None: `episodes`)
+    curve_episodes: Annotated[int, Field(ge=1)] | None = None
+    # Offline evaluation: leave-one-out over D_target, every fold's segments, retrieval,
+    # weights and policies from the other demonstrations, scored on the held-out one.
+    # None: on exactly when env = "none" (nothing else compares the methods then).
+    offline: bool | None = None
+
+    @property
+    def offline_on(self) -> bool:
+        return self.env == "none" if self.offline is None else self.offline
+
+    def __post_init__(self) -> None:
+        _distinct(self.at_steps, "at_steps: step")
+
+    def snapshot_steps(self, steps: int) -> tuple[int, ...]:
+        """The curve's points before the final step, in order."""
+        return tuple(sorted(s for s in self.at_steps if s < steps))
 
 
 @settings
@@ -297,6 +351,13 @@ def parse_config(
             f"{path}: [eval]: env = 'libero' needs [data].source = 'files' (your LIBERO "
             "datasets) and [eval].suite (e.g. 'libero_10')"
         )
+    if evaluation.at_steps and max(evaluation.at_steps) > policy.train.steps:
+        raise UserError(
+            f"{path}: [eval].at_steps: {max(evaluation.at_steps)} is beyond [policy.train]."
+            f"steps = {policy.train.steps} (a curve's points are checkpoints of that training)"
+        )
+    if evaluation.at_steps and evaluation.env == "none":
+        raise UserError(f"{path}: [eval].at_steps: needs rollouts; [eval].env is 'none'")
     if evaluation.env == "metaworld" and data.source != "metaworld":
         raise UserError(
             f"{path}: [eval].env: 'metaworld' rollouts need [data].source = 'metaworld' (the "
@@ -398,6 +459,10 @@ def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
     names = [target_name(p) for p in files.targets]
     if len(set(names)) != len(names):
         raise UserError(f"{where}.targets: two targets share a file name")
+    try:
+        _check_relevant(files.relevant, names)
+    except ValueError as err:
+        raise UserError(f"{where}.{err}") from None
     return DataConfig(source=source, files=files)
 
 
