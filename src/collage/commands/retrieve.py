@@ -238,6 +238,7 @@ def retrieve_command(
         if (note := ee_pos_note(target_ds)) is not None:
             log.warning("%s: %s", target, note)
         segments = segment_episodes([ep.ee_pos for ep in episodes], seg_params)
+    notes: list[str] = []
     matches = retrieve(
         kind,
         RetrievalInputs(
@@ -253,6 +254,7 @@ def retrieve_command(
             progress=progress,
         ),
         checked,
+        notes,
     )
     # The matches table and the retrieved set belong together: both are written under
     # temporary names and renamed only when both are complete, the table last.
@@ -275,6 +277,8 @@ def retrieve_command(
     )
     if retrieved:
         click.echo(f"{retrieved}: retrieved set, {len(matches)} windows")
+    for note in notes:  # the fallbacks the retrieval took
+        click.echo(f"note: {note}")
 
 
 @click.group("bench")

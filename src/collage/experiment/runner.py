@@ -27,7 +27,7 @@ from collage.config import ExperimentConfig, StageResources, resolve_path
 from collage.data.checks import actions_digest
 from collage.data.episode import Dataset, Episode
 from collage.data.options import reader_options_for
-from collage.data.summary import ee_pos_note
+from collage.data.summary import ee_pos_note, missing_text
 from collage.errors import UserError
 from collage.experiment import stages
 from collage.experiment.executors import Event, make_backend, run_graph
@@ -203,6 +203,7 @@ class Runner:
         self._check_copies(priors)
         self._check_lengths(priors)
         self._check_cameras(priors)
+        self._check_prior_matches_targets()
         if self.cfg.eval.env == "libero":
             self._match_libero_tasks()
 
@@ -312,6 +313,33 @@ class Runner:
                     "%s: the %s modality averages different cameras in the prior and the "
                     "targets (%s); their embeddings compare different views. Set "
                     "[features.%s].cameras to the cameras to compare", where, name, sets, name)
+
+    def _check_prior_matches_targets(self) -> None:
+        """Absent files first (LeRobot), then every prior dataset against every target:
+        action dimension, the policy's low-dim keys and cameras, fps where recorded. A
+        mismatch the methods cannot train through is one line naming both; otherwise (no
+        method trains on or embeds prior actions, frames resized by image_size, another
+        fps) a warning."""
+        files, model = self.cfg.data.files, self.cfg.policy.model
+        assert files is not None
+        for path, ds in self._opened.items():  # a stage would fail on them, after work
+            if absent := missing_text(ds):
+                raise UserError(f"{self.cfg.path}: [data]: {path}: {absent}; list the cameras "
+                                "to read in [data].cameras, or convert the episodes that are "
+                                "complete (collage convert --skip-missing)")
+        strict = any(not m.mix.target_only for m in self.methods) or "br" in self.modalities()
+        for t in files.targets:
+            tds = self._opened[str(resolve_path(self.cfg, t).resolve())]
+            for q in files.prior:
+                qds = self._opened[str(resolve_path(self.cfg, q).resolve())]
+                hard, soft = _mismatches(qds, tds, model.obs_keys, model.cameras,
+                                         model.image_size)
+                both = f"[data].prior {q} and [data].targets {t}"
+                if hard and strict:
+                    raise UserError(f"{self.cfg.path}: {both} do not match: "
+                                    f"{'; '.join(hard)} (prior vs target)")
+                for text in (hard if not strict else []) + soft:
+                    log.warning("%s: %s: %s (prior vs target)", self.cfg.path, both, text)
 
     def _check_needs(self, ep: Episode, path: str) -> None:
         """Each modality a method uses against what the data carries; one line that names
@@ -699,7 +727,8 @@ class Runner:
         for (task, name), node in plan.retrieve.items():
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
-                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"])))
+                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"]),
+                                                    tuple(s.get("notes", ()))))
         res.precision = self._set_precisions(plan, outputs)
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
@@ -805,6 +834,40 @@ class DryRunRow:
     resources: Resources
     inputs: Sequence[str]
 
+
+def _mismatches(prior: Dataset, target: Dataset, obs_keys: Sequence[str],
+                cameras: Sequence[str], image_size: int) -> tuple[list[str], list[str]]:
+    """(what training on both cannot bridge, what it can) between two datasets' first
+    episodes: shapes only, no pixels are read."""
+    p, t = prior[0], target[0]
+    hard, soft = [], []
+    pa, ta = p.actions.shape[1:], t.actions.shape[1:]
+    if pa != ta:
+        hard.append(f"actions are {_dims(pa)} vs {_dims(ta)}")
+    for key in obs_keys:
+        shapes = [ep.ee_pos.shape[1:] if key == "ee_pos" else
+                  (ep.low_dim[key].shape[1:] if key in ep.low_dim else None) for ep in (p, t)]
+        if shapes[0] != shapes[1]:
+            hard.append(f"obs key {key!r} is " + " vs ".join(
+                "absent" if s is None else _dims(s) for s in shapes))
+    for cam in cameras:
+        sizes = [tuple(ep.cameras[cam].rgb.shape[1:3]) if cam in ep.cameras
+                 and ep.cameras[cam].rgb is not None else None for ep in (p, t)]
+        if sizes[0] == sizes[1]:
+            continue
+        text = f"camera {cam!r} is " + " vs ".join(
+            "absent" if s is None else "x".join(map(str, s)) for s in sizes)
+        (soft if image_size and None not in sizes else hard).append(
+            text + (f" (both resized to {image_size}x{image_size})" if image_size else ""))
+    pf, tf = prior.meta.get("fps"), target.meta.get("fps")
+    if pf and tf and abs(float(pf) - float(tf)) > 1e-6:
+        soft.append(f"recorded at {float(pf):g} vs {float(tf):g} fps (an action chunk or a "
+                    "retrieved segment spans different times)")
+    return hard, soft
+
+
+def _dims(shape: Sequence[int]) -> str:
+    return "x".join(map(str, shape)) + "-d" if shape else "scalar"
 
 
 
