@@ -154,7 +154,7 @@ def main() -> None:
     ap.add_argument("--json", help="also write the figures here")
     args = ap.parse_args()
 
-    from collage.config import load_config
+    from collage.experiment.config import load_config
     from collage.experiment.runner import Runner
 
     cfg = load_config(args.config, overrides=('run.device="cuda"', *args.set))

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from collage.cli import main
-from collage.config import load_config, parse_config
 from collage.errors import UserError
+from collage.experiment.config import load_config, parse_config
 from collage.experiment.demo import DEMO_CONFIG
 
 REPO = Path(__file__).resolve().parents[1]

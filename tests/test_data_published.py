@@ -202,7 +202,7 @@ def test_a_wrong_ee_pos_key_fails_instead_of_falling_back(tmp_path: Path) -> Non
 
 
 def test_config_data_table_gives_the_same_reader_options() -> None:
-    from collage.config import FilesDataConfig
+    from collage.experiment.config import FilesDataConfig
 
     files = FilesDataConfig(prior=("p",), targets=("t",), cameras=("top",),
                             image_orientation="rotate-180", ee_pos_keys=("tcp",),

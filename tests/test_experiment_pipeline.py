@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from collage.config import parse_config
+from collage.experiment.config import parse_config
 from collage.experiment.executors import Event
 from collage.experiment.report import write_report
 from collage.experiment.results import RunResults

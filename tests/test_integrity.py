@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collage import integrity
+from collage import cache_verify, integrity
 from collage.cli import main
 from collage.errors import UserError
 from collage.experiment.store import StageStore
@@ -166,7 +166,7 @@ def test_entries_committed_without_mtimes_stay_readable(
     manifest.write_text(json.dumps(doc))  # as written before mtimes were recorded
     _touch_later(root / "vectors.npy")
     assert load_embeddings(root) is not None
-    assert integrity.verify_tree(tmp_path) == ([root], [])
+    assert cache_verify.verify_tree(tmp_path) == ([root], [])
 
 
 def test_a_missing_manifest_is_damage(tmp_path: Path, visual,  # type: ignore[no-untyped-def]

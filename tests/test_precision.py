@@ -109,7 +109,7 @@ def _config(extra: str) -> str:
 
 
 def test_relevant_is_validated() -> None:
-    from collage.config import parse_config
+    from collage.experiment.config import parse_config
 
     cfg = parse_config(_config("relevant = { 'door-lock' = ['door-open', 'reach'] }"))
     assert cfg.data.metaworld is not None
@@ -125,7 +125,7 @@ def test_relevant_is_validated() -> None:
 
 
 def test_relevant_of_user_files_names_their_targets(tmp_path: Path) -> None:
-    from collage.config import parse_config
+    from collage.experiment.config import parse_config
 
     text = ("[data]\nsource = 'files'\nprior = ['prior.hdf5']\n"
             "targets = ['KITCHEN_3_demo.hdf5']\n[eval]\nenv = 'none'\n")
@@ -151,8 +151,8 @@ def test_runner_collects_each_sets_precision_without_moving_a_key(
 ) -> None:
     """Runner.collect reads each retrieve stage's matches and the prior's labels (opened
     once); the relevant map moves no stage key."""
-    from collage.config import parse_config
     from collage.experiment import stages
+    from collage.experiment.config import parse_config
     from collage.experiment.runner import Runner
     from collage.experiment.stages.common import write_json
     from collage.experiment.store import StageOutput

@@ -193,7 +193,7 @@ def test_a_damaged_entry_is_found_and_rebuilt(tmp_path: Path) -> None:
     (out.path / "n.txt").write_text("8")  # same size, other content
     assert store.verify(node.kind, node.key) == [
         "n.txt does not match its checksum (changed or corrupt)"]
-    from collage.integrity import verify_tree
+    from collage.cache_verify import verify_tree
 
     entries, problems = verify_tree(tmp_path)
     assert entries == [out.path] and [p.kind for p in problems] == ["stage"]

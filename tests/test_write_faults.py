@@ -238,7 +238,8 @@ def test_cache_verify_finds_a_changed_byte(tmp_path: Path, visual,  # type: igno
 
 def test_verify_tree_takes_any_folder_with_a_manifest(tmp_path: Path) -> None:
     """How a stage-cache entry plugs in: write checksums.json before its completion mark."""
-    from collage.integrity import verify_tree, write_manifest
+    from collage.cache_verify import verify_tree
+    from collage.integrity import write_manifest
 
     entry = tmp_path / "cache" / "train" / "k1"
     entry.mkdir(parents=True)

@@ -29,7 +29,7 @@ DEMO = "collage demo"  # the config the demo command embeds
 
 def planned_keys() -> dict[str, dict[str, str]]:
     """{config: {"<kind> <label>": key}} for every stage of each config's plan."""
-    from collage.config import load_config, parse_config
+    from collage.experiment.config import load_config, parse_config
     from collage.experiment.demo import DEMO_CONFIG
     from collage.experiment.runner import Runner
 

@@ -24,8 +24,8 @@ def verify_command(path: Path, quick: bool) -> None:
     an entry without its checksums.json is damaged), 2 when PATH holds no entries; a
     damaged entry is rebuilt by the next `collage embed` or `collage run` that needs it.
     """
+    from collage.cache_verify import verify_tree
     from collage.errors import UserError
-    from collage.integrity import verify_tree
 
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")

@@ -75,7 +75,7 @@ def run_experiment(
     import sys
 
     from collage.commands.run_view import RunView
-    from collage.config import load_config, parse_config
+    from collage.experiment.config import load_config, parse_config
     from collage.experiment.report import format_table_text, write_report
     from collage.experiment.runner import Runner
 

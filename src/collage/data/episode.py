@@ -10,12 +10,11 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from collage.data.fingerprint import StoredBytes
+from collage.data.fingerprint import StoredBytes, episode_digest, fingerprint, parse_streams
 
 Index = int | slice | np.ndarray | Sequence[int]
 
@@ -128,7 +127,6 @@ class Episode:
 
 def episode_fingerprint(ep: Episode) -> str:
     """Content hash of every stream of an episode (see `collage.data.fingerprint`)."""
-    from collage.data.fingerprint import episode_digest
 
     return episode_digest(ep)
 
@@ -177,7 +175,6 @@ class Dataset(Sequence[Episode]):
         """Fingerprint of `streams` only (None: all; names in
         `collage.data.fingerprint.ALL_STREAMS`, or `low_dim/<key>`) of `cameras` (None:
         every camera). An encoder's `reads()` names its streams."""
-        from collage.data.fingerprint import fingerprint, parse_streams
 
         key = (parse_streams(streams), None if cameras is None else tuple(cameras))
         if key not in self._fingerprints:

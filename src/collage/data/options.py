@@ -223,7 +223,7 @@ def format_ranges(values: Sequence[int]) -> str:
 
 
 def reader_options_for(data: Any) -> ReaderOptions:
-    """The reader options of a config's `[data]` table (`collage.config.FilesDataConfig`
+    """The reader options of a config's `[data]` table (`collage.experiment.config.FilesDataConfig`
     or anything with its field names): cameras, image_orientation, ee_pos_keys,
     state_keys, action_keys, instruction_keys, split."""
     return ReaderOptions.from_settings(**{

@@ -501,7 +501,7 @@ def _fmt_num(x: float | None, signed: bool = False) -> str:
 def offline_blocks(results: RunResults, stats: Statistics) -> list[
         tuple[str, list[str], list[list[str]], list[list[str]]]]:
     """Per metric: (title, columns, cell rows, difference rows)."""
-    from collage.experiment.results import OFFLINE_METRICS
+    from collage.experiment.stats import OFFLINE_METRICS
 
     if not stats.offline:
         return []

@@ -18,16 +18,14 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from collage.atomic import atomic_file
 from collage.errors import UserError
 from collage.experiment.precision import SetPrecision
-
-if TYPE_CHECKING:
-    from collage.experiment.stats import Statistics
+from collage.experiment.stats import VERSION, Statistics, compute_statistics
 
 RESULTS_FILE = "results.json"
 PREVIEW_DIR = "previews"
@@ -91,17 +89,12 @@ class EvalRecord:
         )
 
 
-# OfflineRecord's scores: log-likelihoods (higher is better), squared errors (lower).
-OFFLINE_METRICS = ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk")
-HIGHER_IS_BETTER = {"log_likelihood": True, "log_likelihood_chunk": True, "mse": False,
-                    "mse_chunk": False}
-
-
 @dataclass(frozen=True)
 class OfflineRecord:
     """One policy of offline evaluation: target task × method × seed × fold, scored on the
     fold's held-out target demonstration (collage.policy.offline: log-likelihoods in raw
-    action units, higher is better; squared action errors, lower is better)."""
+    action units, higher is better; squared action errors, lower is better; the names are
+    collage.experiment.stats.OFFLINE_METRICS)."""
 
     task: str
     method: str
@@ -245,8 +238,6 @@ class RunResults:
     statistics: Statistics | None = None
 
     def save(self, run_dir: Path) -> Path:
-        from collage.experiment.stats import compute_statistics
-
         self.statistics = compute_statistics(self)
         path = Path(run_dir) / RESULTS_FILE
         with atomic_file(path, overwrite=True) as tmp:
@@ -258,8 +249,6 @@ class RunResults:
         path = Path(run_dir) / RESULTS_FILE
         if not path.is_file():
             raise UserError(f"{run_dir}: not a run folder (no {RESULTS_FILE})")
-        from collage.experiment.stats import VERSION, Statistics
-
         try:
             raw = json.loads(path.read_text())
             if not isinstance(raw, dict):

@@ -23,13 +23,13 @@ from pathlib import Path
 from typing import Any
 
 from collage.atomic import atomic_file, check_dir_location
-from collage.config import ExperimentConfig, StageResources, resolve_path
 from collage.data.checks import actions_digest
 from collage.data.episode import Dataset, Episode
 from collage.data.options import reader_options_for
 from collage.data.summary import ee_pos_note, missing_text
 from collage.errors import UserError
 from collage.experiment import stages
+from collage.experiment.config import ExperimentConfig, StageResources, resolve_path
 from collage.experiment.executors import Event, make_backend, run_graph
 from collage.experiment.graph import Graph, Label, Node, Resources
 from collage.experiment.methods import FUSE, METHODS, Method, RetrievedSet, retrieved_sets_for

@@ -52,14 +52,19 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from statistics import NormalDist
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from collage.experiment.methods import METHODS
-from collage.experiment.results import OFFLINE_METRICS, EvalRecord, RunResults
+
+if TYPE_CHECKING:  # records are read, never made, here: results.py builds on this module
+    from collage.experiment.results import EvalRecord, RunResults
 
 VERSION = 2
+# The scores of an OfflineRecord (collage.policy.offline): log-likelihoods in raw action
+# units (higher is better) and squared action errors (lower is better).
+OFFLINE_METRICS = ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk")
 AVERAGE = "Avg."  # the `task` of the average over tasks (the report's last column)
 CONFIDENCE = 0.95
 RESAMPLES = 10_000
@@ -156,7 +161,7 @@ class PrecisionRank:
 @dataclass(frozen=True)
 class OfflineCell:
     """One method on one task (or AVERAGE) in offline evaluation: the mean of `metric`
-    (collage.experiment.results.OFFLINE_METRICS) over its held-out folds and training
+    (OFFLINE_METRICS) over its held-out folds and training
     seeds, with the seeds+folds bootstrap interval (seeds, then folds within each)."""
 
     method: str
