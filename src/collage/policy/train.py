@@ -458,18 +458,10 @@ def train_final(
     with `visual_features` reads its vectors from `features` (else from the run's
     data.target_features / prior_features).
     """
-    from collage.policy.text import resolve_text_encoder
-    from collage.progress import bar as progress_bar
-
-    if not run.out:
-        raise UserError("out: missing (the output folder of the run)")
-    out = Path(run.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: is a file, expected the run's output folder (--out)")
-    check_dir_location(out)
-    final = out / "policy.pt"
-    if final.exists():
-        raise UserError(f"{final}: already exists (the run is complete; choose another --out)")
+    out = _output_folder(run)
+    if bad := sorted(s for s in set(snapshots) if not 0 < s < run.train.steps):
+        raise UserError(f"snapshots: step {bad[0]} is not between 0 and train.steps = "
+                        f"{run.train.steps} (the last step is policy.pt itself)")
     features = run_features(run, features)
     if identity is None:
         identity = data_identity(target, retrieved, prior)
@@ -481,44 +473,18 @@ def train_final(
         raise UserError(f"{out}: exists and is not a training run folder; choose another --out")
     if existing and not resume:
         raise UserError(f"{out}: holds checkpoints of an earlier run; resume it or use a new --out")
-
     if run.train.num_threads:
         torch.set_num_threads(run.train.num_threads)
     if run.train.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"train.device: {run.train.device!r} requested but CUDA is not available")
-
     if note := warmup_note(run.optim, run.train.steps):
         log.warning("%s", note)
-    index = features.open(run.model) if features is not None else None
-    data = assemble(run, target, retrieved, prior, progress=progress, features=index)
-    encoder = text_encoder or resolve_text_encoder(text_encoder_name)
-    emb = encode_instructions(data.store.instructions, encoder, run.model.text_dim)
-    spec = make_spec(run.model, data.store, emb, text_encoder_name, visual=data.visual)
-    source = make_source(data.store, spec.norm, emb, run.model)
-    sampler = MixtureSampler(data.groups, data.weights, seed=run.train.seed)
-    trainer = Trainer(
-        spec, source, sampler, run.optim, run.train.steps, run.train.batch_size,
-        run.train.seed, run.train.device,
-    )
+
+    data, trainer = _trainer(run, target, retrieved, prior, features, text_encoder,
+                             text_encoder_name, progress)
     make_dir(out)
-    metrics = out / "metrics.jsonl"
     if existing:
-        state = torch.load(existing[-1], map_location=trainer.device, weights_only=False)
-        if state.get("config_digest") != digest:
-            raise UserError(
-                f"{out}: its checkpoints come from a different configuration; use a new --out"
-            )
-        trainer.load_state_dict(state["trainer"])
-        log.info("resumed %s at step %d", out, trainer.step_count)
-        # Drop metrics logged after the checkpoint so the log matches an unbroken run.
-        kept = []
-        if metrics.exists():
-            kept = [
-                line for line in metrics.read_text().splitlines()
-                if line.strip() and json.loads(line)["step"] <= trainer.step_count
-            ]
-        with atomic_file(metrics, overwrite=True) as tmp:
-            tmp.write_text("".join(line + "\n" for line in kept))
+        _resume(out, trainer, existing[-1], digest)
     else:
         # No absolute paths: the folder may be an attempt that is renamed when committed.
         recorded = {k: v for k, v in to_dict(run).items() if k != "out"}
@@ -527,16 +493,85 @@ def train_final(
                                        "weights": data.weights,
                                        "features": features.identity() if features else None},
                                       indent=2))
-        metrics.write_text("")  # a run stopped before its first checkpoint starts over
+        (out / "metrics.jsonl").write_text("")  # stopped before its first checkpoint: anew
+    _loop(trainer, run, out, digest, set(snapshots), progress, on_step)
+    final = out / "policy.pt"
+    _save_torch(_policy_file(trainer, digest), final, overwrite=False)
+    log.info("wrote %s", final)
+    return final
+
+
+def _output_folder(run: RunConfig) -> Path:
+    """`run.out`, checked: a folder (or nothing yet) in a writable place, not complete."""
+    if not run.out:
+        raise UserError("out: missing (the output folder of the run)")
+    out = Path(run.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file, expected the run's output folder (--out)")
+    check_dir_location(out)
+    if (out / "policy.pt").exists():
+        raise UserError(f"{out / 'policy.pt'}: already exists (the run is complete; choose "
+                        "another --out)")
+    return out
+
+
+def _trainer(
+    run: RunConfig, target: Dataset, retrieved: Sequence[Dataset], prior: Dataset | None,
+    features: FrozenFeatures | None, text_encoder: TextEncoder | None, text_encoder_name: str,
+    progress: bool,
+) -> tuple[TrainingData, Trainer]:
+    """The run's data in one store, its policy spec and a Trainer at step 0."""
+    from collage.policy.text import resolve_text_encoder
+
+    index = features.open(run.model) if features is not None else None
+    data = assemble(run, target, retrieved, prior, progress=progress, features=index)
+    encoder = text_encoder or resolve_text_encoder(text_encoder_name)
+    emb = encode_instructions(data.store.instructions, encoder, run.model.text_dim)
+    spec = make_spec(run.model, data.store, emb, text_encoder_name, visual=data.visual)
+    source = make_source(data.store, spec.norm, emb, run.model)
+    sampler = MixtureSampler(data.groups, data.weights, seed=run.train.seed)
+    return data, Trainer(spec, source, sampler, run.optim, run.train.steps,
+                         run.train.batch_size, run.train.seed, run.train.device)
+
+
+def _resume(out: Path, trainer: Trainer, checkpoint: Path, digest: str) -> None:
+    """Load the latest checkpoint of the same configuration; trim the metrics log to it."""
+    state = torch.load(checkpoint, map_location=trainer.device, weights_only=False)
+    if state.get("config_digest") != digest:
+        raise UserError(
+            f"{out}: its checkpoints come from a different configuration; use a new --out")
+    trainer.load_state_dict(state["trainer"])
+    log.info("resumed %s at step %d", out, trainer.step_count)
+    # Drop metrics logged after the checkpoint so the log matches an unbroken run.
+    metrics = out / "metrics.jsonl"
+    kept = []
+    if metrics.exists():
+        kept = [line for line in metrics.read_text().splitlines()
+                if line.strip() and json.loads(line)["step"] <= trainer.step_count]
+    with atomic_file(metrics, overwrite=True) as tmp:
+        tmp.write_text("".join(line + "\n" for line in kept))
+
+
+def _policy_file(trainer: Trainer, digest: str, *, resumable: bool = False) -> dict[str, Any]:
+    """What a checkpoint holds: the policy (spec and weights), its step and configuration
+    digest, and with `resumable` the trainer's whole state."""
+    doc = {"format": CHECKPOINT_FORMAT, "policy": trainer.spec.to_dict(),
+           "model": trainer.model.state_dict(), "step": trainer.step_count,
+           "config_digest": digest}
+    if resumable:
+        doc["trainer"] = trainer.state_dict()
+    return doc
+
+
+def _loop(trainer: Trainer, run: RunConfig, out: Path, digest: str, snapshots: set[int],
+          progress: bool, on_step: Callable[[dict[str, float]], None] | None) -> None:
+    """Steps to train.steps: the metrics log, snapshots, rotating resume checkpoints."""
+    from collage.progress import bar as progress_bar
 
     cfg = run.train
-    wanted = set(snapshots)
-    if bad := sorted(s for s in wanted if not 0 < s < cfg.steps):
-        raise UserError(f"snapshots: step {bad[0]} is not between 0 and train.steps = "
-                        f"{cfg.steps} (the last step is policy.pt itself)")
-    bar = progress_bar(total=cfg.steps, initial=trainer.step_count, desc="training", unit="step",
-               disable=not progress)
-    with metrics.open("a") as log_file:
+    bar = progress_bar(total=cfg.steps, initial=trainer.step_count, desc="training",
+                       unit="step", disable=not progress)
+    with (out / "metrics.jsonl").open("a") as log_file:
         while trainer.step_count < cfg.steps:
             m = trainer.step()
             bar.update(1)
@@ -545,31 +580,13 @@ def train_final(
                 log_file.write(json.dumps(m) + "\n")
                 log_file.flush()
                 bar.set_postfix(loss=f"{m['loss']:.3f}", nll=f"{m['nll']:.3f}")
-            if step in wanted:
-                _save_torch(
-                    {"format": CHECKPOINT_FORMAT, "policy": spec.to_dict(),
-                     "model": trainer.model.state_dict(), "step": step,
-                     "config_digest": digest},
-                    snapshot_path(out, step),
-                )
+            if step in snapshots:
+                _save_torch(_policy_file(trainer, digest), snapshot_path(out, step))
             if step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                _save_torch(
-                    {"format": CHECKPOINT_FORMAT, "policy": spec.to_dict(),
-                     "model": trainer.model.state_dict(), "step": step,
-                     "config_digest": digest, "trainer": trainer.state_dict()},
-                    out / "checkpoints" / f"step_{step:08d}.pt",
-                )
+                _save_torch(_policy_file(trainer, digest, resumable=True),
+                            out / "checkpoints" / f"step_{step:08d}.pt")
                 for old in _checkpoints(out)[: -cfg.keep_checkpoints]:
                     old.unlink()
             if on_step is not None:
                 on_step(m)
     bar.close()
-    _save_torch(
-        {"format": CHECKPOINT_FORMAT, "policy": spec.to_dict(),
-         "model": trainer.model.state_dict(), "step": trainer.step_count,
-         "config_digest": digest},
-        final,
-        overwrite=False,
-    )
-    log.info("wrote %s", final)
-    return final
