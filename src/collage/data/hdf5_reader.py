@@ -234,15 +234,8 @@ def _index_demo(
     # Only the members we use: LIBERO demos also hold robot_states, ...
     wanted = (*options.action_keys, "obs", "camera", "rewards", "dones", "states")
     members = {k: m for k in wanted if (m := _member(gid, k)) is not None}
-    action_key = next((k for k in options.action_keys if k in members), None)
-    if action_key is None or not isinstance(members[action_key], h5py.h5d.DatasetID):
-        raise UserError(f"{dwhere}: missing required key 'actions'")
-    a_shape = members[action_key].shape
-    if len(a_shape) != 2:
-        raise UserError(f"{dwhere}: actions must be [T, A], got shape {a_shape}")
+    action_key, a_shape = _actions(members, options, dwhere)
     t = int(a_shape[0])
-    if t == 0:
-        raise UserError(f"{dwhere}: empty episode (0 steps)")
     states_id = members.get("states")
     has_states = isinstance(states_id, h5py.h5d.DatasetID)
     if has_states and (len(states_id.shape) != 2 or states_id.shape[0] != t):
@@ -251,7 +244,60 @@ def _index_demo(
         )
     obs_id = members.get("obs")
     obs = _members(obs_id) if isinstance(obs_id, h5py.h5g.GroupID) else {}
-    base = f"data/{demo}/obs/"
+    shapes = _obs_shapes(obs, t, dwhere)
+    ee_key, ee_from_state = _ee_key(shapes, options, dwhere)
+    cams, low_dim = _streams(shapes, ee_key, ee_from_state, members, demo, options, dwhere)
+    instruction, instruction_source, task = _instruction(gid, file_instruction, env_name,
+                                                         where, dwhere)
+    key = f"{key_prefix}{_attr(gid, 'key') or demo}"
+    return _DemoRecord(
+        file=where,
+        demo=demo,
+        key=key,
+        length=t,
+        instruction=str(instruction),
+        task=str(task),
+        action_key=action_key,
+        action_dim=tuple(int(x) for x in a_shape[1:]),
+        ee_key=ee_key,
+        ee_from_state=ee_from_state,
+        low_dim=tuple(low_dim),
+        cameras=tuple(
+            (
+                cam,
+                _CameraIndex(
+                    rgb=entry.get("rgb"),
+                    depth=entry.get("depth"),
+                    seg=entry.get("seg"),
+                    intrinsics=entry.get("intrinsics"),
+                    extrinsics=entry.get("extrinsics"),
+                ),
+            )
+            for cam, entry in sorted(cams.items())
+        ),
+        instruction_source=instruction_source,
+        extras=_extras(members, t, dwhere),
+        states=has_states,
+    )
+
+
+def _actions(members: dict[str, Any], options: ReaderOptions, dwhere: str
+             ) -> tuple[str, tuple[int, ...]]:
+    """The demo's action key and its [T, A] shape (T > 0)."""
+    action_key = next((k for k in options.action_keys if k in members), None)
+    if action_key is None or not isinstance(members[action_key], h5py.h5d.DatasetID):
+        raise UserError(f"{dwhere}: missing required key 'actions'")
+    a_shape = members[action_key].shape
+    if len(a_shape) != 2:
+        raise UserError(f"{dwhere}: actions must be [T, A], got shape {a_shape}")
+    if int(a_shape[0]) == 0:
+        raise UserError(f"{dwhere}: empty episode (0 steps)")
+    return action_key, tuple(int(x) for x in a_shape)
+
+
+def _obs_shapes(obs: dict[str, Any], t: int, dwhere: str
+                ) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Shape and dtype of every obs/ dataset, each `t` steps long."""
     shapes: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
     for name in sorted(obs):
         if not isinstance(obs[name], h5py.h5d.DatasetID):
@@ -264,6 +310,12 @@ def _index_demo(
                 f"(actions and observations differ in length)"
             )
         shapes[name] = (shape, obs[name].dtype)
+    return shapes
+
+
+def _ee_key(shapes: dict[str, tuple[tuple[int, ...], np.dtype]], options: ReaderOptions,
+            dwhere: str) -> tuple[str, bool]:
+    """The end-effector position's obs key, and whether it is a state's first 3 entries."""
     ee_key = next((k for k in options.ee_candidates if k in shapes), None)
     ee_from_state = False
     if ee_key is None and options.state_fallback:
@@ -279,6 +331,15 @@ def _index_demo(
         )
     if not ee_from_state and shapes[ee_key][0][1:] != (3,):
         raise UserError(f"{dwhere}: obs/{ee_key} must be [T, 3], got {shapes[ee_key][0]}")
+    return ee_key, ee_from_state
+
+
+def _streams(
+    shapes: dict[str, tuple[tuple[int, ...], np.dtype]], ee_key: str, ee_from_state: bool,
+    members: dict[str, Any], demo: str, options: ReaderOptions, dwhere: str,
+) -> tuple[dict[str, dict[str, Any]], list[tuple[str, tuple[int, ...]]]]:
+    """The wanted cameras' streams and matrices, and the low-dim observations."""
+    base = f"data/{demo}/obs/"
     cams: dict[str, dict[str, Any]] = {}
     all_cams: set[str] = set()
     low_dim = []
@@ -315,6 +376,11 @@ def _index_demo(
                 if mat in ("intrinsics", "extrinsics"):
                     entry[mat] = f"data/{demo}/camera/{cam}/{mat}"
     options.missing_cameras(sorted(all_cams), dwhere)
+    return cams, low_dim
+
+
+def _extras(members: dict[str, Any], t: int, dwhere: str) -> tuple[str, ...]:
+    """Which of rewards and dones the demo has, each [T] (or [T, 1])."""
     extras = []
     for name in ("rewards", "dones"):
         m = members.get(name)
@@ -322,6 +388,12 @@ def _index_demo(
             if m.shape[:1] != (t,) or len(m.shape) > 2 or (len(m.shape) == 2 and m.shape[1] != 1):
                 raise UserError(f"{dwhere}: {name} must be [{t}], got shape {m.shape}")
             extras.append(name)
+    return tuple(extras)
+
+
+def _instruction(gid: h5py.h5g.GroupID, file_instruction: Any, env_name: str | None,
+                 where: str, dwhere: str) -> tuple[str, str, str]:
+    """(instruction, where it came from, task) of a demo."""
     ep_meta: dict[str, Any] = {}
     raw_meta = _attr(gid, "ep_meta")
     if isinstance(raw_meta, str):
@@ -341,36 +413,7 @@ def _index_demo(
     else:
         instruction, instruction_source = instruction_from_filename(where), "file name"
     task = _attr(gid, "task") or ep_meta.get("task") or instruction
-    key = f"{key_prefix}{_attr(gid, 'key') or demo}"
-    return _DemoRecord(
-        file=where,
-        demo=demo,
-        key=key,
-        length=t,
-        instruction=str(instruction),
-        task=str(task),
-        action_key=action_key,
-        action_dim=tuple(int(x) for x in a_shape[1:]),
-        ee_key=ee_key,
-        ee_from_state=ee_from_state,
-        low_dim=tuple(low_dim),
-        cameras=tuple(
-            (
-                cam,
-                _CameraIndex(
-                    rgb=entry.get("rgb"),
-                    depth=entry.get("depth"),
-                    seg=entry.get("seg"),
-                    intrinsics=entry.get("intrinsics"),
-                    extrinsics=entry.get("extrinsics"),
-                ),
-            )
-            for cam, entry in sorted(cams.items())
-        ),
-        instruction_source=instruction_source,
-        extras=tuple(extras),
-        states=has_states,
-    )
+    return str(instruction), instruction_source, str(task)
 
 
 def _open_read(path: str) -> h5py.File:
