@@ -138,6 +138,26 @@ class FrameStore:
         return np.concatenate(idx) if idx else np.zeros(0, np.int64)
 
 
+def _camera_frames(ep: Episode, cam: str, image_size: int, where: str) -> np.ndarray:
+    c = ep.cameras.get(cam)
+    if c is None or c.rgb is None:
+        raise UserError(
+            f"{where}: episode {ep.key!r} has no RGB camera {cam!r} "
+            f"(has: {', '.join(sorted(ep.cameras)) or 'none'})"
+        )
+    return resize_frames(np.asarray(c.rgb[slice(None)], dtype=np.uint8), image_size)
+
+
+def _one_size(cam: str, chunks: Sequence[np.ndarray]) -> np.ndarray:
+    shapes = {c.shape[1:] for c in chunks}
+    if len(shapes) > 1:
+        raise UserError(
+            f"camera {cam!r}: frames of different sizes {sorted(shapes)}; set "
+            "model.image_size to resize them to one"
+        )
+    return np.concatenate(chunks)
+
+
 def build_store(
     datasets: Sequence[Dataset],
     obs_keys: Sequence[str],
@@ -181,14 +201,7 @@ def build_store(
             acts.append(a)
             lows.append(episode_lowdim(ep, obs_keys, where))
             for cam in cameras:
-                c = ep.cameras.get(cam)
-                if c is None or c.rgb is None:
-                    raise UserError(
-                        f"{where}: episode {ep.key!r} has no RGB camera {cam!r} "
-                        f"(has: {', '.join(sorted(ep.cameras)) or 'none'})"
-                    )
-                frames = np.asarray(c.rgb[slice(None)], dtype=np.uint8)
-                imgs[cam].append(resize_frames(frames, image_size))
+                imgs[cam].append(_camera_frames(ep, cam, image_size, where))
             if rows is not None:
                 feats.append(rows(j, ep))
             lo, hi = anchor_range(ep)
@@ -203,15 +216,7 @@ def build_store(
     bar.close()
     if not acts:
         raise UserError("no episodes with frames in " + ", ".join(d.path or "?" for d in datasets))
-    images = {}
-    for cam, chunks in imgs.items():
-        shapes = {c.shape[1:] for c in chunks}
-        if len(shapes) > 1:
-            raise UserError(
-                f"camera {cam!r}: frames of different sizes {sorted(shapes)}; set "
-                "model.image_size to resize them to one"
-            )
-        images[cam] = np.concatenate(chunks)
+    images = {cam: _one_size(cam, chunks) for cam, chunks in imgs.items()}
     ep_start = np.asarray(starts, np.int64)
     ep_end = np.asarray(ends, np.int64)
     frame_episode = np.repeat(np.arange(len(starts)), ep_end - ep_start)
