@@ -83,6 +83,21 @@ def spread_budget(budget: int, lengths: Sequence[int]) -> list[int]:
     return take
 
 
+def _check_inputs(target: FrameEmbeddings, prior: FrameEmbeddings,
+                  prior_lengths: Sequence[int], modality: str) -> None:
+    if len(target) == 0:
+        raise UserError("target: no target episodes (empty target embeddings)")
+    if len(prior) == 0:
+        raise UserError("prior: no prior episodes (empty prior embeddings)")
+    if target.dim != prior.dim:
+        raise UserError(
+            f"{modality}: target embedding dimension {target.dim} does not match the prior's"
+            f" {prior.dim}"
+        )
+    if len(prior_lengths) != len(prior):
+        raise ValueError("prior_lengths must have one entry per prior episode")
+
+
 def retrieve_language(
     target: FrameEmbeddings,
     prior: FrameEmbeddings,
@@ -104,17 +119,7 @@ def retrieve_language(
     """
     notes = [] if notes is None else notes
     params = params or LanguageParams()
-    if len(target) == 0:
-        raise UserError("target: no target episodes (empty target embeddings)")
-    if len(prior) == 0:
-        raise UserError("prior: no prior episodes (empty prior embeddings)")
-    if target.dim != prior.dim:
-        raise UserError(
-            f"{modality}: target embedding dimension {target.dim} does not match the prior's"
-            f" {prior.dim}"
-        )
-    if len(prior_lengths) != len(prior):
-        raise ValueError("prior_lengths must have one entry per prior episode")
+    _check_inputs(target, prior, prior_lengths, modality)
     t_rows = target.vectors[target.offsets[:-1]]
     p_rows = prior.vectors[prior.offsets[:-1]]
     sim = _unit(t_rows, "target") @ _unit(p_rows, "prior").T  # [T, P]
