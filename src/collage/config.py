@@ -73,7 +73,9 @@ class RunConfig:
     # depth and masks (Bridge, DROID, the official LIBERO files) fuses fewer.
     fuse: Annotated[tuple[ModalityName, ...], Field(min_length=1)] = FUSED
     workers: NonNegative = 2  # simulator processes of generation and rollouts; 0: in process
-    device: Device = "cpu"  # policy training and rollouts
+    # Reference and final policies, rollouts, S-DTW retrieval, and the default of
+    # [features.<modality>].device (encoders and their fits)
+    device: Device = "cpu"
     # Content-addressed stage outputs; "" means <run dir>/cache. Share it between runs
     # (and, for Ray, between machines) to reuse data, embeddings and policies.
     cache: str = ""
@@ -145,11 +147,13 @@ class DataConfig:
 @dataclass(frozen=True)
 class EncoderConfig:
     """One modality's encoder: a registry name (the modality's default when None), the
-    cameras to average, and the encoder's own options (checked against its Config)."""
+    cameras to average, the encoder's own options (checked against its Config), and the
+    torch device it embeds and fits on ([run].device unless set)."""
 
     encoder: str
     cameras: tuple[str, ...] = ()
     options: Mapping[str, Any] = field(default_factory=dict)
+    device: str = "cpu"
 
 
 @settings
@@ -157,6 +161,7 @@ class EncoderConfig:
 class _EncoderKeys:
     encoder: str | None = None
     cameras: tuple[str, ...] = ()
+    device: Device | None = None
 
 
 @settings
@@ -284,7 +289,7 @@ def parse_config(
         raise UserError(f"{path}: unknown section [{unknown[0]}] (known: {', '.join(_SECTIONS)})")
     run = validate(RunConfig, raw.get("run", {}), f"{path}: [run]")
     data = _parse_data(raw.get("data"), path, check_paths)
-    features = _parse_features(raw.get("features", {}), path)
+    features = _parse_features(raw.get("features", {}), path, run.device)
     segment = validate(SegmentConfig, raw.get("segment", {}), f"{path}: [segment]")
     retrieval = validate(RetrievalOptions, raw.get("retrieval", {}), f"{path}: [retrieval]")
     weighting = _parse_weighting(raw.get("weighting", {}), path)
@@ -419,15 +424,16 @@ def _sub_tables(table: Any, known: Sequence[str], path: str, section: str,
     return out
 
 
-def _parse_features(table: Any, path: str) -> dict[str, EncoderConfig]:
-    """Every modality's encoder, its options checked against the encoder's Config."""
+def _parse_features(table: Any, path: str, run_device: str) -> dict[str, EncoderConfig]:
+    """Every modality's encoder, its options checked against the encoder's Config; its
+    device defaults to [run].device."""
     from collage.features.registry import encoder_class
 
     out: dict[str, EncoderConfig] = {}
     for name, sub in _sub_tables(table, list(MODALITIES), path, "features", "modality").items():
         modality = MODALITIES[name]
         at = f"{path}: [features.{name}]"
-        fixed = {k: v for k, v in sub.items() if k in ("encoder", "cameras")}
+        fixed = {k: v for k, v in sub.items() if k in ("encoder", "cameras", "device")}
         options = {k: v for k, v in sub.items() if k not in fixed}
         keys = validate(_EncoderKeys, fixed, at)
         encoder = keys.encoder or modality.encoder
@@ -436,7 +442,7 @@ def _parse_features(table: Any, path: str) -> dict[str, EncoderConfig]:
         except UserError as err:
             raise UserError(f"{at}.encoder: {err}") from None
         cls.config_from_options(where=at, **options)  # every option checked now
-        out[name] = EncoderConfig(encoder, keys.cameras, options)
+        out[name] = EncoderConfig(encoder, keys.cameras, options, keys.device or run_device)
     return out
 
 

@@ -12,7 +12,8 @@ weights at T = 2 (e.g. 0.28 / 0.18 / 0.46 / 0.07); those need per-pair scale. "s
 for the formula as written.
 
 The k reference trainings are independent; they run in parallel processes, each with
-`threads_per_worker` torch threads and the same seed (so modalities differ only by data).
+`threads_per_worker` torch threads and the same seed (so modalities differ only by data),
+on the torch device given (`device`; the run's reference stages pass [run].device).
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ class ReferenceJob:
     optim: OptimConfig
     reference: ReferenceConfig
     visual: VisualSpec | None = None
+    device: str = "cpu"  # where the policy trains and scores ("cpu" or "cuda[:N]")
 
 
 @dataclass
@@ -80,10 +82,12 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     """Train one reference policy on its retrieved set; score the target at the epochs."""
     import torch
 
+    from collage.devices import require_device
     from collage.policy.sampler import MixtureSampler
     from collage.policy.train import Trainer, make_source, make_spec
 
     ref = job.reference
+    require_device(job.device, "reference policy: device")
     torch.set_num_threads(ref.threads_per_worker)
     t0 = time.perf_counter()
     spec = make_spec(job.model, job.retrieved, job.retrieved_text, text_encoder_name="",
@@ -96,7 +100,8 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     score_epochs = set(ref.scaled_score_epochs())
     sampler = MixtureSampler([windows], [1.0], seed=ref.seed)
     trainer = Trainer(
-        spec, source, sampler, job.optim, ref.epochs * steps_per_epoch, ref.batch_size, ref.seed
+        spec, source, sampler, job.optim, ref.epochs * steps_per_epoch, ref.batch_size, ref.seed,
+        device=job.device,
     )
     scores: dict[int, float] = {}
     for epoch in range(1, ref.epochs + 1):
@@ -162,8 +167,10 @@ def prepare_reference(
     *,
     progress: bool = False,
     features: FrozenFeatures | None = None,
+    device: str = "cpu",
 ) -> ReferenceJob:
-    """One reference training's inputs: the set's and the target's windows and texts.
+    """One reference training's inputs: the set's and the target's windows and texts; the
+    policy trains on `device`.
 
     A model with `visual_features` reads frozen vectors from `features` (the target's and
     the prior's embedding stores; retrieved windows are looked up in the prior's)."""
@@ -188,7 +195,7 @@ def prepare_reference(
 
     return ReferenceJob(modality, store, text_of(store), target_store, text_of(target_store),
                         model, optim or OptimConfig(), reference,
-                        index.spec() if index is not None else None)
+                        index.spec() if index is not None else None, device)
 
 
 TARGET = "target"  # the candidate "D_target alone" (leave-one-out scored)
@@ -202,6 +209,7 @@ def prepare_target_folds(
     optim: OptimConfig | None = None,
     *,
     features: FrozenFeatures | None = None,
+    device: str = "cpu",
 ) -> list[ReferenceJob]:
     """Leave-one-out jobs for the candidate D_target: fold i trains a reference policy on
     every target demonstration but i and scores demonstration i, so the candidate is never
@@ -217,7 +225,8 @@ def prepare_target_folds(
     n = len(store.ep_start)
     return [
         ReferenceJob(TARGET, store.select([j for j in range(n) if j != i]), text,
-                     store.select([i]), text, model, optim or OptimConfig(), reference, visual)
+                     store.select([i]), text, model, optim or OptimConfig(), reference, visual,
+                     device)
         for i in range(n)
     ]
 
@@ -284,8 +293,10 @@ def estimate_weights(
     *,
     progress: bool = True,
     features: FrozenFeatures | None = None,
+    device: str = "cpu",
 ) -> WeightsResult:
-    """Train one reference policy per retrieved set and turn their scores into weights.
+    """Train one reference policy per retrieved set (on `device`) and turn their scores
+    into weights.
 
     A model with `visual_features` needs `features`: the target's and the prior's
     embedding-store folders (retrieved windows are looked up in the prior's).
@@ -301,7 +312,8 @@ def estimate_weights(
         )
     names = list(retrieved)
     jobs = [prepare_reference(n, retrieved[n], target, model, reference, text_encoder, optim,
-                              progress=progress, features=features) for n in names]
+                              progress=progress, features=features, device=device)
+            for n in names]
     workers = reference.workers or min(len(jobs), os.cpu_count() or 1)
     results: dict[str, ReferenceResult] = {}
     bar = tqdm(total=len(jobs), desc="reference policies", unit="policy", disable=not progress)

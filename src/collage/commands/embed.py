@@ -38,23 +38,28 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
              batch_size: int, epochs: int | None, progress: bool, reader: Any) -> Any:
     """Load the trained model from --model or the cache, else fit on the prior and save."""
     from collage.data import open_dataset
+    from collage.devices import device_type, is_cuda
     from collage.features import load_encoder
     from collage.features.base import stable_hash
 
+    device = encoder.device
     if model and Path(model).is_file():
-        loaded = load_encoder(model)
+        loaded = load_encoder(model, device=device)
         if loaded.name != encoder.name:
             from collage.errors import UserError
 
             raise UserError(f"--model {model}: holds a {loaded.name}, not a {encoder.name}")
         return loaded
     prior = open_dataset(prior_path, reader)
-    key = stable_hash({"config": dataclasses.asdict(encoder.config), "cameras": cameras,
-                       "epochs": epochs, "batch_size": batch_size})
+    ident = {"config": dataclasses.asdict(encoder.config), "cameras": cameras,
+             "epochs": epochs, "batch_size": batch_size}
+    if is_cuda(device):  # a GPU fit gives other weights; CPU-fitted names stay as they were
+        ident["device"] = device_type(device)
+    key = stable_hash(ident)
     fp = prior.fingerprint_of(encoder.reads(), cameras)
     cached = cache / "models" / f"{encoder.name}-{fp[:12]}-{key[:12]}.pt"
     if cached.is_file():
-        enc = load_encoder(cached)
+        enc = load_encoder(cached, device=device)
     else:
         encoder.fit(prior, cameras=cameras, batch_size=batch_size, epochs=epochs,
                     progress=progress)
@@ -87,21 +92,25 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
 @click.option("--epochs", default=None, type=click.IntRange(min=1),
               help="Trainable encoders: training epochs (default: the encoder's).")
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
+@click.option("--device", default="cpu", show_default=True,
+              help="Where the encoder embeds and fits: cpu or cuda[:N].")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @reader_options
 def embed_command(path: str, modality: str, encoder_name: str | None, cache: str,
                   embed_cameras: tuple[str, ...], sets: tuple[str, ...], prior: str | None,
-                  model: str | None, epochs: int | None, batch_size: int, quiet: bool,
-                  reader: Any) -> None:
+                  model: str | None, epochs: int | None, batch_size: int, device: str,
+                  quiet: bool, reader: Any) -> None:
     """Embed every frame (language: every episode) of the dataset at PATH."""
     from collage.atomic import check_dir_location, check_output
     from collage.data import open_dataset
+    from collage.devices import require_device
     from collage.features import embed_dataset, store_dir
 
+    require_device(device, "--device")
     check_dir_location(cache)
     if model and not Path(model).is_file():
         check_output(model)  # the fitted model is saved there: fail before fitting
-    encoder = build_encoder(modality, encoder_name, sets)
+    encoder = build_encoder(modality, encoder_name, sets).to(device)
     cams = list(embed_cameras) or None
     dataset = open_dataset(path, reader)
     if encoder.trainable and not encoder.ready:

@@ -70,6 +70,8 @@ def _check_new_output(path: Path, what: str) -> None:
               help="Embedding-store folder of the target (model.visual_features).")
 @click.option("--prior-features", type=click.Path(), default=None,
               help="Embedding-store folder of the prior the sets were retrieved from.")
+@click.option("--device", default="cpu", show_default=True,
+              help="Where the reference policies train: cpu or cuda[:N].")
 def weigh(
     retrieved: tuple[str, ...],
     more_retrieved: tuple[str, ...],
@@ -88,9 +90,11 @@ def weigh(
     reader: Any,
     target_features: str | None,
     prior_features: str | None,
+    device: str,
 ) -> None:
     """Weigh retrieved sets by how well a reference policy on each explains the target."""
     from collage.data import open_dataset
+    from collage.devices import require_device
     from collage.policy.config import reference_setup_from_mapping
     from collage.policy.frozen import FrozenFeatures
     from collage.policy.text import resolve_text_encoder
@@ -98,6 +102,7 @@ def weigh(
     from collage.weighting import estimate_weights, write_weights
 
     paths = [*retrieved, *more_retrieved]
+    require_device(device, "--device")
     _check_new_output(Path(out), "weights file")
     doc = _read_toml(config_path) if config_path else {}
     where = config_path or "weigh"
@@ -125,7 +130,7 @@ def weigh(
     target_ds = open_dataset(target, reader)
     encoder = resolve_text_encoder(text_encoder)
     result = estimate_weights(datasets, target_ds, model, reference, encoder, optim,
-                              features=features)
+                              features=features, device=device)
     write_weights(result, out)
     for n, w, r in zip(result.modalities, result.weights, result.references, strict=True):
         click.echo(f"{n}: w = {w:.3f}  S = {r.score:.4f}")

@@ -16,7 +16,7 @@ log = logging.getLogger(__name__)
 # defaults from the option dataclasses, so the command and the experiment agree.
 from collage.modalities import MODALITIES  # noqa: E402
 from collage.policy.config import ModelConfig  # noqa: E402
-from collage.retrieval.kinds import RETRIEVAL_KINDS, RetrievalOptions  # noqa: E402
+from collage.retrieval.kinds import RETRIEVAL_KINDS, RetrievalOptions, backend_for  # noqa: E402
 from collage.retrieval.segment import SegmentParams  # noqa: E402
 from collage.settings import SET_HELP  # noqa: E402
 
@@ -320,7 +320,7 @@ def retrieve_command(
             budget=n_frames,
             modality=modality,
             prior_dataset=prior_ds.path,  # absolute: the table says which prior it indexes
-            backend="numba" if device == "cpu" else "torch",
+            backend=backend_for(device),
             device=device,
             progress=progress,
         ),
@@ -417,7 +417,7 @@ def bench_sdtw_command(
         reference_queries=reference_queries,
         k=k,
         pattern=pattern,
-        backend="numba" if device == "cpu" else "torch",
+        backend=backend_for(device),
         device=device,
         prune_dims=prune_dims,
     )

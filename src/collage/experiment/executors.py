@@ -369,8 +369,10 @@ class LocalBackend(Backend):
         if res.gpus and not self._gpus_checked:
             gpus = visible_gpus()
             if gpus == 0:
-                raise UserError("a stage asks for a GPU ([resources.*].gpus) but no CUDA device "
-                                "is visible here; set gpus = 0 or run where one is")
+                raise UserError("a stage asks for a GPU (a CUDA [run].device or "
+                                "[features.*].device, or [resources.*].gpus) but no CUDA "
+                                "device is visible here; set those to cpu / 0, or run where "
+                                "one is")
             self.capacity = Capacity(self.capacity.cpus, self.capacity.memory_gb, float(gpus))
             self._gpus_checked = True
         return self.capacity.fits(res, running)

@@ -52,6 +52,7 @@ from collage.experiment.stages.preview import MakePreview
 from collage.experiment.stages.retrieval import Retrieve, Segment
 from collage.experiment.store import StageOutput, StageStore
 from collage.modalities import MODALITIES
+from collage.retrieval.kinds import RETRIEVAL_KINDS
 
 log = logging.getLogger(__name__)
 
@@ -138,8 +139,9 @@ class Runner:
 
     def validate(self) -> None:
         """Check what the config alone cannot: task names, the data against what every
-        method needs, output locations."""
+        method needs, output locations, the CUDA devices the config names."""
         where = self.cfg.path
+        self._check_devices()
         if self.cfg.data.metaworld is not None:
             from collage.envs.metaworld.tasks import canonical_task
 
@@ -154,6 +156,23 @@ class Runner:
         check_dir_location(self.store.root)
         if self.cfg.data.files is not None:
             self._validate_files()
+
+    def _check_devices(self) -> None:
+        """A CUDA device the run would use that is not here: one line now, not a failure
+        after the first stages. Ray runs are checked against the cluster's GPUs when
+        their stages are placed (the driver may have none)."""
+        from collage.devices import require_device
+
+        if self.cfg.run.executor == "ray":
+            return
+        used = self.modalities()
+        if self.cfg.policy.model.visual_features and "visual" not in used:
+            used.append("visual")
+        require_device(self.cfg.run.device, f"{self.cfg.path}: [run].device")
+        for name in used:
+            device = self.cfg.features[name].device
+            if device != self.cfg.run.device:
+                require_device(device, f"{self.cfg.path}: [features.{name}].device")
 
     def _validate_files(self) -> None:
         """Open the user's datasets (corrupt or unreadable files fail here, before the run
@@ -284,13 +303,17 @@ class Runner:
 
     # -- the graph ------------------------------------------------------------------------
 
-    def _resources(self, kind: str, threads: int | None = None) -> Resources:
+    def _resources(self, kind: str, threads: int | None = None, *,
+                   device: str | None = None) -> Resources:
         """Declared resources of a stage kind: [resources.<kind>] over the defaults (one
-        thread; one GPU for policy stages when [run].device is CUDA)."""
+        thread; one GPU when the stage runs on CUDA: `device`, else [run].device for the
+        policy stages, which always use it)."""
+        from collage.devices import is_cuda
+
         own = self.cfg.resources.get(kind, StageResources())
-        gpu_kinds = ("reference", "train", "evaluate")
-        default_gpus = 1.0 if self.cfg.run.device.startswith("cuda") and kind in gpu_kinds \
-            else 0.0
+        if device is None:
+            device = self.cfg.run.device if kind in ("reference", "train", "evaluate") else "cpu"
+        default_gpus = 1.0 if is_cuda(device) else 0.0
         return Resources(
             threads=threads or own.threads or 1,
             memory_gb=own.memory_gb or 0.0,
@@ -323,11 +346,13 @@ class Runner:
                 if s.budget_from is not None:
                     inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
                 options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
+                kind = MODALITIES[s.modality].retrieval
+                device = cfg.run.device if RETRIEVAL_KINDS[kind].uses_device else "cpu"
                 plan.retrieve[(task, s.name)] = g.add(
-                    Retrieve(s.name, s.modality, MODALITIES[s.modality].retrieval, options,
-                             model.frame_stack, model.action_chunk),
+                    Retrieve(s.name, s.modality, kind, options, model.frame_stack,
+                             model.action_chunk, device),
                     inputs,
-                    resources=self._resources("retrieve"),
+                    resources=self._resources("retrieve", device=device),
                     label=Label(task=task, detail=s.name),
                 )
             shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
@@ -355,7 +380,7 @@ class Runner:
         spec = self._encoding("visual", model.visual_features, model.visual_options)
         if model.visual_cameras:
             spec["cameras"] = tuple(model.visual_cameras)
-        res = self._resources("embed")
+        res = self._resources("embed", device=spec["device"])
         return {
             "features:prior": g.add(Embed(**spec), {"data": prior}, resources=res,
                                     label=Label(task="prior", detail="visual features")),
@@ -409,8 +434,9 @@ class Runner:
     def _encoding(self, modality: str, encoder: str = "",
                   options: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """A fit or embed stage's fields: the modality's encoder (or `encoder` with
-        `options`), its options resolved to the whole config and its code revision, so a
-        changed default or a revised encoder changes the stage's key."""
+        `options`), its options resolved to the whole config, its code revision and its
+        device, so a changed default, a revised encoder or another device changes the
+        stage's key."""
         from collage.features.registry import encoder_class
 
         enc = self.cfg.features[modality]
@@ -424,7 +450,7 @@ class Runner:
         config = cls.config_from_options(**dict(enc.options if options is None else options))
         return {"modality": modality, "family": family, "encoder": name,
                 "options": dataclasses.asdict(config), "cameras": tuple(cameras),
-                "revision": cls.revision}
+                "revision": cls.revision, "device": enc.device}
 
     def _fit(self, g: Graph, modality: str, prior: Node) -> Node | None:
         from collage.features.registry import encoder_class
@@ -432,14 +458,17 @@ class Runner:
         spec = self._encoding(modality)
         if not encoder_class(spec["family"], spec["encoder"]).trainable:
             return None
-        return g.add(FitEncoder(**spec), {"prior": prior}, resources=self._resources("fit"),
+        return g.add(FitEncoder(**spec), {"prior": prior},
+                     resources=self._resources("fit", device=spec["device"]),
                      label=Label(task="prior", detail=modality))
 
     def _embed(self, g: Graph, modality: str, data: Node, fitted: Node | None,
                name: str) -> Node:
         inputs = {"data": data, **({"encoder": fitted} if fitted is not None else {})}
-        return g.add(Embed(**self._encoding(modality)), inputs,
-                     resources=self._resources("embed"), label=Label(task=name, detail=modality))
+        spec = self._encoding(modality)
+        return g.add(Embed(**spec), inputs, resources=self._resources("embed",
+                                                                       device=spec["device"]),
+                     label=Label(task=name, detail=modality))
 
     def _weigh(self, g: Graph, plan: Plan, task: str, target: Node,
                features: Mapping[str, Node], *, with_target: bool) -> Node:
@@ -452,14 +481,15 @@ class Runner:
         res = self._resources("reference")
         reference = dataclasses.replace(cfg.weighting, workers=1, threads_per_worker=res.threads)
         model, optim = cfg.policy.model, cfg.policy.optim
+        device = cfg.run.device
         refs = {
-            m: g.add(Reference(m, model, optim, reference),
+            m: g.add(Reference(m, model, optim, reference, device),
                      {"target": target, "set": plan.retrieve[(task, m)], **features},
                      resources=res, label=Label(task=task, detail=m))
             for m in fused
         }
         if with_target:
-            refs[TARGET] = g.add(Reference(TARGET, model, optim, reference),
+            refs[TARGET] = g.add(Reference(TARGET, model, optim, reference, device),
                                  {"target": target, **features}, resources=res,
                                  label=Label(task=task, detail="target (leave-one-out)"))
         return g.add(Weigh(tuple(refs), model, optim, reference),

@@ -14,7 +14,7 @@ import hashlib
 import json
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import numpy as np
 
@@ -97,6 +97,19 @@ class Encoder(ABC):
 
     def __init__(self, config: Any) -> None:
         self.config = config
+        # Where the model runs ("cpu" or "cuda[:N]"; `to`). Not part of the id, which says
+        # which model this is: the store's folder name and meta.json and the fit and embed
+        # stage keys add it.
+        self.device = "cpu"
+
+    def to(self, device: str) -> Self:
+        """Run the model on `device` from now on (checked: a missing CUDA device is one
+        line). Returns self."""
+        from collage.devices import require_device
+
+        require_device(device, f"encoder {self.name}: device")
+        self.device = device
+        return self
 
     @classmethod
     def from_options(cls, **options: Any) -> Encoder:

@@ -16,7 +16,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import numpy as np
 
@@ -84,6 +84,12 @@ class MiniLMEncoder(LanguageEncoder):
         self.model.eval()
         self._weights_hash: str | None = None
 
+    def to(self, device: str) -> Self:
+        # Loaded on the CPU (above), moved here: sentence-transformers batches the texts.
+        super().to(device)
+        self.model.to(device)
+        return self
+
     def _folder(self) -> Path:
         if self.config.model is not None:
             folder = Path(self.config.model).expanduser()
@@ -118,10 +124,13 @@ class MiniLMEncoder(LanguageEncoder):
     def encode_texts(self, texts: Sequence[str]) -> np.ndarray:
         if not texts:
             return np.zeros((0, self.dim), dtype=np.float32)
-        out = self.model.encode(
-            list(texts), batch_size=64, convert_to_numpy=True, show_progress_bar=False,
-            normalize_embeddings=self.config.normalize,
-        )
+        from collage.devices import ieee_fp32
+
+        with ieee_fp32(self.device):
+            out = self.model.encode(
+                list(texts), batch_size=64, convert_to_numpy=True, show_progress_bar=False,
+                normalize_embeddings=self.config.normalize, device=self.device,
+            )
         return np.asarray(out, dtype=np.float32)
 
 

@@ -74,14 +74,17 @@ def encoder_class(modality: str, name: str | None = None) -> type[Encoder]:
     return cls
 
 
-def get_encoder(modality: str, name: str | None = None, **config: Any) -> Encoder:
-    """Build an encoder; `name=None` gives the modality's offline default."""
-    return encoder_class(modality, name).from_options(**config)
+def get_encoder(modality: str, name: str | None = None, *, device: str = "cpu",
+                **config: Any) -> Encoder:
+    """Build an encoder on `device`; `name=None` gives the modality's offline default."""
+    enc = encoder_class(modality, name).from_options(**config)
+    return enc.to(device)
 
 
-def load_encoder(path: str | os.PathLike[str]) -> TrainableEncoder:
-    """A trained encoder saved with `TrainableEncoder.save`."""
+def load_encoder(path: str | os.PathLike[str], *, device: str = "cpu") -> TrainableEncoder:
+    """A trained encoder saved with `TrainableEncoder.save`, on `device`."""
     payload = read_checkpoint(path)
     cls = encoder_class(payload["modality"], payload["name"])
     assert issubclass(cls, TrainableEncoder)
-    return cls.load(path)
+    enc = cls.load(path)
+    return enc.to(device)

@@ -108,10 +108,11 @@ def farthest_points(xyz: Any, n: int) -> Any:
     import torch
 
     b, m, _ = xyz.shape
-    idx = torch.zeros(b, n, dtype=torch.long)
-    dist = torch.full((b, m), float("inf"))
-    cur = torch.zeros(b, dtype=torch.long)
-    rows = torch.arange(b)
+    dev = xyz.device
+    idx = torch.zeros(b, n, dtype=torch.long, device=dev)
+    dist = torch.full((b, m), float("inf"), device=dev)
+    cur = torch.zeros(b, dtype=torch.long, device=dev)
+    rows = torch.arange(b, device=dev)
     for i in range(n):
         idx[:, i] = cur
         d = (xyz - xyz[rows, cur][:, None]).pow(2).sum(-1)
@@ -127,7 +128,7 @@ def ball_query(xyz: Any, centres: Any, radius: float, k: int) -> Any:
 
     m = xyz.shape[1]
     d = torch.cdist(centres, xyz).pow(2)
-    idx = torch.arange(m).expand_as(d).clone()
+    idx = torch.arange(m, device=xyz.device).expand_as(d).clone()
     idx[d > radius**2] = m
     idx = idx.sort(dim=-1).values[..., :k]
     first = idx[..., :1].expand_as(idx)

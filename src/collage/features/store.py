@@ -9,8 +9,9 @@ at any moment (kill -9) leaves committed shards intact and at most one shard hal
 written but uncommitted; the next run recomputes exactly the uncommitted shards. Model
 batches never cross a shard boundary and are cut the same way every run, so a resumed
 run is bitwise identical to an uninterrupted one. The folder name hashes the dataset
-fingerprint and the encoder id (weights included), so a changed dataset or encoder
-never finds stale vectors; `plan.json` pins the layout (rows, dim, shard size, batch
+fingerprint, the encoder id (weights included) and, for a GPU, the device type, so a
+changed dataset, encoder or device never finds stale vectors (meta.json records the
+device); `plan.json` pins the layout (rows, dim, shard size, batch
 size) and a mismatch starts the folder afresh. The fingerprint covers exactly the streams
 the encoder reads (`Encoder.reads()`: RGB of its cameras for visual, instructions for
 language, ...), so a broken camera never blocks another modality.
@@ -75,10 +76,19 @@ def store_dir(
     encoder: Encoder,
     cameras: Sequence[str] | None = None,
 ) -> Path:
-    """The folder holding `dataset`'s embeddings by `encoder` (it may not exist yet)."""
+    """The folder holding `dataset`'s embeddings by `encoder` (it may not exist yet).
+
+    GPU and CPU floats differ, so a GPU's vectors get a folder of their own (CPU folders
+    keep the name they always had)."""
+    from collage.devices import device_type, is_cuda
+
     cams = list(cameras) if cameras is not None else None
     fp = dataset_fingerprint(dataset, encoder, cams)
-    key = stable_hash({"layout": LAYOUT, "dataset": fp, "encoder": encoder.id, "cameras": cams})
+    ident: dict[str, Any] = {"layout": LAYOUT, "dataset": fp, "encoder": encoder.id,
+                             "cameras": cams}
+    if is_cuda(encoder.device):
+        ident["device"] = device_type(encoder.device)
+    key = stable_hash(ident)
     name = re.sub(r"[^A-Za-z0-9_.-]+", "_", encoder.name)
     return Path(cache_dir) / f"{name}-{fp[:12]}-{key[:16]}"
 
@@ -585,6 +595,7 @@ def _finish(
         "dataset_format": dataset.format,
         "encoder_id": encoder.id,
         "encoder": encoder.metadata(),
+        "device": encoder.device,  # where the vectors were computed
         "modality": encoder.modality,
         "per_episode": bool(encoder.per_episode),
         "cameras": cams,

@@ -15,7 +15,7 @@ import os
 from abc import abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import numpy as np
 
@@ -30,13 +30,29 @@ CHECKPOINT_FORMAT = "collage-encoder/1"
 
 
 class TorchEncoder(Encoder):
-    """An encoder whose forward pass is a torch module in eval mode."""
+    """An encoder whose forward pass is a torch module in eval mode, on `device`.
+
+    The module is built (and its weights loaded or seeded) on the CPU, then moved, so
+    initial weights do not depend on the device. On CUDA, batches reach the device
+    through a pinned host buffer with a non-blocking copy while the store's prefetch
+    thread prepares the next ones."""
 
     def __init__(self, config: Any) -> None:
+        from collage.devices import HostStaging
+
         super().__init__(config)
         self._weights_hash: str | None = None
         self.module = self.build_module()
         self.module.eval()
+        self._staging = HostStaging("cpu")
+
+    def to(self, device: str) -> Self:
+        from collage.devices import HostStaging
+
+        super().to(device)
+        self.module.to(device)
+        self._staging = HostStaging(device)
+        return self
 
     @abstractmethod
     def build_module(self) -> Any:
@@ -54,9 +70,12 @@ class TorchEncoder(Encoder):
     def forward(self, batch: np.ndarray) -> np.ndarray:
         import torch
 
-        with torch.inference_mode():
-            out = self.embed(torch.from_numpy(np.ascontiguousarray(batch)))
-        return out.float().numpy()
+        from collage.devices import ieee_fp32
+
+        with torch.inference_mode(), ieee_fp32(self.device):
+            out = self.embed(self._staging(batch))
+            # The blocking copy back also frees the staging buffer for the next batch.
+            return out.float().cpu().numpy()
 
 
 class TrainableEncoder(TorchEncoder):
@@ -145,16 +164,22 @@ class TrainableEncoder(TorchEncoder):
         n_epochs = int(cfg.epochs if epochs is None else epochs)
         if n_epochs < 1 or batch_size < 1:
             raise UserError(f"encoder {self.name}: epochs and batch size must be >= 1")
+        from collage.devices import device_type, fork_rng, ieee_fp32, is_cuda
+
+        # The sample is bounded by max_train_frames: it moves to the device once.
         data = torch.from_numpy(self.training_inputs(
             dataset, cameras, int(cfg.max_train_frames), progress))
+        self.module.to(self.device)  # a subclass may have rebuilt it for the data
+        data = data.to(self.device)
         self.prepare_training(data)
+        # Batch order from a CPU generator: the same batches on every device.
         gen = torch.Generator().manual_seed(int(cfg.seed))
         opt = torch.optim.Adam(self.module.parameters(), lr=float(cfg.lr))
         self.module.train()
         steps = n_epochs * ((len(data) + batch_size - 1) // batch_size)
         bar = tqdm(total=steps, desc=f"fit {self.name}", disable=not progress, unit="step")
-        # VAE sampling draws from the global RNG: seed it, and restore it afterwards.
-        with torch.random.fork_rng(devices=[]):
+        # VAE sampling draws from the global RNG (the device's): seed it, restore it after.
+        with fork_rng(self.device), ieee_fp32(self.device):
             torch.manual_seed(int(cfg.seed))
             last = self._train(data, gen, opt, n_epochs, batch_size, bar)
         self._weights_hash = None
@@ -166,6 +191,8 @@ class TrainableEncoder(TorchEncoder):
             "epochs": n_epochs,
             "batch_size": batch_size,
             "final_loss": last,
+            # Provenance where it is not the CPU (CPU-fitted ids stay as they were).
+            **({"device": device_type(self.device)} if is_cuda(self.device) else {}),
         }
         log.info("fitted %s on %d samples, final loss %.4g", self.name, len(data), last)
         return self
@@ -183,7 +210,7 @@ class TrainableEncoder(TorchEncoder):
                     idx = order[s : s + batch_size]
                     if len(idx) == 1 < len(data):
                         continue  # batch norm cannot train on a single sample
-                    loss = self.loss(data[idx])
+                    loss = self.loss(data[idx.to(data.device)])
                     if not torch.isfinite(loss):
                         raise UserError(
                             f"encoder {self.name}: training loss is {float(loss)} at step "
@@ -216,7 +243,8 @@ class TrainableEncoder(TorchEncoder):
             "modality": self.modality,
             "config": dataclasses.asdict(self.config),
             "trained_on": self.trained_on,
-            "state_dict": self.module.state_dict(),
+            # CPU tensors: the file loads anywhere, whichever device trained it.
+            "state_dict": {k: v.detach().cpu() for k, v in self.module.state_dict().items()},
         }
         save_torch(payload, path, overwrite=overwrite)
         return Path(path)

@@ -455,13 +455,20 @@ class _TorchRunner:
     def __init__(self, x: np.ndarray, device: str) -> None:
         import torch
 
+        from collage.devices import HostStaging, require_device
+
+        require_device(device, "S-DTW device")
         try:
             self.dev = torch.device(device)
             self.x = torch.from_numpy(x).to(self.dev)
         except (RuntimeError, AssertionError) as err:
             raise UserError(f"device: cannot use torch device {device!r} ({err})") from err
+        self.device = device
         self.torch = torch
         self.xx = self.x.double().pow(2).sum(1).float()
+        # Prior blocks through one pinned buffer; each block's norms are read back (a
+        # blocking copy) before the next block refills it.
+        self._staging = HostStaging(device)
 
     def block(
         self,
@@ -472,15 +479,11 @@ class _TorchRunner:
         ep_hi: np.ndarray,
         params: SDTWParams,
     ) -> tuple[np.ndarray, np.ndarray]:
-        torch = self.torch
-        yt = torch.from_numpy(y).to(self.dev)
-        # No TF32: the error bound assumes true float32 products.
-        prev = torch.backends.cuda.matmul.allow_tf32
-        torch.backends.cuda.matmul.allow_tf32 = False
-        try:
+        from collage.devices import ieee_fp32
+
+        yt = self._staging(y)
+        with ieee_fp32(self.device):  # no TF32: the error bound assumes float32 products
             g = self.x @ yt.T
-        finally:
-            torch.backends.cuda.matmul.allow_tf32 = prev
         yy = yt.double().pow(2).sum(1)
         yy_np = yy.cpu().numpy()
         if params.pattern != "strap":

@@ -70,6 +70,12 @@ class RetrievalKind:
     needs_segments: bool
     needs_budget: bool
     run: Callable[[RetrievalInputs, RetrievalOptions], list[Match]]
+    uses_device: bool = False  # runs on a torch device when given one (RetrievalInputs)
+
+
+def backend_for(device: str) -> str:
+    """The S-DTW backend of a device: the numba kernel on the CPU, torch on a GPU."""
+    return "numba" if device == "cpu" else "torch"
 
 
 def _sdtw(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
@@ -123,7 +129,8 @@ def _state(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
 
 
 _KINDS = (
-    RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw),
+    RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw,
+                  uses_device=True),
     RetrievalKind(
         "language", "whole demonstrations with a similar instruction", True, False, True, _language
     ),

@@ -19,7 +19,9 @@ from collage.experiment.stages.common import (
 
 @dataclass(frozen=True)
 class _Encoding(Stage):
-    """A modality's encoder: its family and registry name, options, cameras averaged."""
+    """A modality's encoder: its family and registry name, options, cameras averaged, and
+    the torch device it runs on ([features.<modality>].device; GPU and CPU floats differ,
+    so the device is part of the key)."""
 
     modality: str
     family: str
@@ -27,6 +29,7 @@ class _Encoding(Stage):
     options: Mapping[str, Any]
     cameras: tuple[str, ...]
     revision: int = 0  # the encoder's code revision (part of the key)
+    device: str = "cpu"
 
     @property
     def camera_list(self) -> list[str] | None:
@@ -35,7 +38,7 @@ class _Encoding(Stage):
     def make(self) -> Any:
         from collage.features import get_encoder
 
-        return get_encoder(self.family, self.encoder, **dict(self.options))
+        return get_encoder(self.family, self.encoder, device=self.device, **dict(self.options))
 
 
 @stage("fit", cost=5.0)
@@ -58,7 +61,8 @@ class Embed(_Encoding):
         from collage.features.store import store_dir
 
         fitted = inputs.get("encoder")
-        enc = load_encoder(fitted / ENCODER_FILE) if fitted is not None else self.make()
+        enc = (load_encoder(fitted / ENCODER_FILE, device=self.device) if fitted is not None
+               else self.make())
         dataset = open_data(inputs["data"])
         emb = embed_dataset(dataset, enc, work, cameras=self.camera_list)
         folder = store_dir(work, dataset, enc, self.camera_list).name

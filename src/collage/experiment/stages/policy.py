@@ -43,12 +43,14 @@ class Reference(Stage):
     "target" is the fallback candidate D_target alone, scored leave-one-out.
 
     Inputs: target, set; features:target and features:prior (embed stages) when the model
-    reads frozen visual features."""
+    reads frozen visual features. It trains on `device` ([run].device; the GPU its stage
+    reserves when that is CUDA)."""
 
     modality: str
     model: ModelConfig
     optim: OptimConfig
     reference: ReferenceConfig
+    device: str = "cpu"
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
@@ -66,12 +68,12 @@ class Reference(Stage):
         features = frozen_features(inputs)
         if self.modality == TARGET:  # the candidate D_target alone, leave-one-out
             folds = prepare_target_folds(target, self.model, self.reference, text, self.optim,
-                                         features=features)
+                                         features=features, device=self.device)
             result = pool_folds([run_reference(j) for j in folds], self.reference.reduction)
         else:
             job = prepare_reference(self.modality, open_dataset(inputs["set"] / RETRIEVED),
                                     target, self.model, self.reference, text, self.optim,
-                                    features=features)
+                                    features=features, device=self.device)
             result = run_reference(job)
         # Wall-clock seconds stay in the stage record: outputs are the same bytes each run.
         write_json(work / REFERENCE, {k: v for k, v in dataclasses.asdict(result).items()

@@ -60,10 +60,12 @@ class Retrieve(Stage):
     options: RetrievalOptions
     frame_stack: int
     action_chunk: int
+    # sdtw: the torch backend on a GPU, the numba kernel on "cpu" ([run].device)
+    device: str = "cpu"
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.retrieval import TargetSegment, write_matches
-        from collage.retrieval.kinds import RetrievalInputs, retrieve
+        from collage.retrieval.kinds import RetrievalInputs, backend_for, retrieve
         from collage.retrieval.materialize import write_retrieved_set
 
         prior = open_data(inputs["prior"])
@@ -82,6 +84,8 @@ class Retrieve(Stage):
                 budget=budget,
                 modality=self.name,
                 prior_dataset=prior.path,
+                backend=backend_for(self.device),
+                device=self.device,
             ),
             self.options,
         )
