@@ -312,3 +312,111 @@ def test_ill_typed_options_are_named_user_errors() -> None:
         with pytest.raises(UserError, match=message):
             get_encoder(modality, **options)
     assert get_encoder("shape", **{**TINY_SHAPE, "sa1": [32, 0.4, 8], "width": 1}).config
+
+
+# -- devices ----------------------------------------------------------------------
+
+# Every torch encoder: (family, name, tiny options); the trainable ones are fitted.
+_DEVICE_CASES = [
+    ("visual", "efficientnet-lite0", dict(image_size=32)),
+    ("motion", "flow-ae", TINY_FLOW),
+    ("motion", "fr-vae", dict(size=32, width=8, latent_dim=8, epochs=1)),
+    ("shape", "pointnet2", TINY_SHAPE),
+    ("state", "br-vae", dict(hidden=16, latent_dim=8, epochs=1)),
+    ("language", "minilm", {}),
+]
+
+
+def _tiny_dinov2(folder) -> str:  # type: ignore[no-untyped-def]
+    import torch
+    from transformers import Dinov2Config, Dinov2Model
+
+    torch.manual_seed(0)
+    cfg = Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                       intermediate_size=64, patch_size=8, image_size=32)
+    Dinov2Model(cfg).save_pretrained(folder)
+    return str(folder)
+
+
+def _on(device: str, family: str, name: str, options: dict, ds: Dataset, tmp_path):  # type: ignore[no-untyped-def]
+    """The encoder built, fitted (when trainable) and reloaded on `device`; its vectors."""
+    enc = get_encoder(family, name, device=device, **options)
+    if enc.trainable:
+        enc.fit(ds, batch_size=4, progress=False)
+        enc = load_encoder(enc.save(tmp_path / f"{name}-{device}.pt", overwrite=True),
+                           device=device)
+    return enc, np.concatenate([enc.encode_episode(ep) for ep in ds])
+
+
+@pytest.mark.parametrize(("family", "name", "options"), _DEVICE_CASES,
+                         ids=[c[1] for c in _DEVICE_CASES])
+def test_every_encoder_embeds_and_fits_on_the_device_it_is_given(
+        family, name, options, tmp_path, no_network) -> None:  # type: ignore[no-untyped-def]
+    ds = make_dataset(2, t=6, size=32)
+    enc, v = _on("cpu", family, name, options, ds, tmp_path)
+    assert enc.device == "cpu" and np.isfinite(v).all() and v.std() > 0
+    module = enc.model if name == "minilm" else enc.module
+    assert {p.device.type for p in module.parameters()} == {"cpu"}
+    # The same model built without a device gives the same vectors: one code path.
+    plain = get_encoder(family, name, **options)
+    if plain.trainable:
+        plain.fit(ds, batch_size=4, progress=False)
+    assert plain.id == enc.id
+    np.testing.assert_array_equal(np.concatenate([plain.encode_episode(e) for e in ds]), v)
+
+
+def test_dinov2_runs_on_the_device_it_is_given(tmp_path, no_network) -> None:
+    folder = _tiny_dinov2(tmp_path / "dino")
+    ep = _views_episode("a", scene_frames(3, 3, 48))
+    enc = get_encoder("visual", "dinov2", device="cpu", model=folder, image_size=32)
+    plain = get_encoder("visual", "dinov2", model=folder, image_size=32)
+    assert enc.device == "cpu" and enc.id == plain.id
+    np.testing.assert_array_equal(enc.encode_episode(ep), plain.encode_episode(ep))
+
+
+def test_a_missing_cuda_device_is_one_line(monkeypatch) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(UserError, match=r"encoder flow-ae: device: 'cuda' but no CUDA device "
+                                        r"is visible here"):
+        get_encoder("motion", device="cuda", **TINY_FLOW)
+    with pytest.raises(UserError, match=r"must be 'cpu' or 'cuda\[:N\]', got 'gpu'"):
+        get_encoder("visual", device="gpu", image_size=32)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(UserError, match=r"'cuda:1' but this machine has 1 CUDA device"):
+        get_encoder("language", device="cuda:1")
+
+
+def test_host_staging_on_the_cpu_is_the_array_itself() -> None:
+    from collage.devices import HostStaging, ieee_fp32
+
+    x = np.arange(12, dtype=np.float32).reshape(3, 4)
+    t = HostStaging("cpu")(x)
+    assert t.data_ptr() == x.ctypes.data  # no copy on the CPU
+    with ieee_fp32("cpu"):  # nothing to switch off on the CPU
+        np.testing.assert_array_equal(t.numpy(), x)
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@pytest.mark.skipif(not _cuda(), reason="needs a CUDA device")
+@pytest.mark.parametrize(("family", "name", "options"), _DEVICE_CASES,
+                         ids=[c[1] for c in _DEVICE_CASES])
+def test_on_cuda_every_encoder_agrees_with_the_cpu(family, name, options, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import torch
+
+    ds = make_dataset(2, t=6, size=32)
+    enc, v = _on("cuda", family, name, options, ds, tmp_path)
+    module = enc.model if name == "minilm" else enc.module
+    assert {p.device.type for p in module.parameters()} == {"cuda"}
+    assert torch.backends.cudnn.allow_tf32  # restored after the encoder switched it off
+    if not enc.trainable:  # same weights: the floats differ by summation order only
+        _, ref = _on("cpu", family, name, options, ds, tmp_path)
+        np.testing.assert_allclose(v, ref, rtol=1e-3, atol=1e-4)
+    assert np.isfinite(v).all() and v.std() > 0

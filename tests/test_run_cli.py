@@ -176,3 +176,69 @@ def test_encoder_defaults_and_revisions_are_part_of_the_keys(
     # ... and a revised encoder (its code changed its vectors) is a new stage.
     monkeypatch.setattr(EfficientNetLite0, "revision", 1)
     assert embed_keys() != plain
+
+
+def _dry_rows(run: list[str], capsys: pytest.CaptureFixture[str], *sets: str) -> list[list[str]]:
+    """The dry run's stage rows: kind, key, status, threads, mem, gpus, label..."""
+    assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0
+    return [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+
+
+def test_a_cuda_device_that_is_not_here_stops_the_config_check(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    cfg = _config(rgb_only, '["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run")]
+    for extra, key in [("run.device='cuda'", "[run].device"),
+                       ("features.visual.device='cuda:0'", "[features.visual].device")]:
+        for dry in ([], ["--dry-run"]):
+            assert main([*run, "--set", extra, *dry]) == 2, extra
+            err = _one_line_error(capsys)
+            assert f"exp.toml: {key}: '" in err and "no CUDA device is visible here" in err
+    assert not (rgb_only / "run").exists()  # stopped before the run folder was made
+    # An unused modality's device is not checked; a malformed one is, by the parser.
+    assert main([*run, "--set", "features.shape.device='cuda'", "--dry-run"]) == 0
+    capsys.readouterr()
+    assert main([*run, "--set", "features.visual.device='gpu'", "--dry-run"]) == 2
+    assert "[features.visual].device: string should match pattern" in _one_line_error(capsys)
+
+
+def test_devices_reach_the_keys_and_the_gpus_of_the_plan(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import torch
+
+    # The plan is only shown, never run: a CUDA device may be pretended for it.
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    cfg = _config(rgb_only, '["motion", "language", "collage"]',
+                  'fuse = ["motion", "language"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+
+    def by_stage(rows: list[list[str]]) -> dict[tuple[str, str], tuple[str, float]]:
+        return {(r[0], " ".join(r[6:])): (r[1], float(r[5])) for r in rows}
+
+    cpu = by_stage(_dry_rows(run, capsys))
+    gpu = by_stage(_dry_rows(run, capsys, "run.device='cuda'"))
+    assert cpu.keys() == gpu.keys()
+    assert all(g == 0 for _, g in cpu.values())
+    for (kind, label), (key, gpus) in gpu.items():
+        on_gpu = kind in ("fit", "embed", "reference", "train") or (
+            kind == "retrieve" and not label.endswith("language"))  # S-DTW sets only
+        assert gpus == (1.0 if on_gpu else 0.0), (kind, label)
+        # GPU floats differ from the CPU's: every stage computed on one has its own key
+        # (and so does everything downstream); data and segments do not depend on it.
+        assert (key != cpu[(kind, label)][0]) == (kind not in ("data", "segment")), (kind, label)
+    # [features.<modality>].device overrides [run].device for that modality alone.
+    mixed = by_stage(_dry_rows(run, capsys, "run.device='cuda'", "features.motion.device='cpu'"))
+    for (kind, label), (key, gpus) in mixed.items():
+        if kind in ("fit", "embed") and "motion" in label:
+            assert gpus == 0 and key == cpu[(kind, label)][0], (kind, label)
+        elif kind in ("fit", "embed"):
+            assert gpus == 1 and key == gpu[(kind, label)][0], (kind, label)
+    # [resources.<kind>].gpus still decides over the default.
+    pinned = by_stage(_dry_rows(run, capsys, "run.device='cuda'", "resources.embed.gpus=0.5"))
+    assert {g for (kind, _), (_, g) in pinned.items() if kind == "embed"} == {0.5}

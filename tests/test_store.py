@@ -254,3 +254,30 @@ def test_cli_embed_bad_option_type_and_model_file(tmp_path, capsys) -> None:
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
     assert not (tmp_path / "cache").exists()
+
+
+def test_the_device_names_its_own_folder_and_is_recorded(tmp_path, visual, monkeypatch,
+                                                         capsys) -> None:
+    import copy
+
+    import torch
+
+    ds = make_dataset(2, t=4)
+    embed_dataset(ds, visual, tmp_path, progress=False)
+    root = store_dir(tmp_path, ds, visual)
+    assert read_meta(root)["device"] == "cpu"
+    gpu = copy.copy(visual)
+    gpu.device = "cuda:1"  # naming only: nothing runs on it here
+    other = store_dir(tmp_path, ds, gpu)
+    assert other != root and other.name.startswith("efficientnet-lite0-")
+    gpu.device = "cuda"  # the index does not change the floats: the same folder
+    assert store_dir(tmp_path, ds, gpu) == other
+    # `collage embed --device` is checked before anything is read or made.
+    from collage.cli import main
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main(["embed", str(tmp_path / "nothing"), "--modality", "visual", "--device",
+                 "cuda", "--cache", str(tmp_path / "new")]) == 2
+    err = capsys.readouterr().err
+    assert "--device: 'cuda' but no CUDA device is visible here" in err
+    assert not (tmp_path / "new").exists()
