@@ -209,3 +209,21 @@ def test_run_cache_is_relative_to_the_config_file(
     assert main(["run", str(cfg), "--run-dir", str(tmp_path / "run")]) == 2
     assert "afile is a file, not a folder" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_feature_devices_default_to_the_run_device() -> None:
+    cfg = parse_config(MINIMAL)
+    assert cfg.run.device == "cpu" and {e.device for e in cfg.features.values()} == {"cpu"}
+    gpu = parse_config(MINIMAL, overrides=["run.device='cuda'",
+                                           "features.motion.device='cpu'",
+                                           "features.shape.device='cuda:1'"])
+    devices = {name: e.device for name, e in gpu.features.items()}
+    assert devices["visual"] == devices["language"] == "cuda"
+    assert devices["motion"] == "cpu" and devices["shape"] == "cuda:1"
+    assert "device" not in gpu.features["shape"].options  # not an encoder option
+    assert gpu.to_dict()["features"]["shape"]["device"] == "cuda:1"
+    assert gpu.digest() != parse_config(MINIMAL, overrides=["run.device='cuda'"]).digest()
+    with pytest.raises(UserError, match=r"\[features.visual\].device: string should match"):
+        parse_config(MINIMAL + "[features.visual]\ndevice = 'gpu'\n")
+    with pytest.raises(UserError, match=r"\[features.visual\].device: expected a string"):
+        parse_config(MINIMAL + "[features.visual]\ndevice = 0\n")

@@ -200,14 +200,20 @@ def test_pruned_equals_reference(pattern: str, dims: int) -> None:
     assert _as_tuples(search(queries, vectors, offsets, 6, params, opts)) == ref
 
 
+def _devices() -> list[str]:
+    torch = pytest.importorskip("torch")
+    return ["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"]
+
+
+@pytest.mark.parametrize("device", _devices())
 @pytest.mark.parametrize("pattern", ["strap", "symmetric"])
-def test_torch_path_equals_reference(pattern: str) -> None:
-    pytest.importorskip("torch")
+def test_torch_path_equals_reference(pattern: str, device: str) -> None:
     rng = np.random.default_rng(2)
     vectors, offsets = _prior(rng, 40, 16)
     queries = [vectors[offsets[3] + 2 : offsets[3] + 8].copy(), vectors[:4] * 0.5]
     params = SDTWParams(pattern)  # type: ignore[arg-type]
-    opts = EngineOptions(backend="torch", device="cpu", progress=False, block_bytes=16 * 4 * 100)
+    opts = EngineOptions(backend="torch", device=device, progress=False,
+                         block_bytes=16 * 4 * 100)
     ref = _reference(queries, vectors, offsets, 5, params)
     assert _as_tuples(search(queries, vectors, offsets, 5, params, opts)) == ref
 

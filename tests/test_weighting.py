@@ -113,3 +113,48 @@ def test_the_target_candidate_is_scored_leave_one_out() -> None:
     assert pool_folds(results, "sum").score == pytest.approx(sum(r.score for r in results))
     with pytest.raises(UserError, match="at least 2"):
         prepare_target_folds(reach_dataset(1, seed=3, t=12), model, ref, hash_text_encoder)
+
+
+def test_reference_policies_train_on_the_device_they_are_given(monkeypatch) -> None:
+    import torch
+
+    import collage.policy.train as train_mod
+    from collage.weighting import prepare_target_folds
+
+    target = reach_dataset(2, seed=100, t=10)
+    retrieved = {"a": reach_dataset(3, seed=1, t=10), "b": reach_dataset(3, seed=2, t=10)}
+    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1,
+                          lowdim_hidden=32)
+    ref = ReferenceConfig(epochs=2, batch_size=16, workers=1)
+    base = estimate_weights(retrieved, target, model, ref, hash_text_encoder, progress=False)
+    seen: list[str] = []
+
+    class Recording(train_mod.Trainer):
+        def __init__(self, *args, device: str = "cpu", **kwargs) -> None:  # type: ignore[no-untyped-def]
+            seen.append(device)
+            super().__init__(*args, device=device, **kwargs)
+
+    monkeypatch.setattr(train_mod, "Trainer", Recording)
+    on_cpu = estimate_weights(retrieved, target, model, ref, hash_text_encoder,
+                              progress=False, device="cpu")
+    assert seen == ["cpu", "cpu"] and on_cpu.weights == base.weights
+    assert {j.device for j in prepare_target_folds(target, model, ref, hash_text_encoder,
+                                                   device="cuda:1")} == {"cuda:1"}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(UserError, match="reference policy: device: 'cuda' but no CUDA device"):
+        estimate_weights(retrieved, target, model, ref, hash_text_encoder, progress=False,
+                         device="cuda")
+    assert len(seen) == 2  # refused before any training
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA device")
+def test_on_cuda_reference_scores_agree_with_the_cpu() -> None:
+    target = reach_dataset(2, seed=100, t=10)
+    retrieved = {"a": reach_dataset(3, seed=1, t=10), "b": reach_dataset(3, seed=2, t=10)}
+    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1,
+                          lowdim_hidden=32, dropout=0.0)
+    ref = ReferenceConfig(epochs=2, batch_size=16, workers=1)
+    runs = [estimate_weights(retrieved, target, model, ref, hash_text_encoder, progress=False,
+                             device=d) for d in ("cpu", "cuda")]
+    np.testing.assert_allclose([r.score for r in runs[1].references],
+                               [r.score for r in runs[0].references], rtol=1e-2, atol=1e-2)
