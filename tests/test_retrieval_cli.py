@@ -173,7 +173,12 @@ def test_retrieve_option_mistakes_fail_before_any_work(
         (["--modality", "visual", "--out", str(blocker / "m.parquet")], "afile is a file"),
         (["--modality", "visual", *out, "--retrieved", str(blocker / "r.hdf5")],
          "afile is a file"),
+        (["--modality", "visual", *out, "--device", "tpu"],
+         "--device: must be 'cpu' or 'cuda[:N]', got 'tpu'"),
     ]
+    if not __import__("torch").cuda.is_available():
+        cases.append((["--modality", "visual", *out, "--device", "cuda"],
+                      "--device: 'cuda' but no CUDA device is visible here"))
     for extra, message in cases:
         assert main([*common, *extra]) == 2, extra
         err = capsys.readouterr().err

@@ -263,6 +263,7 @@ def retrieve_command(
     """Retrieve prior data for the TARGET demos with one feature modality."""
     from collage.atomic import atomic_files, check_dir_location, check_output
     from collage.data import ee_pos_note, open_dataset
+    from collage.devices import require_device
     from collage.errors import UserError
     from collage.features import embed_dataset
     from collage.retrieval.kinds import RetrievalInputs, retrieve
@@ -271,6 +272,7 @@ def retrieve_command(
     from collage.retrieval.segment import segment_episodes
     from collage.settings import validate
 
+    require_device(device, "--device")  # before anything is read
     for path in (out, retrieved):
         if path:
             check_output(path, overwrite=overwrite)
