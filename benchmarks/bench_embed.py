@@ -10,7 +10,11 @@
 Frames decode from a fixed pool of JPEGs (constant memory whatever the dataset size), so
 RSS measures the store, not the test data.
 
-    .venv/bin/python benchmarks/bench_embed.py [--frames 1024] [--batch-size 64] [--reps 2]
+    .venv/bin/python benchmarks/bench_embed.py [--frames 1024] [--batch-size 64] [--reps 2] \
+        [--device cuda]
+
+`--device` runs part 1 on that torch device (the bare rate then includes the pinned
+host-to-device copy and the copy back, as the store's loop does); part 2 stays on the CPU.
 """
 
 from __future__ import annotations
@@ -88,12 +92,13 @@ def bare_forward(encoder: object, batch_size: int, image_size: int, seconds: flo
     return n / (time.perf_counter() - start)
 
 
-def throughput(frames: int, batch_size: int, image_size: int, reps: int) -> dict[str, float]:
+def throughput(frames: int, batch_size: int, image_size: int, reps: int,
+               device: str = "cpu") -> dict[str, float]:
     """Best of `reps` alternations of bare forward and store loop (a shared machine's
     load varies; the best of each is the least disturbed)."""
     from collage.features import embed_dataset, get_encoder
 
-    enc = get_encoder("visual", image_size=image_size)
+    enc = get_encoder("visual", image_size=image_size, device=device)
     ds = synthetic_dataset(frames)
     # One-time costs (content fingerprint, weights hash for the id) are not the loop's.
     ds.fingerprint  # noqa: B018
@@ -150,6 +155,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="torch device of the throughput part")
     ap.add_argument("--rss-image-size", type=int, default=32,
                     help="smaller images keep the memory runs short; RSS barely depends on it")
     ap.add_argument("--rss-sizes", default="512,16384")
@@ -162,9 +168,9 @@ def main() -> None:
     import torch
 
     print(f"torch threads: {torch.get_num_threads()}, efficientnet-lite0 at "
-          f"{args.image_size}², batch {args.batch_size}")
+          f"{args.image_size}², batch {args.batch_size}, device {args.device}")
     if not args.memory_only:
-        t = throughput(args.frames, args.batch_size, args.image_size, args.reps)
+        t = throughput(args.frames, args.batch_size, args.image_size, args.reps, args.device)
         print("bare forward img/s: " + ", ".join(f"{v:.1f}" for v in t["bare_all"]))
         print("store loop   img/s: " + ", ".join(f"{v:.1f}" for v in t["store_all"]))
         print(f"best: bare {t['bare']:.1f}, store {t['store']:.1f} img/s = "
