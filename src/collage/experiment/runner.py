@@ -11,7 +11,6 @@ report. Everything checkable is checked by `validate()` before the first stage r
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib.metadata
 import logging
 import os
@@ -23,10 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from collage.atomic import atomic_file, check_dir_location
 from collage.config import ExperimentConfig, StageResources, resolve_path
+from collage.data.checks import actions_digest
 from collage.data.episode import Dataset, Episode
 from collage.data.options import reader_options_for
 from collage.data.summary import ee_pos_note
@@ -39,13 +37,14 @@ from collage.experiment.results import (
     PREVIEW_DIR,
     Composition,
     EvalRecord,
+    OfflineRecord,
     RunResults,
     StageTime,
     TaskWeights,
 )
 from collage.experiment.stages.common import concat_datasets, first_episodes
-from collage.experiment.stages.data import GenerateMetaWorld, UserFiles
-from collage.experiment.stages.evaluate import Evaluate
+from collage.experiment.stages.data import Combine, Fold, GenerateMetaWorld, UserFiles
+from collage.experiment.stages.evaluate import Evaluate, Score
 from collage.experiment.stages.features import Embed, FitEncoder
 from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
@@ -96,6 +95,10 @@ class Plan:
     weigh: dict[tuple[str, str], Node] = field(default_factory=dict)  # (task, method)
     train: dict[tuple[str, str, int], Node] = field(default_factory=dict)  # task, method, seed
     evaluate: dict[tuple[str, str, int], Node] = field(default_factory=dict)
+    # learning curves: (task, method, seed, step) → the rollouts of that snapshot
+    curve: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
+    # offline evaluation: (task, method, seed, fold) → the held-out demonstration's score
+    offline: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
 
 
@@ -154,6 +157,11 @@ class Runner:
                         raise UserError(f"{where}: [data].{key}: {err}") from None
         check_dir_location(self.run_dir)
         check_dir_location(self.store.root)
+        from collage.policy.config import warmup_note
+
+        if note := warmup_note(self.cfg.policy.optim, self.cfg.policy.train.steps,
+                               "[policy.train].steps"):
+            log.warning("%s: [policy.optim]: %s", where, note)
         if self.cfg.data.files is not None:
             self._validate_files()
 
@@ -247,10 +255,10 @@ class Runner:
         for p in files.targets:
             ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
             for i in range(min(len(ds), files.target_demos)):
-                wanted[_actions_digest(ds[i])] = f"{p} episode {ds[i].key!r}"
+                wanted[actions_digest(ds[i])] = f"{p} episode {ds[i].key!r}"
         for q in priors:
             for ep in self._opened[str(q)]:
-                if (twin := wanted.get(_actions_digest(ep))) is not None:
+                if (twin := wanted.get(actions_digest(ep))) is not None:
                     raise UserError(
                         f"{self.cfg.path}: [data].prior: {q} episode {ep.key!r} is a copy of "
                         f"the target demonstration {twin}; it would be retrieved for itself. "
@@ -328,50 +336,89 @@ class Runner:
         prior, targets = self._data_nodes(g)
         fitted = {m: self._fit(g, m, prior) for m in self.modalities()}
         prior_emb = {m: self._embed(g, m, prior, fitted[m], "prior") for m in self.modalities()}
-        model = cfg.policy.model
         for task, target in targets.items():
-            # A policy reading frozen visual features gets the embed stages of the target
-            # and the prior (the visual modality's own, when encoder and options agree).
-            features = self._features(g, prior, target, task)
-            segments = g.add(
-                Segment(cfg.segment.epsilon, cfg.segment.min_length),
-                {"target": target},
-                resources=self._resources("segment"),
+            self._task(g, plan, task, target, prior, fitted, prior_emb)
+            if cfg.eval.offline_on:
+                for fold in range(self._target_demos()):
+                    self._fold(g, plan, task, target, fold, prior, fitted, prior_emb)
+        return plan
+
+    def _task(self, g: Graph, plan: Plan, task: str, target: Node, prior: Node,
+              fitted: Mapping[str, Node | None], prior_emb: Mapping[str, Node], *,
+              fold: str = "") -> None:
+        """One target's stages: segments, its embeddings, the retrieved sets, the preview,
+        the weights and every method × seed's training (and rollouts). With `fold` (an
+        offline fold's label) the same stages for that fold's demonstrations, without the
+        preview and the rollouts."""
+        cfg = self.cfg
+        model = cfg.policy.model
+        tag = f"{task} ({fold})" if fold else task  # what progress lines call it
+        # A policy reading frozen visual features gets the embed stages of the target
+        # and the prior (the visual modality's own, when encoder and options agree).
+        features = self._features(g, prior, target, tag)
+        segments = g.add(
+            Segment(cfg.segment.epsilon, cfg.segment.min_length),
+            {"target": target},
+            resources=self._resources("segment"),
+            label=Label(task=tag),
+        )
+        target_emb = {m: self._embed(g, m, target, fitted[m], tag) for m in prior_emb}
+        for s in self.sets:
+            inputs = {"prior": prior, "prior_emb": prior_emb[s.modality],
+                      "target_emb": target_emb[s.modality], "segments": segments}
+            if s.budget_from is not None:
+                inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
+            options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
+            kind = MODALITIES[s.modality].retrieval
+            device = cfg.run.device if RETRIEVAL_KINDS[kind].uses_device else "cpu"
+            plan.retrieve[(task, s.name)] = g.add(
+                Retrieve(s.name, s.modality, kind, options, model.frame_stack,
+                         model.action_chunk, device),
+                inputs,
+                resources=self._resources("retrieve", device=device),
+                label=Label(task=tag, detail=s.name),
+            )
+        shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
+        if shown and not fold:
+            plan.preview[task] = g.add(
+                MakePreview(task, tuple(shown)),
+                {"target": target, "prior": prior, "segments": segments,
+                 **{f"set:{n}": plan.retrieve[(task, n)] for n in shown}},
+                resources=self._resources("preview"),
                 label=Label(task=task),
             )
-            target_emb = {m: self._embed(g, m, target, fitted[m], task) for m in prior_emb}
-            for s in self.sets:
-                inputs = {"prior": prior, "prior_emb": prior_emb[s.modality],
-                          "target_emb": target_emb[s.modality], "segments": segments}
-                if s.budget_from is not None:
-                    inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
-                options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
-                kind = MODALITIES[s.modality].retrieval
-                device = cfg.run.device if RETRIEVAL_KINDS[kind].uses_device else "cpu"
-                plan.retrieve[(task, s.name)] = g.add(
-                    Retrieve(s.name, s.modality, kind, options, model.frame_stack,
-                             model.action_chunk, device),
-                    inputs,
-                    resources=self._resources("retrieve", device=device),
-                    label=Label(task=task, detail=s.name),
-                )
-            shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
-            if shown:
-                plan.preview[task] = g.add(
-                    MakePreview(task, tuple(shown)),
-                    {"target": target, "prior": prior, "segments": segments,
-                     **{f"set:{n}": plan.retrieve[(task, n)] for n in shown}},
-                    resources=self._resources("preview"),
-                    label=Label(task=task),
-                )
-            for method in self.methods:
-                if method.needs_weights:
-                    plan.weigh[(task, method.name)] = self._weigh(
-                        g, plan, task, target, features, with_target=method.target_candidate)
-            for method in self.methods:
-                for seed in cfg.run.seeds:
-                    self._train_and_eval(g, plan, task, method, seed, target, prior, features)
-        return plan
+        for method in self.methods:
+            if method.needs_weights:
+                plan.weigh[(task, method.name)] = self._weigh(
+                    g, plan, task, target, features, with_target=method.target_candidate,
+                    tag=tag)
+        for method in self.methods:
+            for seed in cfg.run.seeds:
+                self._train_and_eval(g, plan, task, method, seed, target, prior, features,
+                                     tag=tag, rollouts=not fold)
+
+    def _target_demos(self) -> int:
+        d = self.cfg.data
+        return d.metaworld.target_demos if d.metaworld is not None else d.files.target_demos  # type: ignore[union-attr]
+
+    def _fold(self, g: Graph, plan: Plan, task: str, target: Node, fold: int, prior: Node,
+              fitted: Mapping[str, Node | None], prior_emb: Mapping[str, Node]) -> None:
+        """Offline evaluation's fold `fold` of `task`: the whole per-target pipeline on the
+        other demonstrations (nothing it feeds sees the held-out one), every policy scored
+        on the held-out demonstration."""
+        label = f"fold {fold}"
+        train_on = g.add(Fold(fold, held_out=False), {"data": target},
+                         label=Label(task=task, detail=f"{label}: training demos"))
+        held = g.add(Fold(fold, held_out=True), {"data": target},
+                     label=Label(task=task, detail=f"{label}: held-out demo"))
+        inner = Plan(g)  # the fold's sets, weights and trainings stay out of the report's
+        self._task(g, inner, task, train_on, prior, fitted, prior_emb, fold=label)
+        features = self._features(g, prior, held, f"{task} ({label}, held out)")
+        for (_, method, seed), trained in inner.train.items():
+            plan.offline[(task, method, seed, fold)] = g.add(
+                Score(self.cfg.run.device), {"policy": trained, "held_out": held, **features},
+                resources=self._resources("evaluate"),
+                label=Label(task=task, method=method, seed=seed, detail=label))
 
     def _features(self, g: Graph, prior: Node, target: Node, task: str) -> dict[str, Node]:
         model = self.cfg.policy.model
@@ -395,16 +442,26 @@ class Runner:
             workers = cfg.run.workers
             res = self._resources("generate", max(1, workers))
 
-            def gen(tasks: tuple[str, ...], demos: int, name: str) -> Node:
+            def gen(tasks: tuple[str, ...], demos: int, name: str, seed: int) -> Node:
                 return g.add(
-                    GenerateMetaWorld(tasks, demos, mw.image_size, mw.camera, mw.seed, workers,
+                    GenerateMetaWorld(tasks, demos, mw.image_size, mw.camera, seed, workers,
                                       name),
                     resources=res,
                     label=Label(task=name, detail=f"{len(tasks)} task(s) × {demos} demos"),
                 )
 
-            prior = gen(mw.prior_tasks, mw.prior_demos, "prior")
-            return prior, {t: gen((t,), mw.target_demos, t) for t in mw.target_tasks}
+            prior = gen(mw.prior_tasks, mw.prior_demos, "prior", mw.seed)
+            targets = {t: gen((t,), mw.target_demos, t, mw.seed) for t in mw.target_tasks}
+            if mw.control_demos:  # the positive control: the targets' own tasks join it
+                control = gen(mw.target_tasks, mw.control_demos, "control",
+                              mw.resolved_control_seed)
+                prior = g.add(
+                    Combine("prior+control"),
+                    {"part:0": prior, "part:1": control,
+                     **{f"target:{t}": n for t, n in targets.items()}},
+                    label=Label(task="prior", detail="prior + control"),
+                )
+            return prior, targets
         files = cfg.data.files
         assert files is not None
         reader = self._reader_options()
@@ -471,7 +528,7 @@ class Runner:
                      label=Label(task=name, detail=modality))
 
     def _weigh(self, g: Graph, plan: Plan, task: str, target: Node,
-               features: Mapping[str, Node], *, with_target: bool) -> Node:
+               features: Mapping[str, Node], *, with_target: bool, tag: str = "") -> Node:
         """One reference policy per fused modality (shared by every weighted method) and,
         with the fallback candidate, one for D_target alone; then the softmax."""
         from collage.weighting import TARGET
@@ -485,19 +542,20 @@ class Runner:
         refs = {
             m: g.add(Reference(m, model, optim, reference, device),
                      {"target": target, "set": plan.retrieve[(task, m)], **features},
-                     resources=res, label=Label(task=task, detail=m))
+                     resources=res, label=Label(task=tag or task, detail=m))
             for m in fused
         }
         if with_target:
             refs[TARGET] = g.add(Reference(TARGET, model, optim, reference, device),
                                  {"target": target, **features}, resources=res,
-                                 label=Label(task=task, detail="target (leave-one-out)"))
+                                 label=Label(task=tag or task, detail="target (leave-one-out)"))
         return g.add(Weigh(tuple(refs), model, optim, reference),
                      {f"ref:{m}": n for m, n in refs.items()},
-                     label=Label(task=task, detail=", ".join(refs)))
+                     label=Label(task=tag or task, detail=", ".join(refs)))
 
     def _train_and_eval(self, g: Graph, plan: Plan, task: str, method: Method, seed: int,
-                        target: Node, prior: Node, features: Mapping[str, Node]) -> None:
+                        target: Node, prior: Node, features: Mapping[str, Node], *,
+                        tag: str = "", rollouts: bool = True) -> None:
         cfg = self.cfg
         pol = cfg.policy
         res = self._resources("train")
@@ -510,19 +568,26 @@ class Runner:
             inputs["weights"] = plan.weigh[(task, method.name)]
         if method.mixing == "prior":
             inputs["prior"] = prior
-        label = Label(task=task, method=method.name, seed=seed)
+        label = Label(task=tag or task, method=method.name, seed=seed)
+        snapshots = cfg.eval.snapshot_steps(pol.train.steps) if rollouts else ()
         trained = g.add(
             Train(method.mixing, tuple(s.name for s in sets), pol.profile, pol.model, pol.optim,
-                  train_cfg),
+                  train_cfg, snapshots),
             inputs, resources=res, label=label,
         )
         plan.train[(task, method.name, seed)] = trained
-        if cfg.eval.env == "none":
+        if cfg.eval.env == "none" or not rollouts:
             return
+        evaluation = self._evaluation(task)
+        ev_res = self._resources("evaluate", max(1, cfg.run.workers))
         plan.evaluate[(task, method.name, seed)] = g.add(
-            self._evaluation(task), {"policy": trained},
-            resources=self._resources("evaluate", max(1, cfg.run.workers)), label=label,
-        )
+            evaluation, {"policy": trained}, resources=ev_res, label=label)
+        episodes = cfg.eval.curve_episodes or cfg.eval.episodes
+        for step in snapshots:
+            plan.curve[(task, method.name, seed, step)] = g.add(
+                dataclasses.replace(evaluation, step=step, episodes=episodes),
+                {"policy": trained}, resources=ev_res,
+                label=dataclasses.replace(label, detail=f"step {step}"))
 
     def _evaluation(self, task: str) -> Evaluate:
         """The rollouts of one target task, in the simulator `[eval].env` names."""
@@ -555,7 +620,8 @@ class Runner:
             tmp.write_text(cfg.text)
         started = _now()
         outputs: dict[str, StageOutput] = {}
-        evaluations = set(n.key for n in plan.evaluate.values())
+        evaluations = {n.key for n in (*plan.evaluate.values(), *plan.curve.values(),
+                                       *plan.offline.values())}
 
         def on_event(e: Event) -> None:
             self._progress(e)
@@ -584,6 +650,12 @@ class Runner:
             methods=list(cfg.run.methods), seeds=list(cfg.run.seeds),
             started=started, finished=finished,
         )
+        mw = cfg.data.metaworld
+        if mw is not None and mw.control_demos:
+            res.notes.append(
+                f"Positive control: the prior also holds {mw.control_demos} demonstrations of "
+                f"each target task itself (generated from seed {mw.resolved_control_seed}; "
+                f"D_target from seed {mw.seed}), so retrieval can find the target's own task.")
         read = stages.read_json
         for (task, name), node in plan.retrieve.items():
             if node.key in outputs:
@@ -597,7 +669,16 @@ class Runner:
         for (task, method, seed), node in plan.evaluate.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))
-                res.evaluations.append(EvalRecord.from_eval(task, method, seed, doc))
+                res.evaluations.append(EvalRecord.from_eval(task, method, seed, doc,
+                                                            cfg.policy.train.steps))
+        for (task, method, seed, step), node in plan.curve.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.EVAL))
+                res.curve.append(EvalRecord.from_eval(task, method, seed, doc, step))
+        for (task, method, seed, fold), node in plan.offline.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.OFFLINE))
+                res.offline.append(OfflineRecord(task, method, seed, fold, **doc))
         for task, node in plan.preview.items():
             out = outputs.get(node.key)
             if out is not None and out.file(stages.PREVIEW).is_file():
@@ -644,11 +725,6 @@ class DryRunRow:
     cached: bool
     resources: Resources
     inputs: Sequence[str]
-
-
-def _actions_digest(ep: Episode) -> str:
-    actions = np.ascontiguousarray(np.asarray(ep.actions, dtype=np.float32))
-    return hashlib.blake2b(actions.tobytes(), digest_size=16).hexdigest() + str(actions.shape)
 
 
 def _has(ep: Episode, need: str, cameras: Sequence[str]) -> bool:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from collage.experiment.graph import Stage, stage
+from collage.experiment.graph import Stage, keyed_unless_default, stage
 from collage.experiment.stages.common import (
     EMBED_INFO,
     ENCODER_FILE,
@@ -21,7 +21,7 @@ from collage.experiment.stages.common import (
 class _Encoding(Stage):
     """A modality's encoder: its family and registry name, options, cameras averaged, and
     the torch device it runs on ([features.<modality>].device; GPU and CPU floats differ,
-    so the device is part of the key)."""
+    so a CUDA device is part of the key)."""
 
     modality: str
     family: str
@@ -29,7 +29,7 @@ class _Encoding(Stage):
     options: Mapping[str, Any]
     cameras: tuple[str, ...]
     revision: int = 0  # the encoder's code revision (part of the key)
-    device: str = "cpu"
+    device: str = keyed_unless_default("cpu")  # in the key unless "cpu" (keys as before)
 
     @property
     def camera_list(self) -> list[str] | None:

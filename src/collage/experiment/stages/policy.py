@@ -8,7 +8,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from collage.experiment.graph import Stage, stage
+from collage.experiment.graph import Stage, keyed_unless_default, stage
 from collage.experiment.stages.common import (
     EMBED_INFO,
     POLICY_DIR,
@@ -50,7 +50,7 @@ class Reference(Stage):
     model: ModelConfig
     optim: OptimConfig
     reference: ReferenceConfig
-    device: str = "cpu"
+    device: str = keyed_unless_default("cpu")  # in the key unless "cpu" (keys as before)
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
@@ -108,9 +108,13 @@ def read_weights(stage_dir: Path) -> dict[str, float]:
     return {k: float(v) for k, v in read_json(stage_dir / WEIGHTS)["weights"].items()}
 
 
-@stage("train", cost=10.0)
+@stage("train", version=2, cost=10.0)
 class Train(Stage):
     """The final policy of one method and seed; resumes from its own checkpoints.
+
+    `snapshots`: steps before the last whose model is kept too (`[eval].at_steps`): a
+    learning curve's points are checkpoints of this one training, so every point shares
+    its learning-rate schedule (warm-up and cosine over `train.steps`).
 
     Inputs: target; set:<name> for each retrieved set; weights (weighted mixing); prior
     (prior mixing); features:target and features:prior (frozen visual features)."""
@@ -121,6 +125,7 @@ class Train(Stage):
     model: ModelConfig
     optim: OptimConfig
     train: TrainConfig
+    snapshots: tuple[int, ...] = ()
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
@@ -140,10 +145,11 @@ class Train(Stage):
         weights = read_weights(inputs["weights"]) if mixing.weighted else {}
         target = open_data(inputs["target"])
         prior = open_data(inputs["prior"]) if mixing.uses_prior else None
+        # Datasets by name, never by path: the stage's outputs hold no cache paths.
         data = DataConfig(
             mode=self.mixing,
             target=target.path or "target",
-            retrieved=tuple(str(p) for p in sets),
+            retrieved=tuple(f"set:{s}" for s in self.sets),
             modalities=tuple(self.sets),
             prior=(prior.path or "prior") if prior is not None else "",
             weight_values=tuple(weights[s] for s in self.sets) if mixing.weighted else (),
@@ -151,5 +157,8 @@ class Train(Stage):
         )
         run = RunConfig(out=str(out), profile=self.profile, data=data, model=self.model,
                         optim=self.optim, train=self.train)
+        # The inputs' stage keys (their folders' names) are the data's content address.
+        identity = {name: folder.name for name, folder in sorted(inputs.items())}
         train_final(run, target, [open_dataset(p) for p in sets], prior,
-                    features=frozen_features(inputs))
+                    features=frozen_features(inputs), identity=identity,
+                    snapshots=self.snapshots)

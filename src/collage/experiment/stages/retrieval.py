@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from collage.experiment.graph import Stage, stage
+from collage.experiment.graph import Stage, keyed_unless_default, stage
 from collage.experiment.stages.common import (
     MATCHES,
     RETRIEVED,
@@ -60,8 +60,9 @@ class Retrieve(Stage):
     options: RetrievalOptions
     frame_stack: int
     action_chunk: int
-    # sdtw: the torch backend on a GPU, the numba kernel on "cpu" ([run].device)
-    device: str = "cpu"
+    # sdtw: the torch backend on a GPU, the numba kernel on "cpu" ([run].device); in the
+    # key unless "cpu" (keys as before)
+    device: str = keyed_unless_default("cpu")
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.retrieval import TargetSegment, write_matches
