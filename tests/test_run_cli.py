@@ -226,12 +226,13 @@ def test_devices_reach_the_keys_and_the_gpus_of_the_plan(
     assert cpu.keys() == gpu.keys()
     assert all(g == 0 for _, g in cpu.values())
     for (kind, label), (key, gpus) in gpu.items():
-        on_gpu = kind in ("fit", "embed", "reference", "train") or (
+        on_gpu = kind in ("fit", "embed", "reference", "train", "score") or (
             kind == "retrieve" and not label.endswith("language"))  # S-DTW sets only
         assert gpus == (1.0 if on_gpu else 0.0), (kind, label)
         # GPU floats differ from the CPU's: every stage computed on one has its own key
-        # (and so does everything downstream); data and segments do not depend on it.
-        assert (key != cpu[(kind, label)][0]) == (kind not in ("data", "segment")), (kind, label)
+        # (and so does everything downstream); data, folds and segments do not depend on it.
+        moved = kind not in ("data", "fold", "segment")
+        assert (key != cpu[(kind, label)][0]) == moved, (kind, label)
     # [features.<modality>].device overrides [run].device for that modality alone.
     mixed = by_stage(_dry_rows(run, capsys, "run.device='cuda'", "features.motion.device='cpu'"))
     for (kind, label), (key, gpus) in mixed.items():
