@@ -178,6 +178,140 @@ def test_encoder_defaults_and_revisions_are_part_of_the_keys(
     assert embed_keys() != plain
 
 
+@pytest.mark.parametrize("text", ["{\"run\": {", "[]", "null"])
+def test_a_damaged_config_json_in_the_run_folder_is_one_line(
+        rgb_only: Path, text: str, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = _config(rgb_only, '["bc"]')
+    run = rgb_only / "run"
+    run.mkdir()
+    (run / "config.json").write_text(text)
+    assert main(["run", str(cfg), "--run-dir", str(run), "--dry-run"]) == 2
+    err = _one_line_error(capsys)
+    assert f"{run}: config.json is damaged" in err and "different configuration" not in err
+
+
+
+def test_a_dead_raylet_mid_stage_is_one_line_and_exit_1(
+        rgb_only: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """The translation of Ray's errors when the cluster goes (a raylet killed mid-stage
+    raises LocalRayletDiedError from ray.wait): one line, exit 1, how to resume."""
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed")
+    from types import SimpleNamespace
+
+    from collage.experiment import executors
+
+    class DeadCluster(executors.RayBackend):
+        def __init__(self, *_: object, **__: object) -> None:
+            def wait(*_: object, **__: object) -> None:
+                raise ray.exceptions.LocalRayletDiedError()
+
+            self._ray = SimpleNamespace(exceptions=ray.exceptions, wait=wait)
+            self._lost = executors.ray_cluster_lost(ray)
+            self.capacity = executors.Capacity(4.0, 0.0, 0.0)
+            self._remote = SimpleNamespace(
+                options=lambda **_: SimpleNamespace(remote=lambda task: object()))
+            self._refs = {}
+
+    monkeypatch.setattr("collage.experiment.runner.make_backend", lambda *a, **k: DeadCluster())
+    cfg = _config(rgb_only, '["bc"]', 'executor = "ray"').read_text()
+    (rgb_only / "exp.toml").write_text(cfg.replace('executor = "inline"\n', ""))
+    assert main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"),
+                 "--no-report"]) == 1
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and "started" in err.splitlines()[0], err  # mid-run
+    assert last.startswith("collage: error: the Ray cluster was lost mid-run "
+                           "(LocalRayletDiedError"), err
+    assert last.endswith("rerun the same command to resume")
+
+
+def test_an_unreachable_ray_address_is_our_one_line_only(
+        rgb_only: Path, monkeypatch: pytest.MonkeyPatch,
+        capfd: pytest.CaptureFixture[str]) -> None:
+    """Ray's own retry warnings (written by its C++ core straight to fd 2) stay out."""
+    import os
+
+    ray = pytest.importorskip("ray", reason="the ray extra is not installed")
+
+    def unreachable(*_: object, **__: object) -> None:
+        os.write(2, b"[W rpc_client.h:153] Failed to connect to GCS within 5 seconds.\n")
+        raise ConnectionError("Could not find any running Ray instance")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", unreachable)
+    cfg = _config(rgb_only, '["bc"]', 'ray_address = "192.0.2.1:6379"').read_text()
+    (rgb_only / "exp.toml").write_text(cfg.replace('executor = "inline"', 'executor = "ray"'))
+    assert main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"),
+                 "--no-report"]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "GCS" not in err, err
+    assert "[run].ray_address '192.0.2.1:6379': no Ray cluster to connect to" in err
+
+
+# --- checks before any work (issue 21, item 3) ------------------------------------------
+
+
+def test_a_prior_of_one_frame_episodes_is_refused_before_work(
+        rgb_only: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    write_robomimic(rgb_only / "prior.hdf5",
+                    [make_episode(i, t=1, rich=False, instruction="task 0") for i in range(4)],
+                    overwrite=True)
+    cfg = _config(rgb_only, '["visual"]')
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 2
+    err = _one_line_error(capsys)
+    assert f"[data].prior: {rgb_only / 'prior.hdf5'}: its longest episode has 1 frame(s)" in err
+    assert "[segment].min_length = 20" in err and "retrieved.hdf5" not in err
+    # The symmetric step pattern matches any episode with a frame.
+    symmetric = '--set=retrieval.pattern="symmetric"'
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), symmetric,
+                 "--dry-run"]) == 0
+
+
+def test_a_target_of_one_frame_demos_is_warned_of(
+        rgb_only: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+
+    write_robomimic(rgb_only / "target.hdf5",
+                    [make_episode(10 + i, t=1, rich=False, instruction="task 0")
+                     for i in range(2)], overwrite=True)
+    cfg = _config(rgb_only, '["bc"]')
+    with caplog.at_level(logging.WARNING):
+        assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 0
+    assert "[data].targets: target.hdf5: 2 of 2 demos have fewer than 2 frames " \
+           "(episode 'ep10': 1)" in caplog.text
+
+
+def _two_cameras(path: Path, first: int, names: tuple[str, ...]) -> None:
+    import dataclasses
+
+    eps = []
+    for i in range(first, first + 4):
+        ep = make_episode(i, t=12, rich=False, instruction="task 0")
+        cam = ep.cameras["agentview"]
+        eps.append(dataclasses.replace(ep, cameras={n: cam for n in names}))
+    write_robomimic(path, eps, overwrite=True)
+
+
+def test_the_cameras_a_modality_averages_are_compared_before_work(
+        rgb_only: Path, caplog: pytest.LogCaptureFixture,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    import logging
+
+    _two_cameras(rgb_only / "target.hdf5", 10, ("agentview", "wrist"))
+    _two_cameras(rgb_only / "prior.hdf5", 0, ("agentview", "front"))
+    cfg = _config(rgb_only, '["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+    with caplog.at_level(logging.WARNING):
+        assert main(run) == 0
+    assert "the visual modality averages different cameras in the prior and the targets " \
+           "(prior.hdf5: agentview, front; target.hdf5: agentview, wrist)" in caplog.text
+    assert main([*run, '--set=features.visual.cameras=["agentview", "wrist"]']) == 2
+    err = _one_line_error(capsys)
+    assert f"[features.visual].cameras: {rgb_only / 'prior.hdf5'} (in [data].prior): " \
+           "episode 'ep0' has no camera 'wrist'" in err and "(has: agentview, front)" in err
+
+
 def _dry_rows(run: list[str], capsys: pytest.CaptureFixture[str], *sets: str) -> list[list[str]]:
     """The dry run's stage rows: kind, key, status, threads, mem, gpus, label..."""
     assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -189,7 +190,7 @@ def test_a_damaged_entry_is_found_and_rebuilt(tmp_path: Path) -> None:
     store = StageStore(tmp_path)
     node = Node(Add(7))
     out = _build(store, node)
-    (out.path / "n.txt").write_text("8")  # same size, other content: only verify sees it
+    (out.path / "n.txt").write_text("8")  # same size, other content
     assert store.verify(node.kind, node.key) == [
         "n.txt does not match its checksum (changed or corrupt)"]
     from collage.integrity import verify_tree
@@ -257,6 +258,7 @@ def test_a_killed_pool_worker_is_retried_with_the_same_result(tmp_path: Path) ->
     runner.join(timeout=300)
     assert not runner.is_alive()
     assert [e.status for e in events] == ["start", "retry", "start", "done"]
+    assert "its worker died (killed by SIGKILL); retrying" in events[1].message
     out = result[node.key]
     assert out.record["resumed"] is True
     assert len((out.path / "pids.txt").read_text().split()) == 2
@@ -280,6 +282,35 @@ def test_stage_errors_reach_the_caller(tmp_path: Path, backend: str) -> None:
     else:
         with pytest.raises(StageFailed, match=r"(?s)a bug.*Traceback"):
             run_graph(g, StageStore(tmp_path / "b"), make())
+
+
+def test_a_failed_local_pool_run_leaks_no_semaphore(tmp_path: Path) -> None:
+    """A stage fails while another (holding tqdm's multiprocessing lock) runs: the pool's
+    terminate() lets that worker exit normally, so Python warns of no leaked semaphore."""
+    script = (
+        "from pathlib import Path\n"
+        "from collage.errors import UserError\n"
+        "from collage.experiment.executors import LocalBackend, run_graph\n"
+        "from collage.experiment.graph import Graph\n"
+        "from collage.experiment.store import StageStore\n"
+        "from graph_stages import Bar\n"
+        "if __name__ == '__main__':\n"
+        "    g = Graph()\n"
+        f"    g.add(Bar(60.0, {str(tmp_path)!r}))\n"
+        f"    g.add(Bar(0.0, {str(tmp_path)!r}, fail=True))\n"
+        "    try:\n"
+        f"        run_graph(g, StageStore({str(tmp_path / 'store')!r}), LocalBackend(cpus=2))\n"
+        "    except UserError as err:\n"
+        "        print('failed:', err)\n"
+    )
+    (tmp_path / "run.py").write_text(script)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent),
+                                                         *sys.path])}
+    res = subprocess.run([sys.executable, str(tmp_path / "run.py")], capture_output=True,
+                         text=True, env=env, timeout=300)
+    assert res.returncode == 0 and "failed: test-bar: failed" in res.stdout, res.stderr[-3000:]
+    assert (tmp_path / "bar-started").exists()  # the other stage was mid-run
+    assert "leaked semaphore" not in res.stderr, res.stderr[-3000:]
 
 
 def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> None:
@@ -317,6 +348,62 @@ def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> 
     assert len((out.path / "pids.txt").read_text().split()) == 2
     for name in [f"part{i}" for i in range(8)] + ["n.txt"]:
         assert (out.path / name).read_bytes() == (clean.path / name).read_bytes()
+
+
+_DEAD_RAYLET = """
+import os, sys
+from collage.errors import ResumableError
+from collage.experiment.executors import InlineBackend, RayBackend, run_graph
+from collage.experiment.graph import Graph
+from collage.experiment.store import StageStore
+from graph_stages import Add, Parts
+if __name__ == "__main__":
+    g = Graph()
+    first = g.add(Parts(8, delay=0.5))
+    g.add(Add(1), {"x": first})
+    ray = sys.argv[2] == "ray"
+    events = []
+    try:
+        run_graph(g, StageStore(sys.argv[1]), RayBackend("local") if ray else InlineBackend(),
+                  on_event=lambda e: events.append(e))
+    except ResumableError as err:
+        print("lost:", err, flush=True)
+        os._exit(1)
+    done = {e.node.kind: (e.status, e.output.record.get("resumed")) for e in events
+            if e.output is not None}
+    print("finished:", done["test-parts"], flush=True)
+"""
+
+
+def test_a_dead_raylet_stops_the_run_with_one_line_and_it_resumes(tmp_path: Path) -> None:
+    """The local raylet killed while a stage runs: the next stage cannot be placed, and
+    the run stops with ResumableError (the CLI's one line and exit 1); the same graph run
+    again finishes, reusing or resuming the first stage."""
+    pytest.importorskip("ray", reason="the ray extra is not installed")
+    psutil = pytest.importorskip("psutil")
+    (tmp_path / "run.py").write_text(_DEAD_RAYLET)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), *sys.path])}
+    cmd = [sys.executable, str(tmp_path / "run.py"), str(tmp_path / "store")]
+    proc = subprocess.Popen([*cmd, "ray"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and proc.poll() is None and not list(
+            (tmp_path / "store").glob("test-parts/.*.work/part2")):
+        time.sleep(0.05)
+    raylets = [p for p in psutil.Process(proc.pid).children(recursive=True)
+               if "raylet" in p.name()]
+    assert raylets, proc.communicate(timeout=60)
+    for p in raylets:
+        p.kill()
+    out, err = proc.communicate(timeout=180)
+    # (Ray's own report of the raylet's death goes to stdout too, from another thread.)
+    lost = re.findall(r"lost: (the Ray cluster was lost mid-run \(.*)$", out, re.M)
+    assert proc.returncode == 1 and len(lost) == 1, (out[-2000:], err[-2000:])
+    assert lost[0].endswith("rerun the same command to resume"), lost[0]
+    again = subprocess.run([*cmd, "inline"], capture_output=True, text=True, env=env,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.strip() in ("finished: ('cached', False)", "finished: ('done', True)")
 
 
 def test_ray_missing_is_one_line_saying_how_to_install(monkeypatch) -> None:

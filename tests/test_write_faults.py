@@ -228,13 +228,12 @@ def test_cache_verify_finds_a_changed_byte(tmp_path: Path, visual,  # type: igno
         byte = f.read(1)
         f.seek(-1, 1)
         f.write(bytes([byte[0] ^ 0x40]))
-    assert main(["cache", "verify", str(tmp_path), "--quick"]) == 0
-    capsys.readouterr()
-    assert main(["cache", "verify", str(tmp_path)]) == 1
-    out = capsys.readouterr().out.splitlines()
-    assert out[0] == f"damaged: {vectors.parent}: vectors.npy does not match its checksum " \
-                     "(changed or corrupt)"
-    assert out[-1] == "2 entries, 1 damaged"
+    for quick in ([], ["--quick"]):  # --quick too: the file's mtime moved
+        assert main(["cache", "verify", str(tmp_path), *quick]) == 1
+        out = capsys.readouterr().out.splitlines()
+        assert out[0] == f"damaged: {vectors.parent}: vectors.npy does not match its " \
+                         "checksum (changed or corrupt)"
+        assert out[-1] == "2 entries, 1 damaged"
 
 
 def test_verify_tree_takes_any_folder_with_a_manifest(tmp_path: Path) -> None:
@@ -365,3 +364,20 @@ def test_a_trained_policy_is_byte_reproducible(tmp_path: Path) -> None:
     assert sha256(paths[0]) == sha256(paths[1])
     ckpts = [sorted((p.parent / "checkpoints").glob("*.pt")) for p in paths]
     assert [sha256(c) for c in ckpts[0]] == [sha256(c) for c in ckpts[1]]
+
+
+def test_a_file_size_limit_is_named_not_free_space(noisy: dict[str, Path],
+                                                   tmp_path: Path) -> None:
+    """`ulimit -f` (EFBIG), set in the child whether or not a tmpfs could be mounted."""
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, resource.RLIM_INFINITY))
+
+    out = tmp_path / "out.hdf5"
+    res = collage(["convert", str(noisy["prior"]), str(out), "--to", "robomimic"],
+                  preexec_fn=limit)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    lines = [ln for ln in res.stderr.strip().splitlines() if not ln.startswith("WARNING")]
+    assert len(lines) == 1 and str(out) in lines[0], res.stderr
+    assert "the file size limit of this process was reached (195.3 KiB, `ulimit -f`)" \
+        in lines[0] and "free" not in lines[0], lines[0]
+    assert list(tmp_path.iterdir()) == []

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from collage.cputime import cpu_seconds
-from collage.errors import UserError
+from collage.errors import ResumableError, UserError
 from collage.experiment.graph import Graph, Label, Node, Resources, Stage
 from collage.experiment.store import StageOutput, StageStore
 
@@ -140,6 +140,7 @@ class Completion:
     user_error: str = ""  # a UserError's message
     error: str = ""  # a bug: exception and traceback
     lost: bool = False  # the worker died (kill -9, out of memory)
+    exit: str = ""  # how a lost worker ended ("killed by SIGKILL", "exit code 1")
 
 
 class StageFailed(RuntimeError):
@@ -233,10 +234,12 @@ def run_graph(
                 elif c.lost and tries[c.key] < retries:
                     tries[c.key] += 1
                     event(node, "retry", time.perf_counter() - started[c.key],
-                          "its worker died; retrying (it resumes from its attempt folder)")
+                          f"its worker died{f' ({c.exit})' if c.exit else ''}; retrying (it "
+                          "resumes from its attempt folder)")
                     ready.append(node)
                 else:
-                    why = c.user_error or c.error or "its worker died and retries ran out"
+                    why = c.user_error or c.error or (
+                        f"its worker died{f' ({c.exit})' if c.exit else ''} and retries ran out")
                     event(node, "failed", time.perf_counter() - started[c.key], why)
                     if c.user_error:
                         raise UserError(c.user_error)
@@ -315,6 +318,10 @@ def _worker_main(conn: Any) -> None:
     """A pool worker: run tasks from the pipe until told to stop or the parent is gone."""
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    # The parent's terminate() unwinds the stage and exits normally, so multiprocessing's
+    # finalizers release what the stage made (tqdm's semaphores: no "leaked semaphore"
+    # warning at the end of a failed run).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     while True:
         try:
             task = conn.recv()
@@ -326,6 +333,8 @@ def _worker_main(conn: Any) -> None:
             reply = Completion(task.key, output=execute(task))
         except UserError as err:
             reply = Completion(task.key, user_error=str(err))
+        except SystemExit:
+            raise
         except BaseException as err:  # a bug: the traceback travels to the parent
             reply = Completion(task.key, error=f"{type(err).__name__}: {err}\n"
                                f"{traceback.format_exc()}")
@@ -333,6 +342,18 @@ def _worker_main(conn: Any) -> None:
             conn.send(reply)
         except (BrokenPipeError, OSError):
             return
+
+
+def exit_text(code: int | None) -> str:
+    """A process's end in words: "killed by SIGKILL", "exit code 1"."""
+    if code is None:
+        return "exit code unknown"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
 
 
 def _die_with_parent() -> None:
@@ -413,9 +434,10 @@ class LocalBackend(Backend):
             except (EOFError, OSError):
                 reply = None
             if reply is None:  # the process died mid-stage
-                log.warning("stage worker %s died (exit code %s)", w.process.pid,
-                            w.process.exitcode)
-                out.append(Completion(w.key, lost=True))
+                w.process.join(timeout=5)  # its pipe closes a moment before its exit code
+                how = exit_text(w.process.exitcode)
+                log.warning("stage worker %s died (%s)", w.process.pid, how)
+                out.append(Completion(w.key, lost=True, exit=how))
                 self._discard(w)
             else:
                 out.append(reply)
@@ -451,6 +473,14 @@ class LocalBackend(Backend):
 RAY_INSTALL = "the ray executor needs Ray: pip install -e '.[ray]' (or pip install 'ray>=2.9')"
 
 
+def ray_cluster_lost(ray: Any) -> tuple[type[BaseException], ...]:
+    """What means the cluster is gone (the local raylet, the GCS, the objects' owner): the
+    run stops with one line, and the stages finished so far are in the store."""
+    ex = ray.exceptions
+    return (ex.LocalRayletDiedError, ex.RaySystemError, ex.RpcError, ex.ObjectLostError,
+            ConnectionError)
+
+
 class RayBackend(Backend):
     """Tasks on a Ray cluster: `address` "" connects to the running cluster (RAY_ADDRESS,
     or one started with `ray start`, or the one this process already joined), "local"
@@ -462,22 +492,43 @@ class RayBackend(Backend):
         except ImportError:
             raise UserError(RAY_INSTALL) from None
         self._ray = ray
+        self._lost = ray_cluster_lost(ray)
         if not ray.is_initialized():
-            if address == "local":
-                ray.init(include_dashboard=False, log_to_driver=False)
-            else:
-                try:
-                    ray.init(address=address or "auto", log_to_driver=False)
-                except ConnectionError as err:
-                    raise UserError(
-                        f"[run].ray_address {address or 'auto'!r}: no Ray cluster to connect "
-                        f"to ({err}); start one with `ray start --head`, or set ray_address = "
-                        "'local' to start one for this run"
-                    ) from None
+            self._init(address)
         res = ray.cluster_resources()
         self.capacity = Capacity(float(res.get("CPU", 1)), 0.0, float(res.get("GPU", 0)))
         self._remote = ray.remote(max_retries=retries, retry_exceptions=False)(_ray_execute)
         self._refs: dict[Any, str] = {}
+
+    def _init(self, address: str) -> None:
+        """Start or join the cluster with Ray's own output kept back: its retry warnings
+        (tens of seconds of them for an unreachable address) would bury our one line;
+        they are shown only when the connection succeeds."""
+        import logging as py_logging
+
+        ray = self._ray
+        if address == "local":  # not captured: the processes it starts would inherit it
+            ray.init(include_dashboard=False, log_to_driver=False,
+                     logging_level=py_logging.WARNING)
+            return
+        with _captured_stderr() as noise:
+            try:
+                ray.init(address=address or "auto", log_to_driver=False,
+                         logging_level=py_logging.WARNING)
+            except (ConnectionError, TimeoutError) as err:
+                raise UserError(
+                    f"[run].ray_address {address or 'auto'!r}: no Ray cluster to connect "
+                    f"to ({err}); start one with `ray start --head`, or set ray_address = "
+                    "'local' to start one for this run"
+                ) from None
+        if text := "".join(noise):
+            sys.stderr.write(text)
+
+    def _cluster_lost(self, err: BaseException) -> ResumableError:
+        what = " ".join(str(err).split())[:300] or type(err).__name__
+        return ResumableError(
+            f"the Ray cluster was lost mid-run ({type(err).__name__}: {what}); the stages "
+            "finished so far are kept: rerun the same command to resume")
 
     def fits(self, res: Resources, running: Mapping[str, Node]) -> bool:
         if res.gpus > self.capacity.gpus:
@@ -490,11 +541,17 @@ class RayBackend(Backend):
         opts: dict[str, Any] = {"num_cpus": r.threads, "num_gpus": r.gpus}
         if r.memory_gb:
             opts["memory"] = int(r.memory_gb * 2**30)
-        self._refs[self._remote.options(**opts).remote(task)] = task.key
+        try:
+            self._refs[self._remote.options(**opts).remote(task)] = task.key
+        except self._lost as err:
+            raise self._cluster_lost(err) from None
 
     def wait(self) -> list[Completion]:
         ray = self._ray
-        done, _ = ray.wait(list(self._refs), num_returns=1)
+        try:
+            done, _ = ray.wait(list(self._refs), num_returns=1)
+        except self._lost as err:
+            raise self._cluster_lost(err) from None
         out = []
         for ref in done:
             key = self._refs.pop(ref)
@@ -504,6 +561,8 @@ class RayBackend(Backend):
                 out.append(Completion(key, error=str(err)))
             except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as err:
                 out.append(Completion(key, error=f"worker lost after Ray's retries: {err}"))
+            except self._lost as err:
+                raise self._cluster_lost(err) from None
         return out
 
     def close(self, terminate: bool) -> None:
@@ -512,6 +571,27 @@ class RayBackend(Backend):
                 with contextlib.suppress(Exception):
                     self._ray.cancel(ref, force=True)
         self._refs.clear()
+
+
+@contextlib.contextmanager
+def _captured_stderr() -> Iterator[list[str]]:
+    """File descriptor 2 (Python's and native code's writes alike) goes to a temporary
+    file inside the block; the list it yields then holds what was written."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    out: list[str] = []
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield out
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            out.append(tmp.read().decode(errors="replace"))
 
 
 def _ray_execute(task: Task) -> Completion:

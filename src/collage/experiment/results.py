@@ -24,6 +24,7 @@ import numpy as np
 
 from collage.atomic import atomic_file
 from collage.errors import UserError
+from collage.experiment.precision import SetPrecision
 
 if TYPE_CHECKING:
     from collage.experiment.stats import Statistics
@@ -88,6 +89,12 @@ class EvalRecord:
                 "start_seeds": tuple(int(x) for x in raw.get("start_seeds", ())),
             }
         )
+
+
+# OfflineRecord's scores: log-likelihoods (higher is better), squared errors (lower).
+OFFLINE_METRICS = ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk")
+HIGHER_IS_BETTER = {"log_likelihood": True, "log_likelihood_chunk": True, "mse": False,
+                    "mse_chunk": False}
 
 
 @dataclass(frozen=True)
@@ -226,6 +233,9 @@ class RunResults:
     previews: dict[str, str] = field(default_factory=dict)  # task -> path relative to run dir
     stage_times: list[StageTime] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    # retrieval precision against task labels, per target × retrieved set
+    # (collage.experiment.precision); empty where no target has relevant prior tasks
+    precision: list[SetPrecision] = field(default_factory=list)
     # collage.experiment.stats over the records above: computed by save() (so results.json
     # carries every number the report shows); None until then, and for files written
     # before statistics were recorded (or by another statistics version).
@@ -249,6 +259,9 @@ class RunResults:
 
         try:
             raw = json.loads(path.read_text())
+            if not isinstance(raw, dict):
+                raise TypeError(f"it holds {type(raw).__name__ if raw is not None else 'null'}"
+                                ", not a JSON object")
             stats = raw.get("statistics")
             current = isinstance(stats, dict) and stats.get("version") == VERSION
             return cls(
@@ -261,7 +274,9 @@ class RunResults:
                     "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
                     "compositions": [Composition(**r) for r in raw.get("compositions", [])],
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
+                    "precision": [SetPrecision(**{**r, "relevant": tuple(r["relevant"])})
+                                  for r in raw.get("precision", [])],
                 }
             )
-        except (json.JSONDecodeError, TypeError, KeyError, ValueError) as err:
+        except (json.JSONDecodeError, TypeError, KeyError, ValueError, AttributeError) as err:
             raise UserError(f"{path}: not a valid results file ({err})") from None

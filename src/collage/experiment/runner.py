@@ -33,6 +33,7 @@ from collage.experiment import stages
 from collage.experiment.executors import Event, make_backend, run_graph
 from collage.experiment.graph import Graph, Label, Node, Resources
 from collage.experiment.methods import FUSE, METHODS, Method, RetrievedSet, retrieved_sets_for
+from collage.experiment.precision import PriorLabels, SetPrecision, relevant_tasks, set_precision
 from collage.experiment.results import (
     PREVIEW_DIR,
     Composition,
@@ -131,6 +132,11 @@ class Runner:
         self.sets: list[RetrievedSet] = retrieved_sets_for(self.methods, config.run.fuse)
         self._progress = progress or (lambda e: None)
         self._opened: dict[str, Dataset] = {}  # user files opened by validate()
+        # what collect() reads beyond the stages' summaries, once: the prior's labels and
+        # each target's own task, per data stage key; each set's precision
+        self._labels: dict[str, PriorLabels] = {}
+        self._own_tasks: dict[str, str] = {}
+        self._precision: dict[tuple[str, tuple[str, ...]], SetPrecision] = {}
         self._libero: dict[str, LiberoTarget] = {}  # target task -> its LIBERO task
 
     # -- validation (before any work) -------------------------------------------------
@@ -222,6 +228,8 @@ class Runner:
             if note := ee_pos_note(ds):
                 log.warning("%s: %s", path, note)
         self._check_copies(priors)
+        self._check_lengths(priors)
+        self._check_cameras(priors)
         if self.cfg.eval.env == "libero":
             self._match_libero_tasks()
 
@@ -264,6 +272,72 @@ class Runner:
                         f"the target demonstration {twin}; it would be retrieved for itself. "
                         "Remove the target's demonstrations from the prior"
                     )
+
+    def _targets(self) -> list[tuple[str, Dataset]]:
+        """Each target file as the config names it, with the demos D_target takes."""
+        files = self.cfg.data.files
+        assert files is not None
+        return [(p, first_episodes(self._opened[str(resolve_path(self.cfg, p).resolve())],
+                                   files.target_demos)) for p in files.targets]
+
+    def _check_lengths(self, priors: Sequence[Path]) -> None:
+        """Episode lengths against [segment].min_length and the policy's frame_stack: a
+        prior no target segment can match (S-DTW, "strap": a match spans at least the
+        query's frames) is refused; target demos too short for the history are warned of."""
+        where, cfg = self.cfg.path, self.cfg
+        stack = cfg.policy.model.frame_stack
+        shortest_query = cfg.segment.min_length
+        for p, ds in self._targets():
+            lengths = ds.lengths()
+            shortest_query = min(shortest_query, int(lengths.min()))
+            short = [i for i, n in enumerate(lengths) if n < max(2, stack)]
+            if short:
+                log.warning(
+                    "%s: [data].targets: %s: %d of %d demos have fewer than %d frames "
+                    "(episode %r: %d); [policy.model].frame_stack = %d repeats a demo's first "
+                    "frame to fill the history, and so short a demo has little motion to "
+                    "retrieve by", where, p, len(short), len(lengths), max(2, stack),
+                    ds[short[0]].key, int(lengths[short[0]]), stack)
+        sdtw = [s.name for s in self.sets if MODALITIES[s.modality].retrieval == "sdtw"]
+        if not sdtw or cfg.retrieval.pattern != "strap":
+            return
+        longest = {str(q): int(self._opened[str(q)].lengths().max()) for q in priors}
+        if max(longest.values()) < shortest_query:
+            q, n = max(longest.items(), key=lambda kv: kv[1])
+            raise UserError(
+                f"{where}: [data].prior: {q}: its longest episode has {n} frame(s), fewer than "
+                f"every target segment ({shortest_query} or more: [segment].min_length = "
+                f"{cfg.segment.min_length}), so S-DTW retrieval ({', '.join(sdtw)}) can match "
+                "nothing; use a prior of longer episodes, a smaller min_length, or "
+                '[retrieval].pattern = "symmetric"')
+
+    def _check_cameras(self, priors: Sequence[Path]) -> None:
+        """The cameras each image modality averages, prior against targets: a camera the
+        config names must be in every dataset; different default sets are warned of."""
+        where = self.cfg.path
+        for name in self.modalities():
+            need = next((n for n in MODALITIES[name].needs if n in ("rgb", "depth")), None)
+            if need is None:
+                continue
+            chosen = self.cfg.features[name].cameras
+            seen: dict[str, list[str]] = {}
+            for label, path in [("prior", str(q)) for q in priors] + [
+                    ("targets", str(resolve_path(self.cfg, p).resolve())) for p, _ in
+                    self._targets()]:
+                ep = self._opened[path][0]
+                has = sorted(c for c in ep.cameras if _has(ep, need, [c]))
+                if missing := [c for c in chosen if c not in has]:
+                    raise UserError(
+                        f"{where}: [features.{name}].cameras: {path} (in [data].{label}): "
+                        f"episode {ep.key!r} has no camera {missing[0]!r} with "
+                        f"{_NEED_TEXT[need]} (has: {', '.join(has) or 'none'})")
+                seen[path] = list(chosen) or has
+            if len({tuple(c) for c in seen.values()}) > 1:
+                sets = "; ".join(f"{Path(p).name}: {', '.join(c)}" for p, c in seen.items())
+                log.warning(
+                    "%s: the %s modality averages different cameras in the prior and the "
+                    "targets (%s); their embeddings compare different views. Set "
+                    "[features.%s].cameras to the cameras to compare", where, name, sets, name)
 
     def _check_needs(self, ep: Episode, path: str) -> None:
         """Each modality a method uses against what the data carries; one line that names
@@ -661,6 +735,7 @@ class Runner:
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
                 res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"])))
+        res.precision = self._set_precisions(plan, outputs)
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.WEIGHTS))
@@ -694,6 +769,45 @@ class Runner:
                     node.kind, out.seconds, out.cached, node.key, lab.task, lab.method,
                     lab.seed, lab.detail, out.cpu_seconds))
         return res
+
+    def _set_precisions(self, plan: Plan, outputs: Mapping[str, StageOutput]
+                        ) -> list[SetPrecision]:
+        """Each finished retrieved set's precision against the relevant prior tasks
+        (`[data].relevant`, else the target's own task where the prior holds it)."""
+        from collage.retrieval import read_matches
+
+        data = self.cfg.data.metaworld or self.cfg.data.files
+        relevant = data.relevant if data is not None else {}
+        out: list[SetPrecision] = []
+        for (task, name), node in plan.retrieve.items():
+            prior_node = node.input("prior")
+            done, prior_out = outputs.get(node.key), outputs.get(prior_node.key)
+            if done is None or prior_out is None:
+                continue
+            if prior_node.key not in self._labels:  # once: it reads every prior episode
+                self._labels[prior_node.key] = PriorLabels.of(stages.open_data(prior_out.path))
+            labels = self._labels[prior_node.key]
+            chosen = relevant_tasks(task, relevant, labels,
+                                    self._own_task(task, node.input("segments"), outputs))
+            if chosen is None:
+                continue
+            key = (node.key, chosen[0])
+            if key not in self._precision:
+                matches = read_matches(done.file(stages.MATCHES))
+                self._precision[key] = set_precision(task, name, matches, labels, *chosen)
+            out.append(self._precision[key])
+        return out
+
+    def _own_task(self, task: str, segments: Node, outputs: Mapping[str, StageOutput]
+                  ) -> str | None:
+        """The task label of a target's own demonstrations (Meta-World: its name)."""
+        if self.cfg.data.metaworld is not None:
+            return task
+        target = segments.input("target")
+        if target.key not in self._own_tasks and target.key in outputs:
+            ds = stages.open_data(outputs[target.key].path)
+            self._own_tasks[target.key] = ds[0].task if len(ds) else task
+        return self._own_tasks.get(target.key)
 
     # -- dry run ---------------------------------------------------------------------------
 
