@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
@@ -30,6 +29,7 @@ from collage.data.options import ReaderOptions, orient
 from collage.data.tfexample import BYTES, FeatureSpans, WireError, decode_numeric, parse_example
 from collage.data.tfrecord import iter_records
 from collage.errors import UserError
+from collage.progress import bar as progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -376,6 +376,7 @@ def describe(plan: _Plan, rec: _EpisodeRecord) -> EpisodeInfo:
         cameras={name: {"rgb": shape} for name, shape, _ in rec.cameras},
         ee_pos_key=plan.ee,
         ee_from_state=plan.ee_is_state,
+        extras=tuple(f"{role}s" for role, _ in plan.extras if role in shapes),
     )
 
 
@@ -410,7 +411,7 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         raise UserError(f"{path}: no *.tfrecord* shards")
     records: list[_EpisodeRecord] = []
     total = sum(s.stat().st_size for s in shards)
-    with tqdm(total=total, unit="B", unit_scale=True, desc=f"indexing {name}", leave=False,
+    with progress_bar(total=total, unit="B", unit_scale=True, desc=f"indexing {name}", leave=False,
               disable=None) as bar:
         for shard in shards:
             for i, rec in enumerate(iter_records(shard, verify=options.verify_checksums)):
@@ -418,6 +419,10 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
                 bar.update(len(rec.data) + 16)
     if not records:
         raise UserError(f"{path}: the shards hold no episodes")
+    if options.episodes is not None or options.tasks is not None:
+        keep = options.select(range(len(records)), [(r.instruction,) for r in records],
+                              str(path))
+        records = [records[i] for i in keep]
     log.info("%s: %d episodes in %d shard(s)", path, len(records), len(shards))
     if not any(r.has_instruction for r in records):
         warn_once(str(path), f"{path}: no language instructions (none of "
@@ -429,5 +434,9 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         path=str(path),
         format="rlds",
         meta={"name": name, "shards": [str(s) for s in shards], "index": episodes,
-              "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)])},
+              "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),
+              "instruction_source": (
+                  [f"features {', '.join(plan.instruction)}"] * any(
+                      r.has_instruction for r in records)
+                  + ["dataset name"] * (not all(r.has_instruction for r in records)))},
     )

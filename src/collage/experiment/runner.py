@@ -27,7 +27,7 @@ from collage.config import ExperimentConfig, StageResources, resolve_path
 from collage.data.checks import actions_digest
 from collage.data.episode import Dataset, Episode
 from collage.data.options import reader_options_for
-from collage.data.summary import ee_pos_note
+from collage.data.summary import ee_pos_note, missing_text
 from collage.errors import UserError
 from collage.experiment import stages
 from collage.experiment.executors import Event, make_backend, run_graph
@@ -51,7 +51,7 @@ from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
 from collage.experiment.stages.retrieval import Retrieve, Segment
 from collage.experiment.store import StageOutput, StageStore
-from collage.modalities import MODALITIES
+from collage.modalities import MODALITIES, NEEDS
 from collage.retrieval.kinds import RETRIEVAL_KINDS
 
 log = logging.getLogger(__name__)
@@ -101,15 +101,6 @@ class Plan:
     # offline evaluation: (task, method, seed, fold) → the held-out demonstration's score
     offline: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
-
-
-# What each need of collage.modalities means, for error messages.
-_NEED_TEXT = {
-    "rgb": "a camera with RGB frames",
-    "depth": "a camera with depth, segmentation masks and intrinsics",
-    "instruction": "a language instruction",
-    "state": "actions and low-dimensional observations",
-}
 
 
 class Runner:
@@ -218,7 +209,7 @@ class Runner:
             if n < files.target_demos:
                 raise UserError(f"{where}: [data].target_demos: {p} has {n} episodes, the "
                                 f"config asks for {files.target_demos}")
-        uses_prior = any(m.mixing != "target" for m in self.methods)
+        uses_prior = any(not m.mix.target_only for m in self.methods)
         for path, ds in self._opened.items():
             if not len(ds):
                 raise UserError(f"{where}: [data]: {path} has no episodes")
@@ -230,6 +221,7 @@ class Runner:
         self._check_copies(priors)
         self._check_lengths(priors)
         self._check_cameras(priors)
+        self._check_prior_matches_targets()
         if self.cfg.eval.env == "libero":
             self._match_libero_tasks()
 
@@ -320,17 +312,18 @@ class Runner:
             if need is None:
                 continue
             chosen = self.cfg.features[name].cameras
+            options = self._encoding(name)["options"]
             seen: dict[str, list[str]] = {}
             for label, path in [("prior", str(q)) for q in priors] + [
                     ("targets", str(resolve_path(self.cfg, p).resolve())) for p, _ in
                     self._targets()]:
                 ep = self._opened[path][0]
-                has = sorted(c for c in ep.cameras if _has(ep, need, [c]))
+                has = sorted(c for c in ep.cameras if NEEDS[need].check(ep, [c], options))
                 if missing := [c for c in chosen if c not in has]:
                     raise UserError(
                         f"{where}: [features.{name}].cameras: {path} (in [data].{label}): "
                         f"episode {ep.key!r} has no camera {missing[0]!r} with "
-                        f"{_NEED_TEXT[need]} (has: {', '.join(has) or 'none'})")
+                        f"{NEEDS[need].text} (has: {', '.join(has) or 'none'})")
                 seen[path] = list(chosen) or has
             if len({tuple(c) for c in seen.values()}) > 1:
                 sets = "; ".join(f"{Path(p).name}: {', '.join(c)}" for p, c in seen.items())
@@ -339,14 +332,42 @@ class Runner:
                     "targets (%s); their embeddings compare different views. Set "
                     "[features.%s].cameras to the cameras to compare", where, name, sets, name)
 
+    def _check_prior_matches_targets(self) -> None:
+        """Absent files first (LeRobot), then every prior dataset against every target:
+        action dimension, the policy's low-dim keys and cameras, fps where recorded. A
+        mismatch the methods cannot train through is one line naming both; otherwise (no
+        method trains on or embeds prior actions, frames resized by image_size, another
+        fps) a warning."""
+        files, model = self.cfg.data.files, self.cfg.policy.model
+        assert files is not None
+        for path, ds in self._opened.items():  # a stage would fail on them, after work
+            if absent := missing_text(ds):
+                raise UserError(f"{self.cfg.path}: [data]: {path}: {absent}; list the cameras "
+                                "to read in [data].cameras, or convert the episodes that are "
+                                "complete (collage convert --skip-missing)")
+        strict = any(not m.mix.target_only for m in self.methods) or "br" in self.modalities()
+        for t in files.targets:
+            tds = self._opened[str(resolve_path(self.cfg, t).resolve())]
+            for q in files.prior:
+                qds = self._opened[str(resolve_path(self.cfg, q).resolve())]
+                hard, soft = _mismatches(qds, tds, model.obs_keys, model.cameras,
+                                         model.image_size)
+                both = f"[data].prior {q} and [data].targets {t}"
+                if hard and strict:
+                    raise UserError(f"{self.cfg.path}: {both} do not match: "
+                                    f"{'; '.join(hard)} (prior vs target)")
+                for text in (hard if not strict else []) + soft:
+                    log.warning("%s: %s: %s (prior vs target)", self.cfg.path, both, text)
+
     def _check_needs(self, ep: Episode, path: str) -> None:
         """Each modality a method uses against what the data carries; one line that names
         the fix when it does not."""
         for name in self.modalities():
             modality = MODALITIES[name]
             cameras = self.cfg.features[name].cameras or tuple(sorted(ep.cameras))
+            options = self._encoding(name)["options"]  # the encoder's, resolved
             for need in modality.needs:
-                if _has(ep, need, cameras):
+                if NEEDS[need].check(ep, cameras, options):
                     continue
                 users = [m for m in self.methods if name in m.modalities(self.cfg.run.fuse)]
                 names = ", ".join(m.name for m in users)
@@ -356,7 +377,7 @@ class Runner:
                            f"{list(self.cfg.run.fuse)}), or {fix}")
                 raise UserError(
                     f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
-                    f"which needs {_NEED_TEXT[need]}; {path} has none (cameras: "
+                    f"which needs {NEEDS[need].text}; {path} has none (cameras: "
                     f"{_camera_streams(ep)}); {fix}"
                 )
 
@@ -452,7 +473,8 @@ class Runner:
                 resources=self._resources("retrieve", device=device),
                 label=Label(task=tag, detail=s.name),
             )
-        shown = [s.name for s in self.sets if MODALITIES[s.modality].retrieval != "state"]
+        shown = [s.name for s in self.sets
+                 if RETRIEVAL_KINDS[MODALITIES[s.modality].retrieval].previewed]
         if shown and not fold:
             plan.preview[task] = g.add(
                 MakePreview(task, tuple(shown)),
@@ -640,7 +662,7 @@ class Runner:
         inputs |= {f"set:{s.name}": plan.retrieve[(task, s.name)] for s in sets}
         if method.needs_weights:
             inputs["weights"] = plan.weigh[(task, method.name)]
-        if method.mixing == "prior":
+        if method.mix.uses_prior:
             inputs["prior"] = prior
         label = Label(task=tag or task, method=method.name, seed=seed)
         snapshots = cfg.eval.snapshot_steps(pol.train.steps) if rollouts else ()
@@ -734,7 +756,8 @@ class Runner:
         for (task, name), node in plan.retrieve.items():
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
-                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"])))
+                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"]),
+                                                    tuple(s.get("notes", ()))))
         res.precision = self._set_precisions(plan, outputs)
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
@@ -841,18 +864,40 @@ class DryRunRow:
     inputs: Sequence[str]
 
 
-def _has(ep: Episode, need: str, cameras: Sequence[str]) -> bool:
-    cams = [ep.cameras[c] for c in cameras if c in ep.cameras]
-    if need == "rgb":
-        return any(c.rgb is not None for c in cams)
-    if need == "depth":
-        return any(c.depth is not None and c.segmentation is not None
-                   and c.intrinsics is not None for c in cams)
-    if need == "instruction":
-        return bool(ep.instruction.strip())
-    if need == "state":
-        return len(ep.actions) > 0
-    raise ValueError(f"unknown need {need!r}")
+def _mismatches(prior: Dataset, target: Dataset, obs_keys: Sequence[str],
+                cameras: Sequence[str], image_size: int) -> tuple[list[str], list[str]]:
+    """(what training on both cannot bridge, what it can) between two datasets' first
+    episodes: shapes only, no pixels are read."""
+    p, t = prior[0], target[0]
+    hard, soft = [], []
+    pa, ta = p.actions.shape[1:], t.actions.shape[1:]
+    if pa != ta:
+        hard.append(f"actions are {_dims(pa)} vs {_dims(ta)}")
+    for key in obs_keys:
+        shapes = [ep.ee_pos.shape[1:] if key == "ee_pos" else
+                  (ep.low_dim[key].shape[1:] if key in ep.low_dim else None) for ep in (p, t)]
+        if shapes[0] != shapes[1]:
+            hard.append(f"obs key {key!r} is " + " vs ".join(
+                "absent" if s is None else _dims(s) for s in shapes))
+    for cam in cameras:
+        sizes = [tuple(ep.cameras[cam].rgb.shape[1:3]) if cam in ep.cameras
+                 and ep.cameras[cam].rgb is not None else None for ep in (p, t)]
+        if sizes[0] == sizes[1]:
+            continue
+        text = f"camera {cam!r} is " + " vs ".join(
+            "absent" if s is None else "x".join(map(str, s)) for s in sizes)
+        (soft if image_size and None not in sizes else hard).append(
+            text + (f" (both resized to {image_size}x{image_size})" if image_size else ""))
+    pf, tf = prior.meta.get("fps"), target.meta.get("fps")
+    if pf and tf and abs(float(pf) - float(tf)) > 1e-6:
+        soft.append(f"recorded at {float(pf):g} vs {float(tf):g} fps (an action chunk or a "
+                    "retrieved segment spans different times)")
+    return hard, soft
+
+
+def _dims(shape: Sequence[int]) -> str:
+    return "x".join(map(str, shape)) + "-d" if shape else "scalar"
+
 
 
 def _camera_streams(ep: Episode) -> str:

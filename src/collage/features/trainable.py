@@ -125,7 +125,7 @@ class TrainableEncoder(TorchEncoder):
         progress: bool = False,
     ) -> np.ndarray:
         """Inputs of an evenly spaced sample of at most `max_frames` rows, cameras flattened."""
-        from tqdm.auto import tqdm
+        from collage.progress import track
 
         lengths = np.array([self.rows(ep) for ep in dataset], dtype=np.int64)
         total = int(lengths.sum())
@@ -134,7 +134,7 @@ class TrainableEncoder(TorchEncoder):
         picks = np.unique(np.linspace(0, total - 1, min(total, max_frames)).round().astype(int))
         offsets = np.concatenate([[0], np.cumsum(lengths)])
         parts: list[np.ndarray] = []
-        episodes = tqdm(dataset, desc=f"inputs for {self.name}", unit="episode",
+        episodes = track(dataset, desc=f"inputs for {self.name}", unit="episode",
                         disable=not progress)
         for i, ep in enumerate(episodes):
             rows = picks[(picks >= offsets[i]) & (picks < offsets[i + 1])] - offsets[i]
@@ -158,14 +158,14 @@ class TrainableEncoder(TorchEncoder):
     ) -> TrainableEncoder:
         """Train on `dataset` (the prior); deterministic for the config's seed."""
         import torch
-        from tqdm.auto import tqdm
+
+        from collage.devices import device_type, fork_rng, ieee_fp32, is_cuda
+        from collage.progress import bar as progress_bar
 
         cfg = self.config
         n_epochs = int(cfg.epochs if epochs is None else epochs)
         if n_epochs < 1 or batch_size < 1:
             raise UserError(f"encoder {self.name}: epochs and batch size must be >= 1")
-        from collage.devices import device_type, fork_rng, ieee_fp32, is_cuda
-
         # The sample is bounded by max_train_frames: it moves to the device once.
         data = torch.from_numpy(self.training_inputs(
             dataset, cameras, int(cfg.max_train_frames), progress))
@@ -177,7 +177,7 @@ class TrainableEncoder(TorchEncoder):
         opt = torch.optim.Adam(self.module.parameters(), lr=float(cfg.lr))
         self.module.train()
         steps = n_epochs * ((len(data) + batch_size - 1) // batch_size)
-        bar = tqdm(total=steps, desc=f"fit {self.name}", disable=not progress, unit="step")
+        bar = progress_bar(total=steps, desc=f"fit {self.name}", disable=not progress, unit="step")
         # VAE sampling draws from the global RNG (the device's): seed it, restore it after.
         with fork_rng(self.device), ieee_fp32(self.device):
             torch.manual_seed(int(cfg.seed))

@@ -313,14 +313,9 @@ def assemble(
     """
     d, m = run.data, run.model
     mixing = MIXINGS[d.mode]
-    if mixing.uses_prior:
-        if prior is None:
-            raise UserError(f"data.prior: mode {d.mode!r} needs the prior dataset")
-        datasets = [target, prior]
-    elif mixing.uses_sets:
-        datasets = [target, *retrieved]
-    else:
-        datasets = [target]
+    if mixing.uses_prior and prior is None:
+        raise UserError(f"data.prior: mode {d.mode!r} needs the prior dataset")
+    datasets = mixing.datasets(target, retrieved, prior)
     names: list[str] = []
     weights: list[float] = []
     if mixing.weighted:  # read the weights first: a bad file fails before pixels load
@@ -339,7 +334,8 @@ def assemble(
             names = [*names, "target"]
         return TrainingData(store, groups, weights, names, visual)
     everything = store.frames_of_sources(list(range(len(datasets))))
-    label = "union" if mixing.uses_sets else "target+prior" if mixing.uses_prior else "target"
+    label = mixing.name if mixing.compose is not None else "union" if mixing.uses_sets \
+        else "target+prior" if mixing.uses_prior else "target"
     return TrainingData(store, [everything], [1.0], [label], visual)
 
 
@@ -462,9 +458,8 @@ def train_final(
     with `visual_features` reads its vectors from `features` (else from the run's
     data.target_features / prior_features).
     """
-    from tqdm.auto import tqdm
-
     from collage.policy.text import resolve_text_encoder
+    from collage.progress import bar as progress_bar
 
     if not run.out:
         raise UserError("out: missing (the output folder of the run)")
@@ -539,7 +534,7 @@ def train_final(
     if bad := sorted(s for s in wanted if not 0 < s < cfg.steps):
         raise UserError(f"snapshots: step {bad[0]} is not between 0 and train.steps = "
                         f"{cfg.steps} (the last step is policy.pt itself)")
-    bar = tqdm(total=cfg.steps, initial=trainer.step_count, desc="training", unit="step",
+    bar = progress_bar(total=cfg.steps, initial=trainer.step_count, desc="training", unit="step",
                disable=not progress)
     with metrics.open("a") as log_file:
         while trainer.step_count < cfg.steps:

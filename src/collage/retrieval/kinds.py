@@ -31,19 +31,25 @@ if TYPE_CHECKING:
 @settings
 @dataclass(frozen=True)
 class RetrievalOptions:
-    """k: sub-trajectories per modality, split evenly over the target's segments (K // n)
-    unless per_segment. pattern/metric: S-DTW steps and frame cost. language_threshold:
-    cosine threshold (None: the encoder's default, 0.90 ada-002, 0.70 MiniLM).
-    state_fraction: BR/FR, the fraction of prior states kept. prune_dims: S-DTW exact
-    lower-bound pruning dimensions (None: automatic for large priors, 0: off)."""
+    """How matches are chosen: the config's `[retrieval]` table, and `collage retrieve`'s
+    flags (generated from these fields; their descriptions are the flags' help)."""
 
-    k: Annotated[int, Field(ge=1)] = 100
-    per_segment: bool = False
-    pattern: Literal["strap", "symmetric"] = "strap"
-    metric: Literal["euclidean", "sqeuclidean"] = "euclidean"
-    language_threshold: Annotated[float, Field(ge=-1.0, le=1.0)] | None = None
-    state_fraction: Annotated[float, Field(gt=0.0, le=1.0)] = 0.01
-    prune_dims: Annotated[int, Field(ge=0)] | None = None
+    k: Annotated[int, Field(ge=1, description=(
+        "Matches per modality, split evenly over the target's segments (K // n)."))] = 100
+    per_segment: Annotated[bool, Field(description=(
+        "k counts matches per target segment instead."))] = False
+    pattern: Annotated[Literal["strap", "symmetric"], Field(description=(
+        "S-DTW step pattern."))] = "strap"
+    metric: Annotated[Literal["euclidean", "sqeuclidean"], Field(description=(
+        "S-DTW frame cost."))] = "euclidean"
+    language_threshold: Annotated[float | None, Field(ge=-1.0, le=1.0, description=(
+        "Language: cosine similarity threshold (default: the encoder's, 0.90 ada-002, "
+        "0.70 MiniLM)."))] = None
+    state_fraction: Annotated[float, Field(gt=0.0, le=1.0, description=(
+        "Per-state (BR, FR): fraction of prior states kept (FR: 1%)."))] = 0.01
+    prune_dims: Annotated[int | None, Field(ge=0, description=(
+        "S-DTW: exact lower-bound pruning via a PCA projection to this many dimensions "
+        "(0: off; default: 64 for priors of at least 200k frames, else off)."))] = None
 
 
 @dataclass(frozen=True)
@@ -69,7 +75,10 @@ class RetrievalKind:
     per_episode: bool  # matches whole demonstrations from one vector per episode
     needs_segments: bool
     needs_budget: bool
-    run: Callable[[RetrievalInputs, RetrievalOptions], list[Match]]
+    # (inputs, options, notes): matches; each fallback taken appends one line to notes
+    run: Callable[[RetrievalInputs, RetrievalOptions, list[str]], list[Match]]
+    # The report previews its matches (windows of frames; single states are not shown).
+    previewed: bool = True
     uses_device: bool = False  # runs on a torch device when given one (RetrievalInputs)
 
 
@@ -78,7 +87,7 @@ def backend_for(device: str) -> str:
     return "numba" if device == "cpu" else "torch"
 
 
-def _sdtw(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+def _sdtw(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
     from collage.retrieval.engine import EngineOptions
     from collage.retrieval.sdtw import SDTWParams
     from collage.retrieval.subtraj import retrieve_subtrajectories
@@ -95,10 +104,11 @@ def _sdtw(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
         options=EngineOptions(
             backend=x.backend, device=x.device, progress=x.progress, prune_dims=o.prune_dims
         ),
+        notes=notes,
     )
 
 
-def _language(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+def _language(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
     from collage.retrieval.language import LanguageParams, default_threshold, retrieve_language
 
     threshold = o.language_threshold
@@ -112,10 +122,11 @@ def _language(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
         params=LanguageParams(threshold=threshold),
         modality=x.modality,
         prior_dataset=x.prior_dataset,
+        notes=notes,
     )
 
 
-def _state(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
+def _state(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
     from collage.retrieval.per_state import retrieve_states
 
     return retrieve_states(
@@ -125,6 +136,7 @@ def _state(x: RetrievalInputs, o: RetrievalOptions) -> list[Match]:
         modality=x.modality,
         prior_dataset=x.prior_dataset,
         progress=x.progress,
+        notes=notes,
     )
 
 
@@ -135,13 +147,16 @@ _KINDS = (
         "language", "whole demonstrations with a similar instruction", True, False, True, _language
     ),
     RetrievalKind("state", "nearest prior states of any target state (BR, FR)", False, False,
-                  False, _state),
+                  False, _state, previewed=False),
 )
 RETRIEVAL_KINDS: Mapping[str, RetrievalKind] = MappingProxyType({k.name: k for k in _KINDS})
 
 
-def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions) -> list[Match]:
-    """Matches of one retrieval kind (the command's and the stage graph's one dispatch)."""
+def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions,
+             notes: list[str] | None = None) -> list[Match]:
+    """Matches of one retrieval kind (the command's and the stage graph's one dispatch).
+    `notes`, when given, receives one line per fallback the retrieval took (language
+    below its threshold, fewer than K, a per-state budget cut through ties)."""
     if kind not in RETRIEVAL_KINDS:
         raise UserError(f"unknown retrieval kind {kind!r} (known: {', '.join(RETRIEVAL_KINDS)})")
     spec = RETRIEVAL_KINDS[kind]
@@ -153,7 +168,7 @@ def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions) -> l
                             f"({emb.encoder_id}) are not")
     if spec.needs_budget and inputs.budget < 1:
         raise UserError(f"retrieval {kind}: needs a frame budget >= 1")
-    return spec.run(inputs, options)
+    return spec.run(inputs, options, [] if notes is None else notes)
 
 
 def describe() -> dict[str, Any]:
