@@ -22,7 +22,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("collage.modalities", "collage.features", "collage.retrieval"),
     ("collage.data",),
     ("collage.integrity", "collage.settings", "collage.progress", "collage.cputime",
-     "collage.policy_api"),
+     "collage.policy_api", "collage.devices"),
     ("collage.atomic", "collage.errors"),
 )
 
