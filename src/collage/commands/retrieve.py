@@ -17,7 +17,7 @@ log = logging.getLogger(__name__)
 # defaults from the option dataclasses, so the command and the experiment agree.
 from collage.modalities import MODALITIES  # noqa: E402
 from collage.policy.config import ModelConfig  # noqa: E402
-from collage.retrieval.kinds import RETRIEVAL_KINDS, RetrievalOptions  # noqa: E402
+from collage.retrieval.kinds import RETRIEVAL_KINDS, RetrievalOptions, backend_for  # noqa: E402
 from collage.retrieval.segment import SegmentParams  # noqa: E402
 from collage.settings import SET_HELP  # noqa: E402
 
@@ -196,6 +196,7 @@ def retrieve_command(
     """Retrieve prior data for the TARGET demos with one feature modality."""
     from collage.atomic import atomic_files, check_dir_location, check_output
     from collage.data import ee_pos_note, open_dataset
+    from collage.devices import require_device
     from collage.errors import UserError
     from collage.features import embed_dataset
     from collage.retrieval.kinds import RetrievalInputs, retrieve
@@ -204,6 +205,7 @@ def retrieve_command(
     from collage.retrieval.segment import segment_episodes
     from collage.settings import validate
 
+    require_device(device, "--device")  # before anything is read
     for path in (out, retrieved):
         if path:
             check_output(path, overwrite=overwrite)
@@ -249,7 +251,7 @@ def retrieve_command(
             budget=n_frames,
             modality=modality,
             prior_dataset=prior_ds.path,  # absolute: the table says which prior it indexes
-            backend="numba" if device == "cpu" else "torch",
+            backend=backend_for(device),
             device=device,
             progress=progress,
         ),
@@ -349,7 +351,7 @@ def bench_sdtw_command(
         reference_queries=reference_queries,
         k=k,
         pattern=pattern,
-        backend="numba" if device == "cpu" else "torch",
+        backend=backend_for(device),
         device=device,
         prune_dims=prune_dims,
     )

@@ -79,6 +79,12 @@ class RetrievalKind:
     run: Callable[[RetrievalInputs, RetrievalOptions, list[str]], list[Match]]
     # The report previews its matches (windows of frames; single states are not shown).
     previewed: bool = True
+    uses_device: bool = False  # runs on a torch device when given one (RetrievalInputs)
+
+
+def backend_for(device: str) -> str:
+    """The S-DTW backend of a device: the numba kernel on the CPU, torch on a GPU."""
+    return "numba" if device == "cpu" else "torch"
 
 
 def _sdtw(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
@@ -135,7 +141,8 @@ def _state(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Ma
 
 
 _KINDS = (
-    RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw),
+    RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw,
+                  uses_device=True),
     RetrievalKind(
         "language", "whole demonstrations with a similar instruction", True, False, True, _language
     ),

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from collage.experiment.graph import Stage, stage
+from collage.experiment.graph import Stage, keyed_unless_default, stage
 from collage.experiment.stages.common import (
     MATCHES,
     RETRIEVED,
@@ -61,10 +61,13 @@ class Retrieve(Stage):
     options: RetrievalOptions
     frame_stack: int
     action_chunk: int
+    # sdtw: the torch backend on a GPU, the numba kernel on "cpu" ([run].device); in the
+    # key unless "cpu" (keys as before)
+    device: str = keyed_unless_default("cpu")
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.retrieval import TargetSegment, write_matches
-        from collage.retrieval.kinds import RetrievalInputs, retrieve
+        from collage.retrieval.kinds import RetrievalInputs, backend_for, retrieve
         from collage.retrieval.materialize import write_retrieved_set
 
         prior = open_data(inputs["prior"])
@@ -84,6 +87,8 @@ class Retrieve(Stage):
                 budget=budget,
                 modality=self.name,
                 prior_dataset=prior.path,
+                backend=backend_for(self.device),
+                device=self.device,
                 progress=True,  # reported on the stage's line (collage.progress)
             ),
             self.options,
