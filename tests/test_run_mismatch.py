@@ -15,7 +15,7 @@ import pytest
 
 from collage.cli import main
 from collage.data import Camera, Episode, open_dataset, write_robomimic
-from collage.experiment.runner import _mismatches
+from collage.experiment.checks import _mismatches
 from test_data_lerobot import make_v21
 from test_data_robomimic import make_episode
 from test_run_cli import TINY

@@ -1,0 +1,341 @@
+"""Everything `collage run` can check before its first stage: task names, output places,
+devices, and the user's datasets against one another and against what every method,
+encoder and the policy read. Each problem is one line (a `UserError`), or a warning
+where the run can still mean something.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from collage.atomic import check_dir_location
+from collage.data.checks import actions_digest
+from collage.data.episode import Dataset, Episode
+from collage.data.summary import ee_pos_note, missing_text
+from collage.errors import UserError
+from collage.experiment.config import resolve_path
+from collage.experiment.context import LiberoTarget, RunContext, RunPart
+from collage.experiment.methods import FUSE
+from collage.experiment.stages.common import first_episodes
+from collage.modalities import MODALITIES, NEEDS
+
+log = logging.getLogger(__name__)
+
+
+class DataChecks(RunPart):
+    """The checks of one run (`validate()`); the datasets they open stay in `ctx.opened`
+    for the planner, the LIBERO tasks they match in `ctx.libero`."""
+
+    def __init__(self, ctx: RunContext, run_dir: Path, store_root: Path) -> None:
+        super().__init__(ctx)
+        self.run_dir = run_dir
+        self.store_root = store_root
+
+    def validate(self) -> None:
+        """Check what the config alone cannot: task names, the data against what every
+        method needs, output locations, the CUDA devices the config names."""
+        where = self.cfg.path
+        self._check_devices()
+        if self.cfg.data.metaworld is not None:
+            from collage.envs.metaworld.tasks import canonical_task
+
+            mw = self.cfg.data.metaworld
+            for key, names in (("prior_tasks", mw.prior_tasks), ("target_tasks", mw.target_tasks)):
+                for name in names:
+                    try:
+                        canonical_task(name)
+                    except UserError as err:
+                        raise UserError(f"{where}: [data].{key}: {err}") from None
+        check_dir_location(self.run_dir)
+        check_dir_location(self.store_root)
+        from collage.policy.config import warmup_note
+
+        if note := warmup_note(self.cfg.policy.optim, self.cfg.policy.train.steps,
+                               "[policy.train].steps"):
+            log.warning("%s: [policy.optim]: %s", where, note)
+        if self.cfg.data.files is not None:
+            self._validate_files()
+
+    def _check_devices(self) -> None:
+        """A CUDA device the run would use that is not here: one line now, not a failure
+        after the first stages. Ray runs are checked against the cluster's GPUs when
+        their stages are placed (the driver may have none)."""
+        from collage.devices import require_device
+
+        if self.cfg.run.executor == "ray":
+            return
+        used = self.modalities()
+        if self.cfg.policy.model.visual_features and "visual" not in used:
+            used.append("visual")
+        require_device(self.cfg.run.device, f"{self.cfg.path}: [run].device")
+        for name in used:
+            device = self.cfg.features[name].device
+            if device != self.cfg.run.device:
+                require_device(device, f"{self.cfg.path}: [features.{name}].device")
+
+    def _validate_files(self) -> None:
+        """Open the user's datasets (corrupt or unreadable files fail here, before the run
+        folder is made) and check that they have what the methods and the policy read."""
+        from collage.data import open_dataset
+
+        files = self.cfg.data.files
+        assert files is not None
+        where = self.cfg.path
+        for key, paths in (("prior", files.prior), ("targets", files.targets)):
+            for p in paths:
+                path = resolve_path(self.cfg, p).resolve()
+                try:
+                    self._opened[str(path)] = open_dataset(path, **self._reader_options())
+                except UserError as err:
+                    raise UserError(f"{where}: [data].{key}: {err}") from None
+        priors = [resolve_path(self.cfg, p).resolve() for p in files.prior]
+        for p in files.targets:
+            target = resolve_path(self.cfg, p).resolve()
+            inside = [q for q in priors if target == q or q in target.parents
+                      or (q.is_file() and os.path.samefile(q, target))]
+            if inside:
+                raise UserError(
+                    f"{where}: [data].targets: {p} is inside the prior ({inside[0]}); its "
+                    "demonstrations would be retrieved for themselves. Keep targets out of "
+                    "the prior's folders, or list the prior's files without it"
+                )
+            n = len(self._opened[str(target)])
+            if n < files.target_demos:
+                raise UserError(f"{where}: [data].target_demos: {p} has {n} episodes, the "
+                                f"config asks for {files.target_demos}")
+        uses_prior = any(not m.mix.target_only for m in self.methods)
+        for path, ds in self._opened.items():
+            if not len(ds):
+                raise UserError(f"{where}: [data]: {path} has no episodes")
+            if Path(path) not in priors or uses_prior:
+                self._check_policy_inputs(ds[0], path)
+            self._check_needs(ds[0], path)
+            if note := ee_pos_note(ds):
+                log.warning("%s: %s", path, note)
+        self._check_copies(priors)
+        self._check_lengths(priors)
+        self._check_cameras(priors)
+        self._check_prior_matches_targets()
+        if self.cfg.eval.env == "libero":
+            self._match_libero_tasks()
+
+    def _match_libero_tasks(self) -> None:
+        """Each target dataset's LIBERO task (by file name, else instruction) and the frame
+        size its policy sees; one line when LIBERO is missing or a target matches none."""
+        from collage.envs.libero import match_task, require
+
+        files, suite = self.cfg.data.files, self.cfg.eval.suite
+        assert files is not None and suite is not None
+        require()
+        model = self.cfg.policy.model
+        for p, task in zip(files.targets, self.cfg.target_tasks, strict=True):
+            ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
+            ep = ds[0]
+            try:
+                lt = match_task(suite, file=p, instruction=ep.instruction)
+            except UserError as err:
+                raise UserError(f"{self.cfg.path}: [data].targets: {err}") from None
+            cams = [c for c in (*model.cameras, *model.visual_cameras) if c in ep.cameras]
+            cams = cams or sorted(c for c, cam in ep.cameras.items() if cam.rgb is not None)
+            size = int(ep.cameras[cams[0]].rgb.shape[1]) if cams else 128
+            self._libero[task] = LiberoTarget(lt.name, ep.instruction, size)
+
+    def _check_copies(self, priors: Sequence[Path]) -> None:
+        """A copy of a target demonstration in the prior would be retrieved for itself at
+        cost 0: refuse it (the same actions, bit for bit, are the same demonstration)."""
+        files = self.cfg.data.files
+        assert files is not None
+        wanted: dict[str, str] = {}
+        for p in files.targets:
+            ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
+            for i in range(min(len(ds), files.target_demos)):
+                wanted[actions_digest(ds[i])] = f"{p} episode {ds[i].key!r}"
+        for q in priors:
+            for ep in self._opened[str(q)]:
+                if (twin := wanted.get(actions_digest(ep))) is not None:
+                    raise UserError(
+                        f"{self.cfg.path}: [data].prior: {q} episode {ep.key!r} is a copy of "
+                        f"the target demonstration {twin}; it would be retrieved for itself. "
+                        "Remove the target's demonstrations from the prior"
+                    )
+
+    def _targets(self) -> list[tuple[str, Dataset]]:
+        """Each target file as the config names it, with the demos D_target takes."""
+        files = self.cfg.data.files
+        assert files is not None
+        return [(p, first_episodes(self._opened[str(resolve_path(self.cfg, p).resolve())],
+                                   files.target_demos)) for p in files.targets]
+
+    def _check_lengths(self, priors: Sequence[Path]) -> None:
+        """Episode lengths against [segment].min_length and the policy's frame_stack: a
+        prior no target segment can match (S-DTW, "strap": a match spans at least the
+        query's frames) is refused; target demos too short for the history are warned of."""
+        where, cfg = self.cfg.path, self.cfg
+        stack = cfg.policy.model.frame_stack
+        shortest_query = cfg.segment.min_length
+        for p, ds in self._targets():
+            lengths = ds.lengths()
+            shortest_query = min(shortest_query, int(lengths.min()))
+            short = [i for i, n in enumerate(lengths) if n < max(2, stack)]
+            if short:
+                log.warning(
+                    "%s: [data].targets: %s: %d of %d demos have fewer than %d frames "
+                    "(episode %r: %d); [policy.model].frame_stack = %d repeats a demo's first "
+                    "frame to fill the history, and so short a demo has little motion to "
+                    "retrieve by", where, p, len(short), len(lengths), max(2, stack),
+                    ds[short[0]].key, int(lengths[short[0]]), stack)
+        sdtw = [s.name for s in self.sets if MODALITIES[s.modality].retrieval == "sdtw"]
+        if not sdtw or cfg.retrieval.pattern != "strap":
+            return
+        longest = {str(q): int(self._opened[str(q)].lengths().max()) for q in priors}
+        if max(longest.values()) < shortest_query:
+            q, n = max(longest.items(), key=lambda kv: kv[1])
+            raise UserError(
+                f"{where}: [data].prior: {q}: its longest episode has {n} frame(s), fewer than "
+                f"every target segment ({shortest_query} or more: [segment].min_length = "
+                f"{cfg.segment.min_length}), so S-DTW retrieval ({', '.join(sdtw)}) can match "
+                "nothing; use a prior of longer episodes, a smaller min_length, or "
+                '[retrieval].pattern = "symmetric"')
+
+    def _check_cameras(self, priors: Sequence[Path]) -> None:
+        """The cameras each image modality averages, prior against targets: a camera the
+        config names must be in every dataset; different default sets are warned of."""
+        where = self.cfg.path
+        for name in self.modalities():
+            need = next((n for n in MODALITIES[name].needs if n in ("rgb", "depth")), None)
+            if need is None:
+                continue
+            chosen = self.cfg.features[name].cameras
+            options = self._encoding(name)["options"]
+            seen: dict[str, list[str]] = {}
+            for label, path in [("prior", str(q)) for q in priors] + [
+                    ("targets", str(resolve_path(self.cfg, p).resolve())) for p, _ in
+                    self._targets()]:
+                ep = self._opened[path][0]
+                has = sorted(c for c in ep.cameras if NEEDS[need].check(ep, [c], options))
+                if missing := [c for c in chosen if c not in has]:
+                    raise UserError(
+                        f"{where}: [features.{name}].cameras: {path} (in [data].{label}): "
+                        f"episode {ep.key!r} has no camera {missing[0]!r} with "
+                        f"{NEEDS[need].text} (has: {', '.join(has) or 'none'})")
+                seen[path] = list(chosen) or has
+            if len({tuple(c) for c in seen.values()}) > 1:
+                sets = "; ".join(f"{Path(p).name}: {', '.join(c)}" for p, c in seen.items())
+                log.warning(
+                    "%s: the %s modality averages different cameras in the prior and the "
+                    "targets (%s); their embeddings compare different views. Set "
+                    "[features.%s].cameras to the cameras to compare", where, name, sets, name)
+
+    def _check_prior_matches_targets(self) -> None:
+        """Absent files first (LeRobot), then every prior dataset against every target:
+        action dimension, the policy's low-dim keys and cameras, fps where recorded. A
+        mismatch the methods cannot train through is one line naming both; otherwise (no
+        method trains on or embeds prior actions, frames resized by image_size, another
+        fps) a warning."""
+        files, model = self.cfg.data.files, self.cfg.policy.model
+        assert files is not None
+        for path, ds in self._opened.items():  # a stage would fail on them, after work
+            if absent := missing_text(ds):
+                raise UserError(f"{self.cfg.path}: [data]: {path}: {absent}; list the cameras "
+                                "to read in [data].cameras, or convert the episodes that are "
+                                "complete (collage convert --skip-missing)")
+        strict = any(not m.mix.target_only for m in self.methods) or "br" in self.modalities()
+        for t in files.targets:
+            tds = self._opened[str(resolve_path(self.cfg, t).resolve())]
+            for q in files.prior:
+                qds = self._opened[str(resolve_path(self.cfg, q).resolve())]
+                hard, soft = _mismatches(qds, tds, model.obs_keys, model.cameras,
+                                         model.image_size)
+                both = f"[data].prior {q} and [data].targets {t}"
+                if hard and strict:
+                    raise UserError(f"{self.cfg.path}: {both} do not match: "
+                                    f"{'; '.join(hard)} (prior vs target)")
+                for text in (hard if not strict else []) + soft:
+                    log.warning("%s: %s: %s (prior vs target)", self.cfg.path, both, text)
+
+    def _check_needs(self, ep: Episode, path: str) -> None:
+        """Each modality a method uses against what the data carries; one line that names
+        the fix when it does not."""
+        for name in self.modalities():
+            modality = MODALITIES[name]
+            cameras = self.cfg.features[name].cameras or tuple(sorted(ep.cameras))
+            options = self._encoding(name)["options"]  # the encoder's, resolved
+            for need in modality.needs:
+                if NEEDS[need].check(ep, cameras, options):
+                    continue
+                users = [m for m in self.methods if name in m.modalities(self.cfg.run.fuse)]
+                names = ", ".join(m.name for m in users)
+                fix = f"drop {names} from [run].methods"
+                if any(m.sets == FUSE for m in users):
+                    fix = (f"set [run].fuse to the modalities the data has (now "
+                           f"{list(self.cfg.run.fuse)}), or {fix}")
+                raise UserError(
+                    f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
+                    f"which needs {NEEDS[need].text}; {path} has none (cameras: "
+                    f"{_camera_streams(ep)}); {fix}"
+                )
+
+    def _check_policy_inputs(self, ep: Episode, path: str) -> None:
+        from collage.policy.windows import episode_lowdim
+
+        model = self.cfg.policy.model
+        where = self.cfg.path
+        try:
+            episode_lowdim(ep, model.obs_keys, path)
+        except UserError as err:
+            raise UserError(f"{where}: [policy.model].obs_keys: {err}") from None
+        for key, cams in (("cameras", model.cameras), ("visual_cameras", model.visual_cameras)):
+            for cam in cams:
+                if cam not in ep.cameras:
+                    raise UserError(
+                        f"{where}: [policy.model].{key}: {path}: episode {ep.key!r} has no "
+                        f"camera {cam!r} (has: {', '.join(sorted(ep.cameras)) or 'none'})"
+                    )
+
+
+def _mismatches(prior: Dataset, target: Dataset, obs_keys: Sequence[str],
+                cameras: Sequence[str], image_size: int) -> tuple[list[str], list[str]]:
+    """(what training on both cannot bridge, what it can) between two datasets' first
+    episodes: shapes only, no pixels are read."""
+    p, t = prior[0], target[0]
+    hard, soft = [], []
+    pa, ta = p.actions.shape[1:], t.actions.shape[1:]
+    if pa != ta:
+        hard.append(f"actions are {_dims(pa)} vs {_dims(ta)}")
+    for key in obs_keys:
+        shapes = [ep.ee_pos.shape[1:] if key == "ee_pos" else
+                  (ep.low_dim[key].shape[1:] if key in ep.low_dim else None) for ep in (p, t)]
+        if shapes[0] != shapes[1]:
+            hard.append(f"obs key {key!r} is " + " vs ".join(
+                "absent" if s is None else _dims(s) for s in shapes))
+    for cam in cameras:
+        sizes = [tuple(ep.cameras[cam].rgb.shape[1:3]) if cam in ep.cameras
+                 and ep.cameras[cam].rgb is not None else None for ep in (p, t)]
+        if sizes[0] == sizes[1]:
+            continue
+        text = f"camera {cam!r} is " + " vs ".join(
+            "absent" if s is None else "x".join(map(str, s)) for s in sizes)
+        (soft if image_size and None not in sizes else hard).append(
+            text + (f" (both resized to {image_size}x{image_size})" if image_size else ""))
+    pf, tf = prior.meta.get("fps"), target.meta.get("fps")
+    if pf and tf and abs(float(pf) - float(tf)) > 1e-6:
+        soft.append(f"recorded at {float(pf):g} vs {float(tf):g} fps (an action chunk or a "
+                    "retrieved segment spans different times)")
+    return hard, soft
+
+
+def _dims(shape: Sequence[int]) -> str:
+    return "x".join(map(str, shape)) + "-d" if shape else "scalar"
+
+
+def _camera_streams(ep: Episode) -> str:
+    if not ep.cameras:
+        return "none"
+    parts = []
+    for name, cam in sorted(ep.cameras.items()):
+        streams = [s for s in ("rgb", "depth", "segmentation") if getattr(cam, s) is not None]
+        parts.append(f"{name}: {'+'.join(streams) or 'nothing'}")
+    return "; ".join(parts)

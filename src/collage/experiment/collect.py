@@ -1,0 +1,162 @@
+"""What a run's finished stages say, as `RunResults`: the evaluations, curves, offline
+scores, weights, retrieved sets' make-up and precision, previews and stage times."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import platform
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+
+from collage.experiment import stages
+from collage.experiment.context import RunContext, RunPart
+from collage.experiment.graph import Node
+from collage.experiment.planner import Plan
+from collage.experiment.precision import PriorLabels, SetPrecision, relevant_tasks, set_precision
+from collage.experiment.results import (
+    PREVIEW_DIR,
+    Composition,
+    EvalRecord,
+    OfflineRecord,
+    RunResults,
+    StageTime,
+    TaskWeights,
+)
+from collage.experiment.store import StageOutput
+
+PACKAGES = (
+    "collage",
+    "numpy",
+    "torch",
+    "h5py",
+    "pyarrow",
+    "numba",
+    "opencv-python-headless",
+    "sentence-transformers",
+    "metaworld",
+    "mujoco",
+    "matplotlib",
+    "pydantic",
+    "ray",
+)
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+
+class Collector(RunPart):
+    """Reads finished stages into RunResults; what it reads beyond the stages' summaries
+    (the prior's labels, each target's own task, each set's precision) once per run."""
+
+    def __init__(self, ctx: RunContext, run_dir: Path) -> None:
+        super().__init__(ctx)
+        self.run_dir = run_dir
+        self._labels: dict[str, PriorLabels] = {}
+        self._own_tasks: dict[str, str] = {}
+        self._precision: dict[tuple[str, tuple[str, ...]], SetPrecision] = {}
+
+    def collect(self, plan: Plan, outputs: Mapping[str, StageOutput], started: str = "",
+                finished: str = "") -> RunResults:
+        """RunResults from the finished stages, in graph order (the same whatever order
+        the executor finished them in)."""
+        cfg = self.cfg
+        res = RunResults(
+            name=cfg.run.name, config_text=cfg.text, config=cfg.to_dict(),
+            versions=package_versions(), tasks=list(cfg.target_tasks),
+            methods=list(cfg.run.methods), seeds=list(cfg.run.seeds),
+            started=started, finished=finished,
+        )
+        mw = cfg.data.metaworld
+        if mw is not None and mw.control_demos:
+            res.notes.append(
+                f"Positive control: the prior also holds {mw.control_demos} demonstrations of "
+                f"each target task itself (generated from seed {mw.resolved_control_seed}; "
+                f"D_target from seed {mw.seed}), so retrieval can find the target's own task.")
+        read = stages.read_json
+        for (task, name), node in plan.retrieve.items():
+            if node.key in outputs:
+                s = read(outputs[node.key].file(stages.SUMMARY))
+                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"]),
+                                                    tuple(s.get("notes", ()))))
+        res.precision = self._set_precisions(plan, outputs)
+        for (task, method), node in plan.weigh.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.WEIGHTS))
+                res.weights.append(TaskWeights(task, cfg.weighting.seed, doc["weights"],
+                                               doc.get("scores", {}), method))
+        for (task, method, seed), node in plan.evaluate.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.EVAL))
+                res.evaluations.append(EvalRecord.from_eval(task, method, seed, doc,
+                                                            cfg.policy.train.steps))
+        for (task, method, seed, step), node in plan.curve.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.EVAL))
+                res.curve.append(EvalRecord.from_eval(task, method, seed, doc, step))
+        for (task, method, seed, fold), node in plan.offline.items():
+            if node.key in outputs:
+                doc = read(outputs[node.key].file(stages.OFFLINE))
+                res.offline.append(OfflineRecord(task, method, seed, fold, **doc))
+        for task, node in plan.preview.items():
+            out = outputs.get(node.key)
+            if out is not None and out.file(stages.PREVIEW).is_file():
+                dst = self.run_dir / PREVIEW_DIR / f"{task}.npz"
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(out.file(stages.PREVIEW), dst)
+                res.previews[task] = f"{PREVIEW_DIR}/{task}.npz"
+        for node in plan.graph:
+            out = outputs.get(node.key)
+            if out is not None:
+                lab = node.label
+                res.stage_times.append(StageTime(
+                    node.kind, out.seconds, out.cached, node.key, lab.task, lab.method,
+                    lab.seed, lab.detail, out.cpu_seconds))
+        return res
+
+    def _set_precisions(self, plan: Plan, outputs: Mapping[str, StageOutput]
+                        ) -> list[SetPrecision]:
+        """Each finished retrieved set's precision against the relevant prior tasks
+        (`[data].relevant`, else the target's own task where the prior holds it)."""
+        from collage.retrieval import read_matches
+
+        data = self.cfg.data.metaworld or self.cfg.data.files
+        relevant = data.relevant if data is not None else {}
+        out: list[SetPrecision] = []
+        for (task, name), node in plan.retrieve.items():
+            prior_node = node.input("prior")
+            done, prior_out = outputs.get(node.key), outputs.get(prior_node.key)
+            if done is None or prior_out is None:
+                continue
+            if prior_node.key not in self._labels:  # once: it reads every prior episode
+                self._labels[prior_node.key] = PriorLabels.of(stages.open_data(prior_out.path))
+            labels = self._labels[prior_node.key]
+            chosen = relevant_tasks(task, relevant, labels,
+                                    self._own_task(task, node.input("segments"), outputs))
+            if chosen is None:
+                continue
+            key = (node.key, chosen[0])
+            if key not in self._precision:
+                matches = read_matches(done.file(stages.MATCHES))
+                self._precision[key] = set_precision(task, name, matches, labels, *chosen)
+            out.append(self._precision[key])
+        return out
+
+    def _own_task(self, task: str, segments: Node, outputs: Mapping[str, StageOutput]
+                  ) -> str | None:
+        """The task label of a target's own demonstrations (Meta-World: its name)."""
+        if self.cfg.data.metaworld is not None:
+            return task
+        target = segments.input("target")
+        if target.key not in self._own_tasks and target.key in outputs:
+            ds = stages.open_data(outputs[target.key].path)
+            self._own_tasks[target.key] = ds[0].task if len(ds) else task
+        return self._own_tasks.get(target.key)

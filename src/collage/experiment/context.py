@@ -1,0 +1,85 @@
+"""What the parts of `collage run` share: the config, its methods and retrieved sets, and
+the user's datasets the checks opened (collage.experiment.checks, planner, collect)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from collage.data.episode import Dataset
+from collage.data.options import reader_options_for
+from collage.experiment.config import ExperimentConfig
+from collage.experiment.methods import METHODS, Method, RetrievedSet, retrieved_sets_for
+from collage.modalities import MODALITIES
+
+
+@dataclass(frozen=True)
+class LiberoTarget:
+    """A target dataset's LIBERO task, its instruction and its frames' size."""
+
+    task: str
+    instruction: str
+    image_size: int
+
+
+@dataclass
+class RunContext:
+    """One experiment config and what is derived from it once."""
+
+    cfg: ExperimentConfig
+    methods: list[Method] = field(init=False)
+    sets: list[RetrievedSet] = field(init=False)
+    opened: dict[str, Dataset] = field(default_factory=dict)  # user files, by resolved path
+    libero: dict[str, LiberoTarget] = field(default_factory=dict)  # target task -> its task
+
+    def __post_init__(self) -> None:
+        self.methods = [METHODS[m] for m in self.cfg.run.methods]
+        self.sets = retrieved_sets_for(self.methods, self.cfg.run.fuse)
+
+    def modalities(self) -> list[str]:
+        """Every modality some method's data comes from, in registry order."""
+        used = {m for method in self.methods for m in method.modalities(self.cfg.run.fuse)}
+        return [m for m in MODALITIES if m in used]
+
+    def encoding(self, modality: str, encoder: str = "",
+                 options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """A fit or embed stage's fields: the modality's encoder (or `encoder` with
+        `options`), its options resolved to the whole config and its code revision, so a
+        changed default or a revised encoder changes the stage's key."""
+        from collage.features.registry import encoder_class
+
+        enc = self.cfg.features[modality]
+        cameras = enc.cameras
+        mw = self.cfg.data.metaworld
+        if not cameras and mw is not None and mw.camera:
+            cameras = (mw.camera,)
+        family = MODALITIES[modality].feature
+        name = encoder or enc.encoder
+        cls = encoder_class(family, name)
+        config = cls.config_from_options(**dict(enc.options if options is None else options))
+        return {"modality": modality, "family": family, "encoder": name,
+                "options": dataclasses.asdict(config), "cameras": tuple(cameras),
+                "revision": cls.revision, "device": enc.device}
+
+    def reader_options(self) -> dict[str, Any]:
+        """The `[data]` reader keys as `open_dataset` keywords (JSON values: the data
+        stage's key hashes them)."""
+        files = self.cfg.data.files
+        return reader_options_for(files).overrides() if files is not None else {}
+
+
+class RunPart:
+    """Base of the run's parts: the context's fields under the names their code uses."""
+
+    def __init__(self, ctx: RunContext) -> None:
+        self.ctx = ctx
+        self.cfg = ctx.cfg
+        self.methods = ctx.methods
+        self.sets = ctx.sets
+        self.modalities = ctx.modalities
+        self._encoding = ctx.encoding
+        self._reader_options = ctx.reader_options
+        self._opened = ctx.opened
+        self._libero = ctx.libero
