@@ -193,16 +193,15 @@ def retrieve_command(
     quiet: bool,
     reader: Any,
 ) -> None:
-    """Retrieve prior data for the TARGET demos with one feature modality."""
-    from collage.atomic import atomic_files, check_dir_location, check_output
-    from collage.data import ee_pos_note, open_dataset
+    """Retrieve prior data for the TARGET demos with one feature modality.
+
+    (Long only by its signature: one parameter per command-line option.)"""
+    from collage.atomic import check_dir_location, check_output
+    from collage.data import open_dataset
     from collage.devices import require_device
     from collage.errors import UserError
     from collage.features import embed_dataset
     from collage.retrieval.kinds import RetrievalInputs, retrieve
-    from collage.retrieval.matches import write_matches
-    from collage.retrieval.materialize import write_retrieved_set
-    from collage.retrieval.segment import segment_episodes
     from collage.settings import validate
 
     require_device(device, "--device")  # before anything is read
@@ -230,16 +229,8 @@ def retrieve_command(
         embed_dataset(ds, encoder, cache, batch_size=batch_size, cameras=cams, progress=progress)
         for ds in (prior_ds, target_ds)
     )
-    segments = []
-    if spec.needs_segments:
-        episodes = list(target_ds)
-        if tuple(ep.key for ep in episodes) != tuple(target_emb.episode_keys):
-            raise UserError(
-                f"{cache}: target embeddings do not list the target's episodes in order"
-            )
-        if (note := ee_pos_note(target_ds)) is not None:
-            log.warning("%s: %s", target, note)
-        segments = segment_episodes([ep.ee_pos for ep in episodes], seg_params)
+    segments = (_target_segments(target_ds, target_emb, seg_params, target, cache)
+                if spec.needs_segments else [])
     notes: list[str] = []
     matches = retrieve(
         kind,
@@ -258,21 +249,7 @@ def retrieve_command(
         checked,
         notes,
     )
-    # The matches table and the retrieved set belong together: both are written under
-    # temporary names and renamed only when both are complete, the table last.
-    outputs = [retrieved, out] if retrieved else [out]
-    with atomic_files(outputs, overwrite=overwrite) as tmps:
-        if retrieved:
-            write_retrieved_set(
-                tmps[0],
-                matches,
-                prior_ds,
-                frame_stack=frame_stack,
-                action_chunk=action_chunk,
-                overwrite=True,
-                env_meta=prior_ds.meta.get("env_args"),
-            )
-        write_matches(tmps[-1], matches, overwrite=True)
+    _write_outputs(matches, prior_ds, out, retrieved, frame_stack, action_chunk, overwrite)
     click.echo(
         f"{out}: {len(matches)} matches ({kind}, {modality}, "
         f"{sum(m.length for m in matches)} frames)"
@@ -281,6 +258,38 @@ def retrieve_command(
         click.echo(f"{retrieved}: retrieved set, {len(matches)} windows")
     for note in notes:  # the fallbacks the retrieval took
         click.echo(f"note: {note}")
+
+
+def _target_segments(target_ds: Any, target_emb: Any, seg_params: Any, target: str,
+                     cache: str) -> list[Any]:
+    """The target demos' sub-trajectories (by end-effector pauses), in embedding order."""
+    from collage.data import ee_pos_note
+    from collage.errors import UserError
+    from collage.retrieval.segment import segment_episodes
+
+    episodes = list(target_ds)
+    if tuple(ep.key for ep in episodes) != tuple(target_emb.episode_keys):
+        raise UserError(f"{cache}: target embeddings do not list the target's episodes in order")
+    if (note := ee_pos_note(target_ds)) is not None:
+        log.warning("%s: %s", target, note)
+    return segment_episodes([ep.ee_pos for ep in episodes], seg_params)
+
+
+def _write_outputs(matches: list[Any], prior_ds: Any, out: str, retrieved: str | None,
+                   frame_stack: int, action_chunk: int, overwrite: bool) -> None:
+    """The matches table and the retrieved set belong together: both are written under
+    temporary names and renamed only when both are complete, the table last."""
+    from collage.atomic import atomic_files
+    from collage.retrieval.matches import write_matches
+    from collage.retrieval.materialize import write_retrieved_set
+
+    outputs = [retrieved, out] if retrieved else [out]
+    with atomic_files(outputs, overwrite=overwrite) as tmps:
+        if retrieved:
+            write_retrieved_set(tmps[0], matches, prior_ds, frame_stack=frame_stack,
+                                action_chunk=action_chunk, overwrite=True,
+                                env_meta=prior_ds.meta.get("env_args"))
+        write_matches(tmps[-1], matches, overwrite=True)
 
 
 @click.group("bench")

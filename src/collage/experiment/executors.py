@@ -223,7 +223,10 @@ def run_graph(
     on_event: Callable[[Event], None] | None = None,
     retries: int = 2,
 ) -> dict[str, StageOutput]:
-    """Run (or reuse) every node of `graph`; return each node's output by key."""
+    """Run (or reuse) every node of `graph`; return each node's output by key.
+
+    (One loop over the scheduler's state — waiting, ready, running, retries — kept whole
+    so that state is never passed between functions.)"""
     emit = on_event or (lambda e: None)
     waiting = {n.key: {dep.key for _, dep in n.inputs} for n in graph}
     after = graph.dependents()

@@ -149,6 +149,7 @@ def evaluate(
     BDDL language, which LIBERO's files carry as their instruction. `video_path` (.mp4 or
     .gif) records episode 0, upright, from `video_camera` (default agentview) at
     `video_size`². `workers=0` runs in this process; the policy is pickled to each worker.
+    (Its length is its signature and this docstring; the body is the episode loop.)
     """
     require()
     suite = check_suite(suite)

@@ -43,7 +43,8 @@ def record_official(
 
     Like LIBERO's data collection (robosuite's DataCollectionWrapper reloads each episode
     from the MJCF it saves), the episode runs in the scene `model_file` describes: the
-    fixture poses as that XML writes them (6 significant digits).
+    fixture poses as that XML writes them (6 significant digits). (One pass that writes
+    LIBERO's layout attribute by attribute, in its order: long, not branched.)
     """
     import h5py
     import robosuite.macros as macros
