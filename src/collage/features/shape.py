@@ -104,14 +104,30 @@ class PointNetConfig:
 
 
 def farthest_points(xyz: Any, n: int) -> Any:
-    """Indices `[B, n]` of farthest point sampling, starting from point 0 (deterministic)."""
+    """Indices `[B, n]` of farthest point sampling, starting from point 0 (deterministic).
+
+    On the CPU a numba kernel (the whole loop over centroids compiled, parallel over
+    clouds); elsewhere a torch loop. Both give revision 0's indices exactly."""
+    import torch
+
+    if xyz.device.type != "cpu" or xyz.dtype != torch.float32:
+        return farthest_points_torch(xyz, n)
+    from collage.features import point_kernels
+
+    pts = np.ascontiguousarray(xyz.detach().numpy())
+    return torch.from_numpy(point_kernels.farthest_points(pts, int(n)))
+
+
+def farthest_points_torch(xyz: Any, n: int) -> Any:
+    """`farthest_points` as torch operations, on xyz's device."""
     import torch
 
     b, m, _ = xyz.shape
-    idx = torch.zeros(b, n, dtype=torch.long)
-    dist = torch.full((b, m), float("inf"))
-    cur = torch.zeros(b, dtype=torch.long)
-    rows = torch.arange(b)
+    dev = xyz.device
+    idx = torch.zeros(b, n, dtype=torch.long, device=dev)
+    dist = torch.full((b, m), float("inf"), device=dev, dtype=xyz.dtype)
+    cur = torch.zeros(b, dtype=torch.long, device=dev)
+    rows = torch.arange(b, device=dev)
     for i in range(n):
         idx[:, i] = cur
         d = (xyz - xyz[rows, cur][:, None]).pow(2).sum(-1)
@@ -125,21 +141,88 @@ def ball_query(xyz: Any, centres: Any, radius: float, k: int) -> Any:
     with the first one; the centre itself always qualifies)."""
     import torch
 
-    m = xyz.shape[1]
-    d = torch.cdist(centres, xyz).pow(2)
-    idx = torch.arange(m).expand_as(d).clone()
-    idx[d > radius**2] = m
-    idx = idx.sort(dim=-1).values[..., :k]
+    far = torch.cdist(centres, xyz).pow(2) > radius**2  # revision 0's distances, exactly
+    if far.device.type != "cpu":
+        return first_in_ball_torch(far, k)
+    from collage.features import point_kernels
+
+    b, s, m = far.shape
+    flat = point_kernels.first_in_ball(far.reshape(b * s, m).numpy(), int(k))
+    return torch.from_numpy(flat).reshape(b, s, int(k))
+
+
+def first_in_ball_torch(far: Any, k: int) -> Any:
+    """The first k indices where `far` [..., M] is False, padded with the first one."""
+    import torch
+
+    m = far.shape[-1]
+    idx = torch.arange(m, device=far.device).expand_as(far).masked_fill(far, m)
+    idx = idx.topk(k, dim=-1, largest=False, sorted=True).values
     first = idx[..., :1].expand_as(idx)
     return torch.where(idx == m, first, idx)
 
 
 def _gather(x: Any, idx: Any) -> Any:
-    """x `[B, N, C]`, idx `[B, ...]` → `[B, ..., C]`."""
-    b = x.shape[0]
-    flat = idx.reshape(b, -1)
-    out = x.gather(1, flat[..., None].expand(-1, -1, x.shape[-1]))
-    return out.reshape(*idx.shape, x.shape[-1])
+    """x `[B, N, C]`, idx `[B, ...]` → `[B, ..., C]` (whole rows: index_select, which
+    copies rows, where gather with an expanded index goes element by element)."""
+    import torch
+
+    b, n, c = x.shape
+    base = torch.arange(b, device=idx.device).mul_(n).reshape(b, *[1] * (idx.dim() - 1))
+    rows = (idx + base).reshape(-1)
+    return x.reshape(b * n, c).index_select(0, rows).reshape(*idx.shape, c)
+
+
+def _layer(conv: Any, bn: Any) -> tuple[Any, Any]:
+    """A 1x1 conv's weight `[C_out, C_in]` and bias, with an eval-mode BatchNorm folded in."""
+    import torch
+
+    w, b = conv.weight[:, :, 0, 0], conv.bias
+    if bn.training:
+        return w, b
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    return w * scale[:, None], (b - bn.running_mean) * scale + bn.bias
+
+
+def _norm_relu(h: Any, bn: Any) -> Any:
+    """ReLU after the BatchNorm, which only a training-mode forward applies here (eval
+    mode folds it into the layer, `_layer`)."""
+    import torch
+
+    if bn.training:
+        # As [1, C, rows, 1]: torch's channels-last statistics ([rows, C, 1, 1]) lose
+        # digits to cancellation (1e-4 relative on a narrow channel); this layout does not.
+        c = h.shape[-1]
+        flat = h.reshape(-1, c).T.reshape(1, c, -1, 1).contiguous()
+        h = bn(flat).reshape(c, -1).T.reshape(h.shape)
+    return torch.relu(h) if torch.is_grad_enabled() else h.relu_()
+
+
+GROUP_ROWS = 4096  # grouped points per slice of the eval MLP: its activations stay in cache
+
+
+def _grouped_mlp_max(per_point: Any, per_centre: Any, idx: Any, layers: list[Any]) -> Any:
+    """Inference: relu(per_point[idx] - per_centre), the remaining (folded) layers, max
+    over each group; `[B, S, C]`. Slices of about GROUP_ROWS grouped points go through
+    every layer at once, so no full-size activation is ever written to memory."""
+    import torch
+
+    b, n, c = per_point.shape
+    s, k = idx.shape[1:]
+    flat_p = per_point.reshape(b * n, c)
+    flat_q = per_centre.reshape(b * s, c)
+    base = torch.arange(b, device=idx.device).mul_(n)[:, None, None]
+    flat_idx = (idx + base).reshape(b * s, k)
+    out = per_point.new_empty(b * s, layers[-1][0].shape[0] if layers else c)
+    step = max(1, GROUP_ROWS // k)
+    for lo in range(0, b * s, step):
+        hi = min(lo + step, b * s)
+        x = flat_p.index_select(0, flat_idx[lo:hi].reshape(-1)).view(hi - lo, k, c)
+        x = x.sub_(flat_q[lo:hi, None]).relu_().view(-1, c)
+        for w, bias in layers:
+            x = torch.mm(x, w.T).add_(bias).relu_()
+        out[lo:hi] = x.view(hi - lo, k, -1).amax(dim=1)
+    return out.view(b, s, -1)
 
 
 def build_pointnet2(cfg: PointNetConfig) -> Any:
@@ -161,21 +244,28 @@ def build_pointnet2(cfg: PointNetConfig) -> Any:
                 in_ch = c
 
         def forward(self, xyz: torch.Tensor, feats: torch.Tensor | None) -> Any:
+            # The first layer is linear in (point - centre, features): evaluate it once
+            # per point and once per centre, not once per grouped point (k times).
+            layers = [_layer(c, bn) for c, bn in zip(self.mlp_convs, self.mlp_bns, strict=True)]
+            w, bias = layers[0]
+            per_point = xyz @ w[:, :3].T
+            if feats is not None:
+                per_point = per_point + feats @ w[:, 3:].T
             if self.spec is None:  # group all points around the origin
                 new_xyz = xyz.new_zeros(xyz.shape[0], 1, 3)
-                grouped = xyz[:, None]
-                g_feats = None if feats is None else feats[:, None]
+                idx = torch.arange(xyz.shape[1], device=xyz.device).expand(xyz.shape[0], 1, -1)
             else:
                 n, radius, k = self.spec
                 new_xyz = _gather(xyz, farthest_points(xyz, int(n)))
                 idx = ball_query(xyz, new_xyz, float(radius), int(k))
-                grouped = _gather(xyz, idx) - new_xyz[:, :, None]
-                g_feats = None if feats is None else _gather(feats, idx)
-            x = grouped if g_feats is None else torch.cat([grouped, g_feats], dim=-1)
-            x = x.permute(0, 3, 2, 1)  # [B, C, k, S]
-            for conv, bn in zip(self.mlp_convs, self.mlp_bns, strict=True):
-                x = torch.relu(bn(conv(x)))
-            return new_xyz, x.max(dim=2).values.transpose(1, 2)  # [B, S, C]
+            per_centre = new_xyz @ w[:, :3].T - bias
+            if not (self.training or torch.is_grad_enabled()):
+                return new_xyz, _grouped_mlp_max(per_point, per_centre, idx, layers[1:])
+            h = _gather(per_point, idx) - per_centre[:, :, None]
+            h = _norm_relu(h, self.mlp_bns[0])  # [B, S, k, C], channels last
+            for (w, bias), bn in zip(layers[1:], self.mlp_bns[1:], strict=True):
+                h = _norm_relu(nn.functional.linear(h, w, bias), bn)
+            return new_xyz, h.amax(dim=2)  # [B, S, C]
 
     class PointNet2(nn.Module):
         def __init__(self) -> None:
@@ -219,6 +309,9 @@ class PointNet2Encoder(TrainableEncoder):
 
     name: ClassVar[str] = "pointnet2"
     modality: ClassVar[str] = "shape"
+    # 1: eval-mode BatchNorm folded into the layers and the first layer evaluated per
+    # point: vectors within 1e-5 (relative) of revision 0's (tests/test_shape_fast.py)
+    revision: ClassVar[int] = 1
     Config: ClassVar[type] = PointNetConfig
 
     def __init__(self, config: PointNetConfig) -> None:
