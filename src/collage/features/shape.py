@@ -198,7 +198,8 @@ def _norm_relu(h: Any, bn: Any) -> Any:
     return torch.relu(h) if torch.is_grad_enabled() else h.relu_()
 
 
-GROUP_ROWS = 4096  # grouped points per slice of the eval MLP: its activations stay in cache
+GROUP_ROWS = 16384  # grouped points per slice of the eval MLP (cache-sized activations;
+# fewer slices mean fewer thread barriers, which cost most on a loaded machine)
 
 
 def _grouped_mlp_max(per_point: Any, per_centre: Any, idx: Any, layers: list[Any]) -> Any:
