@@ -384,6 +384,9 @@ def bench_group() -> None:
     type=click.Path(file_okay=False),
     help="Where the temporary memory-mapped prior goes (default: the temp dir).",
 )
+@click.option("--tasks", default=90, show_default=True, type=click.IntRange(min=1),
+              help="Tasks of the clustered prior (each a smooth path in embedding space).")
+@click.option("--iid", is_flag=True, help="I.i.d. Gaussian frames instead of task paths.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def bench_sdtw_command(
@@ -398,6 +401,8 @@ def bench_sdtw_command(
     device: str,
     prune_dims: int | None,
     workdir: str | None,
+    tasks: int,
+    iid: bool,
     as_json: bool,
     quiet: bool,
 ) -> None:
@@ -420,6 +425,8 @@ def bench_sdtw_command(
         backend="numba" if device == "cpu" else "torch",
         device=device,
         prune_dims=prune_dims,
+        tasks=tasks,
+        iid=iid,
     )
     r = run_bench(cfg, workdir, progress=not quiet and not as_json)
     if as_json:
@@ -438,6 +445,15 @@ def bench_sdtw_command(
         f"(per-pair float64, on the first {r.reference_queries} queries only)"
     )
     click.echo(f"speedup:   {r.speedup:.1f}x; top-k equal on those queries: {r.topk_equal}")
+    click.echo(
+        f"floor:     {r.floor_s_per_query:.3f} s per query (full-prior float32 GEMM at "
+        f"{r.gemm_gflops:.0f} GFLOP/s, measured here); engine / floor = {r.floor_ratio:.2f}"
+    )
+    if r.projection_s:
+        click.echo(
+            f"pruning projection: built once in {r.projection_s:.2f} s (not in the engine's "
+            f"time); counted in: engine / floor = {r.floor_ratio_with_projection:.2f}"
+        )
     if r.peak_rss_bytes:
         click.echo(f"peak RSS:  {r.peak_rss_bytes / 2**30:.2f} GiB")
 

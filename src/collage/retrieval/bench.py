@@ -4,7 +4,14 @@ the same synthetic, memory-mapped, LIBERO-90-shaped prior, in one process.
 The prior imitates a multi-task dataset: each of `tasks` tasks has a smooth base path in
 embedding space; an episode follows its task's path with random speed, offset and frame
 noise. Queries are noisy ~query_len-frame pieces of other demos of those tasks, as target
-sub-trajectories would be.
+sub-trajectories would be. With `iid`, every frame is an independent Gaussian vector
+instead (no structure: the PCA bound of `prune.py` has nothing to hold on to).
+
+The floor is the full-prior float32 GEMM of all query rows (n·N·D·2 flops) at the GEMM
+rate measured in this process, before and after the engine's run, on blocks of the
+prior already in memory; `floor_ratio` is the engine's time over it. With pruning, the
+PCA projection is built once before the timed search (as a prior store's own stage would
+build it) and its build time is reported apart (`projection_s`).
 """
 
 from __future__ import annotations
@@ -20,7 +27,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from collage.errors import UserError
-from collage.retrieval.engine import EngineOptions, Hit, search, single_threaded_blas
+from collage.retrieval import prune
+from collage.retrieval.engine import (
+    EngineOptions,
+    Hit,
+    auto_prune_dims,
+    search,
+    single_threaded_blas,
+)
 from collage.retrieval.sdtw import SDTWParams, sdtw_pair
 
 log = logging.getLogger(__name__)
@@ -41,6 +55,7 @@ class BenchConfig:
     backend: str = "numba"
     device: str = "cpu"
     prune_dims: int | None = None  # None: the engine's automatic choice
+    iid: bool = False  # i.i.d. Gaussian frames instead of task paths
 
 
 @dataclass(frozen=True)
@@ -49,6 +64,11 @@ class BenchResult:
     reference_s_per_query: float
     engine_cpu_s_per_query: float
     speedup: float
+    projection_s: float
+    floor_s_per_query: float
+    floor_ratio: float
+    floor_ratio_with_projection: float
+    gemm_gflops: float
     topk_equal: bool
     reference_queries: int
     queries: int
@@ -91,7 +111,11 @@ def make_prior(
         path, mode="w+", dtype=np.float32, shape=(int(offsets[-1]), cfg.dim)
     )
     for e in tqdm(range(cfg.episodes), desc="synthetic prior", disable=not progress, leave=False):
-        mm[offsets[e] : offsets[e + 1]] = _episode(rng, paths[tasks[e]], int(lengths[e]))
+        if cfg.iid:
+            mm[offsets[e] : offsets[e + 1]] = rng.standard_normal(
+                (int(lengths[e]), cfg.dim), dtype=np.float32)
+        else:
+            mm[offsets[e] : offsets[e + 1]] = _episode(rng, paths[tasks[e]], int(lengths[e]))
     mm.flush()
     del mm
     return np.load(path, mmap_mode="r"), offsets, tasks
@@ -102,7 +126,10 @@ def make_queries(cfg: BenchConfig, n_tasks: int) -> list[np.ndarray]:
     paths = _task_paths(cfg, 2 * cfg.mean_len)
     out = []
     for _ in range(cfg.queries):
-        demo = _episode(rng, paths[rng.integers(0, n_tasks)], cfg.mean_len)
+        if cfg.iid:
+            demo = rng.standard_normal((cfg.mean_len, cfg.dim), dtype=np.float32)
+        else:
+            demo = _episode(rng, paths[rng.integers(0, n_tasks)], cfg.mean_len)
         n = int(rng.integers(cfg.query_len * 4 // 5, cfg.query_len * 6 // 5 + 1))
         s = int(rng.integers(0, len(demo) - n + 1))
         out.append(np.ascontiguousarray(demo[s : s + n]))
@@ -130,6 +157,18 @@ def _peak_rss() -> int | None:
         return None
 
 
+def gemm_rate(x: np.ndarray, vectors: np.ndarray, offsets: np.ndarray, reps: int = 3) -> float:
+    """Flops/s of `x @ y.T` for all query rows x against a block of the engine's size
+    (64 MiB of prior rows) already in memory: the floor's rate, this process, now."""
+    rows = min(int(offsets[-1]), (64 << 20) // (4 * max(vectors.shape[1], len(x))))
+    y = np.ascontiguousarray(vectors[:rows], dtype=np.float32)
+    x @ y.T
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        x @ y.T
+    return reps * 2.0 * len(x) * rows * vectors.shape[1] / (time.perf_counter() - t0)
+
+
 def run_bench(
     cfg: BenchConfig, workdir: str | os.PathLike[str] | None = None, progress: bool = True
 ) -> BenchResult:
@@ -152,10 +191,22 @@ def run_bench(
             params,
             EngineOptions(backend=cfg.backend, device=cfg.device, progress=False),
         )
+        x_all = np.concatenate(queries)
+        # The projection is built once per prior store and reused by every search; its
+        # build is timed on its own (engine_s_per_query excludes it).
+        proj, proj_s = None, 0.0
+        dims = auto_prune_dims(vectors, opts)
+        if dims > 0 and prune.supported(params):
+            t0 = time.perf_counter()
+            proj = prune.build_projection(vectors, offsets, dims, progress=progress)
+            proj_s = time.perf_counter() - t0
+        rate0 = gemm_rate(x_all, vectors, offsets)
         t0, c0 = time.perf_counter(), time.process_time()
-        got = search(queries, vectors, offsets, cfg.k, params, opts)
+        got = search(queries, vectors, offsets, cfg.k, params, opts, projection=proj)
         engine_s = (time.perf_counter() - t0) / len(queries)
         engine_cpu = (time.process_time() - c0) / len(queries)
+        rate = 0.5 * (rate0 + gemm_rate(x_all, vectors, offsets))
+        floor_s = 2.0 * len(x_all) * int(offsets[-1]) * cfg.dim / rate / len(queries)
         n_ref = max(1, min(cfg.reference_queries, len(queries)))
         t0 = time.perf_counter()
         with single_threaded_blas():  # the per-pair loop's best setting, as for the re-rank
@@ -172,6 +223,11 @@ def run_bench(
         reference_s_per_query=ref_s,
         engine_cpu_s_per_query=engine_cpu,
         speedup=ref_s / engine_s if engine_s > 0 else float("inf"),
+        projection_s=proj_s,
+        floor_s_per_query=floor_s,
+        floor_ratio=engine_s / floor_s,
+        floor_ratio_with_projection=(engine_s + proj_s / len(queries)) / floor_s,
+        gemm_gflops=rate / 1e9,
         topk_equal=equal,
         reference_queries=n_ref,
         queries=len(queries),

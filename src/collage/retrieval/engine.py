@@ -253,35 +253,56 @@ def _search_pruned(
         lb = bounds[qi][finite]
         order = np.lexsort((finite, lb))
         first = finite[order[: k + max(16, k)]]
-        hits = _rescore(q, first, vectors, offsets, params)
-        costs_a = np.sort([h.cost for h in hits])
-        tau = costs_a[k - 1] if len(costs_a) >= k else np.inf
+        # The float32 pass on the most promising episodes gives the k-th upper end tau;
+        # an episode whose bound exceeds it cannot be in the top-k (its float64 cost is
+        # above the bound, so strictly above the k-th cost: no tie is lost).
+        c_first, r_first = _fast_costs(q, first, vectors, offsets, params, quiet)
+        tau = _kth(c_first + r_first, k)
         keep = lb <= tau
         keep[order[: len(first)]] = False
         surv = finite[keep]
         if surv.size > 0.3 * finite.size:
             out.append(None)
             continue
-        if surv.size:
-            c_sub, ymax_sub = _scan_subset(q, surv, vectors, offsets, params, quiet)
-            ok = np.isfinite(c_sub)
-            r = error_radius(
-                q,
-                ymax_sub[ok],
-                _path_len(params, len(q), lengths_all[surv][ok]),
-                c_sub[ok],
-                params,
-            )
-            hi = np.concatenate([c_sub[ok] + r, costs_a])
-            tau2 = np.partition(hi, k - 1)[k - 1] if hi.size >= k else np.inf
-            cand = surv[ok][c_sub[ok] - r <= tau2]
-            hits += _rescore(q, cand, vectors, offsets, params)
+        c_surv, r_surv = _fast_costs(q, surv, vectors, offsets, params, quiet)
+        eps = np.concatenate([first, surv])
+        c_all, r_all = np.concatenate([c_first, c_surv]), np.concatenate([r_first, r_surv])
+        # As in `_select`: every episode whose float64 cost can be <= the k-th is re-scored.
+        cand = eps[c_all - r_all <= _kth(c_all + r_all, k)]
+        hits = _rescore(q, cand, vectors, offsets, params)
         log.debug(
-            "pruned: %d + %d of %d episodes scored in full", len(first), surv.size, finite.size
+            "pruned: %d + %d of %d episodes scanned, %d re-scored in float64",
+            len(first), surv.size, finite.size, cand.size,
         )
         hits.sort()
         out.append(hits[:k])
     return out
+
+
+def _kth(values: np.ndarray, k: int) -> float:
+    """The k-th smallest finite value (inf when there are fewer)."""
+    v = values[np.isfinite(values)]
+    return float(np.partition(v, k - 1)[k - 1]) if v.size >= k else np.inf
+
+
+def _fast_costs(
+    q: np.ndarray,
+    eps: np.ndarray,
+    vectors: np.ndarray,
+    offsets: np.ndarray,
+    params: SDTWParams,
+    options: EngineOptions,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float32-path costs of some episodes and their error radii (inf where no match)."""
+    if not eps.size:
+        return np.empty(0), np.empty(0)
+    c, y_max = _scan_subset(q, eps, vectors, offsets, params, options)
+    r = np.full(len(eps), np.inf)
+    ok = np.isfinite(c)
+    if ok.any():
+        lengths = np.diff(offsets)[eps[ok]]
+        r[ok] = error_radius(q, y_max[ok], _path_len(params, len(q), lengths), c[ok], params)
+    return c, r
 
 
 def _scan_subset(

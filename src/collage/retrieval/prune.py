@@ -61,7 +61,12 @@ def build_projection(
     sample = np.asarray(vectors[::step][:sample_rows], dtype=np.float32)
     centred = sample - sample.mean(axis=0, dtype=np.float64).astype(np.float32)
     cov = (centred.T @ centred).astype(np.float64)
-    _, vecs = np.linalg.eigh(cov)
+    from threadpoolctl import threadpool_limits
+
+    # One thread: threaded LAPACK spends 3-30x longer on a 768 x 768 eigh on a busy machine
+    # (0.4 s single-threaded, 1.5-11 s on 2 shared threads).
+    with threadpool_limits(1, user_api="blas"):
+        _, vecs = np.linalg.eigh(cov)
     basis64 = vecs[:, ::-1][:, :dims].T.copy()  # [p, D], orthonormal in float64
     basis = basis64.astype(np.float32)
     # ‖B32 v‖ ≤ (1 + slack)‖v‖: float64 orthonormality error plus the float32 rounding.
