@@ -19,7 +19,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,6 +117,7 @@ class EngineOptions:
 # 0.60 s per query unpruned, 0.35 s with 64 dimensions, 0.40 s with 128. On small priors
 # the projection's build time is not won back.
 AUTO_PRUNE_DIMS = 64
+RESCORE_THREADS = min(4, os.cpu_count() or 1)  # float64 re-score pairs in parallel
 AUTO_PRUNE_MIN_FRAMES = 200_000
 
 
@@ -189,11 +192,10 @@ def search(
         groups = _group_rows(qs, pending, options.query_rows)
     for group in groups:
         costs, y_max = _scan([qs[i] for i in group], vectors, offsets, params, options)
-        with single_threaded_blas():
-            for gi, qi in enumerate(group):
-                out[qi] = _select(
-                    qs[qi], costs[gi], y_max, vectors, offsets, ks[qi], params, options.exact
-                )
+        for gi, qi in enumerate(group):
+            out[qi] = _select(
+                qs[qi], costs[gi], y_max, vectors, offsets, ks[qi], params, options.exact
+            )
     return out
 
 
@@ -217,13 +219,21 @@ def _path_len(params: SDTWParams, n: int, lengths: np.ndarray) -> np.ndarray:
 def _rescore(
     q: np.ndarray, eps: np.ndarray, vectors: np.ndarray, offsets: np.ndarray, params: SDTWParams
 ) -> list[Hit]:
-    hits = []
+    """Float64 per-pair reference of q in each episode of eps, pairs spread over threads
+    (each product on one BLAS thread: many small ones; numba's recurrence drops the GIL)."""
+
+    def one(e: int) -> Hit | None:
+        a = sdtw_pair(q, vectors[int(offsets[e]) : int(offsets[e + 1])], params)
+        return None if a is None else Hit(a.cost, int(e), a.start, a.end)
+
+    workers = min(RESCORE_THREADS, len(eps))
     with single_threaded_blas():
-        for e in eps:
-            a = sdtw_pair(q, vectors[int(offsets[e]) : int(offsets[e + 1])], params)
-            if a is not None:
-                hits.append(Hit(a.cost, int(e), a.start, a.end))
-    return hits
+        if workers <= 1:
+            found = [one(int(e)) for e in eps]
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                found = list(pool.map(one, [int(e) for e in eps]))
+    return [h for h in found if h is not None]
 
 
 def _search_pruned(
@@ -461,11 +471,7 @@ def _select(
         else:
             cand = finite
         log.debug("re-ranking %d of %d episodes in float64", cand.size, finite.size)
-    hits: list[Hit] = []
-    for e in cand:
-        a = sdtw_pair(q, vectors[int(offsets[e]) : int(offsets[e + 1])], params)
-        if a is not None:
-            hits.append(Hit(a.cost, int(e), a.start, a.end))
+    hits = _rescore(q, cand, vectors, offsets, params)
     hits.sort()
     return hits[:k]
 

@@ -75,7 +75,7 @@ def cost_matrix(x: np.ndarray, y: np.ndarray, *, squared: bool = False) -> np.nd
     return c if squared else np.sqrt(c, out=c)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _row_step(
     c_row: np.ndarray,
     prev_d: np.ndarray,
@@ -112,7 +112,7 @@ def _row_step(
             cur_s[j] = -1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)  # nogil: the engine re-scores pairs on several threads
 def _sdtw_on_costs(c: np.ndarray, pattern: int) -> tuple[float, int, int]:
     n, m = c.shape
     prev_d = np.empty(m)
