@@ -201,6 +201,58 @@ def test_pruned_equals_reference(pattern: str, dims: int) -> None:
 
 
 @pytest.mark.parametrize("pattern", ["strap", "symmetric"])
+@pytest.mark.parametrize("kind", ["walk", "iid", "far", "copies"])
+def test_error_radius_bounds_the_float32_path(pattern: str, kind: str) -> None:
+    # the radius (with each pair's smallest computed distance) holds on every pair:
+    # random walks, i.i.d. frames, large norms with small differences, exact copies
+    from collage.retrieval.engine import _path_len, _scan, error_radius
+
+    rng = np.random.default_rng(11)
+    if kind == "iid":
+        offsets = np.arange(0, 30 * 25 + 1, 25)
+        vectors = rng.normal(size=(int(offsets[-1]), 64)).astype(np.float32)
+    else:
+        vectors, offsets = _prior(rng, 30, 64)
+    if kind == "far":
+        vectors = vectors + np.float32(40.0)
+    q = vectors[offsets[2] : offsets[2] + 6].copy()
+    if kind != "copies":
+        q += rng.normal(scale=0.05, size=q.shape).astype(np.float32)
+    params = SDTWParams(pattern)  # type: ignore[arg-type]
+    costs, y_max, low = _scan([q], vectors, offsets, params, EngineOptions(progress=False))
+    ok = np.isfinite(costs[0])
+    lengths = np.diff(offsets)[ok]
+    r = error_radius(q, y_max[ok], _path_len(params, len(q), lengths), costs[0][ok], params,
+                     low[0][ok])
+    loose = error_radius(q, y_max[ok], _path_len(params, len(q), lengths), costs[0][ok], params)
+    assert (r <= loose).all() and (r > 0).all()
+    exact = [sdtw_pair(q, vectors[offsets[e] : offsets[e + 1]], params).cost  # type: ignore[union-attr]
+             for e in np.flatnonzero(ok)]
+    assert (np.abs(costs[0][ok] - np.array(exact)) <= r).all()
+
+
+@pytest.mark.parametrize("pattern", ["strap", "symmetric"])
+def test_pruned_exact_ties_at_rank_k(pattern: str, caplog: pytest.LogCaptureFixture) -> None:
+    # 8 exact copies of one episode tie at the k-th cost: the episode index decides, as in
+    # the reference; and the bound leaves only a few episodes for the float64 re-score
+    rng = np.random.default_rng(9)
+    vectors, offsets = _prior(rng, 120, 16)
+    base = vectors[offsets[5] : offsets[6]]
+    vectors = np.concatenate([vectors, *[base] * 8])
+    offsets = np.concatenate([offsets, offsets[-1] + len(base) * np.arange(1, 9)])
+    queries = [base[1:4] + np.float32(0.02)]
+    params = SDTWParams(pattern)  # type: ignore[arg-type]
+    ref = _reference(queries, vectors, offsets, 5, params)
+    assert len({round(c[0], 12) for c in ref[0]}) < len(ref[0])  # ties inside the top-k
+    opts = EngineOptions(progress=False, prune_dims=4)
+    with caplog.at_level("DEBUG", logger="collage.retrieval.engine"):
+        assert _as_tuples(search(queries, vectors, offsets, 5, params, opts)) == ref
+    rescored = [int(r.getMessage().split(", ")[-1].split()[0]) for r in caplog.records
+                if r.getMessage().startswith("pruned")]
+    assert rescored and rescored[0] < 5 + max(16, 5)
+
+
+@pytest.mark.parametrize("pattern", ["strap", "symmetric"])
 def test_torch_path_equals_reference(pattern: str) -> None:
     pytest.importorskip("torch")
     rng = np.random.default_rng(2)

@@ -191,10 +191,11 @@ def search(
                     out[qi] = hits
         groups = _group_rows(qs, pending, options.query_rows)
     for group in groups:
-        costs, y_max = _scan([qs[i] for i in group], vectors, offsets, params, options)
+        costs, y_max, low = _scan([qs[i] for i in group], vectors, offsets, params, options)
         for gi, qi in enumerate(group):
             out[qi] = _select(
-                qs[qi], costs[gi], y_max, vectors, offsets, ks[qi], params, options.exact
+                qs[qi], costs[gi], y_max, low[gi], vectors, offsets, ks[qi], params,
+                options.exact,
             )
     return out
 
@@ -306,12 +307,14 @@ def _fast_costs(
     """Float32-path costs of some episodes and their error radii (inf where no match)."""
     if not eps.size:
         return np.empty(0), np.empty(0)
-    c, y_max = _scan_subset(q, eps, vectors, offsets, params, options)
+    c, y_max, low = _scan_subset(q, eps, vectors, offsets, params, options)
     r = np.full(len(eps), np.inf)
     ok = np.isfinite(c)
     if ok.any():
         lengths = np.diff(offsets)[eps[ok]]
-        r[ok] = error_radius(q, y_max[ok], _path_len(params, len(q), lengths), c[ok], params)
+        r[ok] = error_radius(
+            q, y_max[ok], _path_len(params, len(q), lengths), c[ok], params, low[ok]
+        )
     return c, r
 
 
@@ -322,12 +325,13 @@ def _scan_subset(
     offsets: np.ndarray,
     params: SDTWParams,
     options: EngineOptions,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`_scan` of one query over some episodes, gathered in chunks of at most one block."""
     lengths = np.diff(offsets)[eps]
     max_rows = max(1, options.block_bytes // (4 * max(vectors.shape[1], len(q))))
     costs = np.empty(len(eps))
     y_max = np.empty(len(eps))
+    low = np.empty(len(eps))
     lo = 0
     while lo < len(eps):
         hi = lo + 1
@@ -341,11 +345,12 @@ def _scan_subset(
         # a small product runs faster on one BLAS thread
         ctx = single_threaded_blas() if rows < 20000 else contextlib.nullcontext()
         with ctx:
-            c, ym = _scan([q], sub, sub_off, params, options)
+            c, ym, lw = _scan([q], sub, sub_off, params, options)
         costs[lo:hi] = c[0]
         y_max[lo:hi] = ym
+        low[lo:hi] = lw[0]
         lo = hi
-    return costs, y_max
+    return costs, y_max, low
 
 
 def _scan(
@@ -355,14 +360,16 @@ def _scan(
     params: SDTWParams,
     options: EngineOptions,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Float32-path cost of every query against every episode ([Q, E], inf: no match) and
-    each episode's largest embedding norm ([E], for the error radius)."""
+    """Float32-path cost of every query against every episode ([Q, E], inf: no match),
+    each episode's largest embedding norm ([E]) and each pair's smallest computed squared
+    frame distance ([Q, E]; both for the error radius)."""
     x = np.concatenate(qs, axis=0)
     seg_hi = np.cumsum([len(q) for q in qs]).astype(np.int64)
     seg_lo = np.concatenate([[0], seg_hi[:-1]]).astype(np.int64)
     xx = _sqnorms_small(x).astype(np.float32)
     n_ep = len(offsets) - 1
     costs = np.full((len(qs), n_ep), np.inf)
+    low = np.zeros((len(qs), n_ep))
     y_max = np.zeros(n_ep)
     row_bytes = max(vectors.shape[1], len(x)) * 4
     blocks = _episode_blocks(offsets, max(1, options.block_bytes // row_bytes))
@@ -378,7 +385,7 @@ def _scan(
             yy = kernels.sqnorms(y)
             _check_block(yy, offsets, r0)
             g = x @ y.T
-            c = kernels.block_sdtw(
+            c, lo = kernels.block_sdtw(
                 g,
                 xx,
                 yy.astype(np.float32),
@@ -390,13 +397,14 @@ def _scan(
                 params.squared,
             )
         else:
-            c, yy = runner.block(y, seg_lo, seg_hi, ep_lo, ep_hi, params)
+            c, lo, yy = runner.block(y, seg_lo, seg_hi, ep_lo, ep_hi, params)
             _check_block(yy, offsets, r0)
         nonempty = ep_hi > ep_lo
         if nonempty.any():
             y_max[e0:e1][nonempty] = np.sqrt(np.maximum.reduceat(yy, ep_lo[nonempty]))
         costs[:, e0:e1] = c
-    return costs, y_max
+        low[:, e0:e1] = lo
+    return costs, y_max, low
 
 
 def _sqnorms_small(x: np.ndarray) -> np.ndarray:
@@ -419,15 +427,19 @@ def error_radius(
     path_len: np.ndarray,
     approx: np.ndarray,
     params: SDTWParams,
+    low: np.ndarray | None = None,
 ) -> np.ndarray:
     """Bound on |float32-path cost − float64 reference cost|, per episode.
 
     Squared distance: the float32 cross-term is off by at most γ_D·‖x‖‖y‖ (the standard
     dot-product bound, any summation order); rounding the norms and the two float32 sums
     adds at most 4u(‖x‖ + ‖y‖)²: δ in total. A Euclidean frame cost is then off by at most
-    √δ (|√a − √b| ≤ √|a − b|) plus u·(‖x‖ + ‖y‖) for the float32 root; the reference's own
-    float64 cost matrix adds the same terms with float64's u. Both optimal paths have
-    path_len cells, and the float32 sums along a path add γ_L·(cost + body).
+    min(√δ, δ / (√a + √(a − δ))) for a computed squared distance a (|√a − √b| ≤ √|a − b|,
+    and = |a − b| / (√a + √b)), which only shrinks as a grows: `low`, the pair's smallest
+    computed a, bounds every cell (None: the √δ bound alone); plus u·(‖x‖ + ‖y‖) for the
+    float32 root; the reference's own float64 cost matrix adds the same terms with
+    float64's u. Both optimal paths have path_len cells, and the float32 sums along a
+    path add γ_L·(cost + body).
     """
     d = q.shape[1]
     x_norm = float(np.sqrt(_sqnorms_small(q).max()))
@@ -438,16 +450,32 @@ def error_radius(
     if params.squared:
         cell = delta32 + delta64
     else:
-        cell = np.sqrt(delta32) + np.sqrt(delta64) + 2.0 * _U32 * s1
+        e32, e64 = np.sqrt(delta32), np.sqrt(delta64)
+        if low is not None:
+            a = np.asarray(low, dtype=np.float64)
+            b_lo = np.maximum(a - delta32, 0.0)  # the exact squared distance is >= this
+            e32 = np.minimum(e32, _ratio(delta32, np.sqrt(a) + np.sqrt(b_lo)))
+            b64 = np.maximum(b_lo - delta64, 0.0)
+            e64 = np.minimum(e64, _ratio(delta64, np.sqrt(b_lo) + np.sqrt(b64)))
+        cell = e32 + e64 + 2.0 * _U32 * s1
     body = path_len * cell
     gl = np.array([_gamma(int(n) + 2, _U32) for n in np.atleast_1d(path_len)])
     return body + 2.0 * gl.reshape(np.shape(path_len)) * (np.abs(approx) + body) + 1e-30
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """num / den, inf where den is 0 (there the √δ bound applies)."""
+    num, den = np.broadcast_arrays(np.asarray(num, dtype=np.float64), den)
+    out = np.full(num.shape, np.inf)
+    np.divide(num, den, out=out, where=den > 0)
+    return out
 
 
 def _select(
     q: np.ndarray,
     costs: np.ndarray,
     y_max_all: np.ndarray,
+    low: np.ndarray,
     vectors: np.ndarray,
     offsets: np.ndarray,
     k: int,
@@ -463,7 +491,7 @@ def _select(
         lengths = np.diff(offsets)[finite]
         n = len(q)
         path_len = np.full(finite.size, n) if params.pattern == "strap" else n + lengths - 1
-        radius = error_radius(q, y_max_all[finite], path_len, costs[finite], params)
+        radius = error_radius(q, y_max_all[finite], path_len, costs[finite], params, low[finite])
         lo, hi = costs[finite] - radius, costs[finite] + radius
         if finite.size > k:
             tau = np.partition(hi, k - 1)[k - 1]
@@ -512,7 +540,7 @@ class _TorchRunner:
         yy_np = yy.cpu().numpy()
         if params.pattern != "strap":
             # The horizontal step is a sequential scan along each row: run it on the CPU.
-            c = kernels.block_sdtw(
+            c, low = kernels.block_sdtw(
                 g.cpu().numpy(),
                 self.xx.cpu().numpy(),
                 yy_np.astype(np.float32),
@@ -524,8 +552,8 @@ class _TorchRunner:
                 params.squared,
             )
         else:
-            c = self._strap(g, yy.float(), seg_lo, seg_hi, ep_lo, ep_hi, params.squared)
-        return c, yy_np
+            c, low = self._strap(g, yy.float(), seg_lo, seg_hi, ep_lo, ep_hi, params.squared)
+        return c, low, yy_np
 
     def _strap(self, g, yy, seg_lo, seg_hi, ep_lo, ep_hi, squared):  # type: ignore[no-untyped-def]
         """Row-by-row recurrence, vectorised over every column of every episode."""
@@ -539,18 +567,23 @@ class _TorchRunner:
         inf = torch.tensor(float("inf"), dtype=torch.float32, device=dev)
         ok1, ok2 = pos >= 1, pos >= 2
         cost = np.full((len(seg_lo), n_ep), np.inf, dtype=np.float32)
+        low = np.full((len(seg_lo), n_ep), np.inf, dtype=np.float32)
 
-        def dist(r: int) -> object:
-            v = (self.xx[r] + yy - 2.0 * g[r]).clamp_min(0.0)
-            return v if squared else v.sqrt()
+        def sq(r: int) -> object:
+            return (self.xx[r] + yy - 2.0 * g[r]).clamp_min(0.0)
 
         for si in range(len(seg_lo)):
             r0, r1 = int(seg_lo[si]), int(seg_hi[si])
-            d = dist(r0)
+            v = sq(r0)
+            lo = v
+            d = v if squared else v.sqrt()
             for r in range(r0 + 1, r1):
                 a = torch.where(ok1, torch.roll(d, 1), inf)
                 bb = torch.where(ok2, torch.roll(d, 2), inf)
-                d = dist(r) + torch.minimum(a, bb)
+                v = sq(r)
+                lo = torch.minimum(lo, v)  # column 0 too: a smaller low only loosens
+                d = (v if squared else v.sqrt()) + torch.minimum(a, bb)
             best = torch.full((n_ep,), float("inf"), dtype=torch.float32, device=dev)
             cost[si] = best.scatter_reduce(0, ep_of, d, reduce="amin").cpu().numpy()
-        return cost
+            low[si] = best.scatter_reduce(0, ep_of, lo, reduce="amin").cpu().numpy()
+        return cost, low

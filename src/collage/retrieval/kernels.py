@@ -31,31 +31,48 @@ def sqnorms(y: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True, inline="always")
-def _dist(g, xx, yy, squared):  # type: ignore[no-untyped-def]
+def _sq(g, xx, yy):  # type: ignore[no-untyped-def]
     v = xx + yy - _F32_TWO * g
-    v = v if v > _F32_ZERO else _F32_ZERO
+    return v if v > _F32_ZERO else _F32_ZERO
+
+
+@nb.njit(cache=True, inline="always")
+def _dist(g, xx, yy, squared):  # type: ignore[no-untyped-def]
+    v = _sq(g, xx, yy)
     return v if squared else np.sqrt(v)
 
 
 @nb.njit(cache=True)
 def _strap_row(g, xr, yy, squared, prev, cur):  # type: ignore[no-untyped-def]
-    """Steps (1,1) and (1,2): no dependency along the row (unreachable cells stay inf)."""
+    """Steps (1,1) and (1,2): no dependency along the row (unreachable cells stay inf).
+    Returns the row's smallest squared distance (for the error radius)."""
     m = g.shape[0]
     cur[0] = np.inf
+    low = np.float32(np.inf)
     if m > 1:
-        cur[1] = _dist(g[1], xr, yy[1], squared) + prev[0]
+        v = _sq(g[1], xr, yy[1])
+        low = min(low, v)
+        cur[1] = (v if squared else np.sqrt(v)) + prev[0]
     for j in range(2, m):
-        cur[j] = _dist(g[j], xr, yy[j], squared) + min(prev[j - 1], prev[j - 2])
+        v = _sq(g[j], xr, yy[j])
+        low = min(low, v)
+        cur[j] = (v if squared else np.sqrt(v)) + min(prev[j - 1], prev[j - 2])
+    return low
 
 
 @nb.njit(cache=True)
 def _symmetric_row(g, xr, yy, squared, prev, cur):  # type: ignore[no-untyped-def]
     """Steps (1,1), (1,0), (0,1): the horizontal step makes the row a sequential scan."""
     m = g.shape[0]
-    cur[0] = _dist(g[0], xr, yy[0], squared) + prev[0]
+    v = _sq(g[0], xr, yy[0])
+    low = v
+    cur[0] = (v if squared else np.sqrt(v)) + prev[0]
     for j in range(1, m):
         best = min(prev[j], prev[j - 1], cur[j - 1])
-        cur[j] = _dist(g[j], xr, yy[j], squared) + best
+        v = _sq(g[j], xr, yy[j])
+        low = min(low, v)
+        cur[j] = (v if squared else np.sqrt(v)) + best
+    return low
 
 
 @nb.njit(parallel=True, cache=True)
@@ -69,8 +86,9 @@ def block_sdtw(
     ep_hi: np.ndarray,
     pattern: int,
     squared: bool,
-) -> np.ndarray:
-    """Float32 S-DTW cost of every query segment in every episode of the block: [S, E].
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 S-DTW cost of every query segment in every episode of the block: [S, E],
+    and the smallest computed squared frame distance of each pair: [S, E].
 
     g: [Q_rows, B] float32 cross-terms; xx [Q_rows], yy [B]: float32 squared norms;
     segment s owns rows seg_lo[s]:seg_hi[s]; episode e owns columns ep_lo[e]:ep_hi[e].
@@ -79,6 +97,7 @@ def block_sdtw(
     n_seg = seg_lo.shape[0]
     n_ep = ep_lo.shape[0]
     cost = np.full((n_seg, n_ep), np.inf, dtype=np.float32)
+    low = np.full((n_seg, n_ep), np.inf, dtype=np.float32)
     for e in nb.prange(n_ep):
         c0 = ep_lo[e]
         m = ep_hi[e] - c0
@@ -93,17 +112,22 @@ def block_sdtw(
             if pattern == 0 and m < n:
                 continue
             g0 = g[r0, c0 : c0 + m]
+            lo = np.float32(np.inf)
             for j in range(m):
-                prev[j] = _dist(g0[j], xx[r0], yy_e[j], squared)
+                v = _sq(g0[j], xx[r0], yy_e[j])
+                lo = min(lo, v)
+                prev[j] = v if squared else np.sqrt(v)
             for i in range(1, n):
                 r = r0 + i
                 if pattern == 0:
-                    _strap_row(g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur)
+                    lo = min(lo, _strap_row(g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur))
                 else:
-                    _symmetric_row(g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur)
+                    lo = min(lo, _symmetric_row(
+                        g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur))
                 prev, cur = cur, prev
             cost[s, e] = prev.min()
-    return cost
+            low[s, e] = lo
+    return cost, low
 
 
 @nb.njit(parallel=True, cache=True)
