@@ -44,35 +44,33 @@ def _dist(g, xx, yy, squared):  # type: ignore[no-untyped-def]
 
 @nb.njit(cache=True)
 def _strap_row(g, xr, yy, squared, prev, cur):  # type: ignore[no-untyped-def]
-    """Steps (1,1) and (1,2): no dependency along the row (unreachable cells stay inf).
-    Returns the row's smallest squared distance (for the error radius)."""
+    """Steps (1,1) and (1,2): no dependency along the row (unreachable cells stay inf)."""
     m = g.shape[0]
     cur[0] = np.inf
-    low = np.float32(np.inf)
     if m > 1:
-        v = _sq(g[1], xr, yy[1])
-        low = min(low, v)
-        cur[1] = (v if squared else np.sqrt(v)) + prev[0]
+        cur[1] = _dist(g[1], xr, yy[1], squared) + prev[0]
     for j in range(2, m):
-        v = _sq(g[j], xr, yy[j])
-        low = min(low, v)
-        cur[j] = (v if squared else np.sqrt(v)) + min(prev[j - 1], prev[j - 2])
-    return low
+        cur[j] = _dist(g[j], xr, yy[j], squared) + min(prev[j - 1], prev[j - 2])
 
 
 @nb.njit(cache=True)
 def _symmetric_row(g, xr, yy, squared, prev, cur):  # type: ignore[no-untyped-def]
     """Steps (1,1), (1,0), (0,1): the horizontal step makes the row a sequential scan."""
     m = g.shape[0]
-    v = _sq(g[0], xr, yy[0])
-    low = v
-    cur[0] = (v if squared else np.sqrt(v)) + prev[0]
+    cur[0] = _dist(g[0], xr, yy[0], squared) + prev[0]
     for j in range(1, m):
         best = min(prev[j], prev[j - 1], cur[j - 1])
-        v = _sq(g[j], xr, yy[j])
-        low = min(low, v)
-        cur[j] = (v if squared else np.sqrt(v)) + best
-    return low
+        cur[j] = _dist(g[j], xr, yy[j], squared) + best
+
+
+@nb.njit(cache=True)
+def _low_row(g, xr, yy, low):  # type: ignore[no-untyped-def]
+    """low[j] = min(low[j], squared distance of cell j), the values the recurrence used;
+    a pass of its own, as the recurrence loses its vectorisation with it inside."""
+    for j in range(g.shape[0]):
+        v = xr + yy[j] - _F32_TWO * g[j]  # unclamped: min(low, v) then clamps (in `block_sdtw`)
+        lj = low[j]
+        low[j] = v if v < lj else lj
 
 
 @nb.njit(parallel=True, cache=True)
@@ -105,6 +103,7 @@ def block_sdtw(
             continue
         prev = np.empty(m, dtype=np.float32)
         cur = np.empty(m, dtype=np.float32)
+        col_low = np.empty(m, dtype=np.float32)
         yy_e = yy[c0 : c0 + m]
         for s in range(n_seg):
             r0 = seg_lo[s]
@@ -112,21 +111,21 @@ def block_sdtw(
             if pattern == 0 and m < n:
                 continue
             g0 = g[r0, c0 : c0 + m]
-            lo = np.float32(np.inf)
             for j in range(m):
-                v = _sq(g0[j], xx[r0], yy_e[j])
-                lo = min(lo, v)
-                prev[j] = v if squared else np.sqrt(v)
+                col_low[j] = xx[r0] + yy_e[j] - _F32_TWO * g0[j]
+                prev[j] = _dist(g0[j], xx[r0], yy_e[j], squared)
             for i in range(1, n):
                 r = r0 + i
+                g_r = g[r, c0 : c0 + m]
                 if pattern == 0:
-                    lo = min(lo, _strap_row(g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur))
+                    _strap_row(g_r, xx[r], yy_e, squared, prev, cur)
                 else:
-                    lo = min(lo, _symmetric_row(
-                        g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur))
+                    _symmetric_row(g_r, xx[r], yy_e, squared, prev, cur)
+                _low_row(g_r, xx[r], yy_e, col_low)
                 prev, cur = cur, prev
             cost[s, e] = prev.min()
-            low[s, e] = lo
+            lo = col_low.min()
+            low[s, e] = lo if lo > _F32_ZERO else _F32_ZERO
     return cost, low
 
 
