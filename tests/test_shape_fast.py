@@ -81,6 +81,23 @@ def test_vectors_match_revision_0_on_random_clouds(cfg: PointNetConfig) -> None:
         _close(m.encode(x[:1]), ref.reference_encode(m, x[:1]))  # a batch of one
 
 
+def test_inference_split_over_threads() -> None:
+    # with 2 intra-op threads the batch is split, each part on one thread: the same
+    # vectors, bit for bit, as the parts run one after another
+    x = _clouds(5, 5, SMALL.num_points)
+    m = _module(SMALL, x)
+    with torch.inference_mode():
+        one = torch.cat([m.encode(p) for p in x.tensor_split(2)])
+        torch.set_num_threads(2)
+        try:
+            two = m.encode(x)
+            assert torch.get_num_threads() == 2  # restored
+        finally:
+            torch.set_num_threads(1)
+        assert torch.equal(one, two)
+        _close(two, ref.reference_encode(m, x))
+
+
 def test_training_forward_matches_revision_0() -> None:
     x = _clouds(3, 5, SMALL.num_points)
     a = _module(SMALL, x).train()

@@ -1,4 +1,5 @@
-"""Numba kernels of PointNet++'s sampling and grouping on the CPU, parallel over clouds.
+"""Numba kernels of PointNet++'s sampling and grouping on the CPU, one thread (numba's
+thread pool beside torch's OpenMP threads fought for the cores: 3x slower on 2 threads).
 
 Both reproduce the torch formulation of revision 0 (`shape_reference.py`) exactly: the
 same float32 arithmetic in the same order, the same tie-breaks (the first maximum, the
@@ -12,12 +13,12 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(cache=True)
 def farthest_points(xyz: np.ndarray, n: int) -> np.ndarray:
     """xyz [B, M, 3] float32 → [B, n] int64, farthest point sampling from point 0."""
     b, m, _ = xyz.shape
     out = np.empty((b, n), dtype=np.int64)
-    for c in nb.prange(b):
+    for c in range(b):
         dist = np.full(m, np.inf, dtype=np.float32)
         cur = 0
         for i in range(n):
@@ -40,13 +41,13 @@ def farthest_points(xyz: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(cache=True)
 def first_in_ball(far: np.ndarray, k: int) -> np.ndarray:
     """far [R, M] bool (outside the ball) → [R, k] int64: the first k inside in index
     order, padded with the first one (0 when none is inside)."""
     r, m = far.shape
     out = np.empty((r, k), dtype=np.int64)
-    for row in nb.prange(r):
+    for row in range(r):
         got = 0
         for j in range(m):
             if not far[row, j]:

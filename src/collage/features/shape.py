@@ -226,6 +226,35 @@ def _grouped_mlp_max(per_point: Any, per_centre: Any, idx: Any, layers: list[Any
     return out.view(b, s, -1)
 
 
+def _split_inference(fn: Any, xyz: Any) -> Any:
+    """fn over xyz's clouds, the batch split across torch's intra-op threads, each part
+    on one thread: the network is many small operations, and on a busy machine every
+    parallel region's barrier waits for a descheduled thread (2 threads ran 3x slower
+    than 1). Each cloud's vector does not depend on the split (BatchNorm is folded)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    if threads <= 1 or xyz.shape[0] < 2 or xyz.device.type != "cpu":
+        return fn(xyz)
+    from concurrent.futures import ThreadPoolExecutor
+
+    parts = xyz.tensor_split(min(threads, xyz.shape[0]))
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(len(parts)) as pool:
+            outs = list(pool.map(lambda part: _inference_call(fn, part), parts))
+    finally:
+        torch.set_num_threads(threads)
+    return torch.cat(outs)
+
+
+def _inference_call(fn: Any, part: Any) -> Any:
+    import torch
+
+    with torch.inference_mode():  # grad mode is per thread
+        return fn(part)
+
+
 def build_pointnet2(cfg: PointNetConfig) -> Any:
     import torch
     from torch import nn
@@ -285,6 +314,11 @@ def build_pointnet2(cfg: PointNetConfig) -> Any:
             )
 
         def encode(self, xyz: torch.Tensor) -> torch.Tensor:
+            if not (self.training or torch.is_grad_enabled()):
+                return _split_inference(self._encode, xyz)
+            return self._encode(xyz)
+
+        def _encode(self, xyz: torch.Tensor) -> torch.Tensor:
             l1_xyz, l1 = self.sa1(xyz, None)
             l2_xyz, l2 = self.sa2(l1_xyz, l1)
             _, l3 = self.sa3(l2_xyz, l2)
