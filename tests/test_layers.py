@@ -32,7 +32,7 @@ def _name(path: Path) -> str:
     return name.removesuffix(".__init__")
 
 
-def _imports(path: Path) -> set[str]:
+def _imports(path: Path, modules: set[str]) -> set[str]:
     out: set[str] = set()
 
     def visit(node: ast.AST) -> None:
@@ -41,8 +41,12 @@ def _imports(path: Path) -> set[str]:
                 continue
             if isinstance(child, ast.ImportFrom) and child.level == 0 and child.module \
                     and child.module.split(".")[0] == "collage":
-                out.add(child.module)
-                out.update(f"{child.module}.{a.name}" for a in child.names)
+                # `from pkg import submodule` imports the submodule (a parent package's
+                # __init__ runs for any import below it, so it is no edge of its own)
+                subs = {f"{child.module}.{a.name}" for a in child.names} & modules
+                out.update(subs)
+                if len(subs) < len(child.names):
+                    out.add(child.module)
             elif isinstance(child, ast.Import):
                 out.update(a.name for a in child.names if a.name.split(".")[0] == "collage")
             visit(child)
@@ -59,7 +63,8 @@ def _graph() -> dict[str, set[str]]:
             name = name.rsplit(".", 1)[0]
         return name if name in modules else None
 
-    return {m: {t for i in _imports(p) if (t := resolve(i)) and t != m}
+    names = set(modules)
+    return {m: {t for i in _imports(p, names) if (t := resolve(i)) and t != m}
             for m, p in modules.items()}
 
 

@@ -31,9 +31,14 @@ def sqnorms(y: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True, inline="always")
-def _dist(g, xx, yy, squared):  # type: ignore[no-untyped-def]
+def _sq(g, xx, yy):  # type: ignore[no-untyped-def]
     v = xx + yy - _F32_TWO * g
-    v = v if v > _F32_ZERO else _F32_ZERO
+    return v if v > _F32_ZERO else _F32_ZERO
+
+
+@nb.njit(cache=True, inline="always")
+def _dist(g, xx, yy, squared):  # type: ignore[no-untyped-def]
+    v = _sq(g, xx, yy)
     return v if squared else np.sqrt(v)
 
 
@@ -58,6 +63,16 @@ def _symmetric_row(g, xr, yy, squared, prev, cur):  # type: ignore[no-untyped-de
         cur[j] = _dist(g[j], xr, yy[j], squared) + best
 
 
+@nb.njit(cache=True)
+def _low_row(g, xr, yy, low):  # type: ignore[no-untyped-def]
+    """low[j] = min(low[j], squared distance of cell j), the values the recurrence used;
+    a pass of its own, as the recurrence loses its vectorisation with it inside."""
+    for j in range(g.shape[0]):
+        v = xr + yy[j] - _F32_TWO * g[j]  # unclamped: min(low, v) then clamps (in `block_sdtw`)
+        lj = low[j]
+        low[j] = v if v < lj else lj
+
+
 @nb.njit(parallel=True, cache=True)
 def block_sdtw(
     g: np.ndarray,
@@ -69,8 +84,9 @@ def block_sdtw(
     ep_hi: np.ndarray,
     pattern: int,
     squared: bool,
-) -> np.ndarray:
-    """Float32 S-DTW cost of every query segment in every episode of the block: [S, E].
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 S-DTW cost of every query segment in every episode of the block: [S, E],
+    and the smallest computed squared frame distance of each pair: [S, E].
 
     g: [Q_rows, B] float32 cross-terms; xx [Q_rows], yy [B]: float32 squared norms;
     segment s owns rows seg_lo[s]:seg_hi[s]; episode e owns columns ep_lo[e]:ep_hi[e].
@@ -79,6 +95,7 @@ def block_sdtw(
     n_seg = seg_lo.shape[0]
     n_ep = ep_lo.shape[0]
     cost = np.full((n_seg, n_ep), np.inf, dtype=np.float32)
+    low = np.full((n_seg, n_ep), np.inf, dtype=np.float32)
     for e in nb.prange(n_ep):
         c0 = ep_lo[e]
         m = ep_hi[e] - c0
@@ -86,6 +103,7 @@ def block_sdtw(
             continue
         prev = np.empty(m, dtype=np.float32)
         cur = np.empty(m, dtype=np.float32)
+        col_low = np.empty(m, dtype=np.float32)
         yy_e = yy[c0 : c0 + m]
         for s in range(n_seg):
             r0 = seg_lo[s]
@@ -94,16 +112,21 @@ def block_sdtw(
                 continue
             g0 = g[r0, c0 : c0 + m]
             for j in range(m):
+                col_low[j] = xx[r0] + yy_e[j] - _F32_TWO * g0[j]
                 prev[j] = _dist(g0[j], xx[r0], yy_e[j], squared)
             for i in range(1, n):
                 r = r0 + i
+                g_r = g[r, c0 : c0 + m]
                 if pattern == 0:
-                    _strap_row(g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur)
+                    _strap_row(g_r, xx[r], yy_e, squared, prev, cur)
                 else:
-                    _symmetric_row(g[r, c0 : c0 + m], xx[r], yy_e, squared, prev, cur)
+                    _symmetric_row(g_r, xx[r], yy_e, squared, prev, cur)
+                _low_row(g_r, xx[r], yy_e, col_low)
                 prev, cur = cur, prev
             cost[s, e] = prev.min()
-    return cost
+            lo = col_low.min()
+            low[s, e] = lo if lo > _F32_ZERO else _F32_ZERO
+    return cost, low
 
 
 @nb.njit(parallel=True, cache=True)
