@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = Path(__file__).with_suffix(".json")
 CONFIGS = ("demo.toml", "metaworld-ml45-cpu.toml", "metaworld-ml45.toml",
-           "metaworld-ml45-curves.toml", "metaworld-control.toml")
+           "metaworld-ml45-curves.toml", "metaworld-control.toml", "metaworld-offline-check.toml")
 DEMO = "collage demo"  # the config the demo command embeds
 
 
