@@ -227,3 +227,34 @@ def test_feature_devices_default_to_the_run_device() -> None:
         parse_config(MINIMAL + "[features.visual]\ndevice = 'gpu'\n")
     with pytest.raises(UserError, match=r"\[features.visual\].device: expected a string"):
         parse_config(MINIMAL + "[features.visual]\ndevice = 0\n")
+
+
+def test_leave_one_out_needs_enough_target_demos(tmp_path) -> None:
+    from collage.experiment.config import parse_config
+    from collage.experiment.runner import Runner
+
+    base = """
+[run]
+methods = {methods}
+[data]
+source = "metaworld"
+prior_tasks = ["door-open"]
+target_tasks = ["door-lock"]
+target_demos = {n}
+[eval]
+offline = {offline}
+"""
+
+    def check(methods: str, n: int, offline: str) -> None:
+        cfg = parse_config(base.format(methods=methods, n=n, offline=offline), "x.toml")
+        Runner(cfg, tmp_path / "run").validate()
+
+    check('["bc"]', 1, "false")
+    check('["collage-fallback"]', 2, "false")
+    check('["collage-fallback"]', 3, "true")
+    with pytest.raises(UserError, match="offline evaluation's leave-one-out folds need"):
+        check('["bc"]', 1, "true")
+    with pytest.raises(UserError, match=r"collage-fallback \(D_target scored leave-one-out\)"):
+        check('["collage-fallback"]', 1, "false")
+    with pytest.raises(UserError, match="inside each offline fold.*at least 3"):
+        check('["collage-fallback"]', 2, "true")

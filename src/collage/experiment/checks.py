@@ -56,8 +56,25 @@ class DataChecks(RunPart):
         if note := warmup_note(self.cfg.policy.optim, self.cfg.policy.train.steps,
                                "[policy.train].steps"):
             log.warning("%s: [policy.optim]: %s", where, note)
+        self._check_demo_count()
         if self.cfg.data.files is not None:
             self._validate_files()
+
+    def _check_demo_count(self) -> None:
+        """Leave-one-out needs demos to leave out: offline folds at least 2 target demos,
+        the D_target candidate (COLLAGE+T) 2 of its own — 3 when it also runs in folds."""
+        d = self.cfg.data
+        n = d.metaworld.target_demos if d.metaworld is not None else d.files.target_demos  # type: ignore[union-attr]
+        offline = self.cfg.eval.offline_on
+        loo = [m.name for m in self.methods if m.target_candidate]
+        need, why = (2, "offline evaluation's leave-one-out folds") if offline else (0, "")
+        if loo:  # a fold holds n - 1 demos, and the candidate leaves one of those out
+            need = 3 if offline else 2
+            why = (f"{', '.join(loo)} (D_target scored leave-one-out"
+                   + (", inside each offline fold)" if offline else ")"))
+        if n < need:
+            raise UserError(f"{self.cfg.path}: [data].target_demos: {n}; {why} need(s) at "
+                            f"least {need}")
 
     def _check_devices(self) -> None:
         """A CUDA device the run would use that is not here: one line now, not a failure
