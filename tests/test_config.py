@@ -256,5 +256,5 @@ offline = {offline}
         check('["bc"]', 1, "true")
     with pytest.raises(UserError, match=r"collage-fallback \(D_target scored leave-one-out\)"):
         check('["collage-fallback"]', 1, "false")
-    with pytest.raises(UserError, match="inside each offline fold.*at least 3"):
+    with pytest.raises(UserError, match=r"inside each offline fold.*at least 3"):
         check('["collage-fallback"]', 2, "true")
