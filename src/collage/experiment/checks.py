@@ -63,8 +63,7 @@ class DataChecks(RunPart):
     def _check_demo_count(self) -> None:
         """Leave-one-out needs demos to leave out: offline folds at least 2 target demos,
         the D_target candidate (COLLAGE+T) 2 of its own — 3 when it also runs in folds."""
-        d = self.cfg.data
-        n = d.metaworld.target_demos if d.metaworld is not None else d.files.target_demos  # type: ignore[union-attr]
+        n = self.cfg.target_demos
         offline = self.cfg.eval.offline_on
         loo = [m.name for m in self.methods if m.target_candidate]
         need, why = (2, "offline evaluation's leave-one-out folds") if offline else (0, "")

@@ -292,6 +292,14 @@ class ExperimentConfig:
         assert self.data.files is not None
         return tuple(target_name(p) for p in self.data.files.targets)
 
+    @property
+    def target_demos(self) -> int:
+        """Demonstrations per target task (D_target's size)."""
+        if self.data.metaworld is not None:
+            return self.data.metaworld.target_demos
+        assert self.data.files is not None
+        return self.data.files.target_demos
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able values (for comparing runs and for the report)."""
         out = plain(self)

@@ -56,7 +56,7 @@ class Planner(RunPart):
         for task, target in targets.items():
             self._task(g, plan, task, target, prior, fitted, prior_emb)
             if cfg.eval.offline_on:
-                for fold in range(self._target_demos()):
+                for fold in range(cfg.target_demos):
                     self._fold(g, plan, task, target, fold, prior, fitted, prior_emb)
         return plan
 
@@ -131,10 +131,6 @@ class Planner(RunPart):
             for seed in cfg.run.seeds:
                 self._train_and_eval(g, plan, task, method, seed, target, prior, features,
                                      tag=tag, rollouts=not fold)
-
-    def _target_demos(self) -> int:
-        d = self.cfg.data
-        return d.metaworld.target_demos if d.metaworld is not None else d.files.target_demos  # type: ignore[union-attr]
 
     def _fold(self, g: Graph, plan: Plan, task: str, target: Node, fold: int, prior: Node,
               fitted: Mapping[str, Node | None], prior_emb: Mapping[str, Node]) -> None:

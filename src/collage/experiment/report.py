@@ -38,6 +38,7 @@ from collage.experiment.precision import OWN_TASK
 from collage.experiment.results import PreviewMatch, RunResults
 from collage.experiment.stats import (
     AVERAGE,
+    OFFLINE_METRICS,
     CellStats,
     PairedDifference,
     PrecisionRank,
@@ -501,8 +502,6 @@ def _fmt_num(x: float | None, signed: bool = False) -> str:
 def offline_blocks(results: RunResults, stats: Statistics) -> list[
         tuple[str, list[str], list[list[str]], list[list[str]]]]:
     """Per metric: (title, columns, cell rows, difference rows)."""
-    from collage.experiment.stats import OFFLINE_METRICS
-
     if not stats.offline:
         return []
     columns = [t for t in (*results.tasks, AVERAGE)

@@ -877,16 +877,13 @@ def _offline(results: RunResults, boot: _Bootstrap) -> tuple[
     methods = [m for m in results.methods if any(r.method == m for r in results.offline)]
     tasks = [t for t in results.tasks if any(r.task == t for r in results.offline)]
     by: dict[tuple[str, str, int], list[Any]] = defaultdict(list)
-    for r in results.offline:
+    for r in sorted(results.offline, key=lambda r: r.fold):  # each cell's folds in order
         by[(r.task, r.method, r.seed)].append(r)
     cells: list[OfflineCell] = []
     diffs: list[OfflineDifference] = []
     for metric in OFFLINE_METRICS:
-        samples = {
-            k: Sample(np.asarray([getattr(r, metric) for r in sorted(v, key=lambda r: r.fold)]),
-                      tuple(r.fold for r in sorted(v, key=lambda r: r.fold)))
-            for k, v in by.items()
-        }
+        samples = {k: Sample(np.asarray([getattr(r, metric) for r in v]),
+                             tuple(r.fold for r in v)) for k, v in by.items()}
         for m in methods:
             reps: list[np.ndarray] = []
             values: list[np.ndarray] = []
@@ -898,12 +895,12 @@ def _offline(results: RunResults, boot: _Bootstrap) -> tuple[
                 rng = _generator(boot.seed, "offline", metric, m, t)
                 rep = hierarchical_means(groups, boot.resamples, rng)
                 reps.append(rep)
-                values.append(np.concatenate(groups))
-                units += sum(g.size for g in groups)
+                pooled = np.concatenate(groups)
+                values.append(pooled)
+                units += pooled.size
                 lo, hi = _percentile_interval(rep, boot.confidence)
-                cells.append(OfflineCell(m, t, metric, int(sum(g.size for g in groups)),
-                                         len(groups), float(np.concatenate(groups).mean()),
-                                         lo, hi))
+                cells.append(OfflineCell(m, t, metric, int(pooled.size), len(groups),
+                                         float(pooled.mean()), lo, hi))
             if len(reps) == len(tasks) and reps:  # the average is stratified by task
                 lo, hi = _percentile_interval(np.mean(reps, axis=0), boot.confidence)
                 cells.append(OfflineCell(m, AVERAGE, metric, units, len(results.seeds),
