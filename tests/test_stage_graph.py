@@ -352,6 +352,7 @@ def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> 
 
 _DEAD_RAYLET = """
 import os, sys
+from pathlib import Path
 from collage.errors import ResumableError
 from collage.experiment.executors import InlineBackend, RayBackend, run_graph
 from collage.experiment.graph import Graph
@@ -367,7 +368,8 @@ if __name__ == "__main__":
         run_graph(g, StageStore(sys.argv[1]), RayBackend("local") if ray else InlineBackend(),
                   on_event=lambda e: events.append(e))
     except ResumableError as err:
-        print("lost:", err, flush=True)
+        # A file of its own: Ray's threads write to stdout at the same time (mid-line too)
+        Path(sys.argv[1]).with_name("lost.txt").write_text("lost: " + str(err))
         os._exit(1)
     done = {e.node.kind: (e.status, e.output.record.get("resumed")) for e in events
             if e.output is not None}
@@ -390,14 +392,22 @@ def test_a_dead_raylet_stops_the_run_with_one_line_and_it_resumes(tmp_path: Path
     while time.monotonic() < deadline and proc.poll() is None and not list(
             (tmp_path / "store").glob("test-parts/.*.work/part2")):
         time.sleep(0.05)
-    raylets = [p for p in psutil.Process(proc.pid).children(recursive=True)
-               if "raylet" in p.name()]
+    raylets = []
+    for p in psutil.Process(proc.pid).children(recursive=True):
+        try:  # Ray's short-lived helpers may exit between listing and naming
+            if "raylet" in p.name():
+                raylets.append(p)
+        except psutil.NoSuchProcess:
+            pass
     assert raylets, proc.communicate(timeout=60)
     for p in raylets:
         p.kill()
     out, err = proc.communicate(timeout=180)
-    # (Ray's own report of the raylet's death goes to stdout too, from another thread.)
-    lost = re.findall(r"lost: (the Ray cluster was lost mid-run \(.*)$", out, re.M)
+    # (Ray's own report of the raylet's death goes to stdout, from another thread, so the
+    # script writes its line to a file of its own.)
+    report = tmp_path / "lost.txt"
+    said = report.read_text() if report.exists() else ""
+    lost = re.findall(r"lost: (the Ray cluster was lost mid-run \(.*)$", said, re.M)
     assert proc.returncode == 1 and len(lost) == 1, (out[-2000:], err[-2000:])
     assert lost[0].endswith("rerun the same command to resume"), lost[0]
     again = subprocess.run([*cmd, "inline"], capture_output=True, text=True, env=env,
