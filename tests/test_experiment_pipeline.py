@@ -366,6 +366,51 @@ def test_learning_curve_points_are_snapshots_of_one_training(
     assert {e.node.kind for e in events if e.status == "done"} == {"evaluate"}
 
 
+def test_a_sharded_prior_embedding_is_the_unsharded_one(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    """[features].shard_episodes: one embed stage per episode range and per per-frame
+    modality, joined into the unsharded store's bytes, and retrieval finds the same
+    matches in it."""
+    from collage.experiment.stages.common import EMBED_INFO
+    from collage.retrieval import read_matches
+
+    root, _, _ = first
+    cache = root / "cache"
+    text = _config(cache, methods=("na-fusion",)).replace(
+        "[features.motion]\n", "[features]\nshard_episodes = 1\n\n[features.motion]\n")
+    text = text.replace("[eval]\n", '[eval]\nenv = "none"\noffline = false\n')
+    _, events = _run(text, tmp_path / "run")
+    done = [e.node for e in events if e.status == "done"]
+    parts = [n for n in done if n.kind == "embed" and n.stage.episodes is not None]
+    joins = [n for n in done if n.kind == "join"]
+    # 4 prior episodes, 3 per-frame modalities (language stays one stage, per episode).
+    assert len(parts) == 12 and sorted(n.stage.modality for n in joins) == [
+        "motion", "shape", "visual"]
+    assert {n.stage.episodes for n in parts} == {(0, 1), (1, 2), (2, 3), (3, 4)}
+    graph = Runner(parse_config(_config(cache), "t.toml"), tmp_path / "r0").plan().graph
+    unsharded = {(n.kind, n.label.task, n.label.detail): n.key for n in graph}
+
+    def store(kind: str, key: str) -> Path:
+        stage_dir = cache / kind / key
+        return stage_dir / json.loads((stage_dir / EMBED_INFO).read_text())["folder"]
+
+    for join in joins:
+        ref = store("embed", unsharded[("embed", "prior", join.stage.modality)])
+        got = store("join", join.key)
+        assert (got / "vectors.npy").read_bytes() == (ref / "vectors.npy").read_bytes()
+        assert (got / "meta.json").read_bytes() == (ref / "meta.json").read_bytes()
+    retrieved = [n for n in done if n.kind == "retrieve"]
+    # Every set's key moved with its input's (language's with the visual set, its budget);
+    # its matches did not.
+    assert len(retrieved) == 4
+    for node in retrieved:
+        ref_key = unsharded[("retrieve", node.label.task, node.label.detail)]
+        assert ref_key != node.key
+        assert read_matches(cache / "retrieve" / node.key / "matches.parquet") == \
+            read_matches(cache / "retrieve" / ref_key / "matches.parquet")
+
+
 def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None:
     text = _config(tmp_path / "cache", methods=("visual",)).replace(
         'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\n')

@@ -177,6 +177,19 @@ class DataConfig:
     files: FilesDataConfig | None = None
 
 
+@settings
+@dataclass(frozen=True)
+class ShardingConfig:
+    """`[features]`'s own keys: how the prior's embedding is split into stages.
+
+    shard_episodes: each per-frame modality's prior embedding becomes one stage per range
+    of this many episodes (its store's 2,048-row blocks that begin there) and a join stage
+    that makes them one store, the unsharded one's bytes; 0 = one stage. It changes the
+    graph (its keys), so it lives here, not under [resources], which keys ignore."""
+
+    shard_episodes: Annotated[int, Field(ge=0)] = 0
+
+
 @dataclass(frozen=True)
 class EncoderConfig:
     """One modality's encoder: a registry name (the modality's default when None), the
@@ -283,6 +296,7 @@ class ExperimentConfig:
     eval: EvalConfig
     resources: Mapping[str, StageResources]
     overrides: tuple[str, ...] = ()
+    sharding: ShardingConfig = ShardingConfig()
 
     @property
     def target_tasks(self) -> tuple[str, ...]:
@@ -351,7 +365,7 @@ def parse_config(
         raise UserError(f"{path}: unknown section [{unknown[0]}] (known: {', '.join(_SECTIONS)})")
     run = validate(RunConfig, raw.get("run", {}), f"{path}: [run]")
     data = _parse_data(raw.get("data"), path, check_paths)
-    features = _parse_features(raw.get("features", {}), path, run.device)
+    features, sharding = _parse_features(raw.get("features", {}), path, run.device)
     segment = validate(SegmentConfig, raw.get("segment", {}), f"{path}: [segment]")
     retrieval = validate(RetrievalOptions, raw.get("retrieval", {}), f"{path}: [retrieval]")
     weighting = _parse_weighting(raw.get("weighting", {}), path)
@@ -390,6 +404,7 @@ def parse_config(
         eval=evaluation,
         resources=_parse_resources(raw.get("resources", {}), path),
         overrides=tuple(overrides),
+        sharding=sharding,
     )
 
 
@@ -497,13 +512,19 @@ def _sub_tables(table: Any, known: Sequence[str], path: str, section: str,
     return out
 
 
-def _parse_features(table: Any, path: str, run_device: str) -> dict[str, EncoderConfig]:
-    """Every modality's encoder, its options checked against the encoder's Config; its
-    device defaults to [run].device."""
+def _parse_features(table: Any, path: str, run_device: str
+                    ) -> tuple[dict[str, EncoderConfig], ShardingConfig]:
+    """Every modality's encoder, its options checked against the encoder's Config (its
+    device defaults to [run].device), and [features]' own keys."""
     from collage.features.registry import encoder_class
 
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: [features]: expected a table of [features.<modality>]")
+    own = {k: v for k, v in table.items() if k not in MODALITIES and not isinstance(v, dict)}
+    sharding = validate(ShardingConfig, own, f"{path}: [features]")
     out: dict[str, EncoderConfig] = {}
-    for name, sub in _sub_tables(table, list(MODALITIES), path, "features", "modality").items():
+    tables = {k: v for k, v in table.items() if k not in own}
+    for name, sub in _sub_tables(tables, list(MODALITIES), path, "features", "modality").items():
         modality = MODALITIES[name]
         at = f"{path}: [features.{name}]"
         fixed = {k: v for k, v in sub.items() if k in ("encoder", "cameras", "device")}
@@ -516,7 +537,7 @@ def _parse_features(table: Any, path: str, run_device: str) -> dict[str, Encoder
             raise UserError(f"{at}.encoder: {err}") from None
         cls.config_from_options(where=at, **options)  # every option checked now
         out[name] = EncoderConfig(encoder, keys.cameras, options, keys.device or run_device)
-    return out
+    return out, sharding
 
 
 def _parse_resources(table: Any, path: str) -> dict[str, StageResources]:

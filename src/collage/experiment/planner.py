@@ -16,7 +16,7 @@ from collage.experiment.methods import Method
 from collage.experiment.stages.common import concat_datasets, first_episodes
 from collage.experiment.stages.data import Combine, Fold, GenerateMetaWorld, UserFiles
 from collage.experiment.stages.evaluate import Evaluate, Score
-from collage.experiment.stages.features import Embed, FitEncoder
+from collage.experiment.stages.features import Embed, FitEncoder, JoinEmbeddings
 from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
 from collage.experiment.stages.retrieval import Retrieve, Segment
@@ -50,6 +50,7 @@ class Planner(RunPart):
         cfg = self.cfg
         plan = Plan(Graph())
         g = plan.graph
+        self._prior_episodes = 0  # the prior's episodes, which sharding splits
         prior, targets = self._data_nodes(g)
         fitted = {m: self._fit(g, m, prior) for m in self.modalities()}
         prior_emb = {m: self._embed(g, m, prior, fitted[m], "prior") for m in self.modalities()}
@@ -158,12 +159,11 @@ class Planner(RunPart):
         spec = self._encoding("visual", model.visual_features, model.visual_options)
         if model.visual_cameras:
             spec["cameras"] = tuple(model.visual_cameras)
-        res = self._resources("embed", device=spec["device"])
         return {
-            "features:prior": g.add(Embed(**spec), {"data": prior}, resources=res,
-                                    label=Label(task="prior", detail="visual features")),
-            "features:target": g.add(Embed(**spec), {"data": target}, resources=res,
-                                     label=Label(task=task, detail="visual features")),
+            "features:prior": self._embed_node(g, spec, {"data": prior}, "prior",
+                                               "visual features"),
+            "features:target": self._embed_node(g, spec, {"data": target}, task,
+                                                "visual features"),
         }
 
     def _data_nodes(self, g: Graph) -> tuple[Node, dict[str, Node]]:
@@ -182,6 +182,8 @@ class Planner(RunPart):
                 )
 
             prior = gen(mw.prior_tasks, mw.prior_demos, "prior", mw.seed)
+            self._prior_episodes = (len(mw.prior_tasks) * mw.prior_demos
+                                    + len(mw.target_tasks) * mw.control_demos)
             targets = {t: gen((t,), mw.target_demos, t, mw.seed) for t in mw.target_tasks}
             if mw.control_demos:  # the positive control: the targets' own tasks join it
                 control = gen(mw.target_tasks, mw.control_demos, "control",
@@ -204,6 +206,7 @@ class Planner(RunPart):
             return path, self._opened.get(path) or open_dataset(path, **reader)
 
         parts = [opened(p) for p in files.prior]
+        self._prior_episodes = sum(len(d) for _, d in parts)
         fingerprint = concat_datasets([d for _, d in parts], "prior").fingerprint
         prior = g.add(
             UserFiles(tuple(p for p, _ in parts), reader, 0, fingerprint),
@@ -232,10 +235,29 @@ class Planner(RunPart):
     def _embed(self, g: Graph, modality: str, data: Node, fitted: Node | None,
                name: str) -> Node:
         inputs = {"data": data, **({"encoder": fitted} if fitted is not None else {})}
-        spec = self._encoding(modality)
-        return g.add(Embed(**spec), inputs, resources=self._resources("embed",
-                                                                       device=spec["device"]),
-                     label=Label(task=name, detail=modality))
+        return self._embed_node(g, self._encoding(modality), inputs, name, modality)
+
+    def _embed_node(self, g: Graph, spec: dict, inputs: dict[str, Node], name: str,
+                    detail: str) -> Node:
+        """An embed stage; the prior's, with [features].shard_episodes, as one stage per
+        episode range and the join that makes them one store (a per-episode encoder's
+        one row per episode is cheap, and stays one stage)."""
+        from collage.features.registry import encoder_class
+
+        res = self._resources("embed", device=spec["device"])
+        label = Label(task=name, detail=detail)
+        per = self.cfg.sharding.shard_episodes
+        n = self._prior_episodes
+        if (name != "prior" or not per or n <= per
+                or encoder_class(spec["family"], spec["encoder"]).per_episode):
+            return g.add(Embed(**spec), inputs, resources=res, label=label)
+        parts = {}
+        for i, a in enumerate(range(0, n, per)):
+            b = min(n, a + per)
+            parts[f"part:{i:03d}"] = g.add(
+                Embed(**spec, episodes=(a, b)), inputs, resources=res,
+                label=Label(task=name, detail=f"{detail}, episodes {a}-{b}"))
+        return g.add(JoinEmbeddings(spec["modality"]), parts, label=label)
 
     def _weigh(self, g: Graph, plan: Plan, task: str, target: Node,
                features: Mapping[str, Node], *, with_target: bool, tag: str = "") -> Node:

@@ -33,6 +33,7 @@ one shard plus the prefetch queue, whatever the dataset's size.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -76,8 +77,10 @@ def store_dir(
     dataset: Dataset,
     encoder: Encoder,
     cameras: Sequence[str] | None = None,
+    episodes: tuple[int, int] | None = None,
 ) -> Path:
-    """The folder holding `dataset`'s embeddings by `encoder` (it may not exist yet).
+    """The folder holding `dataset`'s embeddings by `encoder` (it may not exist yet); with
+    `episodes`, the folder of that part of a sharded store (`embed_part`).
 
     GPU and CPU floats differ, so a GPU's vectors get a folder of their own (CPU folders
     keep the name they always had)."""
@@ -89,9 +92,13 @@ def store_dir(
                              "cameras": cams}
     if is_cuda(encoder.device):
         ident["device"] = device_type(encoder.device)
+    part = ""
+    if episodes is not None:
+        ident["episodes"] = list(episodes)
+        part = f"-episodes-{episodes[0]}-{episodes[1]}"
     key = stable_hash(ident)
     name = re.sub(r"[^A-Za-z0-9_.-]+", "_", encoder.name)
-    return Path(cache_dir) / f"{name}-{fp[:12]}-{key[:16]}"
+    return Path(cache_dir) / f"{name}-{fp[:12]}-{key[:16]}{part}"
 
 
 def dataset_fingerprint(dataset: Dataset, encoder: Encoder,
@@ -102,11 +109,16 @@ def dataset_fingerprint(dataset: Dataset, encoder: Encoder,
 
 @dataclass(frozen=True)
 class _Plan:
+    """The whole store's layout (every episode's rows, cut into `shard_rows` blocks) and
+    which blocks this folder holds: all of them, or a part's (`part`: its episode range
+    and its blocks)."""
+
     offsets: np.ndarray
     keys: tuple[str, ...]
     dim: int
     shard_rows: int
     batch_size: int
+    part: tuple[tuple[int, int], tuple[int, int]] | None = None  # (episodes, blocks)
 
     @property
     def n_rows(self) -> int:
@@ -116,11 +128,23 @@ class _Plan:
     def n_shards(self) -> int:
         return (self.n_rows + self.shard_rows - 1) // self.shard_rows
 
+    @property
+    def blocks(self) -> range:
+        """The blocks this folder holds."""
+        return range(*self.part[1]) if self.part else range(self.n_shards)
+
+    @property
+    def rows(self) -> tuple[int, int]:
+        """The store rows this folder's vectors file holds."""
+        b = self.blocks
+        return (min(self.n_rows, b.start * self.shard_rows),
+                min(self.n_rows, b.stop * self.shard_rows))
+
     def shard(self, s: int) -> tuple[int, int]:
         return s * self.shard_rows, min(self.n_rows, (s + 1) * self.shard_rows)
 
     def as_json(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "layout": LAYOUT,
             "n_rows": self.n_rows,
             "dim": self.dim,
@@ -128,6 +152,23 @@ class _Plan:
             "batch_size": self.batch_size,
             "offsets_hash": hashlib.blake2b(self.offsets.tobytes(), digest_size=16).hexdigest(),
         }
+        if self.part:  # absent for a whole store, whose plan.json stays as it always was
+            out["part"] = {"episodes": list(self.part[0]), "blocks": list(self.part[1])}
+        return out
+
+
+def part_blocks(offsets: np.ndarray, shard_rows: int, episodes: tuple[int, int]
+                ) -> tuple[int, int]:
+    """The blocks a part holds: those whose first row lies in its episodes' rows. Parts
+    over consecutive episode ranges thus hold consecutive blocks, each block is computed
+    by exactly one part, and with the whole store's batches (which never cross a block),
+    which is what makes the joined vectors the unsharded store's, bit for bit."""
+    a, b = episodes
+
+    def first_block_at_or_after(row: int) -> int:
+        return -(-row // shard_rows)
+
+    return first_block_at_or_after(int(offsets[a])), first_block_at_or_after(int(offsets[b]))
 
 
 def _json_bytes(path: Path, obj: Any) -> bytes:
@@ -221,7 +262,7 @@ def check_entry(root: str | os.PathLike[str]) -> list[str]:
         return [*problems, f"{VECTORS} is missing"]
     except (OSError, ValueError) as err:
         return [*problems, f"{VECTORS} has no readable .npy header ({err})"]
-    want = (meta["n_rows"], meta["dim"])
+    want = (_file_rows(meta), meta["dim"])
     if tuple(shape) != want or dtype != np.float32 or fortran:
         problems.append(f"{VECTORS} holds {dtype} {tuple(shape)}, {META} says float32 {want}")
     elif size != header + want[0] * want[1] * 4:
@@ -232,11 +273,20 @@ def check_entry(root: str | os.PathLike[str]) -> list[str]:
     return problems + check_on_open(root)
 
 
+def _file_rows(meta: dict[str, Any]) -> int:
+    """Rows of a folder's vectors file: the whole store's, or its part's."""
+    part = meta.get("part")
+    if isinstance(part, dict) and isinstance(part.get("rows"), list) and len(part["rows"]) == 2:
+        return int(part["rows"][1]) - int(part["rows"][0])
+    return int(meta["n_rows"])
+
+
 def load_embeddings(root: str | os.PathLike[str]) -> FrameEmbeddings | None:
     """A completed store folder as `FrameEmbeddings` (vectors memory-mapped), else None.
 
     A folder whose completion mark exists but whose cheap checks fail (`check_entry`) is
-    refused with one line naming what is wrong.
+    refused with one line naming what is wrong; so is one part of a sharded store (its
+    parts are read as one store once `join_parts` has joined them).
     """
     root = Path(root)
     meta_path = root / META
@@ -246,6 +296,10 @@ def load_embeddings(root: str | os.PathLike[str]) -> FrameEmbeddings | None:
     if problems:
         raise DamagedEntry(root, problems)
     meta = json.loads(meta_path.read_text())
+    if "part" in meta:
+        a, b = meta["part"]["episodes"]
+        raise UserError(f"{root}: one part of a sharded store (episodes {a}-{b}); join its "
+                        "parts (collage.features.store.join_parts) to read them as one store")
     vectors = np.load(root / VECTORS, mmap_mode="r")
     return FrameEmbeddings(
         vectors=vectors,
@@ -284,14 +338,34 @@ def _clear(root: Path) -> None:
 
 
 def _make_plan(
-    dataset: Dataset, encoder: Encoder, batch_size: int, shard_rows: int
+    dataset: Dataset, encoder: Encoder, batch_size: int, shard_rows: int,
+    episodes: tuple[int, int] | None = None,
 ) -> _Plan:
     rows, keys = [], []
     for ep in dataset:
         rows.append(encoder.rows(ep))
         keys.append(ep.key)
     offsets = np.concatenate([[0], np.cumsum(rows, dtype=np.int64)]).astype(np.int64)
-    return _Plan(offsets, tuple(keys), int(encoder.dim), shard_rows, batch_size)
+    part = None if episodes is None else (episodes, part_blocks(offsets, shard_rows, episodes))
+    return _Plan(offsets, tuple(keys), int(encoder.dim), shard_rows, batch_size, part)
+
+
+def _preallocate(path: Path, rows: int, dim: int) -> None:
+    """A `[rows, dim]` float32 .npy file at `path`, its blocks reserved (zeros)."""
+    if rows == 0:  # nothing to map: a part whose episodes begin no block
+        with open(path, "wb") as f:
+            np.save(f, np.zeros((0, dim), np.float32), allow_pickle=False)
+        return
+    arr = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=(rows, dim))
+    del arr  # only the header and the file size are needed: shards fill it in
+    # Reserve the blocks now: a full disk fails here, before hours of embedding, not in
+    # the middle of a shard.
+    fd = os.open(path, os.O_RDWR)
+    try:
+        if hasattr(os, "posix_fallocate"):
+            os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+    finally:
+        os.close(fd)
 
 
 def _start_folder(root: Path, plan: _Plan) -> None:
@@ -307,17 +381,8 @@ def _start_folder(root: Path, plan: _Plan) -> None:
     tmp = root / f"{partial_prefix(PARTIAL)}tmp.partial"
     try:
         with disk_full_as_user_error(root / VECTORS):
-            arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
-                                            shape=(plan.n_rows, plan.dim))
-            del arr  # only the header and the file size are needed: shards fill it in
-            # Reserve the blocks now: a full disk fails here, before hours of embedding,
-            # not in the middle of a shard.
-            fd = os.open(tmp, os.O_RDWR)
-            try:
-                if hasattr(os, "posix_fallocate"):
-                    os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
-            finally:
-                os.close(fd)
+            lo, hi = plan.rows
+            _preallocate(tmp, hi - lo, plan.dim)
         os.replace(tmp, root / PARTIAL)
     finally:
         tmp.unlink(missing_ok=True)
@@ -437,6 +502,42 @@ def embed_dataset(
     shards (resuming an interrupted run) and returns the memory-mapped result.
     `batch_size` counts model inputs (frames × cameras) per forward pass.
     """
+    root = _embed(dataset, encoder, cache_dir, None, batch_size=batch_size, cameras=cameras,
+                  progress=progress, shard_rows=shard_rows, prefetch=prefetch)
+    result = load_embeddings(root)
+    assert result is not None
+    return result
+
+
+def embed_part(
+    dataset: Dataset,
+    encoder: Encoder,
+    cache_dir: str | os.PathLike[str],
+    episodes: tuple[int, int],
+    *,
+    batch_size: int = 64,
+    cameras: Sequence[str] | None = None,
+    progress: bool = True,
+    shard_rows: int = 2048,
+    prefetch: int = 4,
+) -> Path:
+    """One part of `dataset`'s store, for the episodes `[a, b)`: the store's blocks whose
+    first row lies in those episodes (`part_blocks`), computed exactly as `embed_dataset`
+    computes them. Parts over consecutive ranges covering every episode join
+    (`join_parts`) into the unsharded store, bit for bit. Returns the part's folder."""
+    a, b = episodes
+    if not 0 <= a < b <= len(dataset):
+        raise UserError(f"episodes {a}-{b}: not a range of the dataset's {len(dataset)} "
+                        "episodes")
+    return _embed(dataset, encoder, cache_dir, (a, b), batch_size=batch_size,
+                  cameras=cameras, progress=progress, shard_rows=shard_rows, prefetch=prefetch)
+
+
+def _embed(dataset: Dataset, encoder: Encoder, cache_dir: str | os.PathLike[str],
+           episodes: tuple[int, int] | None, *, batch_size: int,
+           cameras: Sequence[str] | None, progress: bool, shard_rows: int,
+           prefetch: int) -> Path:
+    """The completed folder of the store (or of its part `episodes`), computed if needed."""
     from collage.progress import bar as tqdm  # tqdm, or in a stage a report to the driver
 
     if batch_size < 1 or shard_rows < 1:
@@ -454,15 +555,16 @@ def embed_dataset(
                     f"--camera {n}: episode {first.key} has no such camera "
                     f"(has: {', '.join(sorted(first.cameras)) or 'none'})"
                 )
-    root = store_dir(cache_dir, dataset, encoder, cams)
+    root = store_dir(cache_dir, dataset, encoder, cams, episodes)
     with contextlib.suppress(DamagedEntry):  # rebuilt below, under the lock
-        if (done := load_embeddings(root)) is not None:
-            return done
+        if _is_complete(root):
+            return root
     created = not root.exists()
     make_dir(root)
     try:
-        return _embed_locked(root, dataset, encoder, cams, batch_size, shard_rows, prefetch,
-                             progress, tqdm)
+        _embed_locked(root, dataset, encoder, cams, episodes, batch_size, shard_rows,
+                      prefetch, progress, tqdm)
+        return root
     except UserError:
         # A bad input found before any shard was committed leaves no store folder behind.
         if created and not any((root / "done").glob("*.json")):
@@ -470,13 +572,24 @@ def embed_dataset(
         raise
 
 
+def _is_complete(root: Path) -> bool:
+    """Whether `root` is a completed folder that passes its cheap checks (DamagedEntry if
+    it is complete but fails them)."""
+    if not (root / META).is_file():
+        return False
+    problems = check_entry(root)
+    if problems:
+        raise DamagedEntry(root, problems)
+    return True
+
+
 def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str] | None,
-                  batch_size: int, shard_rows: int, prefetch: int, progress: bool,
-                  tqdm: Any) -> FrameEmbeddings:
+                  episodes: tuple[int, int] | None, batch_size: int, shard_rows: int,
+                  prefetch: int, progress: bool, tqdm: Any) -> None:
     with _locked(root):
-        if (done := _load_or_rebuild(root)) is not None:  # another process finished it
-            return done
-        plan = _make_plan(dataset, encoder, batch_size, shard_rows)
+        if _sound_or_cleared(root):  # another process finished it
+            return
+        plan = _make_plan(dataset, encoder, batch_size, shard_rows, episodes)
         if (root / PLAN).is_file():
             # Keep the batch size an interrupted run started with: batches decide the bits.
             old = json.loads((root / PLAN).read_text())
@@ -484,12 +597,12 @@ def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str
                     plan.as_json():
                 log.info("%s: resuming with the batch size it started with (%s)",
                          root, old["batch_size"])
-                plan = _Plan(plan.offsets, plan.keys, plan.dim, shard_rows, old["batch_size"])
+                plan = dataclasses.replace(plan, batch_size=old["batch_size"])
         _start_folder(root, plan)
         done_dir = root / "done"
-        pending = [s for s in range(plan.n_shards) if not (done_dir / f"{s:06d}.json").exists()]
+        pending = [s for s in plan.blocks if not (done_dir / f"{s:06d}.json").exists()]
         if pending:
-            log.info("%s: %d of %d shards to compute", root, len(pending), plan.n_shards)
+            log.info("%s: %d of %d shards to compute", root, len(pending), len(plan.blocks))
             _compute(root, dataset, encoder, cams, plan, pending, prefetch, progress, tqdm)
         known = None
         if (root / PARTIAL).exists():
@@ -503,20 +616,17 @@ def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str
                 raise UserError(f"{root / PARTIAL}: shard(s) {bad[:5]} do not read back as "
                                 "written twice in a row (a failing disk?)")
         _finish(root, dataset, encoder, cams, plan, known)
-    result = load_embeddings(root)
-    assert result is not None
-    return result
 
 
-def _load_or_rebuild(root: Path) -> FrameEmbeddings | None:
-    """A sound completed folder, or None; a damaged one is cleared (one warning) so the
-    caller rebuilds it."""
+def _sound_or_cleared(root: Path) -> bool:
+    """Whether `root` is a sound completed folder; a damaged one is cleared (one warning)
+    so the caller rebuilds it."""
     try:
-        return load_embeddings(root)
+        return _is_complete(root)
     except DamagedEntry as err:
         log.warning("%s: damaged (%s); rebuilding it", root, "; ".join(err.problems))
         _clear(root)
-        return None
+        return False
 
 
 def _compute(
@@ -535,8 +645,9 @@ def _compute(
         return _shard_batches(encoder, dataset, plan, cams, lo, hi)
 
     todo_rows = sum(plan.shard(s)[1] - plan.shard(s)[0] for s in pending)
+    first, last = plan.rows
     bar = tqdm(
-        total=plan.n_rows, initial=plan.n_rows - todo_rows, unit="row",
+        total=last - first, initial=last - first - todo_rows, unit="row",
         desc=f"embed {encoder.name}", disable=not progress,
     )
     header = _data_offset(root / PARTIAL)
@@ -563,7 +674,7 @@ def _compute(
                 if pos != hi - lo:
                     raise RuntimeError(f"shard {s}: {pos} rows computed, {hi - lo} expected")
                 with disk_full_as_user_error(root / VECTORS):
-                    out.seek(header + lo * plan.dim * 4)
+                    out.seek(header + (lo - first) * plan.dim * 4)
                     out.write(buf.tobytes())
                     out.flush()
                     os.fsync(out.fileno())
@@ -584,7 +695,7 @@ def _finish(
     root: Path, dataset: Dataset, encoder: Encoder, cams: list[str] | None, plan: _Plan,
     vectors_checksum: tuple[int, str] | None,
 ) -> None:
-    missing = [s for s in range(plan.n_shards) if not (root / "done" / f"{s:06d}.json").exists()]
+    missing = [s for s in plan.blocks if not (root / "done" / f"{s:06d}.json").exists()]
     if missing:
         raise RuntimeError(f"{root}: shards {missing[:5]} not committed")
     known = {VECTORS: vectors_checksum} if vectors_checksum else {}
@@ -610,6 +721,11 @@ def _finish(
         "shard_rows": plan.shard_rows,
         "batch_size": plan.batch_size,
     }
+    if plan.part:  # what join_parts checks and the name of the store the parts make
+        episodes = plan.part[0]
+        meta["part"] = {"episodes": list(episodes), "blocks": list(plan.part[1]),
+                        "rows": list(plan.rows),
+                        "whole": store_dir(root.parent, dataset, encoder, cams).name}
     data = _json_bytes(root / META, meta)
     # Checksums first, the completion mark last: a complete folder always has both.
     with disk_full_as_user_error(root / MANIFEST):
@@ -628,9 +744,10 @@ def _check_shards(path: Path, done: Path, plan: _Plan) -> tuple[list[int], tuple
     whole = hashlib.blake2b(digest_size=16)
     with open(path, "rb") as f:
         whole.update(f.read(header))
-        for s in range(plan.n_shards):
+        first = plan.rows[0]
+        for s in plan.blocks:
             lo, hi = plan.shard(s)
-            f.seek(header + lo * plan.dim * 4)
+            f.seek(header + (lo - first) * plan.dim * 4)
             block = f.read((hi - lo) * plan.dim * 4)
             whole.update(block)
             got = hashlib.blake2b(block, digest_size=16).hexdigest()
@@ -643,3 +760,98 @@ def _check_shards(path: Path, done: Path, plan: _Plan) -> tuple[list[int], tuple
                 bad.append(s)
                 marker.unlink(missing_ok=True)
     return bad, (path.stat().st_size, whole.hexdigest())
+
+
+_SAME_IN_EVERY_PART = ("layout", "n_rows", "dim", "offsets", "episode_keys", "encoder_id",
+                       "dataset_fingerprint", "cameras", "shard_rows", "batch_size")
+
+
+def join_parts(parts: Sequence[str | os.PathLike[str]], cache_dir: str | os.PathLike[str]
+               ) -> Path:
+    """Join the parts of one sharded store (folders `embed_part` completed, in episode
+    order, covering every episode) into the whole store in `cache_dir`: the folder,
+    vectors and metadata `embed_dataset` would have written, byte for byte.
+
+    The join is one sequential copy of the vectors (measured in
+    benchmarks/bench_embed_shards.py), which also re-hashes every part against the
+    checksum recorded when it was committed, so a part damaged since is refused rather
+    than copied."""
+    metas = []
+    for p in map(Path, parts):
+        problems = check_entry(p) if (p / META).is_file() else [f"{META} is missing"]
+        if problems:
+            raise DamagedEntry(p, problems)
+        meta = json.loads((p / META).read_text())
+        if "part" not in meta:
+            raise UserError(f"{p}: a whole store, not one part of a sharded store")
+        metas.append((p, meta))
+    if not metas:
+        raise UserError("join_parts: no parts given")
+    first = metas[0][1]
+    for p, meta in metas[1:]:
+        differ = [k for k in _SAME_IN_EVERY_PART if meta.get(k) != first.get(k)]
+        if meta["part"]["whole"] != first["part"]["whole"]:
+            differ.append("the whole store's name")
+        if differ:
+            raise UserError(f"{p}: not a part of the same store as {metas[0][0]} "
+                            f"({', '.join(differ)} differ)")
+    n_eps, n_rows = len(first["episode_keys"]), int(first["n_rows"])
+    at_episode, at_row = 0, 0
+    for p, meta in metas:
+        (a, b), (lo, hi) = meta["part"]["episodes"], meta["part"]["rows"]
+        if a != at_episode or lo != at_row:
+            raise UserError(f"{p}: episodes {a}-{b} (rows {lo}-{hi}) do not follow the part "
+                            f"before it (which ends at episode {at_episode}, row {at_row})")
+        at_episode, at_row = b, hi
+    if at_episode != n_eps or at_row != n_rows:
+        raise UserError(f"parts cover episodes 0-{at_episode} of {n_eps}: a part is missing")
+    root = Path(cache_dir) / first["part"]["whole"]
+    if _is_complete(root):
+        return root
+    make_dir(root)
+    with _locked(root):
+        if _sound_or_cleared(root):
+            return root
+        _clear(root)
+        remove_stale_partials(root)
+        tmp = root / f"{partial_prefix(VECTORS)}tmp.partial"
+        try:
+            with disk_full_as_user_error(root / VECTORS):
+                _preallocate(tmp, n_rows, int(first["dim"]))
+                checksum = _copy_parts(tmp, [p for p, _ in metas])
+            os.replace(tmp, root / VECTORS)
+        finally:
+            tmp.unlink(missing_ok=True)
+        _fsync_dir(root)
+        meta = {k: v for k, v in first.items() if k != "part"}
+        data = _json_bytes(root / META, meta)
+        with disk_full_as_user_error(root / MANIFEST):
+            write_manifest(root, [], pending={META: data}, known={VECTORS: checksum})
+        _write_json(root / META, meta, data)
+    return root
+
+
+def _copy_parts(dest: Path, parts: Sequence[Path], block: int = 1 << 24) -> tuple[int, str]:
+    """Copy every part's vectors after `dest`'s header, each part's bytes hashed on the
+    way and compared with its checksums.json; returns `dest`'s (size, blake2b)."""
+    header = _data_offset(dest)
+    whole = hashlib.blake2b(digest_size=16)
+    with open(dest, "r+b") as out:
+        whole.update(out.read(header))
+        for p in parts:
+            src = p / VECTORS
+            own = hashlib.blake2b(digest_size=16)
+            with open(src, "rb") as f:
+                own.update(f.read(_data_offset(src)))
+                while chunk := f.read(block):
+                    own.update(chunk)
+                    whole.update(chunk)
+                    out.write(chunk)
+            doc = read_manifest(p)
+            want = doc["files"].get(VECTORS, {}).get("blake2b") if isinstance(doc, dict) \
+                else None
+            if own.hexdigest() != want:
+                raise DamagedEntry(p, [f"{VECTORS} does not match its checksum"])
+        out.flush()
+        os.fsync(out.fileno())
+    return dest.stat().st_size, whole.hexdigest()

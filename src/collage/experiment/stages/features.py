@@ -54,24 +54,56 @@ class FitEncoder(_Encoding):
 @stage("embed", cost=3.0)
 class Embed(_Encoding):
     """Every frame's vector (language: every episode's) into the store in this folder;
-    a trainable encoder's weights come from its fit stage (input "encoder")."""
+    a trainable encoder's weights come from its fit stage (input "encoder"). With
+    `episodes`, one part of a sharded store ([features].shard_episodes): the store's
+    blocks that begin in those episodes, which a join stage makes one store."""
+
+    episodes: tuple[int, int] | None = keyed_unless_default(None)
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.features import embed_dataset, load_encoder
-        from collage.features.store import store_dir
+        from collage.features.store import embed_part, read_meta, store_dir
 
         fitted = inputs.get("encoder")
         enc = (load_encoder(fitted / ENCODER_FILE, device=self.device) if fitted is not None
                else self.make())
         dataset = open_data(inputs["data"])
+        if self.episodes is not None:
+            a, b = self.episodes
+            part = embed_part(dataset, enc, work, (a, b),
+                              cameras=self.camera_list)
+            meta = read_meta(part)
+            write_json(work / EMBED_INFO, {"folder": part.name, "encoder_id": meta["encoder_id"],
+                                           "dim": meta["dim"], "part": meta["part"]})
+            return
         emb = embed_dataset(dataset, enc, work, cameras=self.camera_list)
         folder = store_dir(work, dataset, enc, self.camera_list).name
         write_json(work / EMBED_INFO, {"folder": folder, "encoder_id": emb.encoder_id,
                                        "dim": emb.dim, "rows": len(emb.vectors)})
 
 
+@stage("join", cost=0.5)
+class JoinEmbeddings(Stage):
+    """The parts of a sharded store (inputs "part:000", "part:001", ... in episode order)
+    as one store in this folder, the unsharded store's bytes (collage.features.store.
+    join_parts): what retrieval and training read."""
+
+    modality: str
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.features.store import join_parts, read_meta
+
+        parts = [inputs[n] / read_json(inputs[n] / EMBED_INFO)["folder"]
+                 for n in sorted(n for n in inputs if n.startswith("part:"))]
+        root = join_parts(parts, work)
+        meta = read_meta(root)
+        write_json(work / EMBED_INFO, {"folder": root.name, "encoder_id": meta["encoder_id"],
+                                       "dim": meta["dim"], "rows": meta["n_rows"],
+                                       "parts": len(parts)})
+
+
 def load_embedded(stage_dir: Path) -> Any:
-    """The `FrameEmbeddings` an embed stage wrote."""
+    """The `FrameEmbeddings` an embed (or join) stage wrote."""
     from collage.features.store import load_embeddings
 
     info = read_json(stage_dir / EMBED_INFO)
