@@ -411,6 +411,36 @@ def test_a_sharded_prior_embedding_is_the_unsharded_one(
             read_matches(cache / "retrieve" / ref_key / "matches.parquet")
 
 
+def test_the_pruning_projection_is_one_stage_per_prior_store(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    """[retrieval].prune_dims: the prior's projection is built once per S-DTW store (a
+    stage every target and set of that store reads), and pruning changes no match."""
+    from collage.retrieval import read_matches
+
+    root, _, _ = first
+    cache = root / "cache"
+    text = _config(cache, methods=("visual", "visual-k400")).replace(
+        "[retrieval]\nk = 4\n", "[retrieval]\nk = 4\nprune_dims = 8\n")
+    text = text.replace("[eval]\n", '[eval]\nenv = "none"\noffline = false\n')
+    cfg = parse_config(text, "t.toml")
+    graph = Runner(cfg, tmp_path / "r").plan().graph
+    projections = [n for n in graph if n.kind == "project"]
+    assert [(n.stage.dims, n.label.detail) for n in projections] == [(8, "visual projection")]
+    retrieved = [n for n in graph if n.kind == "retrieve"]
+    assert len(retrieved) == 2 and all(
+        n.input("projection") is projections[0] for n in retrieved)
+    _run(text, tmp_path / "run")
+    plain_text = text.replace("prune_dims = 8\n", "")
+    _run(plain_text, tmp_path / "run0")
+    plain = Runner(parse_config(plain_text, "t.toml"), tmp_path / "r0").plan().graph
+    assert not any(n.kind == "project" for n in plain)
+    unpruned = {n.label.detail: n.key for n in plain if n.kind == "retrieve"}
+    for node in retrieved:
+        assert read_matches(cache / "retrieve" / node.key / "matches.parquet") == \
+            read_matches(cache / "retrieve" / unpruned[node.label.detail] / "matches.parquet")
+
+
 def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None:
     text = _config(tmp_path / "cache", methods=("visual",)).replace(
         'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\n')

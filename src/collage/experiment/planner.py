@@ -19,7 +19,7 @@ from collage.experiment.stages.evaluate import Evaluate, Score
 from collage.experiment.stages.features import Embed, FitEncoder, JoinEmbeddings
 from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
-from collage.experiment.stages.retrieval import Retrieve, Segment
+from collage.experiment.stages.retrieval import ProjectPrior, Retrieve, Segment
 from collage.modalities import MODALITIES
 from collage.retrieval.kinds import RETRIEVAL_KINDS
 
@@ -105,6 +105,12 @@ class Planner(RunPart):
                 inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
             options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
             kind = MODALITIES[s.modality].retrieval
+            if RETRIEVAL_KINDS[kind].prunable and options.prune_dims:
+                # one projection per prior store, shared by every target and set
+                inputs["projection"] = g.add(
+                    ProjectPrior(options.prune_dims), {"prior_emb": prior_emb[s.modality]},
+                    resources=self._resources("retrieve"),
+                    label=Label(task="prior", detail=f"{s.modality} projection"))
             device = cfg.run.device if RETRIEVAL_KINDS[kind].uses_device else "cpu"
             plan.retrieve[(task, s.name)] = g.add(
                 Retrieve(s.name, s.modality, kind, options, model.frame_stack,

@@ -66,6 +66,7 @@ class RetrievalInputs:
     backend: str = "numba"  # sdtw: "numba" (CPU) or "torch"
     device: str = "cpu"
     progress: bool = False
+    projection: Any = None  # sdtw: a prebuilt prune.Projection of the prior (its own stage)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,9 @@ class RetrievalKind:
     # The report previews its matches (windows of frames; single states are not shown).
     previewed: bool = True
     uses_device: bool = False  # runs on a torch device when given one (RetrievalInputs)
+    # exact pruning by a projection of the prior ([retrieval].prune_dims; the run builds
+    # it once per prior store, a stage of its own)
+    prunable: bool = False
 
 
 def backend_for(device: str) -> str:
@@ -105,6 +109,7 @@ def _sdtw(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Mat
             backend=x.backend, device=x.device, progress=x.progress, prune_dims=o.prune_dims
         ),
         notes=notes,
+        projection=x.projection,
     )
 
 
@@ -142,7 +147,7 @@ def _state(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Ma
 
 _KINDS = (
     RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw,
-                  uses_device=True),
+                  uses_device=True, prunable=True),
     RetrievalKind(
         "language", "whole demonstrations with a similar instruction", True, False, True, _language
     ),

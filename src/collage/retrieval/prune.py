@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -86,6 +87,32 @@ def build_projection(
     if nonempty.any():
         y_norm_max[nonempty] = np.sqrt(np.maximum.reduceat(sq, offsets[:-1][nonempty]))
     return Projection(basis, projected, y_norm_max, max(slack, 0.0))
+
+
+_PROJECTION_FILES = ("basis.npy", "projected.npy", "y_norm_max.npy", "slack.json")
+
+
+def save_projection(proj: Projection, folder: Path) -> None:
+    """Write a projection into `folder` (a stage's work folder: committed as a whole)."""
+    import json
+
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(folder / "basis.npy", proj.basis)
+    np.save(folder / "projected.npy", proj.projected)
+    np.save(folder / "y_norm_max.npy", proj.y_norm_max)
+    (folder / "slack.json").write_text(json.dumps({"slack": proj.slack, "dims": proj.dims}))
+
+
+def load_projection(folder: Path) -> Projection:
+    """A projection `save_projection` wrote (the projected prior memory-mapped)."""
+    import json
+
+    return Projection(
+        basis=np.load(folder / "basis.npy"),
+        projected=np.load(folder / "projected.npy", mmap_mode="r"),
+        y_norm_max=np.load(folder / "y_norm_max.npy"),
+        slack=float(json.loads((folder / "slack.json").read_text())["slack"]),
+    )
 
 
 def lower_bounds(

@@ -8,6 +8,7 @@ from collage.errors import UserError
 from collage.features.types import FrameEmbeddings
 from collage.retrieval.engine import EngineOptions, search
 from collage.retrieval.matches import Match, split_k
+from collage.retrieval.prune import Projection
 from collage.retrieval.sdtw import SDTWParams
 from collage.retrieval.segment import TargetSegment
 
@@ -25,8 +26,10 @@ def retrieve_subtrajectories(
     params: SDTWParams | None = None,
     options: EngineOptions | None = None,
     notes: list[str] | None = None,
+    projection: Projection | None = None,
 ) -> list[Match]:
-    """Top matches of every target segment in the prior.
+    """Top matches of every target segment in the prior (`projection`: a prebuilt
+    `prune.Projection` of it, for exact pruning).
 
     k is the modality's total, split as k // len(segments) per segment (STRAP), or, with
     per_segment, the count per segment. episode_base offsets the prior's episode indices
@@ -56,7 +59,7 @@ def retrieve_subtrajectories(
         if not 0 <= seg.start < seg.end <= len(ep):
             raise UserError(f"target segment {seg}: out of range for episode of {len(ep)} frames")
         queries.append(ep[seg.start : seg.end])
-    hits = search(queries, prior.vectors, prior.offsets, k_seg, params, options)
+    hits = search(queries, prior.vectors, prior.offsets, k_seg, params, options, projection)
     if notes is not None:
         notes.extend(_shortfall(k, k_seg, per_segment, [len(h) for h in hits], len(prior)))
     out: list[Match] = []

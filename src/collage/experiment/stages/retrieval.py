@@ -45,14 +45,34 @@ def load_segments(stage_dir: Path) -> list[dict[str, Any]]:
     return list(read_json(stage_dir / SEGMENTS))
 
 
+PROJECTION_DIR = "projection"
+
+
+@stage("project", cost=0.5)
+class ProjectPrior(Stage):
+    """The PCA projection of one prior store that S-DTW's exact pruning bounds episodes
+    with (collage.retrieval.prune), built once and read by every retrieve stage of that
+    store ([retrieval].prune_dims > 0) rather than rebuilt by each."""
+
+    dims: int
+
+    def run(self, inputs: Mapping[str, Path], work: Path) -> None:
+        from collage.retrieval.prune import build_projection, save_projection
+
+        emb = load_embedded(inputs["prior_emb"])
+        save_projection(build_projection(emb.vectors, emb.offsets, self.dims), work /
+                        PROJECTION_DIR)
+
+
 @stage("retrieve", version=2, cost=1.0)
 class Retrieve(Stage):
     """One retrieved set: its matches, the set itself (robomimic HDF5, padded windows), its
     make-up by source task and the fallbacks its retrieval took (summary.json "notes";
     absent from summaries written before they were recorded).
 
-    Inputs: prior, prior_emb, target_emb, segments, and for kinds with a frame budget the
-    retrieved set whose size it takes ("budget").
+    Inputs: prior, prior_emb, target_emb, segments, for kinds with a frame budget the
+    retrieved set whose size it takes ("budget"), and for S-DTW with [retrieval].
+    prune_dims > 0 the prior store's projection ("projection").
     """
 
     name: str  # the retrieved set's name (a modality, or e.g. visual-k400)
@@ -76,6 +96,11 @@ class Retrieve(Stage):
             for s in load_segments(inputs["segments"])
         ]
         budget = int(read_json(inputs["budget"] / SUMMARY)["frames"]) if "budget" in inputs else 0
+        projection = None
+        if "projection" in inputs:
+            from collage.retrieval.prune import load_projection
+
+            projection = load_projection(inputs["projection"] / PROJECTION_DIR)
         notes: list[str] = []
         matches = retrieve(
             self.retrieval,
@@ -90,6 +115,7 @@ class Retrieve(Stage):
                 backend=backend_for(self.device),
                 device=self.device,
                 progress=True,  # reported on the stage's line (collage.progress)
+                projection=projection,
             ),
             self.options,
             notes,
