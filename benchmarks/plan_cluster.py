@@ -100,9 +100,13 @@ def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu: dict[str, Any]
         elif kind == "fit":
             epochs = int(s.options.get("epochs", 10))
             samples = min(prior_frames, int(s.options.get("max_train_frames", 4096)))
-            sec = epochs * samples * m["fit_s_per_sample_epoch"].get(s.encoder, 0.01)
-            if gpus:
-                sec /= gpu["fit_speedup"]
+            on_gpu = gpu.get("fit_s_per_sample_epoch", {}).get(s.encoder)  # measured
+            if gpus and on_gpu is not None:
+                sec = epochs * samples * on_gpu
+            else:
+                sec = epochs * samples * m["fit_s_per_sample_epoch"].get(s.encoder, 0.01)
+                if gpus:
+                    sec /= gpu["fit_speedup"]
         elif kind == "embed" and encoder_class(s.family, s.encoder).per_episode:
             episodes = sizes.prior_episodes if node.label.task == "prior" else sizes.target_demos
             sec = episodes * (1 / gpu_rate(s.encoder) if gpus
@@ -122,7 +126,9 @@ def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu: dict[str, Any]
             if s.retrieval == "sdtw":
                 queries = sizes.target_demos * SEGMENTS_PER_DEMO
                 sec = queries * prior_frames * m["sdtw_s_per_query_per_prior_frame"]
-                if gpus:
+                if gpus and "sdtw_s_per_query_per_prior_frame" in gpu:  # measured
+                    sec = queries * prior_frames * gpu["sdtw_s_per_query_per_prior_frame"]
+                elif gpus:
                     sec /= gpu["sdtw_speedup"]
             else:
                 sec = 5.0
