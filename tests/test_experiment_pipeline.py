@@ -441,6 +441,31 @@ def test_the_pruning_projection_is_one_stage_per_prior_store(
             read_matches(cache / "retrieve" / unpruned[node.label.detail] / "matches.parquet")
 
 
+def test_until_runs_only_what_the_weights_need(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path
+) -> None:
+    """`collage run --until weigh`: the retrieved sets and weights, no training; the
+    results hold them, and the whole run afterwards reuses them."""
+    root, _, _ = first
+    text = _config(root / "cache", methods=("collage",)).replace(
+        "[weighting]\nepochs = 2\n", "[weighting]\nepochs = 3\n")
+    cfg = parse_config(text, "tiny.toml")
+    events: list[Event] = []
+    runner = Runner(cfg, tmp_path / "run", progress=events.append)
+    runner.validate()
+    results = runner.run(runner.plan().until("weigh"))
+    done = {e.node.kind for e in events if e.status == "done"}
+    assert done == {"reference", "weigh"}  # retrieval was cached; nothing trained
+    assert len(results.weights) == 1 and not results.evaluations
+    assert {c.retrieval for c in results.compositions} >= {"visual", "motion", "shape"}
+    _, events = _run(text, tmp_path / "run")
+    assert {e.node.kind for e in events if e.status == "done"} == {"train", "evaluate"}
+    from collage.errors import UserError
+
+    with pytest.raises(UserError, match="has no score stage"):
+        runner.plan().until("score")
+
+
 def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None:
     text = _config(tmp_path / "cache", methods=("visual",)).replace(
         'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\n')

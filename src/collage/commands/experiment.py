@@ -46,8 +46,8 @@ def _write_config(run_dir: Path, cfg: Any) -> None:
         tmp.write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True) + "\n")
 
 
-def print_dry_run(runner: Any) -> None:
-    rows = runner.dry_run()
+def print_dry_run(runner: Any, plan: Any = None) -> None:
+    rows = runner.dry_run(plan)
     todo = sum(not r.cached for r in rows)
     click.echo(f"{len(rows)} stages: {len(rows) - todo} cached, {todo} to do "
                f"(executor {runner.cfg.run.executor}, cache {runner.store.root})")
@@ -69,9 +69,11 @@ def run_experiment(
     overrides: tuple[str, ...] = (),
     dry_run: bool = False,
     quiet: bool = False,
+    until: str | None = None,
 ) -> Path:
-    """Validate, run every stage, write the report; return the run folder. Stage lines go
-    to stderr (see `RunView`); `quiet` keeps only failures and the results."""
+    """Validate, run every stage (with `until`, only the stages of that kind and what they
+    need), write the report; return the run folder. Stage lines go to stderr (see
+    `RunView`); `quiet` keeps only failures and the results."""
     import sys
 
     from collage.commands.run_view import RunView
@@ -91,8 +93,10 @@ def run_experiment(
     runner = Runner(cfg, out, progress=view)
     runner.validate()  # everything checkable is checked before the first stage runs
     plan = runner.plan()
+    if until:
+        plan = plan.until(until)
     if dry_run:
-        print_dry_run(runner)
+        print_dry_run(runner, plan)
         return out
     _write_config(out, cfg)
     with view.active():
@@ -120,13 +124,18 @@ _SET = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALU
 @_SET
 @click.option("--dry-run", is_flag=True,
               help="Print the stage graph (key, cached or to run, resources); run nothing.")
+@click.option("--until", metavar="KIND", default=None,
+              help="Run only the stages of this kind and what they need (a stage kind, as "
+              "--dry-run lists them; e.g. weigh: the retrieved sets, their precision and "
+              "the weights, before any training); the report shows what they give. The "
+              "same command without it goes on from there.")
 @click.option("--overwrite", is_flag=True, help="Reuse a run folder made for another config.")
 @click.option("--no-report", is_flag=True, help="Skip writing the report.")
 @click.option("-q", "--quiet", is_flag=True,
               help="No stage lines or progress: only failures and the results.")
 def run_command(config: str, run_dir: str | None, executor: str | None,
-                overrides: tuple[str, ...], dry_run: bool, overwrite: bool,
-                no_report: bool, quiet: bool) -> None:
+                overrides: tuple[str, ...], dry_run: bool, until: str | None,
+                overwrite: bool, no_report: bool, quiet: bool) -> None:
     """Run (or resume) the experiment in CONFIG.toml: every stage, method and seed.
 
     While it runs, each running stage has a line on stderr with its progress (redrawn
@@ -134,7 +143,7 @@ def run_command(config: str, run_dir: str | None, executor: str | None,
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
     run_experiment(config, run_dir, overwrite=overwrite, report=not no_report,
-                   overrides=overrides, dry_run=dry_run, quiet=quiet)
+                   overrides=overrides, dry_run=dry_run, quiet=quiet, until=until)
 
 
 @click.command("report")

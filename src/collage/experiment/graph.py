@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -202,6 +202,19 @@ class Graph:
 
     def __getitem__(self, key: str) -> Node:
         return self._nodes[key]
+
+    def upstream_of(self, keys: Iterable[str]) -> Graph:
+        """The nodes `keys` and everything they need, in this graph's order."""
+        wanted: set[str] = set()
+        todo = list(keys)
+        while todo:
+            key = todo.pop()
+            if key not in wanted:
+                wanted.add(key)
+                todo.extend(dep.key for _, dep in self._nodes[key].inputs)
+        sub = Graph()
+        sub._nodes = {k: n for k, n in self._nodes.items() if k in wanted}
+        return sub
 
     def dependents(self) -> dict[str, list[str]]:
         out: dict[str, list[str]] = {k: [] for k in self._nodes}

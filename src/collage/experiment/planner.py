@@ -39,6 +39,18 @@ class Plan:
     offline: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
 
+    def until(self, kind: str) -> Plan:
+        """The same plan with only the stages of `kind` and what they need in its graph
+        (`collage run --until`: e.g. retrieval and weights, before paying for training)."""
+        from collage.errors import UserError
+
+        keys = [n.key for n in self.graph if n.kind == kind]
+        if not keys:
+            kinds = sorted({n.kind for n in self.graph})
+            raise UserError(f"--until {kind}: this run has no {kind} stage (it has: "
+                            f"{', '.join(kinds)})")
+        return dataclasses.replace(self, graph=self.graph.upstream_of(keys))
+
 
 
 class Planner(RunPart):
