@@ -52,7 +52,6 @@ class Plan:
         return dataclasses.replace(self, graph=self.graph.upstream_of(keys))
 
 
-
 class Planner(RunPart):
     """Builds a run's `Plan` from its context (after `DataChecks.validate`, whose opened
     datasets and LIBERO matches it reads)."""
