@@ -6,8 +6,9 @@ the real training step (window gather, forward, NLL + l2, backward, Adam). Profi
 and "paper" (embed 256, 4 heads, 8 layers); inputs: low-dim only ("lowdim"), low-dim +
 frozen visual features ("frozen", model.visual_features), low-dim + the end-to-end ResNet
 on one camera ("rgb"). Run: `.venv/bin/python benchmarks/bench_train.py [--steps N]
-[--threads T] [--image-size 84] [--device cuda] [--inputs lowdim,frozen,rgb] [--floor]`;
-`--floor` also times the model's forward and backward on one fixed batch.
+[--threads T] [--image-size 84] [--device cuda] [--inputs lowdim,frozen,rgb] [--floor]
+[--model embed_dim=64 ...]`; `--floor` also times the model's forward and backward on one
+fixed batch; `--model` overrides the profile's [policy.model] values.
 """
 
 from __future__ import annotations
@@ -46,10 +47,11 @@ FEATURE_DIM = 1280  # EfficientNet-lite0's vector
 
 
 def bench(profile: str, inputs: str, ds: Dataset, steps: int, warmup: int, device: str,
-          batch: int, image_size: int, floor: bool = False) -> tuple[float, int]:
+          batch: int, image_size: int, floor: bool = False,
+          model: dict | None = None) -> tuple[float, int]:  # type: ignore[type-arg]
     camera, frozen = inputs == "rgb", inputs == "frozen"
     cfg = model_profile(profile, cameras=("corner",) if camera else (),
-                        visual_features="efficientnet-lite0" if frozen else "")
+                        visual_features="efficientnet-lite0" if frozen else "", **(model or {}))
     store = build_store([ds], cfg.obs_keys, cfg.cameras, cfg.image_size, progress=False)
     visual = None
     if frozen:  # what the embedding store would give: one vector per frame
@@ -124,7 +126,12 @@ def main() -> None:
     ap.add_argument("--only", choices=["cpu", "paper"], default=None)
     ap.add_argument("--inputs", default="lowdim,frozen,rgb",
                     help="comma-separated: lowdim, frozen, rgb")
+    ap.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                    help="a [policy.model] value over the profile's (e.g. embed_dim=64)")
     args = ap.parse_args()
+    import json
+
+    model = {k: json.loads(v) for k, v in (m.split("=", 1) for m in args.model)}
     kinds = [k.strip() for k in args.inputs.split(",") if k.strip()]
     if any(k not in ("lowdim", "frozen", "rgb") for k in kinds):
         ap.error(f"--inputs: unknown input in {kinds}")
@@ -140,7 +147,7 @@ def main() -> None:
             # Image models are much slower on CPU: fewer timed steps keep the run short.
             n = args.steps if kind != "rgb" or args.device != "cpu" else max(3, args.steps // 4)
             rate, params = bench(profile, kind, ds, n, args.warmup, args.device,
-                                 args.batch_size, args.image_size, args.floor)
+                                 args.batch_size, args.image_size, args.floor, model)
             what = {"lowdim": "low-dim", "frozen": f"low-dim + frozen {FEATURE_DIM}-d",
                     "rgb": f"low-dim + RGB {args.image_size}²"}[kind]
             print(f"{profile:>5} {what:<22} {params / 1e6:6.2f} M params  "
