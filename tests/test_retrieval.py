@@ -178,7 +178,7 @@ def test_language_threshold_budget_and_fallback(caplog: pytest.LogCaptureFixture
     )
     assert [x.episode_key for x in m] == ["p_2", "p_0"]  # most similar first
     assert [x.length for x in m] == [40, 50]  # p_2 has only 40 frames; p_0 takes the rest
-    assert (m[1].start, m[1].end) == (25, 75)  # centred window
+    assert (m[1].start, m[1].end) == (25, 75)  # the one window cut from its demo: phase 1/2
     assert m[0].cost == pytest.approx(0.0)
     caplog.set_level("WARNING")
     far = _lang(np.array([[0.0, 0.0, 1.0]]), "t")
@@ -189,6 +189,26 @@ def test_language_threshold_budget_and_fallback(caplog: pytest.LogCaptureFixture
     assert "falling back" in caplog.text
     with pytest.raises(UserError, match="NaN"):
         retrieve_language(_lang(np.array([[np.nan, 0, 0]]), "t"), prior, [1] * 4, 3)
+
+
+def test_language_windows_hold_every_phase_of_the_task() -> None:
+    """40 equally similar demos of 100 frames share a 1,000-frame budget: 25 frames each.
+    Their windows tile the demos' phases, so the set holds the task's first and last
+    frames and every phase between (centred windows, revision 0, all held frames 37-62:
+    a precise set that missed the task's start and end, found by the positive control)."""
+    target = _lang(np.array([[1.0, 0.0, 0.0]]), "t")
+    prior = _lang(np.tile([[1.0, 0.0, 0.0]], (40, 1)), "p")
+    m = retrieve_language(target, prior, [100] * 40, 1000)
+    assert len(m) == 40 and all(x.length == 25 for x in m)
+    held = np.zeros(100, bool)
+    for x in m:
+        held[x.start : x.end] = True
+    assert held.all()  # every frame index of the demos, from 0 to 99, is in some window
+    starts = [x.start for x in m]
+    assert starts == sorted(starts) and starts[0] <= 2 and starts[-1] >= 73
+    # Demos given whole (budget above their frames) start at 0, as before.
+    whole = retrieve_language(target, prior, [10] * 40, 1000)
+    assert {(x.start, x.end) for x in whole} == {(0, 10)}
 
 
 def test_per_state_top_fraction() -> None:

@@ -125,7 +125,7 @@ class Planner(RunPart):
             device = cfg.run.device if RETRIEVAL_KINDS[kind].uses_device else "cpu"
             plan.retrieve[(task, s.name)] = g.add(
                 Retrieve(s.name, s.modality, kind, options, model.frame_stack,
-                         model.action_chunk, device),
+                         model.action_chunk, device, RETRIEVAL_KINDS[kind].revision),
                 inputs,
                 resources=self._resources("retrieve", device=device),
                 label=Label(task=tag, detail=s.name),

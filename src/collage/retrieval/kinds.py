@@ -84,6 +84,9 @@ class RetrievalKind:
     # exact pruning by a projection of the prior ([retrieval].prune_dims; the run builds
     # it once per prior store, a stage of its own)
     prunable: bool = False
+    # Bump when the kind's code changes which matches the same inputs give: the retrieve
+    # stages of this kind (and all after them) get new keys; other kinds keep theirs.
+    revision: int = 0
 
 
 def backend_for(device: str) -> str:
@@ -149,7 +152,8 @@ _KINDS = (
     RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw,
                   uses_device=True, prunable=True),
     RetrievalKind(
-        "language", "whole demonstrations with a similar instruction", True, False, True, _language
+        "language", "whole demonstrations with a similar instruction", True, False, True, _language,
+        revision=1,  # windows tile the demos' phases (were centred)
     ),
     RetrievalKind("state", "nearest prior states of any target state (BR, FR)", False, False,
                   False, _state, previewed=False),

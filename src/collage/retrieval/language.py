@@ -4,7 +4,12 @@ A prior demo is selected when the cosine similarity of its instruction embedding
 target instruction embedding reaches the threshold (COLLAGE: 0.90 with ada-002). The data
 budget (the number of frames the visual modality retrieved) is spread evenly over the
 selected demos; a demo shorter than its share gives all its frames and the rest is shared
-among the others. Each demo contributes one contiguous window centred in the demo.
+among the others. Each demo contributes one contiguous window, and the windows tile the
+demos' phases: the i-th (from 0) of n windows cut from their demos starts at phase
+i / (n - 1) of its demo's slack (one alone: 1/2), so the set holds every phase of the task
+(its start, middle and end), not the middle of every demo. (This is revision 1: the
+centred windows of revision 0 gave sets that were precise by task label yet missed the
+task's beginning and end; docs/retrieval.md has what the positive control measured.)
 """
 
 from __future__ import annotations
@@ -152,11 +157,16 @@ def retrieve_language(
         notes.append(f"the {len(selected)} selected {demos} {sum(takes)} frames, fewer "
                      f"than the {budget}-frame budget")
     out: list[Match] = []
+    cut = [i for i, take in zip(selected, takes, strict=True)
+           if 0 < take < int(prior_lengths[i])]
+    # the first window at its demo's start, the last at its end, the rest evenly between
+    # (one window alone: centred)
+    phase = {i: r / (len(cut) - 1) if len(cut) > 1 else 0.5 for r, i in enumerate(cut)}
     for i, take in zip(selected, takes, strict=True):
         if take == 0:
             continue
         length = int(prior_lengths[i])
-        start = (length - take) // 2
+        start = int(np.floor((length - take) * phase.get(i, 0.0) + 0.5))
         out.append(
             Match(
                 modality=modality,

@@ -84,6 +84,8 @@ class Retrieve(Stage):
     # sdtw: the torch backend on a GPU, the numba kernel on "cpu" ([run].device); in the
     # key unless "cpu" (keys as before)
     device: str = keyed_unless_default("cpu")
+    # the retrieval kind's code revision (RetrievalKind.revision); in the key unless 0
+    revision: int = keyed_unless_default(0)
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.retrieval import TargetSegment, write_matches
