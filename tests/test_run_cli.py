@@ -382,3 +382,15 @@ def test_devices_reach_the_keys_and_the_gpus_of_the_plan(
     # [resources.<kind>].gpus still decides over the default.
     pinned = by_stage(_dry_rows(run, capsys, "run.device='cuda'", "resources.embed.gpus=0.5"))
     assert {g for (kind, _), (_, g) in pinned.items() if kind == "embed"} == {0.5}
+
+
+def test_a_run_folder_from_before_a_new_setting_still_resumes() -> None:
+    """A setting added by a newer collage (absent from the folder's config.json) does not
+    make the configs differ; a changed or removed one does."""
+    from collage.commands.experiment import _same_config
+
+    old = {"run": {"seeds": [0]}, "retrieval": {"k": 4}}
+    assert _same_config(old, {**old, "sharding": {"shard_episodes": 0}})
+    assert _same_config(old, {"run": {"seeds": [0], "device": "cpu"}, "retrieval": {"k": 4}})
+    assert not _same_config(old, {"run": {"seeds": [1]}, "retrieval": {"k": 4}})
+    assert not _same_config({**old, "gone": 1}, old)

@@ -29,11 +29,21 @@ def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
         raise UserError(
             f"{run_dir}: config.json is damaged ({why}); pass --overwrite to replace it (the "
             "cached stages are kept), or choose another --run-dir")
-    if recorded != json.loads(json.dumps(cfg.to_dict())):
+    if not _same_config(recorded, json.loads(json.dumps(cfg.to_dict()))):
         raise UserError(
             f"{run_dir}: holds a run of a different configuration (see its config.toml); "
             "choose another --run-dir, or pass --overwrite to replace its results"
         )
+
+
+def _same_config(recorded: Any, current: Any) -> bool:
+    """Whether a run folder's recorded config is this one. A setting the recorded one lacks
+    is one a newer collage added (new settings default to what the code did before), so it
+    does not make the configs differ; any other difference does."""
+    if isinstance(recorded, dict) and isinstance(current, dict):
+        return set(recorded) <= set(current) and all(
+            _same_config(v, current[k]) for k, v in recorded.items())
+    return bool(recorded == current)
 
 
 def _write_config(run_dir: Path, cfg: Any) -> None:
