@@ -88,6 +88,13 @@ def test_joined_parts_are_the_unsharded_store_byte_for_byte(tmp_path, visual, pe
     assert join_parts(parts, tmp_path / "joined") == joined
     assert (joined / "vectors.npy").stat().st_mtime_ns == mtime
     assert embed_part(ds, enc, tmp_path / "parts", (0, per), progress=False, **kw) == parts[0]
+    # A joined store damaged since is joined again, as embed_dataset rebuilds its own.
+    vec = joined / "vectors.npy"
+    data = bytearray(vec.read_bytes())
+    data[-1] ^= 0xFF
+    vec.write_bytes(data)
+    assert join_parts(parts, tmp_path / "joined") == joined
+    assert vec.read_bytes() == (ref / "vectors.npy").read_bytes()
 
 
 def load_part_rows(part: Path) -> int:

@@ -806,8 +806,9 @@ def join_parts(parts: Sequence[str | os.PathLike[str]], cache_dir: str | os.Path
     if at_episode != n_eps or at_row != n_rows:
         raise UserError(f"parts cover episodes 0-{at_episode} of {n_eps}: a part is missing")
     root = Path(cache_dir) / first["part"]["whole"]
-    if _is_complete(root):
-        return root
+    with contextlib.suppress(DamagedEntry):  # rebuilt below, under the lock
+        if _is_complete(root):
+            return root
     make_dir(root)
     with _locked(root):
         if _sound_or_cleared(root):
