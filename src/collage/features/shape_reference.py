@@ -11,33 +11,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
-
-def point_cloud(
-    depth: np.ndarray,
-    mask: np.ndarray,
-    intrinsics: np.ndarray,
-    num_points: int,
-    *,
-    normalize: bool = False,
-) -> np.ndarray:
-    """`[num_points, 3]` float32 centred foreground points of one depth frame (zeros if none)."""
-    fg = (np.asarray(mask) > 0) & np.isfinite(depth) & (depth > 0)
-    v, u = np.nonzero(fg)
-    if not len(v):
-        return np.zeros((num_points, 3), dtype=np.float32)
-    pick = np.linspace(0, len(v) - 1, num_points).round().astype(np.int64)
-    v, u = v[pick], u[pick]
-    z = depth[v, u].astype(np.float64)
-    k = np.asarray(intrinsics, dtype=np.float64)
-    x = (u - k[0, 2]) * z / k[0, 0]
-    y = (v - k[1, 2]) * z / k[1, 1]
-    pts = np.stack([x, y, z], axis=1)
-    pts -= pts.mean(axis=0)
-    if normalize:
-        pts /= max(float(np.linalg.norm(pts, axis=1).max()), 1e-9)
-    return pts.astype(np.float32)
+# The per-frame back-projection is unchanged since revision 0: the reference uses the
+# encoder's own (tests compare `prepare`'s assembled clouds against it frame by frame).
+from collage.features.shape import point_cloud  # noqa: F401  (part of this module's API)
 
 
 def farthest_points(xyz: Any, n: int) -> Any:
