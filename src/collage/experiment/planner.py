@@ -9,6 +9,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from collage.data.episode import Dataset
+from collage.errors import UserError
 from collage.experiment.config import StageResources, resolve_path
 from collage.experiment.context import RunPart
 from collage.experiment.graph import Graph, Label, Node, Resources
@@ -42,8 +43,6 @@ class Plan:
     def until(self, kind: str) -> Plan:
         """The same plan with only the stages of `kind` and what they need in its graph
         (`collage run --until`: e.g. retrieval and weights, before paying for training)."""
-        from collage.errors import UserError
-
         keys = [n.key for n in self.graph if n.kind == kind]
         if not keys:
             kinds = sorted({n.kind for n in self.graph})
