@@ -8,13 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from collage.errors import UserError
+from collage.retrieval.blocks import single_threaded_blas
 from collage.retrieval.engine import (
     AUTO_PRUNE_DIMS,
     AUTO_PRUNE_MIN_FRAMES,
     EngineOptions,
     auto_prune_dims,
     search,
-    single_threaded_blas,
 )
 from collage.retrieval.sdtw import SDTWParams, cost_matrix, sdtw_costs, sdtw_pair
 
@@ -198,6 +198,52 @@ def test_pruned_equals_reference(pattern: str, dims: int) -> None:
     ref = _reference(queries, vectors, offsets, 6, params)
     opts = EngineOptions(progress=False, prune_dims=dims, block_bytes=24 * 4 * 40)
     assert _as_tuples(search(queries, vectors, offsets, 6, params, opts)) == ref
+
+
+@pytest.mark.parametrize("pattern", ["strap", "symmetric"])
+def test_blocks_side_by_side_give_the_one_thread_result(pattern: str) -> None:
+    """Blocks run concurrently on serial kernels (`blocks.map_blocks`) when numba has
+    several threads, one after another on the parallel kernels with one: same kernels'
+    arithmetic, same top-k, on the full scan and the pruned path."""
+    import numba
+
+    from collage.retrieval import kernels
+
+    rng = np.random.default_rng(11)
+    vectors, offsets = _prior(rng, 70, 24)
+    queries = [vectors[offsets[3] + 1 : offsets[3] + 6] + 0.02, rng.normal(size=(4, 24)) * 0.3]
+    queries = [q.astype(np.float32) for q in queries]
+    params = SDTWParams(pattern)  # type: ignore[arg-type]
+    ref = _reference(queries, vectors, offsets, 5, params)
+    found = {}
+    old = numba.get_num_threads()
+    try:
+        for threads in sorted({1, min(3, numba.config.NUMBA_NUM_THREADS)}):
+            numba.set_num_threads(threads)
+            for dims in (0, 4):
+                opts = EngineOptions(progress=False, prune_dims=dims, block_bytes=24 * 4 * 45)
+                hits = search(queries, vectors, offsets, 5, params, opts)
+                found[threads, dims] = _as_tuples(hits)
+    finally:
+        numba.set_num_threads(old)
+    assert all(v == ref for v in found.values())
+    # the two compiled variants of a kernel compute the same floats
+    x = queries[0]
+    y = vectors[: offsets[10]]
+    g = x @ y.T
+    xx = np.einsum("ij,ij->i", x, x).astype(np.float32)
+    args = (
+        g, xx, kernels.SERIAL.sqnorms(y).astype(np.float32),
+        np.array([0], dtype=np.int64), np.array([len(x)], dtype=np.int64),
+        offsets[:10].astype(np.int64), offsets[1:11].astype(np.int64),
+    )
+    assert np.array_equal(kernels.SERIAL.sqnorms(y), kernels.PARALLEL.sqnorms(y))
+    for a, b in zip(
+        kernels.SERIAL.block_sdtw(*args, params.pattern_id, False),
+        kernels.PARALLEL.block_sdtw(*args, params.pattern_id, False),
+        strict=True,
+    ):
+        assert np.array_equal(a, b)
 
 
 def _devices() -> list[str]:

@@ -28,12 +28,12 @@ from tqdm.auto import tqdm
 
 from collage.errors import UserError
 from collage.retrieval import prune
+from collage.retrieval.blocks import single_threaded_blas
 from collage.retrieval.engine import (
     EngineOptions,
     Hit,
     auto_prune_dims,
     search,
-    single_threaded_blas,
 )
 from collage.retrieval.sdtw import SDTWParams, sdtw_pair
 

@@ -29,6 +29,7 @@ import numpy as np
 from collage.errors import UserError
 from collage.progress import track
 from collage.retrieval import kernels, prune
+from collage.retrieval.blocks import episode_blocks, map_blocks, single_threaded_blas
 from collage.retrieval.prune import Projection
 from collage.retrieval.sdtw import SDTWParams, sdtw_pair
 
@@ -69,29 +70,6 @@ def check_vectors(name: str, vectors: np.ndarray, dim: int | None = None) -> Non
     for lo in range(0, vectors.shape[0], step):
         if not np.isfinite(vectors[lo : lo + step]).all():
             raise UserError(f"{name}: embeddings contain NaN or infinite values")
-
-
-def single_threaded_blas() -> contextlib.AbstractContextManager[object]:
-    """BLAS on one thread for many small per-pair products: threaded OpenBLAS spends far
-    longer waking threads than computing a 50 x 200 product (100x slower when the cores
-    are busy)."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(1, user_api="blas")
-
-
-def _episode_blocks(offsets: np.ndarray, max_rows: int) -> list[tuple[int, int]]:
-    """Consecutive episode ranges [e0, e1) of at most max_rows frames (or one long episode)."""
-    blocks: list[tuple[int, int]] = []
-    e0 = 0
-    n_ep = len(offsets) - 1
-    while e0 < n_ep:
-        e1 = e0 + 1
-        while e1 < n_ep and offsets[e1 + 1] - offsets[e0] <= max_rows:
-            e1 += 1
-        blocks.append((e0, e1))
-        e0 = e1
-    return blocks
 
 
 @dataclass(frozen=True)
@@ -372,34 +350,43 @@ def _scan(
     low = np.zeros((len(qs), n_ep))
     y_max = np.zeros(n_ep)
     row_bytes = max(vectors.shape[1], len(x)) * 4
-    blocks = _episode_blocks(offsets, max(1, options.block_bytes // row_bytes))
-    runner = _TorchRunner(x, options.device) if options.backend == "torch" else None
-    for e0, e1 in track(
-        blocks, desc="S-DTW", unit="block", disable=not options.progress, leave=False
-    ):
-        r0, r1 = int(offsets[e0]), int(offsets[e1])
-        y = np.ascontiguousarray(vectors[r0:r1], dtype=np.float32)
+    blocks = episode_blocks(offsets, max(1, options.block_bytes // row_bytes))
+
+    def rows(e0: int, e1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r0 = int(offsets[e0])
+        y = np.ascontiguousarray(vectors[r0 : int(offsets[e1])], dtype=np.float32)
         ep_lo = (offsets[e0:e1] - r0).astype(np.int64)
-        ep_hi = (offsets[e0 + 1 : e1 + 1] - r0).astype(np.int64)
-        if runner is None:
-            yy = kernels.sqnorms(y)
-            _check_block(yy, offsets, r0)
-            g = x @ y.T
-            c, lo = kernels.block_sdtw(
-                g,
-                xx,
-                yy.astype(np.float32),
-                seg_lo,
-                seg_hi,
-                ep_lo,
-                ep_hi,
-                params.pattern_id,
-                params.squared,
+        return y, ep_lo, (offsets[e0 + 1 : e1 + 1] - r0).astype(np.int64)
+
+    def on_cpu(e0: int, e1: int, k: kernels.Kernels) -> tuple[np.ndarray, ...]:
+        y, ep_lo, ep_hi = rows(e0, e1)
+        yy = k.sqnorms(y)
+        g = x @ y.T
+        c, lo = k.block_sdtw(
+            g, xx, yy.astype(np.float32), seg_lo, seg_hi, ep_lo, ep_hi,
+            params.pattern_id, params.squared,
+        )
+        return c, lo, yy
+
+    if options.backend == "torch":
+        runner = _TorchRunner(x, options.device)
+
+        def on_device(e0: int, e1: int) -> tuple[np.ndarray, ...]:
+            y, ep_lo, ep_hi = rows(e0, e1)
+            return runner.block(y, seg_lo, seg_hi, ep_lo, ep_hi, params)
+
+        done = (
+            ((e0, e1), on_device(e0, e1))
+            for e0, e1 in track(
+                blocks, desc="S-DTW", unit="block", disable=not options.progress, leave=False
             )
-        else:
-            c, lo, yy = runner.block(y, seg_lo, seg_hi, ep_lo, ep_hi, params)
-            _check_block(yy, offsets, r0)
-        nonempty = ep_hi > ep_lo
+        )
+    else:
+        done = map_blocks(on_cpu, blocks, desc="S-DTW", progress=options.progress)
+    for (e0, e1), (c, lo, yy) in done:
+        _check_block(yy, offsets, int(offsets[e0]))
+        ep_lo = offsets[e0:e1] - offsets[e0]
+        nonempty = np.diff(offsets[e0 : e1 + 1]) > 0
         if nonempty.any():
             y_max[e0:e1][nonempty] = np.sqrt(np.maximum.reduceat(yy, ep_lo[nonempty]))
         costs[:, e0:e1] = c
@@ -533,7 +520,8 @@ class _TorchRunner:
         ep_lo: np.ndarray,
         ep_hi: np.ndarray,
         params: SDTWParams,
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Costs and lows of the block ([S, E] each) and its rows' float64 squared norms."""
         from collage.devices import ieee_fp32
 
         yt = self._staging(y)

@@ -1,6 +1,9 @@
 """Numba kernels of the fast path: squared norms, and the S-DTW recurrence with the frame
 distance fused in, over every episode of a prior block at once (parallel over episodes).
 
+Each kernel is compiled twice (`PARALLEL`: parallel over episodes; `SERIAL`: one thread,
+without the GIL, for blocks that run side by side: `blocks.map_blocks`).
+
 The fast pass computes float32 costs only — no start tracking, so the `strap` row update
 is branch-free and vectorises. Exact costs, starts and ends of the final top-K come from
 the float64 per-pair reference (`sdtw.sdtw_pair`); `engine.error_radius` bounds the gap.
@@ -9,6 +12,9 @@ Distances come from a float32 cross-term g = x·y as sqrt(max(‖x‖² + ‖y�
 
 from __future__ import annotations
 
+import types
+from typing import NamedTuple
+
 import numba as nb
 import numpy as np
 
@@ -16,8 +22,7 @@ _F32_ZERO = np.float32(0.0)
 _F32_TWO = np.float32(2.0)
 
 
-@nb.njit(parallel=True, cache=True)
-def sqnorms(y: np.ndarray) -> np.ndarray:
+def _sqnorms(y: np.ndarray) -> np.ndarray:
     """Row-wise ‖y‖² in float64 (the embeddings stay float32)."""
     n, d = y.shape
     out = np.empty(n)
@@ -73,8 +78,7 @@ def _low_row(g, xr, yy, low):  # type: ignore[no-untyped-def]
         low[j] = v if v < lj else lj
 
 
-@nb.njit(parallel=True, cache=True)
-def block_sdtw(
+def _block_sdtw(
     g: np.ndarray,
     xx: np.ndarray,
     yy: np.ndarray,
@@ -129,8 +133,7 @@ def block_sdtw(
     return cost, low
 
 
-@nb.njit(parallel=True, cache=True)
-def block_rowmin_bound(
+def _block_rowmin_bound(
     g: np.ndarray,
     xx: np.ndarray,
     yy: np.ndarray,
@@ -168,3 +171,28 @@ def block_rowmin_bound(
                     acc += d
             out[s, e] = acc
     return out
+
+
+def _compile(fn: types.FunctionType, *, parallel: bool) -> nb.core.dispatcher.Dispatcher:
+    """fn compiled parallel or serial. numba's on-disk cache names an entry by the
+    function's module and qualified name, not by its flags, so each variant gets a name of
+    its own (the same name would load the other variant's machine code)."""
+    name = fn.__name__.lstrip("_") + ("" if parallel else "_serial")
+    variant = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__)
+    variant.__qualname__ = name
+    variant.__doc__ = fn.__doc__
+    return nb.njit(parallel=parallel, nogil=True, cache=True)(variant)
+
+
+class Kernels(NamedTuple):
+    """One compiled variant of every block kernel."""
+
+    sqnorms: nb.core.dispatcher.Dispatcher
+    block_sdtw: nb.core.dispatcher.Dispatcher
+    block_rowmin_bound: nb.core.dispatcher.Dispatcher
+
+
+_KERNELS = (_sqnorms, _block_sdtw, _block_rowmin_bound)
+PARALLEL = Kernels(*(_compile(f, parallel=True) for f in _KERNELS))
+SERIAL = Kernels(*(_compile(f, parallel=False) for f in _KERNELS))
+sqnorms, block_sdtw, block_rowmin_bound = PARALLEL

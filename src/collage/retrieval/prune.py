@@ -20,6 +20,7 @@ import numpy as np
 
 from collage.progress import track
 from collage.retrieval import kernels
+from collage.retrieval.blocks import episode_blocks, map_blocks
 from collage.retrieval.sdtw import SDTWParams
 
 log = logging.getLogger(__name__)
@@ -150,21 +151,12 @@ def lower_bounds(
     n_ep = len(offsets) - 1
     out = np.zeros((len(queries), n_ep))
     row_bytes = max(p, len(xp_all)) * 4
-    max_rows = max(1, block_bytes // row_bytes)
-    e0 = 0
-    blocks = []
-    while e0 < n_ep:
-        e1 = e0 + 1
-        while e1 < n_ep and offsets[e1 + 1] - offsets[e0] <= max_rows:
-            e1 += 1
-        blocks.append((e0, e1))
-        e0 = e1
     xx32 = xx.astype(np.float32)
-    for e0, e1 in track(blocks, desc="S-DTW bound", unit="block", disable=not progress,
-                        leave=False):
+
+    def bound(e0: int, e1: int, k: kernels.Kernels) -> np.ndarray:
         r0, r1 = int(offsets[e0]), int(offsets[e1])
         y = proj.projected[r0:r1]
-        yy = kernels.sqnorms(y)
+        yy = k.sqnorms(y)
         ep_lo = (offsets[e0:e1] - r0).astype(np.int64)
         ep_hi = (offsets[e0 + 1 : e1 + 1] - r0).astype(np.int64)
         yp_max = np.zeros(e1 - e0)
@@ -176,9 +168,12 @@ def lower_bounds(
         radius = np.sqrt(2.0 * g32 * xm * ym + 4.0 * _U32 * s1**2) + 2.0 * _U32 * s1
         eta = np.sqrt(p) * g_full * (xf_max[:, None] + proj.y_norm_max[None, e0:e1])
         g = xp_all @ y.T
-        raw = kernels.block_rowmin_bound(
+        return k.block_rowmin_bound(
             g, xx32, yy.astype(np.float32), seg_lo, seg_hi, ep_lo, ep_hi, radius + eta
         )
+
+    blocks = episode_blocks(offsets, max(1, block_bytes // row_bytes))
+    for (e0, e1), raw in map_blocks(bound, blocks, desc="S-DTW bound", progress=progress):
         out[:, e0:e1] = raw
     # the reference's own float64 rounding, generously
     xf, yf = xf_max[:, None], proj.y_norm_max[None, :]
