@@ -196,3 +196,32 @@ def test_bench_tiny_prior_and_missing_workdir(
     assert json.loads(capsys.readouterr().out)["topk_equal"] is True
     assert main([*small, "--workdir", str(tmp_path / "nope")]) == 2
     assert "--workdir" in capsys.readouterr().err and not (tmp_path / "nope").exists()
+
+
+def test_bench_on_a_real_embedding_store(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from collage.features import embed_dataset, get_encoder, store_dir
+    from features_helpers import make_dataset
+
+    ds = make_dataset(6, t=12)
+    enc = get_encoder("visual", image_size=32)
+    fe = embed_dataset(ds, enc, tmp_path / "cache", progress=False)
+    store = str(store_dir(tmp_path / "cache", ds, enc))
+    base = ["bench", "sdtw", "--prior", store, "--query-len", "5", "--queries", "3", "--k", "2",
+            "--quiet"]
+    assert main([*base, "--query-store", store, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["topk_equal"] is True
+    assert (r["episodes"], r["frames"], r["dim"]) == (6, len(fe.vectors), fe.vectors.shape[1])
+    cases = [
+        (["bench", "sdtw", "--prior", str(tmp_path / "nope"), "--quiet"],
+         "not a completed embedding store"),
+        ([*base, "--iid"], "--iid: the synthetic prior's option"),
+        ([*base, "--query-len", "40"], "no episode of the query store has 48 frames"),
+        (["bench", "sdtw", "--query-store", store], "--query-store: only with --prior"),
+    ]
+    for args, message in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err and "Traceback" not in err, err

@@ -330,6 +330,21 @@ def bench_group() -> None:
 @click.option("--tasks", default=90, show_default=True, type=click.IntRange(min=1),
               help="Tasks of the clustered prior (each a smooth path in embedding space).")
 @click.option("--iid", is_flag=True, help="I.i.d. Gaussian frames instead of task paths.")
+@click.option(
+    "--prior",
+    "prior_store",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="A real embedding store (an embed stage's folder) as the prior instead of the "
+    "synthetic one (--episodes, --mean-len, --dim, --tasks and --iid then do not apply).",
+)
+@click.option(
+    "--query-store",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="With --prior: the store the queries are cut from, e.g. the target demos' "
+    "(default: the prior itself).",
+)
 @click.option("--json", "as_json", is_flag=True, help="One JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def bench_sdtw_command(
@@ -346,16 +361,22 @@ def bench_sdtw_command(
     workdir: str | None,
     tasks: int,
     iid: bool,
+    prior_store: str | None,
+    query_store: str | None,
     as_json: bool,
     quiet: bool,
 ) -> None:
-    """Engine vs the per-pair float64 reference on a synthetic memory-mapped prior."""
+    """Engine vs the per-pair float64 reference on a memory-mapped prior: a synthetic one,
+    or a real embedding store (--prior)."""
+    from collage.errors import UserError
     from collage.retrieval.bench import BenchConfig, as_dict, run_bench
 
-    if mean_len * 4 // 5 < query_len * 6 // 5:
-        from collage.errors import UserError
-
+    if prior_store is None and mean_len * 4 // 5 < query_len * 6 // 5:
         raise UserError("--query-len: queries must be shorter than 2/3 of --mean-len")
+    if prior_store is None and query_store is not None:
+        raise UserError("--query-store: only with --prior (a real store)")
+    if prior_store is not None and iid:
+        raise UserError("--iid: the synthetic prior's option; --prior reads a real store")
     cfg = BenchConfig(
         episodes=episodes,
         mean_len=mean_len,
@@ -370,6 +391,8 @@ def bench_sdtw_command(
         prune_dims=prune_dims,
         tasks=tasks,
         iid=iid,
+        prior=prior_store,
+        query_store=query_store,
     )
     r = run_bench(cfg, workdir, progress=not quiet and not as_json)
     if as_json:

@@ -5,7 +5,10 @@ The prior imitates a multi-task dataset: each of `tasks` tasks has a smooth base
 embedding space; an episode follows its task's path with random speed, offset and frame
 noise. Queries are noisy ~query_len-frame pieces of other demos of those tasks, as target
 sub-trajectories would be. With `iid`, every frame is an independent Gaussian vector
-instead (no structure: the PCA bound of `prune.py` has nothing to hold on to).
+instead (no structure: the PCA bound of `prune.py` has nothing to hold on to). With
+`prior`, a real embedding store is the prior instead, and the queries are ~query_len-frame
+pieces of the episodes of `query_store` (default: the prior itself, so each query also
+finds its own episode at cost 0).
 
 The floor is the full-prior float32 GEMM of all query rows (n·N·D·2 flops) at the GEMM
 rate measured in this process, before and after the engine's run, on blocks of the
@@ -27,6 +30,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from collage.errors import UserError
+from collage.features.types import FrameEmbeddings
 from collage.retrieval import prune
 from collage.retrieval.blocks import single_threaded_blas
 from collage.retrieval.engine import (
@@ -56,6 +60,8 @@ class BenchConfig:
     device: str = "cpu"
     prune_dims: int | None = None  # None: the engine's automatic choice
     iid: bool = False  # i.i.d. Gaussian frames instead of task paths
+    prior: str | None = None  # a real embedding store instead of the synthetic prior
+    query_store: str | None = None  # where real queries are cut (default: the prior)
 
 
 @dataclass(frozen=True)
@@ -136,6 +142,34 @@ def make_queries(cfg: BenchConfig, n_tasks: int) -> list[np.ndarray]:
     return out
 
 
+def _store(path: str, what: str) -> FrameEmbeddings:
+    from collage.features.store import load_embeddings
+
+    fe = load_embeddings(path)
+    if fe is None:
+        raise UserError(f"{what} {path}: not a completed embedding store (no meta.json)")
+    if fe.per_episode:
+        raise UserError(f"{what} {path}: one vector per episode (language); S-DTW needs frames")
+    return fe
+
+
+def real_queries(cfg: BenchConfig, store: FrameEmbeddings) -> list[np.ndarray]:
+    """cfg.queries pieces of ~query_len frames from random episodes long enough for them."""
+    rng = np.random.default_rng([cfg.seed, 3])
+    lengths = np.diff(store.offsets)
+    longest = cfg.query_len * 6 // 5
+    usable = np.flatnonzero(lengths >= longest)
+    if not usable.size:
+        raise UserError(f"--query-len {cfg.query_len}: no episode of the query store has "
+                        f"{longest} frames (longest: {int(lengths.max())})")
+    out = []
+    for e in rng.choice(usable, cfg.queries):
+        n = int(rng.integers(cfg.query_len * 4 // 5, longest + 1))
+        s = int(store.offsets[e] + rng.integers(0, lengths[e] - n + 1))
+        out.append(np.array(store.vectors[s : s + n], dtype=np.float32))
+    return out
+
+
 def reference_topk(
     q: np.ndarray, vectors: np.ndarray, offsets: np.ndarray, k: int, params: SDTWParams
 ) -> list[Hit]:
@@ -176,8 +210,17 @@ def run_bench(
     if workdir is not None and not Path(workdir).is_dir():
         raise UserError(f"--workdir {workdir}: no such folder")
     with tempfile.TemporaryDirectory(prefix="collage-bench-", dir=workdir) as tmp:
-        vectors, offsets, _ = make_prior(cfg, Path(tmp), progress)
-        queries = make_queries(cfg, cfg.tasks)
+        if cfg.prior is None:
+            vectors, offsets, _ = make_prior(cfg, Path(tmp), progress)
+            queries = make_queries(cfg, cfg.tasks)
+        else:
+            real = _store(cfg.prior, "--prior")
+            vectors, offsets = real.vectors, real.offsets
+            source = real if cfg.query_store is None else _store(cfg.query_store, "--query-store")
+            if source.vectors.shape[1] != vectors.shape[1]:
+                raise UserError(f"--query-store: {source.vectors.shape[1]}-d vectors, the "
+                                f"prior's are {vectors.shape[1]}-d")
+            queries = real_queries(cfg, source)
         opts = EngineOptions(
             backend=cfg.backend, device=cfg.device, progress=progress, prune_dims=cfg.prune_dims
         )
@@ -206,7 +249,7 @@ def run_bench(
         engine_s = (time.perf_counter() - t0) / len(queries)
         engine_cpu = (time.process_time() - c0) / len(queries)
         rate = 0.5 * (rate0 + gemm_rate(x_all, vectors, offsets))
-        floor_s = 2.0 * len(x_all) * int(offsets[-1]) * cfg.dim / rate / len(queries)
+        floor_s = 2.0 * x_all.size * int(offsets[-1]) / rate / len(queries)
         n_ref = max(1, min(cfg.reference_queries, len(queries)))
         t0 = time.perf_counter()
         with single_threaded_blas():  # the per-pair loop's best setting, as for the re-rank
@@ -216,7 +259,7 @@ def run_bench(
             ]
         ref_s = (time.perf_counter() - t0) / n_ref
         equal = all(got[i] == ref[i] for i in range(n_ref))
-        frames = int(offsets[-1])
+        frames, episodes, dim = int(offsets[-1]), len(offsets) - 1, int(vectors.shape[1])
         del vectors
     return BenchResult(
         engine_s_per_query=engine_s,
@@ -231,11 +274,11 @@ def run_bench(
         topk_equal=equal,
         reference_queries=n_ref,
         queries=len(queries),
-        episodes=cfg.episodes,
+        episodes=episodes,
         frames=frames,
-        dim=cfg.dim,
+        dim=dim,
         k=cfg.k,
-        prior_bytes=frames * cfg.dim * 4,
+        prior_bytes=frames * dim * 4,
         peak_rss_bytes=_peak_rss(),
     )
 
