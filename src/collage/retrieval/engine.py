@@ -91,9 +91,9 @@ class EngineOptions:
     prune_dims: int | None = None
 
 
-# Measured with `collage bench sdtw` (4,500 episodes, 901k frames, d = 768, 2 cores):
-# 0.60 s per query unpruned, 0.35 s with 64 dimensions, 0.40 s with 128. On small priors
-# the projection's build time is not won back.
+# Measured with `collage bench sdtw` (4,500 episodes, 901k frames, d = 768, 2 cores;
+# docs/retrieval.md): 0.59 s per query unpruned, 0.15 s with 64 dimensions (plus a 2.2 s
+# build). On small priors neither the build nor the per-query scans are won back.
 AUTO_PRUNE_DIMS = 64
 RESCORE_THREADS = min(4, os.cpu_count() or 1)  # float64 re-score pairs in parallel
 AUTO_PRUNE_MIN_FRAMES = 200_000
