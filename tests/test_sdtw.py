@@ -353,6 +353,12 @@ def test_bad_queries() -> None:
         search([col([0, 1])], bad, offsets, 1, None, FAST)
     with pytest.raises(UserError, match="pattern"):
         SDTWParams("itakura")  # type: ignore[arg-type]
+    # the same in a later block of many, whichever thread computed it
+    many = np.tile(col([0, 1, 2, 3]), (20, 1))
+    many[13 * 4 + 2, 0] = np.nan
+    opts = EngineOptions(progress=False, block_bytes=4 * 4 * 2, prune_dims=0)
+    with pytest.raises(UserError, match="episode 13"):
+        search([col([1, 2])], many, np.arange(0, 81, 4), 2, None, opts)
 
 
 @st.composite

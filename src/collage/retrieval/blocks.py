@@ -73,5 +73,8 @@ def map_blocks(
             yield (e0, e1), fn(e0, e1, kernels.PARALLEL)
         return
     with single_threaded_blas(), ThreadPoolExecutor(workers) as pool:
-        done = pool.map(lambda b: fn(b[0], b[1], kernels.SERIAL), blocks)
-        yield from zip(blocks, track(done, total=len(blocks), **bar), strict=True)  # type: ignore[arg-type]
+        try:
+            done = pool.map(lambda b: fn(b[0], b[1], kernels.SERIAL), blocks)
+            yield from zip(blocks, track(done, total=len(blocks), **bar), strict=True)  # type: ignore[arg-type]
+        finally:  # the caller stopped early (e.g. a damaged block): drop the blocks not begun
+            pool.shutdown(cancel_futures=True)
