@@ -207,7 +207,7 @@ def test_blocks_side_by_side_give_the_one_thread_result(pattern: str) -> None:
     arithmetic, same top-k, on the full scan and the pruned path."""
     import numba
 
-    from collage.retrieval import kernels
+    from collage.retrieval import kernels, prune
 
     rng = np.random.default_rng(11)
     vectors, offsets = _prior(rng, 70, 24)
@@ -215,7 +215,7 @@ def test_blocks_side_by_side_give_the_one_thread_result(pattern: str) -> None:
     queries = [q.astype(np.float32) for q in queries]
     params = SDTWParams(pattern)  # type: ignore[arg-type]
     ref = _reference(queries, vectors, offsets, 5, params)
-    found = {}
+    found: dict[tuple[int, object], object] = {}
     old = numba.get_num_threads()
     try:
         for threads in sorted({1, min(3, numba.config.NUMBA_NUM_THREADS)}):
@@ -224,6 +224,11 @@ def test_blocks_side_by_side_give_the_one_thread_result(pattern: str) -> None:
                 opts = EngineOptions(progress=False, prune_dims=dims, block_bytes=24 * 4 * 45)
                 hits = search(queries, vectors, offsets, 5, params, opts)
                 found[threads, dims] = _as_tuples(hits)
+            # a projection built in many blocks of rows
+            proj = prune.build_projection(vectors, offsets, 4, block_rows=50, progress=False)
+            opts = EngineOptions(progress=False, prune_dims=4)
+            hits = search(queries, vectors, offsets, 5, params, opts, projection=proj)
+            found[threads, "built in blocks"] = _as_tuples(hits)
     finally:
         numba.set_num_threads(old)
     assert all(v == ref for v in found.values())

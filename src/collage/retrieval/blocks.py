@@ -61,10 +61,12 @@ def map_blocks(
     desc: str,
     progress: bool,
 ) -> Iterator[tuple[Block, T]]:
-    """(block, fn(e0, e1, kernels)) for every block, in order, with the kernels fn must use.
+    """(block, fn(a, b, kernels)) for every block [a, b) (of episodes, or of rows), in
+    order, with the kernels fn must use.
 
-    fn runs on up to `block_threads()` threads at once; it must not change shared state.
-    At most that many blocks' intermediates (the GEMM's cross-terms) are alive at a time.
+    fn runs on up to `block_threads()` threads at once, so it returns its results rather
+    than writing shared state; at most that many blocks' intermediates (a GEMM's
+    cross-terms) are alive at a time.
     """
     workers = min(len(blocks), block_threads())
     bar = dict(desc=desc, unit="block", disable=not progress, leave=False)

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from collage.progress import track
 from collage.retrieval import kernels
 from collage.retrieval.blocks import episode_blocks, map_blocks
 from collage.retrieval.sdtw import SDTWParams
@@ -76,12 +75,15 @@ def build_projection(
     slack = float(np.sqrt(np.linalg.norm(gram, 2)) - 1.0) + 1e-12
     projected = np.empty((n, dims), dtype=np.float32)
     sq = np.empty(n)
-    for lo in track(
-        range(0, n, block_rows), desc="projection", unit="block", disable=not progress, leave=False
-    ):
-        y = np.ascontiguousarray(vectors[lo : lo + block_rows], dtype=np.float32)
-        projected[lo : lo + len(y)] = y @ basis.T
-        sq[lo : lo + len(y)] = kernels.sqnorms(y)
+
+    def project(lo: int, hi: int, k: kernels.Kernels) -> tuple[np.ndarray, np.ndarray]:
+        y = np.ascontiguousarray(vectors[lo:hi], dtype=np.float32)
+        return y @ basis.T, k.sqnorms(y)
+
+    rows = [(lo, min(n, lo + block_rows)) for lo in range(0, n, block_rows)]
+    for (lo, hi), (yp, yy) in map_blocks(project, rows, desc="projection", progress=progress):
+        projected[lo:hi] = yp
+        sq[lo:hi] = yy
     lengths = np.diff(offsets)
     y_norm_max = np.zeros(len(lengths))
     nonempty = lengths > 0
