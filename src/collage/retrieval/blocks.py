@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
+import numba
 import numpy as np
 
 from collage.progress import track
@@ -47,10 +48,25 @@ def episode_blocks(offsets: np.ndarray, max_rows: int) -> list[Block]:
     return blocks
 
 
+def block_columns(offsets: np.ndarray, e0: int, e1: int) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """Rows [r0, r1) of episodes [e0, e1), and each episode's columns [ep_lo, ep_hi) in them."""
+    r0, r1 = int(offsets[e0]), int(offsets[e1])
+    ep_lo = (offsets[e0:e1] - r0).astype(np.int64)
+    ep_hi = (offsets[e0 + 1 : e1 + 1] - r0).astype(np.int64)
+    return r0, r1, ep_lo, ep_hi
+
+
+def episode_norm_max(sq: np.ndarray, ep_lo: np.ndarray, ep_hi: np.ndarray) -> np.ndarray:
+    """Each episode's largest row norm from its rows' squared norms (0 for an empty one)."""
+    out = np.zeros(len(ep_lo))
+    nonempty = ep_hi > ep_lo
+    if nonempty.any():
+        out[nonempty] = np.sqrt(np.maximum.reduceat(sq, ep_lo[nonempty]))
+    return out
+
+
 def block_threads() -> int:
     """Threads the blocks may use: numba's count for the calling thread (a stage's budget)."""
-    import numba
-
     return max(1, int(numba.get_num_threads()))
 
 

@@ -29,7 +29,13 @@ import numpy as np
 from collage.errors import UserError
 from collage.progress import track
 from collage.retrieval import kernels, prune
-from collage.retrieval.blocks import episode_blocks, map_blocks, single_threaded_blas
+from collage.retrieval.blocks import (
+    block_columns,
+    episode_blocks,
+    episode_norm_max,
+    map_blocks,
+    single_threaded_blas,
+)
 from collage.retrieval.prune import Projection
 from collage.retrieval.sdtw import SDTWParams, sdtw_pair
 
@@ -353,10 +359,8 @@ def _scan(
     blocks = episode_blocks(offsets, max(1, options.block_bytes // row_bytes))
 
     def rows(e0: int, e1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        r0 = int(offsets[e0])
-        y = np.ascontiguousarray(vectors[r0 : int(offsets[e1])], dtype=np.float32)
-        ep_lo = (offsets[e0:e1] - r0).astype(np.int64)
-        return y, ep_lo, (offsets[e0 + 1 : e1 + 1] - r0).astype(np.int64)
+        r0, r1, ep_lo, ep_hi = block_columns(offsets, e0, e1)
+        return np.ascontiguousarray(vectors[r0:r1], dtype=np.float32), ep_lo, ep_hi
 
     def on_cpu(e0: int, e1: int, k: kernels.Kernels) -> tuple[np.ndarray, ...]:
         y, ep_lo, ep_hi = rows(e0, e1)
@@ -366,14 +370,15 @@ def _scan(
             g, xx, yy.astype(np.float32), seg_lo, seg_hi, ep_lo, ep_hi,
             params.pattern_id, params.squared,
         )
-        return c, lo, yy
+        return c, lo, yy, episode_norm_max(yy, ep_lo, ep_hi)
 
     if options.backend == "torch":
         runner = _TorchRunner(x, options.device)
 
         def on_device(e0: int, e1: int) -> tuple[np.ndarray, ...]:
             y, ep_lo, ep_hi = rows(e0, e1)
-            return runner.block(y, seg_lo, seg_hi, ep_lo, ep_hi, params)
+            c, lo, yy = runner.block(y, seg_lo, seg_hi, ep_lo, ep_hi, params)
+            return c, lo, yy, episode_norm_max(yy, ep_lo, ep_hi)
 
         done = (
             ((e0, e1), on_device(e0, e1))
@@ -383,12 +388,9 @@ def _scan(
         )
     else:
         done = map_blocks(on_cpu, blocks, desc="S-DTW", progress=options.progress)
-    for (e0, e1), (c, lo, yy) in done:
+    for (e0, e1), (c, lo, yy, ym) in done:
         _check_block(yy, offsets, int(offsets[e0]))
-        ep_lo = offsets[e0:e1] - offsets[e0]
-        nonempty = np.diff(offsets[e0 : e1 + 1]) > 0
-        if nonempty.any():
-            y_max[e0:e1][nonempty] = np.sqrt(np.maximum.reduceat(yy, ep_lo[nonempty]))
+        y_max[e0:e1] = ym
         costs[:, e0:e1] = c
         low[:, e0:e1] = lo
     return costs, y_max, low

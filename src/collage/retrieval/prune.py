@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from collage.retrieval import kernels
-from collage.retrieval.blocks import episode_blocks, map_blocks
+from collage.retrieval.blocks import block_columns, episode_blocks, episode_norm_max, map_blocks
 from collage.retrieval.sdtw import SDTWParams
 
 log = logging.getLogger(__name__)
@@ -84,11 +84,8 @@ def build_projection(
     for (lo, hi), (yp, yy) in map_blocks(project, rows, desc="projection", progress=progress):
         projected[lo:hi] = yp
         sq[lo:hi] = yy
-    lengths = np.diff(offsets)
-    y_norm_max = np.zeros(len(lengths))
-    nonempty = lengths > 0
-    if nonempty.any():
-        y_norm_max[nonempty] = np.sqrt(np.maximum.reduceat(sq, offsets[:-1][nonempty]))
+    bounds = np.asarray(offsets, dtype=np.int64)
+    y_norm_max = episode_norm_max(sq, bounds[:-1], bounds[1:])
     return Projection(basis, projected, y_norm_max, max(slack, 0.0))
 
 
@@ -156,15 +153,10 @@ def lower_bounds(
     xx32 = xx.astype(np.float32)
 
     def bound(e0: int, e1: int, k: kernels.Kernels) -> np.ndarray:
-        r0, r1 = int(offsets[e0]), int(offsets[e1])
+        r0, r1, ep_lo, ep_hi = block_columns(offsets, e0, e1)
         y = proj.projected[r0:r1]
         yy = k.sqnorms(y)
-        ep_lo = (offsets[e0:e1] - r0).astype(np.int64)
-        ep_hi = (offsets[e0 + 1 : e1 + 1] - r0).astype(np.int64)
-        yp_max = np.zeros(e1 - e0)
-        nonempty = ep_hi > ep_lo
-        if nonempty.any():
-            yp_max[nonempty] = np.sqrt(np.maximum.reduceat(yy, ep_lo[nonempty]))
+        yp_max = episode_norm_max(yy, ep_lo, ep_hi)
         xm, ym = xp_max[:, None], yp_max[None, :]
         s1 = xm + ym
         radius = np.sqrt(2.0 * g32 * xm * ym + 4.0 * _U32 * s1**2) + 2.0 * _U32 * s1
