@@ -4,7 +4,8 @@ A modality is a way to decide which prior data resembles the target: which encod
 family of `collage.features` embeds the data (and its offline default encoder), which
 retrieval kind of `collage.retrieval.kinds` finds matches, and what each episode must
 carry for it to work. The paper's four (visual, motion, shape, language) are fused by
-COLLAGE and NA-Fusion; `br` and `fr` are the per-state baselines' embeddings.
+COLLAGE and NA-Fusion; `br` and `fr` are the per-state baselines' embeddings; `random`
+is the chance level (random prior windows; fuse it to check that the weights see noise).
 
 Beside the modalities live what they are made of: the encoder families (each with its
 default encoder and the episode streams its encoders read) and the needs (what an episode
@@ -134,6 +135,11 @@ _ENTRIES = (
         "fr", "FR", "motion", "fr-vae", "state", ("rgb",), False,
         "FlowRetrieval: optical-flow VAE, nearest prior states",
         method="FlowRetrieval: per-state, optical-flow VAE",
+    ),
+    Modality(
+        "random", "Random", "state", "frame-index", "random", ("state",), False,
+        "random prior windows, as many and as long as S-DTW's per target segment: chance",
+        method="random prior windows as long as the target's segments (the chance level)",
     ),
 )
 

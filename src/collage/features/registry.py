@@ -17,6 +17,7 @@ from typing import Any
 from collage.errors import UserError
 from collage.features.base import Encoder
 from collage.features.baselines import BehaviorRetrievalVAE, FlowRetrievalVAE
+from collage.features.index import FrameIndexEncoder
 from collage.features.language import MiniLMEncoder, OpenAIEncoder
 from collage.features.motion import FlowAEEncoder
 from collage.features.shape import PointNet2Encoder
@@ -33,6 +34,7 @@ _CLASSES: tuple[type[Encoder], ...] = (
     MiniLMEncoder,
     OpenAIEncoder,
     BehaviorRetrievalVAE,
+    FrameIndexEncoder,
 )
 _ENCODERS: dict[tuple[str, str], type[Encoder]] = {(c.modality, c.name): c for c in _CLASSES}
 ENCODERS = MappingProxyType(_ENCODERS)

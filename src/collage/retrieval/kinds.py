@@ -4,6 +4,7 @@ A retrieval kind turns target and prior embeddings into matches:
   sdtw      sub-trajectories: each target segment's best S-DTW matches in the prior (STRAP)
   language  whole demonstrations whose instruction is similar, within a frame budget
   state     per-state nearest neighbours of any target state (BR / FR)
+  random    random prior windows, as many and as long as S-DTW's (the chance level)
 
 `RetrievalOptions` is the experiment config's `[retrieval]` table and the defaults of
 `collage retrieve`'s flags; `retrieve(kind, ...)` is what both the command and the
@@ -148,6 +149,14 @@ def _state(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Ma
     )
 
 
+def _random(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
+    from collage.retrieval.chance import retrieve_random
+
+    return retrieve_random(x.target, x.segments, x.prior, modality=x.modality, k=o.k,
+                           per_segment=o.per_segment, prior_dataset=x.prior_dataset,
+                           notes=notes)
+
+
 _KINDS = (
     RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw,
                   uses_device=True, prunable=True),
@@ -157,6 +166,8 @@ _KINDS = (
     ),
     RetrievalKind("state", "nearest prior states of any target state (BR, FR)", False, False,
                   False, _state, previewed=False),
+    RetrievalKind("random", "random prior windows as long as the target's segments (chance)",
+                  False, True, False, _random),
 )
 RETRIEVAL_KINDS: Mapping[str, RetrievalKind] = MappingProxyType({k.name: k for k in _KINDS})
 

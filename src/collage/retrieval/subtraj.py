@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from collage.errors import UserError
 from collage.features.types import FrameEmbeddings
 from collage.retrieval.engine import EngineOptions, search
@@ -37,31 +39,13 @@ def retrieve_subtrajectories(
     given, receives a line when fewer than k matches came back, or k was below the number
     of segments.
     """
-    if len(target) == 0 or target.vectors.shape[0] == 0:
-        raise UserError("target: no target episodes (empty target embeddings)")
-    if len(prior) == 0:
-        raise UserError("prior: no prior episodes (empty prior embeddings)")
-    if target.per_episode or prior.per_episode:
-        raise UserError(f"{modality}: per-episode embeddings cannot be matched frame by frame")
-    if target.dim != prior.dim:
-        raise UserError(
-            f"{modality}: target embedding dimension {target.dim} does not match the prior's"
-            f" {prior.dim} (target {target.encoder_id!r}, prior {prior.encoder_id!r})"
-        )
-    if not segments:
-        raise UserError("target: no segments to retrieve for")
+    queries = segment_queries(target, segments, prior, modality)
     k_seg = k if per_segment else split_k(k, len(segments))
     if k_seg < 1:
         raise UserError(f"k: must be >= 1, got {k_seg}")
-    queries = []
-    for seg in segments:
-        ep = target.episode(seg.episode)
-        if not 0 <= seg.start < seg.end <= len(ep):
-            raise UserError(f"target segment {seg}: out of range for episode of {len(ep)} frames")
-        queries.append(ep[seg.start : seg.end])
     hits = search(queries, prior.vectors, prior.offsets, k_seg, params, options, projection)
     if notes is not None:
-        notes.extend(_shortfall(k, k_seg, per_segment, [len(h) for h in hits], len(prior)))
+        notes.extend(shortfall_notes(k, k_seg, per_segment, [len(h) for h in hits], len(prior)))
     out: list[Match] = []
     for seg, seg_hits in zip(segments, hits, strict=True):
         for rank, h in enumerate(seg_hits):
@@ -83,7 +67,33 @@ def retrieve_subtrajectories(
     return out
 
 
-def _shortfall(k: int, k_seg: int, per_segment: bool, got: Sequence[int],
+def segment_queries(target: FrameEmbeddings, segments: Sequence[TargetSegment],
+                    prior: FrameEmbeddings, modality: str) -> list[np.ndarray]:
+    """Each target segment's frames, after checking that target, prior and segments can
+    be matched frame by frame (one line for what cannot)."""
+    if len(target) == 0 or target.vectors.shape[0] == 0:
+        raise UserError("target: no target episodes (empty target embeddings)")
+    if len(prior) == 0:
+        raise UserError("prior: no prior episodes (empty prior embeddings)")
+    if target.per_episode or prior.per_episode:
+        raise UserError(f"{modality}: per-episode embeddings cannot be matched frame by frame")
+    if target.dim != prior.dim:
+        raise UserError(
+            f"{modality}: target embedding dimension {target.dim} does not match the prior's"
+            f" {prior.dim} (target {target.encoder_id!r}, prior {prior.encoder_id!r})"
+        )
+    if not segments:
+        raise UserError("target: no segments to retrieve for")
+    queries = []
+    for seg in segments:
+        ep = target.episode(seg.episode)
+        if not 0 <= seg.start < seg.end <= len(ep):
+            raise UserError(f"target segment {seg}: out of range for episode of {len(ep)} frames")
+        queries.append(ep[seg.start : seg.end])
+    return queries
+
+
+def shortfall_notes(k: int, k_seg: int, per_segment: bool, got: Sequence[int],
                n_prior: int) -> list[str]:
     """Lines for a retrieval that returned other than K matches."""
     out = []
