@@ -521,7 +521,8 @@ def test_same_inputs_give_the_same_bytes_in_another_run_folder(tmp_path: Path) -
     runs = []
     for name in ("a", "b/deeper"):
         run_dir = tmp_path / name
-        text = _config(run_dir / "cache", methods=("bc", "visual", "motion"), episodes=1)
+        text = _config(run_dir / "cache", methods=("bc", "visual", "motion", "random"),
+                       episodes=1)
         results, _ = _run(text, run_dir)
         runs.append((run_dir, results))
     (a, res_a), (b, res_b) = runs

@@ -225,3 +225,22 @@ def test_bench_on_a_real_embedding_store(
         assert main(args) == 2, args
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+
+
+def test_retrieve_random_windows(files: dict[str, Path]) -> None:
+    root = files["root"]
+    common = ["retrieve", "--prior", str(files["prior"]), "--target", str(files["target"]),
+              "--cache", str(root / "cache"), "--quiet", "--modality", "random", "--k", "6"]
+    out, again = root / "random.parquet", root / "random-again.parquet"
+    assert main([*common, "--out", str(out), "--retrieved", str(root / "random.hdf5")]) == 0
+    assert main([*common, "--out", str(again)]) == 0
+    matches = read_matches(out)
+    assert matches == read_matches(again)  # seeded by the inputs
+    by_segment: dict[tuple[int, int], list] = {}
+    for m in matches:
+        by_segment.setdefault((m.seg_start, m.seg_end), []).append(m)
+    assert set(by_segment) == {(0, 25), (25, 50)}  # the target's two segments, 6 // 2 each
+    for (a, b), ms in by_segment.items():
+        assert len(ms) == 3 and len({m.episode_key for m in ms}) == 3
+        assert all(m.length == b - a for m in ms)  # every prior episode is longer
+    assert len(open_dataset(root / "random.hdf5")) == 6
