@@ -23,7 +23,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("collage.data",),
     ("collage.integrity", "collage.settings", "collage.progress", "collage.cputime",
      "collage.policy_api", "collage.devices"),
-    ("collage.atomic", "collage.errors"),
+    ("collage.atomic", "collage.errors", "collage.hashing"),
 )
 
 

@@ -40,7 +40,7 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
     from collage.data import open_dataset
     from collage.devices import device_type, is_cuda
     from collage.features import load_encoder
-    from collage.features.base import stable_hash
+    from collage.hashing import stable_hash
 
     device = encoder.device
     if model and Path(model).is_file():

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
 from typing import Any, ClassVar, Self
@@ -20,12 +19,7 @@ import numpy as np
 
 from collage.data.episode import Episode
 from collage.errors import UserError
-
-
-def stable_hash(obj: Any, *, size: int = 16) -> str:
-    """Hex digest of a JSON-serialisable value (keys sorted), for ids and cache keys."""
-    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
-    return hashlib.blake2b(text.encode(), digest_size=size).hexdigest()
+from collage.hashing import stable_hash
 
 
 def select_cameras(

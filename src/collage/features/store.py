@@ -59,8 +59,9 @@ from collage.atomic import (
 )
 from collage.data.episode import Dataset
 from collage.errors import UserError
-from collage.features.base import Encoder, stable_hash
+from collage.features.base import Encoder
 from collage.features.types import FrameEmbeddings
+from collage.hashing import stable_hash
 from collage.integrity import MANIFEST, check_on_open, read_manifest, write_manifest
 
 log = logging.getLogger(__name__)

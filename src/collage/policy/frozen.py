@@ -349,7 +349,7 @@ _VERIFIED: dict[str, set[str]] = {}  # ids already checked against each built en
 def live_encoder(spec: VisualSpec) -> Any:
     """The encoder `spec` names, built once per process; its id must match the checkpoint's."""
     from collage.features import get_encoder
-    from collage.features.base import stable_hash
+    from collage.hashing import stable_hash
 
     key = stable_hash({"name": spec.encoder, "options": spec.options})
     enc = _LIVE.get(key)

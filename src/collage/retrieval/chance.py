@@ -14,8 +14,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from collage.features.base import stable_hash
 from collage.features.types import FrameEmbeddings
+from collage.hashing import stable_hash
 from collage.retrieval.matches import Match, split_k
 from collage.retrieval.segment import TargetSegment
 from collage.retrieval.subtraj import segment_queries, shortfall_notes
