@@ -35,7 +35,7 @@ def retrieve_random(
     """Random prior windows for every target segment; `k`, `per_segment` and `notes` as
     in `retrieve_subtrajectories`. A match's cost is its place in the draw."""
     segment_queries(target, segments, prior, modality)  # the same checks as S-DTW's
-    k_seg = k if per_segment else split_k(k, len(segments))
+    k_seg = split_k(k, len(segments), per_segment=per_segment)
     lengths = np.diff(prior.offsets)
     candidates = np.flatnonzero(lengths > 0)
     prior_id = stable_hash(list(prior.episode_keys))

@@ -51,10 +51,13 @@ class Match:
 COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(Match))
 
 
-def split_k(k_total: int, n_segments: int) -> int:
-    """Per-segment k from a per-modality total, as STRAP does: K // n (at least 1)."""
+def split_k(k_total: int, n_segments: int, *, per_segment: bool = False) -> int:
+    """Per-segment k from a per-modality total, as STRAP does: K // n (at least 1); with
+    `per_segment`, `k_total` already counts per segment."""
     if k_total < 1:
         raise UserError(f"k: must be >= 1, got {k_total}")
+    if per_segment:
+        return k_total
     if n_segments < 1:
         raise UserError("target: no segments to retrieve for")
     k = k_total // n_segments

@@ -40,9 +40,7 @@ def retrieve_subtrajectories(
     of segments.
     """
     queries = segment_queries(target, segments, prior, modality)
-    k_seg = k if per_segment else split_k(k, len(segments))
-    if k_seg < 1:
-        raise UserError(f"k: must be >= 1, got {k_seg}")
+    k_seg = split_k(k, len(segments), per_segment=per_segment)
     hits = search(queries, prior.vectors, prior.offsets, k_seg, params, options, projection)
     if notes is not None:
         notes.extend(shortfall_notes(k, k_seg, per_segment, [len(h) for h in hits], len(prior)))
