@@ -229,10 +229,10 @@ def test_kill_mid_stage_then_resume_gives_the_same_results(
 
 
 def _state(stage_dir: Path) -> dict[str, bytes]:
-    import torch
+    from collage.policy.train import load_checkpoint
 
-    ckpt = torch.load(stage_dir / "policy" / "policy.pt", map_location="cpu", weights_only=False)
-    return {k: v.numpy().tobytes() for k, v in ckpt["model"].items()}
+    ckpt = load_checkpoint(stage_dir / "policy")
+    return {k: v.numpy().tobytes() for k, v in ckpt.model.items()}
 
 
 def test_own_files_as_prior_and_target_without_a_simulator(
@@ -254,7 +254,7 @@ def test_own_files_as_prior_and_target_without_a_simulator(
     # The final policy, and (offline evaluation: on without a simulator) one per fold.
     assert sorted(lab.task for lab in trained) == [
         "door-lock", "door-lock (fold 0)", "door-lock (fold 1)"]
-    assert list((tmp_path / "cache" / "train").glob("*/policy/policy.pt"))
+    assert list((tmp_path / "cache" / "train").glob("*/policy/policy.json"))
     assert sorted((r.method, r.fold) for r in results.offline) == [("bc", 0), ("bc", 1)]
     md, _ = write_report(tmp_path / "r")
     text = md.read_text()
@@ -264,8 +264,7 @@ def test_own_files_as_prior_and_target_without_a_simulator(
 
 def _outcome(cache: Path) -> dict[str, object]:
     """What a run computed, by stage key: matches, weights, policy weights, success."""
-    import torch
-
+    from collage.policy.train import load_checkpoint
     from collage.retrieval import read_matches
 
     out: dict[str, object] = {}
@@ -274,8 +273,8 @@ def _outcome(cache: Path) -> dict[str, object]:
     for folder in sorted((cache / "weigh").glob("[!.]*")):
         out[f"weigh/{folder.name}"] = json.loads((folder / "weights.json").read_text())
     for folder in sorted((cache / "train").glob("[!.]*")):
-        ckpt = torch.load(folder / "policy" / "policy.pt", map_location="cpu", weights_only=False)
-        out[f"train/{folder.name}"] = {k: v.numpy().tobytes() for k, v in ckpt["model"].items()}
+        ckpt = load_checkpoint(folder / "policy")
+        out[f"train/{folder.name}"] = {k: v.numpy().tobytes() for k, v in ckpt.model.items()}
     for folder in sorted((cache / "evaluate").glob("[!.]*")):
         out[f"evaluate/{folder.name}"] = json.loads((folder / "eval.json").read_text())
     return out
@@ -336,11 +335,11 @@ def test_policies_reading_frozen_visual_features(
     done = {e.node.kind for e in events if e.status == "done"}
     assert done == {"reference", "weigh", "train", "evaluate"}  # embeddings were reused
     assert len(results.evaluations) == 2 and len(results.weights) == 1
-    import torch
+    from collage.policy.train import load_checkpoint
 
-    policies = [torch.load(p, map_location="cpu", weights_only=False)
-                for p in (root / "cache" / "train").glob("*/policy/policy.pt")]
-    visual = [p["policy"]["visual"] for p in policies if p["policy"].get("visual")]
+    policies = [load_checkpoint(p.parent)
+                for p in (root / "cache" / "train").glob("*/policy/policy.json")]
+    visual = [p.policy["visual"] for p in policies if p.policy.get("visual")]
     assert len(visual) == 2 and {v["encoder"] for v in visual} == {"efficientnet-lite0"}
 
 

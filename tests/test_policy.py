@@ -203,8 +203,14 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
     }
     chunk = policy([obs], ep.instruction)
     assert chunk.shape == (5, 7) and np.isfinite(chunk).all()
-    with pytest.raises(KeyError, match="robot0_gripper_qpos"):
+    from collage.policy.interface import ObservationError
+
+    with pytest.raises(ObservationError, match="missing key 'robot0_gripper_qpos'"):
         policy([{"ee_pos": ep.ee_pos[0]}], ep.instruction)
+    # the recorded camera resolution is the training data's: another is refused
+    small = {**obs, "image/agentview": ep.cameras["agentview"].rgb[0][:64, :64]}
+    with pytest.raises(ObservationError, match=r"image/agentview.*\(84, 84, 3\), got \(64, 64, 3\)"):
+        policy([small], ep.instruction)
 
 
 def test_retrieved_windows_anchor_on_the_match_and_read_the_padding() -> None:

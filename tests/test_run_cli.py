@@ -124,7 +124,7 @@ def test_collage_runs_on_the_modalities_the_data_has(
     refs = [json.loads(p.read_text())["params"]["modality"]
             for p in (rgb_only / "run" / "cache" / "reference").glob("*/_stage.json")]
     assert sorted(refs) == ["language", "target", "visual"]
-    trained = sorted((rgb_only / "run" / "cache" / "train").glob("*/policy/policy.pt"))
+    trained = sorted((rgb_only / "run" / "cache" / "train").glob("*/policy/policy.json"))
     assert len(trained) == 3
     groups = [json.loads((p.parent / "config.json").read_text())["groups"] for p in trained]
     assert ["visual", "language", "target"] in groups

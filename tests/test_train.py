@@ -52,7 +52,7 @@ def test_resume_after_interruption_matches_an_unbroken_run(tmp_path) -> None:
     broken = tmp_path / "broken"
     with pytest.raises(Interrupt):
         train_final(_run(str(broken)), target, retrieved, on_step=stop_at_6, **kw)
-    assert not (broken / "policy.pt").exists()
+    assert not (broken / "policy.json").exists()
     assert [p.name for p in (broken / "checkpoints").iterdir()] == ["step_00000004.pt"]
     with pytest.raises(UserError, match="resume it"):
         train_final(_run(str(broken)), target, retrieved, resume=False, **kw)
@@ -290,9 +290,9 @@ def test_snapshots_are_the_model_at_their_step(tmp_path) -> None:
     finally:
         train_mod.Trainer.__init__ = real  # type: ignore[method-assign]
     snaps = sorted(p.name for p in (tmp_path / "run" / "snapshots").iterdir())
-    assert snaps == ["step_00000003.pt", "step_00000007.pt"]
+    assert snaps == ["step_00000003", "step_00000007"]
     for step in (3, 7):
-        ckpt = load_checkpoint(tmp_path / "run" / "snapshots" / f"step_{step:08d}.pt")
+        ckpt = load_checkpoint(tmp_path / "run" / "snapshots" / f"step_{step:08d}")
         assert ckpt["step"] == step
         assert all(torch.equal(ckpt["model"][k], seen[step][k]) for k in seen[step])
     final = load_checkpoint(tmp_path / "run")["model"]
@@ -307,7 +307,6 @@ def test_same_data_elsewhere_gives_the_same_bytes(tmp_path) -> None:
     kw = {"text_encoder": hash_text_encoder, "progress": False}
     a = train_final(_run(str(tmp_path / "a" / "deep")), target, retrieved, **kw)
     b = train_final(_run(str(tmp_path / "b")), target, retrieved, **kw)
-    assert a.read_bytes() == b.read_bytes()
-    cfg_a, cfg_b = (p.parent / "config.json" for p in (a, b))
-    assert cfg_a.read_text() == cfg_b.read_text()
-    assert str(tmp_path) not in cfg_a.read_text()
+    for name in ("model.safetensors", "policy.json", "config.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+        assert str(tmp_path) not in (a / name).read_text(errors="replace")

@@ -319,7 +319,7 @@ def test_training_stops_on_a_non_finite_loss_and_writes_no_policy(tmp_path: Path
     with pytest.raises(UserError, match=r"training: loss is nan at step \d+"):
         train_final(run, target, [bad, Dataset(list(bad))], text_encoder=hash_text_encoder,
                     progress=False)
-    assert not (tmp_path / "run" / "policy.pt").exists()
+    assert not (tmp_path / "run" / "policy.json").exists()
 
 
 # --------------------------------------------------------- byte-reproducible outputs
@@ -362,8 +362,9 @@ def test_a_trained_policy_is_byte_reproducible(tmp_path: Path) -> None:
     paths = [train_final(_run(str(tmp_path / name)), target, retrieved,
                          text_encoder=hash_text_encoder, progress=False)
              for name in ("first", "second")]
-    assert sha256(paths[0]) == sha256(paths[1])
-    ckpts = [sorted((p.parent / "checkpoints").glob("*.pt")) for p in paths]
+    for name in ("model.safetensors", "policy.json"):
+        assert sha256(paths[0] / name) == sha256(paths[1] / name)
+    ckpts = [sorted((p / "checkpoints").glob("*.pt")) for p in paths]
     assert [sha256(c) for c in ckpts[0]] == [sha256(c) for c in ckpts[1]]
 
 

@@ -23,9 +23,11 @@ from collage.experiment.config import ExperimentConfig, resolve_path
 from collage.experiment.context import RunContext
 from collage.experiment.executors import Event, make_backend, run_graph
 from collage.experiment.graph import Resources
+from collage.experiment.outputs import publish
 from collage.experiment.planner import Plan, Planner
 from collage.experiment.results import RunResults
 from collage.experiment.store import StageOutput, StageStore
+from collage.policy.catalog import RunOutputs
 
 
 def _now() -> str:
@@ -33,7 +35,8 @@ def _now() -> str:
 
 
 class Runner:
-    """Runs one experiment config into `run_dir` (results.json, previews/, report/): the
+    """Runs one experiment config into `run_dir` (results.json, previews/, report/,
+    policies/ and outputs.json: collage.experiment.outputs): the
     checks (collage.experiment.checks), the graph (planner), an executor, the results
     (collect)."""
 
@@ -57,6 +60,7 @@ class Runner:
         self._checks = DataChecks(self.ctx, self.run_dir, self.store.root)
         self._planner = Planner(self.ctx)
         self._collector = Collector(self.ctx, self.run_dir)
+        self.published: RunOutputs | None = None  # policies/ and outputs.json, after run()
 
     def modalities(self) -> list[str]:
         """Every modality some method's data comes from, in registry order."""
@@ -101,6 +105,7 @@ class Runner:
                             retries=cfg.run.retries)
         results = self.collect(plan, outputs, started, finished=_now())
         results.save(self.run_dir)
+        self.published = publish(plan, outputs, results, self.run_dir)
         return results
 
     def dry_run(self, plan: Plan | None = None) -> list[DryRunRow]:

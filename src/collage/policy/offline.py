@@ -52,7 +52,8 @@ def score_held_out(
     device: str = "cpu",
     batch_size: int = 256,
 ) -> HeldOutScore:
-    """Score the policy in `checkpoint` (a `policy.pt` or snapshot) on `held_out`."""
+    """Score the policy in `checkpoint` (a checkpoint folder: final or snapshot) on
+    `held_out`."""
     from collage.policy.gmm import gmm_log_prob, gmm_mode_mean
     from collage.policy.text import resolve_text_encoder
     from collage.policy.train import PolicySpec, load_checkpoint, make_source, to_torch

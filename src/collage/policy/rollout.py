@@ -45,8 +45,13 @@ class CheckpointPolicy:
         sample: bool = False,
         seed: int = 0,
         text_encoder: TextEncoder | None = None,
+        interface: dict[str, Any] | None = None,
+        path: Path | None = None,
     ) -> None:
         self.spec = spec
+        # What the robot must send (collage.policy.interface); a checkpoint records it.
+        self.interface = interface or {}
+        self.path = path
         visual_cams = spec.visual.cameras if spec.visual is not None else ()
         # The cameras the environment must render: the ResNet's and the visual features'.
         self.cameras: tuple[str, ...] = tuple(dict.fromkeys((*spec.model.cameras, *visual_cams)))
@@ -89,6 +94,20 @@ class CheckpointPolicy:
             model.load_state_dict(self._state)
             self._model = model.to(self.device).eval()
         return self._model
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The checkpoint's interface (JSON-safe): what a robot sends and gets back."""
+        return {**self.interface, "cameras_rendered": list(self.cameras),
+                "action_dim": self.spec.action_dim,
+                "checkpoint": str(self.path) if self.path is not None else None}
+
+    def check_observation(self, obs: Observation) -> None:
+        """Raise `ObservationError` (one line) where `obs` does not match the interface."""
+        from collage.policy.interface import check_observation, minimal_interface
+
+        check_observation(self.interface or minimal_interface(self.spec), obs,
+                          lowdim_width=self.spec.lowdim_dim)
 
     def reset(self) -> None:
         # History comes with each call; what resets is the sampling stream.
@@ -140,13 +159,11 @@ class CheckpointPolicy:
     def __call__(self, history: Sequence[Observation], instruction: str) -> np.ndarray:
         cfg = self.spec.model
         window = self._window(history)
+        for obs in window[-len(history):]:  # the padding repeats one already checked
+            self.check_observation(obs)
         lows = []
         for obs in window:
-            parts = []
-            for key in cfg.obs_keys:
-                if key not in obs:
-                    raise KeyError(f"observation lacks {key!r} (has {sorted(obs)})")
-                parts.append(np.asarray(obs[key], np.float32).reshape(-1))
+            parts = [np.asarray(obs[key], np.float32).reshape(-1) for key in cfg.obs_keys]
             lows.append(np.concatenate(parts) if parts else np.zeros(0, np.float32))
         low = self.spec.norm.obs(np.stack(lows))[None]
         images = {}
@@ -192,18 +209,27 @@ def _picklable(obj: object) -> bool:
 
 
 def load_policy(
-    checkpoint: str | Path,
+    source: str | Path,
     device: str = "cpu",
     *,
+    task: str | None = None,
+    method: str | None = None,
+    seed: int | None = None,
     sample: bool = False,
-    seed: int = 0,
+    sample_seed: int = 0,
     text_encoder: TextEncoder | None = None,
 ) -> CheckpointPolicy:
-    """Load `policy.pt` (or a run folder holding it, or a resume checkpoint) for rollouts."""
+    """Load a policy for rollouts from `source`: an experiment run folder (`task`, `method`
+    and `seed`, the training seed, choose among its policies; one line lists them when
+    several match), a `policies/<task>/<method>-seed<k>` folder, a `collage train --out`
+    folder, a train stage folder or a checkpoint's file. `sample_seed` seeds sampling
+    (`sample=True`)."""
+    from collage.policy.catalog import resolve_policy
+
     if device != "cpu" and not device.startswith("cuda"):
         raise UserError(f"device: must be 'cpu' or 'cuda[:N]', got {device!r}")
-    ckpt = load_checkpoint(checkpoint)
-    spec = PolicySpec.from_dict(ckpt["policy"])
-    return CheckpointPolicy(
-        spec, ckpt["model"], device, sample=sample, seed=seed, text_encoder=text_encoder
-    )
+    ckpt = load_checkpoint(resolve_policy(source, task=task, method=method, seed=seed))
+    spec = PolicySpec.from_dict(ckpt.policy)
+    return CheckpointPolicy(spec, ckpt.model, device, sample=sample, seed=sample_seed,
+                            text_encoder=text_encoder, interface=ckpt.interface,
+                            path=ckpt.path)

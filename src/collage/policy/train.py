@@ -5,7 +5,8 @@ draws a batch, computes loss = NLL(chunk) + l2·||θ||² and takes an Adam step.
 (model, optimizer, sampler, and the torch / numpy / python RNG states) round-trips through
 `state_dict`, so a run interrupted after a checkpoint and resumed ends with the same
 parameters as one that never stopped. `train_final` wires this to datasets on disk: windows,
-weighted sampling by mode, checkpoints, a JSONL metrics log and the final `policy.pt`.
+weighted sampling by mode, resume checkpoints, a JSONL metrics log and the final policy
+(a checkpoint folder: collage.policy.checkpoint).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import torch
 from collage.atomic import atomic_file, check_dir_location, make_dir, save_torch
 from collage.data.episode import Dataset
 from collage.errors import UserError
+from collage.policy import checkpoint as ckpt_format
+from collage.policy.checkpoint import Checkpoint, is_checkpoint
 from collage.policy.config import ModelConfig, OptimConfig, RunConfig, to_dict, warmup_note
 from collage.policy.mixing import MIXINGS
 from collage.policy.model import TransformerGMMPolicy, l2_penalty
@@ -45,7 +48,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = "collage-policy/1"
+# Resume checkpoints (checkpoints/step_*.pt): the trainer's whole state, read back only by
+# the run that wrote them and with torch's weights-only loader (no code runs).
+RESUME_FORMAT = "collage-resume/1"
 
 
 def lr_at(step: int, total: int, cfg: OptimConfig) -> float:
@@ -186,7 +191,7 @@ class Trainer:
             "step": self.step_count,
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-            "numpy_rng": np.random.get_state(legacy=False),
+            "numpy_rng": _numpy_state_plain(np.random.get_state(legacy=False)),
             "python_rng": random.getstate(),
         }
 
@@ -198,7 +203,7 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         if state["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
-        np.random.set_state(state["numpy_rng"])
+        np.random.set_state(_numpy_state_array(state["numpy_rng"]))
         random.setstate(state["python_rng"])
 
 
@@ -395,26 +400,41 @@ def _save_torch(obj: Any, path: Path, overwrite: bool = True) -> None:
     save_torch(obj, path, overwrite=overwrite)  # in memory first: no temp name in the zip
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    p = Path(path)
-    if p.is_dir():
-        p = p / "policy.pt"
-    if not p.exists():
-        raise UserError(f"{path}: no such checkpoint")
+def _numpy_state_plain(state: dict[str, Any]) -> dict[str, Any]:
+    """numpy's legacy RNG state with its key array as a list (weights-only loadable)."""
+    inner = dict(state["state"])
+    inner["key"] = [int(v) for v in inner["key"]]
+    return {**state, "state": inner}
+
+
+def _numpy_state_array(state: dict[str, Any]) -> dict[str, Any]:
+    inner = dict(state["state"])
+    inner["key"] = np.asarray(inner["key"], np.uint32)
+    return {**state, "state": inner}
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """A policy checkpoint folder (collage.policy.checkpoint.load_checkpoint)."""
+    return ckpt_format.load_checkpoint(path)
+
+
+def load_resume_state(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """A resume checkpoint, with torch's weights-only unpickler (tensors and plain data)."""
     try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location=device, weights_only=True)
     except Exception as err:
-        raise UserError(
-            f"{p}: not a readable checkpoint (torch.load failed with {type(err).__name__})"
-        ) from err
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise UserError(f"{p}: not a collage policy checkpoint")
-    return ckpt
+        raise UserError(f"{path}: not a readable resume checkpoint (torch.load failed with "
+                        f"{type(err).__name__}); delete it to restart from the one before"
+                        ) from None
+    if not isinstance(state, dict) or state.get("format") != RESUME_FORMAT:
+        raise UserError(f"{path}: not a {RESUME_FORMAT} checkpoint")
+    return state
 
 
 def snapshot_path(out: Path, step: int) -> Path:
-    """Where `train_final` keeps the model at `step` (a learning curve's checkpoint)."""
-    return out / "snapshots" / f"step_{step:08d}.pt"
+    """The checkpoint folder where `train_final` keeps the model at `step` (a learning
+    curve's point)."""
+    return out / "snapshots" / f"step_{step:08d}"
 
 
 def data_identity(
@@ -447,11 +467,13 @@ def train_final(
     identity: Mapping[str, str] | None = None,
     snapshots: Sequence[int] = (),
 ) -> Path:
-    """Train the final policy into `run.out`; returns the path of `policy.pt`.
+    """Train the final policy into `run.out` (a checkpoint folder once complete:
+    collage.policy.checkpoint); returns that folder.
 
     `identity` names the datasets' content for the resume check (default: their
-    fingerprints); `snapshots`: steps before the last at which the model is also kept, as
-    `snapshots/step_<N>.pt` (loadable like `policy.pt`), for learning curves.
+    fingerprints) and is recorded in the checkpoint's interface; `snapshots`: steps before
+    the last at which the model is also kept, as checkpoint folders
+    `snapshots/step_<N>/`, for learning curves.
 
     An existing output folder with checkpoints of the same configuration is resumed from
     its latest checkpoint (unless `resume` is False, which refuses it instead). A model
@@ -461,14 +483,14 @@ def train_final(
     out = _output_folder(run)
     if bad := sorted(s for s in set(snapshots) if not 0 < s < run.train.steps):
         raise UserError(f"snapshots: step {bad[0]} is not between 0 and train.steps = "
-                        f"{run.train.steps} (the last step is policy.pt itself)")
+                        f"{run.train.steps} (the last step is the final policy itself)")
     features = run_features(run, features)
     if identity is None:
         identity = data_identity(target, retrieved, prior)
     digest = config_digest(run, features.identity() if features is not None else None,
                            identity)
     existing = _checkpoints(out) if out.exists() else []
-    ours = {"config.json", "metrics.jsonl", "checkpoints", "snapshots"}
+    ours = {"config.json", "metrics.jsonl", "checkpoints", "snapshots", ckpt_format.WEIGHTS_FILE}
     if out.exists() and not existing and any(p.name not in ours for p in out.iterdir()):
         raise UserError(f"{out}: exists and is not a training run folder; choose another --out")
     if existing and not resume:
@@ -482,6 +504,7 @@ def train_final(
 
     data, trainer = _trainer(run, target, retrieved, prior, features, text_encoder,
                              text_encoder_name, progress)
+    interface = describe_interface(trainer.spec, target, data.store.instructions, identity)
     make_dir(out)
     if existing:
         _resume(out, trainer, existing[-1], digest)
@@ -494,11 +517,10 @@ def train_final(
                                        "features": features.identity() if features else None},
                                       indent=2))
         (out / "metrics.jsonl").write_text("")  # stopped before its first checkpoint: anew
-    _loop(trainer, run, out, digest, set(snapshots), progress, on_step)
-    final = out / "policy.pt"
-    _save_torch(_policy_file(trainer, digest), final, overwrite=False)
-    log.info("wrote %s", final)
-    return final
+    _loop(trainer, run, out, digest, interface, set(snapshots), progress, on_step)
+    _save_policy(trainer, digest, interface, out)
+    log.info("wrote the policy into %s", out)
+    return out
 
 
 def _output_folder(run: RunConfig) -> Path:
@@ -509,9 +531,9 @@ def _output_folder(run: RunConfig) -> Path:
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, expected the run's output folder (--out)")
     check_dir_location(out)
-    if (out / "policy.pt").exists():
-        raise UserError(f"{out / 'policy.pt'}: already exists (the run is complete; choose "
-                        "another --out)")
+    if is_checkpoint(out):
+        raise UserError(f"{out}: a finished policy already exists there (the run is "
+                        "complete; choose another --out)")
     return out
 
 
@@ -536,7 +558,7 @@ def _trainer(
 
 def _resume(out: Path, trainer: Trainer, checkpoint: Path, digest: str) -> None:
     """Load the latest checkpoint of the same configuration; trim the metrics log to it."""
-    state = torch.load(checkpoint, map_location=trainer.device, weights_only=False)
+    state = load_resume_state(checkpoint, trainer.device)
     if state.get("config_digest") != digest:
         raise UserError(
             f"{out}: its checkpoints come from a different configuration; use a new --out")
@@ -552,19 +574,35 @@ def _resume(out: Path, trainer: Trainer, checkpoint: Path, digest: str) -> None:
         tmp.write_text("".join(line + "\n" for line in kept))
 
 
-def _policy_file(trainer: Trainer, digest: str, *, resumable: bool = False) -> dict[str, Any]:
-    """What a checkpoint holds: the policy (spec and weights), its step and configuration
-    digest, and with `resumable` the trainer's whole state."""
-    doc = {"format": CHECKPOINT_FORMAT, "policy": trainer.spec.to_dict(),
-           "model": trainer.model.state_dict(), "step": trainer.step_count,
-           "config_digest": digest}
-    if resumable:
-        doc["trainer"] = trainer.state_dict()
-    return doc
+def describe_interface(spec: PolicySpec, target: Dataset, instructions: Sequence[str],
+                       identity: Mapping[str, str]) -> dict[str, Any]:
+    """The robot-facing interface recorded in the policy's checkpoints."""
+    from collage.policy.interface import describe
+
+    m = spec.model
+    visual_cams = spec.visual.cameras if spec.visual is not None else ()
+    cameras = tuple(dict.fromkeys((*m.cameras, *visual_cams)))
+    return describe(m.obs_keys, cameras, target, action_chunk=m.action_chunk,
+                    frame_stack=m.frame_stack, instructions=instructions,
+                    training_data=identity)
 
 
-def _loop(trainer: Trainer, run: RunConfig, out: Path, digest: str, snapshots: set[int],
-          progress: bool, on_step: Callable[[dict[str, float]], None] | None) -> None:
+def _save_policy(trainer: Trainer, digest: str, interface: Mapping[str, Any],
+                 folder: Path) -> None:
+    ckpt_format.save_checkpoint(folder, trainer.spec.to_dict(), trainer.model.state_dict(),
+                                step=trainer.step_count, config_digest=digest,
+                                interface=interface)
+
+
+def _resume_file(trainer: Trainer, digest: str) -> dict[str, Any]:
+    """A resume checkpoint: the trainer's whole state, its step and configuration digest."""
+    return {"format": RESUME_FORMAT, "step": trainer.step_count, "config_digest": digest,
+            "trainer": trainer.state_dict()}
+
+
+def _loop(trainer: Trainer, run: RunConfig, out: Path, digest: str,
+          interface: Mapping[str, Any], snapshots: set[int], progress: bool,
+          on_step: Callable[[dict[str, float]], None] | None) -> None:
     """Steps to train.steps: the metrics log, snapshots, rotating resume checkpoints."""
     from collage.progress import bar as progress_bar
 
@@ -581,9 +619,9 @@ def _loop(trainer: Trainer, run: RunConfig, out: Path, digest: str, snapshots: s
                 log_file.flush()
                 bar.set_postfix(loss=f"{m['loss']:.3f}", nll=f"{m['nll']:.3f}")
             if step in snapshots:
-                _save_torch(_policy_file(trainer, digest), snapshot_path(out, step))
+                _save_policy(trainer, digest, interface, snapshot_path(out, step))
             if step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                _save_torch(_policy_file(trainer, digest, resumable=True),
+                _save_torch(_resume_file(trainer, digest),
                             out / "checkpoints" / f"step_{step:08d}.pt")
                 for old in _checkpoints(out)[: -cfg.keep_checkpoints]:
                     old.unlink()

@@ -42,7 +42,7 @@ class Evaluate(Stage):
         from collage.policy.train import snapshot_path
 
         folder = inputs["policy"] / POLICY_DIR
-        path = snapshot_path(folder, self.step) if self.step else folder / "policy.pt"
+        path = snapshot_path(folder, self.step) if self.step else folder
         policy = load_policy(path, device=self.device)
         video = work / VIDEO if self.video else None
         if self.env == "libero":
@@ -83,7 +83,7 @@ class Score(Stage):
         from collage.experiment.stages.policy import frozen_features
         from collage.policy.offline import score_held_out
 
-        score = score_held_out(inputs["policy"] / POLICY_DIR / "policy.pt",
+        score = score_held_out(inputs["policy"] / POLICY_DIR,
                                open_data(inputs["held_out"]),
                                features=frozen_features(inputs), device=self.device)
         write_json(work / OFFLINE, score.to_dict())

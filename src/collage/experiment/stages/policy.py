@@ -108,9 +108,11 @@ def read_weights(stage_dir: Path) -> dict[str, float]:
     return {k: float(v) for k, v in read_json(stage_dir / WEIGHTS)["weights"].items()}
 
 
-@stage("train", version=2, cost=10.0)
+@stage("train", version=3, cost=10.0)
 class Train(Stage):
-    """The final policy of one method and seed; resumes from its own checkpoints.
+    """The final policy of one method and seed (a checkpoint folder, `policy/`:
+    collage.policy.checkpoint); resumes from its own checkpoints. Version 3: safetensors
+    and JSON instead of a torch pickle, snapshots as checkpoint folders.
 
     `snapshots`: steps before the last whose model is kept too (`[eval].at_steps`): a
     learning curve's points are checkpoints of this one training, so every point shares
@@ -129,12 +131,13 @@ class Train(Stage):
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
+        from collage.policy.checkpoint import is_checkpoint
         from collage.policy.config import DataConfig, RunConfig
         from collage.policy.mixing import MIXINGS
         from collage.policy.train import train_final
 
         out = work / POLICY_DIR
-        if (out / "policy.pt").exists():
+        if is_checkpoint(out):
             return  # trained before an interruption; only the stage record was missing
         if out.exists() and not list((out / "checkpoints").glob("step_*.pt")):
             shutil.rmtree(out)  # interrupted before its first checkpoint: start it afresh
