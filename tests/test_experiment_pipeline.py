@@ -168,6 +168,47 @@ def test_every_method_trained_evaluated_and_reported(
     assert html.read_text().count("data:image/png;base64,") == 3
 
 
+def test_every_final_policy_is_at_a_name_with_what_it_came_from(
+    first: tuple[Path, RunResults, list[Event]],
+) -> None:
+    from collage.errors import UserError
+    from collage.policy.catalog import RunOutputs
+    from collage.policy.rollout import load_policy
+
+    root, results, _ = first
+    run = root / "run"
+    outputs = RunOutputs.load(run)
+    assert sorted(p.method for p in outputs.policies) == sorted(ALL)
+    for p in outputs.policies:
+        folder = run / p.checkpoint
+        assert p.checkpoint == f"policies/door-lock/{p.method}-seed0"
+        assert sorted(f.name for f in folder.iterdir()) == ["model.safetensors", "policy.json"]
+        stage_files = Path(p.stage) / "policy"
+        # hard links: the same file as the train stage's, no bytes copied
+        assert p.link == "hardlink"
+        assert os.path.samefile(folder / "policy.json", stage_files / "policy.json")
+        evals = [e for e in results.evaluations if e.method == p.method]
+        assert p.rollouts is not None and p.rollouts["episodes"] == evals[0].episodes
+        lo, hi = p.rollouts["interval_95"]
+        assert lo <= p.rollouts["success_rate"] <= hi
+    collage = outputs.select(method="collage")
+    assert collage.mixing == "weighted"
+    assert {s.name for s in collage.sets} == {"visual", "motion", "shape", "language"}
+    assert all(Path(s.retrieved).is_file() and Path(s.matches).is_file() for s in collage.sets)
+    assert collage.weights == results.weights[0].weights
+    assert outputs.select(method="bc").sets == () and outputs.select(method="bc").weights is None
+    # load_policy takes the experiment's run folder, choosing by task/method/seed
+    policy = load_policy(run, task="door-lock", method="collage", seed=0)
+    assert policy.path == (run / collage.checkpoint).resolve()
+    with pytest.raises(UserError, match=r"4 policies match; choose with --method \(has: "):
+        load_policy(run)
+    with pytest.raises(UserError, match="no policy for method=strap; it has: door-lock/bc-seed0"):
+        load_policy(run, method="strap")
+    md = (run / "report" / "report.md")
+    write_report(run)
+    assert "## Policies" in md.read_text() and "policies/door-lock/collage-seed0" in md.read_text()
+
+
 def test_rerun_reuses_every_stage(first: tuple[Path, RunResults, list[Event]]) -> None:
     root, results, _ = first
     again, events = _run(_config(root / "cache"), root / "run2")

@@ -209,7 +209,8 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
         policy([{"ee_pos": ep.ee_pos[0]}], ep.instruction)
     # the recorded camera resolution is the training data's: another is refused
     small = {**obs, "image/agentview": ep.cameras["agentview"].rgb[0][:64, :64]}
-    with pytest.raises(ObservationError, match=r"image/agentview.*\(84, 84, 3\), got \(64, 64, 3\)"):
+    with pytest.raises(ObservationError,
+                       match=r"image/agentview.*\(84, 84, 3\), got \(64, 64, 3\)"):
         policy([small], ep.instruction)
 
 

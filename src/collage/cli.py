@@ -19,7 +19,8 @@ import click
 from collage import __version__
 from collage.errors import ResumableError, UserError
 
-COMMAND_MODULES = ("data", "generate", "embed", "retrieve", "policy", "experiment", "cache")
+COMMAND_MODULES = ("data", "generate", "embed", "retrieve", "policy", "checkpoint", "experiment",
+                   "cache")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

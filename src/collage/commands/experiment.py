@@ -114,11 +114,28 @@ def run_experiment(
     click.echo("")
     click.echo(f"Success rate (%) — {cfg.run.name}, {len(cfg.run.seeds)} seed(s):")
     click.echo(format_table_text(results))
+    _echo_policies(out, runner)
     if report:
         md, html = write_report(out)
         click.echo(f"\nReport: {html}\n        {md}")
     click.echo(f"Total time: {time.perf_counter() - t0:.0f} s (run folder {out})")
     return out
+
+
+def _echo_policies(out: Path, runner: Any, most: int = 12) -> None:
+    """Where the final policies are (policies/...) and how to use one."""
+    published = runner.published
+    if published is None or not published.policies:
+        return
+    found = published.policies
+    click.echo(f"\nPolicies ({len(found)}; index {out / 'outputs.json'}):")
+    for p in found[:most]:
+        click.echo(f"  {out / p.checkpoint}")
+    if len(found) > most:
+        click.echo(f"  ... and {len(found) - most} more under {out / 'policies'}")
+    first = found[0]
+    click.echo(f"Serve one: collage serve {out} --task {first.task} --method {first.method} "
+               f"--seed {first.seed}")
 
 
 _SET = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE",

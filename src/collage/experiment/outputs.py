@@ -51,33 +51,39 @@ def publish(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults,
         rel = policy_dir(task, method, seed)
         link = _place(out.path / stages.POLICY_DIR, run_dir / rel, (WEIGHTS_FILE, SPEC_FILE))
         found.policies.append(_describe(plan, outputs, results, task, method, seed, node,
-                                        out, rel, link))
+                                        out, rel, link, run_dir))
     found.save(run_dir)
     return found
 
 
 def _describe(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults,
               task: str, method: str, seed: int, node: Any, out: StageOutput, rel: str,
-              link: str) -> PolicyOutput:
+              link: str, run_dir: Path) -> PolicyOutput:
     from collage.experiment.stats import wilson_interval
 
     inputs = dict(node.inputs)
+    run = run_dir.resolve()
 
-    def folder(name: str) -> str | None:
+    def named(path: Path) -> str:
+        # relative to the run folder where the cache is inside it (the folder can move)
+        p = path.resolve()
+        return str(p.relative_to(run)) if p.is_relative_to(run) else str(p)
+
+    def folder(name: str) -> Path | None:
         dep = inputs.get(name)
         done = outputs.get(dep.key) if dep is not None else None
-        return str(done.path) if done is not None else None
+        return done.path if done is not None else None
 
     sets = []
     for name, dep in node.inputs:
         if name.startswith("set:") and dep.key in outputs:
             p = outputs[dep.key].path
-            sets.append(SetOutput(name[4:], str(p), str(p / stages.RETRIEVED),
-                                  str(p / stages.MATCHES)))
+            sets.append(SetOutput(name[4:], named(p), named(p / stages.RETRIEVED),
+                                  named(p / stages.MATCHES)))
     weights = None
     if (w := folder("weights")) is not None:
         weights = {k: float(v) for k, v in
-                   stages.read_json(Path(w) / stages.WEIGHTS)["weights"].items()}
+                   stages.read_json(w / stages.WEIGHTS)["weights"].items()}
     rollouts = None
     evals = [e for e in results.evaluations
              if (e.task, e.method, e.seed) == (task, method, seed)]
@@ -93,11 +99,12 @@ def _describe(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResult
         offline = {"folds": len(folds)}
         for metric in ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk"):
             offline[metric] = sum(getattr(r, metric) for r in folds) / len(folds)
+    target, prior = folder("target"), folder("prior")
     return PolicyOutput(
         task=task, method=method, seed=seed, mixing=node.stage.mixing, checkpoint=rel,
-        link=link, stage=str(out.path), target=folder("target") or "",
-        sets=tuple(sets), prior=folder("prior"), weights=weights, rollouts=rollouts,
-        offline=offline)
+        link=link, stage=named(out.path), target=named(target) if target else "",
+        sets=tuple(sets), prior=named(prior) if prior else None, weights=weights,
+        rollouts=rollouts, offline=offline)
 
 
 def _place(src: Path, dst: Path, files: tuple[str, ...]) -> str:

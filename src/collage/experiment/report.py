@@ -902,6 +902,23 @@ def _stats_notes(results: RunResults, stats: Statistics) -> list[str]:
     return notes
 
 
+POLICIES_CAPTION = (
+    "Each final policy is a checkpoint folder (model.safetensors + policy.json) in the run "
+    "folder; outputs.json lists, per policy, the data and weights it came from and its "
+    "scores. Serve one with `collage serve RUN_DIR --task T --method M --seed S`, export its "
+    "training mixture with `collage export RUN_DIR --task T --method M ...` "
+    "(docs/deploy.md).")
+
+
+def policy_rows(results: RunResults) -> list[list[str]]:
+    return [[p.task, _label(p.method), str(p.seed), p.checkpoint,
+             "hard links into the cache" if p.link == "hardlink" else "copied from the cache"]
+            for p in results.policies]
+
+
+_POLICY_HEADER = ["Task", "Method", "Seed", "Checkpoint (in the run folder)", "Files"]
+
+
 def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
     stats = statistics_of(results)
     table = success_table(results, stats)
@@ -958,6 +975,9 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
     else:
         out += ["No retrieval in this run."]
     out += md_precision(results, statistics_of(results))
+    if results.policies:
+        out += ["", "## Policies", "", POLICIES_CAPTION, "",
+                _md_table(_POLICY_HEADER, policy_rows(results))]
     out += ["", "## Figures", ""]
     for f in figures:
         alt = f.caption.replace("[", "(").replace("]", ")")
@@ -1054,6 +1074,10 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
             parts.append("<ul class='notes'>" + "".join(
                 f"<li>{e(n)}</li>" for n in fallback_notes(results)) + "</ul>")
     parts += html_precision(results, statistics_of(results))
+    if results.policies:
+        parts.append(f"<h2>Policies</h2><p>{e(POLICIES_CAPTION)}</p>")
+        parts.append(_html_table(_POLICY_HEADER,
+                                 [[e(c) for c in r] for r in policy_rows(results)]))
     parts.append("<h2>Figures</h2>")
     for f in figures:
         b64 = base64.b64encode(f.png).decode("ascii")

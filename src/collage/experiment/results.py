@@ -125,6 +125,18 @@ class StageTime:
 
 
 @dataclass(frozen=True)
+class PolicyRef:
+    """Where a final policy is in the run folder (its `policies/...` checkpoint folder;
+    the full record is in outputs.json: collage.experiment.outputs)."""
+
+    task: str
+    method: str
+    seed: int
+    checkpoint: str  # relative to the run folder
+    link: str = "hardlink"  # or "copy": how its files got there
+
+
+@dataclass(frozen=True)
 class TaskWeights:
     """COLLAGE's modality weights for one target task, with the scores behind them."""
 
@@ -232,6 +244,8 @@ class RunResults:
     # retrieval precision against task labels, per target × retrieved set
     # (collage.experiment.precision); empty where no target has relevant prior tasks
     precision: list[SetPrecision] = field(default_factory=list)
+    # the final policies at their names (policies/<task>/<method>-seed<k>), in plan order
+    policies: list[PolicyRef] = field(default_factory=list)
     # collage.experiment.stats over the records above: computed by save() (so results.json
     # carries every number the report shows); None until then, and for files written
     # before statistics were recorded (or by another statistics version).
@@ -269,6 +283,7 @@ class RunResults:
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
                     "precision": [SetPrecision(**{**r, "relevant": tuple(r["relevant"])})
                                   for r in raw.get("precision", [])],
+                    "policies": [PolicyRef(**r) for r in raw.get("policies", [])],
                 }
             )
         except (json.JSONDecodeError, TypeError, KeyError, ValueError, AttributeError) as err:

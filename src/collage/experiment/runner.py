@@ -25,7 +25,7 @@ from collage.experiment.executors import Event, make_backend, run_graph
 from collage.experiment.graph import Resources
 from collage.experiment.outputs import publish
 from collage.experiment.planner import Plan, Planner
-from collage.experiment.results import RunResults
+from collage.experiment.results import PolicyRef, RunResults
 from collage.experiment.store import StageOutput, StageStore
 from collage.policy.catalog import RunOutputs
 
@@ -104,8 +104,10 @@ class Runner:
         outputs = run_graph(plan.graph, self.store, backend, on_event=on_event,
                             retries=cfg.run.retries)
         results = self.collect(plan, outputs, started, finished=_now())
-        results.save(self.run_dir)
         self.published = publish(plan, outputs, results, self.run_dir)
+        results.policies = [PolicyRef(p.task, p.method, p.seed, p.checkpoint, p.link)
+                            for p in self.published.policies]
+        results.save(self.run_dir)
         return results
 
     def dry_run(self, plan: Plan | None = None) -> list[DryRunRow]:

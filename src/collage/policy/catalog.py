@@ -28,14 +28,17 @@ class SetOutput:
     """One retrieved set a policy draws from: its retrieve stage's files."""
 
     name: str
-    stage: str  # the retrieve stage folder (absolute)
+    stage: str  # the retrieve stage folder
     retrieved: str  # retrieved.hdf5 in it
     matches: str  # matches.parquet in it
 
 
 @dataclass(frozen=True)
 class PolicyOutput:
-    """One final policy (task × method × seed) and what it came from."""
+    """One final policy (task × method × seed) and what it came from.
+
+    Folders are relative to the run folder where the cache is inside it, else absolute;
+    `RunOutputs.load` makes them absolute (`checkpoint` stays relative)."""
 
     task: str
     method: str
@@ -43,7 +46,7 @@ class PolicyOutput:
     mixing: str  # collage.policy.mixing
     checkpoint: str  # relative to the run folder: policies/<task>/<method>-seed<k>
     link: str  # "hardlink" or "copy" (how the checkpoint's files got there)
-    stage: str  # the train stage folder (absolute)
+    stage: str  # the train stage folder
     target: str  # the target data stage folder
     sets: tuple[SetOutput, ...] = ()
     prior: str | None = None  # the prior data stage folder (multi-task mixing)
@@ -98,8 +101,16 @@ class RunOutputs:
             raw = json.loads(path.read_text())
             if raw.get("format") != FORMAT:
                 raise ValueError(f"format {raw.get('format')!r}, expected {FORMAT!r}")
-            policies = [PolicyOutput(**{**p, "sets": tuple(SetOutput(**s) for s in p["sets"])})
-                        for p in raw["policies"]]
+            root = Path(run_dir).resolve()
+
+            def at(p: str | None) -> str | None:
+                return p if not p else str(root / p)  # an absolute p stays as it is
+
+            policies = [PolicyOutput(**{
+                **p, "stage": at(p["stage"]), "target": at(p["target"]), "prior": at(p["prior"]),
+                "sets": tuple(SetOutput(s["name"], *(at(s[k]) for k in
+                                                     ("stage", "retrieved", "matches")))
+                              for s in p["sets"])}) for p in raw["policies"]]
             return cls(str(raw["run"]), policies)
         except (json.JSONDecodeError, TypeError, KeyError, ValueError, AttributeError) as err:
             raise UserError(f"{path}: not a valid outputs file ({err})") from None

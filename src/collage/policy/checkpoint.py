@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from collage.atomic import atomic_file, write_json
+from collage.atomic import atomic_dir, atomic_file, write_json
 from collage.errors import UserError
 
 FORMAT = "collage-policy/2"
@@ -128,14 +128,16 @@ def upgrade_legacy(old: str | Path, new: str | Path) -> Path:
     explicitly (`collage policy upgrade`). Its interface is what the old file recorded:
     shapes per key were not, so only their total width is known.
     """
-    from collage.atomic import check_output
+    from collage.atomic import check_dir_location
 
     src, dst = Path(old), Path(new)
     if src.is_dir():
         src = src / LEGACY_FILE
     if not src.is_file():
         raise UserError(f"{old}: no such file")
-    check_output(dst)
+    if dst.exists():
+        raise UserError(f"{dst}: already exists (refusing to overwrite; name a new folder)")
+    check_dir_location(dst.parent, shown=dst)
     try:
         raw = torch.load(src, map_location="cpu", weights_only=False)
     except Exception as err:
@@ -144,10 +146,11 @@ def upgrade_legacy(old: str | Path, new: str | Path) -> Path:
     if not isinstance(raw, dict) or raw.get("format") != LEGACY_FORMAT:
         raise UserError(f"{src}: not a {LEGACY_FORMAT} checkpoint")
     policy = raw["policy"]
-    interface = legacy_interface(policy)
-    return save_checkpoint(dst, policy, raw["model"], step=int(raw.get("step", 0)),
-                           config_digest=str(raw.get("config_digest", "")),
-                           interface=interface)
+    with atomic_dir(dst) as tmp:  # nothing half-written at NEW
+        save_checkpoint(tmp, policy, raw["model"], step=int(raw.get("step", 0)),
+                        config_digest=str(raw.get("config_digest", "")),
+                        interface=legacy_interface(policy))
+    return dst
 
 
 def legacy_interface(policy: Mapping[str, Any]) -> dict[str, Any]:
