@@ -19,7 +19,9 @@ import click
 from collage import __version__
 from collage.errors import ResumableError, UserError
 
-COMMAND_MODULES = ("data", "generate", "embed", "retrieve", "policy", "experiment", "cache")
+COMMAND_MODULES = (
+    "data", "generate", "embed", "retrieve", "policy", "experiment", "cache", "serve",
+)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
