@@ -5,8 +5,12 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.collage-installed
+# openpi's client from PyPI for tests/test_serve.py: it pins numpy<2 (the main venv has 2),
+# and its wheel forgets typing_extensions, so it gets a venv of its own.
+OPENPI_VENV := .venv-openpi
+OPENPI_STAMP := $(OPENPI_VENV)/.installed
 
-.PHONY: demo test lint setup libero clean-venv
+.PHONY: demo test lint setup libero openpi-client clean-venv
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -17,6 +21,13 @@ $(STAMP): pyproject.toml Makefile
 
 setup: $(STAMP)
 
+$(OPENPI_STAMP): Makefile
+	test -x $(OPENPI_VENV)/bin/python || $(PY) -m venv $(OPENPI_VENV)
+	$(OPENPI_VENV)/bin/python -m pip install -q 'openpi-client==0.1.2' typing_extensions
+	touch $(OPENPI_STAMP)
+
+openpi-client: $(OPENPI_STAMP)
+
 # LIBERO beside torch 2.13.0: its own --no-deps install step (a pip extra cannot say
 # --no-deps); seconds when already installed. See docs/libero.md.
 libero: $(STAMP)
@@ -25,7 +36,7 @@ libero: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/collage demo
 
-test: $(STAMP) libero
+test: $(STAMP) libero $(OPENPI_STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
@@ -34,4 +45,4 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(OPENPI_VENV)

@@ -56,8 +56,11 @@ class PolicyClient:
         deadline = time.monotonic() + connect_timeout
         while True:
             try:
-                return connect(self.uri, compression=None, max_size=None,
-                               open_timeout=connect_timeout)
+                ws = connect(self.uri, compression=None, max_size=None,
+                             open_timeout=connect_timeout)
+                # Held past this call, closed by close(): entering it says so (websockets
+                # 17.1 warns about a bare connect(); older ones return self, as here).
+                return ws.__enter__()
             except ConnectionRefusedError:
                 if time.monotonic() >= deadline:
                     raise
