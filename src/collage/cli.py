@@ -19,8 +19,10 @@ import click
 from collage import __version__
 from collage.errors import ResumableError, UserError
 
-COMMAND_MODULES = ("data", "generate", "embed", "retrieve", "policy", "checkpoint", "experiment",
-                   "cache")
+COMMAND_MODULES = (
+    "data", "generate", "embed", "retrieve", "policy", "checkpoint", "experiment", "cache",
+    "serve", "export",
+)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
