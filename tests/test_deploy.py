@@ -85,13 +85,13 @@ def test_wrong_observations_are_refused_naming_the_key(trained: Path) -> None:
     good = _obs(ds)
     assert policy([good], "reach the goal").shape == (5, 2)
     cases = {
-        "missing key 'gripper'": {k: v for k, v in good.items() if k != "gripper"},
+        "missing 'gripper' \\(the policy reads state, gripper, image/front; got image/front, "
+        "state\\)": {k: v for k, v in good.items() if k != "gripper"},
         r"\['state'\]: expected shape \(4,\), got \(3,\)": {**good, "state": good["state"][:3]},
         r"\['state'\]: expected numbers": {**good, "state": np.array(["a", "b", "c", "d"])},
         r"\['gripper'\]: holds NaN": {**good, "gripper": np.array([np.nan], np.float32)},
-        r"missing camera key 'image/front'": {k: v for k, v in good.items()
-                                              if k != "image/front"},
-        r"\['image/front'\]: expected dtype uint8, got float32":
+        r"missing 'image/front'": {k: v for k, v in good.items() if k != "image/front"},
+        r"\['image/front'\]: expected a uint8 image \(16, 16, 3\), got float32":
             {**good, "image/front": good["image/front"].astype(np.float32)},
         r"\['image/front'\]: expected an RGB frame of shape \(16, 16, 3\), got \(32, 32, 3\)":
             {**good, "image/front": np.zeros((32, 32, 3), np.uint8)},

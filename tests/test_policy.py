@@ -205,7 +205,7 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
     assert chunk.shape == (5, 7) and np.isfinite(chunk).all()
     from collage.policy.interface import ObservationError
 
-    with pytest.raises(ObservationError, match="missing key 'robot0_gripper_qpos'"):
+    with pytest.raises(ObservationError, match="missing 'robot0_gripper_qpos', 'object'"):
         policy([{"ee_pos": ep.ee_pos[0]}], ep.instruction)
     # the recorded camera resolution is the training data's: another is refused
     small = {**obs, "image/agentview": ep.cameras["agentview"].rgb[0][:64, :64]}

@@ -127,25 +127,34 @@ def test_malformed_frames_are_protocol_errors(frame: bytes, why: str) -> None:
 
 
 def test_observation_spec_names_key_expected_and_got() -> None:
-    spec = ObservationSpec(("state", "ee_pos"), 7, ("front",), {"state": 4})
+    interface = {"observation_keys": ["state", "ee_pos"],
+                 "observation": {"state": {"shape": [4], "dtype": "float32"},
+                                 "ee_pos": {"shape": [3], "dtype": "float32"}},
+                 "cameras": {"front": {"shape": None, "dtype": "uint8"}}}
+    spec = ObservationSpec(("state", "ee_pos"), 7, ("front",), interface)
+    assert spec.widths == {"state": 4, "ee_pos": 3}
     good = {"state": np.zeros(4, np.float32), "ee_pos": [0.0, 0.0, 0.0],
-            "image/front": np.zeros((8, 8, 3), np.uint8)}
+            "image/front": np.zeros((8, 8, 3), np.uint8), "prompt": "x"}
     assert set(spec.check(good)) == {"state", "ee_pos", "image/front"}
     cases = [
         ({"state": np.zeros(4)}, "missing 'ee_pos', 'image/front'"),
-        ({**good, "state": np.zeros(3)}, "'state' must hold 4 values, got 3"),
-        ({**good, "ee_pos": np.zeros(2)}, r"hold 6 values \(state=4 \+ ee_pos=2\).*7 in total"),
-        ({**good, "ee_pos": np.zeros((1, 3))}, "'ee_pos' must be a vector, got shape"),
-        ({**good, "ee_pos": "abc"}, "'ee_pos' must be a numeric vector, got str"),
-        ({**good, "state": np.full(4, np.nan)}, "'state' holds NaN"),
+        ({**good, "state": np.zeros(3)}, r"\['state'\]: expected shape \(4,\), got \(3,\)"),
+        ({**good, "ee_pos": np.zeros((1, 3))}, r"\['ee_pos'\]: expected shape \(3,\)"),
+        ({**good, "ee_pos": "abc"}, r"\['ee_pos'\]: expected numbers .*got dtype <U3"),
+        ({**good, "state": np.full(4, np.nan)}, r"\['state'\]: holds NaN"),
         ({**good, "image/front": np.zeros((8, 8, 3), np.float32)},
-         r"'image/front' must be a uint8 image \[H, W, 3\], got float32 \[8, 8, 3\]"),
-        ({**good, "image/front": np.zeros((8, 8), np.uint8)}, "got uint8 \\[8, 8\\]"),
+         r"\['image/front'\]: expected a uint8 image \(H, W, 3\), got float32"),
+        ({**good, "image/front": np.zeros((8, 8), np.uint8)}, r"got \(8, 8\)"),
         ([1, 2], "must be a map of names to arrays, got list"),
     ]
     for obs, why in cases:
         with pytest.raises(BadObservation, match=why):
             spec.check(obs)
+    # without per-key shapes (an old checkpoint) the widths are checked by their sum
+    loose = ObservationSpec(("state", "ee_pos"), 7, ("front",),
+                            {**interface, "observation": {}})
+    with pytest.raises(BadObservation, match=r"hold 6 numbers, the policy reads 7"):
+        loose.check({**good, "ee_pos": np.zeros(2)})
     bigger = {**good, "image/front": np.zeros((9, 9, 3), np.uint8)}
     with pytest.raises(BadObservation, match=r"is 9x9x3, the earlier frames .* are 8x8x3"):
         spec.check(bigger, previous=spec.check(good))
@@ -237,8 +246,8 @@ def _raw(port: int) -> Any:
 @pytest.mark.parametrize(("frame", "why"), [
     ({"state": np.zeros(4, np.float32), "prompt": "reach the goal"},
      "bad observation: missing 'ee_pos', 'image/front'"),
-    ("shape", "the low-dim entries hold 6 values (state=3 + ee_pos=3)"),
-    ("float-image", "'image/front' must be a uint8 image [H, W, 3], got float32 [16, 16, 3]"),
+    ("shape", "['state']: expected shape (4,), got (3,)"),
+    ("float-image", "['image/front']: expected a uint8 image (16, 16, 3), got float32"),
     ("unseen-prompt", "instruction 'stack the blocks' was not seen in training"),
     ("bad-reset", "'reset' must be true or false, got str"),
     ([1, 2, 3], "a request must be a map (an observation dict), got list"),

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import inspect
 from typing import Any
 
 import click
@@ -14,14 +13,7 @@ from collage.errors import UserError
 def _load(source: str, device: str, selection: dict[str, Any]) -> Any:
     from collage.policy.rollout import load_policy
 
-    chosen = {k: v for k, v in selection.items() if v is not None}
-    # --task/--method/--seed pick a run of an experiment folder where load_policy knows how
-    # (a load_policy without `task` reads `seed` as its sampling seed: not what --seed means).
-    if chosen and "task" not in inspect.signature(load_policy).parameters:
-        flags = ", ".join(f"--{k}" for k in chosen)
-        raise UserError(f"{flags}: this collage cannot pick a run from an experiment folder "
-                        "yet; pass the run's folder or policy.pt as SOURCE")
-    return load_policy(source, device=device, **chosen)
+    return load_policy(source, device=device, **selection)
 
 
 @click.command("serve")

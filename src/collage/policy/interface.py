@@ -89,44 +89,50 @@ def minimal_interface(spec: Any) -> dict[str, Any]:
 
 def check_observation(interface: Mapping[str, Any], obs: Any, *, lowdim_width: int,
                       where: str = "observation") -> None:
-    """Raise `ObservationError` naming the first key that does not match."""
+    """Raise `ObservationError` naming the first key that does not match (every missing key
+    at once). Low-dim values may be arrays, numbers or lists of numbers."""
     if not isinstance(obs, Mapping):
         raise ObservationError(f"{where}: expected a mapping of key -> array, got "
                                f"{type(obs).__name__}")
-    keys = interface.get("observation_keys") or []
+    keys = list(interface.get("observation_keys") or [])
     shapes = interface.get("observation") or {}
+    cameras = interface.get("cameras") or {}
+    wanted = [*keys, *(IMAGE_PREFIX + c for c in cameras)]
+    if missing := [k for k in wanted if k not in obs]:
+        has = ", ".join(sorted(str(k) for k in obs)) or "nothing"
+        raise ObservationError(f"{where}: missing {', '.join(map(repr, missing))} (the policy "
+                               f"reads {', '.join(wanted)}; got {has})")
     total = 0
     for key in keys:
-        if key not in obs:
-            raise ObservationError(f"{where}: missing key {key!r} (expected "
-                                   f"{_expected(shapes.get(key))}; got keys {sorted(obs)})")
-        arr = np.asarray(obs[key])
+        want = shapes.get(key)
+        try:
+            arr = np.asarray(obs[key])
+        except ValueError as err:  # a ragged list
+            raise ObservationError(f"{where}[{key!r}]: not a numeric array ({err})") from None
         if arr.dtype.kind not in "fiub":
             raise ObservationError(f"{where}[{key!r}]: expected numbers "
-                                   f"({_expected(shapes.get(key))}), got dtype {arr.dtype}")
-        want = shapes.get(key)
+                                   f"({_expected(want)}), got dtype {arr.dtype}")
         if want is not None and want.get("shape") is not None \
                 and list(arr.shape) != list(want["shape"]) \
-                and arr.size != int(np.prod(want["shape"])):
+                and not (arr.ndim <= 1 and arr.size == int(np.prod(want["shape"]))):
             raise ObservationError(f"{where}[{key!r}]: expected shape {tuple(want['shape'])}, "
                                    f"got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             raise ObservationError(f"{where}[{key!r}]: holds NaN or infinity")
         total += arr.size
     if total != lowdim_width:
         raise ObservationError(f"{where}: the low-dim keys {keys} hold {total} numbers, the "
                                f"policy reads {lowdim_width}")
-    for cam, spec in (interface.get("cameras") or {}).items():
+    for cam, spec in cameras.items():
         key = IMAGE_PREFIX + cam
-        if key not in obs:
-            raise ObservationError(f"{where}: missing camera key {key!r} (expected uint8 "
-                                   f"{_shape(spec)}; got keys {sorted(obs)})")
-        arr = np.asarray(obs[key])
-        if arr.dtype != np.uint8:
-            raise ObservationError(f"{where}[{key!r}]: expected dtype uint8, got {arr.dtype}")
+        arr = obs[key]
+        if not isinstance(arr, np.ndarray) or arr.dtype != np.uint8:
+            got = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
+            raise ObservationError(f"{where}[{key!r}]: expected a uint8 image "
+                                   f"{_shape(spec)}, got {got}")
         want = spec.get("shape")
-        if arr.ndim != 3 or arr.shape[2] != 3 or (want is not None
-                                                  and list(arr.shape) != list(want)):
+        if arr.ndim != 3 or arr.shape[2] != 3 or min(arr.shape) == 0 or (
+                want is not None and list(arr.shape) != list(want)):
             raise ObservationError(f"{where}[{key!r}]: expected an RGB frame of shape "
                                    f"{_shape(spec)}, got {arr.shape}")
 

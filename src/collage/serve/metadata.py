@@ -9,7 +9,6 @@ JSON-safe (no numpy), so a client can log or compare it as is.
 
 from __future__ import annotations
 
-import logging
 import sys
 from collections.abc import Mapping
 from pathlib import PurePath
@@ -18,8 +17,6 @@ from typing import Any
 import numpy as np
 
 from collage.serve.observation import PROMPT_KEYS, RESET_KEY, ObservationSpec
-
-log = logging.getLogger(__name__)
 
 PROTOCOL = "openpi-websocket"
 
@@ -50,32 +47,31 @@ def server_metadata(
     obs = ObservationSpec.of(policy)
     # The package's version without importing the top-level package (a layer above).
     version = getattr(sys.modules.get("collage"), "__version__", "unknown")
-    ours: dict[str, Any] = {
-        "server": "collage",
+    # What the policy is (its checkpoint's interface, `policy.metadata`, where it has one;
+    # these figures otherwise) and what this server accepts (always the server's own).
+    described: dict[str, Any] = {
         "collage_version": version,
-        "protocol": PROTOCOL,
         "obs_keys": list(cfg.obs_keys),
         "lowdim_dim": int(spec.lowdim_dim),
         "lowdim_widths": dict(obs.widths),
-        "cameras": list(policy.cameras),
         "image_keys": [f"image/{c}" for c in policy.cameras],
         "image_size": int(cfg.image_size),
         "frame_stack": int(cfg.frame_stack),
         "action_chunk": int(cfg.action_chunk),
         "action_dim": int(spec.action_dim),
-        "instructions": list(spec.instructions),
+        "instructions": sorted(spec.instructions),
+    }
+    served: dict[str, Any] = {
+        "server": "collage",
+        "protocol": PROTOCOL,
         "default_prompt": default_prompt,
         "reset_key": RESET_KEY,
         "prompt_keys": list(PROMPT_KEYS),
         "max_request_bytes": int(max_request_bytes),
     }
     theirs = getattr(policy, "metadata", None)
-    merged = json_safe(theirs) if isinstance(theirs, Mapping) else {}
-    for key, value in ours.items():
-        value = json_safe(value)
-        if key in merged and merged[key] != value:
-            # The server's own figures describe what it accepts; keep those.
-            log.warning("policy metadata %s=%r differs from the server's %r; sending the "
-                        "server's", key, merged[key], value)
-        merged[key] = value
+    merged = json_safe(described)
+    if isinstance(theirs, Mapping):
+        merged.update(json_safe(theirs))
+    merged.update(json_safe(served))
     return merged
