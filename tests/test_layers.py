@@ -16,7 +16,8 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("collage", "collage.cli", "collage.commands"),  # the command line
     ("collage.experiment", "collage.cache_verify"),  # configs, the stage graph, results
-    ("collage.weighting", "collage.envs"),  # reference policies; simulators
+    # reference policies; simulators; the mixture export
+    ("collage.weighting", "collage.envs", "collage.export"),
     ("collage.policy",),
     # the vocabulary (modalities name encoder families and retrieval kinds) and both
     ("collage.modalities", "collage.features", "collage.retrieval"),
