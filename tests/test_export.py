@@ -237,6 +237,16 @@ def test_lerobot_export_reads_back_exactly(data: dict, tmp_path: Path, video: st
     check_provenance(back.episodes, data)
     import pyarrow.parquet as pq
 
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    rgb = np.concatenate([np.asarray(e.cameras["front"].rgb) for e in source_episodes(data)])
+    cam = stats["observation.images.front"]
+    np.testing.assert_allclose(np.ravel(cam["mean"]), rgb.reshape(-1, 3).mean(0) / 255, rtol=1e-9)
+    np.testing.assert_allclose(np.ravel(cam["std"]), rgb.reshape(-1, 3).std(0) / 255, rtol=1e-9)
+    assert cam["count"] == [mix.n_frames] and np.shape(cam["max"]) == (3, 1, 1)
+    act = np.concatenate([e.actions for e in source_episodes(data)]).astype(np.float64)
+    np.testing.assert_allclose(stats["action"]["mean"], act.mean(0), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(stats["action"]["std"], act.std(0), rtol=1e-9)
+    np.testing.assert_array_equal(stats["action"]["min"], act.min(0))
     rows = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     check_provenance([{k.removeprefix("collage/"): v for k, v in r.items()} for r in rows],
                      data)

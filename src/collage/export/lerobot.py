@@ -92,40 +92,34 @@ class _Stats:
                 "mean": self.mean.tolist(), "std": std.tolist(), "count": [self.n]}
 
 
-class _ImageStats(_Stats):
-    """Per-channel statistics of [N, H, W, 3] uint8 frames in [0, 1], shaped (3, 1, 1)."""
+class _ImageStats:
+    """Per-channel statistics of uint8 RGB frames, scaled to [0, 1] and shaped (3, 1, 1) as
+    LeRobot keeps them: exact, from a 256-bin histogram per channel."""
+
+    def __init__(self) -> None:
+        self.hist = np.zeros((3, 256), np.int64)
+        self.frames = 0
 
     def add(self, x: np.ndarray) -> None:
-        f = np.asarray(x).reshape(-1, 3)
-        n = f.shape[0]
-        if n == 0:
-            return
-        s = f.sum(0, dtype=np.float64)
-        ss = np.einsum("ij,ij->j", f.astype(np.float32), f.astype(np.float32),
-                       dtype=np.float64)
-        mean = s / n
-        m2 = ss - n * mean**2
-        lo, hi = f.min(0).astype(np.float64), f.max(0).astype(np.float64)
-        if self.mean is None:
-            self.n, self.mean, self.m2, self.lo, self.hi = n, mean, m2, lo, hi
-            return
-        assert self.m2 is not None and self.lo is not None and self.hi is not None
-        total = self.n + n
-        delta = mean - self.mean
-        self.mean = self.mean + delta * (n / total)
-        self.m2 = self.m2 + m2 + delta**2 * (self.n * n / total)
-        self.lo, self.hi = np.minimum(self.lo, lo), np.maximum(self.hi, hi)
-        self.n = total
+        self.frames += int(x.shape[0])
+        f = np.ascontiguousarray(x, np.uint8).reshape(-1, 3)
+        for c in range(3):
+            self.hist[c] += np.bincount(f[:, c], minlength=256)
 
     def to_dict(self) -> dict[str, list[Any]]:
-        assert self.mean is not None and self.m2 is not None
-        std = np.sqrt(np.maximum(self.m2, 0) / self.n)
+        levels = np.arange(256, dtype=np.float64) / 255.0
+        n = self.hist.sum(1)
+        mean = (self.hist * levels).sum(1) / n
+        var = (self.hist * (levels[None, :] - mean[:, None]) ** 2).sum(1) / n
+        seen = self.hist > 0
+        lo = np.asarray([levels[s].min() for s in seen])
+        hi = np.asarray([levels[s].max() for s in seen])
 
         def shaped(v: np.ndarray) -> list[Any]:
-            return (np.asarray(v) / 255.0).reshape(3, 1, 1).tolist()
+            return np.asarray(v, np.float64).reshape(3, 1, 1).tolist()
 
-        return {"min": shaped(self.lo), "max": shaped(self.hi),  # type: ignore[arg-type]
-                "mean": shaped(self.mean), "std": shaped(std), "count": [self.n]}
+        return {"min": shaped(lo), "max": shaped(hi), "mean": shaped(mean),
+                "std": shaped(np.sqrt(var)), "count": [self.frames]}
 
 
 class _Video:
@@ -137,7 +131,8 @@ class _Video:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.container = av.open(str(path), "w")
         if mode == "lossless":
-            codec, pix_fmt, options = "libx264rgb", "rgb24", {"qp": "0"}
+            # veryfast: half medium's time, 1% larger (lossless either way)
+            codec, pix_fmt, options = "libx264rgb", "rgb24", {"qp": "0", "preset": "veryfast"}
         else:
             if height % 2 or width % 2:
                 raise UserError(f"video mode h264 needs even frame sizes, got {height}x{width} "
@@ -339,7 +334,7 @@ def write_lerobot_mixture(
     where = "export"
     layout: _Layout | None = None
     videos: dict[str, _Video] = {}
-    stats: dict[str, _Stats] = {}
+    stats: dict[str, _Stats | _ImageStats] = {}
     tasks: dict[str, int] = {}
     rows: list[dict[str, Any]] = []
     writer: pq.ParquetWriter | None = None
@@ -433,7 +428,8 @@ def write_lerobot_mixture(
 
 
 def _write_meta(folder: Path, mixture: Mixture, layout: _Layout, fps: int, mode: str,
-                videos: dict[str, _Video], stats: dict[str, _Stats], tasks: dict[str, int],
+                videos: dict[str, _Video], stats: dict[str, _Stats | _ImageStats],
+                tasks: dict[str, int],
                 rows: list[dict[str, Any]]) -> None:
     meta = folder / "meta"
     (meta / "episodes" / "chunk-000").mkdir(parents=True)
