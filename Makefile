@@ -5,12 +5,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.collage-installed
-# openpi's client from PyPI for tests/test_serve.py: it pins numpy<2 (the main venv has 2),
-# and its wheel forgets typing_extensions, so it gets a venv of its own.
-OPENPI_VENV := .venv-openpi
-OPENPI_STAMP := $(OPENPI_VENV)/.installed
 
-.PHONY: demo test lint setup libero openpi-client clean-venv
+.PHONY: demo test lint setup libero interop clean-venv
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,22 +17,54 @@ $(STAMP): pyproject.toml Makefile
 
 setup: $(STAMP)
 
-$(OPENPI_STAMP): Makefile
-	test -x $(OPENPI_VENV)/bin/python || $(PY) -m venv $(OPENPI_VENV)
-	$(OPENPI_VENV)/bin/python -m pip install -q 'openpi-client==0.1.2' typing_extensions
-	touch $(OPENPI_STAMP)
-
-openpi-client: $(OPENPI_STAMP)
-
 # LIBERO beside torch 2.13.0: its own --no-deps install step (a pip extra cannot say
 # --no-deps); seconds when already installed. See docs/libero.md.
 libero: $(STAMP)
 	$(BIN)/python -m collage.envs.libero
 
+# Real clients and readers from PyPI that the tests drive, each where it installs
+# (docs/deploy.md); none is on the project's import path:
+# - robomimic 0.3.0 (tests/test_export.py) with --no-deps into a folder of its own: its
+#   SequenceDataset needs only torch, h5py, numpy, tqdm and termcolor, all in .venv; its
+#   declared torchvision is not installable beside torch 2.13.0;
+# - openpi-client 0.1.2 (tests/test_serve.py) in a venv of its own: it pins numpy<2 and its
+#   wheel forgets typing_extensions;
+# - lerobot-dataset 0.4.4 (tests/test_export.py) in a venv of its own: it pins av, numpy,
+#   packaging and huggingface-hub below the project's and imports torchvision, whose only
+#   builds on PyPI are CUDA ones (torch 2.14.1 + torchvision 0.29.1, ~6 GB, ~2 min).
+# A client that cannot be installed leaves its log in $(INTEROP)/<name>.log and its tests
+# skip naming it; it never fails `make test`.
+INTEROP := $(VENV)/interop
+ROBOMIMIC_STAMP := $(INTEROP)/.robomimic-0.3.0
+OPENPI_STAMP := $(INTEROP)/.openpi-client-0.1.2
+LEROBOT_STAMP := $(INTEROP)/.lerobot-dataset-0.4.4
+
+$(ROBOMIMIC_STAMP): $(STAMP)
+	mkdir -p $(INTEROP)
+	$(BIN)/python -m pip install -q --no-deps --target $(INTEROP)/robomimic-0.3.0 \
+		robomimic==0.3.0 > $(INTEROP)/robomimic.log 2>&1 \
+		&& touch $@ || echo "robomimic 0.3.0 not installed: see $(INTEROP)/robomimic.log"
+
+$(OPENPI_STAMP): $(STAMP)
+	mkdir -p $(INTEROP)
+	(test -x $(INTEROP)/openpi/bin/python || $(PY) -m venv $(INTEROP)/openpi) \
+		&& $(INTEROP)/openpi/bin/python -m pip install -q 'openpi-client==0.1.2' \
+		typing_extensions > $(INTEROP)/openpi.log 2>&1 \
+		&& touch $@ || echo "openpi-client not installed: see $(INTEROP)/openpi.log"
+
+$(LEROBOT_STAMP): $(STAMP)
+	mkdir -p $(INTEROP)
+	(test -x $(INTEROP)/lerobot/bin/python || $(PY) -m venv $(INTEROP)/lerobot) \
+		&& $(INTEROP)/lerobot/bin/python -m pip install -q torch==2.14.1 \
+		torchvision==0.29.1 lerobot-dataset==0.4.4 > $(INTEROP)/lerobot.log 2>&1 \
+		&& touch $@ || echo "lerobot-dataset not installed: see $(INTEROP)/lerobot.log"
+
+interop: $(ROBOMIMIC_STAMP) $(OPENPI_STAMP) $(LEROBOT_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/collage demo
 
-test: $(STAMP) libero $(OPENPI_STAMP)
+test: $(STAMP) libero interop
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
@@ -45,4 +73,4 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 
 clean-venv:
-	rm -rf $(VENV) $(OPENPI_VENV)
+	rm -rf $(VENV)

@@ -519,11 +519,14 @@ def test_non_loopback_subprocess_without_flag_is_refused(policy_path: Path) -> N
 
 def _openpi_python() -> Path:
     """The python of a venv with openpi-client (numpy<2: never the main venv). `make test`
-    builds .venv-openpi; run directly, pytest builds one under the cache folder, or skips
-    (with the reason) when pip cannot install it."""
+    builds .venv/interop/openpi; run directly, pytest builds one under the cache folder, or
+    skips (with the reason) when pip cannot install it."""
     if os.environ.get("COLLAGE_OPENPI_PYTHON"):
         return Path(os.environ["COLLAGE_OPENPI_PYTHON"])
-    for venv in (ROOT / ".venv-openpi",
+    made = ROOT / ".venv" / "interop"
+    if (made / ".openpi-client-0.1.2").exists():
+        return made / "openpi" / "bin" / "python"
+    for venv in (
                  Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
                  / "collage" / "venv-openpi-client-0.1.2"):
         if (venv / ".installed").exists():
@@ -537,7 +540,7 @@ def _openpi_python() -> Path:
     if pip.returncode != 0:
         last = (pip.stderr.strip().splitlines() or ["no output"])[-1]
         pytest.skip(f"could not install {OPENPI_CLIENT} into {venv} ({last}); "
-                    "`make .venv-openpi` builds it")
+                    "`make interop` builds it")
     (venv / ".installed").touch()
     return venv / "bin" / "python"
 
