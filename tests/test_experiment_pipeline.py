@@ -209,6 +209,64 @@ def test_every_final_policy_is_at_a_name_with_what_it_came_from(
     assert "## Policies" in md.read_text() and "policies/door-lock/collage-seed0" in md.read_text()
 
 
+def test_a_run_folder_serves_and_exports_by_task_and_method(
+    first: tuple[Path, RunResults, list[Event]], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import numpy as np
+
+    from collage.cli import main
+    from collage.export import read_export
+    from collage.policy.catalog import RunOutputs
+    from collage.policy.rollout import load_policy
+    from collage.serve.client import PolicyClient
+    from collage.serve.server import PolicyServer, RunningServer
+
+    root, _, _ = first
+    run = root / "run"
+    # the served policy answers what the run's own policy answers in-process
+    policy = load_policy(run, method="collage")
+    target = next(iter((root / "cache" / "generate").glob("*/door-lock.hdf5")))
+    from collage.data import open_dataset
+
+    ep = open_dataset(target)[0]
+    keys = policy.spec.model.obs_keys
+    obs = {k: (ep.ee_pos[0] if k == "ee_pos" else ep.low_dim[k][0]) for k in keys}
+    obs |= {f"image/{c}": np.asarray(ep.cameras[c].rgb[0]) for c in policy.cameras}
+    expected = policy([obs], ep.instruction)
+    with RunningServer(PolicyServer(load_policy(run, method="collage"), port=0),
+                       timeout=60) as running, \
+            PolicyClient("127.0.0.1", running.info.port, timeout=60) as client:
+        assert client.metadata["observation"] == policy.interface["observation"]
+        got = client.infer({**obs, "prompt": ep.instruction, "reset": True})["actions"]
+    np.testing.assert_array_equal(got, expected)
+    # export the weighted mixture COLLAGE trained on, in both formats
+    entry = RunOutputs.load(run).select(method="collage")
+    for fmt in ("robomimic", "lerobot"):
+        out = tmp_path / fmt
+        assert main(["export", str(run), str(out), "--method", "collage", "--format", fmt,
+                     "-q"]) == 0
+        exported = read_export(out)
+        shares: dict[str, float] = {}
+        anchors: dict[str, int] = {}
+        for rec, w in zip(exported.episodes, exported.episode_weights, strict=True):
+            shares[rec["modality"]] = shares.get(rec["modality"], 0.0) + w
+            anchors[rec["modality"]] = (anchors.get(rec["modality"], 0)
+                                        + rec["anchor_end"] - rec["anchor_start"])
+        # COLLAGE's sampling: set f with w_f, then uniform over set_f ∪ D_target
+        assert entry.weights is not None
+        assert set(shares) == {"target", *entry.weights}
+        n_t = anchors["target"]
+        for name, w in entry.weights.items():
+            assert shares[name] == pytest.approx(w * anchors[name] / (anchors[name] + n_t))
+        assert shares["target"] == pytest.approx(
+            sum(w * n_t / (anchors[f] + n_t) for f, w in entry.weights.items()))
+    capsys.readouterr()
+    assert main(["export", str(run), str(tmp_path / "robomimic"), "--method", "collage",
+                 "--format", "robomimic"]) == 2  # never overwritten
+    assert "already exists" in capsys.readouterr().err
+
+
 def test_rerun_reuses_every_stage(first: tuple[Path, RunResults, list[Event]]) -> None:
     root, results, _ = first
     again, events = _run(_config(root / "cache"), root / "run2")

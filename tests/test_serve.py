@@ -170,9 +170,13 @@ def test_served_actions_metadata_history_and_reset_match_in_process(
         meta = client.metadata
         json.dumps(meta)  # JSON-safe as sent
         assert meta["server"] == "collage" and meta["protocol"] == "openpi-websocket"
-        assert meta["obs_keys"] == ["state", "ee_pos"] and meta["cameras"] == ["front"]
+        assert meta["obs_keys"] == ["state", "ee_pos"] and meta["image_keys"] == ["image/front"]
+        # the checkpoint's interface: per-key shapes and the camera's resolution
+        assert meta["observation"] == {"state": {"shape": [4], "dtype": "float32"},
+                                       "ee_pos": {"shape": [3], "dtype": "float32"}}
+        assert meta["cameras"]["front"]["shape"] == [16, 16, 3]
         assert (meta["frame_stack"], meta["action_chunk"], meta["action_dim"]) == (5, 5, 2)
-        assert meta["lowdim_dim"] == 7 and meta["instructions"] == list(INSTRUCTIONS)
+        assert meta["lowdim_dim"] == 7 and meta["instructions"] == sorted(INSTRUCTIONS)
         assert meta["collage_version"] and meta["max_request_bytes"] == 64 * 2**20
 
         ep = episodes[0]
@@ -325,6 +329,7 @@ class GatedPolicy:
         self.inner = inner
         self.spec = inner.spec
         self.cameras = inner.cameras
+        self.interface = inner.interface
         self.gate = threading.Event()
         self.entered = threading.Event()
 

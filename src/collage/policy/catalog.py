@@ -141,8 +141,9 @@ def resolve_policy(source: str | os.PathLike[str], *, task: str | None = None,
                             "outside the run folder")
         return checkpoint_folder(folder)
     if chosen:
-        raise UserError(f"{source}: {', '.join(chosen)} choose among an experiment run "
-                        f"folder's policies, and {source} is not one (no {OUTPUTS_FILE})")
+        raise UserError(f"{source}: not an experiment run folder (no {OUTPUTS_FILE}), so "
+                        f"{', '.join(f'--{k}' for k in chosen)} cannot choose a policy in it "
+                        "(they choose among a run folder's policies)")
     if p.is_dir() and not is_checkpoint(p) and is_checkpoint(p / "policy"):
         return p / "policy"  # a train stage folder of the cache
     return checkpoint_folder(p)

@@ -87,6 +87,24 @@ def minimal_interface(spec: Any) -> dict[str, Any]:
             "cameras": {c: {"shape": None, "dtype": "uint8"} for c in cams}}
 
 
+def blank_observation(interface: Mapping[str, Any], *, lowdim_width: int,
+                      frame_side: int = 64) -> dict[str, np.ndarray]:
+    """An all-zero observation the interface accepts (a server's warm-up call). Without
+    recorded per-key shapes (an old checkpoint) the first key carries the whole width; a
+    camera without a recorded resolution gets `frame_side`² frames."""
+    keys = list(interface.get("observation_keys") or [])
+    shapes = interface.get("observation") or {}
+    obs: dict[str, np.ndarray] = {}
+    for i, key in enumerate(keys):
+        shape = (shapes.get(key) or {}).get("shape")
+        obs[key] = np.zeros(shape if shape is not None else
+                            (lowdim_width if i == 0 else 0,), np.float32)
+    for cam, spec in (interface.get("cameras") or {}).items():
+        obs[IMAGE_PREFIX + cam] = np.zeros(spec.get("shape") or (frame_side, frame_side, 3),
+                                           np.uint8)
+    return obs
+
+
 def check_observation(interface: Mapping[str, Any], obs: Any, *, lowdim_width: int,
                       where: str = "observation") -> None:
     """Raise `ObservationError` naming the first key that does not match (every missing key

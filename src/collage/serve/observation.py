@@ -69,8 +69,8 @@ class ObservationSpec:
         entries = {k: v for k, v in obs.items() if k not in RESERVED_KEYS}
         try:
             check_observation(self.interface, entries, lowdim_width=self.lowdim_dim)
-        except ObservationError as err:
-            raise BadObservation(str(err)) from None
+        except ObservationError as err:  # "bad observation: ..." says it is the observation
+            raise BadObservation(str(err).removeprefix("observation: ")) from None
         out = {k: np.asarray(obs[k]) for k in self.keys}
         for cam in self.cameras:
             key = f"image/{cam}"

@@ -272,15 +272,12 @@ class PolicyServer:
         instruction = self.default_prompt or next(iter(self.instructions), None)
         if instruction is None:
             return 0.0
+        from collage.policy.interface import blank_observation
+
         cfg = self.policy.spec.model
-        obs: dict[str, np.ndarray] = {}
-        # Per-key widths are not recorded: the first key carries them all (the policy
-        # concatenates the keys), the others are empty.
-        for i, key in enumerate(cfg.obs_keys):
-            obs[key] = np.zeros(self.spec.lowdim_dim if i == 0 else 0, np.float32)
         side = getattr(self.policy, "render_size", 0) or cfg.image_size or 64
-        for cam in self.policy.cameras:
-            obs[f"image/{cam}"] = np.zeros((side, side, 3), np.uint8)
+        obs = blank_observation(self.spec.interface, lowdim_width=self.spec.lowdim_dim,
+                                frame_side=side)
         t0 = time.perf_counter()
         self.policy([obs], instruction)
         self.policy.reset()  # the sampling stream and frame cache start fresh
