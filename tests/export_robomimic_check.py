@@ -26,7 +26,7 @@ def main() -> None:
         dataset_keys=("actions", "rewards", "dones"), frame_stack=fs, seq_length=sl,
         pad_frame_stack=True, pad_seq_length=True, load_next_obs=False,
         hdf5_cache_mode=None)
-    # The recipe of docs/deploy-export.md: per-frame weights in ds.demos order.
+    # The recipe of docs/deploy.md: per-frame weights in ds.demos order.
     with h5py.File(path, "r") as f:
         weights = np.concatenate([f[f"data/{d}/sampling_weight"][:] for d in ds.demos])
     sampler = torch.utils.data.WeightedRandomSampler(

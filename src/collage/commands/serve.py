@@ -48,7 +48,7 @@ def serve_command(
     """Serve the policy at SOURCE to robots over openpi's websocket protocol.
 
     Works with openpi-client's WebsocketClientPolicy and collage.serve.client.PolicyClient;
-    see docs/deploy-serve.md. SIGTERM or Ctrl-C finish the calls in flight and exit 0.
+    see docs/deploy.md. SIGTERM or Ctrl-C finish the calls in flight and exit 0.
     """
     from collage.devices import require_device
     from collage.serve.server import PolicyServer, Ready, check_host

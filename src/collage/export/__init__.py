@@ -6,7 +6,7 @@ a robomimic HDF5 file (`mixture.hdf5`) or a LeRobot v3.0 dataset, each frame car
 probability that the method's own sampler draws it as a window anchor, plus
 `collage_export.json` (groups, weights, the sampling recipe, each episode's provenance).
 See `collage.export.mixture` for why the weights and the recipes are exact, and
-docs/deploy-export.md for how to train on the files.
+docs/deploy.md for how to train on the files.
 
 Modules: `mixture` (which datasets, groups, per-frame probabilities), `provenance`,
 `robomimic` and `lerobot` (the writers).

@@ -10,7 +10,7 @@ order), then per demo:
 robomimic's `SequenceDataset` with its default `pad_frame_stack=True, pad_seq_length=True`
 has one sample per frame, demos in numeric order, so sample i is exported frame i: a
 `WeightedRandomSampler` over the concatenated `sampling_weight` arrays reproduces the
-method's draws exactly (docs/deploy-export.md). One file with per-frame weights is the
+method's draws exactly (docs/deploy.md). One file with per-frame weights is the
 exact choice: robomimic ≥ 0.5's multi-dataset weights (`train.data = [{path, weight}]`)
 are uniform over every sample of a file, padding frames included, so they cannot leave a
 retrieved window's padding unanchored, and D_target, shared by every group, would have to

@@ -2,5 +2,5 @@
 
 `protocol`: the msgpack + numpy wire format; `observation`: a received observation checked
 against the policy; `metadata`: what the server sends on connect; `server`: the server;
-`client`: a client for robots without openpi. See docs/deploy-serve.md.
+`client`: a client for robots without openpi. See docs/deploy.md.
 """
