@@ -152,6 +152,9 @@ def test_reads_episodes_tasks_arrays_and_frames(which: str, request: pytest.Fixt
     assert len(ds) == 3
     assert list(ds.lengths()) == LENGTHS
     assert ds.task_counts() == {TASKS[0]: 2, TASKS[1]: 1}
+    # what a policy trained on it records for a robot (collage.policy.interface)
+    assert ds.meta["action_key"] == "action" and ds.meta["action_names"] is None
+    assert ds.meta["fps"] == FPS
     for ep_idx, ep in enumerate(ds):
         n = LENGTHS[ep_idx]
         assert ep.key == f"episode_{ep_idx:06d}"
@@ -252,3 +255,12 @@ def test_damaged_v30_episode_metadata_is_one_line(v30: Path, tmp_path: Path, dam
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
         assert str(meta) in err, err
     assert not (tmp_path / "out.hdf5").exists()
+
+
+def test_action_names_are_read_from_either_form_info_json_uses() -> None:
+    from collage.data.lerobot_reader import _names
+
+    assert _names({"names": ["x", "y"]}) == ("x", "y")
+    assert _names({"names": {"motors": ["shoulder", "elbow"]}}) == ("shoulder", "elbow")
+    assert _names({"names": None}) is None and _names({}) is None
+    assert _names({"names": {"a": ["x"], "b": ["y"]}}) is None  # ambiguous: not guessed

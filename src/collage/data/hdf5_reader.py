@@ -667,6 +667,7 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
         format="robomimic-hdf5",
         meta={
             "files": sorted({r.file for r in records}),
+            "action_key": ", ".join(sorted({r.action_key for r in records})),
             "env_args": env_args,
             "index": episodes,
             "ee_pos": ee_pos_meta(r.ee_meta for r in records),

@@ -85,6 +85,18 @@ class _Layout:
     shapes: dict[str, tuple[int, ...]]  # feature key -> per-step shape from info.json
     reward: str | None = None
     done: str | None = None
+    action_names: tuple[str, ...] | None = None  # info.json's names of the action dimensions
+
+
+def _names(feature: dict[str, Any]) -> tuple[str, ...] | None:
+    """A feature's dimension names: a list, or a dict holding one list (LeRobot writes
+    both); None when absent or of another form."""
+    names = feature.get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and all(isinstance(n, str) for n in names):
+        return tuple(names)
+    return None
 
 
 def _low_dim_name(key: str) -> str:
@@ -194,7 +206,7 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
     reward = next((k for k in REWARD_KEYS if k in features), None)
     done = next((k for k in DONE_KEYS if k in features), None)
     return _Layout(root, version, fps, action, ee, ee_is_state, tuple(sorted(low_dim)), cameras,
-                   shapes, reward, done)
+                   shapes, reward, done, _names(features[action]))
 
 
 def _first_task(tasks: Any) -> str:
@@ -602,6 +614,8 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
         path=str(root),
         format=f"lerobot-{layout.version}",
         meta={"fps": layout.fps, "fps_source": "meta/info.json",
+              "action_key": layout.action,
+              "action_names": list(layout.action_names) if layout.action_names else None,
               "codebase_version": layout.version, "index": episodes,
               "ee_pos": ee_pos_meta([(layout.ee, layout.ee_is_state)]),
               "missing_cameras": sorted({v.camera for r in records for v in r.videos

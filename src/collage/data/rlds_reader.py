@@ -434,6 +434,7 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         path=str(path),
         format="rlds",
         meta={"name": name, "shards": [str(s) for s in shards], "index": episodes,
+              "action_key": plan.action,
               "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),
               "instruction_source": (
                   [f"features {', '.join(plan.instruction)}"] * any(

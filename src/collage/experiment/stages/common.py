@@ -95,6 +95,8 @@ def open_data(folder: Path) -> Dataset:
         out = Dataset([out[i] for i in spec.select], path=spec.name, format=out.format,
                       meta=out.meta)
     out.path = spec.name
+    # how pixels were read: a policy trained on them needs frames the same way up
+    out.meta = {**out.meta, "image_orientation": options.image_orientation}
     return out
 
 
