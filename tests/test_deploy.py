@@ -139,7 +139,7 @@ def test_load_policy_finds_the_checkpoint_from_any_folder(trained: Path, tmp_pat
         resolve_policy(tmp_path / "nowhere")
     with pytest.raises(UserError, match="not a policy checkpoint"):
         resolve_policy(tmp_path)
-    with pytest.raises(UserError, match="not an experiment run folder .* so --task, --method"):
+    with pytest.raises(UserError, match=r"not an experiment run folder .* so --task, --method"):
         resolve_policy(trained, task="x", method="bc")
 
 

@@ -80,15 +80,21 @@ def run_experiment(
     dry_run: bool = False,
     quiet: bool = False,
     until: str | None = None,
+    footer: str = "",
 ) -> Path:
     """Validate, run every stage (with `until`, only the stages of that kind and what they
     need), write the report; return the run folder. Stage lines go to stderr (see
-    `RunView`); `quiet` keeps only failures and the results."""
+    `RunView`); `quiet` keeps only failures and the results; `footer` ends the summary."""
     import sys
 
     from collage.commands.run_view import RunView
     from collage.experiment.config import load_config, parse_config
-    from collage.experiment.report import format_table_text, write_report
+    from collage.experiment.report import (
+        format_curve_text,
+        format_reading_text,
+        format_table_text,
+        write_report,
+    )
     from collage.experiment.runner import Runner
 
     if text is not None:
@@ -114,6 +120,15 @@ def run_experiment(
     click.echo("")
     click.echo(f"Success rate (%) — {cfg.run.name}, {len(cfg.run.seeds)} seed(s):")
     click.echo(format_table_text(results))
+    if curve := format_curve_text(results):
+        click.echo("\nAverage over the targets against training steps (snapshots of the "
+                   "same trainings, [eval].at_steps):")
+        click.echo(curve)
+    if reading := format_reading_text(results):
+        click.echo("")
+        click.echo("\n".join(reading))
+    if footer:
+        click.echo(footer)
     _echo_policies(out, runner)
     if report:
         md, html = write_report(out)
@@ -198,12 +213,12 @@ def demo_command(run_dir: str, executor: str | None, overrides: tuple[str, ...],
     The demo's run folder is its own: a demo config of another version replaces the
     results there (finished stages of the same settings are still reused).
     """
-    from collage.experiment.demo import DEMO_CONFIG
+    from collage.experiment.demo import DEMO_CONFIG, DEMO_EVIDENCE
 
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
     run_experiment(None, run_dir, text=DEMO_CONFIG, overwrite=True, overrides=overrides,
-                   dry_run=dry_run, quiet=quiet)
+                   dry_run=dry_run, quiet=quiet, footer=DEMO_EVIDENCE)
 
 
 commands: list[click.Command] = [run_command, report_command, demo_command]

@@ -11,10 +11,13 @@ DEMO_CONFIG = """\
 # door-lock and door-unlock.
 # Policies read low-dimensional state; images (64x64) feed the visual, motion and
 # shape retrieval encoders. Full benchmark: configs/metaworld-ml45.toml.
+# Trained where the learning curves say retrieval pays (README, "Learning curves on the
+# tier": every fused method is below BC at 600-2,000 steps and COLLAGE+T leads it at
+# 6,000), with the curves' smaller transformer; snapshots at the old 1,000-step budget.
 
 [run]
 name = "demo"
-methods = ["bc", "visual", "na-fusion", "collage"]
+methods = ["bc", "visual", "na-fusion", "collage", "collage-fallback"]
 seeds = [0]
 workers = 2
 
@@ -64,11 +67,28 @@ temperature = 2.0
 [policy]
 profile = "cpu"
 
+# The curves' transformer (embed 64, 2 layers: 63 steps/s against the cpu profile's 23
+# on one quiet core), for every method and the references.
+[policy.model]
+embed_dim = 64
+num_layers = 2
+lowdim_hidden = 64
+
 [policy.train]
-steps = 1000
+steps = 6000
 batch_size = 32
 
 [eval]
 episodes = 20
 max_steps = 300
+at_steps = [1000]
 """
+
+# Printed under the demo's table: what one seed can and cannot say, and where more is.
+DEMO_EVIDENCE = (
+    "One training seed and 20 rollouts per cell: the table shows the pipeline and the "
+    "methods at work, not evidence; a difference whose interval holds 0 is not separated "
+    "from it. The multi-seed evidence (3 seeds x 20 rollouts, 5 targets, learning curves "
+    "to 6,000 steps, a positive and a chance control) is in README.md, \"Learning curves "
+    "and a positive control\"."
+)

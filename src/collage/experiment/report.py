@@ -1141,3 +1141,48 @@ def format_table_text(results: RunResults) -> str:
         f"\n(n = {n_text(results, stats)} per cell; success rate %, mean ± std over seeds "
         f"(population) [{pct} Wilson interval over the pooled rollouts]; * = best in column)"
     )
+
+
+def format_curve_text(results: RunResults) -> str:
+    """The average over tasks against training steps (`[eval].at_steps`), for the
+    terminal; "" for a run without snapshots."""
+    stats = statistics_of(results)
+    if not stats.curve_steps:
+        return ""
+    header = ["Method", *(f"step {s:,}" for s in stats.curve_steps)]
+    rows = [[_label(m), *(fmt_cell(stats.curve_cell(m, AVERAGE, s)) for s in stats.curve_steps)]
+            for m in results.methods
+            if any(stats.curve_cell(m, AVERAGE, s) for s in stats.curve_steps)]
+    widths = [max(len(r[j]) for r in [header, *rows]) for j in range(len(header))]
+    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True))
+             for r in (header, *rows)]
+    return "\n".join(lines)
+
+
+def format_reading_text(results: RunResults) -> list[str]:
+    """What the final table supports, one line per method against BC on the average:
+    the paired difference, its interval (seeds+episodes where there are several seeds,
+    else the rollouts'), whether it separates the two, and a method below BC said so."""
+    stats = statistics_of(results)
+    if "bc" not in results.methods:
+        return []
+    seeds, per = sample_size(results, stats)
+    several = len(seeds) > 1
+    pct = f"{100 * stats.confidence:.0f}%"
+    kind = ("training seeds and rollouts" if several
+            else f"rollouts only: one training seed, {per or 'varying'} rollouts per cell")
+    lines = [f"Against BC on the average (percentage points, paired, {pct} interval over "
+             f"{kind}):"]
+    for m in results.methods:
+        d = stats.difference(m, AVERAGE, reference="bc")
+        if m == "bc" or d is None or d.mean is None:
+            continue
+        lo, hi = (d.seeds_lo, d.seeds_hi) if several else (d.lo, d.hi)
+        sep = d.seeds_excludes_zero if several else d.excludes_zero
+        if lo is None or hi is None:
+            continue
+        where = "above" if d.mean > 0 else "below" if d.mean < 0 else "level with"
+        verdict = (f"{where} BC, separated" if sep
+                   else f"{where} BC, not separated from it (the interval holds 0)")
+        lines.append(f"  {_label(m):<10} {d.mean:+.1f} [{lo:+.1f}, {hi:+.1f}]  {verdict}")
+    return lines if len(lines) > 1 else []
