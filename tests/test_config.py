@@ -24,7 +24,7 @@ MINIMAL = '[run]\nmethods = ["bc", "collage"]\n' + DATA
 
 def test_shipped_configs_parse() -> None:
     demo = load_config(REPO / "configs" / "demo.toml")
-    assert demo.run.methods == ("bc", "visual", "na-fusion", "collage", "collage-fallback")
+    assert demo.run.methods == ("bc", "na-fusion", "collage", "collage-fallback")
     assert demo.data.metaworld is not None and demo.data.metaworld.target_demos == 5
     full = load_config(REPO / "configs" / "metaworld-ml45.toml")
     assert full.data.metaworld is not None and len(full.data.metaworld.prior_tasks) == 45

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from collage.export import FORMATS
+from collage.export.formats import FORMATS, VIDEO_MODES
 
 
 @click.command("export")
@@ -20,7 +20,7 @@ from collage.export import FORMATS
               help="The training seed (the mixture is the same for every seed; any one).")
 @click.option("--format", "fmt", type=click.Choice(FORMATS), required=True,
               help="robomimic: one HDF5 with per-frame weights; lerobot: a v3.0 dataset.")
-@click.option("--video", type=click.Choice(["lossless", "h264", "png"]), default="lossless",
+@click.option("--video", type=click.Choice(VIDEO_MODES), default="lossless",
               show_default=True, help="LeRobot: how camera frames are stored.")
 @click.option("--fps", type=float, default=None,
               help="LeRobot: the frame rate to record (default: the target data's).")
@@ -40,7 +40,12 @@ def export_command(run_dir: str, out: str, task: str | None, method: str | None,
 
     if fps is not None and not (0 < fps < 10_000):
         raise UserError(f"--fps: {fps:g} is not a frame rate (0 < fps < 10000)")
-    entry = RunOutputs.load(run_dir).select(task, method, seed, where=run_dir)
+    outputs = RunOutputs.load(run_dir)
+    same = [p for p in outputs.policies if (task is None or p.task == task)
+            and (method is None or p.method == method) and (seed is None or p.seed == seed)]
+    # Seeds train on one mixture: several seeds of one task and method are one answer.
+    entry = (same[0] if same and len({(p.task, p.method) for p in same}) == 1
+             else outputs.select(task, method, seed, where=run_dir))
     missing = [p for p in (entry.target, *(s.retrieved for s in entry.sets),
                            *((entry.prior,) if entry.prior else ())) if not Path(p).exists()]
     if missing:

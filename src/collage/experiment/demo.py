@@ -17,7 +17,9 @@ DEMO_CONFIG = """\
 
 [run]
 name = "demo"
-methods = ["bc", "visual", "na-fusion", "collage", "collage-fallback"]
+# BC, uniform fusion (what the weights must beat), COLLAGE and COLLAGE+T: a fifth method
+# (Visual, STRAP) would take the demo past 15 minutes on 2 cores; its curve is in README.
+methods = ["bc", "na-fusion", "collage", "collage-fallback"]
 seeds = [0]
 workers = 2
 

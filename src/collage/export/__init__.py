@@ -26,6 +26,7 @@ import numpy as np
 
 from collage.atomic import atomic_dir, check_dir_location, dumps_json
 from collage.errors import UserError
+from collage.export.formats import FORMATS, VIDEO_MODES
 from collage.export.mixture import TARGET, Mixture, plan_mixture
 from collage.export.provenance import EpisodeProvenance, ProvenanceBuilder
 
@@ -35,7 +36,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-FORMATS: tuple[str, ...] = ("robomimic", "lerobot")
 RECIPE_FILE = "collage_export.json"
 EXPORT_VERSION = 1
 DEFAULT_FPS = 20.0  # robosuite's control frequency, when neither fps= nor the target says
@@ -153,8 +153,6 @@ def export_mixture(
 
     `out` must not exist; it appears complete or not at all.
     """
-    from collage.export.lerobot import VIDEO_MODES
-
     t0 = time.perf_counter()
     if fmt not in FORMATS:
         raise UserError(f"format {fmt!r}: unknown (choices: {', '.join(FORMATS)})")

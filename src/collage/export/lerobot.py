@@ -37,6 +37,7 @@ import pyarrow.parquet as pq
 
 from collage.data.episode import Episode
 from collage.errors import UserError
+from collage.export.formats import VIDEO_MODES
 from collage.export.mixture import Mixture
 from collage.export.provenance import EpisodeProvenance, ProvenanceBuilder
 
@@ -46,7 +47,6 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 WEIGHT_KEY = "sampling_weight"
 VideoMode = Literal["lossless", "h264", "png"]
-VIDEO_MODES: tuple[str, ...] = ("lossless", "h264", "png")
 GOP = 2  # LeRobot's own choice: random access decodes at most one extra frame
 ROW_GROUP_FRAMES = 50_000
 
