@@ -58,7 +58,7 @@ def summary_of(stdout: str) -> str:
         raise SystemExit("readme_demo: the output holds no success table (did the demo fail?)")
     end = next((i for i in range(start, len(lines)) if lines[i].startswith(LAST_BEFORE)),
                len(lines))
-    return "\n".join(lines[start:end]).strip()
+    return "\n".join(line.rstrip() for line in lines[start:end]).strip()
 
 
 def block(summary: str, wall: float, install: float | None) -> str:
