@@ -264,3 +264,12 @@ def test_action_names_are_read_from_either_form_info_json_uses() -> None:
     assert _names({"names": {"motors": ["shoulder", "elbow"]}}) == ("shoulder", "elbow")
     assert _names({"names": None}) is None and _names({}) is None
     assert _names({"names": {"a": ["x"], "b": ["y"]}}) is None  # ambiguous: not guessed
+
+
+def test_the_robot_type_is_the_datasets_embodiment(tmp_path: Path) -> None:
+    root = make_v21(tmp_path / "robot")
+    assert open_dataset(root).meta["embodiment"] == ""  # info.json without robot_type
+    info = json.loads((root / "meta/info.json").read_text())
+    info["robot_type"] = "so100"
+    (root / "meta/info.json").write_text(json.dumps(info))
+    assert open_dataset(root).meta["embodiment"] == "so100"

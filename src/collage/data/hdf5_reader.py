@@ -627,6 +627,14 @@ def _masks_of(records: Sequence[_DemoRecord]) -> dict[str, list[int]]:
     return out
 
 
+def robots_of(env_args: dict[str, Any] | None) -> str:
+    """robosuite's robot(s) from robomimic's `env_args` ("Panda"), or ""."""
+    robots = ((env_args or {}).get("env_kwargs") or {}).get("robots")
+    if isinstance(robots, str):
+        return robots
+    return ", ".join(r for r in robots if isinstance(r, str)) if isinstance(robots, list) else ""
+
+
 def control_fps(env_args: dict[str, Any] | None) -> float | None:
     """robosuite's control frequency from robomimic's `env_args`, or None."""
     freq = ((env_args or {}).get("env_kwargs") or {}).get("control_freq")
@@ -669,6 +677,7 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             "files": sorted({r.file for r in records}),
             "action_key": ", ".join(sorted({r.action_key for r in records})),
             "env_args": env_args,
+            "embodiment": robots_of(env_args),
             "index": episodes,
             "ee_pos": ee_pos_meta(r.ee_meta for r in records),
             "instruction_source": sorted({r.instruction_source for r in records}),

@@ -617,6 +617,8 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
               "action_key": layout.action,
               "action_names": list(layout.action_names) if layout.action_names else None,
               "codebase_version": layout.version, "index": episodes,
+              # the robot, so a report can tell data of another embodiment apart
+              "embodiment": rt if isinstance(rt := info.get("robot_type"), str) else "",
               "ee_pos": ee_pos_meta([(layout.ee, layout.ee_is_state)]),
               "missing_cameras": sorted({v.camera for r in records for v in r.videos
                                          if v.missing}),

@@ -433,7 +433,9 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         episodes,
         path=str(path),
         format="rlds",
-        meta={"name": name, "shards": [str(s) for s in shards], "index": episodes,
+        # RLDS datasets name no robot: an Open X-Embodiment builder is one robot's data
+        meta={"name": name, "embodiment": name, "shards": [str(s) for s in shards],
+              "index": episodes,
               "action_key": plan.action,
               "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),
               "instruction_source": (

@@ -141,7 +141,20 @@ def concat_datasets(parts: Sequence[Dataset], name: str) -> Dataset:
     if len(parts) == 1:
         return parts[0]
     prefixes = [f"{i}:" for i in range(len(parts))]
-    return Dataset(_Concat(parts, prefixes), path=name, format="concat")
+    # each part's name and robot: an episode key's prefix says which part it is in
+    parts_meta = [{"prefix": pre, "path": p.path, "embodiment": p.meta.get("embodiment", "")}
+                  for pre, p in zip(prefixes, parts, strict=True)]
+    return Dataset(_Concat(parts, prefixes), path=name, format="concat",
+                   meta={"parts": parts_meta})
+
+
+def dataset_parts(ds: Dataset) -> list[dict[str, str]]:
+    """The datasets `ds` is made of (`concat_datasets`), each as {prefix, path,
+    embodiment}: one, with no prefix, for a dataset of one path."""
+    parts = ds.meta.get("parts")
+    if isinstance(parts, list) and parts:
+        return parts
+    return [{"prefix": "", "path": ds.path, "embodiment": ds.meta.get("embodiment", "")}]
 
 
 def first_episodes(ds: Dataset, n: int) -> Dataset:
