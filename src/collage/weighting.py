@@ -57,6 +57,30 @@ def softmax_weights(scores: Sequence[float], temperature: float) -> np.ndarray:
     return e / e.sum()
 
 
+SPREAD_LARGEST = 0.6  # the largest weight `temperature_for` aims at: one set ahead, not alone
+
+
+def temperature_for(scores: Sequence[float], largest: float = SPREAD_LARGEST) -> float | None:
+    """The T at which softmax(S / T)'s largest weight is `largest` (between 1/k and 1):
+    the largest weight falls monotonically from 1 to 1/k as T grows, so bisect on log T.
+    None when no T gives it (fewer than 2 scores, all equal, or best ones tied)."""
+    s = np.asarray(scores, dtype=np.float64)
+    if s.size < 2 or not 1 / s.size < largest < 1:
+        return None
+    top = s == s.max()
+    if top.all() or 1 / top.sum() <= largest:  # tied best sets share the weight at any T
+        return None
+    gap, spread = float(s.max() - s[~top].max()), float(s.max() - s.min())
+    lo, hi = np.log(gap) - 8, np.log(spread) + 12  # w_max ≈ 1 / ties at lo, ≈ 1/k at hi
+    for _ in range(80):
+        mid = (lo + hi) / 2
+        if softmax_weights(s, float(np.exp(mid))).max() > largest:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp((lo + hi) / 2))
+
+
 @dataclass
 class ReferenceJob:
     """Everything one reference training needs, picklable for a worker process."""
