@@ -15,6 +15,7 @@ from collage.experiment.results import EvalRecord, RunResults, TaskWeights
 from collage.experiment.stats import (
     _MEMO,
     AVERAGE,
+    VERSION,
     Sample,
     Statistics,
     average_ranks,
@@ -299,7 +300,7 @@ def test_statistics_roundtrip_through_results_json(tmp_path: Path) -> None:
     results = run(evals, seeds=(0, 1))
     results.save(tmp_path)
     raw = json.loads((tmp_path / "results.json").read_text())
-    assert raw["statistics"]["version"] == 2 and raw["statistics"]["bootstrap_seed"] == 0
+    assert raw["statistics"]["version"] == VERSION and raw["statistics"]["bootstrap_seed"] == 0
     assert raw["evaluations"][0]["successes"] == [True, True, False, True]
     assert raw["evaluations"][0]["start_seeds"] == [1000, 1001, 1002, 1003]
     loaded = RunResults.load(tmp_path)
@@ -353,7 +354,7 @@ def test_statistics_of_another_version_are_recomputed_and_malformed_ones_refused
     raw["statistics"]["version"] = 0
     path.write_text(json.dumps(raw))
     assert RunResults.load(tmp_path).statistics is None  # the report computes them anew
-    raw["statistics"] = {"version": 2, "cells": [{"method": "bc"}]}
+    raw["statistics"] = {"version": VERSION, "cells": [{"method": "bc"}]}
     path.write_text(json.dumps(raw))
     with pytest.raises(UserError, match="not a valid results file"):
         RunResults.load(tmp_path)

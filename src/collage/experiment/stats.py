@@ -28,10 +28,17 @@ change when a method is added to or removed from the run.
   the training's snapshots (`RunResults.curve`). Every point is a checkpoint of one
   training whose learning-rate schedule spans all its steps, not a shorter run.
 - **spearman**: per task, Spearman's ρ between COLLAGE's modality weights and the success
-  rates of the single-modality methods (average ranks for ties); undefined (None), not 0,
-  when fewer than 3 modalities pair up or either side is constant. **precision_ranks**:
-  the same ρ between the weights and each modality's retrieval precision
-  (`RunResults.precision`, collage.experiment.precision).
+  rates of the single-modality methods (average ranks for ties), or, on a task without
+  their rollouts, their held-out log-likelihoods (offline evaluation); undefined (None),
+  not 0, when fewer than 3 modalities pair up or either side is constant.
+  **precision_ranks**: the same ρ between the weights and each modality's retrieval
+  precision (`RunResults.precision`, collage.experiment.precision).
+- **rankings** / **ranking_differences**: per task and on AVERAGE, the methods best first
+  by the score the run has (rollout success; without rollouts the held-out
+  log-likelihood, `RANK_OFFLINE`), and the paired difference best − each other method
+  with both intervals; a method whose deciding interval (seeds+episodes or seeds+folds
+  with several training seeds, else episodes or folds) holds 0, or that cannot be paired,
+  is not separated from the best.
 
 The paired statistics are generic over records of (task, method, seed, unit) → value
 (`Sample`): rollout successes here, and any other per-unit score (e.g. held-out
@@ -61,7 +68,7 @@ from collage.experiment.methods import METHODS
 if TYPE_CHECKING:  # records are read, never made, here: results.py builds on this module
     from collage.experiment.results import EvalRecord, RunResults
 
-VERSION = 2
+VERSION = 3  # 3: rankings (which method to deploy) and ρ against offline scores
 # The scores of an OfflineRecord (collage.policy.offline): log-likelihoods in raw action
 # units (higher is better) and squared action errors (lower is better).
 OFFLINE_METRICS = ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk")
@@ -143,6 +150,9 @@ class WeightRank:
     success: tuple[float, ...]  # percent, mean over seeds of the method of that modality
     rho: float | None
     note: str = ""
+    # what `success` holds: "success" (rollouts, percent) or the offline metric (a task
+    # without single-modality rollouts: their held-out log-likelihoods)
+    score: str = "success"
 
 
 @dataclass(frozen=True)
@@ -198,6 +208,35 @@ class OfflineValidity:
 
 
 @dataclass(frozen=True)
+class RankDifference(PairedDifference):
+    """best − `other` on one task (or AVERAGE): `reference` is the best method, `score`
+    the ranking's ("success": percentage points; else an offline metric, its units)."""
+
+    score: str = ""
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """The methods on one task (or AVERAGE) by `score`, best first: which to deploy.
+
+    means/los/his: each method's score and its interval (success: seeds+episodes with
+    several seeds, else Wilson; offline: seeds+folds). `within`: the methods not separated
+    from `best` (the deciding interval of best − method holds 0, or they cannot be
+    paired: `unpaired`), in rank order."""
+
+    task: str
+    score: str  # "success" or an OFFLINE_METRICS name
+    interval: str  # the interval of the differences that decides: "seeds+episodes", ...
+    methods: tuple[str, ...]
+    means: tuple[float, ...]
+    los: tuple[float | None, ...]
+    his: tuple[float | None, ...]
+    best: str
+    within: tuple[str, ...] = ()
+    unpaired: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class Statistics:
     version: int
     confidence: float
@@ -221,6 +260,17 @@ class Statistics:
     offline: tuple[OfflineCell, ...] = ()
     offline_differences: tuple[OfflineDifference, ...] = ()
     offline_validity: tuple[OfflineValidity, ...] = ()
+    rankings: tuple[Ranking, ...] = ()
+    ranking_differences: tuple[RankDifference, ...] = ()
+
+    def ranking(self, task: str) -> Ranking | None:
+        return next((r for r in self.rankings if r.task == task), None)
+
+    def ranking_difference(self, other: str, task: str) -> RankDifference | None:
+        """best − `other` on `task` (None for the best itself)."""
+        r = self.ranking(task)
+        return next((d for d in self.ranking_differences if r is not None
+                     and d.reference == r.best and d.other == other and d.task == task), None)
 
     def cell(self, method: str, task: str) -> CellStats | None:
         return next((c for c in self.cells if c.method == method and c.task == task), None)
@@ -275,6 +325,9 @@ class Statistics:
                 "offline_differences": rows(OfflineDifference,
                                             raw.get("offline_differences", [])),
                 "offline_validity": rows(OfflineValidity, raw.get("offline_validity", [])),
+                "rankings": rows(Ranking, raw.get("rankings", [])),
+                "ranking_differences": rows(RankDifference,
+                                            raw.get("ranking_differences", [])),
             }
         )
 
@@ -719,7 +772,10 @@ def single_modality_method(modality: str, methods: Sequence[str]) -> str | None:
     return None
 
 
-def _spearman(results: RunResults, cells: Sequence[CellStats]) -> list[WeightRank]:
+def _spearman(results: RunResults, cells: Sequence[CellStats],
+              offline: Sequence[OfflineCell] = ()) -> list[WeightRank]:
+    """Per task, the weights against the single-modality methods' success, or, where none
+    of them has rollouts on the task, their held-out `RANK_OFFLINE` score."""
     out: list[WeightRank] = []
     methods = list(results.methods)
     for t in results.tasks:
@@ -729,18 +785,24 @@ def _spearman(results: RunResults, cells: Sequence[CellStats]) -> list[WeightRan
         mods: list[str] = []
         for w in rows:
             mods += [m for m in w.weights if m not in mods]
+        method_of = {mod: single_modality_method(mod, methods) for mod in mods}
+        rates = {c.method: c.mean for c in cells if c.task == t}
+        score = "success"
+        if not any(method_of[mod] in rates for mod in mods):
+            rates = {c.method: c.mean for c in offline
+                     if c.task == t and c.metric == RANK_OFFLINE}
+            score = RANK_OFFLINE if rates else score
         names, weights, success = [], [], []
         for mod in mods:
-            method = single_modality_method(mod, methods)
-            cell = next((c for c in cells if c.method == method and c.task == t), None)
             ws = [float(w.weights[mod]) for w in rows if mod in w.weights]
-            if cell is None or not np.all(np.isfinite(ws)):
+            if method_of[mod] not in rates or not np.all(np.isfinite(ws)):
                 continue
             names.append(mod)
             weights.append(float(np.mean(ws)))
-            success.append(cell.mean)
-        rho, why = spearman(weights, success)
-        out.append(WeightRank(t, tuple(names), tuple(weights), tuple(success), rho, why))
+            success.append(rates[method_of[mod]])
+        what = "success rates" if score == "success" else "held-out log-likelihoods"
+        rho, why = spearman(weights, success, what)
+        out.append(WeightRank(t, tuple(names), tuple(weights), tuple(success), rho, why, score))
     return out
 
 
@@ -812,6 +874,7 @@ def compute_statistics(
         seeds=results.seeds, step=step, confidence=confidence, resamples=resamples, seed=seed)
     steps, curve, curve_diffs = _curve(results, boot)
     offline_cells, offline_diffs = _offline(results, boot)
+    rankings, rank_diffs = _rankings(results, cells, offline_cells, boot, step)
     return Statistics(
         version=VERSION,
         confidence=confidence,
@@ -824,7 +887,7 @@ def compute_statistics(
                      "drawn seed, within each task (stratified)",
         cells=tuple(cells),
         differences=tuple(diffs),
-        spearman=tuple(_spearman(results, cells)),
+        spearman=tuple(_spearman(results, cells, offline_cells)),
         notes=tuple(notes),
         curve_steps=steps,
         curve=tuple(curve),
@@ -833,6 +896,8 @@ def compute_statistics(
         offline=tuple(offline_cells),
         offline_differences=tuple(offline_diffs),
         offline_validity=tuple(offline_validity(offline_cells, cells, boot)),
+        rankings=tuple(rankings),
+        ranking_differences=tuple(rank_diffs),
     )
 
 
@@ -866,6 +931,76 @@ def offline_validity(offline: Sequence[OfflineCell], success: Sequence[CellStats
 
 
 OFFLINE_REFERENCES = (Reference("bc", ahead=False),)
+# the offline score methods are ranked by without rollouts: the held-out log-likelihood
+# of the next action (higher is better), the policies' own objective
+RANK_OFFLINE = "log_likelihood"
+
+
+def _offline_methods_tasks(results: RunResults) -> tuple[list[str], list[str]]:
+    return ([m for m in results.methods if any(r.method == m for r in results.offline)],
+            [t for t in results.tasks if any(r.task == t for r in results.offline)])
+
+
+def offline_samples(results: RunResults, metric: str) -> dict[tuple[str, str, int], Sample]:
+    """Per (task, method, seed), `metric` of each held-out fold (the units), folds in order."""
+    by: dict[tuple[str, str, int], list[Any]] = defaultdict(list)
+    for r in sorted(results.offline, key=lambda r: r.fold):
+        by[(r.task, r.method, r.seed)].append(r)
+    return {k: Sample(np.asarray([getattr(r, metric) for r in v]), tuple(r.fold for r in v))
+            for k, v in by.items()}
+
+
+def _rankings(results: RunResults, cells: Sequence[CellStats], offline: Sequence[OfflineCell],
+              boot: _Bootstrap, step: int) -> tuple[list[Ranking], list[RankDifference]]:
+    """Per task and on AVERAGE, the methods by rollout success (else by the held-out
+    `RANK_OFFLINE`), and best − each other method, paired (see `Ranking`)."""
+    several = len(results.seeds) > 1
+    if cells:
+        score, scale, unit = "success", 100.0, "episode"
+        samples: Samples = samples_of(results.evaluations)
+        methods = [m for m in results.methods if any(c.method == m for c in cells)]
+        tasks = list(results.tasks)
+        means = {(c.method, c.task): (c.mean, *((c.seeds_lo, c.seeds_hi)
+                                                if several and c.seeds_lo is not None
+                                                else (c.lo, c.hi))) for c in cells}
+        interval = "seeds+episodes" if several else "episodes"
+    elif offline:
+        score, scale, unit = RANK_OFFLINE, 1.0, "fold"
+        samples = offline_samples(results, score)
+        methods, tasks = _offline_methods_tasks(results)
+        means = {(c.method, c.task): (c.mean, c.lo, c.hi) for c in offline
+                 if c.metric == score}
+        interval = "seeds+folds" if several else "folds"
+    else:
+        return [], []
+    columns = [t for t in (*tasks, AVERAGE) if any((m, t) in means for m in methods)]
+    order = {t: sorted((m for m in methods if (m, t) in means),
+                       key=lambda m, t=t: -means[(m, t)][0])  # stable: ties in run order
+             for t in columns}
+    diffs: list[RankDifference] = []
+    for best in dict.fromkeys(order[t][0] for t in columns):
+        rows, _ = paired_differences(
+            samples, tasks=tasks, methods=methods, seeds=results.seeds,
+            references=(Reference(best, True),), step=step, scale=scale, unit=unit,
+            confidence=boot.confidence, resamples=boot.resamples, seed=boot.seed)
+        diffs += [RankDifference(**asdict(d), score=score) for d in rows
+                  if d.task in order and order[d.task][0] == best]
+    out: list[Ranking] = []
+    for t in columns:
+        ranked = order[t]
+        within, unpaired = [], []
+        for m in ranked[1:]:
+            d = next(d for d in diffs if d.task == t and d.other == m)
+            if d.mean is None:
+                unpaired.append(m)
+            if d.mean is None or not (d.seeds_excludes_zero if several else d.excludes_zero):
+                within.append(m)
+        out.append(Ranking(t, score, interval, tuple(ranked),
+                           tuple(means[(m, t)][0] for m in ranked),
+                           tuple(means[(m, t)][1] for m in ranked),
+                           tuple(means[(m, t)][2] for m in ranked),
+                           ranked[0], tuple(within), tuple(unpaired)))
+    return out, diffs
 
 
 def _offline(results: RunResults, boot: _Bootstrap) -> tuple[
@@ -874,16 +1009,11 @@ def _offline(results: RunResults, boot: _Bootstrap) -> tuple[
     the held-out folds (the same demonstration for every method), within training seeds."""
     if not results.offline:
         return [], []
-    methods = [m for m in results.methods if any(r.method == m for r in results.offline)]
-    tasks = [t for t in results.tasks if any(r.task == t for r in results.offline)]
-    by: dict[tuple[str, str, int], list[Any]] = defaultdict(list)
-    for r in sorted(results.offline, key=lambda r: r.fold):  # each cell's folds in order
-        by[(r.task, r.method, r.seed)].append(r)
+    methods, tasks = _offline_methods_tasks(results)
     cells: list[OfflineCell] = []
     diffs: list[OfflineDifference] = []
     for metric in OFFLINE_METRICS:
-        samples = {k: Sample(np.asarray([getattr(r, metric) for r in v]),
-                             tuple(r.fold for r in v)) for k, v in by.items()}
+        samples = offline_samples(results, metric)
         for m in methods:
             reps: list[np.ndarray] = []
             values: list[np.ndarray] = []
