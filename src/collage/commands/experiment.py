@@ -89,12 +89,7 @@ def run_experiment(
 
     from collage.commands.run_view import RunView
     from collage.experiment.config import load_config, parse_config
-    from collage.experiment.report import (
-        format_curve_text,
-        format_reading_text,
-        format_table_text,
-        write_report,
-    )
+    from collage.experiment.report import write_report
     from collage.experiment.runner import Runner
 
     if text is not None:
@@ -118,15 +113,7 @@ def run_experiment(
     with view.active():
         results = runner.run(plan)
     click.echo("")
-    click.echo(f"Success rate (%) — {cfg.run.name}, {len(cfg.run.seeds)} seed(s):")
-    click.echo(format_table_text(results))
-    if curve := format_curve_text(results):
-        click.echo("\nAverage over the targets against training steps (snapshots of the "
-                   "same trainings, [eval].at_steps):")
-        click.echo(curve)
-    if reading := format_reading_text(results):
-        click.echo("")
-        click.echo("\n".join(reading))
+    click.echo(summary_text(results, cfg.run.name, len(cfg.run.seeds)))
     if footer:
         click.echo(footer)
     _echo_policies(out, runner)
@@ -135,6 +122,37 @@ def run_experiment(
         click.echo(f"\nReport: {html}\n        {md}")
     click.echo(f"Total time: {time.perf_counter() - t0:.0f} s (run folder {out})")
     return out
+
+
+def summary_text(results: Any, name: str, seeds: int) -> str:
+    """The end-of-run summary: success (or, without rollouts, the held-out
+    log-likelihood), the curve, the reading against BC, which method to deploy and why,
+    the weights with their scores and warnings, and where the retrieved data came from."""
+    from collage.experiment.report import (
+        format_curve_text,
+        format_decision_text,
+        format_offline_text,
+        format_reading_text,
+        format_sources_text,
+        format_table_text,
+        format_weights_text,
+    )
+
+    blocks: list[str] = []
+    if results.evaluations or not results.offline:
+        blocks.append(f"Success rate (%) — {name}, {seeds} seed(s):\n"
+                      + format_table_text(results))
+    if offline := format_offline_text(results):
+        blocks.append(("No rollouts in this run: offline evaluation only.\n"
+                       if not results.evaluations else "") + offline)
+    if curve := format_curve_text(results):
+        blocks.append("Average over the targets against training steps (snapshots of the "
+                      "same trainings, [eval].at_steps):\n" + curve)
+    for lines in (format_reading_text(results), format_decision_text(results),
+                  format_weights_text(results), format_sources_text(results)):
+        if lines:
+            blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)
 
 
 def _echo_policies(out: Path, runner: Any, most: int = 12) -> None:

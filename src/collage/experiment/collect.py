@@ -6,9 +6,10 @@ from __future__ import annotations
 import importlib.metadata
 import platform
 import shutil
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
+from collage.data.episode import Dataset
 from collage.experiment import stages
 from collage.experiment.context import RunContext, RunPart
 from collage.experiment.graph import Node
@@ -23,6 +24,7 @@ from collage.experiment.results import (
     StageTime,
     TaskWeights,
 )
+from collage.experiment.stages.common import dataset_parts
 from collage.experiment.store import StageOutput
 
 PACKAGES = (
@@ -53,6 +55,22 @@ def package_versions() -> dict[str, str]:
 
 
 
+def matches_by_dataset(keys: Iterable[str], parts: Sequence[Mapping[str, str]]
+                       ) -> tuple[dict[str, int], dict[str, str]]:
+    """(matches per dataset, each dataset's embodiment) of matches by their episode keys;
+    `parts`: the prior's datasets (stages.common.dataset_parts), a key's "i:" prefix names
+    its part where there are several. A dataset is named by its folder or file name."""
+    names = [(Path(p["path"]).name or p["path"]) if len(parts) > 1 else p["path"]
+             for p in parts]
+    counts = dict.fromkeys(names, 0)
+    for key in keys:
+        i = next((i for i, p in enumerate(parts) if p["prefix"] and key.startswith(p["prefix"])),
+                 0)
+        counts[names[i]] += 1
+    robots = {n: str(p.get("embodiment") or "") for n, p in zip(names, parts, strict=True)}
+    return {n: c for n, c in counts.items() if c}, robots
+
+
 class Collector(RunPart):
     """Reads finished stages into RunResults; what it reads beyond the stages' summaries
     (the prior's labels, each target's own task, each set's precision) once per run."""
@@ -63,6 +81,9 @@ class Collector(RunPart):
         self._labels: dict[str, PriorLabels] = {}
         self._own_tasks: dict[str, str] = {}
         self._precision: dict[tuple[str, tuple[str, ...]], SetPrecision] = {}
+        self._datasets: dict[str, Dataset] = {}  # data stage key -> its dataset, opened once
+        self._action_dims: dict[str, int] = {}
+        self._sources: dict[str, tuple[dict[str, int], dict[str, str], str]] = {}
 
     def collect(self, plan: Plan, outputs: Mapping[str, StageOutput], started: str = "",
                 finished: str = "") -> RunResults:
@@ -85,14 +106,18 @@ class Collector(RunPart):
         for (task, name), node in plan.retrieve.items():
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
-                res.compositions.append(Composition(task, name, s["by_task"], int(s["frames"]),
-                                                    tuple(s.get("notes", ()))))
+                by_dataset, robots, target_robot = self._by_dataset(node, outputs)
+                res.compositions.append(Composition(
+                    task, name, s["by_task"], int(s["frames"]), tuple(s.get("notes", ())),
+                    by_dataset, robots, target_robot))
         res.precision = self._set_precisions(plan, outputs)
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.WEIGHTS))
-                res.weights.append(TaskWeights(task, cfg.weighting.seed, doc["weights"],
-                                               doc.get("scores", {}), method))
+                res.weights.append(TaskWeights(
+                    task, cfg.weighting.seed, doc["weights"], doc.get("scores", {}), method,
+                    float(doc.get("temperature", 0.0)), str(doc.get("reduction", "")),
+                    self._action_dim(node, outputs)))
         for (task, method, seed), node in plan.evaluate.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))
@@ -122,6 +147,45 @@ class Collector(RunPart):
                     lab.seed, lab.detail, out.cpu_seconds))
         return res
 
+    def _data(self, node: Node, outputs: Mapping[str, StageOutput]) -> Dataset | None:
+        if node.key not in self._datasets and node.key in outputs:
+            self._datasets[node.key] = stages.open_data(outputs[node.key].path)
+        return self._datasets.get(node.key)
+
+    def _by_dataset(self, node: Node, outputs: Mapping[str, StageOutput]
+                    ) -> tuple[dict[str, int], dict[str, str], str]:
+        """A retrieved set's matches per prior dataset (an episode key's "i:" prefix names
+        the part of a prior of several paths), each dataset's embodiment and the target's:
+        computed here, from the matches, so the retrieve stage (and its key) stays as it is."""
+        from collage.retrieval import read_matches
+
+        if node.key in self._sources:  # collect() runs after every stage: read once
+            return self._sources[node.key]
+        prior = self._data(node.input("prior"), outputs)
+        target = self._data(node.input("segments").input("target"), outputs)
+        if prior is None:
+            return {}, {}, ""
+        matches = read_matches(outputs[node.key].file(stages.MATCHES))
+        counts, robots = matches_by_dataset((m.episode_key for m in matches),
+                                            dataset_parts(prior))
+        target_robot = str(dataset_parts(target)[0]["embodiment"] or "") if target else ""
+        got = self._sources[node.key] = (counts, robots, target_robot)
+        return got
+
+    def _action_dim(self, weigh: Node, outputs: Mapping[str, StageOutput]) -> int:
+        """The target's action width: the reference scores are log-likelihoods summed over
+        it (0 where the target's stage is not in this run's outputs)."""
+        refs = [n for name, n in weigh.inputs if name.startswith("ref:")]
+        target = refs[0].input("target") if refs else None
+        if target is None:
+            return 0
+        if target.key not in self._action_dims:
+            ds = self._data(target, outputs)
+            if ds is None or not len(ds):
+                return 0
+            self._action_dims[target.key] = int(ds[0].actions.shape[1])
+        return self._action_dims[target.key]
+
     def _set_precisions(self, plan: Plan, outputs: Mapping[str, StageOutput]
                         ) -> list[SetPrecision]:
         """Each finished retrieved set's precision against the relevant prior tasks
@@ -137,7 +201,9 @@ class Collector(RunPart):
             if done is None or prior_out is None:
                 continue
             if prior_node.key not in self._labels:  # once: it reads every prior episode
-                self._labels[prior_node.key] = PriorLabels.of(stages.open_data(prior_out.path))
+                prior = self._data(prior_node, outputs)
+                assert prior is not None
+                self._labels[prior_node.key] = PriorLabels.of(prior)
             labels = self._labels[prior_node.key]
             chosen = relevant_tasks(task, relevant, labels,
                                     self._own_task(task, node.input("segments"), outputs))
@@ -156,7 +222,6 @@ class Collector(RunPart):
         if self.cfg.data.metaworld is not None:
             return task
         target = segments.input("target")
-        if target.key not in self._own_tasks and target.key in outputs:
-            ds = stages.open_data(outputs[target.key].path)
+        if target.key not in self._own_tasks and (ds := self._data(target, outputs)) is not None:
             self._own_tasks[target.key] = ds[0].task if len(ds) else task
         return self._own_tasks.get(target.key)

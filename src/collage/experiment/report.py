@@ -6,16 +6,21 @@ self-contained file, figures embedded as base64 PNGs).
 
 Contents: success rate per task × method, mean ± std over seeds with a 95% interval over
 the pooled rollouts and the n it rests on, best in bold, and a seeds+episodes row (Table
-1); per reference (COLLAGE − each method, each method − BC) the paired differences with
-the episodes and the seeds+episodes bootstrap intervals; learning curves (runs with
-`[eval].at_steps`: a plot, success and − BC tables per step); modality weights per task with
-the Spearman correlation between weights and single-modality success (table and bar
-chart, the weights figure); make-up of each retrieved set by source task (pie charts, the
-retrieved-data distribution figure) and, where the run knows the relevant prior tasks,
-each set's precision, recall and chance with ρ(weights, precision); a target segment's
-frames beside its top matches per retrieved set; run metadata. Every statistic comes
-from `collage.experiment.stats`, as stored in results.json (computed here only for
-files written before it was stored).
+1); which method to deploy per task and on the average, ranked by rollout success (else
+by the held-out log-likelihood), the methods not separated from the best named, and the
+policy's folder; per reference (COLLAGE − each method, each method − BC) the paired
+differences with the episodes and the seeds+episodes bootstrap intervals; learning
+curves (runs with `[eval].at_steps`: a plot, success and − BC tables per step); modality
+weights per task with the Spearman correlation between weights and single-modality
+success (table and bar chart, the weights figure), each set's reference score beside its
+weight with the scores' spread against T and a warning (with a T that spreads them) for
+one-hot or uniform weights; make-up of each retrieved set by source task (pie charts,
+the retrieved-data distribution figure), by source dataset and embodiment (warned where
+another robot's data is drawn) and, where the run knows the relevant prior tasks, each
+set's precision, recall and chance with ρ(weights, precision); a target segment's frames
+beside its top matches per retrieved set; run metadata. Every statistic comes from
+`collage.experiment.stats`, as stored in results.json (computed here only for files
+written before it was stored).
 """
 
 from __future__ import annotations
@@ -35,17 +40,25 @@ import numpy as np
 from collage.atomic import atomic_dir
 from collage.experiment.methods import METHODS
 from collage.experiment.precision import OWN_TASK
-from collage.experiment.results import PreviewMatch, RunResults
+from collage.experiment.results import (
+    Composition,
+    PolicyRef,
+    PreviewMatch,
+    RunResults,
+    TaskWeights,
+)
 from collage.experiment.stats import (
     AVERAGE,
     OFFLINE_METRICS,
     CellStats,
     PairedDifference,
     PrecisionRank,
+    Ranking,
     Statistics,
     WeightRank,
     compute_statistics,
 )
+from collage.weighting import SPREAD_LARGEST, temperature_for
 
 REPORT_DIR = "report"
 OTHERS_FRACTION = 0.10  # the paper groups source tasks under 10% as "others"
@@ -827,7 +840,8 @@ def fmt_rho(w: WeightRank | None, columns: Sequence[str] = ()) -> str:
     if w.rho is None:
         return w.note or "undefined"
     over = "" if list(w.modalities) == list(columns) else f" (over {', '.join(w.modalities)})"
-    return f"{w.rho:+.2f}{over}"
+    against = "" if w.score == "success" else " (against held-out log-likelihood)"
+    return f"{w.rho:+.2f}{over}{against}"
 
 
 FALLBACK = "collage-fallback"
@@ -844,7 +858,8 @@ def weights_caption(results: RunResults, stats: Statistics) -> str:
         "the success rate (mean over seeds) of the method trained on that modality's "
         "retrieved set alone; ties get average ranks; undefined, not 0, when fewer than 3 "
         "modalities pair up or either side is constant. ρ near +1: the high weights went "
-        "to the modalities that work best alone."
+        "to the modalities that work best alone. On a task without their rollouts, ρ is "
+        "against their held-out log-likelihood (offline evaluation), and says so."
     )
 
 
@@ -942,6 +957,7 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
         ]
     else:
         out += ["No evaluations in this run."]
+    out += md_decision(results, stats)
     out += md_differences(results, stats)
     out += md_curves(results, stats, figures)
     out += md_offline(results, stats)
@@ -956,6 +972,12 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
         out += [_md_table(["Task", *(f"w_{m}" for m in mods), "ρ (weights, success)"], rows)]
     else:
         out += ["No COLLAGE weights in this run."]
+    if results.weights:
+        header, rows = weights_explained_rows(results)
+        out += ["", "### Why the weights are what they are", "", WEIGHTS_EXPLAINED_CAPTION,
+                "", _md_table(header, rows)]
+        out += [*(["", *(f"- Warning: {w}" for w in weight_warnings(results))]
+                  if weight_warnings(results) else [])]
     tasks, mods, mat = weights_by_task(results, FALLBACK)
     if tasks:
         out += ["", f"## Weights with the candidate D_target ({_label(FALLBACK)})", ""]
@@ -974,6 +996,7 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
                   if fallback_notes(results) else [])]
     else:
         out += ["No retrieval in this run."]
+    out += md_datasets(results)
     out += md_precision(results, statistics_of(results))
     if results.policies:
         out += ["", "## Policies", "", POLICIES_CAPTION, "",
@@ -1034,6 +1057,7 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
             parts.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
     else:
         parts.append("<p>No evaluations in this run.</p>")
+    parts += html_decision(results, stats)
     parts += html_differences(results, stats)
     parts += html_curves(results, stats)
     parts += html_offline(results, stats)
@@ -1049,6 +1073,14 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
         parts.append(_html_table(header, rows))
     else:
         parts.append("<p>No COLLAGE weights in this run.</p>")
+    if results.weights:
+        header, rows = weights_explained_rows(results)
+        parts += ["<h3>Why the weights are what they are</h3>",
+                  f"<p>{e(WEIGHTS_EXPLAINED_CAPTION)}</p>",
+                  _html_table([e(h) for h in header], [[e(c) for c in r] for r in rows])]
+        if warnings := weight_warnings(results):
+            parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings)
+                         + "</ul>")
     tasks, mods, mat = weights_by_task(results, FALLBACK)
     if tasks:
         parts.append(f"<h2>Weights with the candidate D_target ({e(_label(FALLBACK))})</h2>")
@@ -1073,6 +1105,7 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
         if fallback_notes(results):
             parts.append("<ul class='notes'>" + "".join(
                 f"<li>{e(n)}</li>" for n in fallback_notes(results)) + "</ul>")
+    parts += html_datasets(results)
     parts += html_precision(results, statistics_of(results))
     if results.policies:
         parts.append(f"<h2>Policies</h2><p>{e(POLICIES_CAPTION)}</p>")
@@ -1153,10 +1186,7 @@ def format_curve_text(results: RunResults) -> str:
     rows = [[_label(m), *(fmt_cell(stats.curve_cell(m, AVERAGE, s)) for s in stats.curve_steps)]
             for m in results.methods
             if any(stats.curve_cell(m, AVERAGE, s) for s in stats.curve_steps)]
-    widths = [max(len(r[j]) for r in [header, *rows]) for j in range(len(header))]
-    lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True))
-             for r in (header, *rows)]
-    return "\n".join(lines)
+    return _text_table(header, rows)
 
 
 def format_reading_text(results: RunResults) -> list[str]:
@@ -1186,3 +1216,351 @@ def format_reading_text(results: RunResults) -> list[str]:
                    else f"{where} BC, not separated from it (the interval holds 0)")
         lines.append(f"  {_label(m):<10} {d.mean:+.1f} [{lo:+.1f}, {hi:+.1f}]  {verdict}")
     return lines if len(lines) > 1 else []
+
+
+# --- which method to deploy ----------------------------------------------------------------
+
+SCORE_NAMES = {
+    "success": "rollout success (%)",
+    "log_likelihood": "held-out log-likelihood (offline evaluation, no rollouts; higher is "
+                      "better)",
+}
+
+
+def _score_name(score: str) -> str:
+    return SCORE_NAMES.get(score, score)
+
+
+def _fmt_score(score: str, x: float | None, signed: bool = False) -> str:
+    if x is None:
+        return "–"
+    if score == "success":
+        return f"{x:+.1f}" if signed else f"{x:.1f}"
+    return _fmt_num(x, signed)
+
+
+def policy_for(results: RunResults, task: str, method: str) -> PolicyRef | None:
+    """The policy to deploy of `method` on `task`: of its seeds, the one with the best
+    own score (rollout success, else mean held-out log-likelihood); the first on a tie."""
+    mine = [p for p in results.policies if p.task == task and p.method == method]
+    if not mine:
+        return None
+
+    def own(p: PolicyRef) -> float:
+        rates = [r.success_rate for r in results.evaluations
+                 if (r.task, r.method, r.seed) == (task, method, p.seed)]
+        lls = [r.log_likelihood for r in results.offline
+               if (r.task, r.method, r.seed) == (task, method, p.seed)]
+        return float(np.mean(rates)) if rates else float(np.mean(lls)) if lls else 0.0
+
+    return max(mine, key=own)  # max keeps the first of equals
+
+
+def _names(methods: Sequence[str]) -> str:
+    labels = [_label(m) for m in methods]
+    return labels[0] if len(labels) == 1 else f"{', '.join(labels[:-1])} and {labels[-1]}"
+
+
+def decision_caption(stats: Statistics) -> str:
+    r = stats.rankings[0]
+    pct = f"{100 * stats.confidence:.0f}%"
+    return (f"Ranked by {_score_name(r.score)}, best first. A method is within the best's "
+            f"interval when the {pct} {r.interval} bootstrap interval of the paired "
+            "difference best − method holds 0 (or the two cannot be paired): the run does "
+            "not separate it from the best.")
+
+
+def _shown_rankings(stats: Statistics) -> list[Ranking]:
+    """The rankings to show: the average only over several tasks (of one, it repeats it)."""
+    several = sum(r.task != AVERAGE for r in stats.rankings) > 1
+    return [r for r in stats.rankings if several or r.task != AVERAGE]
+
+
+def decision_lines(results: RunResults, stats: Statistics) -> list[str]:
+    """Per task: the method to deploy, its policy and the methods not separated from it;
+    on the average: the best and those. Empty for a run with neither rollouts nor
+    offline scores."""
+    out = []
+    for r in _shown_rankings(stats):
+        if len(r.methods) > 1:
+            rest = (f"{_names(r.within)} {'is' if len(r.within) == 1 else 'are'} within its "
+                    "interval" if r.within
+                    else "every other method is below it (separated)")
+        else:
+            rest = "the only method with a score"
+        if r.task == AVERAGE:
+            out.append(f"{AVERAGE} over the targets: {_label(r.best)} best; {rest}")
+            continue
+        p = policy_for(results, r.task, r.best)
+        where = f" ({p.checkpoint})" if p is not None else " (no final policy in this run)"
+        out.append(f"{r.task}: deploy {_label(r.best)}{where}; {rest}")
+    return out
+
+
+_RANK_HEADER = ["Task", "Rank", "Method", "Score [interval]", "Best − method [interval]",
+                "Verdict"]
+
+
+def ranking_rows(stats: Statistics) -> list[list[str]]:
+    """One row per task (and AVERAGE) × method, best first (plain text: escape for HTML)."""
+    several = bool(stats.rankings) and stats.rankings[0].interval.startswith("seeds")
+    rows = []
+    for r in _shown_rankings(stats):
+        for i, m in enumerate(r.methods):
+            s = r.score
+            cell = (f"{_fmt_score(s, r.means[i])} [{_fmt_score(s, r.los[i])}, "
+                    f"{_fmt_score(s, r.his[i])}]")
+            d = stats.ranking_difference(m, r.task)
+            if i == 0:
+                diff, verdict = "", "best"
+            elif d is None or d.mean is None:
+                diff, verdict = "–", f"within (not paired: {d.note if d else 'no record'})"
+            else:
+                lo, hi = (d.seeds_lo, d.seeds_hi) if several else (d.lo, d.hi)
+                diff = (f"{_fmt_score(s, d.mean, True)} [{_fmt_score(s, lo, True)}, "
+                        f"{_fmt_score(s, hi, True)}]")
+                verdict = "within (holds 0)" if m in r.within else "below (separated)"
+            rows.append([r.task if i == 0 else "", str(i + 1), _label(m), cell, diff, verdict])
+    return rows
+
+
+def md_decision(results: RunResults, stats: Statistics) -> list[str]:
+    if not stats.rankings:
+        return []
+    return ["", "## Which method to deploy", "", decision_caption(stats), "",
+            *(f"- {line}" for line in decision_lines(results, stats)), "",
+            _md_table(_RANK_HEADER, ranking_rows(stats))]
+
+
+def html_decision(results: RunResults, stats: Statistics) -> list[str]:
+    e = html.escape
+    if not stats.rankings:
+        return []
+    return ["<h2>Which method to deploy</h2>", f"<p>{e(decision_caption(stats))}</p>",
+            "<ul>" + "".join(f"<li>{e(x)}</li>" for x in decision_lines(results, stats))
+            + "</ul>",
+            _html_table(_RANK_HEADER, [[e(c) for c in r] for r in ranking_rows(stats)])]
+
+
+# --- why the weights are what they are ----------------------------------------------------
+
+ONE_HOT = 0.99  # the largest weight above this: the softmax picked one set
+UNIFORM = 0.02  # every weight within this of each other: the softmax picked none
+
+
+@dataclass(frozen=True)
+class WeightReading:
+    """One weighted method's weights on one task against their scores S_f and T."""
+
+    weights: TaskWeights
+    spread: float | None  # (max S − min S) / T; None without scores or T
+    warning: str  # "" when the weights are neither one-hot nor uniform
+
+
+def read_weights(w: TaskWeights) -> WeightReading:
+    """The spread of the scores against T and, for one-hot or uniform weights, a warning
+    naming the T at which the largest weight would be `SPREAD_LARGEST` (weighting)."""
+    mods = [m for m in w.weights if m in w.scores]
+    scores = [float(w.scores[m]) for m in mods]
+    t = w.temperature
+    spread = (max(scores) - min(scores)) / t if scores and t > 0 else None
+    ws = [float(x) for x in w.weights.values()]
+    if len(ws) < 2:
+        return WeightReading(w, spread, "")
+    if max(ws) > ONE_HOT:
+        kind = f"one-hot (w_{max(w.weights, key=lambda m: w.weights[m])} = {max(ws):.3f})"
+    elif max(ws) - min(ws) <= UNIFORM:
+        kind = f"uniform (every weight within {UNIFORM} of the others)"
+    else:
+        return WeightReading(w, spread, "")
+    if len(scores) < len(ws) or t <= 0:
+        return WeightReading(w, spread, f"weights {kind}; no scores recorded to suggest a T")
+    suggested = temperature_for(scores)
+    at = f"the scores' spread/T = {spread:.3g} at T = {t:g}" if spread is not None else ""
+    if suggested is None:
+        return WeightReading(w, spread, f"weights {kind}: {at}; the best scores are tied, so "
+                             "no temperature spreads them")
+    return WeightReading(w, spread, (
+        f"weights {kind}: {at}; T ≈ {suggested:.3g} would make the largest weight "
+        f"{SPREAD_LARGEST} ([weighting].temperature; spread/T = 1 at T = "
+        f"{spread * t:.3g})"))
+
+
+def _score_unit(w: TaskWeights) -> str:
+    """What S is: "log-likelihood summed over 4 action dims, mean over target pairs"."""
+    dims = (f"summed over {w.action_dim} action dim{'' if w.action_dim == 1 else 's'}"
+            if w.action_dim else "summed over the action dims")
+    pairs = {"mean": ", mean over target pairs", "sum": ", summed over target pairs"}
+    return f"log-likelihood {dims}{pairs.get(w.reduction, '')}"
+
+
+WEIGHTS_EXPLAINED_CAPTION = (
+    "Each set's reference score S_f (its reference policy's log-likelihood of the target's "
+    "actions, in raw action units: summed over the action dimensions, so it grows with "
+    "them) beside its weight w_f = softmax(S / T). Spread/T = (max S − min S) / T: near 0 "
+    f"the weights are uniform, above ~5 one-hot. Warned: one-hot (largest > {ONE_HOT}) or "
+    f"uniform (all within {UNIFORM}); the suggested T is the one at which the largest "
+    f"weight would be {SPREAD_LARGEST} (one set ahead, the others still drawn).")
+
+
+def weights_explained_rows(results: RunResults) -> tuple[list[str], list[list[str]]]:
+    """(header, rows): per weighted method × task × seed, "w (S)" per set, the spread, T,
+    what S is, the warning (plain text)."""
+    mods: list[str] = []
+    for w in results.weights:
+        mods += [m for m in w.weights if m not in mods]
+    header = ["Task", "Method", *(f"w ({m}: S)" for m in mods), "spread/T", "T", "S",
+              "warning"]
+    rows = []
+    for w in results.weights:
+        r = read_weights(w)
+        cells = [(f"{_fmt_weight(float(w.weights[m]))} ({_fmt_num(float(w.scores[m]))})"
+                  if m in w.scores else _fmt_weight(float(w.weights[m])))
+                 if m in w.weights else "–" for m in mods]
+        rows.append([w.task, _label(w.method), *cells, _fmt_num(r.spread),
+                     f"{w.temperature:g}" if w.temperature else "–", _score_unit(w),
+                     r.warning or "–"])
+    return header, rows
+
+
+def weight_warnings(results: RunResults) -> list[str]:
+    return [f"{w.task} / {_label(w.method)}: {r.warning}" for w in results.weights
+            if (r := read_weights(w)).warning]
+
+
+# --- where the retrieved data came from ------------------------------------------------------
+
+
+def _robot(c: Composition, dataset: str) -> str:
+    """A dataset's embodiment, else its name (the report says which)."""
+    return c.embodiments.get(dataset) or dataset
+
+
+def dataset_rows(results: RunResults) -> list[list[str]]:
+    """Per retrieved set: every source dataset with its embodiment and share (none folded
+    into "others": a small share of another robot's data is what to see), and the shares
+    per embodiment."""
+    rows = []
+    for c in results.compositions:
+        total = sum(c.by_dataset.values())
+        if not total:
+            continue
+        items = sorted(c.by_dataset.items(), key=lambda kv: (-kv[1], kv[0]))
+        by_robot: Counter[str] = Counter()
+        for k, v in items:
+            by_robot[_robot(c, k)] += v
+        rows.append([
+            c.task, c.retrieval, c.target_embodiment or "–",
+            ", ".join(f"{k} ({c.embodiments.get(k) or 'embodiment unknown'}) "
+                      f"{100 * v / total:.0f}%" for k, v in items),
+            ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in by_robot.most_common())])
+    return rows
+
+
+_DATASET_HEADER = ["Target", "Retrieved set", "target's embodiment", "by dataset",
+                   "by embodiment"]
+
+
+def embodiment_warnings(results: RunResults) -> list[str]:
+    """A set drawing from a dataset whose embodiment (from its metadata) is not the
+    target's, with its share; silent where either embodiment is unknown."""
+    out = []
+    for c in results.compositions:
+        total = sum(c.by_dataset.values())
+        mine = c.target_embodiment.casefold()
+        for k, v in sorted(c.by_dataset.items(), key=lambda kv: (-kv[1], kv[0])):
+            other = c.embodiments.get(k, "")
+            if total and mine and other and other.casefold() != mine:
+                out.append(f"{c.task} / {c.retrieval}: {100 * v / total:.0f}% of its matches "
+                           f"come from {k} ({other}), another embodiment than the target's "
+                           f"({c.target_embodiment})")
+    return out
+
+
+def md_datasets(results: RunResults) -> list[str]:
+    rows = dataset_rows(results)
+    if not rows:
+        return []
+    return ["", "## Retrieved data by dataset and embodiment", "",
+            "Every source dataset of each set (none folded into \"others\"); embodiment: "
+            "LeRobot's robot_type, robomimic's robots, an RLDS dataset's builder name.", "",
+            _md_table(_DATASET_HEADER, rows),
+            *(["", *(f"- Warning: {w}" for w in embodiment_warnings(results))]
+              if embodiment_warnings(results) else [])]
+
+
+def html_datasets(results: RunResults) -> list[str]:
+    e = html.escape
+    rows = dataset_rows(results)
+    if not rows:
+        return []
+    parts = ["<h2>Retrieved data by dataset and embodiment</h2>",
+             _html_table(_DATASET_HEADER, [[e(c) for c in r] for r in rows])]
+    if warnings := embodiment_warnings(results):
+        parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings)
+                     + "</ul>")
+    return parts
+
+
+# --- the terminal summary ----------------------------------------------------------------------
+
+
+def _text_table(header: Sequence[str], rows: Sequence[Sequence[str]], indent: str = "") -> str:
+    widths = [max(len(str(r[j])) for r in [header, *rows]) for j in range(len(header))]
+    return "\n".join(indent + "  ".join(str(v).ljust(w) for v, w in
+                                        zip(r, widths, strict=True)).rstrip()
+                     for r in (header, *rows))
+
+
+def format_offline_text(results: RunResults) -> str:
+    """The held-out log-likelihood table (and its differences to BC), for the terminal."""
+    stats = statistics_of(results)
+    blocks = [b for b in offline_blocks(results, stats)
+              if b[0] == _OFFLINE_TITLES["log_likelihood"]]
+    if not blocks:
+        return ""
+    title, columns, rows, drows = blocks[0]
+    text = f"{title[0].upper()}{title[1:]} — mean [interval over seeds, then folds]:\n"
+    text += _text_table(["Method", *columns], rows)
+    if drows:
+        text += "\n" + _text_table(["Difference", *columns], drows)
+    return text
+
+
+def format_decision_text(results: RunResults) -> list[str]:
+    """Which method to deploy and the ranking behind it, for the terminal."""
+    stats = statistics_of(results)
+    if not stats.rankings:
+        return []
+    return ["Which method to deploy. " + decision_caption(stats),
+            *(f"  {line}" for line in decision_lines(results, stats)),
+            _text_table(_RANK_HEADER, ranking_rows(stats), indent="  ")]
+
+
+def format_weights_text(results: RunResults) -> list[str]:
+    """One line per weighted method × task: the weights with their scores, and the
+    warnings of one-hot or uniform weights."""
+    out = []
+    for w in results.weights:
+        r = read_weights(w)
+        sets = ", ".join(f"{m} {_fmt_weight(float(x))}"
+                         + (f" (S {_fmt_num(float(w.scores[m]))})" if m in w.scores else "")
+                         for m, x in w.weights.items())
+        extra = (f"; T = {w.temperature:g}, spread/T = {_fmt_num(r.spread)}"
+                 if r.spread is not None else "")
+        out.append(f"  {w.task} / {_label(w.method)}: {sets}{extra}")
+        if r.warning:
+            out.append(f"    warning: {r.warning}")
+    if out:
+        unit = _score_unit(results.weights[0])
+        out.insert(0, f"Modality weights w = softmax(S / T), S: the reference policy's {unit}:")
+    return out
+
+
+def format_sources_text(results: RunResults) -> list[str]:
+    """The retrieved sets' datasets, where a prior has several or an embodiment differs."""
+    rows = dataset_rows(results)
+    several = any(len(c.by_dataset) > 1 for c in results.compositions)
+    out = [f"  {r[0]} / {r[1]}: {r[3]}" for r in rows] if several else []
+    out += [f"  warning: {w}" for w in embodiment_warnings(results)]
+    return ["Retrieved data by dataset:", *out] if out else []

@@ -145,6 +145,11 @@ class TaskWeights:
     weights: Mapping[str, float]
     scores: Mapping[str, float] = field(default_factory=dict)
     method: str = "collage"  # the weighted method they belong to
+    # softmax(S / T)'s T and how S reduced the target pairs ("mean"/"sum"); S is a
+    # log-likelihood summed over `action_dim` action dimensions (0, "": not recorded)
+    temperature: float = 0.0
+    reduction: str = ""
+    action_dim: int = 0
 
 
 @dataclass(frozen=True)
@@ -158,6 +163,11 @@ class Composition:
     counts: Mapping[str, int]
     frames: int = 0
     notes: tuple[str, ...] = ()
+    # matches per prior dataset (a prior of several paths has several), each dataset's
+    # embodiment from its metadata ("" where it has none) and the target's
+    by_dataset: Mapping[str, int] = field(default_factory=dict)
+    embodiments: Mapping[str, str] = field(default_factory=dict)
+    target_embodiment: str = ""
 
 
 @dataclass(frozen=True)
