@@ -202,6 +202,12 @@ def test_matches_are_counted_per_prior_dataset() -> None:
     counts, robots = matches_by_dataset(["0:ep1", "1:ep2", "0:ep3", "0:ep1"], parts)
     assert counts == {"bridge": 3, "droid": 1}
     assert robots == {"bridge": "widowx", "droid": "franka"}
+    versioned = [{"prefix": "0:", "path": "/data/droid/1.0.0", "embodiment": "droid"},
+                 {"prefix": "1:", "path": "/a/data", "name": "", "embodiment": ""},
+                 {"prefix": "2:", "path": "/b/data", "name": "", "embodiment": ""},
+                 {"prefix": "3:", "path": "/x/y", "name": "bridge_dataset", "embodiment": ""}]
+    assert matches_by_dataset(["0:e", "1:e", "2:e", "3:e"], versioned)[0] == {
+        "droid/1.0.0": 1, "data #1": 1, "data #2": 1, "bridge_dataset": 1}
     one = [{"prefix": "", "path": "prior", "embodiment": ""}]
     assert matches_by_dataset(["1:x", "demo_0"], one)[0] == {"prior": 2}  # no prefix to read
 
@@ -214,7 +220,8 @@ def test_a_concatenated_prior_knows_its_parts() -> None:
     parts = dataset_parts(concat_datasets([a, b], "prior"))
     assert [(p["prefix"], p["embodiment"]) for p in parts] == [("0:", "widowx"),
                                                                 ("1:", "franka")]
-    assert dataset_parts(a) == [{"prefix": "", "path": "/d/bridge", "embodiment": "widowx"}]
+    assert dataset_parts(a) == [{"prefix": "", "path": "/d/bridge", "name": "",
+                                 "embodiment": "widowx"}]
 
 
 def test_sources_by_dataset_are_never_folded_and_another_embodiment_is_warned(

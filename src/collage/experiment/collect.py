@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import platform
+import re
 import shutil
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -55,13 +56,26 @@ def package_versions() -> dict[str, str]:
 
 
 
+def part_name(part: Mapping[str, str]) -> str:
+    """A prior part's name: the reader's (an RLDS builder's), else its file or folder name,
+    with its parent's where that alone says little (a TFDS version folder "1.0.0", a stage
+    folder named by its key)."""
+    if part.get("name"):
+        return part["name"]
+    path = Path(part["path"])
+    if re.fullmatch(r"[\d.]+|[0-9a-f]{16,}", path.name):
+        return f"{path.parent.name}/{path.name[:12]}"
+    return path.name or part["path"]
+
+
 def matches_by_dataset(keys: Iterable[str], parts: Sequence[Mapping[str, str]]
                        ) -> tuple[dict[str, int], dict[str, str]]:
     """(matches per dataset, each dataset's embodiment) of matches by their episode keys;
     `parts`: the prior's datasets (stages.common.dataset_parts), a key's "i:" prefix names
-    its part where there are several. A dataset is named by its folder or file name."""
-    names = [(Path(p["path"]).name or p["path"]) if len(parts) > 1 else p["path"]
-             for p in parts]
+    its part where there are several (each named by `part_name`)."""
+    plain = [part_name(p) if len(parts) > 1 else p["path"] for p in parts]
+    # two folders of one name stay two datasets
+    names = [f"{n} #{i}" if plain.count(n) > 1 else n for i, n in enumerate(plain)]
     counts = dict.fromkeys(names, 0)
     for key in keys:
         i = next((i for i, p in enumerate(parts) if p["prefix"] and key.startswith(p["prefix"])),

@@ -142,19 +142,22 @@ def concat_datasets(parts: Sequence[Dataset], name: str) -> Dataset:
         return parts[0]
     prefixes = [f"{i}:" for i in range(len(parts))]
     # each part's name and robot: an episode key's prefix says which part it is in
-    parts_meta = [{"prefix": pre, "path": p.path, "embodiment": p.meta.get("embodiment", "")}
+    parts_meta = [{"prefix": pre, "path": p.path, "name": str(p.meta.get("name") or ""),
+                   "embodiment": p.meta.get("embodiment", "")}
                   for pre, p in zip(prefixes, parts, strict=True)]
     return Dataset(_Concat(parts, prefixes), path=name, format="concat",
                    meta={"parts": parts_meta})
 
 
 def dataset_parts(ds: Dataset) -> list[dict[str, str]]:
-    """The datasets `ds` is made of (`concat_datasets`), each as {prefix, path,
-    embodiment}: one, with no prefix, for a dataset of one path."""
+    """The datasets `ds` is made of (`concat_datasets`), each as {prefix, path, name,
+    embodiment} (name: the reader's, an RLDS builder's; else ""): one, with no prefix, for
+    a dataset of one path."""
     parts = ds.meta.get("parts")
     if isinstance(parts, list) and parts:
         return parts
-    return [{"prefix": "", "path": ds.path, "embodiment": ds.meta.get("embodiment", "")}]
+    return [{"prefix": "", "path": ds.path, "name": "",
+             "embodiment": ds.meta.get("embodiment", "")}]
 
 
 def first_episodes(ds: Dataset, n: int) -> Dataset:
