@@ -116,7 +116,7 @@ def run_experiment(
     click.echo(summary_text(results, cfg.run.name, len(cfg.run.seeds)))
     if footer:
         click.echo(footer)
-    _echo_policies(out, runner)
+    _echo_policies(out, runner, results)
     if report:
         md, html = write_report(out)
         click.echo(f"\nReport: {html}\n        {md}")
@@ -155,8 +155,11 @@ def summary_text(results: Any, name: str, seeds: int) -> str:
     return "\n\n".join(blocks)
 
 
-def _echo_policies(out: Path, runner: Any, most: int = 12) -> None:
-    """Where the final policies are (policies/...) and how to use one."""
+def _echo_policies(out: Path, runner: Any, results: Any, most: int = 12) -> None:
+    """Where the final policies are (policies/...) and how to serve one: the one the
+    run's ranking deploys for the first target (else the first policy)."""
+    from collage.experiment.report import statistics_of
+
     published = runner.published
     if published is None or not published.policies:
         return
@@ -167,8 +170,10 @@ def _echo_policies(out: Path, runner: Any, most: int = 12) -> None:
     if len(found) > most:
         click.echo(f"  ... and {len(found) - most} more under {out / 'policies'}")
     first = found[0]
-    click.echo(f"Serve one: collage serve {out} --task {first.task} --method {first.method} "
-               f"--seed {first.seed}")
+    best = {r.task: r.best for r in statistics_of(results).rankings}.get(first.task)
+    pick = next((p for p in found if p.task == first.task and p.method == best), first)
+    click.echo(f"Serve one: collage serve {out} --task {pick.task} --method {pick.method} "
+               f"--seed {pick.seed}")
 
 
 _SET = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE",
