@@ -63,6 +63,31 @@ def test_episodes_and_tasks_select_in_every_reader(tmp_path: Path,
     assert code == 2 and "is not an index or a range" in one_line_error(err)
 
 
+def test_exclude_tasks_and_camera_map_in_every_reader(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """What a config entry selects and renames, every reader does (and convert, for
+    --exclude-tasks)."""
+    h5 = write_robomimic(tmp_path / "a.hdf5", [make_episode(i, instruction=f"task {i % 2}")
+                                               for i in range(5)])
+    lerobot = make_lerobot(tmp_path / "le")
+    rlds = make_rlds(tmp_path / "rlds", [droid_episode(i, 3) for i in range(4)])
+    assert [e.key for e in open_dataset(h5, exclude_tasks=("task 1",))] == ["ep0", "ep2", "ep4"]
+    assert [e.instruction for e in open_dataset(lerobot, exclude_tasks=(TASKS[0],))] == [
+        TASKS[1]]
+    with pytest.raises(UserError, match=r"task\(s\) 'fly' not in the data"):
+        open_dataset(h5, exclude_tasks=("fly",))
+    for path in (h5, lerobot, rlds):
+        name = sorted(open_dataset(path)[0].cameras)[0]
+        ds = open_dataset(path, camera_map=(("run_cam", name),))
+        assert "run_cam" in ds[0].cameras and name not in ds[0].cameras, path
+        with pytest.raises(UserError, match=r"camera_map: run_cam = 'nope': the data has no "):
+            open_dataset(path, camera_map=(("run_cam", "nope"),))
+    dst = tmp_path / "rest.hdf5"
+    code, out, _ = run(["convert", str(h5), str(dst), "--to", "robomimic", "--exclude-tasks",
+                        "task 1"], capsys)
+    assert code == 0 and "wrote 3 episodes" in out
+
+
 def test_tasks_known_only_from_the_data_rows_select_too(tmp_path: Path) -> None:
     root = make_lerobot(tmp_path / "le")
     lines = (root / "meta/episodes.jsonl").read_text().splitlines()

@@ -151,7 +151,7 @@ def test_every_dataset_command_takes_the_same_reader_flags() -> None:
 
     wanted = {"--camera", "--image-orientation", "--ee-pos-key", "--state-key",
               "--action-key", "--instruction-key", "--split", "--episodes", "--tasks",
-              "--skip-missing", "--no-cameras"}
+              "--exclude-tasks", "--skip-missing", "--no-cameras"}
     for name in ("info", "convert", "segment", "embed", "retrieve", "weigh", "train"):
         opts = {o for p in cli.commands[name].params for o in getattr(p, "opts", [])}
         assert wanted <= opts, (name, wanted - opts)

@@ -5,8 +5,9 @@
 episode selection `--episodes`, `--tasks`, `--skip-missing` and `--no-cameras`, and
 hands the command one `reader: ReaderOptions` argument built by
 `options_from_flags`. The config file's `[data]` table takes the same keys
-(`collage.data.options.reader_options_for`). Cameras to embed and average are another
-thing, `--embed-camera` on `embed` and `retrieve`.
+(`collage.data.options.reader_options_for`), and each of its `prior` and `targets`
+entries the selection (`collage.experiment.config.DataEntry`). Cameras to embed and
+average are another thing, `--embed-camera` on `embed` and `retrieve`.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import click
 
 ORIENTATION_CHOICES = ("as-stored", "rotate-180", "flip-vertical")
 FLAGS = ("cameras", "image_orientation", "ee_pos_keys", "state_keys", "action_keys",
-         "instruction_keys", "split", "episodes", "tasks", "skip_missing", "no_cameras")
+         "instruction_keys", "split", "episodes", "tasks", "skip_missing", "no_cameras",
+         "exclude_tasks")
 
 
 def options_from_flags(
@@ -35,6 +37,7 @@ def options_from_flags(
     tasks: Sequence[str] = (),
     skip_missing: bool = False,
     no_cameras: bool = False,
+    exclude_tasks: Sequence[str] = (),
 ) -> Any:
     """The `ReaderOptions` for the flags' values (an empty flag keeps the default)."""
     from collage.data import ReaderOptions
@@ -43,7 +46,7 @@ def options_from_flags(
         cameras=cameras, image_orientation=image_orientation, ee_pos_keys=ee_pos_keys,
         state_keys=state_keys, action_keys=action_keys, instruction_keys=instruction_keys,
         split=split, episodes=episodes, tasks=tasks, skip_missing=skip_missing,
-        no_cameras=no_cameras,
+        no_cameras=no_cameras, exclude_tasks=exclude_tasks,
     )
 
 
@@ -86,6 +89,8 @@ def reader_options(func: Callable[..., Any]) -> Callable[..., Any]:
                           "episode_index)."),
         click.option("--tasks", "tasks", multiple=True, metavar="TEXT",
                      help="Keep only episodes with this instruction or task (repeatable)."),
+        click.option("--exclude-tasks", "exclude_tasks", multiple=True, metavar="TEXT",
+                     help="Leave out episodes with this instruction or task (repeatable)."),
         click.option("--skip-missing", is_flag=True,
                      help="Leave out episodes whose files are absent (listing them) instead "
                           "of failing."),

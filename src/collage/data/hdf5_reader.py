@@ -650,7 +650,7 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
         records = _index_file(path, options, "")
     if options.split is not None:
         records = _split_records(records, options.split, path)
-    if options.episodes is not None or options.tasks is not None:
+    if options.selects:
         keep = options.select(range(len(records)), [(r.instruction, r.task) for r in records],
                               str(path))
         records = [records[i] for i in keep]

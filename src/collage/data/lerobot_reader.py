@@ -547,11 +547,12 @@ def _templates(root: Path, info: dict[str, Any], version: str) -> dict[str, str]
 
 def _select(root: Path, records: list[_LeRecord], options: ReaderOptions,
             tasks: dict[int, str]) -> tuple[list[_LeRecord], dict[str, list[str]]]:
-    """Apply --episodes/--tasks, then find absent files (before any decoding); with
+    """Apply the episode and task selection, then find absent files (before any decoding); with
     skip_missing, leave those episodes out. Returns the records and the absent files of
     each episode still listed (skipped ones, with skip_missing)."""
-    if options.episodes is not None or options.tasks is not None:
-        names = [(r.instruction or (_task_index_of(r, tasks) if options.tasks else ""),)
+    if options.selects:
+        by_task = options.tasks is not None or options.exclude_tasks is not None
+        names = [(r.instruction or (_task_index_of(r, tasks) if by_task else ""),)
                  for r in records]
         keep = options.select([r.episode for r in records], names, str(root))
         records = [records[i] for i in keep]

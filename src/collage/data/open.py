@@ -5,14 +5,17 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from collage.data.episode import Dataset
+from collage.data.episode import Dataset, Episode
+from collage.data.lazy import EpisodeInfo, LazyEpisodes
 from collage.data.options import ReaderOptions
 from collage.errors import UserError
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
 
@@ -123,11 +126,56 @@ def open_dataset(
     if fmt == "robomimic-hdf5":
         from collage.data.hdf5_reader import open_hdf5
 
-        return open_hdf5(path, opts)
-    if fmt == "lerobot":
+        ds = open_hdf5(path, opts)
+    elif fmt == "lerobot":
         from collage.data.lerobot_reader import open_lerobot
 
-        return open_lerobot(path, opts)
-    from collage.data.rlds_reader import open_rlds
+        ds = open_lerobot(path, opts)
+    else:
+        from collage.data.rlds_reader import open_rlds
 
-    return open_rlds(path, opts)
+        ds = open_rlds(path, opts)
+    return rename_cameras(ds, dict(opts.camera_map)) if opts.camera_map else ds
+
+
+def rename_cameras(ds: Dataset, names: dict[str, str]) -> Dataset:
+    """`ds` with its cameras renamed, `names` mapping the new name to the dataset's (the
+    readers checked that every source camera exists): the one place `camera_map` is
+    applied, so retrieval, the policy and every check see the same names."""
+    episodes = _Renamed(ds, {old: name for name, old in names.items()})
+    meta = {**ds.meta, "index": episodes, "camera_map": dict(names)}
+    if "missing_cameras" in meta:  # LeRobot: cameras with absent video files
+        meta["missing_cameras"] = sorted(episodes.name(c) for c in meta["missing_cameras"])
+    return Dataset(episodes, path=ds.path, format=ds.format, meta=meta)
+
+
+class _Renamed(LazyEpisodes[int]):
+    """The episodes of `ds` with cameras renamed (`new`: dataset name -> run name); its
+    `records` stay the reader's (LIBERO replay reads them)."""
+
+    def __init__(self, ds: Dataset, new: dict[str, str]) -> None:
+        super().__init__(range(len(ds)), self._renamed, self._info)
+        self._ds = ds
+        self._new = new
+        self._index = ds.meta.get("index")
+
+    def name(self, camera: str) -> str:
+        return self._new.get(camera, camera)
+
+    def _cameras(self, cameras: Mapping[str, T]) -> dict[str, T]:
+        return {self.name(k): v for k, v in cameras.items()}
+
+    def _renamed(self, i: int) -> Episode:
+        ep = self._ds[i]
+        return dataclasses.replace(ep, cameras=self._cameras(ep.cameras))
+
+    def _info(self, i: int) -> EpisodeInfo:
+        index = self._index
+        info = index.info(i) if isinstance(index, LazyEpisodes) else EpisodeInfo.of(self._ds[i])
+        return dataclasses.replace(info, cameras=self._cameras(info.cameras),
+                                   missing_cameras=tuple(map(self.name, info.missing_cameras)))
+
+    @property
+    def records(self) -> Sequence[Any]:
+        index = self._index
+        return index.records if isinstance(index, LazyEpisodes) else self._records

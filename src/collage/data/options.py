@@ -51,8 +51,12 @@ class ReaderOptions:
         `collage info` counts them, after `split`; LeRobot: the episode_index). None
         keeps all.
     tasks: keep only episodes whose instruction (or task name) is one of these.
+    exclude_tasks: leave out episodes whose instruction (or task name) is one of these.
     skip_missing: leave out episodes whose files are absent (LeRobot videos or data
         files) instead of failing when they are read; the reader lists them.
+    camera_map: (run name, dataset name) pairs: the dataset's camera `dataset name` is
+        called `run name` in the episodes read (`open_dataset` renames them; `cameras`
+        still names the dataset's cameras). A source camera the data lacks is an error.
     An empty `cameras` tuple loads no camera at all (low-dimensional data only).
     `split` also selects a robomimic HDF5 file's filter key (`mask/<split>`), as
     robomimic's `filter_key` does.
@@ -69,6 +73,9 @@ class ReaderOptions:
     episodes: tuple[int, ...] | None = None
     tasks: tuple[str, ...] | None = None
     skip_missing: bool = False
+    exclude_tasks: tuple[str, ...] | None = None
+    # pairs, not a dict: the options stay hashable and their JSON (a stage key) ordered
+    camera_map: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.image_orientation not in ORIENTATIONS:
@@ -77,12 +84,25 @@ class ReaderOptions:
                 f"{', '.join(ORIENTATIONS)}"
             )
         for name in ("ee_pos_keys", "state_keys", "action_keys", "instruction_keys", "cameras",
-                     "tasks", "episodes"):
+                     "tasks", "episodes", "exclude_tasks"):
             value = getattr(self, name)
             if isinstance(value, str):  # a bare string would be iterated per character
                 object.__setattr__(self, name, (value,))
             elif isinstance(value, list):
                 object.__setattr__(self, name, tuple(value))
+        pairs = self.camera_map
+        pairs = pairs.items() if isinstance(pairs, dict) else pairs  # JSON gives lists
+        object.__setattr__(self, "camera_map",
+                           tuple(sorted((str(a), str(b)) for a, b in pairs)))
+        sources = [b for _, b in self.camera_map]
+        if len(set(sources)) != len(sources):
+            raise UserError(f"camera_map: a camera is renamed twice ({dict(self.camera_map)})")
+
+    @property
+    def selects(self) -> bool:
+        """Whether `select` leaves episodes out (readers call it only then)."""
+        return (self.episodes is not None or self.tasks is not None
+                or self.exclude_tasks is not None)
 
     @property
     def ee_candidates(self) -> tuple[str, ...]:
@@ -112,34 +132,45 @@ class ReaderOptions:
                     f"(it has {format_ranges(sorted(pos))})")
             wanted = set(self.episodes)
             keep = [i for i in keep if int(keys[i]) in wanted]
-        if self.tasks is not None:
-            have = {t for names in tasks for t in names}
-            absent_t = [t for t in self.tasks if t not in have]
+        have = {t for names in tasks for t in names if t}
+        for chosen in (self.tasks, self.exclude_tasks):
+            absent_t = [t for t in chosen or () if t not in have]
             if absent_t:
                 shown = sorted(have)
                 raise UserError(
                     f"{where}: task(s) {', '.join(map(repr, absent_t))} not in the data "
                     f"(it has {len(shown)}: {', '.join(map(repr, shown[:5]))}"
                     f"{', ...' if len(shown) > 5 else ''})")
+        if self.tasks is not None:
             wanted_t = set(self.tasks)
             keep = [i for i in keep if wanted_t.intersection(tasks[i])]
+        if self.exclude_tasks is not None:
+            dropped = set(self.exclude_tasks)
+            keep = [i for i in keep if not dropped.intersection(tasks[i])]
         if not keep:
-            raise UserError(f"{where}: the --episodes and --tasks given select no episode")
+            raise UserError(f"{where}: the episodes and tasks selected leave no episode")
         return keep
 
     def wants_camera(self, name: str) -> bool:
         return self.cameras is None or name in self.cameras
 
     def missing_cameras(self, have: Sequence[str], where: str) -> None:
-        """Raise when a requested camera is absent, listing the cameras that exist."""
-        if self.cameras is None:
-            return
-        missing = [c for c in self.cameras if c not in have]
+        """Raise when a requested camera, or a camera `camera_map` renames, is absent, or a
+        new name is taken by another camera, listing the cameras that exist. Every reader
+        calls it with all the cameras of the data."""
+        listed = f"(cameras: {', '.join(sorted(have)) or 'none'})"
+        missing = [c for c in self.cameras or () if c not in have]
         if missing:
-            raise UserError(
-                f"{where}: camera(s) {', '.join(missing)} not found "
-                f"(cameras: {', '.join(sorted(have)) or 'none'})"
-            )
+            raise UserError(f"{where}: camera(s) {', '.join(missing)} not found {listed}")
+        for new, old in self.camera_map:
+            if old not in have:
+                raise UserError(f"{where}: camera_map: {new} = {old!r}: the data has no "
+                                f"camera {old!r} {listed}")
+            renamed = {o for _, o in self.camera_map}
+            if new in have and new not in renamed and self.wants_camera(new):
+                raise UserError(f"{where}: camera_map: {new} = {old!r}: the data already has "
+                                f"a camera {new!r} {listed}; rename it too, or leave it out "
+                                "with cameras")
 
     def overrides(self) -> dict[str, Any]:
         """The fields that differ from the defaults, as `open_dataset(path, **overrides)`
@@ -164,6 +195,7 @@ class ReaderOptions:
         tasks: Sequence[str] | None = None,
         skip_missing: bool = False,
         no_cameras: bool = False,
+        exclude_tasks: Sequence[str] | None = None,
     ) -> ReaderOptions:
         """Options from CLI flags or a config's `[data]` table: an empty or missing value
         keeps the default. `episodes` may be a string of indices and ranges ("0-9,12");
@@ -178,8 +210,9 @@ class ReaderOptions:
             kw["episodes"] = parse_ranges(episodes) if episodes.strip() else None
         elif episodes is not None and len(episodes):
             kw["episodes"] = tuple(int(e) for e in episodes)
-        if tasks:
-            kw["tasks"] = (tasks,) if isinstance(tasks, str) else tuple(tasks)
+        for name, chosen in (("tasks", tasks), ("exclude_tasks", exclude_tasks)):
+            if chosen:
+                kw[name] = (chosen,) if isinstance(chosen, str) else tuple(chosen)
         for name, value in (("cameras", cameras), ("ee_pos_keys", ee_pos_keys),
                             ("state_keys", state_keys), ("action_keys", action_keys),
                             ("instruction_keys", instruction_keys)):

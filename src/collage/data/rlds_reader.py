@@ -419,7 +419,7 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
                 bar.update(len(rec.data) + 16)
     if not records:
         raise UserError(f"{path}: the shards hold no episodes")
-    if options.episodes is not None or options.tasks is not None:
+    if options.selects:
         keep = options.select(range(len(records)), [(r.instruction,) for r in records],
                               str(path))
         records = [records[i] for i in keep]
