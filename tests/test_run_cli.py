@@ -265,7 +265,7 @@ def test_a_prior_of_one_frame_episodes_is_refused_before_work(
     cfg = _config(rgb_only, '["visual"]')
     assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 2
     err = _one_line_error(capsys)
-    assert f"[data].prior: {rgb_only / 'prior.hdf5'}: its longest episode has 1 frame(s)" in err
+    assert f"[data].prior[0]: {rgb_only / 'prior.hdf5'}: its longest episode has 1 frame(s)" in err
     assert "[segment].min_length = 20" in err and "retrieved.hdf5" not in err
     # The symmetric step pattern matches any episode with a frame.
     symmetric = '--set=retrieval.pattern="symmetric"'
@@ -283,7 +283,7 @@ def test_a_target_of_one_frame_demos_is_warned_of(
     cfg = _config(rgb_only, '["bc"]')
     with caplog.at_level(logging.WARNING):
         assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 0
-    assert "[data].targets: target.hdf5: 2 of 2 demos have fewer than 2 frames " \
+    assert "[data].targets[0]: target.hdf5: 2 of 2 demos have fewer than 2 frames " \
            "(episode 'ep10': 1)" in caplog.text
 
 
@@ -313,7 +313,7 @@ def test_the_cameras_a_modality_averages_are_compared_before_work(
            "(prior.hdf5: agentview, front; target.hdf5: agentview, wrist)" in caplog.text
     assert main([*run, '--set=features.visual.cameras=["agentview", "wrist"]']) == 2
     err = _one_line_error(capsys)
-    assert f"[features.visual].cameras: {rgb_only / 'prior.hdf5'} (in [data].prior): " \
+    assert f"[features.visual].cameras: {rgb_only / 'prior.hdf5'} (in [data].prior[0]): " \
            "episode 'ep0' has no camera 'wrist'" in err and "(has: agentview, front)" in err
 
 

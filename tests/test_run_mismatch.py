@@ -55,7 +55,7 @@ def test_a_34d_action_prior_with_a_7d_target_fails_at_validation(
     argv = _folder(tmp_path, '["bc", "visual"]', {"action_dim": 34})
     assert main(argv) == 2
     line = _error(capsys)
-    assert "[data].prior prior.hdf5 and [data].targets target.hdf5 do not match" in line
+    assert "[data].prior[0] prior.hdf5 and [data].targets[0] target.hdf5 do not match" in line
     assert "actions are 34-d vs 7-d (prior vs target)" in line
     assert not (tmp_path / "run").exists()  # before any stage, before the run folder
 

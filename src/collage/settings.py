@@ -93,6 +93,9 @@ def _field_names(cls: type, loc: Sequence[str]) -> list[str]:
     """Field names of the dataclass found at `loc` inside `cls` (empty when unknown)."""
     tp: Any = cls
     for part in loc:
+        if part.isdigit() and typing.get_origin(tp) in (tuple, list):
+            tp = typing.get_args(tp)[0]  # an item of a list of tables
+            continue
         tp = _unwrap(tp)
         if not dataclasses.is_dataclass(tp):
             return []

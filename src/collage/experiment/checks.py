@@ -14,10 +14,10 @@ from pathlib import Path
 from collage.atomic import check_dir_location
 from collage.data.checks import actions_digest
 from collage.data.episode import Dataset, Episode
+from collage.data.options import format_ranges
 from collage.data.summary import ee_pos_note, missing_text
 from collage.errors import UserError
-from collage.experiment.config import resolve_path
-from collage.experiment.context import LiberoTarget, RunContext, RunPart
+from collage.experiment.context import LiberoTarget, RunContext, RunPart, Source
 from collage.experiment.methods import FUSE
 from collage.experiment.stages.common import first_episodes
 from collage.modalities import MODALITIES, NEEDS
@@ -93,47 +93,53 @@ class DataChecks(RunPart):
                 require_device(device, f"{self.cfg.path}: [features.{name}].device")
 
     def _validate_files(self) -> None:
-        """Open the user's datasets (corrupt or unreadable files fail here, before the run
-        folder is made) and check that they have what the methods and the policy read."""
+        """Open the user's datasets as their entries select them (corrupt or unreadable
+        files, an unknown task, episode or camera fail here, before the run folder is
+        made) and check that they have what the methods and the policy read."""
         from collage.data import open_dataset
 
         files = self.cfg.data.files
         assert files is not None
         where = self.cfg.path
-        for key, paths in (("prior", files.prior), ("targets", files.targets)):
-            for p in paths:
-                path = resolve_path(self.cfg, p).resolve()
-                try:
-                    self._opened[str(path)] = open_dataset(path, **self._reader_options())
-                except UserError as err:
-                    raise UserError(f"{where}: [data].{key}: {err}") from None
-        priors = [resolve_path(self.cfg, p).resolve() for p in files.prior]
-        for p in files.targets:
-            target = resolve_path(self.cfg, p).resolve()
-            inside = [q for q in priors if target == q or q in target.parents
-                      or (q.is_file() and os.path.samefile(q, target))]
+        for src in (*self.ctx.prior, *self.ctx.targets):
+            try:
+                self._opened[src.where] = open_dataset(src.path, **src.reader)
+            except UserError as err:
+                raise UserError(f"{where}: {src.where}: {err}") from None
+        priors = self.ctx.prior
+        for t in self.ctx.targets:
+            target = t.path
+            # a prior entry that selects its episodes may share the target's file: the
+            # copy check below refuses any target demonstration it still holds
+            inside = [q.path for q in priors if not q.selects and (
+                target == q.path or q.path in target.parents
+                or (q.path.is_file() and os.path.samefile(q.path, target)))]
             if inside:
                 raise UserError(
-                    f"{where}: [data].targets: {p} is inside the prior ({inside[0]}); its "
-                    "demonstrations would be retrieved for themselves. Keep targets out of "
-                    "the prior's folders, or list the prior's files without it"
+                    f"{where}: {t.where}: {t.entry.path} is inside the prior ({inside[0]}); "
+                    "its demonstrations would be retrieved for themselves. Keep targets out "
+                    "of the prior's folders, list the prior's files without it, or select "
+                    "the prior's other episodes (exclude_tasks or episodes on the prior's "
+                    "entry)"
                 )
-            n = len(self._opened[str(target)])
+            n = len(self._opened[t.where])
             if n < files.target_demos:
-                raise UserError(f"{where}: [data].target_demos: {p} has {n} episodes, the "
-                                f"config asks for {files.target_demos}")
+                raise UserError(f"{where}: [data].target_demos: {t.entry.path} has {n} "
+                                f"episodes{_as_selected(t)}, the config asks for "
+                                f"{files.target_demos}")
         uses_prior = any(not m.mix.target_only for m in self.methods)
-        for path, ds in self._opened.items():
+        for src in (*priors, *self.ctx.targets):
+            ds, path = self._opened[src.where], str(src.path)
             if not len(ds):
-                raise UserError(f"{where}: [data]: {path} has no episodes")
-            if Path(path) not in priors or uses_prior:
+                raise UserError(f"{where}: {src.where}: {path} has no episodes")
+            if src.key == "targets" or uses_prior:
                 self._check_policy_inputs(ds[0], path)
             self._check_needs(ds[0], path)
             if note := ee_pos_note(ds):
                 log.warning("%s: %s", path, note)
-        self._check_copies(priors)
-        self._check_lengths(priors)
-        self._check_cameras(priors)
+        self._check_copies()
+        self._check_lengths()
+        self._check_cameras()
         self._check_prior_matches_targets()
         if self.cfg.eval.env == "libero":
             self._match_libero_tasks()
@@ -143,80 +149,84 @@ class DataChecks(RunPart):
         size its policy sees; one line when LIBERO is missing or a target matches none."""
         from collage.envs.libero import match_task, require
 
-        files, suite = self.cfg.data.files, self.cfg.eval.suite
-        assert files is not None and suite is not None
+        suite = self.cfg.eval.suite
+        assert suite is not None
         require()
         model = self.cfg.policy.model
-        for p, task in zip(files.targets, self.cfg.target_tasks, strict=True):
-            ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
-            ep = ds[0]
+        for src, task in zip(self.ctx.targets, self.cfg.target_tasks, strict=True):
+            ep = self._opened[src.where][0]
             try:
-                lt = match_task(suite, file=p, instruction=ep.instruction)
+                lt = match_task(suite, file=src.entry.path, instruction=ep.instruction)
             except UserError as err:
-                raise UserError(f"{self.cfg.path}: [data].targets: {err}") from None
+                raise UserError(f"{self.cfg.path}: {src.where}: {err}") from None
             cams = [c for c in (*model.cameras, *model.visual_cameras) if c in ep.cameras]
             cams = cams or sorted(c for c, cam in ep.cameras.items() if cam.rgb is not None)
             size = int(ep.cameras[cams[0]].rgb.shape[1]) if cams else 128
             self._libero[task] = LiberoTarget(lt.name, ep.instruction, size)
 
-    def _check_copies(self, priors: Sequence[Path]) -> None:
+    def _check_copies(self) -> None:
         """A copy of a target demonstration in the prior would be retrieved for itself at
-        cost 0: refuse it (the same actions, bit for bit, are the same demonstration)."""
+        cost 0: refuse it (the same actions, bit for bit, are the same demonstration),
+        naming the key of the prior's entry that leaves it out."""
         files = self.cfg.data.files
         assert files is not None
         wanted: dict[str, str] = {}
-        for p in files.targets:
-            ds = self._opened[str(resolve_path(self.cfg, p).resolve())]
+        for t in self.ctx.targets:
+            ds = self._opened[t.where]
             for i in range(min(len(ds), files.target_demos)):
-                wanted[actions_digest(ds[i])] = f"{p} episode {ds[i].key!r}"
-        for q in priors:
-            for ep in self._opened[str(q)]:
-                if (twin := wanted.get(actions_digest(ep))) is not None:
-                    raise UserError(
-                        f"{self.cfg.path}: [data].prior: {q} episode {ep.key!r} is a copy of "
-                        f"the target demonstration {twin}; it would be retrieved for itself. "
-                        "Remove the target's demonstrations from the prior"
-                    )
+                wanted[actions_digest(ds[i])] = f"{t.entry.path} episode {ds[i].key!r}"
+        for q in self.ctx.prior:
+            ds = self._opened[q.where]
+            copies = [(i, wanted[d]) for i, ep in enumerate(ds)
+                      if (d := actions_digest(ep)) in wanted]
+            if copies:
+                i, twin = copies[0]
+                more = f" ({len(copies)} copies in all)" if len(copies) > 1 else ""
+                raise UserError(
+                    f"{self.cfg.path}: {q.where}: {q.path} episode {ds[i].key!r} is a copy "
+                    f"of the target demonstration {twin}{more}; it would be retrieved for "
+                    f"itself. {_copy_fix(q, ds, [c for c, _ in copies])}"
+                )
 
-    def _targets(self) -> list[tuple[str, Dataset]]:
-        """Each target file as the config names it, with the demos D_target takes."""
+    def _targets(self) -> list[tuple[Source, Dataset]]:
+        """Each target entry with the demos D_target takes."""
         files = self.cfg.data.files
         assert files is not None
-        return [(p, first_episodes(self._opened[str(resolve_path(self.cfg, p).resolve())],
-                                   files.target_demos)) for p in files.targets]
+        return [(t, first_episodes(self._opened[t.where], files.target_demos))
+                for t in self.ctx.targets]
 
-    def _check_lengths(self, priors: Sequence[Path]) -> None:
+    def _check_lengths(self) -> None:
         """Episode lengths against [segment].min_length and the policy's frame_stack: a
         prior no target segment can match (S-DTW, "strap": a match spans at least the
         query's frames) is refused; target demos too short for the history are warned of."""
         where, cfg = self.cfg.path, self.cfg
         stack = cfg.policy.model.frame_stack
         shortest_query = cfg.segment.min_length
-        for p, ds in self._targets():
+        for t, ds in self._targets():
             lengths = ds.lengths()
             shortest_query = min(shortest_query, int(lengths.min()))
             short = [i for i, n in enumerate(lengths) if n < max(2, stack)]
             if short:
                 log.warning(
-                    "%s: [data].targets: %s: %d of %d demos have fewer than %d frames "
+                    "%s: %s: %s: %d of %d demos have fewer than %d frames "
                     "(episode %r: %d); [policy.model].frame_stack = %d repeats a demo's first "
                     "frame to fill the history, and so short a demo has little motion to "
-                    "retrieve by", where, p, len(short), len(lengths), max(2, stack),
-                    ds[short[0]].key, int(lengths[short[0]]), stack)
+                    "retrieve by", where, t.where, t.entry.path, len(short), len(lengths),
+                    max(2, stack), ds[short[0]].key, int(lengths[short[0]]), stack)
         sdtw = [s.name for s in self.sets if MODALITIES[s.modality].retrieval == "sdtw"]
         if not sdtw or cfg.retrieval.pattern != "strap":
             return
-        longest = {str(q): int(self._opened[str(q)].lengths().max()) for q in priors}
-        if max(longest.values()) < shortest_query:
-            q, n = max(longest.items(), key=lambda kv: kv[1])
+        longest = [(int(self._opened[q.where].lengths().max()), q) for q in self.ctx.prior]
+        n, q = max(longest, key=lambda nq: nq[0])
+        if n < shortest_query:
             raise UserError(
-                f"{where}: [data].prior: {q}: its longest episode has {n} frame(s), fewer than "
-                f"every target segment ({shortest_query} or more: [segment].min_length = "
+                f"{where}: {q.where}: {q.path}: its longest episode has {n} frame(s), fewer "
+                f"than every target segment ({shortest_query} or more: [segment].min_length = "
                 f"{cfg.segment.min_length}), so S-DTW retrieval ({', '.join(sdtw)}) can match "
                 "nothing; use a prior of longer episodes, a smaller min_length, or "
                 '[retrieval].pattern = "symmetric"')
 
-    def _check_cameras(self, priors: Sequence[Path]) -> None:
+    def _check_cameras(self) -> None:
         """The cameras each image modality averages, prior against targets: a camera the
         config names must be in every dataset; different default sets are warned of."""
         where = self.cfg.path
@@ -226,24 +236,24 @@ class DataChecks(RunPart):
                 continue
             chosen = self.cfg.features[name].cameras
             options = self._encoding(name)["options"]
-            seen: dict[str, list[str]] = {}
-            for label, path in [("prior", str(q)) for q in priors] + [
-                    ("targets", str(resolve_path(self.cfg, p).resolve())) for p, _ in
-                    self._targets()]:
-                ep = self._opened[path][0]
+            seen: dict[str, tuple[str, list[str]]] = {}
+            for src in [*self.ctx.prior, *(t for t, _ in self._targets())]:
+                ep = self._opened[src.where][0]
                 has = sorted(c for c in ep.cameras if NEEDS[need].check(ep, [c], options))
                 if missing := [c for c in chosen if c not in has]:
                     raise UserError(
-                        f"{where}: [features.{name}].cameras: {path} (in [data].{label}): "
+                        f"{where}: [features.{name}].cameras: {src.path} (in {src.where}): "
                         f"episode {ep.key!r} has no camera {missing[0]!r} with "
-                        f"{NEEDS[need].text} (has: {', '.join(has) or 'none'})")
-                seen[path] = list(chosen) or has
-            if len({tuple(c) for c in seen.values()}) > 1:
-                sets = "; ".join(f"{Path(p).name}: {', '.join(c)}" for p, c in seen.items())
+                        f"{NEEDS[need].text} (has: {', '.join(has) or 'none'}"
+                        f"{_mapped(src)})")
+                seen[src.where] = (src.path.name, list(chosen) or has)
+            if len({tuple(c) for _, c in seen.values()}) > 1:
+                sets = "; ".join(f"{n}: {', '.join(c)}" for n, c in seen.values())
                 log.warning(
                     "%s: the %s modality averages different cameras in the prior and the "
                     "targets (%s); their embeddings compare different views. Set "
-                    "[features.%s].cameras to the cameras to compare", where, name, sets, name)
+                    "[features.%s].cameras to the cameras to compare (an entry's camera_map "
+                    "gives a dataset's camera the run's name)", where, name, sets, name)
 
     def _check_prior_matches_targets(self) -> None:
         """Absent files first (LeRobot), then every prior dataset against every target:
@@ -251,21 +261,21 @@ class DataChecks(RunPart):
         mismatch the methods cannot train through is one line naming both; otherwise (no
         method trains on or embeds prior actions, frames resized by image_size, another
         fps) a warning."""
-        files, model = self.cfg.data.files, self.cfg.policy.model
-        assert files is not None
-        for path, ds in self._opened.items():  # a stage would fail on them, after work
-            if absent := missing_text(ds):
-                raise UserError(f"{self.cfg.path}: [data]: {path}: {absent}; list the cameras "
-                                "to read in [data].cameras, or convert the episodes that are "
-                                "complete (collage convert --skip-missing)")
+        model = self.cfg.policy.model
+        for src in (*self.ctx.prior, *self.ctx.targets):  # a stage would fail on them
+            if absent := missing_text(self._opened[src.where]):
+                raise UserError(f"{self.cfg.path}: {src.where}: {src.path}: {absent}; list "
+                                "the cameras to read in [data].cameras (or the entry's "
+                                "cameras), or leave those episodes out (skip_missing = true "
+                                "on the entry)")
         strict = any(not m.mix.target_only for m in self.methods) or "br" in self.modalities()
-        for t in files.targets:
-            tds = self._opened[str(resolve_path(self.cfg, t).resolve())]
-            for q in files.prior:
-                qds = self._opened[str(resolve_path(self.cfg, q).resolve())]
+        for t in self.ctx.targets:
+            tds = self._opened[t.where]
+            for q in self.ctx.prior:
+                qds = self._opened[q.where]
                 hard, soft = _mismatches(qds, tds, model.obs_keys, model.cameras,
                                          model.image_size)
-                both = f"[data].prior {q} and [data].targets {t}"
+                both = f"{q.where} {q.entry.path} and {t.where} {t.entry.path}"
                 if hard and strict:
                     raise UserError(f"{self.cfg.path}: {both} do not match: "
                                     f"{'; '.join(hard)} (prior vs target)")
@@ -355,3 +365,30 @@ def _camera_streams(ep: Episode) -> str:
         streams = [s for s in ("rgb", "depth", "segmentation") if getattr(cam, s) is not None]
         parts.append(f"{name}: {'+'.join(streams) or 'nothing'}")
     return "; ".join(parts)
+
+
+def _as_selected(src: Source) -> str:
+    return f" as {src.where} selects them" if src.selects else ""
+
+
+def _mapped(src: Source) -> str:
+    names = src.entry.camera_map
+    return "; camera_map: " + ", ".join(f"{k} = {v!r}" for k, v in names.items()) if names \
+        else ""
+
+
+def _copy_fix(q: Source, ds: Dataset, copies: Sequence[int]) -> str:
+    """The key of the prior's entry that removes the copies: their task where they share
+    one, else (an entry that selects nothing yet) the episodes to keep."""
+    fixes = []
+    tasks = {ds[i].task for i in copies}
+    if len(tasks) == 1 and (task := tasks.pop()):
+        fixes.append(f'exclude_tasks = ["{task}"] (every episode of that task)')
+    if not q.selects and ds.format != "lerobot":  # positions are what `episodes` counts
+        others = [i for i in range(len(ds)) if i not in set(copies)]
+        if others:
+            fixes.append(f'episodes = "{format_ranges(others).replace(" ", "")}" (the others)')
+    if not fixes:
+        fixes.append("episodes or exclude_tasks leaving them out")
+    return (f"Remove the target's demonstrations from the prior: set "
+            f"{' or '.join(fixes)} on {q.where}, written {{ path = \"{q.entry.path}\", ... }}")

@@ -11,6 +11,7 @@ an encoder option its encoder does not have, or a dataset path that does not exi
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import tomllib
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, Field
+from pydantic import AfterValidator, BeforeValidator, Field
 
 from collage.envs.libero.tasks import SUITES as LIBERO_SUITES
 from collage.errors import UserError
@@ -146,19 +147,105 @@ class MetaWorldDataConfig:
 
 @settings
 @dataclass(frozen=True)
+class DataEntry:
+    """One dataset of `[data].prior` or `[data].targets`: a path, or a table that also says
+    what of it is read, so nothing needs converting first. Every key but `path` is the
+    `ReaderOptions` field of its name (`reader_fields`), the selection `collage convert`
+    makes with its flags:
+
+    tasks / exclude_tasks: keep / leave out the episodes of these tasks (Episode.task: the
+    provenance task, else the instruction); episodes: indices and ranges as `convert
+    --episodes` takes them ("0-2,7", positions as `collage info` counts them);
+    skip_missing: leave out episodes whose files are absent; cameras: the cameras to load
+    ([]: none, low-dimensional data only; unset: [data].cameras, else all), by the run's
+    names or the dataset's; camera_map: { run name = "dataset's name" }, the name
+    retrieval ([features.*].cameras) and the policy ([policy.model].cameras) use.
+    """
+
+    path: Annotated[str, Field(min_length=1)]
+    tasks: Annotated[tuple[str, ...], Field(min_length=1)] | None = None
+    exclude_tasks: Annotated[tuple[str, ...], Field(min_length=1)] | None = None
+    episodes: str = ""
+    skip_missing: bool = False
+    cameras: tuple[str, ...] | None = None
+    camera_map: dict[str, Annotated[str, Field(min_length=1)]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from collage.data.options import parse_ranges
+
+        _distinct(self.tasks or (), "tasks: task")
+        _distinct(self.exclude_tasks or (), "exclude_tasks: task")
+        if both := sorted(set(self.tasks or ()) & set(self.exclude_tasks or ())):
+            raise ValueError(f"exclude_tasks: {both[0]!r} is also in tasks")
+        if self.episodes.strip():
+            try:
+                parse_ranges(self.episodes)
+            except UserError as err:
+                raise ValueError(f"episodes: {str(err).removeprefix('--episodes: ')}") from None
+        _distinct(tuple(self.camera_map.values()), "camera_map: camera")
+        _distinct(self.cameras or (), "cameras: camera")
+
+    def reader_fields(self, cameras: Sequence[str] | None = None) -> dict[str, Any]:
+        """The `ReaderOptions` fields this entry sets; none for a plain path (its data
+        stage, and so its key, stay what they were). `cameras`: `[data].cameras`, which
+        the entry's `cameras` replaces and its `camera_map` translates too."""
+        from collage.data.options import parse_ranges
+
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+               if f.name != "path" and getattr(self, f.name) != _default(f)}
+        if "episodes" in out:
+            out["episodes"] = parse_ranges(out["episodes"])
+        chosen = self.cameras if self.cameras is not None else (
+            tuple(cameras) if cameras and self.camera_map else None)
+        if chosen is not None:  # the run's names or the dataset's; the reader loads by these
+            out["cameras"] = tuple(self.camera_map.get(c, c) for c in chosen)
+        if "camera_map" in out:
+            out["camera_map"] = tuple(sorted(self.camera_map.items()))
+        return out
+
+    def as_written(self) -> str | dict[str, Any]:
+        """The entry as a config writes it: the path alone, or the keys set (a run
+        folder's config.json compares equal to one written before entries had keys)."""
+        keys = {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self)
+                if f.name != "path" and getattr(self, f.name) != _default(f)}
+        return {"path": self.path, **keys} if keys else self.path
+
+
+def _default(f: dataclasses.Field[Any]) -> Any:
+    factory = f.default_factory
+    return f.default if factory is dataclasses.MISSING else factory()
+
+
+def _entry(value: Any) -> Any:
+    """A plain path is the entry `{ path = ... }`. (A validator's output is checked in
+    Python's strict mode, where only a tuple is a tuple: TOML's lists become tuples.)"""
+    if isinstance(value, str):
+        return {"path": value}
+    if not isinstance(value, dict):
+        raise ValueError(f"expected a path or a table like {{ path = \"...\", tasks = "
+                         f"[...] }}, got {value!r}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+
+
+Entry = Annotated[DataEntry, BeforeValidator(_entry)]
+
+
+@settings
+@dataclass(frozen=True)
 class FilesDataConfig:
     """Datasets on disk, read with `collage.data.open_dataset`.
 
     prior: files or folders forming D_prior. targets: one dataset per target task; the
-    first `target_demos` episodes of each are D_target. The reader keys mean what the
+    first `target_demos` episodes of each are D_target. Each entry is a path or a
+    `DataEntry` table selecting what of it is read. The reader keys mean what the
     CLI's reader flags mean (`collage.data.reader_options_for` turns this table into
-    `ReaderOptions`; empty keeps the default): cameras to load, image_orientation,
-    ee_pos_keys (naming keys turns off the state[:3] fallback), state_keys, action_keys,
-    instruction_keys, split (RLDS).
+    `ReaderOptions`; empty keeps the default) and hold for every entry: cameras to load
+    (an entry's own `cameras` wins), image_orientation, ee_pos_keys (naming keys turns
+    off the state[:3] fallback), state_keys, action_keys, instruction_keys, split (RLDS).
     """
 
-    prior: Annotated[tuple[str, ...], Field(min_length=1)] = ()
-    targets: Annotated[tuple[str, ...], Field(min_length=1)] = ()
+    prior: Annotated[tuple[Entry, ...], Field(min_length=1)] = ()
+    targets: Annotated[tuple[Entry, ...], Field(min_length=1)] = ()
     target_demos: Annotated[int, Field(ge=1)] = 5
     image_orientation: Literal["as-stored", "rotate-180", "flip-vertical"] = "as-stored"
     cameras: tuple[str, ...] = ()
@@ -304,7 +391,7 @@ class ExperimentConfig:
         if self.data.metaworld is not None:
             return self.data.metaworld.target_tasks
         assert self.data.files is not None
-        return tuple(target_name(p) for p in self.data.files.targets)
+        return tuple(target_name(e.path) for e in self.data.files.targets)
 
     @property
     def target_demos(self) -> int:
@@ -319,6 +406,9 @@ class ExperimentConfig:
         out = plain(self)
         for k in ("text", "path", "overrides"):
             out.pop(k)
+        if self.data.files is not None:
+            for key in ("prior", "targets"):
+                out["data"]["files"][key] = [e.as_written() for e in getattr(self.data.files, key)]
         return out
 
     def digest(self) -> str:
@@ -478,13 +568,13 @@ def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
     if check_paths:
         base = Path(path).parent if path != "<config>" else Path.cwd()
         for key in ("prior", "targets"):
-            for p in getattr(files, key):
-                full = Path(p).expanduser()
+            for i, entry in enumerate(getattr(files, key)):
+                full = Path(entry.path).expanduser()
                 full = full if full.is_absolute() else base / full
                 if not full.exists():
-                    raise UserError(f"{where}.{key}: dataset {p!r} does not exist (set the "
-                                    "path to your copy of the files)")
-    names = [target_name(p) for p in files.targets]
+                    raise UserError(f"{where}.{key}[{i}]: dataset {entry.path!r} does not "
+                                    "exist (set the path to your copy of the files)")
+    names = [target_name(e.path) for e in files.targets]
     if len(set(names)) != len(names):
         raise UserError(f"{where}.targets: two targets share a file name")
     try:

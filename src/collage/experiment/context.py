@@ -4,15 +4,17 @@ the user's datasets the checks opened (collage.experiment.checks, planner, colle
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from collage.data.episode import Dataset
 from collage.data.options import reader_options_for
-from collage.experiment.config import ExperimentConfig
+from collage.experiment.config import DataEntry, ExperimentConfig, resolve_path
 from collage.experiment.methods import METHODS, Method, RetrievedSet, retrieved_sets_for
 from collage.modalities import MODALITIES
+from collage.settings import plain
 
 
 @dataclass(frozen=True)
@@ -24,6 +26,29 @@ class LiberoTarget:
     image_size: int
 
 
+@dataclass(frozen=True, eq=False)  # by identity: its dicts are not hashable
+class Source:
+    """One entry of `[data].prior` or `[data].targets`, resolved: where it is and how it is
+    read (the `[data]` reader keys with the entry's own selection on top)."""
+
+    key: str  # "prior" or "targets"
+    index: int
+    entry: DataEntry
+    path: Path  # absolute, resolved
+    reader: dict[str, Any]  # `open_dataset` keywords (JSON values)
+    own: dict[str, Any]  # the part of `reader` the entry sets; {} for a plain path
+
+    @property
+    def where(self) -> str:
+        """How messages name the entry: `[data].prior[0]`."""
+        return f"[data].{self.key}[{self.index}]"
+
+    @property
+    def selects(self) -> bool:
+        """Whether the entry leaves some of the data's episodes out."""
+        return any(k in self.own for k in ("episodes", "tasks", "exclude_tasks"))
+
+
 @dataclass
 class RunContext:
     """One experiment config and what is derived from it once."""
@@ -31,12 +56,30 @@ class RunContext:
     cfg: ExperimentConfig
     methods: list[Method] = field(init=False)
     sets: list[RetrievedSet] = field(init=False)
-    opened: dict[str, Dataset] = field(default_factory=dict)  # user files, by resolved path
+    prior: list[Source] = field(init=False)  # [data].prior's entries (user files)
+    targets: list[Source] = field(init=False)  # [data].targets', one per target task
+    opened: dict[str, Dataset] = field(default_factory=dict)  # user files, by Source.where
     libero: dict[str, LiberoTarget] = field(default_factory=dict)  # target task -> its task
 
     def __post_init__(self) -> None:
         self.methods = [METHODS[m] for m in self.cfg.run.methods]
         self.sets = retrieved_sets_for(self.methods, self.cfg.run.fuse)
+        files = self.cfg.data.files
+        self.prior = self._sources("prior", files.prior) if files is not None else []
+        self.targets = self._sources("targets", files.targets) if files is not None else []
+
+    def _sources(self, key: str, entries: Sequence[DataEntry]) -> list[Source]:
+        files = self.cfg.data.files
+        base = reader_options_for(files)
+        out = []
+        for i, entry in enumerate(entries):
+            fields = entry.reader_fields(base.cameras)
+            options = dataclasses.replace(base, **fields)
+            # the entry's keys as the options hold them (JSON), even one equal to a default
+            own = {k: v for k, v in dataclasses.asdict(options).items() if k in fields}
+            out.append(Source(key, i, entry, resolve_path(self.cfg, entry.path).resolve(),
+                              options.overrides(), plain(own)))
+        return out
 
     def modalities(self) -> list[str]:
         """Every modality some method's data comes from, in registry order."""

@@ -5,13 +5,14 @@ offline fold and preview (collage.experiment.stages), keyed by content, nothing 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from collage.data.episode import Dataset
 from collage.errors import UserError
-from collage.experiment.config import StageResources, resolve_path
-from collage.experiment.context import RunPart
+from collage.experiment.config import StageResources
+from collage.experiment.context import RunPart, Source
 from collage.experiment.graph import Graph, Label, Node, Resources
 from collage.experiment.methods import Method
 from collage.experiment.stages.common import concat_datasets, first_episodes
@@ -215,25 +216,30 @@ class Planner(RunPart):
         assert files is not None
         reader = self._reader_options()
 
-        def opened(p: str) -> tuple[str, Dataset]:  # validate() opened them already
+        def opened(src: Source) -> Dataset:  # validate() opened them already
             from collage.data import open_dataset
 
-            path = str(resolve_path(cfg, p).resolve())
-            return path, self._opened.get(path) or open_dataset(path, **reader)
+            return self._opened.get(src.where) or open_dataset(src.path, **src.reader)
 
-        parts = [opened(p) for p in files.prior]
-        self._prior_episodes = sum(len(d) for _, d in parts)
-        fingerprint = concat_datasets([d for _, d in parts], "prior").fingerprint
+        def own(sources: Sequence[Source]) -> tuple[dict[str, Any], ...]:
+            # per path, the entry's own reader keys; () where no entry has any, so a config
+            # of plain paths keeps its data stages' keys
+            return tuple(s.own for s in sources) if any(s.own for s in sources) else ()
+
+        parts = [opened(src) for src in self.ctx.prior]
+        self._prior_episodes = sum(len(d) for d in parts)
+        fingerprint = concat_datasets(parts, "prior").fingerprint
         prior = g.add(
-            UserFiles(tuple(p for p, _ in parts), reader, 0, fingerprint),
+            UserFiles(tuple(str(s.path) for s in self.ctx.prior), reader, 0, fingerprint,
+                      own(self.ctx.prior)),
             label=Label(task="prior", detail="user files"),
         )
         targets = {}
-        for p, task in zip(files.targets, cfg.target_tasks, strict=True):
-            path, ds = opened(p)
-            chosen = first_episodes(ds, files.target_demos)
+        for src, task in zip(self.ctx.targets, cfg.target_tasks, strict=True):
+            chosen = first_episodes(opened(src), files.target_demos)
             targets[task] = g.add(
-                UserFiles((path,), reader, files.target_demos, chosen.fingerprint),
+                UserFiles((str(src.path),), reader, files.target_demos, chosen.fingerprint,
+                          own([src])),
                 label=Label(task=task, detail="user files"),
             )
         return prior, targets

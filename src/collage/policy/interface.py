@@ -9,6 +9,8 @@ expected and what came, instead of a numpy broadcast error deep inside the model
                   concatenates them (the low-dim `obs_keys`)
   cameras         {camera: {"shape": [H, W, 3], "dtype": "uint8", "orientation": ...}}:
                   observation key "image/<camera>", frames as the training data had them
+                  (and "dataset_camera": the target's own name for it, where a config
+                  entry's camera_map renamed it)
   action          {"dim": A, "key": the dataset key the actions came from, "names": ...}
   fps             the training data's control rate, when the data records one
   action_chunk, frame_stack, instructions, collage_version, training_data (fingerprints)
@@ -43,12 +45,14 @@ def describe(obs_keys: Sequence[str], cameras: Sequence[str], target: Dataset,
         arr = ep.ee_pos if key == "ee_pos" else ep.low_dim[key]
         observation[key] = {"shape": [int(s) for s in np.shape(arr)[1:]], "dtype": "float32"}
     meta = target.meta
+    renamed = meta.get("camera_map") or {}  # a config entry's camera_map: run -> dataset
     cams = {}
     for cam in cameras:
         res = ep.cameras[cam].resolution if cam in ep.cameras else None
         cams[cam] = {"key": IMAGE_PREFIX + cam,
                      "shape": [res[0], res[1], 3] if res else None, "dtype": "uint8",
-                     "orientation": str(meta.get("image_orientation", "as-stored"))}
+                     "orientation": str(meta.get("image_orientation", "as-stored")),
+                     **({"dataset_camera": renamed[cam]} if cam in renamed else {})}
     fps = meta.get("fps")
     return {
         "observation": observation,

@@ -61,7 +61,8 @@ class DatasetSpec:
     """How to open a data stage's dataset.
 
     paths: files or folders, absolute or relative to the stage folder (generated data
-    lives inside it). reader: `ReaderOptions` fields. first: only the first `first`
+    lives inside it). reader: `ReaderOptions` fields (see `reader_options`). first: only
+    the first `first`
     episodes of each path (0: all). name: how matches and errors refer to the dataset.
     """
 
@@ -71,6 +72,9 @@ class DatasetSpec:
     first: int = 0
     # only these episodes (indices after `first`), in this order; empty: all
     select: tuple[int, ...] = ()
+    # per path, `ReaderOptions` fields over `reader` (a config entry's selection,
+    # cameras, camera_map); empty: `reader` for every path
+    readers: tuple[Mapping[str, Any], ...] = ()
 
 
 def write_dataset(work: Path, spec: DatasetSpec) -> None:
@@ -80,15 +84,14 @@ def write_dataset(work: Path, spec: DatasetSpec) -> None:
 def open_data(folder: Path) -> Dataset:
     """The dataset a data stage describes."""
     from collage.data import open_dataset
-    from collage.data.options import ReaderOptions
 
     spec = read_spec(folder)
-    options = ReaderOptions(**{k: tuple(v) if isinstance(v, list) else v
-                               for k, v in spec.reader.items()})
+    options = reader_options(spec.reader)
     parts = []
-    for p in spec.paths:
+    for i, p in enumerate(spec.paths):
         path = Path(p) if Path(p).is_absolute() else folder / p
-        ds = open_dataset(path, options)
+        own = spec.readers[i] if spec.readers else {}
+        ds = open_dataset(path, reader_options({**spec.reader, **own}) if own else options)
         parts.append(first_episodes(ds, spec.first) if spec.first else ds)
     out = concat_datasets(parts, spec.name)
     if spec.select:
@@ -100,10 +103,19 @@ def open_data(folder: Path) -> Dataset:
     return out
 
 
+def reader_options(fields: Mapping[str, Any]) -> Any:
+    """`ReaderOptions` from a spec's JSON fields (lists back to tuples)."""
+    from collage.data.options import ReaderOptions
+
+    return ReaderOptions(**{k: tuple(v) if isinstance(v, list) else v
+                            for k, v in fields.items()})
+
+
 def read_spec(folder: Path) -> DatasetSpec:
     raw = read_json(folder / DATASET)
     return DatasetSpec(tuple(raw["paths"]), raw["name"], raw.get("reader", {}),
-                       int(raw.get("first", 0)), tuple(int(i) for i in raw.get("select", ())))
+                       int(raw.get("first", 0)), tuple(int(i) for i in raw.get("select", ())),
+                       tuple(raw.get("readers", ())))
 
 
 def spec_seen_from(folder: Path) -> DatasetSpec:

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from collage.errors import UserError
-from collage.experiment.graph import Stage, stage
+from collage.experiment.graph import Stage, keyed_unless_default, stage
 from collage.experiment.stages.common import (
     DatasetSpec,
     open_data,
@@ -63,12 +63,17 @@ class UserFiles(Stage):
     reader: Mapping[str, Any]
     first: int  # only the first `first` episodes of each path (0: all)
     fingerprint: str
+    # per path, its config entry's own reader options (selection, cameras, camera_map)
+    # over `reader`; () when no entry has any (keyed only when set: plain paths keep
+    # their keys)
+    readers: tuple[Mapping[str, Any], ...] = keyed_unless_default(())
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         write_dataset(
             work,
             DatasetSpec(paths=tuple(self.paths), name=", ".join(self.paths),
-                        reader=dict(self.reader), first=self.first),
+                        reader=dict(self.reader), first=self.first,
+                        readers=tuple(dict(r) for r in self.readers)),
         )
 
 
