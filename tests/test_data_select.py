@@ -84,6 +84,10 @@ def test_entries_are_paths_inline_tables_or_blocks() -> None:
     mapped = DataEntry("t", cameras=("wrist", "top"), camera_map={"wrist": "image_1"})
     assert mapped.reader_fields() == {"cameras": ("image_1", "top"),
                                       "camera_map": (("wrist", "image_1"),)}
+    # [data].cameras holds for every entry; an entry's camera_map translates it too
+    assert DataEntry("t").reader_fields(("wrist",)) == {}
+    assert DataEntry("t", camera_map={"wrist": "image_1"}).reader_fields(("wrist",))[
+        "cameras"] == ("image_1",)
     # the recorded config keeps plain paths as strings (an old run folder still matches)
     written = inline.to_dict()["data"]["files"]
     assert written["prior"] == ["a.hdf5", {"path": "b", "tasks": ["x"], "episodes": "0-2,7"}]
