@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from collage.cli import main
 from collage.data import open_dataset, write_robomimic
 from collage.data.options import ReaderOptions
 from collage.errors import UserError
@@ -17,6 +16,7 @@ from collage.experiment.checks import DataChecks
 from collage.experiment.config import DataEntry, parse_config
 from collage.experiment.context import RunContext
 from collage.experiment.stages.common import first_episodes, open_data
+from test_config import _cli_errors
 from test_data_robomimic import make_episode
 
 KITCHEN = ("open", "open", "close", "close", "wipe")
@@ -48,17 +48,6 @@ def _checked(tmp_path: Path, text: str) -> RunContext:
     ctx = RunContext(parse_config(text, str(path)))
     DataChecks(ctx, tmp_path / "run", tmp_path / "cache").validate()
     return ctx
-
-
-def _cli_error(tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) -> str:
-    cfg = tmp_path / "bad.toml"
-    cfg.write_text(text)
-    run_dir = tmp_path / "run"
-    assert main(["run", str(cfg), "--run-dir", str(run_dir)]) == 2
-    assert not run_dir.exists()  # nothing was started
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("collage: error: ") and "\n" not in err and "Traceback" not in err
-    return err
 
 
 # --- parsing -----------------------------------------------------------------------------
@@ -218,7 +207,7 @@ def test_copy_check_names_the_key_that_removes_the_copies(
 ) -> None:
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
     _write(tmp_path / "target.hdf5", ("open", "open"))  # the kitchen's first two, again
-    err = _cli_error(tmp_path, _config('prior = ["kitchen.hdf5"]', 'targets = ["target.hdf5"]'),
+    err = _cli_errors(tmp_path, _config('prior = ["kitchen.hdf5"]', 'targets = ["target.hdf5"]'),
                      capsys)
     assert "[data].prior[0]" in err and "is a copy of the target demonstration" in err
     assert "(2 copies in all)" in err
@@ -234,7 +223,7 @@ def test_the_same_file_unselected_is_still_inside_the_prior(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
-    err = _cli_error(tmp_path, _config(
+    err = _cli_errors(tmp_path, _config(
         'prior = ["kitchen.hdf5"]', 'targets = [{ path = "kitchen.hdf5", tasks = ["open"] }]'),
         capsys)
     assert "[data].targets[0]" in err and "inside the prior" in err and "exclude_tasks" in err
@@ -262,7 +251,7 @@ def test_what_the_data_lacks_is_one_line_before_any_stage(
     if message is None:  # a selection that leaves episodes: no error
         assert len(_checked(tmp_path, text).opened["[data].prior[0]"]) == 2
         return
-    err = _cli_error(tmp_path, text, capsys)
+    err = _cli_errors(tmp_path, text, capsys)
     assert "bad.toml: [data].prior[0]: " in err and message in err
 
 
