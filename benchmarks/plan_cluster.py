@@ -153,7 +153,6 @@ def stand_in_datasets(runner: Any, prior_episodes: int, length: int) -> None:
     """Give a files config's planner datasets of the asked size (nothing is read): the
     prior split evenly over its paths, each target `length` frames per demo."""
     from collage.data.episode import Dataset, Episode
-    from collage.experiment.config import resolve_path
     from collage.experiment.context import LiberoTarget
 
     cfg, ctx = runner.cfg, runner.ctx
@@ -166,12 +165,11 @@ def stand_in_datasets(runner: Any, prior_episodes: int, length: int) -> None:
                for i in range(n)]
         return Dataset(eps, path=name, format="stand-in")
 
-    per = -(-prior_episodes // len(files.prior))
-    for i, p in enumerate(files.prior):
-        n = min(per, prior_episodes - i * per)
-        ctx.opened[str(resolve_path(cfg, p).resolve())] = made(f"prior{i}", n)
-    for p, task in zip(files.targets, cfg.target_tasks, strict=True):
-        ctx.opened[str(resolve_path(cfg, p).resolve())] = made(task, max(50, files.target_demos))
+    per = -(-prior_episodes // len(ctx.prior))
+    for i, src in enumerate(ctx.prior):  # the checks' datasets, by the entry they read
+        ctx.opened[src.where] = made(f"prior{i}", min(per, prior_episodes - i * per))
+    for src, task in zip(ctx.targets, cfg.target_tasks, strict=True):
+        ctx.opened[src.where] = made(task, max(50, files.target_demos))
         ctx.libero[task] = LiberoTarget(task, task, 128)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
@@ -18,6 +19,9 @@ from collage.experiment.precision import (
 )
 from collage.experiment.results import RunResults, TaskWeights
 from collage.retrieval.matches import Match, read_matches, write_matches
+
+if TYPE_CHECKING:
+    from collage.data.episode import Dataset
 
 # A prior of four episodes: two of door-lock (100 and 50 frames), one of door-unlock (80),
 # one of reach (70): 300 frames, 150 of them door-lock.
@@ -170,9 +174,12 @@ def test_runner_collects_each_sets_precision_without_moving_a_key(
     assert [n.key for n in plan.graph] == plain_keys
     opened: list[Path] = []
 
-    def fake_open(folder: Path) -> list[_Episode]:
+    def fake_open(folder: Path) -> Dataset:
+        from collage.data.episode import Dataset
+
         opened.append(folder)
-        return [_Episode("door-open", 100), _Episode("door-close", 100)]
+        return Dataset([_Episode("door-open", 100), _Episode("door-close", 100)],  # type: ignore[list-item]
+                       path="prior")
 
     monkeypatch.setattr(stages, "open_data", fake_open)
     outputs: dict[str, StageOutput] = {}
