@@ -273,3 +273,52 @@ def test_the_robot_type_is_the_datasets_embodiment(tmp_path: Path) -> None:
     info["robot_type"] = "so100"
     (root / "meta/info.json").write_text(json.dumps(info))
     assert open_dataset(root).meta["embodiment"] == "so100"
+
+
+LFS_POINTER = ("version https://git-lfs.github.com/spec/v1\n"
+               "oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e19ca2d5a3a5b8\n"
+               "size 123456\n")
+
+
+def test_git_lfs_pointers_are_missing_files_with_the_hint(v30: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from collage.data.lfs import is_pointer
+
+    root = tmp_path / "ds"
+    shutil.copytree(v30, root)
+    video = next((root / "videos").rglob("*.mp4"))
+    video.write_text(LFS_POINTER)  # a clone without `git lfs pull`
+    assert is_pointer(video) and not is_pointer(root / "meta" / "info.json")
+    ds = open_dataset(root)
+    assert ds.meta["missing_files"] and str(video) in str(ds.meta["missing_files"])
+    from collage.data.summary import missing_text
+
+    assert "(1 of them Git LFS pointers: run `git lfs pull`" in (missing_text(ds) or "")
+    with pytest.raises(UserError, match=r"a Git LFS pointer, not the data \(run `git lfs pull`"):
+        ds[0].cameras["top"].rgb[0]
+    # the data rows as pointers: those episodes are absent, and skippable
+    data = next((root / "data").rglob("*.parquet"))
+    data.write_text(LFS_POINTER)
+    with pytest.raises(UserError, match="leaves no episode"):
+        open_dataset(root, skip_missing=True)
+
+
+def test_a_folder_that_is_not_lerobot_says_so(tmp_path: Path) -> None:
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "info.json").write_text(json.dumps({"name": "something else"}))
+    with pytest.raises(UserError, match=r"not a LeRobot dataset \(its meta/info.json has no "
+                                        "codebase_version"):
+        open_dataset(tmp_path)
+
+
+def test_an_hdf5_lfs_pointer_is_named_as_one(tmp_path: Path) -> None:
+    pointer = tmp_path / "demo.hdf5"
+    pointer.write_text(LFS_POINTER)
+    with pytest.raises(UserError, match=r"demo.hdf5: a Git LFS pointer, not the data"):
+        open_dataset(pointer)
+    folder = tmp_path / "many"
+    folder.mkdir()
+    (folder / "a.hdf5").write_text(LFS_POINTER)
+    with pytest.raises(UserError, match=r"a.hdf5: a Git LFS pointer"):
+        open_dataset(folder)

@@ -20,6 +20,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from collage.data import lfs
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.fingerprint import StoredBytes
@@ -161,6 +162,8 @@ def read_env_args(path: Path) -> dict[str, Any] | None:
 
 def _index_file(path: Path, options: ReaderOptions, key_prefix: str) -> list[_DemoRecord]:
     where = str(path)
+    if lfs.is_pointer(path):
+        raise UserError(f"{where}: {lfs.HINT}")
     try:
         f = h5py.File(path, "r")
     except OSError as err:

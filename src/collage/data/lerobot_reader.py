@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from collage.data import lfs
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.fingerprint import StoredBytes
@@ -151,6 +152,9 @@ def _camera_shape(feature: dict[str, Any]) -> tuple[int, int, int]:
 def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout:
     where = str(root / "meta" / "info.json")
     version = str(info.get("codebase_version", ""))
+    if not version:
+        raise UserError(f"{where}: not a LeRobot dataset (its meta/info.json has no "
+                        "codebase_version)")
     if not (version.startswith("v2") or version.startswith("v3")):
         raise UserError(f"{where}: unsupported LeRobot codebase_version {version!r} "
                         "(supported: v2.0, v2.1, v3.0)")
@@ -242,7 +246,7 @@ def _index_v2(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
 
 
 def _video_ref(camera: str, path: Path, from_ts: float) -> _VideoRef:
-    return _VideoRef(camera, str(path), from_ts, missing=not path.is_file())
+    return _VideoRef(camera, str(path), from_ts, missing=not lfs.has_data(path))
 
 
 def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeRecord]:
@@ -400,10 +404,11 @@ class _LeRobotSource:
         key = self.layout.cameras[ref.camera][0]
 
         def load(index: Index) -> np.ndarray:
-            if ref.missing or not os.path.isfile(ref.path):
+            if ref.missing or not lfs.has_data(ref.path):
+                what = lfs.HINT if lfs.is_pointer(ref.path) else "video file missing"
                 raise UserError(
-                    f"{ref.path}: video file missing (camera {ref.camera}, feature {key} in "
-                    "meta/info.json); choose other cameras with --camera"
+                    f"{ref.path}: {what} (camera {ref.camera}, feature {key} in "
+                    "meta/info.json); choose other cameras with --camera, or skip_missing"
                 )
             selector, inverse, single = normalize_index(index, rec.length)
             ts = np.atleast_1d(timestamps[selector])
@@ -523,7 +528,7 @@ def _missing_files(rec: _LeRecord, present: dict[str, bool]) -> list[str]:
     """The files an episode needs that do not exist (its data file, its videos);
     `present` memoises data files (v3 episodes share them)."""
     if rec.data_file not in present:
-        present[rec.data_file] = os.path.isfile(rec.data_file)
+        present[rec.data_file] = lfs.has_data(rec.data_file)
     out = [] if present[rec.data_file] else [rec.data_file]
     return out + [v.path for v in rec.videos if v.missing]
 

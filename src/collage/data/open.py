@@ -9,6 +9,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
+from collage.data import lfs
 from collage.data.episode import Dataset, Episode
 from collage.data.lazy import EpisodeInfo, LazyEpisodes
 from collage.data.options import ReaderOptions
@@ -72,6 +73,8 @@ def detect_format(path: Path) -> str:
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
     if path.is_file():
+        if lfs.is_pointer(path):
+            raise UserError(f"{path}: {lfs.HINT}")
         if _is_hdf5(path):
             return "robomimic-hdf5"
         if path.suffix.lower() in (".hdf5", ".h5", ".he5"):

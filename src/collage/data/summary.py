@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from collage.data import lfs
 from collage.data.episode import Dataset
 from collage.data.lazy import episode_infos
 from collage.progress import track
@@ -37,6 +38,8 @@ def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> 
     shown = ", ".join(_rel(f, root) for f in files[:limit])
     more = f" and {len(files) - limit} more" if len(files) > limit else ""
     text = f"{len(files)} file(s) absent for {len(missing)} episode(s): {shown}{more}"
+    if pointers := sum(lfs.is_pointer(f) for f in dict.fromkeys(files)):
+        text += f" ({pointers} of them Git LFS pointers: run `git lfs pull` where it was cloned)"
     templates = ds.meta.get("path_templates") or {}
     if templates:
         text += "; looked for " + ", ".join(f"{k} at {v}" for k, v in templates.items())

@@ -32,7 +32,10 @@ def decode_frames(path: str | Path, timestamps: Sequence[float], fps: float) -> 
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError) as err:
-        raise UserError(f"{path}: cannot open video: {err}") from None
+        from collage.data import lfs
+
+        why = lfs.HINT if lfs.is_pointer(path) else f"cannot open video: {err}"
+        raise UserError(f"{path}: {why}") from None
     with container:
         if not container.streams.video:
             raise UserError(f"{path}: no video stream")
