@@ -328,7 +328,7 @@ def test_kill_mid_stage_then_resume_gives_the_same_results(
 
 
 def _state(stage_dir: Path) -> dict[str, bytes]:
-    from collage.policy.train import load_checkpoint
+    from collage.policy.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(stage_dir / "policy")
     return {k: v.numpy().tobytes() for k, v in ckpt.model.items()}
@@ -363,7 +363,7 @@ def test_own_files_as_prior_and_target_without_a_simulator(
 
 def _outcome(cache: Path) -> dict[str, object]:
     """What a run computed, by stage key: matches, weights, policy weights, success."""
-    from collage.policy.train import load_checkpoint
+    from collage.policy.checkpoint import load_checkpoint
     from collage.retrieval import read_matches
 
     out: dict[str, object] = {}
@@ -434,7 +434,7 @@ def test_policies_reading_frozen_visual_features(
     done = {e.node.kind for e in events if e.status == "done"}
     assert done == {"reference", "weigh", "train", "evaluate"}  # embeddings were reused
     assert len(results.evaluations) == 2 and len(results.weights) == 1
-    from collage.policy.train import load_checkpoint
+    from collage.policy.checkpoint import load_checkpoint
 
     policies = [load_checkpoint(p.parent)
                 for p in (root / "cache" / "train").glob("*/policy/policy.json")]

@@ -21,6 +21,7 @@ from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.features import embed_dataset, get_encoder
 from collage.features.store import store_dir
+from collage.policy.checkpoint import load_checkpoint
 from collage.policy.config import (
     DataConfig,
     ModelConfig,
@@ -33,7 +34,7 @@ from collage.policy.config import (
 )
 from collage.policy.frozen import FrozenFeatures
 from collage.policy.rollout import load_policy
-from collage.policy.train import load_checkpoint, train_final
+from collage.policy.train import train_final
 from collage.retrieval.matches import Match
 from collage.retrieval.materialize import window_indices, write_retrieved_set
 from collage.settings import validate
@@ -235,7 +236,7 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
         run("prior", "mt"), lift["target"], prior=lift["prior"], features=features, **kw
     )
 
-    visual = load_checkpoint(path)["policy"]["visual"]
+    visual = load_checkpoint(path).policy["visual"]
     assert visual["encoder"] == "efficientnet-lite0" and visual["encoder_id"] == lift["enc"].id
     assert visual["cameras"] == list(CAMS) and visual["frame_size"] == [84, 84]
     assert visual["options"] == {"image_size": 32, "channels_last": True}

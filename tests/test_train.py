@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from collage.errors import UserError
+from collage.policy.checkpoint import load_checkpoint
 from collage.policy.config import (
     DataConfig,
     OptimConfig,
@@ -16,7 +17,7 @@ from collage.policy.config import (
     model_profile,
     run_config_from_mapping,
 )
-from collage.policy.train import load_checkpoint, train_final
+from collage.policy.train import train_final
 from policy_synth import TEXT_DIM, hash_text_encoder, reach_dataset
 
 
@@ -58,8 +59,8 @@ def test_resume_after_interruption_matches_an_unbroken_run(tmp_path) -> None:
         train_final(_run(str(broken)), target, retrieved, resume=False, **kw)
     resumed = train_final(_run(str(broken)), target, retrieved, **kw)
 
-    a = load_checkpoint(whole)["model"]
-    b = load_checkpoint(resumed)["model"]
+    a = load_checkpoint(whole).model
+    b = load_checkpoint(resumed).model
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
@@ -76,7 +77,7 @@ def test_resume_after_interruption_matches_an_unbroken_run(tmp_path) -> None:
         train_final(_run(str(early)), target, retrieved,
                     on_step=lambda m: (_ for _ in ()).throw(Interrupt) if m["step"] == 2 else None,
                     **kw)
-    restarted = load_checkpoint(train_final(_run(str(early)), target, retrieved, **kw))["model"]
+    restarted = load_checkpoint(train_final(_run(str(early)), target, retrieved, **kw)).model
     assert all(torch.equal(a[k], restarted[k]) for k in a)
     assert (early / "metrics.jsonl").read_text() == log_a
     (tmp_path / "foreign").mkdir()
@@ -293,9 +294,9 @@ def test_snapshots_are_the_model_at_their_step(tmp_path) -> None:
     assert snaps == ["step_00000003", "step_00000007"]
     for step in (3, 7):
         ckpt = load_checkpoint(tmp_path / "run" / "snapshots" / f"step_{step:08d}")
-        assert ckpt["step"] == step
-        assert all(torch.equal(ckpt["model"][k], seen[step][k]) for k in seen[step])
-    final = load_checkpoint(tmp_path / "run")["model"]
+        assert ckpt.step == step
+        assert all(torch.equal(ckpt.model[k], seen[step][k]) for k in seen[step])
+    final = load_checkpoint(tmp_path / "run").model
     assert any(not torch.equal(final[k], seen[3][k]) for k in final)  # it kept training
     with pytest.raises(UserError, match="snapshots: step 12"):
         train_final(_run(str(tmp_path / "bad")), target, retrieved, snapshots=(12,), **kw)

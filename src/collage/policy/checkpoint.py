@@ -47,9 +47,6 @@ class Checkpoint:
     interface: dict[str, Any]
     path: Path
 
-    def __getitem__(self, key: str) -> Any:  # ckpt["model"], as the old dict was read
-        return getattr(self, key)
-
 
 def is_checkpoint(folder: Path) -> bool:
     return (folder / SPEC_FILE).is_file()

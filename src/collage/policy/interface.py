@@ -85,10 +85,8 @@ def collage_version() -> str:
 def minimal_interface(spec: Any) -> dict[str, Any]:
     """What a spec alone says (a policy built in memory, without a checkpoint): the keys,
     their total width, and the cameras without their resolution."""
-    visual = spec.visual.cameras if spec.visual is not None else ()
-    cams = dict.fromkeys((*spec.model.cameras, *visual))
     return {"observation_keys": list(spec.model.obs_keys), "observation": {},
-            "cameras": {c: {"shape": None, "dtype": "uint8"} for c in cams}}
+            "cameras": {c: {"shape": None, "dtype": "uint8"} for c in spec.cameras}}
 
 
 def blank_observation(interface: Mapping[str, Any], *, lowdim_width: int,

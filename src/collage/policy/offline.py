@@ -54,15 +54,16 @@ def score_held_out(
 ) -> HeldOutScore:
     """Score the policy in `checkpoint` (a checkpoint folder: final or snapshot) on
     `held_out`."""
+    from collage.policy.checkpoint import load_checkpoint
     from collage.policy.gmm import gmm_log_prob, gmm_mode_mean
     from collage.policy.text import resolve_text_encoder
-    from collage.policy.train import PolicySpec, load_checkpoint, make_source, to_torch
+    from collage.policy.train import PolicySpec, make_source, to_torch
     from collage.policy.windows import build_store, encode_instructions
 
     ckpt = load_checkpoint(checkpoint)
-    spec = PolicySpec.from_dict(ckpt["policy"])
+    spec = PolicySpec.from_dict(ckpt.policy)
     model = spec.build_model().to(device)
-    model.load_state_dict(ckpt["model"])
+    model.load_state_dict(ckpt.model)
     model.eval()
     cfg = spec.model
     index = features.open(cfg) if features is not None else None

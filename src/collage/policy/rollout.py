@@ -21,10 +21,11 @@ import numpy as np
 import torch
 
 from collage.errors import UserError
+from collage.policy.checkpoint import load_checkpoint
 from collage.policy.gmm import gmm_mode_mean, gmm_sample
 from collage.policy.model import TransformerGMMPolicy
 from collage.policy.text import TextEncoder, resolve_text_encoder
-from collage.policy.train import PolicySpec, load_checkpoint
+from collage.policy.train import PolicySpec
 from collage.policy.windows import resize_frames
 from collage.policy_api import Observation
 
@@ -52,9 +53,8 @@ class CheckpointPolicy:
         # What the robot must send (collage.policy.interface); a checkpoint records it.
         self.interface = interface or {}
         self.path = path
-        visual_cams = spec.visual.cameras if spec.visual is not None else ()
         # The cameras the environment must render: the ResNet's and the visual features'.
-        self.cameras: tuple[str, ...] = tuple(dict.fromkeys((*spec.model.cameras, *visual_cams)))
+        self.cameras: tuple[str, ...] = spec.cameras
         # The square frame size the visual features were computed from (0: any size).
         size = spec.visual.frame_size if spec.visual is not None else (0, 0)
         self.render_size = size[0] if size[0] == size[1] else 0

@@ -28,7 +28,7 @@ from collage.atomic import atomic_file, check_dir_location, make_dir, save_torch
 from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy import checkpoint as ckpt_format
-from collage.policy.checkpoint import Checkpoint, is_checkpoint
+from collage.policy.checkpoint import is_checkpoint
 from collage.policy.config import ModelConfig, OptimConfig, RunConfig, to_dict, warmup_note
 from collage.policy.mixing import MIXINGS
 from collage.policy.model import TransformerGMMPolicy, l2_penalty
@@ -90,6 +90,12 @@ class PolicySpec:
     @property
     def feature_dim(self) -> int:
         return self.visual.dim if self.visual is not None else 0
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        """The cameras the policy reads: the ResNet's, then the frozen visual features'."""
+        visual = self.visual.cameras if self.visual is not None else ()
+        return tuple(dict.fromkeys((*self.model.cameras, *visual)))
 
     def to_dict(self) -> dict[str, Any]:
         out = {
@@ -413,11 +419,6 @@ def _numpy_state_array(state: dict[str, Any]) -> dict[str, Any]:
     return {**state, "state": inner}
 
 
-def load_checkpoint(path: str | Path) -> Checkpoint:
-    """A policy checkpoint folder (collage.policy.checkpoint.load_checkpoint)."""
-    return ckpt_format.load_checkpoint(path)
-
-
 def load_resume_state(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]:
     """A resume checkpoint, with torch's weights-only unpickler (tensors and plain data)."""
     try:
@@ -580,9 +581,7 @@ def describe_interface(spec: PolicySpec, target: Dataset, instructions: Sequence
     from collage.policy.interface import describe
 
     m = spec.model
-    visual_cams = spec.visual.cameras if spec.visual is not None else ()
-    cameras = tuple(dict.fromkeys((*m.cameras, *visual_cams)))
-    return describe(m.obs_keys, cameras, target, action_chunk=m.action_chunk,
+    return describe(m.obs_keys, spec.cameras, target, action_chunk=m.action_chunk,
                     frame_stack=m.frame_stack, instructions=instructions,
                     training_data=identity)
 
