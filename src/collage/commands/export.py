@@ -40,12 +40,8 @@ def export_command(run_dir: str, out: str, task: str | None, method: str | None,
 
     if fps is not None and not (0 < fps < 10_000):
         raise UserError(f"--fps: {fps:g} is not a frame rate (0 < fps < 10000)")
-    outputs = RunOutputs.load(run_dir)
-    same = [p for p in outputs.policies if (task is None or p.task == task)
-            and (method is None or p.method == method) and (seed is None or p.seed == seed)]
     # Seeds train on one mixture: several seeds of one task and method are one answer.
-    entry = (same[0] if same and len({(p.task, p.method) for p in same}) == 1
-             else outputs.select(task, method, seed, where=run_dir))
+    entry = RunOutputs.load(run_dir).select(task, method, seed, where=run_dir, any_seed=True)
     missing = [p for p in (entry.target, *(s.retrieved for s in entry.sets),
                            *((entry.prior,) if entry.prior else ())) if not Path(p).exists()]
     if missing:

@@ -59,7 +59,7 @@ def publish(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults,
 def _describe(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults,
               task: str, method: str, seed: int, node: Any, out: StageOutput, rel: str,
               link: str, run_dir: Path) -> PolicyOutput:
-    from collage.experiment.stats import wilson_interval
+    from collage.experiment.stats import OFFLINE_METRICS, wilson_interval
 
     inputs = dict(node.inputs)
     run = run_dir.resolve()
@@ -97,7 +97,7 @@ def _describe(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResult
     folds = [r for r in results.offline if (r.task, r.method, r.seed) == (task, method, seed)]
     if folds:
         offline = {"folds": len(folds)}
-        for metric in ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk"):
+        for metric in OFFLINE_METRICS:
             offline[metric] = sum(getattr(r, metric) for r in folds) / len(folds)
     target, prior = folder("target"), folder("prior")
     return PolicyOutput(
@@ -111,9 +111,11 @@ def _place(src: Path, dst: Path, files: tuple[str, ...]) -> str:
     """`dst` as a folder of hard links to `src`'s files (copies across file systems),
     built aside and renamed into place. An existing `dst` with other bytes is replaced
     (it is this tool's product, the previous policy stays in the cache) with a note."""
-    if dst.is_dir() and all(_same_file(src / f, dst / f) for f in files):
-        linked = all(os.path.samefile(src / f, dst / f) for f in files)
-        return "hardlink" if linked else "copy"
+    if dst.is_dir():
+        if all(_linked(src / f, dst / f) for f in files):
+            return "hardlink"
+        if all(_same_bytes(src / f, dst / f) for f in files):
+            return "copy"
     if dst.exists():
         log.warning("%s: replaced by this run's policy (the previous one is still in the "
                     "cache)", dst)
@@ -129,11 +131,17 @@ def _place(src: Path, dst: Path, files: tuple[str, ...]) -> str:
     return how
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    """The same file (a hard link) or the same bytes (a copy)."""
+def _linked(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _same_bytes(a: Path, b: Path) -> bool:
     import filecmp
 
     try:
-        return os.path.samefile(a, b) or filecmp.cmp(a, b, shallow=False)
+        return filecmp.cmp(a, b, shallow=False)
     except OSError:
         return False

@@ -67,13 +67,22 @@ class RunOutputs:
     policies: list[PolicyOutput] = field(default_factory=list)
     format: str = FORMAT
 
+    def matching(self, task: str | None = None, method: str | None = None,
+                 seed: int | None = None) -> list[PolicyOutput]:
+        """The policies with the given fields (None: any)."""
+        return [p for p in self.policies
+                if (task is None or p.task == task) and (method is None or p.method == method)
+                and (seed is None or p.seed == seed)]
+
     def select(self, task: str | None = None, method: str | None = None,
-               seed: int | None = None, *, where: str = "run") -> PolicyOutput:
-        """The one policy matching the given fields; one line listing the choices when
-        none or several match."""
-        found = [p for p in self.policies
-                 if (task is None or p.task == task) and (method is None or p.method == method)
-                 and (seed is None or p.seed == seed)]
+               seed: int | None = None, *, where: str = "run",
+               any_seed: bool = False) -> PolicyOutput:
+        """The one policy matching the given fields (with `any_seed`, the first seed of the
+        one task and method that match); one line listing the choices when none or several
+        match."""
+        found = self.matching(task, method, seed)
+        if any_seed and found and len({(p.task, p.method) for p in found}) == 1:
+            return found[0]
         if len(found) == 1:
             return found[0]
         asked = ", ".join(f"{k}={v}" for k, v in (("task", task), ("method", method),

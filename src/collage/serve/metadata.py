@@ -9,13 +9,13 @@ JSON-safe (no numpy), so a client can log or compare it as is.
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Mapping
 from pathlib import PurePath
 from typing import Any
 
 import numpy as np
 
+from collage.policy.interface import collage_version
 from collage.serve.observation import PROMPT_KEYS, RESET_KEY, ObservationSpec
 
 PROTOCOL = "openpi-websocket"
@@ -45,12 +45,10 @@ def server_metadata(
     spec = policy.spec
     cfg = spec.model
     obs = ObservationSpec.of(policy)
-    # The package's version without importing the top-level package (a layer above).
-    version = getattr(sys.modules.get("collage"), "__version__", "unknown")
     # What the policy is (its checkpoint's interface, `policy.metadata`, where it has one;
     # these figures otherwise) and what this server accepts (always the server's own).
     described: dict[str, Any] = {
-        "collage_version": version,
+        "collage_version": collage_version(),
         "obs_keys": list(cfg.obs_keys),
         "lowdim_dim": int(spec.lowdim_dim),
         "lowdim_widths": dict(obs.widths),
