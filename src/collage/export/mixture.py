@@ -136,7 +136,8 @@ def _check_names(sets: Mapping[str, Dataset]) -> None:
 def _group_specs(
     mixing: str, set_names: Sequence[str], weights: Mapping[str, float] | None, n_datasets: int
 ) -> list[tuple[str, float, tuple[int, ...]]]:
-    """(name, raw weight, dataset indices) per group, as `assemble` builds them."""
+    """(name, raw weight, dataset indices) per group (`Mixing.groups`, as the trainer
+    builds them), after checking the weights."""
     mix = MIXINGS[mixing]
     w = dict(weights or {})
     for name, value in w.items():
@@ -146,9 +147,7 @@ def _group_specs(
         if w:
             raise UserError(f"mixing {mixing!r} draws uniformly; weights apply to a weighted "
                             f"mixing only (got {', '.join(sorted(w))})")
-        label = mixing if mix.compose is not None else "union" if mix.uses_sets \
-            else "target+prior" if mix.uses_prior else TARGET
-        return [(label, 1.0, tuple(range(n_datasets)))]
+        return mix.groups([], 0.0, n_datasets)
     unknown = sorted(set(w) - set(set_names) - {TARGET})
     if unknown:
         raise UserError(f"weights: no retrieved set named {', '.join(unknown)} (sets: "
@@ -157,9 +156,7 @@ def _group_specs(
     if missing:
         raise UserError(f"weights: mixing {mixing!r} needs a weight per retrieved set; none for "
                         f"{', '.join(missing)}")
-    specs = [(n, float(w[n]), (0, i + 1)) for i, n in enumerate(set_names)]
-    if w.get(TARGET):  # COLLAGE+T: D_target alone as one more candidate
-        specs.append((TARGET, float(w[TARGET]), (0,)))
+    specs = mix.groups([(n, w[n]) for n in set_names], w.get(TARGET, 0.0), n_datasets)
     if not specs or sum(s[1] for s in specs) <= 0:
         raise UserError(f"weights: mixing {mixing!r} needs a positive weight on some set")
     return specs

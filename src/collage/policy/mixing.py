@@ -50,6 +50,22 @@ class Mixing:
             return [target, prior]
         return [target, *retrieved] if self.uses_sets else [target]
 
+    def groups(self, set_weights: Sequence[tuple[str, float]], target_weight: float,
+               n_datasets: int) -> list[tuple[str, float, tuple[int, ...]]]:
+        """The sampler's groups as (name, weight, indices into `datasets(...)`), the one
+        rule the trainer and the mixture export both follow. Weighted: set f with its
+        weight over D_target ∪ set f (the target is dataset 0, the sets 1..), then D_target
+        alone with `target_weight` where that is set (COLLAGE+T); else one uniform group
+        over every dataset."""
+        if self.weighted:
+            out = [(n, float(w), (0, i + 1)) for i, (n, w) in enumerate(set_weights)]
+            if target_weight:
+                out.append(("target", float(target_weight), (0,)))
+            return out
+        label = self.name if self.compose is not None else "union" if self.uses_sets \
+            else "target+prior" if self.uses_prior else "target"
+        return [(label, 1.0, tuple(range(n_datasets)))]
+
 
 _ENTRIES = (
     Mixing("target", "the target demonstrations only", False, False, False),

@@ -337,17 +337,10 @@ def assemble(
     store = build_store(datasets, m.obs_keys, m.cameras, m.image_size, progress=progress,
                         features=features)
     visual = features.spec() if features is not None else None
-    if mixing.weighted:
-        groups = [store.frames_of_sources([0, i + 1]) for i in range(len(names))]
-        if d.target_weight:  # the fallback candidate: D_target alone
-            groups.append(store.frames_of_sources([0]))
-            weights = [*weights, d.target_weight]
-            names = [*names, "target"]
-        return TrainingData(store, groups, weights, names, visual)
-    everything = store.frames_of_sources(list(range(len(datasets))))
-    label = mixing.name if mixing.compose is not None else "union" if mixing.uses_sets \
-        else "target+prior" if mixing.uses_prior else "target"
-    return TrainingData(store, [everything], [1.0], [label], visual)
+    specs = mixing.groups(list(zip(names, weights, strict=True)), d.target_weight,
+                          len(datasets))
+    return TrainingData(store, [store.frames_of_sources(list(src)) for _, _, src in specs],
+                        [w for _, w, _ in specs], [n for n, _, _ in specs], visual)
 
 
 def config_digest(
