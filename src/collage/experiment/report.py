@@ -1037,30 +1037,11 @@ figcaption{font-size:13px;color:#555} pre{background:#f7f7f7;padding:1em;overflo
 """
 
 
-def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
+def html_weights(results: RunResults, stats: Statistics) -> list[str]:
+    """The weights sections: COLLAGE's per task with ρ, the scores behind them and their
+    warnings, and COLLAGE+T's."""
     e = html.escape
-    stats = statistics_of(results)
-    table = success_table(results, stats)
-    parts = [
-        "<!doctype html><html><head><meta charset='utf-8'>",
-        f"<title>COLLAGE run {e(results.name)}</title><style>{_CSS}</style></head><body>",
-        f"<h1>COLLAGE run <code>{e(results.name)}</code></h1>",
-        f"<p>Started {e(results.started)}, finished {e(results.finished or '(unfinished)')}.</p>",
-        "<h2>Success rate (%)</h2>",
-    ]
-    if table.rows:
-        parts.append(f"<p>{e(success_caption(results, stats))}</p>")
-        header = ["Method", *(e(c) for c in table.columns)]
-        parts.append(_html_table(header, _success_rows(results, stats, table, markdown=False)))
-        notes = _stats_notes(results, stats)
-        if notes:
-            parts.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
-    else:
-        parts.append("<p>No evaluations in this run.</p>")
-    parts += html_decision(results, stats)
-    parts += html_differences(results, stats)
-    parts += html_curves(results, stats)
-    parts += html_offline(results, stats)
+    parts: list[str] = []
     tasks, mods, mat = weights_by_task(results)
     parts.append("<h2>Modality weights (COLLAGE)</h2>")
     if tasks:
@@ -1088,6 +1069,13 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
         parts.append(_html_table(["Task", *(f"w<sub>{e(m)}</sub>" for m in mods)],
                                  [[e(t), *(_fmt_weight(x) for x in mat[i])]
                                   for i, t in enumerate(tasks)]))
+    return parts
+
+
+def html_compositions(results: RunResults) -> list[str]:
+    """Retrieved data by source task, with the fallbacks retrieval took."""
+    e = html.escape
+    parts: list[str] = []
     parts.append("<h2>Retrieved data by source task</h2>")
     comp_rows = [
         [
@@ -1105,6 +1093,35 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
         if fallback_notes(results):
             parts.append("<ul class='notes'>" + "".join(
                 f"<li>{e(n)}</li>" for n in fallback_notes(results)) + "</ul>")
+    return parts
+
+
+def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
+    e = html.escape
+    stats = statistics_of(results)
+    table = success_table(results, stats)
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>COLLAGE run {e(results.name)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>COLLAGE run <code>{e(results.name)}</code></h1>",
+        f"<p>Started {e(results.started)}, finished {e(results.finished or '(unfinished)')}.</p>",
+        "<h2>Success rate (%)</h2>",
+    ]
+    if table.rows:
+        parts.append(f"<p>{e(success_caption(results, stats))}</p>")
+        header = ["Method", *(e(c) for c in table.columns)]
+        parts.append(_html_table(header, _success_rows(results, stats, table, markdown=False)))
+        notes = _stats_notes(results, stats)
+        if notes:
+            parts.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
+    else:
+        parts.append("<p>No evaluations in this run.</p>")
+    parts += html_decision(results, stats)
+    parts += html_differences(results, stats)
+    parts += html_curves(results, stats)
+    parts += html_offline(results, stats)
+    parts += html_weights(results, stats)
+    parts += html_compositions(results)
     parts += html_datasets(results)
     parts += html_precision(results, statistics_of(results))
     if results.policies:
