@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from fractions import Fraction
 from pathlib import Path
 from typing import Any, Literal
@@ -317,6 +317,49 @@ EPISODE_SCHEMA_EXTRA = {
 }
 
 
+def _frame_columns(ep: Episode, i: int, start: int, weight: np.ndarray, task: int,
+                   layout: _Layout, rate: int, mode: str, videos: dict[str, _Video],
+                   stat: Callable[..., None]) -> dict[str, pa.Array]:
+    """Episode `i`'s data-file columns (its frames start at global index `start`); camera
+    frames go to `videos` (or into the columns as PNG), every column to `stat`."""
+    t = len(ep)
+    actions = np.asarray(ep.actions, np.float32).reshape(t, -1)
+    ee = np.asarray(ep.ee_pos, np.float32).reshape(t, 3)
+    rewards, dones = _reward_done(ep)
+    frame = np.arange(t, dtype=np.int64)
+    cols: dict[str, pa.Array] = {"action": _vec(actions, pa.float32()),
+                                 "observation.ee_pos": _vec(ee, pa.float32())}
+    stat("action", actions)
+    stat("observation.ee_pos", ee)
+    for k in layout.low_dim:
+        v = np.asarray(ep.low_dim[k], np.float32).reshape(t, -1)
+        cols[f"observation.{k}"] = _vec(v, pa.float32())
+        stat(f"observation.{k}", v)
+    for c in layout.cameras:
+        rgb = np.asarray(ep.cameras[c].rgb, np.uint8)  # type: ignore[arg-type]
+        stat(camera_key(c), rgb, image=True)
+        if mode == "png":
+            cols[camera_key(c)] = pa.array(_png_cells(rgb), pa.struct(
+                [("bytes", pa.binary()), ("path", pa.string())]))
+        else:
+            videos[c].add(rgb)
+    ts = (frame / rate).astype(np.float32)
+    scalars = {
+        "next.reward": pa.array(rewards, pa.float32()),
+        "next.done": pa.array(dones, pa.bool_()),
+        WEIGHT_KEY: pa.array(weight, pa.float64()),
+        "timestamp": pa.array(ts, pa.float32()),
+        "frame_index": pa.array(frame),
+        "episode_index": pa.array(np.full(t, i, np.int64)),
+        "index": pa.array(start + frame),
+        "task_index": pa.array(np.full(t, task, np.int64)),
+    }
+    cols.update(scalars)
+    for k, col in scalars.items():
+        stat(k, np.asarray(col.to_numpy(zero_copy_only=False), np.float64).reshape(t, 1))
+    return cols
+
+
 def write_lerobot_mixture(
     folder: Path,
     mixture: Mixture,
@@ -371,47 +414,11 @@ def write_lerobot_mixture(
                         for c, (h, w) in layout.cameras.items()}
             layout.check(ep, src.path or where)
             rec = prov.add(i, ep)
-            t = len(ep)
             task = tasks.setdefault(ep.instruction, len(tasks))
-            actions = np.asarray(ep.actions, np.float32).reshape(t, -1)
-            ee = np.asarray(ep.ee_pos, np.float32).reshape(t, 3)
-            rewards, dones = _reward_done(ep)
-            w = weights[e.start:e.start + t]
-            frame = np.arange(t, dtype=np.int64)
-            cols: dict[str, pa.Array] = {"action": _vec(actions, pa.float32()),
-                                         "observation.ee_pos": _vec(ee, pa.float32())}
-            stat("action", actions)
-            stat("observation.ee_pos", ee)
-            for k in layout.low_dim:
-                v = np.asarray(ep.low_dim[k], np.float32).reshape(t, -1)
-                cols[f"observation.{k}"] = _vec(v, pa.float32())
-                stat(f"observation.{k}", v)
-            for c in layout.cameras:
-                rgb = np.asarray(ep.cameras[c].rgb, np.uint8)  # type: ignore[arg-type]
-                stat(camera_key(c), rgb, image=True)
-                if mode == "png":
-                    cols[camera_key(c)] = pa.array(_png_cells(rgb), pa.struct(
-                        [("bytes", pa.binary()), ("path", pa.string())]))
-                else:
-                    videos[c].add(rgb)
-            ts = (frame / rate).astype(np.float32)
-            scalars = {
-                "next.reward": pa.array(rewards, pa.float32()),
-                "next.done": pa.array(dones, pa.bool_()),
-                WEIGHT_KEY: pa.array(w, pa.float64()),
-                "timestamp": pa.array(ts, pa.float32()),
-                "frame_index": pa.array(frame),
-                "episode_index": pa.array(np.full(t, i, np.int64)),
-                "index": pa.array(e.start + frame),
-                "task_index": pa.array(np.full(t, task, np.int64)),
-            }
-            cols.update(scalars)
-            for k in ("next.reward", "next.done", WEIGHT_KEY, "timestamp", "frame_index",
-                      "episode_index", "index", "task_index"):
-                stat(k, np.asarray(scalars[k].to_numpy(zero_copy_only=False),
-                                   np.float64).reshape(t, 1))
+            cols = _frame_columns(ep, i, e.start, weights[e.start:e.start + len(ep)], task,
+                                  layout, rate, mode, videos, stat)
             pending.append(pa.table(cols))
-            pending_rows += t
+            pending_rows += len(ep)
             if pending_rows >= ROW_GROUP_FRAMES:
                 flush()
             rows.append(_episode_row(i, ep, e.start, rec, rate, list(layout.cameras), mode))
