@@ -12,8 +12,8 @@ DEMO_CONFIG = """\
 # Policies read low-dimensional state; images (64x64) feed the visual, motion and
 # shape retrieval encoders. Full benchmark: configs/metaworld-ml45.toml.
 # Trained where the learning curves say retrieval pays (README, "Learning curves on the
-# tier": every fused method is below BC at 600-2,000 steps and COLLAGE+T leads it at
-# 6,000), with the curves' smaller transformer; snapshots at the old 1,000-step budget.
+# tier": Visual, NA-Fusion and COLLAGE are below BC at 600-2,000 steps; at 6,000 COLLAGE+T
+# leads it), with the curves' smaller transformer; snapshots at the old 1,000-step budget.
 
 [run]
 name = "demo"
