@@ -54,6 +54,11 @@ $(OPENPI_STAMP): $(STAMP)
 
 $(LEROBOT_STAMP): $(STAMP)
 	mkdir -p $(INTEROP)
+	@# ~6 GB of CUDA wheels: skipped (its tests then skip) rather than filling a small disk.
+	@avail=$$(df -Pk $(INTEROP) | awk 'NR==2 {print $$4}'); \
+	if [ "$$avail" -lt 12000000 ]; then \
+		echo "lerobot-dataset not installed: $$((avail / 1000000)) GB free, it needs ~6 GB (12 GB kept free)" \
+			| tee $(INTEROP)/lerobot.log; exit 0; fi; \
 	(test -x $(INTEROP)/lerobot/bin/python || $(PY) -m venv $(INTEROP)/lerobot) \
 		&& $(INTEROP)/lerobot/bin/python -m pip install -q torch==2.14.1 \
 		torchvision==0.29.1 lerobot-dataset==0.4.4 > $(INTEROP)/lerobot.log 2>&1 \
@@ -66,6 +71,7 @@ demo: $(STAMP)
 
 test: $(STAMP) libero interop
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)

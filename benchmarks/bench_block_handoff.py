@@ -56,8 +56,10 @@ def main() -> None:
         x @ ys[0].T
         gemm = time.perf_counter() - t
         after = kernel()
-        print(f"one block: kernel alone {alone:.3f} s, GEMM {gemm:.3f} s, "
-              f"kernel right after the GEMM {after:.3f} s")
+        print(
+            f"one block: kernel alone {alone:.3f} s, GEMM {gemm:.3f} s, "
+            f"kernel right after the GEMM {after:.3f} s"
+        )
     for _ in range(args.reps):
         t = time.perf_counter()
         for y in ys:
@@ -71,9 +73,11 @@ def main() -> None:
         for y in ys:
             x @ y.T
         floor = time.perf_counter() - t
-        print(f"{args.blocks} blocks: one after another {one_after_other / floor:.2f}x the "
-              f"GEMMs alone, side by side on {block_threads()} threads {side_by_side / floor:.2f}x "
-              f"(GEMMs {floor:.2f} s)")
+        print(
+            f"{args.blocks} blocks: one after another {one_after_other / floor:.2f}x the "
+            f"GEMMs alone, side by side on {block_threads()} threads {side_by_side / floor:.2f}x "
+            f"(GEMMs {floor:.2f} s)"
+        )
 
 
 if __name__ == "__main__":

@@ -61,8 +61,11 @@ def run_mode(mode: str, work: Path) -> dict[str, Any]:
         cmd += ["--executor", "inline"]
     if mode == "sequential":
         old = work / "sequential-src"
-        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(old),
-                        SEQUENTIAL_COMMIT], check=True, capture_output=True)
+        subprocess.run(
+            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(old), SEQUENTIAL_COMMIT],
+            check=True,
+            capture_output=True,
+        )
         env["PYTHONPATH"] = str(old / "src")
     log = work / f"{mode}.log"
     c0, t0 = _children_cpu(), time.perf_counter()
@@ -72,14 +75,21 @@ def run_mode(mode: str, work: Path) -> dict[str, Any]:
     _reap_all()  # orphaned workers of workers end with the run; count their CPU too
     cpu = _children_cpu() - c0
     if mode == "sequential":
-        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
-                        str(work / "sequential-src")], capture_output=True)
+        subprocess.run(
+            ["git", "-C", str(REPO), "worktree", "remove", "--force", str(work / "sequential-src")],
+            capture_output=True,
+        )
     if proc.returncode != 0:
         raise SystemExit(f"{mode}: demo failed (exit {proc.returncode}); see {log}")
     table = log.read_text().split("Success rate (%)", 1)[-1].split("Report:", 1)[0]
     recorded = _recorded_cpu(run_dir)
-    return {"mode": mode, "wall_s": wall, "cpu_s": cpu, "recorded_stage_cpu_s": recorded,
-            "table": "Success rate (%)" + table.rstrip()}
+    return {
+        "mode": mode,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "recorded_stage_cpu_s": recorded,
+        "table": "Success rate (%)" + table.rstrip(),
+    }
 
 
 def _recorded_cpu(run_dir: Path) -> float | None:
@@ -105,10 +115,13 @@ def main() -> None:
         row = run_mode(mode.strip(), work)
         row["floor_s"] = row["cpu_s"] / cores
         rows.append(row)
-        print(f"{row['mode']:<10} wall {row['wall_s']:7.1f} s   cpu {row['cpu_s']:7.1f} s   "
-              f"floor (cpu / {cores} cores) {row['floor_s']:7.1f} s   wall / floor "
-              f"{row['wall_s'] / row['floor_s']:.2f}   run metadata counts "
-              f"{row['recorded_stage_cpu_s'] or 0:.1f} CPU-s", flush=True)
+        print(
+            f"{row['mode']:<10} wall {row['wall_s']:7.1f} s   cpu {row['cpu_s']:7.1f} s   "
+            f"floor (cpu / {cores} cores) {row['floor_s']:7.1f} s   wall / floor "
+            f"{row['wall_s'] / row['floor_s']:.2f}   run metadata counts "
+            f"{row['recorded_stage_cpu_s'] or 0:.1f} CPU-s",
+            flush=True,
+        )
     print()
     for row in rows:
         print(f"[{row['mode']}]\n{row['table']}\n")

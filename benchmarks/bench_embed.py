@@ -43,7 +43,7 @@ def jpeg_pool(n: int = 16, side: int = 160) -> list[bytes]:
         img[:] = rng.integers(40, 200, 3)
         for _ in range(6):
             y, x, h, w = rng.integers(0, side, 4) // [1, 1, 3, 3]
-            img[y:y + h + 4, x:x + w + 4] = rng.integers(0, 255, 3)
+            img[y : y + h + 4, x : x + w + 4] = rng.integers(0, 255, 3)
         img = (img + 10 * np.sin((xx + k) / 5.0)[..., None]).clip(0, 255).astype(np.uint8)
         pool.append(cv2.imencode(".jpg", img)[1].tobytes())
     return pool
@@ -57,15 +57,26 @@ def synthetic_dataset(n_frames: int, episode_len: int = 128, side: int = 160) ->
     def episode(e: int, t: int) -> Episode:
         def load(index: object) -> np.ndarray:
             idx = np.arange(t)[index]  # type: ignore[index]
-            return np.stack([
-                cv2.cvtColor(cv2.imdecode(np.frombuffer(pool[(e * 7 + i) % len(pool)], np.uint8),
-                                          cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-                for i in np.atleast_1d(idx)
-            ]).reshape(*np.shape(idx), side, side, 3)
+            return np.stack(
+                [
+                    cv2.cvtColor(
+                        cv2.imdecode(
+                            np.frombuffer(pool[(e * 7 + i) % len(pool)], np.uint8), cv2.IMREAD_COLOR
+                        ),
+                        cv2.COLOR_BGR2RGB,
+                    )
+                    for i in np.atleast_1d(idx)
+                ]
+            ).reshape(*np.shape(idx), side, side, 3)
 
         rgb = LazyArray((t, side, side, 3), np.uint8, load)
-        return Episode(key=f"ep{e}", instruction="bench", actions=np.zeros((t, 7), np.float32),
-                       ee_pos=np.zeros((t, 3), np.float32), cameras={"agentview": Camera(rgb)})
+        return Episode(
+            key=f"ep{e}",
+            instruction="bench",
+            actions=np.zeros((t, 7), np.float32),
+            ee_pos=np.zeros((t, 3), np.float32),
+            cameras={"agentview": Camera(rgb)},
+        )
 
     lengths = [episode_len] * (n_frames // episode_len)
     if n_frames % episode_len:
@@ -92,8 +103,9 @@ def bare_forward(encoder: object, batch_size: int, image_size: int, seconds: flo
     return n / (time.perf_counter() - start)
 
 
-def throughput(frames: int, batch_size: int, image_size: int, reps: int,
-               device: str = "cpu") -> dict[str, float]:
+def throughput(
+    frames: int, batch_size: int, image_size: int, reps: int, device: str = "cpu"
+) -> dict[str, float]:
     """Best of `reps` alternations of bare forward and store loop (a shared machine's
     load varies; the best of each is the least disturbed)."""
     from collage.features import embed_dataset, get_encoder
@@ -110,8 +122,13 @@ def throughput(frames: int, batch_size: int, image_size: int, reps: int,
             start = time.perf_counter()
             embed_dataset(ds, enc, cache, batch_size=batch_size, progress=False)
             store.append(frames / (time.perf_counter() - start))
-    return {"bare": max(bare), "store": max(store), "ratio": max(store) / max(bare),
-            "bare_all": bare, "store_all": store}  # type: ignore[dict-item]
+    return {
+        "bare": max(bare),
+        "store": max(store),
+        "ratio": max(store) / max(bare),
+        "bare_all": bare,
+        "store_all": store,
+    }  # type: ignore[dict-item]
 
 
 def _rss_mib() -> float:
@@ -141,8 +158,7 @@ def peak_rss_child(frames: int, batch_size: int, image_size: int) -> None:
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
         # Small shards so both sizes write several: memory must not grow with their count.
-        emb = embed_dataset(ds, enc, cache, batch_size=batch_size, progress=False,
-                            shard_rows=256)
+        emb = embed_dataset(ds, enc, cache, batch_size=batch_size, progress=False, shard_rows=256)
         stop.set()
         sampler.join()
         assert emb.vectors.shape == (frames, 1280)
@@ -156,8 +172,12 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="torch device of the throughput part")
-    ap.add_argument("--rss-image-size", type=int, default=32,
-                    help="smaller images keep the memory runs short; RSS barely depends on it")
+    ap.add_argument(
+        "--rss-image-size",
+        type=int,
+        default=32,
+        help="smaller images keep the memory runs short; RSS barely depends on it",
+    )
     ap.add_argument("--rss-sizes", default="512,16384")
     ap.add_argument("--memory-only", action="store_true", help="skip the throughput part")
     ap.add_argument("--child", type=int, default=0, help=argparse.SUPPRESS)
@@ -167,23 +187,39 @@ def main() -> None:
         return
     import torch
 
-    print(f"torch threads: {torch.get_num_threads()}, efficientnet-lite0 at "
-          f"{args.image_size}², batch {args.batch_size}, device {args.device}")
+    print(
+        f"torch threads: {torch.get_num_threads()}, efficientnet-lite0 at "
+        f"{args.image_size}², batch {args.batch_size}, device {args.device}"
+    )
     if not args.memory_only:
         t = throughput(args.frames, args.batch_size, args.image_size, args.reps, args.device)
         print("bare forward img/s: " + ", ".join(f"{v:.1f}" for v in t["bare_all"]))
         print("store loop   img/s: " + ", ".join(f"{v:.1f}" for v in t["store_all"]))
-        print(f"best: bare {t['bare']:.1f}, store {t['store']:.1f} img/s = "
-              f"{100 * t['ratio']:.0f}% of bare (goal >= 90%)")
+        print(
+            f"best: bare {t['bare']:.1f}, store {t['store']:.1f} img/s = "
+            f"{100 * t['ratio']:.0f}% of bare (goal >= 90%)"
+        )
     for n in (int(s) for s in args.rss_sizes.split(",")):
         out = subprocess.run(
-            [sys.executable, __file__, "--child", str(n), "--batch-size", str(args.batch_size),
-             "--image-size", str(args.rss_image_size)],
-            check=True, capture_output=True, text=True,
+            [
+                sys.executable,
+                __file__,
+                "--child",
+                str(n),
+                "--batch-size",
+                str(args.batch_size),
+                "--image-size",
+                str(args.rss_image_size),
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
         ).stdout
         r = json.loads(out.strip().splitlines()[-1])
-        print(f"{r['frames']:6d} frames at {args.rss_image_size}²: peak RSS "
-              f"{r['peak_rss_mib']:.0f} MiB during the loop (before: {r['rss_before_mib']:.0f})")
+        print(
+            f"{r['frames']:6d} frames at {args.rss_image_size}²: peak RSS "
+            f"{r['peak_rss_mib']:.0f} MiB during the loop (before: {r['rss_before_mib']:.0f})"
+        )
 
 
 if __name__ == "__main__":

@@ -60,10 +60,15 @@ def dataset(episodes: int, length: int) -> Dataset:
     eps = []
     for e in range(episodes):
         rgb = ((np.arange(length) + e) % 251).astype(np.uint8).reshape(length, 1, 1, 1)
-        eps.append(Episode(key=f"ep{e}", instruction="", actions=np.zeros((length, 1),
-                                                                         np.float32),
-                           ee_pos=np.zeros((length, 3), np.float32),
-                           cameras={"cam": Camera(rgb=np.repeat(rgb, 3, axis=3))}))
+        eps.append(
+            Episode(
+                key=f"ep{e}",
+                instruction="",
+                actions=np.zeros((length, 1), np.float32),
+                ee_pos=np.zeros((length, 3), np.float32),
+                cameras={"cam": Camera(rgb=np.repeat(rgb, 3, axis=3))},
+            )
+        )
     return Dataset(eps, path="memory")
 
 
@@ -84,8 +89,12 @@ def main() -> None:
         t_whole = time.perf_counter() - t
         gb = whole.vectors.nbytes / 1e9
         t = time.perf_counter()
-        parts = [embed_part(ds, enc, work / "parts", (a, min(args.episodes, a + args.per)),
-                            progress=False) for a in range(0, args.episodes, args.per)]
+        parts = [
+            embed_part(
+                ds, enc, work / "parts", (a, min(args.episodes, a + args.per)), progress=False
+            )
+            for a in range(0, args.episodes, args.per)
+        ]
         t_parts = time.perf_counter() - t
         t = time.perf_counter()
         joined = join_parts(parts, work / "joined")
@@ -100,8 +109,10 @@ def main() -> None:
             return h.hexdigest()
 
         same = digest(joined / "vectors.npy") == digest(ref / "vectors.npy")
-        print(f"store: {args.episodes} episodes x {args.length} frames x {args.dim} = "
-              f"{gb:.2f} GB of vectors")
+        print(
+            f"store: {args.episodes} episodes x {args.length} frames x {args.dim} = "
+            f"{gb:.2f} GB of vectors"
+        )
         print(f"unsharded store (stand-in encoder): {t_whole:.1f} s")
         print(f"{len(parts)} parts of {args.per} episodes, one after another: {t_parts:.1f} s")
         print(f"join: {t_join:.1f} s ({gb / t_join:.2f} GB/s, re-hashing every part)")

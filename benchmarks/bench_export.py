@@ -36,7 +36,8 @@ def make(path: Path, episodes: int, steps: int, size: int, seed: int, task: str)
         for e in range(episodes):
             rng = np.random.default_rng(seed * 1000 + e)
             yield Episode(
-                key=f"ep{e}", instruction=task,
+                key=f"ep{e}",
+                instruction=task,
                 actions=rng.standard_normal((steps, 7)).astype(np.float32),
                 ee_pos=rng.standard_normal((steps, 3)).astype(np.float32),
                 low_dim={"joint_pos": rng.standard_normal((steps, 7)).astype(np.float32)},
@@ -47,8 +48,11 @@ def make(path: Path, episodes: int, steps: int, size: int, seed: int, task: str)
 
 
 def size_of(path: Path) -> int:
-    return path.stat().st_size if path.is_file() else sum(
-        p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return (
+        path.stat().st_size
+        if path.is_file()
+        else sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    )
 
 
 def main() -> None:
@@ -78,10 +82,10 @@ def main() -> None:
                 e = int(rng.integers(args.episodes))
                 n = int(rng.integers(20, 41))
                 s = int(rng.integers(0, args.steps - n))
-                rows.append(Match(name, "ep0", 0, 30, str(prior_p), prior[e].key, e, s, s + n,
-                                  float(r), r))
-            write_retrieved_set(tmp / f"{name}.hdf5", rows, prior, frame_stack=2,
-                                action_chunk=8)
+                rows.append(
+                    Match(name, "ep0", 0, 30, str(prior_p), prior[e].key, e, s, s + n, float(r), r)
+                )
+            write_retrieved_set(tmp / f"{name}.hdf5", rows, prior, frame_stack=2, action_chunk=8)
             sets[name] = open_dataset(tmp / f"{name}.hdf5")
         target = open_dataset(target_p)
         weights = {"motion": 0.6, "visual": 0.4}
@@ -107,19 +111,35 @@ def main() -> None:
         raw_b = size_of(tmp / "raw.bin")
 
         k = 1000 / n_frames
-        print(f"{n_frames} exported frames ({len(target)} target episodes, "
-              f"{sum(len(s) for s in sets.values())} retrieved windows), "
-              f"{args.size}x{args.size} RGB, 2 retrieved sets")
+        print(
+            f"{n_frames} exported frames ({len(target)} target episodes, "
+            f"{sum(len(s) for s in sets.values())} retrieved windows), "
+            f"{args.size}x{args.size} RGB, 2 retrieved sets"
+        )
         print(f"{'what':34s} {'s / 1k frames':>14s} {'MB / 1k frames':>15s}")
-        for label, sec, size in (("shutil.copy of the source HDF5s", copy_s, copy_b),
-                                 ("raw arrays (decode + tofile)", raw_s, raw_b)):
+        for label, sec, size in (
+            ("shutil.copy of the source HDF5s", copy_s, copy_b),
+            ("raw arrays (decode + tofile)", raw_s, raw_b),
+        ):
             print(f"{label:34s} {sec * k:14.3f} {size * k / 1e6:15.2f}")
-        for fmt, video in (("robomimic", ""), ("lerobot", "lossless"), ("lerobot", "h264"),
-                           ("lerobot", "png")):
+        for fmt, video in (
+            ("robomimic", ""),
+            ("lerobot", "lossless"),
+            ("lerobot", "h264"),
+            ("lerobot", "png"),
+        ):
             out = tmp / f"out_{fmt}_{video}"
             kw = {"video": video} if video else {}
-            s = export_mixture(target, sets, "weighted", weights, out, fmt,  # type: ignore[arg-type]
-                               progress=False, **kw)  # type: ignore[arg-type]
+            s = export_mixture(
+                target,
+                sets,
+                "weighted",
+                weights,
+                out,
+                fmt,  # type: ignore[arg-type]
+                progress=False,
+                **kw,
+            )  # type: ignore[arg-type]
             assert s.n_frames == n_frames
             label = f"export {fmt}" + (f" ({video})" if video else "")
             print(f"{label:34s} {s.seconds * k:14.3f} {s.bytes * k / 1e6:15.2f}")

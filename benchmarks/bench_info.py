@@ -34,9 +34,13 @@ def make_libero_folder(root: Path, files: int, demos: int, steps: int, size: int
         path = root / f"SCENE{k % 10}_task_{k:02d}_demo.hdf5"
         with h5py.File(path, "w") as f:
             data = f.create_group("data")
-            data.attrs["problem_info"] = json.dumps({
-                "problem_name": "libero_tabletop_manipulation", "domain_name": "robosuite",
-                "language_instruction": instruction})
+            data.attrs["problem_info"] = json.dumps(
+                {
+                    "problem_name": "libero_tabletop_manipulation",
+                    "domain_name": "robosuite",
+                    "language_instruction": instruction,
+                }
+            )
             data.attrs["env_args"] = json.dumps({"env_name": "x", "type": 1, "env_kwargs": {}})
             for d in range(demos):
                 t = steps + int(rng.integers(-steps // 4, steps // 4 + 1))
@@ -48,8 +52,7 @@ def make_libero_folder(root: Path, files: int, demos: int, steps: int, size: int
                 img = np.zeros((t, size, size, 3), np.uint8)
                 img[:, :4, :4] = 200
                 for cam in ("agentview_rgb", "eye_in_hand_rgb"):
-                    obs.create_dataset(cam, data=img, chunks=(1, size, size, 3),
-                                       compression="lzf")
+                    obs.create_dataset(cam, data=img, chunks=(1, size, size, 3), compression="lzf")
                 obs.create_dataset("ee_pos", data=rng.standard_normal((t, 3)))
                 obs.create_dataset("ee_ori", data=rng.standard_normal((t, 3)))
                 obs.create_dataset("joint_states", data=rng.standard_normal((t, 7)))
@@ -73,11 +76,14 @@ def main() -> int:
         t0 = time.perf_counter()
         frames = make_libero_folder(root, args.files, args.demos, args.steps, args.size)
         size_mb = sum(p.stat().st_size for p in root.iterdir()) / 2**20
-        print(f"synthesised {args.files * args.demos} episodes, {frames} frames, "
-              f"{size_mb:.0f} MB in {time.perf_counter() - t0:.1f}s")
+        print(
+            f"synthesised {args.files * args.demos} episodes, {frames} frames, "
+            f"{size_mb:.0f} MB in {time.perf_counter() - t0:.1f}s"
+        )
         t0 = time.perf_counter()
-        proc = subprocess.run([*cmd, "info", str(root), "--json"], capture_output=True,
-                              text=True, check=False)
+        proc = subprocess.run(
+            [*cmd, "info", str(root), "--json"], capture_output=True, text=True, check=False
+        )
         wall = time.perf_counter() - t0
         usage = resource.getrusage(resource.RUSAGE_CHILDREN)
         peak_mb = usage.ru_maxrss / 1024
@@ -86,11 +92,16 @@ def main() -> int:
         print(proc.stderr, file=sys.stderr)
         return 1
     out = json.loads(proc.stdout)
-    ok = (out["episodes"] == args.files * args.demos and out["frames"] == frames
-          and len(out["tasks"]) == args.files)
-    print(f"collage info: {wall:.2f}s wall, {cpu:.2f}s CPU, peak RSS {peak_mb:.0f} MB "
-          f"(limit {RSS_LIMIT_MB} MB); episodes={out['episodes']} frames={out['frames']} "
-          f"tasks={len(out['tasks'])} correct={ok}")
+    ok = (
+        out["episodes"] == args.files * args.demos
+        and out["frames"] == frames
+        and len(out["tasks"]) == args.files
+    )
+    print(
+        f"collage info: {wall:.2f}s wall, {cpu:.2f}s CPU, peak RSS {peak_mb:.0f} MB "
+        f"(limit {RSS_LIMIT_MB} MB); episodes={out['episodes']} frames={out['frames']} "
+        f"tasks={len(out['tasks'])} correct={ok}"
+    )
     return 0 if ok and peak_mb < RSS_LIMIT_MB else 1
 
 

@@ -68,40 +68,59 @@ def main() -> None:
     }
     results["rollout_speed_one_process"] = speed
     for name, s in speed.items():
-        print(f"generation, 1 process, {name:>10}: {s['steps_per_s']:8.1f} steps/s "
-              f"({s['steps']} steps)")
+        print(
+            f"generation, 1 process, {name:>10}: {s['steps_per_s']:8.1f} steps/s "
+            f"({s['steps']} steps)"
+        )
 
     with tempfile.TemporaryDirectory() as tmp:
         for size in (64, 128):
-            cfg = GenerateConfig(out=Path(tmp) / str(size), tasks=ML45_TEST, demos=2,
-                                 image_size=size, workers=args.workers)
+            cfg = GenerateConfig(
+                out=Path(tmp) / str(size),
+                tasks=ML45_TEST,
+                demos=2,
+                image_size=size,
+                workers=args.workers,
+            )
             t0 = time.perf_counter()
             report = generate_demos(cfg)
             dt = time.perf_counter() - t0
             attempts = sum(report.attempts.values())
             results[f"generate_end_to_end_{size}"] = {
-                "workers": args.workers, "steps": report.steps, "seconds": round(dt, 2),
-                "steps_per_s": round(report.steps / dt, 1), "attempts": attempts}
-            print(f"generate_demos {size}², {args.workers} workers: {report.steps / dt:.1f} "
-                  f"kept steps/s ({report.steps} steps, {attempts} attempts, {dt:.1f} s, "
-                  "incl. worker start and writing)")
+                "workers": args.workers,
+                "steps": report.steps,
+                "seconds": round(dt, 2),
+                "steps_per_s": round(report.steps / dt, 1),
+                "attempts": attempts,
+            }
+            print(
+                f"generate_demos {size}², {args.workers} workers: {report.steps / dt:.1f} "
+                f"kept steps/s ({report.steps} steps, {attempts} attempts, {dt:.1f} s, "
+                "incl. worker start and writing)"
+            )
 
     expert: dict[str, float] = {}
     for task in ML45_TEST:
         t0 = time.perf_counter()
-        r = evaluate(ScriptedExpertPolicy(task), task, episodes=args.episodes, seed=0,
-                     workers=args.workers)
+        r = evaluate(
+            ScriptedExpertPolicy(task), task, episodes=args.episodes, seed=0, workers=args.workers
+        )
         expert[task] = r.success_rate
-        print(f"expert {task:>12}: {r.success_rate:.2f} over {args.episodes} episodes "
-              f"({time.perf_counter() - t0:.1f} s)")
+        print(
+            f"expert {task:>12}: {r.success_rate:.2f} over {args.episodes} episodes "
+            f"({time.perf_counter() - t0:.1f} s)"
+        )
     results["expert_success"] = expert
-    print(f"expert mean: {sum(expert.values()) / len(expert):.3f}; "
-          f"all >= 0.9: {all(v >= 0.9 for v in expert.values())}")
+    print(
+        f"expert mean: {sum(expert.values()) / len(expert):.3f}; "
+        f"all >= 0.9: {all(v >= 0.9 for v in expert.values())}"
+    )
 
     rand: dict[str, float] = {}
     for task in ML45_TEST:
-        r = evaluate(RandomPolicy(0), task, episodes=args.random_episodes, seed=0,
-                     workers=args.workers)
+        r = evaluate(
+            RandomPolicy(0), task, episodes=args.random_episodes, seed=0, workers=args.workers
+        )
         rand[task] = r.success_rate
     results["random_success"] = rand
     print("random: " + ", ".join(f"{t} {v:.2f}" for t, v in rand.items()))

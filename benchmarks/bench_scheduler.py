@@ -37,16 +37,26 @@ def measure(executor: str, n: int, cpus: int, root: Path) -> dict[str, Any]:
     backend = make_backend(executor, cpus=cpus, ray_address="")
     setup = time.perf_counter() - t0
     t0 = time.perf_counter()
-    run_graph(g, StageStore(root / executor), backend,
-              on_event=lambda e: done.append(time.perf_counter()) if e.status == "done"
-              else None)
+    run_graph(
+        g,
+        StageStore(root / executor),
+        backend,
+        on_event=lambda e: done.append(time.perf_counter()) if e.status == "done" else None,
+    )
     total = time.perf_counter() - t0
     first = done[0] - t0
     steady = (done[-1] - done[0]) / max(1, len(done) - 1)
-    return {"executor": executor, "stages": n, "cpus": cpus, "backend_setup_s": setup,
-            "first_stage_s": first, "per_stage_s": steady, "total_s": total,
-            # with cpus stages in flight, one stage's own latency is about cpus x the gap
-            "latency_per_stage_s": steady * min(cpus, n)}
+    return {
+        "executor": executor,
+        "stages": n,
+        "cpus": cpus,
+        "backend_setup_s": setup,
+        "first_stage_s": first,
+        "per_stage_s": steady,
+        "total_s": total,
+        # with cpus stages in flight, one stage's own latency is about cpus x the gap
+        "latency_per_stage_s": steady * min(cpus, n),
+    }
 
 
 def main() -> None:
@@ -56,17 +66,22 @@ def main() -> None:
     ap.add_argument("--json", help="also write the figures here")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-sched-"))
-    rows = [measure("inline", args.stages, args.cpus, root),
-            measure("local", args.stages, args.cpus, root)]
+    rows = [
+        measure("inline", args.stages, args.cpus, root),
+        measure("local", args.stages, args.cpus, root),
+    ]
     try:
         import ray
     except ImportError:
         print("ray not installed: skipping the ray executor (pip install -e '.[ray]')")
     else:
         t0 = time.perf_counter()
-        ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(HERE),
-                                                                          *sys.path])}})
+        ray.init(
+            num_cpus=args.cpus,
+            include_dashboard=False,
+            log_to_driver=False,
+            runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(HERE), *sys.path])}},
+        )
         init = time.perf_counter() - t0
         try:
             row = measure("ray", args.stages, args.cpus, root)
@@ -74,11 +89,13 @@ def main() -> None:
             ray.shutdown()
         rows.append({**row, "ray_init_s": init})
     for r in rows:
-        print(f"{r['executor']:<7} first stage {r['first_stage_s']:.3f} s, then "
-              f"{r['per_stage_s'] * 1e3:.1f} ms per stage ({r['latency_per_stage_s'] * 1e3:.1f}"
-              f" ms latency with {r['cpus']} in flight); {r['stages']} stages in "
-              f"{r['total_s']:.2f} s" + (f"; ray.init {r['ray_init_s']:.1f} s" if "ray_init_s"
-                                         in r else ""))
+        print(
+            f"{r['executor']:<7} first stage {r['first_stage_s']:.3f} s, then "
+            f"{r['per_stage_s'] * 1e3:.1f} ms per stage ({r['latency_per_stage_s'] * 1e3:.1f}"
+            f" ms latency with {r['cpus']} in flight); {r['stages']} stages in "
+            f"{r['total_s']:.2f} s"
+            + (f"; ray.init {r['ray_init_s']:.1f} s" if "ray_init_s" in r else "")
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 

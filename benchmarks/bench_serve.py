@@ -41,11 +41,19 @@ def make_policy(kind: str) -> Any:
     from collage.policy.windows import Normalizer
 
     camera = kind == "camera"
-    cfg = model_profile("cpu", obs_keys=tuple(KEYS), cameras=("front",) if camera else (),
-                        image_size=84 if camera else 0)
+    cfg = model_profile(
+        "cpu",
+        obs_keys=tuple(KEYS),
+        cameras=("front",) if camera else (),
+        image_size=84 if camera else 0,
+    )
     dim = sum(KEYS.values())
-    norm = Normalizer(np.zeros(dim, np.float32), np.ones(dim, np.float32),
-                      -np.ones(4, np.float32), np.ones(4, np.float32))
+    norm = Normalizer(
+        np.zeros(dim, np.float32),
+        np.ones(dim, np.float32),
+        -np.ones(4, np.float32),
+        np.ones(4, np.float32),
+    )
     rng = np.random.default_rng(0)
     spec = PolicySpec(cfg, dim, 4, norm, "", {INSTRUCTION: rng.normal(size=384).tolist()})
     torch.manual_seed(0)
@@ -77,8 +85,11 @@ def _serve(kind: str, threads: int, port_box: Any) -> None:
 
 def _percentiles(seconds: list[float]) -> dict[str, float]:
     ms = np.asarray(seconds) * 1000
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "mean_ms": float(ms.mean())}
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+    }
 
 
 def bench(kind: str, calls: int, seconds: float, threads: int) -> dict[str, Any]:
@@ -163,21 +174,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=300)
     ap.add_argument("--seconds", type=float, default=5.0)
-    ap.add_argument("--kinds", nargs="+", default=["lowdim", "camera"],
-                    choices=["lowdim", "camera"])
+    ap.add_argument(
+        "--kinds", nargs="+", default=["lowdim", "camera"], choices=["lowdim", "camera"]
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     results = [bench(k, args.calls, args.seconds, args.threads) for k in args.kinds]
     for r in results:
         loc, rem = r["in_process"], r["loopback"]
-        print(f"{r['kind']:>7}: in-process p50 {loc['p50_ms']:.2f} ms p99 {loc['p99_ms']:.2f} ms"
-              f" | loopback p50 {rem['p50_ms']:.2f} ms p99 {rem['p99_ms']:.2f} ms (server "
-              f"infer p50 {r['server_infer_p50_ms']:.2f} ms, overhead p50 "
-              f"{r['overhead_p50_ms']:.2f} ms) | ratio p50 {r['ratio_p50']:.2f}x "
-              f"p99 {r['ratio_p99']:.2f}x | calls/s in-process {r['in_process_calls_per_s']:.0f},"
-              f" 1 client {r['calls_per_s_1_clients']:.0f}, 4 clients "
-              f"{r['calls_per_s_4_clients']:.0f} | server exit {r['server_exit_code']}")
+        print(
+            f"{r['kind']:>7}: in-process p50 {loc['p50_ms']:.2f} ms p99 {loc['p99_ms']:.2f} ms"
+            f" | loopback p50 {rem['p50_ms']:.2f} ms p99 {rem['p99_ms']:.2f} ms (server "
+            f"infer p50 {r['server_infer_p50_ms']:.2f} ms, overhead p50 "
+            f"{r['overhead_p50_ms']:.2f} ms) | ratio p50 {r['ratio_p50']:.2f}x "
+            f"p99 {r['ratio_p99']:.2f}x | calls/s in-process {r['in_process_calls_per_s']:.0f},"
+            f" 1 client {r['calls_per_s_1_clients']:.0f}, 4 clients "
+            f"{r['calls_per_s_4_clients']:.0f} | server exit {r['server_exit_code']}"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

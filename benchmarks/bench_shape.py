@@ -37,13 +37,18 @@ def depth_camera(frames: int) -> tuple[object, str]:
 
         if rendering_available()[0]:
             out = Path(tempfile.mkdtemp(prefix="bench-shape-"))
-            generate_demos(GenerateConfig(out=out, tasks=("door-open",), demos=1,
-                                          image_size=128, seed=3, workers=1))
+            generate_demos(
+                GenerateConfig(
+                    out=out, tasks=("door-open",), demos=1, image_size=128, seed=3, workers=1
+                )
+            )
             cam = open_dataset(out)[0].cameras["corner"]
             t = min(frames, len(cam.depth))
-            return Camera(depth=np.asarray(cam.depth[:t]),
-                          segmentation=np.asarray(cam.segmentation[:t]),
-                          intrinsics=cam.intrinsics), "metaworld door-open, corner 128x128"
+            return Camera(
+                depth=np.asarray(cam.depth[:t]),
+                segmentation=np.asarray(cam.segmentation[:t]),
+                intrinsics=cam.intrinsics,
+            ), "metaworld door-open, corner 128x128"
     except ImportError:
         pass
     rng = np.random.default_rng(0)
@@ -51,8 +56,9 @@ def depth_camera(frames: int) -> tuple[object, str]:
     depth = 1.5 + 0.2 * np.sin(xx / 9.0 + rng.uniform(0, 6, (frames, 1, 1)))
     mask = ((xx - 64) ** 2 + (yy - 70) ** 2 < 1500)[None].repeat(frames, 0)
     k = np.array([[110.0, 0, 64], [0, 110.0, 64], [0, 0, 1]])
-    return Camera(depth=depth.astype(np.float32), segmentation=mask.astype(np.uint8),
-                  intrinsics=k), "synthetic depth blobs 128x128"
+    return Camera(
+        depth=depth.astype(np.float32), segmentation=mask.astype(np.uint8), intrinsics=k
+    ), "synthetic depth blobs 128x128"
 
 
 def tier_config(tier: str) -> object:
@@ -90,8 +96,17 @@ def main() -> None:
     cam, source = depth_camera(args.frames)
     n = len(cam.depth)  # type: ignore[attr-defined]
     prep_new = timed(lambda: camera_clouds(cam, "c", 0, n, cfg.num_points, False))  # type: ignore[arg-type]
-    prep_old = timed(lambda: [ref.point_cloud(cam.depth[i], cam.segmentation[i],  # type: ignore[attr-defined]
-                                              cam.intrinsics, cfg.num_points) for i in range(n)])
+    prep_old = timed(
+        lambda: [
+            ref.point_cloud(
+                cam.depth[i],
+                cam.segmentation[i],  # type: ignore[attr-defined]
+                cam.intrinsics,
+                cfg.num_points,
+            )
+            for i in range(n)
+        ]
+    )
     x = torch.from_numpy(camera_clouds(cam, "c", 0, n, cfg.num_points, False))  # type: ignore[arg-type]
     torch.manual_seed(0)
     model = build_pointnet2(cfg).train()
@@ -108,19 +123,29 @@ def main() -> None:
         old_v = torch.cat([ref.reference_encode(model, b) for b in batches])
         new_v = torch.cat([model.encode(b) for b in batches])
     best_old, best_new = min(old_t), min(new_t)
-    print(json.dumps({
-        "frames": n, "source": source, "tier": args.tier, "threads": args.threads,
-        "batch_size": args.batch_size, "config": {"num_points": cfg.num_points,
-                                                  "sa1": cfg.sa1, "sa2": cfg.sa2},
-        "reference_fps": n / best_old[0], "new_fps": n / best_new[0],
-        "speedup_wall": best_old[0] / best_new[0],
-        "speedup_cpu": min(t[1] for t in old_t) / min(t[1] for t in new_t),
-        "reference_ms_per_frame": 1e3 * best_old[0] / n, "new_ms_per_frame": 1e3 * best_new[0] / n,
-        "prepare_ms_per_frame": 1e3 * prep_new[0] / n,
-        "prepare_reference_ms_per_frame": 1e3 * prep_old[0] / n,
-        "max_rel_diff": float((new_v - old_v).abs().max() / old_v.abs().max()),
-        "all_wall_s": {"reference": [t[0] for t in old_t], "new": [t[0] for t in new_t]},
-    }, indent=1))
+    print(
+        json.dumps(
+            {
+                "frames": n,
+                "source": source,
+                "tier": args.tier,
+                "threads": args.threads,
+                "batch_size": args.batch_size,
+                "config": {"num_points": cfg.num_points, "sa1": cfg.sa1, "sa2": cfg.sa2},
+                "reference_fps": n / best_old[0],
+                "new_fps": n / best_new[0],
+                "speedup_wall": best_old[0] / best_new[0],
+                "speedup_cpu": min(t[1] for t in old_t) / min(t[1] for t in new_t),
+                "reference_ms_per_frame": 1e3 * best_old[0] / n,
+                "new_ms_per_frame": 1e3 * best_new[0] / n,
+                "prepare_ms_per_frame": 1e3 * prep_new[0] / n,
+                "prepare_reference_ms_per_frame": 1e3 * prep_old[0] / n,
+                "max_rel_diff": float((new_v - old_v).abs().max() / old_v.abs().max()),
+                "all_wall_s": {"reference": [t[0] for t in old_t], "new": [t[0] for t in new_t]},
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -46,14 +46,16 @@ def _records(rng: np.random.Generator, episodes: int, seeds: int, step: int) -> 
     return out
 
 
-def synthetic(episodes: int, seeds: int = 3, curve_steps: int = 0,
-              curve_episodes: int = 20):  # -> RunResults
+def synthetic(
+    episodes: int, seeds: int = 3, curve_steps: int = 0, curve_episodes: int = 20
+):  # -> RunResults
     from collage.experiment.results import RunResults, TaskWeights
 
     rng = np.random.default_rng(0)
     evals = _records(rng, episodes, seeds, 6000)
-    curve = [r for i in range(curve_steps)
-             for r in _records(rng, curve_episodes, seeds, 600 * (i + 1))]
+    curve = [
+        r for i in range(curve_steps) for r in _records(rng, curve_episodes, seeds, 600 * (i + 1))
+    ]
     weights = [
         TaskWeights(
             t,
@@ -105,12 +107,17 @@ def main() -> None:
     from collage.experiment.results import RunResults
     from collage.experiment.stats import compute_statistics
 
-    results = synthetic(args.episodes, curve_steps=args.curve_steps,
-                        curve_episodes=args.curve_episodes)
+    results = synthetic(
+        args.episodes, curve_steps=args.curve_steps, curve_episodes=args.curve_episodes
+    )
     compute_statistics(results)  # imports, first-call costs
-    times: dict[str, list[float]] = {"compute_statistics fresh": [],
-                                     "one visual record changed": [],
-                                     "one bc record changed": [], "save": [], "load": []}
+    times: dict[str, list[float]] = {
+        "compute_statistics fresh": [],
+        "one visual record changed": [],
+        "one bc record changed": [],
+        "save": [],
+        "load": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeat):
             stats._MEMO.clear()

@@ -35,18 +35,24 @@ def make_entry(root: Path, rows: int, dim: int, episodes: int) -> None:
     from collage.integrity import write_manifest
 
     root.mkdir(parents=True)
-    arr = np.lib.format.open_memmap(root / VECTORS, mode="w+", dtype=np.float32,
-                                    shape=(rows, dim))
+    arr = np.lib.format.open_memmap(root / VECTORS, mode="w+", dtype=np.float32, shape=(rows, dim))
     rng = np.random.default_rng(0)
     step = 4096
     for lo in range(0, rows, step):  # incompressible, written a block at a time
-        arr[lo:lo + step] = rng.standard_normal((min(step, rows - lo), dim), np.float32)
+        arr[lo : lo + step] = rng.standard_normal((min(step, rows - lo), dim), np.float32)
     arr.flush()
     del arr
     offsets = np.linspace(0, rows, episodes + 1).astype(int).tolist()
-    meta = {"layout": LAYOUT, "n_rows": rows, "dim": dim, "offsets": offsets,
-            "episode_keys": [f"ep{i}" for i in range(episodes)], "encoder_id": "bench",
-            "dataset_fingerprint": "bench", "per_episode": False}
+    meta = {
+        "layout": LAYOUT,
+        "n_rows": rows,
+        "dim": dim,
+        "offsets": offsets,
+        "episode_keys": [f"ep{i}" for i in range(episodes)],
+        "encoder_id": "bench",
+        "dataset_fingerprint": "bench",
+        "per_episode": False,
+    }
     data = (dumps_json(meta, indent=1) + "\n").encode()
     write_manifest(root, [VECTORS], pending={META: data})
     (root / META).write_bytes(data)
@@ -103,19 +109,24 @@ def main() -> None:
         rows = [
             ("lookup, mtime unchanged", timed(lookup, args.repeats * 4)),
             ("lookup, mtime moved (re-hash, page cache)", timed(lookup, args.repeats, touch)),
-            ("lookup, mtime moved, evicted (re-hash, cold)",
-             timed(lookup, args.repeats, touch_and_evict)),
-            ("check_hashes (cache verify), page cache",
-             timed(lambda: check_hashes(root), args.repeats)),
+            (
+                "lookup, mtime moved, evicted (re-hash, cold)",
+                timed(lookup, args.repeats, touch_and_evict),
+            ),
+            (
+                "check_hashes (cache verify), page cache",
+                timed(lambda: check_hashes(root), args.repeats),
+            ),
         ]
-        print(f"entry: {args.rows} x {args.dim} float32 vectors, {size / 2**20:.0f} MiB; "
-              f"{args.episodes} episodes in meta.json; cpus={os.cpu_count()}, "
-              f"load={os.getloadavg()[0]:.1f}")
+        print(
+            f"entry: {args.rows} x {args.dim} float32 vectors, {size / 2**20:.0f} MiB; "
+            f"{args.episodes} episodes in meta.json; cpus={os.cpu_count()}, "
+            f"load={os.getloadavg()[0]:.1f}"
+        )
         for name, secs in rows:
             med = statistics.median(secs)
             rate = f"  ({size / 2**20 / med:,.0f} MiB/s)" if med > 0.05 else ""
-            print(f"  {name:<48} median {med * 1e3:9.2f} ms  min {min(secs) * 1e3:9.2f} ms"
-                  f"{rate}")
+            print(f"  {name:<48} median {med * 1e3:9.2f} ms  min {min(secs) * 1e3:9.2f} ms{rate}")
 
 
 if __name__ == "__main__":

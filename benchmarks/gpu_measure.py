@@ -45,14 +45,23 @@ def frames_dataset(n_eps: int, t: int, side: int = 128):  # type: ignore[no-unty
         phase = rng.uniform(0, 6, (t, 1, 1))
         rgb = (127 + 100 * np.sin(xx / 7.0 + phase)[..., None] * np.ones(3)).astype(np.uint8)
         depth = (1.5 + 0.2 * np.sin(xx / 9.0 + phase)).astype(np.float32)
-        mask = ((xx - side / 2) ** 2 + (yy - side * 0.55) ** 2 < (side / 3.3) ** 2)
-        eps.append(Episode(
-            key=f"ep{e}", instruction=f"task {e % 3}",
-            actions=rng.uniform(-1, 1, (t, 7)).astype(np.float32),
-            ee_pos=np.cumsum(rng.normal(0, 0.01, (t, 3)), 0).astype(np.float32),
-            cameras={"agentview": Camera(rgb=rgb, depth=depth,
-                                         segmentation=np.repeat(mask[None], t, 0).astype(
-                                             np.uint8), intrinsics=k)}))
+        mask = (xx - side / 2) ** 2 + (yy - side * 0.55) ** 2 < (side / 3.3) ** 2
+        eps.append(
+            Episode(
+                key=f"ep{e}",
+                instruction=f"task {e % 3}",
+                actions=rng.uniform(-1, 1, (t, 7)).astype(np.float32),
+                ee_pos=np.cumsum(rng.normal(0, 0.01, (t, 3)), 0).astype(np.float32),
+                cameras={
+                    "agentview": Camera(
+                        rgb=rgb,
+                        depth=depth,
+                        segmentation=np.repeat(mask[None], t, 0).astype(np.uint8),
+                        intrinsics=k,
+                    )
+                },
+            )
+        )
     return Dataset(eps, path="synthetic")
 
 
@@ -65,11 +74,23 @@ def sync(device: str) -> None:
 
 def encoders(small: bool) -> dict[str, tuple[str, str, dict]]:  # type: ignore[type-arg]
     """name -> (family, registry name, options) at the full config's sizes."""
-    shape = ({"num_points": 256, "sa1": [64, 0.2, 16], "sa2": [16, 0.4, 16],
-              "decoder_points": 256, "embed_dim": 128} if small else {})
+    shape = (
+        {
+            "num_points": 256,
+            "sa1": [64, 0.2, 16],
+            "sa2": [16, 0.4, 16],
+            "decoder_points": 256,
+            "embed_dim": 128,
+        }
+        if small
+        else {}
+    )
     return {
-        "efficientnet-lite0": ("visual", "efficientnet-lite0", {"image_size": 64 if small
-                                                                 else 128}),
+        "efficientnet-lite0": (
+            "visual",
+            "efficientnet-lite0",
+            {"image_size": 64 if small else 128},
+        ),
         "dinov2": ("visual", "dinov2", {"image_size": 56 if small else 224}),
         "flow-ae": ("motion", "flow-ae", {"size": 64} if small else {}),
         "pointnet2": ("shape", "pointnet2", shape),
@@ -81,8 +102,9 @@ def make_encoder(family: str, name: str, options: dict, dinov2: str):  # type: i
     from collage.features import get_encoder
 
     if name != "dinov2" or dinov2:
-        return get_encoder(family, name, **({"model": dinov2} if name == "dinov2" else {}),
-                           **options)
+        return get_encoder(
+            family, name, **({"model": dinov2} if name == "dinov2" else {}), **options
+        )
     from collage.features.visual import Dinov2Config, Dinov2Encoder
 
     class RandomDinov2(Dinov2Encoder):  # DINOv2-base's shape and arithmetic, no download
@@ -115,9 +137,15 @@ def measure_encoders(device: str, small: bool, dinov2: str, out: dict) -> None: 
             embed_dataset(ds, enc, Path(tmp) / "timed", progress=False, shard_rows=1 << 20)
             sync(device)
             out["embed_frames_per_s"][key] = frames / (time.perf_counter() - w)
-        print(f"{key:>18}: {out['embed_frames_per_s'][key]:9.1f} frames/s"
-              + (f", fit {out['fit_s_per_sample_epoch'][key] * 1e3:.2f} ms per sample x "
-                 "epoch" if key in out["fit_s_per_sample_epoch"] else ""), flush=True)
+        print(
+            f"{key:>18}: {out['embed_frames_per_s'][key]:9.1f} frames/s"
+            + (
+                f", fit {out['fit_s_per_sample_epoch'][key] * 1e3:.2f} ms per sample x epoch"
+                if key in out["fit_s_per_sample_epoch"]
+                else ""
+            ),
+            flush=True,
+        )
 
 
 def measure_sdtw(device: str, prior_frames: int, out: dict) -> None:  # type: ignore[type-arg]
@@ -127,16 +155,18 @@ def measure_sdtw(device: str, prior_frames: int, out: dict) -> None:  # type: ig
     vectors = rng.standard_normal((prior_frames, 768), dtype=np.float32)
     offsets = np.arange(0, prior_frames + 1, 200, dtype=np.int64)
     query = rng.standard_normal((50, 768), dtype=np.float32)
-    opts = EngineOptions(backend="numba" if device == "cpu" else "torch", device=device,
-                         progress=False, prune_dims=0)
+    opts = EngineOptions(
+        backend="numba" if device == "cpu" else "torch", device=device, progress=False, prune_dims=0
+    )
     search([query], vectors[:20_000], offsets[:101], 25, options=opts)  # warm up
     w = time.perf_counter()
     search([query], vectors, offsets, 25, options=opts)
     sync(device)
     sec = time.perf_counter() - w
     out["sdtw_s_per_query_per_prior_frame"] = sec / prior_frames
-    print(f"S-DTW: one 50-frame query against {prior_frames:,} x 768 frames: {sec:.3f} s",
-          flush=True)
+    print(
+        f"S-DTW: one 50-frame query against {prior_frames:,} x 768 frames: {sec:.3f} s", flush=True
+    )
 
 
 def measure_training(device: str, small: bool, out: dict) -> None:  # type: ignore[type-arg]
@@ -145,14 +175,18 @@ def measure_training(device: str, small: bool, out: dict) -> None:  # type: igno
 
     side = 32 if small else 128
     steps = 3 if small else 50
-    rate, params = bench("paper", "rgb", synthetic(20, 80, side), steps, 3 if small else 10,
-                         device, BATCH, side)
+    rate, params = bench(
+        "paper", "rgb", synthetic(20, 80, side), steps, 3 if small else 10, device, BATCH, side
+    )
     out["train_step_s"] = 1.0 / rate
     epoch_steps = REFERENCE_WINDOWS * WINDOW_FRAMES / BATCH
     out["reference_epoch_s"] = epoch_steps / rate
-    print(f"paper-size step ({params / 1e6:.1f} M params, {side}^2 camera, batch {BATCH}): "
-          f"{1e3 / rate:.1f} ms; a reference epoch ({epoch_steps:.0f} steps, derived): "
-          f"{epoch_steps / rate:.1f} s", flush=True)
+    print(
+        f"paper-size step ({params / 1e6:.1f} M params, {side}^2 camera, batch {BATCH}): "
+        f"{1e3 / rate:.1f} ms; a reference epoch ({epoch_steps:.0f} steps, derived): "
+        f"{epoch_steps / rate:.1f} s",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -160,8 +194,11 @@ def main() -> None:
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--out", required=True, help="the measured GPU costs (JSON)")
     ap.add_argument("--prior-frames", type=int, default=900_000)
-    ap.add_argument("--dinov2", default="", help="a local DINOv2 folder (default: random "
-                    "weights of DINOv2-base's shape)")
+    ap.add_argument(
+        "--dinov2",
+        default="",
+        help="a local DINOv2 folder (default: random weights of DINOv2-base's shape)",
+    )
     ap.add_argument("--small", action="store_true", help="tiny sizes: a check that it runs")
     args = ap.parse_args()
     import torch
@@ -169,18 +206,28 @@ def main() -> None:
     from collage.devices import require_device
 
     require_device(args.device, "--device")
-    what = (torch.cuda.get_device_name(torch.device(args.device))
-            if args.device.startswith("cuda") else "cpu")
+    what = (
+        torch.cuda.get_device_name(torch.device(args.device))
+        if args.device.startswith("cuda")
+        else "cpu"
+    )
     assumed = json.loads((HERE / "gpu_costs_assumed.json").read_text())
-    out = {"measured": not args.small, "device": what, "torch": torch.__version__,
-           "date": time.strftime("%Y-%m-%d"), "embed_frames_per_s": {},
-           "fit_s_per_sample_epoch": {},
-           # not measured here: kept from the assumed file, and said so
-           "assumed": {"fit_speedup": assumed["fit_speedup"],
-                       "sdtw_speedup": assumed["sdtw_speedup"],
-                       "embed_frames_per_s": {k: v for k, v in
-                                              assumed["embed_frames_per_s"].items()
-                                              if k in ("minilm", "br-vae")}}}
+    out = {
+        "measured": not args.small,
+        "device": what,
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d"),
+        "embed_frames_per_s": {},
+        "fit_s_per_sample_epoch": {},
+        # not measured here: kept from the assumed file, and said so
+        "assumed": {
+            "fit_speedup": assumed["fit_speedup"],
+            "sdtw_speedup": assumed["sdtw_speedup"],
+            "embed_frames_per_s": {
+                k: v for k, v in assumed["embed_frames_per_s"].items() if k in ("minilm", "br-vae")
+            },
+        },
+    }
     out["fit_speedup"] = assumed["fit_speedup"]
     out["sdtw_speedup"] = assumed["sdtw_speedup"]
     measure_encoders(args.device, args.small, args.dinov2, out)

@@ -66,8 +66,9 @@ class Sizes:
         return self.prior_episodes * self.demo_length
 
 
-def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu: dict[str, Any],
-              sizes: Sizes) -> list[Job]:
+def durations(
+    runner: Any, plan: Any, costs: dict[str, Any], gpu: dict[str, Any], sizes: Sizes
+) -> list[Job]:
     """Every node of the plan with an estimated wall time on the device it holds (a CPU
     stage at its measured single-thread CPU time: its threads do not shorten it here)."""
     from collage.features.registry import encoder_class
@@ -109,8 +110,9 @@ def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu: dict[str, Any]
                     sec /= gpu["fit_speedup"]
         elif kind == "embed" and encoder_class(s.family, s.encoder).per_episode:
             episodes = sizes.prior_episodes if node.label.task == "prior" else sizes.target_demos
-            sec = episodes * (1 / gpu_rate(s.encoder) if gpus
-                              else cpu_cost(s.encoder))  # per episode
+            sec = episodes * (
+                1 / gpu_rate(s.encoder) if gpus else cpu_cost(s.encoder)
+            )  # per episode
         elif kind == "embed":
             if node.label.task != "prior":
                 frames = target_frames
@@ -139,8 +141,7 @@ def durations(runner: Any, plan: Any, costs: dict[str, Any], gpu: dict[str, Any]
         elif kind == "train":
             sec = s.train.steps * (gpu["train_step_s"] if gpus else m["paper_policy_s_per_step"])
         elif kind == "evaluate":
-            sec = (s.episodes * sizes.rollout_steps * sizes.rollout_s_per_step
-                   / max(1, s.workers))
+            sec = s.episodes * sizes.rollout_steps * sizes.rollout_s_per_step / max(1, s.workers)
         else:  # segment, weigh, preview, data, combine
             sec = 2.0
         jobs.append(Job(node.key, kind, sec, threads, gpus, [d.key for _, d in node.inputs]))
@@ -160,9 +161,16 @@ def stand_in_datasets(runner: Any, prior_episodes: int, length: int) -> None:
 
     def made(name: str, n: int) -> Dataset:
         zeros = np.zeros((length, 1), np.float32)
-        eps = [Episode(key=f"{name}/{i}", instruction=name, actions=zeros,
-                       ee_pos=np.zeros((length, 3), np.float32), cameras={})
-               for i in range(n)]
+        eps = [
+            Episode(
+                key=f"{name}/{i}",
+                instruction=name,
+                actions=zeros,
+                ee_pos=np.zeros((length, 3), np.float32),
+                cameras={},
+            )
+            for i in range(n)
+        ]
         return Dataset(eps, path=name, format="stand-in")
 
     per = -(-prior_episodes // len(ctx.prior))
@@ -208,8 +216,9 @@ def simulate(jobs: list[Job], nodes: int, cpus: int, gpus: int) -> dict[str, Any
             for k in list(ready):
                 j = by_key[k]
                 need_c, need_g = min(j.threads, cpus), j.gpus
-                host = next((i for i, f in enumerate(free)
-                             if f[0] >= need_c and f[1] >= need_g), None)
+                host = next(
+                    (i for i, f in enumerate(free) if f[0] >= need_c and f[1] >= need_g), None
+                )
                 if host is None:
                     continue
                 free[host][0] -= need_c
@@ -229,38 +238,58 @@ def simulate(jobs: list[Job], nodes: int, cpus: int, gpus: int) -> dict[str, Any
             waiting[d].discard(k)
             if not waiting[d]:
                 ready.append(d)
-    return {"nodes": nodes, "wall_hours": now / 3600,
-            "gpu_utilisation": busy_gpu / max(1e-9, now * nodes * gpus)}
+    return {
+        "nodes": nodes,
+        "wall_hours": now / 3600,
+        "gpu_utilisation": busy_gpu / max(1e-9, now * nodes * gpus),
+    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
     ap.add_argument("--costs", required=True, help="bench_experiment.py --json output")
-    ap.add_argument("--gpu-costs", default=str(HERE / "gpu_costs_assumed.json"),
-                    help="GPU costs (JSON; the default is ASSUMED, not measured)")
+    ap.add_argument(
+        "--gpu-costs",
+        default=str(HERE / "gpu_costs_assumed.json"),
+        help="GPU costs (JSON; the default is ASSUMED, not measured)",
+    )
     ap.add_argument("--nodes", type=int, nargs="+", default=[1, 8, 32])
     ap.add_argument("--cpus-per-node", type=int, default=16)
     ap.add_argument("--gpus-per-node", type=int, default=1)
-    ap.add_argument("--prior-episodes", type=int,
-                    help="the prior's episodes (default: the Meta-World config's)")
-    ap.add_argument("--demo-length", type=float,
-                    help="frames per demo (default: the length bench_experiment measured)")
-    ap.add_argument("--rollout-steps", type=float, default=300.0,
-                    help="mean steps per rollout (successes stop early)")
-    ap.add_argument("--rollout-s-per-step", type=float,
-                    help="CPU s per rollout step (default: bench_experiment's Meta-World "
-                         "figure)")
-    ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
-                    help="config overrides, as `collage run --set` (the run's own settings)")
+    ap.add_argument(
+        "--prior-episodes", type=int, help="the prior's episodes (default: the Meta-World config's)"
+    )
+    ap.add_argument(
+        "--demo-length",
+        type=float,
+        help="frames per demo (default: the length bench_experiment measured)",
+    )
+    ap.add_argument(
+        "--rollout-steps",
+        type=float,
+        default=300.0,
+        help="mean steps per rollout (successes stop early)",
+    )
+    ap.add_argument(
+        "--rollout-s-per-step",
+        type=float,
+        help="CPU s per rollout step (default: bench_experiment's Meta-World figure)",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="TABLE.KEY=VALUE",
+        help="config overrides, as `collage run --set` (the run's own settings)",
+    )
     ap.add_argument("--json", help="also write the figures here")
     args = ap.parse_args()
 
     from collage.experiment.config import load_config
     from collage.experiment.runner import Runner
 
-    cfg = load_config(args.config, check_paths=False,
-                      overrides=('run.device="cuda"', *args.set))
+    cfg = load_config(args.config, check_paths=False, overrides=('run.device="cuda"', *args.set))
     costs = json.loads(Path(args.costs).read_text())
     gpu = json.loads(Path(args.gpu_costs).read_text())
     measured = costs["measured"]
@@ -268,16 +297,24 @@ def main() -> None:
     mw = cfg.data.metaworld
     length = args.demo_length or measured["mean_demo_length"]
     if mw is not None:
-        episodes = args.prior_episodes or (len(mw.prior_tasks) * mw.prior_demos
-                                           + len(mw.target_tasks) * mw.control_demos)
+        episodes = args.prior_episodes or (
+            len(mw.prior_tasks) * mw.prior_demos + len(mw.target_tasks) * mw.control_demos
+        )
     else:
         if not args.prior_episodes:
-            raise SystemExit(f"{args.config} reads files: give --prior-episodes (and "
-                             "--demo-length) for the prior's size")
+            raise SystemExit(
+                f"{args.config} reads files: give --prior-episodes (and "
+                "--demo-length) for the prior's size"
+            )
         episodes = args.prior_episodes
         stand_in_datasets(runner, episodes, round(length))
-    sizes = Sizes(episodes, length, cfg.target_demos, args.rollout_steps,
-                  args.rollout_s_per_step or measured["rollout_s_per_step"])
+    sizes = Sizes(
+        episodes,
+        length,
+        cfg.target_demos,
+        args.rollout_steps,
+        args.rollout_s_per_step or measured["rollout_s_per_step"],
+    )
     plan = runner.plan()
     jobs = durations(runner, plan, costs, gpu, sizes)
     total: dict[str, float] = {}
@@ -288,24 +325,41 @@ def main() -> None:
             gpu_hours[j.kind] = gpu_hours.get(j.kind, 0.0) + j.seconds * j.gpus / 3600
     rows = [simulate(jobs, n, args.cpus_per_node, args.gpus_per_node) for n in args.nodes]
     what = "MEASURED" if gpu.get("measured") else "ASSUMED"
-    print(f"{len(jobs)} stages; prior {episodes} episodes x {length:.0f} frames; GPU costs "
-          f"{what} ({args.gpu_costs}: step {gpu['train_step_s']} s); per node "
-          f"{args.cpus_per_node} CPUs + {args.gpus_per_node} GPU")
-    print("thread-hours held by stage (threads × wall): "
-          + ", ".join(f"{k} {v:.1f}" for k, v in total.items()))
+    print(
+        f"{len(jobs)} stages; prior {episodes} episodes x {length:.0f} frames; GPU costs "
+        f"{what} ({args.gpu_costs}: step {gpu['train_step_s']} s); per node "
+        f"{args.cpus_per_node} CPUs + {args.gpus_per_node} GPU"
+    )
+    print(
+        "thread-hours held by stage (threads × wall): "
+        + ", ".join(f"{k} {v:.1f}" for k, v in total.items())
+    )
     print("GPU-hours by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in gpu_hours.items()))
     for r in rows:
-        print(f"{r['nodes']:>3} nodes: {r['wall_hours']:8.1f} h wall, GPU utilisation "
-              f"{100 * r['gpu_utilisation']:.0f}%")
+        print(
+            f"{r['nodes']:>3} nodes: {r['wall_hours']:8.1f} h wall, GPU utilisation "
+            f"{100 * r['gpu_utilisation']:.0f}%"
+        )
     chain = critical_path(jobs)
     path = [{"stage": j.kind, "hours": j.seconds / 3600} for j in chain]
-    print(f"critical path {sum(p['hours'] for p in path):.1f} h: "
-          + " -> ".join(f"{p['stage']} {p['hours']:.2f} h" for p in path))
+    print(
+        f"critical path {sum(p['hours'] for p in path):.1f} h: "
+        + " -> ".join(f"{p['stage']} {p['hours']:.2f} h" for p in path)
+    )
     if args.json:
-        Path(args.json).write_text(json.dumps({"gpu_costs": gpu, "sizes": sizes.__dict__,
-                                               "thread_hours": total, "gpu_hours": gpu_hours,
-                                               "runs": rows, "critical_path": path},
-                                              indent=1))
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "gpu_costs": gpu,
+                    "sizes": sizes.__dict__,
+                    "thread_hours": total,
+                    "gpu_hours": gpu_hours,
+                    "runs": rows,
+                    "critical_path": path,
+                },
+                indent=1,
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -56,8 +56,9 @@ def summary_of(stdout: str) -> str:
     start = next((i for i, line in enumerate(lines) if line.startswith(FIRST)), None)
     if start is None:
         raise SystemExit("readme_demo: the output holds no success table (did the demo fail?)")
-    end = next((i for i in range(start, len(lines)) if lines[i].startswith(LAST_BEFORE)),
-               len(lines))
+    end = next(
+        (i for i in range(start, len(lines)) if lines[i].startswith(LAST_BEFORE)), len(lines)
+    )
     return "\n".join(line.rstrip() for line in lines[start:end]).strip()
 
 
@@ -65,10 +66,14 @@ def block(summary: str, wall: float, install: float | None) -> str:
     when = time.strftime("%Y-%m-%d")
     took = f"{wall / 60:.0f} min {wall % 60:02.0f} s"
     if install is not None:
-        took += (f" for the run, {install / 60:.0f} min {install % 60:02.0f} s for the "
-                 "install before it (a fresh clone)")
-    return (f"{START}\nPrinted by `collage demo` on {when} ({machine()}; wall time {took}; "
-            f"written by `benchmarks/readme_demo.py`):\n\n```\n{summary}\n```\n{END}")
+        took += (
+            f" for the run, {install / 60:.0f} min {install % 60:02.0f} s for the "
+            "install before it (a fresh clone)"
+        )
+    return (
+        f"{START}\nPrinted by `collage demo` on {when} ({machine()}; wall time {took}; "
+        f"written by `benchmarks/readme_demo.py`):\n\n```\n{summary}\n```\n{END}"
+    )
 
 
 def main() -> None:
@@ -85,20 +90,27 @@ def main() -> None:
     else:
         run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="collage-demo-")) / "demo"
         t0 = time.perf_counter()
-        done = subprocess.run([sys.executable, "-m", "collage.cli", "demo", "--run-dir",
-                               str(run_dir), "--quiet"], capture_output=True, text=True,
-                              check=False)
+        done = subprocess.run(
+            [sys.executable, "-m", "collage.cli", "demo", "--run-dir", str(run_dir), "--quiet"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
         wall = time.perf_counter() - t0
         if done.returncode != 0:
-            raise SystemExit(f"readme_demo: the demo failed ({done.returncode}):\n"
-                             f"{done.stderr[-2000:]}")
+            raise SystemExit(
+                f"readme_demo: the demo failed ({done.returncode}):\n{done.stderr[-2000:]}"
+            )
         stdout = done.stdout
     text = README.read_text()
     if text.count(START) != 1 or text.count(END) != 1:
         raise SystemExit(f"readme_demo: README.md needs one {START} ... {END} block")
-    new = re.sub(re.escape(START) + r".*?" + re.escape(END),
-                 lambda _: block(summary_of(stdout), wall, args.install_seconds), text,
-                 flags=re.S)
+    new = re.sub(
+        re.escape(START) + r".*?" + re.escape(END),
+        lambda _: block(summary_of(stdout), wall, args.install_seconds),
+        text,
+        flags=re.S,
+    )
     tmp = README.with_name(".README.md.partial")
     tmp.write_text(new)
     tmp.replace(README)

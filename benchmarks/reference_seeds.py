@@ -34,10 +34,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("config")
     ap.add_argument("--task", required=True, help="the target whose references to train again")
     ap.add_argument("--seeds", required=True, help="comma-separated reference seeds to add")
-    ap.add_argument("--candidates", default="", help="comma-separated (default: all of the "
-                    "target's reference stages: modalities, and 'target' for COLLAGE+T)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a config override, as `collage run --set`")
+    ap.add_argument(
+        "--candidates",
+        default="",
+        help="comma-separated (default: all of the "
+        "target's reference stages: modalities, and 'target' for COLLAGE+T)",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a config override, as `collage run --set`",
+    )
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     args = ap.parse_args(argv)
 
@@ -68,15 +77,20 @@ def main(argv: list[str] | None = None) -> int:
         refs = [n for n in refs if n.label.detail in wanted]
     if not refs:
         have = sorted({n.label.task for n in plan.graph if n.kind == "reference"})
-        print(f"--task {args.task}: no such reference stages (targets: {', '.join(have)})",
-              file=sys.stderr)
+        print(
+            f"--task {args.task}: no such reference stages (targets: {', '.join(have)})",
+            file=sys.stderr,
+        )
         return 2
     scores: dict[str, list[float]] = {}
     for node in refs:
         out = cache / node.kind / node.key / "reference.json"
         if not out.is_file():
-            print(f"{node.label.detail}: its reference is not cached ({out}); run "
-                  f"`collage run {args.config} --until weigh` first", file=sys.stderr)
+            print(
+                f"{node.label.detail}: its reference is not cached ({out}); run "
+                f"`collage run {args.config} --until weigh` first",
+                file=sys.stderr,
+            )
             return 2
         got = [float(json.loads(out.read_text())["score"])]
         inputs = {name: cache / dep.kind / dep.key for name, dep in node.inputs}

@@ -31,8 +31,11 @@ def main() -> None:
     weights = torch.as_tensor(table.column("sampling_weight").to_numpy(), dtype=torch.float64)
     episode = table.column("episode_index").to_numpy()
     sampler = torch.utils.data.WeightedRandomSampler(
-        weights=weights, num_samples=n, replacement=True,
-        generator=torch.Generator().manual_seed(seed))
+        weights=weights,
+        num_samples=n,
+        replacement=True,
+        generator=torch.Generator().manual_seed(seed),
+    )
     drawn = np.fromiter(iter(sampler), np.int64, count=n)
     items, error = {}, None
     for i in indices:
@@ -41,20 +44,29 @@ def main() -> None:
         except Exception as err:  # a video decoder this environment lacks: reported
             error = f"{type(err).__name__}: {err}"
             item = hf[i]
-        items[str(i)] = {k: (v.tolist() if hasattr(v, "tolist") else v)
-                         for k, v in item.items()}
+        items[str(i)] = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in item.items()}
     episodes = ds.meta.episodes
-    print(json.dumps({
-        "len": len(ds), "num_episodes": ds.num_episodes, "fps": ds.fps,
-        "codebase_version": ds.meta.info["codebase_version"],
-        "video_keys": ds.meta.video_keys, "camera_keys": ds.meta.camera_keys,
-        "tasks": list(ds.meta.tasks.index), "stats_keys": sorted(ds.meta.stats),
-        "weights": weights.tolist(), "weights_dtype": str(weights.dtype),
-        "episode_weights": [episodes[i]["sampling_weight"] for i in range(len(episodes))],
-        "episode_counts": np.bincount(episode[drawn], minlength=ds.num_episodes).tolist(),
-        "padding_drawn": int((weights.numpy()[drawn] == 0).sum()),
-        "items": items, "getitem_error": error,
-    }))
+    print(
+        json.dumps(
+            {
+                "len": len(ds),
+                "num_episodes": ds.num_episodes,
+                "fps": ds.fps,
+                "codebase_version": ds.meta.info["codebase_version"],
+                "video_keys": ds.meta.video_keys,
+                "camera_keys": ds.meta.camera_keys,
+                "tasks": list(ds.meta.tasks.index),
+                "stats_keys": sorted(ds.meta.stats),
+                "weights": weights.tolist(),
+                "weights_dtype": str(weights.dtype),
+                "episode_weights": [episodes[i]["sampling_weight"] for i in range(len(episodes))],
+                "episode_counts": np.bincount(episode[drawn], minlength=ds.num_episodes).tolist(),
+                "padding_drawn": int((weights.numpy()[drawn] == 0).sum()),
+                "items": items,
+                "getitem_error": error,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -46,8 +46,14 @@ def main() -> None:
 
     torch.set_num_threads(1)  # as the test process does: same threads, same bits
     delay = float(sys.argv[2]) if len(sys.argv) > 2 else 0.05
-    embed_dataset(slow_dataset(delay), encoder(), sys.argv[1], batch_size=BATCH_SIZE,
-                  shard_rows=SHARD_ROWS, progress=False)
+    embed_dataset(
+        slow_dataset(delay),
+        encoder(),
+        sys.argv[1],
+        batch_size=BATCH_SIZE,
+        shard_rows=SHARD_ROWS,
+        progress=False,
+    )
 
 
 if __name__ == "__main__":

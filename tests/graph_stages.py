@@ -129,7 +129,6 @@ class Counting(Stage):
     wait_for: int = -1
     warn: str = ""  # logged as a warning halfway
 
-
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         import subprocess
         import sys
@@ -146,9 +145,15 @@ class Counting(Stage):
                     raise RuntimeError(f"stage {self.wait_for} never ran beside {self.steps}")
                 time.sleep(0.02)
         # A helper process's own bar (it inherits COLLAGE_PROGRESS=off).
-        subprocess.run([sys.executable, "-c", "from collage.progress import bar\n"
-                        "with bar(3, desc='helper', disable=False) as b: b.update(3)"],
-                       check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                "from collage.progress import bar\n"
+                "with bar(3, desc='helper', disable=False) as b: b.update(3)",
+            ],
+            check=True,
+        )
         with bar(self.steps, desc=f"count to {self.steps}", unit="tick", disable=False) as b:
             for i in range(self.steps):
                 time.sleep(self.delay)

@@ -25,8 +25,9 @@ def main() -> int:
     out = {"metadata": np.array(json.dumps(client.get_server_metadata()))}
     for i in steps:
         prefix = f"obs_{i}_"
-        obs = {k[len(prefix):].replace("__", "/"): data[k] for k in data.files
-               if k.startswith(prefix)}
+        obs = {
+            k[len(prefix) :].replace("__", "/"): data[k] for k in data.files if k.startswith(prefix)
+        }
         obs["prompt"] = prompt
         obs["reset"] = i == 0  # openpi's client has no reset message: the flag starts an episode
         out[f"actions_{i}"] = np.asarray(client.infer(obs)["actions"])

@@ -22,10 +22,17 @@ def _emb(lengths: list[int], name: str) -> FrameEmbeddings:
     return FrameEmbeddings(vectors, offsets, keys, "frame-index:test", "fp")
 
 
-def _random(prior: FrameEmbeddings, target: FrameEmbeddings, segments: list[TargetSegment],
-            k: int, notes: list[str] | None = None, **options: object) -> list:
-    inputs = RetrievalInputs(target=target, prior=prior, prior_lengths=(), segments=segments,
-                             modality="random")
+def _random(
+    prior: FrameEmbeddings,
+    target: FrameEmbeddings,
+    segments: list[TargetSegment],
+    k: int,
+    notes: list[str] | None = None,
+    **options: object,
+) -> list:
+    inputs = RetrievalInputs(
+        target=target, prior=prior, prior_lengths=(), segments=segments, modality="random"
+    )
     return retrieve("random", inputs, RetrievalOptions(k=k, **options), notes)  # type: ignore[arg-type]
 
 
@@ -38,8 +45,12 @@ def test_windows_are_as_many_and_as_long_as_sdtw_would_give() -> None:
     matches = _random(prior, target, SEGMENTS, k=12)
     assert len(matches) == 12
     for seg in SEGMENTS:
-        ms = [m for m in matches if (m.seg_start, m.seg_end) == (seg.start, seg.end)
-              and m.target_episode == f"t{seg.episode}"]
+        ms = [
+            m
+            for m in matches
+            if (m.seg_start, m.seg_end) == (seg.start, seg.end)
+            and m.target_episode == f"t{seg.episode}"
+        ]
         assert [m.rank for m in ms] == [0, 1, 2, 3]  # 12 // 3 per segment
         assert len({m.episode_index for m in ms}) == 4  # at most one per prior episode
         for m in ms:
@@ -55,12 +66,14 @@ def test_the_draw_is_seeded_by_its_inputs() -> None:
     first = _random(prior, target, SEGMENTS, k=9)
     assert first == _random(prior, target, SEGMENTS, k=9)
     # each segment its own draw; another prior another draw
-    starts = {(m.seg_start, m.target_episode): (m.episode_index, m.start) for m in first
-              if m.rank == 0}
+    starts = {
+        (m.seg_start, m.target_episode): (m.episode_index, m.start) for m in first if m.rank == 0
+    }
     assert len(set(starts.values())) == 3
     other = _random(_emb([40] * 30, "q"), target, SEGMENTS, k=9)
-    assert [(m.episode_index, m.start) for m in other] != \
-        [(m.episode_index, m.start) for m in first]
+    assert [(m.episode_index, m.start) for m in other] != [
+        (m.episode_index, m.start) for m in first
+    ]
 
 
 def test_the_sets_precision_is_the_priors_share_of_the_task() -> None:

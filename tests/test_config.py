@@ -214,9 +214,14 @@ def test_run_cache_is_relative_to_the_config_file(
 def test_feature_devices_default_to_the_run_device() -> None:
     cfg = parse_config(MINIMAL)
     assert cfg.run.device == "cpu" and {e.device for e in cfg.features.values()} == {"cpu"}
-    gpu = parse_config(MINIMAL, overrides=["run.device='cuda'",
-                                           "features.motion.device='cpu'",
-                                           "features.shape.device='cuda:1'"])
+    gpu = parse_config(
+        MINIMAL,
+        overrides=[
+            "run.device='cuda'",
+            "features.motion.device='cpu'",
+            "features.shape.device='cuda:1'",
+        ],
+    )
     devices = {name: e.device for name, e in gpu.features.items()}
     assert devices["visual"] == devices["language"] == "cuda"
     assert devices["motion"] == "cpu" and devices["shape"] == "cuda:1"

@@ -91,15 +91,18 @@ def test_fingerprint_covers_every_frame_of_an_unlocated_stream() -> None:
     rgb[2, 4, 4, 0] ^= 1
     ep.cameras["front"].rgb = LazyArray(rgb.shape, np.uint8, lambda i: rgb[i])
     assert Dataset([ep]).fingerprint != before
-    assert Dataset([ep]).fingerprint_of(["instruction"]) == Dataset(
-        [_episode()]).fingerprint_of(["instruction"])
+    assert Dataset([ep]).fingerprint_of(["instruction"]) == Dataset([_episode()]).fingerprint_of(
+        ["instruction"]
+    )
 
 
 def test_atomic_outputs_refuse_bad_places_as_user_errors(tmp_path) -> None:
     blocker = tmp_path / "afile"
     blocker.write_text("mine")
-    with pytest.raises(UserError, match="afile is a file, not a folder"), \
-            atomic_file(blocker / "out.bin"):
+    with (
+        pytest.raises(UserError, match="afile is a file, not a folder"),
+        atomic_file(blocker / "out.bin"),
+    ):
         pass
     with pytest.raises(UserError, match="is a folder"), atomic_file(tmp_path, overwrite=True):
         pass
@@ -135,7 +138,8 @@ def test_cli_prints_a_multi_line_user_error_on_one_line(monkeypatch, capsys) -> 
 
 
 def test_sigterm_mid_write_unwinds_and_removes_the_temporary_file(
-        tmp_path, monkeypatch, capsys) -> None:
+    tmp_path, monkeypatch, capsys
+) -> None:
     import os
     import signal
     import time

@@ -51,8 +51,9 @@ def test_info_text(small: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "agentview: rgb 8x10x3" in out and "      2  open" in out
 
 
-def test_convert_and_refuse_overwrite(small: Path, tmp_path: Path,
-                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_convert_and_refuse_overwrite(
+    small: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     dst = tmp_path / "out" / "conv.hdf5"
     code, out, _ = run(["convert", str(small), str(dst), "--to", "robomimic"], capsys)
     assert code == 0 and "wrote 3 episodes" in out
@@ -60,32 +61,36 @@ def test_convert_and_refuse_overwrite(small: Path, tmp_path: Path,
     assert a.fingerprint == b.fingerprint
     code, _, err = run(["convert", str(small), str(dst), "--to", "robomimic"], capsys)
     assert code == 2 and "already exists" in err and str(dst) in err
-    code, _, _ = run(["convert", str(small), str(dst), "--to", "robomimic", "--overwrite"],
-                     capsys)
+    code, _, _ = run(["convert", str(small), str(dst), "--to", "robomimic", "--overwrite"], capsys)
     assert code == 0
 
 
-def test_convert_real_lift_keeps_env_args(tmp_path: Path, capsys: pytest.CaptureFixture[str]
-                                          ) -> None:
+def test_convert_real_lift_keeps_env_args(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     src = SHARED / "robomimic_lift" / "test.hdf5"
     if not src.exists():
         pytest.skip(f"real data not present at {src} (needs ../shared/data beside the checkout)")
     dst = tmp_path / "lift.hdf5"
-    code, _, _ = run(["convert", str(src), str(dst), "--to", "robomimic",
-                      "--camera", "agentview"], capsys)
+    code, _, _ = run(
+        ["convert", str(src), str(dst), "--to", "robomimic", "--camera", "agentview"], capsys
+    )
     assert code == 0
     with h5py.File(dst) as f:
         assert json.loads(f["data"].attrs["env_args"])["env_name"] == "Lift"
         assert f["data"].attrs["total"] == 531
         assert sorted(k for k in f["data/demo_0/obs"] if k.endswith("_image")) == [
-            "agentview_image"]
+            "agentview_image"
+        ]
     back = open_dataset(dst)[3]
     orig = open_dataset(src, cameras=("agentview",))[3]
-    np.testing.assert_array_equal(back.cameras["agentview"].rgb[7],
-                                  orig.cameras["agentview"].rgb[7])
+    np.testing.assert_array_equal(
+        back.cameras["agentview"].rgb[7], orig.cameras["agentview"].rgb[7]
+    )
     # Provenance: where it came from (absolute) and what was read (its fingerprint).
-    assert back.provenance == dataclasses.replace(orig.provenance,
-                                                  fingerprint=episode_fingerprint(orig))
+    assert back.provenance == dataclasses.replace(
+        orig.provenance, fingerprint=episode_fingerprint(orig)
+    )
     assert back.provenance.source == str(src.absolute())
 
 
@@ -136,8 +141,9 @@ def test_bad_input_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture
         assert "Traceback" not in err
 
 
-def test_failed_convert_leaves_no_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]
-                                         ) -> None:
+def test_failed_convert_leaves_no_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     src = tmp_path / "src"
     src.mkdir()
     write_robomimic(src / "a.hdf5", [make_episode(0, rich=False)])
@@ -178,8 +184,9 @@ def test_index_description_matches_built_episodes(tmp_path: Path) -> None:
             assert index.info(i) == EpisodeInfo.of(ds[i]), (name, i)
 
 
-def test_opening_and_info_read_no_pixels(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_opening_and_info_read_no_pixels(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from collage.data import hdf5_reader, lerobot_reader, rlds_reader
 
     def no_pixels(*args: object, **kwargs: object) -> None:
@@ -210,7 +217,8 @@ def test_datasets_pickle_for_worker_processes(tmp_path: Path) -> None:
 
 
 def test_convert_into_a_bad_place_is_one_line_and_writes_nothing(
-        small: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    small: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     blocker = tmp_path / "afile"
     blocker.write_text("mine")
     folder = tmp_path / "folder"
@@ -220,8 +228,7 @@ def test_convert_into_a_bad_place_is_one_line_and_writes_nothing(
         (blocker / "x.hdf5", [], "afile is a file, not a folder"),  # parent is a file
         (folder, ["--overwrite"], "is a folder, expected a file path"),  # DST is a folder
     ]:
-        code, out, err = run(["convert", str(small), str(dst), "--to", "robomimic", *extra],
-                             capsys)
+        code, out, err = run(["convert", str(small), str(dst), "--to", "robomimic", *extra], capsys)
         assert code == 2 and out == ""
         lines = err.strip().splitlines()
         assert len(lines) == 1 and message in lines[0] and "Traceback" not in err, err

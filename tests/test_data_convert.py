@@ -35,16 +35,20 @@ def test_episode_ranges_parse_and_print() -> None:
         ReaderOptions.from_settings(no_cameras=True, cameras=("top",))
 
 
-def test_episodes_and_tasks_select_in_every_reader(tmp_path: Path,
-                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    h5 = write_robomimic(tmp_path / "a.hdf5", [make_episode(i, instruction=f"task {i % 2}")
-                                               for i in range(5)])
+def test_episodes_and_tasks_select_in_every_reader(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    h5 = write_robomimic(
+        tmp_path / "a.hdf5", [make_episode(i, instruction=f"task {i % 2}") for i in range(5)]
+    )
     lerobot = make_lerobot(tmp_path / "le")  # episodes 0 and 1, TASKS[0] and TASKS[1]
     rlds = make_rlds(tmp_path / "rlds", [droid_episode(i, 3) for i in range(4)])
     assert [e.key for e in open_dataset(h5, episodes=(0, 2, 3))] == ["ep0", "ep2", "ep3"]
     assert [e.key for e in open_dataset(h5, tasks=("task 1",))] == ["ep1", "ep3"]
     assert [e.key for e in open_dataset(h5, episodes=(0, 1, 2), tasks=("task 0",))] == [
-        "ep0", "ep2"]
+        "ep0",
+        "ep2",
+    ]
     assert [e.key for e in open_dataset(lerobot, episodes=(1,))] == ["episode_000001"]
     assert [e.instruction for e in open_dataset(lerobot, tasks=(TASKS[0],))] == [TASKS[0]]
     ds = open_dataset(rlds, episodes=(1, 3))
@@ -55,25 +59,38 @@ def test_episodes_and_tasks_select_in_every_reader(tmp_path: Path,
     with pytest.raises(UserError, match=r"task\(s\) 'fly' not in the data \(it has 2: "):
         open_dataset(lerobot, tasks=("fly",))
     dst = tmp_path / "sel.hdf5"
-    code, out, _ = run(["convert", str(h5), str(dst), "--to", "robomimic", "--episodes",
-                        "1-3", "--tasks", "task 1"], capsys)
+    code, out, _ = run(
+        [
+            "convert",
+            str(h5),
+            str(dst),
+            "--to",
+            "robomimic",
+            "--episodes",
+            "1-3",
+            "--tasks",
+            "task 1",
+        ],
+        capsys,
+    )
     assert code == 0 and "wrote 2 episodes" in out
     assert [e.key for e in open_dataset(dst)] == ["ep1", "ep3"]
     code, _, err = run(["info", str(h5), "--episodes", "x-1"], capsys)
     assert code == 2 and "is not an index or a range" in one_line_error(err)
 
 
-def test_exclude_tasks_and_camera_map_in_every_reader(tmp_path: Path,
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_exclude_tasks_and_camera_map_in_every_reader(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """What a config entry selects and renames, every reader does (and convert, for
     --exclude-tasks)."""
-    h5 = write_robomimic(tmp_path / "a.hdf5", [make_episode(i, instruction=f"task {i % 2}")
-                                               for i in range(5)])
+    h5 = write_robomimic(
+        tmp_path / "a.hdf5", [make_episode(i, instruction=f"task {i % 2}") for i in range(5)]
+    )
     lerobot = make_lerobot(tmp_path / "le")
     rlds = make_rlds(tmp_path / "rlds", [droid_episode(i, 3) for i in range(4)])
     assert [e.key for e in open_dataset(h5, exclude_tasks=("task 1",))] == ["ep0", "ep2", "ep4"]
-    assert [e.instruction for e in open_dataset(lerobot, exclude_tasks=(TASKS[0],))] == [
-        TASKS[1]]
+    assert [e.instruction for e in open_dataset(lerobot, exclude_tasks=(TASKS[0],))] == [TASKS[1]]
     with pytest.raises(UserError, match=r"task\(s\) 'fly' not in the data"):
         open_dataset(h5, exclude_tasks=("fly",))
     for path in (h5, lerobot, rlds):
@@ -83,16 +100,20 @@ def test_exclude_tasks_and_camera_map_in_every_reader(tmp_path: Path,
         with pytest.raises(UserError, match=r"camera_map: run_cam = 'nope': the data has no "):
             open_dataset(path, camera_map=(("run_cam", "nope"),))
     dst = tmp_path / "rest.hdf5"
-    code, out, _ = run(["convert", str(h5), str(dst), "--to", "robomimic", "--exclude-tasks",
-                        "task 1"], capsys)
+    code, out, _ = run(
+        ["convert", str(h5), str(dst), "--to", "robomimic", "--exclude-tasks", "task 1"], capsys
+    )
     assert code == 0 and "wrote 3 episodes" in out
 
 
 def test_tasks_known_only_from_the_data_rows_select_too(tmp_path: Path) -> None:
     root = make_lerobot(tmp_path / "le")
     lines = (root / "meta/episodes.jsonl").read_text().splitlines()
-    (root / "meta/episodes.jsonl").write_text("\n".join(
-        json.dumps({k: v for k, v in json.loads(ln).items() if k != "tasks"}) for ln in lines))
+    (root / "meta/episodes.jsonl").write_text(
+        "\n".join(
+            json.dumps({k: v for k, v in json.loads(ln).items() if k != "tasks"}) for ln in lines
+        )
+    )
     ds = open_dataset(root, tasks=(TASKS[1],))  # episode 1's task_index is 1
     assert [e.key for e in ds] == ["episode_000001"] and ds[0].instruction == TASKS[1]
     assert ds.meta["instruction_source"] == ["task_index in the data rows (meta/tasks)"]
@@ -106,8 +127,8 @@ def _lerobot_with_absent_video(root: Path) -> tuple[Path, Path]:
 
 
 def test_absent_files_stop_convert_before_any_decoding(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str],
-        monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     root, _ = _lerobot_with_absent_video(tmp_path / "le")
 
     def no_decoding(*args: object, **kwargs: object) -> None:
@@ -123,21 +144,23 @@ def test_absent_files_stop_convert_before_any_decoding(
     assert "looked for data at data/chunk-" in line and "video at videos/chunk-" in line
     assert "--skip-missing" in line
     # Low-dimensional data alone converts every episode, without decoding anything.
-    code, out, _ = run(["convert", str(root), str(dst), "--to", "robomimic",
-                        "--no-cameras"], capsys)
+    code, out, _ = run(
+        ["convert", str(root), str(dst), "--to", "robomimic", "--no-cameras"], capsys
+    )
     assert code == 0 and "wrote 2 episodes" in out
     back = open_dataset(dst)
     assert [len(e) for e in back] == [5, 7] and all(not e.cameras for e in back)
 
 
 def test_skip_missing_leaves_out_and_lists_the_episodes(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str],
-        caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
     root, _ = _lerobot_with_absent_video(tmp_path / "le")
     dst = tmp_path / "out.hdf5"
     with caplog.at_level(logging.WARNING):
-        code, out, _ = run(["convert", str(root), str(dst), "--to", "robomimic",
-                            "--skip-missing"], capsys)
+        code, out, _ = run(
+            ["convert", str(root), str(dst), "--to", "robomimic", "--skip-missing"], capsys
+        )
     assert code == 0 and "left out 1 episodes whose files are absent" in out
     assert "episode_000001" in out and "wrote 1 episodes" in out
     (ep,) = open_dataset(dst)
@@ -150,11 +173,13 @@ def test_skip_missing_leaves_out_and_lists_the_episodes(
 
 
 def test_info_names_absent_files_and_the_template_it_used(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     root = make_lerobot(tmp_path / "le")
     info = json.loads((root / "meta/info.json").read_text())
-    info["video_path"] = ("videos/chunk-{episode_chunk:03d}/{video_key}/"
-                          "episode_{episode_index:06d}.mp4")
+    info["video_path"] = (
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    )
     (root / "meta/info.json").write_text(json.dumps(info))
     shutil.move(root / "videos", root / "video")  # the folder is not what info.json says
     code, out, _ = run(["info", str(root)], capsys)
@@ -175,7 +200,8 @@ def test_info_names_absent_files_and_the_template_it_used(
 
 
 def test_info_shows_fps_extras_and_instruction_source(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     root = make_lerobot(tmp_path / "le", rewards=True)
     code, out, _ = run(["info", str(root), "--json"], capsys)
     j = json.loads(out)
@@ -188,7 +214,8 @@ def test_info_shows_fps_extras_and_instruction_source(
     path = tmp_path / "sim.hdf5"
     with h5py.File(path, "w") as f:
         f.create_group("data").attrs["env_args"] = json.dumps(
-            {"env_name": "Lift", "type": 1, "env_kwargs": {"control_freq": 20}})
+            {"env_name": "Lift", "type": 1, "env_kwargs": {"control_freq": 20}}
+        )
         for i in range(2):
             g = f.create_group(f"data/demo_{i}")
             g.create_dataset("actions", data=np.zeros((4, 7)))
@@ -205,7 +232,8 @@ def test_info_shows_fps_extras_and_instruction_source(
 
 
 def test_robomimic_without_instructions_uses_env_args_before_the_file_name(
-        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     for env, expected in (("Lift", "Lift"), ("unknown", "test"), (None, "test")):
         path = tmp_path / str(env) / "test.hdf5"
         path.parent.mkdir()
@@ -218,8 +246,7 @@ def test_robomimic_without_instructions_uses_env_args_before_the_file_name(
         with caplog.at_level(logging.WARNING):
             ds = open_dataset(path)
         assert ds[0].instruction == expected, env
-        assert ds.meta["instruction_source"] == (["env_args"] if env == "Lift"
-                                                 else ["file name"])
+        assert ds.meta["instruction_source"] == (["env_args"] if env == "Lift" else ["file name"])
     assert "using the environment name in env_args" in caplog.text
 
 
@@ -230,9 +257,13 @@ def _robomimic_filter_key(path: Path, key: str) -> list[str]:
 
 
 def test_masks_survive_convert_and_split_reads_them(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    src = write_robomimic(tmp_path / "src.hdf5", [make_episode(i) for i in range(5)],
-                          masks={"train": [0, 1, 3], "valid": [2, 4]})
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = write_robomimic(
+        tmp_path / "src.hdf5",
+        [make_episode(i) for i in range(5)],
+        masks={"train": [0, 1, 3], "valid": [2, 4]},
+    )
     assert [e.key for e in open_dataset(src, split="valid")] == ["ep2", "ep4"]
     with pytest.raises(UserError, match=r"no filter key 'test' .*it has: train, valid"):
         open_dataset(src, split="test")
@@ -245,13 +276,17 @@ def test_masks_survive_convert_and_split_reads_them(
     assert "filter keys (mask/, --split): train (3 demos), valid (2 demos)" in out
     # A selection renumbers the demos; the masks follow them (empty ones are left out).
     sub = tmp_path / "sub.hdf5"
-    assert run(["convert", str(src), str(sub), "--to", "robomimic", "--episodes", "1-3"],
-               capsys)[0] == 0
+    assert (
+        run(["convert", str(src), str(sub), "--to", "robomimic", "--episodes", "1-3"], capsys)[0]
+        == 0
+    )
     assert _robomimic_filter_key(sub, "train") == ["demo_0", "demo_2"]
     assert _robomimic_filter_key(sub, "valid") == ["demo_1"]
     val = tmp_path / "val.hdf5"
-    assert run(["convert", str(src), str(val), "--to", "robomimic", "--split", "valid"],
-               capsys)[0] == 0
+    assert (
+        run(["convert", str(src), str(val), "--to", "robomimic", "--split", "valid"], capsys)[0]
+        == 0
+    )
     with h5py.File(val) as f:
         assert sorted(f["mask"]) == ["valid"]
     with pytest.raises(UserError, match="no filter key 'train'"):
@@ -259,8 +294,8 @@ def test_masks_survive_convert_and_split_reads_them(
 
 
 def test_convert_keeps_that_ee_pos_is_a_joint_state(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str],
-        caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
     root = make_lerobot(tmp_path / "joints")  # only observation.state
     dst = tmp_path / "joints.hdf5"
     assert run(["convert", str(root), str(dst), "--to", "robomimic"], capsys)[0] == 0

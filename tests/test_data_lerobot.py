@@ -42,7 +42,9 @@ def features() -> dict:
         "action": {"dtype": "float32", "shape": [4], "names": None},
         "observation.state": {"dtype": "float32", "shape": [6], "names": None},
         "observation.images.top": {
-            "dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channel"],
+            "dtype": "video",
+            "shape": [H, W, 3],
+            "names": ["height", "width", "channel"],
             "info": {"video.fps": FPS, "video.height": H, "video.width": W},
         },
         "timestamp": {"dtype": "float32", "shape": [1]},
@@ -55,15 +57,17 @@ def features() -> dict:
 
 def episode_table(ep: int, length: int, start: int) -> pa.Table:
     t = np.arange(length)
-    return pa.table({
-        "action": [[float(ep), float(i), 0.5, -1.0] for i in t],
-        "observation.state": [[ep + 0.1 * i, 1.0, 2.0, 3.0, 4.0, 5.0] for i in t],
-        "timestamp": pa.array(t / FPS, pa.float32()),
-        "frame_index": t,
-        "episode_index": np.full(length, ep),
-        "index": start + t,
-        "task_index": np.full(length, ep % 2),
-    })
+    return pa.table(
+        {
+            "action": [[float(ep), float(i), 0.5, -1.0] for i in t],
+            "observation.state": [[ep + 0.1 * i, 1.0, 2.0, 3.0, 4.0, 5.0] for i in t],
+            "timestamp": pa.array(t / FPS, pa.float32()),
+            "frame_index": t,
+            "episode_index": np.full(length, ep),
+            "index": start + t,
+            "task_index": np.full(length, ep % 2),
+        }
+    )
 
 
 LENGTHS = [5, 7, 6]
@@ -72,8 +76,11 @@ LENGTHS = [5, 7, 6]
 def make_v21(root: Path) -> Path:
     (root / "meta").mkdir(parents=True)
     info = {
-        "codebase_version": "v2.1", "fps": FPS, "chunks_size": 1000,
-        "total_episodes": len(LENGTHS), "total_frames": sum(LENGTHS),
+        "codebase_version": "v2.1",
+        "fps": FPS,
+        "chunks_size": 1000,
+        "total_episodes": len(LENGTHS),
+        "total_frames": sum(LENGTHS),
         "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "video_path": (
             "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
@@ -82,14 +89,17 @@ def make_v21(root: Path) -> Path:
     }
     (root / "meta" / "info.json").write_text(json.dumps(info))
     (root / "meta" / "tasks.jsonl").write_text(
-        "\n".join(json.dumps({"task_index": i, "task": t}) for i, t in enumerate(TASKS)))
+        "\n".join(json.dumps({"task_index": i, "task": t}) for i, t in enumerate(TASKS))
+    )
     eps, start = [], 0
     for ep, n in enumerate(LENGTHS):
         path = root / f"data/chunk-000/episode_{ep:06d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(episode_table(ep, n, start), path)
-        write_video(root / f"videos/chunk-000/observation.images.top/episode_{ep:06d}.mp4",
-                    [frame_value(ep, i) for i in range(n)])
+        write_video(
+            root / f"videos/chunk-000/observation.images.top/episode_{ep:06d}.mp4",
+            [frame_value(ep, i) for i in range(n)],
+        )
         eps.append(json.dumps({"episode_index": ep, "tasks": [TASKS[ep % 2]], "length": n}))
         start += n
     (root / "meta" / "episodes.jsonl").write_text("\n".join(eps) + "\n")
@@ -99,31 +109,41 @@ def make_v21(root: Path) -> Path:
 def make_v30(root: Path, *, bad_timestamps: bool = False) -> Path:
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     info = {
-        "codebase_version": "v3.0", "fps": FPS, "chunks_size": 1000,
-        "total_episodes": len(LENGTHS), "total_frames": sum(LENGTHS),
+        "codebase_version": "v3.0",
+        "fps": FPS,
+        "chunks_size": 1000,
+        "total_episodes": len(LENGTHS),
+        "total_frames": sum(LENGTHS),
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
         "features": features(),
     }
     (root / "meta" / "info.json").write_text(json.dumps(info))
-    pq.write_table(pa.table({"task_index": [0, 1]}).append_column("__index_level_0__",
-                                                                   pa.array(TASKS)),
-                   root / "meta" / "tasks.parquet")
+    pq.write_table(
+        pa.table({"task_index": [0, 1]}).append_column("__index_level_0__", pa.array(TASKS)),
+        root / "meta" / "tasks.parquet",
+    )
     tables, values, rows, start = [], [], [], 0
     for ep, n in enumerate(LENGTHS):
         tables.append(episode_table(ep, n, start))
         from_ts = start / FPS
         to_ts = (start + n + (2 if bad_timestamps and ep == 1 else 0)) / FPS
-        rows.append({
-            "episode_index": ep, "tasks": [TASKS[ep % 2]], "length": n,
-            "data/chunk_index": 0, "data/file_index": 0,
-            "dataset_from_index": start, "dataset_to_index": start + n,
-            "videos/observation.images.top/chunk_index": 0,
-            "videos/observation.images.top/file_index": 0,
-            "videos/observation.images.top/from_timestamp": from_ts,
-            "videos/observation.images.top/to_timestamp": to_ts,
-            "stats/action/mean": [0.0, 0.0, 0.0, 0.0],
-        })
+        rows.append(
+            {
+                "episode_index": ep,
+                "tasks": [TASKS[ep % 2]],
+                "length": n,
+                "data/chunk_index": 0,
+                "data/file_index": 0,
+                "dataset_from_index": start,
+                "dataset_to_index": start + n,
+                "videos/observation.images.top/chunk_index": 0,
+                "videos/observation.images.top/file_index": 0,
+                "videos/observation.images.top/from_timestamp": from_ts,
+                "videos/observation.images.top/to_timestamp": to_ts,
+                "stats/action/mean": [0.0, 0.0, 0.0, 0.0],
+            }
+        )
         values += [frame_value(ep, i) for i in range(n)]
         start += n
     (root / "data" / "chunk-000").mkdir(parents=True)
@@ -144,8 +164,7 @@ def v30(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.parametrize("which", ["v21", "v30"])
-def test_reads_episodes_tasks_arrays_and_frames(which: str, request: pytest.FixtureRequest
-                                                ) -> None:
+def test_reads_episodes_tasks_arrays_and_frames(which: str, request: pytest.FixtureRequest) -> None:
     root = request.getfixturevalue(which)
     ds = open_dataset(root)
     assert ds.format.startswith("lerobot-v")
@@ -180,10 +199,10 @@ def test_convert_lerobot_to_robomimic(v30: Path, tmp_path: Path) -> None:
     assert back.task_counts() == src.task_counts()
     for a, b in zip(src, back, strict=True):
         np.testing.assert_array_equal(a.actions, b.actions)
-        np.testing.assert_array_equal(np.asarray(a.cameras["top"].rgb),
-                                      np.asarray(b.cameras["top"].rgb))
-        assert b.provenance == dataclasses.replace(a.provenance,
-                                                   fingerprint=episode_fingerprint(a))
+        np.testing.assert_array_equal(
+            np.asarray(a.cameras["top"].rgb), np.asarray(b.cameras["top"].rgb)
+        )
+        assert b.provenance == dataclasses.replace(a.provenance, fingerprint=episode_fingerprint(a))
 
 
 def test_camera_selection_and_orientation(v21: Path) -> None:
@@ -233,8 +252,9 @@ def test_v30_task_from_task_index_when_episodes_lack_tasks(tmp_path: Path) -> No
 
 
 @pytest.mark.parametrize("damage", ["empty", "truncated", "garbage", "no-index"])
-def test_damaged_v30_episode_metadata_is_one_line(v30: Path, tmp_path: Path, damage: str,
-                                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_damaged_v30_episode_metadata_is_one_line(
+    v30: Path, tmp_path: Path, damage: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     import shutil
 
     from collage.cli import main
@@ -246,10 +266,17 @@ def test_damaged_v30_episode_metadata_is_one_line(v30: Path, tmp_path: Path, dam
     if damage == "no-index":
         pq.write_table(pq.read_table(meta).drop_columns(["episode_index"]), meta)
     else:
-        meta.write_bytes({"empty": b"", "truncated": data[: len(data) // 2],
-                          "garbage": b"not a parquet file at all\n" * 40}[damage])
-    for argv in (["info", str(root)], ["convert", str(root), str(tmp_path / "out.hdf5"),
-                                           "--to", "robomimic"]):
+        meta.write_bytes(
+            {
+                "empty": b"",
+                "truncated": data[: len(data) // 2],
+                "garbage": b"not a parquet file at all\n" * 40,
+            }[damage]
+        )
+    for argv in (
+        ["info", str(root)],
+        ["convert", str(root), str(tmp_path / "out.hdf5"), "--to", "robomimic"],
+    ):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
@@ -275,9 +302,11 @@ def test_the_robot_type_is_the_datasets_embodiment(tmp_path: Path) -> None:
     assert open_dataset(root).meta["embodiment"] == "so100"
 
 
-LFS_POINTER = ("version https://git-lfs.github.com/spec/v1\n"
-               "oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e19ca2d5a3a5b8\n"
-               "size 123456\n")
+LFS_POINTER = (
+    "version https://git-lfs.github.com/spec/v1\n"
+    "oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e19ca2d5a3a5b8\n"
+    "size 123456\n"
+)
 
 
 def test_git_lfs_pointers_are_missing_files_with_the_hint(v30: Path, tmp_path: Path) -> None:
@@ -307,8 +336,11 @@ def test_git_lfs_pointers_are_missing_files_with_the_hint(v30: Path, tmp_path: P
 def test_a_folder_that_is_not_lerobot_says_so(tmp_path: Path) -> None:
     (tmp_path / "meta").mkdir()
     (tmp_path / "meta" / "info.json").write_text(json.dumps({"name": "something else"}))
-    with pytest.raises(UserError, match=r"not a LeRobot dataset \(its meta/info.json has no "
-                                        "codebase_version"):
+    with pytest.raises(
+        UserError,
+        match=r"not a LeRobot dataset \(its meta/info.json has no "
+        "codebase_version",
+    ):
         open_dataset(tmp_path)
 
 

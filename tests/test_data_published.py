@@ -25,9 +25,15 @@ from test_data_robomimic import make_episode
 LENGTHS = [5, 7]
 
 
-def make_lerobot(root: Path, *, ts_offset: float = 0.0, top_level_state: bool = False,
-                 missing_video: bool = False, rewards: bool = False,
-                 tasks: bool = True) -> Path:
+def make_lerobot(
+    root: Path,
+    *,
+    ts_offset: float = 0.0,
+    top_level_state: bool = False,
+    missing_video: bool = False,
+    rewards: bool = False,
+    tasks: bool = True,
+) -> Path:
     """A LeRobot v2.1 folder with the variations seen in published datasets."""
     (root / "meta").mkdir(parents=True)
     feats = features()
@@ -42,7 +48,8 @@ def make_lerobot(root: Path, *, ts_offset: float = 0.0, top_level_state: bool = 
     (root / "meta" / "info.json").write_text(json.dumps(info))
     if tasks:
         (root / "meta" / "tasks.jsonl").write_text(
-            "\n".join(json.dumps({"task_index": i, "task": t}) for i, t in enumerate(TASKS)))
+            "\n".join(json.dumps({"task_index": i, "task": t}) for i, t in enumerate(TASKS))
+        )
     eps, start = [], 0
     for ep, n in enumerate(LENGTHS):
         t = np.arange(n)
@@ -62,8 +69,10 @@ def make_lerobot(root: Path, *, ts_offset: float = 0.0, top_level_state: bool = 
         path = root / f"data/chunk-000/episode_{ep:06d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.table(cols), path)
-        write_video(root / f"videos/chunk-000/observation.images.top/episode_{ep:06d}.mp4",
-                    [frame_value(ep, i) for i in range(n)])
+        write_video(
+            root / f"videos/chunk-000/observation.images.top/episode_{ep:06d}.mp4",
+            [frame_value(ep, i) for i in range(n)],
+        )
         entry = {"episode_index": ep, "length": n}
         if tasks:
             entry["tasks"] = [TASKS[ep % 2]]
@@ -89,7 +98,8 @@ def one_line_error(err: str) -> str:
 
 
 def test_timestamps_from_one_frame_period_index_the_right_frames(
-        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     root = make_lerobot(tmp_path / "ts", ts_offset=1 / FPS)
     with caplog.at_level(logging.WARNING):
         ds = open_dataset(root)
@@ -100,8 +110,9 @@ def test_timestamps_from_one_frame_period_index_the_right_frames(
     assert "start at 0.1000 s, not 0" in caplog.text  # said, not shifted silently
 
 
-def test_v3_to_timestamp_one_frame_short_is_allowed(tmp_path: Path,
-                                                    caplog: pytest.LogCaptureFixture) -> None:
+def test_v3_to_timestamp_one_frame_short_is_allowed(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     root = make_v30(tmp_path / "v3")
     meta = root / "meta/episodes/chunk-000/file-000.parquet"
     table = pq.read_table(meta).to_pylist()
@@ -149,9 +160,20 @@ def test_state_without_observation_prefix(tmp_path: Path) -> None:
 def test_every_dataset_command_takes_the_same_reader_flags() -> None:
     from collage.cli import cli
 
-    wanted = {"--camera", "--image-orientation", "--ee-pos-key", "--state-key",
-              "--action-key", "--instruction-key", "--split", "--episodes", "--tasks",
-              "--exclude-tasks", "--skip-missing", "--no-cameras"}
+    wanted = {
+        "--camera",
+        "--image-orientation",
+        "--ee-pos-key",
+        "--state-key",
+        "--action-key",
+        "--instruction-key",
+        "--split",
+        "--episodes",
+        "--tasks",
+        "--exclude-tasks",
+        "--skip-missing",
+        "--no-cameras",
+    }
     for name in ("info", "convert", "segment", "embed", "retrieve", "weigh", "train"):
         opts = {o for p in cli.commands[name].params for o in getattr(p, "opts", [])}
         assert wanted <= opts, (name, wanted - opts)
@@ -160,8 +182,7 @@ def test_every_dataset_command_takes_the_same_reader_flags() -> None:
         assert "--embed-camera" in opts
 
 
-def test_reader_flags_reach_the_reader(tmp_path: Path, capsys: pytest.CaptureFixture[str]
-                                       ) -> None:
+def test_reader_flags_reach_the_reader(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "renamed.hdf5"
     with h5py.File(path, "w") as f:
         g = f.create_group("data/demo_0")
@@ -169,15 +190,30 @@ def test_reader_flags_reach_the_reader(tmp_path: Path, capsys: pytest.CaptureFix
         g.create_dataset("obs/tcp", data=np.cumsum(np.full((30, 3), 0.01), axis=0))
     code, _, err = run(["info", str(path)], capsys)
     assert code == 2 and "missing required key 'actions'" in one_line_error(err)
-    code, out, _ = run(["info", str(path), "--action-key", "act", "--ee-pos-key", "tcp",
-                        "--json"], capsys)
+    code, out, _ = run(
+        ["info", str(path), "--action-key", "act", "--ee-pos-key", "tcp", "--json"], capsys
+    )
     assert code == 0 and json.loads(out)["ee_pos"] == {"keys": ["obs/tcp"], "from_state": False}
-    code, out, _ = run(["segment", str(path), "--action-key", "act", "--ee-pos-key", "tcp"],
-                       capsys)
+    code, out, _ = run(["segment", str(path), "--action-key", "act", "--ee-pos-key", "tcp"], capsys)
     assert code == 0 and "demo_0: 0-30" in out
     dst = tmp_path / "conv.hdf5"
-    assert run(["convert", str(path), str(dst), "--to", "robomimic", "--action-key", "act",
-                "--ee-pos-key", "tcp"], capsys)[0] == 0
+    assert (
+        run(
+            [
+                "convert",
+                str(path),
+                str(dst),
+                "--to",
+                "robomimic",
+                "--action-key",
+                "act",
+                "--ee-pos-key",
+                "tcp",
+            ],
+            capsys,
+        )[0]
+        == 0
+    )
     np.testing.assert_array_equal(open_dataset(dst)[0].actions, np.ones((30, 2)))
 
 
@@ -185,8 +221,11 @@ def test_a_wrong_camera_lists_the_cameras_that_exist(tmp_path: Path) -> None:
     h5 = write_robomimic(tmp_path / "a.hdf5", [make_episode(0)])
     lerobot = make_lerobot(tmp_path / "le")
     rlds = make_rlds(tmp_path / "rlds", [droid_episode(0, 3)])
-    for path, have in ((h5, "agentview"), (lerobot, "top"),
-                       (rlds, "exterior_image_1_left, wrist_image_left")):
+    for path, have in (
+        (h5, "agentview"),
+        (lerobot, "top"),
+        (rlds, "exterior_image_1_left, wrist_image_left"),
+    ):
         with pytest.raises(UserError, match=f"camera\\(s\\) wrist2 not found \\(cameras: {have}"):
             open_dataset(path, cameras=("wrist2",))
 
@@ -204,14 +243,26 @@ def test_a_wrong_ee_pos_key_fails_instead_of_falling_back(tmp_path: Path) -> Non
 def test_config_data_table_gives_the_same_reader_options() -> None:
     from collage.experiment.config import FilesDataConfig
 
-    files = FilesDataConfig(prior=("p",), targets=("t",), cameras=("top",),
-                            image_orientation="rotate-180", ee_pos_keys=("tcp",),
-                            state_keys=("joints",), action_keys=("act",),
-                            instruction_keys=("lang",), split="train")
+    files = FilesDataConfig(
+        prior=("p",),
+        targets=("t",),
+        cameras=("top",),
+        image_orientation="rotate-180",
+        ee_pos_keys=("tcp",),
+        state_keys=("joints",),
+        action_keys=("act",),
+        instruction_keys=("lang",),
+        split="train",
+    )
     assert reader_options_for(files) == ReaderOptions(
-        cameras=("top",), image_orientation="rotate-180", ee_pos_keys=("tcp",),
-        state_keys=("joints",), action_keys=("act",), instruction_keys=("lang",),
-        split="train")
+        cameras=("top",),
+        image_orientation="rotate-180",
+        ee_pos_keys=("tcp",),
+        state_keys=("joints",),
+        action_keys=("act",),
+        instruction_keys=("lang",),
+        split="train",
+    )
     assert reader_options_for(FilesDataConfig()) == ReaderOptions()
     # As open_dataset keywords: only what differs from the defaults.
     assert reader_options_for(FilesDataConfig()).overrides() == {}
@@ -223,8 +274,8 @@ def test_config_data_table_gives_the_same_reader_options() -> None:
 
 
 def test_joint_space_robot_is_said_in_info_and_warned_in_segment(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str],
-        caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
     root = make_lerobot(tmp_path / "joints")  # only observation.state: no end-effector key
     code, out, _ = run(["info", str(root)], capsys)
     assert code == 0 and "ee_pos: first 3 entries of observation.state" in out
@@ -256,15 +307,20 @@ def test_no_instructions_warns_once(tmp_path: Path, caplog: pytest.LogCaptureFix
 
 
 def test_an_empty_instruction_round_trips_through_convert_as_empty(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    src = write_robomimic(tmp_path / "pick_cube.hdf5",
-                          [make_episode(0, instruction=""), make_episode(1, instruction="")])
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = write_robomimic(
+        tmp_path / "pick_cube.hdf5",
+        [make_episode(0, instruction=""), make_episode(1, instruction="")],
+    )
     assert [e.instruction for e in open_dataset(src)] == ["", ""]
     dst = tmp_path / "again.hdf5"
     assert run(["convert", str(src), str(dst), "--to", "robomimic"], capsys)[0] == 0
     assert [e.instruction for e in open_dataset(dst)] == ["", ""]
-    mixed = write_robomimic(tmp_path / "mixed.hdf5", [make_episode(0, instruction=""),
-                                                      make_episode(1, instruction="lift")])
+    mixed = write_robomimic(
+        tmp_path / "mixed.hdf5",
+        [make_episode(0, instruction=""), make_episode(1, instruction="lift")],
+    )
     assert [e.instruction for e in open_dataset(mixed)] == ["", "lift"]
 
 
@@ -291,8 +347,9 @@ def _robomimic_sequence_dataset_reads(path: Path, dataset_keys: tuple[str, ...])
     return out
 
 
-def test_written_files_have_what_robomimic_reads(tmp_path: Path,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_written_files_have_what_robomimic_reads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     keys = ("actions", "rewards", "dones")
     plain = write_robomimic(tmp_path / "plain.hdf5", [make_episode(i, t=4 + i) for i in range(3)])
     read = _robomimic_sequence_dataset_reads(plain, keys)
@@ -314,10 +371,19 @@ def test_written_files_have_what_robomimic_reads(tmp_path: Path,
     from collage.retrieval.materialize import write_retrieved_set
 
     prior = open_dataset(dst)
-    m = Match(modality="visual", target_episode=0, seg_start=0, seg_end=2,
-              prior_dataset=str(dst), episode_index=1, episode_key=prior[1].key, start=4,
-              end=7, cost=0.0,
-              rank=0)
+    m = Match(
+        modality="visual",
+        target_episode=0,
+        seg_start=0,
+        seg_end=2,
+        prior_dataset=str(dst),
+        episode_index=1,
+        episode_key=prior[1].key,
+        start=4,
+        end=7,
+        cost=0.0,
+        rank=0,
+    )
     rset = write_retrieved_set(tmp_path / "set.hdf5", [m], prior, frame_stack=1, action_chunk=1)
     read = _robomimic_sequence_dataset_reads(rset, keys)
     assert read["demo_0"]["rewards"].tolist() == [0.0, 0.0, 0.0, 2.5, 2.5]
@@ -341,8 +407,8 @@ def test_a_folder_with_hdf5_and_rlds_shards_is_refused_naming_both(tmp_path: Pat
 
 
 def test_provenance_is_absolute_and_carries_the_fingerprint(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     src = write_robomimic(tmp_path / "my_ds.hdf5", [make_episode(0)])
     with h5py.File(src, "a") as f:  # a raw source: no provenance of its own
         for k in ("source", "episode_key", "source_fingerprint"):
@@ -367,18 +433,22 @@ def _nan_file(path: Path, key: str, where: tuple[int, ...]) -> Path:
     return path
 
 
-@pytest.mark.parametrize(("key", "where", "shown"), [
-    ("actions", (3, 2), "actions is nan at index [3, 2]"),
-    ("obs/ee_pos", (5, 0), "obs/ee_pos is nan at index [5, 0]"),
-    ("obs/joint_pos", (0, 6), "obs/joint_pos is nan at index [0, 6]"),
-    ("obs/agentview_depth", (6, 1, 2), "obs/agentview_depth is nan at index [6, 1, 2]"),
-])
+@pytest.mark.parametrize(
+    ("key", "where", "shown"),
+    [
+        ("actions", (3, 2), "actions is nan at index [3, 2]"),
+        ("obs/ee_pos", (5, 0), "obs/ee_pos is nan at index [5, 0]"),
+        ("obs/joint_pos", (0, 6), "obs/joint_pos is nan at index [0, 6]"),
+        ("obs/agentview_depth", (6, 1, 2), "obs/agentview_depth is nan at index [6, 1, 2]"),
+    ],
+)
 def test_non_finite_numbers_stop_with_file_episode_key_and_index(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], key: str,
-        where: tuple[int, ...], shown: str) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], key: str, where: tuple[int, ...], shown: str
+) -> None:
     path = _nan_file(tmp_path / "nan.hdf5", key, where)
-    code, _, err = run(["convert", str(path), str(tmp_path / "out.hdf5"), "--to", "robomimic"],
-                       capsys)
+    code, _, err = run(
+        ["convert", str(path), str(tmp_path / "out.hdf5"), "--to", "robomimic"], capsys
+    )
     line = one_line_error(err)
     assert code == 2 and str(path) in line and "episode ep1" in line and shown in line
     assert not (tmp_path / "out.hdf5").exists()
@@ -386,7 +456,8 @@ def test_non_finite_numbers_stop_with_file_episode_key_and_index(
 
 @pytest.mark.parametrize("key", ["actions", "obs/joint_pos"])
 def test_a_float64_value_beyond_float32_is_named_with_the_range(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], key: str) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], key: str
+) -> None:
     import warnings
 
     path = tmp_path / "big.hdf5"
@@ -398,19 +469,33 @@ def test_a_float64_value_beyond_float32_is_named_with_the_range(
         f["data/demo_1"].create_dataset(key, data=arr)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no numpy "overflow encountered in cast"
-        code, _, err = run(["convert", str(path), str(tmp_path / "out.hdf5"), "--to",
-                            "robomimic"], capsys)
+        code, _, err = run(
+            ["convert", str(path), str(tmp_path / "out.hdf5"), "--to", "robomimic"], capsys
+        )
     line = one_line_error(err)
     assert code == 2 and "episode ep1" in line and "RuntimeWarning" not in err
     assert f"{key} is -1e+39 at index [4, 1], outside float32's range (±3.402823e+38)" in line
     assert not (tmp_path / "out.hdf5").exists()
 
 
-def test_nan_actions_stop_state_embedding(tmp_path: Path,
-                                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_nan_actions_stop_state_embedding(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     path = _nan_file(tmp_path / "nan.hdf5", "actions", (2, 0))
-    code, _, err = run(["embed", str(path), "--modality", "br", "--cache",
-                        str(tmp_path / "cache"), "--epochs", "1", "--quiet"], capsys)
+    code, _, err = run(
+        [
+            "embed",
+            str(path),
+            "--modality",
+            "br",
+            "--cache",
+            str(tmp_path / "cache"),
+            "--epochs",
+            "1",
+            "--quiet",
+        ],
+        capsys,
+    )
     assert code == 2 and "actions is nan at index [2, 0]" in one_line_error(err)
     assert not any((tmp_path / "cache").glob("br-vae-*/vectors.npy"))
 
@@ -419,19 +504,36 @@ def test_inf_in_an_rlds_state(tmp_path: Path) -> None:
     from collage.data.tfexample import encode_example
 
     t = 3
-    spec = _dict({"steps": {"pythonClassName": "tensorflow_datasets.core.features."
-                            "dataset_feature.Dataset", "sequence": {"feature": _dict({
-                                "action": _tensor([2]),
-                                "observation": _dict({"state": _tensor([3]),
-                                                      "image": _image(8, 12)})}),
-                                "length": "-1"}}})
+    spec = _dict(
+        {
+            "steps": {
+                "pythonClassName": "tensorflow_datasets.core.features.dataset_feature.Dataset",
+                "sequence": {
+                    "feature": _dict(
+                        {
+                            "action": _tensor([2]),
+                            "observation": _dict({"state": _tensor([3]), "image": _image(8, 12)}),
+                        }
+                    ),
+                    "length": "-1",
+                },
+            }
+        }
+    )
     state = np.zeros(t * 3, np.float32)
     state[4] = np.inf
-    rec = encode_example({"steps/action": np.zeros(t * 2, np.float32),
-                          "steps/observation/state": state,
-                          "steps/observation/image": [png(np.zeros((8, 12, 3), np.uint8))] * t})
+    rec = encode_example(
+        {
+            "steps/action": np.zeros(t * 2, np.float32),
+            "steps/observation/state": state,
+            "steps/observation/image": [png(np.zeros((8, 12, 3), np.uint8))] * t,
+        }
+    )
     root = make_rlds(tmp_path / "inf", [rec])
     (root / "features.json").write_text(json.dumps(spec))
-    with pytest.raises(UserError, match=r"episode .*/0: steps/observation/state is inf at "
-                                        r"index \[1, 1\]"):
+    with pytest.raises(
+        UserError,
+        match=r"episode .*/0: steps/observation/state is inf at "
+        r"index \[1, 1\]",
+    ):
         open_dataset(root)[0]

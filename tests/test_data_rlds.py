@@ -19,43 +19,72 @@ BRIDGE = SHARED / "bridge_rlds"
 
 
 def _tensor(dims: list[int], dtype: str = "float32") -> dict:
-    return {"pythonClassName": "tensorflow_datasets.core.features.tensor_feature.Tensor",
-            "tensor": {"shape": {"dimensions": [str(d) for d in dims]}, "dtype": dtype,
-                       "encoding": "none"}}
+    return {
+        "pythonClassName": "tensorflow_datasets.core.features.tensor_feature.Tensor",
+        "tensor": {
+            "shape": {"dimensions": [str(d) for d in dims]},
+            "dtype": dtype,
+            "encoding": "none",
+        },
+    }
 
 
 def _image(h: int, w: int) -> dict:
-    return {"pythonClassName": "tensorflow_datasets.core.features.image_feature.Image",
-            "image": {"shape": {"dimensions": [str(h), str(w), "3"]}, "dtype": "uint8",
-                      "encodingFormat": "png"}}
+    return {
+        "pythonClassName": "tensorflow_datasets.core.features.image_feature.Image",
+        "image": {
+            "shape": {"dimensions": [str(h), str(w), "3"]},
+            "dtype": "uint8",
+            "encodingFormat": "png",
+        },
+    }
 
 
 def _dict(features: dict) -> dict:
-    return {"pythonClassName": "tensorflow_datasets.core.features.features_dict.FeaturesDict",
-            "featuresDict": {"features": features}}
+    return {
+        "pythonClassName": "tensorflow_datasets.core.features.features_dict.FeaturesDict",
+        "featuresDict": {"features": features},
+    }
 
 
 def droid_like_spec() -> dict:
     """DROID's key names: cartesian_position (xyz + euler), exterior/wrist cameras."""
-    steps = _dict({
-        "action": _tensor([7]),
-        "is_first": _tensor([], "bool"),
-        "language_instruction": {"pythonClassName": "tensorflow_datasets.core.features."
-                                 "text_feature.Text", "text": {}},
-        "observation": _dict({
-            "cartesian_position": _tensor([6]),
-            "gripper_position": _tensor([1]),
-            "exterior_image_1_left": _image(8, 12),
-            "wrist_image_left": _image(8, 12),
-        }),
-    })
-    meta = _dict({"file_path": {"pythonClassName": "tensorflow_datasets.core.features."
-                                "text_feature.Text", "text": {}},
-                  "episode_id": _tensor([], "int32")})
-    return _dict({"steps": {"pythonClassName": "tensorflow_datasets.core.features."
-                            "dataset_feature.Dataset",
-                            "sequence": {"feature": steps, "length": "-1"}},
-                  "episode_metadata": meta})
+    steps = _dict(
+        {
+            "action": _tensor([7]),
+            "is_first": _tensor([], "bool"),
+            "language_instruction": {
+                "pythonClassName": "tensorflow_datasets.core.features.text_feature.Text",
+                "text": {},
+            },
+            "observation": _dict(
+                {
+                    "cartesian_position": _tensor([6]),
+                    "gripper_position": _tensor([1]),
+                    "exterior_image_1_left": _image(8, 12),
+                    "wrist_image_left": _image(8, 12),
+                }
+            ),
+        }
+    )
+    meta = _dict(
+        {
+            "file_path": {
+                "pythonClassName": "tensorflow_datasets.core.features.text_feature.Text",
+                "text": {},
+            },
+            "episode_id": _tensor([], "int32"),
+        }
+    )
+    return _dict(
+        {
+            "steps": {
+                "pythonClassName": "tensorflow_datasets.core.features.dataset_feature.Dataset",
+                "sequence": {"feature": steps, "length": "-1"},
+            },
+            "episode_metadata": meta,
+        }
+    )
 
 
 def frame(v: int) -> np.ndarray:
@@ -73,18 +102,21 @@ def png(img: np.ndarray) -> bytes:
 
 def droid_episode(i: int, t: int, *, short_obs: bool = False) -> bytes:
     n_obs = t - 1 if short_obs else t
-    return encode_example({
-        "steps/action": np.arange(t * 7, dtype=np.float32) + i,
-        "steps/is_first": np.array([1] + [0] * (t - 1)),
-        "steps/language_instruction": [f"task {i % 2}".encode()] * t,
-        "steps/observation/cartesian_position": np.tile(
-            np.array([i, 1, 2, 3, 4, 5], np.float32), n_obs),
-        "steps/observation/gripper_position": np.zeros(t, np.float32),
-        "steps/observation/exterior_image_1_left": [png(frame(10 * k)) for k in range(t)],
-        "steps/observation/wrist_image_left": [png(frame(5)) for _ in range(t)],
-        "episode_metadata/file_path": [f"/raw/{i}.h5".encode()],
-        "episode_metadata/episode_id": np.array([i - 2]),
-    })
+    return encode_example(
+        {
+            "steps/action": np.arange(t * 7, dtype=np.float32) + i,
+            "steps/is_first": np.array([1] + [0] * (t - 1)),
+            "steps/language_instruction": [f"task {i % 2}".encode()] * t,
+            "steps/observation/cartesian_position": np.tile(
+                np.array([i, 1, 2, 3, 4, 5], np.float32), n_obs
+            ),
+            "steps/observation/gripper_position": np.zeros(t, np.float32),
+            "steps/observation/exterior_image_1_left": [png(frame(10 * k)) for k in range(t)],
+            "steps/observation/wrist_image_left": [png(frame(5)) for _ in range(t)],
+            "episode_metadata/file_path": [f"/raw/{i}.h5".encode()],
+            "episode_metadata/episode_id": np.array([i - 2]),
+        }
+    )
 
 
 def make_rlds(root: Path, episodes: list[bytes], split: str = "train") -> Path:
@@ -102,8 +134,9 @@ def test_crc32c_known_value() -> None:
 
 
 def test_example_round_trip_negative_ints() -> None:
-    buf = encode_example({"a": np.array([-3, 0, 2**40]), "b": [b"x", b""],
-                          "c": np.array([1.5], np.float32)})
+    buf = encode_example(
+        {"a": np.array([-3, 0, 2**40]), "b": [b"x", b""], "c": np.array([1.5], np.float32)}
+    )
     feats = parse_example(buf)
     a = feats["a"]
     assert list(decode_numeric(a.kind, [buf[s:e] for s, e in a.spans], a.wires)) == [-3, 0, 2**40]
@@ -163,7 +196,8 @@ def test_bad_shards(tmp_path: Path) -> None:
     no_action = make_rlds(tmp_path / "noact", [droid_episode(0, 3)])
     spec = droid_like_spec()
     del spec["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"][
-        "features"]["action"]
+        "features"
+    ]["action"]
     (no_action / "features.json").write_text(json.dumps(spec))
     with pytest.raises(UserError, match="missing required key"):
         open_dataset(no_action)

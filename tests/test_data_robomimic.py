@@ -24,8 +24,9 @@ from collage.errors import UserError
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-def make_episode(i: int, t: int = 6, *, instruction: str = "pick up the cube",
-                 rich: bool = True) -> Episode:
+def make_episode(
+    i: int, t: int = 6, *, instruction: str = "pick up the cube", rich: bool = True
+) -> Episode:
     rng = np.random.default_rng(i)
     cams = {
         "agentview": Camera(
@@ -43,8 +44,13 @@ def make_episode(i: int, t: int = 6, *, instruction: str = "pick up the cube",
         ee_pos=rng.standard_normal((t, 3)).astype(np.float32),
         low_dim={"joint_pos": rng.standard_normal((t, 7)).astype(np.float32)},
         cameras=cams,
-        provenance=Provenance(source="/src/x.hdf5", episode_key=f"demo_{i}", task="lift",
-                              start=2, end=None if i % 2 else 9),
+        provenance=Provenance(
+            source="/src/x.hdf5",
+            episode_key=f"demo_{i}",
+            task="lift",
+            start=2,
+            end=None if i % 2 else 9,
+        ),
         attrs={"success": bool(i % 2), "seed": i, "task_variation": "v1"},
     )
 
@@ -55,7 +61,8 @@ def assert_same(a: Episode, b: Episode) -> None:
     assert a.instruction == b.instruction
     assert a.provenance is not None and b.provenance is not None
     assert dataclasses.replace(a.provenance, fingerprint="") == dataclasses.replace(
-        b.provenance, fingerprint="")
+        b.provenance, fingerprint=""
+    )
     assert b.provenance.fingerprint == (a.provenance.fingerprint or episode_fingerprint(a))
     assert a.attrs == b.attrs
     np.testing.assert_array_equal(a.actions, b.actions)
@@ -77,8 +84,9 @@ def assert_same(a: Episode, b: Episode) -> None:
 
 def test_round_trip_exact(tmp_path: Path) -> None:
     eps = [make_episode(i, t=5 + i) for i in range(3)]
-    out = write_robomimic(tmp_path / "out.hdf5", eps, env_meta={"env_name": "Lift", "type": 1,
-                                                                "env_kwargs": {}})
+    out = write_robomimic(
+        tmp_path / "out.hdf5", eps, env_meta={"env_name": "Lift", "type": 1, "env_kwargs": {}}
+    )
     ds = open_dataset(out)
     assert ds.format == "robomimic-hdf5"
     assert len(ds) == 3
@@ -137,8 +145,11 @@ def _libero_file(path: Path, instruction: str, n_demos: int, t: int = 4) -> None
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs["problem_info"] = json.dumps(
-            {"problem_name": "libero_kitchen_tabletop_manipulation",
-             "domain_name": "robosuite", "language_instruction": instruction}
+            {
+                "problem_name": "libero_kitchen_tabletop_manipulation",
+                "domain_name": "robosuite",
+                "language_instruction": instruction,
+            }
         )
         data.attrs["env_args"] = json.dumps({"env_name": "x", "type": 1, "env_kwargs": {}})
         for i in range(n_demos):
@@ -234,7 +245,8 @@ def test_segmentation_ids_keep_a_wide_integer_type(tmp_path: Path) -> None:
 
 
 def test_an_image_stream_with_two_channels_in_one_episode_is_refused(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     import h5py
 
     from collage.cli import main
@@ -244,8 +256,11 @@ def test_an_image_stream_with_two_channels_in_one_episode_is_refused(
         rgb = f["data/demo_2/obs/agentview_image"][()]
         del f["data/demo_2/obs/agentview_image"]
         f["data/demo_2/obs"].create_dataset("agentview_image", data=rgb[..., :2])
-    with pytest.raises(UserError, match=r"demo_2.*obs/agentview_image is an image stream "
-                                        r"\[T, H, W, C\] with 2 channel\(s\)"):
+    with pytest.raises(
+        UserError,
+        match=r"demo_2.*obs/agentview_image is an image stream "
+        r"\[T, H, W, C\] with 2 channel\(s\)",
+    ):
         open_dataset(path)
     assert main(["info", str(path)]) == 2
     err = capsys.readouterr().err

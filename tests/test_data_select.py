@@ -28,17 +28,22 @@ def _write(path: Path, tasks: tuple[str, ...], start: int = 0) -> Path:
     for i, task in enumerate(tasks, start):
         ep = make_episode(i)
         assert ep.provenance is not None
-        eps.append(dataclasses.replace(ep, instruction=task,
-                                       provenance=dataclasses.replace(ep.provenance, task=task)))
+        eps.append(
+            dataclasses.replace(
+                ep, instruction=task, provenance=dataclasses.replace(ep.provenance, task=task)
+            )
+        )
     write_robomimic(path, eps)
     return path
 
 
 def _config(prior: str, targets: str, extra: str = "", demos: int = 2) -> str:
     """A run config of user files; `prior` / `targets` are TOML lines of [data]."""
-    return (f'[run]\nmethods = ["bc"]\n[data]\nsource = "files"\ntarget_demos = {demos}\n'
-            f'{targets}\n{prior}\n[policy.model]\nobs_keys = ["joint_pos"]\n'
-            f'[eval]\nenv = "none"\n{extra}')
+    return (
+        f'[run]\nmethods = ["bc"]\n[data]\nsource = "files"\ntarget_demos = {demos}\n'
+        f'{targets}\n{prior}\n[policy.model]\nobs_keys = ["joint_pos"]\n'
+        f'[eval]\nenv = "none"\n{extra}'
+    )
 
 
 def _checked(tmp_path: Path, text: str) -> RunContext:
@@ -54,29 +59,40 @@ def _checked(tmp_path: Path, text: str) -> RunContext:
 
 
 def test_entries_are_paths_inline_tables_or_blocks() -> None:
-    inline = parse_config(_config(
-        'prior = ["a.hdf5", { path = "b", tasks = ["x"], episodes = "0-2,7" }]',
-        'targets = [{ path = "t.hdf5", cameras = [], camera_map = { wrist = "image_1" } }]'),
-        check_paths=False)
+    inline = parse_config(
+        _config(
+            'prior = ["a.hdf5", { path = "b", tasks = ["x"], episodes = "0-2,7" }]',
+            'targets = [{ path = "t.hdf5", cameras = [], camera_map = { wrist = "image_1" } }]',
+        ),
+        check_paths=False,
+    )
     files = inline.data.files
     assert files is not None
     assert files.prior == (DataEntry("a.hdf5"), DataEntry("b", tasks=("x",), episodes="0-2,7"))
     assert files.targets[0].cameras == () and files.targets[0].camera_map == {"wrist": "image_1"}
     assert inline.target_tasks == ("t",)
-    blocks = parse_config(_config(
-        '[[data.prior]]\npath = "a.hdf5"\n[[data.prior]]\npath = "b"\ntasks = ["x"]\n'
-        'episodes = "0-2,7"\n', 'targets = ["t.hdf5"]'), check_paths=False)
+    blocks = parse_config(
+        _config(
+            '[[data.prior]]\npath = "a.hdf5"\n[[data.prior]]\npath = "b"\ntasks = ["x"]\n'
+            'episodes = "0-2,7"\n',
+            'targets = ["t.hdf5"]',
+        ),
+        check_paths=False,
+    )
     assert blocks.data.files is not None and blocks.data.files.prior == files.prior
     # what the reader gets: the entry's keys only; the run's camera names become the data's
     assert DataEntry("a.hdf5").reader_fields() == {}
     assert files.prior[1].reader_fields() == {"tasks": ("x",), "episodes": (0, 1, 2, 7)}
     mapped = DataEntry("t", cameras=("wrist", "top"), camera_map={"wrist": "image_1"})
-    assert mapped.reader_fields() == {"cameras": ("image_1", "top"),
-                                      "camera_map": (("wrist", "image_1"),)}
+    assert mapped.reader_fields() == {
+        "cameras": ("image_1", "top"),
+        "camera_map": (("wrist", "image_1"),),
+    }
     # [data].cameras holds for every entry; an entry's camera_map translates it too
     assert DataEntry("t").reader_fields(("wrist",)) == {}
-    assert DataEntry("t", camera_map={"wrist": "image_1"}).reader_fields(("wrist",))[
-        "cameras"] == ("image_1",)
+    assert DataEntry("t", camera_map={"wrist": "image_1"}).reader_fields(("wrist",))["cameras"] == (
+        "image_1",
+    )
     # the recorded config keeps plain paths as strings (an old run folder still matches)
     written = inline.to_dict()["data"]["files"]
     assert written["prior"] == ["a.hdf5", {"path": "b", "tasks": ["x"], "episodes": "0-2,7"}]
@@ -91,24 +107,38 @@ def test_every_entry_key_is_a_reader_option() -> None:
 @pytest.mark.parametrize(
     ("prior", "message"),
     [
-        ('prior = [{ path = "p", taks = ["x"] }]',
-         r"\[data\].prior\[0\]: unknown key 'taks' \(known: path, tasks, exclude_tasks"),
+        (
+            'prior = [{ path = "p", taks = ["x"] }]',
+            r"\[data\].prior\[0\]: unknown key 'taks' \(known: path, tasks, exclude_tasks",
+        ),
         ('prior = [{ tasks = ["x"] }]', r"\[data\].prior\[0\]: missing key 'path'"),
-        ('prior = [{ path = "p", episodes = 3 }]',
-         r"\[data\].prior\[0\].episodes: expected a string, got 3"),
-        ('prior = [{ path = "p", episodes = "0-x" }]',
-         r"\[data\].prior\[0\].episodes: '0-x' is not an index or a range like 0-9"),
+        (
+            'prior = [{ path = "p", episodes = 3 }]',
+            r"\[data\].prior\[0\].episodes: expected a string, got 3",
+        ),
+        (
+            'prior = [{ path = "p", episodes = "0-x" }]',
+            r"\[data\].prior\[0\].episodes: '0-x' is not an index or a range like 0-9",
+        ),
         ('prior = [{ path = "p", episodes = "5-2" }]', r"prior\[0\].episodes: '5-2' is not a"),
         ('prior = [{ path = "p", tasks = "x" }]', r"prior\[0\].tasks: expected a list"),
         ('prior = [{ path = "p", tasks = [] }]', r"prior\[0\].tasks: "),
-        ('prior = ["p", { path = "q", tasks = ["a"], exclude_tasks = ["a"] }]',
-         r"prior\[1\].exclude_tasks: 'a' is also in tasks"),
-        ('prior = [{ path = "p", skip_missing = "yes" }]',
-         r"prior\[0\].skip_missing: expected true or false"),
-        ('prior = [{ path = "p", camera_map = { a = "x", b = "x" } }]',
-         r"prior\[0\].camera_map: camera 'x' is listed twice"),
-        ('prior = [{ path = "p", camera_map = ["x"] }]',
-         r"prior\[0\].camera_map: expected a table"),
+        (
+            'prior = ["p", { path = "q", tasks = ["a"], exclude_tasks = ["a"] }]',
+            r"prior\[1\].exclude_tasks: 'a' is also in tasks",
+        ),
+        (
+            'prior = [{ path = "p", skip_missing = "yes" }]',
+            r"prior\[0\].skip_missing: expected true or false",
+        ),
+        (
+            'prior = [{ path = "p", camera_map = { a = "x", b = "x" } }]',
+            r"prior\[0\].camera_map: camera 'x' is listed twice",
+        ),
+        (
+            'prior = [{ path = "p", camera_map = ["x"] }]',
+            r"prior\[0\].camera_map: expected a table",
+        ),
         ("prior = [5]", r"\[data\].prior\[0\]: expected a path or a table"),
     ],
 )
@@ -125,9 +155,13 @@ def test_tasks_and_exclude_tasks_share_one_file(tmp_path: Path) -> None:
     """One multi-task file: the target is its "open" episodes, the prior the others (no
     copy made, and no "inside the prior" refusal: the prior's entry selects)."""
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
-    ctx = _checked(tmp_path, _config(
-        'prior = [{ path = "kitchen.hdf5", exclude_tasks = ["open"] }]',
-        'targets = [{ path = "kitchen.hdf5", tasks = ["open"] }]'))
+    ctx = _checked(
+        tmp_path,
+        _config(
+            'prior = [{ path = "kitchen.hdf5", exclude_tasks = ["open"] }]',
+            'targets = [{ path = "kitchen.hdf5", tasks = ["open"] }]',
+        ),
+    )
     prior, target = ctx.opened["[data].prior[0]"], ctx.opened["[data].targets[0]"]
     assert [ep.task for ep in prior] == ["close", "close", "wipe"]
     assert [ep.task for ep in target] == ["open", "open"]
@@ -137,16 +171,22 @@ def test_tasks_and_exclude_tasks_share_one_file(tmp_path: Path) -> None:
 def test_episodes_select_positions(tmp_path: Path) -> None:
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
     _write(tmp_path / "target.hdf5", ("open", "open"), start=10)
-    ctx = _checked(tmp_path, _config('prior = [{ path = "kitchen.hdf5", episodes = "0-1,4" }]',
-                                     'targets = ["target.hdf5"]'))
+    ctx = _checked(
+        tmp_path,
+        _config(
+            'prior = [{ path = "kitchen.hdf5", episodes = "0-1,4" }]', 'targets = ["target.hdf5"]'
+        ),
+    )
     assert [ep.task for ep in ctx.opened["[data].prior[0]"]] == ["open", "open", "wipe"]
 
 
 def test_cameras_empty_reads_none_unset_reads_all(tmp_path: Path) -> None:
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
     _write(tmp_path / "target.hdf5", ("open", "open"), start=10)
-    ctx = _checked(tmp_path, _config('prior = [{ path = "kitchen.hdf5", cameras = [] }]',
-                                     'targets = ["target.hdf5"]'))
+    ctx = _checked(
+        tmp_path,
+        _config('prior = [{ path = "kitchen.hdf5", cameras = [] }]', 'targets = ["target.hdf5"]'),
+    )
     assert ctx.opened["[data].prior[0]"][0].cameras == {}
     assert set(ctx.opened["[data].targets[0]"][0].cameras) == {"agentview"}
 
@@ -159,11 +199,15 @@ def test_camera_map_names_the_cameras_retrieval_and_the_policy_read(tmp_path: Pa
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
     _write(tmp_path / "target.hdf5", ("open", "open"), start=10)
     mapped = 'camera_map = { front = "agentview" }'
-    text = _config(f'prior = [{{ path = "kitchen.hdf5", {mapped} }}]',
-                   f'targets = [{{ path = "target.hdf5", {mapped} }}]',
-                   '[features.visual]\ncameras = ["front"]\n').replace(
-        'obs_keys = ["joint_pos"]', 'obs_keys = ["joint_pos"]\ncameras = ["front"]').replace(
-        'methods = ["bc"]', 'methods = ["bc", "visual"]')
+    text = (
+        _config(
+            f'prior = [{{ path = "kitchen.hdf5", {mapped} }}]',
+            f'targets = [{{ path = "target.hdf5", {mapped} }}]',
+            '[features.visual]\ncameras = ["front"]\n',
+        )
+        .replace('obs_keys = ["joint_pos"]', 'obs_keys = ["joint_pos"]\ncameras = ["front"]')
+        .replace('methods = ["bc"]', 'methods = ["bc", "visual"]')
+    )
     (tmp_path / "c.toml").write_text(text)
     runner = Runner(parse_config(text, str(tmp_path / "c.toml")), tmp_path / "run")
     runner.validate()
@@ -192,10 +236,18 @@ def test_plain_paths_keep_their_data_stage(tmp_path: Path) -> None:
     runner.validate()
     params = [n.stage.params() for n in runner.plan().graph if n.kind == "data"]
     assert params == [
-        {"paths": [str(prior.resolve())], "reader": {}, "first": 0,
-         "fingerprint": open_dataset(prior).fingerprint},
-        {"paths": [str(target.resolve())], "reader": {}, "first": 2,
-         "fingerprint": first_episodes(open_dataset(target), 2).fingerprint},
+        {
+            "paths": [str(prior.resolve())],
+            "reader": {},
+            "first": 0,
+            "fingerprint": open_dataset(prior).fingerprint,
+        },
+        {
+            "paths": [str(target.resolve())],
+            "reader": {},
+            "first": 2,
+            "fingerprint": first_episodes(open_dataset(target), 2).fingerprint,
+        },
     ]
 
 
@@ -207,25 +259,39 @@ def test_copy_check_names_the_key_that_removes_the_copies(
 ) -> None:
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
     _write(tmp_path / "target.hdf5", ("open", "open"))  # the kitchen's first two, again
-    err = _cli_errors(tmp_path, _config('prior = ["kitchen.hdf5"]', 'targets = ["target.hdf5"]'),
-                     capsys)
+    err = _cli_errors(
+        tmp_path, _config('prior = ["kitchen.hdf5"]', 'targets = ["target.hdf5"]'), capsys
+    )
     assert "[data].prior[0]" in err and "is a copy of the target demonstration" in err
     assert "(2 copies in all)" in err
     assert 'exclude_tasks = ["open"]' in err and 'episodes = "2-4"' in err
     # the key it names does remove them
-    _checked(tmp_path, _config('prior = [{ path = "kitchen.hdf5", exclude_tasks = ["open"] }]',
-                               'targets = ["target.hdf5"]'))
-    _checked(tmp_path, _config('prior = [{ path = "kitchen.hdf5", episodes = "2-4" }]',
-                               'targets = ["target.hdf5"]'))
+    _checked(
+        tmp_path,
+        _config(
+            'prior = [{ path = "kitchen.hdf5", exclude_tasks = ["open"] }]',
+            'targets = ["target.hdf5"]',
+        ),
+    )
+    _checked(
+        tmp_path,
+        _config(
+            'prior = [{ path = "kitchen.hdf5", episodes = "2-4" }]', 'targets = ["target.hdf5"]'
+        ),
+    )
 
 
 def test_the_same_file_unselected_is_still_inside_the_prior(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _write(tmp_path / "kitchen.hdf5", KITCHEN)
-    err = _cli_errors(tmp_path, _config(
-        'prior = ["kitchen.hdf5"]', 'targets = [{ path = "kitchen.hdf5", tasks = ["open"] }]'),
-        capsys)
+    err = _cli_errors(
+        tmp_path,
+        _config(
+            'prior = ["kitchen.hdf5"]', 'targets = [{ path = "kitchen.hdf5", tasks = ["open"] }]'
+        ),
+        capsys,
+    )
     assert "[data].targets[0]" in err and "inside the prior" in err and "exclude_tasks" in err
 
 
@@ -237,8 +303,10 @@ def test_the_same_file_unselected_is_still_inside_the_prior(
         ('tasks = ["open"], exclude_tasks = ["close"]', None),
         ('episodes = "0-9"', "episode(s) 5-9 not in the data (it has 0-4)"),
         ('cameras = ["wrist"]', "camera(s) wrist not found (cameras: agentview)"),
-        ('camera_map = { wrist = "image_1" }',
-         "camera_map: wrist = 'image_1': the data has no camera 'image_1' (cameras: agentview)"),
+        (
+            'camera_map = { wrist = "image_1" }',
+            "camera_map: wrist = 'image_1': the data has no camera 'image_1' (cameras: agentview)",
+        ),
         ('tasks = ["open"], episodes = "2-4"', "the episodes and tasks selected leave no episode"),
     ],
 )
@@ -274,4 +342,5 @@ def test_open_dataset_renames_cameras_everywhere(tmp_path: Path) -> None:
     with pytest.raises(UserError, match="camera_map: x = 'agentview': the data already has"):
         taken.missing_cameras(["agentview", "x"], "w")
     ReaderOptions(camera_map=(("x", "agentview"),), cameras=("agentview",)).missing_cameras(
-        ["agentview", "x"], "w")  # unless that camera is not read
+        ["agentview", "x"], "w"
+    )  # unless that camera is not read

@@ -35,13 +35,24 @@ RESAMPLES = 2000  # enough for intervals this far from 0, fast
 
 
 def _record(task: str, method: str, seed: int, successes: list[bool]) -> EvalRecord:
-    return EvalRecord(task, method, seed, sum(successes) / len(successes), len(successes),
-                      tuple(successes), tuple(700 + e for e in range(len(successes))))
+    return EvalRecord(
+        task,
+        method,
+        seed,
+        sum(successes) / len(successes),
+        len(successes),
+        tuple(successes),
+        tuple(700 + e for e in range(len(successes))),
+    )
 
 
 def _policies(tasks: list[str], methods: list[str], seeds: list[int]) -> list[PolicyRef]:
-    return [PolicyRef(t, m, s, f"policies/{t}/{m}-seed{s}") for t in tasks for m in methods
-            for s in seeds]
+    return [
+        PolicyRef(t, m, s, f"policies/{t}/{m}-seed{s}")
+        for t in tasks
+        for m in methods
+        for s in seeds
+    ]
 
 
 def _rollouts() -> RunResults:
@@ -53,8 +64,11 @@ def _rollouts() -> RunResults:
     bc = [e >= 9 for e in range(n)]  # 11 successes, paired differences of both signs
     tasks, methods = ["door-lock"], ["bc", "na-fusion", "collage"]
     res = RunResults("decide", "", {}, {}, tasks, methods, [0])
-    res.evaluations = [_record("door-lock", "bc", 0, bc), _record("door-lock", "na-fusion", 0, na),
-                       _record("door-lock", "collage", 0, collage)]
+    res.evaluations = [
+        _record("door-lock", "bc", 0, bc),
+        _record("door-lock", "na-fusion", 0, na),
+        _record("door-lock", "collage", 0, collage),
+    ]
     res.policies = _policies(tasks, methods, [0])
     return res
 
@@ -97,8 +111,9 @@ def test_ranking_with_seeds_decides_on_the_seeds_interval(tmp_path: Path) -> Non
 def test_summary_names_the_policy_to_deploy_and_the_methods_within_its_interval() -> None:
     text = summary_text(_rollouts(), "decide", 1)
     assert "Ranked by rollout success (%), best first" in text
-    assert ("door-lock: deploy COLLAGE (policies/door-lock/collage-seed0); BC is within its "
-            "interval") in text
+    assert (
+        "door-lock: deploy COLLAGE (policies/door-lock/collage-seed0); BC is within its interval"
+    ) in text
     assert "below (separated)" in text  # NA-Fusion's row
 
 
@@ -106,15 +121,35 @@ def _offline_only() -> RunResults:
     """No rollouts: offline scores of BC, the four single modalities and COLLAGE, two
     seeds × three folds; COLLAGE's weights ordered as the single modalities' scores."""
     tasks = ["door-lock"]
-    quality = {"bc": -6.0, "visual": -2.0, "motion": -3.0, "shape": -4.0, "language": -5.0,
-               "collage": -1.0}
+    quality = {
+        "bc": -6.0,
+        "visual": -2.0,
+        "motion": -3.0,
+        "shape": -4.0,
+        "language": -5.0,
+        "collage": -1.0,
+    }
     res = RunResults("offline", "", {}, {}, tasks, list(quality), [0, 1])
-    res.offline = [OfflineRecord("door-lock", m, s, f, q + f / 10 + s / 20, 0.0, 0.1, 0.1, 5)
-                   for m, q in quality.items() for s in (0, 1) for f in range(3)]
+    res.offline = [
+        OfflineRecord("door-lock", m, s, f, q + f / 10 + s / 20, 0.0, 0.1, 0.1, 5)
+        for m, q in quality.items()
+        for s in (0, 1)
+        for f in range(3)
+    ]
     scores = {"visual": -2.0, "motion": -3.0, "shape": -4.0, "language": -5.0}
     w = softmax_weights(list(scores.values()), 2.0)
-    res.weights = [TaskWeights("door-lock", 0, dict(zip(scores, map(float, w), strict=True)),
-                               scores, "collage", 2.0, "mean", 4)]
+    res.weights = [
+        TaskWeights(
+            "door-lock",
+            0,
+            dict(zip(scores, map(float, w), strict=True)),
+            scores,
+            "collage",
+            2.0,
+            "mean",
+            4,
+        )
+    ]
     res.policies = _policies(tasks, list(quality), [0, 1])
     return res
 
@@ -140,7 +175,8 @@ def test_an_offline_only_run_ranks_by_held_out_log_likelihood() -> None:
 
 
 def test_the_report_of_an_offline_only_run_decides_and_ranks_against_offline(
-        tmp_path: Path) -> None:
+    tmp_path: Path,
+) -> None:
     res = _offline_only()
     res.save(tmp_path)
     md = write_report(tmp_path)[0].read_text()
@@ -152,8 +188,16 @@ def test_the_report_of_an_offline_only_run_decides_and_ranks_against_offline(
 
 def _weights(scores: dict[str, float], t: float) -> TaskWeights:
     w = softmax_weights(list(scores.values()), t)
-    return TaskWeights("door-lock", 0, dict(zip(scores, map(float, w), strict=True)), scores,
-                       "collage", t, "sum", 7)
+    return TaskWeights(
+        "door-lock",
+        0,
+        dict(zip(scores, map(float, w), strict=True)),
+        scores,
+        "collage",
+        t,
+        "sum",
+        7,
+    )
 
 
 def test_one_hot_weights_are_warned_with_a_temperature_that_spreads_them() -> None:
@@ -164,8 +208,9 @@ def test_one_hot_weights_are_warned_with_a_temperature_that_spreads_them() -> No
     t = temperature_for(list(w.scores.values()))
     assert t is not None and f"T ≈ {t:.3g}" in r.warning
     assert softmax_weights(list(w.scores.values()), t).max() == pytest.approx(0.6, abs=1e-6)
-    header, rows = weights_explained_rows(RunResults("w", "", {}, {}, ["door-lock"],
-                                                     ["collage"], [0], weights=[w]))
+    header, rows = weights_explained_rows(
+        RunResults("w", "", {}, {}, ["door-lock"], ["collage"], [0], weights=[w])
+    )
     assert header[2] == "w (visual: S)" and rows[0][2] == "1.00 (-100)"
     assert "summed over 7 action dims" in rows[0][-2]
 
@@ -180,8 +225,9 @@ def test_uniform_weights_are_warned_and_a_lower_temperature_suggested() -> None:
 
 
 def test_soft_weights_and_tied_scores() -> None:
-    assert read_weights(_weights({"visual": -3.0, "motion": -4.0, "shape": -5.0}, 2.0)
-                        ).warning == ""
+    assert (
+        read_weights(_weights({"visual": -3.0, "motion": -4.0, "shape": -5.0}, 2.0)).warning == ""
+    )
     tied = read_weights(_weights({"visual": -3.0, "motion": -3.0}, 2.0))
     assert "uniform" in tied.warning and "no temperature" in tied.warning
     assert temperature_for([1.0, 1.0, 0.0]) is None  # two best: never above 0.5
@@ -191,23 +237,33 @@ def test_summary_prints_the_weights_and_their_warning() -> None:
     res = _rollouts()
     res.weights = [_weights({"visual": -100.0, "motion": -150.0}, 2.0)]
     text = summary_text(res, "decide", 1)
-    assert "door-lock / COLLAGE: visual 1.00 (S -100), motion 0.00 (S -150); T = 2, " \
-           "spread/T = 25" in text
+    assert (
+        "door-lock / COLLAGE: visual 1.00 (S -100), motion 0.00 (S -150); T = 2, "
+        "spread/T = 25" in text
+    )
     assert "    warning: weights one-hot" in text
 
 
 def test_matches_are_counted_per_prior_dataset() -> None:
-    parts = [{"prefix": "0:", "path": "/data/bridge", "embodiment": "widowx"},
-             {"prefix": "1:", "path": "/data/droid", "embodiment": "franka"}]
+    parts = [
+        {"prefix": "0:", "path": "/data/bridge", "embodiment": "widowx"},
+        {"prefix": "1:", "path": "/data/droid", "embodiment": "franka"},
+    ]
     counts, robots = matches_by_dataset(["0:ep1", "1:ep2", "0:ep3", "0:ep1"], parts)
     assert counts == {"bridge": 3, "droid": 1}
     assert robots == {"bridge": "widowx", "droid": "franka"}
-    versioned = [{"prefix": "0:", "path": "/data/droid/1.0.0", "embodiment": "droid"},
-                 {"prefix": "1:", "path": "/a/data", "name": "", "embodiment": ""},
-                 {"prefix": "2:", "path": "/b/data", "name": "", "embodiment": ""},
-                 {"prefix": "3:", "path": "/x/y", "name": "bridge_dataset", "embodiment": ""}]
+    versioned = [
+        {"prefix": "0:", "path": "/data/droid/1.0.0", "embodiment": "droid"},
+        {"prefix": "1:", "path": "/a/data", "name": "", "embodiment": ""},
+        {"prefix": "2:", "path": "/b/data", "name": "", "embodiment": ""},
+        {"prefix": "3:", "path": "/x/y", "name": "bridge_dataset", "embodiment": ""},
+    ]
     assert matches_by_dataset(["0:e", "1:e", "2:e", "3:e"], versioned)[0] == {
-        "droid/1.0.0": 1, "data #1": 1, "data #2": 1, "bridge_dataset": 1}
+        "droid/1.0.0": 1,
+        "data #1": 1,
+        "data #2": 1,
+        "bridge_dataset": 1,
+    }
     one = [{"prefix": "", "path": "prior", "embodiment": ""}]
     assert matches_by_dataset(["1:x", "demo_0"], one)[0] == {"prior": 2}  # no prefix to read
 
@@ -218,28 +274,45 @@ def test_a_concatenated_prior_knows_its_parts() -> None:
     a = Dataset([], path="/d/bridge", meta={"embodiment": "widowx"})
     b = Dataset([], path="/d/droid", meta={"embodiment": "franka"})
     parts = dataset_parts(concat_datasets([a, b], "prior"))
-    assert [(p["prefix"], p["embodiment"]) for p in parts] == [("0:", "widowx"),
-                                                                ("1:", "franka")]
-    assert dataset_parts(a) == [{"prefix": "", "path": "/d/bridge", "name": "",
-                                 "embodiment": "widowx"}]
+    assert [(p["prefix"], p["embodiment"]) for p in parts] == [("0:", "widowx"), ("1:", "franka")]
+    assert dataset_parts(a) == [
+        {"prefix": "", "path": "/d/bridge", "name": "", "embodiment": "widowx"}
+    ]
 
 
 def test_sources_by_dataset_are_never_folded_and_another_embodiment_is_warned(
-        tmp_path: Path) -> None:
+    tmp_path: Path,
+) -> None:
     res = _rollouts()
     res.compositions = [
-        Composition("door-lock", "visual", {"pick": 95, "place": 5}, 400, (),
-                    {"bridge": 95, "droid": 5}, {"bridge": "widowx", "droid": "franka"},
-                    "widowx"),
-        Composition("door-lock", "motion", {"pick": 10}, 40, (), {"bridge": 10},
-                    {"bridge": "widowx"}, "widowx"),
+        Composition(
+            "door-lock",
+            "visual",
+            {"pick": 95, "place": 5},
+            400,
+            (),
+            {"bridge": 95, "droid": 5},
+            {"bridge": "widowx", "droid": "franka"},
+            "widowx",
+        ),
+        Composition(
+            "door-lock",
+            "motion",
+            {"pick": 10},
+            40,
+            (),
+            {"bridge": 10},
+            {"bridge": "widowx"},
+            "widowx",
+        ),
     ]
     rows = dataset_rows(res)
     assert rows[0][3] == "bridge (widowx) 95%, droid (franka) 5%"  # 5%: not "others"
     assert rows[0][4] == "widowx 95%, franka 5%"
     assert embodiment_warnings(res) == [
         "door-lock / visual: 5% of its matches come from droid (franka), another embodiment "
-        "than the target's (widowx)"]
+        "than the target's (widowx)"
+    ]
     assert "  warning: door-lock / visual: 5% of its matches" in summary_text(res, "d", 1)
     res.save(tmp_path)
     md = write_report(tmp_path)[0].read_text()
@@ -249,8 +322,11 @@ def test_sources_by_dataset_are_never_folded_and_another_embodiment_is_warned(
 
 def test_an_unknown_embodiment_is_not_warned() -> None:
     res = _rollouts()
-    res.compositions = [Composition("door-lock", "visual", {"pick": 1}, 4, (),
-                                    {"prior": 1}, {"prior": ""}, "widowx")]
+    res.compositions = [
+        Composition(
+            "door-lock", "visual", {"pick": 1}, 4, (), {"prior": 1}, {"prior": ""}, "widowx"
+        )
+    ]
     assert embodiment_warnings(res) == []
     assert dataset_rows(res)[0][3] == "prior (embodiment unknown) 100%"
 
@@ -289,15 +365,16 @@ def test_each_task_has_its_own_best_and_the_average_its_line() -> None:
     res = RunResults("two", "", {}, {}, ["a", "b"], ["bc", "collage"], [0])
     # each method's successes a subset of the other's: separated on each task, by 30 and
     # 20 points, but not on the average (55 against 50)
-    res.evaluations = [_record("a", "collage", 0, [e < 14 for e in range(n)]),
-                       _record("a", "bc", 0, [e < 8 for e in range(n)]),
-                       _record("b", "collage", 0, [e < 8 for e in range(n)]),
-                       _record("b", "bc", 0, [e < 12 for e in range(n)])]
+    res.evaluations = [
+        _record("a", "collage", 0, [e < 14 for e in range(n)]),
+        _record("a", "bc", 0, [e < 8 for e in range(n)]),
+        _record("b", "collage", 0, [e < 8 for e in range(n)]),
+        _record("b", "bc", 0, [e < 12 for e in range(n)]),
+    ]
     res.policies = _policies(["a", "b"], ["bc", "collage"], [0])
     lines = decision_lines(res, compute_statistics(res, resamples=RESAMPLES))
     assert lines == [
-        "a: deploy COLLAGE (policies/a/collage-seed0); every other method is below it "
-        "(separated)",
+        "a: deploy COLLAGE (policies/a/collage-seed0); every other method is below it (separated)",
         "b: deploy BC (policies/b/bc-seed0); every other method is below it (separated)",
         "Avg. over the targets: COLLAGE best; BC is within its interval",
     ]

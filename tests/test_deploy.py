@@ -33,41 +33,62 @@ def _dataset() -> Dataset:
     eps = [reach_episode(f"demo_{i}", i, t=12, camera=True) for i in range(2)]
     for ep in eps:
         ep.low_dim["gripper"] = np.zeros((len(ep), 1), np.float32)
-    return Dataset(eps, path="synthetic", meta={"fps": 20.0, "fps_source": "test",
-                                                "action_key": "actions"})
+    return Dataset(
+        eps, path="synthetic", meta={"fps": 20.0, "fps_source": "test", "action_key": "actions"}
+    )
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("deploy") / "run"
-    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=16, num_layers=1,
-                          lowdim_hidden=16, resnet_width=16, obs_keys=("state", "gripper"),
-                          cameras=("front",), image_size=16)
-    run = RunConfig(out=str(out), data=DataConfig(mode="target", target="synthetic"),
-                    model=model, optim=OptimConfig(lr=1e-3, warmup_steps=0),
-                    train=TrainConfig(steps=4, batch_size=4, checkpoint_every=100))
+    model = model_profile(
+        "cpu",
+        text_dim=TEXT_DIM,
+        embed_dim=16,
+        num_layers=1,
+        lowdim_hidden=16,
+        resnet_width=16,
+        obs_keys=("state", "gripper"),
+        cameras=("front",),
+        image_size=16,
+    )
+    run = RunConfig(
+        out=str(out),
+        data=DataConfig(mode="target", target="synthetic"),
+        model=model,
+        optim=OptimConfig(lr=1e-3, warmup_steps=0),
+        train=TrainConfig(steps=4, batch_size=4, checkpoint_every=100),
+    )
     return train_final(run, _dataset(), text_encoder=hash_text_encoder, progress=False)
 
 
 def _obs(ds: Dataset, t: int = 0) -> dict[str, np.ndarray]:
     ep = ds[0]
-    return {"state": ep.low_dim["state"][t], "gripper": ep.low_dim["gripper"][t],
-            "image/front": np.asarray(ep.cameras["front"].rgb[t])}
+    return {
+        "state": ep.low_dim["state"][t],
+        "gripper": ep.low_dim["gripper"][t],
+        "image/front": np.asarray(ep.cameras["front"].rgb[t]),
+    }
 
 
-def test_the_checkpoint_is_safetensors_and_json_and_records_the_interface(
-        trained: Path) -> None:
+def test_the_checkpoint_is_safetensors_and_json_and_records_the_interface(trained: Path) -> None:
     from safetensors.torch import load_file
 
     assert sorted(p.name for p in trained.iterdir() if p.is_file()) == [
-        "config.json", "metrics.jsonl", WEIGHTS_FILE, SPEC_FILE]
+        "config.json",
+        "metrics.jsonl",
+        WEIGHTS_FILE,
+        SPEC_FILE,
+    ]
     doc = json.loads((trained / SPEC_FILE).read_text())  # plain JSON: nothing executes
     assert doc["format"] == "collage-policy/2" and doc["step"] == 4
     tensors = load_file(trained / WEIGHTS_FILE)
     assert tensors and all(isinstance(v, torch.Tensor) for v in tensors.values())
     iface = doc["interface"]
-    assert iface["observation"] == {"state": {"shape": [4], "dtype": "float32"},
-                                    "gripper": {"shape": [1], "dtype": "float32"}}
+    assert iface["observation"] == {
+        "state": {"shape": [4], "dtype": "float32"},
+        "gripper": {"shape": [1], "dtype": "float32"},
+    }
     assert iface["cameras"]["front"]["shape"] == [16, 16, 3]
     assert iface["cameras"]["front"]["orientation"] == "as-stored"
     assert iface["action"] == {"dim": 2, "key": "actions", "names": None}
@@ -91,10 +112,14 @@ def test_wrong_observations_are_refused_naming_the_key(trained: Path) -> None:
         r"\['state'\]: expected numbers": {**good, "state": np.array(["a", "b", "c", "d"])},
         r"\['gripper'\]: holds NaN": {**good, "gripper": np.array([np.nan], np.float32)},
         r"missing 'image/front'": {k: v for k, v in good.items() if k != "image/front"},
-        r"\['image/front'\]: expected a uint8 image \(16, 16, 3\), got float32":
-            {**good, "image/front": good["image/front"].astype(np.float32)},
-        r"\['image/front'\]: expected an RGB frame of shape \(16, 16, 3\), got \(32, 32, 3\)":
-            {**good, "image/front": np.zeros((32, 32, 3), np.uint8)},
+        r"\['image/front'\]: expected a uint8 image \(16, 16, 3\), got float32": {
+            **good,
+            "image/front": good["image/front"].astype(np.float32),
+        },
+        r"\['image/front'\]: expected an RGB frame of shape \(16, 16, 3\), got \(32, 32, 3\)": {
+            **good,
+            "image/front": np.zeros((32, 32, 3), np.uint8),
+        },
     }
     for message, obs in cases.items():
         with pytest.raises(ObservationError, match=message):
@@ -104,12 +129,21 @@ def test_wrong_observations_are_refused_naming_the_key(trained: Path) -> None:
 
 
 def test_a_legacy_pickle_is_refused_and_converted_only_on_request(
-        trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     ckpt = load_checkpoint(trained)
     legacy = tmp_path / "old" / "policy.pt"
     legacy.parent.mkdir()
-    torch.save({"format": "collage-policy/1", "policy": ckpt.policy, "model": ckpt.model,
-                "step": ckpt.step, "config_digest": ckpt.config_digest}, legacy)
+    torch.save(
+        {
+            "format": "collage-policy/1",
+            "policy": ckpt.policy,
+            "model": ckpt.model,
+            "step": ckpt.step,
+            "config_digest": ckpt.config_digest,
+        },
+        legacy,
+    )
     for source in (legacy, legacy.parent):
         with pytest.raises(UserError, match=r"collage policy upgrade .*policy\.pt NEW_FOLDER"):
             load_policy(source)
@@ -126,8 +160,7 @@ def test_a_legacy_pickle_is_refused_and_converted_only_on_request(
         converted([{**_obs(ds), "gripper": np.zeros(0, np.float32)}], "reach the goal")
 
 
-def test_load_policy_finds_the_checkpoint_from_any_folder(trained: Path, tmp_path: Path
-                                                          ) -> None:
+def test_load_policy_finds_the_checkpoint_from_any_folder(trained: Path, tmp_path: Path) -> None:
     assert resolve_policy(trained) == trained
     assert resolve_policy(trained / SPEC_FILE) == trained
     assert resolve_policy(trained / WEIGHTS_FILE) == trained
@@ -144,23 +177,40 @@ def test_load_policy_finds_the_checkpoint_from_any_folder(trained: Path, tmp_pat
 
 
 def _entry(task: str, method: str, seed: int, checkpoint: str) -> PolicyOutput:
-    return PolicyOutput(task=task, method=method, seed=seed, mixing="target",
-                        checkpoint=checkpoint, link="copy", stage="", target="")
+    return PolicyOutput(
+        task=task,
+        method=method,
+        seed=seed,
+        mixing="target",
+        checkpoint=checkpoint,
+        link="copy",
+        stage="",
+        target="",
+    )
 
 
-def test_a_run_folder_lists_its_choices_in_one_line(trained: Path, tmp_path: Path,
-                                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_run_folder_lists_its_choices_in_one_line(
+    trained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     run = tmp_path / "run"
     for name in ("a", "b"):
         dst = run / "policies" / "lift" / f"{name}-seed0"
         dst.mkdir(parents=True)
         for f in (WEIGHTS_FILE, SPEC_FILE):
             (dst / f).write_bytes((trained / f).read_bytes())
-    RunOutputs("run", [_entry("lift", "bc", 0, "policies/lift/a-seed0"),
-                       _entry("lift", "collage", 0, "policies/lift/b-seed0")]).save(run)
+    RunOutputs(
+        "run",
+        [
+            _entry("lift", "bc", 0, "policies/lift/a-seed0"),
+            _entry("lift", "collage", 0, "policies/lift/b-seed0"),
+        ],
+    ).save(run)
     assert resolve_policy(run, method="collage") == (run / "policies/lift/b-seed0").resolve()
-    with pytest.raises(UserError, match=r"2 policies match; choose with --method \(has: "
-                                        r"lift/bc-seed0, lift/collage-seed0\)"):
+    with pytest.raises(
+        UserError,
+        match=r"2 policies match; choose with --method \(has: "
+        r"lift/bc-seed0, lift/collage-seed0\)",
+    ):
         resolve_policy(run)
     with pytest.raises(UserError, match="no policy for seed=3; it has: lift/bc-seed0"):
         resolve_policy(run, seed=3)
@@ -174,4 +224,3 @@ def test_a_run_folder_lists_its_choices_in_one_line(trained: Path, tmp_path: Pat
     RunOutputs("run", [_entry("lift", "bc", 0, "../../etc")]).save(run)
     with pytest.raises(UserError, match="lies outside the run folder"):
         resolve_policy(run)
-

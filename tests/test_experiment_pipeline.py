@@ -204,13 +204,14 @@ def test_every_final_policy_is_at_a_name_with_what_it_came_from(
         load_policy(run)
     with pytest.raises(UserError, match="no policy for method=strap; it has: door-lock/bc-seed0"):
         load_policy(run, method="strap")
-    md = (run / "report" / "report.md")
+    md = run / "report" / "report.md"
     write_report(run)
     assert "## Policies" in md.read_text() and "policies/door-lock/collage-seed0" in md.read_text()
 
 
 def test_a_run_folder_serves_and_exports_by_task_and_method(
-    first: tuple[Path, RunResults, list[Event]], tmp_path: Path,
+    first: tuple[Path, RunResults, list[Event]],
+    tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     import numpy as np
@@ -234,9 +235,12 @@ def test_a_run_folder_serves_and_exports_by_task_and_method(
     obs = {k: (ep.ee_pos[0] if k == "ee_pos" else ep.low_dim[k][0]) for k in keys}
     obs |= {f"image/{c}": np.asarray(ep.cameras[c].rgb[0]) for c in policy.cameras}
     expected = policy([obs], ep.instruction)
-    with RunningServer(PolicyServer(load_policy(run, method="collage"), port=0),
-                       timeout=60) as running, \
-            PolicyClient("127.0.0.1", running.info.port, timeout=60) as client:
+    with (
+        RunningServer(
+            PolicyServer(load_policy(run, method="collage"), port=0), timeout=60
+        ) as running,
+        PolicyClient("127.0.0.1", running.info.port, timeout=60) as client,
+    ):
         assert client.metadata["observation"] == policy.interface["observation"]
         got = client.infer({**obs, "prompt": ep.instruction, "reset": True})["actions"]
     np.testing.assert_array_equal(got, expected)
@@ -244,15 +248,17 @@ def test_a_run_folder_serves_and_exports_by_task_and_method(
     entry = RunOutputs.load(run).select(method="collage")
     for fmt in ("robomimic", "lerobot"):
         out = tmp_path / fmt
-        assert main(["export", str(run), str(out), "--method", "collage", "--format", fmt,
-                     "-q"]) == 0
+        assert (
+            main(["export", str(run), str(out), "--method", "collage", "--format", fmt, "-q"]) == 0
+        )
         exported = read_export(out)
         shares: dict[str, float] = {}
         anchors: dict[str, int] = {}
         for rec, w in zip(exported.episodes, exported.episode_weights, strict=True):
             shares[rec["modality"]] = shares.get(rec["modality"], 0.0) + w
-            anchors[rec["modality"]] = (anchors.get(rec["modality"], 0)
-                                        + rec["anchor_end"] - rec["anchor_start"])
+            anchors[rec["modality"]] = (
+                anchors.get(rec["modality"], 0) + rec["anchor_end"] - rec["anchor_start"]
+            )
         # COLLAGE's sampling: set f with w_f, then uniform over set_f ∪ D_target
         assert entry.weights is not None
         assert set(shares) == {"target", *entry.weights}
@@ -260,10 +266,23 @@ def test_a_run_folder_serves_and_exports_by_task_and_method(
         for name, w in entry.weights.items():
             assert shares[name] == pytest.approx(w * anchors[name] / (anchors[name] + n_t))
         assert shares["target"] == pytest.approx(
-            sum(w * n_t / (anchors[f] + n_t) for f, w in entry.weights.items()))
+            sum(w * n_t / (anchors[f] + n_t) for f, w in entry.weights.items())
+        )
     capsys.readouterr()
-    assert main(["export", str(run), str(tmp_path / "robomimic"), "--method", "collage",
-                 "--format", "robomimic"]) == 2  # never overwritten
+    assert (
+        main(
+            [
+                "export",
+                str(run),
+                str(tmp_path / "robomimic"),
+                "--method",
+                "collage",
+                "--format",
+                "robomimic",
+            ]
+        )
+        == 2
+    )  # never overwritten
     assert "already exists" in capsys.readouterr().err
 
 
@@ -352,7 +371,10 @@ def test_own_files_as_prior_and_target_without_a_simulator(
     trained = [e.node.label for e in events if e.node.kind == "train" and e.status == "done"]
     # The final policy, and (offline evaluation: on without a simulator) one per fold.
     assert sorted(lab.task for lab in trained) == [
-        "door-lock", "door-lock (fold 0)", "door-lock (fold 1)"]
+        "door-lock",
+        "door-lock (fold 0)",
+        "door-lock (fold 1)",
+    ]
     assert list((tmp_path / "cache" / "train").glob("*/policy/policy.json"))
     assert sorted((r.method, r.fold) for r in results.offline) == [("bc", 0), ("bc", 1)]
     md, _ = write_report(tmp_path / "r")
@@ -406,8 +428,10 @@ def test_local_executor_gives_identical_results(
 def test_ray_executor_gives_identical_results(
     first: tuple[Path, RunResults, list[Event]], tmp_path: Path
 ) -> None:
-    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install "
-                              "-e '.[ray]'; make test installs it)")
+    ray = pytest.importorskip(
+        "ray",
+        reason="the ray extra is not installed (pip install -e '.[ray]'; make test installs it)",
+    )
     root, results, _ = first
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
@@ -436,8 +460,9 @@ def test_policies_reading_frozen_visual_features(
     assert len(results.evaluations) == 2 and len(results.weights) == 1
     from collage.policy.checkpoint import load_checkpoint
 
-    policies = [load_checkpoint(p.parent)
-                for p in (root / "cache" / "train").glob("*/policy/policy.json")]
+    policies = [
+        load_checkpoint(p.parent) for p in (root / "cache" / "train").glob("*/policy/policy.json")
+    ]
     visual = [p.policy["visual"] for p in policies if p.policy.get("visual")]
     assert len(visual) == 2 and {v["encoder"] for v in visual} == {"efficientnet-lite0"}
 
@@ -447,7 +472,8 @@ def test_learning_curve_points_are_snapshots_of_one_training(
 ) -> None:
     root, _, _ = first
     text = _config(root / "cache", methods=("bc",)).replace(
-        "[eval]\n", "[eval]\nat_steps = [5, 20]\ncurve_episodes = 1\n")
+        "[eval]\n", "[eval]\nat_steps = [5, 20]\ncurve_episodes = 1\n"
+    )
     results, events = _run(text, tmp_path / "run")
     done = [e.node for e in events if e.status == "done"]
     # One training (a new key: it keeps a snapshot), the final rollouts and one more point.
@@ -476,7 +502,8 @@ def test_a_sharded_prior_embedding_is_the_unsharded_one(
     root, _, _ = first
     cache = root / "cache"
     text = _config(cache, methods=("na-fusion",)).replace(
-        "[features.motion]\n", "[features]\nshard_episodes = 1\n\n[features.motion]\n")
+        "[features.motion]\n", "[features]\nshard_episodes = 1\n\n[features.motion]\n"
+    )
     text = text.replace("[eval]\n", '[eval]\nenv = "none"\noffline = false\n')
     _, events = _run(text, tmp_path / "run")
     done = [e.node for e in events if e.status == "done"]
@@ -484,7 +511,10 @@ def test_a_sharded_prior_embedding_is_the_unsharded_one(
     joins = [n for n in done if n.kind == "join"]
     # 4 prior episodes, 3 per-frame modalities (language stays one stage, per episode).
     assert len(parts) == 12 and sorted(n.stage.modality for n in joins) == [
-        "motion", "shape", "visual"]
+        "motion",
+        "shape",
+        "visual",
+    ]
     assert {n.stage.episodes for n in parts} == {(0, 1), (1, 2), (2, 3), (3, 4)}
     graph = Runner(parse_config(_config(cache), "t.toml"), tmp_path / "r0").plan().graph
     unsharded = {(n.kind, n.label.task, n.label.detail): n.key for n in graph}
@@ -505,8 +535,9 @@ def test_a_sharded_prior_embedding_is_the_unsharded_one(
     for node in retrieved:
         ref_key = unsharded[("retrieve", node.label.task, node.label.detail)]
         assert ref_key != node.key
-        assert read_matches(cache / "retrieve" / node.key / "matches.parquet") == \
-            read_matches(cache / "retrieve" / ref_key / "matches.parquet")
+        assert read_matches(cache / "retrieve" / node.key / "matches.parquet") == read_matches(
+            cache / "retrieve" / ref_key / "matches.parquet"
+        )
 
 
 def test_the_pruning_projection_is_one_stage_per_prior_store(
@@ -519,15 +550,15 @@ def test_the_pruning_projection_is_one_stage_per_prior_store(
     root, _, _ = first
     cache = root / "cache"
     text = _config(cache, methods=("visual", "visual-k400")).replace(
-        "[retrieval]\nk = 4\n", "[retrieval]\nk = 4\nprune_dims = 8\n")
+        "[retrieval]\nk = 4\n", "[retrieval]\nk = 4\nprune_dims = 8\n"
+    )
     text = text.replace("[eval]\n", '[eval]\nenv = "none"\noffline = false\n')
     cfg = parse_config(text, "t.toml")
     graph = Runner(cfg, tmp_path / "r").plan().graph
     projections = [n for n in graph if n.kind == "project"]
     assert [(n.stage.dims, n.label.detail) for n in projections] == [(8, "visual projection")]
     retrieved = [n for n in graph if n.kind == "retrieve"]
-    assert len(retrieved) == 2 and all(
-        n.input("projection") is projections[0] for n in retrieved)
+    assert len(retrieved) == 2 and all(n.input("projection") is projections[0] for n in retrieved)
     _run(text, tmp_path / "run")
     plain_text = text.replace("prune_dims = 8\n", "")
     _run(plain_text, tmp_path / "run0")
@@ -535,8 +566,9 @@ def test_the_pruning_projection_is_one_stage_per_prior_store(
     assert not any(n.kind == "project" for n in plain)
     unpruned = {n.label.detail: n.key for n in plain if n.kind == "retrieve"}
     for node in retrieved:
-        assert read_matches(cache / "retrieve" / node.key / "matches.parquet") == \
-            read_matches(cache / "retrieve" / unpruned[node.label.detail] / "matches.parquet")
+        assert read_matches(cache / "retrieve" / node.key / "matches.parquet") == read_matches(
+            cache / "retrieve" / unpruned[node.label.detail] / "matches.parquet"
+        )
 
 
 def test_until_runs_only_what_the_weights_need(
@@ -546,7 +578,8 @@ def test_until_runs_only_what_the_weights_need(
     results hold them, and the whole run afterwards reuses them."""
     root, _, _ = first
     text = _config(root / "cache", methods=("collage",)).replace(
-        "[weighting]\nepochs = 2\n", "[weighting]\nepochs = 3\n")
+        "[weighting]\nepochs = 2\n", "[weighting]\nepochs = 3\n"
+    )
     cfg = parse_config(text, "tiny.toml")
     events: list[Event] = []
     runner = Runner(cfg, tmp_path / "run", progress=events.append)
@@ -566,7 +599,8 @@ def test_until_runs_only_what_the_weights_need(
 
 def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None:
     text = _config(tmp_path / "cache", methods=("visual",)).replace(
-        'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\n')
+        "target_demos = 2\n", "target_demos = 2\ncontrol_demos = 3\n"
+    )
     results, events = _run(text, tmp_path / "run")
     kinds = [e.node.kind for e in events if e.status == "done"]
     assert kinds.count("generate") == 3 and "combine" in kinds
@@ -574,8 +608,9 @@ def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None
     # is one of them (at 32² with 2 prior tasks the runner-up may be door-open).
     import pyarrow.parquet as pq
 
-    (retrieved,) = [e.output.path for e in events
-                    if e.node.kind == "retrieve" and e.output is not None]
+    (retrieved,) = [
+        e.output.path for e in events if e.node.kind == "retrieve" and e.output is not None
+    ]
     matches = pq.read_table(retrieved / "matches.parquet").to_pylist()
     best = [m["episode_key"] for m in matches if m["rank"] == 0]
     assert best and all("door-lock/" in k for k in best), best
@@ -584,8 +619,11 @@ def test_positive_control_retrieves_the_targets_own_task(tmp_path: Path) -> None
     from collage.data.checks import actions_digest
     from collage.experiment.stages.common import open_data
 
-    folders = {e.node.stage.name: e.output.path for e in events
-               if e.node.kind == "generate" and e.output is not None}
+    folders = {
+        e.node.stage.name: e.output.path
+        for e in events
+        if e.node.kind == "generate" and e.output is not None
+    }
     target = {actions_digest(ep) for ep in open_data(folders["door-lock"])}
     control = {actions_digest(ep) for ep in open_data(folders["control"])}
     assert len(control) == 3 and not target & control
@@ -595,7 +633,8 @@ def test_a_control_from_the_targets_seed_is_refused() -> None:
     from collage.errors import UserError
 
     text = _config(Path("/tmp/unused"), methods=("visual",)).replace(
-        'target_demos = 2\n', 'target_demos = 2\ncontrol_demos = 3\ncontrol_seed = 0\n')
+        "target_demos = 2\n", "target_demos = 2\ncontrol_demos = 3\ncontrol_seed = 0\n"
+    )
     with pytest.raises(UserError, match="control_seed: 0 is the targets' seed"):
         parse_config(text, "tiny.toml")
 
@@ -619,8 +658,7 @@ def test_same_inputs_give_the_same_bytes_in_another_run_folder(tmp_path: Path) -
     runs = []
     for name in ("a", "b/deeper"):
         run_dir = tmp_path / name
-        text = _config(run_dir / "cache", methods=("bc", "visual", "motion", "random"),
-                       episodes=1)
+        text = _config(run_dir / "cache", methods=("bc", "visual", "motion", "random"), episodes=1)
         results, _ = _run(text, run_dir)
         runs.append((run_dir, results))
     (a, res_a), (b, res_b) = runs
@@ -649,7 +687,8 @@ def test_offline_folds_never_see_their_held_out_demo(
 ) -> None:
     root, _, _ = first
     text = _config(root / "cache", methods=("bc", "visual", "collage")).replace(
-        "[eval]\n", "[eval]\noffline = true\n")
+        "[eval]\n", "[eval]\noffline = true\n"
+    )
     cfg = parse_config(text, "tiny.toml")
     runner = Runner(cfg, tmp_path / "plan")
     plan = runner.plan()
@@ -664,8 +703,10 @@ def test_offline_folds_never_see_their_held_out_demo(
         folds = [n for n in _all_ancestors(policy) if n.kind == "fold"]
         assert folds and all(n.stage == Fold(fold, held_out=False) for n in folds)
     # The final (not offline) trainings are unchanged by adding offline evaluation.
-    base = Runner(parse_config(_config(root / "cache", methods=("bc", "visual", "collage")),
-                               "tiny.toml"), tmp_path / "base").plan()
+    base = Runner(
+        parse_config(_config(root / "cache", methods=("bc", "visual", "collage")), "tiny.toml"),
+        tmp_path / "base",
+    ).plan()
     assert {k: n.key for k, n in base.train.items()} == {k: n.key for k, n in plan.train.items()}
 
 
@@ -687,20 +728,28 @@ def test_offline_scores_each_fold_on_its_held_out_demo(
 
     root, _, _ = first
     text = _config(root / "cache", methods=("bc", "visual")).replace(
-        "[eval]\n", "[eval]\nenv = \"none\"\n")
+        "[eval]\n", '[eval]\nenv = "none"\n'
+    )
     results, events = _run(text, tmp_path / "run")
     assert not results.evaluations
     records = sorted(results.offline, key=lambda r: (r.method, r.fold))
     assert [(r.method, r.fold) for r in records] == [
-        ("bc", 0), ("bc", 1), ("visual", 0), ("visual", 1)]
+        ("bc", 0),
+        ("bc", 1),
+        ("visual", 0),
+        ("visual", 1),
+    ]
     for r in records:
         assert r.anchors > 20
         assert all(math.isfinite(v) for v in (r.log_likelihood, r.log_likelihood_chunk))
         assert r.mse >= 0 and r.mse_chunk >= 0
     # Different held-out demos (different lengths or actions) give different scores.
     assert records[0] != records[1]
-    held = [e.output.path for e in events if e.node.kind == "fold" and e.node.stage.held_out
-            and e.output is not None]
+    held = [
+        e.output.path
+        for e in events
+        if e.node.kind == "fold" and e.node.stage.held_out and e.output is not None
+    ]
     from collage.experiment.stages.common import open_data
 
     keys = sorted(ep.key for folder in held for ep in open_data(folder))

@@ -46,10 +46,11 @@ def data() -> dict:
     prior = reach_dataset(5, seed=9, t=30, camera=True, path="prior.hdf5")
 
     def retrieved(name: str, spans: list[tuple[int, int, int]]) -> tuple[Dataset, list[Match]]:
-        rows = [Match(name, "demo_0", 0, 12, "prior.hdf5", f"demo_{e}", e, s, s + n,
-                      0.1 * (r + 1), r) for r, (e, s, n) in enumerate(spans)]
-        eps = [window_episode(prior[m.episode_index], m, FS, CHUNK, "prior.hdf5")
-               for m in rows]
+        rows = [
+            Match(name, "demo_0", 0, 12, "prior.hdf5", f"demo_{e}", e, s, s + n, 0.1 * (r + 1), r)
+            for r, (e, s, n) in enumerate(spans)
+        ]
+        eps = [window_episode(prior[m.episode_index], m, FS, CHUNK, "prior.hdf5") for m in rows]
         return Dataset(eps, path=f"{name}.hdf5"), rows
 
     a, ma = retrieved("a", [(0, 3, 5), (1, 0, 4), (2, 20, 10), (4, 25, 5)])
@@ -60,9 +61,17 @@ def data() -> dict:
 
 def method_groups(d: dict, weights: dict[str, float]) -> tuple[list[np.ndarray], list[float]]:
     """The groups and weights the trainer samples with (`assemble`, as `collage train`)."""
-    run = RunConfig(out="x", model=model_profile("cpu", text_dim=16), data=DataConfig(
-        mode="weighted", target="t", retrieved=("a.hdf5", "b.hdf5"),
-        weight_values=(weights["a"], weights["b"]), target_weight=weights.get("target", 0.0)))
+    run = RunConfig(
+        out="x",
+        model=model_profile("cpu", text_dim=16),
+        data=DataConfig(
+            mode="weighted",
+            target="t",
+            retrieved=("a.hdf5", "b.hdf5"),
+            weight_values=(weights["a"], weights["b"]),
+            target_weight=weights.get("target", 0.0),
+        ),
+    )
     td = assemble(run, d["target"], [d["a"], d["b"]], None, progress=False)
     return td.groups, td.weights
 
@@ -76,8 +85,17 @@ def exact_probabilities(groups: list[np.ndarray], weights: list[float], n: int) 
 
 
 def export(d: dict, out: Path, fmt: str, **kw: object):
-    return export_mixture(d["target"], {"a": d["a"], "b": d["b"]}, "weighted", WEIGHTS, out,
-                          fmt, matches=d["matches"], progress=False, **kw)  # type: ignore[arg-type]
+    return export_mixture(
+        d["target"],
+        {"a": d["a"], "b": d["b"]},
+        "weighted",
+        WEIGHTS,
+        out,
+        fmt,
+        matches=d["matches"],
+        progress=False,
+        **kw,
+    )  # type: ignore[arg-type]
 
 
 def source_episodes(d: dict) -> list[Episode]:
@@ -132,8 +150,10 @@ def test_draws_match_the_methods_sampler(data: dict) -> None:
     assert (w[method] > 0).all() and (w[flat] > 0).all() and (w[two_level] > 0).all()
 
     exact = ep_w
-    freq = {k: np.bincount(ep_of[x], minlength=n_ep) / N_DRAWS
-            for k, x in (("method", method), ("flat", flat), ("two_level", two_level))}
+    freq = {
+        k: np.bincount(ep_of[x], minlength=n_ep) / N_DRAWS
+        for k, x in (("method", method), ("flat", flat), ("two_level", two_level))
+    }
     for k in ("flat", "two_level"):
         assert (np.abs(freq[k] - freq["method"]) <= tolerance(exact, N_DRAWS, True)).all(), k
     for k, f in freq.items():
@@ -148,8 +168,8 @@ def test_draws_match_the_methods_sampler(data: dict) -> None:
         big = max(range(n_ep), key=lambda i: mix.episodes[i].n_anchors)
         e = mix.episodes[big]
         counts = np.bincount(x[ep_of[x] == big] - e.start, minlength=e.length)
-        assert counts[:e.anchor_start].sum() == counts[e.anchor_end:].sum() == 0
-        c = counts[e.anchor_start:e.anchor_end]
+        assert counts[: e.anchor_start].sum() == counts[e.anchor_end :].sum() == 0
+        c = counts[e.anchor_start : e.anchor_end]
         chi2 = ((c - c.mean()) ** 2 / c.mean()).sum()
         assert chi2 < 2 * (e.n_anchors - 1) + 40, (name, chi2)
 
@@ -160,8 +180,16 @@ def test_unweighted_and_prior_mixings(data: dict, tmp_path: Path) -> None:
     groups = [np.concatenate(union.group_anchors())]
     p = exact_probabilities(groups, [1.0], union.n_frames)
     np.testing.assert_allclose(union.frame_weights(), p, rtol=1e-12)
-    s = export_mixture(data["target"], {}, "prior", None, tmp_path / "mt", "robomimic",
-                       prior=data["prior"], progress=False)
+    s = export_mixture(
+        data["target"],
+        {},
+        "prior",
+        None,
+        tmp_path / "mt",
+        "robomimic",
+        prior=data["prior"],
+        progress=False,
+    )
     assert s.n_frames == 3 * 12 + 5 * 30 and s.groups[0]["datasets"] == ["target", "prior"]
     back = read_export(tmp_path / "mt")
     np.testing.assert_allclose(back.frame_weights, 1 / s.n_frames, rtol=1e-12)
@@ -181,15 +209,19 @@ def assert_episode_equal(got: Episode, src: Episode, *, pixels: bool = True) -> 
         np.testing.assert_array_equal(got.low_dim[k], v)
     assert got.instruction == src.instruction
     if pixels:
-        np.testing.assert_array_equal(np.asarray(got.cameras["front"].rgb),
-                                      np.asarray(src.cameras["front"].rgb))
+        np.testing.assert_array_equal(
+            np.asarray(got.cameras["front"].rgb), np.asarray(src.cameras["front"].rgb)
+        )
 
 
 def check_provenance(records: list[dict], data: dict) -> None:
     assert [r["dataset"] for r in records] == ["target"] * 3 + ["a"] * 4 + ["b"]
     for r, m in zip(records[3:], [*data["matches"]["a"], *data["matches"]["b"]], strict=True):
-        assert (r["source_episode"], r["span_start"], r["span_end"]) == (m.episode_key,
-                                                                          m.start, m.end)
+        assert (r["source_episode"], r["span_start"], r["span_end"]) == (
+            m.episode_key,
+            m.start,
+            m.end,
+        )
         assert (r["modality"], r["cost"], r["rank"]) == (m.modality, m.cost, m.rank)
         assert (r["anchor_start"], r["anchor_end"]) == (FS, r["length"] - CHUNK)
     for r, ep in zip(records[:3], data["target"], strict=True):
@@ -204,17 +236,23 @@ def test_robomimic_export_reads_back_exactly(data: dict, tmp_path: Path) -> None
     assert len(ds) == len(src) == s.n_episodes
     for got, want in zip(ds, src, strict=True):
         assert_episode_equal(got, want)
-    for got, m in zip(list(ds)[3:], [*data["matches"]["a"], *data["matches"]["b"]],
-                      strict=True):
+    for got, m in zip(list(ds)[3:], [*data["matches"]["a"], *data["matches"]["b"]], strict=True):
         a = got.attrs
         assert (a["export_source_episode"], a["export_span_start"], a["export_span_end"]) == (
-            m.episode_key, m.start, m.end)
-        assert (a["export_cost"], a["export_rank"], a["export_modality"]) == (m.cost, m.rank,
-                                                                             m.modality)
+            m.episode_key,
+            m.start,
+            m.end,
+        )
+        assert (a["export_cost"], a["export_rank"], a["export_modality"]) == (
+            m.cost,
+            m.rank,
+            m.modality,
+        )
         assert got.provenance is not None and got.provenance.episode_key == m.episode_key
     back = read_export(tmp_path / "rm")
-    assert [a.attrs["sampling_weight"] for a in ds] == pytest.approx(back.episode_weights,
-                                                                     rel=1e-15)
+    assert [a.attrs["sampling_weight"] for a in ds] == pytest.approx(
+        back.episode_weights, rel=1e-15
+    )
     check_provenance(back.episodes, data)
 
 
@@ -248,8 +286,7 @@ def test_lerobot_export_reads_back_exactly(data: dict, tmp_path: Path, video: st
     np.testing.assert_allclose(stats["action"]["std"], act.std(0), rtol=1e-9)
     np.testing.assert_array_equal(stats["action"]["min"], act.min(0))
     rows = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
-    check_provenance([{k.removeprefix("collage/"): v for k, v in r.items()} for r in rows],
-                     data)
+    check_provenance([{k.removeprefix("collage/"): v for k, v in r.items()} for r in rows], data)
 
 
 def test_lerobot_h264_is_within_the_codecs_loss(data: dict, tmp_path: Path) -> None:
@@ -258,16 +295,17 @@ def test_lerobot_h264_is_within_the_codecs_loss(data: dict, tmp_path: Path) -> N
     export(data, tmp_path / "h", "lerobot", video="h264", fps=10)
     for got, want in zip(open_dataset(tmp_path / "h"), source_episodes(data), strict=True):
         assert_episode_equal(got, want, pixels=False)
-        err = np.abs(np.asarray(got.cameras["front"].rgb, np.int16)
-                     - np.asarray(want.cameras["front"].rgb, np.int16))
+        err = np.abs(
+            np.asarray(got.cameras["front"].rgb, np.int16)
+            - np.asarray(want.cameras["front"].rgb, np.int16)
+        )
         assert err.mean() < 8, err.mean()
 
 
 # --------------------------------------------------------------------------- mistakes
 
 
-def test_existing_out_and_unknown_format_are_one_line_errors(data: dict, tmp_path: Path
-                                                             ) -> None:
+def test_existing_out_and_unknown_format_are_one_line_errors(data: dict, tmp_path: Path) -> None:
     out = tmp_path / "taken"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
@@ -280,11 +318,23 @@ def test_existing_out_and_unknown_format_are_one_line_errors(data: dict, tmp_pat
     with pytest.raises(UserError, match="mixing 'fancy': unknown"):
         export_mixture(data["target"], {}, "fancy", None, tmp_path / "f", "robomimic")
     with pytest.raises(UserError, match="needs a weight per retrieved set; none for b"):
-        export_mixture(data["target"], {"a": data["a"], "b": data["b"]}, "weighted",
-                       {"a": 1.0}, tmp_path / "w", "robomimic")
+        export_mixture(
+            data["target"],
+            {"a": data["a"], "b": data["b"]},
+            "weighted",
+            {"a": 1.0},
+            tmp_path / "w",
+            "robomimic",
+        )
     with pytest.raises(UserError, match="no retrieved set named c"):
-        export_mixture(data["target"], {"a": data["a"]}, "weighted", {"a": 1.0, "c": 1.0},
-                       tmp_path / "w", "robomimic")
+        export_mixture(
+            data["target"],
+            {"a": data["a"]},
+            "weighted",
+            {"a": 1.0, "c": 1.0},
+            tmp_path / "w",
+            "robomimic",
+        )
     with pytest.raises(UserError, match="pass the prior"):
         export_mixture(data["target"], {}, "prior", None, tmp_path / "p", "lerobot")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
@@ -293,24 +343,55 @@ def test_existing_out_and_unknown_format_are_one_line_errors(data: dict, tmp_pat
 def test_a_failure_midway_leaves_nothing(data: dict, tmp_path: Path) -> None:
     """The last set's episode lacks the camera the first one has: the LeRobot writer stops
     there, and neither OUT nor a temporary is left."""
-    bare = [Episode(key=e.key, instruction=e.instruction, actions=e.actions, ee_pos=e.ee_pos,
-                    low_dim=e.low_dim, attrs=e.attrs, provenance=e.provenance)
-            for e in data["b"]]
+    bare = [
+        Episode(
+            key=e.key,
+            instruction=e.instruction,
+            actions=e.actions,
+            ee_pos=e.ee_pos,
+            low_dim=e.low_dim,
+            attrs=e.attrs,
+            provenance=e.provenance,
+        )
+        for e in data["b"]
+    ]
     with pytest.raises(UserError, match="has no RGB camera 'front'"):
-        export_mixture(data["target"], {"a": data["a"], "b": Dataset(bare)}, "weighted",
-                       WEIGHTS, tmp_path / "out", "lerobot", progress=False)
+        export_mixture(
+            data["target"],
+            {"a": data["a"], "b": Dataset(bare)},
+            "weighted",
+            WEIGHTS,
+            tmp_path / "out",
+            "lerobot",
+            progress=False,
+        )
     assert list(tmp_path.iterdir()) == []
 
 
 def test_match_table_of_another_set_is_refused(data: dict, tmp_path: Path) -> None:
     wrong = {"a": list(reversed(data["matches"]["a"])), "b": data["matches"]["b"]}
     with pytest.raises(UserError, match="match table's row for it says"):
-        export_mixture(data["target"], {"a": data["a"], "b": data["b"]}, "weighted", WEIGHTS,
-                       tmp_path / "o", "robomimic", matches=wrong, progress=False)
+        export_mixture(
+            data["target"],
+            {"a": data["a"], "b": data["b"]},
+            "weighted",
+            WEIGHTS,
+            tmp_path / "o",
+            "robomimic",
+            matches=wrong,
+            progress=False,
+        )
     with pytest.raises(UserError, match="1 rows for a set of 4 episodes"):
-        export_mixture(data["target"], {"a": data["a"], "b": data["b"]}, "weighted", WEIGHTS,
-                       tmp_path / "o", "robomimic", matches={"a": data["matches"]["b"]},
-                       progress=False)
+        export_mixture(
+            data["target"],
+            {"a": data["a"], "b": data["b"]},
+            "weighted",
+            WEIGHTS,
+            tmp_path / "o",
+            "robomimic",
+            matches={"a": data["matches"]["b"]},
+            progress=False,
+        )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -331,8 +412,7 @@ def _built(stamp: str, env: str) -> bool:
 def _why_not(name: str) -> str:
     log = INTEROP / f"{name}.log"
     last = log.read_text().strip().splitlines()[-1:] if log.is_file() else []
-    return (f"{name} not installed ({last[0] if last else 'run `make interop`'}; "
-            f"{log})")
+    return f"{name} not installed ({last[0] if last else 'run `make interop`'}; {log})"
 
 
 ROBOMIMIC = interop_path("COLLAGE_ROBOMIMIC_PATH", INTEROP / "robomimic-0.3.0")
@@ -342,23 +422,28 @@ LEROBOT_OK = _built(".lerobot-dataset-0.4.4", "COLLAGE_LEROBOT_PYTHON")
 
 
 def run_check(cmd: list[str], stdin: object, env: dict[str, str] | None = None) -> dict:
-    proc = subprocess.run(cmd, input=json.dumps(stdin), capture_output=True, text=True,
-                          timeout=300, env=env)
+    proc = subprocess.run(
+        cmd, input=json.dumps(stdin), capture_output=True, text=True, timeout=300, env=env
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def method_windows(data: dict, anchors: list[int]) -> dict[int, dict[str, np.ndarray]]:
     """The windows the method reads at these anchors (raw, unnormalised)."""
-    st = build_store([data["target"], data["a"], data["b"]], ["ee_pos", "state"], ["front"], 0,
-                     progress=False)
+    st = build_store(
+        [data["target"], data["a"], data["b"]], ["ee_pos", "state"], ["front"], 0, progress=False
+    )
     out = {}
     for t in anchors:
         ep = st.frame_episode[t]
         obs = np.maximum(t + np.arange(-FS + 1, 1), st.ep_start[ep])
         act = np.minimum(t + np.arange(CHUNK), st.ep_end[ep] - 1)
-        out[t] = {"low_dim": st.low_dim[obs], "actions": st.actions[act],
-                  "front": st.images["front"][obs]}
+        out[t] = {
+            "low_dim": st.low_dim[obs],
+            "actions": st.actions[act],
+            "front": st.images["front"][obs],
+        }
     return out
 
 
@@ -368,16 +453,26 @@ def test_robomimic_sequence_dataset_reads_the_export(data: dict, tmp_path: Path)
     mix = plan_mixture(data["target"], {"a": data["a"], "b": data["b"]}, "weighted", WEIGHTS)
     anchors = [0, 11, 36, 37, 38 + FS, mix.n_frames - 1 - CHUNK]
     env = {**os.environ, "PYTHONPATH": str(ROBOMIMIC)}
-    got = run_check([sys.executable, str(TESTS / "export_robomimic_check.py"),
-                     str(tmp_path / "rm" / "mixture.hdf5"), str(FS), str(CHUNK),
-                     str(N_DRAWS), "3"], anchors, env)
+    got = run_check(
+        [
+            sys.executable,
+            str(TESTS / "export_robomimic_check.py"),
+            str(tmp_path / "rm" / "mixture.hdf5"),
+            str(FS),
+            str(CHUNK),
+            str(N_DRAWS),
+            "3",
+        ],
+        anchors,
+        env,
+    )
     assert got["len"] == got["n_weights"] == mix.n_frames
     assert got["demos"] == [f"demo_{i}" for i in range(len(mix.episodes))]
     # Sample i of SequenceDataset is the method's window at global frame i.
     for t, want in method_windows(data, anchors).items():
         item = got["items"][str(t)]
         seq_actions = np.asarray(item["actions"], np.float32)
-        np.testing.assert_array_equal(seq_actions[FS - 1:FS - 1 + CHUNK], want["actions"])
+        np.testing.assert_array_equal(seq_actions[FS - 1 : FS - 1 + CHUNK], want["actions"])
         low = np.concatenate([item["ee_pos"], item["state"]], axis=1)[:FS]
         np.testing.assert_array_equal(low.astype(np.float32), want["low_dim"])
         np.testing.assert_array_equal(np.asarray(item["front_image"])[:FS], want["front"])
@@ -393,15 +488,24 @@ def test_lerobot_dataset_reads_the_export(data: dict, tmp_path: Path, video: str
     export(data, tmp_path / "le", "lerobot", video=video, fps=10)
     mix = plan_mixture(data["target"], {"a": data["a"], "b": data["b"]}, "weighted", WEIGHTS)
     picks = [0, 37, mix.n_frames - 1]
-    got = run_check([str(LEROBOT_PYTHON), str(TESTS / "export_lerobot_check.py"),
-                     str(tmp_path / "le"), str(N_DRAWS), "4"], picks)
+    got = run_check(
+        [
+            str(LEROBOT_PYTHON),
+            str(TESTS / "export_lerobot_check.py"),
+            str(tmp_path / "le"),
+            str(N_DRAWS),
+            "4",
+        ],
+        picks,
+    )
     assert got["codebase_version"] == "v3.0" and got["fps"] == 10
     assert got["len"] == mix.n_frames and got["num_episodes"] == len(mix.episodes)
     assert got["camera_keys"] == ["observation.images.front"]
     assert got["video_keys"] == ([] if video == "png" else ["observation.images.front"])
     assert got["tasks"] == ["reach the goal"]
-    assert {"action", "observation.state", "sampling_weight",
-            "observation.images.front"} <= set(got["stats_keys"])
+    assert {"action", "observation.state", "sampling_weight", "observation.images.front"} <= set(
+        got["stats_keys"]
+    )
     assert got["weights_dtype"] == "torch.float64"
     np.testing.assert_array_equal(got["weights"], mix.frame_weights())
     np.testing.assert_array_equal(got["episode_weights"], mix.episode_weights())
@@ -412,8 +516,9 @@ def test_lerobot_dataset_reads_the_export(data: dict, tmp_path: Path, video: str
         np.testing.assert_array_equal(np.asarray(item["action"], np.float32), frames[t])
         if video == "png" or got["getitem_error"] is None:
             img = np.asarray(item["observation.images.front"])  # [3, H, W] in [0, 1]
-            np.testing.assert_array_equal(np.rint(img * 255).astype(np.uint8).transpose(1, 2, 0),
-                                          rgb[t])
+            np.testing.assert_array_equal(
+                np.rint(img * 255).astype(np.uint8).transpose(1, 2, 0), rgb[t]
+            )
     if video == "png":
         assert got["getitem_error"] is None
     elif got["getitem_error"] is not None:

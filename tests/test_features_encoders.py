@@ -15,10 +15,18 @@ from collage.features.flow import FlowOptions, flow_inputs
 from collage.features.shape import PointNetConfig, ball_query, farthest_points, point_cloud
 from features_helpers import cosine, make_dataset, make_episode, one_torch_thread, scene_frames
 
-TINY_FLOW = dict(size=32, width=8, token_dim=32, latent_dim=16, heads=2, layers=1, epochs=1,
-                 dis_preset="fast")
-TINY_SHAPE = dict(num_points=64, sa1=(32, 0.4, 8), sa2=(8, 0.8, 8), width=0.25, embed_dim=32,
-                  decoder_points=32, epochs=1)
+TINY_FLOW = dict(
+    size=32, width=8, token_dim=32, latent_dim=16, heads=2, layers=1, epochs=1, dis_preset="fast"
+)
+TINY_SHAPE = dict(
+    num_points=64,
+    sa1=(32, 0.4, 8),
+    sa2=(8, 0.8, 8),
+    width=0.25,
+    embed_dim=32,
+    decoder_points=32,
+    epochs=1,
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -40,8 +48,13 @@ def no_network(monkeypatch):  # type: ignore[no-untyped-def]
 
 def _views_episode(key: str, frames: np.ndarray) -> Episode:
     t = len(frames)
-    return Episode(key=key, instruction="x", actions=np.zeros((t, 2), np.float32),
-                   ee_pos=np.zeros((t, 3), np.float32), cameras={"c": Camera(rgb=frames)})
+    return Episode(
+        key=key,
+        instruction="x",
+        actions=np.zeros((t, 2), np.float32),
+        ee_pos=np.zeros((t, 3), np.float32),
+        cameras={"c": Camera(rgb=frames)},
+    )
 
 
 # -- registry ---------------------------------------------------------------------
@@ -101,8 +114,14 @@ def test_dinov2_loads_a_saved_model_folder(tmp_path, no_network) -> None:
     from transformers import Dinov2Config, Dinov2Model
 
     torch.manual_seed(0)
-    cfg = Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                       intermediate_size=64, patch_size=8, image_size=32)
+    cfg = Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        intermediate_size=64,
+        patch_size=8,
+        image_size=32,
+    )
     Dinov2Model(cfg).save_pretrained(tmp_path / "dino")
     enc = get_encoder("visual", "dinov2", model=str(tmp_path / "dino"), image_size=32)
     assert enc.dim == 32
@@ -134,8 +153,9 @@ def test_minilm_offline_deterministic_and_semantic(no_network) -> None:
     assert enc.per_episode and enc.dim == 384
     v = enc.encode_texts(["pick up the red cup", "grab the red mug", "open the top drawer"])
     assert v.shape == (3, 384) and v.dtype == np.float32
-    np.testing.assert_array_equal(v, enc.encode_texts(["pick up the red cup", "grab the red mug",
-                                                       "open the top drawer"]))
+    np.testing.assert_array_equal(
+        v, enc.encode_texts(["pick up the red cup", "grab the red mug", "open the top drawer"])
+    )
     assert cosine(v[0], v[1]) > cosine(v[0], v[2])
     ep = make_episode(0, instruction="pick up the red cup")
     np.testing.assert_allclose(enc.encode_episode(ep), v[:1], atol=1e-6)
@@ -203,8 +223,9 @@ def test_flow_autoencoder_trains_saves_and_loads(tmp_path) -> None:
     # Deterministic training: same seed, same data → same weights and id.
     twin = get_encoder("motion", **TINY_FLOW).fit(ds, batch_size=8, progress=False)
     assert twin.id == enc.id
-    other_seed = get_encoder("motion", **{**TINY_FLOW, "seed": 1}).fit(ds, batch_size=8,
-                                                                       progress=False)
+    other_seed = get_encoder("motion", **{**TINY_FLOW, "seed": 1}).fit(
+        ds, batch_size=8, progress=False
+    )
     assert other_seed.id != enc.id
     path = enc.save(tmp_path / "flow.pt")
     with pytest.raises(UserError, match="already exists"):
@@ -338,8 +359,14 @@ def _tiny_dinov2(folder) -> str:  # type: ignore[no-untyped-def]
     from transformers import Dinov2Config, Dinov2Model
 
     torch.manual_seed(0)
-    cfg = Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                       intermediate_size=64, patch_size=8, image_size=32)
+    cfg = Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        intermediate_size=64,
+        patch_size=8,
+        image_size=32,
+    )
     Dinov2Model(cfg).save_pretrained(folder)
     return str(folder)
 
@@ -349,15 +376,18 @@ def _on(device: str, family: str, name: str, options: dict, ds: Dataset, tmp_pat
     enc = get_encoder(family, name, device=device, **options)
     if enc.trainable:
         enc.fit(ds, batch_size=4, progress=False)
-        enc = load_encoder(enc.save(tmp_path / f"{name}-{device}.pt", overwrite=True),
-                           device=device)
+        enc = load_encoder(
+            enc.save(tmp_path / f"{name}-{device}.pt", overwrite=True), device=device
+        )
     return enc, np.concatenate([enc.encode_episode(ep) for ep in ds])
 
 
-@pytest.mark.parametrize(("family", "name", "options"), _DEVICE_CASES,
-                         ids=[c[1] for c in _DEVICE_CASES])
+@pytest.mark.parametrize(
+    ("family", "name", "options"), _DEVICE_CASES, ids=[c[1] for c in _DEVICE_CASES]
+)
 def test_every_encoder_embeds_and_fits_on_the_device_it_is_given(
-        family, name, options, tmp_path, no_network) -> None:  # type: ignore[no-untyped-def]
+    family, name, options, tmp_path, no_network
+) -> None:  # type: ignore[no-untyped-def]
     ds = make_dataset(2, t=6, size=32)
     enc, v = _on("cpu", family, name, options, ds, tmp_path)
     assert enc.device == "cpu" and np.isfinite(v).all() and v.std() > 0
@@ -384,8 +414,11 @@ def test_a_missing_cuda_device_is_one_line(monkeypatch) -> None:
     import torch
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    with pytest.raises(UserError, match=r"encoder flow-ae: device: 'cuda' but no CUDA device "
-                                        r"is visible here"):
+    with pytest.raises(
+        UserError,
+        match=r"encoder flow-ae: device: 'cuda' but no CUDA device "
+        r"is visible here",
+    ):
         get_encoder("motion", device="cuda", **TINY_FLOW)
     with pytest.raises(UserError, match=r"must be 'cpu' or 'cuda\[:N\]', got 'gpu'"):
         get_encoder("visual", device="gpu", image_size=32)
@@ -412,8 +445,9 @@ def _cuda() -> bool:
 
 
 @pytest.mark.skipif(not _cuda(), reason="needs a CUDA device")
-@pytest.mark.parametrize(("family", "name", "options"), _DEVICE_CASES,
-                         ids=[c[1] for c in _DEVICE_CASES])
+@pytest.mark.parametrize(
+    ("family", "name", "options"), _DEVICE_CASES, ids=[c[1] for c in _DEVICE_CASES]
+)
 def test_on_cuda_every_encoder_agrees_with_the_cpu(family, name, options, tmp_path) -> None:  # type: ignore[no-untyped-def]
     import torch
 

@@ -113,11 +113,13 @@ def test_orientation_and_camera_choice_are_part_of_the_pixel_fingerprint(tmp_pat
     assert ds.fingerprint_of(["instruction"]) == up.fingerprint_of(["instruction"])
     assert ds.fingerprint_of(["rgb"], ["cam0"]) != ds.fingerprint_of(["rgb"], ["cam1"])
     assert ds.fingerprint_of(["rgb"], ["cam0"]) == open_dataset(
-        path, cameras=("cam0",)).fingerprint_of(["rgb"])
+        path, cameras=("cam0",)
+    ).fingerprint_of(["rgb"])
 
 
-def test_rlds_pixels_hash_their_record_bytes(tmp_path: Path,
-                                             monkeypatch: pytest.MonkeyPatch) -> None:
+def test_rlds_pixels_hash_their_record_bytes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import test_data_rlds
 
     a = open_dataset(make_rlds(tmp_path / "a", [droid_episode(i, 4) for i in range(3)]))

@@ -232,9 +232,7 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
         train_final(run("weighted", "none"), lift["target"], [retrieved], **kw)
     path = train_final(run("weighted", "c"), lift["target"], [retrieved], features=features, **kw)
     # Multi-task reads the prior whole, found in its store by fingerprint.
-    train_final(
-        run("prior", "mt"), lift["target"], prior=lift["prior"], features=features, **kw
-    )
+    train_final(run("prior", "mt"), lift["target"], prior=lift["prior"], features=features, **kw)
 
     visual = load_checkpoint(path).policy["visual"]
     assert visual["encoder"] == "efficientnet-lite0" and visual["encoder_id"] == lift["enc"].id

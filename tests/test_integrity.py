@@ -65,15 +65,21 @@ def test_manifest_records_mtimes(tmp_path: Path, visual) -> None:  # type: ignor
 
 
 def test_flipped_bytes_in_vectors_are_not_reused_by_embed(
-        tmp_path: Path, visual, only_mtimes: None,  # type: ignore[no-untyped-def]
-        caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path,
+    visual,
+    only_mtimes: None,  # type: ignore[no-untyped-def]
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     ds = make_dataset(2, t=5)
     clean = np.array(embed_dataset(ds, visual, tmp_path, progress=False).vectors)
     vectors = store_dir(tmp_path, ds, visual) / "vectors.npy"
     _flip_byte(vectors)
     _touch_later(vectors)
-    with pytest.raises(UserError, match=r"damaged embedding store entry: vectors\.npy does "
-                                        r"not match its checksum") as err:
+    with pytest.raises(
+        UserError,
+        match=r"damaged embedding store entry: vectors\.npy does "
+        r"not match its checksum",
+    ) as err:
         load_embeddings(vectors.parent)
     assert "\n" not in str(err.value)
     with caplog.at_level(logging.WARNING):
@@ -83,8 +89,11 @@ def test_flipped_bytes_in_vectors_are_not_reused_by_embed(
 
 
 def test_what_a_lookup_does_not_see_verify_does(
-        tmp_path: Path, visual, only_mtimes: None,  # type: ignore[no-untyped-def]
-        capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path,
+    visual,
+    only_mtimes: None,  # type: ignore[no-untyped-def]
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     """The documented limit: a same-size edit of a large file that restores its mtime."""
     ds = make_dataset(1, t=4)
     embed_dataset(ds, visual, tmp_path, progress=False)
@@ -103,7 +112,8 @@ def _build(store: StageStore, kind: str, key: str, write) -> Path:  # type: igno
 
 
 def test_a_one_digit_edit_of_cached_weights_is_rebuilt(
-        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     store = StageStore(tmp_path)
     calls = []
 
@@ -130,7 +140,8 @@ def test_a_one_digit_edit_of_cached_weights_is_rebuilt(
 
 
 def test_a_priors_vectors_reversed_in_place_are_rebuilt(
-        tmp_path: Path, visual, only_mtimes: None) -> None:  # type: ignore[no-untyped-def]
+    tmp_path: Path, visual, only_mtimes: None
+) -> None:  # type: ignore[no-untyped-def]
     """An embed stage's folder holds an embedding store: both the stage lookup and the
     store's own open see rows reversed in place (same size, new mtime)."""
     store = StageStore(tmp_path / "cache")
@@ -155,7 +166,8 @@ def test_a_priors_vectors_reversed_in_place_are_rebuilt(
 
 
 def test_entries_committed_without_mtimes_stay_readable(
-        tmp_path: Path, visual, only_mtimes: None) -> None:  # type: ignore[no-untyped-def]
+    tmp_path: Path, visual, only_mtimes: None
+) -> None:  # type: ignore[no-untyped-def]
     ds = make_dataset(1, t=4)
     embed_dataset(ds, visual, tmp_path, progress=False)
     root = store_dir(tmp_path, ds, visual)
@@ -169,9 +181,12 @@ def test_entries_committed_without_mtimes_stay_readable(
     assert cache_verify.verify_tree(tmp_path) == ([root], [])
 
 
-def test_a_missing_manifest_is_damage(tmp_path: Path, visual,  # type: ignore[no-untyped-def]
-                                      capsys: pytest.CaptureFixture[str],
-                                      caplog: pytest.LogCaptureFixture) -> None:
+def test_a_missing_manifest_is_damage(
+    tmp_path: Path,
+    visual,  # type: ignore[no-untyped-def]
+    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     ds = make_dataset(1, t=4)
     clean = np.array(embed_dataset(ds, visual, tmp_path, progress=False).vectors)
     root = store_dir(tmp_path, ds, visual)
@@ -188,9 +203,12 @@ def test_a_missing_manifest_is_damage(tmp_path: Path, visual,  # type: ignore[no
     assert (root / "checksums.json").is_file()
 
 
-def test_cache_verify_of_a_place_without_entries(tmp_path: Path,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_cache_verify_of_a_place_without_entries(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     (tmp_path / "empty" / "sub").mkdir(parents=True)
     assert main(["cache", "verify", str(tmp_path / "empty")]) == 2
-    assert capsys.readouterr().err.strip() == \
-        f"collage: error: no cache entries under {tmp_path / 'empty'}"
+    assert (
+        capsys.readouterr().err.strip()
+        == f"collage: error: no cache entries under {tmp_path / 'empty'}"
+    )

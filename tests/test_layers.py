@@ -22,8 +22,14 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     # the vocabulary (modalities name encoder families and retrieval kinds) and both
     ("collage.modalities", "collage.features", "collage.retrieval"),
     ("collage.data",),
-    ("collage.integrity", "collage.settings", "collage.progress", "collage.cputime",
-     "collage.policy_api", "collage.devices"),
+    (
+        "collage.integrity",
+        "collage.settings",
+        "collage.progress",
+        "collage.cputime",
+        "collage.policy_api",
+        "collage.devices",
+    ),
     ("collage.atomic", "collage.errors", "collage.hashing"),
 )
 
@@ -40,8 +46,12 @@ def _imports(path: Path, modules: set[str]) -> set[str]:
         for child in ast.iter_child_nodes(node):
             if isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test):
                 continue
-            if isinstance(child, ast.ImportFrom) and child.level == 0 and child.module \
-                    and child.module.split(".")[0] == "collage":
+            if (
+                isinstance(child, ast.ImportFrom)
+                and child.level == 0
+                and child.module
+                and child.module.split(".")[0] == "collage"
+            ):
                 # `from pkg import submodule` imports the submodule (a parent package's
                 # __init__ runs for any import below it, so it is no edge of its own)
                 subs = {f"{child.module}.{a.name}" for a in child.names} & modules
@@ -65,8 +75,10 @@ def _graph() -> dict[str, set[str]]:
         return name if name in modules else None
 
     names = set(modules)
-    return {m: {t for i in _imports(p, names) if (t := resolve(i)) and t != m}
-            for m, p in modules.items()}
+    return {
+        m: {t for i in _imports(p, names) if (t := resolve(i)) and t != m}
+        for m, p in modules.items()
+    }
 
 
 def _layer(module: str) -> int:
@@ -113,6 +125,10 @@ def test_no_import_circles() -> None:
 
 
 def test_layers_only_import_downwards() -> None:
-    up = sorted(f"{m} imports {t}" for m, targets in _graph().items() for t in targets
-                if m != "collage" and _layer(t) < _layer(m))
+    up = sorted(
+        f"{m} imports {t}"
+        for m, targets in _graph().items()
+        for t in targets
+        if m != "collage" and _layer(t) < _layer(m)
+    )
     assert not up, up

@@ -411,9 +411,13 @@ def test_collage_run_rolls_out_in_libero(recorded, tmp_path: Path) -> None:
     rec, sim = recorded
     prior = tmp_path / "prior"
     prior.mkdir()
-    record_official(prior / "other_demo.hdf5", sim, init_states(SUITE, SCENE.name)[1],
-                    np.random.default_rng(5).uniform(-1.0, 1.0, size=(STEPS, 7)),
-                    seed=episode_seed(0, 1))
+    record_official(
+        prior / "other_demo.hdf5",
+        sim,
+        init_states(SUITE, SCENE.name)[1],
+        np.random.default_rng(5).uniform(-1.0, 1.0, size=(STEPS, 7)),
+        seed=episode_seed(0, 1),
+    )
     text = f"""
 [run]
 methods = ["bc"]
@@ -449,8 +453,10 @@ settle_steps = 0
     assert main(["run", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-report"]) == 0
     (record,) = RunResults.load(tmp_path / "run").evaluations
     assert record.episodes == 2 and record.success_rate == 0.0
-    (doc,) = [json.loads(p.read_text())
-              for p in (tmp_path / "run" / "cache" / "evaluate").glob("*/eval.json")]
+    (doc,) = [
+        json.loads(p.read_text())
+        for p in (tmp_path / "run" / "cache" / "evaluate").glob("*/eval.json")
+    ]
     assert doc["task"] == SCENE.name and [e["steps"] for e in doc["episodes"]] == [4, 4]
     # a target no LIBERO task matches stops before any work
     bad = tmp_path / "nothing_demo.hdf5"

@@ -52,8 +52,9 @@ def can_render() -> None:
 @pytest.fixture(scope="module")
 def demos_dir(tmp_path_factory: pytest.TempPathFactory, can_render: None) -> Path:
     out = tmp_path_factory.mktemp("metaworld")
-    report = generate_demos(GenerateConfig(out=out, tasks=TASKS, demos=2, image_size=SIZE,
-                                           seed=3, workers=1))
+    report = generate_demos(
+        GenerateConfig(out=out, tasks=TASKS, demos=2, image_size=SIZE, seed=3, workers=1)
+    )
     assert sorted(p.name for p in report.written) == ["door-unlock.hdf5", "reach.hdf5"]
     return out
 
@@ -78,8 +79,7 @@ def test_task_tables_cover_mt50() -> None:
 
     assert len(MT50) == 50 and len(set(MT50)) == 50
     assert {f"{t}-v3" for t in MT50} == set(ALL_V3_ENVIRONMENTS)
-    assert set(ML45_TEST) == {"bin-picking", "box-close", "hand-insert", "door-lock",
-                              "door-unlock"}
+    assert set(ML45_TEST) == {"bin-picking", "box-close", "hand-insert", "door-lock", "door-unlock"}
     assert len(ML45_TRAIN) == 45 and not set(ML45_TRAIN) & set(ML45_TEST)
     for task in MT50:
         text = INSTRUCTIONS[task]
@@ -90,8 +90,13 @@ def test_task_tables_cover_mt50() -> None:
 def test_resolve_tasks() -> None:
     assert resolve_tasks(split="ml45-test") == ML45_TEST
     assert resolve_tasks(tasks="door-lock-v3, reach,door-lock") == ("door-lock", "reach")
-    for bad in ({}, {"split": "mt50", "tasks": "reach"}, {"split": "ml10"},
-                {"tasks": "fly"}, {"tasks": " , "}):
+    for bad in (
+        {},
+        {"split": "mt50", "tasks": "reach"},
+        {"split": "ml10"},
+        {"tasks": "fly"},
+        {"tasks": " , "},
+    ):
         with pytest.raises(UserError):
             resolve_tasks(**bad)
 
@@ -175,14 +180,16 @@ def test_mask_marks_robot_and_objects(dataset) -> None:
 
 def test_rerun_skips_finished_tasks(demos_dir: Path) -> None:
     before = {p: p.stat().st_mtime_ns for p in demos_dir.glob("*.hdf5")}
-    cfg = GenerateConfig(out=demos_dir, tasks=TASKS, demos=2, image_size=SIZE, seed=3,
-                         workers=1)
+    cfg = GenerateConfig(out=demos_dir, tasks=TASKS, demos=2, image_size=SIZE, seed=3, workers=1)
     report = generate_demos(cfg)
     assert not report.written and len(report.skipped) == 2
     assert before == {p: p.stat().st_mtime_ns for p in demos_dir.glob("*.hdf5")}
     with pytest.raises(UserError, match="other settings"):
-        generate_demos(GenerateConfig(out=demos_dir, tasks=("reach",), demos=3,
-                                      image_size=SIZE, seed=3, workers=1))
+        generate_demos(
+            GenerateConfig(
+                out=demos_dir, tasks=("reach",), demos=3, image_size=SIZE, seed=3, workers=1
+            )
+        )
 
 
 def test_interrupted_run_leaves_no_complete_looking_file(tmp_path: Path, monkeypatch) -> None:
@@ -223,8 +230,19 @@ def test_interrupted_run_leaves_no_complete_looking_file(tmp_path: Path, monkeyp
 def test_cli_generate(tmp_path: Path, capsys) -> None:
     from collage.cli import main
 
-    args = ["generate", "metaworld", "--out", str(tmp_path), "--tasks", "reach", "--demos",
-            "1", "--no-render", "--workers", "0"]
+    args = [
+        "generate",
+        "metaworld",
+        "--out",
+        str(tmp_path),
+        "--tasks",
+        "reach",
+        "--demos",
+        "1",
+        "--no-render",
+        "--workers",
+        "0",
+    ]
     assert main(args) == 0
     assert (tmp_path / "reach.hdf5").is_file()
     assert main([*args[:4], "--split", "mt50", *args[4:]]) == 2
@@ -242,8 +260,7 @@ def test_expert_succeeds_and_seeds_avoid_demos() -> None:
 
 
 def test_random_policy_scores_near_zero() -> None:
-    result = evaluate(RandomPolicy(0), "door-unlock", episodes=3, seed=0, workers=0,
-                      max_steps=200)
+    result = evaluate(RandomPolicy(0), "door-unlock", episodes=3, seed=0, workers=0, max_steps=200)
     assert result.success_rate <= 1 / 3
     assert all(r.steps == 200 for r in result.episodes if not r.success)
 
@@ -313,8 +330,15 @@ def test_camera_policy_and_video(tmp_path: Path, can_render: None, dataset) -> N
     import imageio.v3 as iio
 
     video = tmp_path / "rollout.gif"
-    result = evaluate(CameraExpert("reach"), "reach", episodes=1, workers=0,
-                      image_size=SIZE, video_path=video, video_size=48)
+    result = evaluate(
+        CameraExpert("reach"),
+        "reach",
+        episodes=1,
+        workers=0,
+        image_size=SIZE,
+        video_path=video,
+        video_size=48,
+    )
     assert result.success_rate == 1.0 and result.video_path == video
     frames = iio.imread(video)
     assert frames.shape == (result.episodes[0].steps + 1, 48, 48, 3)
@@ -337,10 +361,12 @@ def test_depth_matches_ray_casting(can_render: None) -> None:
         hits = 0
         for v in range(4, SIZE, 9):
             for u in range(4, SIZE, 9):
-                ray = c2w[:3, :3] @ np.array([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1],
-                                              1.0])
-                dist = mujoco.mj_ray(sim.model, sim.data, c2w[:3, 3], ray / np.linalg.norm(ray),
-                                     None, 1, -1, geom)
+                ray = c2w[:3, :3] @ np.array(
+                    [(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], 1.0]
+                )
+                dist = mujoco.mj_ray(
+                    sim.model, sim.data, c2w[:3, 3], ray / np.linalg.norm(ray), None, 1, -1, geom
+                )
                 if dist < 0 or geom[0] != seg[v, u]:
                     continue  # sky, or a pixel on an edge
                 hits += 1
@@ -350,7 +376,6 @@ def test_depth_matches_ray_casting(can_render: None) -> None:
     finally:
         rig.close()
         sim.close()
-
 
 
 def test_seeded_reset_is_independent_of_earlier_episodes() -> None:

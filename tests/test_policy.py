@@ -60,8 +60,7 @@ def test_gmm_head_squashes_means_and_bounds_scales() -> None:
 def test_resnet18_groupnorm_and_image_encoder_shapes() -> None:
     trunk = ResNet18GN(width=16)
     convs = [
-        m for m in trunk.modules()
-        if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)
+        m for m in trunk.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)
     ]
     assert len(convs) == 17  # stem + 8 blocks × 2: ResNet-18 without its classifier
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in trunk.modules())
@@ -138,8 +137,15 @@ def test_policy_overfits_a_tiny_dataset_and_reproduces_it(tmp_path) -> None:
 def test_policy_with_a_camera_trains_and_rolls_out(tmp_path) -> None:
     ds = reach_dataset(2, seed=1, t=8, camera=True)
     model = model_profile(
-        "cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1, lowdim_hidden=32,
-        resnet_width=16, cameras=("front",), obs_keys=(), image_size=32,
+        "cpu",
+        text_dim=TEXT_DIM,
+        embed_dim=32,
+        num_layers=1,
+        lowdim_hidden=32,
+        resnet_width=16,
+        cameras=("front",),
+        obs_keys=(),
+        image_size=32,
     )
     run = RunConfig(
         out=str(tmp_path / "cam"),
@@ -161,8 +167,9 @@ def test_unseen_instruction_without_encoder_is_a_clear_error(tmp_path) -> None:
 
     ds = reach_dataset(1, t=6)
     run = _tiny_run(str(tmp_path / "r"), steps=2, log_every=1, checkpoint_every=100)
-    path = train_final(run, ds, text_encoder=hash_text_encoder, text_encoder_name="",
-                       progress=False)
+    path = train_final(
+        run, ds, text_encoder=hash_text_encoder, text_encoder_name="", progress=False
+    )
     policy = load_policy(path)
     obs = {"state": ds[0].low_dim["state"][0]}
     assert policy([obs], ds[0].instruction).shape == (5, 2)  # cached from training
@@ -182,9 +189,15 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
     ds = open_dataset(path)
     ds = Dataset([ds[i] for i in range(2)], path=str(path))
     model = model_profile(
-        "cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1, lowdim_hidden=32,
-        resnet_width=16, obs_keys=("ee_pos", "robot0_gripper_qpos", "object"),
-        cameras=("agentview",), image_size=64,
+        "cpu",
+        text_dim=TEXT_DIM,
+        embed_dim=32,
+        num_layers=1,
+        lowdim_hidden=32,
+        resnet_width=16,
+        obs_keys=("ee_pos", "robot0_gripper_qpos", "object"),
+        cameras=("agentview",),
+        image_size=64,
     )
     run = RunConfig(
         out=str(tmp_path / "lift"),
@@ -209,8 +222,9 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
         policy([{"ee_pos": ep.ee_pos[0]}], ep.instruction)
     # the recorded camera resolution is the training data's: another is refused
     small = {**obs, "image/agentview": ep.cameras["agentview"].rgb[0][:64, :64]}
-    with pytest.raises(ObservationError,
-                       match=r"image/agentview.*\(84, 84, 3\), got \(64, 64, 3\)"):
+    with pytest.raises(
+        ObservationError, match=r"image/agentview.*\(84, 84, 3\), got \(64, 64, 3\)"
+    ):
         policy([small], ep.instruction)
 
 

@@ -40,23 +40,26 @@ def test_collage_groups_are_retrieved_union_target() -> None:
     r2 = reach_dataset(1, seed=2, t=7)
     model = model_profile("cpu", text_dim=16)
     run = RunConfig(
-        out="x", model=model,
-        data=DataConfig(mode="weighted", target="t", retrieved=("a.hdf5", "b.hdf5"),
-                        weight_values=(0.25, 0.75)),
+        out="x",
+        model=model,
+        data=DataConfig(
+            mode="weighted", target="t", retrieved=("a.hdf5", "b.hdf5"), weight_values=(0.25, 0.75)
+        ),
     )
     data = assemble(run, target, [r1, r2], None, progress=False)
     assert data.group_names == ["a", "b"] and data.weights == [0.25, 0.75]
     # Target frames 0..9, r1 frames 10..21, r2 frames 22..28.
     np.testing.assert_array_equal(data.groups[0], np.r_[0:10, 10:22])
     np.testing.assert_array_equal(data.groups[1], np.r_[0:10, 22:29])
-    na = RunConfig(out="x", model=model, data=DataConfig(
-        mode="union", target="t", retrieved=("a", "b")))
+    na = RunConfig(
+        out="x", model=model, data=DataConfig(mode="union", target="t", retrieved=("a", "b"))
+    )
     (union,) = assemble(na, target, [r1, r2], None, progress=False).groups
     np.testing.assert_array_equal(union, np.arange(29))
-    mt = RunConfig(out="x", model=model, data=DataConfig(mode="prior", target="t",
-                                                         prior="p"))
+    mt = RunConfig(out="x", model=model, data=DataConfig(mode="prior", target="t", prior="p"))
     (both,) = assemble(mt, target, [], r1, progress=False).groups
     np.testing.assert_array_equal(both, np.arange(22))
     bc = RunConfig(out="x", model=model, data=DataConfig(mode="target", target="t"))
-    np.testing.assert_array_equal(assemble(bc, target, [], None, progress=False).groups[0],
-                                  np.arange(10))
+    np.testing.assert_array_equal(
+        assemble(bc, target, [], None, progress=False).groups[0], np.arange(10)
+    )

@@ -29,8 +29,9 @@ PRIOR = PriorLabels(("door-lock", "door-unlock", "door-lock", "reach"), (100, 80
 
 
 def _match(episode: int, start: int, end: int, rank: int = 0) -> Match:
-    return Match("visual", "demo_0", 0, 30, "prior", f"demo_{episode}", episode, start, end,
-                 0.5, rank)
+    return Match(
+        "visual", "demo_0", 0, 30, "prior", f"demo_{episode}", episode, start, end, 0.5, rank
+    )
 
 
 def test_precision_recall_chance_on_a_matches_table(tmp_path: Path) -> None:
@@ -43,8 +44,9 @@ def test_precision_recall_chance_on_a_matches_table(tmp_path: Path) -> None:
         _match(3, 60, 70),  # reach: 10 frames
     ]
     write_matches(tmp_path / "matches.parquet", matches)
-    got = set_precision("door-lock", "visual", read_matches(tmp_path / "matches.parquet"),
-                        PRIOR, ("door-lock",))
+    got = set_precision(
+        "door-lock", "visual", read_matches(tmp_path / "matches.parquet"), PRIOR, ("door-lock",)
+    )
     assert distinct_frames(matches, PRIOR.lengths) == {0: 50, 1: 25, 2: 5, 3: 10}
     assert got.frames == 90 and got.relevant_frames == 55
     assert got.precision == pytest.approx(55 / 90)
@@ -79,16 +81,39 @@ def test_precision_roundtrips_through_results_json_and_ranks_the_weights(
     tmp_path: Path,
 ) -> None:
     def share(mod: str, p: float) -> SetPrecision:
-        return SetPrecision("door-lock", mod, ("door-lock",), FROM_CONFIG, 100, round(100 * p),
-                            300, 150, p, p / 3, 0.5)
+        return SetPrecision(
+            "door-lock",
+            mod,
+            ("door-lock",),
+            FROM_CONFIG,
+            100,
+            round(100 * p),
+            300,
+            150,
+            p,
+            p / 3,
+            0.5,
+        )
 
     results = RunResults(
-        name="p", config_text="", config={}, versions={}, tasks=["door-lock"],
-        methods=["bc"], seeds=[0],
-        weights=[TaskWeights("door-lock", 0, {"visual": 0.4, "motion": 0.1, "shape": 0.3,
-                                              "language": 0.2})],
-        precision=[share("visual", 0.9), share("motion", 0.2), share("shape", 0.5),
-                   share("language", 0.6)],
+        name="p",
+        config_text="",
+        config={},
+        versions={},
+        tasks=["door-lock"],
+        methods=["bc"],
+        seeds=[0],
+        weights=[
+            TaskWeights(
+                "door-lock", 0, {"visual": 0.4, "motion": 0.1, "shape": 0.3, "language": 0.2}
+            )
+        ],
+        precision=[
+            share("visual", 0.9),
+            share("motion", 0.2),
+            share("shape", 0.5),
+            share("language", 0.6),
+        ],
     )
     results.save(tmp_path)
     loaded = RunResults.load(tmp_path)
@@ -131,15 +156,21 @@ def test_relevant_is_validated() -> None:
 def test_relevant_of_user_files_names_their_targets(tmp_path: Path) -> None:
     from collage.experiment.config import parse_config
 
-    text = ("[data]\nsource = 'files'\nprior = ['prior.hdf5']\n"
-            "targets = ['KITCHEN_3_demo.hdf5']\n[eval]\nenv = 'none'\n")
-    ok = parse_config(text.replace("[eval]", "relevant = { 'KITCHEN_3' = ['turn on the stove'] }"
-                                   "\n[eval]"), check_paths=False)
+    text = (
+        "[data]\nsource = 'files'\nprior = ['prior.hdf5']\n"
+        "targets = ['KITCHEN_3_demo.hdf5']\n[eval]\nenv = 'none'\n"
+    )
+    ok = parse_config(
+        text.replace("[eval]", "relevant = { 'KITCHEN_3' = ['turn on the stove'] }\n[eval]"),
+        check_paths=False,
+    )
     assert ok.data.files is not None and ok.data.files.relevant["KITCHEN_3"] == (
-        "turn on the stove",)
+        "turn on the stove",
+    )
     with pytest.raises(UserError, match=r"\[data\].relevant: 'KITCHEN_4' is not a target"):
-        parse_config(text.replace("[eval]", "relevant = { 'KITCHEN_4' = ['x'] }\n[eval]"),
-                     check_paths=False)
+        parse_config(
+            text.replace("[eval]", "relevant = { 'KITCHEN_4' = ['x'] }\n[eval]"), check_paths=False
+        )
 
 
 class _Episode:
@@ -161,13 +192,15 @@ def test_runner_collects_each_sets_precision_without_moving_a_key(
     from collage.experiment.stages.common import write_json
     from collage.experiment.store import StageOutput
 
-    text = ("[run]\nmethods = ['bc', 'visual', 'collage']\n[data]\nsource = 'metaworld'\n"
-            "prior_tasks = ['door-open', 'door-close']\ntarget_tasks = ['door-lock', "
-            "'door-unlock']\n[policy.train]\nsteps = 10\n[eval]\nepisodes = 2\n")
+    text = (
+        "[run]\nmethods = ['bc', 'visual', 'collage']\n[data]\nsource = 'metaworld'\n"
+        "prior_tasks = ['door-open', 'door-close']\ntarget_tasks = ['door-lock', "
+        "'door-unlock']\n[policy.train]\nsteps = 10\n[eval]\nepisodes = 2\n"
+    )
     cfg = parse_config(text + "")
-    mapped = parse_config(text.replace("[policy.train]",
-                                       "relevant = { 'door-lock' = ['door-open'] }\n"
-                                       "[policy.train]"))
+    mapped = parse_config(
+        text.replace("[policy.train]", "relevant = { 'door-lock' = ['door-open'] }\n[policy.train]")
+    )
     plain_keys = [n.key for n in Runner(cfg, tmp_path / "a").plan().graph]
     runner = Runner(mapped, tmp_path / "b")
     plan = runner.plan()
@@ -178,8 +211,10 @@ def test_runner_collects_each_sets_precision_without_moving_a_key(
         from collage.data.episode import Dataset
 
         opened.append(folder)
-        return Dataset([_Episode("door-open", 100), _Episode("door-close", 100)],  # type: ignore[list-item]
-                       path="prior")
+        return Dataset(
+            [_Episode("door-open", 100), _Episode("door-close", 100)],  # type: ignore[list-item]
+            path="prior",
+        )
 
     monkeypatch.setattr(stages, "open_data", fake_open)
     outputs: dict[str, StageOutput] = {}
@@ -189,17 +224,21 @@ def test_runner_collects_each_sets_precision_without_moving_a_key(
         folder = tmp_path / "sets" / f"{task}-{name}"
         folder.mkdir(parents=True)
         # 60 distinct frames of door-open (overlapping spans), 20 of door-close
-        write_matches(folder / stages.MATCHES, [_match(0, 0, 50), _match(0, 10, 60, 1),
-                                                _match(1, 0, 20, 2)])
-        write_json(folder / stages.SUMMARY, {"matches": 3, "frames": 120,
-                                                    "by_task": {"door-open": 2, "door-close": 1}})
+        write_matches(
+            folder / stages.MATCHES, [_match(0, 0, 50), _match(0, 10, 60, 1), _match(1, 0, 20, 2)]
+        )
+        write_json(
+            folder / stages.SUMMARY,
+            {"matches": 3, "frames": 120, "by_task": {"door-open": 2, "door-close": 1}},
+        )
         outputs[node.key] = StageOutput("retrieve", node.key, folder, 1.0, 1.0, False)
     res = runner.collect(plan, outputs)
     # door-lock: door-open is relevant; door-unlock: no entry, and the prior lacks its
     # own task, so it has no precision
     assert {p.task for p in res.precision} == {"door-lock"}
-    assert {p.retrieval for p in res.precision} == {n for (t, n) in plan.retrieve
-                                                    if t == "door-lock"}
+    assert {p.retrieval for p in res.precision} == {
+        n for (t, n) in plan.retrieve if t == "door-lock"
+    }
     p = res.precision[0]
     assert (p.frames, p.relevant_frames, p.precision) == (80, 60, 0.75)
     assert p.recall == pytest.approx(0.6) and p.chance == pytest.approx(0.5)

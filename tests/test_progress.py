@@ -30,11 +30,14 @@ def _two_at_once(tmp_path: Path) -> Graph:
     return g
 
 
-def test_two_concurrent_stages_report_to_the_driver_not_to_stderr(tmp_path: Path,
-                                                                  capfd) -> None:
+def test_two_concurrent_stages_report_to_the_driver_not_to_stderr(tmp_path: Path, capfd) -> None:
     events: list = []
-    outs = run_graph(_two_at_once(tmp_path), StageStore(tmp_path / "s"), LocalBackend(cpus=2),
-                     on_event=events.append)
+    outs = run_graph(
+        _two_at_once(tmp_path),
+        StageStore(tmp_path / "s"),
+        LocalBackend(cpus=2),
+        on_event=events.append,
+    )
     assert sorted(read_n(o.path) for o in outs.values()) == [40, 60]
     err = capfd.readouterr().err
     assert "\r" not in err and "tick" not in err and "helper" not in err, err
@@ -75,7 +78,7 @@ class _Terminal(io.StringIO):
         for part in re.split(r"(\x1b\[\d+F\x1b\[J)", text):
             if m := re.fullmatch(r"\x1b\[(\d+)F\x1b\[J", part):
                 assert not self.partial
-                del self.lines[len(self.lines) - int(m.group(1)):]
+                del self.lines[len(self.lines) - int(m.group(1)) :]
                 continue
             assert "\x1b" not in part and "\r" not in part, repr(part)
             self.partial += part
@@ -87,22 +90,25 @@ class _Terminal(io.StringIO):
 
 EVENT = re.compile(r"^\[ *\d+\.\d s\] \[ *\d+/2\] test-progress +.*  (started|done in .* s)$")
 WARNING = "WARNING graph_stages: halfway to 40"
-LINE = re.compile(r"^  ▸ test-progress [^▸]*  (running|count to (40|60): \d+/(40|60) tick .*)"
-                  r"  \(\d+ s\)$")
+LINE = re.compile(
+    r"^  ▸ test-progress [^▸]*  (running|count to (40|60): \d+/(40|60) tick .*)"
+    r"  \(\d+ s\)$"
+)
 
 
 def test_the_terminal_shows_one_whole_line_per_running_stage(tmp_path: Path) -> None:
     term = _Terminal()
     view = RunView(term)
     with view.active():
-        run_graph(_two_at_once(tmp_path), StageStore(tmp_path / "s"), LocalBackend(cpus=2),
-                  on_event=view)
+        run_graph(
+            _two_at_once(tmp_path), StageStore(tmp_path / "s"), LocalBackend(cpus=2), on_event=view
+        )
     assert not term.partial
     for screen in term.screens:
         for line in screen:
             assert EVENT.match(line) or LINE.match(line) or line == WARNING, line
         block = [line for line in screen if line.startswith("  ▸")]
-        assert screen[len(screen) - len(block):] == block  # the block is at the bottom
+        assert screen[len(screen) - len(block) :] == block  # the block is at the bottom
     assert max(sum(line.startswith("  ▸") for line in s) for s in term.screens) == 2
     assert any("count to 60: " in line for s in term.screens for line in s)
     final = term.screens[-1]
@@ -114,8 +120,9 @@ def test_off_a_terminal_plain_lines_at_an_interval(tmp_path: Path) -> None:
     out = io.StringIO()
     view = RunView(out, tty=False, interval=0.2)
     with view.active():
-        run_graph(_two_at_once(tmp_path), StageStore(tmp_path / "s"), LocalBackend(cpus=2),
-                  on_event=view)
+        run_graph(
+            _two_at_once(tmp_path), StageStore(tmp_path / "s"), LocalBackend(cpus=2), on_event=view
+        )
     text = out.getvalue()
     assert "\x1b" not in text and "\r" not in text
     lines = text.splitlines()
@@ -179,20 +186,27 @@ def test_outside_a_stage_bars_are_tqdm_and_inside_they_report() -> None:
     assert got[-1].text().startswith("loop: 4/4 ep 100%")
 
 
-@pytest.mark.parametrize("rate,unit,text", [(12.5, "step", "12.5 step/s"),
-                                            (0.25, "demo", "4 s/demo")])
+@pytest.mark.parametrize(
+    "rate,unit,text", [(12.5, "step", "12.5 step/s"), (0.25, "demo", "4 s/demo")]
+)
 def test_report_text_rates(rate: float, unit: str, text: str) -> None:
     assert text in progress.Report("d", 1, 10, unit, rate).text()
 
 
 def test_ray_tasks_report_through_their_attempt_folder(tmp_path: Path) -> None:
-    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install "
-                              "-e '.[ray]'; make test installs it)")
+    ray = pytest.importorskip(
+        "ray",
+        reason="the ray extra is not installed (pip install -e '.[ray]'; make test installs it)",
+    )
     from collage.experiment.executors import RayBackend
 
     here = Path(__file__).resolve().parent
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": f"{here}:{here.parent / 'src'}"}})
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": f"{here}:{here.parent / 'src'}"}},
+    )
     try:
         g = Graph()
         node = g.add(Counting(50, delay=0.1))

@@ -400,9 +400,12 @@ def test_fallback_weights_have_their_own_table_and_do_not_mix_into_collage(
     from collage.experiment.stats import compute_statistics
 
     res = _results(tmp_path)
-    fallback = TaskWeights("door-lock-v3", 1, {"visual": 0.1, "motion": 0.1, "shape": 0.1,
-                                               "language": 0.1, "target": 0.6},
-                           method="collage-fallback")
+    fallback = TaskWeights(
+        "door-lock-v3",
+        1,
+        {"visual": 0.1, "motion": 0.1, "shape": 0.1, "language": 0.1, "target": 0.6},
+        method="collage-fallback",
+    )
     res = dataclasses.replace(res, weights=[*res.weights, fallback])
     tasks, mods, mat = weights_by_task(res)
     assert "target" not in mods and mat[0, mods.index("visual")] == pytest.approx(0.5)
@@ -426,7 +429,9 @@ def _with_curve(tmp_path: Path) -> RunResults:
     ks = {"bc": (4, 4), "visual": (1, 3), "collage": (2, 4)}  # successes at 200, 400
     results.curve = [
         dataclasses.replace(_record(t, m, s, ks[m][i], 5), step=step)
-        for i, step in enumerate((200, 400)) for t in results.tasks for m in results.methods
+        for i, step in enumerate((200, 400))
+        for t in results.tasks
+        for m in results.methods
         for s in (1, 2)
     ]
     return results
@@ -442,13 +447,16 @@ def test_learning_curves_table_plot_and_differences_to_bc(tmp_path: Path) -> Non
     md_path, html_path = write_report(tmp_path)
     md = md_path.read_text()
     assert (tmp_path / "report" / CURVES_PNG).is_file() and f"]({CURVES_PNG})" in md
-    part = md[md.index("## Learning curves"):]
+    part = md[md.index("## Learning curves") :]
     assert "checkpoint of one training of 600 steps" in part and "not a shorter run" in part
     assert "5 at step 200" in part and "10 at step 600" in part
-    lock = part[part.index("### door-lock-v3"):part.index("### door-unlock-v3")]
-    table = lock[:lock.index("Each method − BC")]
-    rows = {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]]
-            for r in table.splitlines() if r.startswith("| ")}
+    lock = part[part.index("### door-lock-v3") : part.index("### door-unlock-v3")]
+    table = lock[: lock.index("Each method − BC")]
+    rows = {
+        r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]]
+        for r in table.splitlines()
+        if r.startswith("| ")
+    }
     # COLLAGE: 2 of 5 at step 200 on both seeds, 4 of 5 at 400; the final 9 and 7 of 10
     c200 = stats.curve_cell("collage", "door-lock-v3", 200)
     assert c200 is not None and c200.mean == pytest.approx(40.0) and c200.n == 10
@@ -471,17 +479,52 @@ def test_precision_table_beside_the_pies_and_its_rank(tmp_path: Path) -> None:
     from collage.experiment.precision import FROM_CONFIG, OWN_TASK, SetPrecision
 
     results = _results(tmp_path)
-    assert "Retrieval precision" not in (results.save(tmp_path) and
-                                         write_report(tmp_path)[0].read_text())
+    assert "Retrieval precision" not in (
+        results.save(tmp_path) and write_report(tmp_path)[0].read_text()
+    )
     results.precision = [
-        SetPrecision("door-lock-v3", "visual", ("door-open-v3",), FROM_CONFIG, 200, 150, 3000,
-                     300, 0.75, 0.5, 0.1),
-        SetPrecision("door-lock-v3", "motion", ("door-open-v3",), FROM_CONFIG, 100, 10, 3000,
-                     300, 0.1, 10 / 300, 0.1),
-        SetPrecision("door-lock-v3", "shape", ("door-open-v3",), FROM_CONFIG, 0, 0, 3000,
-                     300, None, 0.0, 0.1),
-        SetPrecision("door-unlock-v3", "visual", ("door-unlock-v3",), OWN_TASK, 50, 50, 3000,
-                     100, 1.0, 0.5, 100 / 3000),
+        SetPrecision(
+            "door-lock-v3",
+            "visual",
+            ("door-open-v3",),
+            FROM_CONFIG,
+            200,
+            150,
+            3000,
+            300,
+            0.75,
+            0.5,
+            0.1,
+        ),
+        SetPrecision(
+            "door-lock-v3",
+            "motion",
+            ("door-open-v3",),
+            FROM_CONFIG,
+            100,
+            10,
+            3000,
+            300,
+            0.1,
+            10 / 300,
+            0.1,
+        ),
+        SetPrecision(
+            "door-lock-v3", "shape", ("door-open-v3",), FROM_CONFIG, 0, 0, 3000, 300, None, 0.0, 0.1
+        ),
+        SetPrecision(
+            "door-unlock-v3",
+            "visual",
+            ("door-unlock-v3",),
+            OWN_TASK,
+            50,
+            50,
+            3000,
+            100,
+            1.0,
+            0.5,
+            100 / 3000,
+        ),
     ]
     results.save(tmp_path)
     md_path, html_path = write_report(tmp_path)
@@ -500,9 +543,11 @@ def test_offline_evaluation_in_the_report(tmp_path: Path) -> None:
     from collage.experiment.results import OfflineRecord
 
     res = RunResults("offline", "", {}, {}, ["door-lock"], ["bc", "visual"], [0])
-    res.offline = [OfflineRecord("door-lock", m, 0, f, -4.0 + (m == "visual") + f / 10,
-                                 -20.0, 0.5, 0.6, 30)
-                   for m in ("bc", "visual") for f in range(3)]
+    res.offline = [
+        OfflineRecord("door-lock", m, 0, f, -4.0 + (m == "visual") + f / 10, -20.0, 0.5, 0.6, 30)
+        for m in ("bc", "visual")
+        for f in range(3)
+    ]
     res.save(tmp_path)
     md_path, html_path = write_report(tmp_path)
     md, page = md_path.read_text(), html_path.read_text()
@@ -515,7 +560,8 @@ def test_offline_evaluation_in_the_report(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("text", ["[]", "null", "[1, 2]", '{"evaluations": [1]}'])
 def test_report_of_a_results_json_that_is_not_an_object(
-        tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     from collage.cli import main
 
     (tmp_path / "results.json").write_text(text)

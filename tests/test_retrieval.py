@@ -278,8 +278,9 @@ def test_retrieved_set_windows_and_provenance(tmp_path) -> None:  # type: ignore
     np.testing.assert_array_equal(ep.actions[:, 0], [0, 0, 1, 2, 3, 4, 5, 5])
     np.testing.assert_array_equal(ep.cameras["front"].rgb[:, 0, 0, 0], [0, 0, 1, 2, 3, 4, 5, 5])
     # Where it came from, and what the source episode held (its content fingerprint).
-    assert ep.provenance == Provenance("prior.hdf5", "b", "drawer-open", 1, 4,
-                                       fingerprint=episode_fingerprint(prior[1]))
+    assert ep.provenance == Provenance(
+        "prior.hdf5", "b", "drawer-open", 1, 4, fingerprint=episode_fingerprint(prior[1])
+    )
     assert ep.attrs["modality"] == "visual" and ep.attrs["cost"] == 0.5
     bad = dataclasses.replace(match, episode_key="zzz")
     with pytest.raises(UserError, match="no episode"):

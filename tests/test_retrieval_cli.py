@@ -159,26 +159,45 @@ def test_retrieve_option_mistakes_fail_before_any_work(
     cache = tmp_path / "cache"
     blocker = tmp_path / "afile"
     blocker.write_text("x")
-    common = ["retrieve", "--prior", str(files["prior"]), "--target", str(files["target"]),
-              "--cache", str(cache), "--quiet"]
+    common = [
+        "retrieve",
+        "--prior",
+        str(files["prior"]),
+        "--target",
+        str(files["target"]),
+        "--cache",
+        str(cache),
+        "--quiet",
+    ]
     out = ["--out", str(tmp_path / "m.parquet")]
     cases = [
         (["--modality", "language", *out], "needs --budget"),
-        (["--modality", "language", "--budget", "10", "--language-threshold", "5", *out],
-         "language_threshold: must be <= 1.0, got 5.0"),
-        (["--modality", "visual", "--state-fraction", "0", *out],
-         "state_fraction: must be > 0.0, got 0.0"),
-        (["--modality", "language", "--budget-from", str(blocker), *out],
-         "not a parquet matches table"),
+        (
+            ["--modality", "language", "--budget", "10", "--language-threshold", "5", *out],
+            "language_threshold: must be <= 1.0, got 5.0",
+        ),
+        (
+            ["--modality", "visual", "--state-fraction", "0", *out],
+            "state_fraction: must be > 0.0, got 0.0",
+        ),
+        (
+            ["--modality", "language", "--budget-from", str(blocker), *out],
+            "not a parquet matches table",
+        ),
         (["--modality", "visual", "--out", str(blocker / "m.parquet")], "afile is a file"),
-        (["--modality", "visual", *out, "--retrieved", str(blocker / "r.hdf5")],
-         "afile is a file"),
-        (["--modality", "visual", *out, "--device", "tpu"],
-         "--device: must be 'cpu' or 'cuda[:N]', got 'tpu'"),
+        (["--modality", "visual", *out, "--retrieved", str(blocker / "r.hdf5")], "afile is a file"),
+        (
+            ["--modality", "visual", *out, "--device", "tpu"],
+            "--device: must be 'cpu' or 'cuda[:N]', got 'tpu'",
+        ),
     ]
     if not __import__("torch").cuda.is_available():
-        cases.append((["--modality", "visual", *out, "--device", "cuda"],
-                      "--device: 'cuda' but no CUDA device is visible here"))
+        cases.append(
+            (
+                ["--modality", "visual", *out, "--device", "cuda"],
+                "--device: 'cuda' but no CUDA device is visible here",
+            )
+        )
     for extra, message in cases:
         assert main([*common, *extra]) == 2, extra
         err = capsys.readouterr().err
@@ -190,8 +209,21 @@ def test_retrieve_option_mistakes_fail_before_any_work(
 def test_bench_tiny_prior_and_missing_workdir(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    small = ["bench", "sdtw", "--episodes", "2", "--mean-len", "40", "--query-len", "5",
-             "--dim", "4", "--queries", "1", "--quiet"]
+    small = [
+        "bench",
+        "sdtw",
+        "--episodes",
+        "2",
+        "--mean-len",
+        "40",
+        "--query-len",
+        "5",
+        "--dim",
+        "4",
+        "--queries",
+        "1",
+        "--quiet",
+    ]
     assert main([*small, "--json"]) == 0  # under 500 prior frames: the warm-up fits the prior
     assert json.loads(capsys.readouterr().out)["topk_equal"] is True
     assert main([*small, "--workdir", str(tmp_path / "nope")]) == 2
@@ -208,15 +240,28 @@ def test_bench_on_a_real_embedding_store(
     enc = get_encoder("visual", image_size=32)
     fe = embed_dataset(ds, enc, tmp_path / "cache", progress=False)
     store = str(store_dir(tmp_path / "cache", ds, enc))
-    base = ["bench", "sdtw", "--prior", store, "--query-len", "5", "--queries", "3", "--k", "2",
-            "--quiet"]
+    base = [
+        "bench",
+        "sdtw",
+        "--prior",
+        store,
+        "--query-len",
+        "5",
+        "--queries",
+        "3",
+        "--k",
+        "2",
+        "--quiet",
+    ]
     assert main([*base, "--query-store", store, "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["topk_equal"] is True
     assert (r["episodes"], r["frames"], r["dim"]) == (6, len(fe.vectors), fe.vectors.shape[1])
     cases = [
-        (["bench", "sdtw", "--prior", str(tmp_path / "nope"), "--quiet"],
-         "not a completed embedding store"),
+        (
+            ["bench", "sdtw", "--prior", str(tmp_path / "nope"), "--quiet"],
+            "not a completed embedding store",
+        ),
         ([*base, "--iid"], "--iid: the synthetic prior's option"),
         ([*base, "--query-len", "40"], "no episode of the query store has 48 frames"),
         (["bench", "sdtw", "--query-store", store], "--query-store: only with --prior"),
@@ -229,8 +274,20 @@ def test_bench_on_a_real_embedding_store(
 
 def test_retrieve_random_windows(files: dict[str, Path]) -> None:
     root = files["root"]
-    common = ["retrieve", "--prior", str(files["prior"]), "--target", str(files["target"]),
-              "--cache", str(root / "cache"), "--quiet", "--modality", "random", "--k", "6"]
+    common = [
+        "retrieve",
+        "--prior",
+        str(files["prior"]),
+        "--target",
+        str(files["target"]),
+        "--cache",
+        str(root / "cache"),
+        "--quiet",
+        "--modality",
+        "random",
+        "--k",
+        "6",
+    ]
     out, again = root / "random.parquet", root / "random-again.parquet"
     assert main([*common, "--out", str(out), "--retrieved", str(root / "random.hdf5")]) == 0
     assert main([*common, "--out", str(again)]) == 0

@@ -58,12 +58,14 @@ env = "none"
 def rgb_only(tmp_path: Path) -> Path:
     """A prior and a target with RGB and instructions but no depth or masks (like Bridge,
     DROID or the official LIBERO files)."""
-    write_robomimic(tmp_path / "prior.hdf5",
-                    [make_episode(i, t=12, rich=False, instruction=f"task {i % 2}")
-                     for i in range(4)])
-    write_robomimic(tmp_path / "target.hdf5",
-                    [make_episode(10 + i, t=12, rich=False, instruction="task 0")
-                     for i in range(2)])
+    write_robomimic(
+        tmp_path / "prior.hdf5",
+        [make_episode(i, t=12, rich=False, instruction=f"task {i % 2}") for i in range(4)],
+    )
+    write_robomimic(
+        tmp_path / "target.hdf5",
+        [make_episode(10 + i, t=12, rich=False, instruction="task 0") for i in range(2)],
+    )
     return tmp_path
 
 
@@ -104,11 +106,13 @@ def test_fused_modalities_are_checked_against_the_data(
 def test_collage_runs_on_the_modalities_the_data_has(
     rgb_only: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    cfg = _config(rgb_only, '["visual", "collage", "collage-fallback"]',
-                  'fuse = ["visual", "language"]')
+    cfg = _config(
+        rgb_only, '["visual", "collage", "collage-fallback"]', 'fuse = ["visual", "language"]'
+    )
     no_folds = ["--set", "eval.offline=false"]  # one reference per modality, one training
-    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--no-report",
-                 *no_folds]) == 0
+    assert (
+        main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--no-report", *no_folds]) == 0
+    )
     import json
 
     from collage.experiment.results import RunResults
@@ -121,8 +125,10 @@ def test_collage_runs_on_the_modalities_the_data_has(
     for w in weights.values():
         assert sum(w.weights.values()) == pytest.approx(1.0)
     # the two share the modalities' reference policies (one stage each)
-    refs = [json.loads(p.read_text())["params"]["modality"]
-            for p in (rgb_only / "run" / "cache" / "reference").glob("*/_stage.json")]
+    refs = [
+        json.loads(p.read_text())["params"]["modality"]
+        for p in (rgb_only / "run" / "cache" / "reference").glob("*/_stage.json")
+    ]
     assert sorted(refs) == ["language", "target", "visual"]
     trained = sorted((rgb_only / "run" / "cache" / "train").glob("*/policy/policy.json"))
     assert len(trained) == 3
@@ -130,8 +136,15 @@ def test_collage_runs_on_the_modalities_the_data_has(
     assert ["visual", "language", "target"] in groups
     # the run folder belongs to this configuration: another one is refused
     capsys.readouterr()
-    other = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "retrieval.k=3",
-             *no_folds]
+    other = [
+        "run",
+        str(cfg),
+        "--run-dir",
+        str(rgb_only / "run"),
+        "--set",
+        "retrieval.k=3",
+        *no_folds,
+    ]
     assert main(other) == 2
     assert "different configuration" in _one_line_error(capsys)
 
@@ -182,9 +195,10 @@ def test_encoder_defaults_and_revisions_are_part_of_the_keys(
     assert embed_keys() != plain
 
 
-@pytest.mark.parametrize("text", ["{\"run\": {", "[]", "null"])
+@pytest.mark.parametrize("text", ['{"run": {', "[]", "null"])
 def test_a_damaged_config_json_in_the_run_folder_is_one_line(
-        rgb_only: Path, text: str, capsys: pytest.CaptureFixture[str]) -> None:
+    rgb_only: Path, text: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     cfg = _config(rgb_only, '["bc"]')
     run = rgb_only / "run"
     run.mkdir()
@@ -194,10 +208,9 @@ def test_a_damaged_config_json_in_the_run_folder_is_one_line(
     assert f"{run}: config.json is damaged" in err and "different configuration" not in err
 
 
-
 def test_a_dead_raylet_mid_stage_is_one_line_and_exit_1(
-        rgb_only: Path, monkeypatch: pytest.MonkeyPatch,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    rgb_only: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The translation of Ray's errors when the cluster goes (a raylet killed mid-stage
     raises LocalRayletDiedError from ray.wait): one line, exit 1, how to resume."""
     ray = pytest.importorskip("ray", reason="the ray extra is not installed")
@@ -214,26 +227,30 @@ def test_a_dead_raylet_mid_stage_is_one_line_and_exit_1(
             self._lost = executors.ray_cluster_lost(ray)
             self.capacity = executors.Capacity(4.0, 0.0, 0.0)
             self._remote = SimpleNamespace(
-                options=lambda **_: SimpleNamespace(remote=lambda task: object()))
+                options=lambda **_: SimpleNamespace(remote=lambda task: object())
+            )
             self._refs = {}
             self._where = {}
 
     monkeypatch.setattr("collage.experiment.runner.make_backend", lambda *a, **k: DeadCluster())
     cfg = _config(rgb_only, '["bc"]', 'executor = "ray"').read_text()
     (rgb_only / "exp.toml").write_text(cfg.replace('executor = "inline"\n', ""))
-    assert main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"),
-                 "--no-report"]) == 1
+    assert (
+        main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"), "--no-report"])
+        == 1
+    )
     err = capsys.readouterr().err
     last = err.strip().splitlines()[-1]
     assert "Traceback" not in err and "started" in err.splitlines()[0], err  # mid-run
-    assert last.startswith("collage: error: the Ray cluster was lost mid-run "
-                           "(LocalRayletDiedError"), err
+    assert last.startswith(
+        "collage: error: the Ray cluster was lost mid-run (LocalRayletDiedError"
+    ), err
     assert last.endswith("rerun the same command to resume")
 
 
 def test_an_unreachable_ray_address_is_our_one_line_only(
-        rgb_only: Path, monkeypatch: pytest.MonkeyPatch,
-        capfd: pytest.CaptureFixture[str]) -> None:
+    rgb_only: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
+) -> None:
     """Ray's own retry warnings (written by its C++ core straight to fd 2) stay out."""
     import os
 
@@ -247,8 +264,10 @@ def test_an_unreachable_ray_address_is_our_one_line_only(
     monkeypatch.setattr(ray, "init", unreachable)
     cfg = _config(rgb_only, '["bc"]', 'ray_address = "192.0.2.1:6379"').read_text()
     (rgb_only / "exp.toml").write_text(cfg.replace('executor = "inline"', 'executor = "ray"'))
-    assert main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"),
-                 "--no-report"]) == 2
+    assert (
+        main(["run", str(rgb_only / "exp.toml"), "--run-dir", str(rgb_only / "run"), "--no-report"])
+        == 2
+    )
     err = capfd.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err and "GCS" not in err, err
     assert "[run].ray_address '192.0.2.1:6379': no Ray cluster to connect to" in err
@@ -258,10 +277,13 @@ def test_an_unreachable_ray_address_is_our_one_line_only(
 
 
 def test_a_prior_of_one_frame_episodes_is_refused_before_work(
-        rgb_only: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    write_robomimic(rgb_only / "prior.hdf5",
-                    [make_episode(i, t=1, rich=False, instruction="task 0") for i in range(4)],
-                    overwrite=True)
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    write_robomimic(
+        rgb_only / "prior.hdf5",
+        [make_episode(i, t=1, rich=False, instruction="task 0") for i in range(4)],
+        overwrite=True,
+    )
     cfg = _config(rgb_only, '["visual"]')
     assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 2
     err = _one_line_error(capsys)
@@ -269,22 +291,26 @@ def test_a_prior_of_one_frame_episodes_is_refused_before_work(
     assert "[segment].min_length = 20" in err and "retrieved.hdf5" not in err
     # The symmetric step pattern matches any episode with a frame.
     symmetric = '--set=retrieval.pattern="symmetric"'
-    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), symmetric,
-                 "--dry-run"]) == 0
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), symmetric, "--dry-run"]) == 0
 
 
 def test_a_target_of_one_frame_demos_is_warned_of(
-        rgb_only: Path, caplog: pytest.LogCaptureFixture) -> None:
+    rgb_only: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     import logging
 
-    write_robomimic(rgb_only / "target.hdf5",
-                    [make_episode(10 + i, t=1, rich=False, instruction="task 0")
-                     for i in range(2)], overwrite=True)
+    write_robomimic(
+        rgb_only / "target.hdf5",
+        [make_episode(10 + i, t=1, rich=False, instruction="task 0") for i in range(2)],
+        overwrite=True,
+    )
     cfg = _config(rgb_only, '["bc"]')
     with caplog.at_level(logging.WARNING):
         assert main(["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]) == 0
-    assert "[data].targets[0]: target.hdf5: 2 of 2 demos have fewer than 2 frames " \
-           "(episode 'ep10': 1)" in caplog.text
+    assert (
+        "[data].targets[0]: target.hdf5: 2 of 2 demos have fewer than 2 frames "
+        "(episode 'ep10': 1)" in caplog.text
+    )
 
 
 def _two_cameras(path: Path, first: int, names: tuple[str, ...]) -> None:
@@ -299,8 +325,8 @@ def _two_cameras(path: Path, first: int, names: tuple[str, ...]) -> None:
 
 
 def test_the_cameras_a_modality_averages_are_compared_before_work(
-        rgb_only: Path, caplog: pytest.LogCaptureFixture,
-        capsys: pytest.CaptureFixture[str]) -> None:
+    rgb_only: Path, caplog: pytest.LogCaptureFixture, capsys: pytest.CaptureFixture[str]
+) -> None:
     import logging
 
     _two_cameras(rgb_only / "target.hdf5", 10, ("agentview", "wrist"))
@@ -309,12 +335,18 @@ def test_the_cameras_a_modality_averages_are_compared_before_work(
     run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
     with caplog.at_level(logging.WARNING):
         assert main(run) == 0
-    assert "the visual modality averages different cameras in the prior and the targets " \
-           "(prior.hdf5: agentview, front; target.hdf5: agentview, wrist)" in caplog.text
+    assert (
+        "the visual modality averages different cameras in the prior and the targets "
+        "(prior.hdf5: agentview, front; target.hdf5: agentview, wrist)" in caplog.text
+    )
     assert main([*run, '--set=features.visual.cameras=["agentview", "wrist"]']) == 2
     err = _one_line_error(capsys)
-    assert f"[features.visual].cameras: {rgb_only / 'prior.hdf5'} (in [data].prior[0]): " \
-           "episode 'ep0' has no camera 'wrist'" in err and "(has: agentview, front)" in err
+    assert (
+        f"[features.visual].cameras: {rgb_only / 'prior.hdf5'} (in [data].prior[0]): "
+        "episode 'ep0' has no camera 'wrist'"
+        in err
+        and "(has: agentview, front)" in err
+    )
 
 
 def _dry_rows(run: list[str], capsys: pytest.CaptureFixture[str], *sets: str) -> list[list[str]]:
@@ -331,8 +363,10 @@ def test_a_cuda_device_that_is_not_here_stops_the_config_check(
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     cfg = _config(rgb_only, '["visual"]')
     run = ["run", str(cfg), "--run-dir", str(rgb_only / "run")]
-    for extra, key in [("run.device='cuda'", "[run].device"),
-                       ("features.visual.device='cuda:0'", "[features.visual].device")]:
+    for extra, key in [
+        ("run.device='cuda'", "[run].device"),
+        ("features.visual.device='cuda:0'", "[features.visual].device"),
+    ]:
         for dry in ([], ["--dry-run"]):
             assert main([*run, "--set", extra, *dry]) == 2, extra
             err = _one_line_error(capsys)
@@ -353,8 +387,7 @@ def test_devices_reach_the_keys_and_the_gpus_of_the_plan(
     # The plan is only shown, never run: a CUDA device may be pretended for it.
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
-    cfg = _config(rgb_only, '["motion", "language", "collage"]',
-                  'fuse = ["motion", "language"]')
+    cfg = _config(rgb_only, '["motion", "language", "collage"]', 'fuse = ["motion", "language"]')
     run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
 
     def by_stage(rows: list[list[str]]) -> dict[tuple[str, str], tuple[str, float]]:
@@ -366,7 +399,8 @@ def test_devices_reach_the_keys_and_the_gpus_of_the_plan(
     assert all(g == 0 for _, g in cpu.values())
     for (kind, label), (key, gpus) in gpu.items():
         on_gpu = kind in ("fit", "embed", "reference", "train", "score") or (
-            kind == "retrieve" and not label.endswith("language"))  # S-DTW sets only
+            kind == "retrieve" and not label.endswith("language")
+        )  # S-DTW sets only
         assert gpus == (1.0 if on_gpu else 0.0), (kind, label)
         # GPU floats differ from the CPU's: every stage computed on one has its own key
         # (and so does everything downstream); data, folds and segments do not depend on it.

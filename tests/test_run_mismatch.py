@@ -21,21 +21,26 @@ from test_data_robomimic import make_episode
 from test_run_cli import TINY
 
 
-def _episode(i: int, *, action_dim: int = 7, joints: int = 7, size: int = 8,
-             instruction: str = "task 0") -> Episode:
+def _episode(
+    i: int, *, action_dim: int = 7, joints: int = 7, size: int = 8, instruction: str = "task 0"
+) -> Episode:
     ep = make_episode(i, t=12, rich=False, instruction=instruction)
     rng = np.random.default_rng(100 + i)
     rgb = rng.integers(0, 256, (12, size, size + 2, 3), dtype=np.uint8)
     return dataclasses.replace(
-        ep, actions=rng.standard_normal((12, action_dim)).astype(np.float32),
+        ep,
+        actions=rng.standard_normal((12, action_dim)).astype(np.float32),
         low_dim={"joint_pos": rng.standard_normal((12, joints)).astype(np.float32)},
-        cameras={"agentview": Camera(rgb=rgb)})
+        cameras={"agentview": Camera(rgb=rgb)},
+    )
 
 
-def _folder(tmp: Path, methods: str, prior: dict, target: dict | None = None,
-            model_extra: str = "") -> list[str]:
-    write_robomimic(tmp / "prior.hdf5", [_episode(i, **prior, instruction=f"task {i % 2}")
-                                         for i in range(4)])
+def _folder(
+    tmp: Path, methods: str, prior: dict, target: dict | None = None, model_extra: str = ""
+) -> list[str]:
+    write_robomimic(
+        tmp / "prior.hdf5", [_episode(i, **prior, instruction=f"task {i % 2}") for i in range(4)]
+    )
     write_robomimic(tmp / "target.hdf5", [_episode(10 + i, **(target or {})) for i in range(2)])
     text = TINY.format(methods=methods, run_extra="")
     text = text.replace('obs_keys = ["joint_pos"]', f'obs_keys = ["joint_pos"]\n{model_extra}')
@@ -51,7 +56,8 @@ def _error(capsys: pytest.CaptureFixture[str]) -> str:
 
 
 def test_a_34d_action_prior_with_a_7d_target_fails_at_validation(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     argv = _folder(tmp_path, '["bc", "visual"]', {"action_dim": 34})
     assert main(argv) == 2
     line = _error(capsys)
@@ -60,22 +66,28 @@ def test_a_34d_action_prior_with_a_7d_target_fails_at_validation(
     assert not (tmp_path / "run").exists()  # before any stage, before the run folder
 
 
-def test_policy_keys_and_cameras_are_compared(tmp_path: Path,
-                                              capsys: pytest.CaptureFixture[str]) -> None:
-    argv = _folder(tmp_path, '["visual"]', {"joints": 9, "size": 16},
-                   model_extra='cameras = ["agentview"]')
+def test_policy_keys_and_cameras_are_compared(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = _folder(
+        tmp_path, '["visual"]', {"joints": 9, "size": 16}, model_extra='cameras = ["agentview"]'
+    )
     assert main(argv) == 2
     line = _error(capsys)
     assert "obs key 'joint_pos' is 9-d vs 7-d" in line
     assert "camera 'agentview' is 16x18 vs 8x10" in line
 
 
-def test_what_the_methods_tolerate_is_a_warning(tmp_path: Path,
-                                                capsys: pytest.CaptureFixture[str],
-                                                caplog: pytest.LogCaptureFixture) -> None:
+def test_what_the_methods_tolerate_is_a_warning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
     # Frames of another size, resized to one by image_size: training reads both.
-    argv = _folder(tmp_path / "a", '["visual"]', {"size": 16},
-                   model_extra='cameras = ["agentview"]\nimage_size = 8')
+    argv = _folder(
+        tmp_path / "a",
+        '["visual"]',
+        {"size": 16},
+        model_extra='cameras = ["agentview"]\nimage_size = 8',
+    )
     with caplog.at_level(logging.WARNING):
         assert main(argv) == 0
     assert "camera 'agentview' is 16x18 vs 8x10 (both resized to 8x8)" in caplog.text
@@ -102,22 +114,29 @@ def test_fps_where_the_format_records_it(tmp_path: Path) -> None:
     assert _mismatches(open_dataset(h5), open_dataset(h5), ["joint_pos"], [], 0) == ([], [])
 
 
-def test_absent_files_stop_the_run_before_any_stage(tmp_path: Path,
-                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_absent_files_stop_the_run_before_any_stage(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     prior, target = make_v21(tmp_path / "prior"), make_v21(tmp_path / "target")
     # Another target: its actions are not copies of the prior's.
     for f in (target / "data/chunk-000").glob("*.parquet"):
         t = pq.read_table(f)
         acts = np.asarray(t.column("action").to_pylist(), np.float32) + 7
-        pq.write_table(t.set_column(t.column_names.index("action"), "action",
-                                    pa.array(acts.tolist())), f)
+        pq.write_table(
+            t.set_column(t.column_names.index("action"), "action", pa.array(acts.tolist())), f
+        )
     (prior / "videos/chunk-000/observation.images.top/episode_000001.mp4").unlink()
     text = TINY.format(methods='["visual"]', run_extra="")
-    text = (text.replace('"prior.hdf5"', f'"{prior}"').replace('"target.hdf5"', f'"{target}"')
-            .replace('obs_keys = ["joint_pos"]', 'obs_keys = ["state"]'))
+    text = (
+        text.replace('"prior.hdf5"', f'"{prior}"')
+        .replace('"target.hdf5"', f'"{target}"')
+        .replace('obs_keys = ["joint_pos"]', 'obs_keys = ["state"]')
+    )
     (tmp_path / "exp.toml").write_text(text)
-    assert main(["run", str(tmp_path / "exp.toml"), "--run-dir", str(tmp_path / "run"),
-                 "--dry-run"]) == 2
+    assert (
+        main(["run", str(tmp_path / "exp.toml"), "--run-dir", str(tmp_path / "run"), "--dry-run"])
+        == 2
+    )
     line = _error(capsys)
     assert "1 file(s) absent for 1 episode(s): videos/chunk-000/observation.images.top/" in line
     assert "[data].cameras" in line and not (tmp_path / "run").exists()

@@ -238,9 +238,13 @@ def test_blocks_side_by_side_give_the_one_thread_result(pattern: str) -> None:
     g = x @ y.T
     xx = np.einsum("ij,ij->i", x, x).astype(np.float32)
     args = (
-        g, xx, kernels.SERIAL.sqnorms(y).astype(np.float32),
-        np.array([0], dtype=np.int64), np.array([len(x)], dtype=np.int64),
-        offsets[:10].astype(np.int64), offsets[1:11].astype(np.int64),
+        g,
+        xx,
+        kernels.SERIAL.sqnorms(y).astype(np.float32),
+        np.array([0], dtype=np.int64),
+        np.array([len(x)], dtype=np.int64),
+        offsets[:10].astype(np.int64),
+        offsets[1:11].astype(np.int64),
     )
     assert np.array_equal(kernels.SERIAL.sqnorms(y), kernels.PARALLEL.sqnorms(y))
     for a, b in zip(
@@ -278,12 +282,15 @@ def test_error_radius_bounds_the_float32_path(pattern: str, kind: str) -> None:
     costs, y_max, low = _scan([q], vectors, offsets, params, EngineOptions(progress=False))
     ok = np.isfinite(costs[0])
     lengths = np.diff(offsets)[ok]
-    r = error_radius(q, y_max[ok], _path_len(params, len(q), lengths), costs[0][ok], params,
-                     low[0][ok])
+    r = error_radius(
+        q, y_max[ok], _path_len(params, len(q), lengths), costs[0][ok], params, low[0][ok]
+    )
     loose = error_radius(q, y_max[ok], _path_len(params, len(q), lengths), costs[0][ok], params)
     assert (r <= loose).all() and (r > 0).all()
-    exact = [sdtw_pair(q, vectors[offsets[e] : offsets[e + 1]], params).cost  # type: ignore[union-attr]
-             for e in np.flatnonzero(ok)]
+    exact = [
+        sdtw_pair(q, vectors[offsets[e] : offsets[e + 1]], params).cost  # type: ignore[union-attr]
+        for e in np.flatnonzero(ok)
+    ]
     assert (np.abs(costs[0][ok] - np.array(exact)) <= r).all()
 
 
@@ -303,8 +310,11 @@ def test_pruned_exact_ties_at_rank_k(pattern: str, caplog: pytest.LogCaptureFixt
     opts = EngineOptions(progress=False, prune_dims=4)
     with caplog.at_level("DEBUG", logger="collage.retrieval.engine"):
         assert _as_tuples(search(queries, vectors, offsets, 5, params, opts)) == ref
-    rescored = [int(r.getMessage().split(", ")[-1].split()[0]) for r in caplog.records
-                if r.getMessage().startswith("pruned")]
+    rescored = [
+        int(r.getMessage().split(", ")[-1].split()[0])
+        for r in caplog.records
+        if r.getMessage().startswith("pruned")
+    ]
     assert rescored and rescored[0] < 5 + max(16, 5)
 
 
@@ -315,8 +325,7 @@ def test_torch_path_equals_reference(pattern: str, device: str) -> None:
     vectors, offsets = _prior(rng, 40, 16)
     queries = [vectors[offsets[3] + 2 : offsets[3] + 8].copy(), vectors[:4] * 0.5]
     params = SDTWParams(pattern)  # type: ignore[arg-type]
-    opts = EngineOptions(backend="torch", device=device, progress=False,
-                         block_bytes=16 * 4 * 100)
+    opts = EngineOptions(backend="torch", device=device, progress=False, block_bytes=16 * 4 * 100)
     ref = _reference(queries, vectors, offsets, 5, params)
     assert _as_tuples(search(queries, vectors, offsets, 5, params, opts)) == ref
 

@@ -46,8 +46,10 @@ WAIT = 60.0  # seconds: the bound on every wait below
 @pytest.fixture(scope="module")
 def episodes() -> Dataset:
     return Dataset(
-        [reach_episode(f"demo_{i}", 10 + i, t=9, camera=True, instruction=instr)
-         for i, instr in enumerate(INSTRUCTIONS)],
+        [
+            reach_episode(f"demo_{i}", 10 + i, t=9, camera=True, instruction=instr)
+            for i, instr in enumerate(INSTRUCTIONS)
+        ],
         path="synthetic",
     )
 
@@ -55,8 +57,15 @@ def episodes() -> Dataset:
 @pytest.fixture(scope="module")
 def policy_path(tmp_path_factory: pytest.TempPathFactory, episodes: Dataset) -> Path:
     model = model_profile(
-        "cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1, lowdim_hidden=32,
-        resnet_width=16, cameras=("front",), obs_keys=("state", "ee_pos"), image_size=16,
+        "cpu",
+        text_dim=TEXT_DIM,
+        embed_dim=32,
+        num_layers=1,
+        lowdim_hidden=32,
+        resnet_width=16,
+        cameras=("front",),
+        obs_keys=("state", "ee_pos"),
+        image_size=16,
     )
     run = RunConfig(
         out=str(tmp_path_factory.mktemp("serve") / "run"),
@@ -66,8 +75,9 @@ def policy_path(tmp_path_factory: pytest.TempPathFactory, episodes: Dataset) -> 
         train=TrainConfig(steps=3, batch_size=4, log_every=1, checkpoint_every=100),
     )
     # No text encoder named: an unseen prompt is an error, never a model download.
-    return train_final(run, episodes, text_encoder=hash_text_encoder, text_encoder_name="",
-                       progress=False)
+    return train_final(
+        run, episodes, text_encoder=hash_text_encoder, text_encoder_name="", progress=False
+    )
 
 
 @pytest.fixture(scope="module")
@@ -83,8 +93,11 @@ def server(policy_path: Path) -> Any:
 
 
 def _obs(ep: Any, t: int) -> dict[str, np.ndarray]:
-    return {"state": ep.low_dim["state"][t], "ee_pos": ep.ee_pos[t],
-            "image/front": ep.cameras["front"].rgb[t]}
+    return {
+        "state": ep.low_dim["state"][t],
+        "ee_pos": ep.ee_pos[t],
+        "image/front": ep.cameras["front"].rgb[t],
+    }
 
 
 def _client(port: int) -> PolicyClient:
@@ -95,8 +108,13 @@ def _client(port: int) -> PolicyClient:
 
 
 def test_wire_format_round_trips_and_is_openpis_layout() -> None:
-    msg = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.int64(7),
-           "img": np.zeros((2, 2, 3), np.uint8), "f": np.asfortranarray(np.eye(2)), "s": "x"}
+    msg = {
+        "a": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "b": np.int64(7),
+        "img": np.zeros((2, 2, 3), np.uint8),
+        "f": np.asfortranarray(np.eye(2)),
+        "s": "x",
+    }
     back = unpackb(packb(msg))
     for k in ("a", "img", "f"):
         np.testing.assert_array_equal(back[k], msg[k])
@@ -104,21 +122,40 @@ def test_wire_format_round_trips_and_is_openpis_layout() -> None:
     assert back["b"] == 7 and back["b"].dtype == np.int64 and back["s"] == "x"
     # openpi_client.msgpack_numpy's map, byte for byte in its keys.
     raw = msgpack.unpackb(packb(np.ones(2, "<f4")))
-    assert raw == {b"__ndarray__": True, b"data": np.ones(2, "<f4").tobytes(),
-                   b"dtype": "<f4", b"shape": [2]}
+    assert raw == {
+        b"__ndarray__": True,
+        b"data": np.ones(2, "<f4").tobytes(),
+        b"dtype": "<f4",
+        b"shape": [2],
+    }
 
 
-@pytest.mark.parametrize(("frame", "why"), [
-    (b"\xc1", "not a msgpack message"),
-    (msgpack.packb({b"__ndarray__": True, b"data": b"abc", b"dtype": "<f4", b"shape": [2]}),
-     "needs 8 bytes, the frame holds 3"),
-    (msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}),
-     "not allowed"),
-    (msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [-1]}),
-     "shape must be a list of sizes"),
-    (msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "nonsense", b"shape": [0]}),
-     "unknown array dtype"),
-])
+@pytest.mark.parametrize(
+    ("frame", "why"),
+    [
+        (b"\xc1", "not a msgpack message"),
+        (
+            msgpack.packb({b"__ndarray__": True, b"data": b"abc", b"dtype": "<f4", b"shape": [2]}),
+            "needs 8 bytes, the frame holds 3",
+        ),
+        (
+            msgpack.packb(
+                {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}
+            ),
+            "not allowed",
+        ),
+        (
+            msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [-1]}),
+            "shape must be a list of sizes",
+        ),
+        (
+            msgpack.packb(
+                {b"__ndarray__": True, b"data": b"", b"dtype": "nonsense", b"shape": [0]}
+            ),
+            "unknown array dtype",
+        ),
+    ],
+)
 def test_malformed_frames_are_protocol_errors(frame: bytes, why: str) -> None:
     with pytest.raises(ProtocolError, match=why):
         unpackb(frame)
@@ -127,14 +164,22 @@ def test_malformed_frames_are_protocol_errors(frame: bytes, why: str) -> None:
 
 
 def test_observation_spec_names_key_expected_and_got() -> None:
-    interface = {"observation_keys": ["state", "ee_pos"],
-                 "observation": {"state": {"shape": [4], "dtype": "float32"},
-                                 "ee_pos": {"shape": [3], "dtype": "float32"}},
-                 "cameras": {"front": {"shape": None, "dtype": "uint8"}}}
+    interface = {
+        "observation_keys": ["state", "ee_pos"],
+        "observation": {
+            "state": {"shape": [4], "dtype": "float32"},
+            "ee_pos": {"shape": [3], "dtype": "float32"},
+        },
+        "cameras": {"front": {"shape": None, "dtype": "uint8"}},
+    }
     spec = ObservationSpec(("state", "ee_pos"), 7, ("front",), interface)
     assert spec.widths == {"state": 4, "ee_pos": 3}
-    good = {"state": np.zeros(4, np.float32), "ee_pos": [0.0, 0.0, 0.0],
-            "image/front": np.zeros((8, 8, 3), np.uint8), "prompt": "x"}
+    good = {
+        "state": np.zeros(4, np.float32),
+        "ee_pos": [0.0, 0.0, 0.0],
+        "image/front": np.zeros((8, 8, 3), np.uint8),
+        "prompt": "x",
+    }
     assert set(spec.check(good)) == {"state", "ee_pos", "image/front"}
     cases = [
         ({"state": np.zeros(4)}, "missing 'ee_pos', 'image/front'"),
@@ -142,8 +187,10 @@ def test_observation_spec_names_key_expected_and_got() -> None:
         ({**good, "ee_pos": np.zeros((1, 3))}, r"\['ee_pos'\]: expected shape \(3,\)"),
         ({**good, "ee_pos": "abc"}, r"\['ee_pos'\]: expected numbers .*got dtype <U3"),
         ({**good, "state": np.full(4, np.nan)}, r"\['state'\]: holds NaN"),
-        ({**good, "image/front": np.zeros((8, 8, 3), np.float32)},
-         r"\['image/front'\]: expected a uint8 image \(H, W, 3\), got float32"),
+        (
+            {**good, "image/front": np.zeros((8, 8, 3), np.float32)},
+            r"\['image/front'\]: expected a uint8 image \(H, W, 3\), got float32",
+        ),
         ({**good, "image/front": np.zeros((8, 8), np.uint8)}, r"got \(8, 8\)"),
         ([1, 2], "must be a map of names to arrays, got list"),
     ]
@@ -151,8 +198,7 @@ def test_observation_spec_names_key_expected_and_got() -> None:
         with pytest.raises(BadObservation, match=why):
             spec.check(obs)
     # without per-key shapes (an old checkpoint) the widths are checked by their sum
-    loose = ObservationSpec(("state", "ee_pos"), 7, ("front",),
-                            {**interface, "observation": {}})
+    loose = ObservationSpec(("state", "ee_pos"), 7, ("front",), {**interface, "observation": {}})
     with pytest.raises(BadObservation, match=r"hold 6 numbers, the policy reads 7"):
         loose.check({**good, "ee_pos": np.zeros(2)})
     bigger = {**good, "image/front": np.zeros((9, 9, 3), np.uint8)}
@@ -172,8 +218,10 @@ def test_served_actions_metadata_history_and_reset_match_in_process(
         assert meta["server"] == "collage" and meta["protocol"] == "openpi-websocket"
         assert meta["obs_keys"] == ["state", "ee_pos"] and meta["image_keys"] == ["image/front"]
         # the checkpoint's interface: per-key shapes and the camera's resolution
-        assert meta["observation"] == {"state": {"shape": [4], "dtype": "float32"},
-                                       "ee_pos": {"shape": [3], "dtype": "float32"}}
+        assert meta["observation"] == {
+            "state": {"shape": [4], "dtype": "float32"},
+            "ee_pos": {"shape": [3], "dtype": "float32"},
+        }
         assert meta["cameras"]["front"]["shape"] == [16, 16, 3]
         assert (meta["frame_stack"], meta["action_chunk"], meta["action_dim"]) == (5, 5, 2)
         assert meta["lowdim_dim"] == 7 and meta["instructions"] == sorted(INSTRUCTIONS)
@@ -210,8 +258,10 @@ def test_served_actions_metadata_history_and_reset_match_in_process(
 def test_two_clients_at_once_keep_their_own_histories(
     server: RunningServer, ref: Any, episodes: Dataset
 ) -> None:
-    want = {i: [ref([_obs(ep, s) for s in range(t + 1)], ep.instruction) for t in range(len(ep))]
-            for i, ep in enumerate(episodes)}
+    want = {
+        i: [ref([_obs(ep, s) for s in range(t + 1)], ep.instruction) for t in range(len(ep))]
+        for i, ep in enumerate(episodes)
+    }
     barrier = threading.Barrier(2, timeout=WAIT)
     got: dict[int, list[np.ndarray]] = {}
     errors: list[BaseException] = []
@@ -223,8 +273,9 @@ def test_two_clients_at_once_keep_their_own_histories(
                 got[i] = []
                 for t in range(len(ep)):
                     barrier.wait()  # both requests of a step are in flight together
-                    got[i].append(client.infer({**_obs(ep, t), "prompt": ep.instruction})
-                                  ["actions"])
+                    got[i].append(
+                        client.infer({**_obs(ep, t), "prompt": ep.instruction})["actions"]
+                    )
         except BaseException as err:
             errors.append(err)
             barrier.abort()
@@ -247,18 +298,23 @@ def _raw(port: int) -> Any:
     return ws
 
 
-@pytest.mark.parametrize(("frame", "why"), [
-    ({"state": np.zeros(4, np.float32), "prompt": "reach the goal"},
-     "bad observation: missing 'ee_pos', 'image/front'"),
-    ("shape", "['state']: expected shape (4,), got (3,)"),
-    ("float-image", "['image/front']: expected a uint8 image (16, 16, 3), got float32"),
-    ("unseen-prompt", "instruction 'stack the blocks' was not seen in training"),
-    ("bad-reset", "'reset' must be true or false, got str"),
-    ([1, 2, 3], "a request must be a map (an observation dict), got list"),
-    (b"\xc1\xc1", "bad request: not a msgpack message"),
-    ("text-frame", "expected a binary msgpack frame, got a text frame"),
-    ({"prompt": "reach the goal"}, "the request holds no observation"),
-])
+@pytest.mark.parametrize(
+    ("frame", "why"),
+    [
+        (
+            {"state": np.zeros(4, np.float32), "prompt": "reach the goal"},
+            "bad observation: missing 'ee_pos', 'image/front'",
+        ),
+        ("shape", "['state']: expected shape (4,), got (3,)"),
+        ("float-image", "['image/front']: expected a uint8 image (16, 16, 3), got float32"),
+        ("unseen-prompt", "instruction 'stack the blocks' was not seen in training"),
+        ("bad-reset", "'reset' must be true or false, got str"),
+        ([1, 2, 3], "a request must be a map (an observation dict), got list"),
+        (b"\xc1\xc1", "bad request: not a msgpack message"),
+        ("text-frame", "expected a binary msgpack frame, got a text frame"),
+        ({"prompt": "reach the goal"}, "the request holds no observation"),
+    ],
+)
 def test_a_bad_request_names_the_problem_and_the_connection_goes_on(
     server: RunningServer, ref: Any, episodes: Dataset, frame: Any, why: str
 ) -> None:
@@ -286,8 +342,9 @@ def test_a_bad_request_names_the_problem_and_the_connection_goes_on(
         nxt = {**_obs(ep, 1), "prompt": ep.instruction}
         ws.send(packb(nxt))
         reply = unpackb(ws.recv(timeout=WAIT))
-        np.testing.assert_array_equal(reply["actions"],
-                                      ref([_obs(ep, 0), _obs(ep, 1)], ep.instruction))
+        np.testing.assert_array_equal(
+            reply["actions"], ref([_obs(ep, 0), _obs(ep, 1)], ep.instruction)
+        )
     finally:
         ws.close()
 
@@ -307,19 +364,22 @@ def test_oversized_request_is_refused_and_others_are_served(
 ) -> None:
     ep = episodes[0]
     policy = load_policy(policy_path)
-    with RunningServer(PolicyServer(policy, port=0, max_request_bytes=32 * 1024),
-                       timeout=WAIT) as running:
+    with RunningServer(
+        PolicyServer(policy, port=0, max_request_bytes=32 * 1024), timeout=WAIT
+    ) as running:
         assert _client(running.port).metadata["max_request_bytes"] == 32 * 1024
         with _client(running.port) as bystander, _client(running.port) as big:
-            huge = {**_obs(ep, 0), "image/front": np.zeros((128, 128, 3), np.uint8),
-                    "prompt": ep.instruction}  # 48 KiB > 32 KiB
+            huge = {
+                **_obs(ep, 0),
+                "image/front": np.zeros((128, 128, 3), np.uint8),
+                "prompt": ep.instruction,
+            }  # 48 KiB > 32 KiB
             with pytest.raises(ConnectionLost, match="code 1009"):
                 big.infer(huge)
             reply = bystander.infer({**_obs(ep, 0), "prompt": ep.instruction})
             np.testing.assert_array_equal(reply["actions"], ref([_obs(ep, 0)], ep.instruction))
         with _client(running.port) as fresh:
-            assert fresh.infer({**_obs(ep, 0), "prompt": ep.instruction})["actions"].shape == (
-                5, 2)
+            assert fresh.infer({**_obs(ep, 0), "prompt": ep.instruction})["actions"].shape == (5, 2)
 
 
 class GatedPolicy:
@@ -433,11 +493,19 @@ def test_stop_finishes_the_call_in_flight_then_closes(
 
 
 def _serve(*args: str) -> tuple[subprocess.Popen[str], queue.Queue[str]]:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(ROOT / "src"), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    proc = subprocess.Popen([sys.executable, "-m", "collage.cli", "serve", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=env)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(
+            [str(ROOT / "src"), *filter(None, [os.environ.get("PYTHONPATH")])]
+        ),
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "collage.cli", "serve", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
     lines: queue.Queue[str] = queue.Queue()
 
     def pump() -> None:
@@ -475,8 +543,9 @@ def test_collage_serve_subprocess_serves_and_exits_0_on_sigterm(
         with _client(port) as client:
             reply = client.infer({**_obs(ep, 0), "prompt": ep.instruction})
             # Another process, torch's default thread count: equal up to float rounding.
-            np.testing.assert_allclose(reply["actions"], ref([_obs(ep, 0)], ep.instruction),
-                                       rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(
+                reply["actions"], ref([_obs(ep, 0)], ep.instruction), rtol=1e-5, atol=1e-6
+            )
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(timeout=WAIT) == 0, seen
             with pytest.raises(ConnectionLost):
@@ -532,20 +601,30 @@ def _openpi_python() -> Path:
     if (made / ".openpi-client-0.1.2").exists():
         return made / "openpi" / "bin" / "python"
     for venv in (
-                 Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-                 / "collage" / "venv-openpi-client-0.1.2"):
+        Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+        / "collage"
+        / "venv-openpi-client-0.1.2"
+    ):
         if (venv / ".installed").exists():
             return venv / "bin" / "python"
-    subprocess.run([sys.executable, "-m", "venv", "--clear", str(venv)], check=True,
-                   capture_output=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "venv", "--clear", str(venv)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     # The wheel forgets typing_extensions, which its websocket client imports.
-    pip = subprocess.run([venv / "bin" / "python", "-m", "pip", "install", "-q",
-                          OPENPI_CLIENT, "typing_extensions"],
-                         capture_output=True, text=True, timeout=600)
+    pip = subprocess.run(
+        [venv / "bin" / "python", "-m", "pip", "install", "-q", OPENPI_CLIENT, "typing_extensions"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if pip.returncode != 0:
         last = (pip.stderr.strip().splitlines() or ["no output"])[-1]
-        pytest.skip(f"could not install {OPENPI_CLIENT} into {venv} ({last}); "
-                    "`make interop` builds it")
+        pytest.skip(
+            f"could not install {OPENPI_CLIENT} into {venv} ({last}); `make interop` builds it"
+        )
     (venv / ".installed").touch()
     return venv / "bin" / "python"
 
@@ -556,13 +635,21 @@ def test_openpi_websocket_client_policy_gets_the_in_process_actions(
     python = _openpi_python()
     ep = episodes[1]
     steps = 7
-    arrays = {f"obs_{t}_{k.replace('/', '__')}": v
-              for t in range(steps) for k, v in _obs(ep, t).items()}
+    arrays = {
+        f"obs_{t}_{k.replace('/', '__')}": v for t in range(steps) for k, v in _obs(ep, t).items()
+    }
     np.savez(tmp_path / "in.npz", prompt=np.array(ep.instruction), **arrays)
     run = subprocess.run(
-        [python, ROOT / "tests" / "openpi_client_check.py", str(server.port),
-         tmp_path / "in.npz", tmp_path / "out.npz"],
-        capture_output=True, text=True, timeout=WAIT * 2,
+        [
+            python,
+            ROOT / "tests" / "openpi_client_check.py",
+            str(server.port),
+            tmp_path / "in.npz",
+            tmp_path / "out.npz",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=WAIT * 2,
     )
     assert run.returncode == 0, run.stderr[-3000:]
     out = np.load(tmp_path / "out.npz")

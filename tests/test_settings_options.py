@@ -54,8 +54,11 @@ def test_a_new_field_is_a_flag_with_its_help_type_and_default() -> None:
     assert "--k INTEGER" in run.output  # the inherited fields too
     run = CliRunner().invoke(cmd, ["--min-gap", "7", "--no-exact", "--mode", "slow", "--k", "5"])
     assert run.exit_code == 0, run.output
-    assert ("min_gap=7, exact=False, mode='slow'" in run.output and "k=5," in run.output
-            and "prune_dims=None" in run.output)
+    assert (
+        "min_gap=7, exact=False, mode='slow'" in run.output
+        and "k=5," in run.output
+        and "prune_dims=None" in run.output
+    )
 
 
 def test_bounds_are_checked_by_the_config_checker() -> None:
@@ -81,8 +84,9 @@ def test_exclude_help_extra_and_unsupported_types() -> None:
         _command(Odd)
 
 
-@pytest.mark.parametrize("command,cls", [(retrieve_command, RetrievalOptions),
-                                         (segment_command, SegmentParams)])
+@pytest.mark.parametrize(
+    "command,cls", [(retrieve_command, RetrievalOptions), (segment_command, SegmentParams)]
+)
 def test_commands_take_every_field_as_a_flag(command: click.Command, cls: type) -> None:
     by_flag = {o: p for p in command.params for o in p.opts}
     for info in field_infos(cls):

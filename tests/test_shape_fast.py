@@ -28,8 +28,9 @@ from collage.features.shape import (
 from features_helpers import one_torch_thread
 
 TOL = 1e-5  # max |new - reference| / max |reference|
-SMALL = PointNetConfig(num_points=128, sa1=(32, 0.3, 16), sa2=(8, 0.6, 16), embed_dim=64,
-                       decoder_points=32, width=0.5)
+SMALL = PointNetConfig(
+    num_points=128, sa1=(32, 0.3, 16), sa2=(8, 0.6, 16), embed_dim=64, decoder_points=32, width=0.5
+)
 
 _single_thread = pytest.fixture(autouse=True)(one_torch_thread)
 
@@ -71,8 +72,10 @@ def test_sampling_and_grouping_are_revision_0s(seed: int) -> None:
         assert torch.equal(first_in_ball_torch(far, k), want)
 
 
-@pytest.mark.parametrize("cfg", [SMALL, PointNetConfig(num_points=256, sa1=(64, 0.2, 16),
-                                                       sa2=(16, 0.4, 16), embed_dim=128)])
+@pytest.mark.parametrize(
+    "cfg",
+    [SMALL, PointNetConfig(num_points=256, sa1=(64, 0.2, 16), sa2=(16, 0.4, 16), embed_dim=128)],
+)
 def test_vectors_match_revision_0_on_random_clouds(cfg: PointNetConfig) -> None:
     x = _clouds(7, 6, cfg.num_points)
     m = _module(cfg, x)
@@ -125,8 +128,9 @@ def test_the_depth_frame_path_matches_revision_0() -> None:
     depth, mask = np.asarray(cam.depth), np.asarray(cam.segmentation)
     enc = PointNet2Encoder(SMALL)
     clouds = enc.prepare(episode, None, 0, t)
-    old = np.stack([ref.point_cloud(depth[i], mask[i], cam.intrinsics,
-                                    SMALL.num_points) for i in range(t)])
+    old = np.stack(
+        [ref.point_cloud(depth[i], mask[i], cam.intrinsics, SMALL.num_points) for i in range(t)]
+    )
     np.testing.assert_array_equal(clouds[:, 0], old)
     x = torch.from_numpy(clouds[:, 0])
     enc.module = _module(SMALL, x)
@@ -144,8 +148,9 @@ def test_a_rendered_metaworld_depth_frame_matches_revision_0(tmp_path) -> None:
         pytest.skip(f"no headless OpenGL here: {why}")
     from collage.data import open_dataset
 
-    generate_demos(GenerateConfig(out=tmp_path, tasks=("reach",), demos=1, image_size=64,
-                                  seed=3, workers=1))
+    generate_demos(
+        GenerateConfig(out=tmp_path, tasks=("reach",), demos=1, image_size=64, seed=3, workers=1)
+    )
     cam = open_dataset(tmp_path)[0].cameras["corner"]
     x = torch.from_numpy(camera_clouds(cam, "corner", 0, 4, SMALL.num_points, False))
     assert x.abs().max() > 0.05  # a real foreground, not the empty cloud

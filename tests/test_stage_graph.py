@@ -156,8 +156,15 @@ def test_another_machines_live_attempt_is_waited_for(tmp_path: Path) -> None:
         time.sleep(1.0)
         (live / "part0").unlink()
         record_ = {"stage": node.kind}
-        elsewhere._build_in(live, node.kind, node.key, lambda w: (w / "n.txt").write_text("4"),
-                            record_, False, lambda: 0.0)
+        elsewhere._build_in(
+            live,
+            node.kind,
+            node.key,
+            lambda w: (w / "n.txt").write_text("4"),
+            record_,
+            False,
+            lambda: 0.0,
+        )
 
     t = threading.Thread(target=finish_elsewhere)
     t.start()
@@ -173,8 +180,7 @@ def test_racing_attempts_leave_one_complete_result(tmp_path: Path, monkeypatch) 
     store = StageStore(tmp_path)
     monkeypatch.setattr(store_mod.Attempt, "state", lambda self, now: "stale")
     outs: list = []
-    builders = [threading.Thread(target=lambda: outs.append(_build(store, node)))
-                for _ in range(2)]
+    builders = [threading.Thread(target=lambda: outs.append(_build(store, node))) for _ in range(2)]
     for b in builders:
         b.start()
     for b in builders:
@@ -192,7 +198,8 @@ def test_a_damaged_entry_is_found_and_rebuilt(tmp_path: Path) -> None:
     out = _build(store, node)
     (out.path / "n.txt").write_text("8")  # same size, other content
     assert store.verify(node.kind, node.key) == [
-        "n.txt does not match its checksum (changed or corrupt)"]
+        "n.txt does not match its checksum (changed or corrupt)"
+    ]
     from collage.cache_verify import verify_tree
 
     entries, problems = verify_tree(tmp_path)
@@ -242,8 +249,11 @@ def test_a_killed_pool_worker_is_retried_with_the_same_result(tmp_path: Path) ->
     node = g.add(node_stage)
     events: list = []
     result: dict = {}
-    runner = threading.Thread(target=lambda: result.update(
-        run_graph(g, store, LocalBackend(cpus=2), on_event=events.append)))
+    runner = threading.Thread(
+        target=lambda: result.update(
+            run_graph(g, store, LocalBackend(cpus=2), on_event=events.append)
+        )
+    )
     runner.start()
     deadline = time.monotonic() + 120
     owner = None
@@ -304,18 +314,24 @@ def test_a_failed_local_pool_run_leaks_no_semaphore(tmp_path: Path) -> None:
         "        print('failed:', err)\n"
     )
     (tmp_path / "run.py").write_text(script)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent),
-                                                         *sys.path])}
-    res = subprocess.run([sys.executable, str(tmp_path / "run.py")], capture_output=True,
-                         text=True, env=env, timeout=300)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    res = subprocess.run(
+        [sys.executable, str(tmp_path / "run.py")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert res.returncode == 0 and "failed: test-bar: failed" in res.stdout, res.stderr[-3000:]
     assert (tmp_path / "bar-started").exists()  # the other stage was mid-run
     assert "leaked semaphore" not in res.stderr, res.stderr[-3000:]
 
 
 def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> None:
-    ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install "
-                              "-e '.[ray]'; make test installs it)")
+    ray = pytest.importorskip(
+        "ray",
+        reason="the ray extra is not installed (pip install -e '.[ray]'; make test installs it)",
+    )
     from collage.experiment.executors import RayBackend
 
     node_stage = Parts(8, delay=0.25)
@@ -324,12 +340,17 @@ def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> 
     g = Graph()
     node = g.add(node_stage)
     # Ray's workers import the test stages from here.
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": str(HERE)}})
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": str(HERE)}},
+    )
     try:
         result: dict = {}
-        runner = threading.Thread(target=lambda: result.update(
-            run_graph(g, store, RayBackend(retries=2))))
+        runner = threading.Thread(
+            target=lambda: result.update(run_graph(g, store, RayBackend(retries=2)))
+        )
         runner.start()
         deadline = time.monotonic() + 180
         owner = None
@@ -386,11 +407,15 @@ def test_a_dead_raylet_stops_the_run_with_one_line_and_it_resumes(tmp_path: Path
     (tmp_path / "run.py").write_text(_DEAD_RAYLET)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), *sys.path])}
     cmd = [sys.executable, str(tmp_path / "run.py"), str(tmp_path / "store")]
-    proc = subprocess.Popen([*cmd, "ray"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+    proc = subprocess.Popen(
+        [*cmd, "ray"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
     deadline = time.monotonic() + 180
-    while time.monotonic() < deadline and proc.poll() is None and not list(
-            (tmp_path / "store").glob("test-parts/.*.work/part2")):
+    while (
+        time.monotonic() < deadline
+        and proc.poll() is None
+        and not list((tmp_path / "store").glob("test-parts/.*.work/part2"))
+    ):
         time.sleep(0.05)
     raylets = []
     for p in psutil.Process(proc.pid).children(recursive=True):
@@ -410,8 +435,7 @@ def test_a_dead_raylet_stops_the_run_with_one_line_and_it_resumes(tmp_path: Path
     lost = re.findall(r"lost: (the Ray cluster was lost mid-run \(.*)$", said, re.M)
     assert proc.returncode == 1 and len(lost) == 1, (out[-2000:], err[-2000:])
     assert lost[0].endswith("rerun the same command to resume"), lost[0]
-    again = subprocess.run([*cmd, "inline"], capture_output=True, text=True, env=env,
-                           timeout=300)
+    again = subprocess.run([*cmd, "inline"], capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.strip() in ("finished: ('cached', False)", "finished: ('done', True)")
 
@@ -448,8 +472,7 @@ def test_combine_refuses_a_copy_of_a_target_demonstration(tmp_path: Path) -> Non
     copy = tmp_path / "combine" / "copy"
     copy.mkdir()
     with pytest.raises(UserError, match="is a copy of the target demonstration t episode"):
-        Combine("prior+control").run({"part:0": prior, "part:1": target, "target:t": target},
-                                     copy)
+        Combine("prior+control").run({"part:0": prior, "part:1": target, "target:t": target}, copy)
 
 
 def test_a_field_keyed_unless_default_moves_no_key_at_its_default() -> None:

@@ -434,8 +434,11 @@ def test_each_reference_has_its_own_table_and_a_baseline_is_subtracted() -> None
     a = [1] * 14 + [0] * 6
     b = [1] * 8 + [0] * 12
     c = [1] * 2 + [0] * 18
-    evals = [record("door-lock", "collage", 0, a), record("door-lock", "bc", 0, b),
-             record("door-lock", "visual", 0, c)]
+    evals = [
+        record("door-lock", "collage", 0, a),
+        record("door-lock", "bc", 0, b),
+        record("door-lock", "visual", 0, c),
+    ]
     stats = compute_statistics(run(evals, methods=("bc", "visual", "collage")))
     assert stats.references == ("collage", "bc")
     cb = stats.difference("bc", "door-lock")  # COLLAGE − BC
@@ -457,9 +460,15 @@ def test_paired_differences_are_generic_over_unit_values() -> None:
         ("door-lock", "bc", 0): Sample(np.array([-2.0, -2.5, -2.0]), ("a", "b", "c")),
         ("door-lock", "visual", 0): Sample(np.array([-3.0, -2.0, -1.0]), ("x", "y", "z")),
     }
-    rows, notes = paired_differences(samples, tasks=("door-lock",), methods=("bc", "visual",
-                                     "collage"), seeds=(0,), scale=1.0, unit="item",
-                                     resamples=500)
+    rows, notes = paired_differences(
+        samples,
+        tasks=("door-lock",),
+        methods=("bc", "visual", "collage"),
+        seeds=(0,),
+        scale=1.0,
+        unit="item",
+        resamples=500,
+    )
     got = {(d.reference, d.other, d.task): d for d in rows}
     d = got[("collage", "bc", "door-lock")]
     assert d.mean == pytest.approx(2 / 3) and d.units == 3 and notes == []
@@ -497,14 +506,20 @@ def test_curve_combines_the_final_rollouts_and_the_snapshots() -> None:
 
 def test_a_changed_record_is_recomputed_not_looked_up() -> None:
     rng = np.random.default_rng(8)
-    evals = [record(t, m, s, rng.random(10) < 0.5) for t in ("door-lock", "door-unlock")
-             for m in ("bc", "visual", "collage") for s in (0, 1)]
-    results = run(evals, tasks=("door-lock", "door-unlock"), methods=("bc", "visual",
-                                                                      "collage"), seeds=(0, 1))
+    evals = [
+        record(t, m, s, rng.random(10) < 0.5)
+        for t in ("door-lock", "door-unlock")
+        for m in ("bc", "visual", "collage")
+        for s in (0, 1)
+    ]
+    results = run(
+        evals, tasks=("door-lock", "door-unlock"), methods=("bc", "visual", "collage"), seeds=(0, 1)
+    )
     compute_statistics(results)  # warms the memo
     flipped = tuple(not x for x in evals[0].successes)
-    results.evaluations[0] = dataclasses.replace(evals[0], successes=flipped,
-                                                 success_rate=sum(flipped) / 10)
+    results.evaluations[0] = dataclasses.replace(
+        evals[0], successes=flipped, success_rate=sum(flipped) / 10
+    )
     warm = compute_statistics(results)
     _MEMO.clear()
     assert warm == compute_statistics(results)
@@ -522,16 +537,26 @@ def test_offline_records_give_cells_and_paired_differences_to_bc() -> None:
                 base = rng.normal(-5.0, 0.3)  # the fold's own difficulty, shared by methods
                 for method, shift in (("bc", 0.0), ("visual", 1.0), ("collage", 0.0)):
                     ll = base + shift + rng.normal(0, 0.05)
-                    recs.append(OfflineRecord(task, method, seed, fold, ll, 5 * ll,
-                                              0.1 - shift / 20, 0.2, 40))
-    res = RunResults("r", "", {}, {}, ["a", "b"], ["bc", "visual", "collage"], [0, 1, 2],
-                     offline=recs)
+                    recs.append(
+                        OfflineRecord(
+                            task, method, seed, fold, ll, 5 * ll, 0.1 - shift / 20, 0.2, 40
+                        )
+                    )
+    res = RunResults(
+        "r", "", {}, {}, ["a", "b"], ["bc", "visual", "collage"], [0, 1, 2], offline=recs
+    )
     stats = compute_statistics(res, resamples=2000)
-    cell = next(c for c in stats.offline
-                if (c.method, c.task, c.metric) == ("visual", "a", "log_likelihood"))
+    cell = next(
+        c
+        for c in stats.offline
+        if (c.method, c.task, c.metric) == ("visual", "a", "log_likelihood")
+    )
     assert cell.units == 15 and cell.seeds == 3 and cell.lo < cell.mean < cell.hi
-    avg = next(c for c in stats.offline
-               if (c.method, c.task, c.metric) == ("visual", "Avg.", "log_likelihood"))
+    avg = next(
+        c
+        for c in stats.offline
+        if (c.method, c.task, c.metric) == ("visual", "Avg.", "log_likelihood")
+    )
     assert avg.units == 30
     diff = {(d.other, d.task, d.metric): d for d in stats.offline_differences}
     # Paired by fold, the fold's shared difficulty cancels: visual's +1 is clear, collage's 0
@@ -560,12 +585,18 @@ def test_offline_validity_ranks_offline_scores_against_success() -> None:
     for task in ("a", "b"):
         for m in methods:
             k = round(20 * quality[m])
-            evals.append(EvalRecord(task, m, 0, k / 20, 20, tuple([True] * k + [False] * (20 - k)),
-                                    tuple(range(20))))
-            offline += [OfflineRecord(task, m, 0, f, -10 + 10 * quality[m] + f / 100, 0.0,
-                                      1 - quality[m], 0.0, 10) for f in range(3)]
-    res = RunResults("r", "", {}, {}, ["a", "b"], methods, [0], evaluations=evals,
-                     offline=offline)
+            evals.append(
+                EvalRecord(
+                    task, m, 0, k / 20, 20, tuple([True] * k + [False] * (20 - k)), tuple(range(20))
+                )
+            )
+            offline += [
+                OfflineRecord(
+                    task, m, 0, f, -10 + 10 * quality[m] + f / 100, 0.0, 1 - quality[m], 0.0, 10
+                )
+                for f in range(3)
+            ]
+    res = RunResults("r", "", {}, {}, ["a", "b"], methods, [0], evaluations=evals, offline=offline)
     v = {x.metric: x for x in compute_statistics(res, resamples=500).offline_validity}
     assert v["log_likelihood"].pairs == 8
     assert v["log_likelihood"].rho == pytest.approx(1.0)

@@ -45,8 +45,13 @@ def test_store_layout_and_reuse(tmp_path, visual) -> None:
         np.testing.assert_allclose(emb.episode(i), visual.encode_episode(ep), atol=1e-5)
     meta = read_meta(root)
     assert meta["encoder"]["config"]["image_size"] == 32 and meta["modality"] == "visual"
-    assert sorted(p.name for p in root.iterdir()) == [".lock", "checksums.json", "meta.json",
-                                                      "plan.json", "vectors.npy"]
+    assert sorted(p.name for p in root.iterdir()) == [
+        ".lock",
+        "checksums.json",
+        "meta.json",
+        "plan.json",
+        "vectors.npy",
+    ]
     # A second call reads the finished store: no recomputation, no rewrite.
     mtime = (root / "vectors.npy").stat().st_mtime_ns
     again = embed_dataset(ds, visual, tmp_path, batch_size=4, shard_rows=4, progress=False)
@@ -86,13 +91,18 @@ def test_cameras_are_selectable_and_averaged(tmp_path, visual) -> None:
 
 def test_language_store_has_one_row_per_episode(tmp_path) -> None:
     enc = get_encoder("language")
-    ds = Dataset([make_episode(0, instruction="open the drawer"),
-                  make_episode(1, instruction="close the drawer")])
+    ds = Dataset(
+        [
+            make_episode(0, instruction="open the drawer"),
+            make_episode(1, instruction="close the drawer"),
+        ]
+    )
     emb = embed_dataset(ds, enc, tmp_path, progress=False)
     assert emb.per_episode and emb.vectors.shape == (2, 384)
     assert emb.offsets.tolist() == [0, 1, 2]
-    np.testing.assert_allclose(emb.vectors, enc.encode_texts(["open the drawer",
-                                                              "close the drawer"]), atol=1e-6)
+    np.testing.assert_allclose(
+        emb.vectors, enc.encode_texts(["open the drawer", "close the drawer"]), atol=1e-6
+    )
 
 
 def test_untrained_encoder_is_refused(tmp_path) -> None:
@@ -103,8 +113,9 @@ def test_untrained_encoder_is_refused(tmp_path) -> None:
 
 def _run_worker(cache: Path, delay: float) -> subprocess.Popen[bytes]:
     env = {**os.environ, "PYTHONHASHSEED": "0"}
-    return subprocess.Popen([sys.executable, str(WORKER), str(cache), str(delay)], env=env,
-                            stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        [sys.executable, str(WORKER), str(cache), str(delay)], env=env, stderr=subprocess.PIPE
+    )
 
 
 def _kill_after(proc: subprocess.Popen[bytes], done: Path, shards: int, limit: float) -> int:
@@ -137,10 +148,22 @@ def test_resume_after_kill_is_bitwise_identical(tmp_path) -> None:
     assert first >= 2 and second >= first + 4 and not (root / "meta.json").exists()
     plan = json.loads((root / "plan.json").read_text())
     assert second < plan["n_rows"] // plan["shard_rows"]  # killed before the end
-    resumed = embed_dataset(ds, enc, tmp_path / "killed", batch_size=worker.BATCH_SIZE,
-                            shard_rows=worker.SHARD_ROWS, progress=False)
-    clean = embed_dataset(ds, enc, tmp_path / "clean", batch_size=worker.BATCH_SIZE,
-                          shard_rows=worker.SHARD_ROWS, progress=False)
+    resumed = embed_dataset(
+        ds,
+        enc,
+        tmp_path / "killed",
+        batch_size=worker.BATCH_SIZE,
+        shard_rows=worker.SHARD_ROWS,
+        progress=False,
+    )
+    clean = embed_dataset(
+        ds,
+        enc,
+        tmp_path / "clean",
+        batch_size=worker.BATCH_SIZE,
+        shard_rows=worker.SHARD_ROWS,
+        progress=False,
+    )
     assert resumed.vectors.shape == clean.vectors.shape == (64, 1280)
     assert resumed.vectors.tobytes() == clean.vectors.tobytes()  # bitwise
 
@@ -148,8 +171,7 @@ def test_resume_after_kill_is_bitwise_identical(tmp_path) -> None:
 def test_layout_change_restarts_and_batch_size_is_pinned(tmp_path, visual) -> None:
     ds = make_dataset(2, t=6)
     root = store_dir(tmp_path, ds, visual)
-    clean = embed_dataset(ds, visual, tmp_path / "ref", batch_size=3, shard_rows=4,
-                          progress=False)
+    clean = embed_dataset(ds, visual, tmp_path / "ref", batch_size=3, shard_rows=4, progress=False)
     embed_dataset(ds, visual, tmp_path, batch_size=3, shard_rows=4, progress=False)
     # Pretend the run died before finishing: drop the completion mark and one commit.
     meta = root / "meta.json"
@@ -185,17 +207,46 @@ def test_cli_embed_real_robomimic(tmp_path) -> None:
     data = HERE.parents[1] / "shared" / "data" / "robomimic_lift" / "test.hdf5"
     if not data.is_file():
         pytest.skip(f"real test data absent: {data}")
-    code = main(["embed", str(data), "--modality", "visual", "--set", "image_size=32",
-                 "--embed-camera", "agentview", "--cache", str(tmp_path), "--quiet"])
+    code = main(
+        [
+            "embed",
+            str(data),
+            "--modality",
+            "visual",
+            "--set",
+            "image_size=32",
+            "--embed-camera",
+            "agentview",
+            "--cache",
+            str(tmp_path),
+            "--quiet",
+        ]
+    )
     assert code == 0
     (folder,) = [p for p in tmp_path.iterdir() if p.name.startswith("efficientnet-lite0")]
     meta = read_meta(folder)
     assert meta["n_rows"] > 400 and meta["dim"] == 1280 and meta["cameras"] == ["agentview"]
     vec = np.load(folder / "vectors.npy")
     assert np.isfinite(vec).all() and vec.std() > 0
-    code = main(["embed", str(data), "--modality", "br", "--set", "hidden=16",
-                 "--set", "latent_dim=8", "--epochs", "1", "--cache", str(tmp_path),
-                 "--model", str(tmp_path / "br.pt"), "--quiet"])
+    code = main(
+        [
+            "embed",
+            str(data),
+            "--modality",
+            "br",
+            "--set",
+            "hidden=16",
+            "--set",
+            "latent_dim=8",
+            "--epochs",
+            "1",
+            "--cache",
+            str(tmp_path),
+            "--model",
+            str(tmp_path / "br.pt"),
+            "--quiet",
+        ]
+    )
     assert code == 0 and (tmp_path / "br.pt").is_file()
     assert len(list((tmp_path / "models").glob("br-vae-*.pt"))) == 1
 
@@ -203,11 +254,37 @@ def test_cli_embed_real_robomimic(tmp_path) -> None:
 def test_cli_user_errors(tmp_path, capsys) -> None:
     from collage.cli import main
 
-    assert main(["embed", str(tmp_path), "--modality", "visual", "--encoder", "clip",
-                 "--cache", str(tmp_path)]) == 2
+    assert (
+        main(
+            [
+                "embed",
+                str(tmp_path),
+                "--modality",
+                "visual",
+                "--encoder",
+                "clip",
+                "--cache",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
     assert "--encoder: 'clip' is not a visual encoder" in capsys.readouterr().err
-    assert main(["embed", str(tmp_path), "--modality", "visual", "--set", "oops",
-                 "--cache", str(tmp_path)]) == 2
+    assert (
+        main(
+            [
+                "embed",
+                str(tmp_path),
+                "--modality",
+                "visual",
+                "--set",
+                "oops",
+                "--cache",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
     assert main(["encoders"]) == 0
     assert "efficientnet-lite0" in capsys.readouterr().out
 
@@ -239,8 +316,10 @@ def test_cli_embed_bad_option_type_and_model_file(tmp_path, capsys) -> None:
     blocker = tmp_path / "afile"
     blocker.write_text("x")
     cases = [
-        (["--modality", "visual", "--set", "image_size=abc"],
-         "--set image_size: expected an integer"),
+        (
+            ["--modality", "visual", "--set", "image_size=abc"],
+            "--set image_size: expected an integer",
+        ),
         (["--modality", "language", "--set", "model=3"], "--set model: expected a string"),
         (["--modality", "br", "--model", str(bad_model)], "not a readable model file"),
         (["--modality", "br", "--model", str(blocker / "m.pt")], "afile is a file"),
@@ -256,8 +335,9 @@ def test_cli_embed_bad_option_type_and_model_file(tmp_path, capsys) -> None:
     assert not (tmp_path / "cache").exists()
 
 
-def test_the_device_names_its_own_folder_and_is_recorded(tmp_path, visual, monkeypatch,
-                                                         capsys) -> None:
+def test_the_device_names_its_own_folder_and_is_recorded(
+    tmp_path, visual, monkeypatch, capsys
+) -> None:
     import copy
 
     import torch
@@ -276,8 +356,21 @@ def test_the_device_names_its_own_folder_and_is_recorded(tmp_path, visual, monke
     from collage.cli import main
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    assert main(["embed", str(tmp_path / "nothing"), "--modality", "visual", "--device",
-                 "cuda", "--cache", str(tmp_path / "new")]) == 2
+    assert (
+        main(
+            [
+                "embed",
+                str(tmp_path / "nothing"),
+                "--modality",
+                "visual",
+                "--device",
+                "cuda",
+                "--cache",
+                str(tmp_path / "new"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "--device: 'cuda' but no CUDA device is visible here" in err
     assert not (tmp_path / "new").exists()

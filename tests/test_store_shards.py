@@ -62,10 +62,13 @@ def _parts(ds: Dataset, enc, cache: Path, per: int, **kw) -> list[Path]:  # type
     return [embed_part(ds, enc, cache, r, progress=False, **kw) for r in _ranges(len(ds), per)]
 
 
-@pytest.mark.parametrize(("per", "shard_rows", "cameras", "sensitive"),
-                         [(2, 4, 1, True), (1, 16, 1, True), (3, 5, 1, True), (2, 6, 2, False)])
-def test_joined_parts_are_the_unsharded_store_byte_for_byte(tmp_path, visual, per, shard_rows,
-                                                            cameras, sensitive) -> None:
+@pytest.mark.parametrize(
+    ("per", "shard_rows", "cameras", "sensitive"),
+    [(2, 4, 1, True), (1, 16, 1, True), (3, 5, 1, True), (2, 6, 2, False)],
+)
+def test_joined_parts_are_the_unsharded_store_byte_for_byte(
+    tmp_path, visual, per, shard_rows, cameras, sensitive
+) -> None:
     # Batches of 3 inputs cross episode boundaries inside a block, so a part that cut its
     # own batches at its episodes would give other floats (BatchSensitive makes that
     # visible on any machine); (1, 16): most parts begin no block and hold no rows.

@@ -28,14 +28,17 @@ class Interrupt(Exception):
 def _run(out: str) -> RunConfig:
     return RunConfig(
         out=out,
-        data=DataConfig(mode="weighted", target="t", retrieved=("a", "b"),
-                        weight_values=(0.7, 0.3)),
+        data=DataConfig(
+            mode="weighted", target="t", retrieved=("a", "b"), weight_values=(0.7, 0.3)
+        ),
         # Dropout on, so the saved torch RNG state matters.
-        model=model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=2,
-                            lowdim_hidden=32, dropout=0.1),
+        model=model_profile(
+            "cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=2, lowdim_hidden=32, dropout=0.1
+        ),
         optim=OptimConfig(lr=1e-3, warmup_steps=3),
-        train=TrainConfig(steps=12, batch_size=8, seed=5, checkpoint_every=4, log_every=2,
-                          keep_checkpoints=1),
+        train=TrainConfig(
+            steps=12, batch_size=8, seed=5, checkpoint_every=4, log_every=2, keep_checkpoints=1
+        ),
     )
 
 
@@ -74,9 +77,13 @@ def test_resume_after_interruption_matches_an_unbroken_run(tmp_path) -> None:
     # Stopped before its first checkpoint: the run starts over and ends the same.
     early = tmp_path / "early"
     with pytest.raises(Interrupt):
-        train_final(_run(str(early)), target, retrieved,
-                    on_step=lambda m: (_ for _ in ()).throw(Interrupt) if m["step"] == 2 else None,
-                    **kw)
+        train_final(
+            _run(str(early)),
+            target,
+            retrieved,
+            on_step=lambda m: (_ for _ in ()).throw(Interrupt) if m["step"] == 2 else None,
+            **kw,
+        )
     restarted = load_checkpoint(train_final(_run(str(early)), target, retrieved, **kw)).model
     assert all(torch.equal(a[k], restarted[k]) for k in a)
     assert (early / "metrics.jsonl").read_text() == log_a
@@ -92,9 +99,13 @@ def test_changed_config_refuses_to_resume(tmp_path) -> None:
     kw = {"text_encoder": hash_text_encoder, "progress": False}
     out = str(tmp_path / "r")
     with pytest.raises(Interrupt):
-        train_final(_run(out), target, retrieved,
-                    on_step=lambda m: (_ for _ in ()).throw(Interrupt) if m["step"] == 5 else None,
-                    **kw)
+        train_final(
+            _run(out),
+            target,
+            retrieved,
+            on_step=lambda m: (_ for _ in ()).throw(Interrupt) if m["step"] == 5 else None,
+            **kw,
+        )
     import dataclasses
 
     other = dataclasses.replace(_run(out), optim=OptimConfig(lr=5e-4, warmup_steps=3))
@@ -106,8 +117,12 @@ def _toml_doc() -> dict:
     return {
         "out": "runs/x",
         "profile": "cpu",
-        "data": {"mode": "weighted", "target": "t.hdf5", "retrieved": ["a.hdf5"],
-                 "weights": "w.json"},
+        "data": {
+            "mode": "weighted",
+            "target": "t.hdf5",
+            "retrieved": ["a.hdf5"],
+            "weights": "w.json",
+        },
         "model": {"frame_stack": 3},
         "train": {"steps": 10},
     }
@@ -184,15 +199,42 @@ def test_cli_weigh_then_train_then_load(tmp_path, monkeypatch) -> None:
         "[train]\nsteps = 6\nbatch_size = 4\nlog_every = 3\n"
     )
     monkeypatch.chdir(tmp_path)
-    assert main(["weigh", "--retrieved", "like.hdf5", "noise.hdf5", "--target", "target.hdf5",
-                 "--out", "weights.json", "--config", str(cfg)]) == 0
+    assert (
+        main(
+            [
+                "weigh",
+                "--retrieved",
+                "like.hdf5",
+                "noise.hdf5",
+                "--target",
+                "target.hdf5",
+                "--out",
+                "weights.json",
+                "--config",
+                str(cfg),
+            ]
+        )
+        == 0
+    )
     doc = json.loads((tmp_path / "weights.json").read_text())
     assert set(doc["weights"]) == {"like", "noise"}
     assert sum(doc["weights"].values()) == pytest.approx(1.0)
     assert list(doc["per_checkpoint"]["like"]) == ["2", "3", "4"]  # 60..100 % of 4 epochs
     # Refuses to overwrite; bad override values fail before any work.
-    assert main(["weigh", "--retrieved", "like.hdf5", "--target", "target.hdf5",
-                 "--out", "weights.json"]) == 2
+    assert (
+        main(
+            [
+                "weigh",
+                "--retrieved",
+                "like.hdf5",
+                "--target",
+                "target.hdf5",
+                "--out",
+                "weights.json",
+            ]
+        )
+        == 2
+    )
     assert main(["train", "--config", str(cfg), "--set", "train.batch_size=0"]) == 2
     assert main(["train", "--config", str(cfg), "--set", "data.mode=fusion"]) == 2
     assert not (tmp_path / "run").exists()
@@ -230,16 +272,39 @@ def test_cli_output_in_a_bad_place_is_one_line(tmp_path, monkeypatch, capsys) ->
     write_robomimic(tmp_path / "target.hdf5", list(reach_dataset(2, seed=100, t=10)))
     (tmp_path / "afile").write_text("mine")
     cfg = tmp_path / "run.toml"
-    cfg.write_text('profile = "cpu"\n[data]\nmode = "target"\ntarget = "target.hdf5"\n'
-                   "[train]\nsteps = 1\n")
+    cfg.write_text(
+        'profile = "cpu"\n[data]\nmode = "target"\ntarget = "target.hdf5"\n[train]\nsteps = 1\n'
+    )
     monkeypatch.chdir(tmp_path)
     cases = [
         (["train", "--config", str(cfg), "--out", "afile"], "afile: is a file"),
         (["train", "--config", str(cfg), "--out", "afile/run"], "afile is a file, not a folder"),
-        (["weigh", "--retrieved", "target.hdf5", "--target", "target.hdf5",
-          "--out", "afile/w.json"], "afile is a file, not a folder"),
-        (["weigh", "--retrieved", "target.hdf5", "--target", "target.hdf5",
-          "--out", ".", "--epochs", "1"], "is a folder"),
+        (
+            [
+                "weigh",
+                "--retrieved",
+                "target.hdf5",
+                "--target",
+                "target.hdf5",
+                "--out",
+                "afile/w.json",
+            ],
+            "afile is a file, not a folder",
+        ),
+        (
+            [
+                "weigh",
+                "--retrieved",
+                "target.hdf5",
+                "--target",
+                "target.hdf5",
+                "--out",
+                ".",
+                "--epochs",
+                "1",
+            ],
+            "is a folder",
+        ),
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv
@@ -286,8 +351,9 @@ def test_snapshots_are_the_model_at_their_step(tmp_path) -> None:
 
     train_mod.Trainer.__init__ = spy  # type: ignore[method-assign]
     try:
-        train_final(_run(str(tmp_path / "run")), target, retrieved, snapshots=(3, 7),
-                    on_step=keep, **kw)
+        train_final(
+            _run(str(tmp_path / "run")), target, retrieved, snapshots=(3, 7), on_step=keep, **kw
+        )
     finally:
         train_mod.Trainer.__init__ = real  # type: ignore[method-assign]
     snaps = sorted(p.name for p in (tmp_path / "run" / "snapshots").iterdir())

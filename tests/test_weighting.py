@@ -37,12 +37,20 @@ def test_weighting_favours_the_set_that_explains_the_target(tmp_path) -> None:
         "like": reach_dataset(6, seed=1, t=12, path="like.hdf5"),
         "noise": reach_dataset(6, seed=2, t=12, noise=0.3, path="noise.hdf5"),
     }
-    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1,
-                          lowdim_hidden=32, dropout=0.0, min_std=1e-2)
+    model = model_profile(
+        "cpu",
+        text_dim=TEXT_DIM,
+        embed_dim=32,
+        num_layers=1,
+        lowdim_hidden=32,
+        dropout=0.0,
+        min_std=1e-2,
+    )
     optim = OptimConfig(lr=2e-3, warmup_steps=5)
     ref = ReferenceConfig(epochs=40, batch_size=16, workers=1, temperature=2.0)
-    result = estimate_weights(retrieved, target, model, ref, hash_text_encoder, optim,
-                              progress=False)
+    result = estimate_weights(
+        retrieved, target, model, ref, hash_text_encoder, optim, progress=False
+    )
     w = dict(zip(result.modalities, result.weights, strict=True))
     assert w["like"] > 0.9 and w["noise"] < 0.1, w
     like = result.references[0]
@@ -63,25 +71,41 @@ def test_weighting_favours_the_set_that_explains_the_target(tmp_path) -> None:
 def test_parallel_reference_training_is_deterministic_and_sum_scales() -> None:
     target = reach_dataset(2, seed=100, t=10)
     retrieved = {"a": reach_dataset(3, seed=1, t=10), "b": reach_dataset(3, seed=2, t=10)}
-    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1,
-                          lowdim_hidden=32)
+    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1, lowdim_hidden=32)
     optim = OptimConfig(lr=2e-3, warmup_steps=2)
-    pooled = estimate_weights(retrieved, target, model,
-                              ReferenceConfig(epochs=5, batch_size=16, workers=2),
-                              hash_text_encoder, optim, progress=False)
-    serial = estimate_weights(retrieved, target, model,
-                              ReferenceConfig(epochs=5, batch_size=16, workers=1),
-                              hash_text_encoder, optim, progress=False)
+    pooled = estimate_weights(
+        retrieved,
+        target,
+        model,
+        ReferenceConfig(epochs=5, batch_size=16, workers=2),
+        hash_text_encoder,
+        optim,
+        progress=False,
+    )
+    serial = estimate_weights(
+        retrieved,
+        target,
+        model,
+        ReferenceConfig(epochs=5, batch_size=16, workers=1),
+        hash_text_encoder,
+        optim,
+        progress=False,
+    )
     # Each reference training is deterministic given its seed: a worker process equals
     # the same training in-process.
     for a, b in zip(serial.references, pooled.references, strict=True):
         assert a.epoch_scores == b.epoch_scores
     assert serial.weights == pooled.weights
     # "sum" is the per-pair mean times the number of target pairs.
-    summed = estimate_weights(retrieved, target, model,
-                              ReferenceConfig(epochs=5, batch_size=16, workers=1,
-                                              reduction="sum"),
-                              hash_text_encoder, optim, progress=False)
+    summed = estimate_weights(
+        retrieved,
+        target,
+        model,
+        ReferenceConfig(epochs=5, batch_size=16, workers=1, reduction="sum"),
+        hash_text_encoder,
+        optim,
+        progress=False,
+    )
     for s, m in zip(summed.references, serial.references, strict=True):
         np.testing.assert_allclose(s.score, 20 * m.score, rtol=1e-9)
 
@@ -91,20 +115,31 @@ def test_the_target_candidate_is_scored_leave_one_out() -> None:
     from collage.weighting import TARGET, pool_folds, prepare_target_folds, run_reference
 
     target = reach_dataset(3, seed=100, t=12)
-    model = model_profile("cpu", obs_keys=("ee_pos",), text_dim=TEXT_DIM, embed_dim=32,
-                          num_layers=1, lowdim_hidden=32, frame_stack=2, action_chunk=2)
+    model = model_profile(
+        "cpu",
+        obs_keys=("ee_pos",),
+        text_dim=TEXT_DIM,
+        embed_dim=32,
+        num_layers=1,
+        lowdim_hidden=32,
+        frame_stack=2,
+        action_chunk=2,
+    )
     ref = ReferenceConfig(epochs=2, batch_size=8)
     folds = prepare_target_folds(target, model, ref, hash_text_encoder)
     whole = build_store([target], model.obs_keys, (), 0, progress=False)
     assert len(folds) == 3
     for i, job in enumerate(folds):
-        held_out = whole.actions[whole.ep_start[i]:whole.ep_end[i]]
+        held_out = whole.actions[whole.ep_start[i] : whole.ep_end[i]]
         np.testing.assert_array_equal(job.target.actions, held_out)  # scored on demo i only
-        assert len(job.retrieved.ep_start) == 2 and job.retrieved.n_frames + len(held_out) \
-            == whole.n_frames  # trained on every other demo
-        assert not any(np.array_equal(job.retrieved.actions[s:e], held_out)
-                       for s, e in zip(job.retrieved.ep_start, job.retrieved.ep_end,
-                                       strict=True))
+        assert (
+            len(job.retrieved.ep_start) == 2
+            and job.retrieved.n_frames + len(held_out) == whole.n_frames
+        )  # trained on every other demo
+        assert not any(
+            np.array_equal(job.retrieved.actions[s:e], held_out)
+            for s, e in zip(job.retrieved.ep_start, job.retrieved.ep_end, strict=True)
+        )
     results = [run_reference(j) for j in folds]
     pooled = pool_folds(results, "mean")
     assert pooled.modality == TARGET and pooled.n_pairs == sum(r.n_pairs for r in results)
@@ -123,8 +158,7 @@ def test_reference_policies_train_on_the_device_they_are_given(monkeypatch) -> N
 
     target = reach_dataset(2, seed=100, t=10)
     retrieved = {"a": reach_dataset(3, seed=1, t=10), "b": reach_dataset(3, seed=2, t=10)}
-    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1,
-                          lowdim_hidden=32)
+    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1, lowdim_hidden=32)
     ref = ReferenceConfig(epochs=2, batch_size=16, workers=1)
     base = estimate_weights(retrieved, target, model, ref, hash_text_encoder, progress=False)
     seen: list[str] = []
@@ -135,15 +169,19 @@ def test_reference_policies_train_on_the_device_they_are_given(monkeypatch) -> N
             super().__init__(*args, device=device, **kwargs)
 
     monkeypatch.setattr(train_mod, "Trainer", Recording)
-    on_cpu = estimate_weights(retrieved, target, model, ref, hash_text_encoder,
-                              progress=False, device="cpu")
+    on_cpu = estimate_weights(
+        retrieved, target, model, ref, hash_text_encoder, progress=False, device="cpu"
+    )
     assert seen == ["cpu", "cpu"] and on_cpu.weights == base.weights
-    assert {j.device for j in prepare_target_folds(target, model, ref, hash_text_encoder,
-                                                   device="cuda:1")} == {"cuda:1"}
+    assert {
+        j.device
+        for j in prepare_target_folds(target, model, ref, hash_text_encoder, device="cuda:1")
+    } == {"cuda:1"}
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(UserError, match="reference policy: device: 'cuda' but no CUDA device"):
-        estimate_weights(retrieved, target, model, ref, hash_text_encoder, progress=False,
-                         device="cuda")
+        estimate_weights(
+            retrieved, target, model, ref, hash_text_encoder, progress=False, device="cuda"
+        )
     assert len(seen) == 2  # refused before any training
 
 
@@ -151,10 +189,17 @@ def test_reference_policies_train_on_the_device_they_are_given(monkeypatch) -> N
 def test_on_cuda_reference_scores_agree_with_the_cpu() -> None:
     target = reach_dataset(2, seed=100, t=10)
     retrieved = {"a": reach_dataset(3, seed=1, t=10), "b": reach_dataset(3, seed=2, t=10)}
-    model = model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1,
-                          lowdim_hidden=32, dropout=0.0)
+    model = model_profile(
+        "cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1, lowdim_hidden=32, dropout=0.0
+    )
     ref = ReferenceConfig(epochs=2, batch_size=16, workers=1)
-    runs = [estimate_weights(retrieved, target, model, ref, hash_text_encoder, progress=False,
-                             device=d) for d in ("cpu", "cuda")]
-    np.testing.assert_allclose([r.score for r in runs[1].references],
-                               [r.score for r in runs[0].references], rtol=1e-2, atol=1e-2)
+    runs = [
+        estimate_weights(retrieved, target, model, ref, hash_text_encoder, progress=False, device=d)
+        for d in ("cpu", "cuda")
+    ]
+    np.testing.assert_allclose(
+        [r.score for r in runs[1].references],
+        [r.score for r in runs[0].references],
+        rtol=1e-2,
+        atol=1e-2,
+    )

@@ -42,7 +42,8 @@ def noisy_episode(i: int, t: int = 40, size: int = 48) -> Episode:
     steps = np.full((t - 1, 3), 0.01, np.float32)
     steps[t // 2] = 0.0
     return Episode(
-        key=f"ep{i}", instruction=["open the door", "close it"][i % 2],
+        key=f"ep{i}",
+        instruction=["open the door", "close it"][i % 2],
         actions=rng.normal(size=(t, 4)).astype(np.float32),
         ee_pos=np.concatenate([np.zeros((1, 3), np.float32), np.cumsum(steps, axis=0)]),
         low_dim={"state": rng.normal(size=(t, 5)).astype(np.float32)},
@@ -58,8 +59,9 @@ def _can_mount_tmpfs(path: Path) -> bool:
     if os.geteuid() != 0:
         return False
     path.mkdir(parents=True, exist_ok=True)
-    probe = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(path)],
-                           capture_output=True)
+    probe = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(path)], capture_output=True
+    )
     if probe.returncode != 0:
         return False
     subprocess.run(["umount", str(path)], check=True)
@@ -72,8 +74,9 @@ def small_disk(path: Path, size: int) -> Iterator[dict]:
     (ENOSPC), else the file size limit of the command's process (EFBIG), set in the child
     by `preexec`. Yields the subprocess keyword arguments to run a command under it."""
     if _can_mount_tmpfs(path):
-        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-                       check=True)
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], check=True
+        )
         try:
             yield {}
         finally:
@@ -90,8 +93,14 @@ def small_disk(path: Path, size: int) -> Iterator[dict]:
 
 def collage(args: list[str], **kw: object) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "COLLAGE_FINGERPRINT_CACHE": "off"}
-    return subprocess.run([sys.executable, "-m", "collage.cli", *args], capture_output=True,
-                          text=True, env=env, timeout=300, **kw)  # type: ignore[call-overload]
+    return subprocess.run(
+        [sys.executable, "-m", "collage.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        **kw,
+    )  # type: ignore[call-overload]
 
 
 def assert_one_line_disk_full(res: subprocess.CompletedProcess[str], path: Path) -> None:
@@ -113,8 +122,9 @@ def noisy(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def test_convert_to_a_full_disk(noisy: dict[str, Path], tmp_path: Path) -> None:
     disk = tmp_path / "disk"
     with small_disk(disk, 200_000) as kw:
-        res = collage(["convert", str(noisy["prior"]), str(disk / "out.hdf5"), "--to",
-                       "robomimic"], **kw)
+        res = collage(
+            ["convert", str(noisy["prior"]), str(disk / "out.hdf5"), "--to", "robomimic"], **kw
+        )
         assert_one_line_disk_full(res, disk / "out.hdf5")
         assert list(disk.iterdir()) == []  # no output, no temporary
 
@@ -122,10 +132,26 @@ def test_convert_to_a_full_disk(noisy: dict[str, Path], tmp_path: Path) -> None:
 def test_retrieve_to_a_full_disk_commits_nothing(noisy: dict[str, Path], tmp_path: Path) -> None:
     disk = tmp_path / "disk"
     cache = tmp_path / "cache"
-    args = ["retrieve", "--prior", str(noisy["prior"]), "--target", str(noisy["target"]),
-            "--modality", "visual", "--set", "image_size=32", "--k", "4", "--cache", str(cache),
-            "--out", str(disk / "matches.parquet"), "--retrieved", str(disk / "set.hdf5"),
-            "--quiet"]
+    args = [
+        "retrieve",
+        "--prior",
+        str(noisy["prior"]),
+        "--target",
+        str(noisy["target"]),
+        "--modality",
+        "visual",
+        "--set",
+        "image_size=32",
+        "--k",
+        "4",
+        "--cache",
+        str(cache),
+        "--out",
+        str(disk / "matches.parquet"),
+        "--retrieved",
+        str(disk / "set.hdf5"),
+        "--quiet",
+    ]
     from collage.data import open_dataset
     from collage.features import embed_dataset, get_encoder
 
@@ -142,15 +168,28 @@ def test_retrieve_to_a_full_disk_commits_nothing(noisy: dict[str, Path], tmp_pat
 def test_embed_to_a_full_disk(noisy: dict[str, Path], tmp_path: Path) -> None:
     disk = tmp_path / "disk"
     with small_disk(disk, 100_000) as kw:  # the vectors need 240 x 1280 x 4 bytes
-        res = collage(["embed", str(noisy["prior"]), "--modality", "visual", "--set",
-                       "image_size=32", "--cache", str(disk), "--quiet"], **kw)
+        res = collage(
+            [
+                "embed",
+                str(noisy["prior"]),
+                "--modality",
+                "visual",
+                "--set",
+                "image_size=32",
+                "--cache",
+                str(disk),
+                "--quiet",
+            ],
+            **kw,
+        )
         assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
         assert "vectors.npy: cannot write" in res.stderr
         assert list(disk.iterdir()) == []  # found before any work: nothing left
 
 
-def test_writers_turn_a_full_disk_into_one_line(tmp_path: Path,
-                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def test_writers_turn_a_full_disk_into_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A fault-injecting writer for what writes through Python: JSON, checkpoints, and
     the CLI's last line of defence for any writer that does not name its file."""
     from collage.weighting import ReferenceResult, WeightsResult, write_weights
@@ -158,8 +197,9 @@ def test_writers_turn_a_full_disk_into_one_line(tmp_path: Path,
     def full(*_: object, **__: object) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    result = WeightsResult(["a"], [1.0], [ReferenceResult("a", {1: -1.0}, -1.0, 3, 4, 1, 2.0)],
-                           2.0, "mean", {})
+    result = WeightsResult(
+        ["a"], [1.0], [ReferenceResult("a", {1: -1.0}, -1.0, 3, 4, 1, 2.0)], 2.0, "mean", {}
+    )
     monkeypatch.setattr(Path, "write_text", full)
     with pytest.raises(UserError, match="no space left on device"):
         write_weights(result, tmp_path / "weights.json")
@@ -187,7 +227,8 @@ def visual():  # type: ignore[no-untyped-def]
 
 
 def test_a_truncated_vectors_file_is_rebuilt_or_refused_with_one_line(
-        tmp_path: Path, visual, caplog: pytest.LogCaptureFixture) -> None:  # type: ignore[no-untyped-def]
+    tmp_path: Path, visual, caplog: pytest.LogCaptureFixture
+) -> None:  # type: ignore[no-untyped-def]
     import logging
 
     from collage.features import embed_dataset, load_embeddings, store_dir
@@ -198,8 +239,11 @@ def test_a_truncated_vectors_file_is_rebuilt_or_refused_with_one_line(
     vectors = root / "vectors.npy"
     with open(vectors, "r+b") as f:
         f.truncate(vectors.stat().st_size - 100)
-    with pytest.raises(UserError, match=r"damaged embedding store entry: vectors.npy has \d+ "
-                                        r"bytes, expected \d+ \(truncated") as err:
+    with pytest.raises(
+        UserError,
+        match=r"damaged embedding store entry: vectors.npy has \d+ "
+        r"bytes, expected \d+ \(truncated",
+    ) as err:
         load_embeddings(root)
     assert "\n" not in str(err.value)
     with caplog.at_level(logging.WARNING):
@@ -209,12 +253,16 @@ def test_a_truncated_vectors_file_is_rebuilt_or_refused_with_one_line(
     (root / "meta.json").write_text('{"layout": "collage-embeddings/1", "n_rows": ')
     with pytest.raises(UserError, match=r"meta\.json is not readable JSON"):
         load_embeddings(root)
-    np.testing.assert_array_equal(embed_dataset(ds, visual, tmp_path, progress=False).vectors,
-                                  clean)
+    np.testing.assert_array_equal(
+        embed_dataset(ds, visual, tmp_path, progress=False).vectors, clean
+    )
 
 
-def test_cache_verify_finds_a_changed_byte(tmp_path: Path, visual,  # type: ignore[no-untyped-def]
-                                           capsys: pytest.CaptureFixture[str]) -> None:
+def test_cache_verify_finds_a_changed_byte(
+    tmp_path: Path,
+    visual,  # type: ignore[no-untyped-def]
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     from collage.features import embed_dataset, store_dir
 
     ds = make_dataset(2, t=4)
@@ -231,8 +279,10 @@ def test_cache_verify_finds_a_changed_byte(tmp_path: Path, visual,  # type: igno
     for quick in ([], ["--quick"]):  # --quick too: the file's mtime moved
         assert main(["cache", "verify", str(tmp_path), *quick]) == 1
         out = capsys.readouterr().out.splitlines()
-        assert out[0] == f"damaged: {vectors.parent}: vectors.npy does not match its " \
-                         "checksum (changed or corrupt)"
+        assert (
+            out[0] == f"damaged: {vectors.parent}: vectors.npy does not match its "
+            "checksum (changed or corrupt)"
+        )
         assert out[-1] == "2 entries, 1 damaged"
 
 
@@ -249,8 +299,9 @@ def test_verify_tree_takes_any_folder_with_a_manifest(tmp_path: Path) -> None:
     assert verify_tree(tmp_path / "cache") == ([entry], [])
     (entry / "policy.pt").write_bytes(b"weightz")
     _, problems = verify_tree(tmp_path / "cache")
-    assert [p.what for p in problems] == ["policy.pt does not match its checksum (changed or "
-                                          "corrupt)"]
+    assert [p.what for p in problems] == [
+        "policy.pt does not match its checksum (changed or corrupt)"
+    ]
 
 
 # --------------------------------------------------------------- leftovers, usage
@@ -275,13 +326,16 @@ def test_partials_whose_writer_is_gone_are_removed(tmp_path: Path) -> None:
         p.write_bytes(b"\x89HDF half")
     assert main(["convert", str(src), str(out / "x.hdf5"), "--to", "robomimic"]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(
-        ["x.hdf5", alive.name, elsewhere.name, legacy.name])
+        ["x.hdf5", alive.name, elsewhere.name, legacy.name]
+    )
 
 
 def test_usage_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
-    for argv, text in ((["convert", "a.hdf5"], "Missing argument 'DST'"),
-                       (["info", "x", "--bogus"], "No such option '--bogus'"),
-                       (["info", "x", "--image-orientation", "sideways"], "sideways")):
+    for argv, text in (
+        (["convert", "a.hdf5"], "Missing argument 'DST'"),
+        (["info", "x", "--bogus"], "No such option '--bogus'"),
+        (["info", "x", "--image-orientation", "sideways"], "sideways"),
+    ):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and text in err, err
@@ -301,8 +355,10 @@ def test_json_never_holds_nan(tmp_path: Path) -> None:
         write_json(tmp_path / "x.json", {"a": [1.0, float("inf")]})
     ref = ReferenceResult("visual", {1: float("nan")}, float("nan"), 3, 4, 1, 2.0)
     with pytest.raises(UserError, match="not a finite number"):
-        write_weights(WeightsResult(["visual"], [float("nan")], [ref], 2.0, "mean", {}),
-                      tmp_path / "weights.json")
+        write_weights(
+            WeightsResult(["visual"], [float("nan")], [ref], 2.0, "mean", {}),
+            tmp_path / "weights.json",
+        )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -317,8 +373,9 @@ def test_training_stops_on_a_non_finite_loss_and_writes_no_policy(tmp_path: Path
     bad[1].actions[3, 0] = np.nan  # an in-memory set no reader checked
     run = _run(str(tmp_path / "run"))
     with pytest.raises(UserError, match=r"training: loss is nan at step \d+"):
-        train_final(run, target, [bad, Dataset(list(bad))], text_encoder=hash_text_encoder,
-                    progress=False)
+        train_final(
+            run, target, [bad, Dataset(list(bad))], text_encoder=hash_text_encoder, progress=False
+        )
     assert not (tmp_path / "run" / "policy.json").exists()
 
 
@@ -345,11 +402,13 @@ def test_the_same_inputs_give_the_same_bytes(tmp_path: Path, noisy: dict[str, Pa
     # Weights: the same result took another number of seconds.
     for name, seconds in (("w1.json", 1.5), ("w2.json", 99.0)):
         ref = ReferenceResult("visual", {1: -1.25}, -1.25, 3, 4, 1, seconds)
-        write_weights(WeightsResult(["visual"], [1.0], [ref], 2.0, "mean", {"k": 1}),
-                      tmp_path / name)
+        write_weights(
+            WeightsResult(["visual"], [1.0], [ref], 2.0, "mean", {"k": 1}), tmp_path / name
+        )
     assert sha256(tmp_path / "w1.json") == sha256(tmp_path / "w2.json")
     assert json.loads(timings_path(tmp_path / "w2.json").read_text()) == {
-        "seconds": {"visual": 99.0}}
+        "seconds": {"visual": 99.0}
+    }
 
 
 def test_a_trained_policy_is_byte_reproducible(tmp_path: Path) -> None:
@@ -359,27 +418,35 @@ def test_a_trained_policy_is_byte_reproducible(tmp_path: Path) -> None:
 
     target = reach_dataset(2, seed=0, t=10)
     retrieved = [reach_dataset(3, seed=1, t=8), reach_dataset(2, seed=2, t=9)]
-    paths = [train_final(_run(str(tmp_path / name)), target, retrieved,
-                         text_encoder=hash_text_encoder, progress=False)
-             for name in ("first", "second")]
+    paths = [
+        train_final(
+            _run(str(tmp_path / name)),
+            target,
+            retrieved,
+            text_encoder=hash_text_encoder,
+            progress=False,
+        )
+        for name in ("first", "second")
+    ]
     for name in ("model.safetensors", "policy.json"):
         assert sha256(paths[0] / name) == sha256(paths[1] / name)
     ckpts = [sorted((p / "checkpoints").glob("*.pt")) for p in paths]
     assert [sha256(c) for c in ckpts[0]] == [sha256(c) for c in ckpts[1]]
 
 
-def test_a_file_size_limit_is_named_not_free_space(noisy: dict[str, Path],
-                                                   tmp_path: Path) -> None:
+def test_a_file_size_limit_is_named_not_free_space(noisy: dict[str, Path], tmp_path: Path) -> None:
     """`ulimit -f` (EFBIG), set in the child whether or not a tmpfs could be mounted."""
+
     def limit() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, resource.RLIM_INFINITY))
 
     out = tmp_path / "out.hdf5"
-    res = collage(["convert", str(noisy["prior"]), str(out), "--to", "robomimic"],
-                  preexec_fn=limit)
+    res = collage(["convert", str(noisy["prior"]), str(out), "--to", "robomimic"], preexec_fn=limit)
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-2000:]
     lines = [ln for ln in res.stderr.strip().splitlines() if not ln.startswith("WARNING")]
     assert len(lines) == 1 and str(out) in lines[0], res.stderr
-    assert "the file size limit of this process was reached (195.3 KiB, `ulimit -f`)" \
-        in lines[0] and "free" not in lines[0], lines[0]
+    assert (
+        "the file size limit of this process was reached (195.3 KiB, `ulimit -f`)" in lines[0]
+        and "free" not in lines[0]
+    ), lines[0]
     assert list(tmp_path.iterdir()) == []

@@ -94,14 +94,19 @@ def disk_full_error(
     if isinstance(err, OSError) and err.errno == errno.EDQUOT:
         why = "disk quota exceeded"
     elif (isinstance(err, OSError) and err.errno == errno.EFBIG) or (
-            err is not None and "file too large" in str(err).lower()):
+        err is not None and "file too large" in str(err).lower()
+    ):
         # Not the disk: free space is beside the point.
-        return UserError(f"{shown or path}: cannot write: {file_size_limit()} (nothing was "
-                         "written; raise the limit, or write somewhere that allows it)")
+        return UserError(
+            f"{shown or path}: cannot write: {file_size_limit()} (nothing was "
+            "written; raise the limit, or write somewhere that allows it)"
+        )
     free = free_bytes(Path(path).parent)
     where = f"; {_size(free)} free there" if free is not None else ""
-    return UserError(f"{shown or path}: cannot write: {why}{where} (nothing was written; "
-                     "free space and run again)")
+    return UserError(
+        f"{shown or path}: cannot write: {why}{where} (nothing was written; "
+        "free space and run again)"
+    )
 
 
 @contextlib.contextmanager
@@ -455,7 +460,11 @@ def dumps_json(obj: Any, *, what: str = "JSON", **kwargs: Any) -> str:
 
 
 def write_json(
-    path: str | os.PathLike[str], obj: Any, *, overwrite: bool = False, indent: int | None = 1,
+    path: str | os.PathLike[str],
+    obj: Any,
+    *,
+    overwrite: bool = False,
+    indent: int | None = 1,
     sort_keys: bool = False,
 ) -> Path:
     """Write `obj` as JSON atomically (refusing NaN/inf; see `dumps_json`)."""

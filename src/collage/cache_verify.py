@@ -43,15 +43,17 @@ def verify_entry(folder: str | os.PathLike[str], *, deep: bool = True) -> list[P
     folder = Path(folder)
     kind = next((k for k in _kinds() if k.detect(folder)), None)
     what = (kind.check(folder) if kind else []) + (
-        check_hashes(folder) if deep else check_on_open(folder))
+        check_hashes(folder) if deep else check_on_open(folder)
+    )
     if read_manifest(folder) is None:
         what.append(f"{MANIFEST} is missing")
     name = kind.name if kind else "entry"
     return [Problem(str(folder), w, name) for w in dict.fromkeys(what)]
 
 
-def verify_tree(path: str | os.PathLike[str], *, deep: bool = True
-                ) -> tuple[list[Path], list[Problem]]:
+def verify_tree(
+    path: str | os.PathLike[str], *, deep: bool = True
+) -> tuple[list[Path], list[Problem]]:
     """Every entry under `path` (or `path` itself): (entries found, their problems).
 
     Hidden folders (work in progress, `.partial`s) are skipped: they are not entries yet.

@@ -20,8 +20,16 @@ from collage import __version__
 from collage.errors import ResumableError, UserError
 
 COMMAND_MODULES = (
-    "data", "generate", "embed", "retrieve", "policy", "checkpoint", "experiment", "cache",
-    "serve", "export",
+    "data",
+    "generate",
+    "embed",
+    "retrieve",
+    "policy",
+    "checkpoint",
+    "experiment",
+    "cache",
+    "serve",
+    "export",
 )
 
 

@@ -26,7 +26,7 @@ def is_cuda(device: str) -> bool:
 
 
 def device_type(device: str) -> str:
-    """"cpu" or "cuda" (the index does not change what a device computes)."""
+    """ "cpu" or "cuda" (the index does not change what a device computes)."""
     return device.split(":", 1)[0]
 
 
@@ -44,8 +44,7 @@ def cuda_problem(device: str) -> str | None:
         return f"{device!r} but no CUDA device is visible here{build}; set it to 'cpu'"
     index = int(device.partition(":")[2] or 0)
     if index >= count:
-        return (f"{device!r} but this machine has {count} CUDA device(s) "
-                f"(cuda:0..cuda:{count - 1})")
+        return f"{device!r} but this machine has {count} CUDA device(s) (cuda:0..cuda:{count - 1})"
     return None
 
 

@@ -58,8 +58,12 @@ def hash_file(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def manifest_of(folder: Path, names: Iterable[str], pending: Mapping[str, bytes] | None = None,
-                known: Mapping[str, tuple[int, str]] | None = None) -> dict[str, Any]:
+def manifest_of(
+    folder: Path,
+    names: Iterable[str],
+    pending: Mapping[str, bytes] | None = None,
+    known: Mapping[str, tuple[int, str]] | None = None,
+) -> dict[str, Any]:
     """The manifest of files `names` in `folder` (hashed now); `pending` gives files not
     yet written (name -> the exact bytes they will hold), such as the completion mark
     itself; `known` gives (size, blake2b) already computed while writing."""
@@ -69,22 +73,34 @@ def manifest_of(folder: Path, names: Iterable[str], pending: Mapping[str, bytes]
         st = p.stat()
         files[name] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "blake2b": hash_file(p)}
     for name, (size, digest) in (known or {}).items():
-        files[name] = {"size": size, "mtime_ns": (folder / name).stat().st_mtime_ns,
-                       "blake2b": digest}
+        files[name] = {
+            "size": size,
+            "mtime_ns": (folder / name).stat().st_mtime_ns,
+            "blake2b": digest,
+        }
     for name, data in (pending or {}).items():
-        files[name] = {"size": len(data),
-                       "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest()}
+        files[name] = {
+            "size": len(data),
+            "blake2b": hashlib.blake2b(data, digest_size=16).hexdigest(),
+        }
     return {"format": FORMAT, "algorithm": ALGORITHM, "files": dict(sorted(files.items()))}
 
 
-def write_manifest(folder: str | os.PathLike[str], names: Iterable[str],
-                   pending: Mapping[str, bytes] | None = None,
-                   known: Mapping[str, tuple[int, str]] | None = None) -> Path:
+def write_manifest(
+    folder: str | os.PathLike[str],
+    names: Iterable[str],
+    pending: Mapping[str, bytes] | None = None,
+    known: Mapping[str, tuple[int, str]] | None = None,
+) -> Path:
     """Write `checksums.json` for `names`, `pending` and `known` (see `manifest_of`) into
     `folder`, durably. Call it before writing the entry's completion mark."""
     folder = Path(folder)
-    text = dumps_json(manifest_of(folder, names, pending, known), what=str(folder / MANIFEST),
-                      indent=1) + "\n"
+    text = (
+        dumps_json(
+            manifest_of(folder, names, pending, known), what=str(folder / MANIFEST), indent=1
+        )
+        + "\n"
+    )
     tmp = folder / f"{partial_prefix(MANIFEST)}tmp.partial"
     with open(tmp, "w") as f:
         f.write(text)
@@ -103,8 +119,11 @@ def read_manifest(folder: Path) -> dict[str, Any] | str | None:
         doc = json.loads(p.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         return f"{MANIFEST} is not readable JSON ({err})"
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(
-            doc.get("files"), dict):
+    if (
+        not isinstance(doc, dict)
+        or doc.get("format") != FORMAT
+        or not isinstance(doc.get("files"), dict)
+    ):
         return f"{MANIFEST} is not a {FORMAT} manifest"
     return doc
 

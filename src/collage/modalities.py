@@ -46,17 +46,34 @@ def _cameras(ep: Episode, cameras: Sequence[str]) -> list[Any]:
     return [ep.cameras[c] for c in cameras if c in ep.cameras]
 
 
-_NEEDS: dict[str, Need] = {n.name: n for n in (
-    Need("rgb", "a camera with RGB frames",
-         lambda ep, cams, opts: any(c.rgb is not None for c in _cameras(ep, cams))),
-    Need("depth", "a camera with depth, segmentation masks and intrinsics",
-         lambda ep, cams, opts: any(c.depth is not None and c.segmentation is not None
-                                    and c.intrinsics is not None for c in _cameras(ep, cams))),
-    Need("instruction", "a language instruction",
-         lambda ep, cams, opts: bool(ep.instruction.strip())),
-    Need("state", "actions and low-dimensional observations",
-         lambda ep, cams, opts: len(ep.actions) > 0),
-)}
+_NEEDS: dict[str, Need] = {
+    n.name: n
+    for n in (
+        Need(
+            "rgb",
+            "a camera with RGB frames",
+            lambda ep, cams, opts: any(c.rgb is not None for c in _cameras(ep, cams)),
+        ),
+        Need(
+            "depth",
+            "a camera with depth, segmentation masks and intrinsics",
+            lambda ep, cams, opts: any(
+                c.depth is not None and c.segmentation is not None and c.intrinsics is not None
+                for c in _cameras(ep, cams)
+            ),
+        ),
+        Need(
+            "instruction",
+            "a language instruction",
+            lambda ep, cams, opts: bool(ep.instruction.strip()),
+        ),
+        Need(
+            "state",
+            "actions and low-dimensional observations",
+            lambda ep, cams, opts: len(ep.actions) > 0,
+        ),
+    )
+}
 NEEDS: Mapping[str, Need] = MappingProxyType(_NEEDS)
 
 
@@ -71,13 +88,16 @@ class Family:
     reads: tuple[str, ...]
 
 
-_FAMILIES: dict[str, Family] = {f.name: f for f in (
-    Family("visual", "efficientnet-lite0", ("rgb",)),
-    Family("motion", "flow-ae", ("rgb",)),
-    Family("shape", "pointnet2", ("depth", "segmentation", "intrinsics")),
-    Family("language", "minilm", ("instruction",)),
-    Family("state", "br-vae", ("ee_pos", "low_dim", "actions")),
-)}
+_FAMILIES: dict[str, Family] = {
+    f.name: f
+    for f in (
+        Family("visual", "efficientnet-lite0", ("rgb",)),
+        Family("motion", "flow-ae", ("rgb",)),
+        Family("shape", "pointnet2", ("depth", "segmentation", "intrinsics")),
+        Family("language", "minilm", ("instruction",)),
+        Family("state", "br-vae", ("ee_pos", "low_dim", "actions")),
+    )
+}
 FAMILIES: Mapping[str, Family] = MappingProxyType(_FAMILIES)
 
 
@@ -107,37 +127,80 @@ class Modality:
 
 _ENTRIES = (
     Modality(
-        "visual", "Visual", "visual", "efficientnet-lite0", "sdtw", ("rgb",), True,
+        "visual",
+        "Visual",
+        "visual",
+        "efficientnet-lite0",
+        "sdtw",
+        ("rgb",),
+        True,
         "per-frame image features (DINOv2 in the paper), S-DTW sub-trajectories",
         method="STRAP: S-DTW sub-trajectories, visual",
     ),
     Modality(
-        "motion", "Motion", "motion", "flow-ae", "sdtw", ("rgb",), True,
+        "motion",
+        "Motion",
+        "motion",
+        "flow-ae",
+        "sdtw",
+        ("rgb",),
+        True,
         "optical flow through an autoencoder, S-DTW sub-trajectories",
         method="S-DTW sub-trajectories, optical flow",
     ),
     Modality(
-        "shape", "Shape", "shape", "pointnet2", "sdtw", ("depth",), True,
+        "shape",
+        "Shape",
+        "shape",
+        "pointnet2",
+        "sdtw",
+        ("depth",),
+        True,
         "point clouds from depth and masks through PointNet++, S-DTW sub-trajectories",
         method="S-DTW sub-trajectories, point clouds",
     ),
     Modality(
-        "language", "Language", "language", "minilm", "language", ("instruction",), True,
+        "language",
+        "Language",
+        "language",
+        "minilm",
+        "language",
+        ("instruction",),
+        True,
         "instruction embeddings, whole demonstrations above a similarity threshold",
-        budget_from="visual", method="trajectory level, instruction",
+        budget_from="visual",
+        method="trajectory level, instruction",
     ),
     Modality(
-        "br", "BR", "state", "br-vae", "state", ("state",), False,
+        "br",
+        "BR",
+        "state",
+        "br-vae",
+        "state",
+        ("state",),
+        False,
         "Behavior Retrieval: state-action VAE, nearest prior states",
         method="Behavior Retrieval: per-state, state-action VAE",
     ),
     Modality(
-        "fr", "FR", "motion", "fr-vae", "state", ("rgb",), False,
+        "fr",
+        "FR",
+        "motion",
+        "fr-vae",
+        "state",
+        ("rgb",),
+        False,
         "FlowRetrieval: optical-flow VAE, nearest prior states",
         method="FlowRetrieval: per-state, optical-flow VAE",
     ),
     Modality(
-        "random", "Random", "state", "frame-index", "random", ("state",), False,
+        "random",
+        "Random",
+        "state",
+        "frame-index",
+        "random",
+        ("state",),
+        False,
         "random prior windows, as many and as long as S-DTW's per target segment: chance",
         method="random prior windows as long as the target's segments (the chance level)",
     ),
@@ -191,8 +254,7 @@ def register_modality(modality: Modality) -> Modality:
     `method`, its single-modality method follow. Register it at import of a module every
     process of the run imports (the local and Ray executors' workers start fresh)."""
     if modality.retrieval not in _retrieval_kinds():
-        raise ValueError(f"modality {modality.name}: unknown retrieval kind "
-                         f"{modality.retrieval!r}")
+        raise ValueError(f"modality {modality.name}: unknown retrieval kind {modality.retrieval!r}")
     _add(_MODALITIES, modality, "modality")
     return modality
 
@@ -207,6 +269,4 @@ def get_modality(name: str) -> Modality:
     try:
         return MODALITIES[name]
     except KeyError:
-        raise UserError(
-            f"unknown modality {name!r} (known: {', '.join(MODALITIES)})"
-        ) from None
+        raise UserError(f"unknown modality {name!r} (known: {', '.join(MODALITIES)})") from None

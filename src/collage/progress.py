@@ -77,8 +77,15 @@ def report(done: float, total: float | None, unit: str = "it", desc: str = "") -
         _sink(Report(desc, done, total, unit))
 
 
-def bar(total: float | None = None, *, desc: str = "", unit: str = "it", initial: float = 0,
-        disable: bool | None = None, **tqdm_kwargs: Any) -> Any:
+def bar(
+    total: float | None = None,
+    *,
+    desc: str = "",
+    unit: str = "it",
+    initial: float = 0,
+    disable: bool | None = None,
+    **tqdm_kwargs: Any,
+) -> Any:
     """A tqdm bar, or inside a stage one that reports to the driver. `disable=True` (the
     caller asked for quiet) is honoured in both; None lets tqdm decide by the terminal."""
     if _sink is not None:
@@ -87,12 +94,18 @@ def bar(total: float | None = None, *, desc: str = "", unit: str = "it", initial
         disable = True
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, initial=initial, disable=disable,
-                **tqdm_kwargs)
+    return tqdm(total=total, desc=desc, unit=unit, initial=initial, disable=disable, **tqdm_kwargs)
 
 
-def track(iterable: Iterable[T], *, total: float | None = None, desc: str = "",
-          unit: str = "it", disable: bool | None = None, **tqdm_kwargs: Any) -> Iterator[T]:
+def track(
+    iterable: Iterable[T],
+    *,
+    total: float | None = None,
+    desc: str = "",
+    unit: str = "it",
+    disable: bool | None = None,
+    **tqdm_kwargs: Any,
+) -> Iterator[T]:
     """`for x in track(items, desc=...)`: the iterable, counted by a `bar`."""
     if total is None and hasattr(iterable, "__len__"):
         total = len(iterable)  # type: ignore[arg-type]
@@ -105,8 +118,16 @@ def track(iterable: Iterable[T], *, total: float | None = None, desc: str = "",
 class _ReportingBar:
     """The part of tqdm's interface the project's loops use, reporting to a sink."""
 
-    def __init__(self, sink: Sink, total: float | None, desc: str, unit: str,
-                 initial: float, *, disabled: bool = False) -> None:
+    def __init__(
+        self,
+        sink: Sink,
+        total: float | None,
+        desc: str,
+        unit: str,
+        initial: float,
+        *,
+        disabled: bool = False,
+    ) -> None:
         self._sink, self.total, self.desc, self.unit = sink, total, desc, unit
         self.n = self._start = initial
         self.disable = disabled

@@ -71,9 +71,8 @@ def describe(err: ValidationError, cls: type, where: str) -> str:
     ctx = first.get("ctx") or {}
     if kind in ("unexpected_keyword_argument", "extra_forbidden"):
         known = _field_names(cls, loc[:-1])
-        return (
-            f"{_at(where, loc[:-1])}: unknown key {loc[-1]!r}"
-            + (f" (known: {', '.join(known)})" if known else "")
+        return f"{_at(where, loc[:-1])}: unknown key {loc[-1]!r}" + (
+            f" (known: {', '.join(known)})" if known else ""
         )
     if kind in ("missing", "missing_argument", "missing_keyword_only_argument"):
         return f"{_at(where, loc[:-1])}: missing key {loc[-1]!r}"

@@ -122,8 +122,9 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     require_device(job.device, "reference policy: device")
     torch.set_num_threads(ref.threads_per_worker)
     t0 = time.perf_counter()
-    spec = make_spec(job.model, job.retrieved, job.retrieved_text, text_encoder_name="",
-                     visual=job.visual)
+    spec = make_spec(
+        job.model, job.retrieved, job.retrieved_text, text_encoder_name="", visual=job.visual
+    )
     source = make_source(job.retrieved, spec.norm, job.retrieved_text, job.model)
     target_source = make_source(job.target, spec.norm, job.target_text, job.model)
     windows = job.retrieved.frames_of_sources([0])
@@ -134,8 +135,9 @@ def run_reference(job: ReferenceJob) -> ReferenceResult:
     total = ref.epochs * steps_per_epoch
     if note := warmup_note(job.optim, total, f"the {job.modality} reference policy"):
         log.warning("%s", note)
-    trainer = Trainer(spec, source, sampler, job.optim, total, ref.batch_size, ref.seed,
-                      device=job.device)
+    trainer = Trainer(
+        spec, source, sampler, job.optim, total, ref.batch_size, ref.seed, device=job.device
+    )
     scores: dict[int, float] = {}
     for epoch in range(1, ref.epochs + 1):
         for _ in range(steps_per_epoch):
@@ -209,16 +211,24 @@ def prepare_reference(
     A model with `visual_features` reads frozen vectors from `features` (the target's and
     the prior's embedding stores; retrieved windows are looked up in the prior's)."""
     index = features.open(model) if features is not None else None
-    target_store = build_store([target], model.obs_keys, model.cameras, model.image_size,
-                               progress=progress, features=index)
-    store = build_store([retrieved], model.obs_keys, model.cameras, model.image_size,
-                        progress=progress, features=index)
-    for what, a, b in (("actions", store.actions, target_store.actions),
-                       ("low-dim observations", store.low_dim, target_store.low_dim)):
+    target_store = build_store(
+        [target], model.obs_keys, model.cameras, model.image_size, progress=progress, features=index
+    )
+    store = build_store(
+        [retrieved],
+        model.obs_keys,
+        model.cameras,
+        model.image_size,
+        progress=progress,
+        features=index,
+    )
+    for what, a, b in (
+        ("actions", store.actions, target_store.actions),
+        ("low-dim observations", store.low_dim, target_store.low_dim),
+    ):
         if a.shape[1] != b.shape[1]:
             raise UserError(
-                f"{retrieved.path or modality}: {a.shape[1]}-d {what}, the target has "
-                f"{b.shape[1]}"
+                f"{retrieved.path or modality}: {a.shape[1]}-d {what}, the target has {b.shape[1]}"
             )
     texts = sorted({*target_store.instructions, *store.instructions})
     emb = encode_instructions(texts, text_encoder, model.text_dim)
@@ -227,9 +237,18 @@ def prepare_reference(
     def text_of(st: FrameStore) -> np.ndarray:
         return emb[[row[t] for t in st.instructions]]
 
-    return ReferenceJob(modality, store, text_of(store), target_store, text_of(target_store),
-                        model, optim or OptimConfig(), reference,
-                        index.spec() if index is not None else None, device)
+    return ReferenceJob(
+        modality,
+        store,
+        text_of(store),
+        target_store,
+        text_of(target_store),
+        model,
+        optim or OptimConfig(),
+        reference,
+        index.spec() if index is not None else None,
+        device,
+    )
 
 
 TARGET = "target"  # the candidate "D_target alone" (leave-one-out scored)
@@ -249,18 +268,30 @@ def prepare_target_folds(
     every target demonstration but i and scores demonstration i, so the candidate is never
     scored on its own training data (as the retrieved sets are not)."""
     if len(target) < 2:
-        raise UserError(f"{target.path or 'target'}: the D_target candidate needs at least 2 "
-                        "target demonstrations (leave-one-out)")
+        raise UserError(
+            f"{target.path or 'target'}: the D_target candidate needs at least 2 "
+            "target demonstrations (leave-one-out)"
+        )
     index = features.open(model) if features is not None else None
-    store = build_store([target], model.obs_keys, model.cameras, model.image_size,
-                        progress=False, features=index)
+    store = build_store(
+        [target], model.obs_keys, model.cameras, model.image_size, progress=False, features=index
+    )
     text = encode_instructions(store.instructions, text_encoder, model.text_dim)
     visual = index.spec() if index is not None else None
     n = len(store.ep_start)
     return [
-        ReferenceJob(TARGET, store.select([j for j in range(n) if j != i]), text,
-                     store.select([i]), text, model, optim or OptimConfig(), reference, visual,
-                     device)
+        ReferenceJob(
+            TARGET,
+            store.select([j for j in range(n) if j != i]),
+            text,
+            store.select([i]),
+            text,
+            model,
+            optim or OptimConfig(),
+            reference,
+            visual,
+            device,
+        )
         for i in range(n)
     ]
 
@@ -311,9 +342,12 @@ def combine(
         references=list(references),
         temperature=reference.temperature,
         reduction=reference.reduction,
-        config={"model": to_dict(model), "optim": to_dict(optim or OptimConfig()),
-                "reference": to_dict(reference),
-                **({"features": features.identity()} if features is not None else {})},
+        config={
+            "model": to_dict(model),
+            "optim": to_dict(optim or OptimConfig()),
+            "reference": to_dict(reference),
+            **({"features": features.identity()} if features is not None else {}),
+        },
     )
 
 
@@ -343,13 +377,26 @@ def estimate_weights(
             "the target's and the prior's embedding-store folders (features)"
         )
     names = list(retrieved)
-    jobs = [prepare_reference(n, retrieved[n], target, model, reference, text_encoder, optim,
-                              progress=progress, features=features, device=device)
-            for n in names]
+    jobs = [
+        prepare_reference(
+            n,
+            retrieved[n],
+            target,
+            model,
+            reference,
+            text_encoder,
+            optim,
+            progress=progress,
+            features=features,
+            device=device,
+        )
+        for n in names
+    ]
     workers = reference.workers or min(len(jobs), os.cpu_count() or 1)
     results: dict[str, ReferenceResult] = {}
-    bar = progress_bar(total=len(jobs), desc="reference policies", unit="policy",
-                       disable=not progress)
+    bar = progress_bar(
+        total=len(jobs), desc="reference policies", unit="policy", disable=not progress
+    )
     if workers <= 1 or len(jobs) == 1:
         import torch
 

@@ -22,8 +22,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = Path(__file__).with_suffix(".json")
-CONFIGS = ("demo.toml", "metaworld-ml45-cpu.toml", "metaworld-ml45.toml",
-           "metaworld-ml45-curves.toml", "metaworld-control.toml", "metaworld-offline-check.toml")
+CONFIGS = (
+    "demo.toml",
+    "metaworld-ml45-cpu.toml",
+    "metaworld-ml45.toml",
+    "metaworld-ml45-curves.toml",
+    "metaworld-control.toml",
+    "metaworld-offline-check.toml",
+)
 DEMO = "collage demo"  # the config the demo command embeds
 
 
@@ -62,8 +68,13 @@ def main() -> int:
         return 0
     old = json.loads(GOLDEN.read_text())
     moved = {
-        c: sorted({k.split(" ")[0] for k in set(old.get(c, {})) | set(keys[c])
-                   if old.get(c, {}).get(k) != keys[c].get(k)})
+        c: sorted(
+            {
+                k.split(" ")[0]
+                for k in set(old.get(c, {})) | set(keys[c])
+                if old.get(c, {}).get(k) != keys[c].get(k)
+            }
+        )
         for c in keys
     }
     print(json.dumps(moved, indent=1))

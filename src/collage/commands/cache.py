@@ -14,9 +14,12 @@ def cache_group() -> None:
 
 @cache_group.command("verify")
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("--quick", is_flag=True,
-              help="Only what every lookup checks (sizes, readable metadata, checksums of "
-                   "small files and of files touched since commit).")
+@click.option(
+    "--quick",
+    is_flag=True,
+    help="Only what every lookup checks (sizes, readable metadata, checksums of "
+    "small files and of files touched since commit).",
+)
 def verify_command(path: Path, quick: bool) -> None:
     """Check every entry under PATH against the checksums recorded when it was committed.
 

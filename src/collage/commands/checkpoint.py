@@ -17,11 +17,13 @@ def policy_group() -> None:
 @click.argument("source", type=click.Path())
 @click.option("--task", default=None, help="In an experiment run folder: the target task.")
 @click.option("--method", default=None, help="In an experiment run folder: the method.")
-@click.option("--seed", type=int, default=None,
-              help="In an experiment run folder: the training seed.")
+@click.option(
+    "--seed", type=int, default=None, help="In an experiment run folder: the training seed."
+)
 @click.option("--json", "as_json", is_flag=True, help="The interface as JSON.")
-def show_command(source: str, task: str | None, method: str | None, seed: int | None,
-                 as_json: bool) -> None:
+def show_command(
+    source: str, task: str | None, method: str | None, seed: int | None, as_json: bool
+) -> None:
     """What the policy at SOURCE reads and writes (its checkpoint's interface).
 
     SOURCE: an experiment run folder (choose with --task/--method/--seed), a
@@ -34,19 +36,21 @@ def show_command(source: str, task: str | None, method: str | None, seed: int | 
     ckpt = load_checkpoint(folder)
     iface = ckpt.interface
     if as_json:
-        click.echo(json.dumps({"checkpoint": str(folder), "step": ckpt.step, **iface},
-                              indent=1))
+        click.echo(json.dumps({"checkpoint": str(folder), "step": ckpt.step, **iface}, indent=1))
         return
     click.echo(f"checkpoint   {folder} (step {ckpt.step})")
     for key, spec in (iface.get("observation") or {}).items():
         click.echo(f"observation  {key}: {spec['dtype']} {tuple(spec['shape'])}")
     for cam, spec in (iface.get("cameras") or {}).items():
         shape = tuple(spec["shape"]) if spec.get("shape") else "(H, W, 3)"
-        click.echo(f"camera       image/{cam}: uint8 {shape}, "
-                   f"{spec.get('orientation', 'as-stored')}")
+        click.echo(
+            f"camera       image/{cam}: uint8 {shape}, {spec.get('orientation', 'as-stored')}"
+        )
     action = iface.get("action") or {}
-    click.echo(f"action       [{iface.get('action_chunk')}, {action.get('dim')}] float32"
-               + (f" (dataset key {action['key']!r})" if action.get("key") else ""))
+    click.echo(
+        f"action       [{iface.get('action_chunk')}, {action.get('dim')}] float32"
+        + (f" (dataset key {action['key']!r})" if action.get("key") else "")
+    )
     fps = iface.get("fps")
     click.echo(f"fps          {fps:g}" if fps else "fps          not recorded by the data")
     click.echo(f"frame stack  {iface.get('frame_stack')}")
@@ -65,8 +69,10 @@ def upgrade_command(old: str, new: str) -> None:
     from collage.policy.checkpoint import upgrade_legacy
 
     folder = upgrade_legacy(old, new)
-    click.echo(f"wrote {folder} (model.safetensors, policy.json); the old file's per-key "
-               "observation shapes were not recorded, only their total width")
+    click.echo(
+        f"wrote {folder} (model.safetensors, policy.json); the old file's per-key "
+        "observation shapes were not recorded, only their total width"
+    )
 
 
 commands = [policy_group]

@@ -31,8 +31,9 @@ def info(path: Path, as_json: bool, reader: Any) -> None:
 @click.command("convert")
 @click.argument("src", type=click.Path(path_type=Path))
 @click.argument("dst", type=click.Path(path_type=Path))
-@click.option("--to", "target", type=click.Choice(["robomimic"]), required=True,
-              help="Output format.")
+@click.option(
+    "--to", "target", type=click.Choice(["robomimic"]), required=True, help="Output format."
+)
 @click.option("--overwrite", is_flag=True, help="Replace DST if it exists.")
 @reader_options
 def convert(src: Path, dst: Path, target: str, overwrite: bool, reader: Any) -> None:
@@ -51,14 +52,24 @@ def convert(src: Path, dst: Path, target: str, overwrite: bool, reader: Any) -> 
     ds = open_dataset(src, reader)
     absent = missing_text(ds)
     if absent:
-        raise UserError(f"{src}: {absent}; --skip-missing leaves those episodes out, "
-                        "--no-cameras or --camera converts without the missing cameras")
-    out = write_robomimic(dst, ds, overwrite=overwrite, env_meta=ds.meta.get("env_args"),
-                          masks=ds.meta.get("masks"), ee_pos_source=ds.meta.get("ee_pos"))
+        raise UserError(
+            f"{src}: {absent}; --skip-missing leaves those episodes out, "
+            "--no-cameras or --camera converts without the missing cameras"
+        )
+    out = write_robomimic(
+        dst,
+        ds,
+        overwrite=overwrite,
+        env_meta=ds.meta.get("env_args"),
+        masks=ds.meta.get("masks"),
+        ee_pos_source=ds.meta.get("ee_pos"),
+    )
     skipped = ds.meta.get("skipped") or {}
     if skipped:
-        click.echo(f"left out {len(skipped)} episodes whose files are absent (--skip-missing): "
-                   f"{', '.join(skipped)}")
+        click.echo(
+            f"left out {len(skipped)} episodes whose files are absent (--skip-missing): "
+            f"{', '.join(skipped)}"
+        )
     click.echo(f"wrote {len(ds)} episodes to {out}")
 
 

@@ -34,8 +34,17 @@ def build_encoder(modality: str, encoder_name: str | None, sets: tuple[str, ...]
         raise UserError(str(err).replace("--set.", "--set ", 1)) from None
 
 
-def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, cameras: Any,
-             batch_size: int, epochs: int | None, progress: bool, reader: Any) -> Any:
+def _trained(
+    encoder: Any,
+    prior_path: str,
+    model: str | None,
+    cache: Path,
+    cameras: Any,
+    batch_size: int,
+    epochs: int | None,
+    progress: bool,
+    reader: Any,
+) -> Any:
     """Load the trained model from --model or the cache, else fit on the prior and save."""
     from collage.data import open_dataset
     from collage.devices import device_type, is_cuda
@@ -51,8 +60,12 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
             raise UserError(f"--model {model}: holds a {loaded.name}, not a {encoder.name}")
         return loaded
     prior = open_dataset(prior_path, reader)
-    ident = {"config": dataclasses.asdict(encoder.config), "cameras": cameras,
-             "epochs": epochs, "batch_size": batch_size}
+    ident = {
+        "config": dataclasses.asdict(encoder.config),
+        "cameras": cameras,
+        "epochs": epochs,
+        "batch_size": batch_size,
+    }
     if is_cuda(device):  # a GPU fit gives other weights; CPU-fitted names stay as they were
         ident["device"] = device_type(device)
     key = stable_hash(ident)
@@ -61,8 +74,7 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
     if cached.is_file():
         enc = load_encoder(cached, device=device)
     else:
-        encoder.fit(prior, cameras=cameras, batch_size=batch_size, epochs=epochs,
-                    progress=progress)
+        encoder.fit(prior, cameras=cameras, batch_size=batch_size, epochs=epochs, progress=progress)
         encoder.save(cached, overwrite=True)
         enc = encoder
     if model:
@@ -72,34 +84,80 @@ def _trained(encoder: Any, prior_path: str, model: str | None, cache: Path, came
 
 @click.command("embed")
 @click.argument("path", type=click.Path())
-@click.option("--modality", required=True, type=click.Choice(list(MODALITIES)),
-              help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()))
-@click.option("--encoder", "encoder_name", default=None,
-              help="Encoder name (default: the modality's offline default; see `collage "
-                   "encoders`).")
-@click.option("--cache", required=True, type=click.Path(file_okay=False),
-              help="Embedding store folder.")
-@click.option("--embed-camera", "embed_cameras", multiple=True, metavar="NAME",
-              help="Camera to embed (repeatable; default: every loaded camera with the "
-                   "streams the encoder needs); several are averaged per frame.")
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-              help=SET_HELP.format(root="the encoder's options ([features.<modality>])",
-                                   example="image_size=224"))
-@click.option("--prior", default=None, type=click.Path(),
-              help="Trainable encoders: the dataset to fit on (default: PATH itself).")
-@click.option("--model", default=None, type=click.Path(dir_okay=False),
-              help="Trainable encoders: load this saved model, or save the fitted one here.")
-@click.option("--epochs", default=None, type=click.IntRange(min=1),
-              help="Trainable encoders: training epochs (default: the encoder's).")
+@click.option(
+    "--modality",
+    required=True,
+    type=click.Choice(list(MODALITIES)),
+    help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()),
+)
+@click.option(
+    "--encoder",
+    "encoder_name",
+    default=None,
+    help="Encoder name (default: the modality's offline default; see `collage encoders`).",
+)
+@click.option(
+    "--cache", required=True, type=click.Path(file_okay=False), help="Embedding store folder."
+)
+@click.option(
+    "--embed-camera",
+    "embed_cameras",
+    multiple=True,
+    metavar="NAME",
+    help="Camera to embed (repeatable; default: every loaded camera with the "
+    "streams the encoder needs); several are averaged per frame.",
+)
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help=SET_HELP.format(
+        root="the encoder's options ([features.<modality>])", example="image_size=224"
+    ),
+)
+@click.option(
+    "--prior",
+    default=None,
+    type=click.Path(),
+    help="Trainable encoders: the dataset to fit on (default: PATH itself).",
+)
+@click.option(
+    "--model",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Trainable encoders: load this saved model, or save the fitted one here.",
+)
+@click.option(
+    "--epochs",
+    default=None,
+    type=click.IntRange(min=1),
+    help="Trainable encoders: training epochs (default: the encoder's).",
+)
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
-@click.option("--device", default="cpu", show_default=True,
-              help="Where the encoder embeds and fits: cpu or cuda[:N].")
+@click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="Where the encoder embeds and fits: cpu or cuda[:N].",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @reader_options
-def embed_command(path: str, modality: str, encoder_name: str | None, cache: str,
-                  embed_cameras: tuple[str, ...], sets: tuple[str, ...], prior: str | None,
-                  model: str | None, epochs: int | None, batch_size: int, device: str,
-                  quiet: bool, reader: Any) -> None:
+def embed_command(
+    path: str,
+    modality: str,
+    encoder_name: str | None,
+    cache: str,
+    embed_cameras: tuple[str, ...],
+    sets: tuple[str, ...],
+    prior: str | None,
+    model: str | None,
+    epochs: int | None,
+    batch_size: int,
+    device: str,
+    quiet: bool,
+    reader: Any,
+) -> None:
     """Embed every frame (language: every episode) of the dataset at PATH."""
     from collage.atomic import check_dir_location, check_output
     from collage.data import open_dataset
@@ -114,13 +172,14 @@ def embed_command(path: str, modality: str, encoder_name: str | None, cache: str
     cams = list(embed_cameras) or None
     dataset = open_dataset(path, reader)
     if encoder.trainable and not encoder.ready:
-        encoder = _trained(encoder, prior or path, model, Path(cache), cams, batch_size,
-                           epochs, not quiet, reader)
-    emb = embed_dataset(dataset, encoder, cache, batch_size=batch_size, cameras=cams,
-                        progress=not quiet)
+        encoder = _trained(
+            encoder, prior or path, model, Path(cache), cams, batch_size, epochs, not quiet, reader
+        )
+    emb = embed_dataset(
+        dataset, encoder, cache, batch_size=batch_size, cameras=cams, progress=not quiet
+    )
     click.echo(f"{store_dir(cache, dataset, encoder, cams)}")
-    click.echo(f"  {len(emb)} episodes, {emb.vectors.shape[0]} vectors x {emb.dim} "
-               f"({encoder.id})")
+    click.echo(f"  {len(emb)} episodes, {emb.vectors.shape[0]} vectors x {emb.dim} ({encoder.id})")
 
 
 @click.command("encoders")
@@ -130,7 +189,8 @@ def encoders_command() -> None:
 
     for e in list_encoders():
         flags = ("trained on the prior; " if e.trainable else "") + (
-            "per episode; " if e.per_episode else "")
+            "per episode; " if e.per_episode else ""
+        )
         click.echo(f"{'*' if e.default else ' '} {e.modality:9} {e.name:20} {flags}{e.summary}")
 
 

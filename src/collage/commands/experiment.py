@@ -28,7 +28,8 @@ def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
         why = "not valid JSON" if isinstance(recorded, Exception) else "not a config object"
         raise UserError(
             f"{run_dir}: config.json is damaged ({why}); pass --overwrite to replace it (the "
-            "cached stages are kept), or choose another --run-dir")
+            "cached stages are kept), or choose another --run-dir"
+        )
     if not _same_config(recorded, json.loads(json.dumps(cfg.to_dict()))):
         raise UserError(
             f"{run_dir}: holds a run of a different configuration (see its config.toml); "
@@ -42,7 +43,8 @@ def _same_config(recorded: Any, current: Any) -> bool:
     does not make the configs differ; any other difference does."""
     if isinstance(recorded, dict) and isinstance(current, dict):
         return set(recorded) <= set(current) and all(
-            _same_config(v, current[k]) for k, v in recorded.items())
+            _same_config(v, current[k]) for k, v in recorded.items()
+        )
     return bool(recorded == current)
 
 
@@ -59,14 +61,19 @@ def _write_config(run_dir: Path, cfg: Any) -> None:
 def print_dry_run(runner: Any, plan: Any = None) -> None:
     rows = runner.dry_run(plan)
     todo = sum(not r.cached for r in rows)
-    click.echo(f"{len(rows)} stages: {len(rows) - todo} cached, {todo} to do "
-               f"(executor {runner.cfg.run.executor}, cache {runner.store.root})")
-    click.echo(f"{'stage':<9} {'key':<12} {'status':<7} {'threads':>7} {'mem GB':>6} "
-               f"{'gpus':>4}  label")
+    click.echo(
+        f"{len(rows)} stages: {len(rows) - todo} cached, {todo} to do "
+        f"(executor {runner.cfg.run.executor}, cache {runner.store.root})"
+    )
+    click.echo(
+        f"{'stage':<9} {'key':<12} {'status':<7} {'threads':>7} {'mem GB':>6} {'gpus':>4}  label"
+    )
     for r in rows:
         res = r.resources
-        click.echo(f"{r.kind:<9} {r.key[:12]:<12} {'cached' if r.cached else 'todo':<7} "
-                   f"{res.threads:>7} {res.memory_gb:>6g} {res.gpus:>4g}  {r.label}")
+        click.echo(
+            f"{r.kind:<9} {r.key[:12]:<12} {'cached' if r.cached else 'todo':<7} "
+            f"{res.threads:>7} {res.memory_gb:>6g} {res.gpus:>4g}  {r.label}"
+        )
 
 
 def run_experiment(
@@ -140,16 +147,27 @@ def summary_text(results: Any, name: str, seeds: int) -> str:
 
     blocks: list[str] = []
     if results.evaluations or not results.offline:
-        blocks.append(f"Success rate (%) — {name}, {seeds} seed(s):\n"
-                      + format_table_text(results))
+        blocks.append(f"Success rate (%) — {name}, {seeds} seed(s):\n" + format_table_text(results))
     if offline := format_offline_text(results):
-        blocks.append(("No rollouts in this run: offline evaluation only.\n"
-                       if not results.evaluations else "") + offline)
+        blocks.append(
+            (
+                "No rollouts in this run: offline evaluation only.\n"
+                if not results.evaluations
+                else ""
+            )
+            + offline
+        )
     if curve := format_curve_text(results):
-        blocks.append("Average over the targets against training steps (snapshots of the "
-                      "same trainings, [eval].at_steps):\n" + curve)
-    for lines in (format_reading_text(results), format_decision_text(results),
-                  format_weights_text(results), format_sources_text(results)):
+        blocks.append(
+            "Average over the targets against training steps (snapshots of the "
+            "same trainings, [eval].at_steps):\n" + curve
+        )
+    for lines in (
+        format_reading_text(results),
+        format_decision_text(results),
+        format_weights_text(results),
+        format_sources_text(results),
+    ):
         if lines:
             blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
@@ -172,43 +190,78 @@ def _echo_policies(out: Path, runner: Any, results: Any, most: int = 12) -> None
     first = found[0]
     best = {r.task: r.best for r in statistics_of(results).rankings}.get(first.task)
     pick = next((p for p in found if p.task == first.task and p.method == best), first)
-    click.echo(f"Serve one: collage serve {out} --task {pick.task} --method {pick.method} "
-               f"--seed {pick.seed}")
+    click.echo(
+        f"Serve one: collage serve {out} --task {pick.task} --method {pick.method} "
+        f"--seed {pick.seed}"
+    )
 
 
-_SET = click.option("--set", "overrides", multiple=True, metavar="TABLE.KEY=VALUE",
-                    help=SET_HELP.format(root="the config", example="retrieval.k=50"))
+_SET = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="TABLE.KEY=VALUE",
+    help=SET_HELP.format(root="the config", example="retrieval.k=50"),
+)
 
 
 @click.command("run")
 @click.argument("config", type=click.Path(dir_okay=False))
 @click.option("--run-dir", type=click.Path(file_okay=False), help="Default: runs/<run.name>.")
-@click.option("--executor", type=click.Choice(EXECUTORS), default=None,
-              help="Where stages run (overrides [run].executor): inline (this process), "
-              "local (a process pool; default), ray (a Ray cluster).")
+@click.option(
+    "--executor",
+    type=click.Choice(EXECUTORS),
+    default=None,
+    help="Where stages run (overrides [run].executor): inline (this process), "
+    "local (a process pool; default), ray (a Ray cluster).",
+)
 @_SET
-@click.option("--dry-run", is_flag=True,
-              help="Print the stage graph (key, cached or to run, resources); run nothing.")
-@click.option("--until", metavar="KIND", default=None,
-              help="Run only the stages of this kind and what they need (a stage kind, as "
-              "--dry-run lists them; e.g. weigh: the retrieved sets, their precision and "
-              "the weights, before any training); the report shows what they give. The "
-              "same command without it goes on from there.")
+@click.option(
+    "--dry-run",
+    is_flag=True,
+    help="Print the stage graph (key, cached or to run, resources); run nothing.",
+)
+@click.option(
+    "--until",
+    metavar="KIND",
+    default=None,
+    help="Run only the stages of this kind and what they need (a stage kind, as "
+    "--dry-run lists them; e.g. weigh: the retrieved sets, their precision and "
+    "the weights, before any training); the report shows what they give. The "
+    "same command without it goes on from there.",
+)
 @click.option("--overwrite", is_flag=True, help="Reuse a run folder made for another config.")
 @click.option("--no-report", is_flag=True, help="Skip writing the report.")
-@click.option("-q", "--quiet", is_flag=True,
-              help="No stage lines or progress: only failures and the results.")
-def run_command(config: str, run_dir: str | None, executor: str | None,
-                overrides: tuple[str, ...], dry_run: bool, until: str | None,
-                overwrite: bool, no_report: bool, quiet: bool) -> None:
+@click.option(
+    "-q", "--quiet", is_flag=True, help="No stage lines or progress: only failures and the results."
+)
+def run_command(
+    config: str,
+    run_dir: str | None,
+    executor: str | None,
+    overrides: tuple[str, ...],
+    dry_run: bool,
+    until: str | None,
+    overwrite: bool,
+    no_report: bool,
+    quiet: bool,
+) -> None:
     """Run (or resume) the experiment in CONFIG.toml: every stage, method and seed.
 
     While it runs, each running stage has a line on stderr with its progress (redrawn
     in place on a terminal; a plain line every 30 s in a log)."""
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
-    run_experiment(config, run_dir, overwrite=overwrite, report=not no_report,
-                   overrides=overrides, dry_run=dry_run, quiet=quiet, until=until)
+    run_experiment(
+        config,
+        run_dir,
+        overwrite=overwrite,
+        report=not no_report,
+        overrides=overrides,
+        dry_run=dry_run,
+        quiet=quiet,
+        until=until,
+    )
 
 
 @click.command("report")
@@ -223,14 +276,20 @@ def report_command(run_dir: str) -> None:
 
 @click.command("demo")
 @click.option("--run-dir", type=click.Path(file_okay=False), default="runs/demo", show_default=True)
-@click.option("--executor", type=click.Choice(EXECUTORS), default=None,
-              help="Where stages run (default: local, a process pool).")
+@click.option(
+    "--executor",
+    type=click.Choice(EXECUTORS),
+    default=None,
+    help="Where stages run (default: local, a process pool).",
+)
 @_SET
 @click.option("--dry-run", is_flag=True, help="Print the stage graph; run nothing.")
-@click.option("-q", "--quiet", is_flag=True,
-              help="No stage lines or progress: only failures and the results.")
-def demo_command(run_dir: str, executor: str | None, overrides: tuple[str, ...],
-                 dry_run: bool, quiet: bool) -> None:
+@click.option(
+    "-q", "--quiet", is_flag=True, help="No stage lines or progress: only failures and the results."
+)
+def demo_command(
+    run_dir: str, executor: str | None, overrides: tuple[str, ...], dry_run: bool, quiet: bool
+) -> None:
     """The embedded demo: Meta-World, a small ML45 prior, COLLAGE vs baselines (CPU).
 
     The demo's run folder is its own: a demo config of another version replaces the
@@ -240,8 +299,16 @@ def demo_command(run_dir: str, executor: str | None, overrides: tuple[str, ...],
 
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
-    run_experiment(None, run_dir, text=DEMO_CONFIG, overwrite=True, overrides=overrides,
-                   dry_run=dry_run, quiet=quiet, footer=DEMO_EVIDENCE)
+    run_experiment(
+        None,
+        run_dir,
+        text=DEMO_CONFIG,
+        overwrite=True,
+        overrides=overrides,
+        dry_run=dry_run,
+        quiet=quiet,
+        footer=DEMO_EVIDENCE,
+    )
 
 
 commands: list[click.Command] = [run_command, report_command, demo_command]

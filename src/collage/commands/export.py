@@ -16,18 +16,44 @@ from collage.export.formats import FORMATS, VIDEO_MODES
 @click.argument("out", type=click.Path())
 @click.option("--task", default=None, help="The target task (needed when the run has several).")
 @click.option("--method", default=None, help="The method whose mixture to export.")
-@click.option("--seed", type=int, default=None,
-              help="The training seed (the mixture is the same for every seed; any one).")
-@click.option("--format", "fmt", type=click.Choice(FORMATS), required=True,
-              help="robomimic: one HDF5 with per-frame weights; lerobot: a v3.0 dataset.")
-@click.option("--video", type=click.Choice(VIDEO_MODES), default="lossless",
-              show_default=True, help="LeRobot: how camera frames are stored.")
-@click.option("--fps", type=float, default=None,
-              help="LeRobot: the frame rate to record (default: the target data's).")
+@click.option(
+    "--seed",
+    type=int,
+    default=None,
+    help="The training seed (the mixture is the same for every seed; any one).",
+)
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(FORMATS),
+    required=True,
+    help="robomimic: one HDF5 with per-frame weights; lerobot: a v3.0 dataset.",
+)
+@click.option(
+    "--video",
+    type=click.Choice(VIDEO_MODES),
+    default="lossless",
+    show_default=True,
+    help="LeRobot: how camera frames are stored.",
+)
+@click.option(
+    "--fps",
+    type=float,
+    default=None,
+    help="LeRobot: the frame rate to record (default: the target data's).",
+)
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def export_command(run_dir: str, out: str, task: str | None, method: str | None,
-                   seed: int | None, fmt: str, video: str, fps: float | None,
-                   quiet: bool) -> None:
+def export_command(
+    run_dir: str,
+    out: str,
+    task: str | None,
+    method: str | None,
+    seed: int | None,
+    fmt: str,
+    video: str,
+    fps: float | None,
+    quiet: bool,
+) -> None:
     """Write the mixture that METHOD trained on for TASK in RUN_DIR (a finished `collage
     run` folder) into the new folder OUT, with sampling weights that reproduce the
     method's own sampling exactly, and each episode's provenance."""
@@ -42,21 +68,42 @@ def export_command(run_dir: str, out: str, task: str | None, method: str | None,
         raise UserError(f"--fps: {fps:g} is not a frame rate (0 < fps < 10000)")
     # Seeds train on one mixture: several seeds of one task and method are one answer.
     entry = RunOutputs.load(run_dir).select(task, method, seed, where=run_dir, any_seed=True)
-    missing = [p for p in (entry.target, *(s.retrieved for s in entry.sets),
-                           *((entry.prior,) if entry.prior else ())) if not Path(p).exists()]
+    missing = [
+        p
+        for p in (
+            entry.target,
+            *(s.retrieved for s in entry.sets),
+            *((entry.prior,) if entry.prior else ()),
+        )
+        if not Path(p).exists()
+    ]
     if missing:
-        raise UserError(f"{run_dir}: {missing[0]} (an input of {entry.label}) is gone from "
-                        "the cache; rerun `collage run` to rebuild it")
+        raise UserError(
+            f"{run_dir}: {missing[0]} (an input of {entry.label}) is gone from "
+            "the cache; rerun `collage run` to rebuild it"
+        )
     target = open_data(Path(entry.target))
     sets = {s.name: open_dataset(s.retrieved) for s in entry.sets}
     matches = {s.name: read_matches(s.matches) for s in entry.sets}
     prior = open_data(Path(entry.prior)) if entry.prior else None
-    summary = export_mixture(target, sets, entry.mixing, entry.weights, out, fmt,  # type: ignore[arg-type]
-                             prior=prior, matches=matches, fps=fps, video=video,
-                             progress=not quiet)
-    click.echo(f"wrote {summary.out}: {summary.n_episodes} episodes, {summary.n_frames} "
-               f"frames ({summary.n_anchor_frames} sampled), {summary.bytes / 1e6:.1f} MB, "
-               f"{summary.seconds:.1f} s")
+    summary = export_mixture(
+        target,
+        sets,
+        entry.mixing,
+        entry.weights,
+        out,
+        fmt,  # type: ignore[arg-type]
+        prior=prior,
+        matches=matches,
+        fps=fps,
+        video=video,
+        progress=not quiet,
+    )
+    click.echo(
+        f"wrote {summary.out}: {summary.n_episodes} episodes, {summary.n_frames} "
+        f"frames ({summary.n_anchor_frames} sampled), {summary.bytes / 1e6:.1f} MB, "
+        f"{summary.seconds:.1f} s"
+    )
     for name, w in summary.set_weights.items():
         click.echo(f"  {name:<12} share of draws {w:.3f}")
 

@@ -43,35 +43,78 @@ def _check_new_output(path: Path, what: str) -> None:
 
 
 @click.command("weigh")
-@click.option("--retrieved", "retrieved", multiple=True, required=True,
-              type=click.Path(), help="A retrieved set (one per modality); repeatable, or "
-              "followed by more paths: --retrieved A B C.")
+@click.option(
+    "--retrieved",
+    "retrieved",
+    multiple=True,
+    required=True,
+    type=click.Path(),
+    help="A retrieved set (one per modality); repeatable, or "
+    "followed by more paths: --retrieved A B C.",
+)
 @click.argument("more_retrieved", nargs=-1, type=click.Path())
 @click.option("--target", required=True, type=click.Path(), help="The target demonstrations.")
 @click.option("--out", required=True, type=click.Path(), help="Weights JSON to write.")
-@click.option("--config", "config_path", type=click.Path(),
-              help="TOML with [model], [optim], [reference] tables (and profile).")
-@click.option("--name", "names", multiple=True,
-              help="Modality name for each retrieved set, in order (default: file stems).")
-@click.option("--profile", type=click.Choice(["paper", "cpu"]), default=None,
-              help="Model size (overrides the config's profile).")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(),
+    help="TOML with [model], [optim], [reference] tables (and profile).",
+)
+@click.option(
+    "--name",
+    "names",
+    multiple=True,
+    help="Modality name for each retrieved set, in order (default: file stems).",
+)
+@click.option(
+    "--profile",
+    type=click.Choice(["paper", "cpu"]),
+    default=None,
+    help="Model size (overrides the config's profile).",
+)
 @click.option("--epochs", type=int, default=None, help="Reference training epochs (100).")
 @click.option("--temperature", type=float, default=None, help="Softmax T (2 sim, 10 real).")
-@click.option("--reduction", type=click.Choice(["mean", "sum"]), default=None,
-              help="Per-pair mean (default) or the paper's sum over target pairs.")
+@click.option(
+    "--reduction",
+    type=click.Choice(["mean", "sum"]),
+    default=None,
+    help="Per-pair mean (default) or the paper's sum over target pairs.",
+)
 @click.option("--workers", type=int, default=None, help="Parallel reference trainings.")
 @click.option("--seed", type=int, default=None, help="Seed of every reference policy.")
-@click.option("--set", "sets", multiple=True, metavar="TABLE.KEY=VALUE",
-              help=SET_HELP.format(root="the --config file", example="model.embed_dim=64"))
-@click.option("--text-encoder", default="language", show_default=True,
-              help="collage.features encoder for instructions.")
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="TABLE.KEY=VALUE",
+    help=SET_HELP.format(root="the --config file", example="model.embed_dim=64"),
+)
+@click.option(
+    "--text-encoder",
+    default="language",
+    show_default=True,
+    help="collage.features encoder for instructions.",
+)
 @reader_options
-@click.option("--target-features", type=click.Path(), default=None,
-              help="Embedding-store folder of the target (model.visual_features).")
-@click.option("--prior-features", type=click.Path(), default=None,
-              help="Embedding-store folder of the prior the sets were retrieved from.")
-@click.option("--device", default="cpu", show_default=True,
-              help="Where the reference policies train: cpu or cuda[:N].")
+@click.option(
+    "--target-features",
+    type=click.Path(),
+    default=None,
+    help="Embedding-store folder of the target (model.visual_features).",
+)
+@click.option(
+    "--prior-features",
+    type=click.Path(),
+    default=None,
+    help="Embedding-store folder of the prior the sets were retrieved from.",
+)
+@click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="Where the reference policies train: cpu or cuda[:N].",
+)
 def weigh(
     retrieved: tuple[str, ...],
     more_retrieved: tuple[str, ...],
@@ -111,8 +154,13 @@ def weigh(
     ref = doc.setdefault("reference", {})
     if not isinstance(ref, dict):
         raise UserError(f"{where}: [reference] must be a table")
-    flags = {"epochs": epochs, "temperature": temperature, "reduction": reduction,
-             "workers": workers, "seed": seed}
+    flags = {
+        "epochs": epochs,
+        "temperature": temperature,
+        "reduction": reduction,
+        "workers": workers,
+        "seed": seed,
+    }
     ref.update({k: v for k, v in flags.items() if v is not None})
     apply_overrides(doc, sets)
     model, optim, reference = reference_setup_from_mapping(doc, where)
@@ -122,15 +170,17 @@ def weigh(
     features = None
     if target_features or prior_features:
         if not model.visual_features:
-            raise UserError("--target-features/--prior-features: set only with "
-                            "model.visual_features")
+            raise UserError(
+                "--target-features/--prior-features: set only with model.visual_features"
+            )
         features = FrozenFeatures(target=target_features or "", prior=prior_features or "")
         features.open(model)  # a wrong folder fails before any data loads
     datasets = {n: open_dataset(p, reader) for n, p in zip(mods, paths, strict=True)}
     target_ds = open_dataset(target, reader)
     encoder = resolve_text_encoder(text_encoder)
-    result = estimate_weights(datasets, target_ds, model, reference, encoder, optim,
-                              features=features, device=device)
+    result = estimate_weights(
+        datasets, target_ds, model, reference, encoder, optim, features=features, device=device
+    )
     write_weights(result, out)
     for n, w, r in zip(result.modalities, result.weights, result.references, strict=True):
         click.echo(f"{n}: w = {w:.3f}  S = {r.score:.4f}")
@@ -138,24 +188,47 @@ def weigh(
 
 
 @click.command("train")
-@click.option("--config", "config_path", required=True, type=click.Path(),
-              help="TOML with [data], [model], [optim], [train] (and out, profile).")
+@click.option(
+    "--config",
+    "config_path",
+    required=True,
+    type=click.Path(),
+    help="TOML with [data], [model], [optim], [train] (and out, profile).",
+)
 @click.option("--out", type=click.Path(), default=None, help="Output folder of the run.")
 @click.option("--profile", type=click.Choice(["paper", "cpu"]), default=None)
-@click.option("--mode", type=click.Choice(list(MIXINGS)), default=None,
-              help="How batches are drawn: " + "; ".join(
-                  f"{m.name}: {m.description}" for m in MIXINGS.values()) + ".")
-@click.option("--weights", type=click.Path(), default=None,
-              help="Weights JSON from `collage weigh` (mode collage).")
+@click.option(
+    "--mode",
+    type=click.Choice(list(MIXINGS)),
+    default=None,
+    help="How batches are drawn: "
+    + "; ".join(f"{m.name}: {m.description}" for m in MIXINGS.values())
+    + ".",
+)
+@click.option(
+    "--weights",
+    type=click.Path(),
+    default=None,
+    help="Weights JSON from `collage weigh` (mode collage).",
+)
 @click.option("--steps", type=int, default=None)
 @click.option("--batch-size", type=int, default=None)
 @click.option("--seed", type=int, default=None)
 @click.option("--device", default=None, help="cpu or cuda[:N].")
 @click.option("--threads", type=int, default=None, help="torch threads.")
-@click.option("--set", "sets", multiple=True, metavar="TABLE.KEY=VALUE",
-              help=SET_HELP.format(root="the --config file", example="optim.lr=3e-4"))
-@click.option("--resume/--no-resume", default=True, show_default=True,
-              help="Continue from the latest checkpoint in --out.")
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="TABLE.KEY=VALUE",
+    help=SET_HELP.format(root="the --config file", example="optim.lr=3e-4"),
+)
+@click.option(
+    "--resume/--no-resume",
+    default=True,
+    show_default=True,
+    help="Continue from the latest checkpoint in --out.",
+)
 @reader_options
 def train(
     config_path: str,
@@ -185,8 +258,9 @@ def train(
             if isinstance(data.get(key), str) and data[key]:
                 data[key] = _resolve(base, data[key])
         if isinstance(data.get("retrieved"), list):
-            data["retrieved"] = [_resolve(base, p) if isinstance(p, str) else p
-                                 for p in data["retrieved"]]
+            data["retrieved"] = [
+                _resolve(base, p) if isinstance(p, str) else p for p in data["retrieved"]
+            ]
     if isinstance(doc.get("out"), str) and doc["out"]:
         doc["out"] = _resolve(base, doc["out"])
     if out is not None:
@@ -200,8 +274,13 @@ def train(
         d["weights"] = weights
         d.pop("weight_values", None)
     t = doc.setdefault("train", {})
-    flags = {"steps": steps, "batch_size": batch_size, "seed": seed, "device": device,
-             "num_threads": threads}
+    flags = {
+        "steps": steps,
+        "batch_size": batch_size,
+        "seed": seed,
+        "device": device,
+        "num_threads": threads,
+    }
     t.update({k: v for k, v in flags.items() if v is not None})
     apply_overrides(doc, sets)
     run = run_config_from_mapping(doc, config_path)

@@ -27,9 +27,13 @@ _segment_options = settings_options(SegmentParams, "segment")
 def _segment_params(values: dict[str, Any]) -> SegmentParams:
     return SegmentParams(**values)  # its own checks: one line each
 
+
 # `bench sdtw` shares the retrieval option: pruning is exact, it only changes the time.
-PRUNE_DIMS_OPTION = field_option(RetrievalOptions, "prune_dims", help_extra=(
-    "In the benchmark its build time counts in the engine's time."))
+PRUNE_DIMS_OPTION = field_option(
+    RetrievalOptions,
+    "prune_dims",
+    help_extra=("In the benchmark its build time counts in the engine's time."),
+)
 
 
 @click.command("segment")
@@ -59,7 +63,10 @@ def segment_command(target: str, segment: dict[str, Any], as_json: bool, reader:
 
 
 def _encoder(
-    modality: str, encoder_name: str | None, sets: tuple[str, ...], model: str | None,
+    modality: str,
+    encoder_name: str | None,
+    sets: tuple[str, ...],
+    model: str | None,
     cache: str,
 ) -> Any:
     from collage.commands.embed import build_encoder
@@ -101,8 +108,12 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @click.command("retrieve")
 @click.option("--prior", required=True, type=click.Path(), help="Prior dataset.")
 @click.option("--target", required=True, type=click.Path(), help="Target demonstrations.")
-@click.option("--modality", required=True, type=click.Choice(list(MODALITIES)),
-              help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()))
+@click.option(
+    "--modality",
+    required=True,
+    type=click.Choice(list(MODALITIES)),
+    help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()),
+)
 @click.option(
     "--encoder",
     "encoder_name",
@@ -115,19 +126,31 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     type=click.Path(dir_okay=False),
     help="A trained encoder saved by `collage embed --model` (BR/FR, flow-ae).",
 )
-@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
-              help=SET_HELP.format(root="the encoder's options ([features.<modality>])",
-                                   example="image_size=64"))
-@click.option("--embed-camera", "embed_cameras", multiple=True, metavar="NAME",
-              help="Camera to embed (repeatable; default: every loaded camera); several are "
-                   "averaged per frame.")
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help=SET_HELP.format(
+        root="the encoder's options ([features.<modality>])", example="image_size=64"
+    ),
+)
+@click.option(
+    "--embed-camera",
+    "embed_cameras",
+    multiple=True,
+    metavar="NAME",
+    help="Camera to embed (repeatable; default: every loaded camera); several are "
+    "averaged per frame.",
+)
 @click.option(
     "--retrieval",
     "kind",
     default=None,
     type=click.Choice(list(RETRIEVAL_KINDS)),
     help="Retrieval kind (default: the modality's): "
-    + "; ".join(f"{k.name}: {k.description}" for k in RETRIEVAL_KINDS.values()) + ".",
+    + "; ".join(f"{k.name}: {k.description}" for k in RETRIEVAL_KINDS.values())
+    + ".",
 )
 @click.option(
     "--cache", required=True, type=click.Path(file_okay=False), help="Embedding store folder."
@@ -154,10 +177,15 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     type=click.Path(dir_okay=False),
     help="Language: take the budget from this matches table (its total frames).",
 )
-@click.option("--frame-stack", default=ModelConfig.frame_stack, show_default=True,
-              type=click.IntRange(min=0))
-@click.option("--action-chunk", default=ModelConfig.action_chunk, show_default=True,
-              type=click.IntRange(min=0))
+@click.option(
+    "--frame-stack", default=ModelConfig.frame_stack, show_default=True, type=click.IntRange(min=0)
+)
+@click.option(
+    "--action-chunk",
+    default=ModelConfig.action_chunk,
+    show_default=True,
+    type=click.IntRange(min=0),
+)
 @click.option(
     "--device",
     default="cpu",
@@ -221,16 +249,21 @@ def retrieve_command(
     target_ds = open_dataset(target, reader)
     encoder = _encoder(modality, encoder_name, sets, model, cache)
     if bool(encoder.per_episode) != spec.per_episode:
-        raise UserError(f"--retrieval {kind}: {encoder.name} embeds "
-                        f"{'instructions' if encoder.per_episode else 'frames'}; choose a "
-                        f"{'frame' if encoder.per_episode else 'language'} retrieval or "
-                        "another encoder")
+        raise UserError(
+            f"--retrieval {kind}: {encoder.name} embeds "
+            f"{'instructions' if encoder.per_episode else 'frames'}; choose a "
+            f"{'frame' if encoder.per_episode else 'language'} retrieval or "
+            "another encoder"
+        )
     prior_emb, target_emb = (
         embed_dataset(ds, encoder, cache, batch_size=batch_size, cameras=cams, progress=progress)
         for ds in (prior_ds, target_ds)
     )
-    segments = (_target_segments(target_ds, target_emb, seg_params, target, cache)
-                if spec.needs_segments else [])
+    segments = (
+        _target_segments(target_ds, target_emb, seg_params, target, cache)
+        if spec.needs_segments
+        else []
+    )
     notes: list[str] = []
     matches = retrieve(
         kind,
@@ -260,8 +293,9 @@ def retrieve_command(
         click.echo(f"note: {note}")
 
 
-def _target_segments(target_ds: Any, target_emb: Any, seg_params: Any, target: str,
-                     cache: str) -> list[Any]:
+def _target_segments(
+    target_ds: Any, target_emb: Any, seg_params: Any, target: str, cache: str
+) -> list[Any]:
     """The target demos' sub-trajectories (by end-effector pauses), in embedding order."""
     from collage.data import ee_pos_note
     from collage.errors import UserError
@@ -275,8 +309,15 @@ def _target_segments(target_ds: Any, target_emb: Any, seg_params: Any, target: s
     return segment_episodes([ep.ee_pos for ep in episodes], seg_params)
 
 
-def _write_outputs(matches: list[Any], prior_ds: Any, out: str, retrieved: str | None,
-                   frame_stack: int, action_chunk: int, overwrite: bool) -> None:
+def _write_outputs(
+    matches: list[Any],
+    prior_ds: Any,
+    out: str,
+    retrieved: str | None,
+    frame_stack: int,
+    action_chunk: int,
+    overwrite: bool,
+) -> None:
     """The matches table and the retrieved set belong together: both are written under
     temporary names and renamed only when both are complete, the table last."""
     from collage.atomic import atomic_files
@@ -286,9 +327,15 @@ def _write_outputs(matches: list[Any], prior_ds: Any, out: str, retrieved: str |
     outputs = [retrieved, out] if retrieved else [out]
     with atomic_files(outputs, overwrite=overwrite) as tmps:
         if retrieved:
-            write_retrieved_set(tmps[0], matches, prior_ds, frame_stack=frame_stack,
-                                action_chunk=action_chunk, overwrite=True,
-                                env_meta=prior_ds.meta.get("env_args"))
+            write_retrieved_set(
+                tmps[0],
+                matches,
+                prior_ds,
+                frame_stack=frame_stack,
+                action_chunk=action_chunk,
+                overwrite=True,
+                env_meta=prior_ds.meta.get("env_args"),
+            )
         write_matches(tmps[-1], matches, overwrite=True)
 
 
@@ -327,8 +374,13 @@ def bench_group() -> None:
     type=click.Path(file_okay=False),
     help="Where the temporary memory-mapped prior goes (default: the temp dir).",
 )
-@click.option("--tasks", default=90, show_default=True, type=click.IntRange(min=1),
-              help="Tasks of the clustered prior (each a smooth path in embedding space).")
+@click.option(
+    "--tasks",
+    default=90,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Tasks of the clustered prior (each a smooth path in embedding space).",
+)
 @click.option("--iid", is_flag=True, help="I.i.d. Gaussian frames instead of task paths.")
 @click.option(
     "--prior",

@@ -35,8 +35,14 @@ class _Running:
 class RunView:
     """Renders executor events (see `Event`) to `stream`; `quiet` shows only failures."""
 
-    def __init__(self, stream: TextIO, *, tty: bool | None = None, quiet: bool = False,
-                 interval: float = PLAIN_INTERVAL_S) -> None:
+    def __init__(
+        self,
+        stream: TextIO,
+        *,
+        tty: bool | None = None,
+        quiet: bool = False,
+        interval: float = PLAIN_INTERVAL_S,
+    ) -> None:
         self.stream = stream
         self.tty = stream.isatty() if tty is None else tty
         self.quiet = quiet
@@ -61,7 +67,8 @@ class RunView:
                 return
             if e.status == "start":
                 self._running[e.node.key] = _Running(
-                    f"{e.node.kind} {e.node.label.text()}", time.perf_counter())
+                    f"{e.node.kind} {e.node.label.text()}", time.perf_counter()
+                )
             else:
                 self._running.pop(e.node.key, None)
             if not self.quiet or e.status in ("failed", "retry"):
@@ -78,14 +85,15 @@ class RunView:
             state = f"done in {e.seconds:.1f} s"
         else:
             state = f"{e.status} after {e.seconds:.1f} s: {e.message}"
-        line = (f"[{self._clock()}] [{e.done:>3}/{e.total}] "
-                f"{e.node.kind:<9} {e.node.label.text()}  {state}")
+        line = (
+            f"[{self._clock()}] [{e.done:>3}/{e.total}] "
+            f"{e.node.kind:<9} {e.node.label.text()}  {state}"
+        )
         if not self.tty and e.status not in ("cached", "progress"):
             # Off a terminal no block shows what else runs: say it on the line.
             others = [n for n in e.running if n.key != e.node.key]
             if others:
-                line += "  · running: " + "; ".join(f"{n.kind} {n.label.text()}"
-                                                    for n in others)
+                line += "  · running: " + "; ".join(f"{n.kind} {n.label.text()}" for n in others)
         return line
 
     def _clock(self) -> str:
@@ -162,8 +170,11 @@ class RunView:
                 self.tick()
 
         thread = threading.Thread(target=ticker, name="run-view", daemon=True)
-        handlers = [h for h in logging.getLogger().handlers
-                    if isinstance(h, logging.StreamHandler) and h.stream is self.stream]
+        handlers = [
+            h
+            for h in logging.getLogger().handlers
+            if isinstance(h, logging.StreamHandler) and h.stream is self.stream
+        ]
         shim = _Above(self)
         for h in handlers:
             h.setStream(shim)  # type: ignore[arg-type]

@@ -47,8 +47,9 @@ def field_infos(cls: type) -> list[FieldInfo]:
         else:
             default = None
         tp, meta, optional = _split(hints[f.name])
-        bounds = {k: v for m in meta for k in ("ge", "gt", "le", "lt")
-                  if (v := _bound(m, k)) is not None}
+        bounds = {
+            k: v for m in meta for k in ("ge", "gt", "le", "lt") if (v := _bound(m, k)) is not None
+        }
         description = next((d for m in meta if (d := getattr(m, "description", None))), "")
         out.append(FieldInfo(f.name, tp, optional, default, description, bounds))
     return out
@@ -95,35 +96,51 @@ def _click_type(info: FieldInfo) -> Any:
         return click.Choice(list(typing.get_args(tp)))
     if tp in (int, float, str):
         return tp
-    raise TypeError(f"{info.name}: no command-line flag for a field of type {tp!r} "
-                    "(exclude it; --set reaches it)")
+    raise TypeError(
+        f"{info.name}: no command-line flag for a field of type {tp!r} "
+        "(exclude it; --set reaches it)"
+    )
 
 
 def flag_name(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def field_option(cls: type, name: str, *, help_extra: str = "",
-                 param: str | None = None) -> Callable[[Any], Any]:
+def field_option(
+    cls: type, name: str, *, help_extra: str = "", param: str | None = None
+) -> Callable[[Any], Any]:
     """The click option of one field of `cls` (its value arrives as `param` or the name)."""
     info = next((i for i in field_infos(cls) if i.name == name), None)
     if info is None:
         raise KeyError(f"{cls.__name__} has no field {name!r}")
     bounds = ", ".join(f"{_OPS[k]} {v:g}" for k, v in info.bounds.items())
-    help_text = " ".join(t for t in (info.description, help_extra,
-                                     f"[{bounds}]" if bounds else "") if t)
+    help_text = " ".join(
+        t for t in (info.description, help_extra, f"[{bounds}]" if bounds else "") if t
+    )
     flag, dest = flag_name(name), param or name
     if info.type is bool:
         if info.default:
-            return click.option(f"{flag}/--no-{flag[2:]}", dest, default=True,
-                                show_default=True, help=help_text)
+            return click.option(
+                f"{flag}/--no-{flag[2:]}", dest, default=True, show_default=True, help=help_text
+            )
         return click.option(flag, dest, is_flag=True, default=False, help=help_text)
-    return click.option(flag, dest, type=_click_type(info), default=info.default,
-                        show_default=info.default is not None, help=help_text)
+    return click.option(
+        flag,
+        dest,
+        type=_click_type(info),
+        default=info.default,
+        show_default=info.default is not None,
+        help=help_text,
+    )
 
 
-def settings_options(cls: type, param: str, *, exclude: Collection[str] = (),
-                     help_extra: Mapping[str, str] | None = None) -> Callable[[Any], Any]:
+def settings_options(
+    cls: type,
+    param: str,
+    *,
+    exclude: Collection[str] = (),
+    help_extra: Mapping[str, str] | None = None,
+) -> Callable[[Any], Any]:
     """A decorator adding a flag for every field of `cls` (but `exclude`) to a click
     command, which receives their values as one dict in its argument `param`."""
     infos = [i for i in field_infos(cls) if i.name not in exclude]
@@ -142,8 +159,9 @@ def settings_options(cls: type, param: str, *, exclude: Collection[str] = (),
         # click applies decorators bottom-up: reversed, so --help lists fields in order.
         out: Any = wrapper
         for info in reversed(infos):
-            out = field_option(cls, info.name, help_extra=extra.get(info.name, ""),
-                               param=dests[info.name])(out)
+            out = field_option(
+                cls, info.name, help_extra=extra.get(info.name, ""), param=dests[info.name]
+            )(out)
         return out
 
     return decorate

@@ -54,7 +54,8 @@ def check_finite(
     if np.isfinite(value):
         raise UserError(
             f"{where}, outside float32's range (±{FLOAT32_MAX:.7g}), which the data is "
-            "read as; fix or drop this episode")
+            "read as; fix or drop this episode"
+        )
     raise UserError(f"{where} (non-finite numbers cannot be used; fix or drop this episode)")
 
 

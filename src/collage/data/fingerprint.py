@@ -80,8 +80,9 @@ def parse_streams(streams: Iterable[str] | None) -> tuple[str, ...]:
     out = set()
     for s in streams:
         if s not in ALL_STREAMS and not s.startswith("low_dim/"):
-            raise ValueError(f"unknown stream {s!r} (known: {', '.join(ALL_STREAMS)}, "
-                             "low_dim/<name>)")
+            raise ValueError(
+                f"unknown stream {s!r} (known: {', '.join(ALL_STREAMS)}, low_dim/<name>)"
+            )
         out.add(s)
     return tuple(sorted(out))
 
@@ -135,8 +136,7 @@ class _Memo:
             if db is None:
                 return None
             try:
-                row = db.execute("SELECT value FROM digest WHERE key = ?",
-                                 (repr(key),)).fetchone()
+                row = db.execute("SELECT value FROM digest WHERE key = ?", (repr(key),)).fetchone()
             except sqlite3.Error:
                 return None
             if row:
@@ -175,8 +175,7 @@ def _file_key(path: str) -> tuple[Any, ...] | None:
         return None
     except OSError as err:
         raise UserError(f"{path}: cannot read ({err.strerror})") from None
-    return (os.path.abspath(path), st.st_dev, st.st_ino, st.st_size, st.st_ctime_ns,
-            st.st_mtime_ns)
+    return (os.path.abspath(path), st.st_dev, st.st_ino, st.st_size, st.st_ctime_ns, st.st_mtime_ns)
 
 
 def stored_digest(ref: StoredBytes) -> str:
@@ -234,11 +233,13 @@ def _hash_hdf5(h: Any, path: str, name: str) -> None:
             layout = dcpl.get_layout()
             h.update(f"{dsid.shape}|{dsid.dtype.str}|{layout}".encode())
             if layout == h5py.h5d.CHUNKED:
-                h.update(repr([dcpl.get_filter(i)[:3] for i in range(dcpl.get_nfilters())])
-                         .encode())
+                h.update(
+                    repr([dcpl.get_filter(i)[:3] for i in range(dcpl.get_nfilters())]).encode()
+                )
                 chunks: list[tuple[int, int, Any, int]] = []
-                dsid.chunk_iter(lambda c: chunks.append(
-                    (c.byte_offset, c.size, c.chunk_offset, c.filter_mask)))
+                dsid.chunk_iter(
+                    lambda c: chunks.append((c.byte_offset, c.size, c.chunk_offset, c.filter_mask))
+                )
                 chunks.sort()
                 ranges = []
                 for byte_offset, size, chunk_offset, mask in chunks:
@@ -331,8 +332,11 @@ def episode_digest(
 
 
 def fingerprint(
-    dataset: Dataset, *, streams: Iterable[str] | None = None,
-    cameras: Sequence[str] | None = None, progress: bool = False,
+    dataset: Dataset,
+    *,
+    streams: Iterable[str] | None = None,
+    cameras: Sequence[str] | None = None,
+    progress: bool = False,
 ) -> str:
     """Content fingerprint of `dataset` restricted to `streams` (None: all) of `cameras`
     (None: every camera an episode has). Changes whenever any byte of a selected stream,
@@ -342,8 +346,9 @@ def fingerprint(
     selected = parse_streams(streams)
     h = hashlib.blake2b(digest_size=16)
     h.update(f"{FORMAT}|{len(dataset)}|{selected}".encode())  # cameras: per episode
-    bar = progress_bar(total=len(dataset), desc="fingerprint", unit="ep", leave=False,
-               disable=not progress)
+    bar = progress_bar(
+        total=len(dataset), desc="fingerprint", unit="ep", leave=False, disable=not progress
+    )
     with contextlib.closing(bar):
         for ep in dataset:
             h.update(episode_digest(ep, selected, cameras).encode())

@@ -190,8 +190,7 @@ def _index_open_file(
     env_name = (_json_attr(data.attrs, "env_args", where) or {}).get("env_name")
     env_name = env_name if isinstance(env_name, str) and env_name not in ("", "unknown") else None
     ee_source = _json_attr(data.attrs, "ee_pos_source", where) or {}
-    groups = {k: obj for k, obj in _members(data.id).items()
-              if isinstance(obj, h5py.h5g.GroupID)}
+    groups = {k: obj for k, obj in _members(data.id).items() if isinstance(obj, h5py.h5g.GroupID)}
     if not groups:
         raise UserError(f"{where}: no demos under 'data'")
     records = [
@@ -200,8 +199,10 @@ def _index_open_file(
     ]
     if ee_source.get("from_state"):  # a conversion kept that ee_pos is a state's xyz
         keys = ", ".join(str(k) for k in ee_source.get("keys") or []) or "a state"
-        records = [dataclasses.replace(r, ee_source=(keys, True)) if r.ee_key == "ee_pos"
-                   else r for r in records]
+        records = [
+            dataclasses.replace(r, ee_source=(keys, True)) if r.ee_key == "ee_pos" else r
+            for r in records
+        ]
     return records
 
 
@@ -212,8 +213,11 @@ def read_masks(path: Path) -> dict[str, list[str]]:
             group = f.get("mask")
             if not isinstance(group, h5py.Group):
                 return {}
-            return {name: [_decode(x) for x in ds[()].reshape(-1)]
-                    for name, ds in group.items() if isinstance(ds, h5py.Dataset)}
+            return {
+                name: [_decode(x) for x in ds[()].reshape(-1)]
+                for name, ds in group.items()
+                if isinstance(ds, h5py.Dataset)
+            }
     except (OSError, KeyError, ValueError) as err:
         raise UserError(f"{path}: cannot read mask/ (corrupt file?): {err}") from None
 
@@ -250,8 +254,9 @@ def _index_demo(
     shapes = _obs_shapes(obs, t, dwhere)
     ee_key, ee_from_state = _ee_key(shapes, options, dwhere)
     cams, low_dim = _streams(shapes, ee_key, ee_from_state, members, demo, options, dwhere)
-    instruction, instruction_source, task = _instruction(gid, file_instruction, env_name,
-                                                         where, dwhere)
+    instruction, instruction_source, task = _instruction(
+        gid, file_instruction, env_name, where, dwhere
+    )
     key = f"{key_prefix}{_attr(gid, 'key') or demo}"
     return _DemoRecord(
         file=where,
@@ -284,8 +289,9 @@ def _index_demo(
     )
 
 
-def _actions(members: dict[str, Any], options: ReaderOptions, dwhere: str
-             ) -> tuple[str, tuple[int, ...]]:
+def _actions(
+    members: dict[str, Any], options: ReaderOptions, dwhere: str
+) -> tuple[str, tuple[int, ...]]:
     """The demo's action key and its [T, A] shape (T > 0)."""
     action_key = next((k for k in options.action_keys if k in members), None)
     if action_key is None or not isinstance(members[action_key], h5py.h5d.DatasetID):
@@ -298,8 +304,9 @@ def _actions(members: dict[str, Any], options: ReaderOptions, dwhere: str
     return action_key, tuple(int(x) for x in a_shape)
 
 
-def _obs_shapes(obs: dict[str, Any], t: int, dwhere: str
-                ) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+def _obs_shapes(
+    obs: dict[str, Any], t: int, dwhere: str
+) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """Shape and dtype of every obs/ dataset, each `t` steps long."""
     shapes: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
     for name in sorted(obs):
@@ -316,14 +323,21 @@ def _obs_shapes(obs: dict[str, Any], t: int, dwhere: str
     return shapes
 
 
-def _ee_key(shapes: dict[str, tuple[tuple[int, ...], np.dtype]], options: ReaderOptions,
-            dwhere: str) -> tuple[str, bool]:
+def _ee_key(
+    shapes: dict[str, tuple[tuple[int, ...], np.dtype]], options: ReaderOptions, dwhere: str
+) -> tuple[str, bool]:
     """The end-effector position's obs key, and whether it is a state's first 3 entries."""
     ee_key = next((k for k in options.ee_candidates if k in shapes), None)
     ee_from_state = False
     if ee_key is None and options.state_fallback:
-        ee_key = next((k for k in options.state_keys if k in shapes
-                       and len(shapes[k][0]) == 2 and shapes[k][0][1] >= 3), None)
+        ee_key = next(
+            (
+                k
+                for k in options.state_keys
+                if k in shapes and len(shapes[k][0]) == 2 and shapes[k][0][1] >= 3
+            ),
+            None,
+        )
         ee_from_state = ee_key is not None
     if ee_key is None:
         keys = (*options.ee_candidates, *(options.state_keys if options.state_fallback else ()))
@@ -338,8 +352,13 @@ def _ee_key(shapes: dict[str, tuple[tuple[int, ...], np.dtype]], options: Reader
 
 
 def _streams(
-    shapes: dict[str, tuple[tuple[int, ...], np.dtype]], ee_key: str, ee_from_state: bool,
-    members: dict[str, Any], demo: str, options: ReaderOptions, dwhere: str,
+    shapes: dict[str, tuple[tuple[int, ...], np.dtype]],
+    ee_key: str,
+    ee_from_state: bool,
+    members: dict[str, Any],
+    demo: str,
+    options: ReaderOptions,
+    dwhere: str,
 ) -> tuple[dict[str, dict[str, Any]], list[tuple[str, tuple[int, ...]]]]:
     """The wanted cameras' streams and matrices, and the low-dim observations."""
     base = f"data/{demo}/obs/"
@@ -350,15 +369,23 @@ def _streams(
         if name == ee_key and not ee_from_state:
             continue
         split = _split_camera(name)
-        if split is not None and split[1] == "rgb" and len(shape) == 4 and shape[-1] != 3 \
-                and options.wants_camera(split[0]):
+        if (
+            split is not None
+            and split[1] == "rgb"
+            and len(shape) == 4
+            and shape[-1] != 3
+            and options.wants_camera(split[0])
+        ):
             # An image by its name and layout, with the wrong channels: never low-dim data.
             raise UserError(
                 f"{dwhere}: obs/{name} is an image stream [T, H, W, C] with {shape[-1]} "
                 f"channel(s) (shape {list(shape)}); RGB needs 3. Fix this episode, or leave "
-                f"the camera out (--camera / [data].cameras without {split[0]!r})")
-        if split is None or len(shape) < 3 or (
-            split[1] == "rgb" and (len(shape) != 4 or shape[-1] != 3)
+                f"the camera out (--camera / [data].cameras without {split[0]!r})"
+            )
+        if (
+            split is None
+            or len(shape) < 3
+            or (split[1] == "rgb" and (len(shape) != 4 or shape[-1] != 3))
         ):
             low_dim.append((name, shape[1:]))
             continue
@@ -394,8 +421,9 @@ def _extras(members: dict[str, Any], t: int, dwhere: str) -> tuple[str, ...]:
     return tuple(extras)
 
 
-def _instruction(gid: h5py.h5g.GroupID, file_instruction: Any, env_name: str | None,
-                 where: str, dwhere: str) -> tuple[str, str, str]:
+def _instruction(
+    gid: h5py.h5g.GroupID, file_instruction: Any, env_name: str | None, where: str, dwhere: str
+) -> tuple[str, str, str]:
     """(instruction, where it came from, task) of a demo."""
     ep_meta: dict[str, Any] = {}
     raw_meta = _attr(gid, "ep_meta")
@@ -446,8 +474,7 @@ class _Hdf5Source:
                 f"{path}: cannot read {dataset} (corrupt or truncated?): {err}"
             ) from None
 
-    def _lazy(self, rec: _DemoRecord, stream: _Stream, dtype: np.dtype, squeeze: bool
-              ) -> LazyArray:
+    def _lazy(self, rec: _DemoRecord, stream: _Stream, dtype: np.dtype, squeeze: bool) -> LazyArray:
         path = rec.file
         shape = stream.shape[:-1] if squeeze else stream.shape
         orientation = self.options.image_orientation
@@ -460,8 +487,13 @@ class _Hdf5Source:
             frames = self._read(path, stream.dataset, selector)
             if check:
                 times = np.arange(stream.shape[0])[selector]
-                check_finite(np.asarray(frames).reshape((-1, *stream.shape[1:])), file=path,
-                             episode=rec.key, key=f"obs/{key}", times=times)
+                check_finite(
+                    np.asarray(frames).reshape((-1, *stream.shape[1:])),
+                    file=path,
+                    episode=rec.key,
+                    key=f"obs/{key}",
+                    times=times,
+                )
             if inverse is not None:
                 frames = frames[inverse]
             if squeeze:
@@ -498,6 +530,7 @@ class _Hdf5Source:
             gid = h5py.h5g.open(self._file(rec.file).id, f"data/{rec.demo}".encode())
         except (OSError, KeyError) as err:
             raise UserError(f"{rec.file}: cannot open data/{rec.demo}: {err}") from None
+
         def numeric(name: str) -> np.ndarray:
             arr = self._read_small(rec, gid, name)
             check_finite(arr, file=rec.file, episode=rec.key, key=name)
@@ -509,11 +542,15 @@ class _Hdf5Source:
             ee_pos = np.ascontiguousarray(ee_pos.reshape(rec.length, -1)[:, :3])
         low_dim = {name: numeric(f"obs/{name}") for name, _ in rec.low_dim}
         rewards = numeric("rewards").reshape(-1) if "rewards" in rec.extras else None
-        dones = (self._read_small(rec, gid, "dones").reshape(-1) != 0).astype(np.uint8) if (
-            "dones" in rec.extras) else None
+        dones = (
+            (self._read_small(rec, gid, "dones").reshape(-1) != 0).astype(np.uint8)
+            if ("dones" in rec.extras)
+            else None
+        )
         root = self._file(rec.file).id
         cameras = {}
         for cam_name, ci in rec.cameras:
+
             def stream(s: _Stream | None, dtype: Any) -> LazyArray | None:
                 if s is None:
                     return None
@@ -600,8 +637,7 @@ def hdf5_files(path: Path) -> list[Path]:
     return files
 
 
-def _split_records(records: list[_DemoRecord], split: str, where: Path
-                   ) -> list[_DemoRecord]:
+def _split_records(records: list[_DemoRecord], split: str, where: Path) -> list[_DemoRecord]:
     """The demos of filter key `split` (robomimic's `mask/<split>`) in every file."""
     keep: list[_DemoRecord] = []
     for file in dict.fromkeys(r.file for r in records):
@@ -609,7 +645,8 @@ def _split_records(records: list[_DemoRecord], split: str, where: Path
         if split not in masks:
             raise UserError(
                 f"{file}: no filter key {split!r} (mask/{split}) for --split; it has: "
-                f"{', '.join(sorted(masks)) or 'no mask/ group'}")
+                f"{', '.join(sorted(masks)) or 'no mask/ group'}"
+            )
         names = set(masks[split])
         keep.extend(r for r in records if r.file == file and r.demo in names)
     if not keep:
@@ -619,8 +656,10 @@ def _split_records(records: list[_DemoRecord], split: str, where: Path
 
 def _masks_of(records: Sequence[_DemoRecord]) -> dict[str, list[int]]:
     """Each filter key as positions among `records` (robomimic masks, kept by convert)."""
-    files = {f: {name: set(demos) for name, demos in read_masks(Path(f)).items()}
-             for f in dict.fromkeys(r.file for r in records)}
+    files = {
+        f: {name: set(demos) for name, demos in read_masks(Path(f)).items()}
+        for f in dict.fromkeys(r.file for r in records)
+    }
     names = sorted({m for masks in files.values() for m in masks})
     out = {}
     for name in names:
@@ -662,13 +701,13 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
     if options.split is not None:
         records = _split_records(records, options.split, path)
     if options.selects:
-        keep = options.select(range(len(records)), [(r.instruction, r.task) for r in records],
-                              str(path))
+        keep = options.select(
+            range(len(records)), [(r.instruction, r.task) for r in records], str(path)
+        )
         records = [records[i] for i in keep]
     source = _Hdf5Source(options)
     first = Path(records[0].file)
-    log.info("%s: %d episodes in %d file(s)", path, len(records),
-             len({r.file for r in records}))
+    log.info("%s: %d episodes in %d file(s)", path, len(records), len({r.file for r in records}))
     episodes = LazyEpisodes(records, source.build, describe)
     _warn_instructions(path, records)
     env_args = read_env_args(first)
@@ -685,8 +724,11 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             "ee_pos": ee_pos_meta(r.ee_meta for r in records),
             "instruction_source": sorted({r.instruction_source for r in records}),
             "masks": _masks_of(records),
-            **({"fps": fps, "fps_source": "env_args control_freq"}
-               if (fps := control_fps(env_args)) else {}),
+            **(
+                {"fps": fps, "fps_source": "env_args control_freq"}
+                if (fps := control_fps(env_args))
+                else {}
+            ),
         },
     )
 
@@ -695,12 +737,13 @@ def _warn_instructions(path: Path, records: Sequence[_DemoRecord]) -> None:
     sources = {r.instruction_source for r in records}
     if sources <= {"file name", "env_args"}:
         names = sorted({r.instruction for r in records})
-        what = ("the environment name in env_args" if sources == {"env_args"}
-                else "the file name")
-        warn_once(str(path), f"{path}: no language instructions in the data; using {what} "
-                  f"as every episode's instruction ({', '.join(map(repr, names[:3]))}"
-                  f"{', ...' if len(names) > 3 else ''})")
+        what = "the environment name in env_args" if sources == {"env_args"} else "the file name"
+        warn_once(
+            str(path),
+            f"{path}: no language instructions in the data; using {what} "
+            f"as every episode's instruction ({', '.join(map(repr, names[:3]))}"
+            f"{', ...' if len(names) > 3 else ''})",
+        )
     elif any(r.instruction == "" for r in records):
         n = sum(r.instruction == "" for r in records)
-        warn_once(str(path), f"{path}: {n} of {len(records)} episodes have an empty "
-                  "instruction")
+        warn_once(str(path), f"{path}: {n} of {len(records)} episodes have an empty instruction")

@@ -84,8 +84,12 @@ class LazyEpisodes(Sequence[Episode], Generic[R]):
     `info` builds the episode.
     """
 
-    def __init__(self, records: Sequence[R], build: Callable[[R], Episode],
-                 describe: Callable[[R], EpisodeInfo] | None = None) -> None:
+    def __init__(
+        self,
+        records: Sequence[R],
+        build: Callable[[R], Episode],
+        describe: Callable[[R], EpisodeInfo] | None = None,
+    ) -> None:
         self._records = records
         self._build = build
         self._describe = describe
@@ -124,8 +128,9 @@ class HandleCache(Generic[H]):
     Reopens after a fork (a handle inherited by a worker process is not safe to use).
     """
 
-    def __init__(self, opener: Callable[[str], H], closer: Callable[[H], Any],
-                 maxsize: int = 8) -> None:
+    def __init__(
+        self, opener: Callable[[str], H], closer: Callable[[H], Any], maxsize: int = 8
+    ) -> None:
         self._opener = opener
         self._closer = closer
         self._maxsize = maxsize

@@ -50,8 +50,21 @@ V3_VIDEO = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4
 BOOKKEEPING = frozenset({"timestamp", "frame_index", "episode_index", "index", "task_index"})
 REWARD_KEYS = ("next.reward", "reward")
 DONE_KEYS = ("next.done", "done")
-NUMERIC = frozenset({"float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8",
-                     "uint16", "uint32", "bool"})
+NUMERIC = frozenset(
+    {
+        "float16",
+        "float32",
+        "float64",
+        "int8",
+        "int16",
+        "int32",
+        "int64",
+        "uint8",
+        "uint16",
+        "uint32",
+        "bool",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -103,6 +116,7 @@ def _names(feature: dict[str, Any]) -> tuple[str, ...] | None:
 def _low_dim_name(key: str) -> str:
     return key.removeprefix("observation.")
 
+
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -153,11 +167,14 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
     where = str(root / "meta" / "info.json")
     version = str(info.get("codebase_version", ""))
     if not version:
-        raise UserError(f"{where}: not a LeRobot dataset (its meta/info.json has no "
-                        "codebase_version)")
+        raise UserError(
+            f"{where}: not a LeRobot dataset (its meta/info.json has no codebase_version)"
+        )
     if not (version.startswith("v2") or version.startswith("v3")):
-        raise UserError(f"{where}: unsupported LeRobot codebase_version {version!r} "
-                        "(supported: v2.0, v2.1, v3.0)")
+        raise UserError(
+            f"{where}: unsupported LeRobot codebase_version {version!r} "
+            "(supported: v2.0, v2.1, v3.0)"
+        )
     features: dict[str, dict[str, Any]] = info.get("features") or {}
     if not features:
         raise UserError(f"{where}: no 'features'")
@@ -166,15 +183,20 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
         raise UserError(f"{where}: missing or invalid 'fps'")
     action = next((k for k in options.action_keys if k in features), None)
     if action is None:
-        raise UserError(f"{where}: missing required key: none of "
-                        f"{', '.join(options.action_keys)} in features")
+        raise UserError(
+            f"{where}: missing required key: none of {', '.join(options.action_keys)} in features"
+        )
 
     def numeric_key(name: str) -> str | None:
         # `observation.<name>` as specified, or a top-level `<name>` as some projects publish.
         for key in (f"observation.{name}", name):
             feat = features.get(key)
-            if (feat is not None and str(feat.get("dtype", "")) in NUMERIC
-                    and key not in BOOKKEEPING and key != action):
+            if (
+                feat is not None
+                and str(feat.get("dtype", "")) in NUMERIC
+                and key not in BOOKKEEPING
+                and key != action
+            ):
                 return key
         return None
 
@@ -185,8 +207,11 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
         ee_is_state = ee is not None
     if ee is None:
         keys = (*options.ee_candidates, *(options.state_keys if options.state_fallback else ()))
-        numeric = sorted(k for k, f in features.items()
-                         if str(f.get("dtype", "")) in NUMERIC and k not in BOOKKEEPING)
+        numeric = sorted(
+            k
+            for k, f in features.items()
+            if str(f.get("dtype", "")) in NUMERIC and k not in BOOKKEEPING
+        )
         raise UserError(
             f"{where}: missing required key: none of {', '.join(keys)} (as observation.<key> "
             "or a top-level key) for the end-effector position; name it with --ee-pos-key "
@@ -199,8 +224,7 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
         if dtype in ("video", "image"):
             name = key.removeprefix("observation.images.").removeprefix("observation.")
             cameras[name] = (key, _camera_shape(feat), dtype)
-        elif (key.startswith("observation.") and dtype in NUMERIC
-              and (key != ee or ee_is_state)):
+        elif key.startswith("observation.") and dtype in NUMERIC and (key != ee or ee_is_state):
             low_dim.append(key)
     if ee_is_state and not ee.startswith("observation."):
         low_dim.append(ee)  # a top-level state is still a state
@@ -209,8 +233,20 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
     shapes = {k: tuple(int(d) for d in f.get("shape", [])) for k, f in features.items()}
     reward = next((k for k in REWARD_KEYS if k in features), None)
     done = next((k for k in DONE_KEYS if k in features), None)
-    return _Layout(root, version, fps, action, ee, ee_is_state, tuple(sorted(low_dim)), cameras,
-                   shapes, reward, done, _names(features[action]))
+    return _Layout(
+        root,
+        version,
+        fps,
+        action,
+        ee,
+        ee_is_state,
+        tuple(sorted(low_dim)),
+        cameras,
+        shapes,
+        reward,
+        done,
+        _names(features[action]),
+    )
 
 
 def _first_task(tasks: Any) -> str:
@@ -231,17 +267,20 @@ def _index_v2(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
         instruction = _first_task(ep.get("tasks"))
         videos = tuple(
             _video_ref(name, root / video_tpl.format(video_key=key, **fmt), 0.0)
-            for name, (key, _, dtype) in layout.cameras.items() if dtype == "video"
+            for name, (key, _, dtype) in layout.cameras.items()
+            if dtype == "video"
         )
-        records.append(_LeRecord(
-            episode=idx,
-            length=int(ep.get("length", -1)),
-            instruction=instruction,
-            data_file=str(root / data_tpl.format(**fmt)),
-            row_range=None,
-            videos=videos,
-            images=tuple((n, k) for n, (k, _, d) in layout.cameras.items() if d == "image"),
-        ))
+        records.append(
+            _LeRecord(
+                episode=idx,
+                length=int(ep.get("length", -1)),
+                instruction=instruction,
+                data_file=str(root / data_tpl.format(**fmt)),
+                row_range=None,
+                videos=videos,
+                images=tuple((n, k) for n, (k, _, d) in layout.cameras.items() if d == "image"),
+            )
+        )
     return records
 
 
@@ -267,8 +306,9 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
         idx = int(ep["episode_index"])
         where = f"{root}: episode {idx}"
         try:
-            data_file = root / data_tpl.format(chunk_index=int(ep["data/chunk_index"]),
-                                               file_index=int(ep["data/file_index"]))
+            data_file = root / data_tpl.format(
+                chunk_index=int(ep["data/chunk_index"]), file_index=int(ep["data/file_index"])
+            )
             row_range = (int(ep["dataset_from_index"]), int(ep["dataset_to_index"]))
         except KeyError as err:
             raise UserError(f"{where}: episode metadata lacks {err}") from None
@@ -278,9 +318,11 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
             if dtype != "video":
                 continue
             try:
-                path = root / video_tpl.format(video_key=key,
-                                               chunk_index=int(ep[f"videos/{key}/chunk_index"]),
-                                               file_index=int(ep[f"videos/{key}/file_index"]))
+                path = root / video_tpl.format(
+                    video_key=key,
+                    chunk_index=int(ep[f"videos/{key}/chunk_index"]),
+                    file_index=int(ep[f"videos/{key}/file_index"]),
+                )
                 from_ts = float(ep[f"videos/{key}/from_timestamp"])
                 to_ts = float(ep[f"videos/{key}/to_timestamp"])
             except KeyError as err:
@@ -289,11 +331,15 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
             if abs(n_frames - length) == 1:
                 # Published v3 datasets are often one frame off at an episode's end; the
                 # frames are indexed from from_timestamp, so the data rows decide the count.
-                warn_once(f"{root}:{key}:slack", (
-                    f"{where}: video {key}: from_timestamp {from_ts:.4f} s to to_timestamp "
-                    f"{to_ts:.4f} s spans {n_frames} frames at {layout.fps:g} fps, the data "
-                    f"has {length} rows; reading {length} frames from from_timestamp (one "
-                    "frame of slack allowed; later episodes are not reported)"))
+                warn_once(
+                    f"{root}:{key}:slack",
+                    (
+                        f"{where}: video {key}: from_timestamp {from_ts:.4f} s to to_timestamp "
+                        f"{to_ts:.4f} s spans {n_frames} frames at {layout.fps:g} fps, the data "
+                        f"has {length} rows; reading {length} frames from from_timestamp (one "
+                        "frame of slack allowed; later episodes are not reported)"
+                    ),
+                )
             elif n_frames != length:
                 raise UserError(
                     f"{where}: video {key}: from_timestamp {from_ts:.4f} s to to_timestamp "
@@ -302,15 +348,17 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
                     "disagree by more than one frame)"
                 )
             videos.append(_video_ref(name, path, from_ts))
-        records.append(_LeRecord(
-            episode=idx,
-            length=length,
-            instruction=_first_task(ep.get("tasks")),
-            data_file=str(data_file),
-            row_range=row_range,
-            videos=tuple(videos),
-            images=tuple((n, k) for n, (k, _, d) in layout.cameras.items() if d == "image"),
-        ))
+        records.append(
+            _LeRecord(
+                episode=idx,
+                length=length,
+                instruction=_first_task(ep.get("tasks")),
+                data_file=str(data_file),
+                row_range=row_range,
+                videos=tuple(videos),
+                images=tuple((n, k) for n, (k, _, d) in layout.cameras.items() if d == "image"),
+            )
+        )
     return records
 
 
@@ -323,20 +371,30 @@ def load_task_names(root: Path) -> dict[int, str]:
         return {}
     table = _read_parquet(parquet)
     # pandas writes the task strings as the index: a column named "task" or "__index_level_0__"
-    text = next((c for c in table.column_names
-                 if c != "task_index" and pa.types.is_string(table.schema.field(c).type)), None)
+    text = next(
+        (
+            c
+            for c in table.column_names
+            if c != "task_index" and pa.types.is_string(table.schema.field(c).type)
+        ),
+        None,
+    )
     if text is None or "task_index" not in table.column_names:
         return {}
-    return dict(zip(table.column("task_index").to_pylist(), table.column(text).to_pylist(),
-                    strict=True))
+    return dict(
+        zip(table.column("task_index").to_pylist(), table.column(text).to_pylist(), strict=True)
+    )
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:
     """A list or scalar column as a 2-D array [rows, dims], in its stored dtype."""
     col = table.column(name).combine_chunks()
     n = len(col)
-    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or (
-            pa.types.is_large_list(col.type)):
+    if (
+        pa.types.is_list(col.type)
+        or pa.types.is_fixed_size_list(col.type)
+        or (pa.types.is_large_list(col.type))
+    ):
         flat = col.flatten().to_numpy(zero_copy_only=False)
         if n and flat.size % n:
             raise UserError(f"column {name} has ragged rows")
@@ -353,9 +411,16 @@ class _LeRobotSource:
         self.layout = layout
         self.tasks = tasks
         self.options = options
-        self.columns = list(dict.fromkeys(
-            [layout.action, layout.ee, *layout.low_dim,
-             *(k for k in (layout.reward, layout.done) if k)]))
+        self.columns = list(
+            dict.fromkeys(
+                [
+                    layout.action,
+                    layout.ee,
+                    *layout.low_dim,
+                    *(k for k in (layout.reward, layout.done) if k),
+                ]
+            )
+        )
         self.tables: HandleCache[pa.Table] = HandleCache(self._load_table, _drop, maxsize=4)
 
     def describe(self, rec: _LeRecord) -> EpisodeInfo:
@@ -373,8 +438,9 @@ class _LeRobotSource:
             ee_pos_key=lay.ee,
             ee_from_state=lay.ee_is_state,
             missing_cameras=tuple(sorted(v.camera for v in rec.videos if v.missing)),
-            extras=tuple(name for name, key in (("rewards", lay.reward), ("dones", lay.done))
-                         if key),
+            extras=tuple(
+                name for name, key in (("rewards", lay.reward), ("dones", lay.done)) if key
+            ),
         )
 
     def _load_table(self, path: str) -> pa.Table:
@@ -397,8 +463,9 @@ class _LeRobotSource:
             table = table.filter(pa.array(ep == rec.episode))
         return table
 
-    def _video(self, rec: _LeRecord, ref: _VideoRef, timestamps: np.ndarray,
-               shape: tuple[int, int, int]) -> LazyArray:
+    def _video(
+        self, rec: _LeRecord, ref: _VideoRef, timestamps: np.ndarray, shape: tuple[int, int, int]
+    ) -> LazyArray:
         orientation = self.options.image_orientation
         fps = self.layout.fps
         key = self.layout.cameras[ref.camera][0]
@@ -421,8 +488,12 @@ class _LeRobotSource:
             return orient(out, orientation, single=single)
 
         ts_id = hashlib.blake2b(np.ascontiguousarray(timestamps).tobytes(), digest_size=8)
-        stored = StoredBytes("file", ref.path, ident=key, params=(
-            f"from={ref.from_ts!r}|ts={ts_id.hexdigest()}|orientation={orientation}"))
+        stored = StoredBytes(
+            "file",
+            ref.path,
+            ident=key,
+            params=(f"from={ref.from_ts!r}|ts={ts_id.hexdigest()}|orientation={orientation}"),
+        )
         return LazyArray((rec.length, *shape), np.uint8, load, stored=stored)
 
     def _images(self, rec: _LeRecord, column: str, shape: tuple[int, int, int]) -> LazyArray:
@@ -451,8 +522,12 @@ class _LeRobotSource:
             return orient(arr[0] if single else arr, orientation, single=single)
 
         # The image bytes live in the data file: its bytes (all of them) stand for them.
-        stored = StoredBytes("file", rec.data_file, ident=column, params=(
-            f"episode={rec.episode}|rows={rec.row_range}|orientation={orientation}"))
+        stored = StoredBytes(
+            "file",
+            rec.data_file,
+            ident=column,
+            params=(f"episode={rec.episode}|rows={rec.row_range}|orientation={orientation}"),
+        )
         return LazyArray((rec.length, *shape), np.uint8, load, stored=stored)
 
     def build(self, rec: _LeRecord) -> Episode:
@@ -476,8 +551,11 @@ class _LeRobotSource:
             raise UserError(f"{rec.data_file}: {self.layout.ee} has {ee.shape[1]} dims, need 3")
         low_dim = {_low_dim_name(k): numeric(k) for k in self.layout.low_dim}
         rewards = numeric(self.layout.reward).reshape(-1) if self.layout.reward else None
-        dones = ((_column(table, self.layout.done).reshape(-1) != 0).astype(np.uint8)
-                 if self.layout.done else None)
+        dones = (
+            (_column(table, self.layout.done).reshape(-1) != 0).astype(np.uint8)
+            if self.layout.done
+            else None
+        )
         if "timestamp" in table.column_names:
             ts = table.column("timestamp").to_numpy().astype(np.float64)
         elif "frame_index" in table.column_names:
@@ -487,9 +565,13 @@ class _LeRobotSource:
         if n and abs(ts[0]) > 1e-9:
             # Some datasets count from one frame period: index frames relative to the
             # episode's first timestamp, so frame i is the episode's i-th video frame.
-            warn_once(f"{self.layout.root}:ts0", (
-                f"{rec.data_file}: episode {rec.episode}'s timestamps start at {ts[0]:.4f} s, "
-                "not 0; video frames are read relative to each episode's first timestamp"))
+            warn_once(
+                f"{self.layout.root}:ts0",
+                (
+                    f"{rec.data_file}: episode {rec.episode}'s timestamps start at {ts[0]:.4f} s, "
+                    "not 0; video frames are read relative to each episode's first timestamp"
+                ),
+            )
             ts = ts - ts[0]
         cameras: dict[str, Camera] = {}
         for ref in rec.videos:
@@ -507,8 +589,7 @@ class _LeRobotSource:
             ee_pos=np.ascontiguousarray(ee[:, :3]),
             low_dim=low_dim,
             cameras=dict(sorted(cameras.items())),
-            provenance=Provenance(source=str(self.layout.root), episode_key=key,
-                                  task=instruction),
+            provenance=Provenance(source=str(self.layout.root), episode_key=key, task=instruction),
             attrs={"episode_index": rec.episode},
             rewards=rewards,
             dones=dones,
@@ -535,8 +616,7 @@ def _missing_files(rec: _LeRecord, present: dict[str, bool]) -> list[str]:
 
 def _task_index_of(rec: _LeRecord, tasks: dict[int, str]) -> str:
     """An episode's task from its data rows' task_index (no per-episode task list)."""
-    if not os.path.isfile(rec.data_file) or "task_index" not in _schema_names(
-            Path(rec.data_file)):
+    if not os.path.isfile(rec.data_file) or "task_index" not in _schema_names(Path(rec.data_file)):
         return ""
     table = _read_parquet(Path(rec.data_file), ["task_index", "episode_index"])
     ep = table.column("episode_index").to_numpy()
@@ -546,36 +626,43 @@ def _task_index_of(rec: _LeRecord, tasks: dict[int, str]) -> str:
 
 def _templates(root: Path, info: dict[str, Any], version: str) -> dict[str, str]:
     v3 = version.startswith("v3")
-    return {"data": str(info.get("data_path") or (V3_DATA if v3 else V2_DATA)),
-            "video": str(info.get("video_path") or (V3_VIDEO if v3 else V2_VIDEO))}
+    return {
+        "data": str(info.get("data_path") or (V3_DATA if v3 else V2_DATA)),
+        "video": str(info.get("video_path") or (V3_VIDEO if v3 else V2_VIDEO)),
+    }
 
 
-def _select(root: Path, records: list[_LeRecord], options: ReaderOptions,
-            tasks: dict[int, str]) -> tuple[list[_LeRecord], dict[str, list[str]]]:
+def _select(
+    root: Path, records: list[_LeRecord], options: ReaderOptions, tasks: dict[int, str]
+) -> tuple[list[_LeRecord], dict[str, list[str]]]:
     """Apply the episode and task selection, then find absent files (before any decoding); with
     skip_missing, leave those episodes out. Returns the records and the absent files of
     each episode still listed (skipped ones, with skip_missing)."""
     if options.selects:
         by_task = options.tasks is not None or options.exclude_tasks is not None
-        names = [(r.instruction or (_task_index_of(r, tasks) if by_task else ""),)
-                 for r in records]
+        names = [(r.instruction or (_task_index_of(r, tasks) if by_task else ""),) for r in records]
         keep = options.select([r.episode for r in records], names, str(root))
         records = [records[i] for i in keep]
     present: dict[str, bool] = {}
-    missing = {f"episode_{r.episode:06d}": m for r in records
-               if (m := _missing_files(r, present))}
+    missing = {f"episode_{r.episode:06d}": m for r in records if (m := _missing_files(r, present))}
     if options.skip_missing and missing:
         kept = [r for r in records if f"episode_{r.episode:06d}" not in missing]
         if not kept:
             cams = sorted({v.camera for r in records for v in r.videos if v.missing})
-            raise UserError(f"{root}: --skip-missing leaves no episode (files are absent for "
-                            f"all {len(records)}; cameras with absent files: "
-                            f"{', '.join(cams) or 'none'}: --camera or --no-cameras reads "
-                            "without them)")
-        warn_once(f"{root}:skipped", (
-            f"{root}: --skip-missing: left out {len(missing)} of {len(records)} episodes "
-            f"whose files are absent: {', '.join(list(missing)[:10])}"
-            f"{', ...' if len(missing) > 10 else ''}"))
+            raise UserError(
+                f"{root}: --skip-missing leaves no episode (files are absent for "
+                f"all {len(records)}; cameras with absent files: "
+                f"{', '.join(cams) or 'none'}: --camera or --no-cameras reads "
+                "without them)"
+            )
+        warn_once(
+            f"{root}:skipped",
+            (
+                f"{root}: --skip-missing: left out {len(missing)} of {len(records)} episodes "
+                f"whose files are absent: {', '.join(list(missing)[:10])}"
+                f"{', ...' if len(missing) > 10 else ''}"
+            ),
+        )
         records = kept
     return records, missing
 
@@ -599,13 +686,20 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
     if not options.skip_missing:
         for name in sorted({v.camera for r in records for v in r.videos if v.missing}):
             n = sum(any(v.camera == name and v.missing for v in r.videos) for r in records)
-            warn_once(f"{root}:{name}:missing", (
-                f"{root}: camera {name} is listed in meta/info.json but its video files are "
-                f"missing for {n} of {len(records)} episodes; reading it will fail "
-                "(--skip-missing leaves those episodes out)"))
+            warn_once(
+                f"{root}:{name}:missing",
+                (
+                    f"{root}: camera {name} is listed in meta/info.json but its video files are "
+                    f"missing for {n} of {len(records)} episodes; reading it will fail "
+                    "(--skip-missing leaves those episodes out)"
+                ),
+            )
     if not tasks and all(not r.instruction for r in records):
-        warn_once(str(root), f"{root}: no language instructions (no tasks in the episode "
-                  "metadata or the tasks file); every instruction is empty")
+        warn_once(
+            str(root),
+            f"{root}: no language instructions (no tasks in the episode "
+            "metadata or the tasks file); every instruction is empty",
+        )
     source = _LeRobotSource(layout, options, tasks)
     if any(not r.instruction for r in records) and tasks:
         # No per-episode task list: the task is only known from the data rows.
@@ -613,24 +707,28 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
         instruction_source = "task_index in the data rows (meta/tasks)"
     else:
         episodes = LazyEpisodes(records, source.build, source.describe)
-        instruction_source = ("tasks in the episode metadata"
-                              if any(r.instruction for r in records) else "none")
+        instruction_source = (
+            "tasks in the episode metadata" if any(r.instruction for r in records) else "none"
+        )
     return Dataset(
         episodes,
         path=str(root),
         format=f"lerobot-{layout.version}",
-        meta={"fps": layout.fps, "fps_source": "meta/info.json",
-              "action_key": layout.action,
-              "action_names": list(layout.action_names) if layout.action_names else None,
-              "codebase_version": layout.version, "index": episodes,
-              # the robot, so a report can tell data of another embodiment apart
-              "embodiment": rt if isinstance(rt := info.get("robot_type"), str) else "",
-              "ee_pos": ee_pos_meta([(layout.ee, layout.ee_is_state)]),
-              "missing_cameras": sorted({v.camera for r in records for v in r.videos
-                                         if v.missing}),
-              # absent files of the episodes read, and of those --skip-missing left out
-              "missing_files": {} if options.skip_missing else missing,
-              "skipped": missing if options.skip_missing else {},
-              "path_templates": _templates(root, info, layout.version),
-              "instruction_source": [instruction_source]},
+        meta={
+            "fps": layout.fps,
+            "fps_source": "meta/info.json",
+            "action_key": layout.action,
+            "action_names": list(layout.action_names) if layout.action_names else None,
+            "codebase_version": layout.version,
+            "index": episodes,
+            # the robot, so a report can tell data of another embodiment apart
+            "embodiment": rt if isinstance(rt := info.get("robot_type"), str) else "",
+            "ee_pos": ee_pos_meta([(layout.ee, layout.ee_is_state)]),
+            "missing_cameras": sorted({v.camera for r in records for v in r.videos if v.missing}),
+            # absent files of the episodes read, and of those --skip-missing left out
+            "missing_files": {} if options.skip_missing else missing,
+            "skipped": missing if options.skip_missing else {},
+            "path_templates": _templates(root, info, layout.version),
+            "instruction_source": [instruction_source],
+        },
     )

@@ -95,8 +95,10 @@ def detect_format(path: Path) -> str:
     if "HDF5 files" in found:
         return "robomimic-hdf5"
     if "RLDS shards" in found:
-        raise UserError(f"{path}: has *.tfrecord* shards but no features.json (the TFDS feature "
-                        "spec is needed to read them)")
+        raise UserError(
+            f"{path}: has *.tfrecord* shards but no features.json (the TFDS feature "
+            "spec is needed to read them)"
+        )
     raise UserError(
         f"{path}: not a dataset (no HDF5 files, no meta/info.json, no *.tfrecord* shards "
         "with features.json)"
@@ -175,8 +177,11 @@ class _Renamed(LazyEpisodes[int]):
     def _info(self, i: int) -> EpisodeInfo:
         index = self._index
         info = index.info(i) if isinstance(index, LazyEpisodes) else EpisodeInfo.of(self._ds[i])
-        return dataclasses.replace(info, cameras=self._cameras(info.cameras),
-                                   missing_cameras=tuple(map(self.name, info.missing_cameras)))
+        return dataclasses.replace(
+            info,
+            cameras=self._cameras(info.cameras),
+            missing_cameras=tuple(map(self.name, info.missing_cameras)),
+        )
 
     @property
     def records(self) -> Sequence[Any]:

@@ -17,7 +17,10 @@ DEFAULT_EE_POS_KEYS: tuple[str, ...] = ("ee_pos", "robot0_eef_pos", "eef_pos")
 DEFAULT_STATE_KEYS: tuple[str, ...] = ("state", "cartesian_position")
 DEFAULT_ACTION_KEYS: tuple[str, ...] = ("actions", "action")
 DEFAULT_INSTRUCTION_KEYS: tuple[str, ...] = (
-    "language_instruction", "natural_language_instruction", "instruction", "task"
+    "language_instruction",
+    "natural_language_instruction",
+    "instruction",
+    "task",
 )
 MAX_RANGE = 10_000_000  # one --episodes range; a typo must not allocate gigabytes
 
@@ -83,8 +86,16 @@ class ReaderOptions:
                 f"image_orientation: {self.image_orientation!r} is not one of "
                 f"{', '.join(ORIENTATIONS)}"
             )
-        for name in ("ee_pos_keys", "state_keys", "action_keys", "instruction_keys", "cameras",
-                     "tasks", "episodes", "exclude_tasks"):
+        for name in (
+            "ee_pos_keys",
+            "state_keys",
+            "action_keys",
+            "instruction_keys",
+            "cameras",
+            "tasks",
+            "episodes",
+            "exclude_tasks",
+        ):
             value = getattr(self, name)
             if isinstance(value, str):  # a bare string would be iterated per character
                 object.__setattr__(self, name, (value,))
@@ -92,8 +103,7 @@ class ReaderOptions:
                 object.__setattr__(self, name, tuple(value))
         pairs = self.camera_map
         pairs = pairs.items() if isinstance(pairs, dict) else pairs  # JSON gives lists
-        object.__setattr__(self, "camera_map",
-                           tuple(sorted((str(a), str(b)) for a, b in pairs)))
+        object.__setattr__(self, "camera_map", tuple(sorted((str(a), str(b)) for a, b in pairs)))
         sources = [b for _, b in self.camera_map]
         if len(set(sources)) != len(sources):
             raise UserError(f"camera_map: a camera is renamed twice ({dict(self.camera_map)})")
@@ -101,8 +111,7 @@ class ReaderOptions:
     @property
     def selects(self) -> bool:
         """Whether `select` leaves episodes out (readers call it only then)."""
-        return (self.episodes is not None or self.tasks is not None
-                or self.exclude_tasks is not None)
+        return self.episodes is not None or self.tasks is not None or self.exclude_tasks is not None
 
     @property
     def ee_candidates(self) -> tuple[str, ...]:
@@ -114,8 +123,7 @@ class ReaderOptions:
         """Whether a state's first three entries may stand in for a missing ee_pos key."""
         return self.ee_pos_keys is None
 
-    def select(self, keys: Sequence[Any], tasks: Sequence[Sequence[str]], where: str
-               ) -> list[int]:
+    def select(self, keys: Sequence[Any], tasks: Sequence[Sequence[str]], where: str) -> list[int]:
         """Positions of the episodes `episodes` and `tasks` keep, in order.
 
         `keys[i]` is episode i's number as `episodes` names it; `tasks[i]` the strings
@@ -129,7 +137,8 @@ class ReaderOptions:
             if absent:
                 raise UserError(
                     f"{where}: episode(s) {format_ranges(absent)} not in the data "
-                    f"(it has {format_ranges(sorted(pos))})")
+                    f"(it has {format_ranges(sorted(pos))})"
+                )
             wanted = set(self.episodes)
             keep = [i for i in keep if int(keys[i]) in wanted]
         have = {t for names in tasks for t in names if t}
@@ -140,7 +149,8 @@ class ReaderOptions:
                 raise UserError(
                     f"{where}: task(s) {', '.join(map(repr, absent_t))} not in the data "
                     f"(it has {len(shown)}: {', '.join(map(repr, shown[:5]))}"
-                    f"{', ...' if len(shown) > 5 else ''})")
+                    f"{', ...' if len(shown) > 5 else ''})"
+                )
         if self.tasks is not None:
             wanted_t = set(self.tasks)
             keep = [i for i in keep if wanted_t.intersection(tasks[i])]
@@ -164,21 +174,26 @@ class ReaderOptions:
             raise UserError(f"{where}: camera(s) {', '.join(missing)} not found {listed}")
         for new, old in self.camera_map:
             if old not in have:
-                raise UserError(f"{where}: camera_map: {new} = {old!r}: the data has no "
-                                f"camera {old!r} {listed}")
+                raise UserError(
+                    f"{where}: camera_map: {new} = {old!r}: the data has no camera {old!r} {listed}"
+                )
             renamed = {o for _, o in self.camera_map}
             if new in have and new not in renamed and self.wants_camera(new):
-                raise UserError(f"{where}: camera_map: {new} = {old!r}: the data already has "
-                                f"a camera {new!r} {listed}; rename it too, or leave it out "
-                                "with cameras")
+                raise UserError(
+                    f"{where}: camera_map: {new} = {old!r}: the data already has "
+                    f"a camera {new!r} {listed}; rename it too, or leave it out "
+                    "with cameras"
+                )
 
     def overrides(self) -> dict[str, Any]:
         """The fields that differ from the defaults, as `open_dataset(path, **overrides)`
         keywords (JSON-able: a stage key can hash them; defaults add nothing to it)."""
         default = ReaderOptions()
-        return {f.name: list(v) if isinstance(v, tuple) else v
-                for f in dataclasses.fields(self)
-                if (v := getattr(self, f.name)) != getattr(default, f.name)}
+        return {
+            f.name: list(v) if isinstance(v, tuple) else v
+            for f in dataclasses.fields(self)
+            if (v := getattr(self, f.name)) != getattr(default, f.name)
+        }
 
     @classmethod
     def from_settings(
@@ -200,8 +215,11 @@ class ReaderOptions:
         """Options from CLI flags or a config's `[data]` table: an empty or missing value
         keeps the default. `episodes` may be a string of indices and ranges ("0-9,12");
         `no_cameras` loads no camera (it excludes naming cameras)."""
-        kw: dict[str, Any] = {"image_orientation": image_orientation or "as-stored",
-                              "split": split or None, "skip_missing": bool(skip_missing)}
+        kw: dict[str, Any] = {
+            "image_orientation": image_orientation or "as-stored",
+            "split": split or None,
+            "skip_missing": bool(skip_missing),
+        }
         if no_cameras and cameras:
             raise UserError("--no-cameras and --camera exclude each other")
         if no_cameras:
@@ -213,9 +231,13 @@ class ReaderOptions:
         for name, chosen in (("tasks", tasks), ("exclude_tasks", exclude_tasks)):
             if chosen:
                 kw[name] = (chosen,) if isinstance(chosen, str) else tuple(chosen)
-        for name, value in (("cameras", cameras), ("ee_pos_keys", ee_pos_keys),
-                            ("state_keys", state_keys), ("action_keys", action_keys),
-                            ("instruction_keys", instruction_keys)):
+        for name, value in (
+            ("cameras", cameras),
+            ("ee_pos_keys", ee_pos_keys),
+            ("state_keys", state_keys),
+            ("action_keys", action_keys),
+            ("instruction_keys", instruction_keys),
+        ):
             if value:
                 kw[name] = (value,) if isinstance(value, str) else tuple(value)
         return cls(**kw)
@@ -232,11 +254,14 @@ def parse_ranges(text: str) -> tuple[int, ...]:
             a = int(lo)
             b = int(hi) if sep else a
         except ValueError:
-            raise UserError(f"--episodes: {part!r} is not an index or a range like 0-9 "
-                            f"(in {text!r})") from None
+            raise UserError(
+                f"--episodes: {part!r} is not an index or a range like 0-9 (in {text!r})"
+            ) from None
         if a < 0 or b < a or b - a > MAX_RANGE:
-            raise UserError(f"--episodes: {part!r} is not a range of indices >= 0 "
-                            f"(at most {MAX_RANGE + 1} in one range)")
+            raise UserError(
+                f"--episodes: {part!r} is not a range of indices >= 0 "
+                f"(at most {MAX_RANGE + 1} in one range)"
+            )
         out.update(dict.fromkeys(range(a, b + 1)))
     return tuple(out)
 
@@ -259,11 +284,20 @@ def reader_options_for(data: Any) -> ReaderOptions:
     """The reader options of a config's `[data]` table (`collage.experiment.config.FilesDataConfig`
     or anything with its field names): cameras, image_orientation, ee_pos_keys,
     state_keys, action_keys, instruction_keys, split."""
-    return ReaderOptions.from_settings(**{
-        name: getattr(data, name, None)
-        for name in ("cameras", "image_orientation", "ee_pos_keys", "state_keys",
-                     "action_keys", "instruction_keys", "split")
-    })
+    return ReaderOptions.from_settings(
+        **{
+            name: getattr(data, name, None)
+            for name in (
+                "cameras",
+                "image_orientation",
+                "ee_pos_keys",
+                "state_keys",
+                "action_keys",
+                "instruction_keys",
+                "split",
+            )
+        }
+    )
 
 
 def orient(frames: np.ndarray, orientation: str, *, single: bool) -> np.ndarray:

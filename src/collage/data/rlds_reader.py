@@ -138,8 +138,11 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
         ee_is_state = ee is not None
     if ee is None:
         keys = (*options.ee_candidates, *(options.state_keys if options.state_fallback else ()))
-        have = sorted(n[len(OBS):] for n, s in spec.items()
-                      if n.startswith(OBS) and s.cls in ("Tensor", "Scalar"))
+        have = sorted(
+            n[len(OBS) :]
+            for n, s in spec.items()
+            if n.startswith(OBS) and s.cls in ("Tensor", "Scalar")
+        )
         raise UserError(
             f"{where}: missing required key: none of steps/observation/{{{', '.join(keys)}}}"
             " (end-effector position, or a state starting with xyz; name it with --ee-pos-key "
@@ -151,7 +154,7 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
     for name, s in sorted(spec.items()):
         if not name.startswith(OBS):
             continue
-        short = name[len(OBS):].replace("/", ".")
+        short = name[len(OBS) :].replace("/", ".")
         is_rgb = (s.is_image or (s.dtype == "uint8" and len(s.shape) == 3)) and (
             len(s.shape) == 3 and s.shape[-1] == 3
         )
@@ -170,10 +173,12 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
     attrs = tuple(
         n for n, s in spec.items() if n.startswith(META) and not s.shape and n not in instruction
     )
-    extras = tuple((role, name) for role, name in (("reward", REWARD), ("done", DONE))
-                   if name in spec)
-    return _Plan(action, ee, ee_is_state, tuple(low_dim), tuple(cameras), instruction, attrs,
-                 extras)
+    extras = tuple(
+        (role, name) for role, name in (("reward", REWARD), ("done", DONE)) if name in spec
+    )
+    return _Plan(
+        action, ee, ee_is_state, tuple(low_dim), tuple(cameras), instruction, attrs, extras
+    )
 
 
 def _text(data: bytes, fs: FeatureSpans) -> list[str]:
@@ -221,8 +226,12 @@ def _index_record(
     if t == 0:
         raise UserError(f"{where}: empty episode (0 steps)")
     numeric = []
-    roles = (("action", plan.action), ("ee", plan.ee), *((n, n) for n in plan.low_dim),
-             *plan.extras)
+    roles = (
+        ("action", plan.action),
+        ("ee", plan.ee),
+        *((n, n) for n in plan.low_dim),
+        *plan.extras,
+    )
     for role, name in roles:
         fs = feats.get(name)
         if fs is None:
@@ -247,8 +256,13 @@ def _index_record(
                 f"{where}: {name} has {len(fs.spans)} frames but actions has {t} "
                 "(actions and observations differ in length)"
             )
-        cameras.append((name[len(OBS):].replace("/", "."), spec[name].shape,
-                        np.array(fs.spans, np.int64).reshape(-1, 2)))
+        cameras.append(
+            (
+                name[len(OBS) :].replace("/", "."),
+                spec[name].shape,
+                np.array(fs.spans, np.int64).reshape(-1, 2),
+            )
+        )
     instruction = ""
     for name in plan.instruction:
         if name in feats:
@@ -256,7 +270,7 @@ def _index_record(
             if instruction:
                 break
     attrs = tuple(
-        (name[len(META):], v)
+        (name[len(META) :], v)
         for name in plan.attrs
         if name in feats and (v := _meta_value(data, feats[name], spec[name])) is not None
     )
@@ -298,8 +312,9 @@ class _RldsSource:
         self.options = options
         self.plan = plan
 
-    def _camera(self, rec: _EpisodeRecord, name: str, shape: tuple[int, ...],
-                spans: np.ndarray) -> LazyArray:
+    def _camera(
+        self, rec: _EpisodeRecord, name: str, shape: tuple[int, ...], spans: np.ndarray
+    ) -> LazyArray:
         orientation = self.options.image_orientation
         where = f"{rec.file}: record {rec.record} camera {name}"
 
@@ -308,8 +323,11 @@ class _RldsSource:
             picked = spans[selector]
             with open(rec.file, "rb") as f:
                 raw = _read_spans(f, rec.offset, picked.reshape(-1, 2))
-            frames = np.stack([_decode_frame(b, shape, where) for b in raw]) if raw else (
-                np.zeros((0, *shape), np.uint8))
+            frames = (
+                np.stack([_decode_frame(b, shape, where) for b in raw])
+                if raw
+                else (np.zeros((0, *shape), np.uint8))
+            )
             if single:
                 frames = frames[0]
             elif inverse is not None:
@@ -317,7 +335,9 @@ class _RldsSource:
             return orient(frames, orientation, single=single)
 
         stored = StoredBytes(
-            "ranges", rec.file, ident=f"record {rec.record}/{name}",
+            "ranges",
+            rec.file,
+            ident=f"record {rec.record}/{name}",
             ranges=tuple((rec.offset + int(s), int(e - s)) for s, e in spans),
             params=f"orientation={orientation}",
         )
@@ -334,7 +354,7 @@ class _RldsSource:
                 arrays[role] = arr.astype(np.float32)
         ee = arrays["ee"].reshape(rec.length, -1)[:, :3]
         low_dim = {
-            name[len(OBS):].replace("/", "."): arr
+            name[len(OBS) :].replace("/", "."): arr
             for name, arr in arrays.items()
             if name not in ("action", "ee", "reward", "done")
         }
@@ -369,7 +389,7 @@ def describe(plan: _Plan, rec: _EpisodeRecord) -> EpisodeInfo:
         actions=shapes["action"],
         ee_pos=(3,),
         low_dim={
-            name[len(OBS):].replace("/", "."): shape
+            name[len(OBS) :].replace("/", "."): shape
             for name, shape in shapes.items()
             if name not in ("action", "ee", "reward", "done")
         },
@@ -411,8 +431,9 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         raise UserError(f"{path}: no *.tfrecord* shards")
     records: list[_EpisodeRecord] = []
     total = sum(s.stat().st_size for s in shards)
-    with progress_bar(total=total, unit="B", unit_scale=True, desc=f"indexing {name}", leave=False,
-              disable=None) as bar:
+    with progress_bar(
+        total=total, unit="B", unit_scale=True, desc=f"indexing {name}", leave=False, disable=None
+    ) as bar:
         for shard in shards:
             for i, rec in enumerate(iter_records(shard, verify=options.verify_checksums)):
                 records.append(_index_record(rec.data, rec.offset, shard, i, spec, plan, name))
@@ -420,26 +441,33 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
     if not records:
         raise UserError(f"{path}: the shards hold no episodes")
     if options.selects:
-        keep = options.select(range(len(records)), [(r.instruction,) for r in records],
-                              str(path))
+        keep = options.select(range(len(records)), [(r.instruction,) for r in records], str(path))
         records = [records[i] for i in keep]
     log.info("%s: %d episodes in %d shard(s)", path, len(records), len(shards))
     if not any(r.has_instruction for r in records):
-        warn_once(str(path), f"{path}: no language instructions (none of "
-                  f"{', '.join(options.instruction_keys)} holds text); using the dataset name "
-                  f"{name!r} as every episode's instruction")
+        warn_once(
+            str(path),
+            f"{path}: no language instructions (none of "
+            f"{', '.join(options.instruction_keys)} holds text); using the dataset name "
+            f"{name!r} as every episode's instruction",
+        )
     episodes = LazyEpisodes(records, _RldsSource(options, plan).build, partial(describe, plan))
     return Dataset(
         episodes,
         path=str(path),
         format="rlds",
         # RLDS datasets name no robot: an Open X-Embodiment builder is one robot's data
-        meta={"name": name, "embodiment": name, "shards": [str(s) for s in shards],
-              "index": episodes,
-              "action_key": plan.action,
-              "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),
-              "instruction_source": (
-                  [f"features {', '.join(plan.instruction)}"] * any(
-                      r.has_instruction for r in records)
-                  + ["dataset name"] * (not all(r.has_instruction for r in records)))},
+        meta={
+            "name": name,
+            "embodiment": name,
+            "shards": [str(s) for s in shards],
+            "index": episodes,
+            "action_key": plan.action,
+            "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),
+            "instruction_source": (
+                [f"features {', '.join(plan.instruction)}"]
+                * any(r.has_instruction for r in records)
+                + ["dataset name"] * (not all(r.has_instruction for r in records))
+            ),
+        },
     )

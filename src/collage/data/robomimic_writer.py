@@ -32,8 +32,17 @@ log = logging.getLogger(__name__)
 
 # Attribute names the writer owns; Episode.attrs entries with these names are not copied.
 RESERVED_DEMO_ATTRS = frozenset(
-    {"num_samples", "ep_meta", "key", "source", "episode_key", "task", "start", "end",
-     "source_fingerprint"}
+    {
+        "num_samples",
+        "ep_meta",
+        "key",
+        "source",
+        "episode_key",
+        "task",
+        "start",
+        "end",
+        "source_fingerprint",
+    }
 )
 DEFAULT_ENV_META: dict[str, Any] = {"env_name": "unknown", "type": 0, "env_kwargs": {}}
 GZIP_LEVEL = 1  # twice lzf's write time here, 20% smaller files, the same read speed
@@ -59,8 +68,14 @@ class _DiskFull(Exception):
     """Raised inside the writer to stop early once the output file reports a failed write."""
 
 
-def _write_frames(group: h5py.Group, name: str, data: Any, dtype: np.dtype,
-                  out: DeferredErrorFile, where: tuple[str, str]) -> None:
+def _write_frames(
+    group: h5py.Group,
+    name: str,
+    data: Any,
+    dtype: np.dtype,
+    out: DeferredErrorFile,
+    where: tuple[str, str],
+) -> None:
     shape = tuple(int(s) for s in data.shape)
     ds = group.create_dataset(
         name,
@@ -79,9 +94,14 @@ def _write_frames(group: h5py.Group, name: str, data: Any, dtype: np.dtype,
         stop = min(start + block, shape[0])
         frames = np.asarray(data[slice(start, stop)])
         if frames.dtype.kind == "f":
-            check_finite(frames, file=where[0], episode=where[1], key=f"obs/{name}",
-                         times=np.arange(start, stop),
-                         float32=np.dtype(dtype) == np.float32)
+            check_finite(
+                frames,
+                file=where[0],
+                episode=where[1],
+                key=f"obs/{name}",
+                times=np.arange(start, stop),
+                float32=np.dtype(dtype) == np.float32,
+            )
         ds[start:stop] = frames.astype(dtype, copy=False)
         if out.error is not None:
             raise _DiskFull
@@ -108,17 +128,23 @@ def _check_episode(ep: Episode, where: str) -> None:
             )
     for key, value in (("rewards", ep.rewards), ("dones", ep.dones)):
         if value is not None and np.asarray(value).reshape(-1).shape != (t,):
-            raise UserError(f"{where}: episode {ep.key!r} {key} must be [{t}], got "
-                            f"{np.asarray(value).shape}")
+            raise UserError(
+                f"{where}: episode {ep.key!r} {key} must be [{t}], got {np.asarray(value).shape}"
+            )
     src = _source(ep) or where
-    arrays = {"actions": ep.actions, "obs/ee_pos": ep.ee_pos, "rewards": ep.rewards,
-              **{f"obs/{k}": v for k, v in ep.low_dim.items()}}
+    arrays = {
+        "actions": ep.actions,
+        "obs/ee_pos": ep.ee_pos,
+        "rewards": ep.rewards,
+        **{f"obs/{k}": v for k, v in ep.low_dim.items()},
+    }
     for key, arr in arrays.items():
         if arr is not None:
             check_finite(arr, file=src, episode=ep.key, key=key)
     if ep.states is not None and (ep.states.ndim != 2 or ep.states.shape[0] != t):
-        raise UserError(f"{where}: episode {ep.key!r} states must be [{t}, S], got "
-                        f"{ep.states.shape}")
+        raise UserError(
+            f"{where}: episode {ep.key!r} states must be [{t}, S], got {ep.states.shape}"
+        )
     for cam_name, cam in ep.cameras.items():
         for stream in (cam.rgb, cam.depth, cam.segmentation):
             if stream is not None and stream.shape[0] != t:
@@ -156,8 +182,9 @@ def _write_demo(group: h5py.Group, ep: Episode, out: DeferredErrorFile, where: s
     group.attrs["start"] = int(prov.start) if prov else 0
     group.attrs["end"] = int(prov.end) if prov and prov.end is not None else -1
     # The source episode's content: the provenance says what was read, not only where.
-    group.attrs["source_fingerprint"] = (prov.fingerprint if prov and prov.fingerprint
-                                         else episode_fingerprint(ep))
+    group.attrs["source_fingerprint"] = (
+        prov.fingerprint if prov and prov.fingerprint else episode_fingerprint(ep)
+    )
 
     _dataset(group, "actions", np.asarray(ep.actions, dtype=np.float32))
     rewards = np.zeros(t, np.float32) if ep.rewards is None else ep.rewards
@@ -241,16 +268,22 @@ def write_robomimic(
     return path
 
 
-def _write_file(f: h5py.File, path: Path, episodes: Iterable[Episode], meta: dict[str, Any],
-                masks: Mapping[str, Iterable[int]] | None, out: DeferredErrorFile
-                ) -> tuple[int, int]:
+def _write_file(
+    f: h5py.File,
+    path: Path,
+    episodes: Iterable[Episode],
+    meta: dict[str, Any],
+    masks: Mapping[str, Iterable[int]] | None,
+    out: DeferredErrorFile,
+) -> tuple[int, int]:
     instructions: set[str] = set()
     tasks: set[str] = set()
     total = 0
     n = 0
     data = f.create_group("data")
-    for i, ep in enumerate(track(episodes, desc=f"writing {path.name}", unit="ep",
-                                 leave=False, disable=None)):
+    for i, ep in enumerate(
+        track(episodes, desc=f"writing {path.name}", unit="ep", leave=False, disable=None)
+    ):
         _check_episode(ep, str(path))
         _write_demo(data.create_group(f"demo_{i}"), ep, out, str(path))
         f.flush()  # a full disk shows now, not when the file closes

@@ -20,10 +20,12 @@ def ee_pos_note(ds: Dataset) -> str | None:
     if not info.get("from_state"):
         return None
     keys = ", ".join(info.get("keys") or ["a state"])
-    return (f"no end-effector position key: ee_pos is the first 3 entries of {keys} "
-            "(joint angles on a joint-space robot, where segmenting at end-effector pauses "
-            "finds none and cuts fixed-length pieces); name the key with --ee-pos-key "
-            "([data].ee_pos_keys in a config)")
+    return (
+        f"no end-effector position key: ee_pos is the first 3 entries of {keys} "
+        "(joint angles on a joint-space robot, where segmenting at end-effector pauses "
+        "finds none and cuts fixed-length pieces); name the key with --ee-pos-key "
+        "([data].ee_pos_keys in a config)"
+    )
 
 
 def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> str | None:
@@ -47,7 +49,7 @@ def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> 
             top = tpl.split("/", 1)[0]
             if "{" not in top and root.is_dir() and not (root / top).is_dir():
                 have = sorted(p.name for p in root.iterdir() if p.is_dir())
-                text += (f" (no folder {top}/ under {root}; it has {', '.join(have) or 'none'})")
+                text += f" (no folder {top}/ under {root}; it has {', '.join(have) or 'none'})"
                 break
     return text
 
@@ -114,13 +116,22 @@ class DatasetSummary:
                 name: {
                     "episodes": self.camera_episodes[name],
                     "resolution": sorted(
-                        {tuple(shape[:2]) for stream in ("rgb", "depth")
-                         for shape in streams.get(stream, ())}
+                        {
+                            tuple(shape[:2])
+                            for stream in ("rgb", "depth")
+                            for shape in streams.get(stream, ())
+                        }
                     ),
-                    **{stream: _shape_list(streams[stream])
-                       for stream in ("rgb", "depth", "segmentation") if stream in streams},
-                    **({"missing_files": self.camera_missing[name]}
-                       if self.camera_missing[name] else {}),
+                    **{
+                        stream: _shape_list(streams[stream])
+                        for stream in ("rgb", "depth", "segmentation")
+                        if stream in streams
+                    },
+                    **(
+                        {"missing_files": self.camera_missing[name]}
+                        if self.camera_missing[name]
+                        else {}
+                    ),
                 }
                 for name, streams in sorted(self.cameras.items())
             },
@@ -134,13 +145,18 @@ class DatasetSummary:
             f"length: {self.min_length}..{self.max_length}",
             f"ee_pos: {self._ee_text()}",
             f"fps: {f'{self.fps:g} ({self.fps_source})' if self.fps else 'not recorded'}",
-            "also: " + (", ".join(f"{k} ({n} episodes)" for k, n in sorted(self.extras.items()))
-                        or "no rewards, dones or states"),
+            "also: "
+            + (
+                ", ".join(f"{k} ({n} episodes)" for k, n in sorted(self.extras.items()))
+                or "no rewards, dones or states"
+            ),
             f"instructions from: {', '.join(self.instruction_source) or '?'}",
         ]
         if self.masks:
-            lines.append("filter keys (mask/, --split): " + ", ".join(
-                f"{k} ({n} demos)" for k, n in self.masks.items()))
+            lines.append(
+                "filter keys (mask/, --split): "
+                + ", ".join(f"{k} ({n} demos)" for k, n in self.masks.items())
+            )
         if self.missing:
             lines.append(f"MISSING: {self.missing}")
         if self.skipped:
@@ -156,8 +172,11 @@ class DatasetSummary:
                 for stream, shapes in info.items()
                 if stream not in ("episodes", "resolution", "missing_files")
             )
-            missing = (f"; MISSING: its files are absent for {info['missing_files']} episodes"
-                       if info.get("missing_files") else "")
+            missing = (
+                f"; MISSING: its files are absent for {info['missing_files']} episodes"
+                if info.get("missing_files")
+                else ""
+            )
             lines.append(f"  {name}: {streams}  ({info['episodes']} episodes{missing})")
         if not j["cameras"]:
             lines.append("  (none)")
@@ -167,16 +186,24 @@ class DatasetSummary:
         keys = ", ".join(sorted(self.ee_keys)) or "?"
         if not self.ee_from_state:
             return keys
-        return (f"first 3 entries of {keys} (no end-effector key found: on a joint-space "
-                "robot these are joint angles; name the key with --ee-pos-key)")
+        return (
+            f"first 3 entries of {keys} (no end-effector key found: on a joint-space "
+            "robot these are joint angles; name the key with --ee-pos-key)"
+        )
 
 
 def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
     """Describe every episode from the reader's index (no pixels, usually no arrays)."""
     s = DatasetSummary(path=ds.path, format=ds.format)
     lengths = []
-    for info in track(episode_infos(ds), total=len(ds), desc="scanning", unit="ep",
-                     leave=False, disable=None if progress else True):
+    for info in track(
+        episode_infos(ds),
+        total=len(ds),
+        desc="scanning",
+        unit="ep",
+        leave=False,
+        disable=None if progress else True,
+    ):
         lengths.append(info.length)
         s.tasks[info.task] += 1
         s.actions.add(info.actions)

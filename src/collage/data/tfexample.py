@@ -80,8 +80,10 @@ class FeatureSpans:
         if self.kind == BYTES:
             return len(self.spans)
         if self.kind == FLOAT:
-            return sum((e - s) // 4 if w == 2 else 1 for (s, e), w in zip(self.spans, self.wires,
-                                                                          strict=True))
+            return sum(
+                (e - s) // 4 if w == 2 else 1
+                for (s, e), w in zip(self.spans, self.wires, strict=True)
+            )
         return -1  # varints: known only after decoding
 
 
@@ -171,5 +173,3 @@ def encode_example(features: dict[str, list[bytes] | np.ndarray]) -> bytes:
                 kind = _ld(3, _ld(1, b"".join(_varint(int(v)) for v in arr)))
         entries.append(_ld(1, _ld(1, name.encode()) + _ld(2, kind)))
     return _ld(1, b"".join(entries))
-
-

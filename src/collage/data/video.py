@@ -47,8 +47,12 @@ def decode_frames(path: str | Path, timestamps: Sequence[float], fps: float) -> 
         try:
             while i < len(order):
                 target = order[i]
-                container.seek(int((target + start - tol) / time_base), stream=stream,
-                               backward=True, any_frame=False)
+                container.seek(
+                    int((target + start - tol) / time_base),
+                    stream=stream,
+                    backward=True,
+                    any_frame=False,
+                )
                 for frame in container.decode(stream):
                     if frame.pts is None:
                         continue

@@ -53,8 +53,9 @@ class DataChecks(RunPart):
         check_dir_location(self.store_root)
         from collage.policy.config import warmup_note
 
-        if note := warmup_note(self.cfg.policy.optim, self.cfg.policy.train.steps,
-                               "[policy.train].steps"):
+        if note := warmup_note(
+            self.cfg.policy.optim, self.cfg.policy.train.steps, "[policy.train].steps"
+        ):
             log.warning("%s: [policy.optim]: %s", where, note)
         self._check_demo_count()
         if self.cfg.data.files is not None:
@@ -69,11 +70,13 @@ class DataChecks(RunPart):
         need, why = (2, "offline evaluation's leave-one-out folds") if offline else (0, "")
         if loo:  # a fold holds n - 1 demos, and the candidate leaves one of those out
             need = 3 if offline else 2
-            why = (f"{', '.join(loo)} (D_target scored leave-one-out"
-                   + (", inside each offline fold)" if offline else ")"))
+            why = f"{', '.join(loo)} (D_target scored leave-one-out" + (
+                ", inside each offline fold)" if offline else ")"
+            )
         if n < need:
-            raise UserError(f"{self.cfg.path}: [data].target_demos: {n}; {why} need(s) at "
-                            f"least {need}")
+            raise UserError(
+                f"{self.cfg.path}: [data].target_demos: {n}; {why} need(s) at least {need}"
+            )
 
     def _check_devices(self) -> None:
         """A CUDA device the run would use that is not here: one line now, not a failure
@@ -111,9 +114,16 @@ class DataChecks(RunPart):
             target = t.path
             # a prior entry that selects its episodes may share the target's file: the
             # copy check below refuses any target demonstration it still holds
-            inside = [q.path for q in priors if not q.selects and (
-                target == q.path or q.path in target.parents
-                or (q.path.is_file() and os.path.samefile(q.path, target)))]
+            inside = [
+                q.path
+                for q in priors
+                if not q.selects
+                and (
+                    target == q.path
+                    or q.path in target.parents
+                    or (q.path.is_file() and os.path.samefile(q.path, target))
+                )
+            ]
             if inside:
                 raise UserError(
                     f"{where}: {t.where}: {t.entry.path} is inside the prior ({inside[0]}); "
@@ -124,9 +134,11 @@ class DataChecks(RunPart):
                 )
             n = len(self._opened[t.where])
             if n < files.target_demos:
-                raise UserError(f"{where}: [data].target_demos: {t.entry.path} has {n} "
-                                f"episodes{_as_selected(t)}, the config asks for "
-                                f"{files.target_demos}")
+                raise UserError(
+                    f"{where}: [data].target_demos: {t.entry.path} has {n} "
+                    f"episodes{_as_selected(t)}, the config asks for "
+                    f"{files.target_demos}"
+                )
         uses_prior = any(not m.mix.target_only for m in self.methods)
         for src in (*priors, *self.ctx.targets):
             ds, path = self._opened[src.where], str(src.path)
@@ -177,8 +189,9 @@ class DataChecks(RunPart):
                 wanted[actions_digest(ds[i])] = f"{t.entry.path} episode {ds[i].key!r}"
         for q in self.ctx.prior:
             ds = self._opened[q.where]
-            copies = [(i, wanted[d]) for i, ep in enumerate(ds)
-                      if (d := actions_digest(ep)) in wanted]
+            copies = [
+                (i, wanted[d]) for i, ep in enumerate(ds) if (d := actions_digest(ep)) in wanted
+            ]
             if copies:
                 i, twin = copies[0]
                 more = f" ({len(copies)} copies in all)" if len(copies) > 1 else ""
@@ -192,8 +205,9 @@ class DataChecks(RunPart):
         """Each target entry with the demos D_target takes."""
         files = self.cfg.data.files
         assert files is not None
-        return [(t, first_episodes(self._opened[t.where], files.target_demos))
-                for t in self.ctx.targets]
+        return [
+            (t, first_episodes(self._opened[t.where], files.target_demos)) for t in self.ctx.targets
+        ]
 
     def _check_lengths(self) -> None:
         """Episode lengths against [segment].min_length and the policy's frame_stack: a
@@ -211,8 +225,17 @@ class DataChecks(RunPart):
                     "%s: %s: %s: %d of %d demos have fewer than %d frames "
                     "(episode %r: %d); [policy.model].frame_stack = %d repeats a demo's first "
                     "frame to fill the history, and so short a demo has little motion to "
-                    "retrieve by", where, t.where, t.entry.path, len(short), len(lengths),
-                    max(2, stack), ds[short[0]].key, int(lengths[short[0]]), stack)
+                    "retrieve by",
+                    where,
+                    t.where,
+                    t.entry.path,
+                    len(short),
+                    len(lengths),
+                    max(2, stack),
+                    ds[short[0]].key,
+                    int(lengths[short[0]]),
+                    stack,
+                )
         sdtw = [s.name for s in self.sets if MODALITIES[s.modality].retrieval == "sdtw"]
         if not sdtw or cfg.retrieval.pattern != "strap":
             return
@@ -224,7 +247,8 @@ class DataChecks(RunPart):
                 f"than every target segment ({shortest_query} or more: [segment].min_length = "
                 f"{cfg.segment.min_length}), so S-DTW retrieval ({', '.join(sdtw)}) can match "
                 "nothing; use a prior of longer episodes, a smaller min_length, or "
-                '[retrieval].pattern = "symmetric"')
+                '[retrieval].pattern = "symmetric"'
+            )
 
     def _check_cameras(self) -> None:
         """The cameras each image modality averages, prior against targets: a camera the
@@ -245,7 +269,8 @@ class DataChecks(RunPart):
                         f"{where}: [features.{name}].cameras: {src.path} (in {src.where}): "
                         f"episode {ep.key!r} has no camera {missing[0]!r} with "
                         f"{NEEDS[need].text} (has: {', '.join(has) or 'none'}"
-                        f"{_mapped(src)})")
+                        f"{_mapped(src)})"
+                    )
                 seen[src.where] = (src.path.name, list(chosen) or has)
             if len({tuple(c) for _, c in seen.values()}) > 1:
                 sets = "; ".join(f"{n}: {', '.join(c)}" for n, c in seen.values())
@@ -253,7 +278,12 @@ class DataChecks(RunPart):
                     "%s: the %s modality averages different cameras in the prior and the "
                     "targets (%s); their embeddings compare different views. Set "
                     "[features.%s].cameras to the cameras to compare (an entry's camera_map "
-                    "gives a dataset's camera the run's name)", where, name, sets, name)
+                    "gives a dataset's camera the run's name)",
+                    where,
+                    name,
+                    sets,
+                    name,
+                )
 
     def _check_prior_matches_targets(self) -> None:
         """Absent files first (LeRobot), then every prior dataset against every target:
@@ -264,21 +294,23 @@ class DataChecks(RunPart):
         model = self.cfg.policy.model
         for src in (*self.ctx.prior, *self.ctx.targets):  # a stage would fail on them
             if absent := missing_text(self._opened[src.where]):
-                raise UserError(f"{self.cfg.path}: {src.where}: {src.path}: {absent}; list "
-                                "the cameras to read in [data].cameras (or the entry's "
-                                "cameras), or leave those episodes out (skip_missing = true "
-                                "on the entry)")
+                raise UserError(
+                    f"{self.cfg.path}: {src.where}: {src.path}: {absent}; list "
+                    "the cameras to read in [data].cameras (or the entry's "
+                    "cameras), or leave those episodes out (skip_missing = true "
+                    "on the entry)"
+                )
         strict = any(not m.mix.target_only for m in self.methods) or "br" in self.modalities()
         for t in self.ctx.targets:
             tds = self._opened[t.where]
             for q in self.ctx.prior:
                 qds = self._opened[q.where]
-                hard, soft = _mismatches(qds, tds, model.obs_keys, model.cameras,
-                                         model.image_size)
+                hard, soft = _mismatches(qds, tds, model.obs_keys, model.cameras, model.image_size)
                 both = f"{q.where} {q.entry.path} and {t.where} {t.entry.path}"
                 if hard and strict:
-                    raise UserError(f"{self.cfg.path}: {both} do not match: "
-                                    f"{'; '.join(hard)} (prior vs target)")
+                    raise UserError(
+                        f"{self.cfg.path}: {both} do not match: {'; '.join(hard)} (prior vs target)"
+                    )
                 for text in (hard if not strict else []) + soft:
                     log.warning("%s: %s: %s (prior vs target)", self.cfg.path, both, text)
 
@@ -296,8 +328,10 @@ class DataChecks(RunPart):
                 names = ", ".join(m.name for m in users)
                 fix = f"drop {names} from [run].methods"
                 if any(m.sets == FUSE for m in users):
-                    fix = (f"set [run].fuse to the modalities the data has (now "
-                           f"{list(self.cfg.run.fuse)}), or {fix}")
+                    fix = (
+                        f"set [run].fuse to the modalities the data has (now "
+                        f"{list(self.cfg.run.fuse)}), or {fix}"
+                    )
                 raise UserError(
                     f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
                     f"which needs {NEEDS[need].text}; {path} has none (cameras: "
@@ -322,8 +356,13 @@ class DataChecks(RunPart):
                     )
 
 
-def _mismatches(prior: Dataset, target: Dataset, obs_keys: Sequence[str],
-                cameras: Sequence[str], image_size: int) -> tuple[list[str], list[str]]:
+def _mismatches(
+    prior: Dataset,
+    target: Dataset,
+    obs_keys: Sequence[str],
+    cameras: Sequence[str],
+    image_size: int,
+) -> tuple[list[str], list[str]]:
     """(what training on both cannot bridge, what it can) between two datasets' first
     episodes: shapes only, no pixels are read."""
     p, t = prior[0], target[0]
@@ -332,24 +371,38 @@ def _mismatches(prior: Dataset, target: Dataset, obs_keys: Sequence[str],
     if pa != ta:
         hard.append(f"actions are {_dims(pa)} vs {_dims(ta)}")
     for key in obs_keys:
-        shapes = [ep.ee_pos.shape[1:] if key == "ee_pos" else
-                  (ep.low_dim[key].shape[1:] if key in ep.low_dim else None) for ep in (p, t)]
+        shapes = [
+            ep.ee_pos.shape[1:]
+            if key == "ee_pos"
+            else (ep.low_dim[key].shape[1:] if key in ep.low_dim else None)
+            for ep in (p, t)
+        ]
         if shapes[0] != shapes[1]:
-            hard.append(f"obs key {key!r} is " + " vs ".join(
-                "absent" if s is None else _dims(s) for s in shapes))
+            hard.append(
+                f"obs key {key!r} is "
+                + " vs ".join("absent" if s is None else _dims(s) for s in shapes)
+            )
     for cam in cameras:
-        sizes = [tuple(ep.cameras[cam].rgb.shape[1:3]) if cam in ep.cameras
-                 and ep.cameras[cam].rgb is not None else None for ep in (p, t)]
+        sizes = [
+            tuple(ep.cameras[cam].rgb.shape[1:3])
+            if cam in ep.cameras and ep.cameras[cam].rgb is not None
+            else None
+            for ep in (p, t)
+        ]
         if sizes[0] == sizes[1]:
             continue
         text = f"camera {cam!r} is " + " vs ".join(
-            "absent" if s is None else "x".join(map(str, s)) for s in sizes)
+            "absent" if s is None else "x".join(map(str, s)) for s in sizes
+        )
         (soft if image_size and None not in sizes else hard).append(
-            text + (f" (both resized to {image_size}x{image_size})" if image_size else ""))
+            text + (f" (both resized to {image_size}x{image_size})" if image_size else "")
+        )
     pf, tf = prior.meta.get("fps"), target.meta.get("fps")
     if pf and tf and abs(float(pf) - float(tf)) > 1e-6:
-        soft.append(f"recorded at {float(pf):g} vs {float(tf):g} fps (an action chunk or a "
-                    "retrieved segment spans different times)")
+        soft.append(
+            f"recorded at {float(pf):g} vs {float(tf):g} fps (an action chunk or a "
+            "retrieved segment spans different times)"
+        )
     return hard, soft
 
 
@@ -373,8 +426,7 @@ def _as_selected(src: Source) -> str:
 
 def _mapped(src: Source) -> str:
     names = src.entry.camera_map
-    return "; camera_map: " + ", ".join(f"{k} = {v!r}" for k, v in names.items()) if names \
-        else ""
+    return "; camera_map: " + ", ".join(f"{k} = {v!r}" for k, v in names.items()) if names else ""
 
 
 def _copy_fix(q: Source, ds: Dataset, copies: Sequence[int]) -> str:
@@ -390,5 +442,7 @@ def _copy_fix(q: Source, ds: Dataset, copies: Sequence[int]) -> str:
             fixes.append(f'episodes = "{format_ranges(others).replace(" ", "")}" (the others)')
     if not fixes:
         fixes.append("episodes or exclude_tasks leaving them out")
-    return (f"Remove the target's demonstrations from the prior: set "
-            f"{' or '.join(fixes)} on {q.where}, written {{ path = \"{q.entry.path}\", ... }}")
+    return (
+        f"Remove the target's demonstrations from the prior: set "
+        f'{" or ".join(fixes)} on {q.where}, written {{ path = "{q.entry.path}", ... }}'
+    )

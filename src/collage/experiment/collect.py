@@ -55,7 +55,6 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-
 def part_name(part: Mapping[str, str]) -> str:
     """A prior part's name: the reader's (an RLDS builder's), else its file or folder name,
     with its parent's where that alone says little (a TFDS version folder "1.0.0", a stage
@@ -68,8 +67,9 @@ def part_name(part: Mapping[str, str]) -> str:
     return path.name or part["path"]
 
 
-def matches_by_dataset(keys: Iterable[str], parts: Sequence[Mapping[str, str]]
-                       ) -> tuple[dict[str, int], dict[str, str]]:
+def matches_by_dataset(
+    keys: Iterable[str], parts: Sequence[Mapping[str, str]]
+) -> tuple[dict[str, int], dict[str, str]]:
     """(matches per dataset, each dataset's embodiment) of matches by their episode keys;
     `parts`: the prior's datasets (stages.common.dataset_parts), a key's "i:" prefix names
     its part where there are several (each named by `part_name`)."""
@@ -78,8 +78,7 @@ def matches_by_dataset(keys: Iterable[str], parts: Sequence[Mapping[str, str]]
     names = [f"{n} #{i}" if plain.count(n) > 1 else n for i, n in enumerate(plain)]
     counts = dict.fromkeys(names, 0)
     for key in keys:
-        i = next((i for i, p in enumerate(parts) if p["prefix"] and key.startswith(p["prefix"])),
-                 0)
+        i = next((i for i, p in enumerate(parts) if p["prefix"] and key.startswith(p["prefix"])), 0)
         counts[names[i]] += 1
     robots = {n: str(p.get("embodiment") or "") for n, p in zip(names, parts, strict=True)}
     return {n: c for n, c in counts.items() if c}, robots
@@ -99,44 +98,69 @@ class Collector(RunPart):
         self._action_dims: dict[str, int] = {}
         self._sources: dict[str, tuple[dict[str, int], dict[str, str], str]] = {}
 
-    def collect(self, plan: Plan, outputs: Mapping[str, StageOutput], started: str = "",
-                finished: str = "") -> RunResults:
+    def collect(
+        self, plan: Plan, outputs: Mapping[str, StageOutput], started: str = "", finished: str = ""
+    ) -> RunResults:
         """RunResults from the finished stages, in graph order (the same whatever order
         the executor finished them in)."""
         cfg = self.cfg
         res = RunResults(
-            name=cfg.run.name, config_text=cfg.text, config=cfg.to_dict(),
-            versions=package_versions(), tasks=list(cfg.target_tasks),
-            methods=list(cfg.run.methods), seeds=list(cfg.run.seeds),
-            started=started, finished=finished,
+            name=cfg.run.name,
+            config_text=cfg.text,
+            config=cfg.to_dict(),
+            versions=package_versions(),
+            tasks=list(cfg.target_tasks),
+            methods=list(cfg.run.methods),
+            seeds=list(cfg.run.seeds),
+            started=started,
+            finished=finished,
         )
         mw = cfg.data.metaworld
         if mw is not None and mw.control_demos:
             res.notes.append(
                 f"Positive control: the prior also holds {mw.control_demos} demonstrations of "
                 f"each target task itself (generated from seed {mw.resolved_control_seed}; "
-                f"D_target from seed {mw.seed}), so retrieval can find the target's own task.")
+                f"D_target from seed {mw.seed}), so retrieval can find the target's own task."
+            )
         read = stages.read_json
         for (task, name), node in plan.retrieve.items():
             if node.key in outputs:
                 s = read(outputs[node.key].file(stages.SUMMARY))
                 by_dataset, robots, target_robot = self._by_dataset(node, outputs)
-                res.compositions.append(Composition(
-                    task, name, s["by_task"], int(s["frames"]), tuple(s.get("notes", ())),
-                    by_dataset, robots, target_robot))
+                res.compositions.append(
+                    Composition(
+                        task,
+                        name,
+                        s["by_task"],
+                        int(s["frames"]),
+                        tuple(s.get("notes", ())),
+                        by_dataset,
+                        robots,
+                        target_robot,
+                    )
+                )
         res.precision = self._set_precisions(plan, outputs)
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.WEIGHTS))
-                res.weights.append(TaskWeights(
-                    task, cfg.weighting.seed, doc["weights"], doc.get("scores", {}), method,
-                    float(doc.get("temperature", 0.0)), str(doc.get("reduction", "")),
-                    self._action_dim(node, outputs)))
+                res.weights.append(
+                    TaskWeights(
+                        task,
+                        cfg.weighting.seed,
+                        doc["weights"],
+                        doc.get("scores", {}),
+                        method,
+                        float(doc.get("temperature", 0.0)),
+                        str(doc.get("reduction", "")),
+                        self._action_dim(node, outputs),
+                    )
+                )
         for (task, method, seed), node in plan.evaluate.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))
-                res.evaluations.append(EvalRecord.from_eval(task, method, seed, doc,
-                                                            cfg.policy.train.steps))
+                res.evaluations.append(
+                    EvalRecord.from_eval(task, method, seed, doc, cfg.policy.train.steps)
+                )
         for (task, method, seed, step), node in plan.curve.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.EVAL))
@@ -156,9 +180,19 @@ class Collector(RunPart):
             out = outputs.get(node.key)
             if out is not None:
                 lab = node.label
-                res.stage_times.append(StageTime(
-                    node.kind, out.seconds, out.cached, node.key, lab.task, lab.method,
-                    lab.seed, lab.detail, out.cpu_seconds))
+                res.stage_times.append(
+                    StageTime(
+                        node.kind,
+                        out.seconds,
+                        out.cached,
+                        node.key,
+                        lab.task,
+                        lab.method,
+                        lab.seed,
+                        lab.detail,
+                        out.cpu_seconds,
+                    )
+                )
         return res
 
     def _data(self, node: Node, outputs: Mapping[str, StageOutput]) -> Dataset | None:
@@ -166,8 +200,9 @@ class Collector(RunPart):
             self._datasets[node.key] = stages.open_data(outputs[node.key].path)
         return self._datasets.get(node.key)
 
-    def _by_dataset(self, node: Node, outputs: Mapping[str, StageOutput]
-                    ) -> tuple[dict[str, int], dict[str, str], str]:
+    def _by_dataset(
+        self, node: Node, outputs: Mapping[str, StageOutput]
+    ) -> tuple[dict[str, int], dict[str, str], str]:
         """A retrieved set's matches per prior dataset (an episode key's "i:" prefix names
         the part of a prior of several paths), each dataset's embodiment and the target's:
         computed here, from the matches, so the retrieve stage (and its key) stays as it is."""
@@ -180,8 +215,7 @@ class Collector(RunPart):
         if prior is None:
             return {}, {}, ""
         matches = read_matches(outputs[node.key].file(stages.MATCHES))
-        counts, robots = matches_by_dataset((m.episode_key for m in matches),
-                                            dataset_parts(prior))
+        counts, robots = matches_by_dataset((m.episode_key for m in matches), dataset_parts(prior))
         target_robot = str(dataset_parts(target)[0]["embodiment"] or "") if target else ""
         got = self._sources[node.key] = (counts, robots, target_robot)
         return got
@@ -200,8 +234,7 @@ class Collector(RunPart):
             self._action_dims[target.key] = int(ds[0].actions.shape[1])
         return self._action_dims[target.key]
 
-    def _set_precisions(self, plan: Plan, outputs: Mapping[str, StageOutput]
-                        ) -> list[SetPrecision]:
+    def _set_precisions(self, plan: Plan, outputs: Mapping[str, StageOutput]) -> list[SetPrecision]:
         """Each finished retrieved set's precision against the relevant prior tasks
         (`[data].relevant`, else the target's own task where the prior holds it)."""
         from collage.retrieval import read_matches
@@ -219,8 +252,9 @@ class Collector(RunPart):
                 assert prior is not None
                 self._labels[prior_node.key] = PriorLabels.of(prior)
             labels = self._labels[prior_node.key]
-            chosen = relevant_tasks(task, relevant, labels,
-                                    self._own_task(task, node.input("segments"), outputs))
+            chosen = relevant_tasks(
+                task, relevant, labels, self._own_task(task, node.input("segments"), outputs)
+            )
             if chosen is None:
                 continue
             key = (node.key, chosen[0])
@@ -230,8 +264,9 @@ class Collector(RunPart):
             out.append(self._precision[key])
         return out
 
-    def _own_task(self, task: str, segments: Node, outputs: Mapping[str, StageOutput]
-                  ) -> str | None:
+    def _own_task(
+        self, task: str, segments: Node, outputs: Mapping[str, StageOutput]
+    ) -> str | None:
         """The task label of a target's own demonstrations (Meta-World: its name)."""
         if self.cfg.data.metaworld is not None:
             return task

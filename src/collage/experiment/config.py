@@ -67,9 +67,12 @@ Relevance = dict[str, Annotated[tuple[str, ...], Field(min_length=1)]]
 def _check_relevant(relevant: Mapping[str, Sequence[str]], targets: Sequence[str]) -> None:
     for target, tasks in relevant.items():
         if target not in targets:
-            raise ValueError(f"relevant: {target!r} is not a target task (targets: "
-                             f"{', '.join(targets)})")
+            raise ValueError(
+                f"relevant: {target!r} is not a target task (targets: {', '.join(targets)})"
+            )
         _distinct(tuple(tasks), f"relevant.{target}: task")
+
+
 ModalityName = Annotated[str, _known(MODALITIES, "modality")]
 
 
@@ -80,7 +83,11 @@ class RunConfig:
 
     name: Annotated[str, Field(pattern=r"^[^/\\]+$")] = "run"
     methods: Annotated[tuple[MethodName, ...], Field(min_length=1)] = (
-        "bc", "visual", "na-fusion", "collage")
+        "bc",
+        "visual",
+        "na-fusion",
+        "collage",
+    )
     seeds: Annotated[tuple[int, ...], Field(min_length=1)] = (0,)
     # The modalities NA-Fusion and COLLAGE fuse (default: the paper's four); data without
     # depth and masks (Bridge, DROID, the official LIBERO files) fuses fewer.
@@ -131,14 +138,16 @@ class MetaWorldDataConfig:
         if overlap:
             raise ValueError(
                 f"target_tasks: {overlap[0]!r} is also a prior task (a positive control "
-                "adds the targets' own demonstrations with control_demos instead)")
+                "adds the targets' own demonstrations with control_demos instead)"
+            )
         _check_relevant(self.relevant, self.target_tasks)
         if self.control_seed is not None and not self.control_demos:
             raise ValueError("control_seed: set only with control_demos")
         if self.control_demos and self.resolved_control_seed == self.seed:
             raise ValueError(
                 f"control_seed: {self.seed} is the targets' seed, so the control's "
-                "demonstrations would be D_target's own (copies retrieved for themselves)")
+                "demonstrations would be D_target's own (copies retrieved for themselves)"
+            )
 
     @property
     def resolved_control_seed(self) -> int:
@@ -191,12 +200,18 @@ class DataEntry:
         the entry's `cameras` replaces and its `camera_map` translates too."""
         from collage.data.options import parse_ranges
 
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-               if f.name != "path" and getattr(self, f.name) != _default(f)}
+        out = {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name != "path" and getattr(self, f.name) != _default(f)
+        }
         if "episodes" in out:
             out["episodes"] = parse_ranges(out["episodes"])
-        chosen = self.cameras if self.cameras is not None else (
-            tuple(cameras) if cameras and self.camera_map else None)
+        chosen = (
+            self.cameras
+            if self.cameras is not None
+            else (tuple(cameras) if cameras and self.camera_map else None)
+        )
         if chosen is not None:  # the run's names or the dataset's; the reader loads by these
             out["cameras"] = tuple(self.camera_map.get(c, c) for c in chosen)
         if "camera_map" in out:
@@ -206,8 +221,11 @@ class DataEntry:
     def as_written(self) -> str | dict[str, Any]:
         """The entry as a config writes it: the path alone, or the keys set (a run
         folder's config.json compares equal to one written before entries had keys)."""
-        keys = {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self)
-                if f.name != "path" and getattr(self, f.name) != _default(f)}
+        keys = {
+            f.name: plain(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if f.name != "path" and getattr(self, f.name) != _default(f)
+        }
         return {"path": self.path, **keys} if keys else self.path
 
 
@@ -222,8 +240,9 @@ def _entry(value: Any) -> Any:
     if isinstance(value, str):
         return {"path": value}
     if not isinstance(value, dict):
-        raise ValueError(f"expected a path or a table like {{ path = \"...\", tasks = "
-                         f"[...] }}, got {value!r}")
+        raise ValueError(
+            f'expected a path or a table like {{ path = "...", tasks = [...] }}, got {value!r}'
+        )
     return {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
 
 
@@ -425,12 +444,30 @@ def target_name(path: str) -> str:
 
 # Stage kinds with a [resources.<kind>] table. Generation and rollouts take their threads
 # from [run].workers (their own simulator processes).
-RESOURCE_KINDS = ("generate", "fit", "embed", "segment", "retrieve", "reference", "train",
-                  "evaluate", "preview")
+RESOURCE_KINDS = (
+    "generate",
+    "fit",
+    "embed",
+    "segment",
+    "retrieve",
+    "reference",
+    "train",
+    "evaluate",
+    "preview",
+)
 _FIXED_THREADS = ("generate", "evaluate")
 
-_SECTIONS = ("run", "data", "features", "segment", "retrieval", "weighting", "policy", "eval",
-             "resources")
+_SECTIONS = (
+    "run",
+    "data",
+    "features",
+    "segment",
+    "retrieval",
+    "weighting",
+    "policy",
+    "eval",
+    "resources",
+)
 
 
 def parse_config(
@@ -461,8 +498,9 @@ def parse_config(
     weighting = _parse_weighting(raw.get("weighting", {}), path)
     policy = _parse_policy(raw.get("policy", {}), path)
     default_env = "metaworld" if data.source == "metaworld" else "none"
-    evaluation = validate(EvalConfig, {"env": default_env, **_table(raw, "eval", path)},
-                          f"{path}: [eval]")
+    evaluation = validate(
+        EvalConfig, {"env": default_env, **_table(raw, "eval", path)}, f"{path}: [eval]"
+    )
     if evaluation.env == "libero" and (data.source != "files" or evaluation.suite is None):
         raise UserError(
             f"{path}: [eval]: env = 'libero' needs [data].source = 'files' (your LIBERO "
@@ -531,8 +569,14 @@ def _parse_weighting(table: Any, path: str) -> ReferenceConfig:
     if not isinstance(table, dict):
         raise UserError(f"{where}: expected a table, got {table!r}")
     # Each reference policy is a stage of its own; the executor runs them in parallel.
-    _refuse(table, {"workers": "the executor ([run].executor, [run].cpus)",
-                    "threads_per_worker": "[resources.reference].threads"}, where)
+    _refuse(
+        table,
+        {
+            "workers": "the executor ([run].executor, [run].cpus)",
+            "threads_per_worker": "[resources.reference].threads",
+        },
+        where,
+    )
     return validate(ReferenceConfig, table, where)
 
 
@@ -546,10 +590,22 @@ def _parse_policy(table: Any, path: str) -> PolicySection:
     for name, sub in (("model", model), ("train", train)):
         if not isinstance(sub, dict):
             raise UserError(f"{where}.{name}: expected a table, got {sub!r}")
-    _refuse(train, {"seed": "[run].seeds", "device": "[run].device",
-                    "num_threads": "[resources.train].threads"}, f"{where}.train")
-    doc = {**table, "profile": profile, "model": {**PROFILES.get(profile, {}), **model},
-           "optim": table.get("optim", {}), "train": train}
+    _refuse(
+        train,
+        {
+            "seed": "[run].seeds",
+            "device": "[run].device",
+            "num_threads": "[resources.train].threads",
+        },
+        f"{where}.train",
+    )
+    doc = {
+        **table,
+        "profile": profile,
+        "model": {**PROFILES.get(profile, {}), **model},
+        "optim": table.get("optim", {}),
+        "train": train,
+    }
     return validate(PolicySection, doc, where)
 
 
@@ -560,8 +616,7 @@ def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
     rest = dict(table)
     source = rest.pop("source", None)
     if source not in DATA_SOURCES:
-        raise UserError(f"{where}.source: must be one of {', '.join(DATA_SOURCES)}, got "
-                        f"{source!r}")
+        raise UserError(f"{where}.source: must be one of {', '.join(DATA_SOURCES)}, got {source!r}")
     if source == "metaworld":
         return DataConfig(source=source, metaworld=validate(MetaWorldDataConfig, rest, where))
     files = validate(FilesDataConfig, rest, where)
@@ -572,8 +627,10 @@ def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
                 full = Path(entry.path).expanduser()
                 full = full if full.is_absolute() else base / full
                 if not full.exists():
-                    raise UserError(f"{where}.{key}[{i}]: dataset {entry.path!r} does not "
-                                    "exist (set the path to your copy of the files)")
+                    raise UserError(
+                        f"{where}.{key}[{i}]: dataset {entry.path!r} does not "
+                        "exist (set the path to your copy of the files)"
+                    )
     names = [target_name(e.path) for e in files.targets]
     if len(set(names)) != len(names):
         raise UserError(f"{where}.targets: two targets share a file name")
@@ -584,15 +641,17 @@ def _parse_data(table: Any, path: str, check_paths: bool) -> DataConfig:
     return DataConfig(source=source, files=files)
 
 
-def _sub_tables(table: Any, known: Sequence[str], path: str, section: str,
-                what: str) -> dict[str, dict[str, Any]]:
+def _sub_tables(
+    table: Any, known: Sequence[str], path: str, section: str, what: str
+) -> dict[str, dict[str, Any]]:
     """The `[section.<name>]` tables of a config, one per known name ({} when absent)."""
     if not isinstance(table, dict):
         raise UserError(f"{path}: [{section}]: expected a table of [{section}.<{what}>]")
     unknown = sorted(set(table) - set(known))
     if unknown:
-        raise UserError(f"{path}: [{section}]: unknown {what} {unknown[0]!r} (known: "
-                        f"{', '.join(known)})")
+        raise UserError(
+            f"{path}: [{section}]: unknown {what} {unknown[0]!r} (known: {', '.join(known)})"
+        )
     out = {}
     for name in known:
         sub = table.get(name, {})
@@ -602,8 +661,9 @@ def _sub_tables(table: Any, known: Sequence[str], path: str, section: str,
     return out
 
 
-def _parse_features(table: Any, path: str, run_device: str
-                    ) -> tuple[dict[str, EncoderConfig], ShardingConfig]:
+def _parse_features(
+    table: Any, path: str, run_device: str
+) -> tuple[dict[str, EncoderConfig], ShardingConfig]:
     """Every modality's encoder, its options checked against the encoder's Config (its
     device defaults to [run].device), and [features]' own keys."""
     from collage.features.registry import encoder_class
@@ -646,4 +706,3 @@ def resolve_path(config: ExperimentConfig, p: str) -> Path:
     if full.is_absolute() or config.path == "<config>":
         return full
     return Path(config.path).parent / full
-

@@ -77,8 +77,16 @@ class RunContext:
             options = dataclasses.replace(base, **fields)
             # the entry's keys as the options hold them (JSON), even one equal to a default
             own = {k: v for k, v in dataclasses.asdict(options).items() if k in fields}
-            out.append(Source(key, i, entry, resolve_path(self.cfg, entry.path).resolve(),
-                              options.overrides(), plain(own)))
+            out.append(
+                Source(
+                    key,
+                    i,
+                    entry,
+                    resolve_path(self.cfg, entry.path).resolve(),
+                    options.overrides(),
+                    plain(own),
+                )
+            )
         return out
 
     def modalities(self) -> list[str]:
@@ -86,8 +94,9 @@ class RunContext:
         used = {m for method in self.methods for m in method.modalities(self.cfg.run.fuse)}
         return [m for m in MODALITIES if m in used]
 
-    def encoding(self, modality: str, encoder: str = "",
-                 options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def encoding(
+        self, modality: str, encoder: str = "", options: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
         """A fit or embed stage's fields: the modality's encoder (or `encoder` with
         `options`), its options resolved to the whole config and its code revision, so a
         changed default or a revised encoder changes the stage's key."""
@@ -102,9 +111,15 @@ class RunContext:
         name = encoder or enc.encoder
         cls = encoder_class(family, name)
         config = cls.config_from_options(**dict(enc.options if options is None else options))
-        return {"modality": modality, "family": family, "encoder": name,
-                "options": dataclasses.asdict(config), "cameras": tuple(cameras),
-                "revision": cls.revision, "device": enc.device}
+        return {
+            "modality": modality,
+            "family": family,
+            "encoder": name,
+            "options": dataclasses.asdict(config),
+            "cameras": tuple(cameras),
+            "revision": cls.revision,
+            "device": enc.device,
+        }
 
     def reader_options(self) -> dict[str, Any]:
         """The `[data]` reader keys as `open_dataset` keywords (JSON values: the data

@@ -91,6 +91,6 @@ DEMO_EVIDENCE = (
     "One training seed and 20 rollouts per cell: the table shows the pipeline and the "
     "methods at work, not evidence; a difference whose interval holds 0 is not separated "
     "from it. The multi-seed evidence (3 seeds x 20 rollouts, 5 targets, learning curves "
-    "to 6,000 steps, a positive and a chance control) is in README.md, \"Learning curves "
-    "and a positive control\"."
+    'to 6,000 steps, a positive and a chance control) is in README.md, "Learning curves '
+    'and a positive control".'
 )

@@ -59,17 +59,19 @@ class Task:
 
 def task_of(node: Node, store: StageStore) -> Task:
     return Task(
-        str(store.root), node.stage, node.key,
+        str(store.root),
+        node.stage,
+        node.key,
         tuple((name, dep.kind, dep.key) for name, dep in node.inputs),
-        node.resources, node.label,
+        node.resources,
+        node.label,
     )
 
 
 PROGRESS_FILE = ".progress.json"  # a Ray stage's latest progress, in its attempt folder
 
 
-def execute(task: Task, sink: Sink | None = None, *,
-            progress_file: bool = False) -> StageOutput:
+def execute(task: Task, sink: Sink | None = None, *, progress_file: bool = False) -> StageOutput:
     """Run one task in this process (what every backend calls). Its bars report to `sink`,
     or with `progress_file` to PROGRESS_FILE in its attempt folder (for a driver on
     another machine to read); with neither they are silent."""
@@ -238,10 +240,27 @@ def run_graph(
     total = len(graph)
     started: dict[str, float] = {}
 
-    def event(node: Node, status: str, seconds: float = 0.0, message: str = "",
-              output: StageOutput | None = None, rep: Report | None = None) -> None:
-        emit(Event(node, status, seconds, len(outputs), total, tuple(running.values()), message,
-                   output, rep))
+    def event(
+        node: Node,
+        status: str,
+        seconds: float = 0.0,
+        message: str = "",
+        output: StageOutput | None = None,
+        rep: Report | None = None,
+    ) -> None:
+        emit(
+            Event(
+                node,
+                status,
+                seconds,
+                len(outputs),
+                total,
+                tuple(running.values()),
+                message,
+                output,
+                rep,
+            )
+        )
 
     def moved(key: str, rep: Report) -> None:
         if key in running:
@@ -294,13 +313,22 @@ def run_graph(
                     finish(node, c.output)
                 elif c.lost and tries[c.key] < retries:
                     tries[c.key] += 1
-                    event(node, "retry", time.perf_counter() - started[c.key],
-                          f"its worker died{f' ({c.exit})' if c.exit else ''}; retrying (it "
-                          "resumes from its attempt folder)")
+                    event(
+                        node,
+                        "retry",
+                        time.perf_counter() - started[c.key],
+                        f"its worker died{f' ({c.exit})' if c.exit else ''}; retrying (it "
+                        "resumes from its attempt folder)",
+                    )
                     ready.append(node)
                 else:
-                    why = c.user_error or c.error or (
-                        f"its worker died{f' ({c.exit})' if c.exit else ''} and retries ran out")
+                    why = (
+                        c.user_error
+                        or c.error
+                        or (
+                            f"its worker died{f' ({c.exit})' if c.exit else ''} and retries ran out"
+                        )
+                    )
                     event(node, "failed", time.perf_counter() - started[c.key], why)
                     if c.user_error:
                         raise UserError(c.user_error)
@@ -325,8 +353,10 @@ class Capacity:
         used = [n.resources for n in running.values()]
         return (
             sum(r.threads for r in used) + res.threads <= self.cpus
-            and (not self.memory_gb or sum(r.memory_gb for r in used) + res.memory_gb
-                 <= self.memory_gb)
+            and (
+                not self.memory_gb
+                or sum(r.memory_gb for r in used) + res.memory_gb <= self.memory_gb
+            )
             and sum(r.gpus for r in used) + res.gpus <= self.gpus
         )
 
@@ -459,8 +489,9 @@ def _worker_main(conn: Any, log_level: int = logging.WARNING) -> None:
         except SystemExit:
             raise
         except BaseException as err:  # a bug: the traceback travels to the parent
-            reply = Completion(task.key, error=f"{type(err).__name__}: {err}\n"
-                               f"{traceback.format_exc()}")
+            reply = Completion(
+                task.key, error=f"{type(err).__name__}: {err}\n{traceback.format_exc()}"
+            )
         pipe.key = ""
         if not pipe.send(reply):
             return
@@ -512,10 +543,12 @@ class LocalBackend(Backend):
         if res.gpus and not self._gpus_checked:
             gpus = visible_gpus()
             if gpus == 0:
-                raise UserError("a stage asks for a GPU (a CUDA [run].device or "
-                                "[features.*].device, or [resources.*].gpus) but no CUDA "
-                                "device is visible here; set those to cpu / 0, or run where "
-                                "one is")
+                raise UserError(
+                    "a stage asks for a GPU (a CUDA [run].device or "
+                    "[features.*].device, or [resources.*].gpus) but no CUDA "
+                    "device is visible here; set those to cpu / 0, or run where "
+                    "one is"
+                )
             self.capacity = Capacity(self.capacity.cpus, self.capacity.memory_gb, float(gpus))
             self._gpus_checked = True
         return self.capacity.fits(res, running)
@@ -526,8 +559,9 @@ class LocalBackend(Backend):
                 return w
         parent, child = self._ctx.Pipe()
         level = logging.getLogger().getEffectiveLevel()  # -v reaches the workers
-        proc = self._ctx.Process(target=_worker_main, args=(child, level),
-                                 name="collage-stage", daemon=False)
+        proc = self._ctx.Process(
+            target=_worker_main, args=(child, level), name="collage-stage", daemon=False
+        )
         proc.start()
         child.close()
         worker = _Worker(proc, parent)
@@ -614,8 +648,13 @@ def ray_cluster_lost(ray: Any) -> tuple[type[BaseException], ...]:
     """What means the cluster is gone (the local raylet, the GCS, the objects' owner): the
     run stops with one line, and the stages finished so far are in the store."""
     ex = ray.exceptions
-    return (ex.LocalRayletDiedError, ex.RaySystemError, ex.RpcError, ex.ObjectLostError,
-            ConnectionError)
+    return (
+        ex.LocalRayletDiedError,
+        ex.RaySystemError,
+        ex.RpcError,
+        ex.ObjectLostError,
+        ConnectionError,
+    )
 
 
 class RayBackend(Backend):
@@ -648,13 +687,13 @@ class RayBackend(Backend):
 
         ray = self._ray
         if address == "local":  # not captured: the processes it starts would inherit it
-            ray.init(include_dashboard=False, log_to_driver=False,
-                     logging_level=py_logging.WARNING)
+            ray.init(include_dashboard=False, log_to_driver=False, logging_level=py_logging.WARNING)
             return
         with _captured_stderr() as noise:
             try:
-                ray.init(address=address or "auto", log_to_driver=False,
-                         logging_level=py_logging.WARNING)
+                ray.init(
+                    address=address or "auto", log_to_driver=False, logging_level=py_logging.WARNING
+                )
             except (ConnectionError, TimeoutError) as err:
                 raise UserError(
                     f"[run].ray_address {address or 'auto'!r}: no Ray cluster to connect "
@@ -668,12 +707,14 @@ class RayBackend(Backend):
         what = " ".join(str(err).split())[:300] or type(err).__name__
         return ResumableError(
             f"the Ray cluster was lost mid-run ({type(err).__name__}: {what}); the stages "
-            "finished so far are kept: rerun the same command to resume")
+            "finished so far are kept: rerun the same command to resume"
+        )
 
     def fits(self, res: Resources, running: Mapping[str, Node]) -> bool:
         if res.gpus > self.capacity.gpus:
-            raise UserError(f"a stage asks for {res.gpus} GPU(s); the Ray cluster has "
-                            f"{self.capacity.gpus:g}")
+            raise UserError(
+                f"a stage asks for {res.gpus} GPU(s); the Ray cluster has {self.capacity.gpus:g}"
+            )
         return self.capacity.fits(res, running)
 
     def start(self, node: Node, task: Task) -> None:
@@ -763,8 +804,9 @@ def _ray_execute(task: Task) -> Completion:
         return Completion(task.key, user_error=str(err))
 
 
-def make_backend(executor: str, *, cpus: int = 0, memory_gb: float = 0.0,
-                 ray_address: str = "", retries: int = 2) -> Backend:
+def make_backend(
+    executor: str, *, cpus: int = 0, memory_gb: float = 0.0, ray_address: str = "", retries: int = 2
+) -> Backend:
     if executor == "inline":
         return InlineBackend()
     if executor == "local":

@@ -135,8 +135,13 @@ def stage_key(
 ) -> str:
     """The content address of a stage's output (32 hex digits)."""
     blob = canonical_json(
-        {"stage": kind, "version": version, "params": params, "threads": threads,
-         "inputs": dict(inputs)}
+        {
+            "stage": kind,
+            "version": version,
+            "params": params,
+            "threads": threads,
+            "inputs": dict(inputs),
+        }
     )
     return hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
 
@@ -190,8 +195,9 @@ class Graph:
         for name, node in (inputs or {}).items():
             if node.key not in self._nodes:
                 raise ValueError(f"input {name!r} of {stage.kind} is not in the graph")
-        node = Node(stage, tuple(sorted((inputs or {}).items())), resources or Resources(),
-                    label or Label())
+        node = Node(
+            stage, tuple(sorted((inputs or {}).items())), resources or Resources(), label or Label()
+        )
         return self._nodes.setdefault(node.key, node)
 
     def __iter__(self) -> Iterator[Node]:

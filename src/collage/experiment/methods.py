@@ -96,17 +96,36 @@ _HEAD = (
     Method("mt", "MT", "multi-task: target ∪ the whole prior", "prior"),
 )
 _TAIL = (
-    Method("na-fusion", "NA-Fusion",
-           "uniform over every fused modality's retrieved set and the target", "union", FUSE),
-    Method("collage", "COLLAGE", "adaptive modality weights over the fused modalities",
-           "weighted", FUSE),
-    Method("collage-fallback", "COLLAGE+T",
-           "COLLAGE with D_target alone as one more candidate, scored leave-one-out",
-           "weighted", FUSE, target_candidate=True),
+    Method(
+        "na-fusion",
+        "NA-Fusion",
+        "uniform over every fused modality's retrieved set and the target",
+        "union",
+        FUSE,
+    ),
+    Method(
+        "collage",
+        "COLLAGE",
+        "adaptive modality weights over the fused modalities",
+        "weighted",
+        FUSE,
+    ),
+    Method(
+        "collage-fallback",
+        "COLLAGE+T",
+        "COLLAGE with D_target alone as one more candidate, scored leave-one-out",
+        "weighted",
+        FUSE,
+        target_candidate=True,
+    ),
     # Table 3: one modality with COLLAGE's total budget (4 × K).
-    Method("visual-k400", "Visual (4K)",
-           "visual only, with COLLAGE's total retrieval budget (4 × K)", "union",
-           (RetrievedSet("visual-k400", "visual", k_scale=len(FUSED)),)),
+    Method(
+        "visual-k400",
+        "Visual (4K)",
+        "visual only, with COLLAGE's total retrieval budget (4 × K)",
+        "union",
+        (RetrievedSet("visual-k400", "visual", k_scale=len(FUSED)),),
+    ),
 )
 _REGISTERED: dict[str, Method] = {}
 

@@ -38,8 +38,9 @@ from collage.policy.catalog import PolicyOutput, RunOutputs, SetOutput, policy_d
 log = logging.getLogger(__name__)
 
 
-def publish(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults,
-            run_dir: Path) -> RunOutputs:
+def publish(
+    plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults, run_dir: Path
+) -> RunOutputs:
     """Link every finished final policy under `policies/` and write `outputs.json`."""
     from collage.policy.checkpoint import SPEC_FILE, WEIGHTS_FILE, is_checkpoint
 
@@ -50,15 +51,26 @@ def publish(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults,
             continue
         rel = policy_dir(task, method, seed)
         link = _place(out.path / stages.POLICY_DIR, run_dir / rel, (WEIGHTS_FILE, SPEC_FILE))
-        found.policies.append(_describe(plan, outputs, results, task, method, seed, node,
-                                        out, rel, link, run_dir))
+        found.policies.append(
+            _describe(plan, outputs, results, task, method, seed, node, out, rel, link, run_dir)
+        )
     found.save(run_dir)
     return found
 
 
-def _describe(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResults,
-              task: str, method: str, seed: int, node: Any, out: StageOutput, rel: str,
-              link: str, run_dir: Path) -> PolicyOutput:
+def _describe(
+    plan: Plan,
+    outputs: Mapping[str, StageOutput],
+    results: RunResults,
+    task: str,
+    method: str,
+    seed: int,
+    node: Any,
+    out: StageOutput,
+    rel: str,
+    link: str,
+    run_dir: Path,
+) -> PolicyOutput:
     from collage.experiment.stats import OFFLINE_METRICS, wilson_interval
 
     inputs = dict(node.inputs)
@@ -78,21 +90,21 @@ def _describe(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResult
     for name, dep in node.inputs:
         if name.startswith("set:") and dep.key in outputs:
             p = outputs[dep.key].path
-            sets.append(SetOutput(name[4:], named(p), named(p / stages.RETRIEVED),
-                                  named(p / stages.MATCHES)))
+            sets.append(
+                SetOutput(
+                    name[4:], named(p), named(p / stages.RETRIEVED), named(p / stages.MATCHES)
+                )
+            )
     weights = None
     if (w := folder("weights")) is not None:
-        weights = {k: float(v) for k, v in
-                   stages.read_json(w / stages.WEIGHTS)["weights"].items()}
+        weights = {k: float(v) for k, v in stages.read_json(w / stages.WEIGHTS)["weights"].items()}
     rollouts = None
-    evals = [e for e in results.evaluations
-             if (e.task, e.method, e.seed) == (task, method, seed)]
+    evals = [e for e in results.evaluations if (e.task, e.method, e.seed) == (task, method, seed)]
     if evals:
         e = evals[0]
         wins = round(e.success_rate * e.episodes)
         lo, hi = wilson_interval(wins, e.episodes) if e.episodes else (0.0, 0.0)
-        rollouts = {"success_rate": e.success_rate, "episodes": e.episodes,
-                    "interval_95": [lo, hi]}
+        rollouts = {"success_rate": e.success_rate, "episodes": e.episodes, "interval_95": [lo, hi]}
     offline = None
     folds = [r for r in results.offline if (r.task, r.method, r.seed) == (task, method, seed)]
     if folds:
@@ -101,10 +113,20 @@ def _describe(plan: Plan, outputs: Mapping[str, StageOutput], results: RunResult
             offline[metric] = sum(getattr(r, metric) for r in folds) / len(folds)
     target, prior = folder("target"), folder("prior")
     return PolicyOutput(
-        task=task, method=method, seed=seed, mixing=node.stage.mixing, checkpoint=rel,
-        link=link, stage=named(out.path), target=named(target) if target else "",
-        sets=tuple(sets), prior=named(prior) if prior else None, weights=weights,
-        rollouts=rollouts, offline=offline)
+        task=task,
+        method=method,
+        seed=seed,
+        mixing=node.stage.mixing,
+        checkpoint=rel,
+        link=link,
+        stage=named(out.path),
+        target=named(target) if target else "",
+        sets=tuple(sets),
+        prior=named(prior) if prior else None,
+        weights=weights,
+        rollouts=rollouts,
+        offline=offline,
+    )
 
 
 def _place(src: Path, dst: Path, files: tuple[str, ...]) -> str:
@@ -117,8 +139,9 @@ def _place(src: Path, dst: Path, files: tuple[str, ...]) -> str:
         if all(_same_bytes(src / f, dst / f) for f in files):
             return "copy"
     if dst.exists():
-        log.warning("%s: replaced by this run's policy (the previous one is still in the "
-                    "cache)", dst)
+        log.warning(
+            "%s: replaced by this run's policy (the previous one is still in the cache)", dst
+        )
     how = "hardlink"
     dst.parent.mkdir(parents=True, exist_ok=True)
     with atomic_dir(dst, overwrite=True) as tmp:

@@ -47,8 +47,9 @@ class Plan:
         keys = [n.key for n in self.graph if n.kind == kind]
         if not keys:
             kinds = sorted({n.kind for n in self.graph})
-            raise UserError(f"--until {kind}: this run has no {kind} stage (it has: "
-                            f"{', '.join(kinds)})")
+            raise UserError(
+                f"--until {kind}: this run has no {kind} stage (it has: {', '.join(kinds)})"
+            )
         return dataclasses.replace(self, graph=self.graph.upstream_of(keys))
 
 
@@ -72,8 +73,9 @@ class Planner(RunPart):
                     self._fold(g, plan, task, target, fold, prior, fitted, prior_emb)
         return plan
 
-    def _resources(self, kind: str, threads: int | None = None, *,
-                   device: str | None = None) -> Resources:
+    def _resources(
+        self, kind: str, threads: int | None = None, *, device: str | None = None
+    ) -> Resources:
         """Declared resources of a stage kind: [resources.<kind>] over the defaults (one
         thread; one GPU when the stage runs on CUDA: `device`, else [run].device for the
         policy stages, which always use it)."""
@@ -89,9 +91,18 @@ class Planner(RunPart):
             gpus=default_gpus if own.gpus is None else own.gpus,
         )
 
-    def _task(self, g: Graph, plan: Plan, task: str, target: Node, prior: Node,
-              fitted: Mapping[str, Node | None], prior_emb: Mapping[str, Node], *,
-              fold: str = "") -> None:
+    def _task(
+        self,
+        g: Graph,
+        plan: Plan,
+        task: str,
+        target: Node,
+        prior: Node,
+        fitted: Mapping[str, Node | None],
+        prior_emb: Mapping[str, Node],
+        *,
+        fold: str = "",
+    ) -> None:
         """One target's stages: segments, its embeddings, the retrieved sets, the preview,
         the weights and every method × seed's training (and rollouts). With `fold` (an
         offline fold's label) the same stages for that fold's demonstrations, without the
@@ -110,8 +121,12 @@ class Planner(RunPart):
         )
         target_emb = {m: self._embed(g, m, target, fitted[m], tag) for m in prior_emb}
         for s in self.sets:
-            inputs = {"prior": prior, "prior_emb": prior_emb[s.modality],
-                      "target_emb": target_emb[s.modality], "segments": segments}
+            inputs = {
+                "prior": prior,
+                "prior_emb": prior_emb[s.modality],
+                "target_emb": target_emb[s.modality],
+                "segments": segments,
+            }
             if s.budget_from is not None:
                 inputs["budget"] = plan.retrieve[(task, s.budget_from.name)]
             options = dataclasses.replace(cfg.retrieval, k=cfg.retrieval.k * s.k_scale)
@@ -119,55 +134,88 @@ class Planner(RunPart):
             if RETRIEVAL_KINDS[kind].prunable and options.prune_dims:
                 # one projection per prior store, shared by every target and set
                 inputs["projection"] = g.add(
-                    ProjectPrior(options.prune_dims), {"prior_emb": prior_emb[s.modality]},
+                    ProjectPrior(options.prune_dims),
+                    {"prior_emb": prior_emb[s.modality]},
                     resources=self._resources("retrieve"),
-                    label=Label(task="prior", detail=f"{s.modality} projection"))
+                    label=Label(task="prior", detail=f"{s.modality} projection"),
+                )
             device = cfg.run.device if RETRIEVAL_KINDS[kind].uses_device else "cpu"
             plan.retrieve[(task, s.name)] = g.add(
-                Retrieve(s.name, s.modality, kind, options, model.frame_stack,
-                         model.action_chunk, device, RETRIEVAL_KINDS[kind].revision),
+                Retrieve(
+                    s.name,
+                    s.modality,
+                    kind,
+                    options,
+                    model.frame_stack,
+                    model.action_chunk,
+                    device,
+                    RETRIEVAL_KINDS[kind].revision,
+                ),
                 inputs,
                 resources=self._resources("retrieve", device=device),
                 label=Label(task=tag, detail=s.name),
             )
-        shown = [s.name for s in self.sets
-                 if RETRIEVAL_KINDS[MODALITIES[s.modality].retrieval].previewed]
+        shown = [
+            s.name for s in self.sets if RETRIEVAL_KINDS[MODALITIES[s.modality].retrieval].previewed
+        ]
         if shown and not fold:
             plan.preview[task] = g.add(
                 MakePreview(task, tuple(shown)),
-                {"target": target, "prior": prior, "segments": segments,
-                 **{f"set:{n}": plan.retrieve[(task, n)] for n in shown}},
+                {
+                    "target": target,
+                    "prior": prior,
+                    "segments": segments,
+                    **{f"set:{n}": plan.retrieve[(task, n)] for n in shown},
+                },
                 resources=self._resources("preview"),
                 label=Label(task=task),
             )
         for method in self.methods:
             if method.needs_weights:
                 plan.weigh[(task, method.name)] = self._weigh(
-                    g, plan, task, target, features, with_target=method.target_candidate,
-                    tag=tag)
+                    g, plan, task, target, features, with_target=method.target_candidate, tag=tag
+                )
         for method in self.methods:
             for seed in cfg.run.seeds:
-                self._train_and_eval(g, plan, task, method, seed, target, prior, features,
-                                     tag=tag, rollouts=not fold)
+                self._train_and_eval(
+                    g, plan, task, method, seed, target, prior, features, tag=tag, rollouts=not fold
+                )
 
-    def _fold(self, g: Graph, plan: Plan, task: str, target: Node, fold: int, prior: Node,
-              fitted: Mapping[str, Node | None], prior_emb: Mapping[str, Node]) -> None:
+    def _fold(
+        self,
+        g: Graph,
+        plan: Plan,
+        task: str,
+        target: Node,
+        fold: int,
+        prior: Node,
+        fitted: Mapping[str, Node | None],
+        prior_emb: Mapping[str, Node],
+    ) -> None:
         """Offline evaluation's fold `fold` of `task`: the whole per-target pipeline on the
         other demonstrations (nothing it feeds sees the held-out one), every policy scored
         on the held-out demonstration."""
         label = f"fold {fold}"
-        train_on = g.add(Fold(fold, held_out=False), {"data": target},
-                         label=Label(task=task, detail=f"{label}: training demos"))
-        held = g.add(Fold(fold, held_out=True), {"data": target},
-                     label=Label(task=task, detail=f"{label}: held-out demo"))
+        train_on = g.add(
+            Fold(fold, held_out=False),
+            {"data": target},
+            label=Label(task=task, detail=f"{label}: training demos"),
+        )
+        held = g.add(
+            Fold(fold, held_out=True),
+            {"data": target},
+            label=Label(task=task, detail=f"{label}: held-out demo"),
+        )
         inner = Plan(g)  # the fold's sets, weights and trainings stay out of the report's
         self._task(g, inner, task, train_on, prior, fitted, prior_emb, fold=label)
         features = self._features(g, prior, held, f"{task} ({label}, held out)")
         for (_, method, seed), trained in inner.train.items():
             plan.offline[(task, method, seed, fold)] = g.add(
-                Score(self.cfg.run.device), {"policy": trained, "held_out": held, **features},
+                Score(self.cfg.run.device),
+                {"policy": trained, "held_out": held, **features},
                 resources=self._resources("evaluate"),
-                label=Label(task=task, method=method, seed=seed, detail=label))
+                label=Label(task=task, method=method, seed=seed, detail=label),
+            )
 
     def _features(self, g: Graph, prior: Node, target: Node, task: str) -> dict[str, Node]:
         model = self.cfg.policy.model
@@ -177,10 +225,10 @@ class Planner(RunPart):
         if model.visual_cameras:
             spec["cameras"] = tuple(model.visual_cameras)
         return {
-            "features:prior": self._embed_node(g, spec, {"data": prior}, "prior",
-                                               "visual features"),
-            "features:target": self._embed_node(g, spec, {"data": target}, task,
-                                                "visual features"),
+            "features:prior": self._embed_node(
+                g, spec, {"data": prior}, "prior", "visual features"
+            ),
+            "features:target": self._embed_node(g, spec, {"data": target}, task, "visual features"),
         }
 
     def _data_nodes(self, g: Graph) -> tuple[Node, dict[str, Node]]:
@@ -192,23 +240,27 @@ class Planner(RunPart):
 
             def gen(tasks: tuple[str, ...], demos: int, name: str, seed: int) -> Node:
                 return g.add(
-                    GenerateMetaWorld(tasks, demos, mw.image_size, mw.camera, seed, workers,
-                                      name),
+                    GenerateMetaWorld(tasks, demos, mw.image_size, mw.camera, seed, workers, name),
                     resources=res,
                     label=Label(task=name, detail=f"{len(tasks)} task(s) × {demos} demos"),
                 )
 
             prior = gen(mw.prior_tasks, mw.prior_demos, "prior", mw.seed)
-            self._prior_episodes = (len(mw.prior_tasks) * mw.prior_demos
-                                    + len(mw.target_tasks) * mw.control_demos)
+            self._prior_episodes = (
+                len(mw.prior_tasks) * mw.prior_demos + len(mw.target_tasks) * mw.control_demos
+            )
             targets = {t: gen((t,), mw.target_demos, t, mw.seed) for t in mw.target_tasks}
             if mw.control_demos:  # the positive control: the targets' own tasks join it
-                control = gen(mw.target_tasks, mw.control_demos, "control",
-                              mw.resolved_control_seed)
+                control = gen(
+                    mw.target_tasks, mw.control_demos, "control", mw.resolved_control_seed
+                )
                 prior = g.add(
                     Combine("prior+control"),
-                    {"part:0": prior, "part:1": control,
-                     **{f"target:{t}": n for t, n in targets.items()}},
+                    {
+                        "part:0": prior,
+                        "part:1": control,
+                        **{f"target:{t}": n for t, n in targets.items()},
+                    },
                     label=Label(task="prior", detail="prior + control"),
                 )
             return prior, targets
@@ -230,16 +282,22 @@ class Planner(RunPart):
         self._prior_episodes = sum(len(d) for d in parts)
         fingerprint = concat_datasets(parts, "prior").fingerprint
         prior = g.add(
-            UserFiles(tuple(str(s.path) for s in self.ctx.prior), reader, 0, fingerprint,
-                      own(self.ctx.prior)),
+            UserFiles(
+                tuple(str(s.path) for s in self.ctx.prior),
+                reader,
+                0,
+                fingerprint,
+                own(self.ctx.prior),
+            ),
             label=Label(task="prior", detail="user files"),
         )
         targets = {}
         for src, task in zip(self.ctx.targets, cfg.target_tasks, strict=True):
             chosen = first_episodes(opened(src), files.target_demos)
             targets[task] = g.add(
-                UserFiles((str(src.path),), reader, files.target_demos, chosen.fingerprint,
-                          own([src])),
+                UserFiles(
+                    (str(src.path),), reader, files.target_demos, chosen.fingerprint, own([src])
+                ),
                 label=Label(task=task, detail="user files"),
             )
         return prior, targets
@@ -250,17 +308,20 @@ class Planner(RunPart):
         spec = self._encoding(modality)
         if not encoder_class(spec["family"], spec["encoder"]).trainable:
             return None
-        return g.add(FitEncoder(**spec), {"prior": prior},
-                     resources=self._resources("fit", device=spec["device"]),
-                     label=Label(task="prior", detail=modality))
+        return g.add(
+            FitEncoder(**spec),
+            {"prior": prior},
+            resources=self._resources("fit", device=spec["device"]),
+            label=Label(task="prior", detail=modality),
+        )
 
-    def _embed(self, g: Graph, modality: str, data: Node, fitted: Node | None,
-               name: str) -> Node:
+    def _embed(self, g: Graph, modality: str, data: Node, fitted: Node | None, name: str) -> Node:
         inputs = {"data": data, **({"encoder": fitted} if fitted is not None else {})}
         return self._embed_node(g, self._encoding(modality), inputs, name, modality)
 
-    def _embed_node(self, g: Graph, spec: dict, inputs: dict[str, Node], name: str,
-                    detail: str) -> Node:
+    def _embed_node(
+        self, g: Graph, spec: dict, inputs: dict[str, Node], name: str, detail: str
+    ) -> Node:
         """An embed stage; the prior's, with [features].shard_episodes, as one stage per
         episode range and the join that makes them one store (a per-episode encoder's
         one row per episode is cheap, and stays one stage)."""
@@ -270,19 +331,35 @@ class Planner(RunPart):
         label = Label(task=name, detail=detail)
         per = self.cfg.sharding.shard_episodes
         n = self._prior_episodes
-        if (name != "prior" or not per or n <= per
-                or encoder_class(spec["family"], spec["encoder"]).per_episode):
+        if (
+            name != "prior"
+            or not per
+            or n <= per
+            or encoder_class(spec["family"], spec["encoder"]).per_episode
+        ):
             return g.add(Embed(**spec), inputs, resources=res, label=label)
         parts = {}
         for i, a in enumerate(range(0, n, per)):
             b = min(n, a + per)
             parts[f"part:{i:03d}"] = g.add(
-                Embed(**spec, episodes=(a, b)), inputs, resources=res,
-                label=Label(task=name, detail=f"{detail}, episodes {a}-{b}"))
+                Embed(**spec, episodes=(a, b)),
+                inputs,
+                resources=res,
+                label=Label(task=name, detail=f"{detail}, episodes {a}-{b}"),
+            )
         return g.add(JoinEmbeddings(spec["modality"]), parts, label=label)
 
-    def _weigh(self, g: Graph, plan: Plan, task: str, target: Node,
-               features: Mapping[str, Node], *, with_target: bool, tag: str = "") -> Node:
+    def _weigh(
+        self,
+        g: Graph,
+        plan: Plan,
+        task: str,
+        target: Node,
+        features: Mapping[str, Node],
+        *,
+        with_target: bool,
+        tag: str = "",
+    ) -> Node:
         """One reference policy per fused modality (shared by every weighted method) and,
         with the fallback candidate, one for D_target alone; then the softmax."""
         from collage.weighting import TARGET
@@ -294,27 +371,47 @@ class Planner(RunPart):
         model, optim = cfg.policy.model, cfg.policy.optim
         device = cfg.run.device
         refs = {
-            m: g.add(Reference(m, model, optim, reference, device),
-                     {"target": target, "set": plan.retrieve[(task, m)], **features},
-                     resources=res, label=Label(task=tag or task, detail=m))
+            m: g.add(
+                Reference(m, model, optim, reference, device),
+                {"target": target, "set": plan.retrieve[(task, m)], **features},
+                resources=res,
+                label=Label(task=tag or task, detail=m),
+            )
             for m in fused
         }
         if with_target:
-            refs[TARGET] = g.add(Reference(TARGET, model, optim, reference, device),
-                                 {"target": target, **features}, resources=res,
-                                 label=Label(task=tag or task, detail="target (leave-one-out)"))
-        return g.add(Weigh(tuple(refs), model, optim, reference),
-                     {f"ref:{m}": n for m, n in refs.items()},
-                     label=Label(task=tag or task, detail=", ".join(refs)))
+            refs[TARGET] = g.add(
+                Reference(TARGET, model, optim, reference, device),
+                {"target": target, **features},
+                resources=res,
+                label=Label(task=tag or task, detail="target (leave-one-out)"),
+            )
+        return g.add(
+            Weigh(tuple(refs), model, optim, reference),
+            {f"ref:{m}": n for m, n in refs.items()},
+            label=Label(task=tag or task, detail=", ".join(refs)),
+        )
 
-    def _train_and_eval(self, g: Graph, plan: Plan, task: str, method: Method, seed: int,
-                        target: Node, prior: Node, features: Mapping[str, Node], *,
-                        tag: str = "", rollouts: bool = True) -> None:
+    def _train_and_eval(
+        self,
+        g: Graph,
+        plan: Plan,
+        task: str,
+        method: Method,
+        seed: int,
+        target: Node,
+        prior: Node,
+        features: Mapping[str, Node],
+        *,
+        tag: str = "",
+        rollouts: bool = True,
+    ) -> None:
         cfg = self.cfg
         pol = cfg.policy
         res = self._resources("train")
-        train_cfg = dataclasses.replace(pol.train, seed=seed, device=cfg.run.device,
-                                        num_threads=res.threads)
+        train_cfg = dataclasses.replace(
+            pol.train, seed=seed, device=cfg.run.device, num_threads=res.threads
+        )
         sets = method.retrieved_sets(cfg.run.fuse)
         inputs: dict[str, Node] = {"target": target, **features}
         inputs |= {f"set:{s.name}": plan.retrieve[(task, s.name)] for s in sets}
@@ -325,9 +422,18 @@ class Planner(RunPart):
         label = Label(task=tag or task, method=method.name, seed=seed)
         snapshots = cfg.eval.snapshot_steps(pol.train.steps) if rollouts else ()
         trained = g.add(
-            Train(method.mixing, tuple(s.name for s in sets), pol.profile, pol.model, pol.optim,
-                  train_cfg, snapshots),
-            inputs, resources=res, label=label,
+            Train(
+                method.mixing,
+                tuple(s.name for s in sets),
+                pol.profile,
+                pol.model,
+                pol.optim,
+                train_cfg,
+                snapshots,
+            ),
+            inputs,
+            resources=res,
+            label=label,
         )
         plan.train[(task, method.name, seed)] = trained
         if cfg.eval.env == "none" or not rollouts:
@@ -335,30 +441,50 @@ class Planner(RunPart):
         evaluation = self._evaluation(task)
         ev_res = self._resources("evaluate", max(1, cfg.run.workers))
         plan.evaluate[(task, method.name, seed)] = g.add(
-            evaluation, {"policy": trained}, resources=ev_res, label=label)
+            evaluation, {"policy": trained}, resources=ev_res, label=label
+        )
         episodes = cfg.eval.curve_episodes or cfg.eval.episodes
         for step in snapshots:
             plan.curve[(task, method.name, seed, step)] = g.add(
                 dataclasses.replace(evaluation, step=step, episodes=episodes),
-                {"policy": trained}, resources=ev_res,
-                label=dataclasses.replace(label, detail=f"step {step}"))
+                {"policy": trained},
+                resources=ev_res,
+                label=dataclasses.replace(label, detail=f"step {step}"),
+            )
 
     def _evaluation(self, task: str) -> Evaluate:
         """The rollouts of one target task, in the simulator `[eval].env` names."""
         cfg, ev = self.cfg, self.cfg.eval
-        common = {"episodes": ev.episodes, "seed": ev.seed, "workers": cfg.run.workers,
-                  "device": cfg.run.device}
+        common = {
+            "episodes": ev.episodes,
+            "seed": ev.seed,
+            "workers": cfg.run.workers,
+            "device": cfg.run.device,
+        }
         if ev.env == "libero":
             from collage.envs.libero import MAX_STEPS
 
             assert ev.suite is not None and cfg.data.files is not None
             lt = self._libero[task]
-            return Evaluate("libero", lt.task, max_steps=ev.max_steps or MAX_STEPS[ev.suite],
-                            image_size=lt.image_size, suite=ev.suite,
-                            image_orientation=cfg.data.files.image_orientation,
-                            instruction=lt.instruction, settle_steps=ev.settle_steps,
-                            video=ev.video, **common)
+            return Evaluate(
+                "libero",
+                lt.task,
+                max_steps=ev.max_steps or MAX_STEPS[ev.suite],
+                image_size=lt.image_size,
+                suite=ev.suite,
+                image_orientation=cfg.data.files.image_orientation,
+                instruction=lt.instruction,
+                settle_steps=ev.settle_steps,
+                video=ev.video,
+                **common,
+            )
         mw = cfg.data.metaworld
         assert mw is not None
-        return Evaluate("metaworld", task, max_steps=ev.max_steps or 500,
-                        image_size=mw.image_size, video=ev.video, **common)
+        return Evaluate(
+            "metaworld",
+            task,
+            max_steps=ev.max_steps or 500,
+            image_size=mw.image_size,
+            video=ev.video,
+            **common,
+        )

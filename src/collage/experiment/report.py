@@ -184,9 +184,13 @@ def _success_rows(
 def seeds_row(label: str, cells: Sequence[CellStats | None], *, markdown: bool) -> list[str]:
     """A method's seeds+episodes intervals, the row under its Table 1 row."""
     e = (lambda x: x) if markdown else html.escape
-    return [e(f"{label} · seeds+episodes"),
-            *(e("–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False))
-              for c in cells)]
+    return [
+        e(f"{label} · seeds+episodes"),
+        *(
+            e("–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False))
+            for c in cells
+        ),
+    ]
 
 
 def success_caption(results: RunResults, stats: Statistics) -> str:
@@ -214,8 +218,7 @@ def difference_title(stats: Statistics, reference: str) -> str:
     """ "COLLAGE − each method" / "each method − BC": the way round its rows are."""
     d = next((d for d in stats.differences if d.reference == reference), None)
     ahead = d is None or d.minuend == reference
-    return (f"{_label(reference)} − each method" if ahead
-            else f"Each method − {_label(reference)}")
+    return f"{_label(reference)} − each method" if ahead else f"Each method − {_label(reference)}"
 
 
 def difference_caption(results: RunResults, stats: Statistics, reference: str = "collage") -> str:
@@ -250,29 +253,49 @@ def _bold(text: str, bold: bool, markdown: bool) -> str:
 
 
 def difference_rows(
-    results: RunResults, stats: Statistics, *, markdown: bool, reference: str = "collage",
-    differences: Sequence[PairedDifference] | None = None, columns: Sequence[str] = (),
+    results: RunResults,
+    stats: Statistics,
+    *,
+    markdown: bool,
+    reference: str = "collage",
+    differences: Sequence[PairedDifference] | None = None,
+    columns: Sequence[str] = (),
 ) -> tuple[list[list[str]], list[str]]:
     """Two rows per other method (episodes, seeds+episodes) of `reference`'s table, and
     the reasons of the cells left undefined. `differences`/`columns`: another set of
     rows (a curve's steps as columns) instead of the final policies' per task."""
     e = (lambda x: x) if markdown else html.escape
     seeds, per = sample_size(results, stats)
-    mine = [d for d in (stats.differences if differences is None else differences)
-            if d.reference == reference]
+    mine = [
+        d
+        for d in (stats.differences if differences is None else differences)
+        if d.reference == reference
+    ]
     others = [m for m in results.methods if any(d.other == m for d in mine)]
     columns = tuple(columns) or (*results.tasks, AVERAGE)
     rows, reasons = [], []
     for b in others:
         row, hier = [e(f"{_label(b)} · episodes")], [e(f"{_label(b)} · seeds+episodes")]
         for c in columns:
-            d = next((d for d in mine if d.other == b
-                      and (d.step == c if differences is not None else d.task == c)), None)
+            d = next(
+                (
+                    d
+                    for d in mine
+                    if d.other == b and (d.step == c if differences is not None else d.task == c)
+                ),
+                None,
+            )
             text = fmt_difference(d)
             if d is not None and d.note and d.note not in reasons:
                 reasons.append(d.note)
-            if (d is not None and d.mean is not None and d.task != AVERAGE and per is not None
-                    and differences is None and d.units != len(seeds) * per):
+            if (
+                d is not None
+                and d.mean is not None
+                and d.task != AVERAGE
+                and per is not None
+                and differences is None
+                and d.units != len(seeds) * per
+            ):
                 text += f" (n = {d.units})"
             row.append(_bold(e(text), d is not None and d.excludes_zero, markdown))
             htext = "–" if d is None else fmt_seeds_interval(d.seeds_lo, d.seeds_hi)
@@ -319,7 +342,7 @@ def html_differences(results: RunResults, stats: Statistics) -> list[str]:
 PRECISION_CAPTION = (
     "Per target and retrieved set, against the prior tasks relevant to the target "
     "([data].relevant; else the target's own task, where the prior holds episodes of it: "
-    "\"own task\"). Frames: the set's distinct prior frames (matched spans before the "
+    '"own task"). Frames: the set\'s distinct prior frames (matched spans before the '
     "windows' padding, each frame once however many matches cover it). Precision: the "
     "share of them from relevant tasks; recall: the share of the prior's relevant frames "
     "the set holds; chance: the relevant share of the prior's frames (a random draw's "
@@ -337,16 +360,37 @@ def precision_rows(results: RunResults, *, markdown: bool) -> list[list[str]]:
     tasks, mods, mat = weights_by_task(results)
     rows = []
     for p in results.precision:
-        w = (_fmt_weight(mat[tasks.index(p.task), mods.index(p.retrieval)])
-             if p.task in tasks and p.retrieval in mods else "–")
+        w = (
+            _fmt_weight(mat[tasks.index(p.task), mods.index(p.retrieval)])
+            if p.task in tasks and p.retrieval in mods
+            else "–"
+        )
         relevant = ", ".join(p.relevant) + (" (own task)" if p.source == OWN_TASK else "")
-        rows.append([e(p.task), e(p.retrieval), e(relevant), str(p.frames),
-                     _share(p.precision), _share(p.recall), _share(p.chance), w])
+        rows.append(
+            [
+                e(p.task),
+                e(p.retrieval),
+                e(relevant),
+                str(p.frames),
+                _share(p.precision),
+                _share(p.recall),
+                _share(p.chance),
+                w,
+            ]
+        )
     return rows
 
 
-_PRECISION_HEADER = ["Target", "Retrieved set", "relevant tasks", "frames", "precision",
-                     "recall", "chance", "w (COLLAGE)"]
+_PRECISION_HEADER = [
+    "Target",
+    "Retrieved set",
+    "relevant tasks",
+    "frames",
+    "precision",
+    "recall",
+    "chance",
+    "w (COLLAGE)",
+]
 
 
 def fmt_precision_rho(r: PrecisionRank) -> str:
@@ -362,11 +406,19 @@ def md_precision(results: RunResults, stats: Statistics) -> list[str]:
     out = ["", "## Retrieval precision (task labels)", "", PRECISION_CAPTION, ""]
     out += [_md_table(_PRECISION_HEADER, rows)]
     if stats.precision_ranks:
-        out += ["", "Spearman ρ between COLLAGE's weights and the precision of each "
-                "modality's set (ties: average ranks; undefined, not 0, when fewer than 3 "
-                "modalities pair up or either side is constant):", ""]
-        out += [_md_table(["Target", "ρ (weights, precision)"],
-                          [[r.task, fmt_precision_rho(r)] for r in stats.precision_ranks])]
+        out += [
+            "",
+            "Spearman ρ between COLLAGE's weights and the precision of each "
+            "modality's set (ties: average ranks; undefined, not 0, when fewer than 3 "
+            "modalities pair up or either side is constant):",
+            "",
+        ]
+        out += [
+            _md_table(
+                ["Target", "ρ (weights, precision)"],
+                [[r.task, fmt_precision_rho(r)] for r in stats.precision_ranks],
+            )
+        ]
     return out
 
 
@@ -375,14 +427,21 @@ def html_precision(results: RunResults, stats: Statistics) -> list[str]:
     rows = precision_rows(results, markdown=False)
     if not rows:
         return []
-    parts = ["<h2>Retrieval precision (task labels)</h2>", f"<p>{e(PRECISION_CAPTION)}</p>",
-             _html_table(_PRECISION_HEADER, rows)]
+    parts = [
+        "<h2>Retrieval precision (task labels)</h2>",
+        f"<p>{e(PRECISION_CAPTION)}</p>",
+        _html_table(_PRECISION_HEADER, rows),
+    ]
     if stats.precision_ranks:
-        parts.append("<p>Spearman ρ between COLLAGE's weights and the precision of each "
-                     "modality's set.</p>")
-        parts.append(_html_table(["Target", "ρ (weights, precision)"],
-                                 [[e(r.task), e(fmt_precision_rho(r))]
-                                  for r in stats.precision_ranks]))
+        parts.append(
+            "<p>Spearman ρ between COLLAGE's weights and the precision of each modality's set.</p>"
+        )
+        parts.append(
+            _html_table(
+                ["Target", "ρ (weights, precision)"],
+                [[e(r.task), e(fmt_precision_rho(r))] for r in stats.precision_ranks],
+            )
+        )
     return parts
 
 
@@ -399,8 +458,13 @@ def final_steps(results: RunResults, stats: Statistics) -> int:
 def curve_caption(results: RunResults, stats: Statistics) -> str:
     pct = f"{100 * stats.confidence:.0f}%"
     total = final_steps(results, stats)
-    per = sorted({(c.step, c.rollouts_per_seed) for c in stats.curve
-                  if c.task != AVERAGE and c.rollouts_per_seed is not None})
+    per = sorted(
+        {
+            (c.step, c.rollouts_per_seed)
+            for c in stats.curve
+            if c.task != AVERAGE and c.rollouts_per_seed is not None
+        }
+    )
     rollouts = ", ".join(f"{n} at step {s:,}" for s, n in per)
     return (
         f"Success rate (%) against training steps. Every point is a checkpoint of one "
@@ -414,8 +478,9 @@ def curve_caption(results: RunResults, stats: Statistics) -> str:
     )
 
 
-def curve_rows(results: RunResults, stats: Statistics, task: str, *,
-               markdown: bool) -> list[list[str]]:
+def curve_rows(
+    results: RunResults, stats: Statistics, task: str, *, markdown: bool
+) -> list[list[str]]:
     """Two rows per method (Wilson, seeds+episodes), one column per step, on `task`."""
     e = (lambda x: x) if markdown else html.escape
     rows = []
@@ -424,15 +489,25 @@ def curve_rows(results: RunResults, stats: Statistics, task: str, *,
         if not any(cells):
             continue
         rows.append([e(_label(m)), *(e(fmt_cell(c)) for c in cells)])
-        rows.append([e(f"{_label(m)} · seeds+episodes"),
-                     *(e("–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi,
-                                                                  signed=False))
-                       for c in cells)])
+        rows.append(
+            [
+                e(f"{_label(m)} · seeds+episodes"),
+                *(
+                    e(
+                        "–"
+                        if c is None
+                        else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False)
+                    )
+                    for c in cells
+                ),
+            ]
+        )
     return rows
 
 
-def _curve_blocks(results: RunResults, stats: Statistics, *, markdown: bool) -> list[
-        tuple[str, list[list[str]], list[list[str]], list[str]]]:
+def _curve_blocks(
+    results: RunResults, stats: Statistics, *, markdown: bool
+) -> list[tuple[str, list[list[str]], list[list[str]], list[str]]]:
     """(column, success rows, − BC rows, reasons) per task and the average."""
     blocks = []
     for task in (*results.tasks, AVERAGE):
@@ -440,8 +515,14 @@ def _curve_blocks(results: RunResults, stats: Statistics, *, markdown: bool) -> 
         if not rows:
             continue
         mine = [d for d in stats.curve_differences if d.task == task]
-        diff, reasons = difference_rows(results, stats, markdown=markdown, reference="bc",
-                                        differences=mine, columns=stats.curve_steps)
+        diff, reasons = difference_rows(
+            results,
+            stats,
+            markdown=markdown,
+            reference="bc",
+            differences=mine,
+            columns=stats.curve_steps,
+        )
         blocks.append((task, rows, diff, reasons))
     return blocks
 
@@ -486,8 +567,7 @@ CURVES_PNG = "curves.png"
 
 _OFFLINE_TITLES = {
     "log_likelihood": "held-out log-likelihood of the first action (nats, higher is better)",
-    "log_likelihood_chunk": "held-out log-likelihood of the action chunk (nats, higher is "
-                            "better)",
+    "log_likelihood_chunk": "held-out log-likelihood of the action chunk (nats, higher is better)",
     "mse": "squared error of the executed first action (raw units², lower is better)",
     "mse_chunk": "squared error over the action chunk (raw units², lower is better)",
 }
@@ -512,20 +592,29 @@ def _fmt_num(x: float | None, signed: bool = False) -> str:
     return f"{x:+.3g}" if signed else f"{x:.3g}"
 
 
-def offline_blocks(results: RunResults, stats: Statistics) -> list[
-        tuple[str, list[str], list[list[str]], list[list[str]]]]:
+def offline_blocks(
+    results: RunResults, stats: Statistics
+) -> list[tuple[str, list[str], list[list[str]], list[list[str]]]]:
     """Per metric: (title, columns, cell rows, difference rows)."""
     if not stats.offline:
         return []
-    columns = [t for t in (*results.tasks, AVERAGE)
-               if any(c.task == t for c in stats.offline)]
+    columns = [t for t in (*results.tasks, AVERAGE) if any(c.task == t for c in stats.offline)]
     methods = [m for m in results.methods if any(c.method == m for c in stats.offline)]
     out = []
     for metric in OFFLINE_METRICS:
         cells = {(c.method, c.task): c for c in stats.offline if c.metric == metric}
-        rows = [[_label(m), *(f"{_fmt_num(c.mean)} [{_fmt_num(c.lo)}, {_fmt_num(c.hi)}]"
-                              if (c := cells.get((m, t))) else "–" for t in columns)]
-                for m in methods]
+        rows = [
+            [
+                _label(m),
+                *(
+                    f"{_fmt_num(c.mean)} [{_fmt_num(c.lo)}, {_fmt_num(c.hi)}]"
+                    if (c := cells.get((m, t)))
+                    else "–"
+                    for t in columns
+                ),
+            ]
+            for m in methods
+        ]
         diffs = {(d.other, d.task): d for d in stats.offline_differences if d.metric == metric}
         drows = []
         for m in methods:
@@ -534,10 +623,13 @@ def offline_blocks(results: RunResults, stats: Statistics) -> list[
             row = [f"{_label(m)} − BC"]
             for t in columns:
                 d = diffs.get((m, t))
-                row.append("–" if d is None or d.mean is None else
-                           f"{_fmt_num(d.mean, True)} [{_fmt_num(d.lo, True)}, "
-                           f"{_fmt_num(d.hi, True)}] / [{_fmt_num(d.seeds_lo, True)}, "
-                           f"{_fmt_num(d.seeds_hi, True)}]")
+                row.append(
+                    "–"
+                    if d is None or d.mean is None
+                    else f"{_fmt_num(d.mean, True)} [{_fmt_num(d.lo, True)}, "
+                    f"{_fmt_num(d.hi, True)}] / [{_fmt_num(d.seeds_lo, True)}, "
+                    f"{_fmt_num(d.seeds_hi, True)}]"
+                )
             drows.append(row)
         out.append((_OFFLINE_TITLES[metric], columns, rows, drows))
     return out
@@ -551,8 +643,10 @@ def validity_lines(stats: Statistics) -> list[str]:
         if v.rho is None:
             out.append(f"ρ({what}, rollout success): {v.note}")
         else:
-            out.append(f"ρ({what}, rollout success) = {v.rho:+.2f} [{_fmt_num(v.lo, True)}, "
-                       f"{_fmt_num(v.hi, True)}] over {v.pairs} method × task pairs")
+            out.append(
+                f"ρ({what}, rollout success) = {v.rho:+.2f} [{_fmt_num(v.lo, True)}, "
+                f"{_fmt_num(v.hi, True)}] over {v.pairs} method × task pairs"
+            )
     return out
 
 
@@ -560,14 +654,21 @@ def md_offline(results: RunResults, stats: Statistics) -> list[str]:
     blocks = offline_blocks(results, stats)
     if not blocks:
         return []
-    out = ["", "## Offline evaluation (held-out target demonstrations)", "",
-           offline_caption(results, stats)]
+    out = [
+        "",
+        "## Offline evaluation (held-out target demonstrations)",
+        "",
+        offline_caption(results, stats),
+    ]
     if lines := validity_lines(stats):
-        out += ["", "Against rollouts (Spearman, bootstrap over pairs):", "",
-                *(f"- {line}" for line in lines)]
+        out += [
+            "",
+            "Against rollouts (Spearman, bootstrap over pairs):",
+            "",
+            *(f"- {line}" for line in lines),
+        ]
     for title, columns, rows, drows in blocks:
-        out += ["", f"### {title[0].upper()}{title[1:]}", "",
-                _md_table(["Method", *columns], rows)]
+        out += ["", f"### {title[0].upper()}{title[1:]}", "", _md_table(["Method", *columns], rows)]
         if drows:
             out += ["", _md_table(["Difference", *columns], drows)]
     return out
@@ -578,13 +679,17 @@ def html_offline(results: RunResults, stats: Statistics) -> list[str]:
     blocks = offline_blocks(results, stats)
     if not blocks:
         return []
-    parts = ["<h2>Offline evaluation (held-out target demonstrations)</h2>",
-             f"<p>{e(offline_caption(results, stats))}</p>"]
+    parts = [
+        "<h2>Offline evaluation (held-out target demonstrations)</h2>",
+        f"<p>{e(offline_caption(results, stats))}</p>",
+    ]
     if lines := validity_lines(stats):
         parts.append("<ul>" + "".join(f"<li>{e(line)}</li>" for line in lines) + "</ul>")
     for title, columns, rows, drows in blocks:
-        parts += [f"<h3>{e(title[0].upper() + title[1:])}</h3>",
-                  _html_table(["Method", *columns], rows)]
+        parts += [
+            f"<h3>{e(title[0].upper() + title[1:])}</h3>",
+            _html_table(["Method", *columns], rows),
+        ]
         if drows:
             parts.append(_html_table(["Difference", *columns], drows))
     return parts
@@ -593,15 +698,14 @@ def html_offline(results: RunResults, stats: Statistics) -> list[str]:
 def curves_axes(results: RunResults, stats: Statistics) -> Any:  # a matplotlib Figure | None
     """Success against training steps, one panel per task and the average, a line per
     method with its Wilson band."""
-    columns = [t for t in (*results.tasks, AVERAGE)
-               if any(c.task == t for c in stats.curve)]
+    columns = [t for t in (*results.tasks, AVERAGE) if any(c.task == t for c in stats.curve)]
     if not columns or not stats.curve_steps:
         return None
     plt = _pyplot()
     ncols = min(3, len(columns))
     nrows = math.ceil(len(columns) / ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.0 * nrows), squeeze=False)
-    for ax in axes.flat[len(columns):]:
+    for ax in axes.flat[len(columns) :]:
         ax.set_axis_off()
     for ax, task in zip(axes.flat, columns, strict=False):
         for m in results.methods:
@@ -610,18 +714,34 @@ def curves_axes(results: RunResults, stats: Statistics) -> Any:  # a matplotlib 
                 continue
             x = [c.step for c in pts]
             (line,) = ax.plot(x, [c.mean for c in pts], marker="o", ms=3, label=_label(m))
-            ax.fill_between(x, [c.lo for c in pts], [c.hi for c in pts],
-                            color=line.get_color(), alpha=0.12, linewidth=0)
+            ax.fill_between(
+                x,
+                [c.lo for c in pts],
+                [c.hi for c in pts],
+                color=line.get_color(),
+                alpha=0.12,
+                linewidth=0,
+            )
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("training step", fontsize=8)
         ax.set_ylabel("success (%)", fontsize=8)
         ax.set_ylim(0, 100)
         ax.tick_params(labelsize=7)
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), fontsize=8,
-               ncol=min(len(labels), 6), frameon=False)
-    fig.suptitle("success against training steps (checkpoints of one training; band: Wilson "
-                 f"{100 * stats.confidence:.0f}%)", fontsize=10)
+    fig.legend(
+        handles,
+        labels,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 0.0),
+        fontsize=8,
+        ncol=min(len(labels), 6),
+        frameon=False,
+    )
+    fig.suptitle(
+        "success against training steps (checkpoints of one training; band: Wilson "
+        f"{100 * stats.confidence:.0f}%)",
+        fontsize=10,
+    )
     fig.tight_layout()
     return fig
 
@@ -922,13 +1042,21 @@ POLICIES_CAPTION = (
     "folder; outputs.json lists, per policy, the data and weights it came from and its "
     "scores. Serve one with `collage serve RUN_DIR --task T --method M --seed S`, export its "
     "training mixture with `collage export RUN_DIR --task T --method M ...` "
-    "(docs/deploy.md).")
+    "(docs/deploy.md)."
+)
 
 
 def policy_rows(results: RunResults) -> list[list[str]]:
-    return [[p.task, _label(p.method), str(p.seed), p.checkpoint,
-             "hard links into the cache" if p.link == "hardlink" else "copied from the cache"]
-            for p in results.policies]
+    return [
+        [
+            p.task,
+            _label(p.method),
+            str(p.seed),
+            p.checkpoint,
+            "hard links into the cache" if p.link == "hardlink" else "copied from the cache",
+        ]
+        for p in results.policies
+    ]
 
 
 _POLICY_HEADER = ["Task", "Method", "Seed", "Checkpoint (in the run folder)", "Files"]
@@ -974,16 +1102,31 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
         out += ["No COLLAGE weights in this run."]
     if results.weights:
         header, rows = weights_explained_rows(results)
-        out += ["", "### Why the weights are what they are", "", WEIGHTS_EXPLAINED_CAPTION,
-                "", _md_table(header, rows)]
-        out += [*(["", *(f"- Warning: {w}" for w in weight_warnings(results))]
-                  if weight_warnings(results) else [])]
+        out += [
+            "",
+            "### Why the weights are what they are",
+            "",
+            WEIGHTS_EXPLAINED_CAPTION,
+            "",
+            _md_table(header, rows),
+        ]
+        out += [
+            *(
+                ["", *(f"- Warning: {w}" for w in weight_warnings(results))]
+                if weight_warnings(results)
+                else []
+            )
+        ]
     tasks, mods, mat = weights_by_task(results, FALLBACK)
     if tasks:
         out += ["", f"## Weights with the candidate D_target ({_label(FALLBACK)})", ""]
         out += [FALLBACK_CAPTION, ""]
-        out += [_md_table(["Task", *(f"w_{m}" for m in mods)],
-                          [[t, *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)])]
+        out += [
+            _md_table(
+                ["Task", *(f"w_{m}" for m in mods)],
+                [[t, *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)],
+            )
+        ]
     out += ["", "## Retrieved data by source task", ""]
     comp_rows = [
         [c.task, c.retrieval, str(sum(c.counts.values())), str(c.frames), _top_sources(c.counts)]
@@ -992,15 +1135,22 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
     if comp_rows:
         header = ["Target", "Retrieved set", "matches", "frames", "largest sources"]
         out += [_md_table(header, comp_rows)]
-        out += [*(["", *(f"- {n}" for n in fallback_notes(results))]
-                  if fallback_notes(results) else [])]
+        out += [
+            *(["", *(f"- {n}" for n in fallback_notes(results))] if fallback_notes(results) else [])
+        ]
     else:
         out += ["No retrieval in this run."]
     out += md_datasets(results)
     out += md_precision(results, statistics_of(results))
     if results.policies:
-        out += ["", "## Policies", "", POLICIES_CAPTION, "",
-                _md_table(_POLICY_HEADER, policy_rows(results))]
+        out += [
+            "",
+            "## Policies",
+            "",
+            POLICIES_CAPTION,
+            "",
+            _md_table(_POLICY_HEADER, policy_rows(results)),
+        ]
     out += ["", "## Figures", ""]
     for f in figures:
         alt = f.caption.replace("[", "(").replace("]", ")")
@@ -1056,19 +1206,23 @@ def html_weights(results: RunResults, stats: Statistics) -> list[str]:
         parts.append("<p>No COLLAGE weights in this run.</p>")
     if results.weights:
         header, rows = weights_explained_rows(results)
-        parts += ["<h3>Why the weights are what they are</h3>",
-                  f"<p>{e(WEIGHTS_EXPLAINED_CAPTION)}</p>",
-                  _html_table([e(h) for h in header], [[e(c) for c in r] for r in rows])]
+        parts += [
+            "<h3>Why the weights are what they are</h3>",
+            f"<p>{e(WEIGHTS_EXPLAINED_CAPTION)}</p>",
+            _html_table([e(h) for h in header], [[e(c) for c in r] for r in rows]),
+        ]
         if warnings := weight_warnings(results):
-            parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings)
-                         + "</ul>")
+            parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings) + "</ul>")
     tasks, mods, mat = weights_by_task(results, FALLBACK)
     if tasks:
         parts.append(f"<h2>Weights with the candidate D_target ({e(_label(FALLBACK))})</h2>")
         parts.append(f"<p>{e(FALLBACK_CAPTION)}</p>")
-        parts.append(_html_table(["Task", *(f"w<sub>{e(m)}</sub>" for m in mods)],
-                                 [[e(t), *(_fmt_weight(x) for x in mat[i])]
-                                  for i, t in enumerate(tasks)]))
+        parts.append(
+            _html_table(
+                ["Task", *(f"w<sub>{e(m)}</sub>" for m in mods)],
+                [[e(t), *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)],
+            )
+        )
     return parts
 
 
@@ -1091,8 +1245,11 @@ def html_compositions(results: RunResults) -> list[str]:
         header = ["Target", "Retrieved set", "matches", "frames", "largest sources"]
         parts.append(_html_table(header, comp_rows))
         if fallback_notes(results):
-            parts.append("<ul class='notes'>" + "".join(
-                f"<li>{e(n)}</li>" for n in fallback_notes(results)) + "</ul>")
+            parts.append(
+                "<ul class='notes'>"
+                + "".join(f"<li>{e(n)}</li>" for n in fallback_notes(results))
+                + "</ul>"
+            )
     return parts
 
 
@@ -1126,8 +1283,7 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
     parts += html_precision(results, statistics_of(results))
     if results.policies:
         parts.append(f"<h2>Policies</h2><p>{e(POLICIES_CAPTION)}</p>")
-        parts.append(_html_table(_POLICY_HEADER,
-                                 [[e(c) for c in r] for r in policy_rows(results)]))
+        parts.append(_html_table(_POLICY_HEADER, [[e(c) for c in r] for r in policy_rows(results)]))
     parts.append("<h2>Figures</h2>")
     for f in figures:
         b64 = base64.b64encode(f.png).decode("ascii")
@@ -1200,9 +1356,11 @@ def format_curve_text(results: RunResults) -> str:
     if not stats.curve_steps:
         return ""
     header = ["Method", *(f"step {s:,}" for s in stats.curve_steps)]
-    rows = [[_label(m), *(fmt_cell(stats.curve_cell(m, AVERAGE, s)) for s in stats.curve_steps)]
-            for m in results.methods
-            if any(stats.curve_cell(m, AVERAGE, s) for s in stats.curve_steps)]
+    rows = [
+        [_label(m), *(fmt_cell(stats.curve_cell(m, AVERAGE, s)) for s in stats.curve_steps)]
+        for m in results.methods
+        if any(stats.curve_cell(m, AVERAGE, s) for s in stats.curve_steps)
+    ]
     return _text_table(header, rows)
 
 
@@ -1216,10 +1374,12 @@ def format_reading_text(results: RunResults) -> list[str]:
     seeds, per = sample_size(results, stats)
     several = len(seeds) > 1
     pct = f"{100 * stats.confidence:.0f}%"
-    kind = ("training seeds and rollouts" if several
-            else f"rollouts only: one training seed, {per or 'varying'} rollouts per cell")
-    lines = [f"Against BC on the average (percentage points, paired, {pct} interval over "
-             f"{kind}):"]
+    kind = (
+        "training seeds and rollouts"
+        if several
+        else f"rollouts only: one training seed, {per or 'varying'} rollouts per cell"
+    )
+    lines = [f"Against BC on the average (percentage points, paired, {pct} interval over {kind}):"]
     for m in results.methods:
         d = stats.difference(m, AVERAGE, reference="bc")
         if m == "bc" or d is None or d.mean is None:
@@ -1229,8 +1389,11 @@ def format_reading_text(results: RunResults) -> list[str]:
         if lo is None or hi is None:
             continue
         where = "above" if d.mean > 0 else "below" if d.mean < 0 else "level with"
-        verdict = (f"{where} BC, separated" if sep
-                   else f"{where} BC, not separated from it (the interval holds 0)")
+        verdict = (
+            f"{where} BC, separated"
+            if sep
+            else f"{where} BC, not separated from it (the interval holds 0)"
+        )
         lines.append(f"  {_label(m):<10} {d.mean:+.1f} [{lo:+.1f}, {hi:+.1f}]  {verdict}")
     return lines if len(lines) > 1 else []
 
@@ -1239,8 +1402,7 @@ def format_reading_text(results: RunResults) -> list[str]:
 
 SCORE_NAMES = {
     "success": "rollout success (%)",
-    "log_likelihood": "held-out log-likelihood (offline evaluation, no rollouts; higher is "
-                      "better)",
+    "log_likelihood": "held-out log-likelihood (offline evaluation, no rollouts; higher is better)",
 }
 
 
@@ -1264,10 +1426,16 @@ def policy_for(results: RunResults, task: str, method: str) -> PolicyRef | None:
         return None
 
     def own(p: PolicyRef) -> float:
-        rates = [r.success_rate for r in results.evaluations
-                 if (r.task, r.method, r.seed) == (task, method, p.seed)]
-        lls = [r.log_likelihood for r in results.offline
-               if (r.task, r.method, r.seed) == (task, method, p.seed)]
+        rates = [
+            r.success_rate
+            for r in results.evaluations
+            if (r.task, r.method, r.seed) == (task, method, p.seed)
+        ]
+        lls = [
+            r.log_likelihood
+            for r in results.offline
+            if (r.task, r.method, r.seed) == (task, method, p.seed)
+        ]
         return float(np.mean(rates)) if rates else float(np.mean(lls)) if lls else 0.0
 
     return max(mine, key=own)  # max keeps the first of equals
@@ -1281,10 +1449,12 @@ def _names(methods: Sequence[str]) -> str:
 def decision_caption(stats: Statistics) -> str:
     r = stats.rankings[0]
     pct = f"{100 * stats.confidence:.0f}%"
-    return (f"Ranked by {_score_name(r.score)}, best first. A method is within the best's "
-            f"interval when the {pct} {r.interval} bootstrap interval of the paired "
-            "difference best − method holds 0 (or the two cannot be paired): the run does "
-            "not separate it from the best.")
+    return (
+        f"Ranked by {_score_name(r.score)}, best first. A method is within the best's "
+        f"interval when the {pct} {r.interval} bootstrap interval of the paired "
+        "difference best − method holds 0 (or the two cannot be paired): the run does "
+        "not separate it from the best."
+    )
 
 
 def _shown_rankings(stats: Statistics) -> list[Ranking]:
@@ -1300,9 +1470,11 @@ def decision_lines(results: RunResults, stats: Statistics) -> list[str]:
     out = []
     for r in _shown_rankings(stats):
         if len(r.methods) > 1:
-            rest = (f"{_names(r.within)} {'is' if len(r.within) == 1 else 'are'} within its "
-                    "interval" if r.within
-                    else "every other method is below it (separated)")
+            rest = (
+                f"{_names(r.within)} {'is' if len(r.within) == 1 else 'are'} within its interval"
+                if r.within
+                else "every other method is below it (separated)"
+            )
         else:
             rest = "the only method with a score"
         if r.task == AVERAGE:
@@ -1314,8 +1486,7 @@ def decision_lines(results: RunResults, stats: Statistics) -> list[str]:
     return out
 
 
-_RANK_HEADER = ["Task", "Rank", "Method", "Score [interval]", "Best − method [interval]",
-                "Verdict"]
+_RANK_HEADER = ["Task", "Rank", "Method", "Score [interval]", "Best − method [interval]", "Verdict"]
 
 
 def ranking_rows(stats: Statistics) -> list[list[str]]:
@@ -1325,8 +1496,10 @@ def ranking_rows(stats: Statistics) -> list[list[str]]:
     for r in _shown_rankings(stats):
         for i, m in enumerate(r.methods):
             s = r.score
-            cell = (f"{_fmt_score(s, r.means[i])} [{_fmt_score(s, r.los[i])}, "
-                    f"{_fmt_score(s, r.his[i])}]")
+            cell = (
+                f"{_fmt_score(s, r.means[i])} [{_fmt_score(s, r.los[i])}, "
+                f"{_fmt_score(s, r.his[i])}]"
+            )
             d = stats.ranking_difference(m, r.task)
             if i == 0:
                 diff, verdict = "", "best"
@@ -1334,8 +1507,10 @@ def ranking_rows(stats: Statistics) -> list[list[str]]:
                 diff, verdict = "–", f"within (not paired: {d.note if d else 'no record'})"
             else:
                 lo, hi = (d.seeds_lo, d.seeds_hi) if several else (d.lo, d.hi)
-                diff = (f"{_fmt_score(s, d.mean, True)} [{_fmt_score(s, lo, True)}, "
-                        f"{_fmt_score(s, hi, True)}]")
+                diff = (
+                    f"{_fmt_score(s, d.mean, True)} [{_fmt_score(s, lo, True)}, "
+                    f"{_fmt_score(s, hi, True)}]"
+                )
                 verdict = "within (holds 0)" if m in r.within else "below (separated)"
             rows.append([r.task if i == 0 else "", str(i + 1), _label(m), cell, diff, verdict])
     return rows
@@ -1344,19 +1519,28 @@ def ranking_rows(stats: Statistics) -> list[list[str]]:
 def md_decision(results: RunResults, stats: Statistics) -> list[str]:
     if not stats.rankings:
         return []
-    return ["", "## Which method to deploy", "", decision_caption(stats), "",
-            *(f"- {line}" for line in decision_lines(results, stats)), "",
-            _md_table(_RANK_HEADER, ranking_rows(stats))]
+    return [
+        "",
+        "## Which method to deploy",
+        "",
+        decision_caption(stats),
+        "",
+        *(f"- {line}" for line in decision_lines(results, stats)),
+        "",
+        _md_table(_RANK_HEADER, ranking_rows(stats)),
+    ]
 
 
 def html_decision(results: RunResults, stats: Statistics) -> list[str]:
     e = html.escape
     if not stats.rankings:
         return []
-    return ["<h2>Which method to deploy</h2>", f"<p>{e(decision_caption(stats))}</p>",
-            "<ul>" + "".join(f"<li>{e(x)}</li>" for x in decision_lines(results, stats))
-            + "</ul>",
-            _html_table(_RANK_HEADER, [[e(c) for c in r] for r in ranking_rows(stats)])]
+    return [
+        "<h2>Which method to deploy</h2>",
+        f"<p>{e(decision_caption(stats))}</p>",
+        "<ul>" + "".join(f"<li>{e(x)}</li>" for x in decision_lines(results, stats)) + "</ul>",
+        _html_table(_RANK_HEADER, [[e(c) for c in r] for r in ranking_rows(stats)]),
+    ]
 
 
 # --- why the weights are what they are ----------------------------------------------------
@@ -1395,18 +1579,29 @@ def read_weights(w: TaskWeights) -> WeightReading:
     suggested = temperature_for(scores)
     at = f"the scores' spread/T = {spread:.3g} at T = {t:g}" if spread is not None else ""
     if suggested is None:
-        return WeightReading(w, spread, f"weights {kind}: {at}; the best scores are tied, so "
-                             "no temperature spreads them")
-    return WeightReading(w, spread, (
-        f"weights {kind}: {at}; T ≈ {suggested:.3g} would make the largest weight "
-        f"{SPREAD_LARGEST} ([weighting].temperature; spread/T = 1 at T = "
-        f"{spread * t:.3g})"))
+        return WeightReading(
+            w,
+            spread,
+            f"weights {kind}: {at}; the best scores are tied, so no temperature spreads them",
+        )
+    return WeightReading(
+        w,
+        spread,
+        (
+            f"weights {kind}: {at}; T ≈ {suggested:.3g} would make the largest weight "
+            f"{SPREAD_LARGEST} ([weighting].temperature; spread/T = 1 at T = "
+            f"{spread * t:.3g})"
+        ),
+    )
 
 
 def _score_unit(w: TaskWeights) -> str:
     """What S is: "log-likelihood summed over 4 action dims, mean over target pairs"."""
-    dims = (f"summed over {w.action_dim} action dim{'' if w.action_dim == 1 else 's'}"
-            if w.action_dim else "summed over the action dims")
+    dims = (
+        f"summed over {w.action_dim} action dim{'' if w.action_dim == 1 else 's'}"
+        if w.action_dim
+        else "summed over the action dims"
+    )
     pairs = {"mean": ", mean over target pairs", "sum": ", summed over target pairs"}
     return f"log-likelihood {dims}{pairs.get(w.reduction, '')}"
 
@@ -1417,7 +1612,8 @@ WEIGHTS_EXPLAINED_CAPTION = (
     "them) beside its weight w_f = softmax(S / T). Spread/T = (max S − min S) / T: near 0 "
     f"the weights are uniform, above ~5 one-hot. Warned: one-hot (largest > {ONE_HOT}) or "
     f"uniform (all within {UNIFORM}); the suggested T is the one at which the largest "
-    f"weight would be {SPREAD_LARGEST} (one set ahead, the others still drawn).")
+    f"weight would be {SPREAD_LARGEST} (one set ahead, the others still drawn)."
+)
 
 
 def weights_explained_rows(results: RunResults) -> tuple[list[str], list[list[str]]]:
@@ -1426,23 +1622,40 @@ def weights_explained_rows(results: RunResults) -> tuple[list[str], list[list[st
     mods: list[str] = []
     for w in results.weights:
         mods += [m for m in w.weights if m not in mods]
-    header = ["Task", "Method", *(f"w ({m}: S)" for m in mods), "spread/T", "T", "S",
-              "warning"]
+    header = ["Task", "Method", *(f"w ({m}: S)" for m in mods), "spread/T", "T", "S", "warning"]
     rows = []
     for w in results.weights:
         r = read_weights(w)
-        cells = [(f"{_fmt_weight(float(w.weights[m]))} ({_fmt_num(float(w.scores[m]))})"
-                  if m in w.scores else _fmt_weight(float(w.weights[m])))
-                 if m in w.weights else "–" for m in mods]
-        rows.append([w.task, _label(w.method), *cells, _fmt_num(r.spread),
-                     f"{w.temperature:g}" if w.temperature else "–", _score_unit(w),
-                     r.warning or "–"])
+        cells = [
+            (
+                f"{_fmt_weight(float(w.weights[m]))} ({_fmt_num(float(w.scores[m]))})"
+                if m in w.scores
+                else _fmt_weight(float(w.weights[m]))
+            )
+            if m in w.weights
+            else "–"
+            for m in mods
+        ]
+        rows.append(
+            [
+                w.task,
+                _label(w.method),
+                *cells,
+                _fmt_num(r.spread),
+                f"{w.temperature:g}" if w.temperature else "–",
+                _score_unit(w),
+                r.warning or "–",
+            ]
+        )
     return header, rows
 
 
 def weight_warnings(results: RunResults) -> list[str]:
-    return [f"{w.task} / {_label(w.method)}: {r.warning}" for w in results.weights
-            if (r := read_weights(w)).warning]
+    return [
+        f"{w.task} / {_label(w.method)}: {r.warning}"
+        for w in results.weights
+        if (r := read_weights(w)).warning
+    ]
 
 
 # --- where the retrieved data came from ------------------------------------------------------
@@ -1466,16 +1679,22 @@ def dataset_rows(results: RunResults) -> list[list[str]]:
         by_robot: Counter[str] = Counter()
         for k, v in items:
             by_robot[_robot(c, k)] += v
-        rows.append([
-            c.task, c.retrieval, c.target_embodiment or "–",
-            ", ".join(f"{k} ({c.embodiments.get(k) or 'embodiment unknown'}) "
-                      f"{100 * v / total:.0f}%" for k, v in items),
-            ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in by_robot.most_common())])
+        rows.append(
+            [
+                c.task,
+                c.retrieval,
+                c.target_embodiment or "–",
+                ", ".join(
+                    f"{k} ({c.embodiments.get(k) or 'embodiment unknown'}) {100 * v / total:.0f}%"
+                    for k, v in items
+                ),
+                ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in by_robot.most_common()),
+            ]
+        )
     return rows
 
 
-_DATASET_HEADER = ["Target", "Retrieved set", "target's embodiment", "by dataset",
-                   "by embodiment"]
+_DATASET_HEADER = ["Target", "Retrieved set", "target's embodiment", "by dataset", "by embodiment"]
 
 
 def embodiment_warnings(results: RunResults) -> list[str]:
@@ -1488,9 +1707,11 @@ def embodiment_warnings(results: RunResults) -> list[str]:
         for k, v in sorted(c.by_dataset.items(), key=lambda kv: (-kv[1], kv[0])):
             other = c.embodiments.get(k, "")
             if total and mine and other and other.casefold() != mine:
-                out.append(f"{c.task} / {c.retrieval}: {100 * v / total:.0f}% of its matches "
-                           f"come from {k} ({other}), another embodiment than the target's "
-                           f"({c.target_embodiment})")
+                out.append(
+                    f"{c.task} / {c.retrieval}: {100 * v / total:.0f}% of its matches "
+                    f"come from {k} ({other}), another embodiment than the target's "
+                    f"({c.target_embodiment})"
+                )
     return out
 
 
@@ -1498,12 +1719,20 @@ def md_datasets(results: RunResults) -> list[str]:
     rows = dataset_rows(results)
     if not rows:
         return []
-    return ["", "## Retrieved data by dataset and embodiment", "",
-            "Every source dataset of each set (none folded into \"others\"); embodiment: "
-            "LeRobot's robot_type, robomimic's robots, an RLDS dataset's builder name.", "",
-            _md_table(_DATASET_HEADER, rows),
-            *(["", *(f"- Warning: {w}" for w in embodiment_warnings(results))]
-              if embodiment_warnings(results) else [])]
+    return [
+        "",
+        "## Retrieved data by dataset and embodiment",
+        "",
+        'Every source dataset of each set (none folded into "others"); embodiment: '
+        "LeRobot's robot_type, robomimic's robots, an RLDS dataset's builder name.",
+        "",
+        _md_table(_DATASET_HEADER, rows),
+        *(
+            ["", *(f"- Warning: {w}" for w in embodiment_warnings(results))]
+            if embodiment_warnings(results)
+            else []
+        ),
+    ]
 
 
 def html_datasets(results: RunResults) -> list[str]:
@@ -1511,11 +1740,12 @@ def html_datasets(results: RunResults) -> list[str]:
     rows = dataset_rows(results)
     if not rows:
         return []
-    parts = ["<h2>Retrieved data by dataset and embodiment</h2>",
-             _html_table(_DATASET_HEADER, [[e(c) for c in r] for r in rows])]
+    parts = [
+        "<h2>Retrieved data by dataset and embodiment</h2>",
+        _html_table(_DATASET_HEADER, [[e(c) for c in r] for r in rows]),
+    ]
     if warnings := embodiment_warnings(results):
-        parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings)
-                     + "</ul>")
+        parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings) + "</ul>")
     return parts
 
 
@@ -1524,16 +1754,18 @@ def html_datasets(results: RunResults) -> list[str]:
 
 def _text_table(header: Sequence[str], rows: Sequence[Sequence[str]], indent: str = "") -> str:
     widths = [max(len(str(r[j])) for r in [header, *rows]) for j in range(len(header))]
-    return "\n".join(indent + "  ".join(str(v).ljust(w) for v, w in
-                                        zip(r, widths, strict=True)).rstrip()
-                     for r in (header, *rows))
+    return "\n".join(
+        indent + "  ".join(str(v).ljust(w) for v, w in zip(r, widths, strict=True)).rstrip()
+        for r in (header, *rows)
+    )
 
 
 def format_offline_text(results: RunResults) -> str:
     """The held-out log-likelihood table (and its differences to BC), for the terminal."""
     stats = statistics_of(results)
-    blocks = [b for b in offline_blocks(results, stats)
-              if b[0] == _OFFLINE_TITLES["log_likelihood"]]
+    blocks = [
+        b for b in offline_blocks(results, stats) if b[0] == _OFFLINE_TITLES["log_likelihood"]
+    ]
     if not blocks:
         return ""
     title, columns, rows, drows = blocks[0]
@@ -1549,9 +1781,11 @@ def format_decision_text(results: RunResults) -> list[str]:
     stats = statistics_of(results)
     if not stats.rankings:
         return []
-    return ["Which method to deploy. " + decision_caption(stats),
-            *(f"  {line}" for line in decision_lines(results, stats)),
-            _text_table(_RANK_HEADER, ranking_rows(stats), indent="  ")]
+    return [
+        "Which method to deploy. " + decision_caption(stats),
+        *(f"  {line}" for line in decision_lines(results, stats)),
+        _text_table(_RANK_HEADER, ranking_rows(stats), indent="  "),
+    ]
 
 
 def format_weights_text(results: RunResults) -> list[str]:
@@ -1560,11 +1794,16 @@ def format_weights_text(results: RunResults) -> list[str]:
     out = []
     for w in results.weights:
         r = read_weights(w)
-        sets = ", ".join(f"{m} {_fmt_weight(float(x))}"
-                         + (f" (S {_fmt_num(float(w.scores[m]))})" if m in w.scores else "")
-                         for m, x in w.weights.items())
-        extra = (f"; T = {w.temperature:g}, spread/T = {_fmt_num(r.spread)}"
-                 if r.spread is not None else "")
+        sets = ", ".join(
+            f"{m} {_fmt_weight(float(x))}"
+            + (f" (S {_fmt_num(float(w.scores[m]))})" if m in w.scores else "")
+            for m, x in w.weights.items()
+        )
+        extra = (
+            f"; T = {w.temperature:g}, spread/T = {_fmt_num(r.spread)}"
+            if r.spread is not None
+            else ""
+        )
         out.append(f"  {w.task} / {_label(w.method)}: {sets}{extra}")
         if r.warning:
             out.append(f"    warning: {r.warning}")

@@ -63,8 +63,9 @@ class EvalRecord:
             )
 
     @classmethod
-    def from_eval(cls, task: str, method: str, seed: int, doc: Mapping[str, Any],
-                  step: int = 0) -> EvalRecord:
+    def from_eval(
+        cls, task: str, method: str, seed: int, doc: Mapping[str, Any], step: int = 0
+    ) -> EvalRecord:
         """From an evaluate stage's eval.json (`EvalResult.to_dict()`), episodes in order."""
         episodes = sorted(doc.get("episodes", []), key=lambda e: int(e["episode"]))
         return cls(
@@ -276,8 +277,10 @@ class RunResults:
         try:
             raw = json.loads(path.read_text())
             if not isinstance(raw, dict):
-                raise TypeError(f"it holds {type(raw).__name__ if raw is not None else 'null'}"
-                                ", not a JSON object")
+                raise TypeError(
+                    f"it holds {type(raw).__name__ if raw is not None else 'null'}"
+                    ", not a JSON object"
+                )
             stats = raw.get("statistics")
             current = isinstance(stats, dict) and stats.get("version") == VERSION
             return cls(
@@ -288,11 +291,15 @@ class RunResults:
                     "curve": [EvalRecord.from_json(r) for r in raw.get("curve", [])],
                     "offline": [OfflineRecord(**r) for r in raw.get("offline", [])],
                     "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
-                    "compositions": [Composition(**{**r, "notes": tuple(r.get("notes", ()))})
-                                     for r in raw.get("compositions", [])],
+                    "compositions": [
+                        Composition(**{**r, "notes": tuple(r.get("notes", ()))})
+                        for r in raw.get("compositions", [])
+                    ],
                     "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
-                    "precision": [SetPrecision(**{**r, "relevant": tuple(r["relevant"])})
-                                  for r in raw.get("precision", [])],
+                    "precision": [
+                        SetPrecision(**{**r, "relevant": tuple(r["relevant"])})
+                        for r in raw.get("precision", [])
+                    ],
                     "policies": [PolicyRef(**r) for r in raw.get("policies", [])],
                 }
             )

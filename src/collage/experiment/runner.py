@@ -50,8 +50,9 @@ class Runner:
         self.cfg = config
         self.run_dir = Path(run_dir)
         # [run].cache, like every path in a config, is relative to the config file
-        cache = (resolve_path(config, config.run.cache) if config.run.cache
-                 else self.run_dir / "cache")
+        cache = (
+            resolve_path(config, config.run.cache) if config.run.cache else self.run_dir / "cache"
+        )
         self.store = StageStore(cache.resolve())
         self.ctx = RunContext(config)
         self.methods = self.ctx.methods
@@ -74,8 +75,9 @@ class Runner:
         """The stage graph of the whole run (no work; user files are fingerprinted)."""
         return self._planner.plan()
 
-    def collect(self, plan: Plan, outputs: Mapping[str, StageOutput], started: str = "",
-                finished: str = "") -> RunResults:
+    def collect(
+        self, plan: Plan, outputs: Mapping[str, StageOutput], started: str = "", finished: str = ""
+    ) -> RunResults:
         """RunResults from the finished stages (collage.experiment.collect)."""
         return self._collector.collect(plan, outputs, started, finished)
 
@@ -88,8 +90,9 @@ class Runner:
             tmp.write_text(cfg.text)
         started = _now()
         outputs: dict[str, StageOutput] = {}
-        evaluations = {n.key for n in (*plan.evaluate.values(), *plan.curve.values(),
-                                       *plan.offline.values())}
+        evaluations = {
+            n.key for n in (*plan.evaluate.values(), *plan.curve.values(), *plan.offline.values())
+        }
 
         def on_event(e: Event) -> None:
             self._progress(e)
@@ -98,15 +101,22 @@ class Runner:
                 if e.node.key in evaluations:  # a partial report is possible at any time
                     self.collect(plan, outputs, started).save(self.run_dir)
 
-        backend = make_backend(cfg.run.executor, cpus=cfg.run.cpus,
-                               memory_gb=cfg.run.memory_gb, ray_address=cfg.run.ray_address,
-                               retries=cfg.run.retries)
-        outputs = run_graph(plan.graph, self.store, backend, on_event=on_event,
-                            retries=cfg.run.retries)
+        backend = make_backend(
+            cfg.run.executor,
+            cpus=cfg.run.cpus,
+            memory_gb=cfg.run.memory_gb,
+            ray_address=cfg.run.ray_address,
+            retries=cfg.run.retries,
+        )
+        outputs = run_graph(
+            plan.graph, self.store, backend, on_event=on_event, retries=cfg.run.retries
+        )
         results = self.collect(plan, outputs, started, finished=_now())
         self.published = publish(plan, outputs, results, self.run_dir)
-        results.policies = [PolicyRef(p.task, p.method, p.seed, p.checkpoint, p.link)
-                            for p in self.published.policies]
+        results.policies = [
+            PolicyRef(p.task, p.method, p.seed, p.checkpoint, p.link)
+            for p in self.published.policies
+        ]
         results.save(self.run_dir)
         return results
 
@@ -114,9 +124,14 @@ class Runner:
         """Every stage of the graph: its key, whether the cache has it, its resources."""
         plan = plan or self.plan()
         return [
-            DryRunRow(n.kind, n.label.text(), n.key,
-                      self.store.lookup(n.kind, n.key) is not None, n.resources,
-                      [dep.key for _, dep in n.inputs])
+            DryRunRow(
+                n.kind,
+                n.label.text(),
+                n.key,
+                self.store.lookup(n.kind, n.key) is not None,
+                n.resources,
+                [dep.key for _, dep in n.inputs],
+            )
             for n in plan.graph
         ]
 

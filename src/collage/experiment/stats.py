@@ -269,8 +269,14 @@ class Statistics:
     def ranking_difference(self, other: str, task: str) -> RankDifference | None:
         """best − `other` on `task` (None for the best itself)."""
         r = self.ranking(task)
-        return next((d for d in self.ranking_differences if r is not None
-                     and d.reference == r.best and d.other == other and d.task == task), None)
+        return next(
+            (
+                d
+                for d in self.ranking_differences
+                if r is not None and d.reference == r.best and d.other == other and d.task == task
+            ),
+            None,
+        )
 
     def cell(self, method: str, task: str) -> CellStats | None:
         return next((c for c in self.cells if c.method == method and c.task == task), None)
@@ -280,20 +286,33 @@ class Statistics:
     ) -> PairedDifference | None:
         """The final policies' difference of `reference` with `other` on `task`."""
         return next(
-            (d for d in self.differences
-             if d.reference == reference and d.other == other and d.task == task), None
+            (
+                d
+                for d in self.differences
+                if d.reference == reference and d.other == other and d.task == task
+            ),
+            None,
         )
 
     def curve_cell(self, method: str, task: str, step: int) -> CellStats | None:
-        return next((c for c in self.curve
-                     if c.method == method and c.task == task and c.step == step), None)
+        return next(
+            (c for c in self.curve if c.method == method and c.task == task and c.step == step),
+            None,
+        )
 
     def curve_difference(
         self, other: str, task: str, step: int, reference: str = "bc"
     ) -> PairedDifference | None:
         return next(
-            (d for d in self.curve_differences if d.reference == reference
-             and d.other == other and d.task == task and d.step == step), None
+            (
+                d
+                for d in self.curve_differences
+                if d.reference == reference
+                and d.other == other
+                and d.task == task
+                and d.step == step
+            ),
+            None,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -322,12 +341,10 @@ class Statistics:
                 "curve_differences": rows(PairedDifference, raw.get("curve_differences", [])),
                 "precision_ranks": rows(PrecisionRank, raw.get("precision_ranks", [])),
                 "offline": rows(OfflineCell, raw.get("offline", [])),
-                "offline_differences": rows(OfflineDifference,
-                                            raw.get("offline_differences", [])),
+                "offline_differences": rows(OfflineDifference, raw.get("offline_differences", [])),
                 "offline_validity": rows(OfflineValidity, raw.get("offline_validity", [])),
                 "rankings": rows(Ranking, raw.get("rankings", [])),
-                "ranking_differences": rows(RankDifference,
-                                            raw.get("ranking_differences", [])),
+                "ranking_differences": rows(RankDifference, raw.get("ranking_differences", [])),
             }
         )
 
@@ -372,7 +389,9 @@ def average_ranks(values: Sequence[float]) -> np.ndarray:
 
 
 def spearman(
-    a: Sequence[float], b: Sequence[float], what: str = "success rates",
+    a: Sequence[float],
+    b: Sequence[float],
+    what: str = "success rates",
     paired: str = "a single-modality result",
 ) -> tuple[float | None, str]:
     """(ρ, why undefined): Pearson correlation of average ranks; None when undefined.
@@ -483,8 +502,7 @@ def samples_of(records: Iterable[EvalRecord]) -> dict[tuple[str, str, int], Samp
     for r in records:
         key = (r.task, r.method, r.seed)
         if not r.successes:
-            out[key] = Sample(missing="no per-episode records (results.json from an older "
-                              "collage)")
+            out[key] = Sample(missing="no per-episode records (results.json from an older collage)")
         else:
             out[key] = Sample(np.asarray(r.successes, dtype=np.float64), r.start_seeds)
     return out
@@ -509,8 +527,9 @@ def _paired_seeds(
         if sa.missing or sb.missing:
             return None, sa.missing or sb.missing
         if sa.units and sb.units and sa.units != sb.units:
-            return None, (f"seed {s}: the two methods' {unit}s differ (different start "
-                          "states or items)")
+            return None, (
+                f"seed {s}: the two methods' {unit}s differ (different start states or items)"
+            )
         if sa.values.size != sb.values.size:
             return None, f"seed {s}: the two methods have different numbers of {unit}s"
         if sa.values.size:
@@ -520,22 +539,43 @@ def _paired_seeds(
     return diffs, ""
 
 
-def _row(task: str, ref: Reference, other: str, step: int, rep: _Replicates, scale: float,
-         confidence: float) -> PairedDifference:
+def _row(
+    task: str,
+    ref: Reference,
+    other: str,
+    step: int,
+    rep: _Replicates,
+    scale: float,
+    confidence: float,
+) -> PairedDifference:
     lo, hi = _percentile_interval(rep.episodes, confidence)
     hlo, hhi = _percentile_interval(rep.hierarchical, confidence)
     minuend, subtrahend = ref.pair(other)
     return PairedDifference(
-        task, ref.method, other, minuend, subtrahend, rep.units, scale * rep.mean,
-        scale * lo, scale * hi, lo > 0 or hi < 0, "", rep.seeds, scale * hlo, scale * hhi,
-        hlo > 0 or hhi < 0, step,
+        task,
+        ref.method,
+        other,
+        minuend,
+        subtrahend,
+        rep.units,
+        scale * rep.mean,
+        scale * lo,
+        scale * hi,
+        lo > 0 or hi < 0,
+        "",
+        rep.seeds,
+        scale * hlo,
+        scale * hhi,
+        hlo > 0 or hhi < 0,
+        step,
     )
 
 
 def _undefined(task: str, ref: Reference, other: str, step: int, why: str) -> PairedDifference:
     minuend, subtrahend = ref.pair(other)
-    return PairedDifference(task, ref.method, other, minuend, subtrahend, 0, None, None, None,
-                            False, why, step=step)
+    return PairedDifference(
+        task, ref.method, other, minuend, subtrahend, 0, None, None, None, False, why, step=step
+    )
 
 
 def paired_differences(
@@ -562,44 +602,84 @@ def paired_differences(
     notes: list[str] = []
     for ref in references:
         if ref.method not in methods:
-            notes.append(f"no paired differences to {ref.method}: the run has no "
-                         f"{ref.method} evaluations")
+            notes.append(
+                f"no paired differences to {ref.method}: the run has no {ref.method} evaluations"
+            )
             continue
         for other in (m for m in methods if m != ref.method):
             minuend, subtrahend = ref.pair(other)
-            data = (tuple(_data_key(per[(t, m)], order) for t in tasks
-                          for m in (minuend, subtrahend)))
-            key = ("pair", minuend, subtrahend, step, scale, unit, confidence, resamples, seed,
-                   tuple(tasks), tuple(order), data)
-            rows = _memo(key, partial(_comparison, per, order, tasks, Reference(minuend, True),
-                                      subtrahend, step, scale, unit, confidence, resamples,
-                                      seed))
+            data = tuple(
+                _data_key(per[(t, m)], order) for t in tasks for m in (minuend, subtrahend)
+            )
+            key = (
+                "pair",
+                minuend,
+                subtrahend,
+                step,
+                scale,
+                unit,
+                confidence,
+                resamples,
+                seed,
+                tuple(tasks),
+                tuple(order),
+                data,
+            )
+            rows = _memo(
+                key,
+                partial(
+                    _comparison,
+                    per,
+                    order,
+                    tasks,
+                    Reference(minuend, True),
+                    subtrahend,
+                    step,
+                    scale,
+                    unit,
+                    confidence,
+                    resamples,
+                    seed,
+                ),
+            )
             # The same comparison in two tables (COLLAGE − BC): the same numbers.
             out += [replace(d, reference=ref.method, other=other) for d in rows]
     return out, notes
 
 
 def _comparison(
-    per: Mapping[tuple[str, str], Mapping[int, Sample]], order: Sequence[int],
-    tasks: Sequence[str], ref: Reference, other: str, step: int, scale: float, unit: str,
-    confidence: float, resamples: int, seed: int,
+    per: Mapping[tuple[str, str], Mapping[int, Sample]],
+    order: Sequence[int],
+    tasks: Sequence[str],
+    ref: Reference,
+    other: str,
+    step: int,
+    scale: float,
+    unit: str,
+    confidence: float,
+    resamples: int,
+    seed: int,
 ) -> list[PairedDifference]:
     """`ref.method − other` per task and on AVERAGE."""
     minuend, subtrahend = ref.pair(other)
     out: list[PairedDifference] = []
     reps: dict[str, _Replicates] = {}
     for t in tasks:
-        diffs, why = _paired_seeds(per.get((t, minuend), {}), per.get((t, subtrahend), {}),
-                                   order, unit)
+        diffs, why = _paired_seeds(
+            per.get((t, minuend), {}), per.get((t, subtrahend), {}), order, unit
+        )
         if diffs is None:
             out.append(_undefined(t, ref, other, step, why))
             continue
         pooled = np.concatenate(diffs)
         names = (t, minuend, subtrahend)
         reps[t] = _Replicates(
-            pooled.size, len(diffs), float(pooled.mean()),
+            pooled.size,
+            len(diffs),
+            float(pooled.mean()),
             bootstrap_means(pooled, resamples, _generator(seed, *names)),
-            hierarchical_means(diffs, resamples, _generator(seed, *names)))
+            hierarchical_means(diffs, resamples, _generator(seed, *names)),
+        )
         out.append(_row(t, ref, other, step, reps[t], scale, confidence))
     out.append(_average(tasks, ref, other, step, reps, out, scale, confidence))
     return out
@@ -623,27 +703,45 @@ def _memo(key: tuple[Any, ...], compute: Callable[[], Any]) -> Any:
 
 
 def _data_key(samples: Mapping[int, Sample], order: Sequence[int]) -> tuple[Any, ...]:
-    return tuple((s, samples[s].units, samples[s].values.tobytes(), samples[s].missing)
-                 for s in order if s in samples)
+    return tuple(
+        (s, samples[s].units, samples[s].values.tobytes(), samples[s].missing)
+        for s in order
+        if s in samples
+    )
 
 
-def _average(tasks: Sequence[str], ref: Reference, other: str, step: int,
-             reps: Mapping[str, _Replicates], rows: Sequence[PairedDifference], scale: float,
-             confidence: float) -> PairedDifference:
+def _average(
+    tasks: Sequence[str],
+    ref: Reference,
+    other: str,
+    step: int,
+    reps: Mapping[str, _Replicates],
+    rows: Sequence[PairedDifference],
+    scale: float,
+    confidence: float,
+) -> PairedDifference:
     """The mean over tasks: replicate b averages every task's replicate b (each drawn
     within its task, independently: stratified by task)."""
     if len(tasks) == 1:
         return replace(rows[-1], task=AVERAGE)
     missing = [t for t in tasks if t not in reps]
     if missing:
-        why = next(d.note for d in rows if d.task == missing[0] and d.other == other
-                   and d.reference == ref.method and d.step == step)
+        why = next(
+            d.note
+            for d in rows
+            if d.task == missing[0]
+            and d.other == other
+            and d.reference == ref.method
+            and d.step == step
+        )
         return _undefined(AVERAGE, ref, other, step, f"not every task pairs ({missing[0]}: {why})")
     avg = _Replicates(
-        sum(reps[t].units for t in tasks), min(reps[t].seeds for t in tasks),
+        sum(reps[t].units for t in tasks),
+        min(reps[t].seeds for t in tasks),
         float(np.mean([reps[t].mean for t in tasks])),
         np.mean([reps[t].episodes for t in tasks], axis=0),
-        np.mean([reps[t].hierarchical for t in tasks], axis=0))
+        np.mean([reps[t].hierarchical for t in tasks], axis=0),
+    )
     return _row(AVERAGE, ref, other, step, avg, scale, confidence)
 
 
@@ -672,7 +770,9 @@ class _Bootstrap:
 
 
 def _seeds_interval(
-    method: str, records: Sequence[Sequence[EvalRecord]], boot: _Bootstrap,
+    method: str,
+    records: Sequence[Sequence[EvalRecord]],
+    boot: _Bootstrap,
     reps: dict[tuple[EvalRecord, ...], np.ndarray],
 ) -> tuple[float | None, float | None]:
     """The seeds+episodes interval of a cell (records[i]: seed i's, one per task), drawn
@@ -686,15 +786,18 @@ def _seeds_interval(
             groups = [np.asarray(r.successes, dtype=np.float64) for r in key]
             rng = _generator(boot.seed, "cell", key[0].task, method)
             reps[key] = hierarchical_means(groups, boot.resamples, rng)
-    mean = np.mean([reps[tuple(rs[j] for rs in records)] for j in range(len(records[0]))],
-                   axis=0)
+    mean = np.mean([reps[tuple(rs[j] for rs in records)] for j in range(len(records[0]))], axis=0)
     lo, hi = _percentile_interval(mean, boot.confidence)
     return 100 * lo, 100 * hi
 
 
 def _cell(
-    method: str, task: str, records: Sequence[Sequence[EvalRecord]], boot: _Bootstrap,
-    step: int, reps: dict[tuple[EvalRecord, ...], np.ndarray],
+    method: str,
+    task: str,
+    records: Sequence[Sequence[EvalRecord]],
+    boot: _Bootstrap,
+    step: int,
+    reps: dict[tuple[EvalRecord, ...], np.ndarray],
 ) -> CellStats:
     """records[i]: the records of seed i (one per task averaged over)."""
     seeds = tuple(rs[0].seed for rs in records)
@@ -721,26 +824,41 @@ def _cell(
     )
 
 
-def _cells(results: RunResults, records: Sequence[EvalRecord], methods: Sequence[str],
-           boot: _Bootstrap, step: int) -> list[CellStats]:
+def _cells(
+    results: RunResults,
+    records: Sequence[EvalRecord],
+    methods: Sequence[str],
+    boot: _Bootstrap,
+    step: int,
+) -> list[CellStats]:
     per = _by_cell(records)
     order = _seed_order(results)
     out: list[CellStats] = []
     for m in methods:
-        mine = {t: [per[(m, t)][s] for s in sorted(per[(m, t)], key=order)]
-                for t in results.tasks}
-        key = ("cells", m, step, boot, tuple(results.tasks), tuple(results.seeds),
-               tuple((t, tuple(mine[t])) for t in results.tasks))
+        mine = {t: [per[(m, t)][s] for s in sorted(per[(m, t)], key=order)] for t in results.tasks}
+        key = (
+            "cells",
+            m,
+            step,
+            boot,
+            tuple(results.tasks),
+            tuple(results.seeds),
+            tuple((t, tuple(mine[t])) for t in results.tasks),
+        )
         out += _memo(key, partial(_method_cells, results, m, mine, boot, step))
     return out
 
 
-def _method_cells(results: RunResults, m: str, mine: Mapping[str, Sequence[EvalRecord]],
-                  boot: _Bootstrap, step: int) -> list[CellStats]:
+def _method_cells(
+    results: RunResults,
+    m: str,
+    mine: Mapping[str, Sequence[EvalRecord]],
+    boot: _Bootstrap,
+    step: int,
+) -> list[CellStats]:
     """One method's cells: per task (mine[task]: its records in seed order) and AVERAGE."""
     reps: dict[tuple[EvalRecord, ...], np.ndarray] = {}
-    out = [_cell(m, t, [[r] for r in mine[t]], boot, step, reps)
-           for t in results.tasks if mine[t]]
+    out = [_cell(m, t, [[r] for r in mine[t]], boot, step, reps) for t in results.tasks if mine[t]]
     if len(results.tasks) > 1:
         # The benchmark score of a seed: its mean over tasks, for seeds with every task.
         by_seed = {t: {r.seed: r for r in mine[t]} for t in results.tasks}
@@ -772,8 +890,9 @@ def single_modality_method(modality: str, methods: Sequence[str]) -> str | None:
     return None
 
 
-def _spearman(results: RunResults, cells: Sequence[CellStats],
-              offline: Sequence[OfflineCell] = ()) -> list[WeightRank]:
+def _spearman(
+    results: RunResults, cells: Sequence[CellStats], offline: Sequence[OfflineCell] = ()
+) -> list[WeightRank]:
     """Per task, the weights against the single-modality methods' success, or, where none
     of them has rollouts on the task, their held-out `RANK_OFFLINE` score."""
     out: list[WeightRank] = []
@@ -789,8 +908,7 @@ def _spearman(results: RunResults, cells: Sequence[CellStats],
         rates = {c.method: c.mean for c in cells if c.task == t}
         score = "success"
         if not any(method_of[mod] in rates for mod in mods):
-            rates = {c.method: c.mean for c in offline
-                     if c.task == t and c.metric == RANK_OFFLINE}
+            rates = {c.method: c.mean for c in offline if c.task == t and c.metric == RANK_OFFLINE}
             score = RANK_OFFLINE if rates else score
         names, weights, success = [], [], []
         for mod in mods:
@@ -832,8 +950,9 @@ def _precision_ranks(results: RunResults) -> list[PrecisionRank]:
     return out
 
 
-def _curve(results: RunResults, boot: _Bootstrap) -> tuple[
-        tuple[int, ...], list[CellStats], list[PairedDifference]]:
+def _curve(
+    results: RunResults, boot: _Bootstrap
+) -> tuple[tuple[int, ...], list[CellStats], list[PairedDifference]]:
     """Every step's cells and differences to CURVE_REFERENCES: the final policies'
     records beside the snapshots' (`RunResults.curve`)."""
     if not results.curve:
@@ -848,9 +967,16 @@ def _curve(results: RunResults, boot: _Bootstrap) -> tuple[
         methods = [m for m in results.methods if m in present]
         cells += _cells(results, recs, methods, boot, step)
         diffs += paired_differences(
-            samples_of(recs), tasks=results.tasks, methods=methods, seeds=results.seeds,
-            references=CURVE_REFERENCES, step=step, confidence=boot.confidence,
-            resamples=boot.resamples, seed=boot.seed)[0]
+            samples_of(recs),
+            tasks=results.tasks,
+            methods=methods,
+            seeds=results.seeds,
+            references=CURVE_REFERENCES,
+            step=step,
+            confidence=boot.confidence,
+            resamples=boot.resamples,
+            seed=boot.seed,
+        )[0]
     return steps, cells, diffs
 
 
@@ -870,8 +996,15 @@ def compute_statistics(
     step = _final_step(results)
     cells = _cells(results, results.evaluations, methods, boot, step)
     diffs, notes = paired_differences(
-        samples_of(results.evaluations), tasks=results.tasks, methods=methods,
-        seeds=results.seeds, step=step, confidence=confidence, resamples=resamples, seed=seed)
+        samples_of(results.evaluations),
+        tasks=results.tasks,
+        methods=methods,
+        seeds=results.seeds,
+        step=step,
+        confidence=confidence,
+        resamples=resamples,
+        seed=seed,
+    )
     steps, curve, curve_diffs = _curve(results, boot)
     offline_cells, offline_diffs = _offline(results, boot)
     rankings, rank_diffs = _rankings(results, cells, offline_cells, boot, step)
@@ -884,7 +1017,7 @@ def compute_statistics(
         bootstrap_resamples=resamples,
         bootstrap_seed=seed,
         hierarchical="seeds+episodes: training seeds resampled, then episodes within each "
-                     "drawn seed, within each task (stratified)",
+        "drawn seed, within each task (stratified)",
         cells=tuple(cells),
         differences=tuple(diffs),
         spearman=tuple(_spearman(results, cells, offline_cells)),
@@ -901,15 +1034,19 @@ def compute_statistics(
     )
 
 
-def offline_validity(offline: Sequence[OfflineCell], success: Sequence[CellStats],
-                     boot: _Bootstrap) -> list[OfflineValidity]:
+def offline_validity(
+    offline: Sequence[OfflineCell], success: Sequence[CellStats], boot: _Bootstrap
+) -> list[OfflineValidity]:
     """Per offline metric, ρ(offline mean, success rate) over method × task (not the
     average) with a bootstrap interval over those pairs (see OfflineValidity)."""
     rates = {(c.method, c.task): c.mean for c in success if c.task != AVERAGE}
     out = []
     for metric in OFFLINE_METRICS:
-        pairs = [(c.mean, rates[(c.method, c.task)]) for c in offline
-                 if c.metric == metric and c.task != AVERAGE and (c.method, c.task) in rates]
+        pairs = [
+            (c.mean, rates[(c.method, c.task)])
+            for c in offline
+            if c.metric == metric and c.task != AVERAGE and (c.method, c.task) in rates
+        ]
         if not pairs:
             continue
         a, b = np.array(pairs).T
@@ -924,8 +1061,7 @@ def offline_validity(offline: Sequence[OfflineCell], success: Sequence[CellStats
             r, _ = spearman(a[idx], b[idx])
             if r is not None:
                 reps.append(r)
-        lo, hi = _percentile_interval(np.asarray(reps), boot.confidence) if reps else (None,
-                                                                                        None)
+        lo, hi = _percentile_interval(np.asarray(reps), boot.confidence) if reps else (None, None)
         out.append(OfflineValidity(metric, len(pairs), rho, lo, hi))
     return out
 
@@ -937,8 +1073,10 @@ RANK_OFFLINE = "log_likelihood"
 
 
 def _offline_methods_tasks(results: RunResults) -> tuple[list[str], list[str]]:
-    return ([m for m in results.methods if any(r.method == m for r in results.offline)],
-            [t for t in results.tasks if any(r.task == t for r in results.offline)])
+    return (
+        [m for m in results.methods if any(r.method == m for r in results.offline)],
+        [t for t in results.tasks if any(r.task == t for r in results.offline)],
+    )
 
 
 def offline_samples(results: RunResults, metric: str) -> dict[tuple[str, str, int], Sample]:
@@ -946,12 +1084,19 @@ def offline_samples(results: RunResults, metric: str) -> dict[tuple[str, str, in
     by: dict[tuple[str, str, int], list[Any]] = defaultdict(list)
     for r in sorted(results.offline, key=lambda r: r.fold):
         by[(r.task, r.method, r.seed)].append(r)
-    return {k: Sample(np.asarray([getattr(r, metric) for r in v]), tuple(r.fold for r in v))
-            for k, v in by.items()}
+    return {
+        k: Sample(np.asarray([getattr(r, metric) for r in v]), tuple(r.fold for r in v))
+        for k, v in by.items()
+    }
 
 
-def _rankings(results: RunResults, cells: Sequence[CellStats], offline: Sequence[OfflineCell],
-              boot: _Bootstrap, step: int) -> tuple[list[Ranking], list[RankDifference]]:
+def _rankings(
+    results: RunResults,
+    cells: Sequence[CellStats],
+    offline: Sequence[OfflineCell],
+    boot: _Bootstrap,
+    step: int,
+) -> tuple[list[Ranking], list[RankDifference]]:
     """Per task and on AVERAGE, the methods by rollout success (else by the held-out
     `RANK_OFFLINE`), and best − each other method, paired (see `Ranking`)."""
     several = len(results.seeds) > 1
@@ -960,31 +1105,49 @@ def _rankings(results: RunResults, cells: Sequence[CellStats], offline: Sequence
         samples: Samples = samples_of(results.evaluations)
         methods = [m for m in results.methods if any(c.method == m for c in cells)]
         tasks = list(results.tasks)
-        means = {(c.method, c.task): (c.mean, *((c.seeds_lo, c.seeds_hi)
-                                                if several and c.seeds_lo is not None
-                                                else (c.lo, c.hi))) for c in cells}
+        means = {
+            (c.method, c.task): (
+                c.mean,
+                *((c.seeds_lo, c.seeds_hi) if several and c.seeds_lo is not None else (c.lo, c.hi)),
+            )
+            for c in cells
+        }
         interval = "seeds+episodes" if several else "episodes"
     elif offline:
         score, scale, unit = RANK_OFFLINE, 1.0, "fold"
         samples = offline_samples(results, score)
         methods, tasks = _offline_methods_tasks(results)
-        means = {(c.method, c.task): (c.mean, c.lo, c.hi) for c in offline
-                 if c.metric == score}
+        means = {(c.method, c.task): (c.mean, c.lo, c.hi) for c in offline if c.metric == score}
         interval = "seeds+folds" if several else "folds"
     else:
         return [], []
     columns = [t for t in (*tasks, AVERAGE) if any((m, t) in means for m in methods)]
-    order = {t: sorted((m for m in methods if (m, t) in means),
-                       key=lambda m, t=t: -means[(m, t)][0])  # stable: ties in run order
-             for t in columns}
+    order = {
+        t: sorted(
+            (m for m in methods if (m, t) in means), key=lambda m, t=t: -means[(m, t)][0]
+        )  # stable: ties in run order
+        for t in columns
+    }
     diffs: list[RankDifference] = []
     for best in dict.fromkeys(order[t][0] for t in columns):
         rows, _ = paired_differences(
-            samples, tasks=tasks, methods=methods, seeds=results.seeds,
-            references=(Reference(best, True),), step=step, scale=scale, unit=unit,
-            confidence=boot.confidence, resamples=boot.resamples, seed=boot.seed)
-        diffs += [RankDifference(**asdict(d), score=score) for d in rows
-                  if d.task in order and order[d.task][0] == best]
+            samples,
+            tasks=tasks,
+            methods=methods,
+            seeds=results.seeds,
+            references=(Reference(best, True),),
+            step=step,
+            scale=scale,
+            unit=unit,
+            confidence=boot.confidence,
+            resamples=boot.resamples,
+            seed=boot.seed,
+        )
+        diffs += [
+            RankDifference(**asdict(d), score=score)
+            for d in rows
+            if d.task in order and order[d.task][0] == best
+        ]
     out: list[Ranking] = []
     for t in columns:
         ranked = order[t]
@@ -995,16 +1158,26 @@ def _rankings(results: RunResults, cells: Sequence[CellStats], offline: Sequence
                 unpaired.append(m)
             if d.mean is None or not (d.seeds_excludes_zero if several else d.excludes_zero):
                 within.append(m)
-        out.append(Ranking(t, score, interval, tuple(ranked),
-                           tuple(means[(m, t)][0] for m in ranked),
-                           tuple(means[(m, t)][1] for m in ranked),
-                           tuple(means[(m, t)][2] for m in ranked),
-                           ranked[0], tuple(within), tuple(unpaired)))
+        out.append(
+            Ranking(
+                t,
+                score,
+                interval,
+                tuple(ranked),
+                tuple(means[(m, t)][0] for m in ranked),
+                tuple(means[(m, t)][1] for m in ranked),
+                tuple(means[(m, t)][2] for m in ranked),
+                ranked[0],
+                tuple(within),
+                tuple(unpaired),
+            )
+        )
     return out, diffs
 
 
-def _offline(results: RunResults, boot: _Bootstrap) -> tuple[
-        list[OfflineCell], list[OfflineDifference]]:
+def _offline(
+    results: RunResults, boot: _Bootstrap
+) -> tuple[list[OfflineCell], list[OfflineDifference]]:
     """Offline evaluation's cells and paired differences to BC, per metric: the units are
     the held-out folds (the same demonstration for every method), within training seeds."""
     if not results.offline:
@@ -1029,15 +1202,36 @@ def _offline(results: RunResults, boot: _Bootstrap) -> tuple[
                 values.append(pooled)
                 units += pooled.size
                 lo, hi = _percentile_interval(rep, boot.confidence)
-                cells.append(OfflineCell(m, t, metric, int(pooled.size), len(groups),
-                                         float(pooled.mean()), lo, hi))
+                cells.append(
+                    OfflineCell(
+                        m, t, metric, int(pooled.size), len(groups), float(pooled.mean()), lo, hi
+                    )
+                )
             if len(reps) == len(tasks) and reps:  # the average is stratified by task
                 lo, hi = _percentile_interval(np.mean(reps, axis=0), boot.confidence)
-                cells.append(OfflineCell(m, AVERAGE, metric, units, len(results.seeds),
-                                         float(np.mean([v.mean() for v in values])), lo, hi))
+                cells.append(
+                    OfflineCell(
+                        m,
+                        AVERAGE,
+                        metric,
+                        units,
+                        len(results.seeds),
+                        float(np.mean([v.mean() for v in values])),
+                        lo,
+                        hi,
+                    )
+                )
         rows, _ = paired_differences(
-            samples, tasks=tasks, methods=methods, seeds=results.seeds,
-            references=OFFLINE_REFERENCES, scale=1.0, unit="fold",
-            confidence=boot.confidence, resamples=boot.resamples, seed=boot.seed)
+            samples,
+            tasks=tasks,
+            methods=methods,
+            seeds=results.seeds,
+            references=OFFLINE_REFERENCES,
+            scale=1.0,
+            unit="fold",
+            confidence=boot.confidence,
+            resamples=boot.resamples,
+            seed=boot.seed,
+        )
         diffs += [OfflineDifference(**asdict(d), metric=metric) for d in rows]
     return cells, diffs

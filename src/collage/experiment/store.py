@@ -137,30 +137,38 @@ class StageStore:
             return None
         try:
             record = json.loads((final / RECORD).read_text())
-            problems = check_on_open(final) if (final / MANIFEST).is_file() else [
-                f"{MANIFEST} is missing"]
+            problems = (
+                check_on_open(final) if (final / MANIFEST).is_file() else [f"{MANIFEST} is missing"]
+            )
             if problems:
                 raise DamagedEntry("; ".join(problems))
         except (OSError, ValueError, DamagedEntry) as err:
             self._set_aside(final, err)
             return None
         return StageOutput(
-            kind, key, final, float(record.get("seconds", 0.0)),
-            float(record.get("cpu_seconds", 0.0)), cached=True, record=record,
+            kind,
+            key,
+            final,
+            float(record.get("seconds", 0.0)),
+            float(record.get("cpu_seconds", 0.0)),
+            cached=True,
+            record=record,
         )
 
     def verify(self, kind: str, key: str) -> list[str]:
         """Problems with a finished stage's files (hash mismatches included); [] if sound."""
         return check_stage_entry(self.final_dir(kind, key)) + check_hashes(
-            self.final_dir(kind, key))
+            self.final_dir(kind, key)
+        )
 
     def _set_aside(self, final: Path, err: BaseException) -> None:
         """A damaged entry is renamed out of the way (kept for inspection) and rebuilt."""
         # A nonce: two entries set aside within a second must not collide (a failed
         # rename would leave the damage in place and the build loop would spin).
         aside = final.with_name(f".{final.name}.damaged-{int(time.time())}-{secrets.token_hex(3)}")
-        log.warning("%s: damaged stage output (%s); set aside as %s, recomputing",
-                    final, err, aside.name)
+        log.warning(
+            "%s: damaged stage output (%s); set aside as %s, recomputing", final, err, aside.name
+        )
         with contextlib.suppress(OSError):
             os.rename(final, aside)
 
@@ -172,8 +180,9 @@ class StageStore:
             try:
                 owner = json.loads((p / OWNER).read_text())
                 beat = (p / HEARTBEAT).stat().st_mtime if (p / HEARTBEAT).exists() else 0.0
-                out.append(Attempt(p, owner["host"], int(owner["pid"]), owner.get("started", ""),
-                                   beat))
+                out.append(
+                    Attempt(p, owner["host"], int(owner["pid"]), owner.get("started", ""), beat)
+                )
             except (OSError, ValueError, KeyError):
                 # Being created or adopted right now, or left half-made by a crash: an
                 # owner file always comes first, so without one it is only ours to skip.
@@ -294,8 +303,12 @@ def check_stage_entry(folder: Path) -> list[str]:
 
 def _write_owner(folder: Path) -> None:
     pid = os.getpid()
-    owner = {"host": _host_id(), "pid": pid, "started": _start_time(pid),
-             "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    owner = {
+        "host": _host_id(),
+        "pid": pid,
+        "started": _start_time(pid),
+        "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     tmp = folder / f"{OWNER}.partial"
     tmp.write_text(json.dumps(owner))
     os.replace(tmp, folder / OWNER)

@@ -85,8 +85,12 @@ def _fps_of(target: Dataset, fps: float | None) -> float:
 def _episodes(mixture: Mixture, progress: bool) -> Iterator[tuple[int, Episode]]:
     from collage.progress import track
 
-    for i, e in track(list(enumerate(mixture.episodes)), desc="exporting", unit="ep",
-                      disable=not progress or len(mixture.episodes) < 50):
+    for i, e in track(
+        list(enumerate(mixture.episodes)),
+        desc="exporting",
+        unit="ep",
+        disable=not progress or len(mixture.episodes) < 50,
+    ):
         yield i, mixture.datasets[e.dataset][e.index]
 
 
@@ -94,25 +98,34 @@ def _size(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def _recipe(mixture: Mixture, fmt: str, summary: dict[str, Any],
-            records: Sequence[EpisodeProvenance]) -> dict[str, Any]:
+def _recipe(
+    mixture: Mixture, fmt: str, summary: dict[str, Any], records: Sequence[EpisodeProvenance]
+) -> dict[str, Any]:
     w = mixture.frame_weights()
-    per_ep = [w[e.start:e.start + e.length][e.anchor_start:e.anchor_end] for e in
-              mixture.episodes]
+    per_ep = [
+        w[e.start : e.start + e.length][e.anchor_start : e.anchor_end] for e in mixture.episodes
+    ]
     spread = max((float(x.max() - x.min()) for x in per_ep if x.size), default=0.0)
     return {
         "collage_export": EXPORT_VERSION,
         "format": fmt,
         "mixing": mixture.mixing,
-        "datasets": [{"name": n, "path": d.path, "format": d.format, "episodes": len(d)}
-                     for n, d in zip(mixture.names, mixture.datasets, strict=True)],
-        "groups": [{"name": g.name, "weight": g.weight,
-                    "datasets": [mixture.names[s] for s in g.sources],
-                    "n_anchors": g.n_anchors} for g in mixture.groups],
+        "datasets": [
+            {"name": n, "path": d.path, "format": d.format, "episodes": len(d)}
+            for n, d in zip(mixture.names, mixture.datasets, strict=True)
+        ],
+        "groups": [
+            {
+                "name": g.name,
+                "weight": g.weight,
+                "datasets": [mixture.names[s] for s in g.sources],
+                "n_anchors": g.n_anchors,
+            }
+            for g in mixture.groups
+        ],
         "n_episodes": len(mixture.episodes),
         "n_frames": mixture.n_frames,
-        "skipped_empty": [{"dataset": mixture.names[d], "episode": j}
-                          for d, j in mixture.skipped],
+        "skipped_empty": [{"dataset": mixture.names[d], "episode": j} for d, j in mixture.skipped],
         "exact": {
             "frame_probability": "p(t) = sum over groups g containing t of w_g / |anchors(g)|",
             "frame_weights_sum": float(w.sum(dtype=np.float64)),
@@ -175,13 +188,24 @@ def export_mixture(
         else:
             from collage.export.lerobot import write_lerobot_mixture
 
-            extra = write_lerobot_mixture(tmp, mixture, prov, _episodes(mixture, progress),
-                                          fps=rate, mode=video, cameras=cameras)
-            files = [out / "meta" / "info.json"] + [out / p.relative_to(tmp) for p in
-                                                    sorted((tmp / "data").rglob("*.parquet"))]
+            extra = write_lerobot_mixture(
+                tmp,
+                mixture,
+                prov,
+                _episodes(mixture, progress),
+                fps=rate,
+                mode=video,
+                cameras=cameras,
+            )
+            files = [out / "meta" / "info.json"] + [
+                out / p.relative_to(tmp) for p in sorted((tmp / "data").rglob("*.parquet"))
+            ]
             if (tmp / "videos").exists():
-                files += [out / p.relative_to(tmp) for p in sorted((tmp / "videos").rglob("*"))
-                          if p.is_file()]
+                files += [
+                    out / p.relative_to(tmp)
+                    for p in sorted((tmp / "videos").rglob("*"))
+                    if p.is_file()
+                ]
         recipe = _recipe(mixture, fmt, extra, prov.records)
         (tmp / RECIPE_FILE).write_text(dumps_json(recipe, what=RECIPE_FILE, indent=1) + "\n")
         size = _size(tmp)
@@ -189,15 +213,28 @@ def export_mixture(
     for e in mixture.episodes:
         per_set[mixture.names[e.dataset]] += e.weight
     summary = ExportSummary(
-        out=out, format=fmt, mixing=mixing, files=tuple(files),
-        n_episodes=len(mixture.episodes), n_frames=mixture.n_frames,
+        out=out,
+        format=fmt,
+        mixing=mixing,
+        files=tuple(files),
+        n_episodes=len(mixture.episodes),
+        n_frames=mixture.n_frames,
         n_anchor_frames=sum(e.n_anchors for e in mixture.episodes),
-        groups=tuple(recipe["groups"]), set_weights=per_set, bytes=size,
-        seconds=time.perf_counter() - t0, skipped_empty=len(mixture.skipped),
+        groups=tuple(recipe["groups"]),
+        set_weights=per_set,
+        bytes=size,
+        seconds=time.perf_counter() - t0,
+        skipped_empty=len(mixture.skipped),
         episodes=tuple(prov.records),
     )
-    log.info("exported %d episodes (%d frames, %s) to %s in %.1f s", summary.n_episodes,
-             summary.n_frames, fmt, out, summary.seconds)
+    log.info(
+        "exported %d episodes (%d frames, %s) to %s in %.1f s",
+        summary.n_episodes,
+        summary.n_frames,
+        fmt,
+        out,
+        summary.seconds,
+    )
     return summary
 
 
@@ -236,5 +273,13 @@ def read_export(out: str | Path) -> ExportedWeights:
     return ExportedWeights(fmt, frames, per_ep, list(recipe["episodes"]), recipe)
 
 
-__all__ = ["FORMATS", "TARGET", "ExportSummary", "ExportedWeights", "Mixture", "export_mixture",
-           "plan_mixture", "read_export"]
+__all__ = [
+    "FORMATS",
+    "TARGET",
+    "ExportSummary",
+    "ExportedWeights",
+    "Mixture",
+    "export_mixture",
+    "plan_mixture",
+    "read_export",
+]

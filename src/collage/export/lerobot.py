@@ -88,8 +88,13 @@ class _Stats:
     def to_dict(self) -> dict[str, list[Any]]:
         assert self.mean is not None and self.m2 is not None
         std = np.sqrt(self.m2 / self.n)
-        return {"min": np.asarray(self.lo).tolist(), "max": np.asarray(self.hi).tolist(),
-                "mean": self.mean.tolist(), "std": std.tolist(), "count": [self.n]}
+        return {
+            "min": np.asarray(self.lo).tolist(),
+            "max": np.asarray(self.hi).tolist(),
+            "mean": self.mean.tolist(),
+            "std": std.tolist(),
+            "count": [self.n],
+        }
 
 
 class _ImageStats:
@@ -118,8 +123,13 @@ class _ImageStats:
         def shaped(v: np.ndarray) -> list[Any]:
             return np.asarray(v, np.float64).reshape(3, 1, 1).tolist()
 
-        return {"min": shaped(lo), "max": shaped(hi), "mean": shaped(mean),
-                "std": shaped(np.sqrt(var)), "count": [self.frames]}
+        return {
+            "min": shaped(lo),
+            "max": shaped(hi),
+            "mean": shaped(mean),
+            "std": shaped(np.sqrt(var)),
+            "count": [self.frames],
+        }
 
 
 class _Video:
@@ -135,11 +145,14 @@ class _Video:
             codec, pix_fmt, options = "libx264rgb", "rgb24", {"qp": "0", "preset": "veryfast"}
         else:
             if height % 2 or width % 2:
-                raise UserError(f"video mode h264 needs even frame sizes, got {height}x{width} "
-                                "(use lossless or png)")
+                raise UserError(
+                    f"video mode h264 needs even frame sizes, got {height}x{width} "
+                    "(use lossless or png)"
+                )
             codec, pix_fmt, options = "libx264", "yuv420p", {"crf": "18"}
         self.stream = self.container.add_stream(
-            codec, rate=fps, options={**options, "g": str(GOP), "bf": "0"})
+            codec, rate=fps, options={**options, "g": str(GOP), "bf": "0"}
+        )
         self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, pix_fmt
         self.stream.time_base = Fraction(1, fps)
         self.codec, self.pix_fmt = "h264", pix_fmt
@@ -184,56 +197,79 @@ class _Layout:
 
     def __init__(self, ep: Episode, cameras: Sequence[str] | None, where: str) -> None:
         self.action_dim = int(np.asarray(ep.actions).reshape(len(ep), -1).shape[1])
-        self.low_dim = {k: int(np.prod(np.asarray(v).shape[1:], dtype=np.int64))
-                        for k, v in sorted(ep.low_dim.items()) if k != "ee_pos"}
+        self.low_dim = {
+            k: int(np.prod(np.asarray(v).shape[1:], dtype=np.int64))
+            for k, v in sorted(ep.low_dim.items())
+            if k != "ee_pos"
+        }
         have = sorted(c for c, cam in ep.cameras.items() if cam.rgb is not None)
         if cameras is None:
             cameras = have
         missing = [c for c in cameras if c not in have]
         if missing:
-            raise UserError(f"{where}: episode {ep.key!r} has no RGB camera "
-                            f"{', '.join(missing)} (has: {', '.join(have) or 'none'})")
-        self.cameras = {c: tuple(int(s) for s in ep.cameras[c].rgb.shape[1:3])  # type: ignore[union-attr]
-                        for c in cameras}
+            raise UserError(
+                f"{where}: episode {ep.key!r} has no RGB camera "
+                f"{', '.join(missing)} (has: {', '.join(have) or 'none'})"
+            )
+        self.cameras = {
+            c: tuple(int(s) for s in ep.cameras[c].rgb.shape[1:3])  # type: ignore[union-attr]
+            for c in cameras
+        }
 
     def check(self, ep: Episode, where: str) -> None:
         name = f"{where}: episode {ep.key!r}"
         a = int(np.asarray(ep.actions).reshape(len(ep), -1).shape[1])
         if a != self.action_dim:
-            raise UserError(f"{name} has {a}-d actions, the first exported episode "
-                            f"{self.action_dim} (one LeRobot dataset has one action shape)")
-        keys = {k: int(np.prod(np.asarray(v).shape[1:], dtype=np.int64))
-                for k, v in ep.low_dim.items() if k != "ee_pos"}
+            raise UserError(
+                f"{name} has {a}-d actions, the first exported episode "
+                f"{self.action_dim} (one LeRobot dataset has one action shape)"
+            )
+        keys = {
+            k: int(np.prod(np.asarray(v).shape[1:], dtype=np.int64))
+            for k, v in ep.low_dim.items()
+            if k != "ee_pos"
+        }
         if keys != self.low_dim:
-            raise UserError(f"{name}: low-dim observations {keys} differ from the first "
-                            f"exported episode's {self.low_dim}")
+            raise UserError(
+                f"{name}: low-dim observations {keys} differ from the first "
+                f"exported episode's {self.low_dim}"
+            )
         for c, hw in self.cameras.items():
             cam = ep.cameras.get(c)
             if cam is None or cam.rgb is None:
-                raise UserError(f"{name} has no RGB camera {c!r}; pick cameras every "
-                                "exported episode has")
+                raise UserError(
+                    f"{name} has no RGB camera {c!r}; pick cameras every exported episode has"
+                )
             got = tuple(int(s) for s in cam.rgb.shape[1:3])
             if got != hw:
                 raise UserError(f"{name}: camera {c!r} frames are {got}, others {hw}")
 
 
-def _features(layout: _Layout, fps: int, mode: str, video: dict[str, _Video]
-              ) -> dict[str, Any]:
+def _features(layout: _Layout, fps: int, mode: str, video: dict[str, _Video]) -> dict[str, Any]:
     def vec(n: int, dtype: str = "float32") -> dict[str, Any]:
         return {"dtype": dtype, "shape": [n], "names": None}
 
-    feats: dict[str, Any] = {"action": vec(layout.action_dim),
-                             "observation.ee_pos": vec(3)}
+    feats: dict[str, Any] = {"action": vec(layout.action_dim), "observation.ee_pos": vec(3)}
     for k, d in layout.low_dim.items():
         feats[f"observation.{k}"] = vec(d)
     for c, (h, w) in layout.cameras.items():
-        ft: dict[str, Any] = {"dtype": "image" if mode == "png" else "video",
-                              "shape": [h, w, 3], "names": ["height", "width", "channels"]}
+        ft: dict[str, Any] = {
+            "dtype": "image" if mode == "png" else "video",
+            "shape": [h, w, 3],
+            "names": ["height", "width", "channels"],
+        }
         if mode != "png":
             v = video[c]
-            ft["info"] = {"video.height": h, "video.width": w, "video.codec": v.codec,
-                          "video.pix_fmt": v.pix_fmt, "video.is_depth_map": False,
-                          "video.fps": fps, "video.channels": 3, "has_audio": False}
+            ft["info"] = {
+                "video.height": h,
+                "video.width": w,
+                "video.codec": v.codec,
+                "video.pix_fmt": v.pix_fmt,
+                "video.is_depth_map": False,
+                "video.fps": fps,
+                "video.channels": 3,
+                "has_audio": False,
+            }
         feats[camera_key(c)] = ft
     feats["next.reward"] = vec(1)
     feats["next.done"] = vec(1, "bool")
@@ -249,17 +285,38 @@ def _tasks_table(tasks: dict[str, int]) -> pa.Table:
     """meta/tasks.parquet as pandas writes a DataFrame indexed by task (LeRobot's reader
     uses `tasks.iloc[i].name`): the index column and pandas metadata naming it."""
     names = sorted(tasks, key=tasks.__getitem__)
-    table = pa.table({"task_index": pa.array([tasks[n] for n in names], pa.int64()),
-                      "task": pa.array(names, pa.string())})
+    table = pa.table(
+        {
+            "task_index": pa.array([tasks[n] for n in names], pa.int64()),
+            "task": pa.array(names, pa.string()),
+        }
+    )
     pandas_meta = {
         "index_columns": ["task"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
-                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-             "numpy_type": "int64", "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode",
-             "numpy_type": "object", "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},
         "pandas_version": "2.2.0",
@@ -269,15 +326,20 @@ def _tasks_table(tasks: dict[str, int]) -> pa.Table:
 
 def _fps(fps: float) -> int:
     if not math.isfinite(fps) or fps <= 0 or abs(fps - round(fps)) > 1e-9:
-        raise UserError(f"fps {fps!r}: a LeRobot dataset needs a positive whole number of "
-                        "frames per second (pass fps=)")
+        raise UserError(
+            f"fps {fps!r}: a LeRobot dataset needs a positive whole number of "
+            "frames per second (pass fps=)"
+        )
     return round(fps)
 
 
 def _reward_done(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
     t = len(ep)
-    rewards = (np.zeros(t, np.float32) if ep.rewards is None
-               else np.asarray(ep.rewards, np.float32).reshape(t))
+    rewards = (
+        np.zeros(t, np.float32)
+        if ep.rewards is None
+        else np.asarray(ep.rewards, np.float32).reshape(t)
+    )
     if ep.dones is None:  # the robomimic writer's convention: done at the last step
         dones = np.zeros(t, bool)
         dones[-1] = True
@@ -286,13 +348,24 @@ def _reward_done(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
     return rewards, dones
 
 
-def _episode_row(i: int, ep: Episode, start: int, rec: EpisodeProvenance, fps: int,
-                 cameras: Sequence[str], mode: str) -> dict[str, Any]:
+def _episode_row(
+    i: int,
+    ep: Episode,
+    start: int,
+    rec: EpisodeProvenance,
+    fps: int,
+    cameras: Sequence[str],
+    mode: str,
+) -> dict[str, Any]:
     t = len(ep)
     row: dict[str, Any] = {
-        "episode_index": i, "tasks": [ep.instruction], "length": t,
-        "data/chunk_index": 0, "data/file_index": 0,
-        "dataset_from_index": start, "dataset_to_index": start + t,
+        "episode_index": i,
+        "tasks": [ep.instruction],
+        "length": t,
+        "data/chunk_index": 0,
+        "data/file_index": 0,
+        "dataset_from_index": start,
+        "dataset_to_index": start + t,
     }
     if mode != "png":
         for c in cameras:
@@ -311,15 +384,26 @@ def _episode_row(i: int, ep: Episode, start: int, rec: EpisodeProvenance, fps: i
 
 
 EPISODE_SCHEMA_EXTRA = {
-    "collage/cost": pa.float64(), "collage/rank": pa.int64(),
-    "collage/target_episode": pa.string(), "collage/seg_start": pa.int64(),
+    "collage/cost": pa.float64(),
+    "collage/rank": pa.int64(),
+    "collage/target_episode": pa.string(),
+    "collage/seg_start": pa.int64(),
     "collage/seg_end": pa.int64(),
 }
 
 
-def _frame_columns(ep: Episode, i: int, start: int, weight: np.ndarray, task: int,
-                   layout: _Layout, rate: int, mode: str, videos: dict[str, _Video],
-                   stat: Callable[..., None]) -> dict[str, pa.Array]:
+def _frame_columns(
+    ep: Episode,
+    i: int,
+    start: int,
+    weight: np.ndarray,
+    task: int,
+    layout: _Layout,
+    rate: int,
+    mode: str,
+    videos: dict[str, _Video],
+    stat: Callable[..., None],
+) -> dict[str, pa.Array]:
     """Episode `i`'s data-file columns (its frames start at global index `start`); camera
     frames go to `videos` (or into the columns as PNG), every column to `stat`."""
     t = len(ep)
@@ -327,8 +411,10 @@ def _frame_columns(ep: Episode, i: int, start: int, weight: np.ndarray, task: in
     ee = np.asarray(ep.ee_pos, np.float32).reshape(t, 3)
     rewards, dones = _reward_done(ep)
     frame = np.arange(t, dtype=np.int64)
-    cols: dict[str, pa.Array] = {"action": _vec(actions, pa.float32()),
-                                 "observation.ee_pos": _vec(ee, pa.float32())}
+    cols: dict[str, pa.Array] = {
+        "action": _vec(actions, pa.float32()),
+        "observation.ee_pos": _vec(ee, pa.float32()),
+    }
     stat("action", actions)
     stat("observation.ee_pos", ee)
     for k in layout.low_dim:
@@ -339,8 +425,9 @@ def _frame_columns(ep: Episode, i: int, start: int, weight: np.ndarray, task: in
         rgb = np.asarray(ep.cameras[c].rgb, np.uint8)  # type: ignore[arg-type]
         stat(camera_key(c), rgb, image=True)
         if mode == "png":
-            cols[camera_key(c)] = pa.array(_png_cells(rgb), pa.struct(
-                [("bytes", pa.binary()), ("path", pa.string())]))
+            cols[camera_key(c)] = pa.array(
+                _png_cells(rgb), pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+            )
         else:
             videos[c].add(rgb)
     ts = (frame / rate).astype(np.float32)
@@ -409,14 +496,34 @@ def write_lerobot_mixture(
             if layout is None:
                 layout = _Layout(ep, cameras, src.path or where)
                 if mode != "png":
-                    videos = {c: _Video(folder / VIDEO_PATH.format(
-                        video_key=camera_key(c), chunk_index=0, file_index=0), rate, h, w, mode)
-                        for c, (h, w) in layout.cameras.items()}
+                    videos = {
+                        c: _Video(
+                            folder
+                            / VIDEO_PATH.format(
+                                video_key=camera_key(c), chunk_index=0, file_index=0
+                            ),
+                            rate,
+                            h,
+                            w,
+                            mode,
+                        )
+                        for c, (h, w) in layout.cameras.items()
+                    }
             layout.check(ep, src.path or where)
             rec = prov.add(i, ep)
             task = tasks.setdefault(ep.instruction, len(tasks))
-            cols = _frame_columns(ep, i, e.start, weights[e.start:e.start + len(ep)], task,
-                                  layout, rate, mode, videos, stat)
+            cols = _frame_columns(
+                ep,
+                i,
+                e.start,
+                weights[e.start : e.start + len(ep)],
+                task,
+                layout,
+                rate,
+                mode,
+                videos,
+                stat,
+            )
             pending.append(pa.table(cols))
             pending_rows += len(ep)
             if pending_rows >= ROW_GROUP_FRAMES:
@@ -430,14 +537,20 @@ def write_lerobot_mixture(
             v.close()
     assert layout is not None
     _write_meta(folder, mixture, layout, rate, mode, videos, stats, tasks, rows)
-    return {"fps": rate, "cameras": list(layout.cameras), "video": mode,
-            "tasks": len(tasks)}
+    return {"fps": rate, "cameras": list(layout.cameras), "video": mode, "tasks": len(tasks)}
 
 
-def _write_meta(folder: Path, mixture: Mixture, layout: _Layout, fps: int, mode: str,
-                videos: dict[str, _Video], stats: dict[str, _Stats | _ImageStats],
-                tasks: dict[str, int],
-                rows: list[dict[str, Any]]) -> None:
+def _write_meta(
+    folder: Path,
+    mixture: Mixture,
+    layout: _Layout,
+    fps: int,
+    mode: str,
+    videos: dict[str, _Video],
+    stats: dict[str, _Stats | _ImageStats],
+    tasks: dict[str, int],
+    rows: list[dict[str, Any]],
+) -> None:
     meta = folder / "meta"
     (meta / "episodes" / "chunk-000").mkdir(parents=True)
     features = _features(layout, fps, mode, videos)
@@ -471,8 +584,9 @@ def _write_meta(folder: Path, mixture: Mixture, layout: _Layout, fps: int, mode:
 
 def read_lerobot_weights(folder: Path) -> tuple[np.ndarray, list[dict[str, Any]]]:
     """Per-frame weights (data order) and the episode metadata rows, from an export."""
-    data = pq.read_table(folder / DATA_PATH.format(chunk_index=0, file_index=0),
-                         columns=["index", WEIGHT_KEY])
+    data = pq.read_table(
+        folder / DATA_PATH.format(chunk_index=0, file_index=0), columns=["index", WEIGHT_KEY]
+    )
     order = np.argsort(data.column("index").to_numpy())
     w = data.column(WEIGHT_KEY).to_numpy()[order]
     rows = pq.read_table(folder / EPISODES_PATH).to_pylist()

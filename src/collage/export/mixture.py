@@ -73,7 +73,7 @@ class ExportedEpisode:
     def frame_weights(self) -> np.ndarray:
         """[length] float64: p(t) on anchor frames, 0 on padding frames."""
         w = np.zeros(self.length, np.float64)
-        w[self.anchor_start:self.anchor_end] = self.frame_weight
+        w[self.anchor_start : self.anchor_end] = self.frame_weight
         return w
 
 
@@ -105,8 +105,11 @@ class Mixture:
         """Each group's anchor frames (export indices), as the method's sampler holds them."""
         out = []
         for g in self.groups:
-            parts = [np.arange(e.start + e.anchor_start, e.start + e.anchor_end)
-                     for e in self.episodes if e.dataset in g.sources]
+            parts = [
+                np.arange(e.start + e.anchor_start, e.start + e.anchor_end)
+                for e in self.episodes
+                if e.dataset in g.sources
+            ]
             out.append(np.concatenate(parts) if parts else np.zeros(0, np.int64))
         return out
 
@@ -129,8 +132,10 @@ class Mixture:
 def _check_names(sets: Mapping[str, Dataset]) -> None:
     for name in sets:
         if not name or name in (TARGET, PRIOR):
-            raise UserError(f"retrieved set name {name!r}: names must be non-empty and not "
-                            f"{TARGET!r} or {PRIOR!r} (those name the target and the prior)")
+            raise UserError(
+                f"retrieved set name {name!r}: names must be non-empty and not "
+                f"{TARGET!r} or {PRIOR!r} (those name the target and the prior)"
+            )
 
 
 def _group_specs(
@@ -145,17 +150,23 @@ def _group_specs(
             raise UserError(f"weights[{name!r}] = {value!r}: weights must be finite and >= 0")
     if not mix.weighted:
         if w:
-            raise UserError(f"mixing {mixing!r} draws uniformly; weights apply to a weighted "
-                            f"mixing only (got {', '.join(sorted(w))})")
+            raise UserError(
+                f"mixing {mixing!r} draws uniformly; weights apply to a weighted "
+                f"mixing only (got {', '.join(sorted(w))})"
+            )
         return mix.groups([], 0.0, n_datasets)
     unknown = sorted(set(w) - set(set_names) - {TARGET})
     if unknown:
-        raise UserError(f"weights: no retrieved set named {', '.join(unknown)} (sets: "
-                        f"{', '.join(set_names) or 'none'}; 'target' weighs D_target alone)")
+        raise UserError(
+            f"weights: no retrieved set named {', '.join(unknown)} (sets: "
+            f"{', '.join(set_names) or 'none'}; 'target' weighs D_target alone)"
+        )
     missing = [n for n in set_names if n not in w]
     if missing:
-        raise UserError(f"weights: mixing {mixing!r} needs a weight per retrieved set; none for "
-                        f"{', '.join(missing)}")
+        raise UserError(
+            f"weights: mixing {mixing!r} needs a weight per retrieved set; none for "
+            f"{', '.join(missing)}"
+        )
     specs = mix.groups([(n, w[n]) for n in set_names], w.get(TARGET, 0.0), n_datasets)
     if not specs or sum(s[1] for s in specs) <= 0:
         raise UserError(f"weights: mixing {mixing!r} needs a positive weight on some set")
@@ -200,8 +211,10 @@ def plan_mixture(
 
     raw = np.asarray([s[1] for s in specs], np.float64)
     norm = raw / raw.sum()  # as MixtureSampler normalises
-    groups = tuple(Group(name, float(norm[i]), src, sum(anchors[d] for d in src))
-                   for i, (name, _, src) in enumerate(specs))
+    groups = tuple(
+        Group(name, float(norm[i]), src, sum(anchors[d] for d in src))
+        for i, (name, _, src) in enumerate(specs)
+    )
     p_dataset = np.zeros(len(datasets), np.float64)
     for g in groups:
         for d in g.sources:
@@ -217,7 +230,6 @@ def plan_mixture(
             start += t
     if not episodes:
         raise UserError("nothing to export: every episode is empty")
-    out = Mixture(mixing, tuple(names), tuple(datasets), groups, tuple(episodes),
-                  tuple(skipped))
+    out = Mixture(mixing, tuple(names), tuple(datasets), groups, tuple(episodes), tuple(skipped))
     out.check()
     return out

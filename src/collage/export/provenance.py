@@ -73,27 +73,32 @@ def _check_match(ep: Episode, m: Match, where: str) -> None:
         )
 
 
-def _pair_matches(mixture: Mixture, matches: Mapping[str, Sequence[Match]] | None
-                  ) -> dict[int, Sequence[Match]]:
+def _pair_matches(
+    mixture: Mixture, matches: Mapping[str, Sequence[Match]] | None
+) -> dict[int, Sequence[Match]]:
     """Match rows per dataset index, checked for count."""
     if not matches:
         return {}
     out: dict[int, Sequence[Match]] = {}
     for name, rows in matches.items():
         if name not in mixture.names:
-            raise UserError(f"matches: no exported set named {name!r} (exported: "
-                            f"{', '.join(mixture.names)})")
+            raise UserError(
+                f"matches: no exported set named {name!r} (exported: {', '.join(mixture.names)})"
+            )
         d = mixture.names.index(name)
         n = len(mixture.datasets[d])
         if len(rows) != n:
-            raise UserError(f"matches[{name!r}]: {len(rows)} rows for a set of {n} episodes "
-                            "(one match per materialised episode is expected)")
+            raise UserError(
+                f"matches[{name!r}]: {len(rows)} rows for a set of {n} episodes "
+                "(one match per materialised episode is expected)"
+            )
         out[d] = rows
     return out
 
 
-def episode_provenance(ep: Episode, mixture: Mixture, i: int, match: Match | None
-                       ) -> EpisodeProvenance:
+def episode_provenance(
+    ep: Episode, mixture: Mixture, i: int, match: Match | None
+) -> EpisodeProvenance:
     """The provenance of exported episode `i` (already read as `ep`)."""
     e = mixture.episodes[i]
     name = mixture.names[e.dataset]
@@ -105,8 +110,11 @@ def episode_provenance(ep: Episode, mixture: Mixture, i: int, match: Match | Non
         _check_match(ep, match, ds.path or name)
         source_episode, start, end = match.episode_key, match.start, match.end
     elif "prior_episode" in a:
-        source_episode, start, end = (str(a["prior_episode"]), int(a["prior_start"]),
-                                      int(a["prior_end"]))
+        source_episode, start, end = (
+            str(a["prior_episode"]),
+            int(a["prior_start"]),
+            int(a["prior_end"]),
+        )
     else:
         source_episode = prov.episode_key if prov else ep.key
         start = prov.start if prov else 0
@@ -129,7 +137,8 @@ def episode_provenance(ep: Episode, mixture: Mixture, i: int, match: Match | Non
         cost=_opt_float(src.cost if src else a.get("cost")) if retrieved else None,
         rank=_opt_int(src.rank if src else a.get("rank")) if retrieved else None,
         target_episode=(src.target_episode if src else a.get("target_episode"))
-        if retrieved else None,
+        if retrieved
+        else None,
         seg_start=_opt_int(src.seg_start if src else a.get("seg_start")) if retrieved else None,
         seg_end=_opt_int(src.seg_end if src else a.get("seg_end")) if retrieved else None,
         weight=e.weight,

@@ -67,8 +67,9 @@ def _env_meta(mixture: Mixture) -> dict[str, Any] | None:
     return None
 
 
-def write_robomimic_mixture(folder: Path, mixture: Mixture, prov: ProvenanceBuilder,
-                            episodes: Iterator[tuple[int, Episode]]) -> Path:
+def write_robomimic_mixture(
+    folder: Path, mixture: Mixture, prov: ProvenanceBuilder, episodes: Iterator[tuple[int, Episode]]
+) -> Path:
     """Write `episodes` (index, episode in export order) into folder/mixture.hdf5."""
     path = folder / FILE_NAME
 
@@ -78,12 +79,17 @@ def write_robomimic_mixture(folder: Path, mixture: Mixture, prov: ProvenanceBuil
             yield dataclasses.replace(ep, attrs={**ep.attrs, **export_attrs(rec)})
 
     ee = mixture.datasets[0].meta.get("ee_pos")
-    write_robomimic(path, tagged(), env_meta=_env_meta(mixture),
-                    ee_pos_source=ee if isinstance(ee, dict) else None)
+    write_robomimic(
+        path,
+        tagged(),
+        env_meta=_env_meta(mixture),
+        ee_pos_source=ee if isinstance(ee, dict) else None,
+    )
     with h5py.File(path, "r+") as f:
         for i, e in enumerate(mixture.episodes):
-            f[f"data/demo_{i}"].create_dataset(WEIGHT_KEY, data=e.frame_weights(),
-                                               track_times=False)
+            f[f"data/demo_{i}"].create_dataset(
+                WEIGHT_KEY, data=e.frame_weights(), track_times=False
+            )
         f["data"].attrs["sampling"] = "per-frame sampling_weight; see collage_export.json"
     return path
 
@@ -93,6 +99,11 @@ def read_robomimic_weights(path: Path) -> tuple[np.ndarray, list[dict[str, Any]]
     with h5py.File(path, "r") as f:
         demos = sorted(f["data"].keys(), key=lambda k: int(k.removeprefix("demo_")))
         weights = [np.asarray(f[f"data/{d}/{WEIGHT_KEY}"][:]) for d in demos]
-        attrs = [{k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item")
-                      else v) for k, v in f[f"data/{d}"].attrs.items()} for d in demos]
+        attrs = [
+            {
+                k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v)
+                for k, v in f[f"data/{d}"].attrs.items()
+            }
+            for d in demos
+        ]
     return np.concatenate(weights), attrs

@@ -185,8 +185,7 @@ class Encoder(ABC):
     ) -> np.ndarray:
         """All vectors of one episode, `[rows, dim]` float32 (no cache)."""
         parts = [
-            self.encode_rows(u)
-            for u in self.iter_chunks(episode, cameras, max(1, batch_size))
+            self.encode_rows(u) for u in self.iter_chunks(episode, cameras, max(1, batch_size))
         ]
         if not parts:
             return np.zeros((0, self.dim), dtype=np.float32)
@@ -213,10 +212,15 @@ class Encoder(ABC):
             raise UserError(f"encoder {self.name}: encode_frames needs rgb or depth frames")
         t = len(src)
         ep = Episode(
-            key="frames", instruction="", actions=np.zeros((t, 0), np.float32),
+            key="frames",
+            instruction="",
+            actions=np.zeros((t, 0), np.float32),
             ee_pos=np.zeros((t, 3), np.float32),
-            cameras={"frames": Camera(rgb=rgb, depth=depth, segmentation=segmentation,
-                                      intrinsics=intrinsics)},
+            cameras={
+                "frames": Camera(
+                    rgb=rgb, depth=depth, segmentation=segmentation, intrinsics=intrinsics
+                )
+            },
         )
         return self.encode_episode(ep, batch_size=batch_size)
 

@@ -83,12 +83,18 @@ class BehaviorRetrievalVAE(TrainableEncoder):
                 self.register_buffer("mean", torch.zeros(d))
                 self.register_buffer("std", torch.ones(d))
                 self.enc = nn.Sequential(
-                    nn.Linear(d, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden),
-                    nn.ReLU(), nn.Linear(cfg.hidden, 2 * cfg.latent_dim),
+                    nn.Linear(d, cfg.hidden),
+                    nn.ReLU(),
+                    nn.Linear(cfg.hidden, cfg.hidden),
+                    nn.ReLU(),
+                    nn.Linear(cfg.hidden, 2 * cfg.latent_dim),
                 )
                 self.dec = nn.Sequential(
-                    nn.Linear(cfg.latent_dim, cfg.hidden), nn.ReLU(),
-                    nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, d),
+                    nn.Linear(cfg.latent_dim, cfg.hidden),
+                    nn.ReLU(),
+                    nn.Linear(cfg.hidden, cfg.hidden),
+                    nn.ReLU(),
+                    nn.Linear(cfg.hidden, d),
                 )
 
             def posterior(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -99,9 +99,7 @@ def flow_between(
     import cv2
 
     out = np.empty((len(pairs), 2, opts.size, opts.size), dtype=np.float32)
-    dis = (
-        cv2.DISOpticalFlow_create(DIS_PRESETS[opts.dis_preset]) if opts.method == "dis" else None
-    )
+    dis = cv2.DISOpticalFlow_create(DIS_PRESETS[opts.dis_preset]) if opts.method == "dis" else None
     for k, (a, b) in enumerate(pairs):
         if a == b:
             out[k] = 0.0  # a one-frame episode: no motion to see

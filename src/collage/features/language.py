@@ -113,8 +113,13 @@ class MiniLMEncoder(LanguageEncoder):
 
     def weights_hash(self) -> str:
         if self._weights_hash is None:
-            files = sorted(p for p in self.folder.rglob("*") if p.is_file() and p.suffix in {
-                ".safetensors", ".bin", ".json", ".txt"} and p.name != "README.md")
+            files = sorted(
+                p
+                for p in self.folder.rglob("*")
+                if p.is_file()
+                and p.suffix in {".safetensors", ".bin", ".json", ".txt"}
+                and p.name != "README.md"
+            )
             h = hashlib.blake2b(digest_size=16)
             for p in files:
                 h.update(str(p.relative_to(self.folder)).encode() + hash_file(str(p)).encode())
@@ -128,15 +133,20 @@ class MiniLMEncoder(LanguageEncoder):
 
         with ieee_fp32(self.device):
             out = self.model.encode(
-                list(texts), batch_size=64, convert_to_numpy=True, show_progress_bar=False,
-                normalize_embeddings=self.config.normalize, device=self.device,
+                list(texts),
+                batch_size=64,
+                convert_to_numpy=True,
+                show_progress_bar=False,
+                normalize_embeddings=self.config.normalize,
+                device=self.device,
             )
         return np.asarray(out, dtype=np.float32)
 
 
 def _default_openai_cache() -> str:
-    return str(Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")).expanduser()
-               / "collage" / "openai")
+    return str(
+        Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")).expanduser() / "collage" / "openai"
+    )
 
 
 @settings

@@ -67,10 +67,16 @@ def list_encoders() -> list[EncoderInfo]:
     out = []
     for (modality, name), cls in ENCODERS.items():
         doc = (cls.__doc__ or "").strip().splitlines()
-        out.append(EncoderInfo(
-            modality, name, DEFAULTS[modality] == name, bool(cls.trainable),
-            bool(cls.per_episode), doc[0] if doc else "",
-        ))
+        out.append(
+            EncoderInfo(
+                modality,
+                name,
+                DEFAULTS[modality] == name,
+                bool(cls.trainable),
+                bool(cls.per_episode),
+                doc[0] if doc else "",
+            )
+        )
     order = {m: i for i, m in enumerate(FAMILIES)}
     return sorted(out, key=lambda e: (order[e.modality], not e.default, e.name))
 
@@ -87,8 +93,9 @@ def encoder_class(modality: str, name: str | None = None) -> type[Encoder]:
     return cls
 
 
-def get_encoder(modality: str, name: str | None = None, *, device: str = "cpu",
-                **config: Any) -> Encoder:
+def get_encoder(
+    modality: str, name: str | None = None, *, device: str = "cpu", **config: Any
+) -> Encoder:
     """Build an encoder on `device`; `name=None` gives the modality's offline default."""
     enc = encoder_class(modality, name).from_options(**config)
     return enc.to(device)

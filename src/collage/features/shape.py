@@ -66,10 +66,12 @@ def camera_clouds(
         mask = np.asarray(cam.segmentation[start:stop])
     else:
         mask = np.ones(depth.shape, dtype=np.uint8)  # no mask: every valid depth pixel
-    return np.stack([
-        point_cloud(depth[i], mask[i], cam.intrinsics, num_points, normalize=normalize)
-        for i in range(len(depth))
-    ])
+    return np.stack(
+        [
+            point_cloud(depth[i], mask[i], cam.intrinsics, num_points, normalize=normalize)
+            for i in range(len(depth))
+        ]
+    )
 
 
 @settings
@@ -309,7 +311,8 @@ def build_pointnet2(cfg: PointNetConfig) -> Any:
             self.bn2 = nn.BatchNorm1d(cfg.embed_dim)
             # Point-cloud autoencoder head (unused, and absent, with a checkpoint).
             self.decoder = nn.Sequential(
-                nn.Linear(cfg.embed_dim, w(512)), nn.ReLU(),
+                nn.Linear(cfg.embed_dim, w(512)),
+                nn.ReLU(),
                 nn.Linear(w(512), 3 * cfg.decoder_points),
             )
 
@@ -371,8 +374,11 @@ class PointNet2Encoder(TrainableEncoder):
                 f"{path}: not a readable PointNet++ checkpoint (torch.load failed with "
                 f"{type(err).__name__})"
             ) from err
-        state = raw.get("model_state_dict", raw.get("state_dict", raw)) if isinstance(
-            raw, dict) else None
+        state = (
+            raw.get("model_state_dict", raw.get("state_dict", raw))
+            if isinstance(raw, dict)
+            else None
+        )
         if not isinstance(state, dict):
             raise UserError(f"{path}: no state dict inside")
         state = {k.removeprefix("module."): v for k, v in state.items()}
@@ -384,9 +390,7 @@ class PointNet2Encoder(TrainableEncoder):
                 f"(missing {', '.join(missing[:3])}...); width must be 1.0, embed_dim 256"
             )
         try:
-            self.module.load_state_dict(
-                {k: v for k, v in state.items() if k in own}, strict=False
-            )
+            self.module.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
         except RuntimeError as err:
             raise UserError(f"{path}: shapes do not match PointNet++ SSG ({err})") from err
         self.module.eval()
@@ -418,8 +422,14 @@ class PointNet2Encoder(TrainableEncoder):
         names = select_cameras(episode, cameras, streams)
         return np.stack(
             [
-                camera_clouds(episode.cameras[n], n, start, stop, self.config.num_points,
-                              self.config.normalize)
+                camera_clouds(
+                    episode.cameras[n],
+                    n,
+                    start,
+                    stop,
+                    self.config.num_points,
+                    self.config.normalize,
+                )
                 for n in names
             ],
             axis=1,

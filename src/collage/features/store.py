@@ -89,8 +89,12 @@ def store_dir(
 
     cams = list(cameras) if cameras is not None else None
     fp = dataset_fingerprint(dataset, encoder, cams)
-    ident: dict[str, Any] = {"layout": LAYOUT, "dataset": fp, "encoder": encoder.id,
-                             "cameras": cams}
+    ident: dict[str, Any] = {
+        "layout": LAYOUT,
+        "dataset": fp,
+        "encoder": encoder.id,
+        "cameras": cams,
+    }
     if is_cuda(encoder.device):
         ident["device"] = device_type(encoder.device)
     part = ""
@@ -102,8 +106,7 @@ def store_dir(
     return Path(cache_dir) / f"{name}-{fp[:12]}-{key[:16]}{part}"
 
 
-def dataset_fingerprint(dataset: Dataset, encoder: Encoder,
-                        cameras: Sequence[str] | None) -> str:
+def dataset_fingerprint(dataset: Dataset, encoder: Encoder, cameras: Sequence[str] | None) -> str:
     """The fingerprint of what `encoder` reads of `dataset` (its streams, these cameras)."""
     return dataset.fingerprint_of(encoder.reads(), cameras)
 
@@ -138,8 +141,10 @@ class _Plan:
     def rows(self) -> tuple[int, int]:
         """The store rows this folder's vectors file holds."""
         b = self.blocks
-        return (min(self.n_rows, b.start * self.shard_rows),
-                min(self.n_rows, b.stop * self.shard_rows))
+        return (
+            min(self.n_rows, b.start * self.shard_rows),
+            min(self.n_rows, b.stop * self.shard_rows),
+        )
 
     def shard(self, s: int) -> tuple[int, int]:
         return s * self.shard_rows, min(self.n_rows, (s + 1) * self.shard_rows)
@@ -158,8 +163,7 @@ class _Plan:
         return out
 
 
-def part_blocks(offsets: np.ndarray, shard_rows: int, episodes: tuple[int, int]
-                ) -> tuple[int, int]:
+def part_blocks(offsets: np.ndarray, shard_rows: int, episodes: tuple[int, int]) -> tuple[int, int]:
     """The blocks a part holds: those whose first row lies in its episodes' rows. Parts
     over consecutive episode ranges thus hold consecutive blocks, each block is computed
     by exactly one part, and with the whole store's batches (which never cross a block),
@@ -210,8 +214,16 @@ def _locked(root: Path) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-_META_KEYS = {"layout": str, "n_rows": int, "dim": int, "offsets": list, "episode_keys": list,
-              "encoder_id": str, "dataset_fingerprint": str, "per_episode": bool}
+_META_KEYS = {
+    "layout": str,
+    "n_rows": int,
+    "dim": int,
+    "offsets": list,
+    "episode_keys": list,
+    "encoder_id": str,
+    "dataset_fingerprint": str,
+    "per_episode": bool,
+}
 
 
 def is_entry(root: Path) -> bool:
@@ -236,7 +248,8 @@ def _read_meta_checked(root: Path) -> tuple[dict[str, Any] | None, list[str]]:
         return None, [f"{META}: layout {meta['layout']!r}, expected {LAYOUT!r}"]
     problems = []
     if len(meta["offsets"]) != len(meta["episode_keys"]) + 1 or (
-            meta["offsets"] and meta["offsets"][-1] != meta["n_rows"]):
+        meta["offsets"] and meta["offsets"][-1] != meta["n_rows"]
+    ):
         problems.append(f"{META}: offsets do not match n_rows and the episode keys")
     return meta, problems
 
@@ -254,8 +267,11 @@ def check_entry(root: str | os.PathLike[str]) -> list[str]:
     try:
         with open(path, "rb") as f:
             version = np.lib.format.read_magic(f)
-            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                           else np.lib.format.read_array_header_2_0)
+            read_header = (
+                np.lib.format.read_array_header_1_0
+                if version == (1, 0)
+                else np.lib.format.read_array_header_2_0
+            )
             shape, fortran, dtype = read_header(f)
             header = f.tell()
         size = path.stat().st_size
@@ -267,8 +283,10 @@ def check_entry(root: str | os.PathLike[str]) -> list[str]:
     if tuple(shape) != want or dtype != np.float32 or fortran:
         problems.append(f"{VECTORS} holds {dtype} {tuple(shape)}, {META} says float32 {want}")
     elif size != header + want[0] * want[1] * 4:
-        problems.append(f"{VECTORS} has {size} bytes, expected {header + want[0] * want[1] * 4} "
-                        "(truncated or appended to)")
+        problems.append(
+            f"{VECTORS} has {size} bytes, expected {header + want[0] * want[1] * 4} "
+            "(truncated or appended to)"
+        )
     if read_manifest(root) is None:
         return [*problems, f"{MANIFEST} is missing"]
     return problems + check_on_open(root)
@@ -299,8 +317,10 @@ def load_embeddings(root: str | os.PathLike[str]) -> FrameEmbeddings | None:
     meta = json.loads(meta_path.read_text())
     if "part" in meta:
         a, b = meta["part"]["episodes"]
-        raise UserError(f"{root}: one part of a sharded store (episodes {a}-{b}); join its "
-                        "parts (collage.features.store.join_parts) to read them as one store")
+        raise UserError(
+            f"{root}: one part of a sharded store (episodes {a}-{b}); join its "
+            "parts (collage.features.store.join_parts) to read them as one store"
+        )
     vectors = np.load(root / VECTORS, mmap_mode="r")
     return FrameEmbeddings(
         vectors=vectors,
@@ -318,8 +338,10 @@ class DamagedEntry(UserError):
     def __init__(self, root: Path, problems: list[str]) -> None:
         self.root = root
         self.problems = problems
-        super().__init__(f"{root}: damaged embedding store entry: {'; '.join(problems)} "
-                         "(delete the folder, or embed again to rebuild it)")
+        super().__init__(
+            f"{root}: damaged embedding store entry: {'; '.join(problems)} "
+            "(delete the folder, or embed again to rebuild it)"
+        )
 
 
 def read_meta(root: str | os.PathLike[str]) -> dict[str, Any]:
@@ -339,7 +361,10 @@ def _clear(root: Path) -> None:
 
 
 def _make_plan(
-    dataset: Dataset, encoder: Encoder, batch_size: int, shard_rows: int,
+    dataset: Dataset,
+    encoder: Encoder,
+    batch_size: int,
+    shard_rows: int,
     episodes: tuple[int, int] | None = None,
 ) -> _Plan:
     rows, keys = [], []
@@ -503,8 +528,17 @@ def embed_dataset(
     shards (resuming an interrupted run) and returns the memory-mapped result.
     `batch_size` counts model inputs (frames × cameras) per forward pass.
     """
-    root = _embed(dataset, encoder, cache_dir, None, batch_size=batch_size, cameras=cameras,
-                  progress=progress, shard_rows=shard_rows, prefetch=prefetch)
+    root = _embed(
+        dataset,
+        encoder,
+        cache_dir,
+        None,
+        batch_size=batch_size,
+        cameras=cameras,
+        progress=progress,
+        shard_rows=shard_rows,
+        prefetch=prefetch,
+    )
     result = load_embeddings(root)
     assert result is not None
     return result
@@ -528,16 +562,32 @@ def embed_part(
     (`join_parts`) into the unsharded store, bit for bit. Returns the part's folder."""
     a, b = episodes
     if not 0 <= a < b <= len(dataset):
-        raise UserError(f"episodes {a}-{b}: not a range of the dataset's {len(dataset)} "
-                        "episodes")
-    return _embed(dataset, encoder, cache_dir, (a, b), batch_size=batch_size,
-                  cameras=cameras, progress=progress, shard_rows=shard_rows, prefetch=prefetch)
+        raise UserError(f"episodes {a}-{b}: not a range of the dataset's {len(dataset)} episodes")
+    return _embed(
+        dataset,
+        encoder,
+        cache_dir,
+        (a, b),
+        batch_size=batch_size,
+        cameras=cameras,
+        progress=progress,
+        shard_rows=shard_rows,
+        prefetch=prefetch,
+    )
 
 
-def _embed(dataset: Dataset, encoder: Encoder, cache_dir: str | os.PathLike[str],
-           episodes: tuple[int, int] | None, *, batch_size: int,
-           cameras: Sequence[str] | None, progress: bool, shard_rows: int,
-           prefetch: int) -> Path:
+def _embed(
+    dataset: Dataset,
+    encoder: Encoder,
+    cache_dir: str | os.PathLike[str],
+    episodes: tuple[int, int] | None,
+    *,
+    batch_size: int,
+    cameras: Sequence[str] | None,
+    progress: bool,
+    shard_rows: int,
+    prefetch: int,
+) -> Path:
     """The completed folder of the store (or of its part `episodes`), computed if needed."""
     from collage.progress import bar as tqdm  # tqdm, or in a stage a report to the driver
 
@@ -563,8 +613,9 @@ def _embed(dataset: Dataset, encoder: Encoder, cache_dir: str | os.PathLike[str]
     created = not root.exists()
     make_dir(root)
     try:
-        _embed_locked(root, dataset, encoder, cams, episodes, batch_size, shard_rows,
-                      prefetch, progress, tqdm)
+        _embed_locked(
+            root, dataset, encoder, cams, episodes, batch_size, shard_rows, prefetch, progress, tqdm
+        )
         return root
     except UserError:
         # A bad input found before any shard was committed leaves no store folder behind.
@@ -584,9 +635,18 @@ def _is_complete(root: Path) -> bool:
     return True
 
 
-def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str] | None,
-                  episodes: tuple[int, int] | None, batch_size: int, shard_rows: int,
-                  prefetch: int, progress: bool, tqdm: Any) -> None:
+def _embed_locked(
+    root: Path,
+    dataset: Dataset,
+    encoder: Encoder,
+    cams: list[str] | None,
+    episodes: tuple[int, int] | None,
+    batch_size: int,
+    shard_rows: int,
+    prefetch: int,
+    progress: bool,
+    tqdm: Any,
+) -> None:
     with _locked(root):
         if _sound_or_cleared(root):  # another process finished it
             return
@@ -594,10 +654,13 @@ def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str
         if (root / PLAN).is_file():
             # Keep the batch size an interrupted run started with: batches decide the bits.
             old = json.loads((root / PLAN).read_text())
-            if old.get("batch_size") != batch_size and {**old, "batch_size": batch_size} == \
-                    plan.as_json():
-                log.info("%s: resuming with the batch size it started with (%s)",
-                         root, old["batch_size"])
+            if (
+                old.get("batch_size") != batch_size
+                and {**old, "batch_size": batch_size} == plan.as_json()
+            ):
+                log.info(
+                    "%s: resuming with the batch size it started with (%s)", root, old["batch_size"]
+                )
                 plan = dataclasses.replace(plan, batch_size=old["batch_size"])
         _start_folder(root, plan)
         done_dir = root / "done"
@@ -609,13 +672,16 @@ def _embed_locked(root: Path, dataset: Dataset, encoder: Encoder, cams: list[str
         if (root / PARTIAL).exists():
             bad, known = _check_shards(root / PARTIAL, done_dir, plan)
             if bad:  # recompute what did not read back as written, once
-                log.warning("%s: shard(s) %s did not read back as committed; recomputing",
-                            root, bad[:5])
+                log.warning(
+                    "%s: shard(s) %s did not read back as committed; recomputing", root, bad[:5]
+                )
                 _compute(root, dataset, encoder, cams, plan, bad, prefetch, progress, tqdm)
                 bad, known = _check_shards(root / PARTIAL, done_dir, plan)
             if bad:
-                raise UserError(f"{root / PARTIAL}: shard(s) {bad[:5]} do not read back as "
-                                "written twice in a row (a failing disk?)")
+                raise UserError(
+                    f"{root / PARTIAL}: shard(s) {bad[:5]} do not read back as "
+                    "written twice in a row (a failing disk?)"
+                )
         _finish(root, dataset, encoder, cams, plan, known)
 
 
@@ -648,8 +714,11 @@ def _compute(
     todo_rows = sum(plan.shard(s)[1] - plan.shard(s)[0] for s in pending)
     first, last = plan.rows
     bar = tqdm(
-        total=last - first, initial=last - first - todo_rows, unit="row",
-        desc=f"embed {encoder.name}", disable=not progress,
+        total=last - first,
+        initial=last - first - todo_rows,
+        unit="row",
+        desc=f"embed {encoder.name}",
+        disable=not progress,
     )
     header = _data_offset(root / PARTIAL)
     feeder = _Prefetcher(make, pending, prefetch)
@@ -665,8 +734,7 @@ def _compute(
                     vec = encoder.encode_rows(units)
                     if vec.shape != (len(units), plan.dim):
                         raise RuntimeError(
-                            f"{encoder.name} gave {vec.shape}, expected "
-                            f"({len(units)}, {plan.dim})"
+                            f"{encoder.name} gave {vec.shape}, expected ({len(units)}, {plan.dim})"
                         )
                     buf[pos : pos + len(vec)] = vec
                     pos += len(vec)
@@ -680,10 +748,13 @@ def _compute(
                     out.flush()
                     os.fsync(out.fileno())
                 # The commit: only now does this shard count as done.
-                _write_json(root / "done" / f"{s:06d}.json", {
-                    "rows": [lo, hi],
-                    "blake2b": hashlib.blake2b(buf.tobytes(), digest_size=16).hexdigest(),
-                })
+                _write_json(
+                    root / "done" / f"{s:06d}.json",
+                    {
+                        "rows": [lo, hi],
+                        "blake2b": hashlib.blake2b(buf.tobytes(), digest_size=16).hexdigest(),
+                    },
+                )
                 buf = None
                 if s == pending[-1]:
                     break
@@ -693,7 +764,11 @@ def _compute(
 
 
 def _finish(
-    root: Path, dataset: Dataset, encoder: Encoder, cams: list[str] | None, plan: _Plan,
+    root: Path,
+    dataset: Dataset,
+    encoder: Encoder,
+    cams: list[str] | None,
+    plan: _Plan,
     vectors_checksum: tuple[int, str] | None,
 ) -> None:
     missing = [s for s in plan.blocks if not (root / "done" / f"{s:06d}.json").exists()]
@@ -724,9 +799,12 @@ def _finish(
     }
     if plan.part:  # what join_parts checks and the name of the store the parts make
         episodes = plan.part[0]
-        meta["part"] = {"episodes": list(episodes), "blocks": list(plan.part[1]),
-                        "rows": list(plan.rows),
-                        "whole": store_dir(root.parent, dataset, encoder, cams).name}
+        meta["part"] = {
+            "episodes": list(episodes),
+            "blocks": list(plan.part[1]),
+            "rows": list(plan.rows),
+            "whole": store_dir(root.parent, dataset, encoder, cams).name,
+        }
     data = _json_bytes(root / META, meta)
     # Checksums first, the completion mark last: a complete folder always has both.
     with disk_full_as_user_error(root / MANIFEST):
@@ -763,12 +841,21 @@ def _check_shards(path: Path, done: Path, plan: _Plan) -> tuple[list[int], tuple
     return bad, (path.stat().st_size, whole.hexdigest())
 
 
-_SAME_IN_EVERY_PART = ("layout", "n_rows", "dim", "offsets", "episode_keys", "encoder_id",
-                       "dataset_fingerprint", "cameras", "shard_rows", "batch_size")
+_SAME_IN_EVERY_PART = (
+    "layout",
+    "n_rows",
+    "dim",
+    "offsets",
+    "episode_keys",
+    "encoder_id",
+    "dataset_fingerprint",
+    "cameras",
+    "shard_rows",
+    "batch_size",
+)
 
 
-def join_parts(parts: Sequence[str | os.PathLike[str]], cache_dir: str | os.PathLike[str]
-               ) -> Path:
+def join_parts(parts: Sequence[str | os.PathLike[str]], cache_dir: str | os.PathLike[str]) -> Path:
     """Join the parts of one sharded store (folders `embed_part` completed, in episode
     order, covering every episode) into the whole store in `cache_dir`: the folder,
     vectors and metadata `embed_dataset` would have written, byte for byte.
@@ -794,15 +881,18 @@ def join_parts(parts: Sequence[str | os.PathLike[str]], cache_dir: str | os.Path
         if meta["part"]["whole"] != first["part"]["whole"]:
             differ.append("the whole store's name")
         if differ:
-            raise UserError(f"{p}: not a part of the same store as {metas[0][0]} "
-                            f"({', '.join(differ)} differ)")
+            raise UserError(
+                f"{p}: not a part of the same store as {metas[0][0]} ({', '.join(differ)} differ)"
+            )
     n_eps, n_rows = len(first["episode_keys"]), int(first["n_rows"])
     at_episode, at_row = 0, 0
     for p, meta in metas:
         (a, b), (lo, hi) = meta["part"]["episodes"], meta["part"]["rows"]
         if a != at_episode or lo != at_row:
-            raise UserError(f"{p}: episodes {a}-{b} (rows {lo}-{hi}) do not follow the part "
-                            f"before it (which ends at episode {at_episode}, row {at_row})")
+            raise UserError(
+                f"{p}: episodes {a}-{b} (rows {lo}-{hi}) do not follow the part "
+                f"before it (which ends at episode {at_episode}, row {at_row})"
+            )
         at_episode, at_row = b, hi
     if at_episode != n_eps or at_row != n_rows:
         raise UserError(f"parts cover episodes 0-{at_episode} of {n_eps}: a part is missing")
@@ -850,8 +940,7 @@ def _copy_parts(dest: Path, parts: Sequence[Path], block: int = 1 << 24) -> tupl
                     whole.update(chunk)
                     out.write(chunk)
             doc = read_manifest(p)
-            want = doc["files"].get(VECTORS, {}).get("blake2b") if isinstance(doc, dict) \
-                else None
+            want = doc["files"].get(VECTORS, {}).get("blake2b") if isinstance(doc, dict) else None
             if own.hexdigest() != want:
                 raise DamagedEntry(p, [f"{VECTORS} does not match its checksum"])
         out.flush()

@@ -134,8 +134,9 @@ class TrainableEncoder(TorchEncoder):
         picks = np.unique(np.linspace(0, total - 1, min(total, max_frames)).round().astype(int))
         offsets = np.concatenate([[0], np.cumsum(lengths)])
         parts: list[np.ndarray] = []
-        episodes = track(dataset, desc=f"inputs for {self.name}", unit="episode",
-                        disable=not progress)
+        episodes = track(
+            dataset, desc=f"inputs for {self.name}", unit="episode", disable=not progress
+        )
         for i, ep in enumerate(episodes):
             rows = picks[(picks >= offsets[i]) & (picks < offsets[i + 1])] - offsets[i]
             if not len(rows):
@@ -167,8 +168,9 @@ class TrainableEncoder(TorchEncoder):
         if n_epochs < 1 or batch_size < 1:
             raise UserError(f"encoder {self.name}: epochs and batch size must be >= 1")
         # The sample is bounded by max_train_frames: it moves to the device once.
-        data = torch.from_numpy(self.training_inputs(
-            dataset, cameras, int(cfg.max_train_frames), progress))
+        data = torch.from_numpy(
+            self.training_inputs(dataset, cameras, int(cfg.max_train_frames), progress)
+        )
         self.module.to(self.device)  # a subclass may have rebuilt it for the data
         data = data.to(self.device)
         self.prepare_training(data)
@@ -185,7 +187,8 @@ class TrainableEncoder(TorchEncoder):
         self._weights_hash = None
         self.trained_on = {
             "data_fingerprint": dataset.fingerprint_of(
-                self.reads(), list(cameras) if cameras is not None else None),
+                self.reads(), list(cameras) if cameras is not None else None
+            ),
             "cameras": list(cameras) if cameras is not None else None,
             "samples": len(data),
             "epochs": n_epochs,

@@ -52,9 +52,15 @@ def is_checkpoint(folder: Path) -> bool:
     return (folder / SPEC_FILE).is_file()
 
 
-def save_checkpoint(folder: str | Path, policy: Mapping[str, Any],
-                    state: Mapping[str, torch.Tensor], *, step: int, config_digest: str,
-                    interface: Mapping[str, Any]) -> Path:
+def save_checkpoint(
+    folder: str | Path,
+    policy: Mapping[str, Any],
+    state: Mapping[str, torch.Tensor],
+    *,
+    step: int,
+    config_digest: str,
+    interface: Mapping[str, Any],
+) -> Path:
     """Write `folder/model.safetensors`, then `folder/policy.json` (each atomically; the
     JSON last, so its presence means complete). Same inputs, same bytes."""
     from safetensors.torch import save as st_save
@@ -65,8 +71,13 @@ def save_checkpoint(folder: str | Path, policy: Mapping[str, Any],
     blob = st_save(tensors, metadata={"format": FORMAT})
     with atomic_file(out / WEIGHTS_FILE, overwrite=True) as tmp:
         tmp.write_bytes(blob)
-    doc = {"format": FORMAT, "step": int(step), "config_digest": config_digest,
-           "interface": dict(interface), "policy": dict(policy)}
+    doc = {
+        "format": FORMAT,
+        "step": int(step),
+        "config_digest": config_digest,
+        "interface": dict(interface),
+        "policy": dict(policy),
+    }
     write_json(out / SPEC_FILE, doc, overwrite=True, indent=1)
     return out
 
@@ -82,12 +93,15 @@ def checkpoint_folder(path: str | Path) -> Path:
         raise UserError(
             f"{legacy}: a {LEGACY_FORMAT} checkpoint (a torch pickle; loading one can run "
             "code it carries, so collage no longer reads it). If you trust its source, "
-            f"convert it once: collage policy upgrade {legacy} NEW_FOLDER")
+            f"convert it once: collage policy upgrade {legacy} NEW_FOLDER"
+        )
     if not p.exists():
         raise UserError(f"{path}: no such checkpoint")
     if not is_checkpoint(p):
-        raise UserError(f"{path}: not a policy checkpoint (no {SPEC_FILE}; a checkpoint "
-                        f"folder holds {WEIGHTS_FILE} and {SPEC_FILE})")
+        raise UserError(
+            f"{path}: not a policy checkpoint (no {SPEC_FILE}; a checkpoint "
+            f"folder holds {WEIGHTS_FILE} and {SPEC_FILE})"
+        )
     return p
 
 
@@ -114,8 +128,14 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     for key in ("policy", "step", "config_digest"):
         if key not in doc:
             raise UserError(f"{spec_file}: lacks {key!r}")
-    return Checkpoint(doc["policy"], model, int(doc["step"]), str(doc["config_digest"]),
-                      dict(doc.get("interface") or {}), folder)
+    return Checkpoint(
+        doc["policy"],
+        model,
+        int(doc["step"]),
+        str(doc["config_digest"]),
+        dict(doc.get("interface") or {}),
+        folder,
+    )
 
 
 def upgrade_legacy(old: str | Path, new: str | Path) -> Path:
@@ -138,15 +158,21 @@ def upgrade_legacy(old: str | Path, new: str | Path) -> Path:
     try:
         raw = torch.load(src, map_location="cpu", weights_only=False)
     except Exception as err:
-        raise UserError(f"{src}: not a readable checkpoint (torch.load failed with "
-                        f"{type(err).__name__})") from None
+        raise UserError(
+            f"{src}: not a readable checkpoint (torch.load failed with {type(err).__name__})"
+        ) from None
     if not isinstance(raw, dict) or raw.get("format") != LEGACY_FORMAT:
         raise UserError(f"{src}: not a {LEGACY_FORMAT} checkpoint")
     policy = raw["policy"]
     with atomic_dir(dst) as tmp:  # nothing half-written at NEW
-        save_checkpoint(tmp, policy, raw["model"], step=int(raw.get("step", 0)),
-                        config_digest=str(raw.get("config_digest", "")),
-                        interface=legacy_interface(policy))
+        save_checkpoint(
+            tmp,
+            policy,
+            raw["model"],
+            step=int(raw.get("step", 0)),
+            config_digest=str(raw.get("config_digest", "")),
+            interface=legacy_interface(policy),
+        )
     return dst
 
 
@@ -154,14 +180,15 @@ def legacy_interface(policy: Mapping[str, Any]) -> dict[str, Any]:
     """The interface an old checkpoint's spec implies (widths, not per-key shapes)."""
     from collage.policy.interface import collage_version
 
-
     model = policy["model"]
     return {
-        "observation": {}, "observation_width": int(policy["lowdim_dim"]),
+        "observation": {},
+        "observation_width": int(policy["lowdim_dim"]),
         "observation_keys": list(model.get("obs_keys", ())),
         "cameras": {c: {"shape": None, "dtype": "uint8"} for c in model.get("cameras", ())},
         "action": {"dim": int(policy["action_dim"]), "key": None, "names": None},
-        "fps": None, "action_chunk": int(model.get("action_chunk", 1)),
+        "fps": None,
+        "action_chunk": int(model.get("action_chunk", 1)),
         "frame_stack": int(model.get("frame_stack", 1)),
         "instructions": sorted(policy.get("instructions", {})),
         "collage_version": f"{collage_version()} (converted from {LEGACY_FORMAT})",

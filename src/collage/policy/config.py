@@ -144,9 +144,11 @@ def warmup_note(optim: OptimConfig, total_steps: int, what: str = "the training"
     if warmup < total_steps:
         return ""
     peak = optim.lr * total_steps / max(1, warmup)
-    return (f"optim.warmup_steps = {warmup} is not shorter than {what} ({total_steps} "
-            f"steps): the learning rate peaks at {peak:.3g}, not optim.lr = {optim.lr:g}; "
-            "leave warmup_steps unset for the default (10% of the steps, at most 500)")
+    return (
+        f"optim.warmup_steps = {warmup} is not shorter than {what} ({total_steps} "
+        f"steps): the learning rate peaks at {peak:.3g}, not optim.lr = {optim.lr:g}; "
+        "leave warmup_steps unset for the default (10% of the steps, at most 500)"
+    )
 
 
 # The default warm-up: this share of a training's steps, capped (robomimic-scale runs keep
@@ -322,8 +324,9 @@ def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
         out=out,
         profile=profile,
         data=validate(DataConfig, values["data"], f"{where}: [data]"),
-        model=validate(ModelConfig, {**PROFILES[profile], **values.get("model", {})},
-                       f"{where}: [model]"),
+        model=validate(
+            ModelConfig, {**PROFILES[profile], **values.get("model", {})}, f"{where}: [model]"
+        ),
         optim=validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
         train=validate(TrainConfig, values.get("train", {}), f"{where}: [train]"),
     )
@@ -340,8 +343,9 @@ def reference_setup_from_mapping(
     known = {"profile", "model", "optim", "reference", "data", "train", "out"}
     profile = _tables(values, known, where)
     return (
-        validate(ModelConfig, {**PROFILES[profile], **values.get("model", {})},
-                 f"{where}: [model]"),
+        validate(
+            ModelConfig, {**PROFILES[profile], **values.get("model", {})}, f"{where}: [model]"
+        ),
         validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
         validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]"),
     )

@@ -227,8 +227,7 @@ class FeatureIndex:
             if len(s.keys) != len(ds):
                 continue
             cams = s.meta.get("cameras") or None
-            if s.meta["dataset_fingerprint"] == ds.fingerprint_of(FAMILIES["visual"].reads,
-                                                                  cams):
+            if s.meta["dataset_fingerprint"] == ds.fingerprint_of(FAMILIES["visual"].reads, cams):
                 return s
         return None
 

@@ -40,8 +40,9 @@ class Mixing:
         """Trains on the target demonstrations alone (reads nothing from the prior)."""
         return not (self.uses_sets or self.uses_prior)
 
-    def datasets(self, target: Dataset, retrieved: Sequence[Dataset],
-                 prior: Dataset | None) -> list[Dataset]:
+    def datasets(
+        self, target: Dataset, retrieved: Sequence[Dataset], prior: Dataset | None
+    ) -> list[Dataset]:
         """The datasets a batch is drawn from, the target first."""
         if self.compose is not None:
             return list(self.compose(target, retrieved, prior))
@@ -50,8 +51,9 @@ class Mixing:
             return [target, prior]
         return [target, *retrieved] if self.uses_sets else [target]
 
-    def groups(self, set_weights: Sequence[tuple[str, float]], target_weight: float,
-               n_datasets: int) -> list[tuple[str, float, tuple[int, ...]]]:
+    def groups(
+        self, set_weights: Sequence[tuple[str, float]], target_weight: float, n_datasets: int
+    ) -> list[tuple[str, float, tuple[int, ...]]]:
         """The sampler's groups as (name, weight, indices into `datasets(...)`), the one
         rule the trainer and the mixture export both follow. Weighted: set f with its
         weight over D_target ∪ set f (the target is dataset 0, the sets 1..), then D_target
@@ -62,8 +64,15 @@ class Mixing:
             if target_weight:
                 out.append(("target", float(target_weight), (0,)))
             return out
-        label = self.name if self.compose is not None else "union" if self.uses_sets \
-            else "target+prior" if self.uses_prior else "target"
+        label = (
+            self.name
+            if self.compose is not None
+            else "union"
+            if self.uses_sets
+            else "target+prior"
+            if self.uses_prior
+            else "target"
+        )
         return [(label, 1.0, tuple(range(n_datasets)))]
 
 
@@ -71,8 +80,13 @@ _ENTRIES = (
     Mixing("target", "the target demonstrations only", False, False, False),
     Mixing("prior", "target and the whole prior, uniform", False, True, False),
     Mixing("union", "target and every retrieved set, uniform", True, False, False),
-    Mixing("weighted", "retrieved set f with probability w_f, then uniform over it and the "
-           "target", True, False, True),
+    Mixing(
+        "weighted",
+        "retrieved set f with probability w_f, then uniform over it and the target",
+        True,
+        False,
+        True,
+    ),
 )
 _MIXINGS: dict[str, Mixing] = {m.name: m for m in _ENTRIES}
 MIXINGS: Mapping[str, Mixing] = MappingProxyType(_MIXINGS)

@@ -66,9 +66,7 @@ class TransformerGMMPolicy(nn.Module):
             batch_first=True,
             norm_first=True,
         )
-        self.transformer = nn.TransformerEncoder(
-            layer, cfg.num_layers, enable_nested_tensor=False
-        )
+        self.transformer = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
         self.out_norm = nn.LayerNorm(d)
         self.head = GMMHead(d, action_dim, cfg.gmm_modes, cfg.min_std)
 

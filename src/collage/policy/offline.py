@@ -29,6 +29,7 @@ from collage.data.episode import Dataset
 if TYPE_CHECKING:
     from collage.policy.frozen import FrozenFeatures
 
+
 @dataclass(frozen=True)
 class HeldOutScore:
     """Means over the anchors of one held-out demonstration (see the module docstring)."""
@@ -67,15 +68,17 @@ def score_held_out(
     model.eval()
     cfg = spec.model
     index = features.open(cfg) if features is not None else None
-    store = build_store([held_out], cfg.obs_keys, cfg.cameras, cfg.image_size,
-                        progress=False, features=index)
+    store = build_store(
+        [held_out], cfg.obs_keys, cfg.cameras, cfg.image_size, progress=False, features=index
+    )
     texts = list(store.instructions)
     unknown = [t for t in texts if t not in spec.instructions]
     known = {t: np.asarray(v, np.float32) for t, v in spec.instructions.items()}
     if unknown:  # an instruction the training never saw: embed it as rollouts would
         encoder = resolve_text_encoder(spec.text_encoder or "language")
-        known |= dict(zip(unknown, encode_instructions(unknown, encoder, cfg.text_dim),
-                          strict=True))
+        known |= dict(
+            zip(unknown, encode_instructions(unknown, encoder, cfg.text_dim), strict=True)
+        )
     emb = np.stack([known[t] for t in texts]) if texts else np.zeros((0, cfg.text_dim))
     source = make_source(store, spec.norm, emb.astype(np.float32), cfg)
     anchors = store.frames_of_sources([0])

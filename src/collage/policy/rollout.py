@@ -98,16 +98,20 @@ class CheckpointPolicy:
     @property
     def metadata(self) -> dict[str, Any]:
         """The checkpoint's interface (JSON-safe): what a robot sends and gets back."""
-        return {**self.interface, "cameras_rendered": list(self.cameras),
-                "action_dim": self.spec.action_dim,
-                "checkpoint": str(self.path) if self.path is not None else None}
+        return {
+            **self.interface,
+            "cameras_rendered": list(self.cameras),
+            "action_dim": self.spec.action_dim,
+            "checkpoint": str(self.path) if self.path is not None else None,
+        }
 
     def check_observation(self, obs: Observation) -> None:
         """Raise `ObservationError` (one line) where `obs` does not match the interface."""
         from collage.policy.interface import check_observation, minimal_interface
 
-        check_observation(self.interface or minimal_interface(self.spec), obs,
-                          lowdim_width=self.spec.lowdim_dim)
+        check_observation(
+            self.interface or minimal_interface(self.spec), obs, lowdim_width=self.spec.lowdim_dim
+        )
 
     def reset(self) -> None:
         # History comes with each call; what resets is the sampling stream.
@@ -159,7 +163,7 @@ class CheckpointPolicy:
     def __call__(self, history: Sequence[Observation], instruction: str) -> np.ndarray:
         cfg = self.spec.model
         window = self._window(history)
-        for obs in window[-len(history):]:  # the padding repeats one already checked
+        for obs in window[-len(history) :]:  # the padding repeats one already checked
             self.check_observation(obs)
         lows = []
         for obs in window:
@@ -230,6 +234,13 @@ def load_policy(
         raise UserError(f"device: must be 'cpu' or 'cuda[:N]', got {device!r}")
     ckpt = load_checkpoint(resolve_policy(source, task=task, method=method, seed=seed))
     spec = PolicySpec.from_dict(ckpt.policy)
-    return CheckpointPolicy(spec, ckpt.model, device, sample=sample, seed=sample_seed,
-                            text_encoder=text_encoder, interface=ckpt.interface,
-                            path=ckpt.path)
+    return CheckpointPolicy(
+        spec,
+        ckpt.model,
+        device,
+        sample=sample,
+        seed=sample_seed,
+        text_encoder=text_encoder,
+        interface=ckpt.interface,
+        path=ckpt.path,
+    )

@@ -126,8 +126,7 @@ class PolicySpec:
         )
 
     def build_model(self) -> TransformerGMMPolicy:
-        return TransformerGMMPolicy(self.model, self.lowdim_dim, self.action_dim,
-                                    self.feature_dim)
+        return TransformerGMMPolicy(self.model, self.lowdim_dim, self.action_dim, self.feature_dim)
 
 
 class Trainer:
@@ -232,8 +231,7 @@ def first_step_log_likelihood(
     model.eval()
     out = []
     for i in range(0, len(anchors), batch_size):
-        low, imgs, text, acts, feats = to_torch(source.gather(anchors[i : i + batch_size]),
-                                                device)
+        low, imgs, text, acts, feats = to_torch(source.gather(anchors[i : i + batch_size]), device)
         out.append(model.log_prob(low, imgs, text, acts, feats)[:, 0].cpu().numpy())
     model.train(was_training)
     ll = np.concatenate(out) if out else np.zeros(0)
@@ -334,13 +332,18 @@ def assemble(
         weights = list(d.weight_values) if d.weight_values else load_weights_file(d.weights, names)
         if len(retrieved) != len(names):
             raise ValueError("one dataset per data.retrieved entry is required")
-    store = build_store(datasets, m.obs_keys, m.cameras, m.image_size, progress=progress,
-                        features=features)
+    store = build_store(
+        datasets, m.obs_keys, m.cameras, m.image_size, progress=progress, features=features
+    )
     visual = features.spec() if features is not None else None
-    specs = mixing.groups(list(zip(names, weights, strict=True)), d.target_weight,
-                          len(datasets))
-    return TrainingData(store, [store.frames_of_sources(list(src)) for _, _, src in specs],
-                        [w for _, w, _ in specs], [n for n, _, _ in specs], visual)
+    specs = mixing.groups(list(zip(names, weights, strict=True)), d.target_weight, len(datasets))
+    return TrainingData(
+        store,
+        [store.frames_of_sources(list(src)) for _, _, src in specs],
+        [w for _, w, _ in specs],
+        [n for n, _, _ in specs],
+        visual,
+    )
 
 
 def config_digest(
@@ -390,8 +393,9 @@ def run_features(run: RunConfig, features: FrozenFeatures | None) -> FrozenFeatu
             "folders of the target and the prior)"
         )
     if features is not None and not run.model.visual_features:
-        raise UserError("data.target_features / prior_features: set only with "
-                        "model.visual_features")
+        raise UserError(
+            "data.target_features / prior_features: set only with model.visual_features"
+        )
     return features
 
 
@@ -417,9 +421,10 @@ def load_resume_state(path: Path, device: str | torch.device = "cpu") -> dict[st
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except Exception as err:
-        raise UserError(f"{path}: not a readable resume checkpoint (torch.load failed with "
-                        f"{type(err).__name__}); delete it to restart from the one before"
-                        ) from None
+        raise UserError(
+            f"{path}: not a readable resume checkpoint (torch.load failed with "
+            f"{type(err).__name__}); delete it to restart from the one before"
+        ) from None
     if not isinstance(state, dict) or state.get("format") != RESUME_FORMAT:
         raise UserError(f"{path}: not a {RESUME_FORMAT} checkpoint")
     return state
@@ -476,13 +481,14 @@ def train_final(
     """
     out = _output_folder(run)
     if bad := sorted(s for s in set(snapshots) if not 0 < s < run.train.steps):
-        raise UserError(f"snapshots: step {bad[0]} is not between 0 and train.steps = "
-                        f"{run.train.steps} (the last step is the final policy itself)")
+        raise UserError(
+            f"snapshots: step {bad[0]} is not between 0 and train.steps = "
+            f"{run.train.steps} (the last step is the final policy itself)"
+        )
     features = run_features(run, features)
     if identity is None:
         identity = data_identity(target, retrieved, prior)
-    digest = config_digest(run, features.identity() if features is not None else None,
-                           identity)
+    digest = config_digest(run, features.identity() if features is not None else None, identity)
     existing = _checkpoints(out) if out.exists() else []
     ours = {"config.json", "metrics.jsonl", "checkpoints", "snapshots", ckpt_format.WEIGHTS_FILE}
     if out.exists() and not existing and any(p.name not in ours for p in out.iterdir()):
@@ -496,8 +502,9 @@ def train_final(
     if note := warmup_note(run.optim, run.train.steps):
         log.warning("%s", note)
 
-    data, trainer = _trainer(run, target, retrieved, prior, features, text_encoder,
-                             text_encoder_name, progress)
+    data, trainer = _trainer(
+        run, target, retrieved, prior, features, text_encoder, text_encoder_name, progress
+    )
     interface = describe_interface(trainer.spec, target, data.store.instructions, identity)
     make_dir(out)
     if existing:
@@ -506,10 +513,17 @@ def train_final(
         # No absolute paths: the folder may be an attempt that is renamed when committed.
         recorded = {k: v for k, v in to_dict(run).items() if k != "out"}
         with atomic_file(out / "config.json", overwrite=True) as tmp:
-            tmp.write_text(json.dumps({**recorded, "groups": data.group_names,
-                                       "weights": data.weights,
-                                       "features": features.identity() if features else None},
-                                      indent=2))
+            tmp.write_text(
+                json.dumps(
+                    {
+                        **recorded,
+                        "groups": data.group_names,
+                        "weights": data.weights,
+                        "features": features.identity() if features else None,
+                    },
+                    indent=2,
+                )
+            )
         (out / "metrics.jsonl").write_text("")  # stopped before its first checkpoint: anew
     _loop(trainer, run, out, digest, interface, set(snapshots), progress, on_step)
     _save_policy(trainer, digest, interface, out)
@@ -526,14 +540,21 @@ def _output_folder(run: RunConfig) -> Path:
         raise UserError(f"{out}: is a file, expected the run's output folder (--out)")
     check_dir_location(out)
     if is_checkpoint(out):
-        raise UserError(f"{out}: a finished policy already exists there (the run is "
-                        "complete; choose another --out)")
+        raise UserError(
+            f"{out}: a finished policy already exists there (the run is "
+            "complete; choose another --out)"
+        )
     return out
 
 
 def _trainer(
-    run: RunConfig, target: Dataset, retrieved: Sequence[Dataset], prior: Dataset | None,
-    features: FrozenFeatures | None, text_encoder: TextEncoder | None, text_encoder_name: str,
+    run: RunConfig,
+    target: Dataset,
+    retrieved: Sequence[Dataset],
+    prior: Dataset | None,
+    features: FrozenFeatures | None,
+    text_encoder: TextEncoder | None,
+    text_encoder_name: str,
     progress: bool,
 ) -> tuple[TrainingData, Trainer]:
     """The run's data in one store, its policy spec and a Trainer at step 0."""
@@ -546,8 +567,16 @@ def _trainer(
     spec = make_spec(run.model, data.store, emb, text_encoder_name, visual=data.visual)
     source = make_source(data.store, spec.norm, emb, run.model)
     sampler = MixtureSampler(data.groups, data.weights, seed=run.train.seed)
-    return data, Trainer(spec, source, sampler, run.optim, run.train.steps,
-                         run.train.batch_size, run.train.seed, run.train.device)
+    return data, Trainer(
+        spec,
+        source,
+        sampler,
+        run.optim,
+        run.train.steps,
+        run.train.batch_size,
+        run.train.seed,
+        run.train.device,
+    )
 
 
 def _resume(out: Path, trainer: Trainer, checkpoint: Path, digest: str) -> None:
@@ -555,52 +584,83 @@ def _resume(out: Path, trainer: Trainer, checkpoint: Path, digest: str) -> None:
     state = load_resume_state(checkpoint, trainer.device)
     if state.get("config_digest") != digest:
         raise UserError(
-            f"{out}: its checkpoints come from a different configuration; use a new --out")
+            f"{out}: its checkpoints come from a different configuration; use a new --out"
+        )
     trainer.load_state_dict(state["trainer"])
     log.info("resumed %s at step %d", out, trainer.step_count)
     # Drop metrics logged after the checkpoint so the log matches an unbroken run.
     metrics = out / "metrics.jsonl"
     kept = []
     if metrics.exists():
-        kept = [line for line in metrics.read_text().splitlines()
-                if line.strip() and json.loads(line)["step"] <= trainer.step_count]
+        kept = [
+            line
+            for line in metrics.read_text().splitlines()
+            if line.strip() and json.loads(line)["step"] <= trainer.step_count
+        ]
     with atomic_file(metrics, overwrite=True) as tmp:
         tmp.write_text("".join(line + "\n" for line in kept))
 
 
-def describe_interface(spec: PolicySpec, target: Dataset, instructions: Sequence[str],
-                       identity: Mapping[str, str]) -> dict[str, Any]:
+def describe_interface(
+    spec: PolicySpec, target: Dataset, instructions: Sequence[str], identity: Mapping[str, str]
+) -> dict[str, Any]:
     """The robot-facing interface recorded in the policy's checkpoints."""
     from collage.policy.interface import describe
 
     m = spec.model
-    return describe(m.obs_keys, spec.cameras, target, action_chunk=m.action_chunk,
-                    frame_stack=m.frame_stack, instructions=instructions,
-                    training_data=identity)
+    return describe(
+        m.obs_keys,
+        spec.cameras,
+        target,
+        action_chunk=m.action_chunk,
+        frame_stack=m.frame_stack,
+        instructions=instructions,
+        training_data=identity,
+    )
 
 
-def _save_policy(trainer: Trainer, digest: str, interface: Mapping[str, Any],
-                 folder: Path) -> None:
-    ckpt_format.save_checkpoint(folder, trainer.spec.to_dict(), trainer.model.state_dict(),
-                                step=trainer.step_count, config_digest=digest,
-                                interface=interface)
+def _save_policy(trainer: Trainer, digest: str, interface: Mapping[str, Any], folder: Path) -> None:
+    ckpt_format.save_checkpoint(
+        folder,
+        trainer.spec.to_dict(),
+        trainer.model.state_dict(),
+        step=trainer.step_count,
+        config_digest=digest,
+        interface=interface,
+    )
 
 
 def _resume_file(trainer: Trainer, digest: str) -> dict[str, Any]:
     """A resume checkpoint: the trainer's whole state, its step and configuration digest."""
-    return {"format": RESUME_FORMAT, "step": trainer.step_count, "config_digest": digest,
-            "trainer": trainer.state_dict()}
+    return {
+        "format": RESUME_FORMAT,
+        "step": trainer.step_count,
+        "config_digest": digest,
+        "trainer": trainer.state_dict(),
+    }
 
 
-def _loop(trainer: Trainer, run: RunConfig, out: Path, digest: str,
-          interface: Mapping[str, Any], snapshots: set[int], progress: bool,
-          on_step: Callable[[dict[str, float]], None] | None) -> None:
+def _loop(
+    trainer: Trainer,
+    run: RunConfig,
+    out: Path,
+    digest: str,
+    interface: Mapping[str, Any],
+    snapshots: set[int],
+    progress: bool,
+    on_step: Callable[[dict[str, float]], None] | None,
+) -> None:
     """Steps to train.steps: the metrics log, snapshots, rotating resume checkpoints."""
     from collage.progress import bar as progress_bar
 
     cfg = run.train
-    bar = progress_bar(total=cfg.steps, initial=trainer.step_count, desc="training",
-                       unit="step", disable=not progress)
+    bar = progress_bar(
+        total=cfg.steps,
+        initial=trainer.step_count,
+        desc="training",
+        unit="step",
+        disable=not progress,
+    )
     with (out / "metrics.jsonl").open("a") as log_file:
         while trainer.step_count < cfg.steps:
             m = trainer.step()
@@ -613,8 +673,9 @@ def _loop(trainer: Trainer, run: RunConfig, out: Path, digest: str,
             if step in snapshots:
                 _save_policy(trainer, digest, interface, snapshot_path(out, step))
             if step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                _save_torch(_resume_file(trainer, digest),
-                            out / "checkpoints" / f"step_{step:08d}.pt")
+                _save_torch(
+                    _resume_file(trainer, digest), out / "checkpoints" / f"step_{step:08d}.pt"
+                )
                 for old in _checkpoints(out)[: -cfg.keep_checkpoints]:
                     old.unlink()
             if on_step is not None:

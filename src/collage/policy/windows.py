@@ -180,8 +180,9 @@ def build_store(
     offset = 0
     action_dim: int | None = None
     total = sum(len(d) for d in datasets)
-    bar = progress_bar(total=total, desc="loading episodes", unit="ep",
-                       disable=not progress or total < 50)
+    bar = progress_bar(
+        total=total, desc="loading episodes", unit="ep", disable=not progress or total < 50
+    )
     for src, ds in enumerate(datasets):
         where = ds.path or f"dataset {src}"
         rows = features.for_dataset(ds, where) if features is not None else None
@@ -285,14 +286,10 @@ class Normalizer:
         return ((x - self.obs_mean) / self.obs_std).astype(np.float32)
 
     def act(self, a: np.ndarray) -> np.ndarray:
-        return (2.0 * (a - self.act_low) / (self.act_high - self.act_low) - 1.0).astype(
-            np.float32
-        )
+        return (2.0 * (a - self.act_low) / (self.act_high - self.act_low) - 1.0).astype(np.float32)
 
     def unact(self, a: np.ndarray) -> np.ndarray:
-        return ((a + 1.0) * 0.5 * (self.act_high - self.act_low) + self.act_low).astype(
-            np.float32
-        )
+        return ((a + 1.0) * 0.5 * (self.act_high - self.act_low) + self.act_low).astype(np.float32)
 
     def act_log_det(self) -> float:
         """log |d act(a) / da| per step: converts normalised log-densities to raw actions."""

@@ -119,7 +119,8 @@ def make_prior(
     for e in tqdm(range(cfg.episodes), desc="synthetic prior", disable=not progress, leave=False):
         if cfg.iid:
             mm[offsets[e] : offsets[e + 1]] = rng.standard_normal(
-                (int(lengths[e]), cfg.dim), dtype=np.float32)
+                (int(lengths[e]), cfg.dim), dtype=np.float32
+            )
         else:
             mm[offsets[e] : offsets[e + 1]] = _episode(rng, paths[tasks[e]], int(lengths[e]))
     mm.flush()
@@ -160,8 +161,10 @@ def real_queries(cfg: BenchConfig, store: FrameEmbeddings) -> list[np.ndarray]:
     longest = cfg.query_len * 6 // 5
     usable = np.flatnonzero(lengths >= longest)
     if not usable.size:
-        raise UserError(f"--query-len {cfg.query_len}: no episode of the query store has "
-                        f"{longest} frames (longest: {int(lengths.max())})")
+        raise UserError(
+            f"--query-len {cfg.query_len}: no episode of the query store has "
+            f"{longest} frames (longest: {int(lengths.max())})"
+        )
     out = []
     for e in rng.choice(usable, cfg.queries):
         n = int(rng.integers(cfg.query_len * 4 // 5, longest + 1))
@@ -218,8 +221,10 @@ def run_bench(
             vectors, offsets = real.vectors, real.offsets
             source = real if cfg.query_store is None else _store(cfg.query_store, "--query-store")
             if source.vectors.shape[1] != vectors.shape[1]:
-                raise UserError(f"--query-store: {source.vectors.shape[1]}-d vectors, the "
-                                f"prior's are {vectors.shape[1]}-d")
+                raise UserError(
+                    f"--query-store: {source.vectors.shape[1]}-d vectors, the "
+                    f"prior's are {vectors.shape[1]}-d"
+                )
             queries = real_queries(cfg, source)
         opts = EngineOptions(
             backend=cfg.backend, device=cfg.device, progress=progress, prune_dims=cfg.prune_dims

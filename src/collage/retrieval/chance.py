@@ -49,10 +49,21 @@ def retrieve_random(
         for rank, e in enumerate(chosen.tolist()):
             n = min(seg.end - seg.start, int(lengths[e]))
             start = int(rng.integers(0, int(lengths[e]) - n + 1))
-            out.append(Match(
-                modality=modality, target_episode=key, seg_start=seg.start, seg_end=seg.end,
-                prior_dataset=prior_dataset, episode_key=prior.episode_keys[e],
-                episode_index=e, start=start, end=start + n, cost=float(rank), rank=rank))
+            out.append(
+                Match(
+                    modality=modality,
+                    target_episode=key,
+                    seg_start=seg.start,
+                    seg_end=seg.end,
+                    prior_dataset=prior_dataset,
+                    episode_key=prior.episode_keys[e],
+                    episode_index=e,
+                    start=start,
+                    end=start + n,
+                    cost=float(rank),
+                    rank=rank,
+                )
+            )
     if notes is not None:
         notes.extend(shortfall_notes(k, k_seg, per_segment, got, len(prior)))
     return out

@@ -146,11 +146,7 @@ def search(
     out: list[list[Hit]] = [[] for _ in qs]
     groups = _group_rows(qs, range(len(qs)), options.query_rows)
     prune_dims = auto_prune_dims(vectors, options)
-    if (
-        (prune_dims > 0 or projection is not None)
-        and options.exact
-        and prune.supported(params)
-    ):
+    if (prune_dims > 0 or projection is not None) and options.exact and prune.supported(params):
         if projection is None:
             projection = prune.build_projection(
                 vectors, offsets, prune_dims, progress=options.progress
@@ -178,7 +174,14 @@ def search(
         costs, y_max, low = _scan([qs[i] for i in group], vectors, offsets, params, options)
         for gi, qi in enumerate(group):
             out[qi] = _select(
-                qs[qi], costs[gi], y_max, low[gi], vectors, offsets, ks[qi], params,
+                qs[qi],
+                costs[gi],
+                y_max,
+                low[gi],
+                vectors,
+                offsets,
+                ks[qi],
+                params,
                 options.exact,
             )
     return out
@@ -267,7 +270,10 @@ def _search_pruned(
         hits = _rescore(q, cand, vectors, offsets, params)
         log.debug(
             "pruned: %d + %d of %d episodes scanned, %d re-scored in float64",
-            len(first), surv.size, finite.size, cand.size,
+            len(first),
+            surv.size,
+            finite.size,
+            cand.size,
         )
         hits.sort()
         out.append(hits[:k])
@@ -367,8 +373,15 @@ def _scan(
         yy = k.sqnorms(y)
         g = x @ y.T
         c, lo = k.block_sdtw(
-            g, xx, yy.astype(np.float32), seg_lo, seg_hi, ep_lo, ep_hi,
-            params.pattern_id, params.squared,
+            g,
+            xx,
+            yy.astype(np.float32),
+            seg_lo,
+            seg_hi,
+            ep_lo,
+            ep_hi,
+            params.pattern_id,
+            params.squared,
         )
         return c, lo, yy, episode_norm_max(yy, ep_lo, ep_hi)
 

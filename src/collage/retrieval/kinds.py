@@ -35,22 +35,51 @@ class RetrievalOptions:
     """How matches are chosen: the config's `[retrieval]` table, and `collage retrieve`'s
     flags (generated from these fields; their descriptions are the flags' help)."""
 
-    k: Annotated[int, Field(ge=1, description=(
-        "Matches per modality, split evenly over the target's segments (K // n)."))] = 100
-    per_segment: Annotated[bool, Field(description=(
-        "k counts matches per target segment instead."))] = False
-    pattern: Annotated[Literal["strap", "symmetric"], Field(description=(
-        "S-DTW step pattern."))] = "strap"
-    metric: Annotated[Literal["euclidean", "sqeuclidean"], Field(description=(
-        "S-DTW frame cost."))] = "euclidean"
-    language_threshold: Annotated[float | None, Field(ge=-1.0, le=1.0, description=(
-        "Language: cosine similarity threshold (default: the encoder's, 0.90 ada-002, "
-        "0.70 MiniLM)."))] = None
-    state_fraction: Annotated[float, Field(gt=0.0, le=1.0, description=(
-        "Per-state (BR, FR): fraction of prior states kept (FR: 1%)."))] = 0.01
-    prune_dims: Annotated[int | None, Field(ge=0, description=(
-        "S-DTW: exact lower-bound pruning via a PCA projection to this many dimensions "
-        "(0: off; default: 64 for priors of at least 200k frames, else off)."))] = None
+    k: Annotated[
+        int,
+        Field(
+            ge=1,
+            description=("Matches per modality, split evenly over the target's segments (K // n)."),
+        ),
+    ] = 100
+    per_segment: Annotated[
+        bool, Field(description=("k counts matches per target segment instead."))
+    ] = False
+    pattern: Annotated[
+        Literal["strap", "symmetric"], Field(description=("S-DTW step pattern."))
+    ] = "strap"
+    metric: Annotated[
+        Literal["euclidean", "sqeuclidean"], Field(description=("S-DTW frame cost."))
+    ] = "euclidean"
+    language_threshold: Annotated[
+        float | None,
+        Field(
+            ge=-1.0,
+            le=1.0,
+            description=(
+                "Language: cosine similarity threshold (default: the encoder's, 0.90 ada-002, "
+                "0.70 MiniLM)."
+            ),
+        ),
+    ] = None
+    state_fraction: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=1.0,
+            description=("Per-state (BR, FR): fraction of prior states kept (FR: 1%)."),
+        ),
+    ] = 0.01
+    prune_dims: Annotated[
+        int | None,
+        Field(
+            ge=0,
+            description=(
+                "S-DTW: exact lower-bound pruning via a PCA projection to this many dimensions "
+                "(0: off; default: 64 for priors of at least 200k frames, else off)."
+            ),
+        ),
+    ] = None
 
 
 @dataclass(frozen=True)
@@ -152,28 +181,62 @@ def _state(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Ma
 def _random(x: RetrievalInputs, o: RetrievalOptions, notes: list[str]) -> list[Match]:
     from collage.retrieval.chance import retrieve_random
 
-    return retrieve_random(x.target, x.segments, x.prior, modality=x.modality, k=o.k,
-                           per_segment=o.per_segment, prior_dataset=x.prior_dataset,
-                           notes=notes)
+    return retrieve_random(
+        x.target,
+        x.segments,
+        x.prior,
+        modality=x.modality,
+        k=o.k,
+        per_segment=o.per_segment,
+        prior_dataset=x.prior_dataset,
+        notes=notes,
+    )
 
 
 _KINDS = (
-    RetrievalKind("sdtw", "sub-trajectories by subsequence DTW (STRAP)", False, True, False, _sdtw,
-                  uses_device=True, prunable=True),
     RetrievalKind(
-        "language", "whole demonstrations with a similar instruction", True, False, True, _language,
+        "sdtw",
+        "sub-trajectories by subsequence DTW (STRAP)",
+        False,
+        True,
+        False,
+        _sdtw,
+        uses_device=True,
+        prunable=True,
+    ),
+    RetrievalKind(
+        "language",
+        "whole demonstrations with a similar instruction",
+        True,
+        False,
+        True,
+        _language,
         revision=1,  # windows tile the demos' phases (were centred)
     ),
-    RetrievalKind("state", "nearest prior states of any target state (BR, FR)", False, False,
-                  False, _state, previewed=False),
-    RetrievalKind("random", "random prior windows as long as the target's segments (chance)",
-                  False, True, False, _random),
+    RetrievalKind(
+        "state",
+        "nearest prior states of any target state (BR, FR)",
+        False,
+        False,
+        False,
+        _state,
+        previewed=False,
+    ),
+    RetrievalKind(
+        "random",
+        "random prior windows as long as the target's segments (chance)",
+        False,
+        True,
+        False,
+        _random,
+    ),
 )
 RETRIEVAL_KINDS: Mapping[str, RetrievalKind] = MappingProxyType({k.name: k for k in _KINDS})
 
 
-def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions,
-             notes: list[str] | None = None) -> list[Match]:
+def retrieve(
+    kind: str, inputs: RetrievalInputs, options: RetrievalOptions, notes: list[str] | None = None
+) -> list[Match]:
     """Matches of one retrieval kind (the command's and the stage graph's one dispatch).
     `notes`, when given, receives one line per fallback the retrieval took (language
     below its threshold, fewer than K, a per-state budget cut through ties)."""
@@ -182,10 +245,14 @@ def retrieve(kind: str, inputs: RetrievalInputs, options: RetrievalOptions,
     spec = RETRIEVAL_KINDS[kind]
     for name, emb in (("target", inputs.target), ("prior", inputs.prior)):
         if emb.per_episode != spec.per_episode:
-            want = "one embedding per episode (an instruction encoder)" if spec.per_episode \
+            want = (
+                "one embedding per episode (an instruction encoder)"
+                if spec.per_episode
                 else "per-frame embeddings"
-            raise UserError(f"retrieval {kind}: needs {want}; the {name} embeddings "
-                            f"({emb.encoder_id}) are not")
+            )
+            raise UserError(
+                f"retrieval {kind}: needs {want}; the {name} embeddings ({emb.encoder_id}) are not"
+            )
     if spec.needs_budget and inputs.budget < 1:
         raise UserError(f"retrieval {kind}: needs a frame budget >= 1")
     return spec.run(inputs, options, [] if notes is None else notes)

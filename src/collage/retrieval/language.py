@@ -88,8 +88,9 @@ def spread_budget(budget: int, lengths: Sequence[int]) -> list[int]:
     return take
 
 
-def _check_inputs(target: FrameEmbeddings, prior: FrameEmbeddings,
-                  prior_lengths: Sequence[int], modality: str) -> None:
+def _check_inputs(
+    target: FrameEmbeddings, prior: FrameEmbeddings, prior_lengths: Sequence[int], modality: str
+) -> None:
     if len(target) == 0:
         raise UserError("target: no target episodes (empty target embeddings)")
     if len(prior) == 0:
@@ -146,7 +147,8 @@ def retrieve_language(
         kept = ", ".join(repr(prior.episode_keys[i]) for i in selected)
         notes.append(
             f"no prior instruction reached the similarity threshold {params.threshold:.2f} "
-            f"(best {float(best[order[0]]):.3f}); kept the {_closest(len(selected))}: {kept}")
+            f"(best {float(best[order[0]]):.3f}); kept the {_closest(len(selected))}: {kept}"
+        )
     else:
         log.info(
             "%s: %d prior demos at similarity >= %.3f", modality, len(selected), params.threshold
@@ -154,11 +156,12 @@ def retrieve_language(
     takes = spread_budget(budget, [prior_lengths[i] for i in selected])
     if sum(takes) < budget:
         demos = "demo holds" if len(selected) == 1 else "demos hold"
-        notes.append(f"the {len(selected)} selected {demos} {sum(takes)} frames, fewer "
-                     f"than the {budget}-frame budget")
+        notes.append(
+            f"the {len(selected)} selected {demos} {sum(takes)} frames, fewer "
+            f"than the {budget}-frame budget"
+        )
     out: list[Match] = []
-    cut = [i for i, take in zip(selected, takes, strict=True)
-           if 0 < take < int(prior_lengths[i])]
+    cut = [i for i, take in zip(selected, takes, strict=True) if 0 < take < int(prior_lengths[i])]
     # the first window at its demo's start, the last at its end, the rest evenly between
     # (one window alone: centred)
     phase = {i: r / (len(cut) - 1) if len(cut) > 1 else 0.5 for r, i in enumerate(cut)}

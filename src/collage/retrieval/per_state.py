@@ -111,6 +111,8 @@ def budget_cut(dist: np.ndarray, order: np.ndarray, n_keep: int) -> str | None:
     kept = int(np.count_nonzero(dist[order] == edge))
     if tied == kept:
         return None
-    return (f"the budget of {n_keep} states (state_fraction) cut through {tied} states at "
-            f"the same distance {float(edge):.4g}: {kept} kept, {tied - kept} left out, "
-            "by frame order")
+    return (
+        f"the budget of {n_keep} states (state_fraction) cut through {tied} states at "
+        f"the same distance {float(edge):.4g}: {kept} kept, {tied - kept} left out, "
+        "by frame order"
+    )

@@ -28,10 +28,13 @@ class SegmentParams:
     """How target demonstrations split (also `collage segment`'s and `collage retrieve`'s
     flags, generated from these fields)."""
 
-    eps: Annotated[float, Field(description=(
-        "Pause threshold on the L1 end-effector velocity (real robot: 2e-3)."))] = EPS_SIM
-    min_len: Annotated[int, Field(description=(
-        "Segments shorter than this merge into the next."))] = 20
+    eps: Annotated[
+        float,
+        Field(description=("Pause threshold on the L1 end-effector velocity (real robot: 2e-3).")),
+    ] = EPS_SIM
+    min_len: Annotated[
+        int, Field(description=("Segments shorter than this merge into the next."))
+    ] = 20
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.eps) or self.eps < 0:

@@ -65,8 +65,12 @@ def retrieve_subtrajectories(
     return out
 
 
-def segment_queries(target: FrameEmbeddings, segments: Sequence[TargetSegment],
-                    prior: FrameEmbeddings, modality: str) -> list[np.ndarray]:
+def segment_queries(
+    target: FrameEmbeddings,
+    segments: Sequence[TargetSegment],
+    prior: FrameEmbeddings,
+    modality: str,
+) -> list[np.ndarray]:
     """Each target segment's frames, after checking that target, prior and segments can
     be matched frame by frame (one line for what cannot)."""
     if len(target) == 0 or target.vectors.shape[0] == 0:
@@ -91,17 +95,21 @@ def segment_queries(target: FrameEmbeddings, segments: Sequence[TargetSegment],
     return queries
 
 
-def shortfall_notes(k: int, k_seg: int, per_segment: bool, got: Sequence[int],
-               n_prior: int) -> list[str]:
+def shortfall_notes(
+    k: int, k_seg: int, per_segment: bool, got: Sequence[int], n_prior: int
+) -> list[str]:
     """Lines for a retrieval that returned other than K matches."""
     out = []
     if not per_segment and k < len(got):
-        out.append(f"k={k} is smaller than the {len(got)} target segments: 1 match per "
-                   f"segment, {len(got)} in all")
+        out.append(
+            f"k={k} is smaller than the {len(got)} target segments: 1 match per "
+            f"segment, {len(got)} in all"
+        )
     short = [n for n in got if n < k_seg]
     if short:
         out.append(
             f"retrieved {sum(got)} of {k_seg * len(got)} sub-trajectories ({k_seg} per "
             f"segment x {len(got)} segments): {len(short)} segment(s) got fewer (at most one "
-            f"match per prior episode; the prior has {n_prior})")
+            f"match per prior episode; the prior has {n_prior})"
+        )
     return out

@@ -56,8 +56,9 @@ class PolicyClient:
         deadline = time.monotonic() + connect_timeout
         while True:
             try:
-                ws = connect(self.uri, compression=None, max_size=None,
-                             open_timeout=connect_timeout)
+                ws = connect(
+                    self.uri, compression=None, max_size=None, open_timeout=connect_timeout
+                )
                 # Held past this call, closed by close(): entering it says so (websockets
                 # 17.1 warns about a bare connect(); older ones return self, as here).
                 return ws.__enter__()
@@ -104,6 +105,10 @@ class PolicyClient:
     def __enter__(self) -> PolicyClient:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         self.close()

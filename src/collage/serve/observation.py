@@ -43,8 +43,12 @@ class ObservationSpec:
         from collage.policy.interface import minimal_interface
 
         interface = getattr(policy, "interface", None) or minimal_interface(policy.spec)
-        return cls(tuple(policy.spec.model.obs_keys), int(policy.spec.lowdim_dim),
-                   tuple(policy.cameras), interface)
+        return cls(
+            tuple(policy.spec.model.obs_keys),
+            int(policy.spec.lowdim_dim),
+            tuple(policy.cameras),
+            interface,
+        )
 
     @property
     def widths(self) -> dict[str, int]:
@@ -64,8 +68,9 @@ class ObservationSpec:
         from collage.policy.interface import ObservationError, check_observation
 
         if not isinstance(obs, Mapping):
-            raise BadObservation(f"an observation must be a map of names to arrays, got "
-                                 f"{type(obs).__name__}")
+            raise BadObservation(
+                f"an observation must be a map of names to arrays, got {type(obs).__name__}"
+            )
         entries = {k: v for k, v in obs.items() if k not in RESERVED_KEYS}
         try:
             check_observation(self.interface, entries, lowdim_width=self.lowdim_dim)

@@ -67,8 +67,9 @@ def check_host(host: str, allow_remote: bool) -> bool:
     """Whether `host` is loopback-only; a host other machines can reach needs
     `allow_remote` (the protocol has no authentication)."""
     try:
-        infos = socket.getaddrinfo(host or None, None, type=socket.SOCK_STREAM,
-                                   flags=socket.AI_PASSIVE)
+        infos = socket.getaddrinfo(
+            host or None, None, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )
     except socket.gaierror as err:
         raise UserError(f"--host {host!r}: cannot listen there ({err.strerror})") from err
     loopback = all(ipaddress.ip_address(info[4][0].split("%")[0]).is_loopback for info in infos)
@@ -94,8 +95,13 @@ class _Prepared:
 class _Session:
     """One connection's episode: its observation history and its last instruction."""
 
-    def __init__(self, spec: ObservationSpec, frame_stack: int, default_prompt: str | None,
-                 instructions: list[str]) -> None:
+    def __init__(
+        self,
+        spec: ObservationSpec,
+        frame_stack: int,
+        default_prompt: str | None,
+        instructions: list[str],
+    ) -> None:
         self.spec = spec
         self.history: deque[dict[str, np.ndarray]] = deque(maxlen=frame_stack)
         self.prompt: str | None = None
@@ -131,9 +137,10 @@ class _Session:
                 f"{', '.join(repr(i) for i in self.instructions[:5])}"
                 f"{', ...' if len(self.instructions) > 5 else ''})"
             )
-        window = [*history, obs][-(self.history.maxlen or 1):]
-        return _Prepared(reset=bool(reset), prompt=prompt, obs=obs, window=window,
-                         instruction=instruction)
+        window = [*history, obs][-(self.history.maxlen or 1) :]
+        return _Prepared(
+            reset=bool(reset), prompt=prompt, obs=obs, window=window, instruction=instruction
+        )
 
     def commit(self, p: _Prepared) -> None:
         if p.reset:
@@ -188,8 +195,9 @@ class PolicyServer:
         self.requested_port = port
         self.port: int | None = None
         self.shutdown_grace_s = shutdown_grace_s
-        self.metadata = server_metadata(policy, max_request_bytes=self.max_request_bytes,
-                                        default_prompt=default_prompt)
+        self.metadata = server_metadata(
+            policy, max_request_bytes=self.max_request_bytes, default_prompt=default_prompt
+        )
         self._packed_metadata = packb(self.metadata)
         # One worker: torch is entered by one call at a time, in arrival order.
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="collage-infer")
@@ -217,7 +225,9 @@ class PolicyServer:
         self._stop = asyncio.Event()
         try:
             server = await serve(
-                self._handle, self.host, self.requested_port,
+                self._handle,
+                self.host,
+                self.requested_port,
                 compression=None,  # as openpi: frames are mostly incompressible arrays
                 max_size=self.max_request_bytes,
                 process_request=self._http,
@@ -234,8 +244,9 @@ class PolicyServer:
             warmup_ms = await loop.run_in_executor(self._executor, self._warm_up)
             self._ready.set()
             if on_ready is not None:
-                on_ready(Ready(self.host, self.port, self.loopback, warmup_ms,
-                               len(self.instructions)))
+                on_ready(
+                    Ready(self.host, self.port, self.loopback, warmup_ms, len(self.instructions))
+                )
             await self._stop.wait()
             await self._shut_down(server)
         finally:
@@ -276,8 +287,9 @@ class PolicyServer:
 
         cfg = self.policy.spec.model
         side = getattr(self.policy, "render_size", 0) or cfg.image_size or 64
-        obs = blank_observation(self.spec.interface, lowdim_width=self.spec.lowdim_dim,
-                                frame_side=side)
+        obs = blank_observation(
+            self.spec.interface, lowdim_width=self.spec.lowdim_dim, frame_side=side
+        )
         t0 = time.perf_counter()
         self.policy([obs], instruction)
         self.policy.reset()  # the sampling stream and frame cache start fresh
@@ -329,8 +341,9 @@ class PolicyServer:
         try:
             msg = unpackb(data)
             if not isinstance(msg, dict):
-                raise BadRequest(f"a request must be a map (an observation dict), got "
-                                 f"{type(msg).__name__}")
+                raise BadRequest(
+                    f"a request must be a map (an observation dict), got {type(msg).__name__}"
+                )
             prepared = session.prepare(msg)
         except BadObservation as err:
             return f"bad observation: {err}"
@@ -354,12 +367,14 @@ class PolicyServer:
             log.exception("inference failed")
             return f"internal error: {type(err).__name__}: {err}"
         session.commit(prepared)
-        timing.update(infer_ms=infer_ms, queue_ms=(started - queued) * 1000,
-                      decode_ms=(queued - t0) * 1000)
+        timing.update(
+            infer_ms=infer_ms, queue_ms=(started - queued) * 1000, decode_ms=(queued - t0) * 1000
+        )
         return packb({"actions": actions, "server_timing": timing})
 
-    def _infer(self, window: list[dict[str, np.ndarray]],
-               instruction: str) -> tuple[np.ndarray, float, float]:
+    def _infer(
+        self, window: list[dict[str, np.ndarray]], instruction: str
+    ) -> tuple[np.ndarray, float, float]:
         started = time.perf_counter()
         actions = np.asarray(self.policy(window, instruction), np.float32)
         return actions, started, (time.perf_counter() - started) * 1000
@@ -374,8 +389,10 @@ def _running(loop: asyncio.AbstractEventLoop) -> bool:
 
 def _bind_error(host: str, port: int, err: OSError) -> str:
     if err.errno == errno.EADDRINUSE:
-        return (f"port {port} on {host} is in use (pick another with --port, or --port 0 for "
-                "a free one)")
+        return (
+            f"port {port} on {host} is in use (pick another with --port, or --port 0 for "
+            "a free one)"
+        )
     if err.errno == errno.EADDRNOTAVAIL:
         return f"--host {host!r} is not an address of this machine"
     if err.errno == errno.EACCES:

@@ -206,8 +206,9 @@ def evaluate(
     records: list[EpisodeRecord] = []
     frames: list[np.ndarray] = []
     # LIBERO's robosuite imports its EGL context even without cameras: workers render-capable.
-    with progress_bar(total=episodes, desc=f"eval {spec_task.name[:40]}", unit="ep",
-                      disable=None) as bar:
+    with progress_bar(
+        total=episodes, desc=f"eval {spec_task.name[:40]}", unit="ep", disable=None
+    ) as bar:
         for _job, outs in run_all(
             run_episodes, jobs, workers=workers, render=True, cache=LiberoCache
         ):

@@ -98,8 +98,9 @@ def run_episodes(job: _EvalJob, cache: WorkerCache) -> list[_EpisodeOut]:
     for episode, seed in zip(job.episodes, job.seeds, strict=True):
         video_rig = None
         if episode == job.video_episode:
-            video_rig = cache.rig(job.task, job.video_camera, job.video_size, depth=False,
-                                  mask=False)
+            video_rig = cache.rig(
+                job.task, job.video_camera, job.video_size, depth=False, mask=False
+            )
         state, _ = sim.reset(seed, job.max_steps)
         seed_globals(seed)
         policy.reset()
@@ -185,8 +186,9 @@ def evaluate(
     render = bool(cams) or video is not None
     records: list[EpisodeRecord] = []
     frames: list[np.ndarray] = []
-    with progress_bar(total=episodes, desc=f"eval {env_name(task)}", unit="ep",
-                      disable=None) as bar:
+    with progress_bar(
+        total=episodes, desc=f"eval {env_name(task)}", unit="ep", disable=None
+    ) as bar:
         for _job, outs in run_all(run_episodes, jobs, workers=workers, render=render):
             for out in outs:
                 records.append(out.record)

@@ -161,8 +161,9 @@ def to_episode(job: DemoJob, result: DemoResult) -> Any:
         ee_pos=state[:, :3].copy(),
         low_dim={"state": state, "gripper": state[:, 3:4].copy()},
         cameras=cameras,
-        provenance=Provenance(source=f"metaworld:{env_name(job.task)}", episode_key=key,
-                              task=job.task),
+        provenance=Provenance(
+            source=f"metaworld:{env_name(job.task)}", episode_key=key, task=job.task
+        ),
         attrs={
             "success": True,
             "seed": int(job.seed),
@@ -265,15 +266,15 @@ def generate_demos(config: GenerateConfig) -> GenerateReport:
     max_attempts = config.max_attempts_per_demo * config.demos + 10
     queue = list(todo)
     open_tasks: list[_TaskState] = []
-    bar = progress_bar(total=len(todo) * config.demos, desc="metaworld demos", unit="demo",
-               disable=None)
+    bar = progress_bar(
+        total=len(todo) * config.demos, desc="metaworld demos", unit="demo", disable=None
+    )
     with bar, JobRunner(run_demo, workers=config.workers, render=config.render) as runner:
 
         def submit_more() -> None:
             while runner.pending < runner.capacity:
                 state = next(
-                    (s for s in open_tasks
-                     if len(s.successes) + s.in_flight < config.demos), None
+                    (s for s in open_tasks if len(s.successes) + s.in_flight < config.demos), None
                 )
                 if state is None:
                     if not queue:
@@ -310,8 +311,7 @@ def generate_demos(config: GenerateConfig) -> GenerateReport:
                     bar.update(1)
                 else:
                     state.failures += 1
-                    log.info("%s: seed %d failed after %d steps", job.task, job.seed,
-                             result.steps)
+                    log.info("%s: seed %d failed after %d steps", job.task, job.seed, result.steps)
                 if len(state.successes) == config.demos and state.in_flight == 0:
                     open_tasks.remove(state)
                     kept = [state.successes[k] for k in sorted(state.successes)]

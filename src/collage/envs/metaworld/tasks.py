@@ -85,7 +85,7 @@ EVAL_SEED_BASE = SEED_STRIDE * MAX_USER_SEED  # 1e9; all seeds stay below 2**31
 
 
 def canonical_task(name: str) -> str:
-    """"bin-picking" for "bin-picking", "bin-picking-v3" or " Bin-Picking "."""
+    """ "bin-picking" for "bin-picking", "bin-picking-v3" or " Bin-Picking "."""
     task = name.strip().lower()
     if task.endswith(f"-{ENV_VERSION}"):
         task = task[: -len(ENV_VERSION) - 1]

@@ -95,8 +95,9 @@ def open_data(folder: Path) -> Dataset:
         parts.append(first_episodes(ds, spec.first) if spec.first else ds)
     out = concat_datasets(parts, spec.name)
     if spec.select:
-        out = Dataset([out[i] for i in spec.select], path=spec.name, format=out.format,
-                      meta=out.meta)
+        out = Dataset(
+            [out[i] for i in spec.select], path=spec.name, format=out.format, meta=out.meta
+        )
     out.path = spec.name
     # how pixels were read: a policy trained on them needs frames the same way up
     out.meta = {**out.meta, "image_orientation": options.image_orientation}
@@ -107,15 +108,19 @@ def reader_options(fields: Mapping[str, Any]) -> Any:
     """`ReaderOptions` from a spec's JSON fields (lists back to tuples)."""
     from collage.data.options import ReaderOptions
 
-    return ReaderOptions(**{k: tuple(v) if isinstance(v, list) else v
-                            for k, v in fields.items()})
+    return ReaderOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
 
 
 def read_spec(folder: Path) -> DatasetSpec:
     raw = read_json(folder / DATASET)
-    return DatasetSpec(tuple(raw["paths"]), raw["name"], raw.get("reader", {}),
-                       int(raw.get("first", 0)), tuple(int(i) for i in raw.get("select", ())),
-                       tuple(raw.get("readers", ())))
+    return DatasetSpec(
+        tuple(raw["paths"]),
+        raw["name"],
+        raw.get("reader", {}),
+        int(raw.get("first", 0)),
+        tuple(int(i) for i in raw.get("select", ())),
+        tuple(raw.get("readers", ())),
+    )
 
 
 def spec_seen_from(folder: Path) -> DatasetSpec:
@@ -154,11 +159,16 @@ def concat_datasets(parts: Sequence[Dataset], name: str) -> Dataset:
         return parts[0]
     prefixes = [f"{i}:" for i in range(len(parts))]
     # each part's name and robot: an episode key's prefix says which part it is in
-    parts_meta = [{"prefix": pre, "path": p.path, "name": str(p.meta.get("name") or ""),
-                   "embodiment": p.meta.get("embodiment", "")}
-                  for pre, p in zip(prefixes, parts, strict=True)]
-    return Dataset(_Concat(parts, prefixes), path=name, format="concat",
-                   meta={"parts": parts_meta})
+    parts_meta = [
+        {
+            "prefix": pre,
+            "path": p.path,
+            "name": str(p.meta.get("name") or ""),
+            "embodiment": p.meta.get("embodiment", ""),
+        }
+        for pre, p in zip(prefixes, parts, strict=True)
+    ]
+    return Dataset(_Concat(parts, prefixes), path=name, format="concat", meta={"parts": parts_meta})
 
 
 def dataset_parts(ds: Dataset) -> list[dict[str, str]]:
@@ -168,8 +178,9 @@ def dataset_parts(ds: Dataset) -> list[dict[str, str]]:
     parts = ds.meta.get("parts")
     if isinstance(parts, list) and parts:
         return parts
-    return [{"prefix": "", "path": ds.path, "name": "",
-             "embodiment": ds.meta.get("embodiment", "")}]
+    return [
+        {"prefix": "", "path": ds.path, "name": "", "embodiment": ds.meta.get("embodiment", "")}
+    ]
 
 
 def first_episodes(ds: Dataset, n: int) -> Dataset:

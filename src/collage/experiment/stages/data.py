@@ -71,9 +71,13 @@ class UserFiles(Stage):
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         write_dataset(
             work,
-            DatasetSpec(paths=tuple(self.paths), name=", ".join(self.paths),
-                        reader=dict(self.reader), first=self.first,
-                        readers=tuple(dict(r) for r in self.readers)),
+            DatasetSpec(
+                paths=tuple(self.paths),
+                name=", ".join(self.paths),
+                reader=dict(self.reader),
+                first=self.first,
+                readers=tuple(dict(r) for r in self.readers),
+            ),
         )
 
 
@@ -127,8 +131,12 @@ class Fold(Stage):
         spec = spec_seen_from(inputs["data"])
         n = len(spec.select) if spec.select else len(open_data(inputs["data"]))
         if not 0 <= self.fold < n or n < 2:
-            raise UserError(f"{spec.name}: fold {self.fold} of {n} demonstrations (offline "
-                            "evaluation needs at least 2)")
+            raise UserError(
+                f"{spec.name}: fold {self.fold} of {n} demonstrations (offline "
+                "evaluation needs at least 2)"
+            )
         order = list(spec.select) if spec.select else list(range(n))
-        chosen = [order[self.fold]] if self.held_out else order[:self.fold] + order[self.fold + 1:]
+        chosen = (
+            [order[self.fold]] if self.held_out else order[: self.fold] + order[self.fold + 1 :]
+        )
         write_dataset(work, dataclasses.replace(spec, select=tuple(chosen)))

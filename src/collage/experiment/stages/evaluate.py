@@ -49,18 +49,31 @@ class Evaluate(Stage):
             from collage.envs.libero import evaluate as libero_rollouts
 
             res = libero_rollouts(
-                policy, self.task, suite=self.suite, episodes=self.episodes, seed=self.seed,
-                workers=self.workers, max_steps=self.max_steps, video_path=video,
-                image_size=self.image_size, image_orientation=self.image_orientation,
-                instruction=self.instruction or None, settle_steps=self.settle_steps,
+                policy,
+                self.task,
+                suite=self.suite,
+                episodes=self.episodes,
+                seed=self.seed,
+                workers=self.workers,
+                max_steps=self.max_steps,
+                video_path=video,
+                image_size=self.image_size,
+                image_orientation=self.image_orientation,
+                instruction=self.instruction or None,
+                settle_steps=self.settle_steps,
             )
         else:
             from collage.envs.metaworld import evaluate as metaworld_rollouts
 
             res = metaworld_rollouts(
-                policy, self.task, episodes=self.episodes, seed=self.seed,
-                workers=self.workers, max_steps=self.max_steps,
-                image_size=self.image_size or None, video_path=video,
+                policy,
+                self.task,
+                episodes=self.episodes,
+                seed=self.seed,
+                workers=self.workers,
+                max_steps=self.max_steps,
+                image_size=self.image_size or None,
+                video_path=video,
             )
         doc = res.to_dict()
         if doc.get("video_path"):  # the stage folder moves when it is committed
@@ -83,7 +96,10 @@ class Score(Stage):
         from collage.experiment.stages.policy import frozen_features
         from collage.policy.offline import score_held_out
 
-        score = score_held_out(inputs["policy"] / POLICY_DIR,
-                               open_data(inputs["held_out"]),
-                               features=frozen_features(inputs), device=self.device)
+        score = score_held_out(
+            inputs["policy"] / POLICY_DIR,
+            open_data(inputs["held_out"]),
+            features=frozen_features(inputs),
+            device=self.device,
+        )
         write_json(work / OFFLINE, score.to_dict())

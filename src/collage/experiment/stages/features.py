@@ -65,21 +65,37 @@ class Embed(_Encoding):
         from collage.features.store import embed_part, read_meta, store_dir
 
         fitted = inputs.get("encoder")
-        enc = (load_encoder(fitted / ENCODER_FILE, device=self.device) if fitted is not None
-               else self.make())
+        enc = (
+            load_encoder(fitted / ENCODER_FILE, device=self.device)
+            if fitted is not None
+            else self.make()
+        )
         dataset = open_data(inputs["data"])
         if self.episodes is not None:
             a, b = self.episodes
-            part = embed_part(dataset, enc, work, (a, b),
-                              cameras=self.camera_list)
+            part = embed_part(dataset, enc, work, (a, b), cameras=self.camera_list)
             meta = read_meta(part)
-            write_json(work / EMBED_INFO, {"folder": part.name, "encoder_id": meta["encoder_id"],
-                                           "dim": meta["dim"], "part": meta["part"]})
+            write_json(
+                work / EMBED_INFO,
+                {
+                    "folder": part.name,
+                    "encoder_id": meta["encoder_id"],
+                    "dim": meta["dim"],
+                    "part": meta["part"],
+                },
+            )
             return
         emb = embed_dataset(dataset, enc, work, cameras=self.camera_list)
         folder = store_dir(work, dataset, enc, self.camera_list).name
-        write_json(work / EMBED_INFO, {"folder": folder, "encoder_id": emb.encoder_id,
-                                       "dim": emb.dim, "rows": len(emb.vectors)})
+        write_json(
+            work / EMBED_INFO,
+            {
+                "folder": folder,
+                "encoder_id": emb.encoder_id,
+                "dim": emb.dim,
+                "rows": len(emb.vectors),
+            },
+        )
 
 
 @stage("join", cost=0.5)
@@ -93,13 +109,22 @@ class JoinEmbeddings(Stage):
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.features.store import join_parts, read_meta
 
-        parts = [inputs[n] / read_json(inputs[n] / EMBED_INFO)["folder"]
-                 for n in sorted(n for n in inputs if n.startswith("part:"))]
+        parts = [
+            inputs[n] / read_json(inputs[n] / EMBED_INFO)["folder"]
+            for n in sorted(n for n in inputs if n.startswith("part:"))
+        ]
         root = join_parts(parts, work)
         meta = read_meta(root)
-        write_json(work / EMBED_INFO, {"folder": root.name, "encoder_id": meta["encoder_id"],
-                                       "dim": meta["dim"], "rows": meta["n_rows"],
-                                       "parts": len(parts)})
+        write_json(
+            work / EMBED_INFO,
+            {
+                "folder": root.name,
+                "encoder_id": meta["encoder_id"],
+                "dim": meta["dim"],
+                "rows": meta["n_rows"],
+                "parts": len(parts),
+            },
+        )
 
 
 def load_embedded(stage_dir: Path) -> Any:

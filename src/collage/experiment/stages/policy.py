@@ -32,8 +32,9 @@ def frozen_features(inputs: Mapping[str, Path]) -> Any:
     def store(stage_dir: Path) -> str:
         return str(stage_dir / read_json(stage_dir / EMBED_INFO)["folder"])
 
-    return FrozenFeatures(target=store(inputs["features:target"]),
-                          prior=store(inputs["features:prior"]))
+    return FrozenFeatures(
+        target=store(inputs["features:target"]), prior=store(inputs["features:prior"])
+    )
 
 
 @stage("reference", cost=5.0)
@@ -67,17 +68,34 @@ class Reference(Stage):
         text = resolve_text_encoder("language")
         features = frozen_features(inputs)
         if self.modality == TARGET:  # the candidate D_target alone, leave-one-out
-            folds = prepare_target_folds(target, self.model, self.reference, text, self.optim,
-                                         features=features, device=self.device)
+            folds = prepare_target_folds(
+                target,
+                self.model,
+                self.reference,
+                text,
+                self.optim,
+                features=features,
+                device=self.device,
+            )
             result = pool_folds([run_reference(j) for j in folds], self.reference.reduction)
         else:
-            job = prepare_reference(self.modality, open_dataset(inputs["set"] / RETRIEVED),
-                                    target, self.model, self.reference, text, self.optim,
-                                    features=features, device=self.device)
+            job = prepare_reference(
+                self.modality,
+                open_dataset(inputs["set"] / RETRIEVED),
+                target,
+                self.model,
+                self.reference,
+                text,
+                self.optim,
+                features=features,
+                device=self.device,
+            )
             result = run_reference(job)
         # Wall-clock seconds stay in the stage record: outputs are the same bytes each run.
-        write_json(work / REFERENCE, {k: v for k, v in dataclasses.asdict(result).items()
-                                      if k != "seconds"})
+        write_json(
+            work / REFERENCE,
+            {k: v for k, v in dataclasses.asdict(result).items() if k != "seconds"},
+        )
 
 
 @stage("weigh", cost=0.1)
@@ -158,10 +176,22 @@ class Train(Stage):
             weight_values=tuple(weights[s] for s in self.sets) if mixing.weighted else (),
             target_weight=weights.get(TARGET, 0.0),
         )
-        run = RunConfig(out=str(out), profile=self.profile, data=data, model=self.model,
-                        optim=self.optim, train=self.train)
+        run = RunConfig(
+            out=str(out),
+            profile=self.profile,
+            data=data,
+            model=self.model,
+            optim=self.optim,
+            train=self.train,
+        )
         # The inputs' stage keys (their folders' names) are the data's content address.
         identity = {name: folder.name for name, folder in sorted(inputs.items())}
-        train_final(run, target, [open_dataset(p) for p in sets], prior,
-                    features=frozen_features(inputs), identity=identity,
-                    snapshots=self.snapshots)
+        train_final(
+            run,
+            target,
+            [open_dataset(p) for p in sets],
+            prior,
+            features=frozen_features(inputs),
+            identity=identity,
+            snapshots=self.snapshots,
+        )

@@ -60,8 +60,9 @@ class ProjectPrior(Stage):
         from collage.retrieval.prune import build_projection, save_projection
 
         emb = load_embedded(inputs["prior_emb"])
-        save_projection(build_projection(emb.vectors, emb.offsets, self.dims), work /
-                        PROJECTION_DIR)
+        save_projection(
+            build_projection(emb.vectors, emb.offsets, self.dims), work / PROJECTION_DIR
+        )
 
 
 @stage("retrieve", version=2, cost=1.0)
