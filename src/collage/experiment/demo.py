@@ -11,14 +11,14 @@ DEMO_CONFIG = """\
 # door-lock and door-unlock.
 # Policies read low-dimensional state; images (64x64) feed the visual, motion and
 # shape retrieval encoders. Full benchmark: configs/metaworld-ml45.toml.
-# Trained where the learning curves say retrieval pays (README, "Learning curves on the
+# Trained where the learning curves say retrieval pays (docs/results.md, "Learning curves on the
 # tier": Visual, NA-Fusion and COLLAGE are below BC at 600-2,000 steps; at 6,000 COLLAGE+T
 # leads it), with the curves' smaller transformer; snapshots at the old 1,000-step budget.
 
 [run]
 name = "demo"
 # BC, uniform fusion (what the weights must beat), COLLAGE and COLLAGE+T: a fifth method
-# (Visual, STRAP) would take the demo past 15 minutes on 2 cores; its curve is in README.
+# (Visual, STRAP) would take the demo past 15 minutes on 2 cores; its curve is in docs/results.md.
 methods = ["bc", "na-fusion", "collage", "collage-fallback"]
 seeds = [0]
 workers = 2
@@ -91,6 +91,5 @@ DEMO_EVIDENCE = (
     "One training seed and 20 rollouts per cell: the table shows the pipeline and the "
     "methods at work, not evidence; a difference whose interval holds 0 is not separated "
     "from it. The multi-seed evidence (3 seeds x 20 rollouts, 5 targets, learning curves "
-    'to 6,000 steps, a positive and a chance control) is in README.md, "Learning curves '
-    'and a positive control".'
+    "to 6,000 steps, a positive and a chance control) is in docs/results.md."
 )
