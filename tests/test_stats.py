@@ -15,6 +15,8 @@ from collage.experiment.results import EvalRecord, RunResults, TaskWeights
 from collage.experiment.stats import (
     _MEMO,
     AVERAGE,
+    BEST_SINGLE,
+    ORACLE,
     VERSION,
     Sample,
     Statistics,
@@ -603,3 +605,100 @@ def test_offline_validity_ranks_offline_scores_against_success() -> None:
     assert v["mse"].rho == pytest.approx(-1.0)
     assert v["log_likelihood_chunk"].rho is None  # constant: undefined, not 0
     assert v["log_likelihood"].lo is not None and v["log_likelihood"].lo <= 1.0
+
+
+# --- every single modality in hindsight (do the weights pick what helps?) ---------------------
+
+
+def _hindsight_run() -> RunResults:
+    """Two targets, two seeds, 10 rollouts: visual best on door-lock, motion on door-unlock
+    and on the average; COLLAGE exactly at the per-target oracle, COLLAGE+T at 0."""
+    rates = {
+        ("door-lock", "visual"): 9,
+        ("door-lock", "motion"): 2,
+        ("door-unlock", "visual"): 1,
+        ("door-unlock", "motion"): 10,
+    }
+    evals = []
+    for seed in (0, 1):
+        for (task, m), k in rates.items():
+            evals.append(record(task, m, seed, [1] * k + [0] * (10 - k)))
+        for task, m in (("door-lock", "visual"), ("door-unlock", "motion")):
+            k = rates[(task, m)]
+            evals.append(record(task, "collage", seed, [1] * k + [0] * (10 - k)))
+        for task in ("door-lock", "door-unlock"):
+            evals.append(record(task, "collage-fallback", seed, [0] * 10))
+            evals.append(record(task, "bc", seed, [1] * 5 + [0] * 5))
+    weights = [
+        TaskWeights(t, s, {"visual": wv, "motion": 1 - wv})
+        for s in (0, 1)
+        for t, wv in (("door-lock", 0.7), ("door-unlock", 0.4))
+    ]
+    return run(
+        evals,
+        tasks=("door-lock", "door-unlock"),
+        methods=("bc", "visual", "motion", "collage", "collage-fallback"),
+        seeds=(0, 1),
+        weights=weights,
+    )
+
+
+def test_hindsight_picks_each_targets_best_single_modality_and_the_best_on_average() -> None:
+    stats = compute_statistics(_hindsight_run(), resamples=500)
+    best = {h.task: h.best for h in stats.hindsight}
+    assert best == {"door-lock": "visual", "door-unlock": "motion", AVERAGE: "motion"}
+    assert all(h.singles == ("visual", "motion") for h in stats.hindsight)
+    cell = {(c.method, c.task): c for c in stats.hindsight_cells}
+    # the oracle: 90% on door-lock, 100% on door-unlock; motion on average (20 + 100) / 2
+    assert cell[(ORACLE, "door-lock")].mean == pytest.approx(90.0)
+    assert cell[(ORACLE, AVERAGE)].mean == pytest.approx(95.0)
+    assert cell[(ORACLE, AVERAGE)].n == 40
+    assert cell[(BEST_SINGLE, AVERAGE)].mean == pytest.approx(60.0)
+    assert cell[(BEST_SINGLE, "door-lock")].mean == pytest.approx(20.0)
+
+
+def test_hindsight_differences_pair_weighted_methods_with_the_oracle() -> None:
+    stats = compute_statistics(_hindsight_run(), resamples=500)
+    diff = {(d.reference, d.other, d.task): d for d in stats.hindsight_differences}
+    # COLLAGE equals the oracle episode by episode: a zero difference, a zero interval
+    at_oracle = diff[("collage", ORACLE, AVERAGE)]
+    assert at_oracle.mean == pytest.approx(0.0) and at_oracle.seeds_lo == pytest.approx(0.0)
+    assert not at_oracle.seeds_excludes_zero
+    # ... and beats the best-on-average single modality (motion) on door-lock by 70 points
+    assert diff[("collage", BEST_SINGLE, "door-lock")].mean == pytest.approx(70.0)
+    assert diff[("collage", BEST_SINGLE, "door-lock")].excludes_zero
+    below = diff[("collage-fallback", ORACLE, AVERAGE)]
+    assert below.mean == pytest.approx(-95.0) and below.seeds_excludes_zero
+    assert {d.other for d in stats.hindsight_differences} == {ORACLE, BEST_SINGLE}
+
+
+def test_hindsight_weight_ranks_and_curve_steps() -> None:
+    results = _hindsight_run()
+    # a snapshot at step 100 where the single modalities swap on door-lock
+    snap = [dataclasses.replace(r, step=100) for r in results.evaluations]
+    snap = [
+        dataclasses.replace(r, successes=tuple(not x for x in r.successes))
+        if r.task == "door-lock" and r.method in ("visual", "motion")
+        else r
+        for r in snap
+    ]
+    snap = [dataclasses.replace(r, success_rate=sum(r.successes) / r.episodes) for r in snap]
+    results = dataclasses.replace(
+        results, evaluations=[dataclasses.replace(r, step=200) for r in results.evaluations]
+    )
+    results.curve = snap
+    stats = compute_statistics(results, resamples=200)
+    picks = {(h.step, h.task): h.best for h in stats.hindsight}
+    assert picks[(100, "door-lock")] == "motion" and picks[(200, "door-lock")] == "visual"
+    ranks = {(r.step, r.task): r for r in stats.curve_spearman}
+    assert set(ranks) == {(s, t) for s in (100, 200) for t in ("door-lock", "door-unlock")}
+    assert ranks[(200, "door-lock")].success == pytest.approx((90.0, 20.0))
+    assert ranks[(100, "door-lock")].success == pytest.approx((10.0, 80.0))
+    roundtrip = type(stats).from_dict(json.loads(json.dumps(stats.to_dict())))
+    assert roundtrip == stats
+
+
+def test_no_hindsight_without_single_modality_methods() -> None:
+    evals = _two_methods([[1, 0, 1]], [[0, 0, 1]])
+    stats = compute_statistics(run(evals))
+    assert stats.hindsight == () and stats.hindsight_differences == ()

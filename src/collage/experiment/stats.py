@@ -68,7 +68,7 @@ from collage.experiment.methods import METHODS
 if TYPE_CHECKING:  # records are read, never made, here: results.py builds on this module
     from collage.experiment.results import EvalRecord, RunResults
 
-VERSION = 3  # 3: rankings (which method to deploy) and ρ against offline scores
+VERSION = 4  # 3: rankings (which method to deploy), ρ against offline scores; 4: hindsight
 # The scores of an OfflineRecord (collage.policy.offline): log-likelihoods in raw action
 # units (higher is better) and squared action errors (lower is better).
 OFFLINE_METRICS = ("log_likelihood", "log_likelihood_chunk", "mse", "mse_chunk")
@@ -77,6 +77,10 @@ CONFIDENCE = 0.95
 RESAMPLES = 10_000
 SEED = 0
 WEIGHTED = "collage"  # the method whose weights the Spearman ranks read
+# Pseudo-methods of the hindsight comparison (issue: do the weights pick what helps?):
+# per target its best single-modality method, and the single modality best on average.
+ORACLE = "oracle"
+BEST_SINGLE = "best-single"
 
 
 @dataclass(frozen=True)
@@ -153,6 +157,7 @@ class WeightRank:
     # what `success` holds: "success" (rollouts, percent) or the offline metric (a task
     # without single-modality rollouts: their held-out log-likelihoods)
     score: str = "success"
+    step: int = 0  # the training step of the success rates (curve_spearman: every step)
 
 
 @dataclass(frozen=True)
@@ -237,6 +242,20 @@ class Ranking:
 
 
 @dataclass(frozen=True)
+class Hindsight:
+    """The single-modality methods at one training step, chosen in hindsight. On a task:
+    `best`, the single-modality method with the highest mean success there (the oracle's
+    pick); on AVERAGE: `best`, the one highest on the average over targets (BEST_SINGLE).
+    The ORACLE and BEST_SINGLE cells (`Statistics.hindsight_cells`) and the weighted
+    methods' paired differences with them (`hindsight_differences`) go with it."""
+
+    task: str
+    step: int
+    best: str
+    singles: tuple[str, ...]  # the single-modality methods it chose among
+
+
+@dataclass(frozen=True)
 class Statistics:
     version: int
     confidence: float
@@ -262,6 +281,11 @@ class Statistics:
     offline_validity: tuple[OfflineValidity, ...] = ()
     rankings: tuple[Ranking, ...] = ()
     ranking_differences: tuple[RankDifference, ...] = ()
+    # every single modality in hindsight, at each step (the curve's, else the final one)
+    hindsight: tuple[Hindsight, ...] = ()
+    hindsight_cells: tuple[CellStats, ...] = ()
+    hindsight_differences: tuple[PairedDifference, ...] = ()
+    curve_spearman: tuple[WeightRank, ...] = ()
 
     def ranking(self, task: str) -> Ranking | None:
         return next((r for r in self.rankings if r.task == task), None)
@@ -345,6 +369,12 @@ class Statistics:
                 "offline_validity": rows(OfflineValidity, raw.get("offline_validity", [])),
                 "rankings": rows(Ranking, raw.get("rankings", [])),
                 "ranking_differences": rows(RankDifference, raw.get("ranking_differences", [])),
+                "hindsight": rows(Hindsight, raw.get("hindsight", [])),
+                "hindsight_cells": rows(CellStats, raw.get("hindsight_cells", [])),
+                "hindsight_differences": rows(
+                    PairedDifference, raw.get("hindsight_differences", [])
+                ),
+                "curve_spearman": rows(WeightRank, raw.get("curve_spearman", [])),
             }
         )
 
@@ -891,7 +921,10 @@ def single_modality_method(modality: str, methods: Sequence[str]) -> str | None:
 
 
 def _spearman(
-    results: RunResults, cells: Sequence[CellStats], offline: Sequence[OfflineCell] = ()
+    results: RunResults,
+    cells: Sequence[CellStats],
+    offline: Sequence[OfflineCell] = (),
+    step: int = 0,
 ) -> list[WeightRank]:
     """Per task, the weights against the single-modality methods' success, or, where none
     of them has rollouts on the task, their held-out `RANK_OFFLINE` score."""
@@ -920,7 +953,9 @@ def _spearman(
             success.append(rates[method_of[mod]])
         what = "success rates" if score == "success" else "held-out log-likelihoods"
         rho, why = spearman(weights, success, what)
-        out.append(WeightRank(t, tuple(names), tuple(weights), tuple(success), rho, why, score))
+        out.append(
+            WeightRank(t, tuple(names), tuple(weights), tuple(success), rho, why, score, step)
+        )
     return out
 
 
@@ -980,6 +1015,79 @@ def _curve(
     return steps, cells, diffs
 
 
+def _method(name: str) -> Any:
+    """The registry's method, or an empty stand-in for a name it does not know (a
+    results.json of another version): neither single-modality nor weighted."""
+    return METHODS.get(name) or _UNKNOWN
+
+
+_UNKNOWN = type("_Unknown", (), {"single": "", "needs_weights": False})()
+
+
+def _hindsight_step(
+    results: RunResults, records: Sequence[EvalRecord], step: int, boot: _Bootstrap
+) -> tuple[list[Hindsight], list[CellStats], list[PairedDifference], list[WeightRank]]:
+    """At one step: each target's best single-modality method (the oracle's pick) and the
+    one best on average, their cells, every weighted method − ORACLE and − BEST_SINGLE
+    (paired by seed and episode: the oracle's episodes are its pick's), and ρ(weights,
+    single-modality success)."""
+    present = {r.method for r in records}
+    singles = [m for m in results.methods if m in present and _method(m).single]
+    weighted = [m for m in results.methods if m in present and _method(m).needs_weights]
+    cells = _cells(results, records, [*singles, *weighted], boot, step)
+    ranks = _spearman(results, cells, step=step)
+    if not singles or not weighted:
+        return [], [], [], ranks
+    mean = {(c.method, c.task): c.mean for c in cells}
+
+    def best(task: str) -> str | None:  # ties: the first in the config's method order
+        scored = [m for m in singles if (m, task) in mean]
+        return max(scored, key=lambda m: mean[(m, task)]) if scored else None
+
+    picks = {t: b for t in results.tasks if (b := best(t)) is not None}
+    on_average = best(AVERAGE)
+    lines = [Hindsight(t, step, b, tuple(singles)) for t, b in picks.items()]
+    if on_average is not None:
+        lines.append(Hindsight(AVERAGE, step, on_average, tuple(singles)))
+    # Pseudo-methods: ORACLE takes each task's pick's records, BEST_SINGLE the on-average
+    # one's; both are then cells and samples like any method's.
+    pseudo = [replace(r, method=ORACLE) for r in records if r.method == picks.get(r.task, "")] + [
+        replace(r, method=BEST_SINGLE) for r in records if r.method == on_average
+    ]
+    tasks = [t for t in results.tasks if t in picks]
+    sub = replace(results, tasks=tasks) if tasks != list(results.tasks) else results
+    pseudo_cells = _cells(sub, pseudo, [ORACLE, BEST_SINGLE], boot, step)
+    samples = samples_of([*pseudo, *(r for r in records if r.method in weighted)])
+    diffs: list[PairedDifference] = []
+    for w in weighted:
+        diffs += paired_differences(
+            samples,
+            tasks=tasks,
+            methods=[w, ORACLE, BEST_SINGLE],
+            seeds=results.seeds,
+            references=(Reference(w, True),),
+            step=step,
+            confidence=boot.confidence,
+            resamples=boot.resamples,
+            seed=boot.seed,
+        )[0]
+    return lines, pseudo_cells, [d for d in diffs if d.other in (ORACLE, BEST_SINGLE)], ranks
+
+
+def _hindsight(
+    results: RunResults, boot: _Bootstrap
+) -> tuple[list[Hindsight], list[CellStats], list[PairedDifference], list[WeightRank]]:
+    """_hindsight_step at every step with rollouts: the curve's snapshots and the final
+    policies (their step), else the final policies alone."""
+    records = [*results.evaluations, *results.curve]
+    out: tuple[list[Any], ...] = ([], [], [], [])
+    for step in sorted({r.step for r in records}):
+        parts = _hindsight_step(results, [r for r in records if r.step == step], step, boot)
+        for acc, part in zip(out, parts, strict=True):
+            acc += part
+    return out  # type: ignore[return-value]
+
+
 def compute_statistics(
     results: RunResults,
     *,
@@ -1008,6 +1116,7 @@ def compute_statistics(
     steps, curve, curve_diffs = _curve(results, boot)
     offline_cells, offline_diffs = _offline(results, boot)
     rankings, rank_diffs = _rankings(results, cells, offline_cells, boot, step)
+    hindsight, hindsight_cells, hindsight_diffs, curve_ranks = _hindsight(results, boot)
     return Statistics(
         version=VERSION,
         confidence=confidence,
@@ -1031,6 +1140,10 @@ def compute_statistics(
         offline_validity=tuple(offline_validity(offline_cells, cells, boot)),
         rankings=tuple(rankings),
         ranking_differences=tuple(rank_diffs),
+        hindsight=tuple(hindsight),
+        hindsight_cells=tuple(hindsight_cells),
+        hindsight_differences=tuple(hindsight_diffs),
+        curve_spearman=tuple(curve_ranks),
     )
 
 
