@@ -226,3 +226,22 @@ def test_real_bridge_shard() -> None:
     assert img0.shape == (10, 64, 64, 3) and img0.dtype == np.uint8 and img0.std() > 10
     assert ep.cameras["image_3"].rgb[0].max() < 10  # image_3 is black in this sample
     assert sum(1 for _ in iter_records(next(BRIDGE.glob("*.tfrecord*")))) == 25
+
+
+def test_a_huge_record_length_with_a_valid_crc_is_refused_before_reading(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import struct
+
+    from collage.cli import main
+    from collage.data.tfrecord import masked_crc32c
+
+    root = make_rlds(tmp_path / "huge", [droid_episode(0, 3)])
+    shard = next(root.glob("*.tfrecord*"))
+    header = struct.pack("<Q", 2**60)
+    shard.write_bytes(shard.read_bytes() + header + struct.pack("<I", masked_crc32c(header)))
+    with pytest.raises(UserError, match=r"record 1 says 1152921504606846976 bytes, the file has 0"):
+        list(iter_records(shard))
+    assert main(["info", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err

@@ -6,6 +6,7 @@ crc32c(data), little-endian. A short read or a checksum mismatch is a corrupt fi
 
 from __future__ import annotations
 
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -62,6 +63,7 @@ def iter_records(path: str | Path, *, verify: bool = True) -> Iterator[Record]:
     """Yield every record of a TFRecord file; `UserError` on truncation or bad checksums."""
     path = Path(path)
     with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
         index = 0
         while True:
             header = f.read(12)
@@ -73,6 +75,13 @@ def iter_records(path: str | Path, *, verify: bool = True) -> Iterator[Record]:
             if verify and masked_crc32c(header[:8]) != length_crc:
                 raise UserError(f"{path}: corrupt TFRecord file (record {index} length checksum)")
             offset = f.tell()
+            if length > size - offset - 4:
+                # checked before reading: a length field of 2**60 (with a valid crc, or
+                # unverified) must not become one huge allocation
+                raise UserError(
+                    f"{path}: truncated or corrupt TFRecord file (record {index} says "
+                    f"{length} bytes, the file has {max(size - offset - 4, 0)} left)"
+                )
             data = f.read(length)
             footer = f.read(4)
             if len(data) < length or len(footer) < 4:
