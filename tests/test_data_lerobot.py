@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import av
@@ -354,3 +355,207 @@ def test_an_hdf5_lfs_pointer_is_named_as_one(tmp_path: Path) -> None:
     (folder / "a.hdf5").write_text(LFS_POINTER)
     with pytest.raises(UserError, match=r"a.hdf5: a Git LFS pointer"):
         open_dataset(folder)
+
+
+# ------------------------------------------------------------------ hostile metadata
+
+
+def edit_info(root: Path, change: dict) -> Path:
+    info = json.loads((root / "meta/info.json").read_text())
+    info.update(change)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    return root
+
+
+def cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    from collage.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("WARNING")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_a_v30_row_range_shifted_into_the_next_episode_is_refused(
+    v30: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    root = tmp_path / "shifted"
+    shutil.copytree(v30, root)
+    meta = root / "meta/episodes/chunk-000/file-000.parquet"
+    rows = pq.read_table(meta).to_pylist()
+    rows[0]["dataset_from_index"] += LENGTHS[0]  # rows 5..9: episode 1's
+    rows[0]["dataset_to_index"] += LENGTHS[0]
+    pq.write_table(pa.Table.from_pylist(rows), meta)
+    ds = open_dataset(root)
+    data = str(root / "data/chunk-000/file-000.parquet")
+    with pytest.raises(UserError, match=r"episode 0: its rows 5\.\.9 in meta/episodes .* 1 by"):
+        ds[0]
+    assert ds[1].actions.shape == (LENGTHS[1], 4)  # the others still read
+    line = cli_error(["convert", str(root), str(tmp_path / "o.hdf5"), "--to", "robomimic"], capsys)
+    assert data in line and "episode 0" in line
+    assert not (tmp_path / "o.hdf5").exists()
+
+
+def test_a_v21_data_file_of_another_episode_is_refused(v21: Path, tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "swapped"
+    shutil.copytree(v21, root)
+    a, b = (root / f"data/chunk-000/episode_00000{i}.parquet" for i in (0, 1))
+    tmp = a.with_suffix(".tmp")
+    a.rename(tmp), b.rename(a), tmp.rename(b)
+    with pytest.raises(UserError, match=r"episode_000000\.parquet: episode 0: its data file .* 1"):
+        open_dataset(root)[0]
+
+
+@pytest.mark.parametrize(
+    ("template", "said"),
+    [
+        (
+            "../outside/episode_{episode_index:06d}.parquet",
+            r"outside the dataset folder .*with \.\.",
+        ),
+        ("/etc/episode_{episode_index:06d}.parquet", r"outside the dataset folder .*absolute"),
+    ],
+)
+def test_a_template_leaving_the_dataset_is_refused(
+    v21: Path, tmp_path: Path, template: str, said: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(v21, root)
+    edit_info(root, {"data_path": template})
+    line = cli_error(["info", str(root)], capsys)
+    assert re.search(f"data_path template {re.escape(repr(template))} gives .*{said}", line), line
+    # the reader option is checked the same way
+    edit_info(root, {"data_path": None})
+    with pytest.raises(UserError, match=r"data_path_template \(reader option\).*outside"):
+        open_dataset(root, data_path_template=template)
+
+
+def test_a_symlink_out_of_the_dataset_is_refused_one_inside_is_read(
+    v21: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(v21, root)
+    video = root / "videos/chunk-000/observation.images.top/episode_000001.mp4"
+    outside = tmp_path / "elsewhere.mp4"
+    video.rename(outside)
+    video.symlink_to(outside)
+    with pytest.raises(UserError, match=r"video_path template .* a symlink to .*elsewhere\.mp4"):
+        open_dataset(root)
+    video.unlink()
+    inside = root / "spare.mp4"
+    outside.rename(inside)
+    video.symlink_to(inside)
+    assert open_dataset(root)[1].cameras["top"].rgb[0].shape == (H, W, 3)
+
+
+def test_a_hugging_face_hub_snapshot_reads_through_its_blob_links(
+    v21: Path, tmp_path: Path
+) -> None:
+    repo = tmp_path / "datasets--lab--tiny"
+    snapshot = repo / "snapshots" / "0123abc"
+    blobs = repo / "blobs"
+    blobs.mkdir(parents=True)
+    for src in sorted(p for p in v21.rglob("*") if p.is_file()):
+        dst = snapshot / src.relative_to(v21)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        blob = blobs / f"{len(list(blobs.iterdir())):04d}"
+        shutil_copy(src, blob)
+        dst.symlink_to(blob)
+    ds = open_dataset(snapshot)
+    assert len(ds) == 3 and ds[2].actions.shape == (LENGTHS[2], 4)
+
+
+def shutil_copy(src: Path, dst: Path) -> None:
+    import shutil
+
+    shutil.copyfile(src, dst)
+
+
+@pytest.mark.parametrize(
+    ("top", "feats", "said"),
+    [
+        ({"data_path": "data/{nope}.parquet"}, {}, r"data_path template .* unknown field \{nope\}"),
+        ({"video_path": "videos/{video_key}/{0}.mp4"}, {}, r"video_path template .* unknown field"),
+        ({"fps": "fast"}, {}, r"'fps' is 'fast', not a positive number"),
+        ({"fps": 0}, {}, r"'fps' is 0, not a positive number"),
+        ({"fps": -30}, {}, r"'fps' is -30, not a positive number"),
+        ({"chunks_size": "many"}, {}, r"chunks_size 'many' is not > 0"),
+        ({"features": ["action"]}, {}, r"'features' is not an object"),
+        ({}, {"action": {"dtype": "string", "shape": [1]}}, r"action feature action has dtype"),
+        (
+            {},
+            {"observation.state": {"dtype": "float32", "shape": [44, 100000, 100000, 3]}},
+            r"feature observation.state declares shape \[44, 100000, 100000, 3\] .* more than",
+        ),
+        (
+            {},
+            {"observation.state": {"dtype": "float32", "shape": ["six"]}},
+            r"feature observation.state has shape \['six'\], not a list of sizes",
+        ),
+        (
+            {},
+            {"observation.images.top": {"dtype": "image", "shape": [100000, 100000, 3]}},
+            r"camera feature observation.images.top declares frames of 100000x100000x3",
+        ),
+    ],
+)
+def test_hostile_info_json_is_one_line(
+    v21: Path,
+    tmp_path: Path,
+    top: dict,
+    feats: dict,
+    said: str,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(v21, root)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"].update(feats)
+    info.update(top)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    for argv in (
+        ["info", str(root)],
+        ["convert", str(root), str(tmp_path / "o.hdf5"), "--to", "robomimic"],
+    ):
+        assert re.search(said, cli_error(argv, capsys))
+    assert not (tmp_path / "o.hdf5").exists()
+
+
+@pytest.mark.parametrize(
+    ("action", "said"),
+    [
+        (pa.array([["a", "b", "c", "d"]] * 5), r"column action holds string values, not numbers"),
+        (pa.array(["fast"] * 5), r"column action holds string values, not numbers"),
+        # 4+3+5+4+4 values: as many as 5 rows of 4, so only the row lengths tell
+        (
+            pa.array([[0.0] * 4, [0.0] * 3, [0.0] * 5, [0.0] * 4, [0.0] * 4]),
+            r"column action has ragged rows \(row 0 holds 4 values, row 1 3\)",
+        ),
+        (pa.array([[0.0] * 3] * 5), r"column action holds 3 values per row, .* shape \[4\]"),
+    ],
+)
+def test_bad_data_columns_name_the_file_and_the_column(
+    v21: Path, tmp_path: Path, action: pa.Array, said: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(v21, root)
+    path = root / "data/chunk-000/episode_000000.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.set_column(table.column_names.index("action"), "action", action), path)
+    line = cli_error(["convert", str(root), str(tmp_path / "o.hdf5"), "--to", "robomimic"], capsys)
+    assert line.startswith(f"{path}: ") or str(path) in line, line
+    assert re.search(said, line), line
+    assert not (tmp_path / "o.hdf5").exists()

@@ -173,6 +173,8 @@ def test_every_dataset_command_takes_the_same_reader_flags() -> None:
         "--exclude-tasks",
         "--skip-missing",
         "--no-cameras",
+        "--data-path-template",
+        "--video-path-template",
     }
     for name in ("info", "convert", "segment", "embed", "retrieve", "weigh", "train"):
         opts = {o for p in cli.commands[name].params for o in getattr(p, "opts", [])}

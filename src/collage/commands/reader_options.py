@@ -2,8 +2,9 @@
 
 `@reader_options` adds `--camera` (cameras to load), `--image-orientation`,
 `--ee-pos-key`, `--state-key`, `--action-key`, `--instruction-key`, `--split`, the
-episode selection `--episodes`, `--tasks`, `--skip-missing` and `--no-cameras`, and
-hands the command one `reader: ReaderOptions` argument built by
+episode selection `--episodes`, `--tasks`, `--skip-missing`, `--no-cameras` and the
+LeRobot path templates `--data-path-template`, `--video-path-template`, and hands the
+command one `reader: ReaderOptions` argument built by
 `options_from_flags`. The config file's `[data]` table takes the same keys
 (`collage.data.options.reader_options_for`), and each of its `prior` and `targets`
 entries the selection (`collage.experiment.config.DataEntry`). Cameras to embed and
@@ -32,6 +33,8 @@ FLAGS = (
     "skip_missing",
     "no_cameras",
     "exclude_tasks",
+    "data_path_template",
+    "video_path_template",
 )
 
 
@@ -49,6 +52,8 @@ def options_from_flags(
     skip_missing: bool = False,
     no_cameras: bool = False,
     exclude_tasks: Sequence[str] = (),
+    data_path_template: str | None = None,
+    video_path_template: str | None = None,
 ) -> Any:
     """The `ReaderOptions` for the flags' values (an empty flag keeps the default)."""
     from collage.data import ReaderOptions
@@ -66,6 +71,8 @@ def options_from_flags(
         skip_missing=skip_missing,
         no_cameras=no_cameras,
         exclude_tasks=exclude_tasks,
+        data_path_template=data_path_template,
+        video_path_template=video_path_template,
     )
 
 
@@ -163,6 +170,19 @@ def reader_options(func: Callable[..., Any]) -> Callable[..., Any]:
         ),
         click.option(
             "--no-cameras", is_flag=True, help="Load no camera: low-dimensional data only."
+        ),
+        click.option(
+            "--data-path-template",
+            default=None,
+            metavar="TEMPLATE",
+            help="LeRobot: use this instead of meta/info.json's data_path (same fields), "
+            "for a dataset whose template misses its files.",
+        ),
+        click.option(
+            "--video-path-template",
+            default=None,
+            metavar="TEMPLATE",
+            help="LeRobot: use this instead of meta/info.json's video_path (same fields).",
         ),
     ]
     for deco in reversed(decorators):

@@ -16,13 +16,15 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from collage.data import lfs
@@ -37,7 +39,8 @@ from collage.data.lazy import (
     normalize_index,
     warn_once,
 )
-from collage.data.options import ReaderOptions, orient
+from collage.data.lerobot_paths import Template
+from collage.data.options import ReaderOptions, format_ranges, orient
 from collage.data.video import decode_frames
 from collage.errors import UserError
 
@@ -47,6 +50,12 @@ V2_DATA = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V2_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
 V3_DATA = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V3_VIDEO = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+V2_FIELDS = frozenset({"episode_chunk", "episode_index"})
+V3_FIELDS = frozenset({"chunk_index", "file_index"})
+# Bounds on what info.json may declare, checked before anything is allocated by them: a
+# typo or a hostile file (shape 44x100000x100000x3) is a line, not gigabytes.
+MAX_STEP_VALUES = 1 << 24  # values per step of one numeric feature
+MAX_FRAME_SIDE = 16384  # pixels, a frame's height or width
 BOOKKEEPING = frozenset({"timestamp", "frame_index", "episode_index", "index", "task_index"})
 REWARD_KEYS = ("next.reward", "reward")
 DONE_KEYS = ("next.done", "done")
@@ -100,6 +109,7 @@ class _Layout:
     reward: str | None = None
     done: str | None = None
     action_names: tuple[str, ...] | None = None  # info.json's names of the action dimensions
+    templates: tuple[Template, ...] = field(default=(), compare=False)  # data, video paths
 
 
 def _names(feature: dict[str, Any]) -> tuple[str, ...] | None:
@@ -150,17 +160,50 @@ def _read_parquet(path: Path, columns: list[str] | None = None, **kw: Any) -> pa
         raise UserError(f"{path}: not a readable parquet file (corrupt?): {err}") from None
 
 
-def _camera_shape(feature: dict[str, Any]) -> tuple[int, int, int]:
+def _shape(key: str, feature: dict[str, Any], where: str) -> tuple[int, ...]:
+    """A feature's declared per-step shape: non-negative integers, within MAX_STEP_VALUES."""
+    dims = feature.get("shape", [])
+    if not isinstance(dims, list | tuple) or not all(
+        isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dims
+    ):
+        raise UserError(f"{where}: feature {key} has shape {dims!r}, not a list of sizes")
+    shape = tuple(dims)
+    if feature.get("dtype") not in ("video", "image") and math.prod(shape) > MAX_STEP_VALUES:
+        raise UserError(
+            f"{where}: feature {key} declares shape {list(shape)} ({math.prod(shape)} values "
+            f"per step), more than a dataset holds (at most {MAX_STEP_VALUES})"
+        )
+    return shape
+
+
+def _camera_shape(key: str, feature: dict[str, Any], where: str) -> tuple[int, int, int]:
     info = feature.get("info") or {}
-    if "video.height" in info and "video.width" in info:
-        return int(info["video.height"]), int(info["video.width"]), 3
-    shape = [int(s) for s in feature.get("shape", [])]
     names = [str(n).lower() for n in (feature.get("names") or [])]
-    if len(shape) == 3 and (names[:1] in (["channel"], ["channels"], ["c"]) or shape[0] == 3):
-        return shape[1], shape[2], shape[0]
-    if len(shape) == 3:
-        return shape[0], shape[1], shape[2]
-    raise UserError(f"camera feature has no usable shape: {feature.get('shape')}")
+    if isinstance(info, dict) and "video.height" in info and "video.width" in info:
+        hwc: tuple[Any, ...] = (info["video.height"], info["video.width"], 3)
+    else:
+        shape = _shape(key, feature, where)
+        if len(shape) != 3:
+            raise UserError(f"{where}: camera feature {key} has no usable shape: {list(shape)}")
+        chw = names[:1] in (["channel"], ["channels"], ["c"]) or shape[0] == 3
+        hwc = (shape[1], shape[2], shape[0]) if chw else shape
+    h, w, c = hwc
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in hwc) or not (
+        0 < h <= MAX_FRAME_SIDE and 0 < w <= MAX_FRAME_SIDE and c in (1, 3, 4)
+    ):
+        raise UserError(
+            f"{where}: camera feature {key} declares frames of {h}x{w}x{c}, not a frame "
+            f"size (height and width 1..{MAX_FRAME_SIDE}, 1, 3 or 4 channels)"
+        )
+    return h, w, c
+
+
+def _fps(info: dict[str, Any], where: str) -> float:
+    value = info.get("fps")
+    fps = value if isinstance(value, int | float) and not isinstance(value, bool) else math.nan
+    if not math.isfinite(fps) or fps <= 0:
+        raise UserError(f"{where}: 'fps' is {value!r}, not a positive number of frames per second")
+    return float(fps)
 
 
 def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout:
@@ -178,13 +221,18 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
     features: dict[str, dict[str, Any]] = info.get("features") or {}
     if not features:
         raise UserError(f"{where}: no 'features'")
-    fps = float(info.get("fps") or 0)
-    if fps <= 0:
-        raise UserError(f"{where}: missing or invalid 'fps'")
+    if not isinstance(features, dict) or not all(isinstance(f, dict) for f in features.values()):
+        raise UserError(f"{where}: 'features' is not an object of feature objects")
+    fps = _fps(info, where)
     action = next((k for k in options.action_keys if k in features), None)
     if action is None:
         raise UserError(
             f"{where}: missing required key: none of {', '.join(options.action_keys)} in features"
+        )
+    if str(features[action].get("dtype", "")) not in NUMERIC:
+        raise UserError(
+            f"{where}: the action feature {action} has dtype "
+            f"{features[action].get('dtype')!r}, not a number type"
         )
 
     def numeric_key(name: str) -> str | None:
@@ -223,14 +271,14 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
         dtype = str(feat.get("dtype", ""))
         if dtype in ("video", "image"):
             name = key.removeprefix("observation.images.").removeprefix("observation.")
-            cameras[name] = (key, _camera_shape(feat), dtype)
+            cameras[name] = (key, _camera_shape(key, feat, where), dtype)
         elif key.startswith("observation.") and dtype in NUMERIC and (key != ee or ee_is_state):
             low_dim.append(key)
     if ee_is_state and not ee.startswith("observation."):
         low_dim.append(ee)  # a top-level state is still a state
     options.missing_cameras(sorted(cameras), where)
     cameras = {n: c for n, c in cameras.items() if options.wants_camera(n)}
-    shapes = {k: tuple(int(d) for d in f.get("shape", [])) for k, f in features.items()}
+    shapes = {k: _shape(k, f, where) for k, f in features.items() if str(f.get("dtype")) in NUMERIC}
     reward = next((k for k in REWARD_KEYS if k in features), None)
     done = next((k for k in DONE_KEYS if k in features), None)
     return _Layout(
@@ -246,6 +294,7 @@ def _layout(root: Path, info: dict[str, Any], options: ReaderOptions) -> _Layout
         reward,
         done,
         _names(features[action]),
+        _path_templates(root, info, version, options),
     )
 
 
@@ -255,18 +304,58 @@ def _first_task(tasks: Any) -> str:
     return "" if tasks is None else str(tasks)
 
 
+def _path_templates(
+    root: Path, info: dict[str, Any], version: str, options: ReaderOptions
+) -> tuple[Template, Template]:
+    """The data and video templates: a reader option, else info.json's, else the
+    version's default; each checked for unknown fields before any path is built."""
+    v3 = version.startswith("v3")
+    fields = V3_FIELDS if v3 else V2_FIELDS
+    where = str(root / "meta" / "info.json")
+    out = []
+    for name, option, default in (
+        ("data_path", options.data_path_template, V3_DATA if v3 else V2_DATA),
+        ("video_path", options.video_path_template, V3_VIDEO if v3 else V2_VIDEO),
+    ):
+        own = where if option is None else f"{name}_template (reader option)"
+        text = option if option is not None else (info.get(name) or default)
+        extra = {"video_key"} if name == "video_path" else set()
+        out.append(Template(name, text, own, root, fields | extra))
+    return out[0], out[1]
+
+
+def _as_int(value: Any, what: str) -> int:
+    """An integer from metadata (an integral float too: pandas writes some as floats)."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise UserError(f"{what} is {value!r}, not an integer")
+    return value
+
+
+def _int_field(entry: dict[str, Any], key: str, where: str, default: int | None = None) -> int:
+    return _as_int(entry.get(key, default), f"{where}: {key}")
+
+
 def _index_v2(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeRecord]:
-    episodes = _read_jsonl(root / "meta" / "episodes.jsonl")
-    chunks = int(info.get("chunks_size") or 1000)
-    data_tpl = info.get("data_path") or V2_DATA
-    video_tpl = info.get("video_path") or V2_VIDEO
+    path = root / "meta" / "episodes.jsonl"
+    episodes = _read_jsonl(path)
+    chunks = info.get("chunks_size") or 1000
+    if not isinstance(chunks, int) or isinstance(chunks, bool) or chunks <= 0:
+        raise UserError(f"{root / 'meta' / 'info.json'}: chunks_size {chunks!r} is not > 0")
+    data_tpl, video_tpl = layout.templates
+    for n, ep in enumerate(episodes, 1):
+        if not isinstance(ep, dict):
+            raise UserError(f"{path}: line {n} is not an object")
+        _int_field(ep, "episode_index", f"{path}: line {n}")
+        _int_field(ep, "length", f"{path}: line {n}", -1)
     records = []
     for ep in sorted(episodes, key=lambda e: int(e["episode_index"])):
         idx = int(ep["episode_index"])
         fmt = {"episode_chunk": idx // chunks, "episode_index": idx}
         instruction = _first_task(ep.get("tasks"))
         videos = tuple(
-            _video_ref(name, root / video_tpl.format(video_key=key, **fmt), 0.0)
+            _video_ref(name, video_tpl.fill(video_key=key, **fmt), 0.0)
             for name, (key, _, dtype) in layout.cameras.items()
             if dtype == "video"
         )
@@ -275,7 +364,7 @@ def _index_v2(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
                 episode=idx,
                 length=int(ep.get("length", -1)),
                 instruction=instruction,
-                data_file=str(root / data_tpl.format(**fmt)),
+                data_file=str(data_tpl.fill(**fmt)),
                 row_range=None,
                 videos=videos,
                 images=tuple((n, k) for n, (k, _, d) in layout.cameras.items() if d == "image"),
@@ -292,8 +381,7 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
     files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
     if not files:
         raise UserError(f"{root / 'meta' / 'episodes'}: no episode metadata parquet files")
-    data_tpl = info.get("data_path") or V3_DATA
-    video_tpl = info.get("video_path") or V3_VIDEO
+    data_tpl, video_tpl = layout.templates
     rows: list[dict[str, Any]] = []
     for f in files:  # an empty, truncated or garbage file is one line naming it
         wanted = [c for c in _schema_names(f) if not c.startswith("stats/")]
@@ -305,28 +393,37 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
     for ep in sorted(rows, key=lambda e: int(e["episode_index"])):
         idx = int(ep["episode_index"])
         where = f"{root}: episode {idx}"
-        try:
-            data_file = root / data_tpl.format(
-                chunk_index=int(ep["data/chunk_index"]), file_index=int(ep["data/file_index"])
-            )
-            row_range = (int(ep["dataset_from_index"]), int(ep["dataset_to_index"]))
-        except KeyError as err:
-            raise UserError(f"{where}: episode metadata lacks {err}") from None
-        length = int(ep.get("length", row_range[1] - row_range[0]))
+        for key in ("data/chunk_index", "data/file_index", "dataset_from_index"):
+            if key not in ep:
+                raise UserError(f"{where}: episode metadata lacks {key!r}")
+        data_file = data_tpl.fill(
+            chunk_index=_int_field(ep, "data/chunk_index", where),
+            file_index=_int_field(ep, "data/file_index", where),
+        )
+        row_range = (
+            _int_field(ep, "dataset_from_index", where),
+            _int_field(ep, "dataset_to_index", where),
+        )
+        length = _int_field(ep, "length", where, row_range[1] - row_range[0])
         videos = []
         for name, (key, _, dtype) in layout.cameras.items():
             if dtype != "video":
                 continue
             try:
-                path = root / video_tpl.format(
-                    video_key=key,
-                    chunk_index=int(ep[f"videos/{key}/chunk_index"]),
-                    file_index=int(ep[f"videos/{key}/file_index"]),
-                )
+                chunk, file = ep[f"videos/{key}/chunk_index"], ep[f"videos/{key}/file_index"]
                 from_ts = float(ep[f"videos/{key}/from_timestamp"])
                 to_ts = float(ep[f"videos/{key}/to_timestamp"])
             except KeyError as err:
                 raise UserError(f"{where}: episode metadata lacks {err}") from None
+            except (TypeError, ValueError) as err:
+                raise UserError(
+                    f"{where}: video {key}: a timestamp is not a number: {err}"
+                ) from None
+            path = video_tpl.fill(
+                video_key=key,
+                chunk_index=_as_int(chunk, f"{where}: videos/{key}/chunk_index"),
+                file_index=_as_int(file, f"{where}: videos/{key}/file_index"),
+            )
             n_frames = round((to_ts - from_ts) * layout.fps)
             if abs(n_frames - length) == 1:
                 # Published v3 datasets are often one frame off at an episode's end; the
@@ -386,20 +483,56 @@ def load_task_names(root: Path) -> dict[int, str]:
     )
 
 
-def _column(table: pa.Table, name: str) -> np.ndarray:
-    """A list or scalar column as a 2-D array [rows, dims], in its stored dtype."""
+def _is_list(typ: pa.DataType) -> bool:
+    return pa.types.is_list(typ) or pa.types.is_fixed_size_list(typ) or pa.types.is_large_list(typ)
+
+
+def _column(table: pa.Table, name: str, file: str) -> np.ndarray:
+    """A list (nested lists too) or scalar column as a 2-D array [rows, values], in its
+    stored dtype; rows of unequal lengths, empty cells or values that are not numbers
+    are one line naming the file and the column."""
     col = table.column(name).combine_chunks()
     n = len(col)
-    if (
-        pa.types.is_list(col.type)
-        or pa.types.is_fixed_size_list(col.type)
-        or (pa.types.is_large_list(col.type))
-    ):
-        flat = col.flatten().to_numpy(zero_copy_only=False)
-        if n and flat.size % n:
-            raise UserError(f"column {name} has ragged rows")
-        return flat.reshape(n, -1)
-    return col.to_numpy(zero_copy_only=False).reshape(n, 1)
+    per_row = 1
+    while _is_list(col.type):
+        if col.null_count:
+            raise UserError(f"{file}: column {name} has empty (null) cells")
+        lengths = pc.list_value_length(col).to_numpy(zero_copy_only=False)
+        if lengths.size and (lengths != lengths[0]).any():
+            row = int(np.argmax(lengths != lengths[0]))
+            raise UserError(
+                f"{file}: column {name} has ragged rows (row 0 holds {lengths[0]} values, "
+                f"row {row} {lengths[row]})"
+            )
+        per_row *= int(lengths[0]) if lengths.size else 0
+        col = col.flatten()
+    typ = col.type
+    if not (pa.types.is_integer(typ) or pa.types.is_floating(typ) or pa.types.is_boolean(typ)):
+        raise UserError(f"{file}: column {name} holds {typ} values, not numbers")
+    if col.null_count:
+        raise UserError(f"{file}: column {name} has empty (null) cells")
+    return col.to_numpy(zero_copy_only=False).reshape(n, per_row)
+
+
+def _same_episode(table: pa.Table, rec: _LeRecord) -> None:
+    """Refuse rows whose own episode_index is not the episode's: a row range (v3.0) or a
+    file (v2.x) shifted onto another episode would otherwise be read as this one."""
+    if "episode_index" not in table.column_names or not table.num_rows:
+        return
+    found = np.unique(table.column("episode_index").to_numpy())
+    if found.size == 1 and int(found[0]) == rec.episode:
+        return
+    what = (
+        f"its rows {rec.row_range[0]}..{rec.row_range[1] - 1} in meta/episodes "
+        "(dataset_from_index, dataset_to_index)"
+        if rec.row_range is not None
+        else "its data file"
+    )
+    raise UserError(
+        f"{rec.data_file}: episode {rec.episode}: {what} hold rows of episode(s) "
+        f"{format_ranges(found.tolist())} by their episode_index column; the episode "
+        "metadata and the data disagree"
+    )
 
 
 def _drop(table: pa.Table) -> None:
@@ -458,7 +591,10 @@ class _LeRobotSource:
             index = table.column("index").to_numpy()
             mask = (index >= rec.row_range[0]) & (index < rec.row_range[1])
             table = table.filter(pa.array(mask))
-        elif rec.row_range is not None or "episode_index" in table.column_names:
+            _same_episode(table, rec)
+        elif rec.row_range is None and "episode_index" in table.column_names:
+            _same_episode(table, rec)  # v2.x: the file is this episode's alone
+        elif rec.row_range is not None:
             ep = table.column("episode_index").to_numpy()
             table = table.filter(pa.array(ep == rec.episode))
         return table
@@ -541,7 +677,13 @@ class _LeRobotSource:
         key = f"episode_{rec.episode:06d}"
 
         def numeric(name: str) -> np.ndarray:
-            arr = _column(table, name)
+            arr = _column(table, name, rec.data_file)
+            declared = math.prod(self.layout.shapes.get(name, ()))
+            if arr.shape[1] != declared and name in self.layout.shapes:
+                raise UserError(
+                    f"{rec.data_file}: column {name} holds {arr.shape[1]} values per row, "
+                    f"meta/info.json declares shape {list(self.layout.shapes[name])}"
+                )
             check_finite(arr, file=rec.data_file, episode=key, key=name)
             return arr.astype(np.float32)
 
@@ -552,7 +694,7 @@ class _LeRobotSource:
         low_dim = {_low_dim_name(k): numeric(k) for k in self.layout.low_dim}
         rewards = numeric(self.layout.reward).reshape(-1) if self.layout.reward else None
         dones = (
-            (_column(table, self.layout.done).reshape(-1) != 0).astype(np.uint8)
+            (_column(table, self.layout.done, rec.data_file).reshape(-1) != 0).astype(np.uint8)
             if self.layout.done
             else None
         )
@@ -622,14 +764,6 @@ def _task_index_of(rec: _LeRecord, tasks: dict[int, str]) -> str:
     ep = table.column("episode_index").to_numpy()
     idx = table.column("task_index").to_numpy()[ep == rec.episode]
     return tasks.get(int(idx[0]), "") if idx.size else ""
-
-
-def _templates(root: Path, info: dict[str, Any], version: str) -> dict[str, str]:
-    v3 = version.startswith("v3")
-    return {
-        "data": str(info.get("data_path") or (V3_DATA if v3 else V2_DATA)),
-        "video": str(info.get("video_path") or (V3_VIDEO if v3 else V2_VIDEO)),
-    }
 
 
 def _select(
@@ -728,7 +862,10 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
             # absent files of the episodes read, and of those --skip-missing left out
             "missing_files": {} if options.skip_missing else missing,
             "skipped": missing if options.skip_missing else {},
-            "path_templates": _templates(root, info, layout.version),
+            "path_templates": {
+                "data": layout.templates[0].text,
+                "video": layout.templates[1].text,
+            },
             "instruction_source": [instruction_source],
         },
     )

@@ -60,6 +60,9 @@ class ReaderOptions:
     camera_map: (run name, dataset name) pairs: the dataset's camera `dataset name` is
         called `run name` in the episodes read (`open_dataset` renames them; `cameras`
         still names the dataset's cameras). A source camera the data lacks is an error.
+    data_path_template / video_path_template: LeRobot only: replace info.json's
+        `data_path` / `video_path` (same fields, e.g. `{episode_chunk:03d}`), for a dataset
+        whose template does not match where its files lie. None keeps info.json's.
     An empty `cameras` tuple loads no camera at all (low-dimensional data only).
     `split` also selects a robomimic HDF5 file's filter key (`mask/<split>`), as
     robomimic's `filter_key` does.
@@ -79,6 +82,8 @@ class ReaderOptions:
     exclude_tasks: tuple[str, ...] | None = None
     # pairs, not a dict: the options stay hashable and their JSON (a stage key) ordered
     camera_map: tuple[tuple[str, str], ...] = ()
+    data_path_template: str | None = None
+    video_path_template: str | None = None
 
     def __post_init__(self) -> None:
         if self.image_orientation not in ORIENTATIONS:
@@ -211,6 +216,8 @@ class ReaderOptions:
         skip_missing: bool = False,
         no_cameras: bool = False,
         exclude_tasks: Sequence[str] | None = None,
+        data_path_template: str | None = None,
+        video_path_template: str | None = None,
     ) -> ReaderOptions:
         """Options from CLI flags or a config's `[data]` table: an empty or missing value
         keeps the default. `episodes` may be a string of indices and ranges ("0-9,12");
@@ -219,6 +226,8 @@ class ReaderOptions:
             "image_orientation": image_orientation or "as-stored",
             "split": split or None,
             "skip_missing": bool(skip_missing),
+            "data_path_template": data_path_template or None,
+            "video_path_template": video_path_template or None,
         }
         if no_cameras and cameras:
             raise UserError("--no-cameras and --camera exclude each other")

@@ -168,7 +168,9 @@ class DataEntry:
     skip_missing: leave out episodes whose files are absent; cameras: the cameras to load
     ([]: none, low-dimensional data only; unset: [data].cameras, else all), by the run's
     names or the dataset's; camera_map: { run name = "dataset's name" }, the name
-    retrieval ([features.*].cameras) and the policy ([policy.model].cameras) use.
+    retrieval ([features.*].cameras) and the policy ([policy.model].cameras) use;
+    data_path_template / video_path_template: LeRobot: replace meta/info.json's
+    data_path / video_path for a dataset whose template misses its files.
     """
 
     path: Annotated[str, Field(min_length=1)]
@@ -178,6 +180,8 @@ class DataEntry:
     skip_missing: bool = False
     cameras: tuple[str, ...] | None = None
     camera_map: dict[str, Annotated[str, Field(min_length=1)]] = field(default_factory=dict)
+    data_path_template: str = ""
+    video_path_template: str = ""
 
     def __post_init__(self) -> None:
         from collage.data.options import parse_ranges
