@@ -559,3 +559,93 @@ def test_bad_data_columns_name_the_file_and_the_column(
     assert line.startswith(f"{path}: ") or str(path) in line, line
     assert re.search(said, line), line
     assert not (tmp_path / "o.hdf5").exists()
+
+
+# ------------------------------------------------------------------ absent files
+
+
+def test_v30_absent_files_are_counted_once_per_file(
+    v30: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from collage.cli import main
+
+    root = tmp_path / "ds"
+    shutil.copytree(v30, root)
+    video = root / "videos/observation.images.top/chunk-000/file-000.mp4"
+    video.unlink()  # every episode's frames
+    assert main(["info", str(root), "--json"]) == 0
+    text = json.loads(capsys.readouterr().out)["missing_files"]
+    assert text.startswith("1 file(s) absent for 3 episode(s): videos/"), text
+    (root / "data/chunk-000/file-000.parquet").unlink()
+    assert main(["info", str(root), "--json"]) == 0
+    text = json.loads(capsys.readouterr().out)["missing_files"]
+    assert text.startswith(
+        "2 file(s) absent for 3 episode(s): data/chunk-000/file-000.parquet, "
+        "videos/observation.images.top/chunk-000/file-000.mp4;"
+    ), text
+
+
+def test_advice_for_absent_files_matches_what_is_absent(
+    v21: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(v21, root)
+    dst = str(tmp_path / "o.hdf5")
+    video = root / "videos/chunk-000/observation.images.top/episode_000001.mp4"
+    video.rename(tmp_path / "kept.mp4")
+    line = cli_error(["convert", str(root), dst, "--to", "robomimic"], capsys)
+    assert (
+        "--no-cameras or --camera reads without the cameras whose videos are absent (top)" in line
+    )
+    (tmp_path / "kept.mp4").rename(video)
+    (root / "data/chunk-000/episode_000001.parquet").unlink()  # --no-cameras fails alike
+    line = cli_error(["convert", str(root), dst, "--to", "robomimic"], capsys)
+    assert "--skip-missing leaves those episodes out" in line
+    assert "--no-cameras" not in line and "--camera" not in line, line
+    assert "1 data file(s) are absent, and no camera choice reads those" in line
+    for path in (root / "data/chunk-000").iterdir():
+        path.unlink()
+    with pytest.raises(UserError, match="leaves no episode") as err:
+        open_dataset(root, skip_missing=True)
+    assert "--no-cameras" not in str(err.value) and "3 data file(s) absent" in str(err.value)
+
+
+GR00T_DATA = "data/chunk-{episode_index:03d}/episode_{episode_index:06d}.parquet"
+
+
+def test_a_wrong_template_says_where_the_files_lie_and_can_be_replaced(
+    v21: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from collage.cli import main
+    from collage.experiment.config import DataEntry
+
+    root = tmp_path / "gr00t"
+    shutil.copytree(v21, root)
+    edit_info(root, {"data_path": GR00T_DATA})  # episode 1 at chunk-001: every file is in 000
+    assert main(["info", str(root)]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("MISSING"))
+    assert "2 file(s) absent for 2 episode(s): data/chunk-001/episode_000001.parquet" in line
+    assert (
+        "files of those names lie elsewhere in the dataset: data/chunk-000/episode_000001.parquet,"
+        " data/chunk-000/episode_000002.parquet (a wrong template? --data-path-template" in line
+    )
+    fixed = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    assert main(["info", str(root), "--json", "--data-path-template", fixed]) == 0
+    assert json.loads(capsys.readouterr().out)["missing_files"] is None
+    # a [data] entry takes the same key
+    entry = DataEntry(path=str(root), data_path_template=fixed)
+    ds = open_dataset(root, **entry.reader_fields())
+    assert not ds.meta["missing_files"] and ds[2].actions.shape == (LENGTHS[2], 4)
+    assert DataEntry(path=str(root)).reader_fields() == {}  # a plain path: its key stays
+    # a camera's absent videos are not "found" in another camera's folder
+    gone = root / "videos/chunk-000/observation.images.top/episode_000000.mp4"
+    other = root / "videos/chunk-000/observation.images.wrist/episode_000000.mp4"
+    other.parent.mkdir()
+    gone.rename(other)
+    assert open_dataset(root, data_path_template=fixed).meta["missing_hint"] is None

@@ -40,22 +40,20 @@ def convert(src: Path, dst: Path, target: str, overwrite: bool, reader: Any) -> 
     """Convert the dataset at SRC into one robomimic HDF5 file DST.
 
     Absent files stop it before anything is decoded; --skip-missing leaves those episodes
-    out, --no-cameras (or --camera) converts without the missing cameras. robomimic
+    out, --no-cameras (or --camera) converts without cameras whose videos are missing. robomimic
     filter keys (mask/) and the note that ee_pos is a state's first entries are kept.
     """
     from collage.atomic import check_output
     from collage.data import open_dataset, write_robomimic
-    from collage.data.summary import missing_text
+    from collage.data.summary import missing_advice, missing_text
     from collage.errors import UserError
 
     check_output(dst, overwrite=overwrite)
     ds = open_dataset(src, reader)
     absent = missing_text(ds)
     if absent:
-        raise UserError(
-            f"{src}: {absent}; --skip-missing leaves those episodes out, "
-            "--no-cameras or --camera converts without the missing cameras"
-        )
+        advice = missing_advice(ds, skip="--skip-missing", cameras="--no-cameras or --camera")
+        raise UserError(f"{src}: {absent}; {advice}")
     out = write_robomimic(
         dst,
         ds,

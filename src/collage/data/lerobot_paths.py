@@ -11,6 +11,7 @@ Face hub cache, whose snapshot folders hold symlinks into the repository's `blob
 from __future__ import annotations
 
 import os
+import re
 import string
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -92,24 +93,38 @@ class Template:
         return full
 
 
+def _shape_of(rel: Path) -> tuple[str, ...]:
+    """A relative path with its numbers blanked: `data/chunk-001/episode_000001.parquet`
+    and `data/chunk-000/episode_000001.parquet` match, another camera's folder does not."""
+    return (*(re.sub(r"\d+", "#", part) for part in rel.parent.parts), rel.name)
+
+
 def found_elsewhere(root: Path, missing: Iterable[str], *, limit: int = 3) -> str | None:
-    """Where files with the names of the `missing` ones lie under `root`, as one clause
-    ("found as data/chunk-000/episode_000001.parquet, ..."), else None: a wrong template
-    misses files that exist."""
-    wanted = {Path(m).name: m for m in missing}
+    """Where files like the `missing` ones lie under `root` (the same name, in folders
+    that differ only in their numbers, such as the chunk), as one clause, else None: a
+    wrong template misses files that exist."""
+    wanted = set()
+    for m in missing:
+        try:
+            wanted.add(_shape_of(Path(m).relative_to(root)))
+        except ValueError:
+            continue
     if not wanted:
         return None
+    names = {w[-1] for w in wanted}
     found: list[str] = []
     total = 0
     for folder, dirs, files in os.walk(root):
         dirs[:] = sorted(d for d in dirs if d not in SKIPPED_DIRS)
         for name in sorted(files):
-            path = Path(folder) / name
-            if name in wanted and str(path) != wanted[name]:
+            if name not in names:
+                continue
+            rel = (Path(folder) / name).relative_to(root)
+            if _shape_of(rel) in wanted:
                 total += 1
                 if len(found) < limit:
-                    found.append(path.relative_to(root).as_posix())
+                    found.append(rel.as_posix())
     if not found:
         return None
     more = f" and {total - len(found)} more" if total > len(found) else ""
-    return f"files with those names lie elsewhere in the dataset: {', '.join(found)}{more}"
+    return f"files of those names lie elsewhere in the dataset: {', '.join(found)}{more}"

@@ -39,7 +39,7 @@ from collage.data.lazy import (
     normalize_index,
     warn_once,
 )
-from collage.data.lerobot_paths import Template
+from collage.data.lerobot_paths import Template, found_elsewhere
 from collage.data.options import ReaderOptions, format_ranges, orient
 from collage.data.video import decode_frames
 from collage.errors import UserError
@@ -768,10 +768,10 @@ def _task_index_of(rec: _LeRecord, tasks: dict[int, str]) -> str:
 
 def _select(
     root: Path, records: list[_LeRecord], options: ReaderOptions, tasks: dict[int, str]
-) -> tuple[list[_LeRecord], dict[str, list[str]]]:
+) -> tuple[list[_LeRecord], dict[str, list[str]], list[str]]:
     """Apply the episode and task selection, then find absent files (before any decoding); with
-    skip_missing, leave those episodes out. Returns the records and the absent files of
-    each episode still listed (skipped ones, with skip_missing)."""
+    skip_missing, leave those episodes out. Returns the records, the absent files of
+    each episode still listed (skipped ones, with skip_missing) and the absent data files."""
     if options.selects:
         by_task = options.tasks is not None or options.exclude_tasks is not None
         names = [(r.instruction or (_task_index_of(r, tasks) if by_task else ""),) for r in records]
@@ -779,15 +779,22 @@ def _select(
         records = [records[i] for i in keep]
     present: dict[str, bool] = {}
     missing = {f"episode_{r.episode:06d}": m for r in records if (m := _missing_files(r, present))}
+    absent_data = sorted(f for f, ok in present.items() if not ok)
     if options.skip_missing and missing:
         kept = [r for r in records if f"episode_{r.episode:06d}" not in missing]
         if not kept:
             cams = sorted({v.camera for r in records for v in r.videos if v.missing})
+            what = [
+                f"cameras with absent videos: {', '.join(cams)} (--camera or --no-cameras "
+                "reads without them)"
+            ] * bool(cams)
+            if absent_data:  # no camera choice reads these: they hold the actions
+                what.append(f"{len(absent_data)} data file(s) absent")
+            hint = _missing_hint(root, missing)
             raise UserError(
                 f"{root}: --skip-missing leaves no episode (files are absent for "
-                f"all {len(records)}; cameras with absent files: "
-                f"{', '.join(cams) or 'none'}: --camera or --no-cameras reads "
-                "without them)"
+                f"all {len(records)}; {'; '.join(what)}"
+                f"{f'; {hint}' if hint else ''})"
             )
         warn_once(
             f"{root}:skipped",
@@ -798,7 +805,15 @@ def _select(
             ),
         )
         records = kept
-    return records, missing
+    return records, missing, absent_data
+
+
+def _missing_hint(root: Path, missing: dict[str, list[str]]) -> str | None:
+    """Where files of the absent files' names lie, when they do: the template is wrong."""
+    hint = found_elsewhere(root, dict.fromkeys(f for m in missing.values() for f in m))
+    if hint is None:
+        return None
+    return f"{hint} (a wrong template? --data-path-template / --video-path-template replace it)"
 
 
 def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
@@ -816,7 +831,7 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
             raise UserError(f"{root}: episode {rec.episode} is empty (0 steps)")
     log.info("%s: LeRobot %s, %d episodes", root, layout.version, len(records))
     tasks = load_task_names(root)
-    records, missing = _select(root, records, options, tasks)
+    records, missing, absent_data = _select(root, records, options, tasks)
     if not options.skip_missing:
         for name in sorted({v.camera for r in records for v in r.videos if v.missing}):
             n = sum(any(v.camera == name and v.missing for v in r.videos) for r in records)
@@ -862,6 +877,8 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
             # absent files of the episodes read, and of those --skip-missing left out
             "missing_files": {} if options.skip_missing else missing,
             "skipped": missing if options.skip_missing else {},
+            "missing_data_files": absent_data,  # no camera choice reads around these
+            "missing_hint": _missing_hint(root, missing) if missing else None,
             "path_templates": {
                 "data": layout.templates[0].text,
                 "video": layout.templates[1].text,

@@ -30,12 +30,13 @@ def ee_pos_note(ds: Dataset) -> str | None:
 
 def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> str | None:
     """The absent files a reader found (`Dataset.meta[key]`: episode -> paths) as one
-    line: a few paths, a count for the rest, the path templates used and, when a
-    template's top folder does not exist, the folders that do. None when none."""
+    line: a few paths, a count for the rest (each file once: v3.0 episodes share files),
+    the path templates used and, when a template's top folder does not exist, the folders
+    that do, or where files of those names lie (`meta["missing_hint"]`). None when none."""
     missing: dict[str, list[str]] = ds.meta.get(key) or {}
     if not missing:
         return None
-    files = [f for paths in missing.values() for f in paths]
+    files = list(dict.fromkeys(f for paths in missing.values() for f in paths))
     root = Path(ds.path)
     shown = ", ".join(_rel(f, root) for f in files[:limit])
     more = f" and {len(files) - limit} more" if len(files) > limit else ""
@@ -51,7 +52,23 @@ def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> 
                 have = sorted(p.name for p in root.iterdir() if p.is_dir())
                 text += f" (no folder {top}/ under {root}; it has {', '.join(have) or 'none'})"
                 break
+    if hint := ds.meta.get("missing_hint"):
+        text += f"; {hint}"
     return text
+
+
+def missing_advice(ds: Dataset, *, skip: str, cameras: str) -> str:
+    """What reads a dataset with absent files, for what is absent: `skip` (the flag or
+    key leaving episodes out) always, `cameras` (choosing cameras) only when videos are
+    absent; absent data files hold the actions, so no camera choice reads them."""
+    advice = f"{skip} leaves those episodes out"
+    if cams := ds.meta.get("missing_cameras"):
+        advice += (
+            f", {cameras} reads without the cameras whose videos are absent ({', '.join(cams)})"
+        )
+    if data := ds.meta.get("missing_data_files"):
+        advice += f"; {len(data)} data file(s) are absent, and no camera choice reads those"
+    return advice
 
 
 def _rel(path: str, root: Path) -> str:

@@ -15,7 +15,7 @@ from collage.atomic import check_dir_location
 from collage.data.checks import actions_digest
 from collage.data.episode import Dataset, Episode
 from collage.data.options import format_ranges
-from collage.data.summary import ee_pos_note, missing_text
+from collage.data.summary import ee_pos_note, missing_advice, missing_text
 from collage.errors import UserError
 from collage.experiment.context import LiberoTarget, RunContext, RunPart, Source
 from collage.experiment.methods import FUSE
@@ -294,12 +294,12 @@ class DataChecks(RunPart):
         model = self.cfg.policy.model
         for src in (*self.ctx.prior, *self.ctx.targets):  # a stage would fail on them
             if absent := missing_text(self._opened[src.where]):
-                raise UserError(
-                    f"{self.cfg.path}: {src.where}: {src.path}: {absent}; list "
-                    "the cameras to read in [data].cameras (or the entry's "
-                    "cameras), or leave those episodes out (skip_missing = true "
-                    "on the entry)"
+                advice = missing_advice(
+                    self._opened[src.where],
+                    skip="skip_missing = true on the entry",
+                    cameras="[data].cameras (or the entry's cameras)",
                 )
+                raise UserError(f"{self.cfg.path}: {src.where}: {src.path}: {absent}; {advice}")
         strict = any(not m.mix.target_only for m in self.methods) or "br" in self.modalities()
         for t in self.ctx.targets:
             tds = self._opened[t.where]
