@@ -245,3 +245,54 @@ def test_a_huge_record_length_with_a_valid_crc_is_refused_before_reading(
     assert main(["info", str(root)]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+def make_split_rlds(root: Path, splits: dict[str, int], declared: list[str]) -> Path:
+    """An RLDS folder with `splits[name]` episodes in one shard per split."""
+    make_rlds(root, [])
+    next(root.glob("*.tfrecord*")).unlink()
+    info = {"name": "droid_like", "splits": [{"name": n, "shardLengths": ["1"]} for n in declared]}
+    (root / "dataset_info.json").write_text(json.dumps(info))
+    for split, n in splits.items():
+        with open(root / f"droid_like-{split}.tfrecord-00000-of-00001", "wb") as f:
+            for i in range(n):
+                write_record(f, droid_episode(i, 3 + i))
+    return root
+
+
+def test_rlds_splits_are_listed_and_one_is_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    import logging
+
+    from collage.cli import main
+
+    root = make_split_rlds(tmp_path / "tv", {"train": 3, "val": 2}, ["train", "val", "test"])
+    with caplog.at_level(logging.WARNING):
+        ds = open_dataset(root)
+    assert len(ds) == 3 and ds.meta["split"] == "train"  # not 5: val is not mixed in
+    assert "reading split 'train'; the folder also holds val: --split NAME" in caplog.text
+    assert "declares split(s) test, but no shard file holds them" in caplog.text
+    assert len(open_dataset(root, split="val")) == 2
+    assert main(["info", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "splits (--split): train (1 shards, read), val (1 shards); declared but absent: test" in out
+    )
+    assert main(["info", str(root), "--json", "--split", "val"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["episodes"] == 2
+    assert got["splits"] == {"read": "val", "shards": {"train": 1, "val": 1}, "absent": ["test"]}
+    for split, said in (
+        ("test", "split 'test': declared in dataset_info.json but no shard file holds it"),
+        ("nope", "split 'nope': no shard of that name (splits here: train (1 shard(s)), val"),
+    ):
+        assert main(["info", str(root), "--split", split]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and said in err, err
+    no_train = make_split_rlds(tmp_path / "nt", {"a": 1, "b": 1}, [])
+    with pytest.raises(UserError, match=r"several splits and none is 'train' .*pick one with"):
+        open_dataset(no_train)
+    assert len(open_dataset(no_train, split="b")) == 1
+    one = make_split_rlds(tmp_path / "one", {"val": 2}, [])  # the only split: read, no note
+    assert len(open_dataset(one)) == 2

@@ -26,6 +26,7 @@ from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Pro
 from collage.data.fingerprint import StoredBytes
 from collage.data.lazy import EpisodeInfo, LazyEpisodes, ee_pos_meta, normalize_index, warn_once
 from collage.data.options import ReaderOptions, orient
+from collage.data.rlds_splits import choose, find_splits
 from collage.data.tfexample import BYTES, FeatureSpans, WireError, decode_numeric, parse_example
 from collage.data.tfrecord import iter_records
 from collage.errors import UserError
@@ -88,11 +89,6 @@ def load_feature_spec(path: Path) -> dict[str, FeatureSpec]:
     if not out:
         raise UserError(f"{path}: feature spec lists no features")
     return out
-
-
-def shard_split(name: str) -> str:
-    """`bridge_dataset-train.tfrecord-00000-of-00001` -> `train`."""
-    return name.split(".tfrecord", 1)[0].rsplit("-", 1)[-1]
 
 
 @dataclass(frozen=True)
@@ -420,15 +416,17 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         except json.JSONDecodeError:
             log.warning("%s: not valid JSON; ignored", info_path)
     shards = rlds_shards(path)
-    if options.split is not None:
-        splits = sorted({shard_split(s.name) for s in shards})
-        shards = [s for s in shards if shard_split(s.name) == options.split]
-        if not shards:
-            raise UserError(
-                f"{path}: no shards for split {options.split!r} (have: {', '.join(splits)})"
-            )
     if not shards:
         raise UserError(f"{path}: no *.tfrecord* shards")
+    splits = find_splits(path, shards)
+    split = choose(path, splits, options.split)
+    shards = splits.shards[split]
+    if splits.absent:
+        warn_once(
+            f"{path}:absent-splits",
+            f"{path}: dataset_info.json declares split(s) {', '.join(splits.absent)}, "
+            "but no shard file holds them",
+        )
     records: list[_EpisodeRecord] = []
     total = sum(s.stat().st_size for s in shards)
     with progress_bar(
@@ -461,6 +459,9 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
             "name": name,
             "embodiment": name,
             "shards": [str(s) for s in shards],
+            "split": split,  # the one read; "splits": shards per split in the folder
+            "splits": splits.counts(),
+            "absent_splits": splits.absent,  # declared in dataset_info.json, no shard
             "index": episodes,
             "action_key": plan.action,
             "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),

@@ -104,6 +104,9 @@ class DatasetSummary:
     fps_source: str = ""
     instruction_source: list[str] = field(default_factory=list)
     masks: dict[str, int] = field(default_factory=dict)  # robomimic filter key -> demos
+    splits: dict[str, int] = field(default_factory=dict)  # RLDS split -> shards
+    split: str | None = None  # the RLDS split read
+    absent_splits: list[str] = field(default_factory=list)  # declared, no shard
     missing: str | None = None  # `missing_text` of the files absent
     skipped: str | None = None  # ... of the episodes --skip-missing left out
 
@@ -121,6 +124,7 @@ class DatasetSummary:
             "instruction_source": self.instruction_source,
             "extras": dict(sorted(self.extras.items())),
             "masks": self.masks,
+            "splits": {"read": self.split, "shards": self.splits, "absent": self.absent_splits},
             "missing_files": self.missing,
             "skipped": self.skipped,
             "tasks": dict(sorted(self.tasks.items(), key=lambda kv: (-kv[1], kv[0]))),
@@ -173,6 +177,19 @@ class DatasetSummary:
             lines.append(
                 "filter keys (mask/, --split): "
                 + ", ".join(f"{k} ({n} demos)" for k, n in self.masks.items())
+            )
+        if self.splits:
+            lines.append(
+                "splits (--split): "
+                + ", ".join(
+                    f"{k or '(unnamed)'} ({n} shards{', read' if k == self.split else ''})"
+                    for k, n in self.splits.items()
+                )
+                + (
+                    f"; declared but absent: {', '.join(self.absent_splits)}"
+                    if self.absent_splits
+                    else ""
+                )
             )
         if self.missing:
             lines.append(f"MISSING: {self.missing}")
@@ -246,6 +263,9 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
     s.fps_source = str(ds.meta.get("fps_source") or "")
     s.instruction_source = list(ds.meta.get("instruction_source") or [])
     s.masks = {k: len(v) for k, v in sorted((ds.meta.get("masks") or {}).items())}
+    s.splits = dict(ds.meta.get("splits") or {})
+    s.split = ds.meta.get("split")
+    s.absent_splits = list(ds.meta.get("absent_splits") or [])
     s.missing = missing_text(ds)
     s.skipped = missing_text(ds, key="skipped", limit=10)
     s.episodes = len(lengths)
