@@ -296,3 +296,23 @@ def test_rlds_splits_are_listed_and_one_is_read(
     assert len(open_dataset(no_train, split="b")) == 1
     one = make_split_rlds(tmp_path / "one", {"val": 2}, [])  # the only split: read, no note
     assert len(open_dataset(one)) == 2
+
+
+@pytest.mark.parametrize(
+    ("feature", "spec", "said"),
+    [
+        ("state", _tensor([44, 100000, 100000, 3]), r"feature steps/observation/state declares"),
+        ("wrist_image_left", _image(100000, 100000), r"declares frames of 100000x100000x3"),
+        ("state", _tensor(["six"]), r"features.json: feature steps/observation/state: its shape"),
+    ],
+)
+def test_a_huge_declared_shape_is_one_line(
+    tmp_path: Path, feature: str, spec: dict, said: str
+) -> None:
+    root = make_rlds(tmp_path / "huge", [droid_episode(0, 3)])
+    full = droid_like_spec()
+    steps = full["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]
+    steps["features"]["observation"]["featuresDict"]["features"][feature] = spec
+    (root / "features.json").write_text(json.dumps(full))
+    with pytest.raises(UserError, match=said):
+        open_dataset(root)

@@ -28,6 +28,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from collage.data import lfs
+from collage.data.bounds import check_frame, check_step_shape
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.fingerprint import StoredBytes
@@ -52,10 +53,6 @@ V3_DATA = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V3_VIDEO = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 V2_FIELDS = frozenset({"episode_chunk", "episode_index"})
 V3_FIELDS = frozenset({"chunk_index", "file_index"})
-# Bounds on what info.json may declare, checked before anything is allocated by them: a
-# typo or a hostile file (shape 44x100000x100000x3) is a line, not gigabytes.
-MAX_STEP_VALUES = 1 << 24  # values per step of one numeric feature
-MAX_FRAME_SIDE = 16384  # pixels, a frame's height or width
 BOOKKEEPING = frozenset({"timestamp", "frame_index", "episode_index", "index", "task_index"})
 REWARD_KEYS = ("next.reward", "reward")
 DONE_KEYS = ("next.done", "done")
@@ -168,11 +165,8 @@ def _shape(key: str, feature: dict[str, Any], where: str) -> tuple[int, ...]:
     ):
         raise UserError(f"{where}: feature {key} has shape {dims!r}, not a list of sizes")
     shape = tuple(dims)
-    if feature.get("dtype") not in ("video", "image") and math.prod(shape) > MAX_STEP_VALUES:
-        raise UserError(
-            f"{where}: feature {key} declares shape {list(shape)} ({math.prod(shape)} values "
-            f"per step), more than a dataset holds (at most {MAX_STEP_VALUES})"
-        )
+    if feature.get("dtype") not in ("video", "image"):
+        check_step_shape(shape, where, key)
     return shape
 
 
@@ -187,15 +181,8 @@ def _camera_shape(key: str, feature: dict[str, Any], where: str) -> tuple[int, i
             raise UserError(f"{where}: camera feature {key} has no usable shape: {list(shape)}")
         chw = names[:1] in (["channel"], ["channels"], ["c"]) or shape[0] == 3
         hwc = (shape[1], shape[2], shape[0]) if chw else shape
-    h, w, c = hwc
-    if not all(isinstance(v, int) and not isinstance(v, bool) for v in hwc) or not (
-        0 < h <= MAX_FRAME_SIDE and 0 < w <= MAX_FRAME_SIDE and c in (1, 3, 4)
-    ):
-        raise UserError(
-            f"{where}: camera feature {key} declares frames of {h}x{w}x{c}, not a frame "
-            f"size (height and width 1..{MAX_FRAME_SIDE}, 1, 3 or 4 channels)"
-        )
-    return h, w, c
+    check_frame(hwc, where, key)
+    return hwc[0], hwc[1], hwc[2]
 
 
 def _fps(info: dict[str, Any], where: str) -> float:

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from collage.data.bounds import check_frame, check_step_shape
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.fingerprint import StoredBytes
@@ -59,10 +60,13 @@ class FeatureSpec:
         return int(math.prod(d for d in self.shape if d > 0)) if self.shape else 1
 
 
-def _leaf(node: dict[str, Any]) -> FeatureSpec:
+def _leaf(node: dict[str, Any], name: str) -> FeatureSpec:
     cls = node.get("pythonClassName", "").rsplit(".", 1)[-1]
     body = node.get("image") or node.get("tensor") or {}
-    dims = tuple(int(d) for d in body.get("shape", {}).get("dimensions", []))
+    try:
+        dims = tuple(int(d) for d in body.get("shape", {}).get("dimensions", []))
+    except (TypeError, ValueError, AttributeError):
+        raise UserError(f"feature {name}: its shape is not a list of sizes") from None
     dtype = "string" if "text" in node else str(body.get("dtype", "string"))
     encoding = str(body.get("encodingFormat") or body.get("encoding") or "none")
     return FeatureSpec(cls, dims, dtype, encoding)
@@ -83,9 +87,14 @@ def load_feature_spec(path: Path) -> dict[str, FeatureSpec]:
         elif "sequence" in node:
             walk(node["sequence"].get("feature", {}), prefix)
         else:
-            out[prefix.rstrip("/")] = _leaf(node)
+            out[prefix.rstrip("/")] = _leaf(node, prefix.rstrip("/"))
 
-    walk(root, "")
+    try:
+        walk(root, "")
+    except UserError as err:
+        raise UserError(f"{path}: {err}") from None
+    except (AttributeError, TypeError) as err:  # a node of the wrong kind
+        raise UserError(f"{path}: not a TFDS feature spec: {err}") from None
     if not out:
         raise UserError(f"{path}: feature spec lists no features")
     return out
@@ -144,6 +153,8 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
             " (end-effector position, or a state starting with xyz; name it with --ee-pos-key "
             f"or --state-key; observation tensors: {', '.join(have) or 'none'})"
         )
+    for key in (action, ee):
+        check_step_shape(tuple(d for d in spec[key].shape if d > 0), where, key)
     if spec[ee].size < 3:
         raise UserError(f"{where}: {ee} has {spec[ee].size} entries, need at least 3 (xyz)")
     cameras, low_dim, all_cameras = [], [], []
@@ -155,12 +166,15 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
             len(s.shape) == 3 and s.shape[-1] == 3
         )
         if is_rgb:
+            if all(d > 0 for d in s.shape):  # -1: a size TFDS leaves open
+                check_frame(s.shape, where, name)
             all_cameras.append(short)
             if options.wants_camera(short):
                 cameras.append(name)
         elif (name != ee or ee_is_state) and (
             s.cls in ("Tensor", "Scalar") and s.dtype not in ("string", "bool")
         ):
+            check_step_shape(tuple(d for d in s.shape if d > 0), where, name)
             low_dim.append(name)
     options.missing_cameras(all_cameras, where)
     instruction = tuple(
