@@ -138,8 +138,9 @@ def reader_options(func: Callable[..., Any]) -> Callable[..., Any]:
             "--split",
             default=None,
             metavar="NAME",
-            help="RLDS/TFDS: read only this split's shards; robomimic HDF5: only "
-            "the demos of this filter key (mask/NAME), as robomimic does.",
+            help="RLDS/TFDS: read only this split's shards (default: the only split, "
+            "else train); robomimic HDF5: only the demos of this filter key "
+            "(mask/NAME), as robomimic does.",
         ),
         click.option(
             "--episodes",

@@ -45,7 +45,8 @@ class ReaderOptions:
     instruction_keys: candidates for the language instruction (RLDS step or
         episode_metadata features).
     cameras: camera names to load (None: all); naming an absent camera is an error.
-    split: RLDS/TFDS only: read shards of this split (e.g. "train"); None reads all.
+    split: RLDS/TFDS: read shards of this split (e.g. "train"); None reads the folder's
+        only split, else "train" with a note naming the others (`collage.data.rlds_splits`).
     verify_checksums: RLDS/TFDS only: check each TFRecord's crc32c while indexing.
     image_orientation: applied to every pixel stream on read. LIBERO stores frames
         upside down; pass "rotate-180" (or "flip-vertical") to see them upright.
