@@ -102,7 +102,7 @@ class _Layout:
     ee_is_state: bool
     low_dim: tuple[str, ...]
     cameras: dict[str, tuple[str, tuple[int, int, int], str]]  # name -> (key, HWC, dtype)
-    shapes: dict[str, tuple[int, ...]]  # feature key -> per-step shape from info.json
+    shapes: dict[str, tuple[int, ...]]  # numeric feature key -> per-step shape (info.json)
     reward: str | None = None
     done: str | None = None
     action_names: tuple[str, ...] | None = None  # info.json's names of the action dimensions
@@ -665,11 +665,11 @@ class _LeRobotSource:
 
         def numeric(name: str) -> np.ndarray:
             arr = _column(table, name, rec.data_file)
-            declared = math.prod(self.layout.shapes.get(name, ()))
-            if arr.shape[1] != declared and name in self.layout.shapes:
+            declared = self.layout.shapes.get(name)
+            if declared is not None and arr.shape[1] != math.prod(declared):
                 raise UserError(
                     f"{rec.data_file}: column {name} holds {arr.shape[1]} values per row, "
-                    f"meta/info.json declares shape {list(self.layout.shapes[name])}"
+                    f"meta/info.json declares shape {list(declared)}"
                 )
             check_finite(arr, file=rec.data_file, episode=key, key=name)
             return arr.astype(np.float32)
