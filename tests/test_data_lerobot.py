@@ -633,7 +633,8 @@ def test_a_wrong_template_says_where_the_files_lie_and_can_be_replaced(
     assert "2 file(s) absent for 2 episode(s): data/chunk-001/episode_000001.parquet" in line
     assert (
         "files of those names lie elsewhere in the dataset: data/chunk-000/episode_000001.parquet,"
-        " data/chunk-000/episode_000002.parquet (a wrong template? --data-path-template" in line
+        " data/chunk-000/episode_000002.parquet (a wrong data_path template? --data-path-template"
+        " replaces it)" in line
     )
     fixed = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
     assert main(["info", str(root), "--json", "--data-path-template", fixed]) == 0
@@ -643,6 +644,12 @@ def test_a_wrong_template_says_where_the_files_lie_and_can_be_replaced(
     ds = open_dataset(root, **entry.reader_fields())
     assert not ds.meta["missing_files"] and ds[2].actions.shape == (LENGTHS[2], 4)
     assert DataEntry(path=str(root)).reader_fields() == {}  # a plain path: its key stays
+    wrong_video = "videos/chunk-{episode_index:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    ds = open_dataset(root, data_path_template=fixed, video_path_template=wrong_video)
+    assert ds.meta["missing_hint"].endswith(
+        "observation.images.top/episode_000002.mp4 (a wrong video_path template? "
+        "--video-path-template replaces it)"
+    )
     # a camera's absent videos are not "found" in another camera's folder
     gone = root / "videos/chunk-000/observation.images.top/episode_000000.mp4"
     other = root / "videos/chunk-000/observation.images.wrist/episode_000000.mp4"

@@ -777,7 +777,7 @@ def _select(
             ] * bool(cams)
             if absent_data:  # no camera choice reads these: they hold the actions
                 what.append(f"{len(absent_data)} data file(s) absent")
-            hint = _missing_hint(root, missing)
+            hint = _missing_hint(root, missing, absent_data)
             raise UserError(
                 f"{root}: --skip-missing leaves no episode (files are absent for "
                 f"all {len(records)}; {'; '.join(what)}"
@@ -795,12 +795,17 @@ def _select(
     return records, missing, absent_data
 
 
-def _missing_hint(root: Path, missing: dict[str, list[str]]) -> str | None:
-    """Where files of the absent files' names lie, when they do: the template is wrong."""
-    hint = found_elsewhere(root, dict.fromkeys(f for m in missing.values() for f in m))
-    if hint is None:
-        return None
-    return f"{hint} (a wrong template? --data-path-template / --video-path-template replace it)"
+def _missing_hint(root: Path, missing: dict[str, list[str]], absent_data: list[str]) -> str | None:
+    """Where files of the absent files' names lie, when they do (the template is wrong),
+    with the option that replaces that template."""
+    data = set(absent_data)
+    videos = [f for m in missing.values() for f in m if f not in data]
+    hints = []
+    for files, name in ((absent_data, "data_path"), (videos, "video_path")):
+        if hint := found_elsewhere(root, dict.fromkeys(files)):
+            flag = f"--{name.replace('_', '-')}-template"
+            hints.append(f"{hint} (a wrong {name} template? {flag} replaces it)")
+    return "; ".join(hints) or None
 
 
 def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
@@ -865,7 +870,7 @@ def open_lerobot(root: Path, options: ReaderOptions) -> Dataset:
             "missing_files": {} if options.skip_missing else missing,
             "skipped": missing if options.skip_missing else {},
             "missing_data_files": absent_data,  # no camera choice reads around these
-            "missing_hint": _missing_hint(root, missing) if missing else None,
+            "missing_hint": _missing_hint(root, missing, absent_data) if missing else None,
             "path_templates": {
                 "data": layout.templates[0].text,
                 "video": layout.templates[1].text,
