@@ -316,3 +316,15 @@ def test_a_huge_declared_shape_is_one_line(
     (root / "features.json").write_text(json.dumps(full))
     with pytest.raises(UserError, match=said):
         open_dataset(root)
+
+
+def test_packed_floats_of_a_broken_length_are_one_line(tmp_path: Path) -> None:
+    from collage.data.tfexample import WireError, _ld
+
+    feature = _ld(2, _ld(1, b"\x00" * 30))  # float_list, 30 bytes: 7.5 floats
+    example = _ld(1, _ld(1, _ld(1, b"steps/action") + _ld(2, feature)))
+    with pytest.raises(WireError, match="packed floats of 30 bytes, not 4 each"):
+        parse_example(example)
+    root = make_rlds(tmp_path / "bad", [example])
+    with pytest.raises(UserError, match=r"record 0: not a valid tf.train.Example .* 30 bytes"):
+        open_dataset(root)

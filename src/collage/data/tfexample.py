@@ -87,6 +87,20 @@ class FeatureSpans:
         return -1  # varints: known only after decoding
 
 
+# The wire types a value may have: packed (2) or one element (floats fixed32, ints varint).
+_ITEM_WIRES = {BYTES: (2,), FLOAT: (2, 5), INT64: (0, 2)}
+
+
+def _check_items(name: str, kind: str, items: list[tuple[int, int, int]]) -> None:
+    """Refuse values that decoding would misread or fail on: a wire type the kind never
+    has, packed floats whose byte count is not a multiple of 4."""
+    for s, e, w in items:
+        if w not in _ITEM_WIRES[kind]:
+            raise WireError(f"feature {name!r}: a {kind} value of wire type {w}")
+        if kind == FLOAT and w == 2 and (e - s) % 4:
+            raise WireError(f"feature {name!r}: packed floats of {e - s} bytes, not 4 each")
+
+
 def parse_example(buf: bytes | memoryview) -> dict[str, FeatureSpans]:
     """Feature name -> spans, for a serialized `tf.train.Example`."""
     features: dict[str, FeatureSpans] = {}
@@ -118,6 +132,7 @@ def parse_example(buf: bytes | memoryview) -> dict[str, FeatureSpans]:
             if kind is None or w4 != 2:
                 raise WireError(f"feature {name!r}: unknown kind field {f4}")
             items = [(s5, e5, w5) for f5, w5, s5, e5 in _fields(buf, s4, e4) if f5 == 1]
+            _check_items(name, kind, items)
             features[name] = FeatureSpans(
                 kind, tuple((s5, e5) for s5, e5, _ in items), tuple(w5 for _, _, w5 in items)
             )
