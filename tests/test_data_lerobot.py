@@ -399,6 +399,19 @@ def test_a_v30_row_range_shifted_into_the_next_episode_is_refused(
     assert not (tmp_path / "o.hdf5").exists()
 
 
+def test_a_v30_length_unlike_its_row_range_is_refused(v30: Path, tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "long"
+    shutil.copytree(v30, root)
+    meta = root / "meta/episodes/chunk-000/file-000.parquet"
+    rows = pq.read_table(meta).to_pylist()
+    rows[2]["length"] = 2**60  # not allocated, not summed: refused when opening
+    pq.write_table(pa.Table.from_pylist(rows), meta)
+    with pytest.raises(UserError, match=r"episode 2: .* length 1152921504606846976 but rows 12 to"):
+        open_dataset(root)
+
+
 def test_a_v21_data_file_of_another_episode_is_refused(v21: Path, tmp_path: Path) -> None:
     import shutil
 

@@ -392,6 +392,12 @@ def _index_v3(root: Path, info: dict[str, Any], layout: _Layout) -> list[_LeReco
             _int_field(ep, "dataset_to_index", where),
         )
         length = _int_field(ep, "length", where, row_range[1] - row_range[0])
+        if length != row_range[1] - row_range[0]:
+            raise UserError(
+                f"{where}: episode metadata says length {length} but rows {row_range[0]} to "
+                f"{row_range[1]} (dataset_from_index, dataset_to_index) are "
+                f"{row_range[1] - row_range[0]}"
+            )
         videos = []
         for name, (key, _, dtype) in layout.cameras.items():
             if dtype != "video":
