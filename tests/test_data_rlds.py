@@ -226,3 +226,105 @@ def test_real_bridge_shard() -> None:
     assert img0.shape == (10, 64, 64, 3) and img0.dtype == np.uint8 and img0.std() > 10
     assert ep.cameras["image_3"].rgb[0].max() < 10  # image_3 is black in this sample
     assert sum(1 for _ in iter_records(next(BRIDGE.glob("*.tfrecord*")))) == 25
+
+
+def test_a_huge_record_length_with_a_valid_crc_is_refused_before_reading(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import struct
+
+    from collage.cli import main
+    from collage.data.tfrecord import masked_crc32c
+
+    root = make_rlds(tmp_path / "huge", [droid_episode(0, 3)])
+    shard = next(root.glob("*.tfrecord*"))
+    header = struct.pack("<Q", 2**60)
+    shard.write_bytes(shard.read_bytes() + header + struct.pack("<I", masked_crc32c(header)))
+    with pytest.raises(UserError, match=r"record 1 says 1152921504606846976 bytes, the file has 0"):
+        list(iter_records(shard))
+    assert main(["info", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+def make_split_rlds(root: Path, splits: dict[str, int], declared: list[str]) -> Path:
+    """An RLDS folder with `splits[name]` episodes in one shard per split."""
+    make_rlds(root, [])
+    next(root.glob("*.tfrecord*")).unlink()
+    info = {"name": "droid_like", "splits": [{"name": n, "shardLengths": ["1"]} for n in declared]}
+    (root / "dataset_info.json").write_text(json.dumps(info))
+    for split, n in splits.items():
+        with open(root / f"droid_like-{split}.tfrecord-00000-of-00001", "wb") as f:
+            for i in range(n):
+                write_record(f, droid_episode(i, 3 + i))
+    return root
+
+
+def test_rlds_splits_are_listed_and_one_is_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    import logging
+
+    from collage.cli import main
+
+    root = make_split_rlds(tmp_path / "tv", {"train": 3, "val": 2}, ["train", "val", "test"])
+    with caplog.at_level(logging.WARNING):
+        ds = open_dataset(root)
+    assert len(ds) == 3 and ds.meta["split"] == "train"  # not 5: val is not mixed in
+    assert "reading split 'train'; the folder also holds val: --split NAME" in caplog.text
+    assert "declares split(s) test, but no shard file holds them" in caplog.text
+    assert len(open_dataset(root, split="val")) == 2
+    assert main(["info", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "splits (--split): train (1 shards, read), val (1 shards); declared but absent: test" in out
+    )
+    assert main(["info", str(root), "--json", "--split", "val"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["episodes"] == 2
+    assert got["splits"] == {"read": "val", "shards": {"train": 1, "val": 1}, "absent": ["test"]}
+    for split, said in (
+        ("test", "split 'test': declared in dataset_info.json but no shard file holds it"),
+        ("nope", "split 'nope': no shard of that name (splits here: train (1 shard(s)), val"),
+    ):
+        assert main(["info", str(root), "--split", split]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and said in err, err
+    no_train = make_split_rlds(tmp_path / "nt", {"a": 1, "b": 1}, [])
+    with pytest.raises(UserError, match=r"several splits and none is 'train' .*pick one with"):
+        open_dataset(no_train)
+    assert len(open_dataset(no_train, split="b")) == 1
+    one = make_split_rlds(tmp_path / "one", {"val": 2}, [])  # the only split: read, no note
+    assert len(open_dataset(one)) == 2
+
+
+@pytest.mark.parametrize(
+    ("feature", "spec", "said"),
+    [
+        ("state", _tensor([44, 100000, 100000, 3]), r"feature steps/observation/state declares"),
+        ("wrist_image_left", _image(100000, 100000), r"declares frames of 100000x100000x3"),
+        ("state", _tensor(["six"]), r"features.json: feature steps/observation/state: its shape"),
+    ],
+)
+def test_a_huge_declared_shape_is_one_line(
+    tmp_path: Path, feature: str, spec: dict, said: str
+) -> None:
+    root = make_rlds(tmp_path / "huge", [droid_episode(0, 3)])
+    full = droid_like_spec()
+    steps = full["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]
+    steps["features"]["observation"]["featuresDict"]["features"][feature] = spec
+    (root / "features.json").write_text(json.dumps(full))
+    with pytest.raises(UserError, match=said):
+        open_dataset(root)
+
+
+def test_packed_floats_of_a_broken_length_are_one_line(tmp_path: Path) -> None:
+    from collage.data.tfexample import WireError, _ld
+
+    feature = _ld(2, _ld(1, b"\x00" * 30))  # float_list, 30 bytes: 7.5 floats
+    example = _ld(1, _ld(1, _ld(1, b"steps/action") + _ld(2, feature)))
+    with pytest.raises(WireError, match="packed floats of 30 bytes, not 4 each"):
+        parse_example(example)
+    root = make_rlds(tmp_path / "bad", [example])
+    with pytest.raises(UserError, match=r"record 0: not a valid tf.train.Example .* 30 bytes"):
+        open_dataset(root)

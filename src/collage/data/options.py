@@ -45,7 +45,8 @@ class ReaderOptions:
     instruction_keys: candidates for the language instruction (RLDS step or
         episode_metadata features).
     cameras: camera names to load (None: all); naming an absent camera is an error.
-    split: RLDS/TFDS only: read shards of this split (e.g. "train"); None reads all.
+    split: RLDS/TFDS: read shards of this split (e.g. "train"); None reads the folder's
+        only split, else "train" with a note naming the others (`collage.data.rlds_splits`).
     verify_checksums: RLDS/TFDS only: check each TFRecord's crc32c while indexing.
     image_orientation: applied to every pixel stream on read. LIBERO stores frames
         upside down; pass "rotate-180" (or "flip-vertical") to see them upright.
@@ -60,6 +61,9 @@ class ReaderOptions:
     camera_map: (run name, dataset name) pairs: the dataset's camera `dataset name` is
         called `run name` in the episodes read (`open_dataset` renames them; `cameras`
         still names the dataset's cameras). A source camera the data lacks is an error.
+    data_path_template / video_path_template: LeRobot only: replace info.json's
+        `data_path` / `video_path` (same fields, e.g. `{episode_chunk:03d}`), for a dataset
+        whose template does not match where its files lie. None keeps info.json's.
     An empty `cameras` tuple loads no camera at all (low-dimensional data only).
     `split` also selects a robomimic HDF5 file's filter key (`mask/<split>`), as
     robomimic's `filter_key` does.
@@ -79,6 +83,8 @@ class ReaderOptions:
     exclude_tasks: tuple[str, ...] | None = None
     # pairs, not a dict: the options stay hashable and their JSON (a stage key) ordered
     camera_map: tuple[tuple[str, str], ...] = ()
+    data_path_template: str | None = None
+    video_path_template: str | None = None
 
     def __post_init__(self) -> None:
         if self.image_orientation not in ORIENTATIONS:
@@ -211,6 +217,8 @@ class ReaderOptions:
         skip_missing: bool = False,
         no_cameras: bool = False,
         exclude_tasks: Sequence[str] | None = None,
+        data_path_template: str | None = None,
+        video_path_template: str | None = None,
     ) -> ReaderOptions:
         """Options from CLI flags or a config's `[data]` table: an empty or missing value
         keeps the default. `episodes` may be a string of indices and ranges ("0-9,12");
@@ -219,6 +227,8 @@ class ReaderOptions:
             "image_orientation": image_orientation or "as-stored",
             "split": split or None,
             "skip_missing": bool(skip_missing),
+            "data_path_template": data_path_template or None,
+            "video_path_template": video_path_template or None,
         }
         if no_cameras and cameras:
             raise UserError("--no-cameras and --camera exclude each other")

@@ -21,11 +21,13 @@ from typing import Any
 
 import numpy as np
 
+from collage.data.bounds import check_frame, check_step_shape
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.fingerprint import StoredBytes
 from collage.data.lazy import EpisodeInfo, LazyEpisodes, ee_pos_meta, normalize_index, warn_once
 from collage.data.options import ReaderOptions, orient
+from collage.data.rlds_splits import choose, find_splits
 from collage.data.tfexample import BYTES, FeatureSpans, WireError, decode_numeric, parse_example
 from collage.data.tfrecord import iter_records
 from collage.errors import UserError
@@ -58,10 +60,13 @@ class FeatureSpec:
         return int(math.prod(d for d in self.shape if d > 0)) if self.shape else 1
 
 
-def _leaf(node: dict[str, Any]) -> FeatureSpec:
+def _leaf(node: dict[str, Any], name: str) -> FeatureSpec:
     cls = node.get("pythonClassName", "").rsplit(".", 1)[-1]
     body = node.get("image") or node.get("tensor") or {}
-    dims = tuple(int(d) for d in body.get("shape", {}).get("dimensions", []))
+    try:
+        dims = tuple(int(d) for d in body.get("shape", {}).get("dimensions", []))
+    except (TypeError, ValueError, AttributeError):
+        raise UserError(f"feature {name}: its shape is not a list of sizes") from None
     dtype = "string" if "text" in node else str(body.get("dtype", "string"))
     encoding = str(body.get("encodingFormat") or body.get("encoding") or "none")
     return FeatureSpec(cls, dims, dtype, encoding)
@@ -82,17 +87,17 @@ def load_feature_spec(path: Path) -> dict[str, FeatureSpec]:
         elif "sequence" in node:
             walk(node["sequence"].get("feature", {}), prefix)
         else:
-            out[prefix.rstrip("/")] = _leaf(node)
+            out[prefix.rstrip("/")] = _leaf(node, prefix.rstrip("/"))
 
-    walk(root, "")
+    try:
+        walk(root, "")
+    except UserError as err:
+        raise UserError(f"{path}: {err}") from None
+    except (AttributeError, TypeError) as err:  # a node of the wrong kind
+        raise UserError(f"{path}: not a TFDS feature spec: {err}") from None
     if not out:
         raise UserError(f"{path}: feature spec lists no features")
     return out
-
-
-def shard_split(name: str) -> str:
-    """`bridge_dataset-train.tfrecord-00000-of-00001` -> `train`."""
-    return name.split(".tfrecord", 1)[0].rsplit("-", 1)[-1]
 
 
 @dataclass(frozen=True)
@@ -148,6 +153,8 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
             " (end-effector position, or a state starting with xyz; name it with --ee-pos-key "
             f"or --state-key; observation tensors: {', '.join(have) or 'none'})"
         )
+    for key in (action, ee):
+        check_step_shape(tuple(d for d in spec[key].shape if d > 0), where, key)
     if spec[ee].size < 3:
         raise UserError(f"{where}: {ee} has {spec[ee].size} entries, need at least 3 (xyz)")
     cameras, low_dim, all_cameras = [], [], []
@@ -159,12 +166,15 @@ def _plan(spec: dict[str, FeatureSpec], options: ReaderOptions, where: str) -> _
             len(s.shape) == 3 and s.shape[-1] == 3
         )
         if is_rgb:
+            if all(d > 0 for d in s.shape):  # -1: a size TFDS leaves open
+                check_frame(s.shape, where, name)
             all_cameras.append(short)
             if options.wants_camera(short):
                 cameras.append(name)
         elif (name != ee or ee_is_state) and (
             s.cls in ("Tensor", "Scalar") and s.dtype not in ("string", "bool")
         ):
+            check_step_shape(tuple(d for d in s.shape if d > 0), where, name)
             low_dim.append(name)
     options.missing_cameras(all_cameras, where)
     instruction = tuple(
@@ -420,15 +430,17 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
         except json.JSONDecodeError:
             log.warning("%s: not valid JSON; ignored", info_path)
     shards = rlds_shards(path)
-    if options.split is not None:
-        splits = sorted({shard_split(s.name) for s in shards})
-        shards = [s for s in shards if shard_split(s.name) == options.split]
-        if not shards:
-            raise UserError(
-                f"{path}: no shards for split {options.split!r} (have: {', '.join(splits)})"
-            )
     if not shards:
         raise UserError(f"{path}: no *.tfrecord* shards")
+    splits = find_splits(path, shards)
+    split = choose(path, splits, options.split)
+    shards = splits.shards[split]
+    if splits.absent:
+        warn_once(
+            f"{path}:absent-splits",
+            f"{path}: dataset_info.json declares split(s) {', '.join(splits.absent)}, "
+            "but no shard file holds them",
+        )
     records: list[_EpisodeRecord] = []
     total = sum(s.stat().st_size for s in shards)
     with progress_bar(
@@ -461,6 +473,9 @@ def open_rlds(path: Path, options: ReaderOptions) -> Dataset:
             "name": name,
             "embodiment": name,
             "shards": [str(s) for s in shards],
+            "split": split,  # the one read; "splits": shards per split in the folder
+            "splits": splits.counts(),
+            "absent_splits": splits.absent,  # declared in dataset_info.json, no shard
             "index": episodes,
             "action_key": plan.action,
             "ee_pos": ee_pos_meta([(plan.ee, plan.ee_is_state)]),

@@ -30,12 +30,13 @@ def ee_pos_note(ds: Dataset) -> str | None:
 
 def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> str | None:
     """The absent files a reader found (`Dataset.meta[key]`: episode -> paths) as one
-    line: a few paths, a count for the rest, the path templates used and, when a
-    template's top folder does not exist, the folders that do. None when none."""
+    line: a few paths, a count for the rest (each file once: v3.0 episodes share files),
+    the path templates used and, when a template's top folder does not exist, the folders
+    that do, or where files of those names lie (`meta["missing_hint"]`). None when none."""
     missing: dict[str, list[str]] = ds.meta.get(key) or {}
     if not missing:
         return None
-    files = [f for paths in missing.values() for f in paths]
+    files = list(dict.fromkeys(f for paths in missing.values() for f in paths))
     root = Path(ds.path)
     shown = ", ".join(_rel(f, root) for f in files[:limit])
     more = f" and {len(files) - limit} more" if len(files) > limit else ""
@@ -51,7 +52,23 @@ def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> 
                 have = sorted(p.name for p in root.iterdir() if p.is_dir())
                 text += f" (no folder {top}/ under {root}; it has {', '.join(have) or 'none'})"
                 break
+    if hint := ds.meta.get("missing_hint"):
+        text += f"; {hint}"
     return text
+
+
+def missing_advice(ds: Dataset, *, skip: str, cameras: str) -> str:
+    """What reads a dataset with absent files, for what is absent: `skip` (the flag or
+    key leaving episodes out) always, `cameras` (choosing cameras) only when videos are
+    absent; absent data files hold the actions, so no camera choice reads them."""
+    advice = f"{skip} leaves those episodes out"
+    if cams := ds.meta.get("missing_cameras"):
+        advice += (
+            f", {cameras} reads without the cameras whose videos are absent ({', '.join(cams)})"
+        )
+    if data := ds.meta.get("missing_data_files"):
+        advice += f"; {len(data)} data file(s) are absent, and no camera choice reads those"
+    return advice
 
 
 def _rel(path: str, root: Path) -> str:
@@ -87,6 +104,9 @@ class DatasetSummary:
     fps_source: str = ""
     instruction_source: list[str] = field(default_factory=list)
     masks: dict[str, int] = field(default_factory=dict)  # robomimic filter key -> demos
+    splits: dict[str, int] = field(default_factory=dict)  # RLDS split -> shards
+    split: str | None = None  # the RLDS split read
+    absent_splits: list[str] = field(default_factory=list)  # declared, no shard
     missing: str | None = None  # `missing_text` of the files absent
     skipped: str | None = None  # ... of the episodes --skip-missing left out
 
@@ -104,6 +124,7 @@ class DatasetSummary:
             "instruction_source": self.instruction_source,
             "extras": dict(sorted(self.extras.items())),
             "masks": self.masks,
+            "splits": {"read": self.split, "shards": self.splits, "absent": self.absent_splits},
             "missing_files": self.missing,
             "skipped": self.skipped,
             "tasks": dict(sorted(self.tasks.items(), key=lambda kv: (-kv[1], kv[0]))),
@@ -156,6 +177,19 @@ class DatasetSummary:
             lines.append(
                 "filter keys (mask/, --split): "
                 + ", ".join(f"{k} ({n} demos)" for k, n in self.masks.items())
+            )
+        if self.splits:
+            lines.append(
+                "splits (--split): "
+                + ", ".join(
+                    f"{k or '(unnamed)'} ({n} shards{', read' if k == self.split else ''})"
+                    for k, n in self.splits.items()
+                )
+                + (
+                    f"; declared but absent: {', '.join(self.absent_splits)}"
+                    if self.absent_splits
+                    else ""
+                )
             )
         if self.missing:
             lines.append(f"MISSING: {self.missing}")
@@ -229,6 +263,9 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
     s.fps_source = str(ds.meta.get("fps_source") or "")
     s.instruction_source = list(ds.meta.get("instruction_source") or [])
     s.masks = {k: len(v) for k, v in sorted((ds.meta.get("masks") or {}).items())}
+    s.splits = dict(ds.meta.get("splits") or {})
+    s.split = ds.meta.get("split")
+    s.absent_splits = list(ds.meta.get("absent_splits") or [])
     s.missing = missing_text(ds)
     s.skipped = missing_text(ds, key="skipped", limit=10)
     s.episodes = len(lengths)
