@@ -312,3 +312,55 @@ def test_convert_keeps_that_ee_pos_is_a_joint_state(
     again = tmp_path / "again.hdf5"
     assert run(["convert", str(plain), str(again), "--to", "robomimic"], capsys)[0] == 0
     assert open_dataset(again).meta["ee_pos"] == {"keys": ["obs/ee_pos"], "from_state": False}
+
+
+# ------------------------------------------------ honest conversion: what the data holds
+
+
+def _raw_demo_file(path: Path, frames: np.ndarray, *, t: int = 4) -> Path:
+    """A robomimic file of one demo whose `agentview_image` is `frames` as stored."""
+    with h5py.File(path, "w") as f:
+        g = f.create_group("data/demo_0")
+        g.create_dataset("actions", data=np.zeros((t, 2)))
+        g.create_dataset("obs/eef_pos", data=np.zeros((t, 3)))
+        g.create_dataset("obs/agentview_image", data=frames)
+    return path
+
+
+def test_float_frames_in_0_1_are_scaled_once_and_other_dtypes_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    rng = np.random.default_rng(0)
+    pixels = rng.integers(0, 256, (4, 5, 6, 3)).astype(np.uint8)
+    src = _raw_demo_file(tmp_path / "float.hdf5", (pixels / 255.0).astype(np.float32))
+    dst = tmp_path / "float-out.hdf5"
+    with caplog.at_level(logging.WARNING):
+        assert run(["convert", str(src), str(dst), "--to", "robomimic"], capsys)[0] == 0
+        # The embedding path reads the same frames: uint8, not black, no second warning.
+        read = np.asarray(open_dataset(src)[0].cameras["agentview"].rgb[1:3])
+    warnings = [r.getMessage() for r in caplog.records if "scaled ×255" in r.getMessage()]
+    assert len(warnings) == 1 and "'agentview'" in warnings[0], warnings
+    np.testing.assert_array_equal(read, pixels[1:3])
+    with h5py.File(dst) as f:
+        assert f["data/demo_0/obs/agentview_image"].dtype == np.uint8
+        np.testing.assert_array_equal(f["data/demo_0/obs/agentview_image"][()], pixels)
+    for name, frames, said in (
+        ("int16", pixels.astype(np.int16) + 256, "int16"),
+        ("wide", (pixels / 255.0 * 2).astype(np.float32), "float32 with values in [0"),
+    ):
+        src = _raw_demo_file(tmp_path / f"{name}.hdf5", frames)
+        out = tmp_path / f"{name}-out.hdf5"
+        code, _, err = run(["convert", str(src), str(out), "--to", "robomimic"], capsys)
+        line = one_line_error(err)
+        assert code == 2 and "agentview" in line, line
+        assert f"RGB frames are {said}" in line, line
+        assert not out.exists()
+    # An in-memory episode's frames pass the same rule in the writer.
+    ep = make_episode(0, t=4)
+    ep.cameras["agentview"].rgb = (pixels[:, :8, :10] / 255.0).astype(np.float64)
+    ep.cameras["agentview"].depth = ep.cameras["agentview"].segmentation = None
+    back = open_dataset(write_robomimic(tmp_path / "mem.hdf5", [ep]))[0]
+    np.testing.assert_array_equal(np.asarray(back.cameras["agentview"].rgb), pixels[:, :8, :10])
+    ep.cameras["agentview"].rgb = pixels.astype(np.int32)
+    with pytest.raises(UserError, match="RGB frames are int32"):
+        write_robomimic(tmp_path / "mem32.hdf5", [ep])

@@ -55,6 +55,20 @@ def test_states_of_the_wrong_length_are_refused(tmp_path: Path) -> None:
         open_dataset(path)
 
 
+def test_non_finite_states_are_refused_like_actions(tmp_path: Path) -> None:
+    ep = _episode()
+    ep.states[2, 4] = np.nan
+    with pytest.raises(UserError, match=r"states is nan at index \[2, 4\]"):
+        write_robomimic(tmp_path / "nan.hdf5", [ep])
+    assert not (tmp_path / "nan.hdf5").exists()
+    path = write_robomimic(tmp_path / "ok.hdf5", [_episode()])
+    with h5py.File(path, "a") as f:
+        f["data/demo_0/states"][3, 0] = np.inf
+    ds = open_dataset(path)
+    with pytest.raises(UserError, match=r"episode .*: states is inf at index \[3, 0\]"):
+        ds[0]
+
+
 @pytest.mark.parametrize("orientation", ORIENTATIONS)
 def test_back_projection_does_not_depend_on_orientation(orientation: str) -> None:
     """Points from (frames, K) equal points from (orient(frames), orient_intrinsics(K))."""

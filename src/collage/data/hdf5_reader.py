@@ -24,6 +24,7 @@ from collage.data import lfs
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.fingerprint import StoredBytes
+from collage.data.frames import check_rgb_dtype, to_uint8
 from collage.data.lazy import (
     EpisodeInfo,
     HandleCache,
@@ -392,6 +393,8 @@ def _streams(
         cam, kind = split
         all_cams.add(cam)
         if options.wants_camera(cam):
+            if kind == "rgb":  # an int16 image would wrap modulo 256: refuse it at open
+                check_rgb_dtype(dtype, f"{dwhere}: camera {cam!r} (obs/{name})")
             cams.setdefault(cam, {})[kind] = _Stream(base + name, shape, dtype)
     camera_id = members.get("camera")
     if isinstance(camera_id, h5py.h5g.GroupID):
@@ -474,7 +477,16 @@ class _Hdf5Source:
                 f"{path}: cannot read {dataset} (corrupt or truncated?): {err}"
             ) from None
 
-    def _lazy(self, rec: _DemoRecord, stream: _Stream, dtype: np.dtype, squeeze: bool) -> LazyArray:
+    def _lazy(
+        self,
+        rec: _DemoRecord,
+        stream: _Stream,
+        dtype: np.dtype,
+        squeeze: bool,
+        rgb_camera: str | None = None,
+    ) -> LazyArray:
+        """A stream read on indexing; `rgb_camera`: RGB frames of that camera, brought to
+        uint8 by `collage.data.frames` (never cast: float [0, 1] would turn black)."""
         path = rec.file
         shape = stream.shape[:-1] if squeeze else stream.shape
         orientation = self.options.image_orientation
@@ -498,6 +510,8 @@ class _Hdf5Source:
                 frames = frames[inverse]
             if squeeze:
                 frames = frames[..., 0]
+            if rgb_camera is not None:
+                frames = to_uint8(frames, f"{path}: {stream.dataset}", rgb_camera)
             return orient(np.asarray(frames, dtype=dtype), orientation, single=single)
 
         stored = StoredBytes("hdf5", path, stream.dataset, params=f"orientation={orientation}")
@@ -551,11 +565,11 @@ class _Hdf5Source:
         cameras = {}
         for cam_name, ci in rec.cameras:
 
-            def stream(s: _Stream | None, dtype: Any) -> LazyArray | None:
+            def stream(s: _Stream | None, dtype: Any, rgb: str | None = None) -> LazyArray | None:
                 if s is None:
                     return None
                 squeeze = len(s.shape) == 4 and s.shape[-1] == 1
-                return self._lazy(rec, s, np.dtype(dtype), squeeze)
+                return self._lazy(rec, s, np.dtype(dtype), squeeze, rgb)
 
             def matrix(path: str | None) -> np.ndarray | None:
                 return None if path is None else self._read_small(rec, root, path)
@@ -566,7 +580,7 @@ class _Hdf5Source:
             if k is not None and frames is not None:  # calibration follows the read frames
                 k = orient_intrinsics(k, self.options.image_orientation, *frames.shape[1:3])
             cameras[cam_name] = Camera(
-                rgb=stream(ci.rgb, np.uint8),
+                rgb=stream(ci.rgb, np.uint8, cam_name),
                 depth=stream(ci.depth, np.float32),
                 segmentation=stream(ci.seg, seg_dtype),
                 intrinsics=k,
@@ -601,8 +615,15 @@ class _Hdf5Source:
             attrs=attrs,
             rewards=rewards,
             dones=dones,
-            states=self._read_small(rec, gid, "states") if rec.states else None,
+            states=self._states(rec, gid) if rec.states else None,
         )
+
+    def _states(self, rec: _DemoRecord, gid: Any) -> np.ndarray:
+        """The simulator states, float64 as stored (a replay needs every bit), checked
+        like every other float array: a NaN state cannot be replayed."""
+        states = self._read_small(rec, gid, "states")
+        check_finite(states, file=rec.file, episode=rec.key, key="states", float32=False)
+        return states
 
 
 def describe(rec: _DemoRecord) -> EpisodeInfo:

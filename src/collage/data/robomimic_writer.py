@@ -25,6 +25,7 @@ import numpy as np
 from collage.atomic import DeferredErrorFile, atomic_file, disk_full_error
 from collage.data.checks import check_finite
 from collage.data.episode import Episode, episode_fingerprint
+from collage.data.frames import to_uint8
 from collage.errors import UserError
 from collage.progress import track
 
@@ -75,7 +76,10 @@ def _write_frames(
     dtype: np.dtype,
     out: DeferredErrorFile,
     where: tuple[str, str],
+    rgb_camera: str | None = None,
 ) -> None:
+    """`rgb_camera`: the frames are that camera's RGB (brought to uint8 by
+    `collage.data.frames`: an in-memory episode's float frames are never cast)."""
     shape = tuple(int(s) for s in data.shape)
     ds = group.create_dataset(
         name,
@@ -93,6 +97,8 @@ def _write_frames(
     for start in range(0, shape[0], block):
         stop = min(start + block, shape[0])
         frames = np.asarray(data[slice(start, stop)])
+        if rgb_camera is not None:
+            frames = to_uint8(frames, f"{where[0]}: episode {where[1]}: obs/{name}", rgb_camera)
         if frames.dtype.kind == "f":
             check_finite(
                 frames,
@@ -145,6 +151,8 @@ def _check_episode(ep: Episode, where: str) -> None:
         raise UserError(
             f"{where}: episode {ep.key!r} states must be [{t}, S], got {ep.states.shape}"
         )
+    if ep.states is not None:  # float64 in the file: no float32 range to respect
+        check_finite(ep.states, file=src, episode=ep.key, key="states", float32=False)
     for cam_name, cam in ep.cameras.items():
         for stream in (cam.rgb, cam.depth, cam.segmentation):
             if stream is not None and stream.shape[0] != t:
@@ -206,7 +214,8 @@ def _write_demo(group: h5py.Group, ep: Episode, out: DeferredErrorFile, where: s
     here = (_source(ep) or where, ep.key)
     for cam_name, cam in ep.cameras.items():
         if cam.rgb is not None:
-            _write_frames(obs, f"{cam_name}_image", cam.rgb, np.dtype(np.uint8), out, here)
+            uint8 = np.dtype(np.uint8)
+            _write_frames(obs, f"{cam_name}_image", cam.rgb, uint8, out, here, cam_name)
         if cam.depth is not None:
             _write_frames(obs, f"{cam_name}_depth", cam.depth, np.dtype(np.float32), out, here)
         if cam.segmentation is not None:
