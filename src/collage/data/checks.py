@@ -2,9 +2,9 @@
 
 Readers call `check_finite` on every float array they hand out (actions, end-effector
 positions, low-dim observations, simulator `states`, rewards, depth and float-stored
-images); integer pixels cannot hold NaN and are not scanned. A NaN or infinity stops the run with one line naming the
-file, the episode, the key and the first bad index, instead of turning into all-NaN
-embeddings, a `loss=nan` policy or `NaN` tokens in a JSON file.
+images); integer pixels cannot hold NaN and are not scanned. A NaN or infinity stops
+the run with one line naming the file, the episode, the key and the first bad index,
+instead of turning into all-NaN embeddings, a `loss=nan` policy or `NaN` tokens in a JSON file.
 """
 
 from __future__ import annotations
