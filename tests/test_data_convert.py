@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 from pathlib import Path
 
@@ -364,3 +365,41 @@ def test_float_frames_in_0_1_are_scaled_once_and_other_dtypes_refused(
     ep.cameras["agentview"].rgb = pixels.astype(np.int32)
     with pytest.raises(UserError, match="RGB frames are int32"):
         write_robomimic(tmp_path / "mem32.hdf5", [ep])
+
+
+def test_a_fifo_or_device_is_not_a_dataset(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fifo = tmp_path / "pipe.hdf5"
+    os.mkfifo(fifo)
+    for path, kind in ((fifo, "a FIFO"), (Path("/dev/zero"), "a character device")):
+        for argv in (["info", str(path)], ["convert", str(path), str(tmp_path / "o.hdf5")]):
+            code, _, err = run(
+                [*argv, *(["--to", "robomimic"] if argv[0] == "convert" else [])], capsys
+            )
+            assert code == 2, err
+            assert one_line_error(err).endswith(
+                f"{path}: not a dataset ({kind}, not a regular file or a folder)"
+            )
+    assert not (tmp_path / "o.hdf5").exists()
+
+
+def test_the_search_for_hdf5_files_below_a_folder_is_bounded(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from collage.data import hdf5_reader
+
+    deep = tmp_path / "deep" / "a" / "b" / "c"
+    deep.mkdir(parents=True)
+    write_robomimic(deep / "x.hdf5", [make_episode(0)])
+    assert run(["info", str(tmp_path / "deep")], capsys)[0] == 0  # within the bounds
+    monkeypatch.setattr(hdf5_reader, "SEARCH_DEPTH", 2)
+    code, _, err = run(["info", str(tmp_path / "deep")], capsys)
+    assert code == 2 and "stopped at folders more than 2 levels deep" in one_line_error(err)
+    monkeypatch.setattr(hdf5_reader, "SEARCH_DEPTH", 6)
+    wide = tmp_path / "wide"
+    for i in range(30):
+        (wide / f"d{i}").mkdir(parents=True)
+    monkeypatch.setattr(hdf5_reader, "SEARCH_ENTRIES", 20)
+    code, _, err = run(["info", str(wide)], capsys)
+    assert code == 2 and "stopped at more than 20 files and folders" in one_line_error(err)

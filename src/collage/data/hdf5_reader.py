@@ -651,11 +651,52 @@ def describe(rec: _DemoRecord) -> EpisodeInfo:
 
 
 def hdf5_files(path: Path) -> list[Path]:
-    """The HDF5 files a folder holds (sorted; searched recursively if none at top level)."""
+    """The HDF5 files a folder holds (sorted; searched below it if none at top level, to
+    `SEARCH_DEPTH` folders deep and `SEARCH_ENTRIES` entries: `collage info /` or a home
+    folder must not walk the whole file system). A search that reaches a bound is a
+    `UserError` saying so: files found before it would be only some of them."""
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in HDF5_SUFFIXES and p.is_file())
-    if not files:
-        files = sorted(p for p in path.rglob("*") if p.suffix.lower() in HDF5_SUFFIXES)
-    return files
+    return files or _search(path)
+
+
+SEARCH_DEPTH = 6  # folders below the one given (LIBERO and robomimic trees need 1 or 2)
+SEARCH_ENTRIES = 100_000  # names looked at in all (a few seconds on a network file system)
+
+
+def _search(root: Path) -> list[Path]:
+    """HDF5 files below `root`, breadth first, within the bounds; symlinked folders are
+    not followed (a link to a parent would loop)."""
+    found: list[Path] = []
+    level, seen = [root], 0
+    for depth in range(SEARCH_DEPTH + 1):
+        below: list[Path] = []
+        for folder in level:
+            try:
+                entries = list(os.scandir(folder))
+            except OSError:  # unreadable folder (permissions): not a dataset of ours
+                continue
+            seen += len(entries)
+            if seen > SEARCH_ENTRIES:
+                raise _search_bound(root, f"more than {SEARCH_ENTRIES:,} files and folders")
+            for e in entries:
+                if e.is_dir(follow_symlinks=False):
+                    below.append(Path(e.path))
+                elif Path(e.name).suffix.lower() in HDF5_SUFFIXES and e.is_file():
+                    found.append(Path(e.path))
+        if not below:
+            return sorted(found)
+        if depth == SEARCH_DEPTH:
+            raise _search_bound(root, f"folders more than {SEARCH_DEPTH} levels deep")
+        level = below
+    return sorted(found)
+
+
+def _search_bound(root: Path, what: str) -> UserError:
+    return UserError(
+        f"{root}: no HDF5 file at its top level, and the search below it stopped at {what} "
+        "(it is not a dataset folder, or too large to search): give the folder that holds "
+        "the dataset's files, or one file"
+    )
 
 
 def _split_records(records: list[_DemoRecord], split: str, where: Path) -> list[_DemoRecord]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import stat
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -64,6 +65,20 @@ def _describe_kinds(found: dict[str, list[str]]) -> str:
     return " and ".join(parts)
 
 
+def _kind_of(path: Path) -> str:
+    """What a non-regular, non-folder path is, in words."""
+    mode = path.stat().st_mode
+    for test, name in (
+        (stat.S_ISFIFO, "FIFO"),
+        (stat.S_ISCHR, "character device"),
+        (stat.S_ISBLK, "block device"),
+        (stat.S_ISSOCK, "socket"),
+    ):
+        if test(mode):
+            return name
+    return "special file"
+
+
 def detect_format(path: Path) -> str:
     """One of "robomimic-hdf5", "lerobot", "rlds"; a `UserError` when none fits.
 
@@ -72,6 +87,11 @@ def detect_format(path: Path) -> str:
     """
     if not path.exists():
         raise UserError(f"{path}: no such file or directory")
+    if not path.is_file() and not path.is_dir():
+        # A FIFO, a device (/dev/zero), a socket: reading one would block or never end.
+        raise UserError(
+            f"{path}: not a dataset (a {_kind_of(path)}, not a regular file or a folder)"
+        )
     if path.is_file():
         if lfs.is_pointer(path):
             raise UserError(f"{path}: {lfs.HINT}")
