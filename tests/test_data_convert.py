@@ -8,6 +8,10 @@ import json
 import logging
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -403,3 +407,44 @@ def test_the_search_for_hdf5_files_below_a_folder_is_bounded(
     monkeypatch.setattr(hdf5_reader, "SEARCH_ENTRIES", 20)
     code, _, err = run(["info", str(wide)], capsys)
     assert code == 2 and "stopped at more than 20 files and folders" in one_line_error(err)
+
+
+@pytest.fixture(scope="module")
+def big_source(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Random pixels (gzip cannot shrink them): converting takes seconds, not milliseconds."""
+    path, episodes, t = tmp_path_factory.mktemp("big") / "big.hdf5", 20, 64
+    rng = np.random.default_rng(0)
+    eps = []
+    for i in range(episodes):
+        ep = make_episode(i, t=t, rich=False)
+        ep.cameras["agentview"].rgb = rng.integers(0, 256, (t, 96, 96, 3), dtype=np.uint8)
+        eps.append(ep)
+    return write_robomimic(path, eps)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_during_convert_exits_130_and_leaves_nothing(
+    tmp_path: Path, signum: int, big_source: Path
+) -> None:
+    src = big_source
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    dst = out_dir / "big.hdf5"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    argv = [sys.executable, "-m", "collage.cli", "convert", str(src), str(dst), "--to", "robomimic"]
+    proc = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    # Signal once the writer has written into its temporary (mid-file, inside h5py).
+    while time.monotonic() < deadline and proc.poll() is None:
+        partial = [p for p in out_dir.iterdir() if p.name.endswith(".partial")]
+        if partial and partial[0].exists() and partial[0].stat().st_size > 1_000_000:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "convert finished before it could be interrupted"
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (proc.returncode, err)
+    # click reports Ctrl-C as an abort; both are the CLI's one line for KeyboardInterrupt
+    assert err.strip().splitlines()[-1] in ("collage: aborted", "collage: interrupted"), err
+    assert "Traceback" not in err
+    assert list(out_dir.iterdir()) == []  # no DST, no hidden .partial

@@ -18,9 +18,11 @@ import math
 import os
 import re
 import shutil
+import signal
 import socket
 import tempfile
-from collections.abc import Iterator, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -427,6 +429,39 @@ def atomic_dir(dst: str | os.PathLike[str], *, overwrite: bool = False) -> Itera
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[Callable[[], None]]:
+    """Ctrl-C (SIGINT) and SIGTERM only noted while the block runs; the block calls the
+    yielded `check` at points where stopping is safe, which raises `KeyboardInterrupt`
+    once a signal came (and the block's end does, for one after the last check).
+
+    For writers whose library calls back into Python (h5py writing through
+    `DeferredErrorFile`): an exception raised from a signal handler inside such a callback
+    unwinds through C code that does not expect it, and closing the file then crashed
+    (rc -11). Deferred, the file is closed normally and the `atomic_file` around the
+    block removes the temporary: nothing is left behind.
+    """
+    got: list[int] = []
+
+    def check() -> None:
+        if got:
+            raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield check  # signals are delivered to the main thread only: nothing to defer
+        return
+    previous = {
+        s: signal.signal(s, lambda signum, _frame: got.append(signum))
+        for s in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield check
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    check()
 
 
 # --------------------------------------------------------------------------- JSON

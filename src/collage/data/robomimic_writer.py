@@ -15,14 +15,14 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
-from collage.atomic import DeferredErrorFile, atomic_file, disk_full_error
+from collage.atomic import DeferredErrorFile, atomic_file, disk_full_error, signals_deferred
 from collage.data.checks import check_finite
 from collage.data.episode import Episode, episode_fingerprint
 from collage.data.frames import to_uint8
@@ -76,6 +76,7 @@ def _write_frames(
     dtype: np.dtype,
     out: DeferredErrorFile,
     where: tuple[str, str],
+    check: Callable[[], None],
     rgb_camera: str | None = None,
 ) -> None:
     """`rgb_camera`: the frames are that camera's RGB (brought to uint8 by
@@ -111,6 +112,7 @@ def _write_frames(
         ds[start:stop] = frames.astype(dtype, copy=False)
         if out.error is not None:
             raise _DiskFull
+        check()  # Ctrl-C / SIGTERM stop here, between writes, never inside one
 
 
 def _source(ep: Episode) -> str:
@@ -166,7 +168,13 @@ def _dataset(group: h5py.Group, name: str, data: Any) -> None:
     group.create_dataset(name, data=data, track_times=False)
 
 
-def _write_demo(group: h5py.Group, ep: Episode, out: DeferredErrorFile, where: str) -> None:
+def _write_demo(
+    group: h5py.Group,
+    ep: Episode,
+    out: DeferredErrorFile,
+    where: str,
+    check: Callable[[], None],
+) -> None:
     t = len(ep)
     group.attrs["num_samples"] = t
     group.attrs["key"] = ep.key  # demos are renamed demo_<i>; the key survives a round trip
@@ -215,15 +223,16 @@ def _write_demo(group: h5py.Group, ep: Episode, out: DeferredErrorFile, where: s
     for cam_name, cam in ep.cameras.items():
         if cam.rgb is not None:
             uint8 = np.dtype(np.uint8)
-            _write_frames(obs, f"{cam_name}_image", cam.rgb, uint8, out, here, cam_name)
+            _write_frames(obs, f"{cam_name}_image", cam.rgb, uint8, out, here, check, cam_name)
         if cam.depth is not None:
-            _write_frames(obs, f"{cam_name}_depth", cam.depth, np.dtype(np.float32), out, here)
+            f32 = np.dtype(np.float32)
+            _write_frames(obs, f"{cam_name}_depth", cam.depth, f32, out, here, check)
         if cam.segmentation is not None:
             # uint8 unless the ids need a wider integer type (never wrap ids silently)
             seg_dtype = np.dtype(cam.segmentation.dtype)
             if seg_dtype.kind not in "iu":
                 seg_dtype = np.dtype(np.uint8)
-            _write_frames(obs, f"{cam_name}_mask", cam.segmentation, seg_dtype, out, here)
+            _write_frames(obs, f"{cam_name}_mask", cam.segmentation, seg_dtype, out, here, check)
         if cam.intrinsics is not None or cam.extrinsics is not None:
             cg = group.require_group(f"camera/{cam_name}")
             if cam.intrinsics is not None:
@@ -257,12 +266,14 @@ def write_robomimic(
     else:
         meta_ee = None
     n = total = 0
-    with atomic_file(path, overwrite=overwrite) as tmp:
+    # Signals deferred inside atomic_file: an interrupted write closes the file, then the
+    # temporary is removed (KeyboardInterrupt: exit code 130 from the CLI).
+    with atomic_file(path, overwrite=overwrite) as tmp, signals_deferred() as check:
         out = DeferredErrorFile(tmp)
         try:
             try:
                 with h5py.File(out, "w") as f:
-                    n, total = _write_file(f, path, episodes, meta, masks, out)
+                    n, total = _write_file(f, path, episodes, meta, masks, out, check)
                     if meta_ee is not None and n:
                         f["data"].attrs["ee_pos_source"] = json.dumps(meta_ee)
             except _DiskFull:
@@ -284,6 +295,7 @@ def _write_file(
     meta: dict[str, Any],
     masks: Mapping[str, Iterable[int]] | None,
     out: DeferredErrorFile,
+    check: Callable[[], None],
 ) -> tuple[int, int]:
     instructions: set[str] = set()
     tasks: set[str] = set()
@@ -294,10 +306,11 @@ def _write_file(
         track(episodes, desc=f"writing {path.name}", unit="ep", leave=False, disable=None)
     ):
         _check_episode(ep, str(path))
-        _write_demo(data.create_group(f"demo_{i}"), ep, out, str(path))
+        _write_demo(data.create_group(f"demo_{i}"), ep, out, str(path), check)
         f.flush()  # a full disk shows now, not when the file closes
         if out.error is not None:
             raise _DiskFull
+        check()
         instructions.add(ep.instruction)
         tasks.add(ep.task)
         total += len(ep)
