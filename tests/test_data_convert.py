@@ -168,6 +168,10 @@ def test_skip_missing_leaves_out_and_lists_the_episodes(
         )
     assert code == 0 and "left out 1 episodes whose files are absent" in out
     assert "episode_000001" in out and "wrote 1 episodes" in out
+    code, out, _ = run(["info", str(root), "--json", "--skip-missing"], capsys)
+    j = json.loads(out)
+    assert j["skipped"] == ["episode_000001"] and j["missing_files"] == [] and j["episodes"] == 1
+    assert "episode_000001" in j["notes"]["skipped"]
     (ep,) = open_dataset(dst)
     assert ep.cameras["top"].rgb.shape == (5, 16, 24, 3)
     assert ep.provenance is not None and ep.provenance.episode_key == "episode_000000"
@@ -195,13 +199,20 @@ def test_info_names_absent_files_and_the_template_it_used(
     assert "video at videos/chunk-{episode_chunk:03d}/{video_key}/" in line
     assert "no folder videos/ under" in line and "it has data, meta, video" in line
     code, out, _ = run(["info", str(root), "--json"], capsys)
-    assert "2 file(s) absent" in json.loads(out)["missing_files"]
+    j = json.loads(out)
+    assert j["missing_files"] == [
+        str(root / f"videos/chunk-000/observation.images.top/episode_00000{i}.mp4")
+        for i in range(2)
+    ]
+    assert "2 file(s) absent" in j["notes"]["missing"] and j["skipped"] == []
     # Many absent files: a few named, a count for the rest.
     many = make_lerobot(tmp_path / "many", missing_video=True)  # wrist: none of its files
     shutil.rmtree(many / "videos")
     code, out, _ = run(["info", str(many), "--json"], capsys)
-    assert "4 file(s) absent for 2 episode(s)" in json.loads(out)["missing_files"]
-    assert "and 1 more" in json.loads(out)["missing_files"]
+    j = json.loads(out)
+    assert len(j["missing_files"]) == 4 and all(f.endswith(".mp4") for f in j["missing_files"])
+    assert "4 file(s) absent for 2 episode(s)" in j["notes"]["missing"]
+    assert "and 1 more" in j["notes"]["missing"]
 
 
 def test_info_shows_fps_extras_and_instruction_source(

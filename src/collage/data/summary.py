@@ -54,6 +54,11 @@ def missing_text(ds: Dataset, *, limit: int = 3, key: str = "missing_files") -> 
     return text
 
 
+def _absent(missing: dict[str, list[str]] | None) -> list[str]:
+    """Every absent file of `Dataset.meta["missing_files"]` (episode -> paths), once each."""
+    return list(dict.fromkeys(f for paths in (missing or {}).values() for f in paths))
+
+
 def _rel(path: str, root: Path) -> str:
     try:
         return Path(path).relative_to(root).as_posix()
@@ -89,6 +94,8 @@ class DatasetSummary:
     masks: dict[str, int] = field(default_factory=dict)  # robomimic filter key -> demos
     missing: str | None = None  # `missing_text` of the files absent
     skipped: str | None = None  # ... of the episodes --skip-missing left out
+    missing_files: list[str] = field(default_factory=list)  # every absent file
+    skipped_episodes: list[str] = field(default_factory=list)  # keys --skip-missing left out
 
     def to_json(self) -> dict[str, Any]:
         """One JSON object; `tasks` maps task (or instruction) to its episode count."""
@@ -104,8 +111,10 @@ class DatasetSummary:
             "instruction_source": self.instruction_source,
             "extras": dict(sorted(self.extras.items())),
             "masks": self.masks,
-            "missing_files": self.missing,
-            "skipped": self.skipped,
+            # Lists for machines; the sentences (with the templates tried) in `notes`.
+            "missing_files": self.missing_files,
+            "skipped": self.skipped_episodes,
+            "notes": {k: v for k, v in (("missing", self.missing), ("skipped", self.skipped)) if v},
             "tasks": dict(sorted(self.tasks.items(), key=lambda kv: (-kv[1], kv[0]))),
             "keys": {
                 "actions": _shape_list(self.actions),
@@ -231,6 +240,8 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
     s.masks = {k: len(v) for k, v in sorted((ds.meta.get("masks") or {}).items())}
     s.missing = missing_text(ds)
     s.skipped = missing_text(ds, key="skipped", limit=10)
+    s.missing_files = _absent(ds.meta.get("missing_files"))
+    s.skipped_episodes = list(ds.meta.get("skipped") or {})
     s.episodes = len(lengths)
     s.frames = int(sum(lengths))
     s.min_length = min(lengths, default=0)
