@@ -459,3 +459,80 @@ def test_a_signal_during_convert_exits_130_and_leaves_nothing(
     assert err.strip().splitlines()[-1] in ("collage: aborted", "collage: interrupted"), err
     assert "Traceback" not in err
     assert list(out_dir.iterdir()) == []  # no DST, no hidden .partial
+
+
+def test_convert_keeps_fps_robot_and_instruction_source_and_invents_no_rewards(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from collage.experiment.checks import _mismatches
+
+    root = make_lerobot(tmp_path / "le")  # no rewards, no dones
+    info = json.loads((root / "meta/info.json").read_text())
+    (root / "meta/info.json").write_text(json.dumps({**info, "robot_type": "so100"}))
+    dst = tmp_path / "le.hdf5"
+    assert run(["convert", str(root), str(dst), "--to", "robomimic"], capsys)[0] == 0
+    with h5py.File(dst) as f:  # robomimic still finds both; they say they were filled in
+        assert f["data/demo_0/rewards"].attrs["filled"] and f["data/demo_0/dones"].attrs["filled"]
+    back = open_dataset(dst)
+    assert back.meta["fps"] == FPS and back.meta["fps_source"] == "meta/info.json (kept by convert)"
+    assert back.meta["embodiment"] == "so100"
+    assert back[0].rewards is None and back[0].dones is None
+    code, out, _ = run(["info", str(dst), "--json"], capsys)
+    j = json.loads(out)
+    assert j["fps"] == FPS and j["extras"] == {}
+    assert j["instruction_source"] == ["tasks in the episode metadata"]
+    # The fps-mismatch check now sees the converted file's rate (20 Hz robosuite data).
+    sim = write_robomimic(
+        tmp_path / "sim.hdf5",
+        [make_episode(0)],
+        env_meta={"env_name": "Lift", "type": 1, "env_kwargs": {"control_freq": 20}},
+    )
+    _, soft = _mismatches(back, open_dataset(sim), (), (), 0)
+    assert any(f"recorded at {FPS:g} vs 20 fps" in s for s in soft), soft
+    # Converted again: the first source's facts stay, not "the robomimic file's".
+    again = tmp_path / "again.hdf5"
+    assert run(["convert", str(dst), str(again), "--to", "robomimic"], capsys)[0] == 0
+    twice = open_dataset(again)
+    assert twice.meta["fps_source"] == "meta/info.json (kept by convert)"
+    assert twice.meta["source_meta"]["format"] == "lerobot-v2.1"
+    # Real rewards stay real.
+    rich = make_lerobot(tmp_path / "rich", rewards=True)
+    out_rich = tmp_path / "rich.hdf5"
+    assert run(["convert", str(rich), str(out_rich), "--to", "robomimic"], capsys)[0] == 0
+    assert open_dataset(out_rich)[0].rewards is not None
+
+
+def test_a_fallback_instruction_stays_a_fallback_after_convert(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = tmp_path / "pick_cube_demo.hdf5"
+    with h5py.File(src, "w") as f:
+        g = f.create_group("data/demo_0")
+        g.create_dataset("actions", data=np.zeros((3, 2)))
+        g.create_dataset("obs/eef_pos", data=np.zeros((3, 3)))
+    dst = tmp_path / "out.hdf5"
+    assert run(["convert", str(src), str(dst), "--to", "robomimic"], capsys)[0] == 0
+    code, out, _ = run(["info", str(dst)], capsys)
+    assert "instructions from: file name" in out and "problem_info" not in out
+
+
+def test_robomimic_to_robomimic_keeps_the_obs_key_names(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = tmp_path / "src.hdf5"
+    rng = np.random.default_rng(0)
+    eef = rng.standard_normal((5, 3))
+    with h5py.File(src, "w") as f:
+        g = f.create_group("data/demo_0")
+        g.create_dataset("actions", data=np.zeros((5, 7)))
+        g.create_dataset("obs/robot0_eef_pos", data=eef)
+        g.create_dataset("obs/robot0_joint_pos", data=np.ones((5, 7)))
+    dst = tmp_path / "dst.hdf5"
+    assert run(["convert", str(src), str(dst), "--to", "robomimic"], capsys)[0] == 0
+    with h5py.File(dst) as f:
+        assert sorted(f["data/demo_0/obs"]) == ["robot0_eef_pos", "robot0_joint_pos"]
+    for options in ({}, {"ee_pos_keys": ("robot0_eef_pos",)}):  # a config naming the key
+        ep = open_dataset(dst, **options)[0]
+        np.testing.assert_allclose(ep.ee_pos, eef.astype(np.float32))
+        assert sorted(ep.low_dim) == ["robot0_joint_pos"]
+    assert open_dataset(dst).meta["ee_pos"] == {"keys": ["obs/robot0_eef_pos"], "from_state": False}

@@ -40,11 +40,14 @@ def convert(src: Path, dst: Path, target: str, overwrite: bool, reader: Any) -> 
     """Convert the dataset at SRC into one robomimic HDF5 file DST.
 
     Absent files stop it before anything is decoded; --skip-missing leaves those episodes
-    out, --no-cameras (or --camera) converts without the missing cameras. robomimic
-    filter keys (mask/) and the note that ee_pos is a state's first entries are kept.
+    out, --no-cameras (or --camera) converts without the missing cameras. Kept: robomimic
+    filter keys (mask/), env_args and obs key names, the note that ee_pos is a state's
+    first entries, the source's fps, robot and instruction source; rewards and dones the
+    source lacks are written for robomimic but marked as filled in.
     """
     from collage.atomic import check_output
     from collage.data import open_dataset, write_robomimic
+    from collage.data.robomimic_writer import ee_pos_key, source_meta
     from collage.data.summary import missing_text
     from collage.errors import UserError
 
@@ -63,6 +66,8 @@ def convert(src: Path, dst: Path, target: str, overwrite: bool, reader: Any) -> 
         env_meta=ds.meta.get("env_args"),
         masks=ds.meta.get("masks"),
         ee_pos_source=ds.meta.get("ee_pos"),
+        source_meta=source_meta(ds),
+        ee_pos_key=ee_pos_key(ds),
     )
     skipped = ds.meta.get("skipped") or {}
     if skipped:

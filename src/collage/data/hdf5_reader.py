@@ -34,7 +34,7 @@ from collage.data.lazy import (
     warn_once,
 )
 from collage.data.options import ReaderOptions, orient, orient_intrinsics
-from collage.data.robomimic_writer import RESERVED_DEMO_ATTRS
+from collage.data.robomimic_writer import FILLED_ATTR, RESERVED_DEMO_ATTRS
 from collage.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -152,11 +152,12 @@ def _attr(gid: Any, name: str) -> Any | None:
     return _decode(h5py.AttributeManager(h5py.Group(gid))[name])
 
 
-def read_env_args(path: Path) -> dict[str, Any] | None:
-    """robomimic's `data.attrs["env_args"]` of one file, or None."""
+def read_env_args(path: Path, name: str = "env_args") -> dict[str, Any] | None:
+    """robomimic's `data.attrs["env_args"]` (or the JSON attribute `name`) of one file,
+    or None."""
     try:
         with h5py.File(path, "r") as f:
-            return _json_attr(f["data"].attrs, "env_args", str(path)) if "data" in f else None
+            return _json_attr(f["data"].attrs, name, str(path)) if "data" in f else None
     except OSError:
         return None
 
@@ -191,11 +192,15 @@ def _index_open_file(
     env_name = (_json_attr(data.attrs, "env_args", where) or {}).get("env_name")
     env_name = env_name if isinstance(env_name, str) and env_name not in ("", "unknown") else None
     ee_source = _json_attr(data.attrs, "ee_pos_source", where) or {}
+    # The end-effector key a conversion kept (a robomimic source's `robot0_eef_pos`)
+    ee_named = _decode(data.attrs.get("ee_pos_key", "")) or None
     groups = {k: obj for k, obj in _members(data.id).items() if isinstance(obj, h5py.h5g.GroupID)}
     if not groups:
         raise UserError(f"{where}: no demos under 'data'")
     records = [
-        _index_demo(groups[demo], demo, where, options, key_prefix, file_instruction, env_name)
+        _index_demo(
+            groups[demo], demo, where, options, key_prefix, file_instruction, env_name, ee_named
+        )
         for demo in sorted(groups, key=_demo_sort_key)
     ]
     if ee_source.get("from_state"):  # a conversion kept that ee_pos is a state's xyz
@@ -237,6 +242,7 @@ def _index_demo(
     key_prefix: str,
     file_instruction: Any,
     env_name: str | None = None,
+    ee_named: str | None = None,
 ) -> _DemoRecord:
     dwhere = f"{where}: data/{demo}"
     # Only the members we use: LIBERO demos also hold robot_states, ...
@@ -253,7 +259,7 @@ def _index_demo(
     obs_id = members.get("obs")
     obs = _members(obs_id) if isinstance(obs_id, h5py.h5g.GroupID) else {}
     shapes = _obs_shapes(obs, t, dwhere)
-    ee_key, ee_from_state = _ee_key(shapes, options, dwhere)
+    ee_key, ee_from_state = _ee_key(shapes, options, dwhere, ee_named)
     cams, low_dim = _streams(shapes, ee_key, ee_from_state, members, demo, options, dwhere)
     instruction, instruction_source, task = _instruction(
         gid, file_instruction, env_name, where, dwhere
@@ -325,10 +331,18 @@ def _obs_shapes(
 
 
 def _ee_key(
-    shapes: dict[str, tuple[tuple[int, ...], np.dtype]], options: ReaderOptions, dwhere: str
+    shapes: dict[str, tuple[tuple[int, ...], np.dtype]],
+    options: ReaderOptions,
+    dwhere: str,
+    ee_named: str | None = None,
 ) -> tuple[str, bool]:
-    """The end-effector position's obs key, and whether it is a state's first 3 entries."""
-    ee_key = next((k for k in options.ee_candidates if k in shapes), None)
+    """The end-effector position's obs key, and whether it is a state's first 3 entries;
+    `ee_named`: the key the file says it is (a conversion's), tried first unless the user
+    named keys."""
+    candidates = options.ee_candidates
+    if ee_named and options.ee_pos_keys is None:
+        candidates = (ee_named, *candidates)
+    ee_key = next((k for k in candidates if k in shapes), None)
     ee_from_state = False
     if ee_key is None and options.state_fallback:
         ee_key = next(
@@ -413,11 +427,12 @@ def _streams(
 
 
 def _extras(members: dict[str, Any], t: int, dwhere: str) -> tuple[str, ...]:
-    """Which of rewards and dones the demo has, each [T] (or [T, 1])."""
+    """Which of rewards and dones the demo has, each [T] (or [T, 1]); those the writer
+    filled in for a source without them (`FILLED_ATTR`) are not data and not listed."""
     extras = []
     for name in ("rewards", "dones"):
         m = members.get(name)
-        if isinstance(m, h5py.h5d.DatasetID):
+        if isinstance(m, h5py.h5d.DatasetID) and not h5py.h5a.exists(m, FILLED_ATTR.encode()):
             if m.shape[:1] != (t,) or len(m.shape) > 2 or (len(m.shape) == 2 and m.shape[1] != 1):
                 raise UserError(f"{dwhere}: {name} must be [{t}], got shape {m.shape}")
             extras.append(name)
@@ -773,6 +788,7 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
     episodes = LazyEpisodes(records, source.build, describe)
     _warn_instructions(path, records)
     env_args = read_env_args(first)
+    kept = read_env_args(first, "source_meta") or {}  # what a conversion kept of its source
     return Dataset(
         episodes,
         path=str(path),
@@ -781,18 +797,40 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             "files": sorted({r.file for r in records}),
             "action_key": ", ".join(sorted({r.action_key for r in records})),
             "env_args": env_args,
-            "embodiment": robots_of(env_args),
+            "embodiment": robots_of(env_args) or str(kept.get("embodiment") or ""),
             "index": episodes,
             "ee_pos": ee_pos_meta(r.ee_meta for r in records),
-            "instruction_source": sorted({r.instruction_source for r in records}),
+            "instruction_source": _instruction_sources(records, kept),
             "masks": _masks_of(records),
-            **(
-                {"fps": fps, "fps_source": "env_args control_freq"}
-                if (fps := control_fps(env_args))
-                else {}
-            ),
+            **_fps(env_args, kept),
+            **({"source_meta": kept} if kept else {}),
         },
     )
+
+
+def _instruction_sources(records: Sequence[_DemoRecord], kept: dict[str, Any]) -> list[str]:
+    """Where the instructions came from: the source's, when a conversion recorded it (the
+    writer stores every instruction as `ep_meta` / `problem_info`, whatever its origin)."""
+    sources = kept.get("instruction_source")
+    if isinstance(sources, list) and sources and all(isinstance(x, str) for x in sources):
+        return list(sources)
+    return sorted({r.instruction_source for r in records})
+
+
+def _fps(env_args: dict[str, Any] | None, kept: dict[str, Any]) -> dict[str, Any]:
+    """`fps` and `fps_source`: robosuite's control frequency, else the converted source's
+    frame rate, else nothing (never a guess)."""
+    if fps := control_fps(env_args):
+        return {"fps": fps, "fps_source": "env_args control_freq"}
+    fps = kept.get("fps")
+    if isinstance(fps, int | float) and not isinstance(fps, bool) and fps > 0:
+        source = str(kept.get("fps_source") or "the source")
+        suffix = " (kept by convert)"
+        return {
+            "fps": float(fps),
+            "fps_source": source if source.endswith(suffix) else source + suffix,
+        }
+    return {}
 
 
 def _warn_instructions(path: Path, records: Sequence[_DemoRecord]) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from collage.atomic import DeferredErrorFile, atomic_file, disk_full_error, signals_deferred
 from collage.data.checks import check_finite
-from collage.data.episode import Episode, episode_fingerprint
+from collage.data.episode import Dataset, Episode, episode_fingerprint
 from collage.data.frames import to_uint8
 from collage.errors import UserError
 from collage.progress import track
@@ -46,6 +46,20 @@ RESERVED_DEMO_ATTRS = frozenset(
     }
 )
 DEFAULT_ENV_META: dict[str, Any] = {"env_name": "unknown", "type": 0, "env_kwargs": {}}
+# What a reader's `Dataset.meta` says about its source that a conversion keeps, in
+# `data.attrs["source_meta"]` (the HDF5 reader reads it back): the frame rate, the robot,
+# where instructions came from, the source layout's own descriptors.
+KEPT_META = (
+    "fps",
+    "fps_source",
+    "embodiment",
+    "instruction_source",
+    "action_key",
+    "action_names",
+    "codebase_version",
+    "name",
+)
+FILLED_ATTR = "filled"  # on rewards / dones the source did not have: written, not data
 GZIP_LEVEL = 1  # twice lzf's write time here, 20% smaller files, the same read speed
 
 
@@ -174,6 +188,7 @@ def _write_demo(
     out: DeferredErrorFile,
     where: str,
     check: Callable[[], None],
+    ee_key: str,
 ) -> None:
     t = len(ep)
     group.attrs["num_samples"] = t
@@ -203,6 +218,8 @@ def _write_demo(
     )
 
     _dataset(group, "actions", np.asarray(ep.actions, dtype=np.float32))
+    # robomimic reads rewards and dones by default, so they are always written; those the
+    # source lacks are marked, and the reader does not hand them out as data.
     rewards = np.zeros(t, np.float32) if ep.rewards is None else ep.rewards
     _dataset(group, "rewards", np.asarray(rewards, dtype=np.float32).reshape(t))
     if ep.dones is None:  # robomimic's convention: done at the last step
@@ -211,12 +228,15 @@ def _write_demo(
     else:
         dones = np.asarray(ep.dones).reshape(t).astype(np.int64)
     _dataset(group, "dones", dones)
+    for name, value in (("rewards", ep.rewards), ("dones", ep.dones)):
+        if value is None:
+            group[name].attrs[FILLED_ATTR] = np.bool_(True)
     if ep.states is not None:
         _dataset(group, "states", np.asarray(ep.states, dtype=np.float64))
     obs = group.create_group("obs")
-    _dataset(obs, "ee_pos", np.asarray(ep.ee_pos, dtype=np.float32))
+    _dataset(obs, ee_key, np.asarray(ep.ee_pos, dtype=np.float32))
     for name, arr in ep.low_dim.items():
-        if name == "ee_pos":
+        if name == ee_key:
             continue
         _dataset(obs, name, np.asarray(arr, dtype=np.float32))
     here = (_source(ep) or where, ep.key)
@@ -249,6 +269,8 @@ def write_robomimic(
     env_meta: Mapping[str, Any] | None = None,
     masks: Mapping[str, Iterable[int]] | None = None,
     ee_pos_source: Mapping[str, Any] | None = None,
+    source_meta: Mapping[str, Any] | None = None,
+    ee_pos_key: str = "ee_pos",
 ) -> Path:
     """Write `episodes` to `path` as robomimic HDF5, atomically; return the path.
 
@@ -256,8 +278,12 @@ def write_robomimic(
     ["env_args"]` (robomimic style). `masks` maps a filter key (e.g. "train") to episode
     indices, written under `mask/`. `ee_pos_source` is a reader's `Dataset.meta
     ["ee_pos"]`: when ee_pos is a state's first entries ("from_state") it is kept as
-    `data.attrs["ee_pos_source"]`, so the file read back still says so. Refuses an
-    existing `path` unless `overwrite`.
+    `data.attrs["ee_pos_source"]`, so the file read back still says so. `source_meta`
+    (`source_meta(ds)`: fps, robot, instruction source, ...) becomes `data.attrs
+    ["source_meta"]`. `ee_pos_key` names the end-effector dataset under `obs/` (a
+    robomimic source's own name, e.g. `robot0_eef_pos`, so its configs still find it;
+    recorded in `data.attrs["ee_pos_key"]`). Refuses an existing `path` unless
+    `overwrite`.
     """
     path = Path(path)
     meta = dict(DEFAULT_ENV_META if env_meta is None else env_meta)
@@ -273,9 +299,13 @@ def write_robomimic(
         try:
             try:
                 with h5py.File(out, "w") as f:
-                    n, total = _write_file(f, path, episodes, meta, masks, out, check)
+                    n, total = _write_file(f, path, episodes, meta, masks, out, check, ee_pos_key)
                     if meta_ee is not None and n:
                         f["data"].attrs["ee_pos_source"] = json.dumps(meta_ee)
+                    if ee_pos_key != "ee_pos":
+                        f["data"].attrs["ee_pos_key"] = ee_pos_key
+                    if source_meta:
+                        f["data"].attrs["source_meta"] = json.dumps(dict(source_meta))
             except _DiskFull:
                 pass
             if out.error is None:
@@ -296,6 +326,7 @@ def _write_file(
     masks: Mapping[str, Iterable[int]] | None,
     out: DeferredErrorFile,
     check: Callable[[], None],
+    ee_key: str,
 ) -> tuple[int, int]:
     instructions: set[str] = set()
     tasks: set[str] = set()
@@ -306,7 +337,7 @@ def _write_file(
         track(episodes, desc=f"writing {path.name}", unit="ep", leave=False, disable=None)
     ):
         _check_episode(ep, str(path))
-        _write_demo(data.create_group(f"demo_{i}"), ep, out, str(path), check)
+        _write_demo(data.create_group(f"demo_{i}"), ep, out, str(path), check, ee_key)
         f.flush()  # a full disk shows now, not when the file closes
         if out.error is not None:
             raise _DiskFull
@@ -332,3 +363,27 @@ def _write_file(
             names = [f"demo_{int(j)}" for j in idx]
             mask_group.create_dataset(name, data=np.array(names, dtype="S"), track_times=False)
     return n, total
+
+
+def source_meta(ds: Dataset) -> dict[str, Any]:
+    """What a conversion keeps of `ds`'s metadata (`KEPT_META`, where set), with the
+    source's format and path: nothing is invented, absent entries stay absent."""
+    kept = {k: ds.meta[k] for k in KEPT_META if ds.meta.get(k) not in (None, "", [])}
+    earlier = ds.meta.get("source_meta") or {}  # a converted file converted again
+    return {
+        "format": earlier.get("format", ds.format),
+        "path": earlier.get("path", ds.path),
+        **kept,
+    }
+
+
+def ee_pos_key(ds: Dataset) -> str:
+    """The `obs/` name to write end-effector positions under: a robomimic source's own
+    (one `obs/<name>` key, not a state's first entries), else `ee_pos`."""
+    info = ds.meta.get("ee_pos") or {}
+    keys = info.get("keys") or []
+    if len(keys) == 1 and not info.get("from_state") and str(keys[0]).startswith("obs/"):
+        name = str(keys[0])[len("obs/") :]
+        if name and "/" not in name:
+            return name
+    return "ee_pos"
