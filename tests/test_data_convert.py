@@ -479,7 +479,7 @@ def test_convert_keeps_fps_robot_and_instruction_source_and_invents_no_rewards(
     assert back[0].rewards is None and back[0].dones is None
     code, out, _ = run(["info", str(dst), "--json"], capsys)
     j = json.loads(out)
-    assert j["fps"] == FPS and j["extras"] == {}
+    assert code == 0 and j["fps"] == FPS and j["extras"] == {}
     assert j["instruction_source"] == ["tasks in the episode metadata"]
     # The fps-mismatch check now sees the converted file's rate (20 Hz robosuite data).
     sim = write_robomimic(
@@ -513,7 +513,7 @@ def test_a_fallback_instruction_stays_a_fallback_after_convert(
     dst = tmp_path / "out.hdf5"
     assert run(["convert", str(src), str(dst), "--to", "robomimic"], capsys)[0] == 0
     code, out, _ = run(["info", str(dst)], capsys)
-    assert "instructions from: file name" in out and "problem_info" not in out
+    assert code == 0 and "instructions from: file name" in out and "problem_info" not in out
 
 
 def test_robomimic_to_robomimic_keeps_the_obs_key_names(
