@@ -536,3 +536,36 @@ def test_robomimic_to_robomimic_keeps_the_obs_key_names(
         np.testing.assert_allclose(ep.ee_pos, eef.astype(np.float32))
         assert sorted(ep.low_dim) == ["robot0_joint_pos"]
     assert open_dataset(dst).meta["ee_pos"] == {"keys": ["obs/robot0_eef_pos"], "from_state": False}
+
+
+@pytest.mark.parametrize("layout", ["HxW", "HxWx1"])
+def test_grayscale_frames_are_a_camera_read_as_three_equal_channels(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], layout: str
+) -> None:
+    gray = np.random.default_rng(0).integers(0, 256, (4, 5, 6), dtype=np.uint8)
+    stored = gray if layout == "HxW" else gray[..., None]
+    src = _raw_demo_file(tmp_path / "gray.hdf5", stored)
+    code, out, _ = run(["info", str(src), "--json"], capsys)
+    j = json.loads(out)
+    assert code == 0 and j["cameras"]["agentview"]["rgb"] == [[5, 6, 3]], j["cameras"]
+    assert "low_dim/agentview_image" not in j["keys"]
+    ep = open_dataset(src, cameras=("agentview",))[0]
+    assert ep.cameras["agentview"].rgb.shape == (4, 5, 6, 3)
+    np.testing.assert_array_equal(ep.cameras["agentview"].rgb[2], np.stack([gray[2]] * 3, -1))
+    dst = tmp_path / "gray-out.hdf5"
+    assert run(["convert", str(src), str(dst), "--to", "robomimic"], capsys)[0] == 0
+    with h5py.File(dst) as f:
+        assert f["data/demo_0/obs/agentview_image"].shape == (4, 5, 6, 3)
+
+
+def test_an_action_width_that_varies_is_found_when_the_data_is_opened(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    eps = [make_episode(i) for i in range(3)]
+    eps[2].actions = eps[2].actions[:, :6]
+    path = write_robomimic(tmp_path / "mixed.hdf5", eps)
+    code, _, err = run(["info", str(path)], capsys)
+    line = one_line_error(err)
+    assert code == 2 and "actions differ in width inside the dataset (2 widths)" in line
+    assert "data/demo_0 has [7]" in line and "data/demo_2 has [6]" in line, line
+    assert len(open_dataset(path, episodes=parse_ranges("0-1"))) == 2  # one width: fine

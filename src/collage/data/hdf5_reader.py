@@ -52,6 +52,9 @@ class _Stream:
     dataset: str  # path inside the file, e.g. data/demo_0/obs/agentview_image
     shape: tuple[int, ...]
     dtype: np.dtype
+    gray: bool = (
+        False  # RGB by its name, stored [T, H, W] or [T, H, W, 1]: read as 3 equal channels
+    )
 
 
 @dataclass(frozen=True)
@@ -388,19 +391,21 @@ def _streams(
             split is not None
             and split[1] == "rgb"
             and len(shape) == 4
-            and shape[-1] != 3
+            and shape[-1] not in (1, 3)  # 1: grayscale, read as RGB below
             and options.wants_camera(split[0])
         ):
             # An image by its name and layout, with the wrong channels: never low-dim data.
             raise UserError(
                 f"{dwhere}: obs/{name} is an image stream [T, H, W, C] with {shape[-1]} "
-                f"channel(s) (shape {list(shape)}); RGB needs 3. Fix this episode, or leave "
-                f"the camera out (--camera / [data].cameras without {split[0]!r})"
+                f"channel(s) (shape {list(shape)}); RGB needs 3 (or 1, grayscale). Fix this "
+                f"episode, or leave the camera out (--camera / [data].cameras without "
+                f"{split[0]!r})"
             )
+        gray = split is not None and split[1] == "rgb" and _is_gray(shape)
         if (
             split is None
             or len(shape) < 3
-            or (split[1] == "rgb" and (len(shape) != 4 or shape[-1] != 3))
+            or (split[1] == "rgb" and not gray and (len(shape) != 4 or shape[-1] != 3))
         ):
             low_dim.append((name, shape[1:]))
             continue
@@ -409,7 +414,13 @@ def _streams(
         if options.wants_camera(cam):
             if kind == "rgb":  # an int16 image would wrap modulo 256: refuse it at open
                 check_rgb_dtype(dtype, f"{dwhere}: camera {cam!r} (obs/{name})")
-            cams.setdefault(cam, {})[kind] = _Stream(base + name, shape, dtype)
+            if gray:
+                warn_once(
+                    f"gray:{cam}",
+                    f"{dwhere}: obs/{name} is a grayscale image stream (shape {list(shape)}); "
+                    f"camera {cam!r} is read as RGB with three equal channels",
+                )
+            cams.setdefault(cam, {})[kind] = _Stream(base + name, shape, dtype, gray)
     camera_id = members.get("camera")
     if isinstance(camera_id, h5py.h5g.GroupID):
         for cam, cam_id in _members(camera_id).items():
@@ -424,6 +435,11 @@ def _streams(
                     entry[mat] = f"data/{demo}/camera/{cam}/{mat}"
     options.missing_cameras(sorted(all_cams), dwhere)
     return cams, low_dim
+
+
+def _is_gray(shape: tuple[int, ...]) -> bool:
+    """[T, H, W] or [T, H, W, 1]: one channel of pixels."""
+    return len(shape) == 3 or (len(shape) == 4 and shape[-1] == 1)
 
 
 def _extras(members: dict[str, Any], t: int, dwhere: str) -> tuple[str, ...]:
@@ -504,6 +520,9 @@ class _Hdf5Source:
         uint8 by `collage.data.frames` (never cast: float [0, 1] would turn black)."""
         path = rec.file
         shape = stream.shape[:-1] if squeeze else stream.shape
+        if stream.gray:  # one stored channel, handed out as three
+            shape = (*stream.shape[:3], 3)
+            squeeze = len(stream.shape) == 4
         orientation = self.options.image_orientation
         # Float-stored frames (depth, float images) are checked; integer pixels cannot be NaN.
         check = np.dtype(stream.dtype).kind in "fc"
@@ -527,9 +546,12 @@ class _Hdf5Source:
                 frames = frames[..., 0]
             if rgb_camera is not None:
                 frames = to_uint8(frames, f"{path}: {stream.dataset}", rgb_camera)
+            if stream.gray:
+                frames = np.repeat(np.asarray(frames)[..., None], 3, axis=-1)
             return orient(np.asarray(frames, dtype=dtype), orientation, single=single)
 
-        stored = StoredBytes("hdf5", path, stream.dataset, params=f"orientation={orientation}")
+        params = f"orientation={orientation}" + (",gray-to-rgb" if stream.gray else "")
+        stored = StoredBytes("hdf5", path, stream.dataset, params=params)
         return LazyArray(shape, dtype, load, stored=stored)
 
     def _read_small(self, rec: _DemoRecord, gid: Any, name: str) -> np.ndarray:
@@ -648,7 +670,7 @@ def describe(rec: _DemoRecord) -> EpisodeInfo:
         streams = {}
         for stream, s in (("rgb", ci.rgb), ("depth", ci.depth), ("segmentation", ci.seg)):
             if s is not None:
-                shape = s.shape[1:]
+                shape = (*s.shape[1:3], 3) if s.gray else s.shape[1:]
                 streams[stream] = shape[:-1] if stream != "rgb" and shape[-1:] == (1,) else shape
         cams[name] = streams
     return EpisodeInfo(
@@ -782,6 +804,7 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             range(len(records)), [(r.instruction, r.task) for r in records], str(path)
         )
         records = [records[i] for i in keep]
+    _check_action_widths(records, path)
     source = _Hdf5Source(options)
     first = Path(records[0].file)
     log.info("%s: %d episodes in %d file(s)", path, len(records), len({r.file for r in records}))
@@ -805,6 +828,23 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             **_fps(env_args, kept),
             **({"source_meta": kept} if kept else {}),
         },
+    )
+
+
+def _check_action_widths(records: Sequence[_DemoRecord], path: Path) -> None:
+    """One action width per dataset, checked from the index: a policy has one output
+    layer, and a width that changes inside the data would otherwise stop a run only
+    when training stacks the episodes, stages later."""
+    first = records[0]
+    other = next((r for r in records if r.action_dim != first.action_dim), None)
+    if other is None:
+        return
+    n = len({r.action_dim for r in records})
+    raise UserError(
+        f"{path}: actions differ in width inside the dataset ({n} widths): "
+        f"{first.file}: data/{first.demo} has {list(first.action_dim)}, "
+        f"{other.file}: data/{other.demo} has {list(other.action_dim)}; keep the episodes "
+        "of one width (--episodes, --tasks) or split the data into separate datasets"
     )
 
 
