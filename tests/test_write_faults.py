@@ -450,3 +450,30 @@ def test_a_file_size_limit_is_named_not_free_space(noisy: dict[str, Path], tmp_p
         and "free" not in lines[0]
     ), lines[0]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_signals_deferred_until_a_safe_point_then_the_previous_handler_runs() -> None:
+    from collage.atomic import signals_deferred
+
+    def exit_143(signum: int, frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    old_term = signal.signal(signal.SIGTERM, exit_143)
+    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with pytest.raises(SystemExit) as stopped, signals_deferred() as check:
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGINT)  # ignored before: stays ignored
+            reached = True  # the signal did not interrupt the block here
+            check()
+        assert reached and stopped.value.code == 143
+        assert signal.getsignal(signal.SIGTERM) is exit_143
+        with signals_deferred() as check:
+            os.kill(os.getpid(), signal.SIGINT)
+            check()  # nothing noted: returns
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        with pytest.raises(KeyboardInterrupt), signals_deferred():
+            os.kill(os.getpid(), signal.SIGINT)  # noted; the block's end stops
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)

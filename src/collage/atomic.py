@@ -434,8 +434,10 @@ def atomic_dir(dst: str | os.PathLike[str], *, overwrite: bool = False) -> Itera
 @contextlib.contextmanager
 def signals_deferred() -> Iterator[Callable[[], None]]:
     """Ctrl-C (SIGINT) and SIGTERM only noted while the block runs; the block calls the
-    yielded `check` at points where stopping is safe, which raises `KeyboardInterrupt`
-    once a signal came (and the block's end does, for one after the last check).
+    yielded `check` at points where stopping is safe, which then runs the handler that
+    was there before (or raises `KeyboardInterrupt`) once a signal came; the block's end
+    does, for one after the last check. An ignored signal (a pool worker's SIGINT) stays
+    ignored.
 
     For writers whose library calls back into Python (h5py writing through
     `DeferredErrorFile`): an exception raised from a signal handler inside such a callback
@@ -444,18 +446,24 @@ def signals_deferred() -> Iterator[Callable[[], None]]:
     block removes the temporary: nothing is left behind.
     """
     got: list[int] = []
+    previous: dict[int, Any] = {}
 
     def check() -> None:
-        if got:
-            raise KeyboardInterrupt
+        if not got:
+            return
+        # The handler that was there decides (the CLI's SIGTERM handler and Python's
+        # Ctrl-C handler raise KeyboardInterrupt, a stage worker's exits); else stop.
+        handler = previous.get(got[0])
+        if callable(handler):
+            handler(got[0], None)
+        raise KeyboardInterrupt
 
     if threading.current_thread() is not threading.main_thread():
         yield check  # signals are delivered to the main thread only: nothing to defer
         return
-    previous = {
-        s: signal.signal(s, lambda signum, _frame: got.append(signum))
-        for s in (signal.SIGINT, signal.SIGTERM)
-    }
+    for s in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(s) is not signal.SIG_IGN:  # an ignored signal stays ignored
+            previous[s] = signal.signal(s, lambda signum, _frame: got.append(signum))
     try:
         yield check
     finally:
