@@ -569,3 +569,17 @@ def test_an_action_width_that_varies_is_found_when_the_data_is_opened(
     assert code == 2 and "actions differ in width inside the dataset (2 widths)" in line
     assert "data/demo_0 has [7]" in line and "data/demo_2 has [6]" in line, line
     assert len(open_dataset(path, episodes=parse_ranges("0-1"))) == 2  # one width: fine
+
+
+def test_an_unreadable_folder_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from collage.data import open as data_open
+
+    def denied(path: Path) -> None:  # what iterdir raises without read permission (not root)
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(data_open, "_kinds_found", denied)
+    code, _, err = run(["info", str(tmp_path)], capsys)
+    assert code == 2
+    assert one_line_error(err).endswith(f"{tmp_path}: cannot read the folder: Permission denied")

@@ -102,7 +102,10 @@ def detect_format(path: Path) -> str:
         raise UserError(
             f"{path}: unknown dataset format (expected an HDF5 file, or a LeRobot or RLDS folder)"
         )
-    found = _kinds_found(path)
+    try:
+        found = _kinds_found(path)
+    except OSError as err:  # an unreadable folder (permissions), a vanished mount
+        raise UserError(f"{path}: cannot read the folder: {err.strerror or err}") from None
     if len(found) > 1:
         raise UserError(
             f"{path}: holds more than one kind of dataset: {_describe_kinds(found)}; "
