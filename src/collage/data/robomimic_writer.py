@@ -365,10 +365,24 @@ def _write_file(
     return n, total
 
 
+def _json_value(value: Any) -> Any:
+    """`value` as JSON (a number, a string, a list of them), or None if it is not one."""
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | float | np.integer | np.floating):
+        return value.item() if isinstance(value, np.generic) else value
+    if isinstance(value, str):
+        return value
+    if isinstance(value, list | tuple):
+        items = [_json_value(v) for v in value]
+        return items if all(isinstance(v, str | int | float) for v in items) else None
+    return None
+
+
 def source_meta(ds: Dataset) -> dict[str, Any]:
     """What a conversion keeps of `ds`'s metadata (`KEPT_META`, where set), with the
     source's format and path: nothing is invented, absent entries stay absent."""
-    kept = {k: ds.meta[k] for k in KEPT_META if ds.meta.get(k) not in (None, "", [])}
+    kept = {k: v for k in KEPT_META if (v := _json_value(ds.meta.get(k))) not in (None, "", [])}
     earlier = ds.meta.get("source_meta") or {}  # a converted file converted again
     return {
         "format": earlier.get("format", ds.format),
