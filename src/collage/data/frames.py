@@ -1,10 +1,12 @@
 """RGB frames as every consumer expects them: uint8 [.., H, W, 3].
 
-The one place a stored frame dtype other than uint8 is handled. Every reader builds its
-cameras through `Camera`, whose RGB stream passes through `uint8_rgb`, so the writer
-(`collage convert`), the encoders and the policy all see the same pixels: float frames in
-[0, 1] are scaled by 255 (with one warning per camera), anything else is refused in one
-line, never cast (an int16 frame would wrap modulo 256, a [0, 1] float frame turn black).
+The one rule for a stored frame dtype other than uint8: float frames in [0, 1] are
+scaled by 255 (one warning per camera), anything else is refused in one line naming the
+camera and dtype, never cast (an int16 frame wrapped modulo 256, a [0, 1] float frame
+turned black). It is applied where frames can arrive in another dtype: the HDF5
+reader's RGB streams (the embedding path, the policy and `collage convert` all read
+those) and `write_robomimic` for in-memory episodes. The LeRobot and RLDS readers decode
+video, PNG or JPEG, which are uint8 by construction.
 """
 
 from __future__ import annotations
