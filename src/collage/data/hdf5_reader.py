@@ -24,6 +24,7 @@ from collage.data import lfs
 from collage.data.checks import check_finite
 from collage.data.episode import Camera, Dataset, Episode, Index, LazyArray, Provenance
 from collage.data.fingerprint import StoredBytes
+from collage.data.frames import check_rgb_dtype, to_uint8
 from collage.data.lazy import (
     EpisodeInfo,
     HandleCache,
@@ -33,7 +34,7 @@ from collage.data.lazy import (
     warn_once,
 )
 from collage.data.options import ReaderOptions, orient, orient_intrinsics
-from collage.data.robomimic_writer import RESERVED_DEMO_ATTRS
+from collage.data.robomimic_writer import FILLED_ATTR, RESERVED_DEMO_ATTRS
 from collage.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,9 @@ class _Stream:
     dataset: str  # path inside the file, e.g. data/demo_0/obs/agentview_image
     shape: tuple[int, ...]
     dtype: np.dtype
+    gray: bool = (
+        False  # RGB by its name, stored [T, H, W] or [T, H, W, 1]: read as 3 equal channels
+    )
 
 
 @dataclass(frozen=True)
@@ -151,11 +155,12 @@ def _attr(gid: Any, name: str) -> Any | None:
     return _decode(h5py.AttributeManager(h5py.Group(gid))[name])
 
 
-def read_env_args(path: Path) -> dict[str, Any] | None:
-    """robomimic's `data.attrs["env_args"]` of one file, or None."""
+def read_env_args(path: Path, name: str = "env_args") -> dict[str, Any] | None:
+    """robomimic's `data.attrs["env_args"]` (or the JSON attribute `name`) of one file,
+    or None."""
     try:
         with h5py.File(path, "r") as f:
-            return _json_attr(f["data"].attrs, "env_args", str(path)) if "data" in f else None
+            return _json_attr(f["data"].attrs, name, str(path)) if "data" in f else None
     except OSError:
         return None
 
@@ -190,11 +195,15 @@ def _index_open_file(
     env_name = (_json_attr(data.attrs, "env_args", where) or {}).get("env_name")
     env_name = env_name if isinstance(env_name, str) and env_name not in ("", "unknown") else None
     ee_source = _json_attr(data.attrs, "ee_pos_source", where) or {}
+    # The end-effector key a conversion kept (a robomimic source's `robot0_eef_pos`)
+    ee_named = _decode(data.attrs.get("ee_pos_key", "")) or None
     groups = {k: obj for k, obj in _members(data.id).items() if isinstance(obj, h5py.h5g.GroupID)}
     if not groups:
         raise UserError(f"{where}: no demos under 'data'")
     records = [
-        _index_demo(groups[demo], demo, where, options, key_prefix, file_instruction, env_name)
+        _index_demo(
+            groups[demo], demo, where, options, key_prefix, file_instruction, env_name, ee_named
+        )
         for demo in sorted(groups, key=_demo_sort_key)
     ]
     if ee_source.get("from_state"):  # a conversion kept that ee_pos is a state's xyz
@@ -236,6 +245,7 @@ def _index_demo(
     key_prefix: str,
     file_instruction: Any,
     env_name: str | None = None,
+    ee_named: str | None = None,
 ) -> _DemoRecord:
     dwhere = f"{where}: data/{demo}"
     # Only the members we use: LIBERO demos also hold robot_states, ...
@@ -252,7 +262,7 @@ def _index_demo(
     obs_id = members.get("obs")
     obs = _members(obs_id) if isinstance(obs_id, h5py.h5g.GroupID) else {}
     shapes = _obs_shapes(obs, t, dwhere)
-    ee_key, ee_from_state = _ee_key(shapes, options, dwhere)
+    ee_key, ee_from_state = _ee_key(shapes, options, dwhere, ee_named)
     cams, low_dim = _streams(shapes, ee_key, ee_from_state, members, demo, options, dwhere)
     instruction, instruction_source, task = _instruction(
         gid, file_instruction, env_name, where, dwhere
@@ -324,10 +334,18 @@ def _obs_shapes(
 
 
 def _ee_key(
-    shapes: dict[str, tuple[tuple[int, ...], np.dtype]], options: ReaderOptions, dwhere: str
+    shapes: dict[str, tuple[tuple[int, ...], np.dtype]],
+    options: ReaderOptions,
+    dwhere: str,
+    ee_named: str | None = None,
 ) -> tuple[str, bool]:
-    """The end-effector position's obs key, and whether it is a state's first 3 entries."""
-    ee_key = next((k for k in options.ee_candidates if k in shapes), None)
+    """The end-effector position's obs key, and whether it is a state's first 3 entries;
+    `ee_named`: the key the file says it is (a conversion's), tried first unless the user
+    named keys."""
+    candidates = options.ee_candidates
+    if ee_named and options.ee_pos_keys is None:
+        candidates = (ee_named, *candidates)
+    ee_key = next((k for k in candidates if k in shapes), None)
     ee_from_state = False
     if ee_key is None and options.state_fallback:
         ee_key = next(
@@ -373,26 +391,36 @@ def _streams(
             split is not None
             and split[1] == "rgb"
             and len(shape) == 4
-            and shape[-1] != 3
+            and shape[-1] not in (1, 3)  # 1: grayscale, read as RGB below
             and options.wants_camera(split[0])
         ):
             # An image by its name and layout, with the wrong channels: never low-dim data.
             raise UserError(
                 f"{dwhere}: obs/{name} is an image stream [T, H, W, C] with {shape[-1]} "
-                f"channel(s) (shape {list(shape)}); RGB needs 3. Fix this episode, or leave "
-                f"the camera out (--camera / [data].cameras without {split[0]!r})"
+                f"channel(s) (shape {list(shape)}); RGB needs 3 (or 1, grayscale). Fix this "
+                f"episode, or leave the camera out (--camera / [data].cameras without "
+                f"{split[0]!r})"
             )
+        gray = split is not None and split[1] == "rgb" and _is_gray(shape)
         if (
             split is None
             or len(shape) < 3
-            or (split[1] == "rgb" and (len(shape) != 4 or shape[-1] != 3))
+            or (split[1] == "rgb" and not gray and (len(shape) != 4 or shape[-1] != 3))
         ):
             low_dim.append((name, shape[1:]))
             continue
         cam, kind = split
         all_cams.add(cam)
         if options.wants_camera(cam):
-            cams.setdefault(cam, {})[kind] = _Stream(base + name, shape, dtype)
+            if kind == "rgb":  # an int16 image would wrap modulo 256: refuse it at open
+                check_rgb_dtype(dtype, f"{dwhere}: camera {cam!r} (obs/{name})")
+            if gray:
+                warn_once(
+                    f"gray:{cam}",
+                    f"{dwhere}: obs/{name} is a grayscale image stream (shape {list(shape)}); "
+                    f"camera {cam!r} is read as RGB with three equal channels",
+                )
+            cams.setdefault(cam, {})[kind] = _Stream(base + name, shape, dtype, gray)
     camera_id = members.get("camera")
     if isinstance(camera_id, h5py.h5g.GroupID):
         for cam, cam_id in _members(camera_id).items():
@@ -409,12 +437,18 @@ def _streams(
     return cams, low_dim
 
 
+def _is_gray(shape: tuple[int, ...]) -> bool:
+    """[T, H, W] or [T, H, W, 1]: one channel of pixels."""
+    return len(shape) == 3 or (len(shape) == 4 and shape[-1] == 1)
+
+
 def _extras(members: dict[str, Any], t: int, dwhere: str) -> tuple[str, ...]:
-    """Which of rewards and dones the demo has, each [T] (or [T, 1])."""
+    """Which of rewards and dones the demo has, each [T] (or [T, 1]); those the writer
+    filled in for a source without them (`FILLED_ATTR`) are not data and not listed."""
     extras = []
     for name in ("rewards", "dones"):
         m = members.get(name)
-        if isinstance(m, h5py.h5d.DatasetID):
+        if isinstance(m, h5py.h5d.DatasetID) and not h5py.h5a.exists(m, FILLED_ATTR.encode()):
             if m.shape[:1] != (t,) or len(m.shape) > 2 or (len(m.shape) == 2 and m.shape[1] != 1):
                 raise UserError(f"{dwhere}: {name} must be [{t}], got shape {m.shape}")
             extras.append(name)
@@ -474,9 +508,21 @@ class _Hdf5Source:
                 f"{path}: cannot read {dataset} (corrupt or truncated?): {err}"
             ) from None
 
-    def _lazy(self, rec: _DemoRecord, stream: _Stream, dtype: np.dtype, squeeze: bool) -> LazyArray:
+    def _lazy(
+        self,
+        rec: _DemoRecord,
+        stream: _Stream,
+        dtype: np.dtype,
+        squeeze: bool,
+        rgb_camera: str | None = None,
+    ) -> LazyArray:
+        """A stream read on indexing; `rgb_camera`: RGB frames of that camera, brought to
+        uint8 by `collage.data.frames` (never cast: float [0, 1] would turn black)."""
         path = rec.file
         shape = stream.shape[:-1] if squeeze else stream.shape
+        if stream.gray:  # one stored channel, handed out as three
+            shape = (*stream.shape[:3], 3)
+            squeeze = len(stream.shape) == 4
         orientation = self.options.image_orientation
         # Float-stored frames (depth, float images) are checked; integer pixels cannot be NaN.
         check = np.dtype(stream.dtype).kind in "fc"
@@ -498,9 +544,14 @@ class _Hdf5Source:
                 frames = frames[inverse]
             if squeeze:
                 frames = frames[..., 0]
+            if rgb_camera is not None:
+                frames = to_uint8(frames, f"{path}: {stream.dataset}", rgb_camera)
+            if stream.gray:
+                frames = np.repeat(np.asarray(frames)[..., None], 3, axis=-1)
             return orient(np.asarray(frames, dtype=dtype), orientation, single=single)
 
-        stored = StoredBytes("hdf5", path, stream.dataset, params=f"orientation={orientation}")
+        params = f"orientation={orientation}" + (",gray-to-rgb" if stream.gray else "")
+        stored = StoredBytes("hdf5", path, stream.dataset, params=params)
         return LazyArray(shape, dtype, load, stored=stored)
 
     def _read_small(self, rec: _DemoRecord, gid: Any, name: str) -> np.ndarray:
@@ -551,11 +602,11 @@ class _Hdf5Source:
         cameras = {}
         for cam_name, ci in rec.cameras:
 
-            def stream(s: _Stream | None, dtype: Any) -> LazyArray | None:
+            def stream(s: _Stream | None, dtype: Any, rgb: str | None = None) -> LazyArray | None:
                 if s is None:
                     return None
                 squeeze = len(s.shape) == 4 and s.shape[-1] == 1
-                return self._lazy(rec, s, np.dtype(dtype), squeeze)
+                return self._lazy(rec, s, np.dtype(dtype), squeeze, rgb)
 
             def matrix(path: str | None) -> np.ndarray | None:
                 return None if path is None else self._read_small(rec, root, path)
@@ -566,7 +617,7 @@ class _Hdf5Source:
             if k is not None and frames is not None:  # calibration follows the read frames
                 k = orient_intrinsics(k, self.options.image_orientation, *frames.shape[1:3])
             cameras[cam_name] = Camera(
-                rgb=stream(ci.rgb, np.uint8),
+                rgb=stream(ci.rgb, np.uint8, cam_name),
                 depth=stream(ci.depth, np.float32),
                 segmentation=stream(ci.seg, seg_dtype),
                 intrinsics=k,
@@ -601,8 +652,15 @@ class _Hdf5Source:
             attrs=attrs,
             rewards=rewards,
             dones=dones,
-            states=self._read_small(rec, gid, "states") if rec.states else None,
+            states=self._states(rec, gid) if rec.states else None,
         )
+
+    def _states(self, rec: _DemoRecord, gid: Any) -> np.ndarray:
+        """The simulator states, float64 as stored (a replay needs every bit), checked
+        like every other float array: a NaN state cannot be replayed."""
+        states = self._read_small(rec, gid, "states")
+        check_finite(states, file=rec.file, episode=rec.key, key="states", float32=False)
+        return states
 
 
 def describe(rec: _DemoRecord) -> EpisodeInfo:
@@ -612,7 +670,7 @@ def describe(rec: _DemoRecord) -> EpisodeInfo:
         streams = {}
         for stream, s in (("rgb", ci.rgb), ("depth", ci.depth), ("segmentation", ci.seg)):
             if s is not None:
-                shape = s.shape[1:]
+                shape = (*s.shape[1:3], 3) if s.gray else s.shape[1:]
                 streams[stream] = shape[:-1] if stream != "rgb" and shape[-1:] == (1,) else shape
         cams[name] = streams
     return EpisodeInfo(
@@ -630,11 +688,52 @@ def describe(rec: _DemoRecord) -> EpisodeInfo:
 
 
 def hdf5_files(path: Path) -> list[Path]:
-    """The HDF5 files a folder holds (sorted; searched recursively if none at top level)."""
+    """The HDF5 files a folder holds (sorted; searched below it if none at top level, to
+    `SEARCH_DEPTH` folders deep and `SEARCH_ENTRIES` entries: `collage info /` or a home
+    folder must not walk the whole file system). A search that reaches a bound is a
+    `UserError` saying so: files found before it would be only some of them."""
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in HDF5_SUFFIXES and p.is_file())
-    if not files:
-        files = sorted(p for p in path.rglob("*") if p.suffix.lower() in HDF5_SUFFIXES)
-    return files
+    return files or _search(path)
+
+
+SEARCH_DEPTH = 6  # folders below the one given (LIBERO and robomimic trees need 1 or 2)
+SEARCH_ENTRIES = 100_000  # names looked at in all (a few seconds on a network file system)
+
+
+def _search(root: Path) -> list[Path]:
+    """HDF5 files below `root`, breadth first, within the bounds; symlinked folders are
+    not followed (a link to a parent would loop)."""
+    found: list[Path] = []
+    level, seen = [root], 0
+    for depth in range(SEARCH_DEPTH + 1):
+        below: list[Path] = []
+        for folder in level:
+            try:
+                entries = list(os.scandir(folder))
+            except OSError:  # unreadable folder (permissions): not a dataset of ours
+                continue
+            seen += len(entries)
+            if seen > SEARCH_ENTRIES:
+                raise _search_bound(root, f"more than {SEARCH_ENTRIES:,} files and folders")
+            for e in entries:
+                if e.is_dir(follow_symlinks=False):
+                    below.append(Path(e.path))
+                elif Path(e.name).suffix.lower() in HDF5_SUFFIXES and e.is_file():
+                    found.append(Path(e.path))
+        if not below:
+            return sorted(found)
+        if depth == SEARCH_DEPTH:
+            raise _search_bound(root, f"folders more than {SEARCH_DEPTH} levels deep")
+        level = below
+    return sorted(found)
+
+
+def _search_bound(root: Path, what: str) -> UserError:
+    return UserError(
+        f"{root}: no HDF5 file at its top level, and the search below it stopped at {what} "
+        "(it is not a dataset folder, or too large to search): give the folder that holds "
+        "the dataset's files, or one file"
+    )
 
 
 def _split_records(records: list[_DemoRecord], split: str, where: Path) -> list[_DemoRecord]:
@@ -705,12 +804,14 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             range(len(records)), [(r.instruction, r.task) for r in records], str(path)
         )
         records = [records[i] for i in keep]
+    _check_action_widths(records, path)
     source = _Hdf5Source(options)
     first = Path(records[0].file)
     log.info("%s: %d episodes in %d file(s)", path, len(records), len({r.file for r in records}))
     episodes = LazyEpisodes(records, source.build, describe)
     _warn_instructions(path, records)
     env_args = read_env_args(first)
+    kept = read_env_args(first, "source_meta") or {}  # what a conversion kept of its source
     return Dataset(
         episodes,
         path=str(path),
@@ -719,18 +820,57 @@ def open_hdf5(path: Path, options: ReaderOptions, files: Sequence[Path] | None =
             "files": sorted({r.file for r in records}),
             "action_key": ", ".join(sorted({r.action_key for r in records})),
             "env_args": env_args,
-            "embodiment": robots_of(env_args),
+            "embodiment": robots_of(env_args) or str(kept.get("embodiment") or ""),
             "index": episodes,
             "ee_pos": ee_pos_meta(r.ee_meta for r in records),
-            "instruction_source": sorted({r.instruction_source for r in records}),
+            "instruction_source": _instruction_sources(records, kept),
             "masks": _masks_of(records),
-            **(
-                {"fps": fps, "fps_source": "env_args control_freq"}
-                if (fps := control_fps(env_args))
-                else {}
-            ),
+            **_fps(env_args, kept),
+            **({"source_meta": kept} if kept else {}),
         },
     )
+
+
+def _check_action_widths(records: Sequence[_DemoRecord], path: Path) -> None:
+    """One action width per dataset, checked from the index: a policy has one output
+    layer, and a width that changes inside the data would otherwise stop a run only
+    when training stacks the episodes, stages later."""
+    first = records[0]
+    other = next((r for r in records if r.action_dim != first.action_dim), None)
+    if other is None:
+        return
+    n = len({r.action_dim for r in records})
+    raise UserError(
+        f"{path}: actions differ in width inside the dataset ({n} widths): "
+        f"{first.file}: data/{first.demo} has {list(first.action_dim)}, "
+        f"{other.file}: data/{other.demo} has {list(other.action_dim)}; keep the episodes "
+        "of one width (--episodes, --tasks) or split the data into separate datasets"
+    )
+
+
+def _instruction_sources(records: Sequence[_DemoRecord], kept: dict[str, Any]) -> list[str]:
+    """Where the instructions came from: the source's, when a conversion recorded it (the
+    writer stores every instruction as `ep_meta` / `problem_info`, whatever its origin)."""
+    sources = kept.get("instruction_source")
+    if isinstance(sources, list) and sources and all(isinstance(x, str) for x in sources):
+        return list(sources)
+    return sorted({r.instruction_source for r in records})
+
+
+def _fps(env_args: dict[str, Any] | None, kept: dict[str, Any]) -> dict[str, Any]:
+    """`fps` and `fps_source`: robosuite's control frequency, else the converted source's
+    frame rate, else nothing (never a guess)."""
+    if fps := control_fps(env_args):
+        return {"fps": fps, "fps_source": "env_args control_freq"}
+    fps = kept.get("fps")
+    if isinstance(fps, int | float) and not isinstance(fps, bool) and fps > 0:
+        source = str(kept.get("fps_source") or "the source")
+        suffix = " (kept by convert)"
+        return {
+            "fps": float(fps),
+            "fps_source": source if source.endswith(suffix) else source + suffix,
+        }
+    return {}
 
 
 def _warn_instructions(path: Path, records: Sequence[_DemoRecord]) -> None:

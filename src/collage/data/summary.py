@@ -71,6 +71,11 @@ def missing_advice(ds: Dataset, *, skip: str, cameras: str) -> str:
     return advice
 
 
+def _absent(missing: dict[str, list[str]] | None) -> list[str]:
+    """Every absent file of `Dataset.meta["missing_files"]` (episode -> paths), once each."""
+    return list(dict.fromkeys(f for paths in (missing or {}).values() for f in paths))
+
+
 def _rel(path: str, root: Path) -> str:
     try:
         return Path(path).relative_to(root).as_posix()
@@ -109,6 +114,8 @@ class DatasetSummary:
     absent_splits: list[str] = field(default_factory=list)  # declared, no shard
     missing: str | None = None  # `missing_text` of the files absent
     skipped: str | None = None  # ... of the episodes --skip-missing left out
+    missing_files: list[str] = field(default_factory=list)  # every absent file
+    skipped_episodes: list[str] = field(default_factory=list)  # keys --skip-missing left out
 
     def to_json(self) -> dict[str, Any]:
         """One JSON object; `tasks` maps task (or instruction) to its episode count."""
@@ -125,8 +132,10 @@ class DatasetSummary:
             "extras": dict(sorted(self.extras.items())),
             "masks": self.masks,
             "splits": {"read": self.split, "shards": self.splits, "absent": self.absent_splits},
-            "missing_files": self.missing,
-            "skipped": self.skipped,
+            # Lists for machines; the sentences (with the templates tried) in `notes`.
+            "missing_files": self.missing_files,
+            "skipped": self.skipped_episodes,
+            "notes": {k: v for k, v in (("missing", self.missing), ("skipped", self.skipped)) if v},
             "tasks": dict(sorted(self.tasks.items(), key=lambda kv: (-kv[1], kv[0]))),
             "keys": {
                 "actions": _shape_list(self.actions),
@@ -268,6 +277,8 @@ def summarize(ds: Dataset, *, progress: bool = True) -> DatasetSummary:
     s.absent_splits = list(ds.meta.get("absent_splits") or [])
     s.missing = missing_text(ds)
     s.skipped = missing_text(ds, key="skipped", limit=10)
+    s.missing_files = _absent(ds.meta.get("missing_files"))
+    s.skipped_episodes = list(ds.meta.get("skipped") or {})
     s.episodes = len(lengths)
     s.frames = int(sum(lengths))
     s.min_length = min(lengths, default=0)
