@@ -589,11 +589,18 @@ def test_v30_absent_files_are_counted_once_per_file(
     video = root / "videos/observation.images.top/chunk-000/file-000.mp4"
     video.unlink()  # every episode's frames
     assert main(["info", str(root), "--json"]) == 0
-    text = json.loads(capsys.readouterr().out)["missing_files"]
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["missing_files"] == [str(video)]  # the list: absolute paths
+    text = doc["notes"]["missing"]
     assert text.startswith("1 file(s) absent for 3 episode(s): videos/"), text
     (root / "data/chunk-000/file-000.parquet").unlink()
     assert main(["info", str(root), "--json"]) == 0
-    text = json.loads(capsys.readouterr().out)["missing_files"]
+    doc = json.loads(capsys.readouterr().out)
+    assert sorted(doc["missing_files"]) == [
+        str(root / "data/chunk-000/file-000.parquet"),
+        str(video),
+    ]
+    text = doc["notes"]["missing"]
     assert text.startswith(
         "2 file(s) absent for 3 episode(s): data/chunk-000/file-000.parquet, "
         "videos/observation.images.top/chunk-000/file-000.mp4;"
@@ -651,7 +658,7 @@ def test_a_wrong_template_says_where_the_files_lie_and_can_be_replaced(
     )
     fixed = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
     assert main(["info", str(root), "--json", "--data-path-template", fixed]) == 0
-    assert json.loads(capsys.readouterr().out)["missing_files"] is None
+    assert json.loads(capsys.readouterr().out)["missing_files"] == []
     # a [data] entry takes the same key
     entry = DataEntry(path=str(root), data_path_template=fixed)
     ds = open_dataset(root, **entry.reader_fields())
