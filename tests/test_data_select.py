@@ -344,3 +344,13 @@ def test_open_dataset_renames_cameras_everywhere(tmp_path: Path) -> None:
     ReaderOptions(camera_map=(("x", "agentview"),), cameras=("agentview",)).missing_cameras(
         ["agentview", "x"], "w"
     )  # unless that camera is not read
+
+
+def test_open_dataset_takes_episodes_as_convert_does() -> None:
+    lift = Path(__file__).resolve().parents[2] / "shared/data/robomimic_lift/test.hdf5"
+    if not lift.is_file():
+        pytest.skip(f"{lift} not present")
+    every = open_dataset(lift)
+    chosen = open_dataset(lift, episodes="0-1,3")
+    assert len(chosen) == 3
+    assert [ep.actions.tolist() for ep in chosen] == [every[i].actions.tolist() for i in (0, 1, 3)]

@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 from collage.data import lfs
 from collage.data.episode import Dataset, Episode
 from collage.data.lazy import EpisodeInfo, LazyEpisodes
-from collage.data.options import ReaderOptions
+from collage.data.options import ReaderOptions, parse_ranges
 from collage.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -148,6 +148,8 @@ def open_dataset(
                 f"open_dataset: unknown option(s) {', '.join(unknown)} "
                 f"(known: {', '.join(sorted(fields))})"
             )
+        if isinstance(overrides.get("episodes"), str):  # "0-2,7", as --episodes takes it
+            overrides["episodes"] = parse_ranges(overrides["episodes"]) or None
         opts = dataclasses.replace(opts, **overrides)
     fmt = detect_format(path)
     log.debug("%s: detected format %s", path, fmt)
