@@ -17,7 +17,9 @@ from collage.experiment.stages.common import (
 )
 
 
-@stage("generate", cost=20.0)
+# version 2: files carry the writer's `filled` mark on the rewards and dones the generator
+# does not record (collage.data.robomimic_writer.FILLED_ATTR): other bytes, so another key.
+@stage("generate", version=2, cost=20.0)
 class GenerateMetaWorld(Stage):
     """Scripted-expert demonstrations, one HDF5 file per task, in the stage folder.
 
