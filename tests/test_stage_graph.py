@@ -213,6 +213,25 @@ def test_a_damaged_entry_is_found_and_rebuilt(tmp_path: Path) -> None:
     assert store.lookup(node.kind, node.key) is None
 
 
+def test_swapped_stage_folders_are_damage_not_each_others_output(tmp_path: Path, caplog) -> None:
+    # Two entries of one kind, each consistent with its own checksums, swapped in place:
+    # only the record's key tells them apart, and every lookup must read it.
+    store = StageStore(tmp_path)
+    a, b = Node(Add(7)), Node(Add(8))
+    pa, pb = _build(store, a).path, _build(store, b).path
+    tmp = pa.with_name("swap")
+    os.rename(pa, tmp)
+    os.rename(pb, pa)
+    os.rename(tmp, pb)
+    with caplog.at_level("WARNING", logger="collage.experiment.store"):
+        assert store.lookup(a.kind, a.key) is None and store.lookup(b.kind, b.key) is None
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 2 and all("not this folder's" in w for w in warned)
+    assert len(list((tmp_path / a.kind).glob(".*.damaged-*"))) == 2
+    assert read_n(_build(store, a).path) == 7 and read_n(_build(store, b).path) == 8
+    assert store.lookup(a.kind, a.key) is not None  # rebuilt entries are sound again
+
+
 # --- executors ------------------------------------------------------------------------------
 
 

@@ -137,7 +137,10 @@ class StageStore:
             return None
         try:
             record = json.loads((final / RECORD).read_text())
-            problems = (
+            # The record names its kind and key: a folder renamed or swapped with another
+            # (its files and checksums consistent, only in the wrong place) is damage too,
+            # never another stage's output served under this key.
+            problems = _record_problems(record, kind, key) or (
                 check_on_open(final) if (final / MANIFEST).is_file() else [f"{MANIFEST} is missing"]
             )
             if problems:
@@ -291,13 +294,26 @@ def is_stage_entry(folder: Path) -> bool:
 
 
 def check_stage_entry(folder: Path) -> list[str]:
-    """Cheap checks of a finished stage: its record parses and names its key."""
+    """Cheap checks of a finished stage: its record parses and names its kind and key."""
     try:
         record = json.loads((folder / RECORD).read_text())
     except (OSError, ValueError) as err:
         return [f"{RECORD} is not readable JSON ({err})"]
-    if not isinstance(record, dict) or record.get("key") != folder.name:
-        return [f"{RECORD} does not describe this folder's key"]
+    # Only the key: a folder checked on its own may have been copied out of `<kind>/`.
+    return _record_problems(record, None, folder.name)
+
+
+def _record_problems(record: object, kind: str | None, key: str) -> list[str]:
+    """Whether a parsed record describes the stage `<kind>/<key>` (what every lookup and
+    `cache verify` check: a stage folder moved to another key's name is not that stage)."""
+    if not isinstance(record, dict):
+        return [f"{RECORD} is not a JSON object"]
+    if record.get("key") != key:
+        return [
+            f"{RECORD} describes key {str(record.get('key'))[:12]}, not this folder's {key[:12]}"
+        ]
+    if kind is not None and record.get("stage", kind) != kind:
+        return [f"{RECORD} describes a {record.get('stage')} stage, not {kind}"]
     return []
 
 
