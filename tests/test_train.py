@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,7 +19,7 @@ from collage.policy.config import (
     model_profile,
     run_config_from_mapping,
 )
-from collage.policy.train import train_final
+from collage.policy.train import load_resume_state, train_final
 from policy_synth import TEXT_DIM, hash_text_encoder, reach_dataset
 
 
@@ -91,6 +93,37 @@ def test_resume_after_interruption_matches_an_unbroken_run(tmp_path) -> None:
     (tmp_path / "foreign" / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="not a training run folder"):
         train_final(_run(str(tmp_path / "foreign")), target, retrieved, **kw)
+
+
+def test_resume_checkpoints_are_byte_identical_after_a_resume(tmp_path) -> None:
+    # The optimizer's keys read back from a checkpoint are other string objects than an
+    # unbroken run's literals; pickle's memo wrote them differently (412,621 bytes, not
+    # 412,493) until the state was rebuilt canonically before torch.save.
+    target = reach_dataset(2, seed=0, t=10)
+    retrieved = [reach_dataset(3, seed=1, t=8), reach_dataset(2, seed=2, t=9, noise=0.2)]
+    kw = {"text_encoder": hash_text_encoder, "progress": False}
+
+    def run(out: Path) -> RunConfig:
+        r = _run(str(out))
+        return dataclasses.replace(r, train=dataclasses.replace(r.train, keep_checkpoints=3))
+
+    train_final(run(tmp_path / "whole"), target, retrieved, **kw)
+
+    def stop_at_6(m: dict[str, float]) -> None:
+        if m["step"] == 6:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train_final(run(tmp_path / "broken"), target, retrieved, on_step=stop_at_6, **kw)
+    train_final(run(tmp_path / "broken"), target, retrieved, **kw)
+    for name in ("step_00000004.pt", "step_00000008.pt"):  # 8: written after the resume
+        a = (tmp_path / "whole" / "checkpoints" / name).read_bytes()
+        assert a == (tmp_path / "broken" / "checkpoints" / name).read_bytes(), name
+    state = load_resume_state(tmp_path / "broken" / "checkpoints" / "step_00000008.pt")
+    assert state["step"] == 8 and state["trainer"]["model"]._metadata is not None
+    assert (tmp_path / "whole" / "model.safetensors").read_bytes() == (
+        tmp_path / "broken" / "model.safetensors"
+    ).read_bytes()
 
 
 def test_changed_config_refuses_to_resume(tmp_path) -> None:

@@ -16,6 +16,8 @@ import json
 import logging
 import math
 import random
+import sys
+from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -632,12 +634,39 @@ def _save_policy(trainer: Trainer, digest: str, interface: Mapping[str, Any], fo
 
 def _resume_file(trainer: Trainer, digest: str) -> dict[str, Any]:
     """A resume checkpoint: the trainer's whole state, its step and configuration digest."""
-    return {
-        "format": RESUME_FORMAT,
-        "step": trainer.step_count,
-        "config_digest": digest,
-        "trainer": trainer.state_dict(),
-    }
+    return _canonical(
+        {
+            "format": RESUME_FORMAT,
+            "step": trainer.step_count,
+            "config_digest": digest,
+            "trainer": trainer.state_dict(),
+        }
+    )
+
+
+def _canonical(obj: Any) -> Any:
+    """`obj` rebuilt so its pickle depends on its values only, not on its history.
+
+    pickle writes an object seen before as a reference to the first copy (its memo), by
+    identity: a resumed run's optimizer keys ("step", ...) are strings read back from the
+    checkpoint, not the literals an unbroken run shares, so the same state gave other
+    bytes. Here equal strings are one object (interned) and containers are fresh, never
+    shared; tensors are kept as they are (torch stores each storage once, by value order).
+    """
+    if type(obj) is str:
+        return sys.intern(obj)
+    if isinstance(obj, OrderedDict):  # a module's state_dict: keep its version metadata
+        out: OrderedDict[Any, Any] = OrderedDict(
+            (_canonical(k), _canonical(v)) for k, v in obj.items()
+        )
+        if (meta := getattr(obj, "_metadata", None)) is not None:
+            out._metadata = _canonical(meta)  # type: ignore[attr-defined]
+        return out
+    if type(obj) is dict:
+        return {_canonical(k): _canonical(v) for k, v in obj.items()}
+    if type(obj) in (list, tuple):
+        return type(obj)(_canonical(v) for v in obj)
+    return obj
 
 
 def _loop(
