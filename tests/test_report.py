@@ -569,3 +569,115 @@ def test_report_of_a_results_json_that_is_not_an_object(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert "results.json: not a valid results file" in err
+
+
+# --- results.json is untrusted input -----------------------------------------------------------
+
+_MINIMAL = {
+    "name": "x",
+    "config_text": "",
+    "config": {},
+    "versions": {},
+    "tasks": ["t"],
+    "methods": ["bc"],
+    "seeds": [1],
+}
+
+
+def _report_error(run: Path, doc: dict | str, capsys: pytest.CaptureFixture[str]) -> str:
+    """`collage report run` on a generated results.json: exit 2 and its one stderr line."""
+    from collage.cli import main
+
+    run.mkdir(exist_ok=True)
+    (run / "results.json").write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    assert main(["report", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert not (run / "report").exists()
+    return err
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        ({"previews": {"t": "../../../../etc/passwd"}}, "previews.t: '../../../../etc/passwd'"),
+        ({"previews": {"t": "/etc/passwd"}}, "previews.t: '/etc/passwd'"),
+        (
+            {"policies": [{"task": "t", "method": "bc", "seed": 1, "checkpoint": "../other"}]},
+            "policies[0].checkpoint: '../other'",
+        ),
+    ],
+)
+def test_a_path_outside_the_run_folder_is_refused(
+    tmp_path: Path, extra: dict, named: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    err = _report_error(tmp_path / "run", {**_MINIMAL, **extra}, capsys)
+    assert named in err and "lies outside the run folder" in err
+
+
+def test_a_symlink_out_of_the_run_folder_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    outside = tmp_path / "secret.npz"
+    (tmp_path / "elsewhere").mkdir()
+    _results(tmp_path / "elsewhere")  # writes a real preview file there
+    (tmp_path / "elsewhere" / "previews" / "door-lock-v3.npz").rename(outside)
+    run = tmp_path / "run"
+    (run / "previews").mkdir(parents=True)
+    (run / "previews" / "t.npz").symlink_to(outside)
+    err = _report_error(run, {**_MINIMAL, "previews": {"t": "previews/t.npz"}}, capsys)
+    assert "previews.t: 'previews/t.npz' lies outside the run folder" in err
+    # the same file inside the run folder, through a link that stays inside, is read
+    outside.rename(run / "previews" / "real.npz")
+    (run / "previews" / "t.npz").unlink()
+    (run / "previews" / "t.npz").symlink_to("real.npz")
+    write_report(run)
+    assert (run / "report" / "matches-0.png").is_file()
+
+
+@pytest.mark.parametrize(
+    ("patch", "message"),
+    [
+        ({"tasks": 5}, "tasks: expected a list, got 5"),
+        ({"seeds": ["1"]}, "seeds[0]: expected an integer, got '1'"),
+        (
+            {"evaluations": [{"task": "t", "method": "bc", "seed": 1, "success_rate": 0.5}]},
+            "evaluations[0]: missing key 'episodes'",
+        ),
+        (
+            {
+                "evaluations": [
+                    {"task": "t", "method": "bc", "seed": 1, "success_rate": "hi", "episodes": 2}
+                ]
+            },
+            "evaluations[0].success_rate: expected a number, got 'hi'",
+        ),
+        (
+            {"weights": [{"task": "t", "seed": 1, "weights": {"visual": [0.5]}}]},
+            "weights[0].weights.visual: expected a number",
+        ),
+        ({"previews": {"t": 3}}, "previews.t: expected a string, got 3"),
+    ],
+)
+def test_wrong_typed_fields_are_one_line(
+    tmp_path: Path, patch: dict, message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    err = _report_error(tmp_path, {**_MINIMAL, **patch}, capsys)
+    assert f"results.json: not a valid results file ({message}" in err, err
+
+
+def test_a_results_json_nested_100000_deep_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    deep = "[" * 100_000 + "]" * 100_000
+    err = _report_error(tmp_path, '{"name": "x", "config": ' + deep + "}", capsys)
+    assert "results.json: not a valid results file (nested too deeply)" in err
+
+
+def test_a_preview_that_is_not_one_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "previews").mkdir()
+    (tmp_path / "previews" / "t.npz").write_text("not a zip")
+    err = _report_error(tmp_path, {**_MINIMAL, "previews": {"t": "previews/t.npz"}}, capsys)
+    assert "t.npz: not a readable preview file" in err

@@ -13,19 +13,23 @@ Layout of a run folder:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import TypeAdapter, ValidationError
 
 from collage.atomic import atomic_file
 from collage.errors import UserError
 from collage.experiment.precision import SetPrecision
 from collage.experiment.stats import VERSION, Statistics, compute_statistics
+from collage.settings import describe
 
 RESULTS_FILE = "results.json"
 PREVIEW_DIR = "previews"
@@ -211,20 +215,34 @@ class Preview:
 
     @classmethod
     def load(cls, path: Path) -> Preview:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            matches = tuple(PreviewMatch(**m) for m in meta["matches"])
-            frames = tuple(np.asarray(z[f"match_{i}"]) for i in range(len(matches)))
-            target = np.asarray(z["target"])
-        return cls(
-            task=meta["task"],
-            episode_key=meta["episode_key"],
-            start=int(meta["start"]),
-            end=int(meta["end"]),
-            target=target,
-            matches=matches,
-            frames=frames,
-        )
+        """A preview file; one that is not one (any file results.json names) is a
+        `UserError` line, never a traceback."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                matches = tuple(PreviewMatch(**m) for m in meta["matches"])
+                frames = tuple(np.asarray(z[f"match_{i}"]) for i in range(len(matches)))
+                target = np.asarray(z["target"])
+            return cls(
+                task=meta["task"],
+                episode_key=meta["episode_key"],
+                start=int(meta["start"]),
+                end=int(meta["end"]),
+                target=target,
+                matches=matches,
+                frames=frames,
+            )
+        except (
+            OSError,
+            ValueError,
+            KeyError,
+            TypeError,
+            RecursionError,
+            zipfile.BadZipFile,
+        ) as err:
+            raise UserError(
+                f"{path}: not a readable preview file ({type(err).__name__}: {err})"
+            ) from None
 
 
 @dataclass
@@ -271,37 +289,53 @@ class RunResults:
 
     @classmethod
     def load(cls, run_dir: str | os.PathLike[str]) -> RunResults:
+        """The run's results.json, checked as untrusted input: the types of every known
+        field, and every path it names inside the run folder; any problem is one
+        `UserError` line naming the file."""
         path = Path(run_dir) / RESULTS_FILE
         if not path.is_file():
             raise UserError(f"{run_dir}: not a run folder (no {RESULTS_FILE})")
-        try:
-            raw = json.loads(path.read_text())
-            if not isinstance(raw, dict):
-                raise TypeError(
-                    f"it holds {type(raw).__name__ if raw is not None else 'null'}"
-                    ", not a JSON object"
-                )
-            stats = raw.get("statistics")
-            current = isinstance(stats, dict) and stats.get("version") == VERSION
-            return cls(
-                **{
-                    **raw,
-                    "statistics": Statistics.from_dict(stats) if current else None,
-                    "evaluations": [EvalRecord.from_json(r) for r in raw.get("evaluations", [])],
-                    "curve": [EvalRecord.from_json(r) for r in raw.get("curve", [])],
-                    "offline": [OfflineRecord(**r) for r in raw.get("offline", [])],
-                    "weights": [TaskWeights(**r) for r in raw.get("weights", [])],
-                    "compositions": [
-                        Composition(**{**r, "notes": tuple(r.get("notes", ()))})
-                        for r in raw.get("compositions", [])
-                    ],
-                    "stage_times": [StageTime(**r) for r in raw.get("stage_times", [])],
-                    "precision": [
-                        SetPrecision(**{**r, "relevant": tuple(r["relevant"])})
-                        for r in raw.get("precision", [])
-                    ],
-                    "policies": [PolicyRef(**r) for r in raw.get("policies", [])],
-                }
-            )
-        except (json.JSONDecodeError, TypeError, KeyError, ValueError, AttributeError) as err:
-            raise UserError(f"{path}: not a valid results file ({err})") from None
+        results = _parse(path)
+        for what, rel in results.paths():
+            _check_inside(Path(run_dir), rel, f"{path}: {what}")
+        return results
+
+    def paths(self) -> list[tuple[str, str]]:
+        """(what, path relative to the run folder) for every file this record names."""
+        out = [(f"previews.{task}", rel) for task, rel in self.previews.items()]
+        out += [(f"policies[{i}].checkpoint", p.checkpoint) for i, p in enumerate(self.policies)]
+        return out
+
+
+@functools.cache
+def _adapter() -> TypeAdapter[RunResults]:
+    return TypeAdapter(RunResults)
+
+
+def _parse(path: Path) -> RunResults:
+    """results.json's RunResults, every field's type checked (pydantic, strict: a string
+    is never a number); a statistics section of another version is dropped (recomputed)."""
+    try:
+        raw = json.loads(path.read_text())
+        if not isinstance(raw, dict):
+            kind = type(raw).__name__ if raw is not None else "null"
+            raise ValueError(f"it holds {kind}, not a JSON object")
+        stats = raw.get("statistics")
+        current = isinstance(stats, dict) and stats.get("version") == VERSION
+        blob = json.dumps({**raw, "statistics": stats if current else None})
+        return _adapter().validate_json(blob, strict=True)
+    except ValidationError as err:
+        where = describe(err, RunResults, "").lstrip(".: ")  # "<key path>: <problem>"
+        raise UserError(f"{path}: not a valid results file ({where})") from None
+    except RecursionError:
+        raise UserError(f"{path}: not a valid results file (nested too deeply)") from None
+    except (UnicodeDecodeError, ValueError) as err:  # JSONDecodeError is a ValueError
+        raise UserError(f"{path}: not a valid results file ({err})") from None
+
+
+def _check_inside(run_dir: Path, rel: str, where: str) -> None:
+    """A path results.json names must stay in the run folder once symlinks are followed:
+    the file is shared and read by `collage report`, which must not read /etc/passwd."""
+    root = run_dir.resolve()
+    if not (root / rel).resolve().is_relative_to(root):
+        raise UserError(f"{where}: {rel!r} lies outside the run folder; refusing to read it")
