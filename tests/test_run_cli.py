@@ -349,6 +349,19 @@ def test_the_cameras_a_modality_averages_are_compared_before_work(
     )
 
 
+def test_an_unknown_camera_is_blamed_on_the_cameras_key(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # It was blamed on [run].methods ("visual use(s) the visual modality, which needs
+    # RGB frames"), as if the data had no RGB at all.
+    cfg = _config(rgb_only, '["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+    assert main([*run, '--set=features.visual.cameras=["nope"]']) == 2
+    err = _one_line_error(capsys)
+    assert "[features.visual].cameras: " in err and "no camera 'nope'" in err, err
+    assert "[run].methods" not in err and "(has: agentview)" in err
+
+
 def _dry_rows(run: list[str], capsys: pytest.CaptureFixture[str], *sets: str) -> list[list[str]]:
     """The dry run's stage rows: kind, key, status, threads, mem, gpus, label..."""
     assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0

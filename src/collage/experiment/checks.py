@@ -324,6 +324,7 @@ class DataChecks(RunPart):
             for need in modality.needs:
                 if NEEDS[need].check(ep, cameras, options):
                     continue
+                self._check_chosen_cameras(name, ep, path)  # a named camera not there
                 users = [m for m in self.methods if name in m.modalities(self.cfg.run.fuse)]
                 names = ", ".join(m.name for m in users)
                 fix = f"drop {names} from [run].methods"
@@ -337,6 +338,15 @@ class DataChecks(RunPart):
                     f"which needs {NEEDS[need].text}; {path} has none (cameras: "
                     f"{_camera_streams(ep)}); {fix}"
                 )
+
+    def _check_chosen_cameras(self, name: str, ep: Episode, path: str) -> None:
+        """`[features.<name>].cameras` naming a camera the episode lacks is that key's
+        mistake, not the methods' (the data may well have the frames, elsewhere)."""
+        if missing := [c for c in self.cfg.features[name].cameras if c not in ep.cameras]:
+            raise UserError(
+                f"{self.cfg.path}: [features.{name}].cameras: {path}: episode {ep.key!r} has "
+                f"no camera {missing[0]!r} (has: {', '.join(sorted(ep.cameras)) or 'none'})"
+            )
 
     def _check_policy_inputs(self, ep: Episode, path: str) -> None:
         from collage.policy.windows import episode_lowdim
