@@ -364,6 +364,26 @@ def test_default_warmup_scales_with_the_training() -> None:
     assert "500" in note and "100 steps" in note and "2e-05" in note
 
 
+def test_an_unset_warmup_is_never_warned_of(tmp_path, caplog) -> None:
+    # A 1-step training's default warm-up is 1 step, "not shorter than the training":
+    # it printed "leave warmup_steps unset", which it was.
+    from collage.policy.config import warmup_note
+
+    assert all(warmup_note(OptimConfig(), n) == "" for n in range(1, 30))
+    assert "leave warmup_steps unset" in warmup_note(OptimConfig(warmup_steps=1), 1)
+    r = _run(str(tmp_path / "one"))
+    r = dataclasses.replace(
+        r,
+        optim=OptimConfig(lr=1e-3),
+        train=dataclasses.replace(r.train, steps=1, checkpoint_every=1),
+    )
+    target = reach_dataset(2, seed=0, t=10)
+    retrieved = [reach_dataset(3, seed=1, t=8), reach_dataset(2, seed=2, t=9, noise=0.2)]
+    with caplog.at_level("WARNING"):
+        train_final(r, target, retrieved, text_encoder=hash_text_encoder, progress=False)
+    assert "warmup" not in caplog.text
+
+
 def test_snapshots_are_the_model_at_their_step(tmp_path) -> None:
     target = reach_dataset(2, seed=0, t=10)
     retrieved = [reach_dataset(3, seed=1, t=8), reach_dataset(2, seed=2, t=9, noise=0.2)]

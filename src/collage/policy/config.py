@@ -141,7 +141,9 @@ def warmup_note(optim: OptimConfig, total_steps: int, what: str = "the training"
     """A warning when an explicit warm-up covers the whole training ("" when it does not):
     the learning rate then never reaches optim.lr."""
     warmup = optim.warmup_for(total_steps)
-    if warmup < total_steps:
+    # The default is never the user's to fix (a 1-step training's 1 warm-up step still
+    # reaches optim.lr), and this note's advice is to leave it unset.
+    if optim.warmup_steps is None or warmup < total_steps:
         return ""
     peak = optim.lr * total_steps / max(1, warmup)
     return (
