@@ -362,6 +362,46 @@ def test_an_unknown_camera_is_blamed_on_the_cameras_key(
     assert "[run].methods" not in err and "(has: agentview)" in err
 
 
+def test_nan_from_a_cache_edit_a_lookup_misses_names_the_store(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The documented gap: a same-size edit of a large file with its mtime restored is not
+    # re-hashed by a lookup. It surfaced as "prior embeddings: NaN ... in episode 1" with
+    # no word of which store or of `collage cache verify`.
+    import json
+    import os
+
+    import numpy as np
+
+    from collage import integrity
+
+    cfg = _config(rgb_only, '["visual"]')
+    cache = rgb_only / "cache"
+    common = ["--no-report", "--set", "eval.offline=false", "--set", f'run.cache="{cache}"']
+    assert main(["run", str(cfg), "--run-dir", str(rgb_only / "a"), *common]) == 0
+    prior_embed = next(
+        p.parent
+        for p in (cache / "embed").glob("*/_stage.json")
+        if json.loads(p.read_text())["label"]["task"] == "prior"
+    )
+    vectors = next(prior_embed.rglob("vectors.npy"))
+    st = vectors.stat()
+    rows = np.load(vectors, mmap_mode="r+")
+    rows[-1, 0] = np.nan  # the last prior episode
+    rows.flush()
+    del rows
+    os.utime(vectors, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert vectors.stat().st_size == st.st_size
+    monkeypatch.setattr(integrity, "SMALL_BYTES", 0)  # as if vectors.npy were > 4 MiB
+    capsys.readouterr()
+    again = ["run", str(cfg), "--run-dir", str(rgb_only / "b"), *common, "--set", "retrieval.k=1"]
+    assert main(again) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "NaN or infinite values in episode 3" in err, err
+    line = next(x for x in err.splitlines() if "NaN" in x)
+    assert str(prior_embed) in line and f"collage cache verify {prior_embed}" in line
+
+
 def _dry_rows(run: list[str], capsys: pytest.CaptureFixture[str], *sets: str) -> list[list[str]]:
     """The dry run's stage rows: kind, key, status, threads, mem, gpus, label..."""
     assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0

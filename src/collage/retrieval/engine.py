@@ -59,6 +59,15 @@ def _gamma(n: int, u: float) -> float:
     return n * u / (1.0 - n * u)
 
 
+class NonFiniteVectors(UserError):
+    """NaN or inf in embeddings, of the `role` "prior" or "target": from the data, or a
+    cached store changed since it was written; a caller that knows the store names it."""
+
+    def __init__(self, message: str, role: str) -> None:
+        super().__init__(message)
+        self.role = role
+
+
 def check_vectors(name: str, vectors: np.ndarray, dim: int | None = None) -> None:
     """Reject what would silently give wrong matches: wrong rank, dimension, NaN/inf.
 
@@ -75,7 +84,7 @@ def check_vectors(name: str, vectors: np.ndarray, dim: int | None = None) -> Non
     step = max(1, (64 << 20) // max(1, vectors.shape[1] * vectors.itemsize))
     for lo in range(0, vectors.shape[0], step):
         if not np.isfinite(vectors[lo : lo + step]).all():
-            raise UserError(f"{name}: embeddings contain NaN or infinite values")
+            raise NonFiniteVectors(f"{name}: embeddings contain NaN or infinite values", "target")
 
 
 @dataclass(frozen=True)
@@ -420,7 +429,7 @@ def _check_block(yy: np.ndarray, offsets: np.ndarray, r0: int) -> None:
     bad = np.flatnonzero(~np.isfinite(yy))
     if bad.size:
         ep = int(np.searchsorted(offsets, r0 + int(bad[0]), side="right")) - 1
-        raise UserError(f"prior embeddings: NaN or infinite values in episode {ep}")
+        raise NonFiniteVectors(f"prior embeddings: NaN or infinite values in episode {ep}", "prior")
 
 
 def error_radius(

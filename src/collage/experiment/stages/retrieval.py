@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from collage.errors import UserError
 from collage.experiment.graph import Stage, keyed_unless_default, stage
 from collage.experiment.stages.common import (
     MATCHES,
@@ -105,24 +107,25 @@ class Retrieve(Stage):
 
             projection = load_projection(inputs["projection"] / PROJECTION_DIR)
         notes: list[str] = []
-        matches = retrieve(
-            self.retrieval,
-            RetrievalInputs(
-                target=load_embedded(inputs["target_emb"]),
-                prior=load_embedded(inputs["prior_emb"]),
-                prior_lengths=[int(n) for n in prior.lengths()],
-                segments=segments,
-                budget=budget,
-                modality=self.name,
-                prior_dataset=prior.path,
-                backend=backend_for(self.device),
-                device=self.device,
-                progress=True,  # reported on the stage's line (collage.progress)
-                projection=projection,
-            ),
-            self.options,
-            notes,
-        )
+        with _naming_the_store(inputs):
+            matches = retrieve(
+                self.retrieval,
+                RetrievalInputs(
+                    target=load_embedded(inputs["target_emb"]),
+                    prior=load_embedded(inputs["prior_emb"]),
+                    prior_lengths=[int(n) for n in prior.lengths()],
+                    segments=segments,
+                    budget=budget,
+                    modality=self.name,
+                    prior_dataset=prior.path,
+                    backend=backend_for(self.device),
+                    device=self.device,
+                    progress=True,  # reported on the stage's line (collage.progress)
+                    projection=projection,
+                ),
+                self.options,
+                notes,
+            )
         write_matches(work / MATCHES, matches, overwrite=True)
         write_retrieved_set(
             work / RETRIEVED,
@@ -143,3 +146,21 @@ class Retrieve(Stage):
                 "notes": notes,
             },
         )
+
+
+@contextlib.contextmanager
+def _naming_the_store(inputs: Mapping[str, Path]) -> Iterator[None]:
+    """NaN in cached embeddings names their stage folder and the check that finds damage
+    a lookup does not (a same-size edit of a large file that kept its mtime): the engine
+    only knows "episode 17"."""
+    from collage.retrieval.engine import NonFiniteVectors
+
+    try:
+        yield
+    except NonFiniteVectors as err:
+        store = inputs["prior_emb" if err.role == "prior" else "target_emb"]
+        raise UserError(
+            f"{store}: {err}; if the data has none, this cached entry changed after it was "
+            f"written: `collage cache verify {store}` re-hashes it (a damaged entry is set "
+            "aside and rebuilt by the next run)"
+        ) from None
