@@ -141,7 +141,7 @@ def test_multi_camera_rows_are_averaged() -> None:
     both = enc.encode_episode(ep)
     each = [enc.encode_episode(ep, [c]) for c in ("cam0", "cam1")]
     np.testing.assert_allclose(both, (each[0] + each[1]) / 2, rtol=1e-5, atol=1e-6)
-    with pytest.raises(UserError, match="--camera wrist"):
+    with pytest.raises(UserError, match="--embed-camera wrist"):
         enc.encode_episode(ep, ["wrist"])
 
 

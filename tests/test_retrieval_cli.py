@@ -187,6 +187,10 @@ def test_retrieve_option_mistakes_fail_before_any_work(
         (["--modality", "visual", "--out", str(blocker / "m.parquet")], "afile is a file"),
         (["--modality", "visual", *out, "--retrieved", str(blocker / "r.hdf5")], "afile is a file"),
         (
+            ["--modality", "visual", *out, "--embed-camera", "nope"],
+            f"--embed-camera nope: {files['prior']}: episode",  # was blamed on --camera
+        ),
+        (
             ["--modality", "visual", *out, "--device", "tpu"],
             "--device: must be 'cpu' or 'cuda[:N]', got 'tpu'",
         ),

@@ -85,7 +85,7 @@ def test_cameras_are_selectable_and_averaged(tmp_path, visual) -> None:
     zero = embed_dataset(ds, visual, tmp_path, cameras=["cam0"], batch_size=5, progress=False)
     np.testing.assert_allclose(both.vectors, (one.vectors + zero.vectors) / 2, atol=1e-5)
     assert read_meta(store_dir(tmp_path, ds, visual, ["cam1"]))["cameras"] == ["cam1"]
-    with pytest.raises(UserError, match="--camera top"):
+    with pytest.raises(UserError, match="--embed-camera top"):
         embed_dataset(ds, visual, tmp_path, cameras=["top"], progress=False)
 
 
@@ -292,10 +292,10 @@ def test_cli_user_errors(tmp_path, capsys) -> None:
 def test_bad_camera_or_cache_place_leaves_no_store_folder(tmp_path, visual) -> None:
     cache = tmp_path / "cache"
     ds = Dataset([make_episode(0, t=3, cameras=2), make_episode(1, t=3, cameras=1)])
-    with pytest.raises(UserError, match="--camera top"):  # not in any episode
+    with pytest.raises(UserError, match="--embed-camera top"):  # not in any episode
         embed_dataset(ds, visual, cache, cameras=["top"], progress=False)
     assert not cache.exists()
-    with pytest.raises(UserError, match="--camera cam1"):  # only in the first episode
+    with pytest.raises(UserError, match="--embed-camera cam1"):  # only in the first episode
         embed_dataset(ds, visual, cache, cameras=["cam1"], progress=False)
     assert list(cache.iterdir()) == []  # the store folder, with no shard committed, is gone
     blocker = tmp_path / "afile"
@@ -333,6 +333,38 @@ def test_cli_embed_bad_option_type_and_model_file(tmp_path, capsys) -> None:
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
     assert not (tmp_path / "cache").exists()
+
+
+def test_cli_embed_checks_cameras_and_needs_before_any_work(tmp_path, capsys) -> None:
+    # A shape embedding of data without depth fitted the shape model first (progress lines)
+    # and failed after; a misspelt --embed-camera was blamed on --camera (a reader flag).
+    from collage.cli import main
+    from collage.data import write_robomimic
+    from test_data_robomimic import make_episode as rgb_episode
+
+    data = tmp_path / "rgb.hdf5"
+    write_robomimic(data, [rgb_episode(i, t=4, rich=False) for i in range(2)])
+    cases = [
+        (
+            ["--modality", "shape"],
+            "--modality shape: needs a camera with depth, segmentation masks and intrinsics; "
+            f"{data}: episode ep0 has none (cameras: agentview: rgb)",
+        ),
+        (
+            ["--modality", "visual", "--embed-camera", "nope"],
+            f"--embed-camera nope: {data}: episode ep0 has no such camera (has: agentview)",
+        ),
+        (
+            ["--modality", "shape", "--prior", str(data), "--embed-camera", "agentview"],
+            "--modality shape: needs a camera with depth",
+        ),
+    ]
+    for extra, message in cases:
+        argv = ["embed", str(data), "--cache", str(tmp_path / "cache"), *extra]
+        assert main(argv) == 2, extra
+        out, err = capsys.readouterr()
+        assert out == "" and err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "cache").exists()  # no model fitted, no store begun
 
 
 def test_the_device_names_its_own_folder_and_is_recorded(

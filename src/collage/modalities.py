@@ -42,6 +42,17 @@ class Need:
     check: Callable[[Episode, Sequence[str], Mapping[str, Any]], bool]
 
 
+def camera_streams(ep: Episode) -> str:
+    """An episode's cameras and their image streams, for a message that a need is unmet."""
+    if not ep.cameras:
+        return "none"
+    parts = []
+    for name, cam in sorted(ep.cameras.items()):
+        streams = [s for s in ("rgb", "depth", "segmentation") if getattr(cam, s) is not None]
+        parts.append(f"{name}: {'+'.join(streams) or 'nothing'}")
+    return "; ".join(parts)
+
+
 def _cameras(ep: Episode, cameras: Sequence[str]) -> list[Any]:
     return [ep.cameras[c] for c in cameras if c in ep.cameras]
 

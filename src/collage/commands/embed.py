@@ -34,6 +34,33 @@ def build_encoder(modality: str, encoder_name: str | None, sets: tuple[str, ...]
         raise UserError(str(err).replace("--set.", "--set ", 1)) from None
 
 
+def check_embeddable(
+    dataset: Any, modality: str, encoder: Any, cameras: list[str] | None, path: str
+) -> None:
+    """The first episode against the cameras asked for and what the modality needs
+    (collage.modalities.NEEDS), before any fitting or embedding: a shape embedding of
+    data without depth is one line up front, not a failure after a fit's progress."""
+    from collage.errors import UserError
+    from collage.modalities import NEEDS, camera_streams
+
+    if not len(dataset):
+        return
+    ep = dataset[0]
+    for n in cameras or []:
+        if n not in ep.cameras:
+            raise UserError(
+                f"--embed-camera {n}: {path}: episode {ep.key} has no such camera "
+                f"(has: {', '.join(sorted(ep.cameras)) or 'none'})"
+            )
+    options = dataclasses.asdict(encoder.config)
+    for need in MODALITIES[modality].needs:
+        if not NEEDS[need].check(ep, cameras or sorted(ep.cameras), options):
+            raise UserError(
+                f"--modality {modality}: needs {NEEDS[need].text}; {path}: episode {ep.key} "
+                f"has none (cameras: {camera_streams(ep)})"
+            )
+
+
 def _trained(
     encoder: Any,
     prior_path: str,
@@ -171,6 +198,9 @@ def embed_command(
     encoder = build_encoder(modality, encoder_name, sets).to(device)
     cams = list(embed_cameras) or None
     dataset = open_dataset(path, reader)
+    check_embeddable(dataset, modality, encoder, cams, path)
+    if prior is not None and encoder.trainable and not encoder.ready:
+        check_embeddable(open_dataset(prior, reader), modality, encoder, cams, prior)
     if encoder.trainable and not encoder.ready:
         encoder = _trained(
             encoder, prior or path, model, Path(cache), cams, batch_size, epochs, not quiet, reader

@@ -255,6 +255,10 @@ def retrieve_command(
             f"{'frame' if encoder.per_episode else 'language'} retrieval or "
             "another encoder"
         )
+    from collage.commands.embed import check_embeddable
+
+    for ds, where in ((prior_ds, prior), (target_ds, target)):  # before either is embedded
+        check_embeddable(ds, modality, encoder, cams, where)
     prior_emb, target_emb = (
         embed_dataset(ds, encoder, cache, batch_size=batch_size, cameras=cams, progress=progress)
         for ds in (prior_ds, target_ds)

@@ -20,7 +20,7 @@ from collage.errors import UserError
 from collage.experiment.context import LiberoTarget, RunContext, RunPart, Source
 from collage.experiment.methods import FUSE
 from collage.experiment.stages.common import first_episodes
-from collage.modalities import MODALITIES, NEEDS
+from collage.modalities import MODALITIES, NEEDS, camera_streams
 
 log = logging.getLogger(__name__)
 
@@ -336,7 +336,7 @@ class DataChecks(RunPart):
                 raise UserError(
                     f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
                     f"which needs {NEEDS[need].text}; {path} has none (cameras: "
-                    f"{_camera_streams(ep)}); {fix}"
+                    f"{camera_streams(ep)}); {fix}"
                 )
 
     def _check_chosen_cameras(self, name: str, ep: Episode, path: str) -> None:
@@ -418,16 +418,6 @@ def _mismatches(
 
 def _dims(shape: Sequence[int]) -> str:
     return "x".join(map(str, shape)) + "-d" if shape else "scalar"
-
-
-def _camera_streams(ep: Episode) -> str:
-    if not ep.cameras:
-        return "none"
-    parts = []
-    for name, cam in sorted(ep.cameras.items()):
-        streams = [s for s in ("rgb", "depth", "segmentation") if getattr(cam, s) is not None]
-        parts.append(f"{name}: {'+'.join(streams) or 'nothing'}")
-    return "; ".join(parts)
 
 
 def _as_selected(src: Source) -> str:

@@ -55,12 +55,14 @@ def _names(episode: Episode, cameras: Sequence[str] | None, streams: Sequence[st
         cam = episode.cameras.get(n)
         if cam is None:
             raise UserError(
-                f"--camera {n}: episode {episode.key} has no such camera "
+                f"--embed-camera {n}: episode {episode.key} has no such camera "
                 f"(has: {', '.join(sorted(episode.cameras)) or 'none'})"
             )
         missing = [s for s in streams if getattr(cam, s) is None]
         if missing:
-            raise UserError(f"--camera {n}: episode {episode.key} has no {', '.join(missing)}")
+            raise UserError(
+                f"--embed-camera {n}: episode {episode.key} has no {', '.join(missing)}"
+            )
     return list(cameras)
 
 

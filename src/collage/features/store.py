@@ -603,7 +603,7 @@ def _embed(
         for n in cams:
             if n not in first.cameras:
                 raise UserError(
-                    f"--camera {n}: episode {first.key} has no such camera "
+                    f"--embed-camera {n}: episode {first.key} has no such camera "
                     f"(has: {', '.join(sorted(first.cameras)) or 'none'})"
                 )
     root = store_dir(cache_dir, dataset, encoder, cams, episodes)
