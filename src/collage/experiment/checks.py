@@ -20,7 +20,7 @@ from collage.errors import UserError
 from collage.experiment.context import LiberoTarget, RunContext, RunPart, Source
 from collage.experiment.methods import FUSE
 from collage.experiment.stages.common import first_episodes
-from collage.modalities import MODALITIES, NEEDS
+from collage.modalities import MODALITIES, NEEDS, camera_streams
 
 log = logging.getLogger(__name__)
 
@@ -324,6 +324,7 @@ class DataChecks(RunPart):
             for need in modality.needs:
                 if NEEDS[need].check(ep, cameras, options):
                     continue
+                self._check_chosen_cameras(name, ep, path)  # a named camera not there
                 users = [m for m in self.methods if name in m.modalities(self.cfg.run.fuse)]
                 names = ", ".join(m.name for m in users)
                 fix = f"drop {names} from [run].methods"
@@ -335,8 +336,17 @@ class DataChecks(RunPart):
                 raise UserError(
                     f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
                     f"which needs {NEEDS[need].text}; {path} has none (cameras: "
-                    f"{_camera_streams(ep)}); {fix}"
+                    f"{camera_streams(ep)}); {fix}"
                 )
+
+    def _check_chosen_cameras(self, name: str, ep: Episode, path: str) -> None:
+        """`[features.<name>].cameras` naming a camera the episode lacks is that key's
+        mistake, not the methods' (the data may well have the frames, elsewhere)."""
+        if missing := [c for c in self.cfg.features[name].cameras if c not in ep.cameras]:
+            raise UserError(
+                f"{self.cfg.path}: [features.{name}].cameras: {path}: episode {ep.key!r} has "
+                f"no camera {missing[0]!r} (has: {', '.join(sorted(ep.cameras)) or 'none'})"
+            )
 
     def _check_policy_inputs(self, ep: Episode, path: str) -> None:
         from collage.policy.windows import episode_lowdim
@@ -408,16 +418,6 @@ def _mismatches(
 
 def _dims(shape: Sequence[int]) -> str:
     return "x".join(map(str, shape)) + "-d" if shape else "scalar"
-
-
-def _camera_streams(ep: Episode) -> str:
-    if not ep.cameras:
-        return "none"
-    parts = []
-    for name, cam in sorted(ep.cameras.items()):
-        streams = [s for s in ("rgb", "depth", "segmentation") if getattr(cam, s) is not None]
-        parts.append(f"{name}: {'+'.join(streams) or 'nothing'}")
-    return "; ".join(parts)
 
 
 def _as_selected(src: Source) -> str:
