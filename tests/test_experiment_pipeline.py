@@ -195,6 +195,11 @@ def test_every_final_policy_is_at_a_name_with_what_it_came_from(
     assert collage.mixing == "weighted"
     assert {s.name for s in collage.sets} == {"visual", "motion", "shape", "language"}
     assert all(Path(s.retrieved).is_file() and Path(s.matches).is_file() for s in collage.sets)
+    # each set names the prior it was retrieved from (the export reads its frames there)
+    assert all(
+        Path(s.prior).is_dir() and Path(s.prior).parent.name in ("generate", "data")
+        for s in collage.sets
+    )
     assert collage.weights == results.weights[0].weights
     assert outputs.select(method="bc").sets == () and outputs.select(method="bc").weights is None
     # load_policy takes the experiment's run folder, choosing by task/method/seed
@@ -252,6 +257,13 @@ def test_a_run_folder_serves_and_exports_by_task_and_method(
             main(["export", str(run), str(out), "--method", "collage", "--format", fmt, "-q"]) == 0
         )
         exported = read_export(out)
+        if fmt == "robomimic":  # retrieved windows exported with every camera of the prior
+            from collage.retrieval.materialize import is_lean
+
+            mixed = open_dataset(out / "mixture.hdf5")
+            shapes = {c: v.rgb.shape[1:] for c, v in mixed[0].cameras.items()}
+            assert shapes and not any(is_lean(e) for e in mixed)
+            assert all({c: v.rgb.shape[1:] for c, v in e.cameras.items()} == shapes for e in mixed)
         shares: dict[str, float] = {}
         anchors: dict[str, int] = {}
         for rec, w in zip(exported.episodes, exported.episode_weights, strict=True):

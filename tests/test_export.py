@@ -529,3 +529,46 @@ def test_lerobot_dataset_reads_the_export(data: dict, tmp_path: Path, video: str
     freq = np.asarray(got["episode_counts"]) / N_DRAWS
     assert got["padding_drawn"] == 0
     assert (np.abs(freq - exact) <= tolerance(exact, N_DRAWS)).all(), (freq, exact)
+
+
+def _lean(d: dict, size: int) -> dict:
+    """The fixture's sets as an experiment's retrieve stage stores them for a policy that
+    reads no cameras (size 0) or one camera at `size` pixels."""
+    from collage.retrieval.materialize import Frames
+
+    cams = tuple(sorted(d["prior"][0].cameras)) if size else ()
+    frames = Frames(cams, size)
+    out = dict(d)
+    for name in ("a", "b"):
+        eps = [
+            window_episode(d["prior"][m.episode_index], m, FS, CHUNK, "prior.hdf5", frames)
+            for m in d["matches"][name]
+        ]
+        out[name] = Dataset(eps, path=f"{name}.hdf5")
+    return out
+
+
+@pytest.mark.parametrize("size", [0, 8])
+def test_lean_sets_export_what_full_sets_export(data: dict, tmp_path: Path, size: int) -> None:
+    lean = _lean(data, size)
+    assert all(
+        not ep.cameras or ep.cameras[c].rgb.shape[1:3] == (size, size)
+        for ep in lean["a"]
+        for c in ep.cameras
+    )
+    export(data, tmp_path / "full", "robomimic")
+    frames_from = {"a": data["prior"], "b": data["prior"]}
+    export(lean, tmp_path / "lean", "robomimic", frames_from=frames_from)
+    full_bytes = (tmp_path / "full" / "mixture.hdf5").read_bytes()
+    assert (tmp_path / "lean" / "mixture.hdf5").read_bytes() == full_bytes
+    export(data, tmp_path / "lr-full", "lerobot", video="png")
+    export(lean, tmp_path / "lr-lean", "lerobot", video="png", frames_from=frames_from)
+    for p in sorted((tmp_path / "lr-full" / "data").rglob("*.parquet")):
+        q = tmp_path / "lr-lean" / p.relative_to(tmp_path / "lr-full")
+        assert q.read_bytes() == p.read_bytes()
+
+
+def test_a_lean_set_without_its_prior_is_a_one_line_error(data: dict, tmp_path: Path) -> None:
+    with pytest.raises(UserError, match="stores only the camera frames its policies read"):
+        export(_lean(data, 0), tmp_path / "x", "robomimic")
+    assert not (tmp_path / "x").exists()

@@ -296,3 +296,65 @@ def test_retrieved_set_windows_and_provenance(tmp_path) -> None:  # type: ignore
     assert len(back) == 2 and len(back[0]) == 8
     assert back[0].provenance is not None and back[0].provenance.episode_key == "b"
     assert (back[0].provenance.start, back[0].provenance.end) == (1, 4)
+
+
+def test_a_lean_set_stores_what_the_policy_reads_and_restores_the_rest(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from collage.data import open_dataset
+    from collage.policy.windows import resize_frames
+    from collage.retrieval.materialize import Frames, PriorFrames, is_lean, write_retrieved_set
+
+    prior = Dataset([_episode("a", 10), _episode("b", 6)], path="prior.hdf5")
+    match = Match("visual", "t0", 0, 4, "prior.hdf5", "b", 1, 1, 4, 0.5, 0)
+    (full,) = list(iter_windows([match], prior, frame_stack=2, action_chunk=3))
+    (none,) = list(iter_windows([match], prior, frame_stack=2, action_chunk=3, frames=Frames(())))
+    assert none.cameras == {} and is_lean(none) and not is_lean(full)
+    np.testing.assert_array_equal(none.actions, full.actions)
+    (small,) = list(
+        iter_windows([match], prior, frame_stack=2, action_chunk=3, frames=Frames(("front",), 2))
+    )
+    # The policy's own resize of the full window: training reads the same pixels.
+    np.testing.assert_array_equal(
+        small.cameras["front"].rgb, resize_frames(full.cameras["front"].rgb, 2)
+    )
+    with pytest.raises(UserError, match="no RGB camera 'wrist'"):
+        list(iter_windows([match], prior, frame_stack=2, action_chunk=3, frames=Frames(("wrist",))))
+    pytest.importorskip("h5py")
+    back = open_dataset(
+        write_retrieved_set(
+            tmp_path / "s.hdf5",
+            [match],
+            prior,
+            frame_stack=2,
+            action_chunk=3,
+            frames=Frames(("front",), 2),
+        )
+    )[0]
+    assert is_lean(back) and back.cameras["front"].rgb.shape == (8, 2, 2, 3)
+    restored = PriorFrames(prior).restore(back)
+    np.testing.assert_array_equal(restored.cameras["front"].rgb, full.cameras["front"].rgb)
+    assert not is_lean(restored)
+    with pytest.raises(UserError, match="no episode 'b'"):
+        PriorFrames(Dataset([_episode("a", 10)])).restore(back)
+
+
+def test_the_retrieve_key_names_the_frames_its_policies_read() -> None:
+    from collage.experiment.stages.retrieval import Retrieve, frames_read_by
+    from collage.policy.config import ModelConfig
+    from collage.retrieval.kinds import RetrievalOptions
+    from collage.retrieval.materialize import Frames
+
+    low = ModelConfig(obs_keys=("ee_pos",))
+    pix = ModelConfig(obs_keys=("ee_pos",), cameras=("front",), image_size=84)
+    assert frames_read_by(low) == Frames((), 0)
+    assert frames_read_by(pix) == Frames(("front",), 84)
+    vis = ModelConfig(obs_keys=("ee_pos",), visual_features="dinov2")
+    assert frames_read_by(vis) == Frames()  # the store's cameras are not known yet
+
+    def params(frames: Frames) -> dict:
+        return Retrieve(
+            "visual", "visual", "sdtw", RetrievalOptions(), 1, 1, frames=frames
+        ).params()
+
+    assert "frames" not in params(Frames())  # full sets: keys as before
+    assert params(frames_read_by(low)) != params(frames_read_by(pix))
+    assert params(frames_read_by(pix))["frames"] == {"cameras": ["front"], "size": 84}

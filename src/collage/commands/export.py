@@ -74,6 +74,7 @@ def export_command(
             entry.target,
             *(s.retrieved for s in entry.sets),
             *((entry.prior,) if entry.prior else ()),
+            *(s.prior for s in entry.sets if s.prior),
         )
         if not Path(p).exists()
     ]
@@ -86,6 +87,8 @@ def export_command(
     sets = {s.name: open_dataset(s.retrieved) for s in entry.sets}
     matches = {s.name: read_matches(s.matches) for s in entry.sets}
     prior = open_data(Path(entry.prior)) if entry.prior else None
+    # Sets store only the frames their policies read; the export's come from the prior.
+    frames_from = {s.name: open_data(Path(s.prior)) for s in entry.sets if s.prior}
     summary = export_mixture(
         target,
         sets,
@@ -97,6 +100,7 @@ def export_command(
         matches=matches,
         fps=fps,
         video=video,
+        frames_from=frames_from,
         progress=not quiet,
     )
     click.echo(

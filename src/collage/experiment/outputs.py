@@ -90,9 +90,15 @@ def _describe(
     for name, dep in node.inputs:
         if name.startswith("set:") and dep.key in outputs:
             p = outputs[dep.key].path
+            prior = dict(dep.inputs).get("prior")
+            done = outputs.get(prior.key) if prior is not None else None
             sets.append(
                 SetOutput(
-                    name[4:], named(p), named(p / stages.RETRIEVED), named(p / stages.MATCHES)
+                    name[4:],
+                    named(p),
+                    named(p / stages.RETRIEVED),
+                    named(p / stages.MATCHES),
+                    named(done.path) if done is not None else "",
                 )
             )
     weights = None

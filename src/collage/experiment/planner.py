@@ -21,7 +21,12 @@ from collage.experiment.stages.evaluate import Evaluate, Score
 from collage.experiment.stages.features import Embed, FitEncoder, JoinEmbeddings
 from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
-from collage.experiment.stages.retrieval import ProjectPrior, Retrieve, Segment
+from collage.experiment.stages.retrieval import (
+    ProjectPrior,
+    Retrieve,
+    Segment,
+    frames_read_by,
+)
 from collage.modalities import MODALITIES
 from collage.retrieval.kinds import RETRIEVAL_KINDS
 
@@ -150,6 +155,7 @@ class Planner(RunPart):
                     model.action_chunk,
                     device,
                     RETRIEVAL_KINDS[kind].revision,
+                    frames_read_by(model),
                 ),
                 inputs,
                 resources=self._resources("retrieve", device=device),

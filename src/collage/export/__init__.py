@@ -82,16 +82,35 @@ def _fps_of(target: Dataset, fps: float | None) -> float:
     return float(meta) if isinstance(meta, int | float) and meta > 0 else DEFAULT_FPS
 
 
-def _episodes(mixture: Mixture, progress: bool) -> Iterator[tuple[int, Episode]]:
+def _episodes(
+    mixture: Mixture, progress: bool, frames_from: Mapping[str, Dataset]
+) -> Iterator[tuple[int, Episode]]:
     from collage.progress import track
+    from collage.retrieval.materialize import PriorFrames
 
+    restore = {n: PriorFrames(p) for n, p in frames_from.items()}
     for i, e in track(
         list(enumerate(mixture.episodes)),
         desc="exporting",
         unit="ep",
         disable=not progress or len(mixture.episodes) < 50,
     ):
-        yield i, mixture.datasets[e.dataset][e.index]
+        ep = mixture.datasets[e.dataset][e.index]
+        name = mixture.names[e.dataset]
+        yield i, restore[name].restore(ep) if name in restore else _full(ep, name)
+
+
+def _full(ep: Episode, name: str) -> Episode:
+    from collage.retrieval.materialize import is_lean
+
+    if is_lean(ep):
+        raise UserError(
+            f"retrieved set {name!r} stores only the camera frames its policies read "
+            f"({ep.attrs.get('frames_cameras') or 'none'}); the export reads every camera "
+            "from the prior it was retrieved from, and none was given for it (an "
+            "outputs.json written before sets named their prior: rerun `collage run`)"
+        )
+    return ep
 
 
 def _size(path: Path) -> int:
@@ -152,6 +171,7 @@ def export_mixture(
     fps: float | None = None,
     video: str = "lossless",
     cameras: Sequence[str] | None = None,
+    frames_from: Mapping[str, Dataset] | None = None,
     progress: bool = True,
 ) -> ExportSummary:
     """Export `mixing` over `target` and `sets` (or `prior`) into the new folder `out`.
@@ -162,7 +182,9 @@ def export_mixture(
     match rows in the set's episode order (cost, rank, target segment into provenance).
     fps: LeRobot's frame rate (default: the target's, else 20). video (LeRobot):
     "lossless" | "h264" | "png". cameras (LeRobot): RGB cameras to export (default: every
-    RGB camera of the first episode; each exported episode must have them).
+    RGB camera of the first episode; each exported episode must have them). frames_from:
+    per set name, the prior it was retrieved from, whose camera frames a lean set's
+    windows are exported with (collage.retrieval.materialize: what a full set stores).
 
     `out` must not exist; it appears complete or not at all.
     """
@@ -183,7 +205,9 @@ def export_mixture(
         if fmt == "robomimic":
             from collage.export.robomimic import FILE_NAME, write_robomimic_mixture
 
-            write_robomimic_mixture(tmp, mixture, prov, _episodes(mixture, progress))
+            write_robomimic_mixture(
+                tmp, mixture, prov, _episodes(mixture, progress, frames_from or {})
+            )
             files = [out / FILE_NAME]
         else:
             from collage.export.lerobot import write_lerobot_mixture
@@ -192,7 +216,7 @@ def export_mixture(
                 tmp,
                 mixture,
                 prov,
-                _episodes(mixture, progress),
+                _episodes(mixture, progress, frames_from or {}),
                 fps=rate,
                 mode=video,
                 cameras=cameras,

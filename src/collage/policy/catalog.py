@@ -31,6 +31,9 @@ class SetOutput:
     stage: str  # the retrieve stage folder
     retrieved: str  # retrieved.hdf5 in it
     matches: str  # matches.parquet in it
+    # the prior data stage folder it was retrieved from: a set storing only the cameras
+    # its policies read gets the others from there (the export); "" in older files
+    prior: str = ""
 
 
 @dataclass(frozen=True)
@@ -148,7 +151,9 @@ class RunOutputs:
                         "prior": at(p["prior"]),
                         "sets": tuple(
                             SetOutput(
-                                s["name"], *(at(s[k]) for k in ("stage", "retrieved", "matches"))
+                                s["name"],
+                                *(at(s[k]) for k in ("stage", "retrieved", "matches")),
+                                at(s.get("prior", "")),
                             )
                             for s in p["sets"]
                         ),

@@ -20,7 +20,9 @@ from collage.experiment.stages.common import (
     write_json,
 )
 from collage.experiment.stages.features import load_embedded
+from collage.policy.config import ModelConfig
 from collage.retrieval.kinds import RetrievalOptions
+from collage.retrieval.materialize import Frames
 
 
 @stage("segment", cost=0.1)
@@ -65,11 +67,28 @@ class ProjectPrior(Stage):
         )
 
 
+def frames_read_by(model: ModelConfig) -> Frames:
+    """The camera frames the policies of `model` load from a retrieved set (every reader of
+    an experiment's sets, reference policies and final policies, has the run's model).
+
+    The ResNet's cameras' RGB at model.image_size. Frozen visual features read vectors
+    from the embedding store, but check each episode's cameras and record their size for
+    the rollout, so their cameras stay at the prior's resolution, and with no
+    visual_cameras (the store's, unknown before it is built) every camera does.
+    """
+    if not model.visual_features:
+        return Frames(tuple(model.cameras), model.image_size)
+    if not model.visual_cameras:
+        return Frames()
+    return Frames(tuple(dict.fromkeys((*model.cameras, *model.visual_cameras))), 0)
+
+
 @stage("retrieve", version=2, cost=1.0)
 class Retrieve(Stage):
-    """One retrieved set: its matches, the set itself (robomimic HDF5, padded windows), its
-    make-up by source task and the fallbacks its retrieval took (summary.json "notes";
-    absent from summaries written before they were recorded).
+    """One retrieved set: its matches, the set itself (robomimic HDF5, padded windows, with
+    the camera frames `frames` names), its make-up by source task and the fallbacks its
+    retrieval took (summary.json "notes"; absent from summaries written before they were
+    recorded).
 
     Inputs: prior, prior_emb, target_emb, segments, for kinds with a frame budget the
     retrieved set whose size it takes ("budget"), and for S-DTW with [retrieval].
@@ -87,6 +106,9 @@ class Retrieve(Stage):
     device: str = keyed_unless_default("cpu")
     # the retrieval kind's code revision (RetrievalKind.revision); in the key unless 0
     revision: int = keyed_unless_default(0)
+    # the camera frames retrieved.hdf5 stores (frames_read_by); in the key unless every
+    # camera (keys as before), so a policy reading cameras never gets a set without them
+    frames: Frames = keyed_unless_default(Frames())
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.retrieval import TargetSegment, write_matches
@@ -131,6 +153,7 @@ class Retrieve(Stage):
             frame_stack=self.frame_stack,
             action_chunk=self.action_chunk,
             overwrite=True,
+            frames=self.frames,
         )
         tasks = [ep.task for ep in prior]
         counts = Counter(tasks[m.episode_index] for m in matches)
@@ -141,5 +164,6 @@ class Retrieve(Stage):
                 "frames": int(sum(m.end - m.start for m in matches)),
                 "by_task": dict(sorted(counts.items())),
                 "notes": notes,
+                **({} if self.frames.full else {"frames": self.frames.describe()}),
             },
         )
