@@ -321,6 +321,9 @@ class _EncoderKeys:
 class SegmentConfig:
     epsilon: Annotated[float, Field(gt=0.0)] = 5e-3
     min_length: Annotated[int, Field(ge=1)] = 20
+    # the report's matches figures: this segment only (its index in the target's
+    # segments.json); None: a figure per segment
+    preview: Annotated[int, Field(ge=0)] | None = None
 
 
 @settings

@@ -161,12 +161,17 @@ class Planner(RunPart):
                 resources=self._resources("retrieve", device=device),
                 label=Label(task=tag, detail=s.name),
             )
-        shown = [
-            s.name for s in self.sets if RETRIEVAL_KINDS[MODALITIES[s.modality].retrieval].previewed
-        ]
+        kind_of = {s.name: MODALITIES[s.modality].retrieval for s in self.sets}
+        shown = [s.name for s in self.sets if RETRIEVAL_KINDS[kind_of[s.name]].previewed]
         if shown and not fold:
             plan.preview[task] = g.add(
-                MakePreview(task, tuple(shown)),
+                MakePreview(
+                    task,
+                    tuple(shown),
+                    tuple(kind_of[n] for n in shown),
+                    cfg.retrieval.pattern,
+                    cfg.segment.preview,
+                ),
                 {
                     "target": target,
                     "prior": prior,

@@ -6,7 +6,8 @@ rendered (again) from a run folder without the datasets or the models.
 Layout of a run folder:
   results.json           RunResults (below), with a `statistics` section
                          (collage.experiment.stats) computed from its records on save
-  previews/<task>.npz    target segment frames and top matches per retrieved set
+  previews/<task>.npz    per target segment: its frames, its top matches per retrieved
+                         set, and why a set shows none
   report/report.md, report/report.html, report/*.png
 """
 
@@ -186,7 +187,9 @@ class PreviewMatch:
 class Preview:
     """A target segment's frames beside its top matches per retrieved set.
 
-    target: [n, H, W, 3] uint8. frames[i]: [n, H, W, 3] uint8 for matches[i].
+    target: [n, H, W, 3] uint8. frames[i]: [n, H, W, 3] uint8 for matches[i]. segment:
+    its index in the target's segments (segments.json). notes: per retrieved set shown
+    without a match for this segment, why (computed by the preview stage).
     """
 
     task: str
@@ -196,35 +199,62 @@ class Preview:
     target: np.ndarray
     matches: tuple[PreviewMatch, ...]
     frames: tuple[np.ndarray, ...]
+    segment: int = 0
+    notes: Mapping[str, str] = field(default_factory=dict)
 
-    def save(self, path: Path) -> None:
-        meta = {
+    def meta(self) -> dict[str, Any]:
+        return {
             "task": self.task,
             "episode_key": self.episode_key,
             "start": self.start,
             "end": self.end,
+            "segment": self.segment,
             "matches": [dataclasses.asdict(m) for m in self.matches],
+            "notes": dict(self.notes),
         }
-        arrays = {f"match_{i}": f for i, f in enumerate(self.frames)}
-        with atomic_file(path, overwrite=True) as tmp, open(tmp, "wb") as fh:
-            np.savez_compressed(fh, target=self.target, meta=np.array(json.dumps(meta)), **arrays)
+
+    def save(self, path: Path) -> None:
+        save_previews(path, [self])
 
     @classmethod
     def load(cls, path: Path) -> Preview:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            matches = tuple(PreviewMatch(**m) for m in meta["matches"])
-            frames = tuple(np.asarray(z[f"match_{i}"]) for i in range(len(matches)))
-            target = np.asarray(z["target"])
-        return cls(
-            task=meta["task"],
-            episode_key=meta["episode_key"],
-            start=int(meta["start"]),
-            end=int(meta["end"]),
-            target=target,
-            matches=matches,
-            frames=frames,
-        )
+        return load_previews(path)[0]
+
+
+def save_previews(path: Path, previews: list[Preview]) -> None:
+    """One file of every previewed segment: meta {"segments": [...]}, arrays s<j>_target
+    and s<j>_match_<i>."""
+    arrays: dict[str, np.ndarray] = {}
+    for j, p in enumerate(previews):
+        arrays[f"s{j}_target"] = p.target
+        arrays |= {f"s{j}_match_{i}": f for i, f in enumerate(p.frames)}
+    meta = {"segments": [p.meta() for p in previews]}
+    with atomic_file(path, overwrite=True) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
+
+
+def _preview(meta: Mapping[str, Any], z: Any, prefix: str) -> Preview:
+    matches = tuple(PreviewMatch(**m) for m in meta["matches"])
+    return Preview(
+        task=meta["task"],
+        episode_key=meta["episode_key"],
+        start=int(meta["start"]),
+        end=int(meta["end"]),
+        target=np.asarray(z[f"{prefix}target"]),
+        matches=matches,
+        frames=tuple(np.asarray(z[f"{prefix}match_{i}"]) for i in range(len(matches))),
+        segment=int(meta.get("segment", 0)),
+        notes={str(k): str(v) for k, v in meta.get("notes", {}).items()},
+    )
+
+
+def load_previews(path: Path) -> list[Preview]:
+    """The previews of one file (a file of one segment from an older run reads as one)."""
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if "segments" not in meta:  # written before every segment was previewed
+            return [_preview(meta, z, "")]
+        return [_preview(m, z, f"s{j}_") for j, m in enumerate(meta["segments"])]
 
 
 @dataclass
