@@ -165,7 +165,13 @@ def test_every_method_trained_evaluated_and_reported(
     text = md.read_text()
     for label in ("BC", "Visual", "NA-Fusion", "COLLAGE"):
         assert f"| {label} |" in text
-    assert html.read_text().count("data:image/png;base64,") == 3
+    from collage.experiment.results import load_previews
+
+    # weights, make-up, and a matches figure per target segment
+    (preview,) = results.previews.values()
+    segments = load_previews(root / "run" / preview)
+    assert [p.segment for p in segments] == list(range(len(segments)))
+    assert html.read_text().count("data:image/png;base64,") == 2 + len(segments)
 
 
 def test_every_final_policy_is_at_a_name_with_what_it_came_from(

@@ -895,26 +895,41 @@ def _match_caption(m: PreviewMatch) -> str:
     return f"{m.retrieval} #{m.rank + 1}: {m.source_task} {m.episode_key}[{m.start}:{m.end}]"
 
 
-def preview_figure(run_dir: Path, rel: str) -> tuple[bytes, str] | None:
-    from collage.experiment.results import Preview
+def preview_figures(run_dir: Path, rel: str) -> list[tuple[bytes, str]]:
+    """One figure per previewed target segment: its frames, each set's top matches, and a
+    line for each set with none (the preview's note: why)."""
+    from collage.experiment.results import load_previews
 
     path = run_dir / rel
     if not path.is_file():
-        return None
-    p = Preview.load(path)
+        return []
     plt = _pyplot()
-    rows = [(f"target {p.episode_key}[{p.start}:{p.end}]", p.target)]
-    rows += [(_match_caption(m), f) for m, f in zip(p.matches, p.frames, strict=True)]
-    h, w = p.target.shape[1:3]
-    n = max(1, p.target.shape[0])
-    fig, axes = plt.subplots(len(rows), 1, figsize=(1.1 * n, 1.25 * len(rows) * h / w + 0.3))
-    axes = np.atleast_1d(axes)
-    for ax, (caption, frames) in zip(axes, rows, strict=True):
-        ax.imshow(_strip(frames))
-        ax.set_axis_off()
-        ax.set_title(caption, fontsize=7, loc="left")
-    caption = f"{p.task}: target segment {p.episode_key}[{p.start}:{p.end}] and its top matches"
-    return _png(fig), caption
+    out = []
+    for p in load_previews(path):
+        rows: list[tuple[str, np.ndarray | None]] = [
+            (f"target {p.episode_key}[{p.start}:{p.end}]", p.target)
+        ]
+        rows += [(_match_caption(m), f) for m, f in zip(p.matches, p.frames, strict=True)]
+        rows += [(f"{name}: no match shown: {note}", None) for name, note in p.notes.items()]
+        h, w = p.target.shape[1:3]
+        n = max(1, p.target.shape[0])
+        heights = [h / w if f is not None else 0.12 for _, f in rows]
+        fig, axes = plt.subplots(
+            len(rows),
+            1,
+            figsize=(max(1.1 * n, 6.0), 1.25 * sum(heights) + 0.3 * len(rows)),
+            gridspec_kw={"height_ratios": [max(r, 0.12) for r in heights]},
+        )
+        for ax, (caption, frames) in zip(np.atleast_1d(axes), rows, strict=True):
+            ax.set_axis_off()
+            if frames is None:  # a note: wrapped text in place of a strip
+                ax.text(0, 0.5, caption, fontsize=6, va="center", wrap=True)
+                continue
+            ax.imshow(_strip(frames))
+            ax.set_title(caption, fontsize=7, loc="left")
+        where = f"segment {p.segment} ({p.episode_key}[{p.start}:{p.end}])"
+        out.append((_png(fig), f"{p.task}: target {where} and its top matches"))
+    return out
 
 
 # --- metadata --------------------------------------------------------------------------------
@@ -1013,10 +1028,8 @@ def build_figures(results: RunResults, run_dir: Path) -> list[Figure]:
             figs.append(Figure(f"composition-{i}.png", f"retrieved data: {task}", png))
     for i, task in enumerate(results.tasks):
         rel = results.previews.get(task)
-        if rel:
-            got = preview_figure(run_dir, rel)
-            if got is not None:
-                figs.append(Figure(f"matches-{i}.png", got[1], got[0]))
+        for j, (png, caption) in enumerate(preview_figures(run_dir, rel) if rel else []):
+            figs.append(Figure(f"matches-{i}-{j}.png", caption, png))
     return figs
 
 
