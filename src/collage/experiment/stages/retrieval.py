@@ -164,6 +164,6 @@ class Retrieve(Stage):
                 "frames": int(sum(m.end - m.start for m in matches)),
                 "by_task": dict(sorted(counts.items())),
                 "notes": notes,
-                **({} if self.frames.full else {"frames": self.frames.describe()}),
+                **({} if self.frames.full else {"camera_frames": self.frames.describe()}),
             },
         )
