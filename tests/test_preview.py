@@ -147,3 +147,13 @@ def test_reasons_follow_the_facts() -> None:
         5, [10], kind="language", pattern="strap", per_episode=True, episode_key="demo_3"
     )
     assert "whole demonstrations" in lang and "demo_3" in lang
+
+
+def test_a_preview_file_of_an_older_run_still_loads(tmp_path: Path) -> None:
+    import json
+
+    frames = np.zeros((2, 4, 4, 3), np.uint8)
+    meta = {"task": "door", "episode_key": "demo_0", "start": 0, "end": 8, "matches": []}
+    np.savez_compressed(tmp_path / "old.npz", target=frames, meta=np.array(json.dumps(meta)))
+    (p,) = load_previews(tmp_path / "old.npz")
+    assert (p.segment, p.notes, p.matches) == (0, {}, ()) and p.target.shape == (2, 4, 4, 3)
