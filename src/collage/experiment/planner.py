@@ -21,7 +21,12 @@ from collage.experiment.stages.evaluate import Evaluate, Score
 from collage.experiment.stages.features import Embed, FitEncoder, JoinEmbeddings
 from collage.experiment.stages.policy import Reference, Train, Weigh
 from collage.experiment.stages.preview import MakePreview
-from collage.experiment.stages.retrieval import ProjectPrior, Retrieve, Segment
+from collage.experiment.stages.retrieval import (
+    ProjectPrior,
+    Retrieve,
+    Segment,
+    frames_read_by,
+)
 from collage.modalities import MODALITIES
 from collage.retrieval.kinds import RETRIEVAL_KINDS
 
@@ -150,17 +155,23 @@ class Planner(RunPart):
                     model.action_chunk,
                     device,
                     RETRIEVAL_KINDS[kind].revision,
+                    frames_read_by(model),
                 ),
                 inputs,
                 resources=self._resources("retrieve", device=device),
                 label=Label(task=tag, detail=s.name),
             )
-        shown = [
-            s.name for s in self.sets if RETRIEVAL_KINDS[MODALITIES[s.modality].retrieval].previewed
-        ]
+        kind_of = {s.name: MODALITIES[s.modality].retrieval for s in self.sets}
+        shown = [s.name for s in self.sets if RETRIEVAL_KINDS[kind_of[s.name]].previewed]
         if shown and not fold:
             plan.preview[task] = g.add(
-                MakePreview(task, tuple(shown)),
+                MakePreview(
+                    task,
+                    tuple(shown),
+                    tuple(kind_of[n] for n in shown),
+                    cfg.retrieval.pattern,
+                    cfg.segment.preview,
+                ),
                 {
                     "target": target,
                     "prior": prior,
