@@ -632,7 +632,7 @@ def test_a_symlink_out_of_the_run_folder_is_refused(
     (run / "previews" / "t.npz").unlink()
     (run / "previews" / "t.npz").symlink_to("real.npz")
     write_report(run)
-    assert (run / "report" / "matches-0.png").is_file()
+    assert (run / "report" / "matches-0-0.png").is_file()  # task 0, segment 0
 
 
 @pytest.mark.parametrize(
