@@ -345,7 +345,7 @@ def test_model_config_checks_the_visual_fields() -> None:
         ),
         (
             {"visual_features": "efficientnet-lite0", "visual_options": {"image_size": 8}},
-            "image_size must be >= 32",
+            "image_size: must be >= 32",
         ),
         ({"visual_options": {"image_size": 64}}, r"\[model\].visual_options: set only with"),
         ({"visual_cameras": ["corner"]}, r"\[model\].visual_cameras: set only with"),

@@ -17,25 +17,87 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
 import tomllib
 import typing
 from collections.abc import Mapping, Sequence
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
-from pydantic import ConfigDict, TypeAdapter, ValidationError, with_config
+from pydantic import ConfigDict, Field, TypeAdapter, ValidationError, with_config
 
 from collage.errors import UserError
 
 T = TypeVar("T")
 
-# strict: a TOML string never becomes a number, an integer never a bool.
-_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True)
+# strict: a TOML string never becomes a number, an integer never a bool; no float setting
+# is inf or nan (TOML has both; every stage would fail later, not at the config check).
+_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+# --- bounds every numeric setting takes (checked at the config check, before any stage) ---
+
+# The largest count (steps, epochs, sizes, episodes): torch and numpy index with 32-bit
+# ints in places, and nothing legitimate comes near it.
+COUNT_MAX = 2**31 - 1
+Positive = Annotated[int, Field(ge=1, le=COUNT_MAX)]
+NonNegative = Annotated[int, Field(ge=0, le=COUNT_MAX)]
+# numpy's and torch's seeds: numpy refuses anything outside [0, 2^32).
+Seed = Annotated[int, Field(ge=0, lt=2**32)]
+# An optimizer's learning rate (Adam's diverges long before 10).
+LearningRate = Annotated[float, Field(gt=0.0, le=10.0)]
+# Resource declarations: a petabyte of memory, a thousand GPUs for one stage.
+MEMORY_GB_MAX = 1e6
+GPUS_MAX = 1024.0
+# A square image side in pixels: 4096² RGB float32 frames are 200 MB each already.
+IMAGE_SIZE_MAX = 4096
+# Threads of one stage or process, up to this multiple of the machine's cores (so a
+# cluster node larger than the checking machine still fits; 100,000 threads segfault).
+THREADS_PER_CORE = 8
+
+
+def max_threads() -> int:
+    """The most threads a setting may ask for on this machine."""
+    return THREADS_PER_CORE * (os.cpu_count() or 1)
+
+
+def check_threads(name: str, threads: int | None) -> None:
+    """A `__post_init__` check of a thread count against `max_threads()`."""
+    if threads is not None and threads > max_threads():
+        raise ValueError(
+            f"{name}: must be <= {max_threads()} ({THREADS_PER_CORE} x this machine's "
+            f"{os.cpu_count() or 1} cores), got {threads}"
+        )
+
+
+def machine_memory_bytes() -> int:
+    """This machine's physical memory (0 when the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+def check_image_memory(where: str, image_size: int, frames: int, key: str) -> None:
+    """Refuse a batch of `frames` square RGB float32 images of side `image_size` larger
+    than this machine's memory (a MemoryError of terabytes mid-stage otherwise)."""
+    need = frames * 3 * 4 * image_size**2
+    have = machine_memory_bytes()
+    if have and need > have:
+        raise UserError(
+            f"{where}.{key}: {image_size}x{image_size} images need {need / 2**30:.1f} GiB "
+            f"per batch ({frames} frames), more than this machine's {have / 2**30:.1f} GiB"
+        )
+
+
+# Every @settings class by "module.QualName": what the bounds test walks (each class is
+# registered when its module is imported).
+SETTINGS: dict[str, type] = {}
 
 
 def settings(cls: type[T]) -> type[T]:
     """Mark a frozen dataclass as a validated configuration (strict, no unknown keys)."""
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"@settings expects a dataclass, got {cls!r}")
+    SETTINGS[f"{cls.__module__}.{cls.__qualname__}"] = cls
     return with_config(_STRICT)(cls)  # type: ignore[return-value]
 
 

@@ -22,6 +22,8 @@ from typing import Any, Literal
 
 import click
 
+from collage.settings import COUNT_MAX
+
 
 @dataclasses.dataclass(frozen=True)
 class FieldInfo:
@@ -88,6 +90,11 @@ def _bound(meta: Any, key: str) -> float | None:
 _OPS = {"ge": ">=", "gt": ">", "le": "<=", "lt": "<"}
 
 
+def _bound_text(key: str, value: float) -> str:
+    """`>= 1`, `<= 0.5`; COUNT_MAX, every count's sanity cap, is left out of help texts."""
+    return f"{_OPS[key]} {value if isinstance(value, int) else format(value, 'g')}"
+
+
 def _click_type(info: FieldInfo) -> Any:
     """The flag's type; bounds are left to `validate`, so a value out of range gets the
     same message as in a config file."""
@@ -113,7 +120,7 @@ def field_option(
     info = next((i for i in field_infos(cls) if i.name == name), None)
     if info is None:
         raise KeyError(f"{cls.__name__} has no field {name!r}")
-    bounds = ", ".join(f"{_OPS[k]} {v:g}" for k, v in info.bounds.items())
+    bounds = ", ".join(_bound_text(k, v) for k, v in info.bounds.items() if v != COUNT_MAX)
     help_text = " ".join(
         t for t in (info.description, help_extra, f"[{bounds}]" if bounds else "") if t
     )

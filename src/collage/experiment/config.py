@@ -31,13 +31,24 @@ from collage.policy.config import (
     PROFILES,
     Device,
     ModelConfig,
-    NonNegative,
     OptimConfig,
     ReferenceConfig,
     TrainConfig,
+    check_policy_memory,
 )
 from collage.retrieval.kinds import RetrievalOptions
-from collage.settings import apply_overrides, plain, settings, validate
+from collage.settings import (
+    GPUS_MAX,
+    MEMORY_GB_MAX,
+    NonNegative,
+    Positive,
+    Seed,
+    apply_overrides,
+    check_threads,
+    plain,
+    settings,
+    validate,
+)
 
 DATA_SOURCES: tuple[str, ...] = ("metaworld", "files")
 
@@ -88,7 +99,7 @@ class RunConfig:
         "na-fusion",
         "collage",
     )
-    seeds: Annotated[tuple[int, ...], Field(min_length=1)] = (0,)
+    seeds: Annotated[tuple[Seed, ...], Field(min_length=1)] = (0,)
     # The modalities NA-Fusion and COLLAGE fuse (default: the paper's four); data without
     # depth and masks (Bridge, DROID, the official LIBERO files) fuses fewer.
     fuse: Annotated[tuple[ModalityName, ...], Field(min_length=1)] = FUSED
@@ -102,10 +113,12 @@ class RunConfig:
     executor: Annotated[str, _known(EXECUTORS, "executor")] = "local"
     ray_address: str = ""  # "": the running cluster; "local": start one for this run
     cpus: NonNegative = 0  # local executor: cores to pack stages onto (0: all)
-    memory_gb: Annotated[float, Field(ge=0.0)] = 0.0  # local executor: 0 = not limited
+    memory_gb: Annotated[float, Field(ge=0.0, le=MEMORY_GB_MAX)] = 0.0  # 0 = not limited
     retries: NonNegative = 2  # attempts after a stage's worker dies
 
     def __post_init__(self) -> None:
+        check_threads("workers", self.workers)
+        check_threads("cpus", self.cpus)
         _distinct(self.methods, "methods: method")
         _distinct(self.seeds, "seeds: seed")
         _distinct(self.fuse, "fuse: modality")
@@ -118,17 +131,17 @@ class MetaWorldDataConfig:
 
     prior_tasks: Annotated[tuple[str, ...], Field(min_length=1)] = ()
     target_tasks: Annotated[tuple[str, ...], Field(min_length=1)] = ()
-    prior_demos: Annotated[int, Field(ge=1)] = 10
-    target_demos: Annotated[int, Field(ge=1)] = 5
+    prior_demos: Positive = 10
+    target_demos: Positive = 5
     image_size: Annotated[int, Field(ge=8, le=512)] = 64
     camera: str = ""  # "" = the generator's default camera
-    seed: int = 0
+    seed: Seed = 0
     # A positive control (opt-in): the prior also holds this many demonstrations of each
     # target task itself, generated from `control_seed` (default seed + 1), so they are
     # other demonstrations than D_target's. 0: off, and a target task in the prior is
     # refused.
-    control_demos: Annotated[int, Field(ge=0)] = 0
-    control_seed: int | None = None
+    control_demos: NonNegative = 0
+    control_seed: Seed | None = None
     relevant: Relevance = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -143,6 +156,8 @@ class MetaWorldDataConfig:
         _check_relevant(self.relevant, self.target_tasks)
         if self.control_seed is not None and not self.control_demos:
             raise ValueError("control_seed: set only with control_demos")
+        if self.control_demos and self.resolved_control_seed >= 2**32:
+            raise ValueError(f"seed: {self.seed} + 1 (the control's seed) is not below 2^32")
         if self.control_demos and self.resolved_control_seed == self.seed:
             raise ValueError(
                 f"control_seed: {self.seed} is the targets' seed, so the control's "
@@ -265,7 +280,7 @@ class FilesDataConfig:
 
     prior: Annotated[tuple[Entry, ...], Field(min_length=1)] = ()
     targets: Annotated[tuple[Entry, ...], Field(min_length=1)] = ()
-    target_demos: Annotated[int, Field(ge=1)] = 5
+    target_demos: Positive = 5
     image_orientation: Literal["as-stored", "rotate-180", "flip-vertical"] = "as-stored"
     cameras: tuple[str, ...] = ()
     ee_pos_keys: tuple[str, ...] = ()
@@ -293,7 +308,7 @@ class ShardingConfig:
     that makes them one store, the unsharded one's bytes; 0 = one stage. It changes the
     graph (its keys), so it lives here, not under [resources], which keys ignore."""
 
-    shard_episodes: Annotated[int, Field(ge=0)] = 0
+    shard_episodes: NonNegative = 0
 
 
 @dataclass(frozen=True)
@@ -320,7 +335,7 @@ class _EncoderKeys:
 @dataclass(frozen=True)
 class SegmentConfig:
     epsilon: Annotated[float, Field(gt=0.0)] = 5e-3
-    min_length: Annotated[int, Field(ge=1)] = 20
+    min_length: Positive = 20
 
 
 @settings
@@ -346,18 +361,18 @@ class EvalConfig:
     libero_10 520). video: record episode 0 of each evaluation into its stage folder."""
 
     env: Literal["metaworld", "libero", "none"] = "metaworld"
-    episodes: Annotated[int, Field(ge=1)] = 50
-    max_steps: Annotated[int, Field(ge=1)] | None = None
-    seed: int = 0
+    episodes: Positive = 50
+    max_steps: Positive | None = None
+    seed: Seed = 0
     suite: Annotated[str, _known(LIBERO_SUITES, "LIBERO suite")] | None = None
-    settle_steps: Annotated[int, Field(ge=0)] = 10  # LIBERO: no-op steps before control
+    settle_steps: NonNegative = 10  # LIBERO: no-op steps before control
     video: bool = False
     # Learning curves: also roll out the training's snapshots at these steps (each at
     # most [policy.train].steps; the last step is the final policy, always evaluated).
     # Every point is a checkpoint of the one training, with its schedule over all steps.
-    at_steps: tuple[Annotated[int, Field(ge=1)], ...] = ()
+    at_steps: tuple[Positive, ...] = ()
     # rollouts at the snapshots before the last step (None: `episodes`)
-    curve_episodes: Annotated[int, Field(ge=1)] | None = None
+    curve_episodes: Positive | None = None
     # Offline evaluation: leave-one-out over D_target, every fold's segments, retrieval,
     # weights and policies from the other demonstrations, scored on the held-out one.
     # None: on exactly when env = "none" (nothing else compares the methods then).
@@ -381,9 +396,12 @@ class StageResources:
     """`[resources.<stage>]`: what one stage of that kind occupies (see
     collage.experiment.graph.Resources). threads are part of the stage's key."""
 
-    threads: Annotated[int, Field(ge=1)] | None = None
-    memory_gb: Annotated[float, Field(ge=0.0)] | None = None
-    gpus: Annotated[float, Field(ge=0.0)] | None = None
+    threads: Positive | None = None
+    memory_gb: Annotated[float, Field(ge=0.0, le=MEMORY_GB_MAX)] | None = None
+    gpus: Annotated[float, Field(ge=0.0, le=GPUS_MAX)] | None = None
+
+    def __post_init__(self) -> None:
+        check_threads("threads", self.threads)
 
 
 @dataclass(frozen=True)
@@ -497,6 +515,8 @@ def parse_config(
     retrieval = validate(RetrievalOptions, raw.get("retrieval", {}), f"{path}: [retrieval]")
     weighting = _parse_weighting(raw.get("weighting", {}), path)
     policy = _parse_policy(raw.get("policy", {}), path)
+    check_policy_memory(f"{path}: [policy.train]", policy.model, policy.train.batch_size)
+    check_policy_memory(f"{path}: [weighting]", policy.model, weighting.batch_size)
     default_env = "metaworld" if data.source == "metaworld" else "none"
     evaluation = validate(
         EvalConfig, {"env": default_env, **_table(raw, "eval", path)}, f"{path}: [eval]"

@@ -17,20 +17,25 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
+from pydantic import Field
 
 from collage.data.episode import Episode
 from collage.errors import UserError
 from collage.features.flow import FlowOptions, flow_inputs
 from collage.features.motion import conv_down, conv_up
 from collage.features.trainable import TrainableEncoder
-from collage.settings import settings
+from collage.settings import IMAGE_SIZE_MAX, LearningRate, NonNegative, Positive, Seed, settings
 
 
 def _kl(mu: Any, logvar: Any) -> Any:
     return -0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(dim=1).mean()
+
+
+# the VAE's KL weight (0: a plain autoencoder)
+KLWeight = Annotated[float, Field(ge=0.0, le=1e3)]
 
 
 @settings
@@ -40,14 +45,14 @@ class BRConfig:
     hidden/latent_dim: MLP width and embedding size. beta: KL weight."""
 
     state_keys: tuple[str, ...] | None = None
-    hidden: int = 256
-    latent_dim: int = 128
-    beta: float = 1e-4
-    input_dim: int = 0  # 0: inferred from the data at fit time
-    seed: int = 0
-    epochs: int = 20
-    lr: float = 1e-3
-    max_train_frames: int = 100_000
+    hidden: Positive = 256
+    latent_dim: Positive = 128
+    beta: KLWeight = 1e-4
+    input_dim: NonNegative = 0  # 0: inferred from the data at fit time
+    seed: Seed = 0
+    epochs: Positive = 20
+    lr: LearningRate = 1e-3
+    max_train_frames: Positive = 100_000
 
     def __post_init__(self) -> None:
         if self.state_keys is not None:
@@ -177,14 +182,14 @@ class BehaviorRetrievalVAE(TrainableEncoder):
 class FRConfig(FlowOptions):
     """Flow options plus the VAE's shape (width, latent_dim, beta) and training."""
 
-    size: int = 64
-    width: int = 32
-    latent_dim: int = 128
-    beta: float = 1e-4
-    seed: int = 0
-    epochs: int = 10
-    lr: float = 1e-3
-    max_train_frames: int = 4096
+    size: Annotated[int, Field(ge=16, le=IMAGE_SIZE_MAX)] = 64
+    width: Positive = 32
+    latent_dim: Positive = 128
+    beta: KLWeight = 1e-4
+    seed: Seed = 0
+    epochs: Positive = 10
+    lr: LearningRate = 1e-3
+    max_train_frames: Positive = 4096
 
     def __post_init__(self) -> None:
         self.check()

@@ -11,15 +11,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import Field
 
 from collage.data.episode import Episode
 from collage.errors import UserError
 from collage.features.base import select_cameras
 from collage.features.visual import resize_frames
-from collage.settings import settings
+from collage.settings import IMAGE_SIZE_MAX, Positive, settings
 
 METHODS = ("dis", "farneback", "raft")
 DIS_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
@@ -32,8 +33,8 @@ class FlowOptions:
     and encoded at. method: dis | farneback | raft. raft_weights: a torchvision RAFT-large
     state dict file (method raft only)."""
 
-    offset: int = 5
-    size: int = 128
+    offset: Positive = 5
+    size: Annotated[int, Field(ge=16, le=IMAGE_SIZE_MAX)] = 128
     method: str = "dis"
     dis_preset: str = "medium"
     raft_weights: str | None = None

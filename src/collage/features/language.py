@@ -24,7 +24,7 @@ from collage.atomic import atomic_file
 from collage.data.episode import Episode
 from collage.errors import UserError
 from collage.features.base import Encoder, hash_file
-from collage.settings import settings
+from collage.settings import Positive, settings
 
 log = logging.getLogger(__name__)
 
@@ -156,7 +156,7 @@ class OpenAIConfig:
 
     model: str = "text-embedding-ada-002"
     cache_dir: str = ""
-    dim: int = 1536
+    dim: Positive = 1536
 
 
 class OpenAIEncoder(LanguageEncoder):

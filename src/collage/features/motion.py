@@ -19,7 +19,7 @@ import numpy as np
 from collage.data.episode import Episode
 from collage.features.flow import FlowOptions, flow_inputs
 from collage.features.trainable import TrainableEncoder
-from collage.settings import settings
+from collage.settings import LearningRate, Positive, Seed, settings
 
 
 @settings
@@ -27,15 +27,15 @@ from collage.settings import settings
 class FlowAEConfig(FlowOptions):
     """Flow options plus the autoencoder's shape and training (seed, epochs, lr, frames)."""
 
-    width: int = 32
-    token_dim: int = 512
-    latent_dim: int = 256
-    layers: int = 2
-    heads: int = 8
-    seed: int = 0
-    epochs: int = 10
-    lr: float = 1e-3
-    max_train_frames: int = 4096
+    width: Positive = 32
+    token_dim: Positive = 512
+    latent_dim: Positive = 256
+    layers: Positive = 2
+    heads: Positive = 8
+    seed: Seed = 0
+    epochs: Positive = 10
+    lr: LearningRate = 1e-3
+    max_train_frames: Positive = 4096
 
     def __post_init__(self) -> None:
         self.check()

@@ -19,15 +19,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
+from pydantic import Field
 
 from collage.data.episode import Camera, Episode
 from collage.errors import UserError
 from collage.features.base import hash_file, select_cameras
 from collage.features.trainable import TrainableEncoder
-from collage.settings import settings
+from collage.settings import LearningRate, Positive, Seed, settings
 
 
 def point_cloud(
@@ -74,6 +75,10 @@ def camera_clouds(
     )
 
 
+# a ball query's radius, in the cloud's units (metres, or 1 when normalized)
+Radius = Annotated[float, Field(gt=0.0, le=1e3)]
+
+
 @settings
 @dataclass(frozen=True)
 class PointNetConfig:
@@ -82,19 +87,19 @@ class PointNetConfig:
     width: channel multiplier (1.0 is the published network; needed for checkpoints).
     require_mask: refuse cameras without segmentation instead of using all depth."""
 
-    num_points: int = 1024
+    num_points: Positive = 1024
     normalize: bool = False
     checkpoint: str | None = None
-    sa1: tuple[int, float, int] = (512, 0.2, 32)
-    sa2: tuple[int, float, int] = (128, 0.4, 64)
-    width: float = 1.0
-    embed_dim: int = 256
-    decoder_points: int = 512
+    sa1: tuple[Positive, Radius, Positive] = (512, 0.2, 32)
+    sa2: tuple[Positive, Radius, Positive] = (128, 0.4, 64)
+    width: Annotated[float, Field(gt=0.0, le=64.0)] = 1.0
+    embed_dim: Positive = 256
+    decoder_points: Positive = 512
     require_mask: bool = True
-    seed: int = 0
-    epochs: int = 10
-    lr: float = 1e-3
-    max_train_frames: int = 4096
+    seed: Seed = 0
+    epochs: Positive = 10
+    lr: LearningRate = 1e-3
+    max_train_frames: Positive = 4096
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sa1", tuple(self.sa1))

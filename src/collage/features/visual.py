@@ -12,15 +12,16 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
+from pydantic import Field
 
 from collage.data.episode import Episode
 from collage.errors import UserError
 from collage.features.base import select_cameras
 from collage.features.trainable import TorchEncoder
-from collage.settings import settings
+from collage.settings import IMAGE_SIZE_MAX, settings
 
 log = logging.getLogger(__name__)
 
@@ -71,12 +72,8 @@ def rgb_inputs(
 class EfficientNetConfig:
     """image_size: square input side (the network's "same" padding is built for it)."""
 
-    image_size: int = 128
+    image_size: Annotated[int, Field(ge=32, le=IMAGE_SIZE_MAX)] = 128
     channels_last: bool = True
-
-    def __post_init__(self) -> None:
-        if self.image_size < 32:
-            raise ValueError("image_size must be >= 32")
 
 
 class EfficientNetLite0Encoder(TorchEncoder):
@@ -141,11 +138,7 @@ class Dinov2Config:
     written by `save_pretrained`. image_size: square input side."""
 
     model: str = "facebook/dinov2-base"
-    image_size: int = 224
-
-    def __post_init__(self) -> None:
-        if self.image_size < 14:
-            raise ValueError("image_size must be >= 14")
+    image_size: Annotated[int, Field(ge=14, le=IMAGE_SIZE_MAX)] = 224
 
 
 class Dinov2Encoder(TorchEncoder):

@@ -18,10 +18,19 @@ from pydantic import Field
 
 from collage.errors import UserError
 from collage.policy.mixing import MIXINGS
-from collage.settings import plain, settings, validate
-
-Positive = Annotated[int, Field(gt=0)]
-NonNegative = Annotated[int, Field(ge=0)]
+from collage.settings import (
+    COUNT_MAX,
+    IMAGE_SIZE_MAX,
+    LearningRate,
+    NonNegative,
+    Positive,
+    Seed,
+    check_image_memory,
+    check_threads,
+    plain,
+    settings,
+    validate,
+)
 
 
 @settings
@@ -47,7 +56,7 @@ class ModelConfig:
     obs_keys: tuple[str, ...] = ("state",)
     cameras: tuple[str, ...] = ()
     # square resize of camera frames; 0 keeps the data's resolution
-    image_size: NonNegative = 0
+    image_size: Annotated[int, Field(ge=0, le=IMAGE_SIZE_MAX)] = 0
     frame_stack: Positive = 5  # h observations of context (s_{t-h+1..t})
     action_chunk: Positive = 5  # h actions predicted (a_{t..t+h-1})
     embed_dim: Positive = 256
@@ -55,10 +64,10 @@ class ModelConfig:
     num_layers: Positive = 8
     dropout: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.1
     gmm_modes: Positive = 5
-    min_std: Annotated[float, Field(gt=0.0)] = 1e-4  # robomimic's GMM min_std
+    min_std: Annotated[float, Field(gt=0.0, le=10.0)] = 1e-4  # robomimic's GMM min_std
     lowdim_hidden: Positive = 256
     # channels of ResNet-18's first stage (64 = the standard net); GroupNorm needs /16
-    resnet_width: Annotated[int, Field(gt=0, multiple_of=16)] = 64
+    resnet_width: Annotated[int, Field(gt=0, le=COUNT_MAX, multiple_of=16)] = 64
     spatial_keypoints: Positive = 32
     image_feature_dim: Positive = 64
     text_dim: Positive = 384  # width of the instruction embedding (MiniLM)
@@ -123,9 +132,9 @@ class OptimConfig:
     are epochs × batches per epoch). An explicit number is used as given.
     """
 
-    lr: Annotated[float, Field(gt=0.0)] = 1e-4  # robomimic's transformer learning rate
+    lr: LearningRate = 1e-4  # robomimic's transformer learning rate
     # λ of the loss; applied to weight matrices, not biases or norms
-    l2: Annotated[float, Field(ge=0.0)] = 1e-4
+    l2: Annotated[float, Field(ge=0.0, le=1e3)] = 1e-4
     warmup_steps: NonNegative | None = None
     min_lr_ratio: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
     grad_clip: Annotated[float, Field(ge=0.0)] = 1.0  # 0 disables
@@ -167,12 +176,15 @@ class TrainConfig:
 
     steps: Positive = 60_000
     batch_size: Positive = 32
-    seed: int = 1234
+    seed: Seed = 1234
     checkpoint_every: Positive = 5_000
     keep_checkpoints: Positive = 2
     log_every: Positive = 100
     device: Device = "cpu"  # cpu or cuda[:N]
     num_threads: NonNegative = 0  # torch threads; 0 leaves torch's default
+
+    def __post_init__(self) -> None:
+        check_threads("num_threads", self.num_threads)
 
 
 @settings
@@ -195,9 +207,13 @@ class ReferenceConfig:
     temperature: Annotated[float, Field(gt=0.0)] = 2.0  # paper: 2 in simulation, 10 real
     reduction: Literal["mean", "sum"] = "mean"
     batch_size: Positive = 32
-    seed: int = 0
+    seed: Seed = 0
     workers: NonNegative = 0  # parallel processes; 0 = one per modality, capped by CPUs
     threads_per_worker: Positive = 1
+
+    def __post_init__(self) -> None:
+        check_threads("workers", self.workers)
+        check_threads("threads_per_worker", self.threads_per_worker)
 
     def scaled_score_epochs(self) -> tuple[int, ...]:
         """`score_epochs` mapped from the paper's 100-epoch scale onto `epochs` (deduplicated)."""
@@ -290,6 +306,15 @@ def model_profile(name: str, **overrides: Any) -> ModelConfig:
     return validate(ModelConfig, {**PROFILES[name], **overrides}, "model")
 
 
+def check_policy_memory(where: str, model: ModelConfig, batch_size: int) -> None:
+    """A batch's camera frames (batch × frame_stack × cameras images of `image_size`)
+    must fit in this machine's memory; image_size 0 (the data's own) is checked when the
+    data is read."""
+    frames = batch_size * model.frame_stack * len(model.cameras)
+    if model.image_size and frames:
+        check_image_memory(where, model.image_size, frames, "batch_size")
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A plain (JSON/TOML-friendly) dict of a config dataclass, tuples as lists."""
     return plain(cfg)
@@ -320,7 +345,7 @@ def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
         raise UserError(f"{where}: missing the [data] table")
     # [reference] belongs to `collage weigh`; checked here so one file serves both.
     validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]")
-    return RunConfig(
+    run = RunConfig(
         out=out,
         profile=profile,
         data=validate(DataConfig, values["data"], f"{where}: [data]"),
@@ -330,6 +355,8 @@ def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
         optim=validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
         train=validate(TrainConfig, values.get("train", {}), f"{where}: [train]"),
     )
+    check_policy_memory(f"{where}: [train]", run.model, run.train.batch_size)
+    return run
 
 
 def reference_setup_from_mapping(

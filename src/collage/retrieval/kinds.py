@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import Field
 
 from collage.errors import UserError
-from collage.settings import settings
+from collage.settings import COUNT_MAX, settings
 
 if TYPE_CHECKING:
     from collage.features.types import FrameEmbeddings
@@ -39,6 +39,7 @@ class RetrievalOptions:
         int,
         Field(
             ge=1,
+            le=COUNT_MAX,
             description=("Matches per modality, split evenly over the target's segments (K // n)."),
         ),
     ] = 100
@@ -74,6 +75,7 @@ class RetrievalOptions:
         int | None,
         Field(
             ge=0,
+            le=COUNT_MAX,
             description=(
                 "S-DTW: exact lower-bound pruning via a PCA projection to this many dimensions "
                 "(0: off; default: 64 for priors of at least 200k frames, else off)."
