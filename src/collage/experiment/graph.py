@@ -76,22 +76,36 @@ class Stage:
 
     def params(self) -> dict[str, Any]:
         """Every field, as plain JSON values: what the key hashes. A field declared with
-        `keyed_unless_default` is left out while it holds its default, so adding one does
-        not move the keys of stages that do not use it."""
-        out = _plain(dataclasses.asdict(self))  # type: ignore[call-overload]
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            if f.metadata.get(_OMIT_DEFAULT) and getattr(self, f.name) == f.default:
-                out.pop(f.name)
-        return out
+        `keyed_unless_default` — of the stage, or of a config dataclass inside it (a new
+        `[retrieval]` option) — is left out while it holds its default, so adding one
+        does not move the keys of stages that do not use it."""
+        return _plain(_keyed_fields(self))
 
 
 _OMIT_DEFAULT = "collage.keyed_unless_default"
 
 
 def keyed_unless_default(default: Any) -> Any:
-    """A stage field that enters the key only when set to something other than `default`
-    (for a new field whose default reproduces what the stage did before it existed)."""
+    """A field of a stage, or of a config dataclass a stage holds, that enters the key
+    only when set to something other than `default` (for a new field whose default
+    reproduces what the stage did before it existed)."""
     return field(default=default, metadata={_OMIT_DEFAULT: True})
+
+
+def _keyed_fields(value: Any) -> Any:
+    """`dataclasses.asdict`, at every depth, without the `keyed_unless_default` fields
+    that hold their defaults."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {
+            f.name: _keyed_fields(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if not (f.metadata.get(_OMIT_DEFAULT) and getattr(value, f.name) == f.default)
+        }
+    if isinstance(value, Mapping):
+        return {k: _keyed_fields(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_keyed_fields(v) for v in value]
+    return value
 
 
 # The registry of stage kinds: kind name → class.
