@@ -27,7 +27,7 @@ BAD: tuple[Any, ...] = (math.inf, -math.inf, math.nan, -1, 2**65)
 LEGITIMATE: dict[tuple[str, str], tuple[Any, ...]] = {
     ("RetrievalOptions", "language_threshold"): (-1,),  # cosine's floor: keep every match
     ("ReferenceConfig", "temperature"): (2**65,),  # softmax(S / T) → uniform weights
-    ("SegmentConfig", "epsilon"): (2**65,),  # every step a pause: segments by min_length
+    ("SegmentParams", "epsilon"): (2**65,),  # every step a pause: segments by min_length
     ("OptimConfig", "grad_clip"): (2**65,),  # a clip never reached
     ("DataConfig", "weight_values"): (2**65,),  # relative weights, normalized
 }
@@ -81,7 +81,7 @@ def test_the_walk_sees_every_config() -> None:
     for expected in (
         "RunConfig",
         "MetaWorldDataConfig",
-        "SegmentConfig",
+        "SegmentParams",
         "RetrievalOptions",
         "ReferenceConfig",
         "ModelConfig",

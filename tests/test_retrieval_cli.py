@@ -54,7 +54,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def test_segment_command(files: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["segment", str(files["target"]), "--json"]) == 0
     assert json.loads(capsys.readouterr().out) == {"t0": [[0, 25], [25, 50]]}
-    assert main(["segment", str(files["target"]), "--min-len", "30"]) == 0
+    assert main(["segment", str(files["target"]), "--min-length", "30"]) == 0
     assert "t0: 0-50" in capsys.readouterr().out
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from collage.errors import UserError
 from collage.retrieval.segment import SegmentParams, segment_bounds, velocity
+from collage.settings import validate
 
 
 def _path(moves: list[float]) -> np.ndarray:
@@ -25,7 +26,7 @@ def test_velocity_is_l1_of_xyz_steps() -> None:
 def test_cuts_after_each_pause() -> None:
     # steps 0..4 move, step 5 pauses, 6..9 move, step 10 pauses, 11..12 move: 14 frames.
     moves = [0.1] * 5 + [0.0] + [0.1] * 4 + [0.0] + [0.1] * 2
-    bounds = segment_bounds(_path(moves), SegmentParams(eps=5e-3, min_len=1))
+    bounds = segment_bounds(_path(moves), SegmentParams(epsilon=5e-3, min_length=1))
     # the pause at step t closes the segment after frame t (STRAP: states[start:stop + 1])
     assert bounds == [(0, 6), (6, 11), (11, 14)]
 
@@ -33,22 +34,22 @@ def test_cuts_after_each_pause() -> None:
 def test_short_segments_merge_into_next_and_tail_into_previous() -> None:
     moves = [0.1] * 2 + [0.0] + [0.1] * 6 + [0.0] + [0.1] * 2
     # raw: (0,3) (3,10) (10,13); min_len 5: (0,3) absorbs (3,10); the short tail joins it
-    bounds = segment_bounds(_path(moves), SegmentParams(eps=5e-3, min_len=5))
+    bounds = segment_bounds(_path(moves), SegmentParams(epsilon=5e-3, min_length=5))
     assert bounds == [(0, 13)]
     moves = [0.1] * 2 + [0.0] + [0.1] * 6 + [0.0] + [0.1] * 8
-    assert segment_bounds(_path(moves), SegmentParams(min_len=5)) == [(0, 10), (10, 19)]
+    assert segment_bounds(_path(moves), SegmentParams(min_length=5)) == [(0, 10), (10, 19)]
 
 
 def test_consecutive_pauses_and_real_threshold() -> None:
     moves = [0.01] * 25 + [0.001, 0.001, 0.001] + [0.01] * 25
-    sim = segment_bounds(_path(moves), SegmentParams(eps=5e-3, min_len=20))
-    real = segment_bounds(_path(moves), SegmentParams(eps=2e-3, min_len=20))
+    sim = segment_bounds(_path(moves), SegmentParams(epsilon=5e-3, min_length=20))
+    real = segment_bounds(_path(moves), SegmentParams(epsilon=2e-3, min_length=20))
     assert sim == real
     assert sim[0] == (0, 26) and sim[-1][1] == 54
     # a slow 0.003-step is a pause in simulation (5e-3) but not on the real robot (2e-3)
     moves = [0.01] * 25 + [0.003] + [0.01] * 25
-    assert segment_bounds(_path(moves), SegmentParams(eps=5e-3)) == [(0, 26), (26, 52)]
-    assert segment_bounds(_path(moves), SegmentParams(eps=2e-3)) == [(0, 52)]
+    assert segment_bounds(_path(moves), SegmentParams(epsilon=5e-3)) == [(0, 26), (26, 52)]
+    assert segment_bounds(_path(moves), SegmentParams(epsilon=2e-3)) == [(0, 52)]
 
 
 def test_segments_cover_every_frame() -> None:
@@ -72,5 +73,7 @@ def test_bad_input() -> None:
         segment_bounds(np.zeros((5, 2)))
     with pytest.raises(UserError, match="NaN"):
         segment_bounds(np.array([[0, 0, 0], [np.nan, 0, 0]]))
-    with pytest.raises(UserError, match="min_len"):
-        SegmentParams(min_len=0)
+    with pytest.raises(UserError, match=r"segment.min_length: must be >= 1, got 0"):
+        validate(SegmentParams, {"min_length": 0}, "segment")
+    with pytest.raises(UserError, match=r"segment.epsilon: must be a finite number"):
+        validate(SegmentParams, {"epsilon": float("inf")}, "segment")

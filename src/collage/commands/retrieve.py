@@ -25,7 +25,9 @@ _segment_options = settings_options(SegmentParams, "segment")
 
 
 def _segment_params(values: dict[str, Any]) -> SegmentParams:
-    return SegmentParams(**values)  # its own checks: one line each
+    from collage.settings import validate
+
+    return validate(SegmentParams, values, "segment: option")  # the [segment] checks
 
 
 # `bench sdtw` shares the retrieval option: pruning is exact, it only changes the time.

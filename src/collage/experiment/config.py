@@ -37,6 +37,7 @@ from collage.policy.config import (
     check_policy_memory,
 )
 from collage.retrieval.kinds import RetrievalOptions
+from collage.retrieval.segment import SegmentParams
 from collage.settings import (
     GPUS_MAX,
     MEMORY_GB_MAX,
@@ -333,13 +334,6 @@ class _EncoderKeys:
 
 @settings
 @dataclass(frozen=True)
-class SegmentConfig:
-    epsilon: Annotated[float, Field(gt=0.0)] = 5e-3
-    min_length: Positive = 20
-
-
-@settings
-@dataclass(frozen=True)
 class PolicySection:
     """`[policy]`: profile ("cpu" or "paper", the model size) and the policy module's own
     tables; `[policy.model]`, `[policy.optim]`, `[policy.train]` override ModelConfig,
@@ -413,7 +407,7 @@ class ExperimentConfig:
     run: RunConfig
     data: DataConfig
     features: Mapping[str, EncoderConfig]
-    segment: SegmentConfig
+    segment: SegmentParams
     retrieval: RetrievalOptions
     weighting: ReferenceConfig
     policy: PolicySection
@@ -511,7 +505,7 @@ def parse_config(
     run = validate(RunConfig, raw.get("run", {}), f"{path}: [run]")
     data = _parse_data(raw.get("data"), path, check_paths)
     features, sharding = _parse_features(raw.get("features", {}), path, run.device)
-    segment = validate(SegmentConfig, raw.get("segment", {}), f"{path}: [segment]")
+    segment = validate(SegmentParams, raw.get("segment", {}), f"{path}: [segment]")
     retrieval = validate(RetrievalOptions, raw.get("retrieval", {}), f"{path}: [retrieval]")
     weighting = _parse_weighting(raw.get("weighting", {}), path)
     policy = _parse_policy(raw.get("policy", {}), path)

@@ -114,7 +114,7 @@ class Planner(RunPart):
         # and the prior (the visual modality's own, when encoder and options agree).
         features = self._features(g, prior, target, tag)
         segments = g.add(
-            Segment(cfg.segment.epsilon, cfg.segment.min_length),
+            Segment(**dataclasses.asdict(cfg.segment)),
             {"target": target},
             resources=self._resources("segment"),
             label=Label(task=tag),

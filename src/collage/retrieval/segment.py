@@ -2,8 +2,8 @@
 
 Matches STRAP's released code (``segment_trajectory_by_derivative`` and
 ``merge_short_segments`` in ``strap/utils/retrieval_utils.py``): velocity at step t is
-``sum(|ee[t + 1] - ee[t]|)`` over x, y, z; every step below ``eps`` is a pause that ends the
-current segment *after* frame t; segments shorter than ``min_len`` are merged into the next
+``sum(|ee[t + 1] - ee[t]|)`` over x, y, z; every step below ``epsilon`` is a pause that ends the
+current segment *after* frame t; segments shorter than ``min_length`` are merged into the next
 one, and a short last segment into the previous one. Segments cover every frame exactly once.
 """
 
@@ -18,29 +18,30 @@ import numpy as np
 from pydantic import Field
 
 from collage.errors import UserError
+from collage.settings import COUNT_MAX, settings
 
 EPS_SIM = 5e-3
 EPS_REAL = 2e-3
 
 
+@settings
 @dataclass(frozen=True)
 class SegmentParams:
-    """How target demonstrations split (also `collage segment`'s and `collage retrieve`'s
-    flags, generated from these fields)."""
+    """How target demonstrations split: the experiment config's `[segment]` table, the
+    segment stage's fields and `collage segment`'s and `collage retrieve`'s flags (all
+    generated from these fields; their descriptions are the flags' help)."""
 
-    eps: Annotated[
+    epsilon: Annotated[
         float,
-        Field(description=("Pause threshold on the L1 end-effector velocity (real robot: 2e-3).")),
+        Field(
+            gt=0.0,
+            description="Pause threshold on the L1 end-effector velocity (real robot: 2e-3).",
+        ),
     ] = EPS_SIM
-    min_len: Annotated[
-        int, Field(description=("Segments shorter than this merge into the next."))
+    min_length: Annotated[
+        int,
+        Field(ge=1, le=COUNT_MAX, description="Segments shorter than this merge into the next."),
     ] = 20
-
-    def __post_init__(self) -> None:
-        if not np.isfinite(self.eps) or self.eps < 0:
-            raise UserError(f"segment eps: must be a finite number >= 0, got {self.eps}")
-        if self.min_len < 1:
-            raise UserError(f"segment min_len: must be >= 1, got {self.min_len}")
 
 
 @dataclass(frozen=True)
@@ -72,27 +73,27 @@ def segment_bounds(
         raise UserError("ee_pos: contains NaN or infinite values")
     vel = velocity(pos)
     # A pause at step t (between frames t and t + 1) closes the segment after frame t.
-    cuts = [int(t) + 1 for t in np.flatnonzero(vel < params.eps)]
+    cuts = [int(t) + 1 for t in np.flatnonzero(vel < params.epsilon)]
     edges = [0, *cuts]
     if edges[-1] < len(pos):
         edges.append(len(pos))
     raw = list(itertools.pairwise(edges))
-    return _merge_short(raw, params.min_len)
+    return _merge_short(raw, params.min_length)
 
 
-def _merge_short(raw: list[tuple[int, int]], min_len: int) -> list[tuple[int, int]]:
+def _merge_short(raw: list[tuple[int, int]], min_length: int) -> list[tuple[int, int]]:
     merged: list[tuple[int, int]] = []
     cur_s, cur_e = raw[0]
     for s, e in raw[1:]:
-        if cur_e - cur_s < min_len:
+        if cur_e - cur_s < min_length:
             cur_e = e  # too short: absorb the next segment
         else:
             merged.append((cur_s, cur_e))
             cur_s, cur_e = s, e
-    if cur_e - cur_s < min_len and merged:
+    if cur_e - cur_s < min_length and merged:
         merged[-1] = (merged[-1][0], cur_e)  # short tail joins the previous segment
     else:
-        # STRAP indexes merged[-1] here and fails on an episode shorter than min_len;
+        # STRAP indexes merged[-1] here and fails on an episode shorter than min_length;
         # such an episode is kept whole as one segment instead.
         merged.append((cur_s, cur_e))
     return merged

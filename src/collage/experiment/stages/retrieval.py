@@ -21,22 +21,20 @@ from collage.experiment.stages.common import (
 )
 from collage.experiment.stages.features import load_embedded
 from collage.retrieval.kinds import RetrievalOptions
+from collage.retrieval.segment import SegmentParams
 
 
 @stage("segment", cost=0.1)
-class Segment(Stage):
-    """Target demonstrations cut into sub-trajectories at end-effector pauses."""
-
-    epsilon: float
-    min_length: int
+class Segment(Stage, SegmentParams):
+    """Target demonstrations cut into sub-trajectories at end-effector pauses; its fields
+    are `[segment]`'s (SegmentParams), so a new segmentation option is one field there."""
 
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
-        from collage.retrieval import SegmentParams, segment_bounds
+        from collage.retrieval import segment_bounds
 
-        params = SegmentParams(eps=self.epsilon, min_len=self.min_length)
         segs = []
         for i, ep in enumerate(open_data(inputs["target"])):
-            for s, e in segment_bounds(np.asarray(ep.ee_pos), params):
+            for s, e in segment_bounds(np.asarray(ep.ee_pos), self):
                 segs.append({"episode": i, "key": ep.key, "start": int(s), "end": int(e)})
         write_json(work / SEGMENTS, segs)
 
