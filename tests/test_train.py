@@ -143,7 +143,7 @@ def test_run_config_from_toml_tables() -> None:
     [
         ({"model": {"embed_dims": 3}}, r"\[model\]: unknown key 'embed_dims'"),
         ({"train": {"steps": "many"}}, r"\[train\].steps: expected an integer"),
-        ({"train": {"steps": 0}}, r"\[train\].steps: must be > 0"),
+        ({"train": {"steps": 0}}, r"\[train\].steps: must be >= 1"),
         ({"model": {"embed_dim": 100, "num_heads": 3}}, "not divisible"),
         ({"data": {"mode": "target"}}, r"\[data\].target: missing"),
         ({"data": {"mode": "fusion", "target": "t"}}, r"\[data\].mode: must be one of"),
@@ -193,7 +193,7 @@ def test_cli_weigh_then_train_then_load(tmp_path, monkeypatch) -> None:
     cfg.write_text(
         'profile = "cpu"\nout = "run"\n'
         "[model]\nembed_dim = 32\nnum_layers = 1\n"
-        "[reference]\nepochs = 4\nworkers = 1\n"
+        "[weighting]\nepochs = 4\nworkers = 1\n"
         '[data]\nmode = "weighted"\ntarget = "target.hdf5"\n'
         'retrieved = ["like.hdf5", "noise.hdf5"]\nweights = "weights.json"\n'
         "[train]\nsteps = 6\nbatch_size = 4\nlog_every = 3\n"

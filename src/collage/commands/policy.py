@@ -9,9 +9,16 @@ from typing import Any
 import click
 
 from collage.commands.reader_options import reader_options
+from collage.commands.settings_options import settings_options
 from collage.errors import UserError
+from collage.policy.config import PROFILES, ReferenceConfig, TrainConfig, unified_document
 from collage.policy.mixing import MIXINGS
 from collage.settings import SET_HELP, apply_overrides
+
+PROFILE_HELP = (
+    "Model size: paper (the paper's transformer) or cpu (a smaller one for CPU runs); "
+    "overrides the config's profile.  [default: paper]"
+)
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +66,8 @@ def _check_new_output(path: Path, what: str) -> None:
     "--config",
     "config_path",
     type=click.Path(),
-    help="TOML with [model], [optim], [reference] tables (and profile).",
+    help="TOML with [policy] (profile, [policy.model], [policy.optim]) and [weighting], "
+    "as in an experiment config; [model], [optim] and profile at the top also work.",
 )
 @click.option(
     "--name",
@@ -67,22 +75,8 @@ def _check_new_output(path: Path, what: str) -> None:
     multiple=True,
     help="Modality name for each retrieved set, in order (default: file stems).",
 )
-@click.option(
-    "--profile",
-    type=click.Choice(["paper", "cpu"]),
-    default=None,
-    help="Model size (overrides the config's profile).",
-)
-@click.option("--epochs", type=int, default=None, help="Reference training epochs (100).")
-@click.option("--temperature", type=float, default=None, help="Softmax T (2 sim, 10 real).")
-@click.option(
-    "--reduction",
-    type=click.Choice(["mean", "sum"]),
-    default=None,
-    help="Per-pair mean (default) or the paper's sum over target pairs.",
-)
-@click.option("--workers", type=int, default=None, help="Parallel reference trainings.")
-@click.option("--seed", type=int, default=None, help="Seed of every reference policy.")
+@click.option("--profile", type=click.Choice(list(PROFILES)), default=None, help=PROFILE_HELP)
+@settings_options(ReferenceConfig, "weighting", override=True, exclude=("score_epochs",))
 @click.option(
     "--set",
     "sets",
@@ -123,11 +117,7 @@ def weigh(
     config_path: str | None,
     names: tuple[str, ...],
     profile: str | None,
-    epochs: int | None,
-    temperature: float | None,
-    reduction: str | None,
-    workers: int | None,
-    seed: int | None,
+    weighting: dict[str, Any],
     sets: tuple[str, ...],
     text_encoder: str,
     reader: Any,
@@ -147,21 +137,14 @@ def weigh(
     paths = [*retrieved, *more_retrieved]
     require_device(device, "--device")
     _check_new_output(Path(out), "weights file")
-    doc = _read_toml(config_path) if config_path else {}
     where = config_path or "weigh"
+    doc = unified_document(_read_toml(config_path), where) if config_path else {}
     if profile is not None:
         doc["profile"] = profile
-    ref = doc.setdefault("reference", {})
+    ref = doc.setdefault("weighting", {})
     if not isinstance(ref, dict):
-        raise UserError(f"{where}: [reference] must be a table")
-    flags = {
-        "epochs": epochs,
-        "temperature": temperature,
-        "reduction": reduction,
-        "workers": workers,
-        "seed": seed,
-    }
-    ref.update({k: v for k, v in flags.items() if v is not None})
+        raise UserError(f"{where}: [weighting] must be a table")
+    ref.update(weighting)
     apply_overrides(doc, sets)
     model, optim, reference = reference_setup_from_mapping(doc, where)
     if names and len(names) != len(paths):
@@ -193,10 +176,11 @@ def weigh(
     "config_path",
     required=True,
     type=click.Path(),
-    help="TOML with [data], [model], [optim], [train] (and out, profile).",
+    help="TOML with [data], [model], [optim], [train] (and out, profile); an experiment "
+    "config's [policy] tables work too.",
 )
 @click.option("--out", type=click.Path(), default=None, help="Output folder of the run.")
-@click.option("--profile", type=click.Choice(["paper", "cpu"]), default=None)
+@click.option("--profile", type=click.Choice(list(PROFILES)), default=None, help=PROFILE_HELP)
 @click.option(
     "--mode",
     type=click.Choice(list(MIXINGS)),
@@ -209,13 +193,11 @@ def weigh(
     "--weights",
     type=click.Path(),
     default=None,
-    help="Weights JSON from `collage weigh` (mode collage).",
+    help="Weights JSON from `collage weigh` (mode weighted).",
 )
-@click.option("--steps", type=int, default=None)
-@click.option("--batch-size", type=int, default=None)
-@click.option("--seed", type=int, default=None)
-@click.option("--device", default=None, help="cpu or cuda[:N].")
-@click.option("--threads", type=int, default=None, help="torch threads.")
+@settings_options(
+    TrainConfig, "train_flags", override=True, aliases={"num_threads": ("--threads",)}
+)
 @click.option(
     "--set",
     "sets",
@@ -236,11 +218,7 @@ def train(
     profile: str | None,
     mode: str | None,
     weights: str | None,
-    steps: int | None,
-    batch_size: int | None,
-    seed: int | None,
-    device: str | None,
-    threads: int | None,
+    train_flags: dict[str, Any],
     sets: tuple[str, ...],
     resume: bool,
     reader: Any,
@@ -250,7 +228,7 @@ def train(
     from collage.policy.config import run_config_from_mapping
     from collage.policy.train import train_final
 
-    doc = _read_toml(config_path)
+    doc = unified_document(_read_toml(config_path), config_path)
     base = Path(config_path).resolve().parent
     data = doc.get("data")
     if isinstance(data, dict):  # paths in the file are relative to the file
@@ -274,14 +252,9 @@ def train(
         d["weights"] = weights
         d.pop("weight_values", None)
     t = doc.setdefault("train", {})
-    flags = {
-        "steps": steps,
-        "batch_size": batch_size,
-        "seed": seed,
-        "device": device,
-        "num_threads": threads,
-    }
-    t.update({k: v for k, v in flags.items() if v is not None})
+    if not isinstance(t, dict):
+        raise UserError(f"{config_path}: [train] must be a table")
+    t.update(train_flags)
     apply_overrides(doc, sets)
     run = run_config_from_mapping(doc, config_path)
     if run.data.weights and not Path(run.data.weights).is_file():

@@ -30,6 +30,8 @@ def _segment_params(values: dict[str, Any]) -> SegmentParams:
     return validate(SegmentParams, values, "segment: option")  # the [segment] checks
 
 
+_WINDOW_HELP = "The retrieved set (--retrieved) is padded for a policy with this value."
+
 # `bench sdtw` shares the retrieval option: pruning is exact, it only changes the time.
 PRUNE_DIMS_OPTION = field_option(
     RetrievalOptions,
@@ -179,15 +181,8 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     type=click.Path(dir_okay=False),
     help="Language: take the budget from this matches table (its total frames).",
 )
-@click.option(
-    "--frame-stack", default=ModelConfig.frame_stack, show_default=True, type=click.IntRange(min=0)
-)
-@click.option(
-    "--action-chunk",
-    default=ModelConfig.action_chunk,
-    show_default=True,
-    type=click.IntRange(min=0),
-)
+@field_option(ModelConfig, "frame_stack", help_extra=_WINDOW_HELP)
+@field_option(ModelConfig, "action_chunk", help_extra=_WINDOW_HELP)
 @click.option(
     "--device",
     default="cpu",
@@ -224,7 +219,7 @@ def retrieve_command(
     reader: Any,
 ) -> None:
     """Retrieve prior data for the TARGET demos with one feature modality.
-
+    \f
     (Long only by its signature: one parameter per command-line option.)"""
     from collage.atomic import check_dir_location, check_output
     from collage.data import open_dataset
@@ -245,6 +240,8 @@ def retrieve_command(
     spec = RETRIEVAL_KINDS[kind]
     # Every option checked by the one config checker, before the (possibly long) embedding.
     checked = validate(RetrievalOptions, options, "retrieve: option")
+    # the windows of the retrieved set: the policy's bounds ([policy.model])
+    validate(ModelConfig, {"frame_stack": frame_stack, "action_chunk": action_chunk}, "retrieve")
     seg_params = _segment_params(segment)
     n_frames = _budget(budget, budget_from) if spec.needs_budget else 0
     prior_ds = open_dataset(prior, reader)

@@ -114,18 +114,30 @@ def flag_name(name: str) -> str:
 
 
 def field_option(
-    cls: type, name: str, *, help_extra: str = "", param: str | None = None
+    cls: type,
+    name: str,
+    *,
+    help_extra: str = "",
+    param: str | None = None,
+    override: bool = False,
+    aliases: tuple[str, ...] = (),
 ) -> Callable[[Any], Any]:
-    """The click option of one field of `cls` (its value arrives as `param` or the name)."""
+    """The click option of one field of `cls` (its value arrives as `param` or the name).
+
+    `override`: the flag overrides a config file, so it defaults to None (unset: the
+    file's value, else the field's default, which the help names)."""
     info = next((i for i in field_infos(cls) if i.name == name), None)
     if info is None:
         raise KeyError(f"{cls.__name__} has no field {name!r}")
     bounds = ", ".join(_bound_text(k, v) for k, v in info.bounds.items() if v != COUNT_MAX)
+    default = f"[default: {_shown(info.default)}]" if override and info.default is not None else ""
     help_text = " ".join(
-        t for t in (info.description, help_extra, f"[{bounds}]" if bounds else "") if t
+        t for t in (info.description, help_extra, f"[{bounds}]" if bounds else "", default) if t
     )
     flag, dest = flag_name(name), param or name
     if info.type is bool:
+        if override:
+            return click.option(f"{flag}/--no-{flag[2:]}", dest, default=None, help=help_text)
         if info.default:
             return click.option(
                 f"{flag}/--no-{flag[2:]}", dest, default=True, show_default=True, help=help_text
@@ -133,12 +145,17 @@ def field_option(
         return click.option(flag, dest, is_flag=True, default=False, help=help_text)
     return click.option(
         flag,
+        *aliases,
         dest,
         type=_click_type(info),
-        default=info.default,
-        show_default=info.default is not None,
+        default=None if override else info.default,
+        show_default=not override and info.default is not None,
         help=help_text,
     )
+
+
+def _shown(value: Any) -> str:
+    return " ".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
 
 
 def settings_options(
@@ -147,27 +164,40 @@ def settings_options(
     *,
     exclude: Collection[str] = (),
     help_extra: Mapping[str, str] | None = None,
+    override: bool = False,
+    aliases: Mapping[str, tuple[str, ...]] | None = None,
 ) -> Callable[[Any], Any]:
     """A decorator adding a flag for every field of `cls` (but `exclude`) to a click
-    command, which receives their values as one dict in its argument `param`."""
+    command, which receives their values as one dict in its argument `param`. With
+    `override` the flags override a config file's table: the dict holds only the flags
+    given. `aliases`: further flag names of a field (an old spelling kept working)."""
     infos = [i for i in field_infos(cls) if i.name not in exclude]
     extra = help_extra or {}
-    unknown = set(extra) - {i.name for i in infos}
+    more = aliases or {}
+    unknown = (set(extra) | set(more)) - {i.name for i in infos}
     if unknown:
-        raise KeyError(f"help_extra names no flag of {cls.__name__}: {sorted(unknown)}")
+        raise KeyError(f"help_extra/aliases name no flag of {cls.__name__}: {sorted(unknown)}")
     dests = {i.name: f"_{param}__{i.name}" for i in infos}
 
     def decorate(fn: Callable[..., Any]) -> Any:
         @functools.wraps(fn)
         def wrapper(*args: Any, **kwargs: Any) -> Any:
-            kwargs[param] = {name: kwargs.pop(dest) for name, dest in dests.items()}
+            values = {name: kwargs.pop(dest) for name, dest in dests.items()}
+            if override:
+                values = {k: v for k, v in values.items() if v is not None}
+            kwargs[param] = values
             return fn(*args, **kwargs)
 
         # click applies decorators bottom-up: reversed, so --help lists fields in order.
         out: Any = wrapper
         for info in reversed(infos):
             out = field_option(
-                cls, info.name, help_extra=extra.get(info.name, ""), param=dests[info.name]
+                cls,
+                info.name,
+                help_extra=extra.get(info.name, ""),
+                param=dests[info.name],
+                override=override,
+                aliases=more.get(info.name, ()),
             )(out)
         return out
 

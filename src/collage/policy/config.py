@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
@@ -57,8 +58,10 @@ class ModelConfig:
     cameras: tuple[str, ...] = ()
     # square resize of camera frames; 0 keeps the data's resolution
     image_size: Annotated[int, Field(ge=0, le=IMAGE_SIZE_MAX)] = 0
-    frame_stack: Positive = 5  # h observations of context (s_{t-h+1..t})
-    action_chunk: Positive = 5  # h actions predicted (a_{t..t+h-1})
+    frame_stack: Annotated[
+        Positive, Field(description="Observations of context, s_{t-h+1..t}.")
+    ] = 5
+    action_chunk: Annotated[Positive, Field(description="Actions predicted, a_{t..t+h-1}.")] = 5
     embed_dim: Positive = 256
     num_heads: Positive = 4
     num_layers: Positive = 8
@@ -174,14 +177,18 @@ Device = Annotated[str, Field(pattern=r"^(cpu|cuda(:[0-9]+)?)$")]
 class TrainConfig:
     """The final-policy training loop."""
 
-    steps: Positive = 60_000
-    batch_size: Positive = 32
-    seed: Seed = 1234
-    checkpoint_every: Positive = 5_000
-    keep_checkpoints: Positive = 2
-    log_every: Positive = 100
-    device: Device = "cpu"  # cpu or cuda[:N]
-    num_threads: NonNegative = 0  # torch threads; 0 leaves torch's default
+    steps: Annotated[Positive, Field(description="Optimizer steps of the training.")] = 60_000
+    batch_size: Annotated[Positive, Field(description="Windows per batch.")] = 32
+    seed: Annotated[Seed, Field(description="Seed of the weights and the sampler.")] = 1234
+    checkpoint_every: Annotated[
+        Positive, Field(description="Steps between checkpoints (a resume starts from one).")
+    ] = 5_000
+    keep_checkpoints: Annotated[Positive, Field(description="Checkpoints kept on disk.")] = 2
+    log_every: Annotated[Positive, Field(description="Steps between metric lines.")] = 100
+    device: Annotated[Device, Field(description="Where it trains: cpu or cuda[:N].")] = "cpu"
+    num_threads: Annotated[
+        NonNegative, Field(description="torch threads (0: torch's default).")
+    ] = 0
 
     def __post_init__(self) -> None:
         check_threads("num_threads", self.num_threads)
@@ -199,17 +206,32 @@ class ReferenceConfig:
     the paper's reported weights need); "sum" is the paper's formula as written.
     """
 
-    epochs: Positive = 100
-    # on the 100-epoch scale, each in 1..100
+    epochs: Annotated[Positive, Field(description="Training epochs of each reference policy.")] = (
+        100
+    )
     score_epochs: Annotated[
-        tuple[Annotated[int, Field(ge=1, le=100)], ...], Field(min_length=1)
+        tuple[Annotated[int, Field(ge=1, le=100)], ...],
+        Field(
+            min_length=1,
+            description="Epochs the target is scored at, on the 100-epoch scale (each 1..100).",
+        ),
     ] = (60, 70, 80, 90, 100)
-    temperature: Annotated[float, Field(gt=0.0)] = 2.0  # paper: 2 in simulation, 10 real
-    reduction: Literal["mean", "sum"] = "mean"
-    batch_size: Positive = 32
-    seed: Seed = 0
-    workers: NonNegative = 0  # parallel processes; 0 = one per modality, capped by CPUs
-    threads_per_worker: Positive = 1
+    temperature: Annotated[
+        float, Field(gt=0.0, description="Softmax temperature T (paper: 2 simulation, 10 real).")
+    ] = 2.0
+    reduction: Annotated[
+        Literal["mean", "sum"],
+        Field(description="Per-pair mean (default) or the paper's sum over target pairs."),
+    ] = "mean"
+    batch_size: Annotated[Positive, Field(description="Windows per reference batch.")] = 32
+    seed: Annotated[Seed, Field(description="Seed of every reference policy.")] = 0
+    workers: Annotated[
+        NonNegative,
+        Field(description="Parallel reference trainings (0: one per modality, capped by CPUs)."),
+    ] = 0
+    threads_per_worker: Annotated[
+        Positive, Field(description="torch threads of each reference training.")
+    ] = 1
 
     def __post_init__(self) -> None:
         check_threads("workers", self.workers)
@@ -286,6 +308,8 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+log = logging.getLogger(__name__)
+
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # Small enough to train at tens of steps/s on two CPU cores (see docs/policy.md).
@@ -320,12 +344,46 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return plain(cfg)
 
 
+# An experiment config's sections that `collage train` / `weigh` have no use for: such a
+# file is read for its [policy] and [weighting] alone.
+_EXPERIMENT_ONLY = ("run", "features", "segment", "retrieval", "eval", "resources")
+_POLICY_TABLES = ("profile", "model", "optim", "train")
+
+
+def unified_document(values: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """A `collage train` / `weigh` document in the one schema of the experiment config:
+    `[policy]`'s profile, model, optim and train (also accepted at the top, as a train
+    file writes them; `[policy.X]` wins where both are given) and `[weighting]`.
+    `[reference]`, the name before, is still read, with a deprecation line."""
+    doc = {k: v for k, v in values.items() if k not in _EXPERIMENT_ONLY}
+    policy = doc.pop("policy", {})
+    if not isinstance(policy, Mapping):
+        raise UserError(f"{where}: [policy] must be a table")
+    if unknown := sorted(set(policy) - set(_POLICY_TABLES)):
+        raise UserError(
+            f"{where}: [policy]: unknown key {unknown[0]!r} (known: {', '.join(_POLICY_TABLES)})"
+        )
+    for key, value in policy.items():
+        both = isinstance(value, Mapping) and isinstance(doc.get(key), Mapping)
+        doc[key] = {**doc[key], **value} if both else value
+    if "reference" in doc:
+        log.warning(
+            "%s: [reference] is deprecated; name the table [weighting], as an experiment "
+            "config does",
+            where,
+        )
+        old, new = doc.pop("reference"), doc.get("weighting", {})
+        both = isinstance(old, Mapping) and isinstance(new, Mapping)
+        doc["weighting"] = {**new, **old} if both else old
+    return doc
+
+
 def _tables(values: Mapping[str, Any], known: set[str], where: str) -> str:
     """Check a `collage train`/`weigh` document's top level; return its profile."""
     unknown = sorted(set(values) - known)
     if unknown:
         raise UserError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
-    for table in ("data", "model", "optim", "train", "reference"):
+    for table in ("data", "model", "optim", "train", "weighting"):
         if table in values and not isinstance(values[table], Mapping):
             raise UserError(f"{where}: [{table}] must be a table")
     profile = values.get("profile", "paper")
@@ -336,15 +394,16 @@ def _tables(values: Mapping[str, Any], known: set[str], where: str) -> str:
 
 def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
     """A RunConfig from a parsed TOML document; the model starts from its `profile`."""
-    known = {"out", "profile", "data", "model", "optim", "train", "reference"}
+    values = unified_document(values, where)
+    known = {"out", "profile", "data", "model", "optim", "train", "weighting"}
     profile = _tables(values, known, where)
     out = values.get("out", "")
     if not isinstance(out, str):
         raise UserError(f"{where}: out must be a string")
     if "data" not in values:
         raise UserError(f"{where}: missing the [data] table")
-    # [reference] belongs to `collage weigh`; checked here so one file serves both.
-    validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]")
+    # [weighting] belongs to `collage weigh`; checked here so one file serves both.
+    validate(ReferenceConfig, values.get("weighting", {}), f"{where}: [weighting]")
     run = RunConfig(
         out=out,
         profile=profile,
@@ -364,15 +423,17 @@ def reference_setup_from_mapping(
 ) -> tuple[ModelConfig, OptimConfig, ReferenceConfig]:
     """(model, optim, reference) for `collage weigh` from a TOML document.
 
-    Tables [model], [optim], [reference] and the key `profile`; other keys of a `collage
-    train` file ([data], [train], out) are accepted and ignored, so one file can serve both.
+    Tables [model], [optim], [weighting] and the key `profile` (or an experiment config's
+    [policy] and [weighting]: `unified_document`); other keys of a `collage train` file
+    ([data], [train], out) are accepted and ignored, so one file can serve both.
     """
-    known = {"profile", "model", "optim", "reference", "data", "train", "out"}
+    values = unified_document(values, where)
+    known = {"profile", "model", "optim", "weighting", "data", "train", "out"}
     profile = _tables(values, known, where)
     return (
         validate(
             ModelConfig, {**PROFILES[profile], **values.get("model", {})}, f"{where}: [model]"
         ),
         validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
-        validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]"),
+        validate(ReferenceConfig, values.get("weighting", {}), f"{where}: [weighting]"),
     )
