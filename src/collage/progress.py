@@ -77,6 +77,24 @@ def report(done: float, total: float | None, unit: str = "it", desc: str = "") -
         _sink(Report(desc, done, total, unit))
 
 
+@contextlib.contextmanager
+def silenced(on: bool = True) -> Iterator[None]:
+    """While it holds, no bar is drawn in this process or the processes it starts (a
+    command's -q/--quiet); the environment is restored after."""
+    if not on:
+        yield
+        return
+    old = os.environ.get(ENV)
+    os.environ[ENV] = "off"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = old
+
+
 def bar(
     total: float | None = None,
     *,

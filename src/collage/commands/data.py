@@ -8,12 +8,14 @@ from typing import Any
 
 import click
 
+from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 
 
 @click.command("info")
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object for machines.")
+@quiet_option
 @reader_options
 def info(path: Path, as_json: bool, reader: Any) -> None:
     """Episodes, frames, tasks with counts, keys and shapes, camera resolutions of PATH."""
@@ -35,6 +37,7 @@ def info(path: Path, as_json: bool, reader: Any) -> None:
     "--to", "target", type=click.Choice(["robomimic"]), required=True, help="Output format."
 )
 @click.option("--overwrite", is_flag=True, help="Replace DST if it exists.")
+@quiet_option
 @reader_options
 def convert(src: Path, dst: Path, target: str, overwrite: bool, reader: Any) -> None:
     """Convert the dataset at SRC into one robomimic HDF5 file DST.

@@ -9,6 +9,7 @@ from typing import Any
 
 import click
 
+from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 from collage.modalities import MODALITIES
 from collage.settings import SET_HELP
@@ -141,7 +142,7 @@ def _trained(
     show_default=True,
     help="Where the encoder embeds and fits: cpu or cuda[:N].",
 )
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 @reader_options
 def embed_command(
     path: str,

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from collage.commands.quiet import quiet_option
 from collage.export.formats import FORMATS, VIDEO_MODES
 
 
@@ -42,7 +43,7 @@ from collage.export.formats import FORMATS, VIDEO_MODES
     default=None,
     help="LeRobot: the frame rate to record (default: the target data's).",
 )
-@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
 def export_command(
     run_dir: str,
     out: str,

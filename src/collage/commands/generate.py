@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from collage.commands.quiet import quiet_option
+
 
 @click.group("generate")
 def generate() -> None:
@@ -15,6 +17,7 @@ def generate() -> None:
 
 
 @generate.command("metaworld")
+@quiet_option
 @click.option(
     "--out",
     type=click.Path(path_type=Path),
@@ -95,6 +98,7 @@ def metaworld(
 
 
 @generate.command("libero")
+@quiet_option
 @click.option(
     "--replay",
     "source",

@@ -8,6 +8,7 @@ from typing import Any
 
 import click
 
+from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 from collage.commands.settings_options import settings_options
 from collage.errors import UserError
@@ -109,6 +110,7 @@ def _check_new_output(path: Path, what: str) -> None:
     show_default=True,
     help="Where the reference policies train: cpu or cuda[:N].",
 )
+@quiet_option
 def weigh(
     retrieved: tuple[str, ...],
     more_retrieved: tuple[str, ...],
@@ -211,6 +213,7 @@ def weigh(
     show_default=True,
     help="Continue from the latest checkpoint in --out.",
 )
+@quiet_option
 @reader_options
 def train(
     config_path: str,

@@ -8,6 +8,7 @@ from typing import Any
 
 import click
 
+from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 from collage.commands.settings_options import field_option, settings_options
 
@@ -44,6 +45,7 @@ PRUNE_DIMS_OPTION = field_option(
 @click.argument("target", type=click.Path())
 @_segment_options
 @click.option("--json", "as_json", is_flag=True, help="One JSON object: episode key → bounds.")
+@quiet_option
 @reader_options
 def segment_command(target: str, segment: dict[str, Any], as_json: bool, reader: Any) -> None:
     """Split every demo of TARGET into sub-trajectories at end-effector pauses."""
@@ -192,7 +194,7 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @settings_options(RetrievalOptions, "options")
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
 @click.option("--overwrite", is_flag=True, help="Replace existing output files.")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 @reader_options
 def retrieve_command(
     prior: str,
@@ -397,7 +399,7 @@ def bench_group() -> None:
     "(default: the prior itself).",
 )
 @click.option("--json", "as_json", is_flag=True, help="One JSON object.")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 def bench_sdtw_command(
     episodes: int,
     mean_len: int,
