@@ -105,8 +105,8 @@ def main() -> None:
     from collage.policy.config import (
         DataConfig,
         OptimConfig,
-        RunConfig,
         TrainConfig,
+        TrainRunConfig,
         model_profile,
     )
     from collage.policy.rollout import load_policy
@@ -115,7 +115,7 @@ def main() -> None:
     model = model_profile("paper", obs_keys=("ee_pos", "gripper"), cameras=("corner",))
 
     def train(steps: int, out: str) -> Path:
-        run = RunConfig(
+        run = TrainRunConfig(
             out=str(tmp / out),
             profile="paper",
             data=DataConfig(mode="target", target="t"),

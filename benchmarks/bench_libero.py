@@ -252,13 +252,19 @@ def replay_speed(task: str, path: Path, steps: int) -> dict[str, float]:
 def paper_policy_step(task: str, path: Path, steps: int) -> dict[str, float]:
     from collage.data import ReaderOptions, open_dataset
     from collage.envs.libero import evaluate
-    from collage.policy.config import DataConfig, OptimConfig, RunConfig, TrainConfig, model_profile
+    from collage.policy.config import (
+        DataConfig,
+        OptimConfig,
+        TrainConfig,
+        TrainRunConfig,
+        model_profile,
+    )
     from collage.policy.rollout import load_policy
     from collage.policy.train import train_final
 
     ds = open_dataset(path, ReaderOptions(image_orientation="rotate-180"))
     model = model_profile("paper", obs_keys=OBS_KEYS, cameras=CAMERAS, image_size=128)
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(path.parent / "policy"),
         profile="paper",
         data=DataConfig(mode="target", target="t"),

@@ -19,8 +19,8 @@ from collage.policy.checkpoint import SPEC_FILE, WEIGHTS_FILE, load_checkpoint
 from collage.policy.config import (
     DataConfig,
     OptimConfig,
-    RunConfig,
     TrainConfig,
+    TrainRunConfig,
     model_profile,
 )
 from collage.policy.interface import ObservationError
@@ -52,7 +52,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
         cameras=("front",),
         image_size=16,
     )
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(out),
         data=DataConfig(mode="target", target="synthetic"),
         model=model,

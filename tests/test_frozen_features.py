@@ -27,8 +27,8 @@ from collage.policy.config import (
     ModelConfig,
     OptimConfig,
     ReferenceConfig,
-    RunConfig,
     TrainConfig,
+    TrainRunConfig,
     model_profile,
     run_config_from_mapping,
 )
@@ -212,8 +212,8 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
             progress=False,
         )
 
-    def run(mode: str, out: str) -> RunConfig:
-        return RunConfig(
+    def run(mode: str, out: str) -> TrainRunConfig:
+        return TrainRunConfig(
             out=str(tmp / out),
             data=DataConfig(
                 mode=mode,

@@ -49,7 +49,13 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
     from collage.data import open_dataset
     from collage.features import embed_dataset, get_encoder
     from collage.features.store import store_dir
-    from collage.policy.config import DataConfig, OptimConfig, RunConfig, TrainConfig, model_profile
+    from collage.policy.config import (
+        DataConfig,
+        OptimConfig,
+        TrainConfig,
+        TrainRunConfig,
+        model_profile,
+    )
     from collage.policy.frozen import FrozenFeatures
     from collage.policy.train import train_final
     from policy_synth import hash_text_encoder
@@ -74,7 +80,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
         obs_keys=("ee_pos", "gripper"),
         visual_features="efficientnet-lite0",
     )
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(tmp / "policy"),
         data=DataConfig(mode="target", target="reach"),
         model=model,

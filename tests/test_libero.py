@@ -180,7 +180,13 @@ def test_harness_hands_the_policy_what_the_reader_gives(recorded, tmp_path: Path
 def test_a_policy_trained_on_the_file_rolls_out_in_libero(recorded, tmp_path: Path) -> None:
     """configs/libero10.toml's policy inputs, end to end: trained on the LIBERO-layout file
     as the reader gives it, loaded as a checkpoint, rolled out in the simulator."""
-    from collage.policy.config import DataConfig, OptimConfig, RunConfig, TrainConfig, model_profile
+    from collage.policy.config import (
+        DataConfig,
+        OptimConfig,
+        TrainConfig,
+        TrainRunConfig,
+        model_profile,
+    )
     from collage.policy.rollout import load_policy
     from collage.policy.train import train_final
     from policy_synth import TEXT_DIM, hash_text_encoder
@@ -199,7 +205,7 @@ def test_a_policy_trained_on_the_file_rolls_out_in_libero(recorded, tmp_path: Pa
         obs_keys=("ee_pos", "gripper_states", "joint_states"),
         cameras=CAMERAS,
     )
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(tmp_path / "policy"),
         data=DataConfig(mode="target", target="t"),
         model=model,

@@ -14,8 +14,8 @@ from collage.data.episode import Dataset
 from collage.policy.config import (
     DataConfig,
     OptimConfig,
-    RunConfig,
     TrainConfig,
+    TrainRunConfig,
     model_profile,
 )
 from collage.policy.encoders import ImageEncoder, ResNet18GN
@@ -87,11 +87,11 @@ def test_windows_repeat_edge_frames() -> None:
     np.testing.assert_allclose(norm.unact(act), store.actions, atol=1e-6)
 
 
-def _tiny_run(out: str, steps: int, **train: int) -> RunConfig:
+def _tiny_run(out: str, steps: int, **train: int) -> TrainRunConfig:
     model = model_profile(
         "cpu", text_dim=TEXT_DIM, embed_dim=64, num_layers=2, lowdim_hidden=64, dropout=0.0
     )
-    return RunConfig(
+    return TrainRunConfig(
         out=out,
         data=DataConfig(mode="target", target="synthetic"),
         model=model,
@@ -147,7 +147,7 @@ def test_policy_with_a_camera_trains_and_rolls_out(tmp_path) -> None:
         obs_keys=(),
         image_size=32,
     )
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(tmp_path / "cam"),
         data=DataConfig(mode="target", target="synthetic"),
         model=model,
@@ -199,7 +199,7 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
         cameras=("agentview",),
         image_size=64,
     )
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(tmp_path / "lift"),
         data=DataConfig(mode="target", target=str(path)),
         model=model,

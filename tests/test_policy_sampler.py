@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from collage.policy.config import DataConfig, RunConfig, model_profile
+from collage.policy.config import DataConfig, TrainRunConfig, model_profile
 from collage.policy.sampler import MixtureSampler
 from collage.policy.train import assemble
 from policy_synth import reach_dataset
@@ -39,7 +39,7 @@ def test_collage_groups_are_retrieved_union_target() -> None:
     r1 = reach_dataset(3, seed=1, t=4)
     r2 = reach_dataset(1, seed=2, t=7)
     model = model_profile("cpu", text_dim=16)
-    run = RunConfig(
+    run = TrainRunConfig(
         out="x",
         model=model,
         data=DataConfig(
@@ -51,15 +51,15 @@ def test_collage_groups_are_retrieved_union_target() -> None:
     # Target frames 0..9, r1 frames 10..21, r2 frames 22..28.
     np.testing.assert_array_equal(data.groups[0], np.r_[0:10, 10:22])
     np.testing.assert_array_equal(data.groups[1], np.r_[0:10, 22:29])
-    na = RunConfig(
+    na = TrainRunConfig(
         out="x", model=model, data=DataConfig(mode="union", target="t", retrieved=("a", "b"))
     )
     (union,) = assemble(na, target, [r1, r2], None, progress=False).groups
     np.testing.assert_array_equal(union, np.arange(29))
-    mt = RunConfig(out="x", model=model, data=DataConfig(mode="prior", target="t", prior="p"))
+    mt = TrainRunConfig(out="x", model=model, data=DataConfig(mode="prior", target="t", prior="p"))
     (both,) = assemble(mt, target, [], r1, progress=False).groups
     np.testing.assert_array_equal(both, np.arange(22))
-    bc = RunConfig(out="x", model=model, data=DataConfig(mode="target", target="t"))
+    bc = TrainRunConfig(out="x", model=model, data=DataConfig(mode="target", target="t"))
     np.testing.assert_array_equal(
         assemble(bc, target, [], None, progress=False).groups[0], np.arange(10)
     )

@@ -28,7 +28,13 @@ from websockets.sync.client import connect
 
 from collage.cli import main
 from collage.data.episode import Dataset
-from collage.policy.config import DataConfig, OptimConfig, RunConfig, TrainConfig, model_profile
+from collage.policy.config import (
+    DataConfig,
+    OptimConfig,
+    TrainConfig,
+    TrainRunConfig,
+    model_profile,
+)
 from collage.policy.rollout import load_policy
 from collage.policy.train import train_final
 from collage.serve.client import ConnectionLost, PolicyClient, ServerError
@@ -67,7 +73,7 @@ def policy_path(tmp_path_factory: pytest.TempPathFactory, episodes: Dataset) -> 
         obs_keys=("state", "ee_pos"),
         image_size=16,
     )
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(tmp_path_factory.mktemp("serve") / "run"),
         data=DataConfig(mode="target", target="synthetic"),
         model=model,

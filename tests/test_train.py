@@ -12,8 +12,8 @@ from collage.policy.checkpoint import load_checkpoint
 from collage.policy.config import (
     DataConfig,
     OptimConfig,
-    RunConfig,
     TrainConfig,
+    TrainRunConfig,
     model_profile,
     run_config_from_mapping,
 )
@@ -25,8 +25,8 @@ class Interrupt(Exception):
     pass
 
 
-def _run(out: str) -> RunConfig:
-    return RunConfig(
+def _run(out: str) -> TrainRunConfig:
+    return TrainRunConfig(
         out=out,
         data=DataConfig(
             mode="weighted", target="t", retrieved=("a", "b"), weight_values=(0.7, 0.3)
@@ -162,7 +162,7 @@ def test_bad_config_values_are_user_errors(patch: dict, message: str) -> None:
 def test_weights_file_must_name_every_modality(tmp_path) -> None:
     w = tmp_path / "w.json"
     w.write_text(json.dumps({"weights": {"a": 1.0}}))
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(tmp_path / "o"),
         model=model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1),
         data=DataConfig(mode="weighted", target="t", retrieved=("a", "b"), weights=str(w)),

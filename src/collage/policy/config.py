@@ -297,7 +297,7 @@ class DataConfig:
 
 @settings
 @dataclass(frozen=True)
-class RunConfig:
+class TrainRunConfig:
     """A `collage train` run: the TOML file's tables [data], [model], [optim], [train]."""
 
     data: DataConfig
@@ -392,8 +392,8 @@ def _tables(values: Mapping[str, Any], known: set[str], where: str) -> str:
     return profile
 
 
-def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
-    """A RunConfig from a parsed TOML document; the model starts from its `profile`."""
+def run_config_from_mapping(values: Mapping[str, Any], where: str) -> TrainRunConfig:
+    """A TrainRunConfig from a parsed TOML document; the model starts from its `profile`."""
     values = unified_document(values, where)
     known = {"out", "profile", "data", "model", "optim", "train", "weighting"}
     profile = _tables(values, known, where)
@@ -404,7 +404,7 @@ def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
         raise UserError(f"{where}: missing the [data] table")
     # [weighting] belongs to `collage weigh`; checked here so one file serves both.
     validate(ReferenceConfig, values.get("weighting", {}), f"{where}: [weighting]")
-    run = RunConfig(
+    run = TrainRunConfig(
         out=out,
         profile=profile,
         data=validate(DataConfig, values["data"], f"{where}: [data]"),

@@ -29,7 +29,7 @@ from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.policy import checkpoint as ckpt_format
 from collage.policy.checkpoint import is_checkpoint
-from collage.policy.config import ModelConfig, OptimConfig, RunConfig, to_dict, warmup_note
+from collage.policy.config import ModelConfig, OptimConfig, TrainRunConfig, to_dict, warmup_note
 from collage.policy.mixing import MIXINGS
 from collage.policy.model import TransformerGMMPolicy, l2_penalty
 from collage.policy.sampler import MixtureSampler
@@ -308,7 +308,7 @@ def load_weights_file(path: str, names: Sequence[str]) -> list[float]:
 
 
 def assemble(
-    run: RunConfig,
+    run: TrainRunConfig,
     target: Dataset,
     retrieved: Sequence[Dataset],
     prior: Dataset | None,
@@ -347,7 +347,7 @@ def assemble(
 
 
 def config_digest(
-    run: RunConfig,
+    run: TrainRunConfig,
     features: Mapping[str, Any] | None = None,
     data: Mapping[str, str] | None = None,
 ) -> str:
@@ -376,7 +376,7 @@ def config_digest(
     return hashlib.blake2b(json.dumps(d, sort_keys=True).encode(), digest_size=12).hexdigest()
 
 
-def run_features(run: RunConfig, features: FrozenFeatures | None) -> FrozenFeatures | None:
+def run_features(run: TrainRunConfig, features: FrozenFeatures | None) -> FrozenFeatures | None:
     """The run's frozen features: `features`, else data.target_features / prior_features.
 
     A model with visual_features needs them; a model without refuses them.
@@ -452,7 +452,7 @@ def _checkpoints(out: Path) -> list[Path]:
 
 
 def train_final(
-    run: RunConfig,
+    run: TrainRunConfig,
     target: Dataset,
     retrieved: Sequence[Dataset] = (),
     prior: Dataset | None = None,
@@ -531,7 +531,7 @@ def train_final(
     return out
 
 
-def _output_folder(run: RunConfig) -> Path:
+def _output_folder(run: TrainRunConfig) -> Path:
     """`run.out`, checked: a folder (or nothing yet) in a writable place, not complete."""
     if not run.out:
         raise UserError("out: missing (the output folder of the run)")
@@ -548,7 +548,7 @@ def _output_folder(run: RunConfig) -> Path:
 
 
 def _trainer(
-    run: RunConfig,
+    run: TrainRunConfig,
     target: Dataset,
     retrieved: Sequence[Dataset],
     prior: Dataset | None,
@@ -642,7 +642,7 @@ def _resume_file(trainer: Trainer, digest: str) -> dict[str, Any]:
 
 def _loop(
     trainer: Trainer,
-    run: RunConfig,
+    run: TrainRunConfig,
     out: Path,
     digest: str,
     interface: Mapping[str, Any],

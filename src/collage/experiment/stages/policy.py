@@ -150,7 +150,7 @@ class Train(Stage):
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
         from collage.policy.checkpoint import is_checkpoint
-        from collage.policy.config import DataConfig, RunConfig
+        from collage.policy.config import DataConfig, TrainRunConfig
         from collage.policy.mixing import MIXINGS
         from collage.policy.train import train_final
 
@@ -176,7 +176,7 @@ class Train(Stage):
             weight_values=tuple(weights[s] for s in self.sets) if mixing.weighted else (),
             target_weight=weights.get(TARGET, 0.0),
         )
-        run = RunConfig(
+        run = TrainRunConfig(
             out=str(out),
             profile=self.profile,
             data=data,
