@@ -103,9 +103,9 @@ def main() -> None:
     # Policy training (paper size, corner camera 128x128 + ee_pos + gripper) and rollouts.
     from collage.envs.metaworld import evaluate
     from collage.policy.config import (
-        DataConfig,
         OptimConfig,
         TrainConfig,
+        TrainDataConfig,
         TrainRunConfig,
         model_profile,
     )
@@ -118,7 +118,7 @@ def main() -> None:
         run = TrainRunConfig(
             out=str(tmp / out),
             profile="paper",
-            data=DataConfig(mode="target", target="t"),
+            data=TrainDataConfig(mode="target", target="t"),
             model=model,
             optim=OptimConfig(),
             train=TrainConfig(steps=steps, batch_size=32),

@@ -253,9 +253,9 @@ def paper_policy_step(task: str, path: Path, steps: int) -> dict[str, float]:
     from collage.data import ReaderOptions, open_dataset
     from collage.envs.libero import evaluate
     from collage.policy.config import (
-        DataConfig,
         OptimConfig,
         TrainConfig,
+        TrainDataConfig,
         TrainRunConfig,
         model_profile,
     )
@@ -267,7 +267,7 @@ def paper_policy_step(task: str, path: Path, steps: int) -> dict[str, float]:
     run = TrainRunConfig(
         out=str(path.parent / "policy"),
         profile="paper",
-        data=DataConfig(mode="target", target="t"),
+        data=TrainDataConfig(mode="target", target="t"),
         model=model,
         optim=OptimConfig(),
         train=TrainConfig(steps=2, batch_size=8),

@@ -29,12 +29,12 @@ LEGITIMATE: dict[tuple[str, str], tuple[Any, ...]] = {
     ("ReferenceConfig", "temperature"): (2**65,),  # softmax(S / T) → uniform weights
     ("SegmentParams", "epsilon"): (2**65,),  # every step a pause: segments by min_length
     ("OptimConfig", "grad_clip"): (2**65,),  # a clip never reached
-    ("DataConfig", "weight_values"): (2**65,),  # relative weights, normalized
+    ("TrainDataConfig", "weight_values"): (2**65,),  # relative weights, normalized
 }
 
 # A valid table for the classes whose required fields or cross-field checks need one.
 BASE: dict[str, dict[str, Any]] = {
-    "collage.policy.config.DataConfig": {
+    "collage.policy.config.TrainDataConfig": {
         "mode": "weighted",
         "target": "t.hdf5",
         "retrieved": ["a.hdf5"],

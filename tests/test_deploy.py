@@ -17,9 +17,9 @@ from collage.errors import UserError
 from collage.policy.catalog import PolicyOutput, RunOutputs, resolve_policy
 from collage.policy.checkpoint import SPEC_FILE, WEIGHTS_FILE, load_checkpoint
 from collage.policy.config import (
-    DataConfig,
     OptimConfig,
     TrainConfig,
+    TrainDataConfig,
     TrainRunConfig,
     model_profile,
 )
@@ -54,7 +54,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     run = TrainRunConfig(
         out=str(out),
-        data=DataConfig(mode="target", target="synthetic"),
+        data=TrainDataConfig(mode="target", target="synthetic"),
         model=model,
         optim=OptimConfig(lr=1e-3, warmup_steps=0),
         train=TrainConfig(steps=4, batch_size=4, checkpoint_every=100),

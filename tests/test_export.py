@@ -21,7 +21,7 @@ from collage.data import open_dataset
 from collage.data.episode import Dataset, Episode
 from collage.errors import UserError
 from collage.export import export_mixture, plan_mixture, read_export
-from collage.policy.config import DataConfig, TrainRunConfig, model_profile
+from collage.policy.config import TrainDataConfig, TrainRunConfig, model_profile
 from collage.policy.sampler import MixtureSampler
 from collage.policy.train import assemble
 from collage.policy.windows import build_store
@@ -64,7 +64,7 @@ def method_groups(d: dict, weights: dict[str, float]) -> tuple[list[np.ndarray],
     run = TrainRunConfig(
         out="x",
         model=model_profile("cpu", text_dim=16),
-        data=DataConfig(
+        data=TrainDataConfig(
             mode="weighted",
             target="t",
             retrieved=("a.hdf5", "b.hdf5"),

@@ -23,11 +23,11 @@ from collage.features import embed_dataset, get_encoder
 from collage.features.store import store_dir
 from collage.policy.checkpoint import load_checkpoint
 from collage.policy.config import (
-    DataConfig,
     ModelConfig,
     OptimConfig,
     ReferenceConfig,
     TrainConfig,
+    TrainDataConfig,
     TrainRunConfig,
     model_profile,
     run_config_from_mapping,
@@ -215,7 +215,7 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
     def run(mode: str, out: str) -> TrainRunConfig:
         return TrainRunConfig(
             out=str(tmp / out),
-            data=DataConfig(
+            data=TrainDataConfig(
                 mode=mode,
                 target="t",
                 retrieved=("visual.hdf5",),

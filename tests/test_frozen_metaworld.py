@@ -50,9 +50,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
     from collage.features import embed_dataset, get_encoder
     from collage.features.store import store_dir
     from collage.policy.config import (
-        DataConfig,
         OptimConfig,
         TrainConfig,
+        TrainDataConfig,
         TrainRunConfig,
         model_profile,
     )
@@ -82,7 +82,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
     )
     run = TrainRunConfig(
         out=str(tmp / "policy"),
-        data=DataConfig(mode="target", target="reach"),
+        data=TrainDataConfig(mode="target", target="reach"),
         model=model,
         optim=OptimConfig(warmup_steps=0),
         train=TrainConfig(steps=2, batch_size=4, checkpoint_every=100),

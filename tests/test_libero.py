@@ -181,9 +181,9 @@ def test_a_policy_trained_on_the_file_rolls_out_in_libero(recorded, tmp_path: Pa
     """configs/libero10.toml's policy inputs, end to end: trained on the LIBERO-layout file
     as the reader gives it, loaded as a checkpoint, rolled out in the simulator."""
     from collage.policy.config import (
-        DataConfig,
         OptimConfig,
         TrainConfig,
+        TrainDataConfig,
         TrainRunConfig,
         model_profile,
     )
@@ -207,7 +207,7 @@ def test_a_policy_trained_on_the_file_rolls_out_in_libero(recorded, tmp_path: Pa
     )
     run = TrainRunConfig(
         out=str(tmp_path / "policy"),
-        data=DataConfig(mode="target", target="t"),
+        data=TrainDataConfig(mode="target", target="t"),
         model=model,
         optim=OptimConfig(),
         train=TrainConfig(steps=2, batch_size=4),

@@ -12,9 +12,9 @@ import torch
 
 from collage.data.episode import Dataset
 from collage.policy.config import (
-    DataConfig,
     OptimConfig,
     TrainConfig,
+    TrainDataConfig,
     TrainRunConfig,
     model_profile,
 )
@@ -93,7 +93,7 @@ def _tiny_run(out: str, steps: int, **train: int) -> TrainRunConfig:
     )
     return TrainRunConfig(
         out=out,
-        data=DataConfig(mode="target", target="synthetic"),
+        data=TrainDataConfig(mode="target", target="synthetic"),
         model=model,
         optim=OptimConfig(lr=2e-3, warmup_steps=20, l2=1e-5),
         train=TrainConfig(steps=steps, batch_size=32, seed=3, **train),
@@ -149,7 +149,7 @@ def test_policy_with_a_camera_trains_and_rolls_out(tmp_path) -> None:
     )
     run = TrainRunConfig(
         out=str(tmp_path / "cam"),
-        data=DataConfig(mode="target", target="synthetic"),
+        data=TrainDataConfig(mode="target", target="synthetic"),
         model=model,
         optim=OptimConfig(lr=1e-3, warmup_steps=0),
         train=TrainConfig(steps=4, batch_size=4, log_every=1, checkpoint_every=100),
@@ -201,7 +201,7 @@ def test_real_robomimic_lift_trains_with_a_camera_and_rolls_out(tmp_path) -> Non
     )
     run = TrainRunConfig(
         out=str(tmp_path / "lift"),
-        data=DataConfig(mode="target", target=str(path)),
+        data=TrainDataConfig(mode="target", target=str(path)),
         model=model,
         optim=OptimConfig(lr=1e-3, warmup_steps=0),
         train=TrainConfig(steps=3, batch_size=8, log_every=1, checkpoint_every=100),

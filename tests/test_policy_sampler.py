@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from collage.policy.config import DataConfig, TrainRunConfig, model_profile
+from collage.policy.config import TrainDataConfig, TrainRunConfig, model_profile
 from collage.policy.sampler import MixtureSampler
 from collage.policy.train import assemble
 from policy_synth import reach_dataset
@@ -42,7 +42,7 @@ def test_collage_groups_are_retrieved_union_target() -> None:
     run = TrainRunConfig(
         out="x",
         model=model,
-        data=DataConfig(
+        data=TrainDataConfig(
             mode="weighted", target="t", retrieved=("a.hdf5", "b.hdf5"), weight_values=(0.25, 0.75)
         ),
     )
@@ -52,14 +52,16 @@ def test_collage_groups_are_retrieved_union_target() -> None:
     np.testing.assert_array_equal(data.groups[0], np.r_[0:10, 10:22])
     np.testing.assert_array_equal(data.groups[1], np.r_[0:10, 22:29])
     na = TrainRunConfig(
-        out="x", model=model, data=DataConfig(mode="union", target="t", retrieved=("a", "b"))
+        out="x", model=model, data=TrainDataConfig(mode="union", target="t", retrieved=("a", "b"))
     )
     (union,) = assemble(na, target, [r1, r2], None, progress=False).groups
     np.testing.assert_array_equal(union, np.arange(29))
-    mt = TrainRunConfig(out="x", model=model, data=DataConfig(mode="prior", target="t", prior="p"))
+    mt = TrainRunConfig(
+        out="x", model=model, data=TrainDataConfig(mode="prior", target="t", prior="p")
+    )
     (both,) = assemble(mt, target, [], r1, progress=False).groups
     np.testing.assert_array_equal(both, np.arange(22))
-    bc = TrainRunConfig(out="x", model=model, data=DataConfig(mode="target", target="t"))
+    bc = TrainRunConfig(out="x", model=model, data=TrainDataConfig(mode="target", target="t"))
     np.testing.assert_array_equal(
         assemble(bc, target, [], None, progress=False).groups[0], np.arange(10)
     )

@@ -29,9 +29,9 @@ from websockets.sync.client import connect
 from collage.cli import main
 from collage.data.episode import Dataset
 from collage.policy.config import (
-    DataConfig,
     OptimConfig,
     TrainConfig,
+    TrainDataConfig,
     TrainRunConfig,
     model_profile,
 )
@@ -75,7 +75,7 @@ def policy_path(tmp_path_factory: pytest.TempPathFactory, episodes: Dataset) -> 
     )
     run = TrainRunConfig(
         out=str(tmp_path_factory.mktemp("serve") / "run"),
-        data=DataConfig(mode="target", target="synthetic"),
+        data=TrainDataConfig(mode="target", target="synthetic"),
         model=model,
         optim=OptimConfig(lr=1e-3, warmup_steps=0),
         train=TrainConfig(steps=3, batch_size=4, log_every=1, checkpoint_every=100),

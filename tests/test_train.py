@@ -10,9 +10,9 @@ import torch
 from collage.errors import UserError
 from collage.policy.checkpoint import load_checkpoint
 from collage.policy.config import (
-    DataConfig,
     OptimConfig,
     TrainConfig,
+    TrainDataConfig,
     TrainRunConfig,
     model_profile,
     run_config_from_mapping,
@@ -28,7 +28,7 @@ class Interrupt(Exception):
 def _run(out: str) -> TrainRunConfig:
     return TrainRunConfig(
         out=out,
-        data=DataConfig(
+        data=TrainDataConfig(
             mode="weighted", target="t", retrieved=("a", "b"), weight_values=(0.7, 0.3)
         ),
         # Dropout on, so the saved torch RNG state matters.
@@ -165,7 +165,7 @@ def test_weights_file_must_name_every_modality(tmp_path) -> None:
     run = TrainRunConfig(
         out=str(tmp_path / "o"),
         model=model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1),
-        data=DataConfig(mode="weighted", target="t", retrieved=("a", "b"), weights=str(w)),
+        data=TrainDataConfig(mode="weighted", target="t", retrieved=("a", "b"), weights=str(w)),
         train=TrainConfig(steps=1),
     )
     ds = reach_dataset(1, t=4)

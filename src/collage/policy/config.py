@@ -245,7 +245,7 @@ class ReferenceConfig:
 
 @settings
 @dataclass(frozen=True)
-class DataConfig:
+class TrainDataConfig:
     """What the final policy trains on; `mode` is a mixing of `collage.policy.mixing`.
 
     "weighted" (COLLAGE): retrieved set f drawn with probability w_f (from `weights`, a
@@ -300,7 +300,7 @@ class DataConfig:
 class TrainRunConfig:
     """A `collage train` run: the TOML file's tables [data], [model], [optim], [train]."""
 
-    data: DataConfig
+    data: TrainDataConfig
     out: str = ""
     profile: str = "paper"
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -407,7 +407,7 @@ def run_config_from_mapping(values: Mapping[str, Any], where: str) -> TrainRunCo
     run = TrainRunConfig(
         out=out,
         profile=profile,
-        data=validate(DataConfig, values["data"], f"{where}: [data]"),
+        data=validate(TrainDataConfig, values["data"], f"{where}: [data]"),
         model=validate(
             ModelConfig, {**PROFILES[profile], **values.get("model", {})}, f"{where}: [model]"
         ),

@@ -150,7 +150,7 @@ class Train(Stage):
     def run(self, inputs: Mapping[str, Path], work: Path) -> None:
         from collage.data import open_dataset
         from collage.policy.checkpoint import is_checkpoint
-        from collage.policy.config import DataConfig, TrainRunConfig
+        from collage.policy.config import TrainDataConfig, TrainRunConfig
         from collage.policy.mixing import MIXINGS
         from collage.policy.train import train_final
 
@@ -167,7 +167,7 @@ class Train(Stage):
         target = open_data(inputs["target"])
         prior = open_data(inputs["prior"]) if mixing.uses_prior else None
         # Datasets by name, never by path: the stage's outputs hold no cache paths.
-        data = DataConfig(
+        data = TrainDataConfig(
             mode=self.mixing,
             target=target.path or "target",
             retrieved=tuple(f"set:{s}" for s in self.sets),
