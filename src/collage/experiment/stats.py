@@ -80,7 +80,7 @@ WEIGHTED = "collage"  # the method whose weights the Spearman ranks read
 
 
 @dataclass(frozen=True)
-class Reference:
+class PairedReference:
     """A method every other one is compared with, paired: `method − other` when `ahead`
     (the method under test), else `other − method` (a baseline)."""
 
@@ -92,8 +92,11 @@ class Reference:
         return (self.method, other) if self.ahead else (other, self.method)
 
 
-REFERENCES: tuple[Reference, ...] = (Reference("collage", True), Reference("bc", False))
-CURVE_REFERENCES: tuple[Reference, ...] = (Reference("bc", False),)
+REFERENCES: tuple[PairedReference, ...] = (
+    PairedReference("collage", True),
+    PairedReference("bc", False),
+)
+CURVE_REFERENCES: tuple[PairedReference, ...] = (PairedReference("bc", False),)
 
 
 @dataclass(frozen=True)
@@ -541,7 +544,7 @@ def _paired_seeds(
 
 def _row(
     task: str,
-    ref: Reference,
+    ref: PairedReference,
     other: str,
     step: int,
     rep: _Replicates,
@@ -571,7 +574,9 @@ def _row(
     )
 
 
-def _undefined(task: str, ref: Reference, other: str, step: int, why: str) -> PairedDifference:
+def _undefined(
+    task: str, ref: PairedReference, other: str, step: int, why: str
+) -> PairedDifference:
     minuend, subtrahend = ref.pair(other)
     return PairedDifference(
         task, ref.method, other, minuend, subtrahend, 0, None, None, None, False, why, step=step
@@ -584,7 +589,7 @@ def paired_differences(
     tasks: Sequence[str],
     methods: Sequence[str],
     seeds: Sequence[int],
-    references: Sequence[Reference] = REFERENCES,
+    references: Sequence[PairedReference] = REFERENCES,
     step: int = 0,
     scale: float = 100.0,
     unit: str = "episode",
@@ -632,7 +637,7 @@ def paired_differences(
                     per,
                     order,
                     tasks,
-                    Reference(minuend, True),
+                    PairedReference(minuend, True),
                     subtrahend,
                     step,
                     scale,
@@ -651,7 +656,7 @@ def _comparison(
     per: Mapping[tuple[str, str], Mapping[int, Sample]],
     order: Sequence[int],
     tasks: Sequence[str],
-    ref: Reference,
+    ref: PairedReference,
     other: str,
     step: int,
     scale: float,
@@ -712,7 +717,7 @@ def _data_key(samples: Mapping[int, Sample], order: Sequence[int]) -> tuple[Any,
 
 def _average(
     tasks: Sequence[str],
-    ref: Reference,
+    ref: PairedReference,
     other: str,
     step: int,
     reps: Mapping[str, _Replicates],
@@ -1066,7 +1071,7 @@ def offline_validity(
     return out
 
 
-OFFLINE_REFERENCES = (Reference("bc", ahead=False),)
+OFFLINE_REFERENCES = (PairedReference("bc", ahead=False),)
 # the offline score methods are ranked by without rollouts: the held-out log-likelihood
 # of the next action (higher is better), the policies' own objective
 RANK_OFFLINE = "log_likelihood"
@@ -1135,7 +1140,7 @@ def _rankings(
             tasks=tasks,
             methods=methods,
             seeds=results.seeds,
-            references=(Reference(best, True),),
+            references=(PairedReference(best, True),),
             step=step,
             scale=scale,
             unit=unit,
