@@ -64,12 +64,12 @@ def test_registry_defaults_and_errors() -> None:
     from collage.modalities import FAMILIES, MODALITIES
 
     infos = list_encoders()
-    defaults = {e.modality: e.name for e in infos if e.default}
+    defaults = {e.family: e.name for e in infos if e.default}
     # Each family's declared default is a registered encoder of that family; each
     # modality's encoder is one of its family's.
     assert defaults == {f.name: f.encoder for f in FAMILIES.values()}
     for m in MODALITIES.values():
-        assert any(e.modality == m.feature and e.name == m.encoder for e in infos), m.name
+        assert any(e.family == m.family and e.name == m.encoder for e in infos), m.name
     assert all(e.summary for e in infos)
     assert {e.name for e in infos} >= {"dinov2", "openai-ada-002", "fr-vae"}
     with pytest.raises(UserError, match="unknown encoder family"):

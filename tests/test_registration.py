@@ -54,7 +54,7 @@ class ProprioEncoder(features_base.Encoder):
     """ee_pos and the first value of each low-dim key in `keys`, per frame."""
 
     name = "proprio-raw"
-    modality = "proprio"
+    family = "proprio"
     Config = ProprioConfig
 
     @property
@@ -217,7 +217,7 @@ def test_registries_derive_from_their_entries() -> None:
     from collage.retrieval.kinds import RETRIEVAL_KINDS
 
     for m in MODALITIES.values():
-        assert m.feature in FAMILIES and set(m.needs) <= set(NEEDS)
+        assert m.family in FAMILIES and set(m.needs) <= set(NEEDS)
         assert m.retrieval in RETRIEVAL_KINDS
         if m.method:  # every modality with a method has it, training on its set alone
             meth = METHODS[m.name]

@@ -79,7 +79,7 @@ NEEDS: Mapping[str, Need] = MappingProxyType(_NEEDS)
 
 @dataclass(frozen=True)
 class Family:
-    """An encoder family of `collage.features` (the encoders' `modality` attribute): its
+    """An encoder family of `collage.features` (the encoders' `family` attribute): its
     offline default encoder and the episode streams its encoders read (names of
     `collage.data.fingerprint.ALL_STREAMS`; an encoder may say more precisely)."""
 
@@ -105,7 +105,7 @@ FAMILIES: Mapping[str, Family] = MappingProxyType(_FAMILIES)
 class Modality:
     name: str
     label: str
-    feature: str  # its encoder family (FAMILIES)
+    family: str  # its encoder family (FAMILIES)
     encoder: str  # its default encoder (in the paper's four, the family's default)
     retrieval: str  # retrieval kind: sdtw | language | state
     needs: tuple[str, ...]  # NEEDS
@@ -121,8 +121,8 @@ class Modality:
         unknown = set(self.needs) - set(NEEDS)
         if unknown:
             raise ValueError(f"modality {self.name}: unknown needs {sorted(unknown)}")
-        if self.feature not in FAMILIES:
-            raise ValueError(f"modality {self.name}: unknown encoder family {self.feature!r}")
+        if self.family not in FAMILIES:
+            raise ValueError(f"modality {self.name}: unknown encoder family {self.family!r}")
 
 
 _ENTRIES = (

@@ -25,7 +25,7 @@ def build_encoder(modality: str, encoder_name: str | None, sets: tuple[str, ...]
     m = MODALITIES[modality]
     name = encoder_name or m.encoder
     try:
-        cls = encoder_class(m.feature, name)
+        cls = encoder_class(m.family, name)
     except UserError as err:
         raise UserError(f"--encoder: {err}") from None
     options = apply_overrides({}, sets)
@@ -192,7 +192,7 @@ def encoders_command() -> None:
         flags = ("trained on the prior; " if e.trainable else "") + (
             "per episode; " if e.per_episode else ""
         )
-        click.echo(f"{'*' if e.default else ' '} {e.modality:9} {e.name:20} {flags}{e.summary}")
+        click.echo(f"{'*' if e.default else ' '} {e.family:9} {e.name:20} {flags}{e.summary}")
 
 
 commands: list[click.Command] = [embed_command, encoders_command]

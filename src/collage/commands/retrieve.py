@@ -79,11 +79,11 @@ def _encoder(
     from collage.errors import UserError
     from collage.features import load_encoder
 
-    family = MODALITIES[modality].feature
+    family = MODALITIES[modality].family
     if model:
         encoder = load_encoder(model)
-        if encoder.modality != family:
-            raise UserError(f"--model {model}: a {encoder.modality} encoder, not {family}")
+        if encoder.family != family:
+            raise UserError(f"--model {model}: a {encoder.family} encoder, not {family}")
     else:
         encoder = build_encoder(modality, encoder_name, sets)
     if getattr(encoder, "trainable", False) and not getattr(encoder, "ready", True):

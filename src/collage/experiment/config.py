@@ -696,7 +696,7 @@ def _parse_features(
         keys = validate(_EncoderKeys, fixed, at)
         encoder = keys.encoder or modality.encoder
         try:
-            cls = encoder_class(modality.feature, encoder)
+            cls = encoder_class(modality.family, encoder)
         except UserError as err:
             raise UserError(f"{at}.encoder: {err}") from None
         cls.config_from_options(where=at, **options)  # every option checked now

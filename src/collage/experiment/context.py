@@ -107,7 +107,7 @@ class RunContext:
         mw = self.cfg.data.metaworld
         if not cameras and mw is not None and mw.camera:
             cameras = (mw.camera,)
-        family = MODALITIES[modality].feature
+        family = MODALITIES[modality].family
         name = encoder or enc.encoder
         cls = encoder_class(family, name)
         config = cls.config_from_options(**dict(enc.options if options is None else options))

@@ -67,12 +67,12 @@ def _names(episode: Episode, cameras: Sequence[str] | None, streams: Sequence[st
 class Encoder(ABC):
     """Maps every frame (or, with `per_episode`, every episode) to a float32 vector.
 
-    Subclasses set `name`, `modality`, a frozen dataclass `Config`, and implement `dim`,
-    `weights_hash`, `prepare` and `forward`.
+    Subclasses set `name`, `family` (an encoder family of collage.modalities), a frozen
+    dataclass `Config`, and implement `dim`, `weights_hash`, `prepare` and `forward`.
     """
 
     name: ClassVar[str]
-    modality: ClassVar[str]
+    family: ClassVar[str]
     per_episode: ClassVar[bool] = False
     trainable: ClassVar[bool] = False
     Config: ClassVar[type]
@@ -136,7 +136,7 @@ class Encoder(ABC):
 
     def metadata(self) -> dict[str, Any]:
         """Facts stored beside the embeddings (JSON-serialisable)."""
-        return {**self.identity(), "id": self.id, "modality": self.modality, "dim": self.dim}
+        return {**self.identity(), "id": self.id, "modality": self.family, "dim": self.dim}
 
     # -- computation --------------------------------------------------------------
 
@@ -146,7 +146,7 @@ class Encoder(ABC):
         fingerprint of exactly these, so nothing else can make them stale or break them."""
         from collage.modalities import FAMILIES  # what the family declares
 
-        return FAMILIES[self.modality].reads
+        return FAMILIES[self.family].reads
 
     def rows(self, episode: Episode) -> int:
         """Vectors this encoder gives an episode: one per frame, or one if `per_episode`."""

@@ -65,7 +65,7 @@ class BehaviorRetrievalVAE(TrainableEncoder):
     """BR's state-action VAE; one vector per frame (posterior mean)."""
 
     name: ClassVar[str] = "br-vae"
-    modality: ClassVar[str] = "state"
+    family: ClassVar[str] = "state"
     Config: ClassVar[type] = BRConfig
 
     def __init__(self, config: BRConfig) -> None:
@@ -201,7 +201,7 @@ class FlowRetrievalVAE(TrainableEncoder):
     """FR's optical-flow VAE (convolutional); one vector per frame (posterior mean)."""
 
     name: ClassVar[str] = "fr-vae"
-    modality: ClassVar[str] = "motion"
+    family: ClassVar[str] = "motion"
     Config: ClassVar[type] = FRConfig
     revision: ClassVar[int] = 1  # 1: the last frame repeats the flow before it (was 0)
 

@@ -29,7 +29,7 @@ class FrameIndexEncoder(Encoder):
     """Each frame's index in its episode (1-d); for the random-windows chance baseline."""
 
     name: ClassVar[str] = "frame-index"
-    modality: ClassVar[str] = "state"
+    family: ClassVar[str] = "state"
     Config: ClassVar[type] = FrameIndexConfig
 
     @property

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 class LanguageEncoder(Encoder):
     """Shared shape: `prepare` yields the instruction, `forward` embeds strings."""
 
-    modality: ClassVar[str] = "language"
+    family: ClassVar[str] = "language"
     per_episode: ClassVar[bool] = True
 
     def prepare(

@@ -113,7 +113,7 @@ class FlowAEEncoder(TrainableEncoder):
     """Flow (OpenCV DIS by default) → the paper's flow autoencoder latent (256-d)."""
 
     name: ClassVar[str] = "flow-ae"
-    modality: ClassVar[str] = "motion"
+    family: ClassVar[str] = "motion"
     Config: ClassVar[type] = FlowAEConfig
     revision: ClassVar[int] = 1  # 1: the last frame repeats the flow before it (was 0)
 

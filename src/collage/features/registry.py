@@ -1,7 +1,7 @@
 """The encoder registry: (family, name) → encoder class.
 
 A family is what an encoder embeds (visual, motion, shape, language, state; the class's
-`modality` attribute). Which encoder a retrieval modality uses by default is declared
+`family` attribute). Which encoder a retrieval modality uses by default is declared
 in `collage.modalities`; the defaults are the offline encoders that work on a machine
 with no model hub, and the paper's (dinov2, openai-ada-002, a PointNet++ checkpoint) are
 selected by name.
@@ -36,25 +36,25 @@ _CLASSES: tuple[type[Encoder], ...] = (
     BehaviorRetrievalVAE,
     FrameIndexEncoder,
 )
-_ENCODERS: dict[tuple[str, str], type[Encoder]] = {(c.modality, c.name): c for c in _CLASSES}
+_ENCODERS: dict[tuple[str, str], type[Encoder]] = {(c.family, c.name): c for c in _CLASSES}
 ENCODERS = MappingProxyType(_ENCODERS)
 DEFAULTS = FAMILY_DEFAULTS  # family -> its default encoder (collage.modalities.FAMILIES)
 
 
 def register_encoder(cls: type[Encoder]) -> type[Encoder]:
-    """Add an encoder class (usable as a decorator); its `modality` names its family
+    """Add an encoder class (usable as a decorator); its `family` names its family
     (collage.modalities.register_family for a new one)."""
-    if cls.modality not in FAMILIES:
-        raise ValueError(f"encoder {cls.name}: unknown family {cls.modality!r}")
-    if (cls.modality, cls.name) in _ENCODERS:
-        raise ValueError(f"encoder {cls.modality}/{cls.name} is registered already")
-    _ENCODERS[(cls.modality, cls.name)] = cls
+    if cls.family not in FAMILIES:
+        raise ValueError(f"encoder {cls.name}: unknown family {cls.family!r}")
+    if (cls.family, cls.name) in _ENCODERS:
+        raise ValueError(f"encoder {cls.family}/{cls.name} is registered already")
+    _ENCODERS[(cls.family, cls.name)] = cls
     return cls
 
 
 @dataclass(frozen=True)
 class EncoderInfo:
-    modality: str
+    family: str
     name: str
     default: bool
     trainable: bool
@@ -63,47 +63,49 @@ class EncoderInfo:
 
 
 def list_encoders() -> list[EncoderInfo]:
-    """Every registered encoder, modality by modality (defaults first)."""
+    """Every registered encoder, family by family (defaults first)."""
     out = []
-    for (modality, name), cls in ENCODERS.items():
+    for (family, name), cls in ENCODERS.items():
         doc = (cls.__doc__ or "").strip().splitlines()
         out.append(
             EncoderInfo(
-                modality,
+                family,
                 name,
-                DEFAULTS[modality] == name,
+                DEFAULTS[family] == name,
                 bool(cls.trainable),
                 bool(cls.per_episode),
                 doc[0] if doc else "",
             )
         )
     order = {m: i for i, m in enumerate(FAMILIES)}
-    return sorted(out, key=lambda e: (order[e.modality], not e.default, e.name))
+    return sorted(out, key=lambda e: (order[e.family], not e.default, e.name))
 
 
-def encoder_class(modality: str, name: str | None = None) -> type[Encoder]:
-    """The class of encoder `name` of family `modality` (None: the family's default)."""
-    if modality not in DEFAULTS:
-        raise UserError(f"unknown encoder family {modality!r} (known: {', '.join(FAMILIES)})")
-    name = name or DEFAULTS[modality]
-    cls = ENCODERS.get((modality, name))
+def encoder_class(family: str, name: str | None = None) -> type[Encoder]:
+    """The class of encoder `name` of family `family` (None: the family's default)."""
+    if family not in DEFAULTS:
+        raise UserError(f"unknown encoder family {family!r} (known: {', '.join(FAMILIES)})")
+    name = name or DEFAULTS[family]
+    cls = ENCODERS.get((family, name))
     if cls is None:
-        known = sorted(n for m, n in ENCODERS if m == modality)
-        raise UserError(f"{name!r} is not a {modality} encoder (known: {', '.join(known)})")
+        known = sorted(n for f, n in ENCODERS if f == family)
+        raise UserError(f"{name!r} is not a {family} encoder (known: {', '.join(known)})")
     return cls
 
 
 def get_encoder(
-    modality: str, name: str | None = None, *, device: str = "cpu", **config: Any
+    family: str, name: str | None = None, *, device: str = "cpu", **config: Any
 ) -> Encoder:
-    """Build an encoder on `device`; `name=None` gives the modality's offline default."""
-    enc = encoder_class(modality, name).from_options(**config)
+    """Build an encoder of `family` on `device`; `name=None` gives the family's offline
+    default."""
+    enc = encoder_class(family, name).from_options(**config)
     return enc.to(device)
 
 
 def load_encoder(path: str | os.PathLike[str], *, device: str = "cpu") -> TrainableEncoder:
     """A trained encoder saved with `TrainableEncoder.save`, on `device`."""
     payload = read_checkpoint(path)
+    # the checkpoint's key says "modality" (files written before `family`); it holds a family
     cls = encoder_class(payload["modality"], payload["name"])
     assert issubclass(cls, TrainableEncoder)
     enc = cls.load(path)

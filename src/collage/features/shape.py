@@ -351,7 +351,7 @@ class PointNet2Encoder(TrainableEncoder):
     """PointNet++ over the foreground point cloud; checkpoint-loaded or AE-trained."""
 
     name: ClassVar[str] = "pointnet2"
-    modality: ClassVar[str] = "shape"
+    family: ClassVar[str] = "shape"
     # 1: eval-mode BatchNorm folded into the layers and the first layer evaluated per
     # point: vectors within 1e-5 (relative) of revision 0's (tests/test_shape_fast.py)
     revision: ClassVar[int] = 1

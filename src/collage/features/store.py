@@ -787,7 +787,7 @@ def _finish(
         "encoder_id": encoder.id,
         "encoder": encoder.metadata(),
         "device": encoder.device,  # where the vectors were computed
-        "modality": encoder.modality,
+        "modality": encoder.family,
         "per_episode": bool(encoder.per_episode),
         "cameras": cams,
         "n_rows": plan.n_rows,

@@ -243,7 +243,7 @@ class TrainableEncoder(TorchEncoder):
         payload = {
             "format": CHECKPOINT_FORMAT,
             "name": self.name,
-            "modality": self.modality,
+            "modality": self.family,
             "config": dataclasses.asdict(self.config),
             "trained_on": self.trained_on,
             # CPU tensors: the file loads anywhere, whichever device trained it.

@@ -84,7 +84,7 @@ class EfficientNetLite0Encoder(TorchEncoder):
     """
 
     name: ClassVar[str] = "efficientnet-lite0"
-    modality: ClassVar[str] = "visual"
+    family: ClassVar[str] = "visual"
     Config: ClassVar[type] = EfficientNetConfig
     MEAN: ClassVar[np.ndarray] = np.full(3, 127.0 / 255.0, dtype=np.float32)
     STD: ClassVar[np.ndarray] = np.full(3, 128.0 / 255.0, dtype=np.float32)
@@ -145,7 +145,7 @@ class Dinov2Encoder(TorchEncoder):
     """DINOv2 (transformers `Dinov2Model`), mean of the CLS and patch tokens (paper §A)."""
 
     name: ClassVar[str] = "dinov2"
-    modality: ClassVar[str] = "visual"
+    family: ClassVar[str] = "visual"
     Config: ClassVar[type] = Dinov2Config
 
     @property
