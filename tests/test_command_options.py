@@ -11,6 +11,8 @@ import pytest
 
 from collage.cli import cli, main
 from collage.commands.settings_options import COUNT_MAX, _bound_text, field_infos, flag_name
+from collage.data.options import ReaderKeys, Selection
+from collage.experiment.config import DataEntry, FilesDataConfig
 from collage.policy.config import ModelConfig, ReferenceConfig, TrainConfig
 from collage.retrieval.kinds import RetrievalOptions
 from collage.retrieval.segment import SegmentParams
@@ -53,6 +55,10 @@ def _commands(group: click.Group = cli, prefix: str = "") -> Iterator[tuple[str,
 
 
 COMMANDS = dict(_commands())
+# every command that opens a dataset takes the reader flags: [data]'s keys and an entry's
+for _name, _command in COMMANDS.items():
+    if any("--no-cameras" in p.opts for p in _command.params):
+        HOMES.setdefault(_name, []).extend([(ReaderKeys, ()), (Selection, ())])
 
 
 def _cases() -> list[tuple[str, type, str]]:
@@ -78,6 +84,12 @@ def test_a_flag_is_its_fields_name_bounds_and_help(command: str, cls: type, name
     for key, value in info.bounds.items():
         if value != COUNT_MAX:
             assert _bound_text(key, value) in param.help, (name, param.help)
+
+
+def test_the_reader_flags_and_the_data_table_are_one_dataclass() -> None:
+    readers = {c for c, homes in HOMES.items() if (ReaderKeys, ()) in homes}
+    assert {"info", "convert", "embed", "segment", "retrieve", "weigh", "train"} <= readers
+    assert issubclass(FilesDataConfig, ReaderKeys) and issubclass(DataEntry, Selection)
 
 
 def test_no_command_declares_a_configs_flag_by_hand() -> None:

@@ -109,7 +109,7 @@ def test_every_entry_key_is_a_reader_option() -> None:
     [
         (
             'prior = [{ path = "p", taks = ["x"] }]',
-            r"\[data\].prior\[0\]: unknown key 'taks' \(known: path, tasks, exclude_tasks",
+            r"\[data\].prior\[0\]: unknown key 'taks' \(known: path, cameras, camera_map, tasks",
         ),
         ('prior = [{ tasks = ["x"] }]', r"\[data\].prior\[0\]: missing key 'path'"),
         (

@@ -165,7 +165,10 @@ def _field_names(cls: type, loc: Sequence[str]) -> list[str]:
             return []
         tp = hints[part]
     tp = _unwrap(tp)
-    return [f.name for f in dataclasses.fields(tp)] if dataclasses.is_dataclass(tp) else []
+    if not dataclasses.is_dataclass(tp):
+        return []
+    # in the order of the constructor: a base's keyword-only fields after the class's own
+    return [f.name for f in sorted(dataclasses.fields(tp), key=lambda f: f.kw_only is True)]
 
 
 def _unwrap(tp: Any) -> Any:

@@ -1,8 +1,9 @@
 """Click options generated from a settings dataclass: one flag per field.
 
 A field's flag takes its name (`prune_dims` → `--prune-dims`), its type (int, float, str,
-bool, a `Literal` of choices, `X | None`), its default, its bounds (`Field(ge=..., le=...)`)
-and its help: the `description` of its `Field` in the `Annotated` metadata, e.g.
+bool, a `Literal` of choices, `X | None`; a `tuple[str, ...]` is a repeatable flag), its
+default, its bounds (`Field(ge=..., le=...)`) and its help: the `description` of its
+`Field` in the `Annotated` metadata, e.g.
 
     k: Annotated[int, Field(ge=1, description="Matches per modality.")] = 100
 
@@ -121,6 +122,7 @@ def field_option(
     param: str | None = None,
     override: bool = False,
     aliases: tuple[str, ...] = (),
+    metavar: str | None = None,
 ) -> Callable[[Any], Any]:
     """The click option of one field of `cls` (its value arrives as `param` or the name).
 
@@ -135,6 +137,11 @@ def field_option(
         t for t in (info.description, help_extra, f"[{bounds}]" if bounds else "", default) if t
     )
     flag, dest = flag_name(name), param or name
+    if typing.get_origin(info.type) is tuple and typing.get_args(info.type) == (str, ...):
+        # a list of names: the flag repeats; none given keeps the field's default
+        return click.option(
+            flag, *aliases, dest, multiple=True, metavar=metavar or "TEXT", help=help_text
+        )
     if info.type is bool:
         if override:
             return click.option(f"{flag}/--no-{flag[2:]}", dest, default=None, help=help_text)
@@ -148,8 +155,9 @@ def field_option(
         *aliases,
         dest,
         type=_click_type(info),
+        metavar=metavar,
         default=None if override else info.default,
-        show_default=not override and info.default is not None,
+        show_default=not override and info.default not in (None, ""),
         help=help_text,
     )
 
@@ -166,6 +174,7 @@ def settings_options(
     help_extra: Mapping[str, str] | None = None,
     override: bool = False,
     aliases: Mapping[str, tuple[str, ...]] | None = None,
+    metavars: Mapping[str, str] | None = None,
 ) -> Callable[[Any], Any]:
     """A decorator adding a flag for every field of `cls` (but `exclude`) to a click
     command, which receives their values as one dict in its argument `param`. With
@@ -173,8 +182,8 @@ def settings_options(
     given. `aliases`: further flag names of a field (an old spelling kept working)."""
     infos = [i for i in field_infos(cls) if i.name not in exclude]
     extra = help_extra or {}
-    more = aliases or {}
-    unknown = (set(extra) | set(more)) - {i.name for i in infos}
+    more, metas = aliases or {}, metavars or {}
+    unknown = (set(extra) | set(more) | set(metas)) - {i.name for i in infos}
     if unknown:
         raise KeyError(f"help_extra/aliases name no flag of {cls.__name__}: {sorted(unknown)}")
     dests = {i.name: f"_{param}__{i.name}" for i in infos}
@@ -198,6 +207,7 @@ def settings_options(
                 param=dests[info.name],
                 override=override,
                 aliases=more.get(info.name, ()),
+                metavar=metas.get(info.name),
             )(out)
         return out
 

@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
+from pydantic import Field
 
 from collage.errors import UserError
+from collage.settings import settings
 
 Orientation = Literal["as-stored", "rotate-180", "flip-vertical"]
 ORIENTATIONS: tuple[str, ...] = get_args(Orientation)
@@ -22,6 +24,92 @@ DEFAULT_INSTRUCTION_KEYS: tuple[str, ...] = (
     "instruction",
     "task",
 )
+
+
+@settings
+@dataclass(frozen=True)
+class ReaderKeys:
+    """How every dataset of a run is read: the keys of the experiment config's `[data]`
+    (`collage.experiment.config.FilesDataConfig` has these fields) and the reader flags
+    of every command that opens a dataset (`collage.commands.reader_options`), with
+    these descriptions as their help. Empty keeps the reader's default."""
+
+    cameras: Annotated[
+        tuple[str, ...],
+        Field(
+            description="Load only this camera (repeatable; default: all). A name the data "
+            "lacks is an error listing the cameras it has."
+        ),
+    ] = ()
+    image_orientation: Annotated[
+        Orientation,
+        Field(description="Turn frames on read; LIBERO stores them upside down (rotate-180)."),
+    ] = "as-stored"
+    ee_pos_keys: Annotated[
+        tuple[str, ...],
+        Field(
+            description="End-effector position key (repeatable, first present wins). Default: "
+            "ee_pos, robot0_eef_pos, eef_pos, else the first 3 entries of a state "
+            "(state_keys); naming a key turns that fallback off."
+        ),
+    ] = ()
+    state_keys: Annotated[
+        tuple[str, ...],
+        Field(
+            description="State whose first 3 entries are the end-effector xyz, used when no "
+            "end-effector key exists (repeatable; default: state, cartesian_position)."
+        ),
+    ] = ()
+    action_keys: Annotated[
+        tuple[str, ...],
+        Field(description="Action key (repeatable, first present wins; default: actions, action)."),
+    ] = ()
+    instruction_keys: Annotated[
+        tuple[str, ...],
+        Field(
+            description="RLDS: the feature holding the instruction (repeatable; default: "
+            "language_instruction, natural_language_instruction, instruction, task)."
+        ),
+    ] = ()
+    split: Annotated[
+        str,
+        Field(
+            description="RLDS/TFDS: read only this split's shards; robomimic HDF5: only the "
+            "demos of this filter key (mask/NAME), as robomimic does."
+        ),
+    ] = ""
+
+
+@settings
+@dataclass(frozen=True, kw_only=True)
+class Selection:
+    """Which episodes of a dataset are read: the keys of each `[data]` entry
+    (`collage.experiment.config.DataEntry` has these fields) and the selection flags."""
+
+    tasks: Annotated[
+        Annotated[tuple[str, ...], Field(min_length=1)] | None,
+        Field(description="Keep only episodes with this instruction or task (repeatable)."),
+    ] = None
+    exclude_tasks: Annotated[
+        Annotated[tuple[str, ...], Field(min_length=1)] | None,
+        Field(description="Leave out episodes with this instruction or task (repeatable)."),
+    ] = None
+    episodes: Annotated[
+        str,
+        Field(
+            description="Keep only these episodes: indices and ranges, e.g. 0-9,12 (positions "
+            "as `collage info` counts them; LeRobot: episode_index)."
+        ),
+    ] = ""
+    skip_missing: Annotated[
+        bool,
+        Field(
+            description="Leave out episodes whose files are absent (listing them) instead of "
+            "failing."
+        ),
+    ] = False
+
+
 MAX_RANGE = 10_000_000  # one --episodes range; a typo must not allocate gigabytes
 
 

@@ -22,6 +22,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BeforeValidator, Field
 
+from collage.data.options import ReaderKeys, Selection
 from collage.envs.libero.tasks import SUITES as LIBERO_SUITES
 from collage.errors import UserError
 from collage.experiment.executors import EXECUTORS
@@ -172,7 +173,7 @@ class MetaWorldDataConfig:
 
 @settings
 @dataclass(frozen=True)
-class DataEntry:
+class DataEntry(Selection):
     """One dataset of `[data].prior` or `[data].targets`: a path, or a table that also says
     what of it is read, so nothing needs converting first. Every key but `path` is the
     `ReaderOptions` field of its name (`reader_fields`), the selection `collage convert`
@@ -188,10 +189,7 @@ class DataEntry:
     """
 
     path: Annotated[str, Field(min_length=1)]
-    tasks: Annotated[tuple[str, ...], Field(min_length=1)] | None = None
-    exclude_tasks: Annotated[tuple[str, ...], Field(min_length=1)] | None = None
-    episodes: str = ""
-    skip_missing: bool = False
+    # tasks, exclude_tasks, episodes, skip_missing: Selection's (the reader flags' too)
     cameras: tuple[str, ...] | None = None
     camera_map: dict[str, Annotated[str, Field(min_length=1)]] = field(default_factory=dict)
 
@@ -267,7 +265,7 @@ Entry = Annotated[DataEntry, BeforeValidator(_entry)]
 
 @settings
 @dataclass(frozen=True)
-class FilesDataConfig:
+class FilesDataConfig(ReaderKeys):
     """Datasets on disk, read with `collage.data.open_dataset`.
 
     prior: files or folders forming D_prior. targets: one dataset per target task; the
@@ -282,13 +280,8 @@ class FilesDataConfig:
     prior: Annotated[tuple[Entry, ...], Field(min_length=1)] = ()
     targets: Annotated[tuple[Entry, ...], Field(min_length=1)] = ()
     target_demos: Positive = 5
-    image_orientation: Literal["as-stored", "rotate-180", "flip-vertical"] = "as-stored"
-    cameras: tuple[str, ...] = ()
-    ee_pos_keys: tuple[str, ...] = ()
-    state_keys: tuple[str, ...] = ()
-    action_keys: tuple[str, ...] = ()
-    instruction_keys: tuple[str, ...] = ()
-    split: str = ""
+    # image_orientation, cameras, ee_pos_keys, state_keys, action_keys, instruction_keys,
+    # split: ReaderKeys's (the reader flags' too)
     relevant: Relevance = field(default_factory=dict)
 
 
