@@ -103,10 +103,10 @@ def main() -> None:
     # Policy training (paper size, corner camera 128x128 + ee_pos + gripper) and rollouts.
     from collage.envs.metaworld import evaluate
     from collage.policy.config import (
-        DataConfig,
         OptimConfig,
-        RunConfig,
         TrainConfig,
+        TrainDataConfig,
+        TrainRunConfig,
         model_profile,
     )
     from collage.policy.rollout import load_policy
@@ -115,10 +115,10 @@ def main() -> None:
     model = model_profile("paper", obs_keys=("ee_pos", "gripper"), cameras=("corner",))
 
     def train(steps: int, out: str) -> Path:
-        run = RunConfig(
+        run = TrainRunConfig(
             out=str(tmp / out),
             profile="paper",
-            data=DataConfig(mode="target", target="t"),
+            data=TrainDataConfig(mode="target", target="t"),
             model=model,
             optim=OptimConfig(),
             train=TrainConfig(steps=steps, batch_size=32),

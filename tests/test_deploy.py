@@ -17,10 +17,10 @@ from collage.errors import UserError
 from collage.policy.catalog import PolicyOutput, RunOutputs, resolve_policy
 from collage.policy.checkpoint import SPEC_FILE, WEIGHTS_FILE, load_checkpoint
 from collage.policy.config import (
-    DataConfig,
     OptimConfig,
-    RunConfig,
     TrainConfig,
+    TrainDataConfig,
+    TrainRunConfig,
     model_profile,
 )
 from collage.policy.interface import ObservationError
@@ -52,9 +52,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
         cameras=("front",),
         image_size=16,
     )
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(out),
-        data=DataConfig(mode="target", target="synthetic"),
+        data=TrainDataConfig(mode="target", target="synthetic"),
         model=model,
         optim=OptimConfig(lr=1e-3, warmup_steps=0),
         train=TrainConfig(steps=4, batch_size=4, checkpoint_every=100),

@@ -23,12 +23,12 @@ from collage.features import embed_dataset, get_encoder
 from collage.features.store import store_dir
 from collage.policy.checkpoint import load_checkpoint
 from collage.policy.config import (
-    DataConfig,
     ModelConfig,
     OptimConfig,
     ReferenceConfig,
-    RunConfig,
     TrainConfig,
+    TrainDataConfig,
+    TrainRunConfig,
     model_profile,
     run_config_from_mapping,
 )
@@ -212,10 +212,10 @@ def test_reference_and_final_policies_train_on_frozen_features(lift, stores) -> 
             progress=False,
         )
 
-    def run(mode: str, out: str) -> RunConfig:
-        return RunConfig(
+    def run(mode: str, out: str) -> TrainRunConfig:
+        return TrainRunConfig(
             out=str(tmp / out),
-            data=DataConfig(
+            data=TrainDataConfig(
                 mode=mode,
                 target="t",
                 retrieved=("visual.hdf5",),
@@ -345,7 +345,7 @@ def test_model_config_checks_the_visual_fields() -> None:
         ),
         (
             {"visual_features": "efficientnet-lite0", "visual_options": {"image_size": 8}},
-            "image_size must be >= 32",
+            "image_size: must be >= 32",
         ),
         ({"visual_options": {"image_size": 64}}, r"\[model\].visual_options: set only with"),
         ({"visual_cameras": ["corner"]}, r"\[model\].visual_cameras: set only with"),

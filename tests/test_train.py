@@ -12,10 +12,10 @@ import torch
 from collage.errors import UserError
 from collage.policy.checkpoint import load_checkpoint
 from collage.policy.config import (
-    DataConfig,
     OptimConfig,
-    RunConfig,
     TrainConfig,
+    TrainDataConfig,
+    TrainRunConfig,
     model_profile,
     run_config_from_mapping,
 )
@@ -27,10 +27,10 @@ class Interrupt(Exception):
     pass
 
 
-def _run(out: str) -> RunConfig:
-    return RunConfig(
+def _run(out: str) -> TrainRunConfig:
+    return TrainRunConfig(
         out=out,
-        data=DataConfig(
+        data=TrainDataConfig(
             mode="weighted", target="t", retrieved=("a", "b"), weight_values=(0.7, 0.3)
         ),
         # Dropout on, so the saved torch RNG state matters.
@@ -103,7 +103,7 @@ def test_resume_checkpoints_are_byte_identical_after_a_resume(tmp_path) -> None:
     retrieved = [reach_dataset(3, seed=1, t=8), reach_dataset(2, seed=2, t=9, noise=0.2)]
     kw = {"text_encoder": hash_text_encoder, "progress": False}
 
-    def run(out: Path) -> RunConfig:
+    def run(out: Path) -> TrainRunConfig:
         r = _run(str(out))
         return dataclasses.replace(r, train=dataclasses.replace(r.train, keep_checkpoints=3))
 
@@ -176,7 +176,7 @@ def test_run_config_from_toml_tables() -> None:
     [
         ({"model": {"embed_dims": 3}}, r"\[model\]: unknown key 'embed_dims'"),
         ({"train": {"steps": "many"}}, r"\[train\].steps: expected an integer"),
-        ({"train": {"steps": 0}}, r"\[train\].steps: must be > 0"),
+        ({"train": {"steps": 0}}, r"\[train\].steps: must be >= 1"),
         ({"model": {"embed_dim": 100, "num_heads": 3}}, "not divisible"),
         ({"data": {"mode": "target"}}, r"\[data\].target: missing"),
         ({"data": {"mode": "fusion", "target": "t"}}, r"\[data\].mode: must be one of"),
@@ -195,10 +195,10 @@ def test_bad_config_values_are_user_errors(patch: dict, message: str) -> None:
 def test_weights_file_must_name_every_modality(tmp_path) -> None:
     w = tmp_path / "w.json"
     w.write_text(json.dumps({"weights": {"a": 1.0}}))
-    run = RunConfig(
+    run = TrainRunConfig(
         out=str(tmp_path / "o"),
         model=model_profile("cpu", text_dim=TEXT_DIM, embed_dim=32, num_layers=1),
-        data=DataConfig(mode="weighted", target="t", retrieved=("a", "b"), weights=str(w)),
+        data=TrainDataConfig(mode="weighted", target="t", retrieved=("a", "b"), weights=str(w)),
         train=TrainConfig(steps=1),
     )
     ds = reach_dataset(1, t=4)
@@ -226,7 +226,7 @@ def test_cli_weigh_then_train_then_load(tmp_path, monkeypatch) -> None:
     cfg.write_text(
         'profile = "cpu"\nout = "run"\n'
         "[model]\nembed_dim = 32\nnum_layers = 1\n"
-        "[reference]\nepochs = 4\nworkers = 1\n"
+        "[weighting]\nepochs = 4\nworkers = 1\n"
         '[data]\nmode = "weighted"\ntarget = "target.hdf5"\n'
         'retrieved = ["like.hdf5", "noise.hdf5"]\nweights = "weights.json"\n'
         "[train]\nsteps = 6\nbatch_size = 4\nlog_every = 3\n"

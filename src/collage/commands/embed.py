@@ -9,6 +9,7 @@ from typing import Any
 
 import click
 
+from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 from collage.modalities import MODALITIES
 from collage.settings import SET_HELP
@@ -24,7 +25,7 @@ def build_encoder(modality: str, encoder_name: str | None, sets: tuple[str, ...]
     m = MODALITIES[modality]
     name = encoder_name or m.encoder
     try:
-        cls = encoder_class(m.feature, name)
+        cls = encoder_class(m.family, name)
     except UserError as err:
         raise UserError(f"--encoder: {err}") from None
     options = apply_overrides({}, sets)
@@ -168,7 +169,7 @@ def _trained(
     show_default=True,
     help="Where the encoder embeds and fits: cpu or cuda[:N].",
 )
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 @reader_options
 def embed_command(
     path: str,
@@ -221,7 +222,7 @@ def encoders_command() -> None:
         flags = ("trained on the prior; " if e.trainable else "") + (
             "per episode; " if e.per_episode else ""
         )
-        click.echo(f"{'*' if e.default else ' '} {e.modality:9} {e.name:20} {flags}{e.summary}")
+        click.echo(f"{'*' if e.default else ' '} {e.family:9} {e.name:20} {flags}{e.summary}")
 
 
 commands: list[click.Command] = [embed_command, encoders_command]

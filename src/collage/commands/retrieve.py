@@ -8,6 +8,7 @@ from typing import Any
 
 import click
 
+from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 from collage.commands.settings_options import field_option, settings_options
 
@@ -25,8 +26,12 @@ _segment_options = settings_options(SegmentParams, "segment")
 
 
 def _segment_params(values: dict[str, Any]) -> SegmentParams:
-    return SegmentParams(**values)  # its own checks: one line each
+    from collage.settings import validate
 
+    return validate(SegmentParams, values, "segment: option")  # the [segment] checks
+
+
+_WINDOW_HELP = "The retrieved set (--retrieved) is padded for a policy with this value."
 
 # `bench sdtw` shares the retrieval option: pruning is exact, it only changes the time.
 PRUNE_DIMS_OPTION = field_option(
@@ -40,6 +45,7 @@ PRUNE_DIMS_OPTION = field_option(
 @click.argument("target", type=click.Path())
 @_segment_options
 @click.option("--json", "as_json", is_flag=True, help="One JSON object: episode key → bounds.")
+@quiet_option
 @reader_options
 def segment_command(target: str, segment: dict[str, Any], as_json: bool, reader: Any) -> None:
     """Split every demo of TARGET into sub-trajectories at end-effector pauses."""
@@ -73,11 +79,11 @@ def _encoder(
     from collage.errors import UserError
     from collage.features import load_encoder
 
-    family = MODALITIES[modality].feature
+    family = MODALITIES[modality].family
     if model:
         encoder = load_encoder(model)
-        if encoder.modality != family:
-            raise UserError(f"--model {model}: a {encoder.modality} encoder, not {family}")
+        if encoder.family != family:
+            raise UserError(f"--model {model}: a {encoder.family} encoder, not {family}")
     else:
         encoder = build_encoder(modality, encoder_name, sets)
     if getattr(encoder, "trainable", False) and not getattr(encoder, "ready", True):
@@ -177,15 +183,8 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     type=click.Path(dir_okay=False),
     help="Language: take the budget from this matches table (its total frames).",
 )
-@click.option(
-    "--frame-stack", default=ModelConfig.frame_stack, show_default=True, type=click.IntRange(min=0)
-)
-@click.option(
-    "--action-chunk",
-    default=ModelConfig.action_chunk,
-    show_default=True,
-    type=click.IntRange(min=0),
-)
+@field_option(ModelConfig, "frame_stack", help_extra=_WINDOW_HELP)
+@field_option(ModelConfig, "action_chunk", help_extra=_WINDOW_HELP)
 @click.option(
     "--device",
     default="cpu",
@@ -195,7 +194,7 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @settings_options(RetrievalOptions, "options")
 @click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
 @click.option("--overwrite", is_flag=True, help="Replace existing output files.")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 @reader_options
 def retrieve_command(
     prior: str,
@@ -222,7 +221,7 @@ def retrieve_command(
     reader: Any,
 ) -> None:
     """Retrieve prior data for the TARGET demos with one feature modality.
-
+    \f
     (Long only by its signature: one parameter per command-line option.)"""
     from collage.atomic import check_dir_location, check_output
     from collage.data import open_dataset
@@ -243,6 +242,8 @@ def retrieve_command(
     spec = RETRIEVAL_KINDS[kind]
     # Every option checked by the one config checker, before the (possibly long) embedding.
     checked = validate(RetrievalOptions, options, "retrieve: option")
+    # the windows of the retrieved set: the policy's bounds ([policy.model])
+    validate(ModelConfig, {"frame_stack": frame_stack, "action_chunk": action_chunk}, "retrieve")
     seg_params = _segment_params(segment)
     n_frames = _budget(budget, budget_from) if spec.needs_budget else 0
     prior_ds = open_dataset(prior, reader)
@@ -402,7 +403,7 @@ def bench_group() -> None:
     "(default: the prior itself).",
 )
 @click.option("--json", "as_json", is_flag=True, help="One JSON object.")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 def bench_sdtw_command(
     episodes: int,
     mean_len: int,

@@ -1,8 +1,9 @@
 """Click options generated from a settings dataclass: one flag per field.
 
 A field's flag takes its name (`prune_dims` → `--prune-dims`), its type (int, float, str,
-bool, a `Literal` of choices, `X | None`), its default, its bounds (`Field(ge=..., le=...)`)
-and its help: the `description` of its `Field` in the `Annotated` metadata, e.g.
+bool, a `Literal` of choices, `X | None`; a `tuple[str, ...]` is a repeatable flag), its
+default, its bounds (`Field(ge=..., le=...)`) and its help: the `description` of its
+`Field` in the `Annotated` metadata, e.g.
 
     k: Annotated[int, Field(ge=1, description="Matches per modality.")] = 100
 
@@ -21,6 +22,8 @@ from collections.abc import Callable, Collection, Mapping
 from typing import Any, Literal
 
 import click
+
+from collage.settings import COUNT_MAX
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +91,11 @@ def _bound(meta: Any, key: str) -> float | None:
 _OPS = {"ge": ">=", "gt": ">", "le": "<=", "lt": "<"}
 
 
+def _bound_text(key: str, value: float) -> str:
+    """`>= 1`, `<= 0.5`; COUNT_MAX, every count's sanity cap, is left out of help texts."""
+    return f"{_OPS[key]} {value if isinstance(value, int) else format(value, 'g')}"
+
+
 def _click_type(info: FieldInfo) -> Any:
     """The flag's type; bounds are left to `validate`, so a value out of range gets the
     same message as in a config file."""
@@ -107,18 +115,36 @@ def flag_name(name: str) -> str:
 
 
 def field_option(
-    cls: type, name: str, *, help_extra: str = "", param: str | None = None
+    cls: type,
+    name: str,
+    *,
+    help_extra: str = "",
+    param: str | None = None,
+    override: bool = False,
+    aliases: tuple[str, ...] = (),
+    metavar: str | None = None,
 ) -> Callable[[Any], Any]:
-    """The click option of one field of `cls` (its value arrives as `param` or the name)."""
+    """The click option of one field of `cls` (its value arrives as `param` or the name).
+
+    `override`: the flag overrides a config file, so it defaults to None (unset: the
+    file's value, else the field's default, which the help names)."""
     info = next((i for i in field_infos(cls) if i.name == name), None)
     if info is None:
         raise KeyError(f"{cls.__name__} has no field {name!r}")
-    bounds = ", ".join(f"{_OPS[k]} {v:g}" for k, v in info.bounds.items())
+    bounds = ", ".join(_bound_text(k, v) for k, v in info.bounds.items() if v != COUNT_MAX)
+    default = f"[default: {_shown(info.default)}]" if override and info.default is not None else ""
     help_text = " ".join(
-        t for t in (info.description, help_extra, f"[{bounds}]" if bounds else "") if t
+        t for t in (info.description, help_extra, f"[{bounds}]" if bounds else "", default) if t
     )
     flag, dest = flag_name(name), param or name
+    if typing.get_origin(info.type) is tuple and typing.get_args(info.type) == (str, ...):
+        # a list of names: the flag repeats; none given keeps the field's default
+        return click.option(
+            flag, *aliases, dest, multiple=True, metavar=metavar or "TEXT", help=help_text
+        )
     if info.type is bool:
+        if override:
+            return click.option(f"{flag}/--no-{flag[2:]}", dest, default=None, help=help_text)
         if info.default:
             return click.option(
                 f"{flag}/--no-{flag[2:]}", dest, default=True, show_default=True, help=help_text
@@ -126,12 +152,18 @@ def field_option(
         return click.option(flag, dest, is_flag=True, default=False, help=help_text)
     return click.option(
         flag,
+        *aliases,
         dest,
         type=_click_type(info),
-        default=info.default,
-        show_default=info.default is not None,
+        metavar=metavar,
+        default=None if override else info.default,
+        show_default=not override and info.default not in (None, ""),
         help=help_text,
     )
+
+
+def _shown(value: Any) -> str:
+    return " ".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
 
 
 def settings_options(
@@ -140,27 +172,42 @@ def settings_options(
     *,
     exclude: Collection[str] = (),
     help_extra: Mapping[str, str] | None = None,
+    override: bool = False,
+    aliases: Mapping[str, tuple[str, ...]] | None = None,
+    metavars: Mapping[str, str] | None = None,
 ) -> Callable[[Any], Any]:
     """A decorator adding a flag for every field of `cls` (but `exclude`) to a click
-    command, which receives their values as one dict in its argument `param`."""
+    command, which receives their values as one dict in its argument `param`. With
+    `override` the flags override a config file's table: the dict holds only the flags
+    given. `aliases`: further flag names of a field (an old spelling kept working)."""
     infos = [i for i in field_infos(cls) if i.name not in exclude]
     extra = help_extra or {}
-    unknown = set(extra) - {i.name for i in infos}
+    more, metas = aliases or {}, metavars or {}
+    unknown = (set(extra) | set(more) | set(metas)) - {i.name for i in infos}
     if unknown:
-        raise KeyError(f"help_extra names no flag of {cls.__name__}: {sorted(unknown)}")
+        raise KeyError(f"help_extra/aliases name no flag of {cls.__name__}: {sorted(unknown)}")
     dests = {i.name: f"_{param}__{i.name}" for i in infos}
 
     def decorate(fn: Callable[..., Any]) -> Any:
         @functools.wraps(fn)
         def wrapper(*args: Any, **kwargs: Any) -> Any:
-            kwargs[param] = {name: kwargs.pop(dest) for name, dest in dests.items()}
+            values = {name: kwargs.pop(dest) for name, dest in dests.items()}
+            if override:
+                values = {k: v for k, v in values.items() if v is not None}
+            kwargs[param] = values
             return fn(*args, **kwargs)
 
         # click applies decorators bottom-up: reversed, so --help lists fields in order.
         out: Any = wrapper
         for info in reversed(infos):
             out = field_option(
-                cls, info.name, help_extra=extra.get(info.name, ""), param=dests[info.name]
+                cls,
+                info.name,
+                help_extra=extra.get(info.name, ""),
+                param=dests[info.name],
+                override=override,
+                aliases=more.get(info.name, ()),
+                metavar=metas.get(info.name),
             )(out)
         return out
 

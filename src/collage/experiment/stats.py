@@ -84,7 +84,7 @@ BEST_SINGLE = "best-single"
 
 
 @dataclass(frozen=True)
-class Reference:
+class PairedReference:
     """A method every other one is compared with, paired: `method − other` when `ahead`
     (the method under test), else `other − method` (a baseline)."""
 
@@ -96,8 +96,11 @@ class Reference:
         return (self.method, other) if self.ahead else (other, self.method)
 
 
-REFERENCES: tuple[Reference, ...] = (Reference("collage", True), Reference("bc", False))
-CURVE_REFERENCES: tuple[Reference, ...] = (Reference("bc", False),)
+REFERENCES: tuple[PairedReference, ...] = (
+    PairedReference("collage", True),
+    PairedReference("bc", False),
+)
+CURVE_REFERENCES: tuple[PairedReference, ...] = (PairedReference("bc", False),)
 
 
 @dataclass(frozen=True)
@@ -571,7 +574,7 @@ def _paired_seeds(
 
 def _row(
     task: str,
-    ref: Reference,
+    ref: PairedReference,
     other: str,
     step: int,
     rep: _Replicates,
@@ -601,7 +604,9 @@ def _row(
     )
 
 
-def _undefined(task: str, ref: Reference, other: str, step: int, why: str) -> PairedDifference:
+def _undefined(
+    task: str, ref: PairedReference, other: str, step: int, why: str
+) -> PairedDifference:
     minuend, subtrahend = ref.pair(other)
     return PairedDifference(
         task, ref.method, other, minuend, subtrahend, 0, None, None, None, False, why, step=step
@@ -614,7 +619,7 @@ def paired_differences(
     tasks: Sequence[str],
     methods: Sequence[str],
     seeds: Sequence[int],
-    references: Sequence[Reference] = REFERENCES,
+    references: Sequence[PairedReference] = REFERENCES,
     step: int = 0,
     scale: float = 100.0,
     unit: str = "episode",
@@ -662,7 +667,7 @@ def paired_differences(
                     per,
                     order,
                     tasks,
-                    Reference(minuend, True),
+                    PairedReference(minuend, True),
                     subtrahend,
                     step,
                     scale,
@@ -681,7 +686,7 @@ def _comparison(
     per: Mapping[tuple[str, str], Mapping[int, Sample]],
     order: Sequence[int],
     tasks: Sequence[str],
-    ref: Reference,
+    ref: PairedReference,
     other: str,
     step: int,
     scale: float,
@@ -742,7 +747,7 @@ def _data_key(samples: Mapping[int, Sample], order: Sequence[int]) -> tuple[Any,
 
 def _average(
     tasks: Sequence[str],
-    ref: Reference,
+    ref: PairedReference,
     other: str,
     step: int,
     reps: Mapping[str, _Replicates],
@@ -1065,7 +1070,7 @@ def _hindsight_step(
             tasks=tasks,
             methods=[w, ORACLE, BEST_SINGLE],
             seeds=results.seeds,
-            references=(Reference(w, True),),
+            references=(PairedReference(w, True),),
             step=step,
             confidence=boot.confidence,
             resamples=boot.resamples,
@@ -1179,7 +1184,7 @@ def offline_validity(
     return out
 
 
-OFFLINE_REFERENCES = (Reference("bc", ahead=False),)
+OFFLINE_REFERENCES = (PairedReference("bc", ahead=False),)
 # the offline score methods are ranked by without rollouts: the held-out log-likelihood
 # of the next action (higher is better), the policies' own objective
 RANK_OFFLINE = "log_likelihood"
@@ -1248,7 +1253,7 @@ def _rankings(
             tasks=tasks,
             methods=methods,
             seeds=results.seeds,
-            references=(Reference(best, True),),
+            references=(PairedReference(best, True),),
             step=step,
             scale=scale,
             unit=unit,

@@ -24,7 +24,7 @@ from collage.atomic import atomic_file
 from collage.data.episode import Episode
 from collage.errors import UserError
 from collage.features.base import Encoder, hash_file
-from collage.settings import settings
+from collage.settings import Positive, settings
 
 log = logging.getLogger(__name__)
 
@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 class LanguageEncoder(Encoder):
     """Shared shape: `prepare` yields the instruction, `forward` embeds strings."""
 
-    modality: ClassVar[str] = "language"
+    family: ClassVar[str] = "language"
     per_episode: ClassVar[bool] = True
 
     def prepare(
@@ -156,7 +156,7 @@ class OpenAIConfig:
 
     model: str = "text-embedding-ada-002"
     cache_dir: str = ""
-    dim: int = 1536
+    dim: Positive = 1536
 
 
 class OpenAIEncoder(LanguageEncoder):

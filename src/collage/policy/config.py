@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
@@ -18,10 +19,19 @@ from pydantic import Field
 
 from collage.errors import UserError
 from collage.policy.mixing import MIXINGS
-from collage.settings import plain, settings, validate
-
-Positive = Annotated[int, Field(gt=0)]
-NonNegative = Annotated[int, Field(ge=0)]
+from collage.settings import (
+    COUNT_MAX,
+    IMAGE_SIZE_MAX,
+    LearningRate,
+    NonNegative,
+    Positive,
+    Seed,
+    check_image_memory,
+    check_threads,
+    plain,
+    settings,
+    validate,
+)
 
 
 @settings
@@ -47,18 +57,20 @@ class ModelConfig:
     obs_keys: tuple[str, ...] = ("state",)
     cameras: tuple[str, ...] = ()
     # square resize of camera frames; 0 keeps the data's resolution
-    image_size: NonNegative = 0
-    frame_stack: Positive = 5  # h observations of context (s_{t-h+1..t})
-    action_chunk: Positive = 5  # h actions predicted (a_{t..t+h-1})
+    image_size: Annotated[int, Field(ge=0, le=IMAGE_SIZE_MAX)] = 0
+    frame_stack: Annotated[
+        Positive, Field(description="Observations of context, s_{t-h+1..t}.")
+    ] = 5
+    action_chunk: Annotated[Positive, Field(description="Actions predicted, a_{t..t+h-1}.")] = 5
     embed_dim: Positive = 256
     num_heads: Positive = 4
     num_layers: Positive = 8
     dropout: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.1
     gmm_modes: Positive = 5
-    min_std: Annotated[float, Field(gt=0.0)] = 1e-4  # robomimic's GMM min_std
+    min_std: Annotated[float, Field(gt=0.0, le=10.0)] = 1e-4  # robomimic's GMM min_std
     lowdim_hidden: Positive = 256
     # channels of ResNet-18's first stage (64 = the standard net); GroupNorm needs /16
-    resnet_width: Annotated[int, Field(gt=0, multiple_of=16)] = 64
+    resnet_width: Annotated[int, Field(gt=0, le=COUNT_MAX, multiple_of=16)] = 64
     spatial_keypoints: Positive = 32
     image_feature_dim: Positive = 64
     text_dim: Positive = 384  # width of the instruction embedding (MiniLM)
@@ -123,9 +135,9 @@ class OptimConfig:
     are epochs × batches per epoch). An explicit number is used as given.
     """
 
-    lr: Annotated[float, Field(gt=0.0)] = 1e-4  # robomimic's transformer learning rate
+    lr: LearningRate = 1e-4  # robomimic's transformer learning rate
     # λ of the loss; applied to weight matrices, not biases or norms
-    l2: Annotated[float, Field(ge=0.0)] = 1e-4
+    l2: Annotated[float, Field(ge=0.0, le=1e3)] = 1e-4
     warmup_steps: NonNegative | None = None
     min_lr_ratio: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
     grad_clip: Annotated[float, Field(ge=0.0)] = 1.0  # 0 disables
@@ -167,14 +179,21 @@ Device = Annotated[str, Field(pattern=r"^(cpu|cuda(:[0-9]+)?)$")]
 class TrainConfig:
     """The final-policy training loop."""
 
-    steps: Positive = 60_000
-    batch_size: Positive = 32
-    seed: int = 1234
-    checkpoint_every: Positive = 5_000
-    keep_checkpoints: Positive = 2
-    log_every: Positive = 100
-    device: Device = "cpu"  # cpu or cuda[:N]
-    num_threads: NonNegative = 0  # torch threads; 0 leaves torch's default
+    steps: Annotated[Positive, Field(description="Optimizer steps of the training.")] = 60_000
+    batch_size: Annotated[Positive, Field(description="Windows per batch.")] = 32
+    seed: Annotated[Seed, Field(description="Seed of the weights and the sampler.")] = 1234
+    checkpoint_every: Annotated[
+        Positive, Field(description="Steps between checkpoints (a resume starts from one).")
+    ] = 5_000
+    keep_checkpoints: Annotated[Positive, Field(description="Checkpoints kept on disk.")] = 2
+    log_every: Annotated[Positive, Field(description="Steps between metric lines.")] = 100
+    device: Annotated[Device, Field(description="Where it trains: cpu or cuda[:N].")] = "cpu"
+    num_threads: Annotated[
+        NonNegative, Field(description="torch threads (0: torch's default).")
+    ] = 0
+
+    def __post_init__(self) -> None:
+        check_threads("num_threads", self.num_threads)
 
 
 @settings
@@ -189,17 +208,36 @@ class ReferenceConfig:
     the paper's reported weights need); "sum" is the paper's formula as written.
     """
 
-    epochs: Positive = 100
-    # on the 100-epoch scale, each in 1..100
+    epochs: Annotated[Positive, Field(description="Training epochs of each reference policy.")] = (
+        100
+    )
     score_epochs: Annotated[
-        tuple[Annotated[int, Field(ge=1, le=100)], ...], Field(min_length=1)
+        tuple[Annotated[int, Field(ge=1, le=100)], ...],
+        Field(
+            min_length=1,
+            description="Epochs the target is scored at, on the 100-epoch scale (each 1..100).",
+        ),
     ] = (60, 70, 80, 90, 100)
-    temperature: Annotated[float, Field(gt=0.0)] = 2.0  # paper: 2 in simulation, 10 real
-    reduction: Literal["mean", "sum"] = "mean"
-    batch_size: Positive = 32
-    seed: int = 0
-    workers: NonNegative = 0  # parallel processes; 0 = one per modality, capped by CPUs
-    threads_per_worker: Positive = 1
+    temperature: Annotated[
+        float, Field(gt=0.0, description="Softmax temperature T (paper: 2 simulation, 10 real).")
+    ] = 2.0
+    reduction: Annotated[
+        Literal["mean", "sum"],
+        Field(description="Per-pair mean (default) or the paper's sum over target pairs."),
+    ] = "mean"
+    batch_size: Annotated[Positive, Field(description="Windows per reference batch.")] = 32
+    seed: Annotated[Seed, Field(description="Seed of every reference policy.")] = 0
+    workers: Annotated[
+        NonNegative,
+        Field(description="Parallel reference trainings (0: one per modality, capped by CPUs)."),
+    ] = 0
+    threads_per_worker: Annotated[
+        Positive, Field(description="torch threads of each reference training.")
+    ] = 1
+
+    def __post_init__(self) -> None:
+        check_threads("workers", self.workers)
+        check_threads("threads_per_worker", self.threads_per_worker)
 
     def scaled_score_epochs(self) -> tuple[int, ...]:
         """`score_epochs` mapped from the paper's 100-epoch scale onto `epochs` (deduplicated)."""
@@ -209,7 +247,7 @@ class ReferenceConfig:
 
 @settings
 @dataclass(frozen=True)
-class DataConfig:
+class TrainDataConfig:
     """What the final policy trains on; `mode` is a mixing of `collage.policy.mixing`.
 
     "weighted" (COLLAGE): retrieved set f drawn with probability w_f (from `weights`, a
@@ -261,16 +299,18 @@ class DataConfig:
 
 @settings
 @dataclass(frozen=True)
-class RunConfig:
+class TrainRunConfig:
     """A `collage train` run: the TOML file's tables [data], [model], [optim], [train]."""
 
-    data: DataConfig
+    data: TrainDataConfig
     out: str = ""
     profile: str = "paper"
     model: ModelConfig = field(default_factory=ModelConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+
+log = logging.getLogger(__name__)
 
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
@@ -292,9 +332,52 @@ def model_profile(name: str, **overrides: Any) -> ModelConfig:
     return validate(ModelConfig, {**PROFILES[name], **overrides}, "model")
 
 
+def check_policy_memory(where: str, model: ModelConfig, batch_size: int) -> None:
+    """A batch's camera frames (batch × frame_stack × cameras images of `image_size`)
+    must fit in this machine's memory; image_size 0 (the data's own) is checked when the
+    data is read."""
+    frames = batch_size * model.frame_stack * len(model.cameras)
+    if model.image_size and frames:
+        check_image_memory(where, model.image_size, frames, "batch_size")
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A plain (JSON/TOML-friendly) dict of a config dataclass, tuples as lists."""
     return plain(cfg)
+
+
+# An experiment config's sections that `collage train` / `weigh` have no use for: such a
+# file is read for its [policy] and [weighting] alone.
+_EXPERIMENT_ONLY = ("run", "features", "segment", "retrieval", "eval", "resources")
+_POLICY_TABLES = ("profile", "model", "optim", "train")
+
+
+def unified_document(values: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """A `collage train` / `weigh` document in the one schema of the experiment config:
+    `[policy]`'s profile, model, optim and train (also accepted at the top, as a train
+    file writes them; `[policy.X]` wins where both are given) and `[weighting]`.
+    `[reference]`, the name before, is still read, with a deprecation line."""
+    doc = {k: v for k, v in values.items() if k not in _EXPERIMENT_ONLY}
+    policy = doc.pop("policy", {})
+    if not isinstance(policy, Mapping):
+        raise UserError(f"{where}: [policy] must be a table")
+    if unknown := sorted(set(policy) - set(_POLICY_TABLES)):
+        raise UserError(
+            f"{where}: [policy]: unknown key {unknown[0]!r} (known: {', '.join(_POLICY_TABLES)})"
+        )
+    for key, value in policy.items():
+        both = isinstance(value, Mapping) and isinstance(doc.get(key), Mapping)
+        doc[key] = {**doc[key], **value} if both else value
+    if "reference" in doc:
+        log.warning(
+            "%s: [reference] is deprecated; name the table [weighting], as an experiment "
+            "config does",
+            where,
+        )
+        old, new = doc.pop("reference"), doc.get("weighting", {})
+        both = isinstance(old, Mapping) and isinstance(new, Mapping)
+        doc["weighting"] = {**new, **old} if both else old
+    return doc
 
 
 def _tables(values: Mapping[str, Any], known: set[str], where: str) -> str:
@@ -302,7 +385,7 @@ def _tables(values: Mapping[str, Any], known: set[str], where: str) -> str:
     unknown = sorted(set(values) - known)
     if unknown:
         raise UserError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
-    for table in ("data", "model", "optim", "train", "reference"):
+    for table in ("data", "model", "optim", "train", "weighting"):
         if table in values and not isinstance(values[table], Mapping):
             raise UserError(f"{where}: [{table}] must be a table")
     profile = values.get("profile", "paper")
@@ -311,27 +394,30 @@ def _tables(values: Mapping[str, Any], known: set[str], where: str) -> str:
     return profile
 
 
-def run_config_from_mapping(values: Mapping[str, Any], where: str) -> RunConfig:
-    """A RunConfig from a parsed TOML document; the model starts from its `profile`."""
-    known = {"out", "profile", "data", "model", "optim", "train", "reference"}
+def run_config_from_mapping(values: Mapping[str, Any], where: str) -> TrainRunConfig:
+    """A TrainRunConfig from a parsed TOML document; the model starts from its `profile`."""
+    values = unified_document(values, where)
+    known = {"out", "profile", "data", "model", "optim", "train", "weighting"}
     profile = _tables(values, known, where)
     out = values.get("out", "")
     if not isinstance(out, str):
         raise UserError(f"{where}: out must be a string")
     if "data" not in values:
         raise UserError(f"{where}: missing the [data] table")
-    # [reference] belongs to `collage weigh`; checked here so one file serves both.
-    validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]")
-    return RunConfig(
+    # [weighting] belongs to `collage weigh`; checked here so one file serves both.
+    validate(ReferenceConfig, values.get("weighting", {}), f"{where}: [weighting]")
+    run = TrainRunConfig(
         out=out,
         profile=profile,
-        data=validate(DataConfig, values["data"], f"{where}: [data]"),
+        data=validate(TrainDataConfig, values["data"], f"{where}: [data]"),
         model=validate(
             ModelConfig, {**PROFILES[profile], **values.get("model", {})}, f"{where}: [model]"
         ),
         optim=validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
         train=validate(TrainConfig, values.get("train", {}), f"{where}: [train]"),
     )
+    check_policy_memory(f"{where}: [train]", run.model, run.train.batch_size)
+    return run
 
 
 def reference_setup_from_mapping(
@@ -339,15 +425,17 @@ def reference_setup_from_mapping(
 ) -> tuple[ModelConfig, OptimConfig, ReferenceConfig]:
     """(model, optim, reference) for `collage weigh` from a TOML document.
 
-    Tables [model], [optim], [reference] and the key `profile`; other keys of a `collage
-    train` file ([data], [train], out) are accepted and ignored, so one file can serve both.
+    Tables [model], [optim], [weighting] and the key `profile` (or an experiment config's
+    [policy] and [weighting]: `unified_document`); other keys of a `collage train` file
+    ([data], [train], out) are accepted and ignored, so one file can serve both.
     """
-    known = {"profile", "model", "optim", "reference", "data", "train", "out"}
+    values = unified_document(values, where)
+    known = {"profile", "model", "optim", "weighting", "data", "train", "out"}
     profile = _tables(values, known, where)
     return (
         validate(
             ModelConfig, {**PROFILES[profile], **values.get("model", {})}, f"{where}: [model]"
         ),
         validate(OptimConfig, values.get("optim", {}), f"{where}: [optim]"),
-        validate(ReferenceConfig, values.get("reference", {}), f"{where}: [reference]"),
+        validate(ReferenceConfig, values.get("weighting", {}), f"{where}: [weighting]"),
     )
