@@ -28,6 +28,7 @@ LEGITIMATE: dict[tuple[str, str], tuple[Any, ...]] = {
     ("RetrievalOptions", "language_threshold"): (-1,),  # cosine's floor: keep every match
     ("ReferenceConfig", "temperature"): (2**65,),  # softmax(S / T) → uniform weights
     ("SegmentParams", "epsilon"): (2**65,),  # every step a pause: segments by min_length
+    ("SegmentSection", "epsilon"): (2**65,),  # the same field, in the experiment config
     ("OptimConfig", "grad_clip"): (2**65,),  # a clip never reached
     ("TrainDataConfig", "weight_values"): (2**65,),  # relative weights, normalized
 }
