@@ -606,13 +606,13 @@ def _openpi_python() -> Path:
     made = ROOT / ".venv" / "interop"
     if (made / ".openpi-client-0.1.2").exists():
         return made / "openpi" / "bin" / "python"
-    for venv in (
+    venv = (
         Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
         / "collage"
         / "venv-openpi-client-0.1.2"
-    ):
-        if (venv / ".installed").exists():
-            return venv / "bin" / "python"
+    )
+    if (venv / ".installed").exists():
+        return venv / "bin" / "python"
     subprocess.run(
         [sys.executable, "-m", "venv", "--clear", str(venv)],
         check=True,
