@@ -339,12 +339,13 @@ def test_a_killed_ray_worker_is_retried_with_the_same_result(tmp_path: Path) -> 
     store = StageStore(tmp_path / "ray")
     g = Graph()
     node = g.add(node_stage)
-    # Ray's workers import the test stages from here.
+    # Ray's workers import the test stages from here, and this checkout's collage (not
+    # whichever the environment installed: the executors' modules must be the driver's).
     ray.init(
         num_cpus=2,
         include_dashboard=False,
         log_to_driver=False,
-        runtime_env={"env_vars": {"PYTHONPATH": str(HERE)}},
+        runtime_env={"env_vars": {"PYTHONPATH": f"{HERE}{os.pathsep}{HERE.parent / 'src'}"}},
     )
     try:
         result: dict = {}
