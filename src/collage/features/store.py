@@ -39,10 +39,8 @@ import hashlib
 import json
 import logging
 import os
-import queue
 import re
 import shutil
-import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +58,7 @@ from collage.atomic import (
 from collage.data.episode import Dataset
 from collage.errors import UserError
 from collage.features.base import Encoder
+from collage.features.prefetch import Prefetcher
 from collage.features.types import FrameEmbeddings
 from collage.hashing import stable_hash
 from collage.integrity import MANIFEST, check_on_open, read_manifest, write_manifest
@@ -468,49 +467,6 @@ def _shard_batches(
         yield np.concatenate(acc)
 
 
-class _Prefetcher:
-    """Runs `_shard_batches` for the pending shards in a background thread."""
-
-    def __init__(self, make: Any, shards: list[int], depth: int) -> None:
-        self._q: queue.Queue[tuple[str, int, Any]] = queue.Queue(maxsize=max(1, depth))
-        self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=self._run, args=(make, shards), name="collage-prefetch", daemon=True
-        )
-        self._thread.start()
-
-    def _put(self, item: tuple[str, int, Any]) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def _run(self, make: Any, shards: list[int]) -> None:
-        try:
-            for s in shards:
-                for units in make(s):
-                    if not self._put(("batch", s, units)):
-                        return
-                if not self._put(("end", s, None)):
-                    return
-        except BaseException as err:  # handed to the main thread, which re-raises
-            self._put(("error", -1, err))
-
-    def __iter__(self) -> Iterator[tuple[str, int, Any]]:
-        while True:
-            kind, s, payload = self._q.get()
-            if kind == "error":
-                raise payload
-            yield kind, s, payload
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=10)
-
-
 def embed_dataset(
     dataset: Dataset,
     encoder: Encoder,
@@ -721,7 +677,7 @@ def _compute(
         disable=not progress,
     )
     header = _data_offset(root / PARTIAL)
-    feeder = _Prefetcher(make, pending, prefetch)
+    feeder = Prefetcher(make, pending, prefetch)
     buf: np.ndarray | None = None
     pos = 0
     try:
