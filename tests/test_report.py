@@ -365,7 +365,7 @@ def test_pie_labels_never_run_into_neighbours() -> None:
 
 def test_the_overlap_check_catches_slice_labels() -> None:
     # The former layout (names on the slices) fails the check the new one passes.
-    from collage.experiment.report import _pyplot
+    from collage.experiment.report.figures import _pyplot
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(6.0, 3.2))
