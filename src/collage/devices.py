@@ -54,14 +54,6 @@ def require_device(device: str, what: str) -> None:
         raise UserError(f"{what}: {problem}")
 
 
-def torch_device(device: str, what: str = "device") -> Any:
-    """`torch.device(device)`, checked first."""
-    import torch
-
-    require_device(device, what)
-    return torch.device(device)
-
-
 @contextlib.contextmanager
 def ieee_fp32(device: str) -> Iterator[None]:
     """True float32 products on CUDA (no TF32 in matmuls or cuDNN convolutions)."""

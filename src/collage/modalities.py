@@ -24,8 +24,6 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
-from collage.errors import UserError
-
 if TYPE_CHECKING:
     from collage.data.episode import Episode
 
@@ -263,10 +261,3 @@ def _retrieval_kinds() -> Mapping[str, Any]:
     from collage.retrieval.kinds import RETRIEVAL_KINDS
 
     return RETRIEVAL_KINDS
-
-
-def get_modality(name: str) -> Modality:
-    try:
-        return MODALITIES[name]
-    except KeyError:
-        raise UserError(f"unknown modality {name!r} (known: {', '.join(MODALITIES)})") from None

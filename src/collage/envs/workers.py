@@ -17,7 +17,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from typing import Any, Protocol, TypeVar
+from typing import Any, TypeVar
 
 from collage.cputime import add_helper_cpu
 from collage.envs import gl
@@ -25,12 +25,6 @@ from collage.errors import UserError
 
 J = TypeVar("J")
 R = TypeVar("R")
-
-
-class Cache(Protocol):
-    """What a worker keeps between jobs; built as `factory(backend)`."""
-
-    def close(self) -> None: ...
 
 
 CacheFactory = Callable[[str], Any]

@@ -15,7 +15,6 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
-from collage.errors import UserError
 from collage.modalities import FUSED, MODALITIES
 from collage.policy.mixing import MIXINGS, Mixing
 
@@ -161,13 +160,6 @@ def register_method(method: Method) -> Method:
             raise ValueError(f"method {method.name}: unknown modality {s.modality!r}")
     _REGISTERED[method.name] = method
     return method
-
-
-def get_method(name: str) -> Method:
-    try:
-        return METHODS[name]
-    except KeyError:
-        raise UserError(f"unknown method {name!r} (known: {', '.join(METHODS)})") from None
 
 
 def retrieved_sets_for(methods: Sequence[Method], fuse: Sequence[str]) -> list[RetrievedSet]:

@@ -31,11 +31,10 @@ from collage.experiment.executors.driver import (
     Completion,
     Event,
     StageFailed,
-    output_path,
     run_graph,
 )
 from collage.experiment.executors.inline import InlineBackend
-from collage.experiment.executors.local import LocalBackend, machine_memory_gb
+from collage.experiment.executors.local import LocalBackend
 from collage.experiment.executors.ray_backend import RayBackend, ray_cluster_lost
 from collage.experiment.executors.task import Task, execute, task_of
 
@@ -51,9 +50,7 @@ __all__ = [
     "StageFailed",
     "Task",
     "execute",
-    "machine_memory_gb",
     "make_backend",
-    "output_path",
     "ray_cluster_lost",
     "run_graph",
     "task_of",

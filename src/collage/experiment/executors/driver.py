@@ -8,7 +8,6 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 from collage.errors import UserError
 from collage.experiment.executors.task import Task, task_of
@@ -220,7 +219,3 @@ class Capacity:
             )
             and sum(r.gpus for r in used) + res.gpus <= self.gpus
         )
-
-
-def output_path(store: StageStore, node: Node) -> Path:
-    return store.final_dir(node.kind, node.key)

@@ -22,10 +22,6 @@ from collage.progress import Report
 log = logging.getLogger(__name__)
 
 
-def machine_memory_gb() -> float:
-    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 2**30
-
-
 def available_cpus() -> int:
     try:
         return len(os.sched_getaffinity(0))
