@@ -1,37 +1,33 @@
 """The import graph: no module imports itself through others, and layers only look down.
 
-Every import counts, at module level or inside a function (a deferred import hides a
-circle, it does not remove it), except those under `if TYPE_CHECKING:` (annotations
-only, never executed). The layers, highest first: a module may import its own layer and
-the ones below it, never one above.
+Every import counts: at module level, inside a function (a deferred import hides a
+circle, it does not remove it) and under `if TYPE_CHECKING:` (an annotation that names a
+module above is the same dependency, only unchecked). The layers, highest first (as
+docs/architecture.md lists them): a module may import its own layer and the ones below
+it, never one above.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
-LAYERS: tuple[tuple[str, ...], ...] = (
-    ("collage", "collage.cli", "collage.commands"),  # the command line
-    ("collage.experiment", "collage.cache_verify"),  # configs, the stage graph, results
-    # reference policies; simulators; serving a policy to a robot; the mixture export
-    ("collage.weighting", "collage.envs", "collage.serve", "collage.export"),
-    ("collage.policy",),
-    # the vocabulary (modalities name encoder families and retrieval kinds) and both
-    ("collage.modalities", "collage.features", "collage.retrieval"),
-    ("collage.data",),
-    (
-        "collage.integrity",
-        "collage.settings",
-        "collage.progress",
-        "collage.cputime",
-        "collage.policy_api",
-        "collage.devices",
-    ),
-    ("collage.atomic", "collage.errors", "collage.hashing"),
-)
+DOC = SRC.parent / "docs" / "architecture.md"
+
+
+def _documented_layers() -> tuple[tuple[str, ...], ...]:
+    """The layers of docs/architecture.md's table ("| layer, highest first | modules |"),
+    highest first: each row's backquoted module names."""
+    text = DOC.read_text()
+    table = text[text.index("| layer, highest first | modules |") :].split("\n\n")[0]
+    rows = [r for r in table.splitlines()[2:] if r.startswith("|")]
+    return tuple(tuple(re.findall(r"`([\w.]+)`", r.split("|")[2])) for r in rows)
+
+
+LAYERS = _documented_layers()
 
 
 def _name(path: Path) -> str:
@@ -44,8 +40,6 @@ def _imports(path: Path, modules: set[str]) -> set[str]:
 
     def visit(node: ast.AST) -> None:
         for child in ast.iter_child_nodes(node):
-            if isinstance(child, ast.If) and "TYPE_CHECKING" in ast.unparse(child.test):
-                continue
             if (
                 isinstance(child, ast.ImportFrom)
                 and child.level == 0
@@ -88,7 +82,7 @@ def _layer(module: str) -> int:
             inside = module == prefix or module.startswith(prefix + ".")
             if inside and (best is None or len(prefix) > best[1]):  # the longest prefix
                 best = (i, len(prefix))
-    assert best is not None, f"{module} is in no layer of tests/test_layers.py"
+    assert best is not None, f"{module} is in no layer of docs/architecture.md (Modules and layers)"
     return best[0]
 
 

@@ -37,14 +37,26 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from collage.errors import UserError
 
-if TYPE_CHECKING:
-    from collage.data.episode import Dataset, Episode
+
+class Episode(Protocol):
+    """What a fingerprint reads of an episode (`collage.data.episode.Episode`, which builds
+    on this module: named by what is read so this module does not import it back); the
+    streams it hashes beyond these (actions, ee_pos, rewards, dones and each camera's) are
+    read by name (`getattr`)."""
+
+    key: str
+    instruction: str
+    low_dim: dict[str, Any]
+    cameras: dict[str, Any]
+
+    def __len__(self) -> int: ...
+
 
 log = logging.getLogger(__name__)
 
@@ -332,7 +344,7 @@ def episode_digest(
 
 
 def fingerprint(
-    dataset: Dataset,
+    dataset: Sequence[Episode],
     *,
     streams: Iterable[str] | None = None,
     cameras: Sequence[str] | None = None,

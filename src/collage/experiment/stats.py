@@ -59,14 +59,29 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from statistics import NormalDist
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from collage.experiment.methods import METHODS
+from collage.experiment.precision import SetPrecision
+from collage.experiment.records import EvalRecord, OfflineRecord, TaskWeights
 
-if TYPE_CHECKING:  # records are read, never made, here: results.py builds on this module
-    from collage.experiment.results import EvalRecord, RunResults
+
+class RunRecords(Protocol):
+    """What the statistics read of a run: `collage.experiment.results.RunResults`, which
+    computes them when it is saved, so this module names it by what it reads instead of
+    importing it (records are read, never made, here)."""
+
+    tasks: list[str]
+    methods: list[str]
+    seeds: list[int]
+    evaluations: list[EvalRecord]
+    curve: list[EvalRecord]
+    offline: list[OfflineRecord]
+    weights: list[TaskWeights]
+    precision: list[SetPrecision]
+
 
 VERSION = 3  # 3: rankings (which method to deploy) and ρ against offline scores
 # The scores of an OfflineRecord (collage.policy.offline): log-likelihoods in raw action
@@ -825,7 +840,7 @@ def _cell(
 
 
 def _cells(
-    results: RunResults,
+    results: RunRecords,
     records: Sequence[EvalRecord],
     methods: Sequence[str],
     boot: _Bootstrap,
@@ -850,7 +865,7 @@ def _cells(
 
 
 def _method_cells(
-    results: RunResults,
+    results: RunRecords,
     m: str,
     mine: Mapping[str, Sequence[EvalRecord]],
     boot: _Bootstrap,
@@ -871,12 +886,12 @@ def _method_cells(
     return out
 
 
-def _seed_order(results: RunResults) -> Any:
+def _seed_order(results: RunRecords) -> Any:
     order = {s: i for i, s in enumerate(results.seeds)}
     return lambda s: (order.get(s, len(order)), s)
 
 
-def _final_step(results: RunResults) -> int:
+def _final_step(results: RunRecords) -> int:
     steps = {r.step for r in results.evaluations}
     return steps.pop() if len(steps) == 1 else 0
 
@@ -891,7 +906,7 @@ def single_modality_method(modality: str, methods: Sequence[str]) -> str | None:
 
 
 def _spearman(
-    results: RunResults, cells: Sequence[CellStats], offline: Sequence[OfflineCell] = ()
+    results: RunRecords, cells: Sequence[CellStats], offline: Sequence[OfflineCell] = ()
 ) -> list[WeightRank]:
     """Per task, the weights against the single-modality methods' success, or, where none
     of them has rollouts on the task, their held-out `RANK_OFFLINE` score."""
@@ -924,7 +939,7 @@ def _spearman(
     return out
 
 
-def _precision_ranks(results: RunResults) -> list[PrecisionRank]:
+def _precision_ranks(results: RunRecords) -> list[PrecisionRank]:
     """Per task, COLLAGE's weights (mean over seeds) against the precision of the set of
     each weighted modality (the set named by the modality)."""
     out: list[PrecisionRank] = []
@@ -951,7 +966,7 @@ def _precision_ranks(results: RunResults) -> list[PrecisionRank]:
 
 
 def _curve(
-    results: RunResults, boot: _Bootstrap
+    results: RunRecords, boot: _Bootstrap
 ) -> tuple[tuple[int, ...], list[CellStats], list[PairedDifference]]:
     """Every step's cells and differences to CURVE_REFERENCES: the final policies'
     records beside the snapshots' (`RunResults.curve`)."""
@@ -981,7 +996,7 @@ def _curve(
 
 
 def compute_statistics(
-    results: RunResults,
+    results: RunRecords,
     *,
     confidence: float = CONFIDENCE,
     resamples: int = RESAMPLES,
@@ -1072,14 +1087,14 @@ OFFLINE_REFERENCES = (Reference("bc", ahead=False),)
 RANK_OFFLINE = "log_likelihood"
 
 
-def _offline_methods_tasks(results: RunResults) -> tuple[list[str], list[str]]:
+def _offline_methods_tasks(results: RunRecords) -> tuple[list[str], list[str]]:
     return (
         [m for m in results.methods if any(r.method == m for r in results.offline)],
         [t for t in results.tasks if any(r.task == t for r in results.offline)],
     )
 
 
-def offline_samples(results: RunResults, metric: str) -> dict[tuple[str, str, int], Sample]:
+def offline_samples(results: RunRecords, metric: str) -> dict[tuple[str, str, int], Sample]:
     """Per (task, method, seed), `metric` of each held-out fold (the units), folds in order."""
     by: dict[tuple[str, str, int], list[Any]] = defaultdict(list)
     for r in sorted(results.offline, key=lambda r: r.fold):
@@ -1091,7 +1106,7 @@ def offline_samples(results: RunResults, metric: str) -> dict[tuple[str, str, in
 
 
 def _rankings(
-    results: RunResults,
+    results: RunRecords,
     cells: Sequence[CellStats],
     offline: Sequence[OfflineCell],
     boot: _Bootstrap,
@@ -1176,7 +1191,7 @@ def _rankings(
 
 
 def _offline(
-    results: RunResults, boot: _Bootstrap
+    results: RunRecords, boot: _Bootstrap
 ) -> tuple[list[OfflineCell], list[OfflineDifference]]:
     """Offline evaluation's cells and paired differences to BC, per metric: the units are
     the held-out folds (the same demonstration for every method), within training seeds."""
