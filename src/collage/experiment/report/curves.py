@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import html
-from collections.abc import Sequence
-
-from collage.experiment.report.figures import CURVES_PNG, Figure
 from collage.experiment.report.format import (
-    _html_table,
     _label,
-    _md_table,
     fmt_cell,
     fmt_seeds_interval,
 )
 from collage.experiment.report.success import difference_rows
+from collage.experiment.report.tables import Table, table
 from collage.experiment.results import (
     RunResults,
 )
@@ -53,26 +48,19 @@ def curve_caption(results: RunResults, stats: Statistics) -> str:
     )
 
 
-def curve_rows(
-    results: RunResults, stats: Statistics, task: str, *, markdown: bool
-) -> list[list[str]]:
+def curve_rows(results: RunResults, stats: Statistics, task: str) -> list[list[str]]:
     """Two rows per method (Wilson, seeds+episodes), one column per step, on `task`."""
-    e = (lambda x: x) if markdown else html.escape
     rows = []
     for m in results.methods:
         cells = [stats.curve_cell(m, task, step) for step in stats.curve_steps]
         if not any(cells):
             continue
-        rows.append([e(_label(m)), *(e(fmt_cell(c)) for c in cells)])
+        rows.append([_label(m), *(fmt_cell(c) for c in cells)])
         rows.append(
             [
-                e(f"{_label(m)} · seeds+episodes"),
+                f"{_label(m)} · seeds+episodes",
                 *(
-                    e(
-                        "–"
-                        if c is None
-                        else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False)
-                    )
+                    "–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False)
                     for c in cells
                 ),
             ]
@@ -80,57 +68,28 @@ def curve_rows(
     return rows
 
 
-def _curve_blocks(
-    results: RunResults, stats: Statistics, *, markdown: bool
-) -> list[tuple[str, list[list[str]], list[list[str]], list[str]]]:
-    """(column, success rows, − BC rows, reasons) per task and the average."""
-    blocks = []
+def curve_tables(results: RunResults, stats: Statistics) -> list[tuple[Table, Table]]:
+    """Per task and the average: its success table (titled by the task) and its − BC
+    table (an empty Table where nothing pairs)."""
+    out = []
+    steps = [f"step {s:,}" for s in stats.curve_steps]
     for task in (*results.tasks, AVERAGE):
-        rows = curve_rows(results, stats, task, markdown=markdown)
+        rows = curve_rows(results, stats, task)
         if not rows:
             continue
         mine = [d for d in stats.curve_differences if d.task == task]
         diff, reasons = difference_rows(
-            results,
-            stats,
-            markdown=markdown,
-            reference="bc",
-            differences=mine,
-            columns=stats.curve_steps,
+            results, stats, reference="bc", differences=mine, columns=stats.curve_steps
         )
-        blocks.append((task, rows, diff, reasons))
-    return blocks
-
-
-def md_curves(results: RunResults, stats: Statistics, figures: Sequence[Figure] = ()) -> list[str]:
-    blocks = _curve_blocks(results, stats, markdown=True)
-    if not blocks:
-        return []
-    steps = [f"step {s:,}" for s in stats.curve_steps]
-    out = ["", "## Learning curves", "", curve_caption(results, stats)]
-    if any(f.name == CURVES_PNG for f in figures):
-        out += ["", f"![success against training steps]({CURVES_PNG})"]
-    for task, rows, diff, reasons in blocks:
-        out += ["", f"### {task}", "", _md_table(["Method", *steps], rows)]
-        if diff:
-            out += ["", f"Each method − BC (percentage points), {task}:", ""]
-            out += [_md_table(["Method", *steps], diff)]
-            out += [*(["", *(f"- –: {r}" for r in reasons)] if reasons else [])]
+        out.append(
+            (
+                table(["Method", *steps], rows, title=task),
+                table(
+                    ["Method", *steps],
+                    diff,
+                    caption=f"Each method − BC (percentage points), {task}:",
+                    notes=[f"–: {r}" for r in reasons],
+                ),
+            )
+        )
     return out
-
-
-def html_curves(results: RunResults, stats: Statistics) -> list[str]:
-    e = html.escape
-    blocks = _curve_blocks(results, stats, markdown=False)
-    if not blocks:
-        return []
-    steps = [f"step {s:,}" for s in stats.curve_steps]
-    parts = ["<h2>Learning curves</h2>", f"<p>{e(curve_caption(results, stats))}</p>"]
-    for task, rows, diff, reasons in blocks:
-        parts += [f"<h3>{e(task)}</h3>", _html_table(["Method", *steps], rows)]
-        if diff:
-            parts.append(f"<p>Each method − BC (percentage points), {e(task)}:</p>")
-            parts.append(_html_table(["Method", *steps], diff))
-            if reasons:
-                parts.append("<ul>" + "".join(f"<li>–: {e(r)}</li>" for r in reasons) + "</ul>")
-    return parts

@@ -3,18 +3,15 @@ methods the run does not separate from the best."""
 
 from __future__ import annotations
 
-import html
-
 import numpy as np
 
 from collage.experiment.report.format import (
     _fmt_score,
-    _html_table,
     _label,
-    _md_table,
     _names,
     _score_name,
 )
+from collage.experiment.report.tables import Table, table
 from collage.experiment.results import (
     PolicyRef,
     RunResults,
@@ -119,28 +116,5 @@ def ranking_rows(stats: Statistics) -> list[list[str]]:
     return rows
 
 
-def md_decision(results: RunResults, stats: Statistics) -> list[str]:
-    if not stats.rankings:
-        return []
-    return [
-        "",
-        "## Which method to deploy",
-        "",
-        decision_caption(stats),
-        "",
-        *(f"- {line}" for line in decision_lines(results, stats)),
-        "",
-        _md_table(_RANK_HEADER, ranking_rows(stats)),
-    ]
-
-
-def html_decision(results: RunResults, stats: Statistics) -> list[str]:
-    e = html.escape
-    if not stats.rankings:
-        return []
-    return [
-        "<h2>Which method to deploy</h2>",
-        f"<p>{e(decision_caption(stats))}</p>",
-        "<ul>" + "".join(f"<li>{e(x)}</li>" for x in decision_lines(results, stats)) + "</ul>",
-        _html_table(_RANK_HEADER, [[e(c) for c in r] for r in ranking_rows(stats)]),
-    ]
+def ranking_table(stats: Statistics) -> Table:
+    return table(_RANK_HEADER, ranking_rows(stats))

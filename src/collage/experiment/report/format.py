@@ -3,7 +3,6 @@ every section and both renderers)."""
 
 from __future__ import annotations
 
-import html
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -69,25 +68,6 @@ def fmt_cell(cell: CellStats | None) -> str:
     return f"{mean} [{cell.lo:.1f}, {cell.hi:.1f}]"
 
 
-def _fmt_cell(cell: CellStats | None, bold: bool, *, markdown: bool, extra: str = "") -> str:
-    text = fmt_cell(cell) + (extra if cell is not None else "")
-    if not bold:
-        return text if markdown else html.escape(text)
-    return f"**{text}**" if markdown else f"<b>{html.escape(text)}</b>"
-
-
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(out)
-
-
-def _html_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    head = "".join(f"<th>{h}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
 def fmt_difference(d: PairedDifference | None) -> str:
     """ "+12.5 [3.0, 22.5]" percentage points; "–" where it is undefined."""
     if d is None or d.mean is None or d.lo is None or d.hi is None:
@@ -99,12 +79,6 @@ def fmt_seeds_interval(lo: float | None, hi: float | None, signed: bool = True) 
     if lo is None or hi is None:
         return "–"
     return f"[{lo:+.1f}, {hi:+.1f}]" if signed else f"[{lo:.1f}, {hi:.1f}]"
-
-
-def _bold(text: str, bold: bool, markdown: bool) -> str:
-    if not bold:
-        return text
-    return f"**{text}**" if markdown else f"<b>{text}</b>"
 
 
 def _share(x: float | None) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collage.experiment.report.format import _label
+from collage.experiment.report.tables import Table, table
 from collage.experiment.results import (
     RunResults,
 )
@@ -60,3 +61,19 @@ def policy_rows(results: RunResults) -> list[list[str]]:
 
 
 _POLICY_HEADER = ["Task", "Method", "Seed", "Checkpoint (in the run folder)", "Files"]
+
+
+def policy_table(results: RunResults) -> Table:
+    return table(_POLICY_HEADER, policy_rows(results), title="Policies", caption=POLICIES_CAPTION)
+
+
+def stage_table(results: RunResults) -> Table:
+    return table(_STAGE_HEADER, stage_rows(results), title="Time per stage")
+
+
+def versions_table(results: RunResults) -> Table:
+    return table(
+        ["package", "version"],
+        [[k, v] for k, v in results.versions.items()],
+        title="Package versions",
+    )

@@ -3,9 +3,8 @@ metric, and whether they rank methods as rollouts do."""
 
 from __future__ import annotations
 
-import html
-
-from collage.experiment.report.format import _fmt_num, _html_table, _label, _md_table, _seeds_text
+from collage.experiment.report.format import _fmt_num, _label, _seeds_text
+from collage.experiment.report.tables import Table, table
 from collage.experiment.results import (
     RunResults,
 )
@@ -94,46 +93,12 @@ def validity_lines(stats: Statistics) -> list[str]:
     return out
 
 
-def md_offline(results: RunResults, stats: Statistics) -> list[str]:
-    blocks = offline_blocks(results, stats)
-    if not blocks:
-        return []
-    out = [
-        "",
-        "## Offline evaluation (held-out target demonstrations)",
-        "",
-        offline_caption(results, stats),
+def offline_tables(results: RunResults, stats: Statistics) -> list[tuple[Table, Table]]:
+    """Per metric: its table of scores (titled by the metric) and its − BC differences."""
+    return [
+        (
+            table(["Method", *columns], rows, title=f"{title[0].upper()}{title[1:]}"),
+            table(["Difference", *columns], drows),
+        )
+        for title, columns, rows, drows in offline_blocks(results, stats)
     ]
-    if lines := validity_lines(stats):
-        out += [
-            "",
-            "Against rollouts (Spearman, bootstrap over pairs):",
-            "",
-            *(f"- {line}" for line in lines),
-        ]
-    for title, columns, rows, drows in blocks:
-        out += ["", f"### {title[0].upper()}{title[1:]}", "", _md_table(["Method", *columns], rows)]
-        if drows:
-            out += ["", _md_table(["Difference", *columns], drows)]
-    return out
-
-
-def html_offline(results: RunResults, stats: Statistics) -> list[str]:
-    e = html.escape
-    blocks = offline_blocks(results, stats)
-    if not blocks:
-        return []
-    parts = [
-        "<h2>Offline evaluation (held-out target demonstrations)</h2>",
-        f"<p>{e(offline_caption(results, stats))}</p>",
-    ]
-    if lines := validity_lines(stats):
-        parts.append("<ul>" + "".join(f"<li>{e(line)}</li>" for line in lines) + "</ul>")
-    for title, columns, rows, drows in blocks:
-        parts += [
-            f"<h3>{e(title[0].upper() + title[1:])}</h3>",
-            _html_table(["Method", *columns], rows),
-        ]
-        if drows:
-            parts.append(_html_table(["Difference", *columns], drows))
-    return parts

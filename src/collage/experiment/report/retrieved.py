@@ -3,18 +3,16 @@ each set's precision against the relevant prior tasks."""
 
 from __future__ import annotations
 
-import html
 from collections import Counter
 
 from collage.experiment.precision import OWN_TASK
 from collage.experiment.report.format import (
     _fmt_weight,
-    _html_table,
-    _md_table,
     _share,
     _top_sources,
     fmt_precision_rho,
 )
+from collage.experiment.report.tables import Table, table
 from collage.experiment.report.weights import weights_by_task
 from collage.experiment.results import (
     Composition,
@@ -39,8 +37,7 @@ PRECISION_CAPTION = (
 )
 
 
-def precision_rows(results: RunResults, *, markdown: bool) -> list[list[str]]:
-    e = (lambda x: x) if markdown else html.escape
+def precision_rows(results: RunResults) -> list[list[str]]:
     tasks, mods, mat = weights_by_task(results)
     rows = []
     for p in results.precision:
@@ -52,9 +49,9 @@ def precision_rows(results: RunResults, *, markdown: bool) -> list[list[str]]:
         relevant = ", ".join(p.relevant) + (" (own task)" if p.source == OWN_TASK else "")
         rows.append(
             [
-                e(p.task),
-                e(p.retrieval),
-                e(relevant),
+                p.task,
+                p.retrieval,
+                relevant,
                 str(p.frames),
                 _share(p.precision),
                 _share(p.recall),
@@ -77,50 +74,20 @@ _PRECISION_HEADER = [
 ]
 
 
-def md_precision(results: RunResults, stats: Statistics) -> list[str]:
-    rows = precision_rows(results, markdown=True)
-    if not rows:
-        return []
-    out = ["", "## Retrieval precision (task labels)", "", PRECISION_CAPTION, ""]
-    out += [_md_table(_PRECISION_HEADER, rows)]
-    if stats.precision_ranks:
-        out += [
-            "",
-            "Spearman ρ between COLLAGE's weights and the precision of each "
-            "modality's set (ties: average ranks; undefined, not 0, when fewer than 3 "
-            "modalities pair up or either side is constant):",
-            "",
-        ]
-        out += [
-            _md_table(
-                ["Target", "ρ (weights, precision)"],
-                [[r.task, fmt_precision_rho(r)] for r in stats.precision_ranks],
-            )
-        ]
-    return out
+def precision_table(results: RunResults) -> Table:
+    return table(
+        _PRECISION_HEADER,
+        precision_rows(results),
+        title="Retrieval precision (task labels)",
+        caption=PRECISION_CAPTION,
+    )
 
 
-def html_precision(results: RunResults, stats: Statistics) -> list[str]:
-    e = html.escape
-    rows = precision_rows(results, markdown=False)
-    if not rows:
-        return []
-    parts = [
-        "<h2>Retrieval precision (task labels)</h2>",
-        f"<p>{e(PRECISION_CAPTION)}</p>",
-        _html_table(_PRECISION_HEADER, rows),
-    ]
-    if stats.precision_ranks:
-        parts.append(
-            "<p>Spearman ρ between COLLAGE's weights and the precision of each modality's set.</p>"
-        )
-        parts.append(
-            _html_table(
-                ["Target", "ρ (weights, precision)"],
-                [[e(r.task), e(fmt_precision_rho(r))] for r in stats.precision_ranks],
-            )
-        )
-    return parts
+def precision_rho_table(stats: Statistics) -> Table:
+    return table(
+        ["Target", "ρ (weights, precision)"],
+        [[r.task, fmt_precision_rho(r)] for r in stats.precision_ranks],
+    )
 
 
 def group_small(counts: dict[str, int], fraction: float = OTHERS_FRACTION) -> dict[str, int]:
@@ -146,31 +113,23 @@ def fallback_notes(results: RunResults) -> list[str]:
     return [f"{c.task} / {c.retrieval}: {n}" for c in results.compositions for n in c.notes]
 
 
-def html_compositions(results: RunResults) -> list[str]:
-    """Retrieved data by source task, with the fallbacks retrieval took."""
-    e = html.escape
-    parts: list[str] = []
-    parts.append("<h2>Retrieved data by source task</h2>")
-    comp_rows = [
+def composition_table(results: RunResults) -> Table:
+    """Retrieved data by source task, with the fallbacks retrieval took as notes."""
+    return table(
+        ["Target", "Retrieved set", "matches", "frames", "largest sources"],
         [
-            e(c.task),
-            e(c.retrieval),
-            str(sum(c.counts.values())),
-            str(c.frames),
-            e(_top_sources(c.counts)),
-        ]
-        for c in results.compositions
-    ]
-    if comp_rows:
-        header = ["Target", "Retrieved set", "matches", "frames", "largest sources"]
-        parts.append(_html_table(header, comp_rows))
-        if fallback_notes(results):
-            parts.append(
-                "<ul class='notes'>"
-                + "".join(f"<li>{e(n)}</li>" for n in fallback_notes(results))
-                + "</ul>"
-            )
-    return parts
+            [
+                c.task,
+                c.retrieval,
+                str(sum(c.counts.values())),
+                str(c.frames),
+                _top_sources(c.counts),
+            ]
+            for c in results.compositions
+        ],
+        title="Retrieved data by source task",
+        notes=fallback_notes(results),
+    )
 
 
 def _robot(c: Composition, dataset: str) -> str:
@@ -227,35 +186,18 @@ def embodiment_warnings(results: RunResults) -> list[str]:
     return out
 
 
-def md_datasets(results: RunResults) -> list[str]:
-    rows = dataset_rows(results)
-    if not rows:
-        return []
-    return [
-        "",
-        "## Retrieved data by dataset and embodiment",
-        "",
-        'Every source dataset of each set (none folded into "others"); embodiment: '
-        "LeRobot's robot_type, robomimic's robots, an RLDS dataset's builder name.",
-        "",
-        _md_table(_DATASET_HEADER, rows),
-        *(
-            ["", *(f"- Warning: {w}" for w in embodiment_warnings(results))]
-            if embodiment_warnings(results)
-            else []
-        ),
-    ]
+DATASETS_CAPTION = (
+    'Every source dataset of each set (none folded into "others"); embodiment: '
+    "LeRobot's robot_type, robomimic's robots, an RLDS dataset's builder name."
+)
 
 
-def html_datasets(results: RunResults) -> list[str]:
-    e = html.escape
-    rows = dataset_rows(results)
-    if not rows:
-        return []
-    parts = [
-        "<h2>Retrieved data by dataset and embodiment</h2>",
-        _html_table(_DATASET_HEADER, [[e(c) for c in r] for r in rows]),
-    ]
-    if warnings := embodiment_warnings(results):
-        parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings) + "</ul>")
-    return parts
+def dataset_table(results: RunResults) -> Table:
+    """By source dataset and embodiment; another embodiment's share as a warning note."""
+    return table(
+        _DATASET_HEADER,
+        dataset_rows(results),
+        title="Retrieved data by dataset and embodiment",
+        caption=DATASETS_CAPTION,
+        notes=[f"Warning: {w}" for w in embodiment_warnings(results)],
+    )

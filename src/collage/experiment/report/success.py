@@ -3,23 +3,20 @@ the paired differences per reference (COLLAGE − each method, each method − B
 
 from __future__ import annotations
 
-import html
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from collage.experiment.report.format import (
-    _bold,
-    _fmt_cell,
-    _html_table,
     _label,
-    _md_table,
     _odd_n,
+    fmt_cell,
     fmt_difference,
     fmt_seeds_interval,
     n_text,
     sample_size,
     statistics_of,
 )
+from collage.experiment.report.tables import Cell, Table, table
 from collage.experiment.results import (
     RunResults,
 )
@@ -68,28 +65,32 @@ def success_table(results: RunResults, stats: Statistics | None = None) -> Succe
     return SuccessTable(columns, tuple(methods), labels, tuple(cells), tuple(best))
 
 
-def _success_rows(
-    results: RunResults, stats: Statistics, table: SuccessTable, *, markdown: bool
-) -> list[list[str]]:
-    rows = []
-    for i, label in enumerate(table.labels):
-        cells = []
-        for c in range(len(table.columns)):
-            cell = table.cells[i][c]
+def success_section(results: RunResults, stats: Statistics) -> Table:
+    """Table 1 with its caption and notes: per method a row of cells (best in bold, a
+    cell whose n differs from the caption's says its own) and its seeds+episodes row."""
+    t = success_table(results, stats)
+    rows: list[list[str | Cell]] = []
+    for i, label in enumerate(t.labels):
+        row: list[str | Cell] = [label]
+        for c, cell in enumerate(t.cells[i]):
             extra = _odd_n(results, stats, cell) if cell is not None else ""
-            cells.append(_fmt_cell(cell, i in table.best[c], markdown=markdown, extra=extra))
-        rows.append([label if markdown else html.escape(label), *cells])
-        rows.append(seeds_row(label, table.cells[i], markdown=markdown))
-    return rows
+            row.append(Cell(fmt_cell(cell) + extra, bold=i in t.best[c]))
+        rows += [row, seeds_row(label, t.cells[i])]
+    return table(
+        ["Method", *t.columns],
+        rows,
+        title="Success rate (%)",
+        caption=success_caption(results, stats) if t.rows else "",
+        notes=_stats_notes(results, stats),
+    )
 
 
-def seeds_row(label: str, cells: Sequence[CellStats | None], *, markdown: bool) -> list[str]:
+def seeds_row(label: str, cells: Sequence[CellStats | None]) -> list[str | Cell]:
     """A method's seeds+episodes intervals, the row under its Table 1 row."""
-    e = (lambda x: x) if markdown else html.escape
     return [
-        e(f"{label} · seeds+episodes"),
+        f"{label} · seeds+episodes",
         *(
-            e("–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False))
+            "–" if c is None else fmt_seeds_interval(c.seeds_lo, c.seeds_hi, signed=False)
             for c in cells
         ),
     ]
@@ -139,15 +140,13 @@ def difference_rows(
     results: RunResults,
     stats: Statistics,
     *,
-    markdown: bool,
     reference: str = "collage",
     differences: Sequence[PairedDifference] | None = None,
     columns: Sequence[str] = (),
-) -> tuple[list[list[str]], list[str]]:
+) -> tuple[list[list[str | Cell]], list[str]]:
     """Two rows per other method (episodes, seeds+episodes) of `reference`'s table, and
     the reasons of the cells left undefined. `differences`/`columns`: another set of
     rows (a curve's steps as columns) instead of the final policies' per task."""
-    e = (lambda x: x) if markdown else html.escape
     seeds, per = sample_size(results, stats)
     mine = [
         d
@@ -156,9 +155,11 @@ def difference_rows(
     ]
     others = [m for m in results.methods if any(d.other == m for d in mine)]
     columns = tuple(columns) or (*results.tasks, AVERAGE)
-    rows, reasons = [], []
+    rows: list[list[str | Cell]] = []
+    reasons: list[str] = []
     for b in others:
-        row, hier = [e(f"{_label(b)} · episodes")], [e(f"{_label(b)} · seeds+episodes")]
+        row: list[str | Cell] = [f"{_label(b)} · episodes"]
+        hier: list[str | Cell] = [f"{_label(b)} · seeds+episodes"]
         for c in columns:
             d = next(
                 (
@@ -180,43 +181,32 @@ def difference_rows(
                 and d.units != len(seeds) * per
             ):
                 text += f" (n = {d.units})"
-            row.append(_bold(e(text), d is not None and d.excludes_zero, markdown))
+            row.append(Cell(text, bold=d is not None and d.excludes_zero))
             htext = "–" if d is None else fmt_seeds_interval(d.seeds_lo, d.seeds_hi)
             if d is not None and d.mean is not None and d.seeds != len(seeds):
                 htext += f" ({d.seeds} seed{'' if d.seeds == 1 else 's'})"
-            hier.append(_bold(e(htext), d is not None and d.seeds_excludes_zero, markdown))
+            hier.append(Cell(htext, bold=d is not None and d.seeds_excludes_zero))
         rows += [row, hier]
     return rows, reasons
 
 
-def md_differences(results: RunResults, stats: Statistics) -> list[str]:
-    """One section per reference (COLLAGE − each method, each method − BC)."""
-    out: list[str] = []
+def difference_tables(results: RunResults, stats: Statistics) -> list[Table]:
+    """One table per reference (COLLAGE − each method, each method − BC), its undefined
+    cells' reasons as notes."""
+    out = []
     for ref in stats.references:
-        rows, reasons = difference_rows(results, stats, markdown=True, reference=ref)
-        if not rows:
-            continue
-        out += ["", f"## {difference_title(stats, ref)} (percentage points)", ""]
-        out += [difference_caption(results, stats, ref), ""]
-        out += [_md_table(["Method", *results.tasks, AVERAGE], rows)]
-        out += [*(["", *(f"- –: {r}" for r in reasons)] if reasons else [])]
+        rows, reasons = difference_rows(results, stats, reference=ref)
+        if rows:
+            out.append(
+                table(
+                    ["Method", *results.tasks, AVERAGE],
+                    rows,
+                    title=f"{difference_title(stats, ref)} (percentage points)",
+                    caption=difference_caption(results, stats, ref),
+                    notes=[f"–: {r}" for r in reasons],
+                )
+            )
     return out
-
-
-def html_differences(results: RunResults, stats: Statistics) -> list[str]:
-    e = html.escape
-    parts: list[str] = []
-    for ref in stats.references:
-        rows, reasons = difference_rows(results, stats, markdown=False, reference=ref)
-        if not rows:
-            continue
-        parts.append(f"<h2>{e(difference_title(stats, ref))} (percentage points)</h2>")
-        parts.append(f"<p>{e(difference_caption(results, stats, ref))}</p>")
-        header = ["Method", *(e(c) for c in (*results.tasks, AVERAGE))]
-        parts.append(_html_table(header, rows))
-        if reasons:
-            parts.append("<ul>" + "".join(f"<li>–: {e(r)}</li>" for r in reasons) + "</ul>")
-    return parts
 
 
 def _stats_notes(results: RunResults, stats: Statistics) -> list[str]:

@@ -3,12 +3,12 @@ COLLAGE+T's, and why they are what they are (scores against T, one-hot/uniform w
 
 from __future__ import annotations
 
-import html
 from dataclasses import dataclass
 
 import numpy as np
 
-from collage.experiment.report.format import _fmt_num, _fmt_weight, _html_table, _label, fmt_rho
+from collage.experiment.report.format import _fmt_num, _fmt_weight, _label, fmt_rho
+from collage.experiment.report.tables import Cell, Table, table
 from collage.experiment.results import (
     RunResults,
     TaskWeights,
@@ -63,43 +63,29 @@ def _rank(stats: Statistics, task: str) -> WeightRank | None:
     return next((w for w in stats.spearman if w.task == task), None)
 
 
-def html_weights(results: RunResults, stats: Statistics) -> list[str]:
-    """The weights sections: COLLAGE's per task with ρ, the scores behind them and their
-    warnings, and COLLAGE+T's."""
-    e = html.escape
-    parts: list[str] = []
+def weights_table(results: RunResults, stats: Statistics) -> Table:
+    """COLLAGE's weights per task (mean over seeds) with ρ against single-modality success."""
     tasks, mods, mat = weights_by_task(results)
-    parts.append("<h2>Modality weights (COLLAGE)</h2>")
-    if tasks:
-        parts.append(f"<p>{e(weights_caption(results, stats))}</p>")
-        rows = [
-            [e(t), *(_fmt_weight(x) for x in mat[i]), e(fmt_rho(_rank(stats, t), mods))]
+    return table(
+        ["Task", *(Cell("w", sub=m) for m in mods), "ρ (weights, success)"],
+        [
+            [t, *(_fmt_weight(x) for x in mat[i]), fmt_rho(_rank(stats, t), mods)]
             for i, t in enumerate(tasks)
-        ]
-        header = ["Task", *(f"w<sub>{e(m)}</sub>" for m in mods), "ρ (weights, success)"]
-        parts.append(_html_table(header, rows))
-    else:
-        parts.append("<p>No COLLAGE weights in this run.</p>")
-    if results.weights:
-        header, rows = weights_explained_rows(results)
-        parts += [
-            "<h3>Why the weights are what they are</h3>",
-            f"<p>{e(WEIGHTS_EXPLAINED_CAPTION)}</p>",
-            _html_table([e(h) for h in header], [[e(c) for c in r] for r in rows]),
-        ]
-        if warnings := weight_warnings(results):
-            parts.append("<ul>" + "".join(f"<li>Warning: {e(w)}</li>" for w in warnings) + "</ul>")
+        ],
+        title="Modality weights (COLLAGE)",
+        caption=weights_caption(results, stats),
+    )
+
+
+def fallback_table(results: RunResults) -> Table:
+    """COLLAGE+T's weights, D_target among the candidates."""
     tasks, mods, mat = weights_by_task(results, FALLBACK)
-    if tasks:
-        parts.append(f"<h2>Weights with the candidate D_target ({e(_label(FALLBACK))})</h2>")
-        parts.append(f"<p>{e(FALLBACK_CAPTION)}</p>")
-        parts.append(
-            _html_table(
-                ["Task", *(f"w<sub>{e(m)}</sub>" for m in mods)],
-                [[e(t), *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)],
-            )
-        )
-    return parts
+    return table(
+        ["Task", *(Cell("w", sub=m) for m in mods)],
+        [[t, *(_fmt_weight(x) for x in mat[i])] for i, t in enumerate(tasks)],
+        title=f"Weights with the candidate D_target ({_label(FALLBACK)})",
+        caption=FALLBACK_CAPTION,
+    )
 
 
 ONE_HOT = 0.99  # the largest weight above this: the softmax picked one set
@@ -215,3 +201,15 @@ def weight_warnings(results: RunResults) -> list[str]:
         for w in results.weights
         if (r := read_weights(w)).warning
     ]
+
+
+def weights_explained_table(results: RunResults) -> Table:
+    """Each weight beside its score, the spread against T, and the warnings."""
+    header, rows = weights_explained_rows(results)
+    return table(
+        header,
+        rows,
+        title="Why the weights are what they are",
+        caption=WEIGHTS_EXPLAINED_CAPTION,
+        notes=[f"Warning: {w}" for w in weight_warnings(results)],
+    )
