@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 
@@ -15,7 +15,7 @@ class Prefetcher:
     batches ahead; iterating yields ("batch", shard, batch) for each batch and
     ("end", shard, None) after each shard's last, and re-raises what the thread raised."""
 
-    def __init__(self, make: Any, shards: list[int], depth: int) -> None:
+    def __init__(self, make: Callable[[int], Iterable[Any]], shards: list[int], depth: int) -> None:
         self._q: queue.Queue[tuple[str, int, Any]] = queue.Queue(maxsize=max(1, depth))
         self._stop = threading.Event()
         self._thread = threading.Thread(
@@ -32,7 +32,7 @@ class Prefetcher:
                 continue
         return False
 
-    def _run(self, make: Any, shards: list[int]) -> None:
+    def _run(self, make: Callable[[int], Iterable[Any]], shards: list[int]) -> None:
         try:
             for s in shards:
                 for units in make(s):
