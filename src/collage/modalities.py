@@ -27,6 +27,12 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from collage.data.episode import Episode
 
+# The retrieval kinds a modality may name. Their behaviour is collage.retrieval.kinds'
+# (which checks when it loads that it gives exactly these); the names are part of this
+# vocabulary so that registering a modality checks its kind without importing a layer
+# above (retrieval builds on features, which build on this module).
+RETRIEVAL_KIND_NAMES = ("sdtw", "language", "state", "random")
+
 
 @dataclass(frozen=True)
 class Need:
@@ -251,13 +257,7 @@ def register_modality(modality: Modality) -> Modality:
     """Add a modality: config sections, CLI choices, data checks, the graph and, with
     `method`, its single-modality method follow. Register it at import of a module every
     process of the run imports (the local and Ray executors' workers start fresh)."""
-    if modality.retrieval not in _retrieval_kinds():
+    if modality.retrieval not in RETRIEVAL_KIND_NAMES:
         raise ValueError(f"modality {modality.name}: unknown retrieval kind {modality.retrieval!r}")
     _add(_MODALITIES, modality, "modality")
     return modality
-
-
-def _retrieval_kinds() -> Mapping[str, Any]:
-    from collage.retrieval.kinds import RETRIEVAL_KINDS
-
-    return RETRIEVAL_KINDS

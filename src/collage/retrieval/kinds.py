@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import Field
 
 from collage.errors import UserError
+from collage.modalities import RETRIEVAL_KIND_NAMES
 from collage.settings import settings
 
 if TYPE_CHECKING:
@@ -232,6 +233,11 @@ _KINDS = (
     ),
 )
 RETRIEVAL_KINDS: Mapping[str, RetrievalKind] = MappingProxyType({k.name: k for k in _KINDS})
+if tuple(RETRIEVAL_KINDS) != RETRIEVAL_KIND_NAMES:  # the vocabulary names what is here
+    raise RuntimeError(
+        f"collage.modalities.RETRIEVAL_KIND_NAMES {RETRIEVAL_KIND_NAMES} is not the kinds "
+        f"of collage.retrieval.kinds {tuple(RETRIEVAL_KINDS)}"
+    )
 
 
 def retrieve(
