@@ -115,7 +115,7 @@ def test_a_preview_per_segment_and_the_unmatched_ones_reason(
 
 def test_the_report_draws_a_figure_per_segment(inputs: dict[str, Path], tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
-    from collage.experiment.report import preview_figures
+    from collage.experiment.report.figures import preview_figures
 
     path = _run(inputs, tmp_path)
     figs = preview_figures(path.parent, path.name)
