@@ -681,3 +681,31 @@ def test_a_preview_that_is_not_one_is_one_line(
     (tmp_path / "previews" / "t.npz").write_text("not a zip")
     err = _report_error(tmp_path, {**_MINIMAL, "previews": {"t": "previews/t.npz"}}, capsys)
     assert "t.npz: not a readable preview file" in err
+
+
+def test_single_modalities_in_hindsight_per_step(tmp_path: Path) -> None:
+    """The weighted method against each target's best single modality, at every step."""
+    results = _with_curve(tmp_path)
+    results.save(tmp_path)
+    md = write_report(tmp_path)[0].read_text()
+    steps = [s for s in (200, 400, 600) if f"## Single modalities in hindsight (step {s})" in md]
+    assert steps == [200, 400, 600]
+    part = md[md.index("(step 600)") : md.index("## Modality weights")]
+    rows = {
+        tuple(c.strip() for c in r.split("|")[1:3]): [c.strip() for c in r.split("|")[3:-1]]
+        for r in part.splitlines()
+        if r.startswith("| ") and not r.startswith("| Task")
+    }
+    stats = RunResults.load(tmp_path).statistics
+    assert stats is not None
+    d = next(
+        d
+        for d in stats.hindsight_differences
+        if d.step == 600 and d.task == "door-unlock-v3" and d.other == "oracle"
+    )
+    assert d.reference == "collage" and d.mean == pytest.approx(-10.0)
+    assert (
+        rows[("door-unlock-v3", "Visual")][1]
+        == f"{d.mean:+.1f} [{d.seeds_lo:+.1f}, {d.seeds_hi:+.1f}]"
+    )
+    assert ("Avg.", "per-target oracle") in rows and ("Avg.", "Visual (best on average)") in rows

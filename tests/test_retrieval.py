@@ -300,7 +300,7 @@ def test_retrieved_set_windows_and_provenance(tmp_path) -> None:  # type: ignore
 
 def test_a_lean_set_stores_what_the_policy_reads_and_restores_the_rest(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from collage.data import open_dataset
-    from collage.policy.windows import resize_frames
+    from collage.data.frames import resize_frames
     from collage.retrieval.materialize import Frames, PriorFrames, is_lean, write_retrieved_set
 
     prior = Dataset([_episode("a", 10), _episode("b", 6)], path="prior.hdf5")

@@ -58,3 +58,16 @@ def to_uint8(frames: np.ndarray, where: str, camera: str) -> np.ndarray:
             camera,
         )
     return np.rint(frames * 255.0).astype(np.uint8)
+
+
+def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
+    """The policy's resize (training, rollouts and lean retrieved sets read the same pixels):
+    uint8 [N, H, W, 3] → [N, size, size, 3] (area interpolation); no-op when size is 0."""
+    if size == 0 or frames.shape[1:3] == (size, size):
+        return np.ascontiguousarray(frames)
+    import cv2
+
+    out = np.empty((frames.shape[0], size, size, 3), np.uint8)
+    for i, f in enumerate(frames):
+        out[i] = cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA)
+    return out

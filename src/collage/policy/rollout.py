@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from collage.data.frames import resize_frames
 from collage.errors import UserError
 from collage.policy.checkpoint import load_checkpoint
 from collage.policy.gmm import gmm_mode_mean, gmm_sample
 from collage.policy.model import TransformerGMMPolicy
 from collage.policy.text import TextEncoder, resolve_text_encoder
 from collage.policy.train import PolicySpec
-from collage.policy.windows import resize_frames
 from collage.policy_api import Observation
 
 

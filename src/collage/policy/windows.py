@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from collage.data.episode import Dataset, Episode
+from collage.data.frames import resize_frames
 from collage.errors import UserError
 
 if TYPE_CHECKING:
@@ -64,18 +65,6 @@ def anchor_range(ep: Episode) -> tuple[int, int]:
     after = int(ep.attrs.get("pad_after", 0) or 0)
     lo, hi = min(max(before, 0), t), max(t - max(after, 0), 0)
     return (lo, hi) if lo < hi else (0, t)
-
-
-def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
-    """uint8 [N, H, W, 3] → [N, size, size, 3] (area interpolation); no-op when size is 0."""
-    if size == 0 or frames.shape[1:3] == (size, size):
-        return np.ascontiguousarray(frames)
-    import cv2
-
-    out = np.empty((frames.shape[0], size, size, 3), np.uint8)
-    for i, f in enumerate(frames):
-        out[i] = cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA)
-    return out
 
 
 @dataclass

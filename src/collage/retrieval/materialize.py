@@ -96,7 +96,7 @@ def _slice_camera(cam: Camera, idx: np.ndarray) -> Camera:
 
 
 def _lean_camera(ep: Episode, name: str, idx: np.ndarray, size: int) -> Camera:
-    from collage.policy.windows import resize_frames  # the policy's own resize: same pixels
+    from collage.data.frames import resize_frames  # the policy's own resize: same pixels
 
     cam = ep.cameras.get(name)
     if cam is None or cam.rgb is None:

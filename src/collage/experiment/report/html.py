@@ -12,6 +12,7 @@ from collage.experiment.report.curves import curve_caption, curve_tables
 from collage.experiment.report.decision import decision_caption, decision_lines, ranking_table
 from collage.experiment.report.figures import Figure
 from collage.experiment.report.format import statistics_of
+from collage.experiment.report.hindsight import hindsight_tables
 from collage.experiment.report.metadata import policy_table, stage_table, versions_table
 from collage.experiment.report.offline import offline_caption, offline_tables, validity_lines
 from collage.experiment.report.retrieved import (
@@ -90,6 +91,10 @@ def curves(results: RunResults, stats: Statistics) -> list[str]:
     return parts
 
 
+def hindsight(results: RunResults, stats: Statistics) -> list[str]:
+    return [part for t in hindsight_tables(results, stats) for part in block(t)]
+
+
 def offline(results: RunResults, stats: Statistics) -> list[str]:
     tables = offline_tables(results, stats)
     if not tables:
@@ -160,6 +165,7 @@ def render_html(results: RunResults, figures: Sequence[Figure]) -> str:
     for t in difference_tables(results, stats):
         parts += block(t)
     parts += curves(results, stats)
+    parts += hindsight(results, stats)
     parts += offline(results, stats)
     parts += weights(results, stats)
     parts += retrieved(results, stats)

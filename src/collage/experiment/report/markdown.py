@@ -9,6 +9,7 @@ from collage.experiment.report.curves import curve_caption, curve_tables
 from collage.experiment.report.decision import decision_caption, decision_lines, ranking_table
 from collage.experiment.report.figures import CURVES_PNG, Figure
 from collage.experiment.report.format import statistics_of
+from collage.experiment.report.hindsight import hindsight_tables
 from collage.experiment.report.metadata import policy_table, stage_table, versions_table
 from collage.experiment.report.offline import offline_caption, offline_tables, validity_lines
 from collage.experiment.report.retrieved import (
@@ -80,6 +81,10 @@ def curves(results: RunResults, stats: Statistics, figures: Sequence[Figure]) ->
     return out
 
 
+def hindsight(results: RunResults, stats: Statistics) -> list[str]:
+    return [line for t in hindsight_tables(results, stats) for line in block(t)]
+
+
 def offline(results: RunResults, stats: Statistics) -> list[str]:
     tables = offline_tables(results, stats)
     if not tables:
@@ -130,6 +135,7 @@ def render_markdown(results: RunResults, figures: Sequence[Figure]) -> str:
     for t in difference_tables(results, stats):
         out += block(t)
     out += curves(results, stats, figures)
+    out += hindsight(results, stats)
     out += offline(results, stats)
     out += weights(results, stats)
     out += retrieved(results, stats)
