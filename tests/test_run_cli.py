@@ -3,6 +3,7 @@ the data, resources in the plan, a run folder that belongs to one configuration.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -124,13 +125,16 @@ def test_collage_runs_on_the_modalities_the_data_has(
     assert set(weights["collage-fallback"].weights) == {"visual", "language", "target"}
     for w in weights.values():
         assert sum(w.weights.values()) == pytest.approx(1.0)
-    # the two share the modalities' reference policies (one stage each)
+    # the two share the modalities' reference policies (one stage each), in the user's
+    # cache (conftest points COLLAGE_CACHE at the test's own folder), not the run folder
+    cache = Path(os.environ["COLLAGE_CACHE"])
+    assert not (rgb_only / "run" / "cache").exists()
     refs = [
         json.loads(p.read_text())["params"]["modality"]
-        for p in (rgb_only / "run" / "cache" / "reference").glob("*/_stage.json")
+        for p in (cache / "reference").glob("*/_stage.json")
     ]
     assert sorted(refs) == ["language", "target", "visual"]
-    trained = sorted((rgb_only / "run" / "cache" / "train").glob("*/policy/policy.json"))
+    trained = sorted((cache / "train").glob("*/policy/policy.json"))
     assert len(trained) == 3
     groups = [json.loads((p.parent / "config.json").read_text())["groups"] for p in trained]
     assert ["visual", "language", "target"] in groups
@@ -147,6 +151,16 @@ def test_collage_runs_on_the_modalities_the_data_has(
     ]
     assert main(other) == 2
     assert "different configuration" in _one_line_error(capsys)
+    # ... but a dry run of it shows what it would run, and writes nothing
+    before = sorted(p.relative_to(rgb_only) for p in rgb_only.rglob("*"))
+    assert main([*other, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "holds a run of a different configuration" in out
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] == ["retrieve"]]
+    assert rows and all(r[2] == "todo" for r in rows)  # k changed: every retrieval reruns
+    segs = [line.split() for line in out.splitlines() if line.split()[:1] == ["segment"]]
+    assert segs and all(r[2] == "cached" for r in segs)  # upstream of k: reused
+    assert sorted(p.relative_to(rgb_only) for p in rgb_only.rglob("*")) == before
 
 
 def test_set_and_resources_reach_the_plan(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -13,13 +14,13 @@ from collage.experiment.executors import EXECUTORS
 from collage.settings import SET_HELP
 
 
-def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
-    """A run folder belongs to one configuration: reusing it resumes, another is refused."""
-    import json
-
+def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool, *, dry_run: bool = False) -> str:
+    """A run folder belongs to one configuration: reusing it resumes, another is refused.
+    A dry run writes nothing, so it is shown the plan instead: the returned note says the
+    folder holds another configuration ("" when it does not)."""
     old = run_dir / "config.json"
     if not old.is_file() or overwrite:
-        return
+        return ""
     try:
         recorded = json.loads(old.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -30,11 +31,17 @@ def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
             f"{run_dir}: config.json is damaged ({why}); pass --overwrite to replace it (the "
             "cached stages are kept), or choose another --run-dir"
         )
-    if not _same_config(recorded, json.loads(json.dumps(cfg.to_dict()))):
-        raise UserError(
-            f"{run_dir}: holds a run of a different configuration (see its config.toml); "
-            "choose another --run-dir, or pass --overwrite to replace its results"
+    if _same_config(recorded, json.loads(json.dumps(cfg.to_dict()))):
+        return ""
+    if dry_run:
+        return (
+            f"{run_dir} holds a run of a different configuration (see its config.toml): "
+            "this plan is what --overwrite or another --run-dir would run"
         )
+    raise UserError(
+        f"{run_dir}: holds a run of a different configuration (see its config.toml); "
+        "choose another --run-dir, or pass --overwrite to replace its results"
+    )
 
 
 def _same_config(recorded: Any, current: Any) -> bool:
@@ -105,7 +112,7 @@ def run_experiment(
         assert config_path is not None
         cfg = load_config(config_path, overrides=overrides)
     out = Path(run_dir) if run_dir else Path("runs") / cfg.run.name
-    _check_run_dir(out, cfg, overwrite)
+    differs = _check_run_dir(out, cfg, overwrite, dry_run=dry_run)
     t0 = time.perf_counter()
     view = RunView(sys.stderr, quiet=quiet)
     runner = Runner(cfg, out, progress=view)
@@ -115,6 +122,8 @@ def run_experiment(
         plan = plan.until(until)
     if dry_run:
         print_dry_run(runner, plan)
+        if differs:
+            click.echo(differs)
         return out
     _write_config(out, cfg)
     with view.active():
@@ -299,6 +308,9 @@ def demo_command(
 
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
+    if not any(o.split("=", 1)[0].strip() == "run.cache" for o in overrides):
+        # the demo keeps its stages in its own folder: trying it fills no user cache
+        overrides = (f"run.cache={json.dumps(str(Path(run_dir) / 'cache'))}", *overrides)
     run_experiment(
         None,
         run_dir,

@@ -96,8 +96,10 @@ class RunConfig:
     # Reference and final policies, rollouts, S-DTW retrieval, and the default of
     # [features.<modality>].device (encoders and their fits)
     device: Device = "cpu"
-    # Content-addressed stage outputs; "" means <run dir>/cache. Share it between runs
-    # (and, for Ray, between machines) to reuse data, embeddings and policies.
+    # Content-addressed stage outputs; "": $COLLAGE_CACHE, else the user's cache folder
+    # ($XDG_CACHE_HOME or ~/.cache, /collage/stages), shared by every run of this user
+    # (a run folder made with its own cache/ keeps it). Share it between runs (and, for
+    # Ray, between machines) to reuse data, embeddings and policies.
     cache: str = ""
     executor: Annotated[str, _known(EXECUTORS, "executor")] = "local"
     ray_address: str = ""  # "": the running cluster; "local": start one for this run

@@ -19,7 +19,8 @@ from pathlib import Path
 from collage.atomic import atomic_file
 from collage.experiment.checks import DataChecks
 from collage.experiment.collect import Collector
-from collage.experiment.config import ExperimentConfig, resolve_path
+from collage.experiment.cache_place import cache_root
+from collage.experiment.config import ExperimentConfig
 from collage.experiment.context import RunContext
 from collage.experiment.executors import Event, make_backend, run_graph
 from collage.experiment.graph import Resources
@@ -49,11 +50,8 @@ class Runner:
     ) -> None:
         self.cfg = config
         self.run_dir = Path(run_dir)
-        # [run].cache, like every path in a config, is relative to the config file
-        cache = (
-            resolve_path(config, config.run.cache) if config.run.cache else self.run_dir / "cache"
-        )
-        self.store = StageStore(cache.resolve())
+        # [run].cache (relative to the config file), else the user's cache (cache_place)
+        self.store = StageStore(cache_root(config, self.run_dir))
         self.ctx = RunContext(config)
         self.methods = self.ctx.methods
         self.sets = self.ctx.sets
