@@ -142,8 +142,9 @@ def test_cli_user_files_are_opened_and_checked_before_work(
     (tmp_path / "text.hdf5").write_text("hello")
     err = _cli_errors(tmp_path, _files_config(tmp_path, "text.hdf5"), capsys)
     assert "[data].targets" in err and "not a readable HDF5 file" in err
-    # the policy reads obs "state" by default; these files only have joint_pos
-    err = _cli_errors(tmp_path, _files_config(tmp_path, "target.hdf5"), capsys)
+    # an obs key the files lack (written out: unset, obs_keys fits the data)
+    state = '[policy.model]\nobs_keys = ["state"]\n'
+    err = _cli_errors(tmp_path, _files_config(tmp_path, "target.hdf5", state), capsys)
     assert "[policy.model].obs_keys" in err and "'state'" in err and "joint_pos" in err
     ok = '[policy.model]\nobs_keys = ["joint_pos"]\ncameras = ["wrist"]\n'
     err = _cli_errors(tmp_path, _files_config(tmp_path, "target.hdf5", ok), capsys)

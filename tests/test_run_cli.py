@@ -88,11 +88,21 @@ def test_fused_modalities_are_checked_against_the_data(
     cfg = _config(rgb_only, '["bc", "na-fusion", "collage"]')
     # (offline folds, which env = "none" turns on, would repeat the references per fold)
     run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "eval.offline=false"]
-    assert main([*run, "--dry-run"]) == 2
+    # an explicit fuse the data cannot serve is one line naming the fix
+    assert main([*run, "--set", "run.fuse=['visual', 'shape']", "--dry-run"]) == 2
     err = _one_line_error(capsys)
     assert "na-fusion, collage use(s) the shape modality" in err
     assert "depth, segmentation masks and intrinsics" in err and "set [run].fuse" in err
     assert not (rgb_only / "run").exists()
+    # unset, fuse takes the modalities every dataset serves, and says what it left out
+    assert main([*run, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "[run].fuse (unset): visual, motion, language; left out shape (needs a camera with "
+        f"depth, segmentation masks and intrinsics; {rgb_only / 'prior.hdf5'} has none)"
+    ) in out
+    refs = [line.split()[-1] for line in out.splitlines() if line.startswith("reference")]
+    assert sorted(refs) == ["language", "motion", "visual"]
     fused = '--set=run.fuse=["visual", "language"]'
     assert main([*run, fused, "--dry-run"]) == 0
     out = capsys.readouterr().out
@@ -161,6 +171,32 @@ def test_collage_runs_on_the_modalities_the_data_has(
     segs = [line.split() for line in out.splitlines() if line.split()[:1] == ["segment"]]
     assert segs and all(r[2] == "cached" for r in segs)  # upstream of k: reused
     assert sorted(p.relative_to(rgb_only) for p in rgb_only.rglob("*")) == before
+
+
+def test_unset_methods_and_obs_keys_fit_the_data(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A first run names only its data: the methods the data serves, the low-dim keys
+    prior and target share (the data has no `state`, the old default), each printed."""
+    cfg = rgb_only / "exp.toml"
+    text = TINY.format(methods="[]", run_extra="").replace("methods = []\n", "")
+    cfg.write_text(text.replace('obs_keys = ["joint_pos"]\n', ""))
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "eval.offline=false"]
+    assert main([*run, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "[run].methods (unset): bc, visual, na-fusion, collage\n" in out
+    keys = next(line for line in out.splitlines() if "[policy.model].obs_keys (unset)" in line)
+    assert "ee_pos, joint_pos" in keys and "has no 'state'" in keys
+    trained = [line.split()[1] for line in out.splitlines() if line.startswith("train")]
+    # named as chosen, the same keys are the same stages (the choice is the value)
+    chosen = keys.split("(unset): ")[1].split(" (")[0].split(", ")
+    assert main([*run, "--dry-run", "--set", f"policy.model.obs_keys={chosen}"]) == 0
+    again = capsys.readouterr().out
+    assert [line.split()[1] for line in again.splitlines() if line.startswith("train")] == trained
+    assert "[policy.model].obs_keys (unset)" not in again
+    # the same config with the old default written out is refused with one line
+    assert main([*run, "--dry-run", "--set", "policy.model.obs_keys=['state']"]) == 2
+    assert "no low-dim observation 'state'" in _one_line_error(capsys)
 
 
 def test_set_and_resources_reach_the_plan(

@@ -265,6 +265,17 @@ def _retrieval_kinds() -> Mapping[str, Any]:
     return RETRIEVAL_KINDS
 
 
+def unmet_need(
+    name: str, ep: Episode, cameras: Sequence[str], options: Mapping[str, Any]
+) -> Need | None:
+    """The first need of modality `name` that episode `ep` does not meet (None: it serves
+    the modality), given the cameras the modality reads and its encoder's options."""
+    for need in MODALITIES[name].needs:
+        if not NEEDS[need].check(ep, cameras, options):
+            return NEEDS[need]
+    return None
+
+
 def get_modality(name: str) -> Modality:
     try:
         return MODALITIES[name]

@@ -121,15 +121,18 @@ def run_experiment(
     if until:
         plan = plan.until(until)
     if dry_run:
+        _echo_notes(runner.notes)
         print_dry_run(runner, plan)
         if differs:
             click.echo(differs)
         return out
     _write_config(out, cfg)
+    _echo_notes(runner.notes, err=True)  # before the work, where its lines go
     with view.active():
         results = runner.run(plan)
     click.echo("")
     click.echo(summary_text(results, cfg.run.name, len(cfg.run.seeds)))
+    _echo_notes(runner.notes, lead="\n")
     if footer:
         click.echo(footer)
     _echo_policies(out, runner, results)
@@ -138,6 +141,13 @@ def run_experiment(
         click.echo(f"\nReport: {html}\n        {md}")
     click.echo(f"Total time: {time.perf_counter() - t0:.0f} s (run folder {out})")
     return out
+
+
+def _echo_notes(notes: list[str], *, err: bool = False, lead: str = "") -> None:
+    """What the run chose for the user (defaults fitted to the data, episodes left out)."""
+    if notes:
+        text = "\n".join(f"  {n}" for n in notes)
+        click.echo(f"{lead}Chosen for this data (set the keys to choose):\n{text}", err=err)
 
 
 def summary_text(results: Any, name: str, seeds: int) -> str:

@@ -18,6 +18,7 @@ from collage.data.options import format_ranges
 from collage.data.summary import ee_pos_note, missing_text
 from collage.errors import UserError
 from collage.experiment.context import LiberoTarget, RunContext, RunPart, Source
+from collage.experiment.fitted import fit_to_data
 from collage.experiment.methods import FUSE
 from collage.experiment.stages.common import first_episodes
 from collage.modalities import MODALITIES, NEEDS
@@ -101,14 +102,15 @@ class DataChecks(RunPart):
         made) and check that they have what the methods and the policy read."""
         from collage.data import open_dataset
 
-        files = self.cfg.data.files
-        assert files is not None
         where = self.cfg.path
         for src in (*self.ctx.prior, *self.ctx.targets):
             try:
                 self._opened[src.where] = open_dataset(src.path, **src.reader)
             except UserError as err:
                 raise UserError(f"{where}: {src.where}: {err}") from None
+        fit_to_data(self.ctx)  # unset fuse, methods, obs_keys: what every dataset serves
+        files = self.cfg.data.files
+        assert files is not None
         priors = self.ctx.prior
         for t in self.ctx.targets:
             target = t.path
@@ -239,16 +241,25 @@ class DataChecks(RunPart):
         sdtw = [s.name for s in self.sets if MODALITIES[s.modality].retrieval == "sdtw"]
         if not sdtw or cfg.retrieval.pattern != "strap":
             return
-        longest = [(int(self._opened[q.where].lengths().max()), q) for q in self.ctx.prior]
-        n, q = max(longest, key=lambda nq: nq[0])
-        if n < shortest_query:
-            raise UserError(
-                f"{where}: {q.where}: {q.path}: its longest episode has {n} frame(s), fewer "
-                f"than every target segment ({shortest_query} or more: [segment].min_length = "
-                f"{cfg.segment.min_length}), so S-DTW retrieval ({', '.join(sdtw)}) can match "
-                "nothing; use a prior of longer episodes, a smaller min_length, or "
-                '[retrieval].pattern = "symmetric"'
-            )
+        lengths = [(self._opened[q.where].lengths(), q) for q in self.ctx.prior]
+        n, q = max(((int(ls.max()), q) for ls, q in lengths), key=lambda nq: nq[0])
+        if n >= shortest_query:
+            short = sum(int((ls < shortest_query).sum()) for ls, _ in lengths)
+            if short:
+                self.ctx.notes.append(
+                    f"[data].prior: {short} of {sum(len(ls) for ls, _ in lengths)} episodes "
+                    f"are shorter than every target segment ({shortest_query} frames or more: "
+                    f"[segment].min_length = {cfg.segment.min_length}, capped by the shortest "
+                    f"target demo); S-DTW retrieval ({', '.join(sdtw)}) leaves them out"
+                )
+            return
+        raise UserError(
+            f"{where}: {q.where}: {q.path}: its longest episode has {n} frame(s), fewer "
+            f"than every target segment ({shortest_query} or more: [segment].min_length = "
+            f"{cfg.segment.min_length}), so S-DTW retrieval ({', '.join(sdtw)}) can match "
+            "nothing; use a prior of longer episodes, a smaller min_length, or "
+            '[retrieval].pattern = "symmetric"'
+        )
 
     def _check_cameras(self) -> None:
         """The cameras each image modality averages, prior against targets: a camera the
@@ -318,12 +329,8 @@ class DataChecks(RunPart):
         """Each modality a method uses against what the data carries; one line that names
         the fix when it does not."""
         for name in self.modalities():
-            modality = MODALITIES[name]
-            cameras = self.cfg.features[name].cameras or tuple(sorted(ep.cameras))
-            options = self._encoding(name)["options"]  # the encoder's, resolved
-            for need in modality.needs:
-                if NEEDS[need].check(ep, cameras, options):
-                    continue
+            need = self.ctx.unmet(name, ep)
+            if need is not None:
                 users = [m for m in self.methods if name in m.modalities(self.cfg.run.fuse)]
                 names = ", ".join(m.name for m in users)
                 fix = f"drop {names} from [run].methods"
@@ -334,7 +341,7 @@ class DataChecks(RunPart):
                     )
                 raise UserError(
                     f"{self.cfg.path}: [run].methods: {names} use(s) the {name} modality, "
-                    f"which needs {NEEDS[need].text}; {path} has none (cameras: "
+                    f"which needs {need.text}; {path} has none (cameras: "
                     f"{_camera_streams(ep)}); {fix}"
                 )
 

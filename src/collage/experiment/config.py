@@ -405,6 +405,9 @@ class ExperimentConfig:
     resources: Mapping[str, StageResources]
     overrides: tuple[str, ...] = ()
     sharding: ShardingConfig = ShardingConfig()
+    # The keys of FITTED that neither the file nor --set names: the runner fits them to
+    # the data it opens (collage.experiment.fitted). Not part of the config's identity.
+    unset: frozenset[str] = frozenset()
 
     @property
     def target_tasks(self) -> tuple[str, ...]:
@@ -425,7 +428,7 @@ class ExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able values (for comparing runs and for the report)."""
         out = plain(self)
-        for k in ("text", "path", "overrides"):
+        for k in ("text", "path", "overrides", "unset"):
             out.pop(k)
         if self.data.files is not None:
             for key in ("prior", "targets"):
@@ -458,6 +461,24 @@ RESOURCE_KINDS = (
     "preview",
 )
 _FIXED_THREADS = ("generate", "evaluate")
+
+# Defaults that depend on the data: left unset, a run on user files fits them to what its
+# datasets carry (collage.experiment.fitted); set, they are checked as written.
+FITTED = ("run.fuse", "run.methods", "policy.model.obs_keys")
+
+
+def _unset(raw: Mapping[str, Any]) -> frozenset[str]:
+    """The keys of FITTED that a parsed config (overrides applied) does not name."""
+    out = set()
+    for dotted in FITTED:
+        table: Any = raw
+        *parents, key = dotted.split(".")
+        for name in parents:
+            table = table.get(name, {}) if isinstance(table, dict) else {}
+        if not isinstance(table, dict) or key not in table:
+            out.add(dotted)
+    return frozenset(out)
+
 
 _SECTIONS = (
     "run",
@@ -535,6 +556,7 @@ def parse_config(
         resources=_parse_resources(raw.get("resources", {}), path),
         overrides=tuple(overrides),
         sharding=sharding,
+        unset=_unset(raw),
     )
 
 

@@ -9,11 +9,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from collage.data.episode import Dataset
+from collage.data.episode import Dataset, Episode
 from collage.data.options import reader_options_for
 from collage.experiment.config import DataEntry, ExperimentConfig, resolve_path
 from collage.experiment.methods import METHODS, Method, RetrievedSet, retrieved_sets_for
-from collage.modalities import MODALITIES
+from collage.modalities import MODALITIES, Need, unmet_need
 from collage.settings import plain
 
 
@@ -60,10 +60,21 @@ class RunContext:
     targets: list[Source] = field(init=False)  # [data].targets', one per target task
     opened: dict[str, Dataset] = field(default_factory=dict)  # user files, by Source.where
     libero: dict[str, LiberoTarget] = field(default_factory=dict)  # target task -> its task
+    # What the run chose for the user (defaults fitted to the data, episodes left out):
+    # lines the dry run and the run's summary print
+    notes: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.methods = [METHODS[m] for m in self.cfg.run.methods]
-        self.sets = retrieved_sets_for(self.methods, self.cfg.run.fuse)
+        self.methods = []
+        self.sets = []
+        self.refit(self.cfg)
+
+    def refit(self, cfg: ExperimentConfig) -> None:
+        """Take `cfg` (the config with defaults fitted to the data): its methods and sets
+        follow, in the lists every part already holds."""
+        self.cfg = cfg
+        self.methods[:] = [METHODS[m] for m in cfg.run.methods]
+        self.sets[:] = retrieved_sets_for(self.methods, cfg.run.fuse)
         files = self.cfg.data.files
         self.prior = self._sources("prior", files.prior) if files is not None else []
         self.targets = self._sources("targets", files.targets) if files is not None else []
@@ -121,6 +132,12 @@ class RunContext:
             "device": enc.device,
         }
 
+    def unmet(self, modality: str, ep: Episode) -> Need | None:
+        """The first need of `modality` that `ep` does not meet, reading the cameras
+        `[features.<modality>].cameras` names (else all) with its resolved options."""
+        cameras = self.cfg.features[modality].cameras or tuple(sorted(ep.cameras))
+        return unmet_need(modality, ep, cameras, self.encoding(modality)["options"])
+
     def reader_options(self) -> dict[str, Any]:
         """The `[data]` reader keys as `open_dataset` keywords (JSON values: the data
         stage's key hashes them)."""
@@ -133,7 +150,6 @@ class RunPart:
 
     def __init__(self, ctx: RunContext) -> None:
         self.ctx = ctx
-        self.cfg = ctx.cfg
         self.methods = ctx.methods
         self.sets = ctx.sets
         self.modalities = ctx.modalities
@@ -141,3 +157,8 @@ class RunPart:
         self._reader_options = ctx.reader_options
         self._opened = ctx.opened
         self._libero = ctx.libero
+
+    @property
+    def cfg(self) -> ExperimentConfig:
+        """The run's config, with the defaults the checks fitted to the data."""
+        return self.ctx.cfg

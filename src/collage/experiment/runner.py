@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from collage.atomic import atomic_file
+from collage.experiment.cache_place import cache_root
 from collage.experiment.checks import DataChecks
 from collage.experiment.collect import Collector
-from collage.experiment.cache_place import cache_root
 from collage.experiment.config import ExperimentConfig
 from collage.experiment.context import RunContext
 from collage.experiment.executors import Event, make_backend, run_graph
@@ -48,7 +48,6 @@ class Runner:
         *,
         progress: Callable[[Event], None] | None = None,
     ) -> None:
-        self.cfg = config
         self.run_dir = Path(run_dir)
         # [run].cache (relative to the config file), else the user's cache (cache_place)
         self.store = StageStore(cache_root(config, self.run_dir))
@@ -60,6 +59,16 @@ class Runner:
         self._planner = Planner(self.ctx)
         self._collector = Collector(self.ctx, self.run_dir)
         self.published: RunOutputs | None = None  # policies/ and outputs.json, after run()
+
+    @property
+    def cfg(self) -> ExperimentConfig:
+        """The config, with the defaults `validate()` fitted to the data."""
+        return self.ctx.cfg
+
+    @property
+    def notes(self) -> list[str]:
+        """What the run chose for the user (collage.experiment.fitted), one line each."""
+        return self.ctx.notes
 
     def modalities(self) -> list[str]:
         """Every modality some method's data comes from, in registry order."""
