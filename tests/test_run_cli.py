@@ -199,6 +199,43 @@ def test_unset_methods_and_obs_keys_fit_the_data(
     assert "no low-dim observation 'state'" in _one_line_error(capsys)
 
 
+def test_the_offline_evaluation_says_its_cost_and_its_folds_are_bounded(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = _config(rgb_only, '["bc", "collage"]', 'fuse = ["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+
+    def plan(*sets: str) -> tuple[list[list[str]], str]:
+        assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        cost = [line for line in lines if line.startswith("Offline evaluation")]
+        return [line.split() for line in lines[2:] if not line.startswith("Offline")], "".join(cost)
+
+    every, cost = plan()
+    without, none = plan("eval.offline=false")
+    assert not none  # nothing to say when it is off
+    # 2 folds (target_demos = 2), each: 2 fold data, segment, embed, retrieve, reference,
+    # weigh, 2 trainings, 2 scores (one per method) and the held-out demo's embeddings
+    extra = len(every) - len(without)
+    assert f"2 leave-one-out fold(s) per target add {extra} of the {len(every)} stages" in cost
+    assert "4 trainings, 2 reference policies, 4 scores" in cost
+    assert f"{len(every) / len(without):.1f}x the {len(without)} stages of the rest" in cost
+    one, cost = plan("eval.offline_folds=1")
+    assert "1 leave-one-out fold(s)" in cost
+    # a bound moves no key: fold 0's stages are those of the unbounded plan
+    assert {r[1] for r in one} < {r[1] for r in every}
+    assert [r for r in one if r[-1] == "0"] == [r for r in every if r[-1] == "0"]
+    assert len(every) - len(one) == extra // 2
+    for bad, message in [
+        ("eval.offline_folds=3", "3 is more than [data].target_demos = 2"),
+        ("eval.offline_folds=0", "must be >= 1, got 0"),
+    ]:
+        assert main([*run, "--set", bad]) == 2
+        assert message in _one_line_error(capsys)
+    assert main([*run, "--set", "eval.offline_folds=1", "--set", "eval.offline=false"]) == 2
+    assert "set only with the offline evaluation on" in _one_line_error(capsys)
+
+
 def test_set_and_resources_reach_the_plan(
     rgb_only: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

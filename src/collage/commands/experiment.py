@@ -66,6 +66,7 @@ def _write_config(run_dir: Path, cfg: Any) -> None:
 
 
 def print_dry_run(runner: Any, plan: Any = None) -> None:
+    plan = plan or runner.plan()
     rows = runner.dry_run(plan)
     todo = sum(not r.cached for r in rows)
     click.echo(
@@ -81,6 +82,8 @@ def print_dry_run(runner: Any, plan: Any = None) -> None:
             f"{r.kind:<9} {r.key[:12]:<12} {'cached' if r.cached else 'todo':<7} "
             f"{res.threads:>7} {res.memory_gb:>6g} {res.gpus:>4g}  {r.label}"
         )
+    if cost := plan.offline_cost():
+        click.echo(cost)
 
 
 def run_experiment(
@@ -128,11 +131,15 @@ def run_experiment(
         return out
     _write_config(out, cfg)
     _echo_notes(runner.notes, err=True)  # before the work, where its lines go
+    if cost := plan.offline_cost():
+        click.echo(cost, err=True)
     with view.active():
         results = runner.run(plan)
     click.echo("")
     click.echo(summary_text(results, cfg.run.name, len(cfg.run.seeds)))
     _echo_notes(runner.notes, lead="\n")
+    if cost:
+        click.echo(f"\n{cost}")
     if footer:
         click.echo(footer)
     _echo_policies(out, runner, results)

@@ -364,10 +364,20 @@ class EvalConfig:
     # weights and policies from the other demonstrations, scored on the held-out one.
     # None: on exactly when env = "none" (nothing else compares the methods then).
     offline: bool | None = None
+    # The leave-one-out folds it runs: the first k target demonstrations, each held out
+    # once (1 <= k <= [data].target_demos; None: every demonstration). Each fold repeats
+    # the per-target pipeline (references, weights, every method's training).
+    offline_folds: Annotated[int, Field(ge=1)] | None = None
 
     @property
     def offline_on(self) -> bool:
         return self.env == "none" if self.offline is None else self.offline
+
+    def folds(self, target_demos: int) -> int:
+        """How many leave-one-out folds the offline evaluation runs (0: it is off)."""
+        if not self.offline_on:
+            return 0
+        return target_demos if self.offline_folds is None else self.offline_folds
 
     def __post_init__(self) -> None:
         _distinct(self.at_steps, "at_steps: step")
@@ -534,6 +544,8 @@ def parse_config(
             f"{path}: [eval].at_steps: {max(evaluation.at_steps)} is beyond [policy.train]."
             f"steps = {policy.train.steps} (a curve's points are checkpoints of that training)"
         )
+    if evaluation.offline_folds is not None:
+        _check_folds(evaluation, data, path)
     if evaluation.at_steps and evaluation.env == "none":
         raise UserError(f"{path}: [eval].at_steps: needs rollouts; [eval].env is 'none'")
     if evaluation.env == "metaworld" and data.source != "metaworld":
@@ -558,6 +570,21 @@ def parse_config(
         sharding=sharding,
         unset=_unset(raw),
     )
+
+
+def _check_folds(evaluation: EvalConfig, data: DataConfig, path: str) -> None:
+    """[eval].offline_folds bounds folds that run: at most one per target demonstration."""
+    section = data.metaworld if data.metaworld is not None else data.files
+    assert section is not None
+    demos = section.target_demos
+    where = f"{path}: [eval].offline_folds"
+    if not evaluation.offline_on:
+        raise UserError(f"{where}: set only with the offline evaluation on ([eval].offline)")
+    if evaluation.offline_folds is not None and evaluation.offline_folds > demos:
+        raise UserError(
+            f"{where}: {evaluation.offline_folds} is more than [data].target_demos = {demos} "
+            "(each fold holds out one target demonstration)"
+        )
 
 
 def load_config(

@@ -40,6 +40,25 @@ class Plan:
     # offline evaluation: (task, method, seed, fold) → the held-out demonstration's score
     offline: dict[tuple[str, str, int, int], Node] = field(default_factory=dict)
     preview: dict[str, Node] = field(default_factory=dict)
+    folds: int = 0  # the offline evaluation's leave-one-out folds per target (0: off)
+    offline_only: frozenset[str] = frozenset()  # keys of the stages only the folds need
+
+    def offline_cost(self) -> str:
+        """What the offline evaluation adds to this plan, in stages and trainings ("" when
+        it is off): said before it runs, since its folds multiply the per-target work."""
+        extra = [n for n in self.graph if n.key in self.offline_only]
+        if not extra:
+            return ""
+        total, rest = len(self.graph), len(self.graph) - len(extra)
+        kinds = {k: sum(n.kind == k for n in extra) for k in ("reference", "train", "score")}
+        return (
+            f"Offline evaluation ([eval].offline; on by default with env = 'none'): "
+            f"{self.folds} leave-one-out fold(s) per target add {len(extra)} of the "
+            f"{total} stages ({kinds['train']} trainings, {kinds['reference']} reference "
+            f"policies, {kinds['score']} scores), {total / max(rest, 1):.1f}x the {rest} "
+            "stages of the rest. [eval].offline_folds = k runs k folds; "
+            "[eval].offline = false none."
+        )
 
     def until(self, kind: str) -> Plan:
         """The same plan with only the stages of `kind` and what they need in its graph
@@ -66,11 +85,15 @@ class Planner(RunPart):
         prior, targets = self._data_nodes(g)
         fitted = {m: self._fit(g, m, prior) for m in self.modalities()}
         prior_emb = {m: self._embed(g, m, prior, fitted[m], "prior") for m in self.modalities()}
+        plan.folds = cfg.eval.folds(cfg.target_demos)
+        offline: set[str] = set()
         for task, target in targets.items():
             self._task(g, plan, task, target, prior, fitted, prior_emb)
-            if cfg.eval.offline_on:
-                for fold in range(cfg.target_demos):
-                    self._fold(g, plan, task, target, fold, prior, fitted, prior_emb)
+            before = {n.key for n in g}
+            for fold in range(plan.folds):
+                self._fold(g, plan, task, target, fold, prior, fitted, prior_emb)
+            offline |= {n.key for n in g} - before
+        plan.offline_only = frozenset(offline)
         return plan
 
     def _resources(
