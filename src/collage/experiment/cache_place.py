@@ -1,6 +1,6 @@
 """Where `collage run` keeps its stage store when `[run].cache` is unset: one cache per
 user, outside every run folder, so a new run folder with one setting changed reuses every
-unchanged stage (docs/architecture.md, "Where the cache lives").
+unchanged stage (docs/configuration.md, "Where the cache lives").
 
 In order: `[run].cache` (relative to the config file); the run folder's own `cache/`
 when it has one (a run made before this default: resuming it keeps its stages);
