@@ -148,6 +148,15 @@ def test_collage_runs_on_the_modalities_the_data_has(
     assert len(trained) == 3
     groups = [json.loads((p.parent / "config.json").read_text())["groups"] for p in trained]
     assert ["visual", "language", "target"] in groups
+    # outputs.json names the stage folders outside the run folder by their absolute
+    # paths; the checkpoints are in the run folder, hard links to the cache's files
+    from collage.policy.catalog import RunOutputs
+
+    for p in RunOutputs.load(rgb_only / "run").policies:
+        assert Path(p.stage).is_relative_to(cache.resolve()) and Path(p.stage).is_dir()
+        model = rgb_only / "run" / p.checkpoint / "model.safetensors"
+        assert p.link == "hardlink" and model.stat().st_nlink == 2
+        assert all(Path(s.retrieved).is_file() for s in p.sets)
     # the run folder belongs to this configuration: another one is refused
     capsys.readouterr()
     other = [
