@@ -245,6 +245,30 @@ def test_the_offline_evaluation_says_its_cost_and_its_folds_are_bounded(
     assert "set only with the offline evaluation on" in _one_line_error(capsys)
 
 
+def test_prior_episodes_too_short_to_match_are_counted_only_none_left_is_refused(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    lengths = [5, 12, 7, 12]
+    write_robomimic(
+        rgb_only / "prior.hdf5",
+        [make_episode(i, t=n, rich=False, instruction="task 0") for i, n in enumerate(lengths)],
+        overwrite=True,
+    )
+    cfg = _config(rgb_only, '["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+    assert main([*run, "--set", "eval.offline=false"]) == 0
+    out = capsys.readouterr().out
+    assert "[data].prior: 2 of 4 episodes are shorter than every target segment (12" in out
+    assert "S-DTW retrieval (visual) leaves them out" in out
+    write_robomimic(
+        rgb_only / "prior.hdf5",
+        [make_episode(i, t=5, rich=False, instruction="task 0") for i in range(2)],
+        overwrite=True,
+    )
+    assert main([*run, "--set", "eval.offline=false"]) == 2
+    assert "its longest episode has 5 frame(s)" in _one_line_error(capsys)
+
+
 def test_set_and_resources_reach_the_plan(
     rgb_only: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -245,13 +245,14 @@ class DataChecks(RunPart):
         n, q = max(((int(ls.max()), q) for ls, q in lengths), key=lambda nq: nq[0])
         if n >= shortest_query:
             short = sum(int((ls < shortest_query).sum()) for ls, _ in lengths)
-            if short:
-                self.ctx.notes.append(
-                    f"[data].prior: {short} of {sum(len(ls) for ls, _ in lengths)} episodes "
-                    f"are shorter than every target segment ({shortest_query} frames or more: "
-                    f"[segment].min_length = {cfg.segment.min_length}, capped by the shortest "
-                    f"target demo); S-DTW retrieval ({', '.join(sdtw)}) leaves them out"
-                )
+            note = (
+                f"[data].prior: {short} of {sum(len(ls) for ls, _ in lengths)} episodes "
+                f"are shorter than every target segment ({shortest_query} frames or more: "
+                f"[segment].min_length = {cfg.segment.min_length}, capped by the shortest "
+                f"target demo); S-DTW retrieval ({', '.join(sdtw)}) leaves them out"
+            )
+            if short and note not in self.ctx.notes:
+                self.ctx.notes.append(note)
             return
         raise UserError(
             f"{where}: {q.where}: {q.path}: its longest episode has {n} frame(s), fewer "

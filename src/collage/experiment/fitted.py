@@ -59,6 +59,7 @@ def fit_to_data(ctx: RunContext) -> None:
     ctx.refit(
         dataclasses.replace(
             cfg,
+            unset=frozenset(),  # fitted: a second validate() changes and says nothing
             run=dataclasses.replace(run, fuse=fuse, methods=methods),
             policy=dataclasses.replace(
                 cfg.policy, model=dataclasses.replace(model, obs_keys=obs_keys)
