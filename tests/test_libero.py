@@ -9,6 +9,7 @@ installs it) or nothing can render here.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -455,7 +456,7 @@ settle_steps = 0
     assert record.episodes == 2 and record.success_rate == 0.0
     (doc,) = [
         json.loads(p.read_text())
-        for p in (tmp_path / "run" / "cache" / "evaluate").glob("*/eval.json")
+        for p in (Path(os.environ["COLLAGE_CACHE"]) / "evaluate").glob("*/eval.json")
     ]
     assert doc["task"] == SCENE.name and [e["steps"] for e in doc["episodes"]] == [4, 4]
     # a target no LIBERO task matches stops before any work

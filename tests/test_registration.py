@@ -11,6 +11,7 @@ reads stops before any stage runs.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -173,7 +174,7 @@ def test_registered_modality_and_baseline_run_through_the_stage_graph(
     )
     run = ["run", str(cfg), "--run-dir", str(tmp_path / "run"), "--no-report", "--quiet"]
     assert main(run) == 0, capsys.readouterr().err
-    cache = tmp_path / "run" / "cache"
+    cache = Path(os.environ["COLLAGE_CACHE"])  # the user cache (conftest: the test's own)
     records = [json.loads(p.read_text()) for p in cache.glob("*/*/_stage.json")]
     kinds = sorted(r["stage"] for r in records)
     assert kinds.count("embed") == 2 and "fit" not in kinds  # prior and target, proprio

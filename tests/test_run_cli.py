@@ -471,8 +471,11 @@ def test_the_cameras_a_modality_averages_are_compared_before_work(
 
 def _dry_rows(run: list[str], capsys: pytest.CaptureFixture[str], *sets: str) -> list[list[str]]:
     """The dry run's stage rows: kind, key, status, threads, mem, gpus, label..."""
+    from collage.experiment.graph import STAGES
+
     assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0
-    return [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    return [r for r in rows if r and r[0] in STAGES]  # (not the offline evaluation's cost)
 
 
 def test_a_cuda_device_that_is_not_here_stops_the_config_check(

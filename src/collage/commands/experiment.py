@@ -130,9 +130,11 @@ def run_experiment(
             click.echo(differs)
         return out
     _write_config(out, cfg)
-    _echo_notes(runner.notes, err=True)  # before the work, where its lines go
+    # said before the work (on stdout, with the results: stderr is the stage lines' and
+    # a failure's one line)
+    _echo_notes(runner.notes)
     if cost := plan.offline_cost():
-        click.echo(cost, err=True)
+        click.echo(cost)
     with view.active():
         results = runner.run(plan)
     click.echo("")
@@ -150,11 +152,11 @@ def run_experiment(
     return out
 
 
-def _echo_notes(notes: list[str], *, err: bool = False, lead: str = "") -> None:
+def _echo_notes(notes: list[str], *, lead: str = "") -> None:
     """What the run chose for the user (defaults fitted to the data, episodes left out)."""
     if notes:
         text = "\n".join(f"  {n}" for n in notes)
-        click.echo(f"{lead}Chosen for this data (set the keys to choose):\n{text}", err=err)
+        click.echo(f"{lead}Chosen for this data (set the keys to choose):\n{text}")
 
 
 def summary_text(results: Any, name: str, seeds: int) -> str:
