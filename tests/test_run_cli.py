@@ -3,6 +3,7 @@ the data, resources in the plan, a run folder that belongs to one configuration.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -87,11 +88,21 @@ def test_fused_modalities_are_checked_against_the_data(
     cfg = _config(rgb_only, '["bc", "na-fusion", "collage"]')
     # (offline folds, which env = "none" turns on, would repeat the references per fold)
     run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "eval.offline=false"]
-    assert main([*run, "--dry-run"]) == 2
+    # an explicit fuse the data cannot serve is one line naming the fix
+    assert main([*run, "--set", "run.fuse=['visual', 'shape']", "--dry-run"]) == 2
     err = _one_line_error(capsys)
     assert "na-fusion, collage use(s) the shape modality" in err
     assert "depth, segmentation masks and intrinsics" in err and "set [run].fuse" in err
     assert not (rgb_only / "run").exists()
+    # unset, fuse takes the modalities every dataset serves, and says what it left out
+    assert main([*run, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "[run].fuse (unset): visual, motion, language; left out shape (needs a camera with "
+        f"depth, segmentation masks and intrinsics; {rgb_only / 'prior.hdf5'} has none)"
+    ) in out
+    refs = [line.split()[-1] for line in out.splitlines() if line.startswith("reference")]
+    assert sorted(refs) == ["language", "motion", "visual"]
     fused = '--set=run.fuse=["visual", "language"]'
     assert main([*run, fused, "--dry-run"]) == 0
     out = capsys.readouterr().out
@@ -124,16 +135,28 @@ def test_collage_runs_on_the_modalities_the_data_has(
     assert set(weights["collage-fallback"].weights) == {"visual", "language", "target"}
     for w in weights.values():
         assert sum(w.weights.values()) == pytest.approx(1.0)
-    # the two share the modalities' reference policies (one stage each)
+    # the two share the modalities' reference policies (one stage each), in the user's
+    # cache (conftest points COLLAGE_CACHE at the test's own folder), not the run folder
+    cache = Path(os.environ["COLLAGE_CACHE"])
+    assert not (rgb_only / "run" / "cache").exists()
     refs = [
         json.loads(p.read_text())["params"]["modality"]
-        for p in (rgb_only / "run" / "cache" / "reference").glob("*/_stage.json")
+        for p in (cache / "reference").glob("*/_stage.json")
     ]
     assert sorted(refs) == ["language", "target", "visual"]
-    trained = sorted((rgb_only / "run" / "cache" / "train").glob("*/policy/policy.json"))
+    trained = sorted((cache / "train").glob("*/policy/policy.json"))
     assert len(trained) == 3
     groups = [json.loads((p.parent / "config.json").read_text())["groups"] for p in trained]
     assert ["visual", "language", "target"] in groups
+    # outputs.json names the stage folders outside the run folder by their absolute
+    # paths; the checkpoints are in the run folder, hard links to the cache's files
+    from collage.policy.catalog import RunOutputs
+
+    for p in RunOutputs.load(rgb_only / "run").policies:
+        assert Path(p.stage).is_relative_to(cache.resolve()) and Path(p.stage).is_dir()
+        model = rgb_only / "run" / p.checkpoint / "model.safetensors"
+        assert p.link == "hardlink" and model.stat().st_nlink == 2
+        assert all(Path(s.retrieved).is_file() for s in p.sets)
     # the run folder belongs to this configuration: another one is refused
     capsys.readouterr()
     other = [
@@ -147,6 +170,103 @@ def test_collage_runs_on_the_modalities_the_data_has(
     ]
     assert main(other) == 2
     assert "different configuration" in _one_line_error(capsys)
+    # ... but a dry run of it shows what it would run, and writes nothing
+    before = sorted(p.relative_to(rgb_only) for p in rgb_only.rglob("*"))
+    assert main([*other, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "holds a run of a different configuration" in out
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] == ["retrieve"]]
+    assert rows and all(r[2] == "todo" for r in rows)  # k changed: every retrieval reruns
+    segs = [line.split() for line in out.splitlines() if line.split()[:1] == ["segment"]]
+    assert segs and all(r[2] == "cached" for r in segs)  # upstream of k: reused
+    assert sorted(p.relative_to(rgb_only) for p in rgb_only.rglob("*")) == before
+
+
+def test_unset_methods_and_obs_keys_fit_the_data(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A first run names only its data: the methods the data serves, the low-dim keys
+    prior and target share (the data has no `state`, the old default), each printed."""
+    cfg = rgb_only / "exp.toml"
+    text = TINY.format(methods="[]", run_extra="").replace("methods = []\n", "")
+    cfg.write_text(text.replace('obs_keys = ["joint_pos"]\n', ""))
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--set", "eval.offline=false"]
+    assert main([*run, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "[run].methods (unset): bc, visual, na-fusion, collage\n" in out
+    keys = next(line for line in out.splitlines() if "[policy.model].obs_keys (unset)" in line)
+    assert "ee_pos, joint_pos" in keys and "has no 'state'" in keys
+    trained = [line.split()[1] for line in out.splitlines() if line.startswith("train")]
+    # named as chosen, the same keys are the same stages (the choice is the value)
+    chosen = keys.split("(unset): ")[1].split(" (")[0].split(", ")
+    assert main([*run, "--dry-run", "--set", f"policy.model.obs_keys={chosen}"]) == 0
+    again = capsys.readouterr().out
+    assert [line.split()[1] for line in again.splitlines() if line.startswith("train")] == trained
+    assert "[policy.model].obs_keys (unset)" not in again
+    # the same config with the old default written out is refused with one line
+    assert main([*run, "--dry-run", "--set", "policy.model.obs_keys=['state']"]) == 2
+    assert "no low-dim observation 'state'" in _one_line_error(capsys)
+
+
+def test_the_offline_evaluation_says_its_cost_and_its_folds_are_bounded(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = _config(rgb_only, '["bc", "collage"]', 'fuse = ["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+
+    def plan(*sets: str) -> tuple[list[list[str]], str]:
+        assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        cost = [line for line in lines if line.startswith("Offline evaluation")]
+        return [line.split() for line in lines[2:] if not line.startswith("Offline")], "".join(cost)
+
+    every, cost = plan()
+    without, none = plan("eval.offline=false")
+    assert not none  # nothing to say when it is off
+    # 2 folds (target_demos = 2), each: 2 fold data, segment, embed, retrieve, reference,
+    # weigh, 2 trainings, 2 scores (one per method) and the held-out demo's embeddings
+    extra = len(every) - len(without)
+    assert f"2 leave-one-out fold(s) per target add {extra} of the {len(every)} stages" in cost
+    assert "4 trainings, 2 reference policies, 4 scores" in cost
+    assert f"{len(every) / len(without):.1f}x the {len(without)} stages of the rest" in cost
+    one, cost = plan("eval.offline_folds=1")
+    assert "1 leave-one-out fold(s)" in cost
+    # a bound moves no key: fold 0's stages are those of the unbounded plan
+    assert {r[1] for r in one} < {r[1] for r in every}
+    assert [r for r in one if r[-1] == "0"] == [r for r in every if r[-1] == "0"]
+    assert len(every) - len(one) == extra // 2
+    for bad, message in [
+        ("eval.offline_folds=3", "3 is more than [data].target_demos = 2"),
+        ("eval.offline_folds=0", "must be >= 1, got 0"),
+    ]:
+        assert main([*run, "--set", bad]) == 2
+        assert message in _one_line_error(capsys)
+    assert main([*run, "--set", "eval.offline_folds=1", "--set", "eval.offline=false"]) == 2
+    assert "set only with the offline evaluation on" in _one_line_error(capsys)
+
+
+def test_prior_episodes_too_short_to_match_are_counted_only_none_left_is_refused(
+    rgb_only: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    lengths = [5, 12, 7, 12]
+    write_robomimic(
+        rgb_only / "prior.hdf5",
+        [make_episode(i, t=n, rich=False, instruction="task 0") for i, n in enumerate(lengths)],
+        overwrite=True,
+    )
+    cfg = _config(rgb_only, '["visual"]')
+    run = ["run", str(cfg), "--run-dir", str(rgb_only / "run"), "--dry-run"]
+    assert main([*run, "--set", "eval.offline=false"]) == 0
+    out = capsys.readouterr().out
+    assert "[data].prior: 2 of 4 episodes are shorter than every target segment (12" in out
+    assert "S-DTW retrieval (visual) leaves them out" in out
+    write_robomimic(
+        rgb_only / "prior.hdf5",
+        [make_episode(i, t=5, rich=False, instruction="task 0") for i in range(2)],
+        overwrite=True,
+    )
+    assert main([*run, "--set", "eval.offline=false"]) == 2
+    assert "its longest episode has 5 frame(s)" in _one_line_error(capsys)
 
 
 def test_set_and_resources_reach_the_plan(
@@ -404,8 +524,11 @@ def test_nan_from_a_cache_edit_a_lookup_misses_names_the_store(
 
 def _dry_rows(run: list[str], capsys: pytest.CaptureFixture[str], *sets: str) -> list[list[str]]:
     """The dry run's stage rows: kind, key, status, threads, mem, gpus, label..."""
+    from collage.experiment.graph import STAGES
+
     assert main([*run, *(a for s in sets for a in ("--set", s))]) == 0
-    return [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    return [r for r in rows if r and r[0] in STAGES]  # (not the offline evaluation's cost)
 
 
 def test_a_cuda_device_that_is_not_here_stops_the_config_check(

@@ -272,3 +272,14 @@ def register_modality(modality: Modality) -> Modality:
         raise ValueError(f"modality {modality.name}: unknown retrieval kind {modality.retrieval!r}")
     _add(_MODALITIES, modality, "modality")
     return modality
+
+
+def unmet_need(
+    name: str, ep: Episode, cameras: Sequence[str], options: Mapping[str, Any]
+) -> Need | None:
+    """The first need of modality `name` that episode `ep` does not meet (None: it serves
+    the modality), given the cameras the modality reads and its encoder's options."""
+    for need in MODALITIES[name].needs:
+        if not NEEDS[need].check(ep, cameras, options):
+            return NEEDS[need]
+    return None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -13,13 +14,13 @@ from collage.experiment.executors import EXECUTORS
 from collage.settings import SET_HELP
 
 
-def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
-    """A run folder belongs to one configuration: reusing it resumes, another is refused."""
-    import json
-
+def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool, *, dry_run: bool = False) -> str:
+    """A run folder belongs to one configuration: reusing it resumes, another is refused.
+    A dry run writes nothing, so it is shown the plan instead: the returned note says the
+    folder holds another configuration ("" when it does not)."""
     old = run_dir / "config.json"
     if not old.is_file() or overwrite:
-        return
+        return ""
     try:
         recorded = json.loads(old.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -30,11 +31,17 @@ def _check_run_dir(run_dir: Path, cfg: Any, overwrite: bool) -> None:
             f"{run_dir}: config.json is damaged ({why}); pass --overwrite to replace it (the "
             "cached stages are kept), or choose another --run-dir"
         )
-    if not _same_config(recorded, json.loads(json.dumps(cfg.to_dict()))):
-        raise UserError(
-            f"{run_dir}: holds a run of a different configuration (see its config.toml); "
-            "choose another --run-dir, or pass --overwrite to replace its results"
+    if _same_config(recorded, json.loads(json.dumps(cfg.to_dict()))):
+        return ""
+    if dry_run:
+        return (
+            f"{run_dir} holds a run of a different configuration (see its config.toml): "
+            "this plan is what --overwrite or another --run-dir would run"
         )
+    raise UserError(
+        f"{run_dir}: holds a run of a different configuration (see its config.toml); "
+        "choose another --run-dir, or pass --overwrite to replace its results"
+    )
 
 
 def _same_config(recorded: Any, current: Any) -> bool:
@@ -59,6 +66,7 @@ def _write_config(run_dir: Path, cfg: Any) -> None:
 
 
 def print_dry_run(runner: Any, plan: Any = None) -> None:
+    plan = plan or runner.plan()
     rows = runner.dry_run(plan)
     todo = sum(not r.cached for r in rows)
     click.echo(
@@ -74,6 +82,8 @@ def print_dry_run(runner: Any, plan: Any = None) -> None:
             f"{r.kind:<9} {r.key[:12]:<12} {'cached' if r.cached else 'todo':<7} "
             f"{res.threads:>7} {res.memory_gb:>6g} {res.gpus:>4g}  {r.label}"
         )
+    if cost := plan.offline_cost():
+        click.echo(cost)
 
 
 def run_experiment(
@@ -105,7 +115,7 @@ def run_experiment(
         assert config_path is not None
         cfg = load_config(config_path, overrides=overrides)
     out = Path(run_dir) if run_dir else Path("runs") / cfg.run.name
-    _check_run_dir(out, cfg, overwrite)
+    differs = _check_run_dir(out, cfg, overwrite, dry_run=dry_run)
     t0 = time.perf_counter()
     view = RunView(sys.stderr, quiet=quiet)
     runner = Runner(cfg, out, progress=view)
@@ -114,13 +124,24 @@ def run_experiment(
     if until:
         plan = plan.until(until)
     if dry_run:
+        _echo_notes(runner.notes)
         print_dry_run(runner, plan)
+        if differs:
+            click.echo(differs)
         return out
     _write_config(out, cfg)
+    # said before the work (on stdout, with the results: stderr is the stage lines' and
+    # a failure's one line)
+    _echo_notes(runner.notes)
+    if cost := plan.offline_cost():
+        click.echo(cost)
     with view.active():
         results = runner.run(plan)
     click.echo("")
     click.echo(summary_text(results, cfg.run.name, len(cfg.run.seeds)))
+    _echo_notes(runner.notes, lead="\n")
+    if cost:
+        click.echo(f"\n{cost}")
     if footer:
         click.echo(footer)
     _echo_policies(out, runner, results)
@@ -129,6 +150,13 @@ def run_experiment(
         click.echo(f"\nReport: {html}\n        {md}")
     click.echo(f"Total time: {time.perf_counter() - t0:.0f} s (run folder {out})")
     return out
+
+
+def _echo_notes(notes: list[str], *, lead: str = "") -> None:
+    """What the run chose for the user (defaults fitted to the data, episodes left out)."""
+    if notes:
+        text = "\n".join(f"  {n}" for n in notes)
+        click.echo(f"{lead}Chosen for this data (set the keys to choose):\n{text}")
 
 
 def summary_text(results: Any, name: str, seeds: int) -> str:
@@ -299,6 +327,9 @@ def demo_command(
 
     if executor:
         overrides = (*overrides, f"run.executor={executor!r}")
+    if not any(o.split("=", 1)[0].strip() == "run.cache" for o in overrides):
+        # the demo keeps its stages in its own folder: trying it fills no user cache
+        overrides = (f"run.cache={json.dumps(str(Path(run_dir) / 'cache'))}", *overrides)
     run_experiment(
         None,
         run_dir,

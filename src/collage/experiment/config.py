@@ -110,8 +110,10 @@ class RunConfig:
     # Reference and final policies, rollouts, S-DTW retrieval, and the default of
     # [features.<modality>].device (encoders and their fits)
     device: Device = "cpu"
-    # Content-addressed stage outputs; "" means <run dir>/cache. Share it between runs
-    # (and, for Ray, between machines) to reuse data, embeddings and policies.
+    # Content-addressed stage outputs; "": $COLLAGE_CACHE, else the user's cache folder
+    # ($XDG_CACHE_HOME or ~/.cache, /collage/stages), shared by every run of this user
+    # (a run folder made with its own cache/ keeps it). Share it between runs (and, for
+    # Ray, between machines) to reuse data, embeddings and policies.
     cache: str = ""
     executor: Annotated[str, _known(EXECUTORS, "executor")] = "local"
     ray_address: str = ""  # "": the running cluster; "local": start one for this run
@@ -384,10 +386,20 @@ class EvalConfig:
     # weights and policies from the other demonstrations, scored on the held-out one.
     # None: on exactly when env = "none" (nothing else compares the methods then).
     offline: bool | None = None
+    # The leave-one-out folds it runs: the first k target demonstrations, each held out
+    # once (1 <= k <= [data].target_demos; None: every demonstration). Each fold repeats
+    # the per-target pipeline (references, weights, every method's training).
+    offline_folds: Annotated[int, Field(ge=1)] | None = None
 
     @property
     def offline_on(self) -> bool:
         return self.env == "none" if self.offline is None else self.offline
+
+    def folds(self, target_demos: int) -> int:
+        """How many leave-one-out folds the offline evaluation runs (0: it is off)."""
+        if not self.offline_on:
+            return 0
+        return target_demos if self.offline_folds is None else self.offline_folds
 
     def __post_init__(self) -> None:
         _distinct(self.at_steps, "at_steps: step")
@@ -428,6 +440,9 @@ class ExperimentConfig:
     resources: Mapping[str, StageResources]
     overrides: tuple[str, ...] = ()
     sharding: ShardingConfig = ShardingConfig()
+    # The keys of FITTED that neither the file nor --set names: the runner fits them to
+    # the data it opens (collage.experiment.fitted). Not part of the config's identity.
+    unset: frozenset[str] = frozenset()
 
     @property
     def target_tasks(self) -> tuple[str, ...]:
@@ -448,7 +463,7 @@ class ExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able values (for comparing runs and for the report)."""
         out = plain(self)
-        for k in ("text", "path", "overrides"):
+        for k in ("text", "path", "overrides", "unset"):
             out.pop(k)
         if self.data.files is not None:
             for key in ("prior", "targets"):
@@ -481,6 +496,24 @@ RESOURCE_KINDS = (
     "preview",
 )
 _FIXED_THREADS = ("generate", "evaluate")
+
+# Defaults that depend on the data: left unset, a run on user files fits them to what its
+# datasets carry (collage.experiment.fitted); set, they are checked as written.
+FITTED = ("run.fuse", "run.methods", "policy.model.obs_keys")
+
+
+def _unset(raw: Mapping[str, Any]) -> frozenset[str]:
+    """The keys of FITTED that a parsed config (overrides applied) does not name."""
+    out = set()
+    for dotted in FITTED:
+        table: Any = raw
+        *parents, key = dotted.split(".")
+        for name in parents:
+            table = table.get(name, {}) if isinstance(table, dict) else {}
+        if not isinstance(table, dict) or key not in table:
+            out.add(dotted)
+    return frozenset(out)
+
 
 _SECTIONS = (
     "run",
@@ -538,6 +571,8 @@ def parse_config(
             f"{path}: [eval].at_steps: {max(evaluation.at_steps)} is beyond [policy.train]."
             f"steps = {policy.train.steps} (a curve's points are checkpoints of that training)"
         )
+    if evaluation.offline_folds is not None:
+        _check_folds(evaluation, data, path)
     if evaluation.at_steps and evaluation.env == "none":
         raise UserError(f"{path}: [eval].at_steps: needs rollouts; [eval].env is 'none'")
     if evaluation.env == "metaworld" and data.source != "metaworld":
@@ -560,7 +595,23 @@ def parse_config(
         resources=_parse_resources(raw.get("resources", {}), path),
         overrides=tuple(overrides),
         sharding=sharding,
+        unset=_unset(raw),
     )
+
+
+def _check_folds(evaluation: EvalConfig, data: DataConfig, path: str) -> None:
+    """[eval].offline_folds bounds folds that run: at most one per target demonstration."""
+    section = data.metaworld if data.metaworld is not None else data.files
+    assert section is not None
+    demos = section.target_demos
+    where = f"{path}: [eval].offline_folds"
+    if not evaluation.offline_on:
+        raise UserError(f"{where}: set only with the offline evaluation on ([eval].offline)")
+    if evaluation.offline_folds is not None and evaluation.offline_folds > demos:
+        raise UserError(
+            f"{where}: {evaluation.offline_folds} is more than [data].target_demos = {demos} "
+            "(each fold holds out one target demonstration)"
+        )
 
 
 def load_config(

@@ -17,9 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from collage.atomic import atomic_file
+from collage.experiment.cache_place import cache_root
 from collage.experiment.checks import DataChecks
 from collage.experiment.collect import Collector
-from collage.experiment.config import ExperimentConfig, resolve_path
+from collage.experiment.config import ExperimentConfig
 from collage.experiment.context import RunContext
 from collage.experiment.executors import Event, make_backend, run_graph
 from collage.experiment.graph import Resources
@@ -47,13 +48,9 @@ class Runner:
         *,
         progress: Callable[[Event], None] | None = None,
     ) -> None:
-        self.cfg = config
         self.run_dir = Path(run_dir)
-        # [run].cache, like every path in a config, is relative to the config file
-        cache = (
-            resolve_path(config, config.run.cache) if config.run.cache else self.run_dir / "cache"
-        )
-        self.store = StageStore(cache.resolve())
+        # [run].cache (relative to the config file), else the user's cache (cache_place)
+        self.store = StageStore(cache_root(config, self.run_dir))
         self.ctx = RunContext(config)
         self.methods = self.ctx.methods
         self.sets = self.ctx.sets
@@ -62,6 +59,16 @@ class Runner:
         self._planner = Planner(self.ctx)
         self._collector = Collector(self.ctx, self.run_dir)
         self.published: RunOutputs | None = None  # policies/ and outputs.json, after run()
+
+    @property
+    def cfg(self) -> ExperimentConfig:
+        """The config, with the defaults `validate()` fitted to the data."""
+        return self.ctx.cfg
+
+    @property
+    def notes(self) -> list[str]:
+        """What the run chose for the user (collage.experiment.fitted), one line each."""
+        return self.ctx.notes
 
     def modalities(self) -> list[str]:
         """Every modality some method's data comes from, in registry order."""
