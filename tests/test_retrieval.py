@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -296,3 +297,63 @@ def test_retrieved_set_windows_and_provenance(tmp_path) -> None:  # type: ignore
     assert len(back) == 2 and len(back[0]) == 8
     assert back[0].provenance is not None and back[0].provenance.episode_key == "b"
     assert (back[0].provenance.start, back[0].provenance.end) == (1, 4)
+
+
+def _stored(folder, vectors: np.ndarray, offsets: np.ndarray):  # type: ignore[no-untyped-def]
+    """vectors/offsets written as an embedding store and read back (memory-mapped)."""
+    from collage.features.store import check_entry, load_embeddings
+    from collage.retrieval.bench import write_prior_store
+
+    eps = (vectors[offsets[e] : offsets[e + 1]] for e in range(len(offsets) - 1))
+    write_prior_store(folder, eps, offsets, vectors.shape[1], "test-prior")
+    assert check_entry(folder) == []
+    fe = load_embeddings(folder)
+    assert isinstance(fe.vectors, np.memmap) and np.array_equal(fe.vectors, vectors)
+    return fe.vectors, fe.offsets
+
+
+def test_sharded_stores_equal_the_single_store(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The prior written as one store and as 3 stores of uneven episode ranges (one of a
+    single episode), exact copies of episodes on both sides of every cut: the merged
+    top-k is the single store's, ties in global (episode, start) order included."""
+    from collage.retrieval.engine import search
+    from collage.retrieval.shards import search_shards, split_episodes
+
+    rng = np.random.default_rng(5)
+    dim = 6
+    eps = [rng.normal(size=(int(n), dim)).astype(np.float32) for n in rng.integers(4, 30, 24)]
+    eps = eps[:7] + [eps[3]] * 2 + eps[7:15] + [eps[3], eps[12]] + eps[15:]  # ties across cuts
+    offsets = np.concatenate([[0], np.cumsum([len(e) for e in eps])]).astype(np.int64)
+    vectors = np.concatenate(eps)
+    queries = [eps[3][1:4] + 0.01, eps[12][:3] - 0.01, rng.normal(size=(3, dim)).astype(np.float32)]
+    queries = [q.astype(np.float32) for q in queries]
+    k = [5, 4, 30]  # 30: more than a shard holds
+    single = search(queries, *_stored(tmp_path / "one", vectors, offsets), k, None, OPTS)
+    cuts = [0, 8, 9, 20, len(eps)]  # episode ranges; the cut at 8 sits inside a run of copies
+    shards = []
+    for i, (a, b) in enumerate(itertools.pairwise(cuts)):
+        part_off = offsets[a : b + 1] - offsets[a]
+        shards.append(_stored(tmp_path / f"s{i}", vectors[offsets[a] : offsets[b]], part_off))
+    assert search_shards(queries, shards, k, None, OPTS) == single
+    costs = [h.cost for h in single[0]]
+    assert len(set(costs)) < len(costs)  # the copies really tie
+    # views of the one store, cut by frames (what `bench sdtw --shards` does)
+    one = _stored(tmp_path / "again", vectors, offsets)
+    for n in (1, 2, 5, len(eps)):
+        parts = split_episodes(*one, n)
+        assert sum(len(o) - 1 for _, o in parts) == len(eps)
+        assert search_shards(queries, parts, k, None, OPTS) == single
+
+
+def test_synthetic_prior_store_is_reused(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from collage.retrieval.bench import BenchConfig, make_prior
+
+    cfg = BenchConfig(episodes=6, mean_len=20, dim=4, tasks=2)
+    v1, o1, _ = make_prior(cfg, tmp_path / "p", progress=False)
+    stamp = (tmp_path / "p" / "vectors.npy").stat().st_mtime_ns
+    v2, o2, _ = make_prior(cfg, tmp_path / "p", progress=False)
+    assert (tmp_path / "p" / "vectors.npy").stat().st_mtime_ns == stamp  # not rewritten
+    assert np.array_equal(v1, v2) and np.array_equal(o1, o2)
+    other = dataclasses.replace(cfg, seed=1)
+    v3, _, _ = make_prior(other, tmp_path / "p", progress=False)  # another prior: rewritten
+    assert not np.array_equal(v3[: len(v1)], v1[: len(v3)])

@@ -144,13 +144,17 @@ def test_retrieve_visual_and_language(files: dict[str, Path]) -> None:
     )  # no budget
 
 
+SHARDS3 = ["--json", "--shards", "3"]
+
+
 def test_bench_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert (
-        main(["bench", "sdtw", "--episodes", "30", "--dim", "16", "--queries", "2", "--json"]) == 0
+        main(["bench", "sdtw", "--episodes", "30", "--dim", "16", "--queries", "2", *SHARDS3]) == 0
     )
     r = json.loads(capsys.readouterr().out)
     assert set(r) >= {"engine_s_per_query", "reference_s_per_query", "speedup", "topk_equal"}
     assert r["topk_equal"] is True
+    assert r["shards"] == 3 and r["shards_equal"] is True and r["prior_dtype"] == "float32"
 
 
 def test_retrieve_option_mistakes_fail_before_any_work(

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -471,3 +474,87 @@ def test_pruning_is_automatic_only_for_large_priors() -> None:
     assert auto_prune_dims(narrow, auto) == 0
     assert auto_prune_dims(large, EngineOptions(prune_dims=0)) == 0
     assert auto_prune_dims(small, EngineOptions(prune_dims=16)) == 16
+
+
+def _tied_prior(rng: np.random.Generator, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """A prior whose episodes come in runs of exact copies (float64 costs tie exactly, the
+    order falls to episode index), of lengths 3-39 frames, one longer than small blocks."""
+    vectors, offsets = _prior(rng, 30, dim)
+    eps = [vectors[offsets[e] : offsets[e + 1]] for e in range(len(offsets) - 1)]
+    eps.insert(10, rng.normal(size=(120, dim)).astype(np.float32))  # longer than a block
+    out = []
+    for i, ep in enumerate(eps):
+        out += [ep] * (1 + i % 3)  # runs of 1, 2 and 3 copies
+    lengths = [len(ep) for ep in out]
+    return np.concatenate(out), np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+
+
+@pytest.mark.parametrize("pattern", ["strap", "symmetric"])
+def test_blocked_scan_equals_unblocked_with_ties_at_block_edges(pattern: str) -> None:
+    """Blocks of whole episodes (never split), from one episode each to the whole prior:
+    block edges fall inside runs of exact copies, and the top-k is the unblocked one and
+    the reference's, ties in (episode, start) order included."""
+    from collage.retrieval.blocks import episode_blocks
+
+    rng = np.random.default_rng(21)
+    dim = 8
+    vectors, offsets = _tied_prior(rng, dim)
+    queries = [
+        vectors[offsets[4] : offsets[4] + 3] + 0.01,
+        vectors[offsets[20] + 1 : offsets[20] + 5] - 0.02,
+        rng.normal(size=(3, dim)) * 0.2,
+    ]
+    queries = [q.astype(np.float32) for q in queries]
+    params = SDTWParams(pattern)  # type: ignore[arg-type]
+    k = 9  # runs of up to 3 tied copies: ties straddle rank k
+    ref = _reference(queries, vectors, offsets, k, params)
+    whole = EngineOptions(progress=False, block_bytes=1 << 40, prune_dims=0)
+    unblocked = search(queries, vectors, offsets, k, params, whole)
+    assert _as_tuples(unblocked) == ref
+    assert any(a[0] == b[0] for hits in ref for a, b in itertools.pairwise(hits))  # real ties
+    row_bytes = dim * 4 * 3  # the engine's block rows are max(dim, query rows) * 4 bytes
+    for rows in (1, 7, 40, 41, 100, 119, 500):
+        blocks = episode_blocks(offsets, rows)
+        assert [a for a, _ in blocks[1:]] == [b for _, b in blocks[:-1]]  # consecutive
+        assert all(b - a == 1 or offsets[b] - offsets[a] <= rows for a, b in blocks)
+        opts = EngineOptions(progress=False, block_bytes=rows * row_bytes, prune_dims=0)
+        assert search(queries, vectors, offsets, k, params, opts) == unblocked
+
+
+def test_read_rows_gives_mapped_pages_back(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A scan through `read_rows` keeps the memory map's resident pages to about a block;
+    slicing the map and copying keeps every page it touched (the 23 GB-prior problem)."""
+    from collage.retrieval.blocks import read_rows
+
+    status = Path("/proc/self/status")
+    if not status.is_file():
+        pytest.skip("needs Linux /proc")
+
+    def rss_file() -> int:
+        line = next(x for x in status.read_text().splitlines() if x.startswith("RssFile:"))
+        return int(line.split()[1]) * 1024
+
+    rows, dim = 16384, 512  # 32 MiB
+    path = tmp_path / "v.npy"
+    np.save(path, np.arange(rows * dim, dtype=np.float32).reshape(rows, dim))
+    block = 1024  # 2 MiB
+    for release in (True, False):
+        mm = np.load(path, mmap_mode="r")
+        before = rss_file()
+        total = 0.0
+        for r0 in range(0, rows, block):
+            y = read_rows(mm, r0, r0 + block) if release else np.array(mm[r0 : r0 + block])
+            assert y.dtype == np.float32 and y.flags.c_contiguous
+            total += float(y[:, 0].sum())
+        grown = rss_file() - before
+        assert total == float(np.arange(0, rows * dim, dim, dtype=np.float64).sum())
+        if release:
+            assert grown < 8 << 20, grown
+        else:
+            assert grown > 24 << 20, grown
+        del mm
+    # not a read-only map: a plain array (no copy), a copy-on-write map left alone
+    a = np.ones((4, 3), dtype=np.float32)
+    assert read_rows(a, 1, 3).base is a
+    cow = np.load(path, mmap_mode="c")
+    assert np.array_equal(read_rows(cow, 0, 2), np.asarray(cow[:2]))

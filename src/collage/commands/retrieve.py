@@ -397,6 +397,21 @@ def bench_group() -> None:
     help="With --prior: the store the queries are cut from, e.g. the target demos' "
     "(default: the prior itself).",
 )
+@click.option(
+    "--shards",
+    default=1,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="Also search the prior cut into this many stores (episode ranges), merge their "
+    "top-K and compare with the single store's.",
+)
+@click.option(
+    "--keep-prior",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Write the synthetic prior's store here and keep it; a later run with the same "
+    "prior options reuses it instead of writing it again.",
+)
 @click.option("--json", "as_json", is_flag=True, help="One JSON object.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def bench_sdtw_command(
@@ -415,6 +430,8 @@ def bench_sdtw_command(
     iid: bool,
     prior_store: str | None,
     query_store: str | None,
+    shards: int,
+    keep_prior: str | None,
     as_json: bool,
     quiet: bool,
 ) -> None:
@@ -429,6 +446,8 @@ def bench_sdtw_command(
         raise UserError("--query-store: only with --prior (a real store)")
     if prior_store is not None and iid:
         raise UserError("--iid: the synthetic prior's option; --prior reads a real store")
+    if prior_store is not None and keep_prior is not None:
+        raise UserError("--keep-prior: the synthetic prior's option; --prior reads a real store")
     cfg = BenchConfig(
         episodes=episodes,
         mean_len=mean_len,
@@ -445,13 +464,15 @@ def bench_sdtw_command(
         iid=iid,
         prior=prior_store,
         query_store=query_store,
+        shards=shards,
+        keep_prior=keep_prior,
     )
     r = run_bench(cfg, workdir, progress=not quiet and not as_json)
     if as_json:
         click.echo(json.dumps(as_dict(r)))
         return
     click.echo(
-        f"prior: {r.episodes} episodes, {r.frames} frames x {r.dim} float32 "
+        f"prior: {r.episodes} episodes, {r.frames} frames x {r.dim} {r.prior_dtype} "
         f"({r.prior_bytes / 2**30:.2f} GiB memmap); top-{r.k}"
     )
     click.echo(
@@ -460,7 +481,8 @@ def bench_sdtw_command(
     )
     click.echo(
         f"reference: {r.reference_s_per_query:.3f} s per query "
-        f"(per-pair float64, on the first {r.reference_queries} queries only)"
+        f"(per-pair float64 over every episode, on the first {r.reference_queries} "
+        "queries only)"
     )
     click.echo(f"speedup:   {r.speedup:.1f}x; top-k equal on those queries: {r.topk_equal}")
     click.echo(
@@ -472,8 +494,13 @@ def bench_sdtw_command(
             f"pruning projection: built once in {r.projection_s:.2f} s (not in the engine's "
             f"time); counted in: engine / floor = {r.floor_ratio_with_projection:.2f}"
         )
+    if r.shards > 1:
+        click.echo(
+            f"shards:    {r.shards} stores, {r.shards_s_per_query:.3f} s per query; "
+            f"merged top-k equal to the single store's: {r.shards_equal}"
+        )
     if r.peak_rss_bytes:
-        click.echo(f"peak RSS:  {r.peak_rss_bytes / 2**30:.2f} GiB")
+        click.echo(f"peak RSS:  {r.peak_rss_bytes / 2**30:.2f} GiB (the engine's search)")
 
 
 commands: list[click.Command] = [segment_command, retrieve_command, bench_group]

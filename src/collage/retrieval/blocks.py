@@ -11,6 +11,9 @@ A lone block keeps every thread inside its product and its parallel kernel.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import mmap
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
@@ -32,6 +35,47 @@ def single_threaded_blas() -> contextlib.AbstractContextManager[object]:
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(1, user_api="blas")
+
+
+_MADV_DONTNEED = 4  # Linux <sys/mman.h>
+_LIBC = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
+
+
+def read_rows(vectors: np.ndarray, r0: int, r1: int) -> np.ndarray:
+    """Rows [r0, r1) of the prior as a float32 array of their own, and, for a read-only
+    memory map, its pages given back to the kernel once copied.
+
+    A scan touches every page of the mapped file, and the kernel counts each one this
+    process has mapped as its resident memory until it reclaims it: a 23 GB prior read
+    through its map shows ~the machine's free memory as RSS (and competes with other
+    processes for it). Copying a block and dropping its mapping (MADV_DONTNEED: the data
+    stays in the page cache, a later read faults it back in) bounds RSS by the blocks
+    in flight, whatever the prior's size.
+    """
+    part = vectors[r0:r1]
+    if not _is_mapped(part):
+        return np.ascontiguousarray(part, dtype=np.float32)
+    out = np.array(part, dtype=np.float32)  # a copy even when float32 already
+    release_pages(part)
+    return out
+
+
+def _is_mapped(a: np.ndarray) -> bool:
+    """Whether `a` views a read-only shared file mapping (np.load(..., mmap_mode="r"));
+    a copy-on-write map ("c") would lose its writes to MADV_DONTNEED, so it is not."""
+    return isinstance(a, np.memmap) and a.mode == "r" and isinstance(a._mmap, mmap.mmap)
+
+
+def release_pages(a: np.ndarray) -> None:
+    """Drop the whole pages that the contiguous view `a` of a read-only file map covers
+    (no-op off Linux). Pages it shares with neighbouring rows are kept."""
+    if _LIBC is None or not a.size or not a.flags.c_contiguous:
+        return
+    page = mmap.PAGESIZE
+    lo = -(-a.ctypes.data // page) * page
+    hi = (a.ctypes.data + a.nbytes) // page * page
+    if hi > lo:
+        _LIBC.madvise(ctypes.c_void_p(lo), ctypes.c_size_t(hi - lo), _MADV_DONTNEED)
 
 
 def episode_blocks(offsets: np.ndarray, max_rows: int) -> list[Block]:

@@ -2,7 +2,8 @@
 
 Fast path: all query rows are multiplied against the prior in blocks of whole episodes
 (one float32 GEMM per block, so memory stays at one block of the prior plus one block of
-cross-terms), then the float32 S-DTW recurrence runs over every episode of the block at
+cross-terms; a memory-mapped prior's pages are given back once a block is copied:
+`blocks.read_rows`), then the float32 S-DTW recurrence runs over every episode of the block at
 once with the distance fused in, costs only (`kernels.block_sdtw`, or the torch path on a
 device). Optionally episodes are first pruned by an exact lower bound (`prune.py`).
 
@@ -34,6 +35,7 @@ from collage.retrieval.blocks import (
     episode_blocks,
     episode_norm_max,
     map_blocks,
+    read_rows,
     single_threaded_blas,
 )
 from collage.retrieval.prune import Projection
@@ -211,7 +213,7 @@ def _rescore(
     (each product on one BLAS thread: many small ones; numba's recurrence drops the GIL)."""
 
     def one(e: int) -> Hit | None:
-        a = sdtw_pair(q, vectors[int(offsets[e]) : int(offsets[e + 1])], params)
+        a = sdtw_pair(q, read_rows(vectors, int(offsets[e]), int(offsets[e + 1])), params)
         return None if a is None else Hit(a.cost, int(e), a.start, a.end)
 
     workers = min(RESCORE_THREADS, len(eps))
@@ -330,7 +332,9 @@ def _scan_subset(
             rows += int(lengths[hi])
             hi += 1
         chunk = eps[lo:hi]
-        sub = np.concatenate([vectors[int(offsets[e]) : int(offsets[e + 1])] for e in chunk])
+        sub = np.concatenate(
+            [read_rows(vectors, int(offsets[e]), int(offsets[e + 1])) for e in chunk]
+        )
         sub_off = np.concatenate([[0], np.cumsum(lengths[lo:hi])]).astype(np.int64)
         # a small product runs faster on one BLAS thread
         ctx = single_threaded_blas() if rows < 20000 else contextlib.nullcontext()
@@ -366,7 +370,7 @@ def _scan(
 
     def rows(e0: int, e1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         r0, r1, ep_lo, ep_hi = block_columns(offsets, e0, e1)
-        return np.ascontiguousarray(vectors[r0:r1], dtype=np.float32), ep_lo, ep_hi
+        return read_rows(vectors, r0, r1), ep_lo, ep_hi
 
     def on_cpu(e0: int, e1: int, k: kernels.Kernels) -> tuple[np.ndarray, ...]:
         y, ep_lo, ep_hi = rows(e0, e1)

@@ -19,7 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from collage.retrieval import kernels
-from collage.retrieval.blocks import block_columns, episode_blocks, episode_norm_max, map_blocks
+from collage.retrieval.blocks import (
+    block_columns,
+    episode_blocks,
+    episode_norm_max,
+    map_blocks,
+    read_rows,
+)
 from collage.retrieval.sdtw import SDTWParams
 
 log = logging.getLogger(__name__)
@@ -77,7 +83,7 @@ def build_projection(
     sq = np.empty(n)
 
     def project(lo: int, hi: int, k: kernels.Kernels) -> tuple[np.ndarray, np.ndarray]:
-        y = np.ascontiguousarray(vectors[lo:hi], dtype=np.float32)
+        y = read_rows(vectors, lo, hi)
         return y @ basis.T, k.sqnorms(y)
 
     rows = [(lo, min(n, lo + block_rows)) for lo in range(0, n, block_rows)]
