@@ -95,6 +95,8 @@ class BenchResult:
     k: int
     prior_bytes: int
     peak_rss_bytes: int | None  # during the engine's timed search only (Linux)
+    setup_peak_rss_bytes: int | None = None  # before it: writing the prior, the projection
+    checks_peak_rss_bytes: int | None = None  # after it: the shards' search, the reference
     shards: int = 1
     shards_s_per_query: float = 0.0
     shards_equal: bool | None = None  # the sharded top-K against the single store's
@@ -374,6 +376,7 @@ def _measure(
         proj = prune.build_projection(vectors, offsets, dims, progress=progress)
         proj_s = time.perf_counter() - t0
     rate0 = gemm_rate(x_all, vectors, offsets)
+    setup_peak = _peak_rss()
     reset_peak_rss()
     t0, c0 = time.perf_counter(), time.process_time()
     got = search(queries, vectors, offsets, cfg.k, params, opts, projection=proj)
@@ -383,6 +386,7 @@ def _measure(
     rate = 0.5 * (rate0 + gemm_rate(x_all, vectors, offsets))
     floor_s = 2.0 * x_all.size * int(offsets[-1]) / rate / len(queries)
     shards_s, shards_equal = 0.0, None
+    reset_peak_rss()
     if cfg.shards > 1:
         t0 = time.perf_counter()
         parts = split_episodes(vectors, offsets, cfg.shards)
@@ -394,6 +398,7 @@ def _measure(
     with single_threaded_blas():  # the per-pair loop's best setting, as for the re-rank
         ref = reference_topk(queries[:n_ref], vectors, offsets, cfg.k, params, progress)
     ref_s = (time.perf_counter() - t0) / n_ref
+    checks_peak = _peak_rss()
     frames, episodes, dim = int(offsets[-1]), len(offsets) - 1, int(vectors.shape[1])
     return BenchResult(
         engine_s_per_query=engine_s,
@@ -414,6 +419,8 @@ def _measure(
         k=cfg.k,
         prior_bytes=frames * dim * vectors.dtype.itemsize,
         peak_rss_bytes=peak,
+        setup_peak_rss_bytes=setup_peak,
+        checks_peak_rss_bytes=checks_peak,
         shards=cfg.shards,
         shards_s_per_query=shards_s,
         shards_equal=shards_equal,
