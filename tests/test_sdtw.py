@@ -524,7 +524,7 @@ def test_blocked_scan_equals_unblocked_with_ties_at_block_edges(pattern: str) ->
 def test_read_rows_gives_mapped_pages_back(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """A scan through `read_rows` keeps the memory map's resident pages to about a block;
     slicing the map and copying keeps every page it touched (the 23 GB-prior problem)."""
-    from collage.retrieval.blocks import read_rows
+    from collage.retrieval.blocks import read_rows, release_pages
 
     status = Path("/proc/self/status")
     if not status.is_file():
@@ -537,8 +537,7 @@ def test_read_rows_gives_mapped_pages_back(tmp_path) -> None:  # type: ignore[no
     rows, dim = 16384, 512  # 32 MiB
     path = tmp_path / "v.npy"
     np.save(path, np.arange(rows * dim, dtype=np.float32).reshape(rows, dim))
-    block = 1024  # 2 MiB
-    for release in (True, False):
+    for block, release in ((1024, True), (3, True), (1024, False)):  # 2 MiB, 6 KiB reads
         mm = np.load(path, mmap_mode="r")
         before = rss_file()
         total = 0.0
@@ -548,11 +547,19 @@ def test_read_rows_gives_mapped_pages_back(tmp_path) -> None:  # type: ignore[no
             total += float(y[:, 0].sum())
         grown = rss_file() - before
         assert total == float(np.arange(0, rows * dim, dim, dtype=np.float64).sum())
-        if release:
-            assert grown < 8 << 20, grown
+        if release:  # small reads too: the kernel's fault-around maps their neighbours
+            assert grown < 8 << 20, (block, grown)
         else:
             assert grown > 24 << 20, grown
         del mm
+    # a strided sample (the projection's) maps much of the file; release_pages drops it
+    mm = np.load(path, mmap_mode="r")
+    before = rss_file()
+    np.array(mm[::64])
+    assert rss_file() - before > 16 << 20
+    release_pages(mm)
+    assert rss_file() - before < 1 << 20
+    del mm
     # not a read-only map: a plain array (no copy), a copy-on-write map left alone
     a = np.ones((4, 3), dtype=np.float32)
     assert read_rows(a, 1, 3).base is a

@@ -132,7 +132,8 @@ def make_prior(
     paths = _task_paths(cfg, 2 * cfg.mean_len)
 
     def episodes() -> Iterator[np.ndarray]:
-        for e in tqdm(range(cfg.episodes), desc="synthetic prior", disable=not progress):
+        bar = dict(desc="synthetic prior", disable=not progress, leave=False)
+        for e in tqdm(range(cfg.episodes), **bar):  # type: ignore[call-overload]
             if cfg.iid:
                 yield rng.standard_normal((int(lengths[e]), cfg.dim), dtype=np.float32)
             else:

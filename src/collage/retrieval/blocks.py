@@ -66,14 +66,25 @@ def _is_mapped(a: np.ndarray) -> bool:
     return isinstance(a, np.memmap) and a.mode == "r" and isinstance(a._mmap, mmap.mmap)
 
 
+# The kernel maps up to this much around a faulting page of a file map (fault-around,
+# debugfs's fault_around_bytes: 64 KiB by default), so
+# reading a few rows maps their neighbours too; releasing only the rows read would leave
+# those mapped, ~64 KiB per small read (the reference's 30,000 episode reads: ~2 GB).
+_FAULT_AROUND = 64 << 10
+
+
 def release_pages(a: np.ndarray) -> None:
-    """Drop the whole pages that the contiguous view `a` of a read-only file map covers
-    (no-op off Linux). Pages it shares with neighbouring rows are kept."""
-    if _LIBC is None or not a.size or not a.flags.c_contiguous:
+    """Drop from this process the pages around the contiguous view `a` of a read-only file
+    map: those it covers, shared boundary pages and the fault-around window included,
+    within the map (no-op off Linux). Any row read again later faults back in."""
+    if _LIBC is None or not _is_mapped(a) or not a.size or not a.flags.c_contiguous:
         return
+    whole = np.frombuffer(a._mmap, dtype=np.uint8)
+    m0, m1 = whole.ctypes.data, whole.ctypes.data + whole.nbytes
+    del whole
     page = mmap.PAGESIZE
-    lo = -(-a.ctypes.data // page) * page
-    hi = (a.ctypes.data + a.nbytes) // page * page
+    lo = max(m0, (a.ctypes.data - _FAULT_AROUND) // page * page)
+    hi = min(m1, a.ctypes.data + a.nbytes + _FAULT_AROUND)
     if hi > lo:
         _LIBC.madvise(ctypes.c_void_p(lo), ctypes.c_size_t(hi - lo), _MADV_DONTNEED)
 

@@ -25,6 +25,7 @@ from collage.retrieval.blocks import (
     episode_norm_max,
     map_blocks,
     read_rows,
+    release_pages,
 )
 from collage.retrieval.sdtw import SDTWParams
 
@@ -65,7 +66,8 @@ def build_projection(
     n, d = vectors.shape
     dims = int(min(dims, d))
     step = max(1, n // sample_rows)
-    sample = np.asarray(vectors[::step][:sample_rows], dtype=np.float32)
+    sample = np.array(vectors[::step][:sample_rows], dtype=np.float32)
+    release_pages(vectors)  # a strided read maps much of a memory-mapped prior (fault-around)
     centred = sample - sample.mean(axis=0, dtype=np.float64).astype(np.float32)
     cov = (centred.T @ centred).astype(np.float64)
     from threadpoolctl import threadpool_limits
