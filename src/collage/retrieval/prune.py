@@ -66,8 +66,7 @@ def build_projection(
     n, d = vectors.shape
     dims = int(min(dims, d))
     step = max(1, n // sample_rows)
-    sample = np.array(vectors[::step][:sample_rows], dtype=np.float32)
-    release_pages(vectors)  # a strided read maps much of a memory-mapped prior (fault-around)
+    sample = _strided_sample(vectors, step, sample_rows)
     centred = sample - sample.mean(axis=0, dtype=np.float64).astype(np.float32)
     cov = (centred.T @ centred).astype(np.float64)
     from threadpoolctl import threadpool_limits
@@ -95,6 +94,19 @@ def build_projection(
     bounds = np.asarray(offsets, dtype=np.int64)
     y_norm_max = episode_norm_max(sq, bounds[:-1], bounds[1:])
     return Projection(basis, projected, y_norm_max, max(slack, 0.0))
+
+
+def _strided_sample(vectors: np.ndarray, step: int, rows: int, chunk: int = 1024) -> np.ndarray:
+    """vectors[::step][:rows] as float32, read `chunk` rows at a time with the memory map's
+    pages given back after each: a strided read maps far more than it reads (a page and
+    the kernel's fault-around window per row; most of a 900k-frame prior: 2.7 GB of RSS)."""
+    idx = np.arange(0, vectors.shape[0], step)[:rows]
+    out = np.empty((len(idx), vectors.shape[1]), dtype=np.float32)
+    for lo in range(0, len(idx), chunk):
+        part = idx[lo : lo + chunk]
+        out[lo : lo + len(part)] = vectors[part]
+        release_pages(vectors[int(part[0]) : int(part[-1]) + 1])
+    return out
 
 
 _PROJECTION_FILES = ("basis.npy", "projected.npy", "y_norm_max.npy", "slack.json")
