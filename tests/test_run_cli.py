@@ -171,7 +171,14 @@ def test_collage_runs_on_the_modalities_the_data_has(
     assert main(other) == 2
     assert "different configuration" in _one_line_error(capsys)
     # ... but a dry run of it shows what it would run, and writes nothing
-    before = sorted(p.relative_to(rgb_only) for p in rgb_only.rglob("*"))
+    def listing() -> list[Path]:  # the fingerprint memo (conftest: in tmp_path) may grow
+        return sorted(
+            p.relative_to(rgb_only)
+            for p in rgb_only.rglob("*")
+            if not p.name.startswith("fingerprints.sqlite3")
+        )
+
+    before = listing()
     assert main([*other, "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "holds a run of a different configuration" in out
@@ -179,7 +186,7 @@ def test_collage_runs_on_the_modalities_the_data_has(
     assert rows and all(r[2] == "todo" for r in rows)  # k changed: every retrieval reruns
     segs = [line.split() for line in out.splitlines() if line.split()[:1] == ["segment"]]
     assert segs and all(r[2] == "cached" for r in segs)  # upstream of k: reused
-    assert sorted(p.relative_to(rgb_only) for p in rgb_only.rglob("*")) == before
+    assert listing() == before
 
 
 def test_unset_methods_and_obs_keys_fit_the_data(

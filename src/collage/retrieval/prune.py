@@ -19,7 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from collage.retrieval import kernels
-from collage.retrieval.blocks import block_columns, episode_blocks, episode_norm_max, map_blocks
+from collage.retrieval.blocks import (
+    block_columns,
+    episode_blocks,
+    episode_norm_max,
+    map_blocks,
+    read_rows,
+    release_pages,
+)
 from collage.retrieval.sdtw import SDTWParams
 
 log = logging.getLogger(__name__)
@@ -59,7 +66,7 @@ def build_projection(
     n, d = vectors.shape
     dims = int(min(dims, d))
     step = max(1, n // sample_rows)
-    sample = np.asarray(vectors[::step][:sample_rows], dtype=np.float32)
+    sample = _strided_sample(vectors, step, sample_rows)
     centred = sample - sample.mean(axis=0, dtype=np.float64).astype(np.float32)
     cov = (centred.T @ centred).astype(np.float64)
     from threadpoolctl import threadpool_limits
@@ -77,7 +84,7 @@ def build_projection(
     sq = np.empty(n)
 
     def project(lo: int, hi: int, k: kernels.Kernels) -> tuple[np.ndarray, np.ndarray]:
-        y = np.ascontiguousarray(vectors[lo:hi], dtype=np.float32)
+        y = read_rows(vectors, lo, hi)
         return y @ basis.T, k.sqnorms(y)
 
     rows = [(lo, min(n, lo + block_rows)) for lo in range(0, n, block_rows)]
@@ -87,6 +94,19 @@ def build_projection(
     bounds = np.asarray(offsets, dtype=np.int64)
     y_norm_max = episode_norm_max(sq, bounds[:-1], bounds[1:])
     return Projection(basis, projected, y_norm_max, max(slack, 0.0))
+
+
+def _strided_sample(vectors: np.ndarray, step: int, rows: int, chunk: int = 1024) -> np.ndarray:
+    """vectors[::step][:rows] as float32, read `chunk` rows at a time with the memory map's
+    pages given back after each: a strided read maps far more than it reads (a page and
+    the kernel's fault-around window per row; most of a 900k-frame prior: 2.7 GB of RSS)."""
+    idx = np.arange(0, vectors.shape[0], step)[:rows]
+    out = np.empty((len(idx), vectors.shape[1]), dtype=np.float32)
+    for lo in range(0, len(idx), chunk):
+        part = idx[lo : lo + chunk]
+        out[lo : lo + len(part)] = vectors[part]
+        release_pages(vectors[int(part[0]) : int(part[-1]) + 1])
+    return out
 
 
 _PROJECTION_FILES = ("basis.npy", "projected.npy", "y_norm_max.npy", "slack.json")
