@@ -264,8 +264,8 @@ def apply_overrides(doc: dict[str, Any], items: Sequence[str]) -> dict[str, Any]
 
 
 # The help text of every command's --set option (the syntax is documented once, in
-# README.md "Configuration reference").
+# docs/configuration.md, "Configuration reference").
 SET_HELP = (
     "Override a value of {root}: dotted TABLE.KEY=VALUE with a TOML value, e.g. "
-    "--set {example} (repeatable; README: Configuration reference)."
+    "--set {example} (repeatable; docs/configuration.md: Configuration reference)."
 )

@@ -1,8 +1,8 @@
 """The experiment configuration: TOML, typed and validated before any work starts.
 
 Sections: `[run]`, `[data]`, `[features.<modality>]`, `[segment]`, `[retrieval]`,
-`[weighting]`, `[policy]`, `[eval]` and `[resources.<stage>]` (README.md, "Configuration
-reference"). Every table is a `@settings` dataclass checked by `collage.settings`: an
+`[weighting]`, `[policy]`, `[eval]` and `[resources.<stage>]` (docs/configuration.md,
+"Configuration reference"). Every table is a `@settings` dataclass checked by `collage.settings`: an
 unknown key, a value of the wrong type or out of range, an unknown method or modality,
 an encoder option its encoder does not have, or a dataset path that does not exist is a
 `UserError` naming the file, the section and the key. What needs the data itself
