@@ -69,3 +69,36 @@ def test_a_nested_option_set_off_its_default_is_part_of_the_key() -> None:
     plain = stage(RetrievalOptions()).params()
     assert stage(OptionsWithANewKeyedField()).params() == plain
     assert stage(OptionsWithANewKeyedField(new_option=8)).params()["options"]["new_option"] == 8
+
+
+def _demo_keys(*overrides: str) -> dict[str, str]:
+    """{"<kind> <label>": key} of the demo's plan with `--set` overrides."""
+    import tempfile
+
+    from collage.experiment.config import parse_config
+    from collage.experiment.demo import DEMO_CONFIG
+    from collage.experiment.runner import Runner
+
+    cfg = parse_config(DEMO_CONFIG, "<demo config>", overrides=list(overrides))
+    with tempfile.TemporaryDirectory() as tmp:
+        runner = Runner(cfg, Path(tmp) / "demo")
+        runner.validate()
+        rows: dict[str, str] = {}
+        for node in runner.plan().graph:
+            label = f"{node.kind} {node.label.text()}".strip()
+            while label in rows:
+                label += "'"
+            rows[label] = node.key
+    return rows
+
+
+@pytest.mark.parametrize(
+    "override", ["weighting.temperature=10.0", 'weighting.score_scale="per-dimension"']
+)
+def test_weigh_only_options_reuse_every_reference_policy(override: str) -> None:
+    """Another temperature or score scale is a softmax over the same scores: the reference
+    stages keep their keys, the weigh stages (and what trains on their weights) move."""
+    before, after = _demo_keys(), _demo_keys(override)
+    kinds = {label.split(" ")[0] for label in before if before[label] != after.get(label)}
+    assert "reference" not in kinds and "weigh" in kinds
+    assert kinds <= {"weigh", "train", "evaluate"}

@@ -170,6 +170,7 @@ def test_collage_runs_on_the_modalities_the_data_has(
     ]
     assert main(other) == 2
     assert "different configuration" in _one_line_error(capsys)
+
     # ... but a dry run of it shows what it would run, and writes nothing
     def listing() -> list[Path]:  # the fingerprint memo (conftest: in tmp_path) may grow
         return sorted(

@@ -203,3 +203,20 @@ def test_on_cuda_reference_scores_agree_with_the_cpu() -> None:
         rtol=1e-2,
         atol=1e-2,
     )
+
+
+def test_per_dimension_scores_are_the_sum_over_the_action_width() -> None:
+    """score_scale "per-dimension": softmax(S / A / T), the sum's softmax at T × A; the
+    weights file records the scale and width only then (the paper's stays byte-equal)."""
+    from collage.policy.config import ModelConfig, ReferenceConfig
+    from collage.weighting import ReferenceResult, combine, softmax_weights
+
+    refs = [ReferenceResult(m, {1: s}, s, 10, 10, 1, 0.0) for m, s in (("a", -7.0), ("b", -21.0))]
+    per = combine(refs, ModelConfig(), ReferenceConfig(score_scale="per-dimension"), action_dim=7)
+    assert per.weights == pytest.approx(list(softmax_weights([-1.0, -3.0], 2.0)))
+    wide = combine(refs, ModelConfig(), ReferenceConfig(temperature=14.0))
+    assert per.weights == pytest.approx(wide.weights)
+    assert per.to_json()["score_scale"] == "per-dimension" and per.to_json()["action_dim"] == 7
+    assert "score_scale" not in combine(refs, ModelConfig(), ReferenceConfig()).to_json()
+    with pytest.raises(ValueError, match="action width"):
+        combine(refs, ModelConfig(), ReferenceConfig(score_scale="per-dimension"))

@@ -263,6 +263,17 @@ def apply_overrides(doc: dict[str, Any], items: Sequence[str]) -> dict[str, Any]
     return doc
 
 
+_OMIT_DEFAULT = "collage.keyed_unless_default"
+
+
+def keyed_unless_default(default: Any) -> Any:
+    """A field of a stage, or of a config dataclass a stage holds, that enters the stage
+    key only when set to something other than `default` (for a new field whose default
+    reproduces what the stage did before it existed; collage.experiment.graph reads the
+    mark). Here, below every config, so a config of any layer can declare one."""
+    return dataclasses.field(default=default, metadata={_OMIT_DEFAULT: True})
+
+
 # The help text of every command's --set option (the syntax is documented once, in
 # docs/configuration.md, "Configuration reference").
 SET_HELP = (

@@ -168,13 +168,22 @@ class WeightsResult:
     temperature: float
     reduction: str
     config: dict[str, Any]
+    score_scale: str = "sum"  # "per-dimension": the softmax read S / action_dim
+    action_dim: int = 0  # the target's action width (recorded where S was divided by it)
 
     def to_json(self) -> dict[str, Any]:
+        # the paper's weights files stay byte-identical: the scale only where it is not "sum"
+        scaled = (
+            {"score_scale": self.score_scale, "action_dim": self.action_dim}
+            if self.score_scale != "sum"
+            else {}
+        )
         return {
             "weights": dict(zip(self.modalities, self.weights, strict=True)),
             "scores": {r.modality: r.score for r in self.references},
             "temperature": self.temperature,
             "reduction": self.reduction,
+            **scaled,
             "per_checkpoint": {
                 r.modality: {str(e): s for e, s in sorted(r.epoch_scores.items())}
                 for r in self.references
@@ -326,8 +335,11 @@ def combine(
     optim: OptimConfig | None = None,
     *,
     features: FrozenFeatures | None = None,
+    action_dim: int = 0,
 ) -> WeightsResult:
-    """w = softmax(S / T) over the reference policies' scores, in their order."""
+    """w = softmax(S / T) over the reference policies' scores, in their order; with
+    `reference.score_scale` "per-dimension", over S / `action_dim` (the target's action
+    width, which every score is summed over)."""
     bad = [r for r in references if not np.isfinite(r.score)]
     if bad:
         raise UserError(
@@ -335,13 +347,20 @@ def combine(
             f"{', '.join(str(r.score) for r in bad)} on the target (a non-finite "
             "log-likelihood); check the data for NaN/inf and the reference settings"
         )
-    weights = softmax_weights([r.score for r in references], reference.temperature)
+    scale = 1.0
+    if reference.score_scale == "per-dimension":
+        if action_dim < 1:
+            raise ValueError("combine: per-dimension scores need the target's action width")
+        scale = 1.0 / action_dim
+    weights = softmax_weights([scale * r.score for r in references], reference.temperature)
     return WeightsResult(
         modalities=[r.modality for r in references],
         weights=[float(w) for w in weights],
         references=list(references),
         temperature=reference.temperature,
         reduction=reference.reduction,
+        score_scale=reference.score_scale,
+        action_dim=action_dim,
         config={
             "model": to_dict(model),
             "optim": to_dict(optim or OptimConfig()),
@@ -418,7 +437,10 @@ def estimate_weights(
                 results[res.modality] = res
                 bar.update(1)
     bar.close()
-    return combine([results[n] for n in names], model, reference, optim, features=features)
+    width = int(target[0].actions.shape[1]) if len(target) else 0
+    return combine(
+        [results[n] for n in names], model, reference, optim, features=features, action_dim=width
+    )
 
 
 def timings_path(path: str | Path) -> Path:

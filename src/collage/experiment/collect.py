@@ -143,16 +143,22 @@ class Collector(RunPart):
         for (task, method), node in plan.weigh.items():
             if node.key in outputs:
                 doc = read(outputs[node.key].file(stages.WEIGHTS))
+                scale = str(doc.get("score_scale", "sum"))
+                width = int(doc.get("action_dim", 0)) or self._action_dim(node, outputs)
+                scores = doc.get("scores", {})
+                if scale == "per-dimension":  # the scores the softmax read
+                    scores = {m: float(v) / width for m, v in scores.items()}
                 res.weights.append(
                     TaskWeights(
                         task,
                         cfg.weighting.seed,
                         doc["weights"],
-                        doc.get("scores", {}),
+                        scores,
                         method,
                         float(doc.get("temperature", 0.0)),
                         str(doc.get("reduction", "")),
-                        self._action_dim(node, outputs),
+                        width,
+                        scale,
                     )
                 )
         for (task, method, seed), node in plan.evaluate.items():

@@ -389,7 +389,7 @@ class EvalConfig:
     # The leave-one-out folds it runs: the first k target demonstrations, each held out
     # once (1 <= k <= [data].target_demos; None: every demonstration). Each fold repeats
     # the per-target pipeline (references, weights, every method's training).
-    offline_folds: Annotated[int, Field(ge=1)] | None = None
+    offline_folds: Annotated[int, Field(ge=1, le=COUNT_MAX)] | None = None
 
     @property
     def offline_on(self) -> bool:

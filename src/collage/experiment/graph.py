@@ -23,6 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
+# A config dataclass of any layer declares such fields, so the marker lives in settings;
+# stages import it from here too.
+from collage.settings import _OMIT_DEFAULT
+from collage.settings import keyed_unless_default as keyed_unless_default
+
 S = TypeVar("S", bound="Stage")
 
 
@@ -80,16 +85,6 @@ class Stage:
         `[retrieval]` option) — is left out while it holds its default, so adding one
         does not move the keys of stages that do not use it."""
         return _plain(_keyed_fields(self))
-
-
-_OMIT_DEFAULT = "collage.keyed_unless_default"
-
-
-def keyed_unless_default(default: Any) -> Any:
-    """A field of a stage, or of a config dataclass a stage holds, that enters the key
-    only when set to something other than `default` (for a new field whose default
-    reproduces what the stage did before it existed)."""
-    return field(default=default, metadata={_OMIT_DEFAULT: True})
 
 
 def _keyed_fields(value: Any) -> Any:

@@ -402,11 +402,12 @@ class Planner(RunPart):
         fused = list(cfg.run.fuse)
         res = self._resources("reference")
         reference = dataclasses.replace(cfg.weighting, workers=1, threads_per_worker=res.threads)
+        trained = reference.for_references()  # a new T or score scale reuses the references
         model, optim = cfg.policy.model, cfg.policy.optim
         device = cfg.run.device
         refs = {
             m: g.add(
-                Reference(m, model, optim, reference, device),
+                Reference(m, model, optim, trained, device),
                 {"target": target, "set": plan.retrieve[(task, m)], **features},
                 resources=res,
                 label=Label(task=tag or task, detail=m),
@@ -415,14 +416,17 @@ class Planner(RunPart):
         }
         if with_target:
             refs[TARGET] = g.add(
-                Reference(TARGET, model, optim, reference, device),
+                Reference(TARGET, model, optim, trained, device),
                 {"target": target, **features},
                 resources=res,
                 label=Label(task=tag or task, detail="target (leave-one-out)"),
             )
+        # per-dimension scores divide by the target's action width, which the weigh stage
+        # reads off the target then (an input only then: the paper's keys stay)
+        scaled = {"target": target} if reference.score_scale == "per-dimension" else {}
         return g.add(
             Weigh(tuple(refs), model, optim, reference),
-            {f"ref:{m}": n for m, n in refs.items()},
+            {**{f"ref:{m}": n for m, n in refs.items()}, **scaled},
             label=Label(task=tag or task, detail=", ".join(refs)),
         )
 

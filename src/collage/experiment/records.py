@@ -101,7 +101,9 @@ class TaskWeights:
     scores: Mapping[str, float] = field(default_factory=dict)
     method: str = "collage"  # the weighted method they belong to
     # softmax(S / T)'s T and how S reduced the target pairs ("mean"/"sum"); S is a
-    # log-likelihood summed over `action_dim` action dimensions (0, "": not recorded)
+    # log-likelihood summed over `action_dim` action dimensions (0, "": not recorded), or
+    # with `score_scale` "per-dimension" that sum / action_dim (what the softmax read)
     temperature: float = 0.0
     reduction: str = ""
     action_dim: int = 0
+    score_scale: str = "sum"

@@ -13,7 +13,7 @@ import json
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field
 
@@ -28,6 +28,7 @@ from collage.settings import (
     Seed,
     check_image_memory,
     check_threads,
+    keyed_unless_default,
     plain,
     settings,
     validate,
@@ -225,6 +226,16 @@ class ReferenceConfig:
         Literal["mean", "sum"],
         Field(description="Per-pair mean (default) or the paper's sum over target pairs."),
     ] = "mean"
+    # S summed over the action dimensions grows with them, so one T means different things
+    # for 7-d and 26-d actions; "per-dimension" divides S by the target's action width
+    # before the softmax (weights only: the reference policies are reused).
+    score_scale: Annotated[
+        Literal["sum", "per-dimension"],
+        Field(
+            description="The score S as summed over the action dimensions (the paper's) "
+            "or per dimension (S / action width) before softmax(S / T)."
+        ),
+    ] = keyed_unless_default("sum")
     batch_size: Annotated[Positive, Field(description="Windows per reference batch.")] = 32
     seed: Annotated[Seed, Field(description="Seed of every reference policy.")] = 0
     workers: Annotated[
@@ -235,9 +246,21 @@ class ReferenceConfig:
         Positive, Field(description="torch threads of each reference training.")
     ] = 1
 
+    # Read by the softmax alone: the reference policies' training and scoring never do.
+    WEIGH_ONLY: ClassVar[tuple[str, ...]] = ("temperature", "score_scale")
+
     def __post_init__(self) -> None:
         check_threads("workers", self.workers)
         check_threads("threads_per_worker", self.threads_per_worker)
+
+    def for_references(self) -> ReferenceConfig:
+        """This config with its WEIGH_ONLY fields at their defaults: what a reference stage
+        is keyed by, so another temperature or score scale reuses every reference policy
+        and only the weigh stage reruns."""
+        defaults = {
+            f.name: f.default for f in dataclasses.fields(self) if f.name in self.WEIGH_ONLY
+        }
+        return dataclasses.replace(self, **defaults)
 
     def scaled_score_epochs(self) -> tuple[int, ...]:
         """`score_epochs` mapped from the paper's 100-epoch scale onto `epochs` (deduplicated)."""

@@ -147,6 +147,8 @@ def _score_unit(w: TaskWeights) -> str:
         if w.action_dim
         else "summed over the action dims"
     )
+    if w.score_scale == "per-dimension":
+        dims = f"per action dim (summed over {w.action_dim}, divided by {w.action_dim})"
     pairs = {"mean": ", mean over target pairs", "sum": ", summed over target pairs"}
     return f"log-likelihood {dims}{pairs.get(w.reduction, '')}"
 

@@ -100,7 +100,8 @@ class Reference(Stage):
 
 @stage("weigh", cost=0.1)
 class Weigh(Stage):
-    """w = softmax(S / T) over the reference policies' scores (inputs ref:<modality>)."""
+    """w = softmax(S / T) over the reference policies' scores (inputs ref:<modality>; and
+    target, with `[weighting].score_scale = "per-dimension"`: S / its action width)."""
 
     modalities: tuple[str, ...]
     model: ModelConfig
@@ -116,7 +117,10 @@ class Weigh(Stage):
         ]
         for r in refs:
             r.epoch_scores = {int(e): s for e, s in r.epoch_scores.items()}
-        doc = combine(refs, self.model, self.reference, self.optim).to_json()
+        action_dim = 0
+        if self.reference.score_scale == "per-dimension":
+            action_dim = int(open_data(inputs["target"])[0].actions.shape[1])
+        doc = combine(refs, self.model, self.reference, self.optim, action_dim=action_dim).to_json()
         for r in doc["references"]:
             r.pop("seconds", None)
         write_json(work / WEIGHTS, doc)
