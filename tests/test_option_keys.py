@@ -14,7 +14,7 @@ import pytest
 from pydantic import Field
 
 import collage.experiment.config as config_module
-from collage.experiment.graph import keyed_unless_default
+from collage.settings import keyed_unless_default
 from collage.retrieval.kinds import RetrievalOptions
 from collage.settings import settings
 
