@@ -474,7 +474,9 @@ def test_policies_reading_frozen_visual_features(
     )
     results, events = _run(text, tmp_path / "run")
     done = {e.node.kind for e in events if e.status == "done"}
-    assert done == {"reference", "weigh", "train", "evaluate"}  # embeddings were reused
+    # embeddings were reused; the retrieved sets are made again because they now hold the
+    # camera frames this policy reads (the first run's sets stored none: a state policy)
+    assert done == {"retrieve", "preview", "reference", "weigh", "train", "evaluate"}
     assert len(results.evaluations) == 2 and len(results.weights) == 1
     from collage.policy.checkpoint import load_checkpoint
 

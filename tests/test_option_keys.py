@@ -14,9 +14,8 @@ import pytest
 from pydantic import Field
 
 import collage.experiment.config as config_module
-from collage.settings import keyed_unless_default
 from collage.retrieval.kinds import RetrievalOptions
-from collage.settings import settings
+from collage.settings import keyed_unless_default, settings
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "golden"))
 

@@ -37,7 +37,7 @@ class BatchSensitive(Encoder):
     """Vectors that depend on the batch they were computed in (as a GPU's or a threaded
     BLAS's may): what makes a store's batches part of its bits."""
 
-    name, modality, Config = "batch-sensitive", "visual", _NoConfig
+    name, family, Config = "batch-sensitive", "visual", _NoConfig
 
     @property
     def dim(self) -> int:

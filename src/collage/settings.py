@@ -274,6 +274,23 @@ def keyed_unless_default(default: Any) -> Any:
     return dataclasses.field(default=default, metadata={_OMIT_DEFAULT: True})
 
 
+def keyed_fields(value: Any) -> Any:
+    """`dataclasses.asdict`, at every depth, without the `keyed_unless_default` fields that
+    hold their defaults: what a stage key hashes, and what files describing a config
+    record (so a new option at its default changes neither)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {
+            f.name: keyed_fields(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if not (f.metadata.get(_OMIT_DEFAULT) and getattr(value, f.name) == f.default)
+        }
+    if isinstance(value, Mapping):
+        return {k: keyed_fields(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [keyed_fields(v) for v in value]
+    return value
+
+
 # The help text of every command's --set option (the syntax is documented once, in
 # docs/configuration.md, "Configuration reference").
 SET_HELP = (

@@ -42,6 +42,7 @@ from collage.policy.config import (
 from collage.policy.windows import FrameStore, TextEncoder, build_store, encode_instructions
 from collage.progress import bar as progress_bar
 from collage.progress import report
+from collage.settings import keyed_fields, plain
 
 if TYPE_CHECKING:
     from collage.policy.frozen import FrozenFeatures, VisualSpec
@@ -364,7 +365,8 @@ def combine(
         config={
             "model": to_dict(model),
             "optim": to_dict(optim or OptimConfig()),
-            "reference": to_dict(reference),
+            # a new option at its default leaves the file as it was (its stage key too)
+            "reference": plain(keyed_fields(reference)),
             **({"features": features.identity()} if features is not None else {}),
         },
     )

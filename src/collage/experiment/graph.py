@@ -15,7 +15,6 @@ executor (collage.experiment.executors) ship them to a process pool or a Ray clu
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -23,9 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
-# A config dataclass of any layer declares such fields, so the marker lives in settings;
-# stages import it from here too.
-from collage.settings import _OMIT_DEFAULT
+# A config dataclass of any layer declares keyed_unless_default fields, so the marker and
+# what reads it live in settings; stages import it from here too.
+from collage.settings import keyed_fields
 from collage.settings import keyed_unless_default as keyed_unless_default
 
 S = TypeVar("S", bound="Stage")
@@ -84,23 +83,7 @@ class Stage:
         `keyed_unless_default` — of the stage, or of a config dataclass inside it (a new
         `[retrieval]` option) — is left out while it holds its default, so adding one
         does not move the keys of stages that do not use it."""
-        return _plain(_keyed_fields(self))
-
-
-def _keyed_fields(value: Any) -> Any:
-    """`dataclasses.asdict`, at every depth, without the `keyed_unless_default` fields
-    that hold their defaults."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {
-            f.name: _keyed_fields(getattr(value, f.name))
-            for f in dataclasses.fields(value)
-            if not (f.metadata.get(_OMIT_DEFAULT) and getattr(value, f.name) == f.default)
-        }
-    if isinstance(value, Mapping):
-        return {k: _keyed_fields(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_keyed_fields(v) for v in value]
-    return value
+        return _plain(keyed_fields(self))
 
 
 # The registry of stage kinds: kind name → class.
