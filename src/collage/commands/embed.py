@@ -9,10 +9,10 @@ from typing import Any
 
 import click
 
+from collage.commands.encoder_options import encoder_options
 from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 from collage.modalities import MODALITIES
-from collage.settings import SET_HELP
 
 
 def build_encoder(modality: str, encoder_name: str | None, sets: tuple[str, ...]) -> Any:
@@ -112,38 +112,7 @@ def _trained(
 
 @click.command("embed")
 @click.argument("path", type=click.Path())
-@click.option(
-    "--modality",
-    required=True,
-    type=click.Choice(list(MODALITIES)),
-    help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()),
-)
-@click.option(
-    "--encoder",
-    "encoder_name",
-    default=None,
-    help="Encoder name (default: the modality's offline default; see `collage encoders`).",
-)
-@click.option(
-    "--cache", required=True, type=click.Path(file_okay=False), help="Embedding store folder."
-)
-@click.option(
-    "--embed-camera",
-    "embed_cameras",
-    multiple=True,
-    metavar="NAME",
-    help="Camera to embed (repeatable; default: every loaded camera with the "
-    "streams the encoder needs); several are averaged per frame.",
-)
-@click.option(
-    "--set",
-    "sets",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help=SET_HELP.format(
-        root="the encoder's options ([features.<modality>])", example="image_size=224"
-    ),
-)
+@encoder_options
 @click.option(
     "--prior",
     default=None,

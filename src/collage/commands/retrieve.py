@@ -8,6 +8,7 @@ from typing import Any
 
 import click
 
+from collage.commands.encoder_options import encoder_options
 from collage.commands.quiet import quiet_option
 from collage.commands.reader_options import reader_options
 from collage.commands.settings_options import field_option, settings_options
@@ -20,7 +21,6 @@ from collage.modalities import MODALITIES  # noqa: E402
 from collage.policy.config import ModelConfig  # noqa: E402
 from collage.retrieval.kinds import RETRIEVAL_KINDS, RetrievalOptions, backend_for  # noqa: E402
 from collage.retrieval.segment import SegmentParams  # noqa: E402
-from collage.settings import SET_HELP  # noqa: E402
 
 _segment_options = settings_options(SegmentParams, "segment")
 
@@ -114,40 +114,12 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
 @click.command("retrieve")
 @click.option("--prior", required=True, type=click.Path(), help="Prior dataset.")
 @click.option("--target", required=True, type=click.Path(), help="Target demonstrations.")
-@click.option(
-    "--modality",
-    required=True,
-    type=click.Choice(list(MODALITIES)),
-    help="; ".join(f"{m.name}: {m.description}" for m in MODALITIES.values()),
-)
-@click.option(
-    "--encoder",
-    "encoder_name",
-    default=None,
-    help="Encoder name (default: the modality's offline default; see `collage encoders`).",
-)
+@encoder_options
 @click.option(
     "--model",
     default=None,
     type=click.Path(dir_okay=False),
     help="A trained encoder saved by `collage embed --model` (BR/FR, flow-ae).",
-)
-@click.option(
-    "--set",
-    "sets",
-    multiple=True,
-    metavar="KEY=VALUE",
-    help=SET_HELP.format(
-        root="the encoder's options ([features.<modality>])", example="image_size=64"
-    ),
-)
-@click.option(
-    "--embed-camera",
-    "embed_cameras",
-    multiple=True,
-    metavar="NAME",
-    help="Camera to embed (repeatable; default: every loaded camera); several are "
-    "averaged per frame.",
 )
 @click.option(
     "--retrieval",
@@ -157,9 +129,6 @@ def _budget(budget: int | None, budget_from: str | None) -> int:
     help="Retrieval kind (default: the modality's): "
     + "; ".join(f"{k.name}: {k.description}" for k in RETRIEVAL_KINDS.values())
     + ".",
-)
-@click.option(
-    "--cache", required=True, type=click.Path(file_okay=False), help="Embedding store folder."
 )
 @click.option(
     "--out",
