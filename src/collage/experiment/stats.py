@@ -1035,15 +1035,6 @@ def _curve(
     return steps, cells, diffs
 
 
-def _method(name: str) -> Any:
-    """The registry's method, or an empty stand-in for a name it does not know (a
-    results.json of another version): neither single-modality nor weighted."""
-    return METHODS.get(name) or _UNKNOWN
-
-
-_UNKNOWN = type("_Unknown", (), {"single": "", "needs_weights": False})()
-
-
 def _hindsight_step(
     results: RunRecords, records: Sequence[EvalRecord], step: int, boot: _Bootstrap
 ) -> tuple[list[Hindsight], list[CellStats], list[PairedDifference], list[WeightRank]]:
@@ -1052,8 +1043,10 @@ def _hindsight_step(
     (paired by seed and episode: the oracle's episodes are its pick's), and ρ(weights,
     single-modality success)."""
     present = {r.method for r in records}
-    singles = [m for m in results.methods if m in present and _method(m).single]
-    weighted = [m for m in results.methods if m in present and _method(m).needs_weights]
+    # a name the registry does not know (a results.json of another version) is neither
+    known = [METHODS[m] for m in results.methods if m in present and m in METHODS]
+    singles = [m.name for m in known if m.single]
+    weighted = [m.name for m in known if m.needs_weights]
     cells = _cells(results, records, [*singles, *weighted], boot, step)
     ranks = _spearman(results, cells, step=step)
     if not singles or not weighted:
