@@ -612,3 +612,24 @@ def test_a_run_folder_from_before_a_new_setting_still_resumes() -> None:
     assert _same_config(old, {"run": {"seeds": [0], "device": "cpu"}, "retrieval": {"k": 4}})
     assert not _same_config(old, {"run": {"seeds": [1]}, "retrieval": {"k": 4}})
     assert not _same_config({**old, "gone": 1}, old)
+
+
+def test_a_state_derived_ee_pos_is_shared_when_nothing_else_is(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Bridge (its ee_pos the state's first entries) as prior, the Lift file (no `state`)
+    as target: unset obs_keys falls back to the ee_pos both have, rather than the default
+    `state` that one lacks (the issue's first run on exactly these two datasets)."""
+    shared = Path(__file__).resolve().parents[2] / "shared" / "data"
+    bridge, lift = shared / "bridge_rlds", shared / "robomimic_lift" / "test.hdf5"
+    if not (bridge.is_dir() and lift.is_file()):
+        pytest.skip(f"real data not present at {shared} (needs ../shared/data beside the checkout)")
+    cfg = tmp_path / "my.toml"
+    cfg.write_text(
+        '[run]\nname = "kitchen"\n[data]\nsource = "files"\n'
+        f'prior = ["{bridge}"]\ntargets = [{{ path = "{lift}", tasks = ["Lift"] }}]\n'
+        '[segment]\nmin_length = 5\n[eval]\nenv = "none"\n'
+    )
+    assert main(["run", str(cfg), "--run-dir", str(tmp_path / "run"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "[policy.model].obs_keys (unset): ee_pos (" in out and "has no 'state'" in out

@@ -119,6 +119,9 @@ def _obs_keys(
     shared = [k for k in shapes[0] if all(s.get(k) == shapes[0][k] for s in shapes[1:])]
     if all(k in shared for k in default):
         return tuple(default), "the default; every dataset has it"
+    if not shared:  # a state-derived ee_pos repeats nothing when the state is not shared
+        shapes = [_lowdim_shapes(ctx, src, ep, derived=True) for src, ep in firsts]
+        shared = [k for k in shapes[0] if all(s.get(k) == shapes[0][k] for s in shapes[1:])]
     absent = [
         f"{src.path} has no {k!r}"
         for (src, _), own in zip(firsts, shapes, strict=True)
@@ -129,11 +132,14 @@ def _obs_keys(
     return tuple(shared), f"the low-dimensional keys every dataset shares; {lacking}"
 
 
-def _lowdim_shapes(ctx: RunContext, src: Source, ep: Episode) -> dict[str, tuple[int, ...]]:
+def _lowdim_shapes(
+    ctx: RunContext, src: Source, ep: Episode, *, derived: bool = False
+) -> dict[str, tuple[int, ...]]:
     """Each low-dimensional key of `ep` with its per-frame shape, `ee_pos` first unless
-    the dataset derives it from a state (then it would repeat that state's entries)."""
+    the dataset derives it from a state (then it would repeat that state's entries) and
+    `derived` is not asked for."""
     out: dict[str, tuple[int, ...]] = {}
-    if not (ctx.opened[src.where].meta.get("ee_pos") or {}).get("from_state"):
+    if derived or not (ctx.opened[src.where].meta.get("ee_pos") or {}).get("from_state"):
         out["ee_pos"] = tuple(ep.ee_pos.shape[1:])
     out |= {k: tuple(v.shape[1:]) for k, v in sorted(ep.low_dim.items())}
     return out
