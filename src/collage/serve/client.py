@@ -67,13 +67,18 @@ class PolicyClient:
                     raise
                 time.sleep(0.2)
 
+    def _lost(self, err: ConnectionClosed) -> ConnectionLost:
+        """The server's close, with its code and reason, whether it came before a send
+        or during the wait for an answer."""
+        rcvd = err.rcvd
+        why = f"code {rcvd.code}: {rcvd.reason or 'no reason'}" if rcvd else "no close frame"
+        return ConnectionLost(f"{self.uri}: the server closed the connection ({why})")
+
     def _receive(self, timeout: float) -> Any:
         try:
             frame = self._ws.recv(timeout=timeout)
         except ConnectionClosed as err:
-            rcvd = err.rcvd
-            why = f"code {rcvd.code}: {rcvd.reason or 'no reason'}" if rcvd else "no close frame"
-            raise ConnectionLost(f"{self.uri}: the server closed the connection ({why})") from err
+            raise self._lost(err) from err
         if isinstance(frame, str):  # the protocol's error answer
             raise ServerError(frame)
         return unpackb(frame)
@@ -81,8 +86,8 @@ class PolicyClient:
     def _call(self, request: Mapping[str, Any]) -> dict[str, Any]:
         try:
             self._ws.send(packb(dict(request)))
-        except ConnectionClosed as err:
-            raise ConnectionLost(f"{self.uri}: the connection is closed") from err
+        except ConnectionClosed as err:  # the server's close frame came before the send
+            raise self._lost(err) from err
         reply = self._receive(self.timeout)
         if not isinstance(reply, dict):
             raise ServerError(f"expected a map from the server, got {type(reply).__name__}")
