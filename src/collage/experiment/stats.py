@@ -161,6 +161,13 @@ class PairedDifference:
     seeds_excludes_zero: bool = False
     step: int = 0
 
+    def deciding(self, several: bool) -> tuple[float | None, float | None, bool]:
+        """(lo, hi, excludes 0) of the interval a claim rests on: seeds+episodes when
+        `several` training seeds were paired, else the episodes'."""
+        if several:
+            return self.seeds_lo, self.seeds_hi, self.seeds_excludes_zero
+        return self.lo, self.hi, self.excludes_zero
+
 
 @dataclass(frozen=True)
 class WeightRank:
@@ -1047,7 +1054,7 @@ def _hindsight_step(
     known = [METHODS[m] for m in results.methods if m in present and m in METHODS]
     singles = [m.name for m in known if m.single]
     weighted = [m.name for m in known if m.needs_weights]
-    cells = _cells(results, records, [*singles, *weighted], boot, step)
+    cells = _cells(results, records, singles, boot, step)  # what ρ reads
     ranks = _spearman(results, cells, step=step)
     if not singles or not weighted:
         return [], [], [], ranks
@@ -1283,7 +1290,7 @@ def _rankings(
             d = next(d for d in diffs if d.task == t and d.other == m)
             if d.mean is None:
                 unpaired.append(m)
-            if d.mean is None or not (d.seeds_excludes_zero if several else d.excludes_zero):
+            if d.mean is None or not d.deciding(several)[2]:
                 within.append(m)
         out.append(
             Ranking(

@@ -106,7 +106,7 @@ def ranking_rows(stats: Statistics) -> list[list[str]]:
             elif d is None or d.mean is None:
                 diff, verdict = "–", f"within (not paired: {d.note if d else 'no record'})"
             else:
-                lo, hi = (d.seeds_lo, d.seeds_hi) if several else (d.lo, d.hi)
+                lo, hi, _ = d.deciding(several)
                 diff = (
                     f"{_fmt_score(s, d.mean, True)} [{_fmt_score(s, lo, True)}, "
                     f"{_fmt_score(s, hi, True)}]"

@@ -34,9 +34,7 @@ def hindsight_caption(stats: Statistics) -> str:
 def _difference(d: PairedDifference | None) -> Cell:
     if d is None or d.mean is None:
         return Cell("–" if d is None else (d.note or "–"))
-    several = d.seeds > 1 and d.seeds_lo is not None and d.seeds_hi is not None
-    lo, hi = (d.seeds_lo, d.seeds_hi) if several else (d.lo, d.hi)
-    excludes = d.seeds_excludes_zero if several else d.excludes_zero
+    lo, hi, excludes = d.deciding(d.seeds > 1 and d.seeds_lo is not None)
     if lo is None or hi is None:
         return Cell(f"{d.mean:+.1f}")
     return Cell(f"{d.mean:+.1f} [{lo:+.1f}, {hi:+.1f}]", bold=excludes)

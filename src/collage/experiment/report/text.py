@@ -97,8 +97,7 @@ def format_reading_text(results: RunResults) -> list[str]:
         d = stats.difference(m, AVERAGE, reference="bc")
         if m == "bc" or d is None or d.mean is None:
             continue
-        lo, hi = (d.seeds_lo, d.seeds_hi) if several else (d.lo, d.hi)
-        sep = d.seeds_excludes_zero if several else d.excludes_zero
+        lo, hi, sep = d.deciding(several)
         if lo is None or hi is None:
             continue
         where = "above" if d.mean > 0 else "below" if d.mean < 0 else "level with"
